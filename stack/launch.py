@@ -1,0 +1,309 @@
+"""The process table and its supervisor (`curbside up`, `curbside run NAME`).
+
+``config/stack.yaml`` declares the processes: module, arguments, restart policy (never,
+on-failure, always) and how many restarts are allowed in a time window. The supervisor starts a
+Zenoh router and then each process in order, watches their exit codes and their liveliness
+tokens (health), restarts them by policy, gives up on one that keeps crashing, publishes the
+table on ``/diagnostics`` (so ``curbside status`` shows it), and stops everything in reverse order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from stack import msgs
+from stack.bus import Bus, BusConfig, graph
+from stack.config import ConfigError, Section, load_section
+from stack.paths import CONFIG_DIR
+
+log = logging.getLogger("launch")
+
+DEFAULT_STACK = CONFIG_DIR / "stack.yaml"
+SUPERVISOR_NODE = "launcher"
+
+
+class ProcessSpec(Section):
+    name: str = Field(pattern=r"^[a-z][a-z0-9_]*$")
+    module: str
+    args: list[str] = Field(default_factory=list)
+    restart: Literal["never", "on-failure", "always"] = "on-failure"
+    max_restarts: int = Field(3, ge=0)
+    restart_window_s: float = Field(60.0, gt=0)
+    restart_delay_s: float = Field(0.2, ge=0)
+    stop_timeout_s: float = Field(2.0, gt=0)
+    node_name: str | None = None  # the ROS node it declares; defaults to name
+    env: dict[str, str] = Field(default_factory=dict)
+    enabled: bool = True
+
+
+class RouterSpec(Section):
+    start: bool = True
+    endpoint: str = "tcp/127.0.0.1:7447"
+
+
+class StackConfig(Section):
+    router: RouterSpec = RouterSpec()
+    processes: list[ProcessSpec] = Field(default_factory=list)
+    status_period_s: float = Field(1.0, gt=0)
+
+    @model_validator(mode="after")
+    def _unique(self) -> StackConfig:
+        names = [p.name for p in self.processes]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"duplicate process names {sorted(dup)}")
+        return self
+
+    def process(self, name: str) -> ProcessSpec:
+        for p in self.processes:
+            if p.name == name:
+                return p
+        known = ", ".join(p.name for p in self.processes)
+        raise ConfigError(f"no process '{name}' in the stack (known: {known})")
+
+
+def load_stack(path: str | Path | None = None) -> StackConfig:
+    return load_section(StackConfig, path or DEFAULT_STACK)
+
+
+class State(StrEnum):
+    STARTING = "starting"
+    RUNNING = "running"  # process up, no liveliness yet
+    HEALTHY = "healthy"  # liveliness token seen
+    BACKOFF = "restarting"
+    EXITED = "exited"
+    GAVE_UP = "gave-up"
+    STOPPED = "stopped"
+
+
+@dataclass
+class Managed:
+    spec: ProcessSpec
+    proc: subprocess.Popen | None = None
+    state: State = State.STARTING
+    restarts: int = 0
+    exit_code: int | None = None
+    restart_times: deque[float] = field(default_factory=deque)
+    restart_at: float | None = None
+    started_at: float = 0.0
+    last_start_latency_s: float | None = None  # start -> healthy
+
+    @property
+    def node_name(self) -> str:
+        return self.spec.node_name or self.spec.name
+
+
+def _endpoint_port(endpoint: str) -> tuple[str, int]:
+    host_port = endpoint.split("/", 1)[1]
+    host, _, port = host_port.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_for_port(endpoint: str, timeout_s: float) -> bool:
+    host, port = _endpoint_port(endpoint)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+class Supervisor:
+    """Starts and supervises the stack; ``run()`` blocks until stopped."""
+
+    def __init__(
+        self,
+        cfg: StackConfig,
+        extra_args: dict[str, list[str]] | None = None,
+        run_dir: Path | None = None,
+        only: list[str] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.extra_args = extra_args or {}
+        self.run_dir = run_dir
+        self.stop_event = threading.Event()
+        self.router: subprocess.Popen | None = None
+        self.procs = [
+            Managed(p) for p in cfg.processes if p.enabled and (only is None or p.name in only)
+        ]
+        self.bus: Bus | None = None
+        self._diag = None
+
+    # -- processes ----------------------------------------------------------------------------
+    def _command(self, m: Managed) -> list[str]:
+        cmd = [sys.executable, "-m", m.spec.module, *m.spec.args]
+        cmd += ["--connect", self.cfg.router.endpoint]
+        if self.run_dir is not None:
+            cmd += ["--out", str(self.run_dir)]
+        return cmd + self.extra_args.get(m.spec.name, [])
+
+    def _start(self, m: Managed) -> None:
+        env = {**os.environ, **m.spec.env}
+        stdout = None
+        if self.run_dir is not None:
+            stdout = open(self.run_dir / f"{m.spec.name}.log", "ab")  # noqa: SIM115
+        m.proc = subprocess.Popen(
+            self._command(m), env=env, stdout=stdout, stderr=subprocess.STDOUT if stdout else None
+        )
+        if stdout is not None:
+            stdout.close()
+        m.state = State.RUNNING
+        m.exit_code = None
+        m.started_at = time.monotonic()
+        log.info("%s: started (pid %d)", m.spec.name, m.proc.pid)
+
+    def start_router(self) -> None:
+        if not self.cfg.router.start:
+            return
+        self.router = subprocess.Popen(
+            [sys.executable, "-m", "stack.router", "--listen", self.cfg.router.endpoint]
+        )
+        if not wait_for_port(self.cfg.router.endpoint, 10.0):
+            raise RuntimeError(f"router did not come up on {self.cfg.router.endpoint}")
+        log.info("router up on %s (pid %d)", self.cfg.router.endpoint, self.router.pid)
+
+    def start(self) -> None:
+        self.start_router()
+        self.bus = Bus(SUPERVISOR_NODE, BusConfig(connect=[self.cfg.router.endpoint]))
+        self._diag = self.bus.publisher("/diagnostics")
+        for m in self.procs:
+            self._start(m)
+
+    def _on_exit(self, m: Managed, code: int, now: float) -> None:
+        m.exit_code = code
+        m.proc = None
+        failed = code != 0
+        policy = m.spec.restart
+        if policy == "never" or (policy == "on-failure" and not failed):
+            m.state = State.EXITED
+            log.info("%s: exited with %d (policy %s: not restarted)", m.spec.name, code, policy)
+            return
+        while m.restart_times and now - m.restart_times[0] > m.spec.restart_window_s:
+            m.restart_times.popleft()
+        if len(m.restart_times) >= m.spec.max_restarts:
+            m.state = State.GAVE_UP
+            log.error(
+                "%s: exited with %d; gave up after %d restarts in %.0f s",
+                m.spec.name,
+                code,
+                len(m.restart_times),
+                m.spec.restart_window_s,
+            )
+            return
+        m.state = State.BACKOFF
+        m.restart_at = now + m.spec.restart_delay_s
+        log.warning("%s: exited with %d; restarting", m.spec.name, code)
+
+    def poll(self) -> None:
+        """One supervision step: reap, restart, update health."""
+        now = time.monotonic()
+        live_nodes: set[str] = set()
+        if self.bus is not None:
+            with contextlib.suppress(Exception):
+                live_nodes = {e.node for e in graph(self.bus, timeout_s=0.3) if e.kind == "NN"}
+        for m in self.procs:
+            if m.proc is not None:
+                code = m.proc.poll()
+                if code is not None:
+                    self._on_exit(m, code, now)
+                elif m.node_name in live_nodes:
+                    if m.state != State.HEALTHY:
+                        m.last_start_latency_s = now - m.started_at
+                        log.info("%s: healthy (%.2f s)", m.spec.name, m.last_start_latency_s)
+                    m.state = State.HEALTHY
+            if m.state == State.BACKOFF and m.restart_at is not None and now >= m.restart_at:
+                m.restart_times.append(now)
+                m.restarts += 1
+                m.restart_at = None
+                self._start(m)
+        self.publish_status()
+
+    def publish_status(self) -> None:
+        if self._diag is None:
+            return
+        D = msgs.msg_class("diagnostic_msgs/msg/DiagnosticStatus")
+        KV = msgs.msg_class("diagnostic_msgs/msg/KeyValue")
+        A = msgs.msg_class("diagnostic_msgs/msg/DiagnosticArray")
+        level = {State.HEALTHY: 0, State.RUNNING: 0, State.STARTING: 0, State.BACKOFF: 1}
+        status = []
+        for m in self.procs:
+            values = {
+                "state": m.state.value,
+                "pid": str(m.proc.pid if m.proc else ""),
+                "restarts": str(m.restarts),
+                "exit_code": "" if m.exit_code is None else str(m.exit_code),
+                "module": m.spec.module,
+            }
+            status.append(
+                D(
+                    level=level.get(m.state, 2),
+                    name=f"{SUPERVISOR_NODE}/{m.spec.name}",
+                    message=m.state.value,
+                    hardware_id="",
+                    values=[KV(key=k, value=v) for k, v in values.items()],
+                )
+            )
+        self._diag.publish(A(header=msgs.header(time.time_ns(), ""), status=status))
+
+    def table(self) -> str:
+        rows = [f"{'process':<14}{'state':<12}{'pid':>8}{'restarts':>10}{'exit':>6}"]
+        for m in self.procs:
+            pid = str(m.proc.pid) if m.proc else "-"
+            code = "-" if m.exit_code is None else str(m.exit_code)
+            rows.append(f"{m.spec.name:<14}{m.state.value:<12}{pid:>8}{m.restarts:>10}{code:>6}")
+        return "\n".join(rows)
+
+    def run(self, until: threading.Event | None = None) -> None:
+        last_table = ""
+        while not self.stop_event.is_set() and not (until and until.is_set()):
+            self.poll()
+            t = self.table()
+            if t != last_table:
+                log.info("process table\n%s", t)
+                last_table = t
+            self.stop_event.wait(self.cfg.status_period_s / 2)
+
+    def stop(self) -> None:
+        """Stop processes in reverse order (SIGTERM, then SIGKILL after the timeout)."""
+        self.stop_event.set()
+        for m in reversed(self.procs):
+            if m.proc is None:
+                continue
+            with contextlib.suppress(ProcessLookupError):
+                m.proc.send_signal(signal.SIGTERM)
+            try:
+                m.proc.wait(m.spec.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s: no exit after SIGTERM; killing", m.spec.name)
+                m.proc.kill()
+                m.proc.wait()
+            m.exit_code = m.proc.returncode
+            m.proc = None
+            m.state = State.STOPPED
+            log.info("%s: stopped", m.spec.name)
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+        if self.router is not None:
+            self.router.send_signal(signal.SIGTERM)
+            try:
+                self.router.wait(2.0)
+            except subprocess.TimeoutExpired:
+                self.router.kill()
+            self.router = None

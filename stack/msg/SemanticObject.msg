@@ -1,0 +1,9 @@
+# A 3D object instance fused over several views (mapper -> planner).
+uint32 id
+string label
+float32 score
+geometry_msgs/Point position
+geometry_msgs/Vector3 extent
+float32[] embedding
+uint32 n_observations
+builtin_interfaces/Time last_seen

@@ -1,0 +1,759 @@
+"""Message types, the topic registry, and numpy <-> message converters.
+
+All types live in one rosbags typestore (ROS 2 Jazzy) extended at import with the
+``curbside_msgs`` and ``grid_map_msgs`` definitions in ``stack/msg/``. The registry ``TOPICS`` is
+the only place topic names, types, rates and QoS are written; nodes refer to entries of it.
+
+Converters avoid copies: an outgoing PointCloud2 or Image carries a byte view of the caller's
+array (serialisation is the one copy), and an incoming one is decoded as a view of the payload.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+__all__ = [
+    "TOPICS",
+    "QoS",
+    "TopicSpec",
+    "decode",
+    "encode",
+    "msg_class",
+    "ros_type_hash",
+    "topic",
+]
+
+MSG_DIR = Path(__file__).parent / "msg"
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def _parse_srv(text: str, name: str) -> dict[str, Any]:
+    """Register a .srv as ROS 2 does: ``_Request``, ``_Response``, ``_Event`` and the service."""
+    request, response = text.split("\n---\n", 1)
+    pkg, _, srv = name.split("/")
+    base = f"{pkg}/srv/{srv}"
+    types: dict[str, Any] = {}
+    types.update(get_types_from_msg(request, f"{base}_Request"))
+    types.update(get_types_from_msg(response, f"{base}_Response"))
+    event = (
+        "service_msgs/ServiceEventInfo info\n"
+        f"{base}_Request[<=1] request\n"
+        f"{base}_Response[<=1] response\n"
+    )
+    types.update(get_types_from_msg(event, f"{base}_Event"))
+    service = (
+        f"{base}_Request request_message\n"
+        f"{base}_Response response_message\n"
+        f"{base}_Event event_message\n"
+    )
+    types.update(get_types_from_msg(service, base))
+    # rosbags files every parsed type under "<pkg>/msg/"; services live under "<pkg>/srv/".
+    return {k.replace("/srv/msg/", "/srv/"): _rename(v) for k, v in types.items()}
+
+
+def _rename(value: Any) -> Any:
+    if isinstance(value, str):
+        return value.replace("/srv/msg/", "/srv/")
+    if isinstance(value, tuple | list):
+        return type(value)(_rename(v) for v in value)
+    return value
+
+
+def _register_package_types() -> None:
+    types: dict[str, Any] = {}
+    for path in sorted(MSG_DIR.glob("*.msg")):
+        pkg = "grid_map_msgs" if path.stem.startswith("GridMap") else "curbside_msgs"
+        types.update(get_types_from_msg(path.read_text(), f"{pkg}/msg/{path.stem}"))
+    for path in sorted(MSG_DIR.glob("*.srv")):
+        types.update(_parse_srv(path.read_text(), f"curbside_msgs/srv/{path.stem}"))
+    TYPESTORE.register(types)
+
+
+_register_package_types()
+
+
+def msg_class(typename: str) -> Any:
+    """The generated dataclass of a ROS type, e.g. ``msg_class('sensor_msgs/msg/Imu')``."""
+    return TYPESTORE.types[typename]
+
+
+def ros_type_hash(typename: str) -> str:
+    """The RIHS01 type hash of a message or service type (REP-2011)."""
+    return TYPESTORE.hash_rihs01(typename)
+
+
+def encode(message: Any, typename: str) -> memoryview:
+    """CDR bytes with the 4-byte encapsulation header, as ROS 2 puts them on the wire."""
+    return TYPESTORE.serialize_cdr(message, typename)
+
+
+def decode(payload: bytes | memoryview, typename: str) -> Any:
+    """Decode CDR bytes; raises on a truncated or malformed payload."""
+    return TYPESTORE.deserialize_cdr(payload, typename)
+
+
+# ---------------------------------------------------------------------------------------------
+# QoS and the topic registry
+
+
+class Reliability(Enum):
+    RELIABLE = 1
+    BEST_EFFORT = 2
+
+
+class Durability(Enum):
+    TRANSIENT_LOCAL = 1
+    VOLATILE = 2
+
+
+@dataclass(frozen=True)
+class QoS:
+    """The subset of ROS 2 QoS that the wire and our queues use."""
+
+    reliability: Reliability = Reliability.RELIABLE
+    durability: Durability = Durability.VOLATILE
+    depth: int = 10
+    #: latest-wins ring (sensor streams) rather than a FIFO (commands, events)
+    ring: bool = False
+
+    def liveliness_string(self) -> str:
+        """rmw_zenoh's compact QoS encoding: ``rel:dur:hist,depth:dl:ls:liv,lease``.
+
+        History is KEEP_LAST (1); deadline, lifespan and lease are unset (empty).
+        """
+        return f"{self.reliability.value}:{self.durability.value}:1,{self.depth}:,:,:,,"
+
+
+SENSOR_QOS = QoS(Reliability.BEST_EFFORT, Durability.VOLATILE, depth=5, ring=True)
+STATE_QOS = QoS(Reliability.RELIABLE, Durability.VOLATILE, depth=10, ring=True)
+COMMAND_QOS = QoS(Reliability.RELIABLE, Durability.VOLATILE, depth=10, ring=False)
+LATCHED_QOS = QoS(Reliability.RELIABLE, Durability.TRANSIENT_LOCAL, depth=1, ring=True)
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One entry of the registry: a topic (or service) name, its ROS type and expectations."""
+
+    name: str
+    type: str
+    rate_hz: float | None = None
+    qos: QoS = STATE_QOS
+    service: bool = False
+
+    @property
+    def period_s(self) -> float | None:
+        return None if not self.rate_hz else 1.0 / self.rate_hz
+
+
+_T = TopicSpec
+_REGISTRY: list[TopicSpec] = [
+    # drivers
+    _T("/lidar/points", "sensor_msgs/msg/PointCloud2", 10.0, SENSOR_QOS),
+    _T("/imu/data", "sensor_msgs/msg/Imu", 200.0, SENSOR_QOS),
+    _T("/camera/image_raw", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
+    _T("/camera/camera_info", "sensor_msgs/msg/CameraInfo", 10.0, SENSOR_QOS),
+    _T("/tf_static", "tf2_msgs/msg/TFMessage", None, LATCHED_QOS),
+    _T("/tf", "tf2_msgs/msg/TFMessage", None, STATE_QOS),
+    _T("/clock", "rosgraph_msgs/msg/Clock", None, SENSOR_QOS),
+    _T("/cmd_vel", "geometry_msgs/msg/TwistStamped", 20.0, COMMAND_QOS),
+    _T("/safety/estop", "std_msgs/msg/Bool", None, COMMAND_QOS),
+    # simulator ground truth
+    _T("/sim/ground_truth/odom", "nav_msgs/msg/Odometry", 50.0, STATE_QOS),
+    _T("/sim/ground_truth/semantic", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
+    _T("/sim/ground_truth/depth", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
+    _T("/sim/agents", "curbside_msgs/msg/TrackedAgentArray", 10.0, STATE_QOS),
+    _T("/sim/events", "curbside_msgs/msg/SimEvent", None, COMMAND_QOS),
+    # slam
+    _T("/odom", "nav_msgs/msg/Odometry", 200.0, STATE_QOS),
+    _T("/slam/cloud_registered", "sensor_msgs/msg/PointCloud2", 10.0, SENSOR_QOS),
+    _T("/slam/map", "sensor_msgs/msg/PointCloud2", 1.0, LATCHED_QOS),
+    # perception
+    _T("/perception/free_space", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
+    _T("/perception/objects", "curbside_msgs/msg/ObjectDetectionArray", 10.0, SENSOR_QOS),
+    # mapper
+    _T("/map/traversability", "grid_map_msgs/msg/GridMap", 10.0, STATE_QOS),
+    _T("/map/costmap", "nav_msgs/msg/OccupancyGrid", 10.0, STATE_QOS),
+    _T("/map/objects", "curbside_msgs/msg/SemanticObjectArray", 10.0, STATE_QOS),
+    _T("/map/agents", "curbside_msgs/msg/TrackedAgentArray", 10.0, STATE_QOS),
+    # planner
+    _T("/plan/global", "nav_msgs/msg/Path", None, STATE_QOS),
+    _T("/plan/local", "nav_msgs/msg/Path", 20.0, STATE_QOS),
+    _T("/goal/status", "curbside_msgs/msg/GoalStatus", None, COMMAND_QOS),
+    _T("/goal/text", "curbside_msgs/srv/TextGoal", None, COMMAND_QOS, service=True),
+    # every node
+    _T("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", 1.0, COMMAND_QOS),
+]
+
+TOPICS: dict[str, TopicSpec] = {spec.name: spec for spec in _REGISTRY}
+
+
+def topic(name: str) -> TopicSpec:
+    """Look up a registry entry; an unknown name is an error that lists close names."""
+    try:
+        return TOPICS[name]
+    except KeyError:
+        import difflib
+
+        close = difflib.get_close_matches(name, list(TOPICS), n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise KeyError(f"unknown topic '{name}'{hint}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Headers and time
+
+Time = msg_class("builtin_interfaces/msg/Time")
+Header = msg_class("std_msgs/msg/Header")
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Any:
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nsec)
+
+
+def header(stamp_ns: int, frame_id: str) -> Any:
+    return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
+
+
+# ---------------------------------------------------------------------------------------------
+# PointCloud2 (x y z intensity t)
+
+PointField = msg_class("sensor_msgs/msg/PointField")
+PointCloud2 = msg_class("sensor_msgs/msg/PointCloud2")
+_FLOAT32 = 7
+POINT_DTYPE = np.dtype(
+    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("t", "<f4")]
+)
+_POINT_FIELDS = [
+    PointField(name=n, offset=POINT_DTYPE.fields[n][1], datatype=_FLOAT32, count=1)
+    for n in POINT_DTYPE.names
+]
+_NP_OF_POINTFIELD = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def points_array(
+    xyz: np.ndarray, intensity: np.ndarray | None = None, t: np.ndarray | None = None
+) -> np.ndarray:
+    """Pack columns into the structured (x y z intensity t) point layout."""
+    pts = np.empty(len(xyz), POINT_DTYPE)
+    pts["x"], pts["y"], pts["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    pts["intensity"] = 0.0 if intensity is None else intensity
+    pts["t"] = 0.0 if t is None else t
+    return pts
+
+
+def to_pointcloud2(points: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
+    """A PointCloud2 whose data is a byte view of ``points`` (structured POINT_DTYPE array)."""
+    if points.dtype != POINT_DTYPE:
+        raise TypeError(f"points must have dtype {POINT_DTYPE}, got {points.dtype}")
+    points = np.ascontiguousarray(points)
+    return PointCloud2(
+        header=header(stamp_ns, frame_id),
+        height=1,
+        width=len(points),
+        fields=_POINT_FIELDS,
+        is_bigendian=False,
+        point_step=POINT_DTYPE.itemsize,
+        row_step=POINT_DTYPE.itemsize * len(points),
+        data=points.view(np.uint8).reshape(-1),
+        is_dense=True,
+    )
+
+
+def from_pointcloud2(msg: Any) -> np.ndarray:
+    """A structured view (no copy when the layout is ours) of a PointCloud2's points.
+
+    Clouds with other field layouts (e.g. from a ROS driver) are converted: missing
+    ``intensity`` or ``t`` become 0. Raises ``ValueError`` on inconsistent sizes.
+    """
+    n = int(msg.width) * int(msg.height)
+    step = int(msg.point_step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if n * step != data.size:
+        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected {n}x{step}")
+    fields = {f.name: f for f in msg.fields}
+    for name in ("x", "y", "z"):
+        if name not in fields:
+            raise ValueError(f"PointCloud2 has no '{name}' field")
+    if msg.is_bigendian:
+        raise ValueError("big-endian PointCloud2 is not supported")
+    layout = [(f.name, int(f.offset), _NP_OF_POINTFIELD.get(int(f.datatype))) for f in msg.fields]
+    if step == POINT_DTYPE.itemsize and all(
+        fields.get(n) is not None
+        and int(fields[n].offset) == POINT_DTYPE.fields[n][1]
+        and int(fields[n].datatype) == _FLOAT32
+        for n in POINT_DTYPE.names
+    ):
+        return data.view(POINT_DTYPE)
+    src_dtype = np.dtype(
+        {
+            "names": [n for n, _, t in layout if t],
+            "formats": ["<" + t for _, _, t in layout if t],
+            "offsets": [o for _, o, t in layout if t],
+            "itemsize": step,
+        }
+    )
+    src = data.view(src_dtype)
+    out = np.zeros(n, POINT_DTYPE)
+    for name in POINT_DTYPE.names:
+        if name in src_dtype.names:
+            out[name] = src[name]
+    if "t" not in src_dtype.names and "time" in src_dtype.names:
+        out["t"] = src["time"]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Image
+
+Image = msg_class("sensor_msgs/msg/Image")
+_ENCODINGS: dict[str, tuple[str, int]] = {
+    "rgb8": ("u1", 3),
+    "bgr8": ("u1", 3),
+    "rgba8": ("u1", 4),
+    "mono8": ("u1", 1),
+    "mono16": ("<u2", 1),
+    "16UC1": ("<u2", 1),
+    "32FC1": ("<f4", 1),
+    "8UC1": ("u1", 1),
+}
+
+
+def to_image(array: np.ndarray, stamp_ns: int, frame_id: str, encoding: str) -> Any:
+    """An Image whose data is a byte view of ``array`` (HxW or HxWxC, C-contiguous)."""
+    if encoding not in _ENCODINGS:
+        raise ValueError(f"unsupported image encoding '{encoding}'")
+    dtype, channels = _ENCODINGS[encoding]
+    array = np.ascontiguousarray(array, dtype=np.dtype(dtype))
+    h, w = array.shape[:2]
+    if (array.shape[2] if array.ndim == 3 else 1) != channels:
+        raise ValueError(f"{encoding} needs {channels} channels, got shape {array.shape}")
+    return Image(
+        header=header(stamp_ns, frame_id),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=0,
+        step=w * channels * array.itemsize,
+        data=array.view(np.uint8).reshape(-1),
+    )
+
+
+def from_image(msg: Any) -> np.ndarray:
+    """A view of an Image's pixels, HxW or HxWxC; raises ``ValueError`` when inconsistent."""
+    if msg.encoding not in _ENCODINGS:
+        raise ValueError(f"unsupported image encoding '{msg.encoding}'")
+    dtype, channels = _ENCODINGS[msg.encoding]
+    itemsize = np.dtype(dtype).itemsize
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if step < w * channels * itemsize or data.size != h * step:
+        raise ValueError(f"image data has {data.size} bytes, expected {h} rows of {step}")
+    rows = data.reshape(h, step)[:, : w * channels * itemsize]
+    arr = (
+        np.ascontiguousarray(rows).view(np.dtype(dtype))
+        if step != w * channels * itemsize
+        else (rows.view(np.dtype(dtype)))
+    )
+    return arr.reshape((h, w, channels) if channels > 1 else (h, w))
+
+
+# ---------------------------------------------------------------------------------------------
+# Imu, Odometry, Path, TF
+
+Imu = msg_class("sensor_msgs/msg/Imu")
+Vector3 = msg_class("geometry_msgs/msg/Vector3")
+Point = msg_class("geometry_msgs/msg/Point")
+Quaternion = msg_class("geometry_msgs/msg/Quaternion")
+Pose = msg_class("geometry_msgs/msg/Pose")
+Odometry = msg_class("nav_msgs/msg/Odometry")
+PoseWithCovariance = msg_class("geometry_msgs/msg/PoseWithCovariance")
+TwistWithCovariance = msg_class("geometry_msgs/msg/TwistWithCovariance")
+Twist = msg_class("geometry_msgs/msg/Twist")
+TwistStamped = msg_class("geometry_msgs/msg/TwistStamped")
+PoseStamped = msg_class("geometry_msgs/msg/PoseStamped")
+Path_ = msg_class("nav_msgs/msg/Path")
+TransformStamped = msg_class("geometry_msgs/msg/TransformStamped")
+Transform = msg_class("geometry_msgs/msg/Transform")
+TFMessage = msg_class("tf2_msgs/msg/TFMessage")
+_ZERO9 = np.zeros(9)
+_ZERO36 = np.zeros(36)
+
+
+def _v3(v: np.ndarray) -> Any:
+    return Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _quat(q_xyzw: np.ndarray) -> Any:
+    return Quaternion(
+        x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]), w=float(q_xyzw[3])
+    )
+
+
+def _pose(position: np.ndarray, q_xyzw: np.ndarray) -> Any:
+    p = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+    return Pose(position=p, orientation=_quat(q_xyzw))
+
+
+def to_imu(
+    stamp_ns: int,
+    frame_id: str,
+    accel: np.ndarray,
+    gyro: np.ndarray,
+    q_xyzw: np.ndarray | None = None,
+) -> Any:
+    """An Imu message; orientation covariance[0] = -1 when no orientation is given."""
+    ocov = _ZERO9.copy()
+    if q_xyzw is None:
+        q_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
+        ocov[0] = -1.0
+    return Imu(
+        header=header(stamp_ns, frame_id),
+        orientation=_quat(q_xyzw),
+        orientation_covariance=ocov,
+        angular_velocity=_v3(gyro),
+        angular_velocity_covariance=_ZERO9.copy(),
+        linear_acceleration=_v3(accel),
+        linear_acceleration_covariance=_ZERO9.copy(),
+    )
+
+
+def from_imu(msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
+    """(stamp_ns, accel m/s^2, gyro rad/s)."""
+    a, g = msg.linear_acceleration, msg.angular_velocity
+    return (
+        stamp_to_ns(msg.header.stamp),
+        np.array([a.x, a.y, a.z], dtype=np.float64),
+        np.array([g.x, g.y, g.z], dtype=np.float64),
+    )
+
+
+def to_odometry(
+    stamp_ns: int,
+    frame_id: str,
+    child_frame_id: str,
+    position: np.ndarray,
+    q_xyzw: np.ndarray,
+    linear: np.ndarray | None = None,
+    angular: np.ndarray | None = None,
+    pose_covariance: np.ndarray | None = None,
+) -> Any:
+    lin = np.zeros(3) if linear is None else linear
+    ang = np.zeros(3) if angular is None else angular
+    pcov = _ZERO36.copy() if pose_covariance is None else np.asarray(pose_covariance, float).ravel()
+    return Odometry(
+        header=header(stamp_ns, frame_id),
+        child_frame_id=child_frame_id,
+        pose=PoseWithCovariance(pose=_pose(position, q_xyzw), covariance=pcov),
+        twist=TwistWithCovariance(
+            twist=Twist(linear=_v3(lin), angular=_v3(ang)), covariance=_ZERO36.copy()
+        ),
+    )
+
+
+@dataclass
+class OdometryState:
+    stamp_ns: int
+    frame_id: str
+    child_frame_id: str
+    position: np.ndarray
+    q_xyzw: np.ndarray
+    linear: np.ndarray
+    angular: np.ndarray
+    pose_covariance: np.ndarray
+
+
+def from_odometry(msg: Any) -> OdometryState:
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    tl, ta = msg.twist.twist.linear, msg.twist.twist.angular
+    return OdometryState(
+        stamp_to_ns(msg.header.stamp),
+        msg.header.frame_id,
+        msg.child_frame_id,
+        np.array([p.x, p.y, p.z]),
+        np.array([q.x, q.y, q.z, q.w]),
+        np.array([tl.x, tl.y, tl.z]),
+        np.array([ta.x, ta.y, ta.z]),
+        np.asarray(msg.pose.covariance, float).reshape(6, 6),
+    )
+
+
+def to_path(stamp_ns: int, frame_id: str, xy_yaw: np.ndarray, z: float = 0.0) -> Any:
+    """A Path from an (N, 3) array of x, y, yaw."""
+    poses = []
+    for x, y, yaw in np.asarray(xy_yaw, float).reshape(-1, 3):
+        q = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+        poses.append(PoseStamped(header=header(stamp_ns, frame_id), pose=_pose([x, y, z], q)))
+    return Path_(header=header(stamp_ns, frame_id), poses=poses)
+
+
+def from_path(msg: Any) -> np.ndarray:
+    """(N, 3) x, y, yaw."""
+    out = np.empty((len(msg.poses), 3))
+    for i, ps in enumerate(msg.poses):
+        q = ps.pose.orientation
+        out[i] = (
+            ps.pose.position.x,
+            ps.pose.position.y,
+            math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z)),
+        )
+    return out
+
+
+def to_tf(transforms: list[tuple[str, str, np.ndarray, np.ndarray]], stamp_ns: int) -> Any:
+    """A TFMessage from (parent, child, translation, q_xyzw) tuples."""
+    out = []
+    for parent, child, t, q in transforms:
+        out.append(
+            TransformStamped(
+                header=header(stamp_ns, parent),
+                child_frame_id=child,
+                transform=Transform(translation=_v3(t), rotation=_quat(q)),
+            )
+        )
+    return TFMessage(transforms=out)
+
+
+def from_tf(msg: Any) -> list[tuple[str, str, np.ndarray, np.ndarray, int]]:
+    """(parent, child, translation, q_xyzw, stamp_ns) per transform."""
+    out = []
+    for ts in msg.transforms:
+        t, q = ts.transform.translation, ts.transform.rotation
+        out.append(
+            (
+                ts.header.frame_id,
+                ts.child_frame_id,
+                np.array([t.x, t.y, t.z]),
+                np.array([q.x, q.y, q.z, q.w]),
+                stamp_to_ns(ts.header.stamp),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# OccupancyGrid and GridMap
+
+OccupancyGrid = msg_class("nav_msgs/msg/OccupancyGrid")
+MapMetaData = msg_class("nav_msgs/msg/MapMetaData")
+GridMap = msg_class("grid_map_msgs/msg/GridMap")
+GridMapInfo = msg_class("grid_map_msgs/msg/GridMapInfo")
+Float32MultiArray = msg_class("std_msgs/msg/Float32MultiArray")
+MultiArrayLayout = msg_class("std_msgs/msg/MultiArrayLayout")
+MultiArrayDimension = msg_class("std_msgs/msg/MultiArrayDimension")
+_IDENTITY_Q = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def to_occupancy_grid(
+    cost: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray, stamp_ns: int, frame_id: str
+) -> Any:
+    """An OccupancyGrid from a cost array [iy, ix] in 0..1 (NaN = unknown -> -1)."""
+    cost = np.asarray(cost, float)
+    data = np.where(np.isnan(cost), -1, np.clip(np.round(cost * 100), 0, 100)).astype(np.int8)
+    h, w = cost.shape
+    info = MapMetaData(
+        map_load_time=ns_to_stamp(stamp_ns),
+        resolution=float(resolution_m),
+        width=w,
+        height=h,
+        origin=_pose([origin_xy_m[0], origin_xy_m[1], 0.0], _IDENTITY_Q),
+    )
+    return OccupancyGrid(header=header(stamp_ns, frame_id), info=info, data=data.ravel())
+
+
+def from_occupancy_grid(msg: Any) -> tuple[np.ndarray, float, np.ndarray]:
+    """(cost [iy, ix] in 0..1 with NaN unknown, resolution_m, origin_xy_m)."""
+    h, w = int(msg.info.height), int(msg.info.width)
+    raw = np.asarray(msg.data, np.int8)
+    if raw.size != h * w:
+        raise ValueError(f"OccupancyGrid has {raw.size} cells, expected {h}x{w}")
+    cost = np.where(raw < 0, np.nan, raw / 100.0).reshape(h, w)
+    o = msg.info.origin.position
+    return cost, float(msg.info.resolution), np.array([o.x, o.y])
+
+
+def to_grid_map(
+    layers: dict[str, np.ndarray],
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    stamp_ns: int,
+    frame_id: str,
+) -> Any:
+    """A GridMap from layers indexed [iy, ix] with cell [0, 0] at ``origin_xy_m`` (its corner).
+
+    grid_map stores column-major with index (0, 0) at the +x,+y corner of the map; each layer
+    is written in that convention so that grid_map tools display it correctly.
+    """
+    names = list(layers)
+    if not names:
+        raise ValueError("a GridMap needs at least one layer")
+    h, w = layers[names[0]].shape
+    length_x, length_y = w * resolution_m, h * resolution_m
+    center = np.array([origin_xy_m[0] + length_x / 2, origin_xy_m[1] + length_y / 2, 0.0])
+    info = GridMapInfo(
+        resolution=float(resolution_m),
+        length_x=float(length_x),
+        length_y=float(length_y),
+        pose=_pose(center, _IDENTITY_Q),
+    )
+    data = []
+    for name in names:
+        arr = np.asarray(layers[name], np.float32)
+        if arr.shape != (h, w):
+            raise ValueError(f"layer '{name}' has shape {arr.shape}, expected {(h, w)}")
+        # grid_map's Eigen matrix M[i, j] has i along -x and j along -y, stored column-major:
+        # that storage order is exactly our [iy, ix] array flipped on both axes, row-major.
+        layout = MultiArrayLayout(
+            dim=[
+                MultiArrayDimension(label="column_index", size=h, stride=h * w),
+                MultiArrayDimension(label="row_index", size=w, stride=w),
+            ],
+            data_offset=0,
+        )
+        data.append(
+            Float32MultiArray(layout=layout, data=np.ascontiguousarray(arr[::-1, ::-1]).ravel())
+        )
+    return GridMap(
+        header=header(stamp_ns, frame_id),
+        info=info,
+        layers=names,
+        basic_layers=[],
+        data=data,
+        outer_start_index=0,
+        inner_start_index=0,
+    )
+
+
+def from_grid_map(msg: Any) -> tuple[dict[str, np.ndarray], float, np.ndarray]:
+    """(layers [iy, ix], resolution_m, origin_xy_m): the inverse of ``to_grid_map``."""
+    res = float(msg.info.resolution)
+    w = round(msg.info.length_x / res)
+    h = round(msg.info.length_y / res)
+    c = msg.info.pose.position
+    origin = np.array([c.x - w * res / 2, c.y - h * res / 2])
+    if int(msg.outer_start_index) or int(msg.inner_start_index):
+        raise ValueError("circular-buffer GridMap (non-zero start index) is not supported")
+    layers = {}
+    for name, arr in zip(msg.layers, msg.data, strict=True):
+        flat = np.asarray(arr.data, np.float32)
+        if flat.size != h * w:
+            raise ValueError(f"GridMap layer '{name}' has {flat.size} cells, expected {h}x{w}")
+        layers[name] = flat.reshape(h, w)[::-1, ::-1]
+    return layers, res, origin
+
+
+# ---------------------------------------------------------------------------------------------
+# Generic message <-> dict (for `curbside topic pub/echo`)
+
+_NUMPY_OF_BASE = {
+    "bool": np.bool_,
+    "byte": np.uint8,
+    "char": np.uint8,
+    "int8": np.int8,
+    "int16": np.int16,
+    "int32": np.int32,
+    "int64": np.int64,
+    "uint8": np.uint8,
+    "uint16": np.uint16,
+    "uint32": np.uint32,
+    "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
+}
+
+
+def _default_base(base: str) -> Any:
+    if base == "string":
+        return ""
+    if base == "bool":
+        return False
+    return 0.0 if base.startswith("float") else 0
+
+
+def _value_from(desc: Any, data: Any, where: str) -> Any:
+    from rosbags.interfaces import Nodetype
+
+    kind, rest = desc
+    if kind == Nodetype.NAME:
+        return from_dict(rest, data, where)
+    if kind == Nodetype.BASE:
+        base = rest[0]
+        if data is None:
+            return _default_base(base)
+        if base == "string":
+            if not isinstance(data, str):
+                raise ValueError(f"{where}: expected a string, got {data!r}")
+            return data
+        if base == "bool":
+            return bool(data)
+        if not isinstance(data, int | float) or isinstance(data, bool):
+            raise ValueError(f"{where}: expected a number, got {data!r}")
+        return float(data) if base.startswith("float") else int(data)
+    (sub, count) = rest
+    items = [] if data is None else data
+    if not isinstance(items, list):
+        raise ValueError(f"{where}: expected a list, got {data!r}")
+    if kind == Nodetype.ARRAY and data is None:
+        items = [None] * count
+    if kind == Nodetype.ARRAY and len(items) != count:
+        raise ValueError(f"{where}: expected {count} items, got {len(items)}")
+    if sub[0] == Nodetype.BASE and sub[1][0] in _NUMPY_OF_BASE:
+        vals = [_value_from(sub, v, f"{where}[{i}]") for i, v in enumerate(items)]
+        return np.array(vals, dtype=_NUMPY_OF_BASE[sub[1][0]])
+    return [_value_from(sub, v, f"{where}[{i}]") for i, v in enumerate(items)]
+
+
+def from_dict(typename: str, data: dict[str, Any] | None, where: str = "") -> Any:
+    """Build a message from a (partial) mapping, like ``ros2 topic pub``; missing fields default.
+
+    Unknown fields and wrong value types raise ``ValueError`` naming the field.
+    """
+    if typename not in TYPESTORE.fielddefs:
+        raise ValueError(f"unknown message type '{typename}'")
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ValueError(f"{where or typename}: expected a mapping, got {data!r}")
+    fields = TYPESTORE.fielddefs[typename][1]
+    names = {name for name, _ in fields}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(
+            f"{where or typename}: unknown field(s) {sorted(unknown)}; fields are {sorted(names)}"
+        )
+    kwargs = {
+        name: _value_from(desc, data.get(name), f"{where}.{name}" if where else name)
+        for name, desc in fields
+    }
+    return msg_class(typename)(**kwargs)
+
+
+def to_dict(message: Any, max_array: int = 16) -> Any:
+    """A plain mapping of a message; long arrays are summarised (for echo)."""
+    if hasattr(message, "__msgtype__"):
+        return {
+            k: to_dict(getattr(message, k), max_array)
+            for k in message.__dataclass_fields__
+            if k != "__msgtype__"
+        }
+    if isinstance(message, np.ndarray):
+        if message.size > max_array:
+            return f"<{message.size} x {message.dtype}>"
+        return message.tolist()
+    if isinstance(message, list):
+        if len(message) > max_array:
+            return [to_dict(m, max_array) for m in message[:max_array]] + [
+                f"... {len(message) - max_array} more"
+            ]
+        return [to_dict(m, max_array) for m in message]
+    return message

@@ -1,0 +1,158 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stack import msgs
+
+
+def _roundtrip(message, typename):
+    return msgs.decode(msgs.encode(message, typename), typename)
+
+
+def test_pointcloud_roundtrip_is_a_view() -> None:
+    rng = np.random.default_rng(0)
+    pts = msgs.points_array(
+        rng.normal(size=(1000, 3)).astype("f4"), rng.random(1000), rng.random(1000)
+    )
+    back = msgs.from_pointcloud2(
+        _roundtrip(msgs.to_pointcloud2(pts, 7, "lidar"), "sensor_msgs/msg/PointCloud2")
+    )
+    assert back.tobytes() == pts.tobytes()
+    assert back.base is not None  # a view of the payload, not a copy
+
+
+def test_pointcloud_foreign_layout_converted() -> None:
+    PF = msgs.PointField
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("pad", "<f4"), ("intensity", "<f4")])
+    arr = np.zeros(3, dt)
+    arr["x"], arr["intensity"] = [1, 2, 3], [5, 6, 7]
+    m = msgs.PointCloud2(
+        header=msgs.header(0, "velodyne"),
+        height=1,
+        width=3,
+        fields=[
+            PF(name="x", offset=0, datatype=7, count=1),
+            PF(name="y", offset=4, datatype=7, count=1),
+            PF(name="z", offset=8, datatype=7, count=1),
+            PF(name="intensity", offset=16, datatype=7, count=1),
+        ],
+        is_bigendian=False,
+        point_step=20,
+        row_step=60,
+        data=arr.view(np.uint8),
+        is_dense=True,
+    )
+    out = msgs.from_pointcloud2(m)
+    assert out["x"].tolist() == [1, 2, 3] and out["intensity"].tolist() == [5, 6, 7]
+    assert (out["t"] == 0).all()
+
+
+def test_pointcloud_inconsistent_size_rejected() -> None:
+    m = msgs.to_pointcloud2(msgs.points_array(np.zeros((4, 3), "f4")), 0, "lidar")
+    m.width = 5
+    with pytest.raises(ValueError, match="bytes"):
+        msgs.from_pointcloud2(m)
+
+
+@pytest.mark.parametrize(
+    "enc,shape,dtype",
+    [
+        ("rgb8", (48, 64, 3), np.uint8),
+        ("32FC1", (48, 64), np.float32),
+        ("mono16", (5, 7), np.uint16),
+    ],
+)
+def test_image_roundtrip(enc, shape, dtype) -> None:
+    arr = (np.random.default_rng(1).random(shape) * 200).astype(dtype)
+    back = msgs.from_image(
+        _roundtrip(msgs.to_image(arr, 3, "camera_optical", enc), "sensor_msgs/msg/Image")
+    )
+    assert back.dtype == dtype and np.array_equal(back, arr)
+
+
+def test_imu_odometry_path_tf_roundtrip() -> None:
+    stamp, a, g = msgs.from_imu(
+        _roundtrip(
+            msgs.to_imu(42, "imu", np.array([0.1, 0.2, 9.8]), np.array([0.01, 0, -0.02])),
+            "sensor_msgs/msg/Imu",
+        )
+    )
+    assert stamp == 42 and np.allclose(a, [0.1, 0.2, 9.8]) and np.allclose(g, [0.01, 0, -0.02])
+    cov = np.diag(np.arange(1, 7, dtype=float))
+    od = msgs.from_odometry(
+        _roundtrip(
+            msgs.to_odometry(
+                5_000_000_001,
+                "map",
+                "base_link",
+                np.array([1, 2, 3]),
+                np.array([0, 0, 0.6, 0.8]),
+                np.array([0.5, 0, 0]),
+                pose_covariance=cov,
+            ),
+            "nav_msgs/msg/Odometry",
+        )
+    )
+    assert (
+        od.stamp_ns == 5_000_000_001
+        and np.allclose(od.position, [1, 2, 3])
+        and np.allclose(od.pose_covariance, cov)
+    )
+    path = np.array([[0, 0, 0], [1, 0.5, 0.3], [2, 1, -2.0]])
+    assert np.allclose(
+        msgs.from_path(_roundtrip(msgs.to_path(0, "map", path), "nav_msgs/msg/Path")), path
+    )
+    tf = msgs.from_tf(
+        _roundtrip(
+            msgs.to_tf(
+                [("base_link", "lidar", np.array([0.1, 0, 0.4]), np.array([0, 0, 0, 1.0]))], 9
+            ),
+            "tf2_msgs/msg/TFMessage",
+        )
+    )
+    assert (
+        tf[0][:2] == ("base_link", "lidar")
+        and np.allclose(tf[0][2], [0.1, 0, 0.4])
+        and tf[0][4] == 9
+    )
+
+
+def test_occupancy_and_grid_map_roundtrip() -> None:
+    cost = np.array([[0.0, 0.5, np.nan], [1.0, 0.25, 0.0]])
+    back, res, origin = msgs.from_occupancy_grid(
+        _roundtrip(
+            msgs.to_occupancy_grid(cost, 0.1, np.array([2.0, -1.0]), 0, "map"),
+            "nav_msgs/msg/OccupancyGrid",
+        )
+    )
+    assert res == pytest.approx(0.1) and np.allclose(origin, [2, -1])
+    assert np.allclose(back, cost, equal_nan=True)
+    layers = {"elevation": np.arange(12, dtype="f4").reshape(3, 4), "cost": np.ones((3, 4), "f4")}
+    gm = _roundtrip(
+        msgs.to_grid_map(layers, 0.2, np.array([1.0, 2.0]), 0, "map"), "grid_map_msgs/msg/GridMap"
+    )
+    # grid_map: the pose is the map centre; storage cell (0, 0) is the +x,+y corner.
+    assert gm.info.pose.position.x == pytest.approx(
+        1.0 + 0.4
+    ) and gm.info.pose.position.y == pytest.approx(2.0 + 0.3)
+    assert gm.data[0].data[0] == layers["elevation"][-1, -1]
+    out, res, origin = msgs.from_grid_map(gm)
+    assert np.array_equal(out["elevation"], layers["elevation"]) and np.allclose(origin, [1, 2])
+
+
+def test_from_dict_defaults_and_errors() -> None:
+    m = msgs.from_dict("geometry_msgs/msg/TwistStamped", {"twist": {"linear": {"x": 0.5}}})
+    assert m.twist.linear.x == 0.5 and m.twist.angular.z == 0.0
+    with pytest.raises(ValueError, match="linaer"):
+        msgs.from_dict("geometry_msgs/msg/TwistStamped", {"twist": {"linaer": {"x": 0.5}}})
+    with pytest.raises(ValueError, match="expected a number"):
+        msgs.from_dict("geometry_msgs/msg/Twist", {"linear": {"x": "fast"}})
+
+
+def test_registry_lookup_suggests() -> None:
+    assert msgs.topic("/odom").type == "nav_msgs/msg/Odometry"
+    with pytest.raises(KeyError, match="/odom"):
+        msgs.topic("/odon")
+    for spec in msgs.TOPICS.values():  # every registered type is known to the typestore
+        assert msgs.ros_type_hash(spec.type).startswith("RIHS01_")
