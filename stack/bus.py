@@ -246,6 +246,12 @@ class Publisher:
         payload = msgs.encode(message, self.spec.type).obj
         self.publish_raw(payload, source_ts_ns)
 
+    def publish_loan(self, loan: msgs.Loan, source_ts_ns: int | None = None) -> None:
+        """Publish a message serialised in place (``msgs.loan_*``): no copy on our side."""
+        if loan.typename != self.spec.type:
+            raise TypeError(f"{self.spec.name} carries {self.spec.type}, not {loan.typename}")
+        self.publish_raw(loan.buffer, source_ts_ns)
+
     def publish_raw(self, payload: bytes | bytearray, source_ts_ns: int | None = None) -> None:
         """Publish already-serialised CDR bytes (replay, benchmarks, fault injection)."""
         ts = time.time_ns() if source_ts_ns is None else source_ts_ns

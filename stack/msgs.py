@@ -11,7 +11,8 @@ array (serialisation is the one copy), and an incoming one is decoded as a view 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import struct
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ __all__ = [
 
 MSG_DIR = Path(__file__).parent / "msg"
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+_EMPTY_U8 = np.zeros(0, np.uint8)
 
 
 def _parse_srv(text: str, name: str) -> dict[str, Any]:
@@ -89,14 +91,96 @@ def ros_type_hash(typename: str) -> str:
     return TYPESTORE.hash_rihs01(typename)
 
 
+# Types whose bulk is one uint8[] ``data`` field followed only by ``suffix_fields``: for them
+# the bulk is copied exactly once, straight into the output, with no zero-filled staging buffer.
+_BLOB_TYPES = {"sensor_msgs/msg/Image": (), "sensor_msgs/msg/PointCloud2": ("is_dense",)}
+_BLOB_MIN_BYTES = 64 * 1024
+
+
 def encode(message: Any, typename: str) -> memoryview:
     """CDR bytes with the 4-byte encapsulation header, as ROS 2 puts them on the wire."""
+    if typename in _BLOB_TYPES and getattr(message, "data", b"").__len__() >= _BLOB_MIN_BYTES:
+        return _encode_blob(message, typename)
     return TYPESTORE.serialize_cdr(message, typename)
 
 
+def _encode_blob(message: Any, typename: str) -> memoryview:
+    data = np.ascontiguousarray(message.data, dtype=np.uint8).reshape(-1)
+    empty = TYPESTORE.serialize_cdr(replace(message, data=_EMPTY_U8), typename)
+    n_suffix = len(_BLOB_TYPES[typename])  # suffix fields are single bytes (bool)
+    split = len(empty) - n_suffix
+    out = bytearray(empty[: split - 4])  # everything before the data length
+    out += len(data).to_bytes(4, "little")
+    out += data.data  # the one copy of the bulk
+    out += empty[split:]
+    return memoryview(out).toreadonly()
+
+
+@dataclass
+class Loan:
+    """A message serialised in place: ``array`` is a view of the bulk inside ``buffer``.
+
+    The producer writes its points or pixels straight into ``array`` (no staging copy), sets
+    the stamp, and publishes ``buffer`` as it is (``Publisher.publish_loan``), like ROS 2's
+    loaned messages. ``buffer`` is the complete CDR payload.
+    """
+
+    typename: str
+    buffer: bytearray
+    array: np.ndarray
+
+    def set_stamp(self, stamp_ns: int) -> None:
+        # header is the first field; stamp (int32 sec, uint32 nanosec) follows the 4-byte
+        # encapsulation header.
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        self.buffer[4:12] = struct.pack("<iI", sec, nsec)
+
+
+def _loan(message: Any, typename: str, nbytes: int, view_dtype: np.dtype, shape: tuple) -> Loan:
+    empty = TYPESTORE.serialize_cdr(replace(message, data=_EMPTY_U8), typename)
+    n_suffix = len(_BLOB_TYPES[typename])
+    split = len(empty) - n_suffix
+    buf = bytearray(len(empty) + nbytes)
+    head = split - 4
+    buf[:head] = empty[:head]
+    buf[head:split] = nbytes.to_bytes(4, "little")
+    buf[split + nbytes :] = empty[split:]
+    arr = np.frombuffer(buf, dtype=view_dtype, count=nbytes // view_dtype.itemsize, offset=split)
+    return Loan(typename, buf, arr.reshape(shape))
+
+
+def loan_pointcloud2(n_points: int, stamp_ns: int, frame_id: str) -> Loan:
+    """A PointCloud2 of ``n_points`` (POINT_DTYPE) serialised in place; fill ``loan.array``."""
+    proto = to_pointcloud2(np.zeros(0, POINT_DTYPE), stamp_ns, frame_id)
+    step = POINT_DTYPE.itemsize
+    proto = replace(proto, width=n_points, row_step=step * n_points)
+    return _loan(proto, "sensor_msgs/msg/PointCloud2", n_points * step, POINT_DTYPE, (n_points,))
+
+
+def loan_image(height: int, width: int, stamp_ns: int, frame_id: str, encoding: str) -> Loan:
+    """An Image serialised in place; fill ``loan.array`` (HxW or HxWxC)."""
+    dtype, channels = _ENCODINGS[encoding]
+    dt = np.dtype(dtype)
+    proto = Image(
+        header=header(stamp_ns, frame_id),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=0,
+        step=width * channels * dt.itemsize,
+        data=_EMPTY_U8,
+    )
+    shape = (height, width, channels) if channels > 1 else (height, width)
+    return _loan(proto, "sensor_msgs/msg/Image", height * width * channels * dt.itemsize, dt, shape)
+
+
 def decode(payload: bytes | memoryview, typename: str) -> Any:
-    """Decode CDR bytes; raises on a truncated or malformed payload."""
-    return TYPESTORE.deserialize_cdr(payload, typename)
+    """Decode CDR bytes; raises on a truncated or malformed payload.
+
+    Arrays in the result (point and pixel data) are views of ``payload``: it is wrapped in a
+    memoryview so that the decoder's slicing does not copy it.
+    """
+    return TYPESTORE.deserialize_cdr(memoryview(payload), typename)
 
 
 # ---------------------------------------------------------------------------------------------

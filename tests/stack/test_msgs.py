@@ -156,3 +156,33 @@ def test_registry_lookup_suggests() -> None:
         msgs.topic("/odon")
     for spec in msgs.TOPICS.values():  # every registered type is known to the typestore
         assert msgs.ros_type_hash(spec.type).startswith("RIHS01_")
+
+
+def test_loans_serialise_in_place_identically() -> None:
+    rng = np.random.default_rng(3)
+    pts = msgs.points_array(rng.normal(size=(5000, 3)).astype("f4"), rng.random(5000))
+    loan = msgs.loan_pointcloud2(len(pts), 0, "lidar")
+    loan.array[:] = pts
+    loan.set_stamp(1_500_000_000_123)
+    ref = msgs.TYPESTORE.serialize_cdr(
+        msgs.to_pointcloud2(pts, 1_500_000_000_123, "lidar"), "sensor_msgs/msg/PointCloud2"
+    )
+    assert bytes(loan.buffer) == bytes(ref)
+    img = rng.integers(0, 255, (40, 30, 3), np.uint8)
+    li = msgs.loan_image(40, 30, 9, "camera_optical", "rgb8")
+    li.array[:] = img
+    assert bytes(li.buffer) == bytes(
+        msgs.TYPESTORE.serialize_cdr(
+            msgs.to_image(img, 9, "camera_optical", "rgb8"), "sensor_msgs/msg/Image"
+        )
+    )
+
+
+def test_blob_fast_path_equals_reference_encoder() -> None:
+    rng = np.random.default_rng(4)
+    pts = msgs.points_array(rng.normal(size=(50_000, 3)).astype("f4"))  # > 64 KiB: fast path
+    m = msgs.to_pointcloud2(pts, 5, "lidar")
+    m.is_dense = False
+    assert bytes(msgs.encode(m, "sensor_msgs/msg/PointCloud2")) == bytes(
+        msgs.TYPESTORE.serialize_cdr(m, "sensor_msgs/msg/PointCloud2")
+    )

@@ -1,0 +1,427 @@
+"""Global path planning on the traversability grid: A* with the curb margin as hard clearance.
+
+The search runs on the mapper's cost layer (0..1, 1 = untraversable, NaN = unknown) with every
+cell whose signed distance to the nearest untraversable cell is below ``curb_margin_m`` removed
+from the graph: the path keeps the margin by construction, the MPC then only has to keep it.
+The graph is 8-connected; a step costs its length times ``1 + cost_weight * mean cell cost``,
+so the octile distance is an admissible heuristic.
+
+Work that numpy can do is done in numpy: the clearance mask, the per-cell multipliers and a
+connected-component check that refuses an unreachable goal before any search starts (so a
+blocked goal costs milliseconds, not a full expansion). The A* loop itself is a tight heapq loop
+over flat arrays padded with a blocked border (no bounds checks). On textured cost maps a
+pure-Python loop expands too many cells for a 400x400 grid in well under 100 ms, so the default
+``search`` runs the same 8-connected search with the same edge cost in compiled code
+(scikit-image's minimum-cost-path Dijkstra); ``astar`` stays available and gives paths of equal
+cost (the tests check it).
+
+The raw cell path is shortcut (line-of-sight segments that keep the clearance and do not cost
+more than the cells they replace) and resampled at ``path_spacing_m`` for the MPC.
+``Replanner`` keeps the current path and decides when to plan again: the goal moved, the path
+became blocked, the map changed along it, or the robot left it.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy import ndimage
+from skimage.graph import MCP_Geometric
+
+from stack.config import Section
+
+__all__ = [
+    "GlobalPlanner",
+    "PlanResult",
+    "PlannerConfig",
+    "ReplanDecision",
+    "Replanner",
+    "cell_centre",
+    "cell_of",
+]
+
+log = logging.getLogger(__name__)
+
+_SQ2 = math.sqrt(2.0)
+
+
+class PlannerConfig(Section):
+    """Clearance, costs and smoothing of the global planner."""
+
+    curb_margin_m: float = Field(0.45, ge=0)
+    cost_weight: float = Field(4.0, ge=0)
+    lethal_cost: float = Field(1.0, gt=0, le=1)
+    unknown_cost: float = Field(0.6, ge=0, le=1)
+    allow_unknown: bool = True
+    max_start_escape_m: float = Field(1.0, ge=0)
+    path_spacing_m: float = Field(0.1, gt=0)
+    shortcut: bool = True
+    shortcut_max_m: float = Field(8.0, gt=0)
+    replan_deviation_m: float = Field(1.0, gt=0)
+    replan_cost_change: float = Field(0.3, gt=0)
+    replan_lookahead_m: float = Field(15.0, gt=0)
+    goal_tolerance_m: float = Field(0.2, ge=0)
+    search: Literal["dijkstra", "astar"] = "dijkstra"
+
+
+@dataclass
+class PlanResult:
+    """A planned path (``path_xy`` (M,2) world metres, start to goal) or why there is none."""
+
+    ok: bool
+    path_xy: np.ndarray
+    cost: float
+    reason: str = ""
+    expanded: int = 0
+
+
+@dataclass
+class ReplanDecision:
+    """Whether to plan again, and why (``goal``, ``blocked``, ``map_changed``, ``off_path``)."""
+
+    replan: bool
+    reason: str = ""
+
+
+def cell_of(xy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -> np.ndarray:
+    """Integer cell (ix, iy) of world points (..., 2)."""
+    return np.floor((np.asarray(xy) - origin_xy_m) / resolution_m).astype(np.int64)
+
+
+def cell_centre(ixy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -> np.ndarray:
+    """World centre of cells (..., 2) given as (ix, iy)."""
+    return (np.asarray(ixy, dtype=np.float64) + 0.5) * resolution_m + origin_xy_m
+
+
+class GlobalPlanner:
+    """A* on a cost grid with a hard clearance; pure (arrays in, path out)."""
+
+    def __init__(self, cfg: PlannerConfig | None = None) -> None:
+        self.cfg = cfg or PlannerConfig()
+
+    # -------------------------------------------------------------------------- grid layers
+    def passable(self, cost: np.ndarray, signed_distance_m: np.ndarray) -> np.ndarray:
+        """Boolean [iy, ix] mask of cells the path may use (clearance and cost)."""
+        c = self.cfg
+        known = np.isfinite(cost)
+        ok = np.where(known, cost < c.lethal_cost, c.allow_unknown)
+        sd = np.asarray(signed_distance_m)
+        sd_ok = np.where(np.isfinite(sd), sd >= c.curb_margin_m, c.allow_unknown)
+        return ok & sd_ok
+
+    def multipliers(self, cost: np.ndarray) -> np.ndarray:
+        """Per-cell step multiplier ``1 + cost_weight * cost`` (unknown cells: ``unknown_cost``)."""
+        c = self.cfg
+        cc = np.where(np.isfinite(cost), np.clip(cost, 0.0, 1.0), c.unknown_cost)
+        return 1.0 + c.cost_weight * cc
+
+    # ------------------------------------------------------------------------------ planning
+    def plan(
+        self,
+        cost: np.ndarray,
+        signed_distance_m: np.ndarray,
+        resolution_m: float,
+        origin_xy_m: np.ndarray,
+        start_xy: np.ndarray,
+        goal_xy: np.ndarray,
+    ) -> PlanResult:
+        """Plan from ``start_xy`` to ``goal_xy`` (world metres) on [iy, ix] layers.
+
+        A start inside the clearance (the robot drifted close to a curb) is connected to the
+        nearest passable cell within ``max_start_escape_m``; a goal inside it is refused.
+        """
+        c = self.cfg
+        origin = np.asarray(origin_xy_m, dtype=np.float64)
+        cost = np.asarray(cost, dtype=np.float64)
+        ny, nx = cost.shape
+        free = self.passable(cost, signed_distance_m)
+        empty = np.zeros((0, 2))
+        s = cell_of(start_xy, resolution_m, origin)
+        gcell = cell_of(goal_xy, resolution_m, origin)
+        for name, cell in (("start", s), ("goal", gcell)):
+            if not (0 <= cell[0] < nx and 0 <= cell[1] < ny):
+                return PlanResult(False, empty, math.inf, f"{name} outside the map")
+        if not free[gcell[1], gcell[0]]:
+            return PlanResult(False, empty, math.inf, "goal inside the curb margin or blocked")
+        prefix = []
+        if not free[s[1], s[0]]:
+            esc = self._escape(free, s, resolution_m)
+            if esc is None:
+                return PlanResult(False, empty, math.inf, "start blocked, no free cell near")
+            prefix = [np.asarray(start_xy, dtype=np.float64)]
+            s = esc
+        labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+        if labels[s[1], s[0]] != labels[gcell[1], gcell[0]]:
+            return PlanResult(False, empty, math.inf, "goal not reachable from start")
+        mult = self.multipliers(cost)
+        if c.search == "astar":
+            cells, total, expanded = self._astar(free, mult, s, gcell)
+        else:
+            cells, total, expanded = self._dijkstra(free, mult, s, gcell)
+        if cells is None:
+            return PlanResult(False, empty, math.inf, "no path", expanded)
+        if c.shortcut:
+            window = max(2, int(c.shortcut_max_m / resolution_m))
+            cells = self._shortcut(cells, free, mult, window)
+        pts = cell_centre(cells, resolution_m, origin)
+        pts[0] = np.asarray(start_xy, dtype=np.float64) if not prefix else pts[0]
+        pts[-1] = np.asarray(goal_xy, dtype=np.float64)
+        if prefix:
+            pts = np.vstack([prefix[0][None], pts])
+        path = _resample(pts, c.path_spacing_m)
+        return PlanResult(True, path, total * resolution_m, "", expanded)
+
+    def _escape(self, free: np.ndarray, s: np.ndarray, res: float) -> np.ndarray | None:
+        """The nearest passable cell to ``s`` within ``max_start_escape_m``."""
+        r = math.ceil(self.cfg.max_start_escape_m / res)
+        ny, nx = free.shape
+        x0, x1 = max(0, s[0] - r), min(nx, s[0] + r + 1)
+        y0, y1 = max(0, s[1] - r), min(ny, s[1] + r + 1)
+        win = free[y0:y1, x0:x1]
+        iy, ix = np.nonzero(win)
+        if len(ix) == 0:
+            return None
+        d2 = (ix + x0 - s[0]) ** 2 + (iy + y0 - s[1]) ** 2
+        k = int(np.argmin(d2))
+        if d2[k] > r * r:
+            return None
+        return np.array([ix[k] + x0, iy[k] + y0])
+
+    def _dijkstra(
+        self, free: np.ndarray, mult: np.ndarray, s: np.ndarray, g: np.ndarray
+    ) -> tuple[np.ndarray | None, float, int]:
+        """The same 8-connected search and edge cost as ``_astar`` in compiled code.
+
+        scikit-image's minimum-cost-path search charges a step ``length * (m_a + m_b) / 2``,
+        exactly the A* edge cost, and stops when the goal is settled, so both return paths of
+        equal (optimal) cost; this one runs in C, about 10x faster on textured cost maps.
+        """
+        m = np.where(free, mult, np.inf)
+        mcp = MCP_Geometric(m, fully_connected=True)
+        cum, _ = mcp.find_costs([(int(s[1]), int(s[0]))], [(int(g[1]), int(g[0]))])
+        total = float(cum[g[1], g[0]])
+        if not math.isfinite(total):
+            return None, math.inf, 0
+        rc = np.array(mcp.traceback((int(g[1]), int(g[0]))), dtype=np.int64)
+        return rc[:, ::-1].copy(), total, int(np.count_nonzero(np.isfinite(cum)))
+
+    def _astar(
+        self, free: np.ndarray, mult: np.ndarray, s: np.ndarray, g: np.ndarray
+    ) -> tuple[np.ndarray | None, float, int]:
+        """8-connected A* in cell units; returns (cells (K,2) as ix,iy, cost, expanded)."""
+        ny, nx = free.shape
+        W = nx + 2
+        pad_free = np.zeros((ny + 2, nx + 2), dtype=bool)
+        pad_free[1:-1, 1:-1] = free
+        pad_mult = np.ones((ny + 2, nx + 2))
+        pad_mult[1:-1, 1:-1] = mult
+        # half-multipliers so that a step costs len * (m_a + m_b) / 2
+        half = (0.5 * pad_mult).ravel().tolist()
+        blocked = (~pad_free).ravel().tolist()
+        start = int((s[1] + 1) * W + s[0] + 1)
+        goal = int((g[1] + 1) * W + g[0] + 1)
+        gx, gy = goal % W, goal // W
+        steps = [
+            (1, 1.0),
+            (-1, 1.0),
+            (W, 1.0),
+            (-W, 1.0),
+            (W + 1, _SQ2),
+            (W - 1, _SQ2),
+            (-W + 1, _SQ2),
+            (-W - 1, _SQ2),
+        ]
+        n = len(half)
+        gcost = [math.inf] * n
+        parent = [-1] * n
+        closed = bytearray(n)
+        gcost[start] = 0.0
+        dsq = _SQ2 - 2.0
+        sx, sy = start % W, start // W
+        dx, dy = abs(sx - gx), abs(sy - gy)
+        h0 = dx + dy + dsq * min(dx, dy)
+        heap = [(h0, 0.0, start)]
+        push, pop = heapq.heappush, heapq.heappop
+        expanded = 0
+        while heap:
+            _, gc, cur = pop(heap)
+            if closed[cur]:
+                continue
+            if cur == goal:
+                break
+            closed[cur] = 1
+            expanded += 1
+            hc = half[cur]
+            for off, length in steps:
+                nb = cur + off
+                if blocked[nb] or closed[nb]:
+                    continue
+                ng = gc + length * (hc + half[nb])
+                if ng < gcost[nb]:
+                    gcost[nb] = ng
+                    parent[nb] = cur
+                    ex = nb % W - gx
+                    ey = nb // W - gy
+                    ex = -ex if ex < 0 else ex
+                    ey = -ey if ey < 0 else ey
+                    h = ex + ey + dsq * (ex if ex < ey else ey)
+                    push(heap, (ng + h, ng, nb))
+        else:
+            return None, math.inf, expanded
+        out = []
+        cur = goal
+        while cur != -1:
+            out.append((cur % W - 1, cur // W - 1))
+            cur = parent[cur]
+        out.reverse()
+        return np.array(out, dtype=np.int64), gcost[goal], expanded
+
+    def _segment_cells(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Cells (ix, iy) swept by the segment between cell centres ``a`` and ``b``."""
+        d = b - a
+        n = int(np.max(np.abs(d))) * 3 + 1
+        t = np.linspace(0.0, 1.0, n + 1)
+        pts = a[None] + t[:, None] * d[None]
+        return np.floor(pts + 0.5).astype(np.int64)
+
+    def _shortcut(
+        self, cells: np.ndarray, free: np.ndarray, mult: np.ndarray, window: int
+    ) -> np.ndarray:
+        """Greedy line-of-sight shortcutting that keeps clearance and never adds cost."""
+        if len(cells) <= 2:
+            return cells
+        steps = np.linalg.norm(np.diff(cells, axis=0), axis=1)
+        m = mult[cells[:, 1], cells[:, 0]]
+        seg_cost = steps * 0.5 * (m[:-1] + m[1:])
+        cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
+        out = [cells[0]]
+        i = 0
+        last = len(cells) - 1
+        while i < last:
+            j = min(last, i + window)
+            # try far targets first, stepping back in coarse then fine strides
+            best = i + 1
+            lo = i + 1
+            while j > lo:
+                sc = self._segment_cells(cells[i].astype(float), cells[j].astype(float))
+                if np.all(free[sc[:, 1], sc[:, 0]]):
+                    length = float(np.linalg.norm(cells[j] - cells[i]))
+                    line_cost = length * float(np.mean(mult[sc[:, 1], sc[:, 0]]))
+                    if line_cost <= cum[j] - cum[i] + 1e-9:
+                        best = j
+                        break
+                j -= max(1, (j - lo) // 4)
+            out.append(cells[best])
+            i = best
+        return np.array(out)
+
+
+def _resample(pts: np.ndarray, spacing: float) -> np.ndarray:
+    """Points along a polyline every ``spacing`` metres, keeping both ends."""
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    pts = pts[keep]
+    if len(pts) == 1:
+        return pts.copy()
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(2, math.ceil(cum[-1] / spacing) + 1)
+    s = np.linspace(0.0, cum[-1], n)
+    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1)
+
+
+class Replanner:
+    """Holds the current global path and replans only when needed.
+
+    Call ``update`` every planner tick with the latest layers, the robot position and the goal;
+    it returns the path to follow and the reason for any replan.
+    """
+
+    def __init__(self, planner: GlobalPlanner | None = None) -> None:
+        self.planner = planner or GlobalPlanner()
+        self.path: np.ndarray | None = None
+        self.goal: np.ndarray | None = None
+        self._costs: np.ndarray | None = None
+        self.replans = 0
+
+    def reset(self) -> None:
+        """Drop the current path (goal cancelled or reached)."""
+        self.path = None
+        self.goal = None
+        self._costs = None
+
+    def check(
+        self,
+        cost: np.ndarray,
+        signed_distance_m: np.ndarray,
+        resolution_m: float,
+        origin_xy_m: np.ndarray,
+        robot_xy: np.ndarray,
+        goal_xy: np.ndarray,
+    ) -> ReplanDecision:
+        """Decide whether the current path is still good on the given layers."""
+        c = self.planner.cfg
+        if self.path is None or self.goal is None:
+            return ReplanDecision(True, "no path")
+        if np.linalg.norm(np.asarray(goal_xy) - self.goal) > c.goal_tolerance_m:
+            return ReplanDecision(True, "goal")
+        d = np.linalg.norm(self.path - np.asarray(robot_xy), axis=1)
+        i = int(np.argmin(d))
+        if d[i] > c.replan_deviation_m:
+            return ReplanDecision(True, "off_path")
+        ahead = self.path[i:]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ahead, axis=0), axis=1))])
+        ahead = ahead[s <= c.replan_lookahead_m]
+        cells = cell_of(ahead, resolution_m, np.asarray(origin_xy_m, dtype=np.float64))
+        ny, nx = cost.shape
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < nx) & (cells[:, 1] >= 0) & (cells[:, 1] < ny)
+        if not np.all(inside):
+            return ReplanDecision(True, "map_changed")
+        cells = cells[1:] if len(cells) > 1 else cells  # the robot's own cell may be in margin
+        free = self.planner.passable(
+            cost[cells[:, 1], cells[:, 0]], signed_distance_m[cells[:, 1], cells[:, 0]]
+        )
+        if not np.all(free):
+            return ReplanDecision(True, "blocked")
+        now = self.planner.multipliers(cost[cells[:, 1], cells[:, 0]])
+        if self._costs is not None:
+            before = self._costs[i + 1 : i + 1 + len(now)] if len(cells) else now
+            n = min(len(before), len(now))
+            if n and np.mean(np.abs(now[:n] - before[:n])) > c.replan_cost_change * c.cost_weight:
+                return ReplanDecision(True, "map_changed")
+        return ReplanDecision(False, "")
+
+    def update(
+        self,
+        cost: np.ndarray,
+        signed_distance_m: np.ndarray,
+        resolution_m: float,
+        origin_xy_m: np.ndarray,
+        robot_xy: np.ndarray,
+        goal_xy: np.ndarray,
+    ) -> tuple[PlanResult, ReplanDecision]:
+        """Keep or replace the current path; returns (the path to follow, the decision)."""
+        decision = self.check(cost, signed_distance_m, resolution_m, origin_xy_m, robot_xy, goal_xy)
+        if not decision.replan and self.path is not None:
+            return PlanResult(True, self.path, math.nan), decision
+        res = self.planner.plan(
+            cost, signed_distance_m, resolution_m, origin_xy_m, robot_xy, goal_xy
+        )
+        self.replans += 1
+        if res.ok:
+            self.path = res.path_xy
+            self.goal = np.asarray(goal_xy, dtype=np.float64).copy()
+            cells = cell_of(self.path, resolution_m, np.asarray(origin_xy_m, dtype=np.float64))
+            ny, nx = cost.shape
+            cells[:, 0] = np.clip(cells[:, 0], 0, nx - 1)
+            cells[:, 1] = np.clip(cells[:, 1], 0, ny - 1)
+            self._costs = self.planner.multipliers(cost[cells[:, 1], cells[:, 0]])
+        else:
+            self.reset()
+        return res, decision

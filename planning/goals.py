@@ -1,0 +1,755 @@
+"""Text commands to goals: intents, target phrases, matching against the object map, goal pose.
+
+A command ("take me to the crimson door next to the barrier", "wait 5 seconds", "come back")
+is parsed by rules into an intent and, for "go to", a ``TargetPhrase``: a noun phrase, colour
+attributes (synonyms folded: crimson -> red), an optional relation to an anchor phrase (next
+to / near / left of / right of / in front of / behind) and an optional superlative or ordinal
+("the nearest", "the second", counted by distance from the robot).
+
+The noun phrase is embedded with the same frozen text encoder as the object map and compared
+with each object's label and, when the dimensions agree, its region embedding. Only objects
+scoring at least ``match_threshold`` are candidates: a phrase that names nothing known is
+refused with the reason and the nearest candidates, never guessed. The threshold is calibrated
+on all-MiniLM-L6-v2: paraphrases of map labels ("entrance" -> door 0.65, "doorway" -> door
+0.80) score above it, unrelated words ("moon" 0.41, "car" -> road 0.57, "asdf qwer" 0.29)
+below it.
+
+``standoff_pose`` turns the chosen object into a reachable pose in front of it (the side facing
+the robot), on traversable ground, at least the curb margin from any untraversable cell, and in
+the same free component as the robot.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from pydantic import Field
+from scipy import ndimage
+
+from stack.config import Section
+
+__all__ = [
+    "COLOURS",
+    "Candidate",
+    "GoalAccepted",
+    "GoalCommand",
+    "GoalConfig",
+    "GoalRefused",
+    "GoalResolver",
+    "Intent",
+    "ObjectLike",
+    "TargetPhrase",
+    "parse_command",
+    "parse_target",
+    "standoff_pose",
+]
+
+log = logging.getLogger(__name__)
+
+
+class GoalConfig(Section):
+    """Parsing defaults, matching thresholds and standoff geometry."""
+
+    match_threshold: float = Field(0.6, ge=-1, le=1)
+    region_threshold: float = Field(0.6, ge=-1, le=1)
+    ambiguity_margin: float = Field(0.05, ge=0)
+    unknown_colour_penalty: float = Field(0.05, ge=0)
+    colour_margin: float = Field(0.02, ge=0)
+    near_distance_m: float = Field(3.0, gt=0)
+    default_wait_s: float = Field(10.0, gt=0)
+    max_wait_s: float = Field(3600.0, gt=0)
+    n_candidates: int = Field(3, ge=1)
+    standoff_m: float = Field(0.8, gt=0)
+    max_standoff_m: float = Field(2.5, gt=0)
+    standoff_step_m: float = Field(0.25, gt=0)
+    standoff_angles: int = Field(36, ge=4)
+    curb_margin_m: float = Field(0.45, ge=0)
+    lethal_cost: float = Field(1.0, gt=0, le=1)
+    allow_unknown: bool = False
+
+
+class ObjectLike(Protocol):
+    """The fields of ``planning.objects.ObjectInstance`` the resolver reads."""
+
+    id: int
+    label: str
+    score: float
+    position_m: np.ndarray
+    extent_m: np.ndarray
+    embedding: np.ndarray
+
+
+class Intent(enum.StrEnum):
+    """What the user asked for."""
+
+    GO_TO = "go_to"
+    STOP = "stop"
+    CANCEL = "cancel"
+    RETURN = "return"
+    WAIT = "wait"
+
+
+@dataclass
+class TargetPhrase:
+    """A parsed target: noun phrase, colours, relation, and a superlative or ordinal."""
+
+    noun: str
+    colours: tuple[str, ...] = ()
+    relation: str | None = None  # near, left_of, right_of, in_front_of, behind
+    anchor: TargetPhrase | None = None
+    ordinal: int | None = None  # 1-based, counted from the nearest; -1 = farthest
+    text: str = ""
+
+    def describe(self) -> str:
+        """Canonical text of the phrase, for messages."""
+        words = []
+        if self.ordinal == 1:
+            words.append("nearest")
+        elif self.ordinal == -1:
+            words.append("farthest")
+        elif self.ordinal:
+            words.append(_ORDINAL_NAMES.get(self.ordinal, f"#{self.ordinal}"))
+        words += [*list(self.colours), self.noun]
+        s = " ".join(words)
+        if self.relation and self.anchor is not None:
+            s += f" {self.relation.replace('_', ' ')} {self.anchor.describe()}"
+        return s
+
+
+@dataclass
+class GoalCommand:
+    """A parsed command: the intent, and the target (go to) or duration (wait)."""
+
+    intent: Intent
+    text: str
+    target: TargetPhrase | None = None
+    wait_s: float | None = None
+
+
+@dataclass
+class Candidate:
+    """An object considered for a phrase, with its match score."""
+
+    id: int
+    label: str
+    position_m: np.ndarray
+    score: float
+    colour: str | None = None
+
+
+@dataclass
+class GoalAccepted:
+    """The goal: the matched object (None for "come back to start"), pose (x, y, yaw), score."""
+
+    object: Any
+    pose: np.ndarray
+    score: float
+    pose_checked: bool = True
+    description: str = ""
+
+
+@dataclass
+class GoalRefused:
+    """Why no goal was made, with the nearest candidates the map does hold."""
+
+    reason: str
+    candidates: list[Candidate] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------------------- parsing
+#: Colour words and synonyms, folded to a base colour.
+COLOURS: dict[str, str] = {
+    "red": "red",
+    "crimson": "red",
+    "scarlet": "red",
+    "maroon": "red",
+    "burgundy": "red",
+    "cherry": "red",
+    "ruby": "red",
+    "blue": "blue",
+    "navy": "blue",
+    "azure": "blue",
+    "cobalt": "blue",
+    "teal": "blue",
+    "cyan": "blue",
+    "turquoise": "blue",
+    "green": "green",
+    "emerald": "green",
+    "lime": "green",
+    "olive": "green",
+    "yellow": "yellow",
+    "golden": "yellow",
+    "gold": "yellow",
+    "amber": "yellow",
+    "orange": "orange",
+    "white": "white",
+    "ivory": "white",
+    "black": "black",
+    "dark": "black",
+    "grey": "grey",
+    "gray": "grey",
+    "silver": "grey",
+    "brown": "brown",
+    "wooden": "brown",
+    "tan": "brown",
+    "purple": "purple",
+    "violet": "purple",
+    "magenta": "purple",
+    "pink": "pink",
+}
+BASE_COLOURS: tuple[str, ...] = tuple(dict.fromkeys(COLOURS.values()))
+
+_ORDINALS: dict[str, int] = {
+    "first": 1,
+    "1st": 1,
+    "second": 2,
+    "2nd": 2,
+    "third": 3,
+    "3rd": 3,
+    "fourth": 4,
+    "4th": 4,
+    "fifth": 5,
+    "5th": 5,
+    "sixth": 6,
+    "6th": 6,
+    "seventh": 7,
+    "7th": 7,
+    "eighth": 8,
+    "8th": 8,
+    "ninth": 9,
+    "9th": 9,
+    "tenth": 10,
+    "10th": 10,
+}
+_ORDINAL_NAMES = {v: k for k, v in _ORDINALS.items() if not k[0].isdigit()}
+_SUPERLATIVES: dict[str, int] = {
+    "nearest": 1,
+    "closest": 1,
+    "next": 1,
+    "farthest": -1,
+    "furthest": -1,
+}
+_STOPWORDS = {"the", "a", "an", "that", "this", "some", "one", "please", "there", "thing"}
+_NUMBERS = {
+    "one": 1,
+    "two": 2,
+    "three": 3,
+    "four": 4,
+    "five": 5,
+    "six": 6,
+    "seven": 7,
+    "eight": 8,
+    "nine": 9,
+    "ten": 10,
+    "fifteen": 15,
+    "twenty": 20,
+    "thirty": 30,
+    "sixty": 60,
+}
+
+# relations, longest first so that "to the left of" wins over "left of"
+_RELATIONS: list[tuple[str, str]] = [
+    ("to the left of", "left_of"),
+    ("on the left of", "left_of"),
+    ("left of", "left_of"),
+    ("to the right of", "right_of"),
+    ("on the right of", "right_of"),
+    ("right of", "right_of"),
+    ("in front of", "in_front_of"),
+    ("behind", "behind"),
+    ("next to", "near"),
+    ("close to", "near"),
+    ("closest to", "near"),
+    ("nearest to", "near"),
+    ("beside", "near"),
+    ("besides", "near"),
+    ("near", "near"),
+    ("by", "near"),
+]
+_REL_RE = re.compile(r"\s(" + "|".join(re.escape(k) for k, _ in _RELATIONS) + r")\s")
+_REL_MAP = dict(_RELATIONS)
+
+_POLITE = r"(?:(?:please|ok|okay|hey|robot|now)[\s,]+)*(?:(?:can|could|would|will) you\s+)?"
+_POLITE += r"(?:please\s+)?(?:i (?:want|would like|need) (?:you )?to\s+)?"
+_GO_VERB = (
+    r"(?:go|head|drive|move|navigate|walk|roll|get|proceed|travel|continue|take me|"
+    r"bring me|lead me|guide me|take us|bring us|show me the way|get me)"
+)
+_GO_RE = re.compile(
+    rf"^{_POLITE}{_GO_VERB}(?:\s+(?:over|on|back|right|straight|up|down|across))*"
+    r"\s+(?:to|towards|toward|into|up to|over to|in front of|next to)\s+(?P<t>.+)$"
+)
+_FIND_RE = re.compile(rf"^{_POLITE}(?:find|approach|visit|reach|locate)\s+(?P<t>.+)$")
+_WHERE_RE = re.compile(r"^(?:where is|where's)\s+(?P<t>.+)$")
+_STOP_RE = re.compile(rf"^{_POLITE}(?:stop|halt|freeze|brake|stay|stand still)(?:\s.*)?$")
+_CANCEL_RE = re.compile(
+    rf"^{_POLITE}(?:cancel|abort|never ?mind|forget (?:it|that|about it)|scratch that)"
+    r"(?:\s.*)?$"
+)
+_WAIT_RE = re.compile(
+    rf"^{_POLITE}(?:wait|pause|hold on|hold|sit tight)"
+    r"(?:\s+(?:for|about|around))*(?:\s+(?P<n>\d+(?:\.\d+)?|[a-z]+))?"
+    r"(?:\s+(?P<u>s|sec|secs|second|seconds|min|mins|minute|minutes|ms))?(?:\s.*)?$"
+)
+_RETURN_RE = re.compile(
+    rf"^{_POLITE}(?:(?:come|go|head|drive|return|get|bring yourself)\s+)?(?:back|home|return)"
+    r"(?:\s+(?:to|towards))?(?:\s+(?:the|your|my|where you|where we))?"
+    r"(?:\s+(?:start|starting point|starting position|beginning|origin|home|base|"
+    r"started|came from|started from|began))?(?:\s+(?:point|position|place))?$"
+)
+_RETURN_TARGETS = {
+    "start",
+    "the start",
+    "starting point",
+    "the starting point",
+    "home",
+    "base",
+    "the beginning",
+    "where you started",
+    "where we started",
+    "your start",
+    "the origin",
+    "start position",
+    "the start position",
+    "where you came from",
+}
+
+
+def _normalise_text(text: str) -> str:
+    t = text.lower().strip()
+    t = re.sub(r"[^\w\s'.-]", " ", t)
+    t = re.sub(r"(?<!\d)\.|\.(?!\d)", " ", t)
+    return re.sub(r"\s+", " ", t).strip()
+
+
+def parse_target(text: str) -> TargetPhrase | None:
+    """Parse a target phrase ("the second crimson door next to the barrier").
+
+    Returns None when no noun is left after removing articles, colours and qualifiers.
+    """
+    t = " " + _normalise_text(text) + " "
+    relation = anchor = None
+    m = _REL_RE.search(t)
+    if m is not None:
+        relation = _REL_MAP[m.group(1)]
+        anchor = parse_target(t[m.end() :])
+        head = t[: m.start()]
+        if anchor is None:
+            relation = None
+            head = t
+    else:
+        head = t
+    colours: list[str] = []
+    ordinal: int | None = None
+    words = []
+    for w in head.split():
+        if w in COLOURS:
+            colours.append(COLOURS[w])
+        elif w in _ORDINALS and ordinal is None:
+            ordinal = _ORDINALS[w]
+        elif w in _SUPERLATIVES and ordinal is None:
+            ordinal = _SUPERLATIVES[w]
+        elif w == "last" and ordinal is None:
+            ordinal = -1
+        elif w in _STOPWORDS or w in {"coloured", "colored", "color", "colour"}:
+            continue
+        else:
+            words.append(w)
+    noun = " ".join(words).strip(" '")
+    if not noun:
+        if colours and anchor is None:
+            return None
+        if not colours:
+            return None
+    return TargetPhrase(
+        noun=noun,
+        colours=tuple(dict.fromkeys(colours)),
+        relation=relation,
+        anchor=anchor,
+        ordinal=ordinal,
+        text=text.strip(),
+    )
+
+
+def _parse_wait(m: re.Match[str], cfg: GoalConfig) -> float:
+    n, unit = m.group("n"), m.group("u")
+    if n is None:
+        return cfg.default_wait_s
+    if re.fullmatch(r"\d+(?:\.\d+)?", n):
+        value = float(n)
+    elif n in _NUMBERS:
+        value = float(_NUMBERS[n])
+    elif n in {"a", "an"}:
+        value = 1.0
+    else:
+        return cfg.default_wait_s  # "wait here", "wait for me", "wait a moment"
+    scale = {"min": 60.0, "mins": 60.0, "minute": 60.0, "minutes": 60.0, "ms": 1e-3}
+    return min(value * scale.get(unit or "s", 1.0), cfg.max_wait_s)
+
+
+def parse_command(text: str, cfg: GoalConfig | None = None) -> GoalCommand | GoalRefused:
+    """Parse a command into an intent; a bare noun phrase means "go to" it."""
+    cfg = cfg or GoalConfig()
+    t = _normalise_text(text)
+    if not t:
+        return GoalRefused("empty command")
+    if _CANCEL_RE.match(t):
+        return GoalCommand(Intent.CANCEL, text)
+    m = _WAIT_RE.match(t)
+    if m:
+        return GoalCommand(Intent.WAIT, text, wait_s=_parse_wait(m, cfg))
+    if _STOP_RE.match(t):
+        return GoalCommand(Intent.STOP, text)
+    if _RETURN_RE.match(t):
+        return GoalCommand(Intent.RETURN, text)
+    for rx in (_GO_RE, _FIND_RE, _WHERE_RE):
+        m = rx.match(t)
+        if m:
+            phrase = m.group("t")
+            break
+    else:
+        phrase = t
+    phrase = re.sub(r"\s+(?:please|now|thanks|thank you)$", "", phrase).strip()
+    if phrase in _RETURN_TARGETS or phrase.replace("the ", "", 1) in _RETURN_TARGETS:
+        return GoalCommand(Intent.RETURN, text)
+    target = parse_target(phrase)
+    if target is None:
+        return GoalRefused(f"no target named in '{text}'")
+    return GoalCommand(Intent.GO_TO, text, target=target)
+
+
+# ------------------------------------------------------------------------------ resolving
+def _label_colour(label: str) -> tuple[str | None, str]:
+    """(colour, label without colour words) of an object label like "red door"."""
+    colour = None
+    rest = []
+    for w in _normalise_text(label).split():
+        if w in COLOURS and colour is None:
+            colour = COLOURS[w]
+        else:
+            rest.append(w)
+    return colour, " ".join(rest) or label
+
+
+class GoalResolver:
+    """Matches target phrases against an object map with a text encoder."""
+
+    def __init__(self, encoder: Any, cfg: GoalConfig | None = None) -> None:
+        self.encoder = encoder
+        self.cfg = cfg or GoalConfig()
+
+    # ---------------------------------------------------------------------------- scores
+    def _scores(
+        self, noun: str, objects: Sequence[ObjectLike]
+    ) -> tuple[np.ndarray, list[str | None]]:
+        """Match score of each object for a noun, and each object's colour (or None)."""
+        labels = [_label_colour(o.label) for o in objects]
+        texts = [noun] + [lab for _, lab in labels]
+        emb = self.encoder.encode(texts)
+        q = emb[0]
+        label_sim = emb[1:] @ q
+        score = label_sim.astype(np.float64)
+        colours = [c for c, _ in labels]
+        dim = emb.shape[1]
+        for i, o in enumerate(objects):
+            e = np.asarray(getattr(o, "embedding", np.zeros(0)), dtype=np.float64).reshape(-1)
+            n = float(np.linalg.norm(e)) if e.size == dim else 0.0
+            if n < 1e-9:
+                continue
+            e = e / n
+            region = float(e @ q)
+            if region >= self.cfg.region_threshold:
+                score[i] = max(score[i], region)
+            if colours[i] is None:
+                colours[i] = self._region_colour(e, labels[i][1])
+        return score, colours
+
+    def _region_colour(self, e: np.ndarray, label: str) -> str | None:
+        """The colour whose "<colour> <label>" phrase best matches a region embedding."""
+        phr = self.encoder.encode([f"{c} {label}" for c in BASE_COLOURS] + [label])
+        s = phr @ e
+        best = int(np.argmax(s[:-1]))
+        srt = np.sort(s[:-1])
+        if s[best] - s[-1] < self.cfg.colour_margin or srt[-1] - srt[-2] < self.cfg.colour_margin:
+            return None
+        return BASE_COLOURS[best]
+
+    def _candidates(
+        self, objects: Sequence[ObjectLike], score: np.ndarray, colours: list[str | None]
+    ) -> list[Candidate]:
+        order = np.argsort(-score)[: self.cfg.n_candidates]
+        return [
+            Candidate(
+                int(objects[i].id),
+                str(objects[i].label),
+                np.asarray(objects[i].position_m, dtype=np.float64).copy(),
+                float(score[i]),
+                colours[i],
+            )
+            for i in order
+        ]
+
+    def match(
+        self, phrase: TargetPhrase, objects: Sequence[ObjectLike], robot_xy: np.ndarray
+    ) -> tuple[list[int], np.ndarray, GoalRefused | None]:
+        """Indices of the objects a phrase denotes, best first, with scores; or a refusal."""
+        c = self.cfg
+        if not objects:
+            return [], np.zeros(0), GoalRefused("the object map is empty")
+        robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
+        noun = phrase.noun or "object"
+        score, colours = self._scores(noun, objects)
+        eff = score.copy()
+        ok = score >= c.match_threshold
+        if not np.any(ok):
+            return (
+                [],
+                score,
+                GoalRefused(
+                    f"nothing known matches '{noun}' (best {float(np.max(score)):.2f} < "
+                    f"{c.match_threshold:.2f})",
+                    self._candidates(objects, score, colours),
+                ),
+            )
+        if phrase.colours:
+            want = set(phrase.colours)
+            for i in np.nonzero(ok)[0]:
+                if colours[i] is None:
+                    eff[i] -= c.unknown_colour_penalty
+                elif colours[i] not in want:
+                    ok[i] = False
+            if not np.any(ok):
+                masked = np.where(score >= c.match_threshold, score, -np.inf)
+                return (
+                    [],
+                    score,
+                    GoalRefused(
+                        f"no {'/'.join(phrase.colours)} {noun} known",
+                        self._candidates(objects, masked, colours),
+                    ),
+                )
+        idx = np.nonzero(ok)[0]
+        pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
+        if phrase.relation and phrase.anchor is not None:
+            a_idx, _, refused = self.match(phrase.anchor, objects, robot_xy)
+            if refused is not None:
+                refused.reason = f"anchor '{phrase.anchor.describe()}': {refused.reason}"
+                return [], score, refused
+            anchors = np.array(
+                [np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in a_idx]
+            )
+            keep, rank = self._relation(phrase.relation, pos, anchors, robot_xy, idx, a_idx)
+            if not np.any(keep):
+                return (
+                    [],
+                    score,
+                    GoalRefused(
+                        f"no {noun} {phrase.relation.replace('_', ' ')} the "
+                        f"{phrase.anchor.describe()}",
+                        self._candidates(objects, np.where(ok, score, -np.inf), colours),
+                    ),
+                )
+            idx, pos, rank = idx[keep], pos[keep], rank[keep]
+        else:
+            rank = None
+        dist = np.linalg.norm(pos - robot_xy, axis=1)
+        if phrase.ordinal is not None:
+            # qualifiers count over every object of the kind, nearest first
+            order = np.argsort(dist)
+            k = phrase.ordinal
+            if k == -1:
+                return [int(idx[order[-1]])], score, None
+            if k > len(order):
+                what = phrase.describe()
+                return (
+                    [],
+                    score,
+                    GoalRefused(
+                        f"asked for '{what}' but only {len(order)} {noun} known",
+                        self._candidates(objects, np.where(ok, score, -np.inf), colours),
+                    ),
+                )
+            return [int(idx[order[k - 1]])], score, None
+        e = eff[idx]
+        best = float(np.max(e))
+        pool = e >= best - c.ambiguity_margin
+        key = rank if rank is not None else dist
+        order = np.lexsort((key, ~pool))
+        return [int(i) for i in idx[order]], score, None
+
+    def _relation(
+        self,
+        relation: str,
+        pos: np.ndarray,
+        anchors: np.ndarray,
+        robot_xy: np.ndarray,
+        idx: np.ndarray,
+        a_idx: list[int],
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Which head objects satisfy a relation to any anchor; rank = distance to the anchor.
+
+        left/right/in front/behind are seen from the robot: along the robot->anchor line.
+        """
+        keep = np.zeros(len(pos), dtype=bool)
+        rank = np.full(len(pos), np.inf)
+        for j, a in enumerate(anchors):
+            d = np.linalg.norm(pos - a, axis=1)
+            not_self = idx != a_idx[j]
+            view = a - robot_xy
+            nv = float(np.linalg.norm(view))
+            fwd = view / nv if nv > 1e-6 else np.array([1.0, 0.0])
+            left = np.array([-fwd[1], fwd[0]])
+            rel = pos - a
+            along = rel @ fwd
+            side = rel @ left
+            near = d <= self.cfg.near_distance_m
+            if relation == "near":
+                ok = near
+            elif relation == "left_of":
+                ok = near & (side > 0) & (np.abs(side) >= np.abs(along) * 0.5)
+            elif relation == "right_of":
+                ok = near & (side < 0) & (np.abs(side) >= np.abs(along) * 0.5)
+            elif relation == "in_front_of":
+                ok = near & (along < 0)
+            elif relation == "behind":
+                ok = near & (along > 0)
+            else:
+                ok = np.zeros(len(pos), dtype=bool)
+            ok &= not_self
+            rank = np.where(ok, np.minimum(rank, d), rank)
+            keep |= ok
+        return keep, rank
+
+    # ------------------------------------------------------------------------------ goals
+    def resolve(
+        self,
+        phrase: TargetPhrase,
+        objects: Sequence[ObjectLike],
+        robot_pose: np.ndarray,
+        grid: Any | None = None,
+    ) -> GoalAccepted | GoalRefused:
+        """Resolve a target phrase to an object and a standoff pose.
+
+        ``robot_pose`` is (x, y[, yaw]) in the map frame; ``grid`` a
+        ``planning.traversability.GridLayers`` (or None: the pose is the unchecked nominal
+        standoff point). Tries the matching objects best first until one has a reachable pose.
+        """
+        robot_xy = np.asarray(robot_pose, dtype=np.float64)[:2]
+        idx, score, refused = self.match(phrase, objects, robot_xy)
+        if refused is not None:
+            return refused
+        last = ""
+        for i in idx:
+            obj = objects[i]
+            pose = standoff_pose(obj, robot_xy, grid, self.cfg)
+            if pose is None:
+                last = f"no reachable pose in front of {obj.label} #{obj.id}"
+                continue
+            return GoalAccepted(obj, pose, float(score[i]), grid is not None, phrase.describe())
+        _, colours = self._scores(phrase.noun or "object", objects)
+        return GoalRefused(last, self._candidates(objects, score, colours))
+
+    def handle(
+        self,
+        text: str,
+        objects: Sequence[ObjectLike],
+        robot_pose: np.ndarray,
+        grid: Any | None = None,
+        start_pose: np.ndarray | None = None,
+    ) -> tuple[GoalCommand | None, GoalAccepted | GoalRefused | None]:
+        """Parse and, for go to / come back, resolve a command.
+
+        Returns ``(command, outcome)``: outcome is the accepted goal or the refusal for go-to
+        and return; None for stop, cancel and wait (the node acts on the intent itself).
+        """
+        cmd = parse_command(text, self.cfg)
+        if isinstance(cmd, GoalRefused):
+            return None, cmd
+        if cmd.intent == Intent.GO_TO and cmd.target is not None:
+            return cmd, self.resolve(cmd.target, objects, robot_pose, grid)
+        if cmd.intent == Intent.RETURN:
+            if start_pose is None:
+                return cmd, GoalRefused("no start pose recorded")
+            sp = np.asarray(start_pose, dtype=np.float64).reshape(-1)
+            pose = np.array([sp[0], sp[1], sp[2] if sp.size > 2 else 0.0])
+            return cmd, GoalAccepted(None, pose, 1.0, False, "start")
+        return cmd, None
+
+
+# ------------------------------------------------------------------------------ goal pose
+def _grid_fields(grid: Any) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    return (
+        np.asarray(grid.cost, dtype=np.float64),
+        np.asarray(grid.signed_distance_m, dtype=np.float64),
+        float(grid.resolution_m),
+        np.asarray(grid.origin_xy_m, dtype=np.float64),
+    )
+
+
+def standoff_pose(
+    obj: ObjectLike, robot_xy: np.ndarray, grid: Any | None, cfg: GoalConfig
+) -> np.ndarray | None:
+    """A pose (x, y, yaw facing the object) in front of an object, or None if none is reachable.
+
+    Candidates lie on rings around the object's footprint, from ``standoff_m`` outwards, and
+    the one closest in bearing to the robot's side (then the lowest cost) wins. A candidate must
+    be a known traversable cell with signed distance >= ``curb_margin_m`` that is connected to
+    the robot's cell through such cells.
+    """
+    p = np.asarray(obj.position_m, dtype=np.float64)[:2]
+    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
+    half = 0.5 * float(np.max(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else 0.0
+    to_robot = np.asarray(robot_xy, dtype=np.float64)[:2] - p
+    base = math.atan2(to_robot[1], to_robot[0]) if np.linalg.norm(to_robot) > 1e-6 else 0.0
+    n = cfg.standoff_angles
+    offs = np.arange(n) * (2 * math.pi / n)
+    offs = np.where(offs > math.pi, offs - 2 * math.pi, offs)
+    order = np.argsort(np.abs(offs), kind="stable")
+    angles = base + offs[order]
+    dev = np.abs(offs[order])
+    if grid is None:
+        r = half + cfg.standoff_m
+        q = p + r * np.array([math.cos(base), math.sin(base)])
+        return np.array([q[0], q[1], math.atan2(p[1] - q[1], p[0] - q[0])])
+    cost, sd, res, org = _grid_fields(grid)
+    ny, nx = cost.shape
+    known = np.isfinite(cost)
+    free = np.where(known, cost < cfg.lethal_cost, cfg.allow_unknown)
+    free &= np.where(np.isfinite(sd), sd >= cfg.curb_margin_m, cfg.allow_unknown)
+    labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+    rc = np.floor((np.asarray(robot_xy)[:2] - org) / res).astype(int)
+    robot_label = 0
+    if 0 <= rc[0] < nx and 0 <= rc[1] < ny:
+        robot_label = labels[rc[1], rc[0]]
+        if robot_label == 0:
+            # the robot may stand inside the margin: take the nearest free component
+            r = math.ceil(1.0 / res)
+            win = labels[max(0, rc[1] - r) : rc[1] + r + 1, max(0, rc[0] - r) : rc[0] + r + 1]
+            vals = win[win > 0]
+            robot_label = int(np.bincount(vals).argmax()) if vals.size else 0
+    radius = half + cfg.standoff_m
+    while radius <= half + cfg.max_standoff_m + 1e-9:
+        q = p[None] + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        cell = np.floor((q - org) / res).astype(int)
+        inside = (cell[:, 0] >= 0) & (cell[:, 0] < nx) & (cell[:, 1] >= 0) & (cell[:, 1] < ny)
+        good = np.zeros(len(q), dtype=bool)
+        cc = np.full(len(q), np.inf)
+        ci = cell[inside]
+        good[inside] = free[ci[:, 1], ci[:, 0]]
+        if robot_label:
+            good[inside] &= labels[ci[:, 1], ci[:, 0]] == robot_label
+        cc[inside] = np.nan_to_num(cost[ci[:, 1], ci[:, 0]], nan=1.0)
+        if np.any(good):
+            # bearing first (in 10-degree bins), then cost
+            score = np.round(dev / math.radians(10.0)) + cc
+            k = int(np.argmin(np.where(good, score, np.inf)))
+            return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])])
+        radius += cfg.standoff_step_m
+    return None

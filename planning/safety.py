@@ -1,0 +1,333 @@
+"""The last layer between the planner and the wheels: stops, slow-downs, recovery and limits.
+
+``SafetyMonitor.step`` takes the MPC's command and everything the robot knows about its own
+health this tick (input ages, e-stop, the robot's pose and velocity, nearby obstacles and
+pedestrians) and returns the command to publish. It is pure: time comes in as ``stamp_ns`` and
+ages, never from a clock, so a recording replays to the same commands.
+
+Priority, highest first:
+
+1. e-stop, stale ``/odom`` or map, a non-finite input, or an obstacle inside the footprint:
+   command zero at once (the drive brakes; this is the one case that is not acceleration
+   limited, so an e-stop acts within one control tick);
+2. an obstacle inside the footprint plus ``stop_margin_m``: no translation towards it and no
+   rotation (at once, not acceleration limited);
+3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
+   ``backup_time_s`` if the space behind is clear, then asks for a replan;
+4. pedestrians within ``slow_distance_m``: the speed is capped, linearly down to
+   ``slow_speed_mps``;
+5. always: the command is clamped to the speed and yaw-rate limits and, except for emergency
+   stops, to the acceleration limits from the previous command; NaN never leaves this module.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import Field
+
+from stack.config import Section
+
+__all__ = [
+    "SafetyConfig",
+    "SafetyInputs",
+    "SafetyMonitor",
+    "SafetyOutput",
+    "SafetyState",
+    "clamp_command",
+    "footprint_distance",
+]
+
+log = logging.getLogger(__name__)
+
+
+class SafetyConfig(Section):
+    """Timeouts, footprint, limits and recovery of the safety layer."""
+
+    rate_hz: float = Field(20.0, gt=0)
+    odom_timeout_s: float = Field(0.2, gt=0)
+    map_timeout_s: float = Field(1.0, gt=0)
+    footprint_length_m: float = Field(0.7, gt=0)
+    footprint_width_m: float = Field(0.55, gt=0)
+    footprint_offset_x_m: float = 0.0
+    stop_margin_m: float = Field(0.1, ge=0)
+    lethal_cost: float = Field(1.0, gt=0, le=1)
+    max_speed_mps: float = Field(1.2, gt=0)
+    min_speed_mps: float = Field(-0.3, le=0)
+    max_yaw_rate_radps: float = Field(1.5, gt=0)
+    max_accel_mps2: float = Field(1.0, gt=0)
+    max_yaw_accel_radps2: float = Field(3.0, gt=0)
+    slow_distance_m: float = Field(1.5, gt=0)
+    near_distance_m: float = Field(0.8, gt=0)
+    slow_speed_mps: float = Field(0.3, ge=0)
+    stuck_time_s: float = Field(3.0, gt=0)
+    stuck_distance_m: float = Field(0.1, gt=0)
+    stuck_yaw_rad: float = Field(0.2, gt=0)
+    stuck_min_command_mps: float = Field(0.1, gt=0)
+    backup_speed_mps: float = Field(-0.2, lt=0)
+    backup_time_s: float = Field(1.5, gt=0)
+    max_recoveries: int = Field(3, ge=0)
+
+
+class SafetyState(enum.StrEnum):
+    """What the monitor did to the command this tick."""
+
+    OK = "ok"
+    SLOW = "slow"
+    STOP = "stop"
+    RECOVERING = "recovering"
+    FAILED = "failed"
+
+
+@dataclass
+class SafetyInputs:
+    """Everything the monitor needs for one tick.
+
+    Points are in ``base_link`` (x forward, y left). ``grid_*`` is an optional cost grid in the
+    map frame, checked under the footprint placed at ``pose``.
+    """
+
+    stamp_ns: int
+    command: np.ndarray  # (v_mps, omega_radps) from the MPC
+    odom_age_s: float
+    map_age_s: float
+    estop: bool = False
+    pose: np.ndarray | None = None  # (x, y, yaw) map frame
+    velocity: np.ndarray | None = None  # measured (v, omega)
+    obstacles_xy: np.ndarray | None = None  # (K, 2) base_link
+    pedestrians_xy: np.ndarray | None = None  # (P, 2) base_link
+    grid_cost: np.ndarray | None = None
+    grid_resolution_m: float = 0.1
+    grid_origin_xy_m: np.ndarray | None = None
+
+
+@dataclass
+class SafetyOutput:
+    """The command to publish, the state, why, and whether the planner must replan."""
+
+    command: np.ndarray
+    state: SafetyState
+    reasons: list[str] = field(default_factory=list)
+    replan: bool = False
+    min_obstacle_distance_m: float = math.inf
+    min_pedestrian_distance_m: float = math.inf
+
+
+def footprint_distance(
+    points_xy: np.ndarray, length_m: float, width_m: float, offset_x_m: float = 0.0
+) -> np.ndarray:
+    """Distance (m) from base_link points (K,2) to a rectangular footprint; 0 inside it."""
+    p = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    dx = np.maximum(np.abs(p[:, 0] - offset_x_m) - 0.5 * length_m, 0.0)
+    dy = np.maximum(np.abs(p[:, 1]) - 0.5 * width_m, 0.0)
+    return np.hypot(dx, dy)
+
+
+def clamp_command(
+    command: np.ndarray,
+    cfg: SafetyConfig,
+    previous: np.ndarray | None = None,
+    dt_s: float | None = None,
+) -> np.ndarray:
+    """Clamp (v, omega) to the limits, and to the acceleration limits from ``previous``.
+
+    Non-finite components become 0. The result is always finite and within limits.
+    """
+    cmd = np.asarray(command, dtype=np.float64).reshape(-1)
+    v = float(cmd[0]) if cmd.size > 0 and math.isfinite(cmd[0]) else 0.0
+    w = float(cmd[1]) if cmd.size > 1 and math.isfinite(cmd[1]) else 0.0
+    if previous is not None and dt_s is not None and dt_s > 0:
+        pv, pw = float(previous[0]), float(previous[1])
+        if math.isfinite(pv) and math.isfinite(pw):
+            dv = cfg.max_accel_mps2 * dt_s
+            dw = cfg.max_yaw_accel_radps2 * dt_s
+            v = min(max(v, pv - dv), pv + dv)
+            w = min(max(w, pw - dw), pw + dw)
+    v = min(max(v, cfg.min_speed_mps), cfg.max_speed_mps)
+    w = min(max(w, -cfg.max_yaw_rate_radps), cfg.max_yaw_rate_radps)
+    return np.array([v, w])
+
+
+def _finite_points(p: np.ndarray | None) -> np.ndarray:
+    if p is None:
+        return np.zeros((0, 2))
+    arr = np.asarray(p, dtype=np.float64).reshape(-1, 2)
+    return arr[np.all(np.isfinite(arr), axis=1)]
+
+
+class SafetyMonitor:
+    """Stateful (previous command, motion history, recovery) but clock-free safety layer."""
+
+    def __init__(self, cfg: SafetyConfig | None = None) -> None:
+        self.cfg = cfg or SafetyConfig()
+        self._prev = np.zeros(2)
+        self._prev_ns: int | None = None
+        self._history: deque[tuple[int, float, float, float, float]] = deque()
+        self._backup_until_ns: int | None = None
+        self.recoveries = 0
+
+    def reset(self) -> None:
+        """Forget history and recovery (new goal)."""
+        self._history.clear()
+        self._backup_until_ns = None
+        self.recoveries = 0
+
+    # ------------------------------------------------------------------------------ checks
+    def _grid_obstacles(self, inp: SafetyInputs) -> np.ndarray:
+        """Lethal grid cells near the robot, as base_link points."""
+        c = self.cfg
+        if inp.grid_cost is None or inp.pose is None or inp.grid_origin_xy_m is None:
+            return np.zeros((0, 2))
+        pose = np.asarray(inp.pose, dtype=np.float64)
+        if not np.all(np.isfinite(pose)):
+            return np.zeros((0, 2))
+        res = float(inp.grid_resolution_m)
+        reach = math.hypot(c.footprint_length_m, c.footprint_width_m) + c.stop_margin_m + res
+        org = np.asarray(inp.grid_origin_xy_m, dtype=np.float64)
+        ny, nx = inp.grid_cost.shape
+        lo = np.floor((pose[:2] - reach - org) / res).astype(int)
+        hi = np.ceil((pose[:2] + reach - org) / res).astype(int)
+        x0, y0 = max(lo[0], 0), max(lo[1], 0)
+        x1, y1 = min(hi[0], nx), min(hi[1], ny)
+        if x0 >= x1 or y0 >= y1:
+            return np.zeros((0, 2))
+        win = inp.grid_cost[y0:y1, x0:x1]
+        iy, ix = np.nonzero(np.isfinite(win) & (win >= c.lethal_cost))
+        if len(ix) == 0:
+            return np.zeros((0, 2))
+        wx = org[0] + (ix + x0 + 0.5) * res - pose[0]
+        wy = org[1] + (iy + y0 + 0.5) * res - pose[1]
+        cs, sn = math.cos(pose[2]), math.sin(pose[2])
+        # cell centres, pulled half a cell towards the robot so the cell's near edge counts
+        bx = cs * wx + sn * wy
+        by = -sn * wx + cs * wy
+        pts = np.stack([bx, by], axis=1)
+        norm = np.linalg.norm(pts, axis=1, keepdims=True)
+        return pts - 0.5 * res * pts / np.maximum(norm, 1e-9)
+
+    def _stuck(self, inp: SafetyInputs, cmd_v: float) -> bool:
+        c = self.cfg
+        if inp.pose is None or not np.all(np.isfinite(inp.pose)):
+            self._history.clear()
+            return False
+        x, y, yaw = (float(a) for a in inp.pose)
+        self._history.append((inp.stamp_ns, x, y, yaw, abs(cmd_v)))
+        horizon_ns = int(c.stuck_time_s * 1e9)
+        while self._history and inp.stamp_ns - self._history[0][0] > horizon_ns:
+            self._history.popleft()
+        if not self._history or inp.stamp_ns - self._history[0][0] < 0.95 * horizon_ns:
+            return False
+        if min(h[4] for h in self._history) < c.stuck_min_command_mps:
+            return False
+        _t0, x0, y0, yaw0, _ = self._history[0]
+        moved = math.hypot(x - x0, y - y0)
+        turned = abs(math.atan2(math.sin(yaw - yaw0), math.cos(yaw - yaw0)))
+        return moved < c.stuck_distance_m and turned < c.stuck_yaw_rad
+
+    # -------------------------------------------------------------------------------- step
+    def step(self, inp: SafetyInputs) -> SafetyOutput:
+        """One control tick: the command to publish."""
+        c = self.cfg
+        dt = 1.0 / c.rate_hz
+        if self._prev_ns is not None and inp.stamp_ns > self._prev_ns:
+            dt = min((inp.stamp_ns - self._prev_ns) * 1e-9, 1.0)
+        self._prev_ns = inp.stamp_ns
+        reasons: list[str] = []
+        raw = np.asarray(inp.command, dtype=np.float64).reshape(-1)
+        if raw.size < 2 or not np.all(np.isfinite(raw[:2])):
+            reasons.append("non-finite command")
+        if inp.estop:
+            reasons.append("e-stop")
+        if not (math.isfinite(inp.odom_age_s) and 0.0 <= inp.odom_age_s <= c.odom_timeout_s):
+            reasons.append(f"stale odom ({inp.odom_age_s:.3f} s)")
+        if not (math.isfinite(inp.map_age_s) and 0.0 <= inp.map_age_s <= c.map_timeout_s):
+            reasons.append(f"stale map ({inp.map_age_s:.3f} s)")
+        obstacles = np.vstack([_finite_points(inp.obstacles_xy), self._grid_obstacles(inp)])
+        peds = _finite_points(inp.pedestrians_xy)
+        fp = (c.footprint_length_m, c.footprint_width_m, c.footprint_offset_x_m)
+        d_obs = footprint_distance(obstacles, *fp) if len(obstacles) else np.zeros(0)
+        d_ped = footprint_distance(peds, *fp) if len(peds) else np.zeros(0)
+        min_obs = float(np.min(d_obs)) if len(d_obs) else math.inf
+        min_ped = float(np.min(d_ped)) if len(d_ped) else math.inf
+        both = np.concatenate([d_obs, d_ped])
+        pts = np.vstack([obstacles, peds])
+        if len(both) and np.min(both) <= 0.0:
+            reasons.append("obstacle inside footprint")
+        if reasons:
+            return self._emit_stop(reasons, min_obs, min_ped)
+
+        cmd = np.array([float(raw[0]), float(raw[1])])
+        state = SafetyState.OK
+        replan = False
+        # recovery in progress: back up while the space behind is clear
+        if self._backup_until_ns is not None:
+            if inp.stamp_ns < self._backup_until_ns:
+                cmd = np.array([c.backup_speed_mps, 0.0])
+                state = SafetyState.RECOVERING
+                reasons.append("recovery: backing up")
+            else:
+                self._backup_until_ns = None
+                self._history.clear()
+                replan = True
+                reasons.append("recovery: replan")
+        elif self._stuck(inp, float(cmd[0])):
+            self._history.clear()
+            if self.recoveries >= c.max_recoveries:
+                out = self._emit_stop(["stuck: recoveries exhausted"], min_obs, min_ped)
+                out.state = SafetyState.FAILED
+                return out
+            self.recoveries += 1
+            self._prev = np.zeros(2)  # not moving: the back-up starts from standstill
+            self._backup_until_ns = inp.stamp_ns + int(c.backup_time_s * 1e9)
+            cmd = np.array([c.backup_speed_mps, 0.0])
+            state = SafetyState.RECOVERING
+            reasons.append(f"stuck: recovery {self.recoveries}")
+
+        # obstacles in the margin band: nothing towards them, no rotation
+        band = (both > 0.0) & (both <= c.stop_margin_m) if len(both) else np.zeros(0, bool)
+        immediate = False
+        if np.any(band):
+            ahead = pts[band, 0] >= c.footprint_offset_x_m
+            if cmd[0] > 0 and np.any(ahead):
+                cmd[0] = 0.0
+                reasons.append("obstacle ahead within margin")
+            if cmd[0] < 0 and np.any(~ahead):
+                cmd[0] = 0.0
+                reasons.append("obstacle behind within margin")
+                if state == SafetyState.RECOVERING:
+                    self._backup_until_ns = None
+                    replan = True
+            if cmd[1] != 0.0:
+                cmd[1] = 0.0
+                reasons.append("no rotation near obstacle")
+            immediate = cmd[0] == 0.0
+            if state == SafetyState.OK:
+                state = SafetyState.STOP if cmd[0] == 0.0 else SafetyState.SLOW
+
+        # slow down near pedestrians
+        if math.isfinite(min_ped) and min_ped < c.slow_distance_m:
+            span = max(c.slow_distance_m - c.near_distance_m, 1e-6)
+            frac = min(max((min_ped - c.near_distance_m) / span, 0.0), 1.0)
+            cap = c.slow_speed_mps + frac * (c.max_speed_mps - c.slow_speed_mps)
+            if abs(cmd[0]) > cap:
+                cmd[0] = math.copysign(cap, cmd[0])
+                reasons.append(f"pedestrian at {min_ped:.2f} m: speed cap {cap:.2f} m/s")
+                if state == SafetyState.OK:
+                    state = SafetyState.SLOW
+
+        # a stop for an obstacle in the margin acts at once, like the emergency stops
+        out_cmd = clamp_command(cmd, c, None if immediate else self._prev, dt)
+        self._prev = out_cmd
+        return SafetyOutput(out_cmd, state, reasons, replan, min_obs, min_ped)
+
+    def _emit_stop(self, reasons: list[str], min_obs: float, min_ped: float) -> SafetyOutput:
+        self._prev = np.zeros(2)
+        self._history.clear()
+        self._backup_until_ns = None
+        log.debug("safety stop: %s", "; ".join(reasons))
+        return SafetyOutput(np.zeros(2), SafetyState.STOP, reasons, False, min_obs, min_ped)

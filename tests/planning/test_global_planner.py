@@ -1,0 +1,160 @@
+"""Global planner: clearance kept, paths found, blocked goals refused, replanning triggers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planning.global_planner import GlobalPlanner, PlannerConfig, Replanner, cell_of
+from planning.traversability import signed_distance
+
+RES = 0.1
+
+
+def layers(untrav: np.ndarray, rng: np.random.Generator | None = None):
+    cost = np.where(untrav, 1.0, 0.05).astype(np.float32)
+    if rng is not None:
+        cost = np.where(untrav, 1.0, rng.uniform(0.0, 0.3, untrav.shape)).astype(np.float32)
+    return cost, signed_distance(untrav, RES, 5.0)
+
+
+def sd_along(path: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    c = cell_of(path, RES, np.zeros(2))
+    return sd[c[:, 1], c[:, 0]]
+
+
+def random_world(seed: int, n: int = 200) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    occ = np.zeros((n, n), dtype=bool)
+    for _ in range(25):
+        x, y = rng.integers(0, n, 2)
+        w, h = rng.integers(5, 30, 2)
+        occ[y : y + h, x : x + w] = True
+    occ[[0, -1], :] = True
+    occ[:, [0, -1]] = True
+    occ[5:20, 5:20] = False
+    occ[-20:-5, -20:-5] = False
+    return occ
+
+
+def test_corridor_path_keeps_margin_and_reaches_goal():
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:15, :] = True  # curb below y = 1.5
+    occ[45:, :] = True  # curb above y = 4.5
+    occ[15:25, 80:120] = True  # a bite out of the walkway, must be passed above
+    cost, sd = layers(occ)
+    p = GlobalPlanner(PlannerConfig(curb_margin_m=0.45))
+    r = p.plan(cost, sd, RES, np.zeros(2), np.array([1.0, 3.0]), np.array([19.0, 3.0]))
+    assert r.ok, r.reason
+    np.testing.assert_allclose(r.path_xy[0], [1.0, 3.0])
+    np.testing.assert_allclose(r.path_xy[-1], [19.0, 3.0])
+    assert np.min(sd_along(r.path_xy, sd)) >= 0.45 - 1e-6
+    steps = np.linalg.norm(np.diff(r.path_xy, axis=0), axis=1)
+    assert np.max(steps) <= p.cfg.path_spacing_m + 1e-9
+    # the path goes around the bite, above y = 2.5 + margin
+    mid = r.path_xy[(r.path_xy[:, 0] > 8.5) & (r.path_xy[:, 0] < 11.5)]
+    assert np.all(mid[:, 1] >= 2.5 + 0.45 - RES)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_astar_and_dijkstra_agree_on_cost(seed):
+    occ = random_world(seed)
+    cost, sd = layers(occ, np.random.default_rng(seed))
+    start, goal = np.array([1.2, 1.2]), np.array([18.7, 18.7])
+    res = {}
+    for search in ("astar", "dijkstra"):
+        p = GlobalPlanner(PlannerConfig(search=search, shortcut=False))
+        res[search] = p.plan(cost, sd, RES, np.zeros(2), start, goal)
+    assert res["astar"].ok == res["dijkstra"].ok
+    if res["astar"].ok:
+        assert res["astar"].cost == pytest.approx(res["dijkstra"].cost, rel=1e-9)
+        for r in res.values():
+            assert np.min(sd_along(r.path_xy, sd)) >= 0.45 - 1e-6
+
+
+def test_shortcut_never_costs_more_and_keeps_margin():
+    occ = random_world(3)
+    cost, sd = layers(occ, np.random.default_rng(3))
+    start, goal = np.array([1.2, 1.2]), np.array([18.7, 18.7])
+    raw = GlobalPlanner(PlannerConfig(shortcut=False))
+    short = GlobalPlanner(PlannerConfig(shortcut=True))
+    a = raw.plan(cost, sd, RES, np.zeros(2), start, goal)
+    b = short.plan(cost, sd, RES, np.zeros(2), start, goal)
+    assert a.ok and b.ok
+    assert np.min(sd_along(b.path_xy, sd)) >= 0.45 - 1e-6
+    la = np.sum(np.linalg.norm(np.diff(a.path_xy, axis=0), axis=1))
+    lb = np.sum(np.linalg.norm(np.diff(b.path_xy, axis=0), axis=1))
+    assert lb <= la + 1e-6
+
+
+def test_blocked_goal_refused():
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:, 100:103] = True  # a wall across the walkway
+    cost, sd = layers(occ)
+    p = GlobalPlanner()
+    r = p.plan(cost, sd, RES, np.zeros(2), np.array([1.0, 3.0]), np.array([19.0, 3.0]))
+    assert not r.ok and "not reachable" in r.reason
+    # a goal inside the margin of a curb is refused too
+    r2 = p.plan(cost, sd, RES, np.zeros(2), np.array([1.0, 3.0]), np.array([9.8, 3.0]))
+    assert not r2.ok and "margin" in r2.reason
+    r3 = p.plan(cost, sd, RES, np.zeros(2), np.array([1.0, 3.0]), np.array([50.0, 3.0]))
+    assert not r3.ok and "outside" in r3.reason
+
+
+def test_gap_narrower_than_margin_is_not_used():
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:, 100:103] = True
+    occ[28:34, 100:103] = False  # 0.6 m gap: the centre has < 0.45 m clearance
+    cost, sd = layers(occ)
+    r = GlobalPlanner().plan(
+        cost, sd, RES, np.zeros(2), np.array([1.0, 3.0]), np.array([19.0, 3.0])
+    )
+    assert not r.ok
+    occ[20:42, 100:103] = False  # 2.2 m gap
+    cost, sd = layers(occ)
+    r = GlobalPlanner().plan(
+        cost, sd, RES, np.zeros(2), np.array([1.0, 3.0]), np.array([19.0, 3.0])
+    )
+    assert r.ok
+
+
+def test_start_inside_margin_escapes():
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:15, :] = True
+    cost, sd = layers(occ)
+    r = GlobalPlanner().plan(
+        cost, sd, RES, np.zeros(2), np.array([2.0, 1.7]), np.array([15.0, 3.0])
+    )
+    assert r.ok
+    assert np.min(sd_along(r.path_xy[3:], sd)) >= 0.45 - 1e-6
+
+
+def test_replanner_triggers():
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:10, :] = True
+    cost, sd = layers(occ)
+    rp = Replanner()
+    start, goal = np.array([1.0, 3.0]), np.array([19.0, 3.0])
+    res, dec = rp.update(cost, sd, RES, np.zeros(2), start, goal)
+    assert res.ok and dec.replan and rp.replans == 1
+    res, dec = rp.update(cost, sd, RES, np.zeros(2), start + np.array([1.0, 0.0]), goal)
+    assert not dec.replan and rp.replans == 1
+    # an obstacle appears on the path
+    occ2 = occ.copy()
+    occ2[25:35, 120:125] = True
+    cost2, sd2 = layers(occ2)
+    res, dec = rp.update(cost2, sd2, RES, np.zeros(2), start + np.array([1.0, 0.0]), goal)
+    assert dec.replan and dec.reason == "blocked"
+    assert res.ok and np.min(sd_along(res.path_xy[1:], sd2)) >= 0.45 - 1e-6
+    # the robot leaves the path
+    _, dec = rp.update(cost2, sd2, RES, np.zeros(2), np.array([2.0, 5.5]), goal)
+    assert dec.replan and dec.reason == "off_path"
+    # the goal moves
+    _, dec = rp.update(
+        cost2, sd2, RES, np.zeros(2), np.array([2.0, 5.5]), goal + np.array([0.0, 1.0])
+    )
+    assert dec.replan and dec.reason == "goal"
+    # costs rise along the path (e.g. a crowd in the dynamic layer)
+    cost3 = np.where(occ2, 1.0, 0.9).astype(np.float32)
+    _, dec = rp.update(cost3, sd2, RES, np.zeros(2), rp.path[0], goal + np.array([0.0, 1.0]))
+    assert dec.replan and dec.reason == "map_changed"

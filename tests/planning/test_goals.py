@@ -1,0 +1,276 @@
+"""Text goals: parsing, matching on the real MiniLM embeddings, relations, goal poses."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+
+from planning.goals import (
+    GoalAccepted,
+    GoalConfig,
+    GoalRefused,
+    GoalResolver,
+    Intent,
+    parse_command,
+    parse_target,
+    standoff_pose,
+)
+from planning.traversability import GridLayers, signed_distance
+
+try:  # the mapper's dataclass; until it lands, objects with exactly its fields
+    from planning.objects import ObjectInstance
+except ImportError:  # pragma: no cover - depends on the mapper's progress
+    ObjectInstance = None
+
+
+def make_object(i: int, label: str, x: float, y: float, size: float = 0.6, dim: int = 384):
+    fields = dict(
+        id=i,
+        label=label,
+        score=0.9,
+        position_m=np.array([x, y, 0.5]),
+        extent_m=np.array([size, size, 1.0]),
+        embedding=np.zeros(dim, dtype=np.float32),
+        n_observations=5,
+        last_seen_ns=0,
+    )
+    if ObjectInstance is not None:
+        return ObjectInstance(**fields)
+    return types.SimpleNamespace(**fields)
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    import torch
+
+    torch.set_num_threads(1)
+    from perception.text import MiniLMEncoder
+
+    try:
+        return MiniLMEncoder()
+    except (FileNotFoundError, ImportError, OSError) as exc:
+        pytest.skip(f"all-MiniLM-L6-v2 not available: {exc}")
+
+
+@pytest.fixture(scope="module")
+def resolver(encoder):
+    return GoalResolver(encoder, GoalConfig())
+
+
+@pytest.fixture()
+def campus():
+    return [
+        make_object(1, "red door", 10.0, 5.0),
+        make_object(2, "blue door", 10.0, -5.0),
+        make_object(3, "parking barrier", 11.5, -5.5),
+        make_object(4, "bench", 4.0, 2.0),
+        make_object(5, "bench", 8.0, 3.0),
+        make_object(6, "tree", 6.0, 0.0),
+        make_object(7, "lamp post", 2.0, -3.0),
+    ]
+
+
+ROBOT = np.array([0.0, 0.0, 0.0])
+
+
+# ------------------------------------------------------------------------------- parsing
+@pytest.mark.parametrize(
+    ("text", "intent"),
+    [
+        ("stop", Intent.STOP),
+        ("Stop here!", Intent.STOP),
+        ("halt", Intent.STOP),
+        ("cancel", Intent.CANCEL),
+        ("never mind", Intent.CANCEL),
+        ("come back to start", Intent.RETURN),
+        ("come back", Intent.RETURN),
+        ("go back to the start", Intent.RETURN),
+        ("return home", Intent.RETURN),
+        ("wait", Intent.WAIT),
+        ("go to the red door", Intent.GO_TO),
+        ("take me to the entrance", Intent.GO_TO),
+        ("go back to the bench", Intent.GO_TO),
+        ("the bench", Intent.GO_TO),
+    ],
+)
+def test_intents(text, intent):
+    cmd = parse_command(text)
+    assert not isinstance(cmd, GoalRefused)
+    assert cmd.intent == intent
+
+
+@pytest.mark.parametrize(
+    ("text", "seconds"),
+    [("wait 5 seconds", 5.0), ("wait for two minutes", 120.0), ("wait", 10.0), ("pause 3", 3.0)],
+)
+def test_wait_duration(text, seconds):
+    cmd = parse_command(text)
+    assert cmd.intent == Intent.WAIT
+    assert cmd.wait_s == pytest.approx(seconds)
+
+
+def test_target_phrase_parts():
+    t = parse_target("the second crimson door next to the parking barrier")
+    assert t.noun == "door"
+    assert t.colours == ("red",)
+    assert t.ordinal == 2
+    assert t.relation == "near"
+    assert t.anchor.noun == "parking barrier"
+    assert parse_target("the nearest bench").ordinal == 1
+    assert parse_target("the bench to the left of the tree").relation == "left_of"
+    assert parse_target("the") is None
+
+
+def test_empty_command_refused():
+    assert isinstance(parse_command("   "), GoalRefused)
+
+
+# ------------------------------------------------------------------------------ matching
+@pytest.mark.parametrize(
+    ("text", "label"),
+    [
+        ("take me to the entrance", "door"),
+        ("go to the doorway", "door"),
+        ("head over to the crimson door", "red door"),
+        ("go to the scarlet door", "red door"),
+        ("drive to the navy door", "blue door"),
+        ("go to the lamp", "lamp post"),
+        ("take me to the parking barrier", "parking barrier"),
+        ("find the park bench", "bench"),
+    ],
+)
+def test_paraphrases_understood(resolver, campus, text, label):
+    _cmd, out = resolver.handle(text, campus, ROBOT)
+    assert isinstance(out, GoalAccepted), getattr(out, "reason", "")
+    assert label in out.object.label
+    assert out.score >= resolver.cfg.match_threshold
+
+
+@pytest.mark.parametrize(
+    "text", ["go to the moon", "asdf qwer", "take me to the pizza", "go to the elephant"]
+)
+def test_nonsense_refused_with_candidates(resolver, campus, text):
+    _, out = resolver.handle(text, campus, ROBOT)
+    assert isinstance(out, GoalRefused)
+    assert "nothing known matches" in out.reason
+    assert 1 <= len(out.candidates) <= resolver.cfg.n_candidates
+    scores = [c.score for c in out.candidates]
+    assert scores == sorted(scores, reverse=True)
+    assert all(s < resolver.cfg.match_threshold for s in scores)
+
+
+def test_colour_that_is_not_there_is_refused(resolver, campus):
+    _, out = resolver.handle("go to the green door", campus, ROBOT)
+    assert isinstance(out, GoalRefused)
+    assert "green" in out.reason
+    assert {c.label for c in out.candidates} >= {"red door", "blue door"}
+
+
+def test_relation_next_to(resolver, campus):
+    _, out = resolver.handle("go to the door next to the barrier", campus, ROBOT)
+    assert isinstance(out, GoalAccepted)
+    assert out.object.id == 2
+
+
+def test_relation_left_and_right(resolver, campus):
+    # seen from the robot at the origin looking at the tree (6, 0): +y is left
+    _, left = resolver.handle("go to the bench left of the tree", campus, ROBOT)
+    assert isinstance(left, GoalAccepted) and left.object.id == 4
+    objs = [*campus, make_object(8, "bench", 6.5, -2.0)]
+    _, right = resolver.handle("go to the bench right of the tree", objs, ROBOT)
+    assert isinstance(right, GoalAccepted) and right.object.id == 8
+    _, none = resolver.handle("go to the bench right of the tree", campus, ROBOT)
+    assert isinstance(none, GoalRefused)
+
+
+def test_unknown_anchor_refused(resolver, campus):
+    _, out = resolver.handle("go to the bench next to the fountain", campus, ROBOT)
+    assert isinstance(out, GoalRefused)
+    assert "anchor" in out.reason
+
+
+def test_nearest_and_ordinals(resolver, campus):
+    _, near = resolver.handle("go to the nearest bench", campus, ROBOT)
+    assert near.object.id == 4
+    _, second = resolver.handle("go to the second bench", campus, ROBOT)
+    assert second.object.id == 5
+    _, far = resolver.handle("go to the farthest bench", campus, ROBOT)
+    assert far.object.id == 5
+    _, third = resolver.handle("go to the third bench", campus, ROBOT)
+    assert isinstance(third, GoalRefused) and "only 2" in third.reason
+    # from the other side the order flips
+    _, near2 = resolver.handle("go to the closest bench", campus, np.array([9.0, 3.0]))
+    assert near2.object.id == 5
+
+
+def test_empty_map_refused(resolver):
+    _, out = resolver.handle("go to the door", [], ROBOT)
+    assert isinstance(out, GoalRefused)
+
+
+def test_return_to_start(resolver, campus):
+    cmd, out = resolver.handle("come back to start", campus, ROBOT, start_pose=[1.0, 2.0, 0.5])
+    assert cmd.intent == Intent.RETURN
+    assert isinstance(out, GoalAccepted) and out.object is None
+    np.testing.assert_allclose(out.pose, [1.0, 2.0, 0.5])
+    _, none = resolver.handle("come back", campus, ROBOT)
+    assert isinstance(none, GoalRefused)
+
+
+def test_region_embedding_matches(resolver, encoder):
+    # an object labelled only "object" whose region embedding says "bench"
+    obj = make_object(9, "object", 3.0, 0.0)
+    obj.embedding[:] = encoder.encode(["a wooden bench"])[0]
+    _, out = resolver.handle("go to the bench", [obj], ROBOT)
+    assert isinstance(out, GoalAccepted)
+
+
+# ----------------------------------------------------------------------------- goal pose
+def make_grid(untrav: np.ndarray, res: float = 0.1, origin=(0.0, 0.0)) -> GridLayers:
+    z = np.zeros(untrav.shape, dtype=np.float32)
+    cost = np.where(untrav, 1.0, 0.1).astype(np.float32)
+    return GridLayers(
+        resolution_m=res,
+        origin_xy_m=np.asarray(origin, dtype=np.float64),
+        elevation_m=z,
+        step_height_m=z,
+        slope_rad=z,
+        roughness_m=z,
+        free_space_logodds=z,
+        observations=np.ones(untrav.shape, dtype=np.int32),
+        dynamic=z,
+        curb=untrav.astype(np.float32),
+        cost=cost,
+        signed_distance_m=signed_distance(untrav, res, 5.0),
+    )
+
+
+def test_standoff_pose_in_front_and_clear():
+    # walkway y in [0, 4] m between curbs; a door on the building edge at y = 4.5
+    untrav = np.zeros((60, 120), dtype=bool)
+    untrav[:5, :] = True  # curb/road below y = 0.5
+    untrav[40:, :] = True  # building above y = 4.0
+    grid = make_grid(untrav)
+    cfg = GoalConfig()
+    door = make_object(1, "door", 6.0, 4.2, size=1.0)
+    pose = standoff_pose(door, np.array([1.0, 2.0]), grid, cfg)
+    assert pose is not None
+    ix, iy = int(pose[0] / 0.1), int(pose[1] / 0.1)
+    assert grid.signed_distance_m[iy, ix] >= cfg.curb_margin_m
+    assert pose[1] < 4.0  # on the walkway side of the door
+    # it faces the door
+    bearing = np.arctan2(4.2 - pose[1], 6.0 - pose[0])
+    assert abs(np.angle(np.exp(1j * (pose[2] - bearing)))) < 1e-6
+
+
+def test_standoff_pose_unreachable_region_refused(resolver):
+    # the object sits in a walled-off pocket the robot cannot reach
+    untrav = np.zeros((60, 120), dtype=bool)
+    untrav[:, 60:64] = True
+    grid = make_grid(untrav)
+    obj = make_object(1, "bench", 9.0, 3.0)
+    assert standoff_pose(obj, np.array([1.0, 3.0]), grid, GoalConfig()) is None
+    _, out = resolver.handle("go to the bench", [obj], np.array([1.0, 3.0, 0.0]), grid)
+    assert isinstance(out, GoalRefused) and "reachable" in out.reason

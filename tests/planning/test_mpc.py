@@ -1,0 +1,187 @@
+"""MPC: limits, curb margin in a corridor, pedestrian clearance, warm start, fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planning.mpc import MpcConfig, MpcController, bilinear_sample, reference_from_path
+from planning.traversability import signed_distance
+
+RES = 0.1
+ORIGIN = np.array([-2.0, -3.0])
+
+
+def corridor(half_width_m: float = 1.2, length_m: float = 30.0):
+    """A straight walkway along x, |y| < half_width, curbs on both sides."""
+    ny = int(6.0 / RES)
+    nx = int((length_m + 4.0) / RES)
+    y = ORIGIN[1] + (np.arange(ny) + 0.5) * RES
+    untrav = np.repeat((np.abs(y) >= half_width_m)[:, None], nx, axis=1)
+    return signed_distance(untrav, RES, 5.0).astype(np.float64)
+
+
+def step(pose: np.ndarray, cmd: np.ndarray, dt: float) -> np.ndarray:
+    th = pose[2] + 0.5 * dt * cmd[1]
+    return np.array(
+        [
+            pose[0] + dt * cmd[0] * np.cos(th),
+            pose[1] + dt * cmd[0] * np.sin(th),
+            pose[2] + dt * cmd[1],
+        ]
+    )
+
+
+def run(mpc, sd, path, pose, steps, peds_fn=None):
+    vel = np.zeros(2)
+    log = []
+    for k in range(steps):
+        peds = peds_fn(k) if peds_fn else None
+        r = mpc.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+        log.append((pose.copy(), r))
+        vel = r.command
+        pose = step(pose, vel, mpc.cfg.dt_s)
+    return pose, log
+
+
+def test_bilinear_matches_linear_field():
+    y = ORIGIN[1] + (np.arange(50) + 0.5) * RES
+    x = ORIGIN[0] + (np.arange(40) + 0.5) * RES
+    field = 2.0 * x[None, :] - 0.5 * y[:, None]
+    pts = np.array([[0.3, 0.1], [1.05, -1.2]])
+    v, g = bilinear_sample(field, RES, ORIGIN, pts)
+    np.testing.assert_allclose(v, 2.0 * pts[:, 0] - 0.5 * pts[:, 1], atol=1e-9)
+    np.testing.assert_allclose(g, [[2.0, -0.5], [2.0, -0.5]], atol=1e-9)
+
+
+def test_reference_slows_to_goal():
+    path = np.stack([np.linspace(0, 1.0, 11), np.zeros(11)], axis=1)
+    ref, yaw, end = reference_from_path(path, np.array([0.0, 0.0]), 20, 0.1, 1.0, 0.5)
+    assert end
+    assert np.all(np.diff(ref[:, 0]) >= -1e-12)
+    assert ref[-1, 0] == pytest.approx(1.0)
+    np.testing.assert_allclose(yaw, 0.0)
+
+
+def test_limits_respected():
+    cfg = MpcConfig(max_pedestrians=0)
+    mpc = MpcController(cfg)
+    sd = corridor(3.0)
+    path = np.stack([np.linspace(0, 20, 201), np.zeros(201)], axis=1)
+    pose = np.array([0.0, 0.0, 1.2])  # facing well off the path: needs to turn hard
+    vel_prev = np.zeros(2)
+    _, log = run(mpc, sd, path, pose, 40)
+    for _, r in log:
+        assert r.ok, r.status
+        st = r.states
+        assert np.all(st[:, 3] <= cfg.max_speed_mps + 1e-6)
+        assert np.all(st[:, 3] >= cfg.min_speed_mps - 1e-6)
+        assert np.all(np.abs(st[:, 4]) <= cfg.max_yaw_rate_radps + 1e-6)
+        assert np.all(np.abs(np.diff(st[:, 3])) <= cfg.max_accel_mps2 * cfg.dt_s + 1e-6)
+        assert np.all(np.abs(np.diff(st[:, 4])) <= cfg.max_yaw_accel_radps2 * cfg.dt_s + 1e-6)
+        dv = abs(r.command[0] - vel_prev[0])
+        assert dv <= cfg.max_accel_mps2 * cfg.dt_s + 1e-6
+        vel_prev = r.command
+    assert max(abs(r.command[0]) for _, r in log) > 0.5  # it does drive
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_corridor_keeps_curb_margin(solver):
+    # the reference hugs the left curb (0.2 m from it); the margin is 0.45 m
+    cfg = MpcConfig(solver=solver, max_pedestrians=0, curb_margin_m=0.45)
+    mpc = MpcController(cfg)
+    sd = corridor(1.2)
+    xs = np.linspace(0, 25, 251)
+    path = np.stack([xs, np.full_like(xs, 1.0)], axis=1)
+    pose, log = run(mpc, sd, path, np.array([0.0, 0.0, 0.0]), 60)
+    poses = np.array([p for p, _ in log] + [pose])
+    true_sd, _ = bilinear_sample(sd, RES, ORIGIN, poses[:, :2])
+    assert np.min(true_sd[1:]) >= cfg.curb_margin_m - 0.03
+    assert all(r.ok for _, r in log)
+    assert pose[0] > 3.0  # progress along the corridor
+    # it does ride as close to the reference as the margin allows
+    assert np.max(poses[:, 1]) > 1.2 - cfg.curb_margin_m - 0.1
+
+
+def test_interpolant_model_keeps_margin():
+    cfg = MpcConfig(curb_model="interpolant", max_pedestrians=0, curb_margin_m=0.45)
+    mpc = MpcController(cfg)
+    sd = corridor(1.2)
+    xs = np.linspace(0, 25, 251)
+    path = np.stack([xs, np.full_like(xs, 1.0)], axis=1)
+    pose, log = run(mpc, sd, path, np.array([0.0, 0.0, 0.0]), 30)
+    poses = np.array([p for p, _ in log] + [pose])
+    true_sd, _ = bilinear_sample(sd, RES, ORIGIN, poses[:, :2])
+    assert np.min(true_sd[1:]) >= cfg.curb_margin_m - 0.03
+    assert pose[0] > 1.5
+
+
+def test_pedestrian_clearance_kept():
+    cfg = MpcConfig(max_pedestrians=4)
+    mpc = MpcController(cfg)
+    sd = corridor(2.5)
+    xs = np.linspace(0, 20, 201)
+    path = np.stack([xs, np.zeros_like(xs)], axis=1)
+    N = cfg.horizon_steps
+
+    def peds(k):
+        # one standing on the path, one walking towards the robot beside it
+        t = (k + 1 + np.arange(N)) * cfg.dt_s
+        a = np.repeat(np.array([[4.0, 0.1]]), N, axis=0)
+        b = np.stack([9.0 - 0.6 * t, np.full(N, -1.0)], axis=1)
+        return np.stack([a, b])
+
+    pose, log = run(mpc, sd, path, np.array([0.0, 0.0, 0.0]), 80, peds)
+    need = cfg.robot_radius_m + cfg.pedestrian_radius_m + cfg.pedestrian_margin_m
+    for k, (p, r) in enumerate(log):
+        assert r.ok, r.status
+        cur = peds(k - 1)[:, 0] if k else peds(0)[:, 0]
+        assert np.min(np.linalg.norm(cur - p[:2], axis=1)) >= need - 0.05
+    assert pose[0] > 5.0  # it got past the standing pedestrian
+
+
+def test_crowd_stays_feasible():
+    # a pedestrian predicted right on top of the robot cannot make the problem infeasible
+    cfg = MpcConfig(max_pedestrians=3)
+    mpc = MpcController(cfg)
+    sd = corridor(2.0)
+    path = np.stack([np.linspace(0, 10, 101), np.zeros(101)], axis=1)
+    peds = np.array([[0.2, 0.0], [0.5, 0.3], [0.5, -0.3]])
+    r = mpc.solve(np.zeros(3), np.zeros(2), path, sd, RES, ORIGIN, peds)
+    assert r.ok, r.status
+    assert r.max_pedestrian_violation_m > 0.0  # soft: violated, but solved
+
+
+def test_warm_start_reduces_iterations():
+    cfg = MpcConfig(max_pedestrians=2)
+    mpc = MpcController(cfg)
+    sd = corridor(1.5)
+    path = np.stack([np.linspace(0, 20, 201), np.full(201, 0.5)], axis=1)
+    peds = np.array([[5.0, 0.4], [7.0, -0.5]])
+    pose = np.array([0.0, 0.0, 0.0])
+    vel = np.zeros(2)
+    for _ in range(10):  # converge into a steady closed loop
+        r = mpc.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+        vel = r.command
+        pose = step(pose, vel, cfg.dt_s)
+    warm = mpc.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+    mpc.reset()
+    cold = mpc.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+    assert warm.ok and cold.ok
+    assert warm.iterations < cold.iterations
+    np.testing.assert_allclose(warm.command, cold.command, atol=0.05)
+
+
+def test_fallback_brakes_on_failure():
+    cfg = MpcConfig(max_iter=1, max_pedestrians=0, curb_relinearise_iters=0)
+    mpc = MpcController(cfg)
+    sd = corridor(1.5)
+    path = np.stack([np.linspace(0, 20, 201), np.full(201, 0.8)], axis=1)
+    r = mpc.solve(np.array([0.0, -0.5, 0.8]), np.array([1.0, 0.5]), path, sd, RES, ORIGIN)
+    assert not r.ok
+    assert r.command[0] == pytest.approx(1.0 - cfg.brake_decel_mps2 * cfg.dt_s)
+    assert abs(r.command[1]) < 0.5
+    nan = MpcController(MpcConfig(max_pedestrians=0)).solve(
+        np.array([np.nan, 0.0, 0.0]), np.zeros(2), path, sd, RES, ORIGIN
+    )
+    assert not nan.ok and np.all(np.isfinite(nan.command))

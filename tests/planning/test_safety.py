@@ -1,0 +1,175 @@
+"""Safety layer: stops, slow-down, recovery, limits, NaN."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planning.safety import (
+    SafetyConfig,
+    SafetyInputs,
+    SafetyMonitor,
+    SafetyState,
+    clamp_command,
+    footprint_distance,
+)
+
+TICK_NS = 50_000_000
+
+
+def inputs(k: int, cmd=(0.8, 0.2), **kw) -> SafetyInputs:
+    base = dict(
+        stamp_ns=k * TICK_NS,
+        command=np.array(cmd, dtype=float),
+        odom_age_s=0.02,
+        map_age_s=0.1,
+        pose=np.array([0.0, 0.0, 0.0]),
+    )
+    base.update(kw)
+    return SafetyInputs(**base)
+
+
+def warm(mon: SafetyMonitor, n: int = 20) -> None:
+    for k in range(n):
+        mon.step(inputs(k, pose=np.array([0.04 * k, 0.0, 0.0])))
+
+
+def test_normal_command_passes_within_limits():
+    mon = SafetyMonitor()
+    warm(mon)
+    out = mon.step(inputs(20, pose=np.array([0.8, 0.0, 0.0])))
+    assert out.state == SafetyState.OK
+    np.testing.assert_allclose(out.command, [0.8, 0.2])
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"estop": True},
+        {"odom_age_s": 0.25},
+        {"map_age_s": 1.5},
+        {"odom_age_s": float("nan")},
+        {"map_age_s": -1.0},
+        {"command": np.array([np.nan, 0.0])},
+        {"obstacles_xy": np.array([[0.2, 0.1]])},
+    ],
+)
+def test_stop_conditions_zero_at_once(kw):
+    mon = SafetyMonitor()
+    warm(mon)
+    out = mon.step(inputs(20, **kw))
+    assert out.state == SafetyState.STOP
+    np.testing.assert_array_equal(out.command, [0.0, 0.0])
+    assert out.reasons
+
+
+def test_obstacle_ahead_within_margin_blocks_forward_only():
+    cfg = SafetyConfig()
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    ahead = np.array([[cfg.footprint_length_m / 2 + 0.05, 0.0]])
+    out = mon.step(inputs(20, obstacles_xy=ahead))
+    assert out.command[0] == 0.0 and out.command[1] == 0.0
+    behind = np.array([[-cfg.footprint_length_m / 2 - 0.05, 0.0]])
+    out = mon.step(inputs(21, cmd=(0.5, 0.0), obstacles_xy=behind))
+    assert out.command[0] > 0.0
+
+
+def test_grid_obstacle_in_footprint_stops():
+    cost = np.zeros((40, 40), dtype=np.float32)
+    cost[19:21, 22] = 1.0  # lethal cells 0.25 m ahead of a robot at (2, 2)
+    mon = SafetyMonitor()
+    warm(mon)
+    kw = dict(grid_cost=cost, grid_resolution_m=0.1, grid_origin_xy_m=np.zeros(2))
+    out = mon.step(inputs(20, pose=np.array([2.0, 2.0, 0.0]), **kw))
+    assert out.state == SafetyState.STOP and np.all(out.command == 0.0)
+    # facing away from them (rotated), the cells are behind, outside footprint + margin
+    out = mon.step(inputs(21, pose=np.array([1.5, 2.0, 0.0]), **kw))
+    assert out.command[0] > 0.0
+
+
+def test_slow_near_pedestrians():
+    cfg = SafetyConfig()
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    peds = np.array([[cfg.footprint_length_m / 2 + cfg.near_distance_m, 0.0]])
+    for k in range(20, 40):
+        out = mon.step(inputs(k, cmd=(1.0, 0.0), pedestrians_xy=peds))
+        assert out.state == SafetyState.SLOW
+    assert out.command[0] == pytest.approx(cfg.slow_speed_mps, abs=1e-9)
+    far = np.array([[10.0, 0.0]])
+    mon2 = SafetyMonitor(cfg)
+    warm(mon2)
+    out2 = mon2.step(inputs(20, cmd=(0.8, 0.0), pedestrians_xy=far))
+    assert out2.state == SafetyState.OK
+
+
+def test_stuck_backs_up_then_replans():
+    cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5)
+    mon = SafetyMonitor(cfg)
+    states, replans = [], []
+    for k in range(60):  # commanded forward, pose never changes
+        out = mon.step(inputs(k, cmd=(0.5, 0.0)))
+        states.append(out.state)
+        replans.append(out.replan)
+        if out.state == SafetyState.RECOVERING:
+            assert out.command[0] < 0.0
+    assert SafetyState.RECOVERING in states
+    first = states.index(SafetyState.RECOVERING)
+    assert first * TICK_NS * 1e-9 == pytest.approx(1.0, abs=0.1)
+    assert any(replans[first:])
+    assert mon.recoveries >= 1
+
+
+def test_recoveries_exhausted_fail():
+    cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
+    mon = SafetyMonitor(cfg)
+    states = [mon.step(inputs(k, cmd=(0.5, 0.0))).state for k in range(80)]
+    assert SafetyState.FAILED in states
+
+
+def test_footprint_distance():
+    d = footprint_distance(np.array([[0.0, 0.0], [1.0, 0.0], [0.35, 0.5]]), 0.7, 0.5)
+    np.testing.assert_allclose(d, [0.0, 0.65, 0.25])
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    v=st.floats(allow_nan=True, allow_infinity=True),
+    w=st.floats(allow_nan=True, allow_infinity=True),
+    pv=st.floats(-2, 2),
+    pw=st.floats(-3, 3),
+)
+def test_clamp_never_exceeds_limits(v, w, pv, pw):
+    cfg = SafetyConfig()
+    out = clamp_command(np.array([v, w]), cfg, np.array([pv, pw]), 0.05)
+    assert np.all(np.isfinite(out))
+    assert cfg.min_speed_mps <= out[0] <= cfg.max_speed_mps
+    assert abs(out[1]) <= cfg.max_yaw_rate_radps
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    cmds=st.lists(
+        st.tuples(
+            st.floats(allow_nan=True, allow_infinity=True, width=32),
+            st.floats(allow_nan=True, allow_infinity=True, width=32),
+        ),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_monitor_output_always_within_limits(cmds):
+    cfg = SafetyConfig()
+    mon = SafetyMonitor(cfg)
+    prev = np.zeros(2)
+    for k, c in enumerate(cmds):
+        out = mon.step(inputs(k, cmd=c))
+        assert np.all(np.isfinite(out.command))
+        assert cfg.min_speed_mps <= out.command[0] <= cfg.max_speed_mps
+        assert abs(out.command[1]) <= cfg.max_yaw_rate_radps
+        if out.state != SafetyState.STOP:
+            assert abs(out.command[0] - prev[0]) <= cfg.max_accel_mps2 * 0.05 + 1e-9
+        prev = out.command
