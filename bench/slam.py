@@ -1,0 +1,128 @@
+"""Benchmark of the slam pipeline: frames per second and IMU-rate output latency.
+
+Frames: the real KITTI 00 frames 0 and 1 (~124k points, alternated, identity-guess registration
+on a growing map) and synthetic Mid-360-like frames (~20k points per 10 Hz frame, 360 x -7..52
+deg, non-repetitive, with motion distortion and a 200 Hz IMU), each single-threaded and with
+all cores (kiss-icp's ``max_num_threads``). Latency: the time of ``add_imu`` + ``latest_pose``
+per IMU sample while the graph runs, p50/p99. Prints a table; ``--json``: its figures as the
+last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and its name would shadow the
+# slam package: put the repository root first instead.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from slam import synthetic as sy  # noqa: E402
+from slam.core import SlamConfig, SlamPipeline  # noqa: E402
+from slam.odometry import OdometryConfig  # noqa: E402
+from stack.paths import data_root  # noqa: E402
+
+
+def _mid360(threads: int, frames: int, points: int) -> tuple[float, np.ndarray]:
+    traj = sy.unicycle(
+        lambda t: np.where(t < 1.5, 0.0, 1.5),
+        lambda t: np.where(t < 2.0, 0.0, 1.0 * np.sin(t)),
+        frames * 0.1 + 2.5,
+    )
+    boxes = sy.campus_boxes(0)
+    ti, acc, gyr = sy.imu_samples(traj)
+    scans = [
+        sy.scan_at(traj, boxes, k * 0.1, points, frame_index=k)
+        for k in tqdm(range(frames), desc=f"mid360 frames ({threads} thr)", file=sys.stderr)
+    ]
+    cfg = SlamConfig(
+        odometry=OdometryConfig(voxel_size_m=0.5, max_range_m=40.0, max_num_threads=threads)
+    )
+    p = SlamPipeline(cfg)
+    j, durations, lat = 0, [], []
+    for k, (pts, tt) in enumerate(scans):
+        while j < len(ti) and ti[j] <= k * 0.1 + 0.1:
+            t0 = time.perf_counter()
+            p.add_imu(int(ti[j] * 1e9), acc[j], gyr[j])
+            p.latest_pose()
+            if p.graph.active:
+                lat.append(time.perf_counter() - t0)
+            j += 1
+        t0 = time.perf_counter()
+        r = p.add_scan(int(k * 0.1 * 1e9), pts, tt)
+        if r.status == "ok" and r.mode == "lidar_inertial":
+            durations.append(time.perf_counter() - t0)
+    return float(np.median(durations)), np.array(lat)
+
+
+def _kitti(threads: int, frames: int) -> float | None:
+    path = data_root() / "lidar" / "kitti00_frames_0_1.npz"
+    if not path.exists():
+        return None
+    d = np.load(path)
+    scans = [d["scan0"].astype(float), d["scan1"].astype(float)]
+    cfg = SlamConfig(
+        use_imu=False, imu_wait_s=0.0, odometry=OdometryConfig(max_num_threads=threads)
+    )
+    p = SlamPipeline(cfg)
+    durations = []
+    for k in tqdm(range(frames), desc=f"kitti frames ({threads} thr)", file=sys.stderr):
+        t0 = time.perf_counter()
+        p.add_scan(int(k * 1e8), scans[k % 2], None)
+        durations.append(time.perf_counter() - t0)
+    return float(np.median(durations[1:]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print its table."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=40, help="Mid-360 frames per run")
+    ap.add_argument("--kitti-frames", type=int, default=10)
+    ap.add_argument("--points", type=int, default=20000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    cores = os.cpu_count() or 1
+    out: dict = {"cores": cores, "mid360_points": args.points}
+    rows = []
+    lat_all = None
+    for threads, label in ((1, "1"), (0, f"all ({cores})")):
+        med, lat = _mid360(threads, args.frames, args.points)
+        key = "1thread" if threads == 1 else "allcores"
+        out[f"mid360_fps_{key}"] = 1.0 / med
+        out[f"mid360_frame_ms_p50_{key}"] = med * 1e3
+        rows.append(("Mid-360 synthetic (LiDAR+IMU)", label, med * 1e3, 1.0 / med))
+        if threads == 1:
+            lat_all = lat
+        km = _kitti(threads, args.kitti_frames)
+        if km is not None:
+            out[f"kitti_fps_{key}"] = 1.0 / km
+            out[f"kitti_frame_ms_p50_{key}"] = km * 1e3
+            rows.append(("KITTI 00 (LiDAR only)", label, km * 1e3, 1.0 / km))
+    out["imu_output_latency_ms_p50"] = float(np.percentile(lat_all, 50) * 1e3)
+    out["imu_output_latency_ms_p99"] = float(np.percentile(lat_all, 99) * 1e3)
+    out["mid360_target_fps"] = 30.0
+    out["mid360_fps_ratio_to_target_1thread"] = out["mid360_fps_1thread"] / 30.0
+    print(f"{'frames':<32}{'threads':<10}{'ms/frame p50':>14}{'fps':>8}")
+    for name, thr, ms, fps in rows:
+        print(f"{name:<32}{thr:<10}{ms:>14.1f}{fps:>8.1f}")
+    print(
+        f"IMU-rate output latency: p50 {out['imu_output_latency_ms_p50']:.3f} ms, "
+        f"p99 {out['imu_output_latency_ms_p99']:.3f} ms (target < 2 ms)"
+    )
+    print(f"Mid-360 target 30 fps; 1-thread ratio {out['mid360_fps_ratio_to_target_1thread']:.2f}")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

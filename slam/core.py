@@ -1,0 +1,433 @@
+"""The SLAM pipeline core: LiDAR odometry + IMU graph + global map, robust to bad input.
+
+The slam node feeds it ``add_imu`` (200 Hz) and ``add_scan`` (10 Hz) with numpy arrays and
+integer-nanosecond stamps, publishes ``latest_pose()`` at IMU rate as ``/odom`` (map ->
+base_link), the registered scan of each result as ``/slam/cloud_registered`` and
+``global_map()`` at 1 Hz as ``/slam/map``. Nothing here reads a clock, opens a file or raises on
+bad data: malformed input is counted in ``diagnostics()`` and skipped.
+
+Modes: ``initializing`` (collecting the first IMU window for the gravity-aligned start),
+``lidar_inertial`` (the IMU graph drives the ICP guess and deskew and gives the pose), and
+``lidar_only`` (no IMU, or the IMU broke: KISS-ICP's constant-velocity model, reported as
+degraded). Every switch starts from the current pose, so the pose stays continuous; the graph
+restarts by itself once the IMU is healthy again.
+
+Scan times: a scan's pose is at its latest point time (``stamp + max(point_times_s)``).
+Covariances are 6x6 in ROS order (x, y, z, roll, pitch, yaw), body frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import Field
+
+from slam.imu_graph import ImuGraph, ImuGraphConfig, ImuSample, static_init
+from slam.mapping import GlobalMap, MapConfig, transform_points
+from slam.odometry import LidarOdometry, OdometryConfig
+from stack.config import Section
+
+__all__ = ["ScanResult", "SlamConfig", "SlamPipeline"]
+
+log = logging.getLogger(__name__)
+
+NS = 1_000_000_000
+
+
+class SlamConfig(Section):
+    """The slam process's section: its parts and its fault handling."""
+
+    odometry: OdometryConfig = OdometryConfig()
+    imu: ImuGraphConfig = ImuGraphConfig()
+    map: MapConfig = MapConfig()
+    use_imu: bool = True
+    lidar_to_base_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lidar_to_base_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_wait_s: float = Field(1.5, ge=0, description="how long the first scans wait for an IMU")
+    imu_timeout_s: float = Field(0.5, gt=0, description="no IMU for this long: lidar only")
+    time_reset_s: float = Field(1.0, gt=0, description="a backward jump this large: clock reset")
+    min_points: int = Field(100, ge=1)
+    max_accel_mps2: float = Field(160.0, gt=0)
+    max_gyro_radps: float = Field(35.0, gt=0)
+    max_correction_m: float = Field(1.0, gt=0, description="ICP vs IMU disagreement: degraded")
+    imu_buffer_s: float = Field(5.0, gt=0)
+    lidar_only_sigma_m: float = Field(0.02, gt=0, description="per-scan growth in lidar only")
+    lidar_only_sigma_rad: float = Field(0.005, gt=0)
+    degraded_covariance_scale: float = Field(10.0, ge=1)
+    max_trajectory: int = Field(200_000, ge=1)
+
+
+@dataclass
+class ScanResult:
+    """What one scan gave."""
+
+    stamp_ns: int  # time of the pose (latest point time)
+    pose: np.ndarray  # 4x4 map <- base_link
+    covariance: np.ndarray  # 6x6 ROS order (x y z roll pitch yaw)
+    registered: np.ndarray  # (N, 3) deskewed scan in the map frame (empty when skipped)
+    status: str  # ok | initializing | skipped_empty | dropped_out_of_order | ...
+    mode: str
+    degraded: bool
+    diagnostics: dict = field(default_factory=dict)
+
+
+def _rpy_matrix(xyz: tuple[float, float, float], rpy: tuple[float, float, float]) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
+    T[:3, 3] = xyz
+    return T
+
+
+def _gtsam_to_ros_cov(cov: np.ndarray) -> np.ndarray:
+    """Reorder a (rot, trans) covariance to ROS (trans, rot)."""
+    idx = [3, 4, 5, 0, 1, 2]
+    return np.asarray(cov)[np.ix_(idx, idx)]
+
+
+class SlamPipeline:
+    """KISS-ICP + GTSAM IMU graph + keyframe map, frame by frame."""
+
+    def __init__(self, cfg: SlamConfig | None = None):
+        self.cfg = cfg or SlamConfig()
+        self.odometry = LidarOdometry(self.cfg.odometry)
+        self.graph = ImuGraph(self.cfg.imu)
+        self.map = GlobalMap(self.cfg.map)
+        self._T_base_lidar = _rpy_matrix(
+            self.cfg.lidar_to_base_xyz_m, self.cfg.lidar_to_base_rpy_rad
+        )
+        self._imu: deque[ImuSample] = deque()
+        self._init_window: list[ImuSample] = []
+        self._started = False
+        self._first_scan_t: float | None = None
+        self._last_imu_t: float | None = None
+        self._last_scan_t: float | None = None
+        self._last_icp_pose = np.eye(4)
+        self.pose = np.eye(4)
+        self.pose_t_s = 0.0
+        self.velocity = np.zeros(3)
+        self._cov_lidar = np.eye(6) * 1e-6  # gtsam order
+        self._gyro_bias = np.zeros(3)
+        self.mode = "initializing"
+        self.reasons: list[str] = []
+        self.counts: Counter[str] = Counter()
+        self._last_reg: dict = {}
+        self._stamps: deque[int] = deque(maxlen=self.cfg.max_trajectory)
+        self._poses: deque[np.ndarray] = deque(maxlen=self.cfg.max_trajectory)
+        self._out_pim = None
+        self._out_t = 0.0
+
+    # ------------------------------------------------------------------------ IMU
+    def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
+        """One IMU sample (specific force m/s^2, angular rate rad/s, IMU frame)."""
+        try:
+            self._add_imu(int(stamp_ns), accel, gyro)
+        except Exception:  # a core fed by a robot must not die of one sample
+            self.counts["internal_errors"] += 1
+            log.exception("add_imu failed; sample dropped")
+
+    def _add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
+        if not self.cfg.use_imu:
+            return
+        a = np.asarray(accel, dtype=float).reshape(3)
+        g = np.asarray(gyro, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(g))):
+            self.counts["imu_nonfinite"] += 1
+            return
+        if (
+            np.linalg.norm(a) > self.cfg.max_accel_mps2
+            or np.linalg.norm(g) > self.cfg.max_gyro_radps
+        ):
+            self.counts["imu_out_of_range"] += 1
+            return
+        t = stamp_ns / NS
+        if self._last_imu_t is not None and t <= self._last_imu_t:
+            if self._last_imu_t - t > self.cfg.time_reset_s:
+                self.counts["imu_time_resets"] += 1
+                log.warning(
+                    "IMU time jumped back %.3f s; IMU history dropped", self._last_imu_t - t
+                )
+                self._imu.clear()
+                self.graph.active = False
+                self._out_pim = None
+            else:
+                self.counts["imu_out_of_order"] += 1
+                return
+        s = ImuSample(t, a, g)
+        self._imu.append(s)
+        self._last_imu_t = t
+        while self._imu and self._imu[0].t_s < t - self.cfg.imu_buffer_s:
+            self._imu.popleft()
+        if not self._started and (
+            not self._init_window or t - self._init_window[-1].t_s <= self.cfg.imu.max_imu_gap_s
+        ):
+            self._init_window.append(s)
+        elif not self._started:
+            self._init_window = [s]
+        if self.graph.active and t > self.graph.t_s:
+            self._propagate_output(s)
+
+    def _propagate_output(self, s: ImuSample) -> None:
+        if self._out_pim is None or self._out_t < self.graph.t_s:
+            self._out_pim = self.graph.new_pim()
+            self._out_t = self.graph.t_s
+            self.graph.integrate(
+                self._out_pim, [x for x in self._imu if x.t_s > self._out_t], self._out_t, s.t_s
+            )
+        elif s.t_s > self._out_t:
+            self._out_pim.integrateMeasurement(s.accel, s.gyro, s.t_s - self._out_t)
+        self._out_t = s.t_s
+
+    def _imu_fresh(self, t: float) -> bool:
+        return self._last_imu_t is not None and abs(t - self._last_imu_t) < self.cfg.imu_timeout_s
+
+    # ------------------------------------------------------------------------ output
+    def latest_pose(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(stamp_ns, 4x4 pose, 6x6 ROS covariance) at the newest data: IMU rate when fused."""
+        if self.graph.active and self._out_pim is not None and self._out_t > self.graph.t_s:
+            nav = self._out_pim.predict(self.graph.state, self.graph.bias)
+            dt = self._out_t - self.graph.t_s
+            cov = _gtsam_to_ros_cov(self.graph.covariance) + np.eye(6) * (1e-4 * dt)
+            return round(self._out_t * NS), np.asarray(nav.pose().matrix()), cov
+        return round(self.pose_t_s * NS), self.pose.copy(), self._covariance()
+
+    def _covariance(self) -> np.ndarray:
+        if self.mode == "lidar_inertial":
+            cov = _gtsam_to_ros_cov(self.graph.covariance)
+        else:
+            cov = _gtsam_to_ros_cov(self._cov_lidar)
+        if self.degraded:
+            cov = cov * self.cfg.degraded_covariance_scale
+        return cov
+
+    @property
+    def degraded(self) -> bool:
+        """True while running without a healthy IMU, or after a faulty scan."""
+        return self.mode != "lidar_inertial" or bool(self.reasons)
+
+    def diagnostics(self) -> dict:
+        """Mode, degraded flag and reasons, fault counters, the last registration."""
+        return {
+            "mode": self.mode,
+            "degraded": self.degraded,
+            "reasons": list(self.reasons),
+            "imu_active": bool(self.graph.active),
+            "imu_samples_buffered": len(self._imu),
+            "counts": dict(self.counts),
+            "registration": dict(self._last_reg),
+            "keyframes": len(self.map.poses),
+        }
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps_ns (N,) int64, poses (N, 4, 4)) of every processed scan."""
+        if not self._poses:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4))
+        return np.array(self._stamps, dtype=np.int64), np.stack(self._poses)
+
+    def global_map(self) -> np.ndarray:
+        """The voxel-downsampled keyframe map, (N, 3) in the map frame."""
+        return self.map.points()
+
+    # ------------------------------------------------------------------------ scans
+    def add_scan(
+        self, stamp_ns: int, xyz: np.ndarray, point_times_s: np.ndarray | None = None
+    ) -> ScanResult:
+        """One LiDAR scan (lidar frame), per-point times in s relative to ``stamp_ns``."""
+        try:
+            return self._add_scan(int(stamp_ns), xyz, point_times_s)
+        except Exception:
+            self.counts["internal_errors"] += 1
+            log.exception("add_scan failed; the scan is skipped and the graph restarts")
+            self.graph.active = False
+            return self._result(int(self.pose_t_s * NS), "error", np.zeros((0, 3)))
+
+    def _result(self, stamp_ns: int, status: str, registered: np.ndarray) -> ScanResult:
+        return ScanResult(
+            stamp_ns=stamp_ns,
+            pose=self.pose.copy(),
+            covariance=self._covariance(),
+            registered=registered,
+            status=status,
+            mode=self.mode,
+            degraded=self.degraded,
+            diagnostics=self.diagnostics(),
+        )
+
+    def _add_scan(self, stamp_ns: int, xyz: np.ndarray, times: np.ndarray | None) -> ScanResult:
+        self.reasons = []
+        pts = np.asarray(xyz, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            self.counts["scan_malformed"] += 1
+            pts = np.zeros((0, 3))
+        pts = pts[:, :3]
+        tt = None
+        if times is not None:
+            tt = np.asarray(times, dtype=np.float64).ravel()
+            if tt.size != len(pts):
+                self.counts["scan_bad_times"] += 1
+                tt = None
+        finite = np.all(np.isfinite(pts), axis=1)
+        if tt is not None:
+            finite &= np.isfinite(tt)
+        if not finite.all():
+            self.counts["points_nonfinite"] += int((~finite).sum())
+        pts = pts[finite]
+        tt = tt[finite] if tt is not None else None
+        t_end = stamp_ns / NS + (float(tt.max()) if tt is not None and tt.size else 0.0)
+        t_start = stamp_ns / NS + (float(tt.min()) if tt is not None and tt.size else 0.0)
+        t_end_ns = round(t_end * NS)
+
+        if self._last_scan_t is not None and t_end <= self._last_scan_t:
+            if self._last_scan_t - t_end > self.cfg.time_reset_s:
+                self.counts["scan_time_resets"] += 1
+                log.warning(
+                    "scan time jumped back %.3f s: time bases reset, pose kept",
+                    self._last_scan_t - t_end,
+                )
+                self._time_reset()
+            else:
+                self.counts["scans_out_of_order"] += 1
+                self.reasons.append("scan out of order")
+                return self._result(t_end_ns, "dropped_out_of_order", np.zeros((0, 3)))
+
+        if len(pts) < self.cfg.min_points:
+            self.counts["scans_empty"] += 1
+            self.reasons.append("empty scan")
+            self._hold_or_predict(t_end)
+            return self._result(t_end_ns, "skipped_empty", np.zeros((0, 3)))
+
+        if not self._started:
+            if self._first_scan_t is None:
+                self._first_scan_t = t_end
+            if not self._try_start(t_end):
+                self.pose_t_s = t_end
+                return self._result(t_end_ns, "initializing", np.zeros((0, 3)))
+
+        body = transform_points(self._T_base_lidar, pts)
+        return self._register(t_start, t_end, body, tt)
+
+    def _time_reset(self) -> None:
+        self._imu.clear()
+        self._last_imu_t = None
+        self._last_scan_t = None
+        self.graph.active = False
+        self._out_pim = None
+        self.odometry.last_dt_s = 0.0
+        self.reasons.append("time reset")
+
+    def _hold_or_predict(self, t: float) -> None:
+        """No usable scan: the IMU-propagated pose if fused, otherwise the last pose."""
+        if self.graph.active and self.graph.coverage_ok(list(self._imu), self.graph.t_s, t):
+            nav = self.graph.predict(list(self._imu), t)
+            self.pose = np.asarray(nav.pose().matrix())
+            self.pose_t_s = t
+
+    def _try_start(self, t: float) -> bool:
+        """Start when an IMU window is ready, or without IMU after ``imu_wait_s``."""
+        win = self._init_window
+        have_window = bool(win) and win[-1].t_s - win[0].t_s >= self.cfg.imu.init_window_s
+        waited = t - self._first_scan_t >= self.cfg.imu_wait_s
+        if not have_window and not waited and self.cfg.use_imu:
+            return False
+        self.pose = np.eye(4)
+        if have_window or (win and len(win) > 10):
+            R, gb, static = static_init(win, self.cfg.imu)
+            self.pose[:3, :3] = R
+            self._gyro_bias = gb
+            if not static:
+                self.counts["init_not_static"] += 1
+        self.odometry.reset(self.pose)
+        self._last_icp_pose = self.pose.copy()
+        self._started = True
+        self._init_window = []
+        return True
+
+    def _register(
+        self, t_start: float, t_end: float, body: np.ndarray, tt: np.ndarray | None
+    ) -> ScanResult:
+        imu = list(self._imu)
+        dt = t_end - self._last_scan_t if self._last_scan_t is not None else 0.0
+        guess = motion = None
+        fused = self.graph.active and self.graph.coverage_ok(imu, self.graph.t_s, t_end)
+        if self.graph.active and not fused:
+            self.graph.active = False
+            self.counts["imu_gaps"] += 1
+            self.reasons.append("IMU gap")
+        if fused:
+            nav_end = self.graph.predict(imu, t_end)
+            X_last = self.graph.pose_matrix()
+            X_end = np.asarray(nav_end.pose().matrix())
+            guess = self._last_icp_pose @ np.linalg.inv(X_last) @ X_end
+            if tt is not None and self.cfg.odometry.deskew:
+                X_start = np.asarray(
+                    self.graph.predict(imu, max(t_start, self.graph.t_s)).pose().matrix()
+                )
+                motion = np.linalg.inv(X_start) @ X_end
+        reg = self.odometry.register(body, tt, dt, initial_guess=guess, scan_motion=motion)
+        if not reg.ok:
+            self.counts["registrations_failed"] += 1
+            self.reasons.append(f"registration refused: {reg.reason}")
+            self._hold_or_predict(t_end)
+            return self._result(round(t_end * NS), "skipped_registration", np.zeros((0, 3)))
+        rel = np.linalg.inv(self._last_icp_pose) @ reg.pose
+        corr = float(np.linalg.norm(reg.correction[:3, 3]))
+        self._last_reg = {
+            "keypoints": len(reg.keypoints),
+            "points": len(reg.deskewed),
+            "threshold_m": reg.threshold_m,
+            "degeneracy": reg.degeneracy,
+            "correction_m": corr,
+            "deskewed": reg.deskewed_with_times,
+        }
+        if corr > self.cfg.max_correction_m:
+            self.counts["large_corrections"] += 1
+            self.reasons.append("ICP far from prediction")
+        first = self._last_scan_t is None
+        self._last_icp_pose = reg.pose
+        self._last_scan_t = t_end
+
+        if fused and self.graph.add_keyframe(t_end, imu, rel, reg.information):
+            self.mode = "lidar_inertial"
+            self.pose = self.graph.pose_matrix()
+            self.velocity = np.asarray(self.graph.state.velocity())
+        else:
+            if fused:
+                self.counts["graph_failures"] += 1
+                self.reasons.append("IMU graph failed")
+            if not first:
+                self.pose = self.pose @ rel
+                if dt > 0:
+                    self.velocity = self.pose[:3, :3] @ (rel[:3, 3] / dt)
+            self._cov_lidar = self._cov_lidar + np.diag(
+                [self.cfg.lidar_only_sigma_rad**2] * 3 + [self.cfg.lidar_only_sigma_m**2] * 3
+            )
+            self.mode = "lidar_only"
+            if self.cfg.use_imu and self._imu_fresh(t_end):
+                self._reinit_graph(t_end, imu, first)
+            elif self.cfg.use_imu:
+                self.reasons.append("no IMU")
+        self.pose_t_s = t_end
+        self._out_pim = None
+        registered = transform_points(self.pose, reg.deskewed)
+        self.map.maybe_add(self.pose, reg.deskewed)
+        self._stamps.append(round(t_end * NS))
+        self._poses.append(self.pose.copy())
+        return self._result(round(t_end * NS), "ok", registered)
+
+    def _reinit_graph(self, t: float, imu: list[ImuSample], first: bool) -> None:
+        """(Re)start the IMU graph at this scan, from the current pose: the pose stays put."""
+        if not imu or imu[-1].t_s < t - self.cfg.imu.max_imu_gap_s:
+            return
+        if not first and self.graph.k >= 0:
+            self.counts["graph_restarts"] += 1
+        vsig = None if first else self.cfg.imu.reinit_velocity_sigma_mps
+        gb = self._gyro_bias if self.graph.k < 0 else np.asarray(self.graph.bias.gyroscope())
+        ab = np.zeros(3) if self.graph.k < 0 else np.asarray(self.graph.bias.accelerometer())
+        self.graph.initialize(t, self.pose, self.velocity, gb, ab, vsig)
+        self._cov_lidar = np.eye(6) * 1e-6
+        if first:
+            self.mode = "lidar_inertial"

@@ -1,0 +1,268 @@
+"""IMU preintegration graph (GTSAM): fuses KISS-ICP relative poses with IMU between keyframes.
+
+States per LiDAR keyframe k: pose X(k), velocity V(k), IMU bias B(k). Factors: a prior on the
+first state (attitude aligned to gravity from a static IMU window, or the pose handed in on a
+re-initialisation), a CombinedImuFactor between consecutive keyframes from preintegrated IMU,
+and a BetweenFactorPose3 from the ICP relative pose whose noise model is the registration's
+information matrix. An IncrementalFixedLagSmoother keeps the problem bounded.
+
+Between keyframes the fused pose is propagated at IMU rate from the latest optimised state with
+the same preintegration: that is the ``/odom`` output (microseconds per sample).
+
+Frames: the body is base_link; ``imu_to_base`` places the IMU in it (GTSAM's body_P_sensor).
+Times are float seconds here (the pipeline converts its integer nanoseconds).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+from pydantic import Field
+
+from stack.config import Section
+
+__all__ = ["ImuGraph", "ImuGraphConfig", "ImuSample", "gravity_aligned_rotation", "static_init"]
+
+log = logging.getLogger(__name__)
+
+
+class ImuGraphConfig(Section):
+    """Noise densities, priors and smoother settings."""
+
+    gravity_mps2: float = Field(9.80665, gt=0)
+    accel_noise_mps2_sqrthz: float = Field(0.005, gt=0)
+    gyro_noise_radps_sqrthz: float = Field(5e-4, gt=0)
+    accel_bias_rw_mps3_sqrthz: float = Field(1e-3, gt=0)
+    gyro_bias_rw_radps2_sqrthz: float = Field(1e-4, gt=0)
+    integration_sigma: float = Field(1e-4, gt=0)
+    init_window_s: float = Field(1.0, gt=0, description="IMU window for the gravity prior")
+    static_gyro_max_radps: float = Field(0.05, gt=0)
+    static_accel_std_max_mps2: float = Field(0.3, gt=0)
+    prior_roll_pitch_sigma_rad: float = Field(0.02, gt=0)
+    prior_yaw_sigma_rad: float = Field(1e-3, gt=0)
+    prior_position_sigma_m: float = Field(1e-3, gt=0)
+    prior_velocity_sigma_mps: float = Field(0.05, gt=0)
+    reinit_velocity_sigma_mps: float = Field(0.5, gt=0)
+    prior_accel_bias_sigma_mps2: float = Field(0.1, gt=0)
+    prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)
+    lag_s: float = Field(3.0, gt=0)
+    max_imu_gap_s: float = Field(0.05, gt=0, description="larger IMU gaps break the IMU chain")
+    max_keyframe_interval_s: float = Field(1.0, gt=0)
+    imu_to_base_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_to_base_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    t_s: float
+    accel: np.ndarray  # (3,) m/s^2 specific force, IMU frame
+    gyro: np.ndarray  # (3,) rad/s, IMU frame
+
+
+def gravity_aligned_rotation(mean_accel: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
+    """Rotation world<-body whose z axis is opposite to gravity, from the mean specific force."""
+    f = np.asarray(mean_accel, dtype=float)
+    f = f / max(np.linalg.norm(f), 1e-9)
+    roll = np.arctan2(f[1], f[2])
+    pitch = np.arctan2(-f[0], np.hypot(f[1], f[2]))
+    return gtsam.Rot3.Ypr(yaw_rad, pitch, roll).matrix()
+
+
+def static_init(
+    samples: list[ImuSample], cfg: ImuGraphConfig
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Gravity-aligned attitude (body in world, yaw 0), gyro bias, and whether it was static."""
+    acc = np.array([s.accel for s in samples])
+    gyr = np.array([s.gyro for s in samples])
+    static = bool(
+        np.all(np.linalg.norm(gyr - gyr.mean(0), axis=1) < cfg.static_gyro_max_radps)
+        and np.all(acc.std(0) < cfg.static_accel_std_max_mps2)
+    )
+    R = gravity_aligned_rotation(acc.mean(0))
+    gyro_bias = gyr.mean(0) if static else np.zeros(3)
+    return R, gyro_bias, static
+
+
+class ImuGraph:
+    """Keyframe graph of LiDAR relative poses and preintegrated IMU, with IMU-rate output."""
+
+    def __init__(self, cfg: ImuGraphConfig | None = None):
+        self.cfg = cfg or ImuGraphConfig()
+        c = self.cfg
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(c.gravity_mps2)
+        p.setAccelerometerCovariance(np.eye(3) * c.accel_noise_mps2_sqrthz**2)
+        p.setGyroscopeCovariance(np.eye(3) * c.gyro_noise_radps_sqrthz**2)
+        p.setIntegrationCovariance(np.eye(3) * c.integration_sigma**2)
+        p.setBiasAccCovariance(np.eye(3) * c.accel_bias_rw_mps3_sqrthz**2)
+        p.setBiasOmegaCovariance(np.eye(3) * c.gyro_bias_rw_radps2_sqrthz**2)
+        T = gtsam.Pose3(gtsam.Rot3.RzRyRx(*c.imu_to_base_rpy_rad), np.array(c.imu_to_base_xyz_m))
+        if not T.equals(gtsam.Pose3(), 1e-12):
+            p.setBodyPSensor(T)
+        self.params = p
+        self.active = False
+        self.k = -1
+        self.t_s = 0.0
+        self.state = gtsam.NavState()
+        self.bias = gtsam.imuBias.ConstantBias()
+        self.covariance = np.eye(6) * 1e-6
+        self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+
+    # ---------------------------------------------------------------- preintegration helpers
+    def coverage_ok(self, samples: list[ImuSample], t0: float, t1: float) -> bool:
+        """True when ``samples`` (sorted) cover [t0, t1] with no gap above ``max_imu_gap_s``."""
+        gap = self.cfg.max_imu_gap_s
+        ts = [s.t_s for s in samples if t0 - gap <= s.t_s <= t1 + gap]
+        if not ts or ts[0] > t0 + gap or ts[-1] < t1 - gap:
+            return False
+        return bool(np.all(np.diff(ts) <= gap)) if len(ts) > 1 else (t1 - t0) <= gap
+
+    def integrate(
+        self,
+        pim: gtsam.PreintegratedCombinedMeasurements,
+        samples: list[ImuSample],
+        t0: float,
+        t1: float,
+    ) -> None:
+        """Integrate ``samples`` over [t0, t1]; a sample holds over the interval it ends."""
+        prev_t = t0
+        last = None
+        for s in samples:
+            if s.t_s <= t0:
+                last = s
+                continue
+            end = min(s.t_s, t1)
+            if end > prev_t:
+                pim.integrateMeasurement(s.accel, s.gyro, end - prev_t)
+                prev_t = end
+            last = s
+            if s.t_s >= t1:
+                break
+        if prev_t < t1 and last is not None:
+            pim.integrateMeasurement(last.accel, last.gyro, t1 - prev_t)
+
+    def new_pim(self) -> gtsam.PreintegratedCombinedMeasurements:
+        """Preintegration starting from the current bias estimate."""
+        return gtsam.PreintegratedCombinedMeasurements(self.params, self.bias)
+
+    def predict(self, samples: list[ImuSample], t_s: float) -> gtsam.NavState:
+        """Navigation state at ``t_s`` propagated from the latest optimised state."""
+        if t_s <= self.t_s:
+            return self.state
+        pim = self.new_pim()
+        self.integrate(pim, samples, self.t_s, t_s)
+        return pim.predict(self.state, self.bias)
+
+    # ---------------------------------------------------------------- graph
+    def initialize(
+        self,
+        t_s: float,
+        pose: np.ndarray,
+        velocity: np.ndarray,
+        gyro_bias: np.ndarray | None = None,
+        accel_bias: np.ndarray | None = None,
+        velocity_sigma_mps: float | None = None,
+    ) -> None:
+        """Start a new graph at keyframe time ``t_s`` with the given state as prior."""
+        c = self.cfg
+        ab = np.zeros(3) if accel_bias is None else np.asarray(accel_bias, float)
+        gb = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, float)
+        self.bias = gtsam.imuBias.ConstantBias(ab, gb)
+        P = gtsam.Pose3(np.asarray(pose, dtype=float))
+        self.state = gtsam.NavState(P.rotation(), P.translation(), np.asarray(velocity, float))
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.05)
+        params.relinearizeSkip = 1
+        self._smoother = gtsam.IncrementalFixedLagSmoother(c.lag_s, params)
+        self.k = 0
+        self.t_s = float(t_s)
+        vs = c.prior_velocity_sigma_mps if velocity_sigma_mps is None else velocity_sigma_mps
+        rp, yw, ps = c.prior_roll_pitch_sigma_rad, c.prior_yaw_sigma_rad, c.prior_position_sigma_m
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(
+            gtsam.PriorFactorPose3(
+                X(0), P, gtsam.noiseModel.Diagonal.Sigmas(np.array([rp, rp, yw, ps, ps, ps]))
+            )
+        )
+        graph.add(
+            gtsam.PriorFactorVector(
+                V(0), self.state.velocity(), gtsam.noiseModel.Isotropic.Sigma(3, vs)
+            )
+        )
+        bs = np.r_[[c.prior_accel_bias_sigma_mps2] * 3, [c.prior_gyro_bias_sigma_radps] * 3]
+        graph.add(
+            gtsam.PriorFactorConstantBias(B(0), self.bias, gtsam.noiseModel.Diagonal.Sigmas(bs))
+        )
+        values = gtsam.Values()
+        values.insert(X(0), P)
+        values.insert(V(0), self.state.velocity())
+        values.insert(B(0), self.bias)
+        self._smoother.update(graph, values, {X(0): t_s, V(0): t_s, B(0): t_s})
+        self._read(0)
+        self.active = True
+
+    def _read(self, k: int) -> None:
+        est = self._smoother.calculateEstimate()
+        P = est.atPose3(X(k))
+        self.state = gtsam.NavState(P.rotation(), P.translation(), est.atVector(V(k)))
+        self.bias = est.atConstantBias(B(k))
+        try:
+            self.covariance = np.asarray(self._smoother.marginalCovariance(X(k)))
+        except RuntimeError:
+            self.covariance = np.eye(6) * 1e-2
+
+    def add_keyframe(
+        self,
+        t_s: float,
+        samples: list[ImuSample],
+        relative_pose: np.ndarray | None,
+        information: np.ndarray | None,
+    ) -> bool:
+        """Add keyframe k+1 at ``t_s`` with IMU since the last keyframe and an ICP relative pose.
+
+        Returns False (and leaves the graph inactive) when the IMU does not cover the interval
+        or the optimisation fails; the caller then re-initialises from its own pose.
+        """
+        if not self.active or t_s <= self.t_s:
+            return False
+        if t_s - self.t_s > self.cfg.max_keyframe_interval_s or not self.coverage_ok(
+            samples, self.t_s, t_s
+        ):
+            self.active = False
+            return False
+        pim = self.new_pim()
+        self.integrate(pim, samples, self.t_s, t_s)
+        pred = pim.predict(self.state, self.bias)
+        i, j = self.k, self.k + 1
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), pim))
+        if relative_pose is not None and information is not None:
+            info = 0.5 * (information + information.T)
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    X(i),
+                    X(j),
+                    gtsam.Pose3(np.asarray(relative_pose, dtype=float)),
+                    gtsam.noiseModel.Gaussian.Information(info),
+                )
+            )
+        values = gtsam.Values()
+        values.insert(X(j), pred.pose())
+        values.insert(V(j), pred.velocity())
+        values.insert(B(j), self.bias)
+        try:
+            self._smoother.update(graph, values, {X(j): t_s, V(j): t_s, B(j): t_s})
+            self.k, self.t_s = j, float(t_s)
+            self._read(j)
+        except RuntimeError as exc:
+            log.warning("IMU graph optimisation failed (%s); the graph restarts", exc)
+            self.active = False
+            return False
+        return True
+
+    def pose_matrix(self) -> np.ndarray:
+        """Optimised pose of the latest keyframe (4x4)."""
+        return np.asarray(self.state.pose().matrix())

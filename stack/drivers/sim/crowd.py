@@ -1,0 +1,236 @@
+"""A pedestrian crowd on the social force model (PySocialForce), shown in MuJoCo as mocap bodies.
+
+Pedestrians walk the world's walkway graph (sidewalk rings, crossings, corridors, door
+walkways): each heads for the next graph node and, on arrival, picks a random neighbour. The
+social force model (Helbing & Molnar; Moussaid et al.) keeps them apart, away from building walls,
+and away from the robot, which joins the model as an extra agent whose state the simulator
+overwrites each step. Between crowd steps the mocap bodies are interpolated, so the LiDAR and the
+camera see smooth motion.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from stack.drivers.sim.config import CrowdConfig
+from stack.drivers.sim.world import CLOTH_COLORS, PALETTE, World
+
+__all__ = ["Agents", "Crowd", "import_pysocialforce"]
+
+log = logging.getLogger(__name__)
+
+
+def import_pysocialforce():
+    """Import pysocialforce without letting it reconfigure logging.
+
+    On import it sets the root logger to DEBUG, adds a console handler to it and opens
+    ``file.log`` in the working directory; this restores the level and the handlers and makes
+    its file handler lazy so no file appears.
+    """
+    root = logging.getLogger()
+    level, handlers = root.level, list(root.handlers)
+    original = logging.FileHandler
+    disabled = logging.root.manager.disable
+    logging.disable(logging.INFO)  # silence the DEBUG chatter emitted during the import
+
+    class _LazyFileHandler(original):  # type: ignore[valid-type, misc]
+        def __init__(self, filename, mode="a", encoding=None, delay=True, errors=None):
+            super().__init__(filename, mode, encoding, True, errors)
+
+        def emit(self, record: logging.LogRecord) -> None:  # never write file.log
+            return
+
+    logging.FileHandler = _LazyFileHandler  # type: ignore[misc]
+    try:
+        import pysocialforce
+    finally:
+        logging.FileHandler = original  # type: ignore[misc]
+        logging.disable(disabled)
+        for h in list(root.handlers):
+            if h not in handlers:
+                root.removeHandler(h)
+        root.setLevel(level)
+        psf_logger = logging.getLogger("root")
+        if psf_logger is not root:
+            psf_logger.handlers.clear()
+            psf_logger.setLevel(logging.WARNING)
+    return pysocialforce
+
+
+def _near_obstacle_force(psf, scene):
+    """PySocialForce's obstacle force (same formula and parameters) with a KD-tree, so that each
+    pedestrian only visits the wall samples within the force's threshold instead of all."""
+    from scipy.spatial import cKDTree
+
+    class ObstacleForce(psf.forces.Force):
+        def _get_force(self) -> np.ndarray:
+            sigma = self.config("sigma", 0.2)
+            radius = self.peds.agent_radius
+            threshold = self.config("threshold", 0.2) + radius
+            pos = self.peds.pos()
+            force = np.zeros((self.peds.size(), 2))
+            if self._points is None:
+                return force
+            for i, near in enumerate(self._tree.query_ball_point(pos, threshold + radius)):
+                if not near:
+                    continue
+                diff = pos[i] - self._points[near]
+                norm = np.linalg.norm(diff, axis=1)
+                dist = norm - radius
+                ok = (dist < threshold) & (norm > 0)
+                w = np.exp(-dist[ok] / sigma) / norm[ok]
+                force[i] = np.sum(diff[ok] * w[:, None], axis=0)
+            return force * self.factor
+
+    force = ObstacleForce()
+    force.init(scene, scene.config)
+    obstacles = scene.get_obstacles()
+    force._points = np.vstack(obstacles) if len(obstacles) else None
+    force._tree = cKDTree(force._points) if force._points is not None else None
+    return force
+
+
+@dataclass
+class Agents:
+    """Ground truth of the pedestrians at one instant."""
+
+    stamp_ns: int
+    ids: np.ndarray  # int32 (N,), instance ids
+    xy_m: np.ndarray  # float64 (N, 2), world frame
+    velocity_mps: np.ndarray  # float64 (N, 2)
+    radius_m: float
+    frame_id: str = "map"
+
+
+class Crowd:
+    """Pedestrians on the walk graph, stepped at ``cfg.rate_hz``."""
+
+    def __init__(
+        self,
+        cfg: CrowdConfig,
+        world: World,
+        rng: np.random.Generator,
+        first_instance_id: int,
+        robot_xy: np.ndarray,
+        spawn_points: np.ndarray | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.world = world
+        self.rng = rng
+        self.n = cfg.count
+        self.ids = np.arange(first_instance_id, first_instance_id + self.n, dtype=np.int32)
+        self.colors = [CLOTH_COLORS[int(rng.integers(len(CLOTH_COLORS)))] for _ in range(self.n)]
+        nodes = world.walk_nodes
+        self.adj: dict[int, list[int]] = {}
+        for a, b in world.walk_edges:
+            self.adj.setdefault(a, []).append(b)
+            self.adj.setdefault(b, []).append(a)
+        edges = list(world.walk_edges)
+        if spawn_points is not None and len(spawn_points):
+            near = [
+                e
+                for e in edges
+                if np.min(np.linalg.norm(spawn_points - (nodes[e[0]] + nodes[e[1]]) / 2, axis=1))
+                < 8.0
+            ]
+            edges = near or edges
+        self.prev = np.zeros(self.n, int)
+        self.target = np.zeros(self.n, int)
+        pos = np.zeros((self.n, 2))
+        speed = rng.uniform(*cfg.speed_mps, self.n)
+        for k in range(self.n):
+            for _ in range(100):
+                a, b = edges[int(rng.integers(len(edges)))]
+                if rng.random() < 0.5:
+                    a, b = b, a
+                p = nodes[a] + rng.uniform(0.05, 0.95) * (nodes[b] - nodes[a])
+                p = p + rng.normal(0.0, 0.3, 2)
+                ok = np.linalg.norm(p - robot_xy) > cfg.spawn_clearance_m
+                if ok and (k == 0 or np.min(np.linalg.norm(pos[:k] - p, axis=1)) > 0.8):
+                    break
+            pos[k], self.prev[k], self.target[k] = p, a, b
+        d = nodes[self.target] - pos
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        vel = d * speed[:, None]
+        self.psf = None
+        if self.n:
+            psf = import_pysocialforce()
+            state = np.zeros((self.n + 1, 7))
+            state[: self.n, 0:2] = pos
+            state[: self.n, 2:4] = vel
+            state[: self.n, 4:6] = nodes[self.target]
+            state[self.n, 0:2] = robot_xy
+            state[self.n, 4:6] = robot_xy + 1e-3
+            state[:, 6] = 0.5
+            segs = world.obstacle_segments
+            obstacles = [(s[0], s[2], s[1], s[3]) for s in segs] if len(segs) else None
+            self.psf = psf.Simulator(state, groups=None, obstacles=obstacles)
+            self.psf.peds.step_width = 1.0 / cfg.rate_hz
+            self.psf.forces = [
+                _near_obstacle_force(psf, self.psf) if type(f).__name__ == "ObstacleForce" else f
+                for f in self.psf.forces
+            ]
+        self.pos = pos.copy()
+        self.vel = vel.copy()
+        self.pos_prev = pos.copy()
+
+    def step(self, robot_xy: np.ndarray, robot_vel: np.ndarray) -> None:
+        """Advance the crowd by one crowd period."""
+        if self.psf is None:
+            return
+        peds = self.psf.peds
+        st = peds.state
+        if self.cfg.avoid_robot:
+            st[self.n, 0:2] = robot_xy
+            st[self.n, 2:4] = robot_vel
+            st[self.n, 4:6] = robot_xy + robot_vel + 1e-3
+        else:
+            st[self.n, 0:2] = 1e6
+        self.psf.step()
+        del peds.ped_states[:-1]
+        del peds.group_states[:-1]
+        st = peds.state
+        self.pos_prev = self.pos.copy()
+        self.pos = st[: self.n, 0:2].copy()
+        self.vel = st[: self.n, 2:4].copy()
+        nodes = self.world.walk_nodes
+        arrived = np.linalg.norm(nodes[self.target] - self.pos, axis=1) < 1.0
+        for k in np.nonzero(arrived)[0]:
+            options = [v for v in self.adj.get(int(self.target[k]), []) if v != self.prev[k]]
+            options = options or self.adj.get(int(self.target[k]), [int(self.prev[k])])
+            nxt = options[int(self.rng.integers(len(options)))]
+            self.prev[k], self.target[k] = self.target[k], nxt
+            st[k, 4:6] = nodes[nxt]
+
+    def interpolated(self, alpha: float) -> np.ndarray:
+        """Positions between the last two crowd steps (alpha in [0, 1])."""
+        return self.pos_prev + (self.pos - self.pos_prev) * alpha
+
+    def agents(self, stamp_ns: int) -> Agents:
+        return Agents(
+            stamp_ns, self.ids.copy(), self.pos.copy(), self.vel.copy(), self.cfg.radius_m
+        )
+
+    def mjcf(self) -> str:
+        """Mocap bodies of the pedestrians (a capsule body and a sphere head each)."""
+        out = []
+        r = self.cfg.radius_m
+        for k in range(self.n):
+            rgb = np.clip(
+                np.array(PALETTE[self.colors[k]]) + self.rng.uniform(-0.05, 0.05, 3), 0, 1
+            )
+            skin = np.array([0.85, 0.65, 0.5]) * self.rng.uniform(0.55, 1.0)
+            x, y = self.pos[k]
+            out.append(
+                f'<body name="ped{k}" mocap="true" pos="{x:.4f} {y:.4f} 0">'
+                f'<geom name="ped{k}_body" type="capsule" fromto="0 0 {r:.3f} 0 0 {1.45 - r:.3f}" '
+                f'size="{r:.3f}" rgba="{rgb[0]:.3f} {rgb[1]:.3f} {rgb[2]:.3f} 1" '
+                'contype="0" conaffinity="1" group="1"/>'
+                f'<geom name="ped{k}_head" type="sphere" pos="0 0 1.6" size="0.11" '
+                f'rgba="{skin[0]:.3f} {skin[1]:.3f} {skin[2]:.3f} 1" contype="0" conaffinity="1" '
+                'group="1"/></body>'
+            )
+        return "\n".join(out)

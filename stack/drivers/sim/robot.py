@@ -1,0 +1,178 @@
+"""The differential-drive robot: its MJCF and its velocity controller.
+
+The base is a box chassis on two driven wheels (velocity-servo motors with a torque limit) and
+two frictionless casters; the wheels really touch the ground, so a curb higher than the wheel can
+climb stops the robot. base_link is on the ground plane midway between the wheel contacts.
+
+``DiffDriveController`` turns ``/cmd_vel`` commands into wheel speeds: non-finite or absurd
+commands (beyond ``refuse_above_factor`` x the limit) are refused, out-of-limit ones clamped,
+both counted; the reference velocity ramps with the acceleration limits, and falls to zero when no
+command was accepted for ``cmd_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from stack.drivers.sim.config import BaseConfig, CameraConfig, LimitsConfig, RobotConfig
+from stack.drivers.sim.world import _f, mat_to_quat, rpy_to_mat
+
+__all__ = [
+    "ROBOT_GROUP",
+    "CommandStats",
+    "DiffDriveController",
+    "optical_rotation",
+    "robot_actuator_xml",
+    "robot_body_xml",
+]
+
+ROBOT_GROUP = 3  # geom group of the robot: hidden from the camera and the LiDAR
+# camera_link (x forward, y left, z up) -> camera_optical (z forward, x right, y down)
+_LINK_TO_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def optical_rotation(cam: CameraConfig) -> np.ndarray:
+    """Rotation base_link <- camera_optical."""
+    return rpy_to_mat(cam.extrinsics.rpy_rad) @ _LINK_TO_OPTICAL
+
+
+def robot_body_xml(cfg: RobotConfig, xyz: tuple[float, float, float], yaw: float) -> str:
+    """MJCF of the robot body tree (free joint), with its IMU/LiDAR sites and camera."""
+    b: BaseConfig = cfg.base
+    quat = mat_to_quat(rpy_to_mat((0.0, 0.0, yaw)))
+    con = f'contype="1" conaffinity="0" group="{ROBOT_GROUP}"'
+    z_chassis = b.ground_clearance_m + b.height_m / 2
+    r, ws = b.wheel_radius_m, b.wheel_separation_m / 2
+    cam_R = optical_rotation(cfg.camera) @ np.diag([1.0, -1.0, -1.0])  # MuJoCo camera: -z view
+    lid, imu = cfg.lidar.extrinsics, cfg.imu.extrinsics
+    parts = [
+        f'<body name="base_link" pos="{_f(xyz)}" quat="{_f(quat)}">',
+        '<freejoint name="base"/>',
+        f'<geom name="robot_chassis" type="box" pos="0 0 {z_chassis:.5g}" '
+        f'size="{b.length_m / 2:.5g} {b.width_m / 2:.5g} {b.height_m / 2:.5g}" '
+        f'mass="{b.mass_kg:.5g}" rgba="0.9 0.9 0.95 1" {con}/>',
+        f'<site name="imu" pos="{_f(imu.xyz_m)}" '
+        f'quat="{_f(mat_to_quat(rpy_to_mat(imu.rpy_rad)))}"/>',
+        f'<site name="lidar" pos="{_f(lid.xyz_m)}" '
+        f'quat="{_f(mat_to_quat(rpy_to_mat(lid.rpy_rad)))}"/>',
+        f'<camera name="rgb" pos="{_f(cfg.camera.extrinsics.xyz_m)}" '
+        f'quat="{_f(mat_to_quat(cam_R))}" '
+        f'fovy="{cfg.camera.fov_y_deg:.6g}"/>',
+    ]
+    # casters on sprung slide joints (suspension), so the driven wheels keep ground contact over
+    # ramps and crowned surfaces instead of the chassis balancing on its casters
+    for name, x in (("f", b.caster_offset_m), ("b", -b.caster_offset_m)):
+        parts += [
+            f'<body name="caster_{name}" pos="{x:.5g} 0 {b.caster_radius_m:.5g}">',
+            f'<joint name="caster_{name}" type="slide" axis="0 0 1" limited="true" '
+            f'range="-0.05 0.005" stiffness="{b.caster_stiffness_npm:.5g}" damping="60"/>',
+            f'<geom name="robot_caster_{name}" type="sphere" size="{b.caster_radius_m:.5g}" '
+            f'mass="0.3" condim="1" rgba="0.2 0.2 0.2 1" {con}/>',
+            "</body>",
+        ]
+    for side, y in (("l", ws), ("r", -ws)):
+        parts += [
+            f'<body name="wheel_{side}" pos="0 {y:.5g} {r:.5g}">',
+            f'<joint name="wheel_{side}" type="hinge" axis="0 1 0" damping="0.01"/>',
+            # a sphere collides analytically (stable, multi-geom safe) where a cylinder would
+            # go through the generic convex collider and chatter on box edges
+            f'<geom name="robot_wheel_{side}" type="sphere" size="{r:.5g}" '
+            f'mass="{b.wheel_mass_kg:.5g}" friction="{b.wheel_friction:.4g} 0.01 0.0001" '
+            f'rgba="0.1 0.1 0.1 1" {con}/>',
+            "</body>",
+        ]
+    parts.append("</body>")
+    return "\n".join(parts)
+
+
+def robot_actuator_xml(cfg: RobotConfig) -> str:
+    """Velocity servos on the two wheel joints."""
+    b = cfg.base
+    tau = b.motor_torque_max_nm
+    return "\n".join(
+        f'<velocity name="motor_{s}" joint="wheel_{s}" kv="{b.motor_kv_nms_per_rad:.5g}" '
+        f'forcelimited="true" forcerange="{-tau:.5g} {tau:.5g}"/>'
+        for s in ("l", "r")
+    )
+
+
+@dataclass
+class CommandStats:
+    """Counters of ``/cmd_vel`` handling."""
+
+    received: int = 0
+    accepted: int = 0
+    clamped: int = 0
+    refused_nonfinite: int = 0
+    refused_huge: int = 0
+    timeouts: int = 0
+
+
+class DiffDriveController:
+    """Command validation, limits, acceleration ramps and the command timeout."""
+
+    def __init__(self, limits: LimitsConfig, base: BaseConfig) -> None:
+        self.limits = limits
+        self.base = base
+        self.stats = CommandStats()
+        self.v_cmd = 0.0
+        self.w_cmd = 0.0
+        self.v_ref = 0.0
+        self.w_ref = 0.0
+        self._last_ns: int | None = None
+        self._timed_out = True
+
+    def command(self, linear_mps: float, angular_radps: float, now_ns: int) -> bool:
+        """Submit a command received at ``now_ns``; returns whether it was accepted."""
+        lim = self.limits
+        self.stats.received += 1
+        v, w = float(linear_mps), float(angular_radps)
+        if not (math.isfinite(v) and math.isfinite(w)):
+            self.stats.refused_nonfinite += 1
+            return False
+        f = lim.refuse_above_factor
+        if abs(v) > f * lim.max_speed_mps or abs(w) > f * lim.max_yaw_rate_radps:
+            self.stats.refused_huge += 1
+            return False
+        vc = min(max(v, -lim.max_reverse_speed_mps), lim.max_speed_mps)
+        wc = min(max(w, -lim.max_yaw_rate_radps), lim.max_yaw_rate_radps)
+        if vc != v or wc != w:
+            self.stats.clamped += 1
+        self.stats.accepted += 1
+        self.v_cmd, self.w_cmd = vc, wc
+        self._last_ns = now_ns
+        self._timed_out = False
+        return True
+
+    def update(self, now_ns: int, dt_s: float) -> tuple[float, float]:
+        """Advance the reference velocity by one physics step; returns (v_ref, w_ref)."""
+        lim = self.limits
+        stale = self._last_ns is None or (now_ns - self._last_ns) > lim.cmd_timeout_s * 1e9
+        if stale:
+            if not self._timed_out:
+                self.stats.timeouts += 1
+                self._timed_out = True
+            self.v_cmd = self.w_cmd = 0.0
+        self.v_ref = _ramp(self.v_ref, self.v_cmd, lim.max_accel_mps2, lim.max_decel_mps2, dt_s)
+        a = lim.max_yaw_accel_radps2
+        self.w_ref = _ramp(self.w_ref, self.w_cmd, a, a, dt_s)
+        return self.v_ref, self.w_ref
+
+    def wheel_speeds(self) -> tuple[float, float]:
+        """Left and right wheel angular speeds (rad/s) for the current reference."""
+        b = self.base
+        half = b.wheel_separation_m / 2
+        return (
+            (self.v_ref - self.w_ref * half) / b.wheel_radius_m,
+            (self.v_ref + self.w_ref * half) / b.wheel_radius_m,
+        )
+
+
+def _ramp(cur: float, target: float, accel: float, decel: float, dt: float) -> float:
+    """Move ``cur`` towards ``target``, speeding up at ``accel``, slowing down at ``decel``."""
+    speeding_up = abs(target) > abs(cur) and target * cur >= 0
+    step = (accel if speeding_up else decel) * dt
+    return cur + min(max(target - cur, -step), step)

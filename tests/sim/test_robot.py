@@ -1,0 +1,82 @@
+"""Command limits, bad commands, command timeout, contact events."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stack.drivers.sim.config import BaseConfig, CrowdConfig, LimitsConfig, StartConfig
+from stack.drivers.sim.robot import DiffDriveController
+from stack.drivers.sim.simulator import Simulator
+from tests.sim.conftest import robot, scenario
+
+
+def _plaza_sim() -> Simulator:
+    return Simulator(scenario("aggressive_turns", crowd=CrowdConfig(count=0)), robot(lidar=False))
+
+
+def test_controller_refuses_and_clamps():
+    c = DiffDriveController(LimitsConfig(), BaseConfig())
+    assert not c.command(math.nan, 0.0, 0)
+    assert not c.command(0.0, math.inf, 0)
+    assert not c.command(1e6, 0.0, 0)
+    assert c.command(3.0, -9.0, 0)
+    assert (c.v_cmd, c.w_cmd) == (1.5, -1.5)
+    s = c.stats
+    assert (s.received, s.refused_nonfinite, s.refused_huge, s.clamped, s.accepted) == (
+        4,
+        2,
+        1,
+        1,
+        1,
+    )
+
+
+def test_speed_never_exceeds_limits_under_bad_commands():
+    sim = _plaza_sim()
+    lim = sim.robot_cfg.limits
+    v_max = w_max = 0.0
+    for k in range(80):
+        cmd = [(5.0, 4.0), (math.nan, 0.0), (1e9, -1e9), (3.0, -3.0)][k % 4]
+        od = sim.step(cmd).odom
+        v_max = max(v_max, abs(od.linear_mps[0]))
+        w_max = max(w_max, abs(od.angular_radps[2]))
+    st = sim.cmd_stats
+    assert st.refused_nonfinite == 20 and st.refused_huge == 20 and st.clamped == 40
+    assert v_max > 0.5 * lim.max_speed_mps  # it did move
+    assert v_max <= lim.max_speed_mps * 1.03
+    assert w_max <= lim.max_yaw_rate_radps * 1.05
+
+
+def test_command_timeout_stops_the_robot():
+    sim = _plaza_sim()
+    for _ in range(40):
+        od = sim.step((1.0, 0.0)).odom
+    assert od.linear_mps[0] > 0.9
+    speeds = [abs(sim.step(None).odom.linear_mps[0]) for _ in range(30)]  # 1.5 s of silence
+    assert speeds[8] > 0.5  # still driving within the 0.5 s timeout
+    assert max(speeds[-6:]) < 0.02
+    assert sim.cmd_stats.timeouts == 1
+    p0 = sim.pose()[0]
+    for _ in range(10):
+        sim.step(None)
+    assert np.linalg.norm(sim.pose()[0][:2] - p0[:2]) < 0.01
+
+
+def test_curb_is_hit_and_logged():
+    # start on the outer road south of block (0, 0), facing north into its curb
+    sc = scenario("empty_street", crowd=CrowdConfig(count=0))
+    sim0 = Simulator(sc, robot(lidar=False))
+    x = (sim0.world.blocks[0].x0 + sim0.world.blocks[0].x1) / 2 + 3.0
+    sc = scenario(
+        "empty_street",
+        crowd=CrowdConfig(count=0),
+        start=StartConfig(xy_m=(x, -2.0), yaw_rad=math.pi / 2),
+    )
+    sim = Simulator(sc, robot(lidar=False))
+    for _ in range(60):
+        sim.step((0.8, 0.0))
+    assert sim.events.counts["curb_contact"] >= 1
+    ev = next(e for e in sim.events.log if e.kind == "curb_contact")
+    assert ev.class_name == "curb" and abs(ev.xy_m[1]) < 0.3 and ev.stamp_ns > 0

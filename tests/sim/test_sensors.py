@@ -1,0 +1,159 @@
+"""LiDAR against analytic ranges, IMU integration against ground truth, camera ground truth."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from stack.drivers.sim.classes import class_id
+from stack.drivers.sim.config import CrowdConfig, LidarConfig, SimConfig, StartConfig
+from stack.drivers.sim.lidar import Lidar
+from stack.drivers.sim.simulator import Simulator, quat_to_mat
+from stack.drivers.sim.world import rpy_to_mat
+from tests.sim.conftest import robot, scenario
+
+ROOM = np.array([4.0, 3.0, 2.5])  # half sizes of a closed box room around the sensor
+
+
+def _room_model() -> mujoco.MjModel:
+    a, b, c = ROOM
+    t = 0.1
+    walls = [
+        ((a + t, 0, 0), (t, b + 2 * t, c + 2 * t)),
+        ((-a - t, 0, 0), (t, b + 2 * t, c + 2 * t)),
+        ((0, b + t, 0), (a + 2 * t, t, c + 2 * t)),
+        ((0, -b - t, 0), (a + 2 * t, t, c + 2 * t)),
+        ((0, 0, c + t), (a + 2 * t, b + 2 * t, t)),
+        ((0, 0, -c - t), (a + 2 * t, b + 2 * t, t)),
+    ]
+    geoms = "".join(
+        f'<geom type="box" pos="{p[0]} {p[1]} {p[2]}" size="{s[0]} {s[1]} {s[2]}"/>'
+        for p, s in walls
+    )
+    return mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{geoms}</worldbody></mujoco>")
+
+
+def _frame(cfg: LidarConfig, R: np.ndarray, origin: np.ndarray):
+    m = _room_model()
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    n = m.ngeom
+    lidar = Lidar(
+        cfg,
+        m,
+        0.005,
+        np.random.default_rng(0),
+        np.full(n, class_id("wall")),
+        np.arange(n),
+        np.full(n, 0.5),
+        np.ones(6, np.uint8),
+    )
+    frame = None
+    t = 0
+    while frame is None:
+        frame = lidar.cast_slice(d, t, origin, R)
+        t += lidar.slice_ns
+    return frame
+
+
+def _analytic_range(dirs_w: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        bound = np.where(dirs_w > 0, ROOM - origin, -ROOM - origin)
+        t = bound / dirs_w
+    t[~np.isfinite(t) | (t <= 0)] = np.inf
+    return t.min(axis=1)
+
+
+def test_lidar_box_room_matches_analytic_ranges():
+    cfg = LidarConfig(noise_enabled=False)
+    origin = np.array([0.7, -0.4, 0.3])
+    R = rpy_to_mat((0.05, -0.1, 0.6))
+    f = _frame(cfg, R, origin)
+    assert f.xyz.shape[0] == 20_000  # closed room: every ray of the 0.1 s frame returns
+    rng = np.linalg.norm(f.xyz.astype(np.float64), axis=1)
+    dirs_l = f.xyz / rng[:, None]
+    expected = _analytic_range(dirs_l @ R.T, origin)
+    np.testing.assert_allclose(rng, expected, atol=2e-5, rtol=1e-5)
+    el = np.degrees(np.arcsin(dirs_l[:, 2]))
+    assert el.min() >= -7.0 - 1e-3 and el.max() <= 52.0 + 1e-3
+    assert el.min() < -6.5 and el.max() > 51.5
+    az = np.arctan2(dirs_l[:, 1], dirs_l[:, 0])
+    assert np.histogram(az, bins=36)[0].min() > 400  # full 360 deg coverage
+    assert np.all(np.diff(f.time_offset_s) >= 0) and f.time_offset_s.max() < 0.1
+    assert np.all(f.intensity > 0) and np.all(f.intensity <= 255)
+
+
+def test_lidar_noise_and_non_repetitive_pattern():
+    origin, R = np.zeros(3), np.eye(3)
+    f = _frame(LidarConfig(range_noise_std_m=0.02), R, origin)
+    rng = np.linalg.norm(f.xyz.astype(np.float64), axis=1)
+    err = rng - _analytic_range(f.xyz / rng[:, None], origin)
+    assert 0.017 < np.std(err) < 0.023 and abs(np.mean(err)) < 0.002
+    from stack.drivers.sim.lidar import pattern_directions
+
+    cfg = LidarConfig()
+    a, b = pattern_directions(cfg, 0, 20_000), pattern_directions(cfg, 20_000, 20_000)
+    assert np.abs(a[:, 2] - b[:, 2]).mean() > 0.05  # the next frame fills other elevations
+
+
+def test_imu_integration_reproduces_ground_truth_pose():
+    sc = scenario("aggressive_turns", crowd=CrowdConfig(count=0))
+    sim = Simulator(sc, robot(lidar=False, noise=False))
+    r_bi = np.asarray(sim.robot_cfg.imu.extrinsics.xyz_m)
+    g = np.array([0.0, 0.0, -sim.robot_cfg.imu.gravity_mps2])
+    p_b, R, v_b, w_b = sim._base_state()
+    p = p_b + R @ r_bi
+    v = v_b + R @ np.cross(w_b, r_bi)
+    dt = sim.dt_ns * 1e-9
+    for k in range(160):  # 8 s of the zigzag route: accelerations, 1.5 m/s, sharp turns
+        tick = sim.step(sim.route_command())
+        for a, w in zip(tick.imu.accel_mps2, tick.imu.gyro_radps, strict=True):
+            v = v + (R @ a + g) * dt
+            p = p + v * dt
+            th = np.linalg.norm(w) * dt
+            if th > 0:
+                kx = w * dt / th
+                K = np.array([[0, -kx[2], kx[1]], [kx[2], 0, -kx[0]], [-kx[1], kx[0], 0]])
+                R = R @ (np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K)
+        if k == 0:
+            assert tick.imu.stamp_ns.tolist() == list(range(5_000_000, 50_000_001, 5_000_000))
+    od = tick.odom
+    R_gt = quat_to_mat(od.quat_wxyz)
+    p_gt = od.position_m + R_gt @ r_bi
+    travelled = np.linalg.norm(od.position_m[:2] - sim.start_xy)
+    assert travelled > 3.0
+    assert np.linalg.norm(p - p_gt) < 0.05
+    yaw_err = np.arctan2(R[1, 0], R[0, 0]) - np.arctan2(R_gt[1, 0], R_gt[0, 0])
+    assert abs(np.arctan2(np.sin(yaw_err), np.cos(yaw_err))) < 1e-3
+    # at rest at the start the accelerometer reads +g along imu z
+    sim2 = Simulator(sc, robot(lidar=False, noise=False))
+    acc = sim2.step(None).imu.accel_mps2
+    np.testing.assert_allclose(acc.mean(axis=0), [0, 0, 9.81], atol=0.05)
+
+
+def test_camera_ground_truth():
+    sc = scenario("empty_street", crowd=CrowdConfig(count=0))
+    sim = Simulator(sc, robot(lidar=False, camera=True))
+    tick = sim.step(None)
+    sim.close()
+    assert len(tick.camera) == 1
+    f = tick.camera[0]
+    assert f.rgb.shape == (120, 160, 3) and f.rgb.dtype == np.uint8
+    classes = set(np.unique(f.semantic).tolist())
+    assert {class_id("sidewalk"), class_id("sky")} <= classes
+    ground = np.isin(f.semantic, [class_id("sidewalk"), class_id("road"), class_id("grass")])
+    assert np.isfinite(f.depth_m[ground]).all() and np.isinf(f.depth_m[f.semantic == 19]).all()
+    # the bottom row sees the ground close in front of the robot
+    assert np.nanmax(np.where(ground[-1], f.depth_m[-1], np.nan)) < 2.0
+    K = sim.camera_info().K
+    assert K[2] == 79.5 and K[5] == 59.5 and abs(K[0] - 60 / np.tan(np.radians(30))) < 1e-9
+
+
+def test_tf_static_and_sim_config_checks():
+    sc = scenario("empty_street", sim=SimConfig(control_dt_s=0.05), start=StartConfig())
+    sim = Simulator(sc, robot(lidar=False))
+    tfs = {t.child: t for t in sim.tf_static()}
+    assert set(tfs) == {"lidar", "imu", "camera_optical"}
+    q = np.array(tfs["camera_optical"].quat_wxyz)
+    z_opt = quat_to_mat(q)[:, 2]
+    assert z_opt[0] > 0.95 and z_opt[2] < 0  # optical axis forward, tilted down

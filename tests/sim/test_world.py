@@ -1,0 +1,176 @@
+"""World generation, scenario files, determinism."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stack.config import ConfigError, parse_section
+from stack.drivers.sim.classes import CLASSES, class_by_name, class_id
+from stack.drivers.sim.config import (
+    CrowdConfig,
+    GoalConfig,
+    TargetConfig,
+    WorldConfig,
+    load_scenario,
+    load_world,
+    scenario_names,
+)
+from stack.drivers.sim.simulator import Simulator
+from stack.drivers.sim.world import build_world
+from tests.sim.conftest import robot, scenario
+
+REQUIRED = [
+    "road", "sidewalk", "crossing", "curb", "grass", "building", "wall", "door", "window",
+    "parking barrier", "safety barrier", "bollard", "sign", "bench", "tree", "lamp post",
+]  # fmt: skip
+
+
+def test_class_table():
+    assert CLASSES[0].name == "unlabelled"
+    assert [c.id for c in CLASSES] == list(range(len(CLASSES)))
+    assert class_by_name("walkway").name == "sidewalk" and class_by_name("lamp_post").id == 16
+    for n in [*REQUIRED, "pedestrian", "robot", "sky"]:
+        class_by_name(n)
+
+
+def test_campus_has_required_classes_and_geometry():
+    w = build_world(load_world("campus"), seed=3)
+    present = {g.class_id for g in w.geoms.values()}
+    assert {class_id(n) for n in REQUIRED} <= present
+    assert all(g.instance_id in w.instances for g in w.geoms.values())
+    for b in w.blocks:
+        assert 0.08 <= b.curb_h <= 0.20 and 1.2 <= b.sidewalk_w <= 4.0
+    doors = w.instances_of("door")
+    assert len({d.kind for d in doors}) >= 2 and len({d.color for d in doors}) >= 3
+    assert any(s.text for s in w.instances_of("sign"))
+    assert w.corridors and 1.2 <= _corridor_width(w) <= 1.8
+
+
+def _corridor_width(w) -> float:
+    floor = next(
+        i for i in w.instances.values() if i.kind == "corridor" and i.class_name == "sidewalk"
+    )
+    return float(floor.extent_m[0])
+
+
+def test_appearance_varies_with_seed_and_is_deterministic():
+    cfg = load_world("campus")
+    a, b, c = build_world(cfg, 1), build_world(cfg, 1), build_world(cfg, 2)
+    assert a.body_xml == b.body_xml
+    assert a.body_xml != c.body_xml
+    assert [d.color for d in a.instances_of("door")] != [d.color for d in c.instances_of("door")]
+
+
+def test_shipped_scenarios_load_and_routes():
+    names = scenario_names()
+    assert len(names) >= 10
+    longest = 0.0
+    for n in names:
+        sc = load_scenario(n)
+        w = build_world(load_world(sc.world), sc.seed)
+        r = w.route(sc.route)
+        if len(r) > 1:
+            longest = max(longest, float(np.sum(np.linalg.norm(np.diff(r, axis=0), axis=1))))
+    assert longest >= 300.0
+    assert {load_scenario(n).crowd.count for n in names} >= {0, 40, 60}
+
+
+def test_scenario_typos_are_rejected(tmp_path: Path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("world: campus\ncrowd: {cuont: 5}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(p)
+    msg = str(exc.value)
+    assert "bad.yaml" in msg and "crowd.cuont" in msg and "count" in msg
+    p.write_text("world: campus\nroute: {preset: loop}\n")
+    with pytest.raises(ConfigError, match=r"route\.preset"):
+        load_scenario(p)
+    with pytest.raises(ConfigError, match="no such file"):
+        load_scenario("no_such_scenario")
+    with pytest.raises(ConfigError, match="curb_height_m"):
+        parse_section(WorldConfig, {"curb_height_m": [0.3, 0.1]}, "w.yaml")
+
+
+def test_goal_targets_resolve_to_ground_truth_instances():
+    sim = Simulator(scenario("campus_crowd", crowd=CrowdConfig(count=0)), robot(lidar=False))
+    by_text = {g.text: g for g in sim.goals}
+    door = by_text["go to the red door"]
+    assert door.class_name == "door" and door.color == "red"
+    assert sim.world.instances[door.instance_id].class_name == "door"
+    pink = GoalConfig(text="x", target=TargetConfig(**{"class": "door", "color": "pink"}))
+    bad = scenario("campus_crowd", goals=[pink])
+    with pytest.raises(ConfigError, match="no pink door"):
+        Simulator(bad, robot(lidar=False))
+
+
+def _run(seed_override: int | None = None):
+    sc = scenario("street_light_crowd", crowd=CrowdConfig(count=4, area="route"))
+    if seed_override is not None:
+        sc = sc.model_copy(update={"seed": seed_override})
+    sim = Simulator(sc, robot(camera=True))
+    out = []
+    for _ in range(12):
+        t = sim.step(sim.route_command())
+        out.append(t)
+    sim.close()
+    return out
+
+
+def test_two_runs_with_the_same_seed_are_bit_identical():
+    a, b = _run(), _run()
+    la = [f for t in a for f in t.lidar]
+    lb = [f for t in b for f in t.lidar]
+    assert len(la) == len(lb) == 6
+    for fa, fb in zip(la, lb, strict=True):
+        assert fa.stamp_ns == fb.stamp_ns
+        for k in ("xyz", "intensity", "time_offset_s", "class_id", "instance_id"):
+            assert np.array_equal(getattr(fa, k), getattr(fb, k))
+    for ta, tb in zip(a, b, strict=True):
+        assert np.array_equal(ta.imu.accel_mps2, tb.imu.accel_mps2)
+        assert np.array_equal(ta.imu.gyro_radps, tb.imu.gyro_radps)
+        assert np.array_equal(ta.odom.position_m, tb.odom.position_m)
+        assert np.array_equal(ta.agents.xy_m, tb.agents.xy_m)
+        for ca, cb in zip(ta.camera, tb.camera, strict=True):
+            assert np.array_equal(ca.rgb, cb.rgb) and np.array_equal(ca.semantic, cb.semantic)
+    assert sum(len(t.camera) for t in a) == 6
+    assert not np.array_equal(a[-1].agents.xy_m, a[0].agents.xy_m)  # the crowd walks
+    c = _run(seed_override=99)
+    assert not np.array_equal(c[-1].imu.accel_mps2, a[-1].imu.accel_mps2)
+
+
+def test_export_writes_the_documented_layout(tmp_path: Path):
+    import json
+
+    from PIL import Image
+
+    from stack.drivers.sim.export import main
+
+    rob = tmp_path / "robot.yaml"
+    rob.write_text("camera: {width_px: 160, height_px: 120, rate_hz: 10.0}\n")
+    out = tmp_path / "ds"
+    assert (
+        main(
+            ["--scenario", "empty_street", "--frames", "2", "--out", str(out), "--robot", str(rob)]
+        )
+        == 0
+    )
+    classes = json.loads((out / "classes.json").read_text())
+    assert classes[0]["name"] == "unlabelled" and "free_space" in classes[2]
+    info = json.loads((out / "camera_info.json").read_text())
+    assert (info["width"], info["height"], info["frame_id"]) == (160, 120, "camera_optical")
+    lines = [json.loads(x) for x in (out / "captions.jsonl").read_text().splitlines()]
+    assert [x["frame"] for x in lines] == ["000000", "000001"]
+    assert lines[0]["captions"] and lines[0]["objects"]
+    o = lines[0]["objects"][0]
+    assert set(o) == {"instance", "class", "color", "caption", "bbox_xyxy"}
+    sem = np.array(Image.open(out / "semantic" / "000000.png"))
+    ins = np.array(Image.open(out / "instance" / "000000.png"))
+    assert sem.dtype == np.uint8 and sem.shape == (120, 160) and ins.shape == (120, 160)
+    assert {x["instance"] for x in lines[0]["objects"]} <= set(np.unique(ins).tolist())
+    assert np.load(out / "depth" / "000000.npy").dtype == np.float32
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["frames"] == 2 and meta["scenario"] == "empty_street"
+    assert main(["--scenario", "nope", "--frames", "1", "--out", str(out)]) == 2

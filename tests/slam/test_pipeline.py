@@ -1,0 +1,141 @@
+"""The SLAM pipeline on synthetic scans: IMU benefit, faults, missing IMU, I/O and metrics."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from slam.core import SlamConfig, SlamPipeline
+from slam.evaluate import evaluate_trajectories, main
+from slam.io import load_tum, save_map, save_tum
+
+from ._scenarios import relative_errors, run
+
+
+def test_aggressive_turns_are_better_with_imu() -> None:
+    r_imu, gt, p_imu, outs = run("turn", True)
+    r_lo, gt2, p_lo, _ = run("turn", False)
+    assert p_imu.diagnostics()["mode"] == "lidar_inertial"
+    assert not p_imu.diagnostics()["degraded"]
+    assert p_lo.diagnostics()["mode"] == "lidar_only"
+    e_imu = relative_errors(r_imu, gt).max()
+    e_lo = relative_errors(r_lo, gt2).max()
+    assert e_imu < 0.3 * e_lo, (e_imu, e_lo)  # measured 0.83 m vs 9.65 m
+    assert e_imu < 1.2
+    # IMU-rate output exists between scans
+    stamps = [o[0] for o in outs[-40:]]
+    assert len(set(stamps)) > 30
+
+
+def test_featureless_corridor_is_better_with_imu() -> None:
+    r_imu, gt, _, _ = run("corridor", True, duration_s=8.0)
+    r_lo, gt2, _, _ = run("corridor", False, duration_s=8.0)
+    e_imu = relative_errors(r_imu, gt)
+    e_lo = relative_errors(r_lo, gt2)
+    assert e_imu[-1] < 0.7 * e_lo[-1], (e_imu[-1], e_lo[-1])  # measured 0.18 m vs 0.88 m
+    assert e_imu.max() < 0.7 * e_lo.max(), (e_imu.max(), e_lo.max())
+
+
+def _jumps(results) -> float:
+    poses = [r.pose for r in results if r.status != "initializing"]
+    return max(np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in itertools.pairwise(poses))
+
+
+@pytest.mark.parametrize(
+    "faults",
+    [
+        {"imu_drop_s": (4.0, 6.0)},
+        {"nan_frame": 40, "empty_frame": 50},
+        {"time_jump_at": 45, "time_jump_s": 30.0},
+    ],
+    ids=["imu_drop_2s", "nan_and_empty_frames", "time_backwards"],
+)
+def test_faults_keep_pipeline_up_and_pose_continuous(faults: dict) -> None:
+    results, gt, p, _ = run("turn", True, duration_s=9.0, faults=faults)
+    assert all(np.all(np.isfinite(r.pose)) for r in results)
+    # 1.5 m/s at 10 Hz is 0.15 m per scan; the registration noise itself gives steps up to
+    # 0.29 m with the IMU and 0.51 m in the lidar-only turns of the IMU drop (measured): a
+    # fault-induced reset to the origin or a time-reset jump would be metres.
+    assert _jumps(results) < 0.6
+    assert relative_errors(results, gt).max() < 1.5  # measured 0.95 m (drop), 1.32 m (jump)
+    statuses = [r.status for r in results]
+    assert statuses[-1] == "ok"
+    if "imu_drop_s" in faults:
+        during = [r for r in results if 4.2 < r.stamp_ns * 1e-9 < 5.9]
+        assert all(r.degraded and r.mode == "lidar_only" for r in during)
+        assert during[-1].covariance[0, 0] > results[30].covariance[0, 0]
+        assert p.diagnostics()["counts"]["imu_gaps"] >= 1
+    if "nan_frame" in faults:
+        assert statuses[40] == "skipped_empty" and statuses[50] == "skipped_empty"
+        assert results[40].degraded
+        assert p.diagnostics()["counts"]["points_nonfinite"] > 0
+    if "time_jump_at" in faults:
+        assert p.diagnostics()["counts"]["scan_time_resets"] == 1
+    # it recovered by itself
+    assert results[-1].mode == "lidar_inertial"
+    assert not results[-1].degraded
+
+
+def test_missing_imu_falls_back_to_lidar_only_and_says_so() -> None:
+    cfg = SlamConfig(imu_wait_s=0.3)
+    p = SlamPipeline(cfg)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-20, 20, (3000, 3))
+    statuses = [
+        p.add_scan(k * 100_000_000, pts, np.linspace(0, 0.1, 3000)).status for k in range(6)
+    ]
+    assert statuses[0] == "initializing" and statuses[-1] == "ok"
+    d = p.diagnostics()
+    assert d["mode"] == "lidar_only" and d["degraded"] and "no IMU" in d["reasons"]
+
+
+def test_bad_input_never_raises() -> None:
+    p = SlamPipeline(SlamConfig(imu_wait_s=0.0))
+    p.add_imu(0, np.array([np.nan, 0, 0]), np.zeros(3))
+    p.add_imu(1, np.array([1e6, 0, 0]), np.zeros(3))
+    r = p.add_scan(0, np.zeros((5, 2)), None)
+    r = p.add_scan(1, np.ones((10, 3)), np.zeros(3))
+    r = p.add_scan(2, np.full((500, 3), np.inf), np.linspace(0, 0.1, 500))
+    assert r.status == "skipped_empty" and r.degraded
+    c = p.diagnostics()["counts"]
+    assert c["imu_nonfinite"] == 1 and c["imu_out_of_range"] == 1 and c["scan_bad_times"] == 1
+
+
+def test_map_trajectory_io_and_evaluation(tmp_path) -> None:
+    results, gt, p, _ = run("turn", True, duration_s=6.0)
+    pts = p.global_map()
+    assert len(pts) > 1000 and np.all(np.isfinite(pts))
+    reg = [r for r in results if r.status == "ok"][-1].registered
+    assert reg.shape[1] == 3 and len(reg) > 1000
+    stamps, poses = p.trajectory()
+    for suffix in (".ply", ".pcd"):
+        f = save_map(tmp_path / f"map{suffix}", pts)
+        assert f.stat().st_size > 12 * len(pts)
+    est = save_tum(tmp_path / "est.txt", stamps, poses)
+    ok = [i for i, r in enumerate(results) if r.status == "ok"]
+    ref = save_tum(tmp_path / "gt.txt", stamps, gt[ok])
+    ts, P = load_tum(est)
+    assert np.allclose(P, poses, atol=1e-5)
+    res, _, _ = evaluate_trajectories(ts, P, *load_tum(ref))
+    assert res["ate_rmse_m"] < 0.3 and res["poses"] == len(ok)
+    assert res["rpe_pct_per_segment"]
+    assert main([str(est), str(est), "--json", "--plot", str(tmp_path / "p.png")]) == 0
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_evaluate_cli_json(tmp_path, capsys) -> None:
+    t = np.arange(200) * 0.1
+    P = np.tile(np.eye(4), (200, 1, 1))
+    P[:, 0, 3] = t
+    Q = P.copy()
+    Q[:, 1, 3] = 0.01 * t  # 1 % lateral drift
+    save_tum(tmp_path / "gt.txt", (t * 1e9).astype(np.int64), P)
+    save_tum(tmp_path / "est.txt", (t * 1e9).astype(np.int64), Q)
+    assert main([str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--no-align", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert 0.5 < res["rpe_pct"] < 1.5
+    assert res["ate_rmse_m"] > 0.05
+    assert main([str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt")]) == 2
