@@ -1,0 +1,229 @@
+"""Mapper benchmark: update time per Mid-360-like scan, global map memory, curb/IoU metrics.
+
+    python bench/mapper.py [--frames 60] [--drive-m 300] [--overlay out.png] [--json]
+
+1. Timing, one core: synthetic street scans (~20k returns, 360 x -7..52 deg non-repetitive
+   pattern) are ray-cast first; then each is integrated and the fused local layers are computed,
+   against the 20 ms p50 target. Baselines in the same run: the update alone, geometry-only.
+2. Memory: scans fed along a straight drive of ``--drive-m`` metres; the global map's bytes.
+3. Quality: geometry / semantics / fused curb recall, precision and traversable IoU on the
+   synthetic street with noisy semantics (lowered-curb crossing labelled curb, a missed curb
+   stretch, 15 % label flips).
+4. ``--overlay PATH``: the KITTI object frame's LiDAR points drawn over its image by depth.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from planning.mapper_eval import (  # noqa: E402
+    SyntheticStreet,
+    evaluate_against_ground_truth,
+    street_semantics,
+)
+from planning.traversability import TraversabilityMapper  # noqa: E402
+
+ROBOT_Y = 1.8
+TARGET_MS = 20.0
+
+
+def _pose(x: float, street: SyntheticStreet) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x, ROBOT_Y, street.curb_height_m]
+    return T
+
+
+def _frames(street: SyntheticStreet, n: int, n_returns: int, step_m: float, x0: float = 6.0):
+    out = []
+    for f in tqdm(range(n), desc="ray-cast", file=sys.stderr, leave=False):
+        x = x0 + step_m * f
+        sensor = np.array([x, ROBOT_Y, street.curb_height_m + 0.45])
+        scan = street.scan(sensor, n_points=int(n_returns * 3.2), frame=f, max_range_m=40.0)
+        pts, cls = scan.points[:n_returns], scan.classes[:n_returns]
+        p, c = street_semantics(pts, cls, np.array([x, ROBOT_Y]), 0.0, street, seed=f)
+        out.append((x, pts, p, c))
+    return out
+
+
+def _time(frames, street, semantics: bool, layers: bool, repeats: int = 1) -> np.ndarray:
+    ts = []
+    for _ in range(repeats):
+        mapper = TraversabilityMapper()
+        for x, pts, p, c in frames:
+            t0 = time.perf_counter()
+            if semantics:
+                mapper.update(pts, _pose(x, street), free_prob=p, curb_label=c)
+            else:
+                mapper.update(pts, _pose(x, street))
+            if layers:
+                mapper.local_layers("fused")
+            ts.append(time.perf_counter() - t0)
+    return np.asarray(ts[3:]) * 1e3  # the first scans allocate the window
+
+
+def _drive_memory(street: SyntheticStreet, length_m: float, step_m: float) -> dict:
+    mapper = TraversabilityMapper()
+    n = int(length_m / step_m) + 1
+    for f in tqdm(range(n), desc="300 m drive", file=sys.stderr, leave=False):
+        x = step_m * f
+        sensor = np.array([x, ROBOT_Y, street.curb_height_m + 0.45])
+        scan = street.scan(sensor, n_points=20_000, frame=f, max_range_m=40.0)
+        mapper.update(scan.points, _pose(x, street))
+    acc, _ = mapper.global_accumulator()
+    return {
+        "memory_bytes": mapper.memory_bytes(),
+        "tiles": len(mapper._store),
+        "window_bytes": mapper._win.nbytes,
+        "dense_bbox_bytes": int(acc.nbytes),
+        "scans": n,
+    }
+
+
+def _quality(frames_n: int) -> dict:
+    street = SyntheticStreet(seed=1)
+    mapper = TraversabilityMapper()
+    for f in tqdm(range(frames_n), desc="quality", file=sys.stderr, leave=False):
+        x = 6.0 + 0.2 * f
+        scan = street.scan(np.array([x, ROBOT_Y, 0.57]), frame=f, max_range_m=20.0)
+        p, c = street_semantics(
+            scan.points,
+            scan.classes,
+            np.array([x, ROBOT_Y]),
+            0.0,
+            street,
+            flip_prob=0.15,
+            crossing_as_curb=True,
+            missed_curb_x_m=(18.0, 22.0),
+            seed=f,
+        )
+        mapper.update(scan.points, _pose(x, street), free_prob=p, curb_label=c)
+    layers = {m: mapper.local_layers(m) for m in ("geometry", "semantics", "fused")}
+    ref = layers["fused"]
+    gt = street.class_grid(ref.origin_xy_m, ref.shape, ref.resolution_m)
+    return evaluate_against_ground_truth(layers, gt, ref.origin_xy_m, ref.resolution_m)["grid"]
+
+
+def save_overlay(path: str | Path) -> dict:
+    """Project the KITTI frame's points with our projection code and save the overlay PNG."""
+    from matplotlib import image as mpimg
+
+    from planning.projection import (
+        CameraModel,
+        ProjectionConfig,
+        decompose_projection,
+        label_points,
+        overlay_depth,
+    )
+    from stack.paths import data_root
+
+    folder = data_root() / "lidar" / "kitti_object_000008"
+    calib = dict(np.load(folder / "calib.npz"))
+    pts = np.fromfile(folder / "000008.bin", dtype=np.float32).reshape(-1, 4)[:, :3]
+    img = mpimg.imread(folder / "000008.png")
+    K, T_rect = decompose_projection(calib["P_CAM2"])
+    cam = CameraModel(
+        K, img.shape[1], img.shape[0], T_rect @ calib["R0_rect"] @ calib["Tr_velo_to_cam"]
+    )
+    proj = label_points(pts, cam, np.eye(4), cfg=ProjectionConfig(occlusion_check=False)).projection
+    ref = np.hstack([pts, np.ones((len(pts), 1))]) @ calib["lidar2img_CAM2"].T
+    err = np.abs(proj.uv - ref[:, :2] / ref[:, 2:3]).max()
+    mpimg.imsave(path, overlay_depth((img[..., :3] * 255).astype(np.uint8), proj, radius_px=2))
+    return {"points": len(pts), "in_image": int(proj.valid.sum()), "max_px_error": float(err)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60, help="scans in the timing run")
+    ap.add_argument("--returns", type=int, default=20_000, help="points per scan")
+    ap.add_argument("--drive-m", type=float, default=300.0)
+    ap.add_argument("--drive-step-m", type=float, default=1.0)
+    ap.add_argument("--quality-frames", type=int, default=80)
+    ap.add_argument("--overlay", type=str, default=None, help="save the KITTI overlay PNG here")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    street = SyntheticStreet(seed=0)
+    frames = _frames(street, args.frames, args.returns, 0.1)
+    rows = [
+        ("update, geometry only", _time(frames, street, semantics=False, layers=False)),
+        ("update, geometry + semantics", _time(frames, street, semantics=True, layers=False)),
+        ("update + fused local layers", _time(frames, street, semantics=True, layers=True)),
+    ]
+    print(f"Mapper update per scan ({args.returns} points, one core; target p50 < {TARGET_MS} ms)")
+    print(f"{'stage':34s} {'p50 ms':>8s} {'p99 ms':>8s} {'p50/target':>11s}")
+    for name, t in rows:
+        p50, p99 = np.percentile(t, 50), np.percentile(t, 99)
+        print(f"{name:34s} {p50:8.2f} {p99:8.2f} {p50 / TARGET_MS:11.2f}")
+    result: dict = {
+        "points_per_scan": args.returns,
+        "scans_timed": int(rows[0][1].size),
+        "update_geometry_ms_p50": float(np.percentile(rows[0][1], 50)),
+        "update_semantics_ms_p50": float(np.percentile(rows[1][1], 50)),
+        "update_ms_p50": float(np.percentile(rows[2][1], 50)),
+        "update_ms_p99": float(np.percentile(rows[2][1], 99)),
+        "target_ms_p50": TARGET_MS,
+    }
+
+    mem = _drive_memory(street, args.drive_m, args.drive_step_m)
+    print(f"\nGlobal map after a {args.drive_m:.0f} m drive ({mem['scans']} scans)")
+    print(
+        f"  map bytes (window + {mem['tiles']} stored tiles): {mem['memory_bytes'] / 2**20:.1f} MiB"
+    )
+    print(f"  of which dense window: {mem['window_bytes'] / 2**20:.1f} MiB")
+    print(
+        "  baseline, one dense grid over the bounding box: "
+        f"{mem['dense_bbox_bytes'] / 2**20:.1f} MiB"
+    )
+    result.update(
+        {
+            "drive_m": args.drive_m,
+            "global_map_bytes": mem["memory_bytes"],
+            "global_map_tiles": mem["tiles"],
+            "dense_bbox_bytes": mem["dense_bbox_bytes"],
+        }
+    )
+
+    if args.quality_frames > 0:
+        q = _quality(args.quality_frames)
+        print("\nCurbs and traversable area on the synthetic street, noisy semantics")
+        print("(cells every mode observed; curb cells within 1 cell)")
+        print(f"{'mode':10s} {'recall':>7s} {'precision':>9s} {'F1':>6s} {'trav IoU':>9s}")
+        for mode, m in q.items():
+            print(
+                f"{mode:10s} {m['curb_recall_common']:7.3f} {m['curb_precision_common']:9.3f} "
+                f"{m['curb_f1_common']:6.3f} {m['traversable_iou_common']:9.3f}"
+            )
+            result[f"{mode}_curb_recall"] = m["curb_recall_common"]
+            result[f"{mode}_curb_precision"] = m["curb_precision_common"]
+            result[f"{mode}_traversable_iou"] = m["traversable_iou_common"]
+
+    if args.overlay:
+        ov = save_overlay(args.overlay)
+        print(
+            f"\nKITTI overlay saved to {args.overlay}: {ov['in_image']}/{ov['points']} points "
+            f"in the image, max error vs lidar2img {ov['max_px_error']:.2e} px"
+        )
+        result.update(
+            {"overlay_points_in_image": ov["in_image"], "overlay_max_px_error": ov["max_px_error"]}
+        )
+    if args.json:
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,288 @@
+"""Moving agents (pedestrians, other robots): detect, cluster, track and predict.
+
+1. Moving points: a point that stands clearly above the static top surface of a cell the map has
+   seen empty for several scans is new in a known free place, so it moves (the static map comes
+   from ``TraversabilityMapper.static_surface``). Points near the predicted position of a
+   confirmed track count as moving too, so a person who stops stays out of the static map.
+2. Clusters: moving points are binned into a 2-D grid and grouped by connected components
+   (``scipy.ndimage.label``), a DBSCAN-like grid clustering with no Python loop over points.
+3. Tracks: a constant-velocity Kalman filter per agent; detections are associated to the
+   predicted tracks by the Hungarian method (``linear_sum_assignment``) on Mahalanobis distance
+   with a chi-square gate. Tracks are confirmed after a few hits and dropped after misses.
+4. Output: id, position, velocity, radius, and a constant-velocity prediction (3 s at 0.1 s by
+   default) with its growing position uncertainty, for the planner's clearance constraints.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+from scipy import ndimage
+from scipy.optimize import linear_sum_assignment
+
+from stack.config import Section
+
+__all__ = [
+    "Agent",
+    "AgentCluster",
+    "AgentTracker",
+    "AgentTrackerConfig",
+    "cluster_points",
+    "moving_point_mask",
+]
+
+log = logging.getLogger(__name__)
+
+
+class AgentTrackerConfig(Section):
+    """Moving-point test, clustering and tracking parameters."""
+
+    min_height_above_surface_m: float = Field(0.25, gt=0)
+    max_height_above_surface_m: float = Field(2.2, gt=0)
+    min_static_observations: int = Field(2, ge=1)
+    track_capture_radius_m: float = Field(0.6, gt=0)
+    cluster_cell_m: float = Field(0.15, gt=0)
+    min_cluster_points: int = Field(5, ge=1)
+    max_cluster_radius_m: float = Field(1.2, gt=0)
+    min_radius_m: float = Field(0.2, gt=0)
+    accel_noise_mps2: float = Field(1.5, gt=0)
+    measurement_noise_m: float = Field(0.1, gt=0)
+    initial_speed_std_mps: float = Field(1.5, gt=0)
+    gate_chi2: float = Field(13.8, gt=0)  # 99.9 % for 2 dof
+    max_gate_m: float = Field(1.5, gt=0)
+    confirm_hits: int = Field(3, ge=1)
+    max_misses: int = Field(5, ge=1)
+    prediction_horizon_s: float = Field(3.0, gt=0)
+    prediction_step_s: float = Field(0.1, gt=0)
+
+
+@dataclass(frozen=True)
+class AgentCluster:
+    """One detection: centroid (x, y), radius (m), number of points, and its point indices."""
+
+    position_m: np.ndarray
+    radius_m: float
+    n_points: int
+    point_index: np.ndarray
+
+
+@dataclass(frozen=True)
+class Agent:
+    """A tracked agent as published on /map/agents (map frame)."""
+
+    id: int
+    position_m: np.ndarray  # (2,)
+    velocity_mps: np.ndarray  # (2,)
+    radius_m: float
+    covariance: np.ndarray  # (4, 4) of x, y, vx, vy
+    prediction_m: np.ndarray  # (K, 2) positions at prediction_step_s, 2 * step_s, ...
+    prediction_std_m: np.ndarray  # (K,) position standard deviation along the prediction
+    stamp_ns: int
+    confirmed: bool
+
+
+def moving_point_mask(
+    points: np.ndarray,
+    surface_top_m: np.ndarray,
+    surface_mean_m: np.ndarray,
+    surface_std_m: np.ndarray,
+    observations: np.ndarray,
+    cfg: AgentTrackerConfig,
+    track_positions_m: np.ndarray | None = None,
+) -> np.ndarray:
+    """Points that move: above known free ground, or beside a confirmed track.
+
+    Per point: the static top surface, mean height and height spread around its cell and how
+    many scans saw it (``TraversabilityMapper.static_surface``). A cell is free ground when its
+    top surface is within ``min_height_above_surface_m`` of its mean and its spread is small
+    (no wall, post or bench there); a point
+    between ``min_`` and ``max_height_above_surface_m`` above such ground, seen there at least
+    ``min_static_observations`` times, is new in a free place. Unknown cells are not moving
+    unless near a track.
+    """
+    z = points[:, 2]
+    with np.errstate(invalid="ignore"):
+        lo = cfg.min_height_above_surface_m
+        free_ground = ((surface_top_m - surface_mean_m) < lo) & (surface_std_m < 0.5 * lo)
+        known = (observations >= cfg.min_static_observations) & free_ground
+        h = z - surface_top_m
+        lo, hi = cfg.min_height_above_surface_m, cfg.max_height_above_surface_m
+        new = known & (h > lo) & (h < hi)
+        if track_positions_m is not None and len(track_positions_m):
+            base = np.where(np.isfinite(surface_mean_m), surface_mean_m, np.nan)
+            if np.isnan(base).any():  # unknown cells: the lowest point near the track
+                base = np.where(np.isnan(base), np.nanmin(z) if z.size else 0.0, base)
+            hg = z - base
+            d2 = ((points[:, None, :2] - track_positions_m[None, :, :2]) ** 2).sum(axis=2)
+            near = (d2 <= cfg.track_capture_radius_m**2).any(axis=1)
+            new |= near & (hg > lo) & (hg < hi) & (free_ground | ~np.isfinite(surface_top_m))
+    return new
+
+
+def cluster_points(
+    points: np.ndarray, mask: np.ndarray, cfg: AgentTrackerConfig
+) -> list[AgentCluster]:
+    """Grid connected-component clustering of the masked points (8-connected cells)."""
+    idx = np.flatnonzero(mask)
+    if idx.size < cfg.min_cluster_points:
+        return []
+    xy = points[idx, :2]
+    c = cfg.cluster_cell_m
+    ij = np.floor(xy / c).astype(np.int64)
+    lo = ij.min(axis=0)
+    ij -= lo
+    shape = tuple(ij.max(axis=0) + 1)
+    occ = np.zeros(shape[::-1], dtype=bool)
+    occ[ij[:, 1], ij[:, 0]] = True
+    lab, n = ndimage.label(occ, structure=np.ones((3, 3), bool))
+    pl = lab[ij[:, 1], ij[:, 0]]
+    counts = np.bincount(pl, minlength=n + 1)
+    sx = np.bincount(pl, weights=xy[:, 0], minlength=n + 1)
+    sy = np.bincount(pl, weights=xy[:, 1], minlength=n + 1)
+    order = np.argsort(pl, kind="stable")
+    bounds = np.cumsum(counts)
+    out: list[AgentCluster] = []
+    for k in range(1, n + 1):
+        if counts[k] < cfg.min_cluster_points:
+            continue
+        cen = np.array([sx[k], sy[k]]) / counts[k]
+        members = order[bounds[k - 1] : bounds[k]]
+        r = float(np.percentile(np.linalg.norm(xy[members] - cen, axis=1), 90))
+        if r > cfg.max_cluster_radius_m:
+            continue
+        out.append(AgentCluster(cen, max(r, cfg.min_radius_m), int(counts[k]), idx[members]))
+    return out
+
+
+@dataclass
+class _Track:
+    id: int
+    x: np.ndarray  # (4,) x y vx vy
+    P: np.ndarray  # (4, 4)
+    radius: float
+    hits: int
+    misses: int
+    confirmed: bool
+    stamp_ns: int
+
+
+class AgentTracker:
+    """Constant-velocity Kalman tracks with gated Hungarian association."""
+
+    def __init__(self, cfg: AgentTrackerConfig | None = None) -> None:
+        self.cfg = cfg or AgentTrackerConfig()
+        self._tracks: list[_Track] = []
+        self._next_id = 1
+        self._stamp_ns: int | None = None
+        self.H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+        self.R = np.eye(2) * self.cfg.measurement_noise_m**2
+
+    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        q = self.cfg.accel_noise_mps2**2
+        g = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * q
+        Q = np.zeros((4, 4))
+        Q[np.ix_([0, 2], [0, 2])] = g
+        Q[np.ix_([1, 3], [1, 3])] = g
+        return F, Q
+
+    def predicted_positions(self, stamp_ns: int, confirmed_only: bool = True) -> np.ndarray:
+        """(M, 2) positions of the tracks predicted to ``stamp_ns`` (no state change)."""
+        out = []
+        for t in self._tracks:
+            if confirmed_only and not t.confirmed:
+                continue
+            dt = max(0.0, (stamp_ns - t.stamp_ns) * 1e-9)
+            out.append(t.x[:2] + dt * t.x[2:])
+        return np.array(out).reshape(-1, 2)
+
+    def update(self, clusters: list[AgentCluster], stamp_ns: int) -> list[Agent]:
+        """Predict all tracks to ``stamp_ns``, associate the clusters, update, manage tracks."""
+        c = self.cfg
+        dt = 0.0 if self._stamp_ns is None else max(0.0, (stamp_ns - self._stamp_ns) * 1e-9)
+        self._stamp_ns = stamp_ns
+        F, Q = self._transition(dt)
+        for t in self._tracks:
+            t.x = F @ t.x
+            t.P = F @ t.P @ F.T + Q
+            t.stamp_ns = stamp_ns
+        z = np.array([cl.position_m for cl in clusters]).reshape(-1, 2)
+        nt, nd = len(self._tracks), len(clusters)
+        assigned_t: set[int] = set()
+        assigned_d: set[int] = set()
+        if nt and nd:
+            cost = np.full((nt, nd), 1e6)
+            for i, t in enumerate(self._tracks):
+                S = self.H @ t.P @ self.H.T + self.R
+                Si = np.linalg.inv(S)
+                d = z - t.x[:2]
+                m2 = np.einsum("ij,jk,ik->i", d, Si, d)
+                eu = np.linalg.norm(d, axis=1)
+                ok = (m2 <= c.gate_chi2) & (eu <= c.max_gate_m)
+                cost[i, ok] = m2[ok]
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols, strict=True):
+                if cost[i, j] >= 1e6:
+                    continue
+                self._correct(self._tracks[i], z[j], clusters[j].radius_m)
+                assigned_t.add(i)
+                assigned_d.add(j)
+        for i, t in enumerate(self._tracks):
+            if i not in assigned_t:
+                t.misses += 1
+        self._tracks = [t for t in self._tracks if t.misses <= c.max_misses]
+        for j in range(nd):
+            if j not in assigned_d:
+                self._spawn(clusters[j], stamp_ns)
+        return self.agents()
+
+    def _correct(self, t: _Track, z: np.ndarray, radius: float) -> None:
+        S = self.H @ t.P @ self.H.T + self.R
+        K = t.P @ self.H.T @ np.linalg.inv(S)
+        t.x = t.x + K @ (z - t.x[:2])
+        t.P = (np.eye(4) - K @ self.H) @ t.P
+        t.radius = 0.7 * t.radius + 0.3 * radius
+        t.hits += 1
+        t.misses = 0
+        t.confirmed |= t.hits >= self.cfg.confirm_hits
+
+    def _spawn(self, cl: AgentCluster, stamp_ns: int) -> None:
+        c = self.cfg
+        P = np.diag([c.measurement_noise_m**2] * 2 + [c.initial_speed_std_mps**2] * 2)
+        x = np.array([cl.position_m[0], cl.position_m[1], 0.0, 0.0])
+        self._tracks.append(
+            _Track(self._next_id, x, P, cl.radius_m, 1, 0, c.confirm_hits <= 1, stamp_ns)
+        )
+        self._next_id += 1
+
+    def agents(self, confirmed_only: bool = True) -> list[Agent]:
+        """Current tracks with their constant-velocity predictions."""
+        c = self.cfg
+        k = round(c.prediction_horizon_s / c.prediction_step_s)
+        ts = c.prediction_step_s * np.arange(1, k + 1)
+        out = []
+        for t in self._tracks:
+            if confirmed_only and not t.confirmed:
+                continue
+            pred = t.x[:2][None, :] + ts[:, None] * t.x[2:][None, :]
+            var = np.trace(t.P[:2, :2]) / 2
+            vv = np.trace(t.P[2:, 2:]) / 2
+            std = np.sqrt(var + ts**2 * vv + 0.25 * c.accel_noise_mps2**2 * ts**4)
+            out.append(
+                Agent(
+                    id=t.id,
+                    position_m=t.x[:2].copy(),
+                    velocity_mps=t.x[2:].copy(),
+                    radius_m=float(t.radius),
+                    covariance=t.P.copy(),
+                    prediction_m=pred,
+                    prediction_std_m=std,
+                    stamp_ns=t.stamp_ns,
+                    confirmed=t.confirmed,
+                )
+            )
+        return out

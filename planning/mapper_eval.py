@@ -1,0 +1,511 @@
+"""Ground-truth evaluation of the mapper, and a synthetic street to evaluate it on.
+
+``evaluate_against_ground_truth`` takes arrays only: the mapper's layers (one ``GridLayers`` per
+curb mode), a ground-truth class grid with its own origin and resolution, ground-truth and
+estimated agent tracks, and ground-truth and fused objects. It returns curb-cell recall and
+precision and traversable-area IoU per mode, agent position error and ID switches, and object
+localisation error per class. The simulator feeds it on held-out worlds; the tests feed it the
+synthetic street below.
+
+``SyntheticStreet`` is an analytic campus street (road, 12 cm curbs, sidewalk with a lowered-curb
+crossing, a bumpy grass verge, a building wall, lamp posts), ray-cast with a Mid-360-like
+non-repetitive pattern (360 deg azimuth, -7..52 deg elevation). It gives points with their true
+class, so the mapper's layers can be scored cell by cell.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import linear_sum_assignment
+
+from planning.traversability import GridLayers
+
+__all__ = [
+    "STREET_CLASSES",
+    "STREET_CURB_IDS",
+    "STREET_FREE_IDS",
+    "STREET_TRAVERSABLE_IDS",
+    "GroundTruthObject",
+    "StreetScan",
+    "SyntheticStreet",
+    "TrackFrame",
+    "evaluate_against_ground_truth",
+    "mid360_directions",
+    "street_semantics",
+]
+
+log = logging.getLogger(__name__)
+
+STREET_CLASSES: dict[int, str] = {
+    0: "unlabelled",
+    1: "road",
+    2: "sidewalk",
+    3: "curb",
+    4: "crossing",
+    5: "grass",
+    6: "building",
+    7: "lamp post",
+    8: "pedestrian",
+}
+STREET_CURB_IDS = (3,)
+STREET_FREE_IDS = (1, 2, 4)
+STREET_TRAVERSABLE_IDS = (1, 2, 4)
+
+
+# ---------------------------------------------------------------------------- evaluation
+@dataclass(frozen=True)
+class TrackFrame:
+    """Agents at one stamp: ids (n,) and xy positions (n, 2)."""
+
+    stamp_ns: int
+    ids: np.ndarray
+    positions_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class GroundTruthObject:
+    """A ground-truth object: class name and centre (m, map frame)."""
+
+    label: str
+    position_m: np.ndarray
+
+
+def _resample_classes(
+    layers: GridLayers, gt: np.ndarray, gt_origin: np.ndarray, gt_res: float
+) -> np.ndarray:
+    """GT class of each layer cell centre (nearest GT cell); -1 outside the GT grid."""
+    xc, yc = layers.cell_centers()
+    gx = np.floor((xc - gt_origin[0]) / gt_res).astype(np.int64)
+    gy = np.floor((yc - gt_origin[1]) / gt_res).astype(np.int64)
+    out = np.full(layers.shape, -1, dtype=np.int64)
+    okx = (gx >= 0) & (gx < gt.shape[1])
+    oky = (gy >= 0) & (gy < gt.shape[0])
+    sub = gt[np.ix_(gy[oky], gx[okx])]
+    out[np.ix_(np.flatnonzero(oky), np.flatnonzero(okx))] = sub
+    return out
+
+
+def _grid_metrics(
+    layers: GridLayers,
+    gt: np.ndarray,
+    curb_ids: Sequence[int],
+    trav_ids: Sequence[int],
+    tol: int,
+    region: np.ndarray | None = None,
+) -> dict[str, float]:
+    known_gt = gt > 0
+    observed = np.isfinite(layers.cost) & known_gt
+    if region is not None:
+        observed &= region
+    gt_curb = np.isin(gt, curb_ids) & observed
+    pred_curb = np.asarray(layers.curb, bool) & observed
+    st = np.ones((2 * tol + 1, 2 * tol + 1), bool)
+    near_pred = ndimage.binary_dilation(pred_curb, st) if tol else pred_curb
+    near_gt = ndimage.binary_dilation(np.isin(gt, curb_ids), st) if tol else gt_curb
+    n_gt, n_pred = int(gt_curb.sum()), int(pred_curb.sum())
+    recall = float((gt_curb & near_pred).sum() / n_gt) if n_gt else float("nan")
+    precision = float((pred_curb & near_gt).sum() / n_pred) if n_pred else float("nan")
+    f1 = (
+        2 * recall * precision / (recall + precision)
+        if n_gt and n_pred and recall + precision > 0
+        else 0.0
+    )
+    gt_trav = np.isin(gt, trav_ids) & observed
+    pred_trav = layers.traversable() & observed
+    union = int((gt_trav | pred_trav).sum())
+    iou = float((gt_trav & pred_trav).sum() / union) if union else float("nan")
+    return {
+        "curb_recall": recall,
+        "curb_precision": precision,
+        "curb_f1": float(f1),
+        "traversable_iou": iou,
+        "observed_cells": int(observed.sum()),
+        "gt_curb_cells": n_gt,
+        "pred_curb_cells": n_pred,
+    }
+
+
+def _tracking_metrics(
+    estimates: Sequence[TrackFrame], truth: Sequence[TrackFrame], match_m: float
+) -> dict[str, float]:
+    est = {f.stamp_ns: f for f in estimates}
+    errors: list[float] = []
+    switches = 0
+    misses = 0
+    false_pos = 0
+    n_gt = 0
+    last: dict[int, int] = {}
+    for g in sorted(truth, key=lambda f: f.stamp_ns):
+        e = est.get(g.stamp_ns)
+        n_gt += len(g.ids)
+        if e is None or len(e.ids) == 0 or len(g.ids) == 0:
+            misses += len(g.ids)
+            false_pos += 0 if e is None else len(e.ids)
+            continue
+        d = np.linalg.norm(g.positions_m[:, None, :2] - e.positions_m[None, :, :2], axis=2)
+        r, c = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
+        ok = d[r, c] <= match_m
+        r, c = r[ok], c[ok]
+        misses += len(g.ids) - len(r)
+        false_pos += len(e.ids) - len(c)
+        for gi, ei in zip(r, c, strict=True):
+            errors.append(float(d[gi, ei]))
+            gid, eid = int(g.ids[gi]), int(e.ids[ei])
+            if gid in last and last[gid] != eid:
+                switches += 1
+            last[gid] = eid
+    err = np.asarray(errors)
+    return {
+        "position_error_mean_m": float(err.mean()) if err.size else float("nan"),
+        "position_error_rmse_m": float(np.sqrt((err**2).mean())) if err.size else float("nan"),
+        "id_switches": int(switches),
+        "misses": int(misses),
+        "false_positives": int(false_pos),
+        "mota": float(1.0 - (misses + false_pos + switches) / n_gt) if n_gt else float("nan"),
+        "matches": int(err.size),
+    }
+
+
+def _object_metrics(objects: Sequence, gt_objects: Sequence[GroundTruthObject], match_m: float):
+    per: dict[str, list[float]] = {}
+    found: dict[str, int] = {}
+    total: dict[str, int] = {}
+    for g in gt_objects:
+        total[g.label] = total.get(g.label, 0) + 1
+        same = [o for o in objects if o.label == g.label]
+        if not same:
+            continue
+        d = min(float(np.linalg.norm(o.position_m[:3] - g.position_m[:3])) for o in same)
+        if d <= match_m:
+            per.setdefault(g.label, []).append(d)
+            found[g.label] = found.get(g.label, 0) + 1
+    out: dict[str, dict[str, float]] = {}
+    for label, n in total.items():
+        errs = per.get(label, [])
+        out[label] = {
+            "localisation_error_mean_m": float(np.mean(errs)) if errs else float("nan"),
+            "recall": found.get(label, 0) / n,
+            "n_gt": n,
+        }
+    return out
+
+
+def evaluate_against_ground_truth(
+    layers_by_mode: Mapping[str, GridLayers] | None = None,
+    gt_class_grid: np.ndarray | None = None,
+    gt_origin_xy_m: np.ndarray | None = None,
+    gt_resolution_m: float | None = None,
+    curb_class_ids: Sequence[int] = STREET_CURB_IDS,
+    traversable_class_ids: Sequence[int] = STREET_TRAVERSABLE_IDS,
+    curb_tolerance_cells: int = 1,
+    agent_estimates: Sequence[TrackFrame] | None = None,
+    agent_truth: Sequence[TrackFrame] | None = None,
+    agent_match_m: float = 1.0,
+    objects: Sequence | None = None,
+    gt_objects: Sequence[GroundTruthObject] | None = None,
+    object_match_m: float = 2.0,
+) -> dict:
+    """Score the mapper against ground truth; every part is optional.
+
+    Grid: for each mode (e.g. ``{"geometry": .., "semantics": .., "fused": ..}``) the curb
+    recall/precision (a cell counts within ``curb_tolerance_cells``) and the traversable IoU,
+    over cells the mode observed and the ground truth labels (class id > 0); when all modes share
+    one grid the same figures are repeated with a ``_common`` suffix over the cells that every
+    mode observed (the fair comparison: camera semantics see less than the LiDAR). ``gt_class_grid``
+    is indexed ``[iy, ix]`` with its own origin (corner of cell [0, 0]) and resolution; it is
+    sampled at the layer cell centres. Agents: CLEAR-MOT style per-stamp Hungarian matching
+    within ``agent_match_m`` (mean error, RMSE, ID switches, misses, false positives, MOTA).
+    Objects: per ground-truth class, the distance to the nearest fused instance of that label
+    (within ``object_match_m``) and the recall.
+    """
+    out: dict = {}
+    if layers_by_mode is not None and gt_class_grid is not None:
+        origin = np.zeros(2) if gt_origin_xy_m is None else np.asarray(gt_origin_xy_m, float)
+        grid: dict[str, dict[str, float]] = {}
+        shapes = {lay.shape for lay in layers_by_mode.values()}
+        common = None
+        if len(shapes) == 1:
+            common = np.logical_and.reduce(
+                [np.isfinite(lay.cost) for lay in layers_by_mode.values()]
+            )
+        for mode, layers in layers_by_mode.items():
+            res = gt_resolution_m or layers.resolution_m
+            gt = _resample_classes(layers, np.asarray(gt_class_grid), origin, res)
+            args = (layers, gt, curb_class_ids, traversable_class_ids, curb_tolerance_cells)
+            grid[mode] = _grid_metrics(*args)
+            if common is not None:
+                both = _grid_metrics(*args, region=common)
+                grid[mode].update({f"{k}_common": v for k, v in both.items()})
+        out["grid"] = grid
+    if agent_estimates is not None and agent_truth is not None:
+        out["agents"] = _tracking_metrics(agent_estimates, agent_truth, agent_match_m)
+    if objects is not None and gt_objects is not None:
+        out["objects"] = _object_metrics(objects, gt_objects, object_match_m)
+    return out
+
+
+# ---------------------------------------------------------------------------- synthetic street
+def mid360_directions(n: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth and elevation (rad) of a non-repetitive Mid-360-like pattern for one frame.
+
+    Low-discrepancy (golden ratio / sqrt 2) sequences continued from frame to frame, so
+    successive frames fill the field of view instead of repeating the same rays.
+    """
+    i = np.arange(n, dtype=np.float64) + frame * n
+    az = 2 * np.pi * np.modf(i * 0.6180339887498949)[0]
+    u = np.modf(i * 0.41421356237309515 + 0.5)[0]
+    el = np.deg2rad(-7.0 + 59.0 * u)
+    return az, el
+
+
+@dataclass(frozen=True)
+class StreetScan:
+    """One ray-cast scan: map-frame points, their true class ids and agent ids (-1 = none)."""
+
+    points: np.ndarray
+    classes: np.ndarray
+    agent_ids: np.ndarray
+
+
+@dataclass
+class SyntheticStreet:
+    """A straight street along +x; heights in m, lengths in m.
+
+    y bands: far sidewalk (y < road_y0), road (road_y0..0), curb face at y = 0 and y = road_y0,
+    near sidewalk (0..grass_y0), grass verge (grass_y0..grass_y1), a plaza (sidewalk) up to the
+    building wall at wall_y.
+    Lowered-curb crossings every ``crossing_period_m`` (ramp ``ramp_m`` deep into both sidewalks,
+    flared over ``flare_m`` along x so it has no side steps).
+    """
+
+    curb_height_m: float = 0.12
+    curb_width_m: float = 0.15
+    road_y0_m: float = -7.0
+    grass_y0_m: float = 3.0
+    grass_y1_m: float = 4.5
+    wall_y_m: float = 9.0
+    wall_height_m: float = 6.0
+    crossing_x0_m: float = 14.0
+    crossing_width_m: float = 2.5
+    crossing_period_m: float = 40.0
+    ramp_m: float = 1.0
+    flare_m: float = 1.0
+    lowered_height_m: float = 0.01
+    grass_bump_m: float = 0.03
+    grass_noise_m: float = 0.04
+    lamp_x0_m: float = 7.0
+    lamp_period_m: float = 12.0
+    lamp_y_m: float = 0.7
+    lamp_radius_m: float = 0.1
+    lamp_height_m: float = 4.0
+    noise_m: float = 0.01
+    seed: int = 0
+    _rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+
+    # -- ground
+    def _crossing_depth(self, x: np.ndarray) -> np.ndarray:
+        """0 outside a crossing, 1 inside, linear over the flares."""
+        p = self.crossing_period_m
+        xl = np.mod(x - self.crossing_x0_m + self.flare_m, p) - self.flare_m
+        inside = np.clip((xl + self.flare_m) / self.flare_m, 0, 1)
+        outside = np.clip((self.crossing_width_m + self.flare_m - xl) / self.flare_m, 0, 1)
+        return np.minimum(inside, outside)
+
+    def _grass_bumps(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return self.grass_bump_m * np.sin(7.3 * x) * np.cos(5.1 * y)
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Ground height (m) without noise."""
+        h = self.curb_height_m
+        lowered = self.lowered_height_m
+        depth = self._crossing_depth(x)
+        near = np.clip(y / self.ramp_m, 0, 1)
+        far = np.clip((self.road_y0_m - y) / self.ramp_m, 0, 1)
+        side = np.where(y >= 0, near, far)
+        ramp = lowered + (h - lowered) * side
+        sw = h - depth * (h - ramp)
+        z = np.where((y >= 0) | (y < self.road_y0_m), sw, 0.0)
+        grass = (y >= self.grass_y0_m) & (y < self.grass_y1_m)
+        return np.where(grass, z + self._grass_bumps(x, y), z)
+
+    def classes_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """True class id (STREET_CLASSES) of the ground at (x, y), without objects."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        c = np.full(np.broadcast(x, y).shape, 2, dtype=np.int64)
+        c = np.where((y < 0) & (y >= self.road_y0_m), 1, c)
+        in_cross = self._crossing_depth(x) >= 1.0
+        near_curb = (y >= 0) & (y < self.curb_width_m)
+        far_curb = (y < self.road_y0_m) & (y >= self.road_y0_m - self.curb_width_m)
+        c = np.where(near_curb | far_curb, np.where(in_cross, 4, 3), c)
+        ramp = ((y >= 0) & (y < self.ramp_m)) | ((y < self.road_y0_m) & (y > self.road_y0_m - 1))
+        flare = (self._crossing_depth(x) > 0) & ~(near_curb | far_curb) & ramp
+        c = np.where(flare, 4, c)
+        c = np.where((y >= self.grass_y0_m) & (y < self.grass_y1_m), 5, c)
+        c = np.where(y >= self.wall_y_m, 6, c)
+        lx = np.mod(x - self.lamp_x0_m + self.lamp_period_m / 2, self.lamp_period_m)
+        lx -= self.lamp_period_m / 2
+        lamp = np.hypot(lx, y - self.lamp_y_m) <= self.lamp_radius_m
+        return np.where(lamp, 7, c)
+
+    def class_grid(
+        self, origin_xy_m: np.ndarray, shape: tuple[int, int], resolution_m: float
+    ) -> np.ndarray:
+        """GT classes sampled at cell centres of a grid, indexed [iy, ix]."""
+        xs = origin_xy_m[0] + resolution_m * (np.arange(shape[1]) + 0.5)
+        ys = origin_xy_m[1] + resolution_m * (np.arange(shape[0]) + 0.5)
+        X, Y = np.meshgrid(xs, ys)
+        return self.classes_at(X, Y)
+
+    # -- ray casting
+    def scan(
+        self,
+        sensor_xyz: np.ndarray,
+        n_points: int = 20_000,
+        frame: int = 0,
+        max_range_m: float = 40.0,
+        agents: np.ndarray | None = None,
+    ) -> StreetScan:
+        """Ray-cast one Mid-360-like frame from ``sensor_xyz`` (level sensor).
+
+        ``agents``: (M, 4) rows of x, y, radius, height of walking people (vertical cylinders).
+        """
+        az, el = mid360_directions(n_points, frame)
+        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+        o = np.asarray(sensor_xyz, dtype=np.float64)
+        t_best = np.full(n_points, np.inf)
+        cls = np.zeros(n_points, dtype=np.int64)
+        aid = np.full(n_points, -1, dtype=np.int64)
+
+        # Ground: bracket the first sign change of (ray z - ground z) along the ray, bisect.
+        down = d[:, 2] < 0.05
+        t_ground = self._ground_hits(o, d[down], max_range_m)
+        t_best[down] = t_ground
+        # Wall (vertical plane y = wall_y).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tw = (self.wall_y_m - o[1]) / d[:, 1]
+        zw = o[2] + tw * d[:, 2]
+        tw = np.where((tw > 0) & (zw >= 0) & (zw <= self.wall_height_m), tw, np.inf)
+        wall = tw < t_best
+        t_best = np.where(wall, tw, t_best)
+        cls[wall] = 6
+        # Lamp posts near the sensor.
+        k0 = np.floor((o[0] - max_range_m - self.lamp_x0_m) / self.lamp_period_m)
+        k1 = np.ceil((o[0] + max_range_m - self.lamp_x0_m) / self.lamp_period_m)
+        posts = [
+            (self.lamp_x0_m + k * self.lamp_period_m, self.lamp_y_m, self.lamp_radius_m, -1)
+            for k in np.arange(k0, k1 + 1)
+        ]
+        cyl = [(x, y, r, self.lamp_height_m, 7, -1) for x, y, r, _ in posts]
+        if agents is not None:
+            for j, (ax, ay, ar, ah) in enumerate(np.asarray(agents, float).reshape(-1, 4)):
+                cyl.append((ax, ay, ar, ah, 8, j))
+        for cx, cy, r, h, c, j in cyl:
+            tc = _cylinder_hit(o, d, cx, cy, r, h)
+            hit = tc < t_best
+            t_best = np.where(hit, tc, t_best)
+            cls[hit] = c
+            aid[hit] = j
+        ok = np.isfinite(t_best) & (t_best <= max_range_m)
+        p = o + d[ok] * t_best[ok, None]
+        cls = cls[ok]
+        aid = aid[ok]
+        ground = cls == 0
+        cls[ground] = self.classes_at(p[ground, 0], p[ground, 1])
+        # Lamp-post bases hit as ground keep the ground class; grass gets extra height noise.
+        noise = self._rng.normal(0.0, self.noise_m, p.shape)
+        grass = cls == 5
+        noise[grass, 2] += self._rng.normal(0.0, self.grass_noise_m, int(grass.sum()))
+        return StreetScan(points=p + noise, classes=cls, agent_ids=aid)
+
+    def _ground_hits(self, o: np.ndarray, d: np.ndarray, max_range_m: float) -> np.ndarray:
+        n = d.shape[0]
+        hd = np.hypot(d[:, 0], d[:, 1])
+        r = np.geomspace(0.2, max_range_m, 48)  # horizontal distance samples
+        t = r[None, :] / np.maximum(hd, 1e-6)[:, None]
+        x = o[0] + t * d[:, 0:1]
+        y = o[1] + t * d[:, 1:2]
+        z = o[2] + t * d[:, 2:3]
+        below = z < self.height(x, y)
+        first = np.argmax(below, axis=1)
+        hit = below[np.arange(n), first] & (first > 0)
+        lo = np.where(hit, t[np.arange(n), np.maximum(first - 1, 0)], 0.0)
+        hi = np.where(hit, t[np.arange(n), first], 0.0)
+        for _ in range(10):
+            mid = 0.5 * (lo + hi)
+            pm = o + d * mid[:, None]
+            b = pm[:, 2] < self.height(pm[:, 0], pm[:, 1])
+            hi = np.where(b, mid, hi)
+            lo = np.where(b, lo, mid)
+        return np.where(hit, hi, np.inf)
+
+
+def _cylinder_hit(
+    o: np.ndarray, d: np.ndarray, cx: float, cy: float, r: float, h: float
+) -> np.ndarray:
+    """Ray parameter of the first hit on a vertical cylinder standing on z = 0 (inf if none)."""
+    ox, oy = o[0] - cx, o[1] - cy
+    a = d[:, 0] ** 2 + d[:, 1] ** 2
+    b = 2 * (ox * d[:, 0] + oy * d[:, 1])
+    c = ox * ox + oy * oy - r * r
+    disc = b * b - 4 * a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-b - np.sqrt(disc)) / (2 * a)
+    z = o[2] + t * d[:, 2]
+    ok = (disc >= 0) & (t > 0) & (z >= 0) & (z <= h)
+    return np.where(ok, t, np.inf)
+
+
+def street_semantics(
+    points: np.ndarray,
+    classes: np.ndarray,
+    sensor_xy: np.ndarray,
+    heading_rad: float,
+    street: SyntheticStreet,
+    fov_rad: float = np.deg2rad(100.0),
+    flip_prob: float = 0.0,
+    crossing_as_curb: bool = False,
+    missed_curb_x_m: tuple[float, float] | None = None,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulated camera semantics per point: free-space probability and a curb label.
+
+    Only points inside a forward camera field of view get values (NaN / False elsewhere).
+    Noise models a real segmenter: ``flip_prob`` random per-point label flips,
+    ``crossing_as_curb`` (the lowered kerb looks like a curb to the network, every frame), and
+    ``missed_curb_x_m`` a stretch of curb it consistently calls sidewalk.
+    """
+    rng = np.random.default_rng(seed)
+    rel = points[:, :2] - np.asarray(sensor_xy)[:2]
+    ang = np.arctan2(rel[:, 1], rel[:, 0]) - heading_rad
+    ang = (ang + np.pi) % (2 * np.pi) - np.pi
+    seen = np.abs(ang) <= fov_rad / 2
+    lab = classes.copy()
+    if crossing_as_curb:
+        x, y = points[:, 0], points[:, 1]
+        depth = street._crossing_depth(x)
+        band = ((y >= 0) & (y < street.curb_width_m)) | (
+            (y < street.road_y0_m) & (y >= street.road_y0_m - street.curb_width_m)
+        )
+        lab = np.where((lab == 4) & band & (depth >= 1.0), 3, lab)
+    if missed_curb_x_m is not None:
+        x = points[:, 0]
+        miss = (lab == 3) & (x >= missed_curb_x_m[0]) & (x <= missed_curb_x_m[1])
+        lab = np.where(miss, 2, lab)
+    if flip_prob > 0:
+        flip = rng.random(lab.shape) < flip_prob
+        lab = np.where(flip & (lab == 3), 2, np.where(flip & (lab == 2), 3, lab))
+    free = np.isin(lab, STREET_FREE_IDS)
+    p = np.where(free, 0.9, 0.1) + rng.normal(0, 0.05, lab.shape)
+    p = np.clip(p, 0.01, 0.99)
+    p = np.where(seen, p, np.nan).astype(np.float32)
+    curb = seen & np.isin(lab, STREET_CURB_IDS)
+    return p, curb

@@ -1,0 +1,265 @@
+"""Open-vocabulary object map: per-frame 2-D detections fused into 3-D instances.
+
+Perception publishes, per camera frame, detections with a mask, a label, a score and an
+embedding. Each is lifted to 3-D through the LiDAR points that project into its mask (projection
+from ``planning.projection``): masks bleed onto the background, so only points within a depth
+band around the nearest dense depth mode are kept, and the instance is their median with a
+10-90 percentile extent. Lifted detections are associated to existing instances by a gated
+Hungarian assignment whose cost mixes 3-D distance, embedding cosine similarity and label
+agreement. Matched instances average position (weighted), extent and embedding over views;
+an observation count and the last-seen stamp are kept. Instances that end up describing the
+same object (close and similar) are merged.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import Field
+from scipy.optimize import linear_sum_assignment
+
+from planning.projection import Projection
+from stack.config import Section
+
+__all__ = [
+    "Detection2D",
+    "Detection3D",
+    "ObjectFusionConfig",
+    "ObjectInstance",
+    "ObjectMap",
+    "lift_detections",
+]
+
+log = logging.getLogger(__name__)
+
+
+class ObjectFusionConfig(Section):
+    """Lifting, association and merging thresholds."""
+
+    min_points: int = Field(3, ge=1)
+    depth_band_m: float = Field(1.0, gt=0)
+    min_score: float = Field(0.2, ge=0, le=1)
+    gate_distance_m: float = Field(1.5, gt=0)
+    min_similarity: float = Field(0.6, ge=-1, le=1)
+    distance_weight: float = Field(1.0, ge=0)
+    similarity_weight: float = Field(1.0, ge=0)
+    label_mismatch_cost: float = Field(0.5, ge=0)
+    merge_distance_m: float = Field(0.8, gt=0)
+    merge_similarity: float = Field(0.8, ge=-1, le=1)
+    max_extent_m: float = Field(10.0, gt=0)
+
+
+@dataclass
+class ObjectInstance:
+    """A fused 3-D object (map frame), as published on /map/objects."""
+
+    id: int
+    label: str
+    score: float
+    position_m: np.ndarray  # (3,)
+    extent_m: np.ndarray  # (3,) full size along x, y, z
+    embedding: np.ndarray  # (D,) L2-normalised mean over views
+    n_observations: int
+    last_seen_ns: int
+    label_scores: dict[str, float] = field(default_factory=dict, repr=False)
+    _emb_sum: np.ndarray | None = field(default=None, repr=False)
+    _weight: float = field(default=0.0, repr=False)
+
+
+@dataclass(frozen=True)
+class Detection2D:
+    """One open-vocabulary detection in an image: (H, W) bool mask, label, score, embedding."""
+
+    mask: np.ndarray
+    label: str
+    score: float
+    embedding: np.ndarray
+
+
+@dataclass(frozen=True)
+class Detection3D:
+    """A detection lifted to 3-D (map frame)."""
+
+    label: str
+    score: float
+    embedding: np.ndarray
+    position_m: np.ndarray
+    extent_m: np.ndarray
+    n_points: int
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float32)
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+def lift_detections(
+    detections: list[Detection2D],
+    points_map: np.ndarray,
+    projection: Projection,
+    cfg: ObjectFusionConfig | None = None,
+) -> list[Detection3D]:
+    """Lift 2-D masks to 3-D with the projected LiDAR points that fall inside each mask.
+
+    ``projection`` is that of ``points_map`` into the detection image (same size as the masks).
+    Detections with too few supporting points are dropped (and logged at debug level).
+    """
+    cfg = cfg or ObjectFusionConfig()
+    out: list[Detection3D] = []
+    if not detections:
+        return out
+    valid = np.flatnonzero(projection.valid)
+    if valid.size == 0:
+        return out
+    rows, cols = projection.pixels
+    depth = projection.depth_m[valid]
+    for det in detections:
+        if det.score < cfg.min_score:
+            continue
+        h, w = det.mask.shape
+        r = np.clip(rows, 0, h - 1)
+        c = np.clip(cols, 0, w - 1)
+        inside = det.mask[r, c]
+        if np.count_nonzero(inside) < cfg.min_points:
+            log.debug("detection %s: %d points", det.label, int(np.count_nonzero(inside)))
+            continue
+        d = depth[inside]
+        # Foreground: the nearest group of k points within one depth band (masks bleed onto
+        # the background behind the object, which may hold more points than the object).
+        ds = np.sort(d)
+        k = max(cfg.min_points, int(0.1 * ds.size))
+        win = ds[k - 1 :] - ds[: ds.size - k + 1]
+        dense = win <= cfg.depth_band_m
+        start = int(np.argmax(dense)) if dense.any() else int(np.argmin(win))
+        mode = float(np.median(ds[start : start + k]))
+        keep = np.abs(d - mode) <= cfg.depth_band_m
+        pts = points_map[valid[inside][keep]]
+        if pts.shape[0] < cfg.min_points:
+            continue
+        pos = np.median(pts, axis=0)
+        ext = np.percentile(pts, 90, axis=0) - np.percentile(pts, 10, axis=0)
+        ext = np.clip(ext, 0.05, cfg.max_extent_m)
+        out.append(
+            Detection3D(det.label, float(det.score), _unit(det.embedding), pos, ext, len(pts))
+        )
+    return out
+
+
+class ObjectMap:
+    """3-D instances fused over frames."""
+
+    def __init__(self, cfg: ObjectFusionConfig | None = None) -> None:
+        self.cfg = cfg or ObjectFusionConfig()
+        self.instances: list[ObjectInstance] = []
+        self._next_id = 1
+
+    def _cost(self, det: Detection3D, inst: ObjectInstance) -> float:
+        c = self.cfg
+        dist = float(np.linalg.norm(det.position_m - inst.position_m))
+        sim = float(np.dot(det.embedding, inst.embedding))
+        if dist > c.gate_distance_m or sim < c.min_similarity:
+            return np.inf
+        cost = c.distance_weight * dist / c.gate_distance_m
+        cost += c.similarity_weight * (1.0 - sim)
+        if det.label != inst.label:
+            cost += c.label_mismatch_cost
+        return cost
+
+    def update(self, detections: list[Detection3D], stamp_ns: int) -> list[ObjectInstance]:
+        """Associate, fuse, spawn and merge; returns the current instances."""
+        nd, ni = len(detections), len(self.instances)
+        matched: set[int] = set()
+        if nd and ni:
+            cost = np.array([[self._cost(d, o) for o in self.instances] for d in detections])
+            big = np.where(np.isfinite(cost), cost, 1e6)
+            rows, cols = linear_sum_assignment(big)
+            for i, j in zip(rows, cols, strict=True):
+                if big[i, j] >= 1e6:
+                    continue
+                self._fuse(self.instances[j], detections[i], stamp_ns)
+                matched.add(i)
+        for i, d in enumerate(detections):
+            if i not in matched:
+                self._spawn(d, stamp_ns)
+        self.merge_duplicates()
+        return self.instances
+
+    def _spawn(self, d: Detection3D, stamp_ns: int) -> None:
+        w = d.score * np.sqrt(d.n_points)
+        self.instances.append(
+            ObjectInstance(
+                id=self._next_id,
+                label=d.label,
+                score=d.score,
+                position_m=d.position_m.astype(np.float64).copy(),
+                extent_m=d.extent_m.astype(np.float64).copy(),
+                embedding=d.embedding.copy(),
+                n_observations=1,
+                last_seen_ns=stamp_ns,
+                label_scores={d.label: d.score},
+                _emb_sum=d.embedding.astype(np.float64) * d.score,
+                _weight=float(w),
+            )
+        )
+        self._next_id += 1
+
+    @staticmethod
+    def _fuse(o: ObjectInstance, d: Detection3D, stamp_ns: int) -> None:
+        w = float(d.score * np.sqrt(d.n_points))
+        tot = o._weight + w
+        o.position_m = (o.position_m * o._weight + d.position_m * w) / tot
+        o.extent_m = (o.extent_m * o._weight + d.extent_m * w) / tot
+        o._weight = tot
+        o._emb_sum = (o._emb_sum if o._emb_sum is not None else 0.0) + d.embedding * d.score
+        o.embedding = _unit(o._emb_sum)
+        o.score = (o.score * o.n_observations + d.score) / (o.n_observations + 1)
+        o.n_observations += 1
+        o.last_seen_ns = max(o.last_seen_ns, stamp_ns)
+        o.label_scores[d.label] = o.label_scores.get(d.label, 0.0) + d.score
+        o.label = max(o.label_scores.items(), key=lambda kv: kv[1])[0]
+
+    def merge_duplicates(self) -> int:
+        """Merge instance pairs that are close and similar; returns how many were merged."""
+        c = self.cfg
+        merged = 0
+        changed = True
+        while changed and len(self.instances) > 1:
+            changed = False
+            pos = np.array([o.position_m for o in self.instances])
+            emb = np.array([o.embedding for o in self.instances])
+            d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+            s = emb @ emb.T
+            ext = np.array([o.extent_m for o in self.instances])
+            reach = np.maximum(
+                c.merge_distance_m, 0.25 * (ext[:, None, :2] + ext[None, :, :2]).max(2)
+            )
+            cand = (d <= reach) & (s >= c.merge_similarity)
+            np.fill_diagonal(cand, False)
+            if not cand.any():
+                break
+            i, j = np.argwhere(cand)[0]
+            a, b = self.instances[i], self.instances[j]
+            if b.n_observations > a.n_observations:
+                a, b = b, a
+            tot = a._weight + b._weight
+            a.position_m = (a.position_m * a._weight + b.position_m * b._weight) / tot
+            a.extent_m = np.maximum(a.extent_m, b.extent_m)
+            a._emb_sum = (a._emb_sum if a._emb_sum is not None else 0.0) + (
+                b._emb_sum if b._emb_sum is not None else 0.0
+            )
+            a.embedding = _unit(a._emb_sum)
+            n = a.n_observations + b.n_observations
+            a.score = (a.score * a.n_observations + b.score * b.n_observations) / n
+            a.n_observations = n
+            a.last_seen_ns = max(a.last_seen_ns, b.last_seen_ns)
+            for k, v in b.label_scores.items():
+                a.label_scores[k] = a.label_scores.get(k, 0.0) + v
+            a.label = max(a.label_scores.items(), key=lambda kv: kv[1])[0]
+            a._weight = tot
+            self.instances = [o for o in self.instances if o is not b]
+            merged += 1
+            changed = True
+        return merged

@@ -1,0 +1,341 @@
+"""LiDAR-to-camera projection: take per-point free space and object labels from images.
+
+The mapper receives registered LiDAR points in the ``map`` frame and, at camera rate, a
+free-space probability image and an object label / instance image. To fuse them, every point is
+projected into the camera that took the image: ``[u v 1]^T d = K T_cam<-map p`` where
+``T_cam<-map = T_camera_optical<-base_link (from /tf_static) @ inv(T_map<-base_link(t_image))``
+and the pose is interpolated at the image stamp from an odometry buffer. Points behind the camera,
+outside the image, or hidden behind a nearer surface keep their geometry only (masked).
+
+Everything here is a pure function of arrays; no clock reads, no messages.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial.transform import Rotation, Slerp
+
+from stack.config import Section
+
+__all__ = [
+    "CameraModel",
+    "PointSemantics",
+    "PoseBuffer",
+    "PoseBufferConfig",
+    "Projection",
+    "ProjectionConfig",
+    "decompose_projection",
+    "invert_se3",
+    "label_points",
+    "overlay_depth",
+    "project_points",
+    "sample_image",
+]
+
+log = logging.getLogger(__name__)
+
+
+class ProjectionConfig(Section):
+    """How points are projected into the camera and which of them may take a label."""
+
+    min_depth_m: float = Field(0.3, gt=0)
+    max_depth_m: float = Field(80.0, gt=0)
+    # Occlusion test: a point is labelled only if it is within this distance of the nearest
+    # projected point in its block of pixels (LiDAR and camera see from different places).
+    occlusion_check: bool = True
+    occlusion_block_px: int = Field(8, ge=1)
+    occlusion_tolerance_m: float = Field(0.5, gt=0)
+    occlusion_relative_tolerance: float = Field(0.05, ge=0)
+
+
+class PoseBufferConfig(Section):
+    """Odometry ring buffer used to time-align poses with image and scan stamps."""
+
+    capacity: int = Field(400, ge=2)
+    # How far outside the buffered stamps a query may be answered by the nearest pose.
+    max_extrapolation_ns: int = Field(20_000_000, ge=0)
+    # Odometry older than this (relative to the newest input stamp) is stale: freeze the map.
+    stale_after_ns: int = Field(250_000_000, gt=0)
+
+
+def invert_se3(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform, without a general matrix inverse."""
+    R = T[:3, :3]
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split a 3x4 (or 4x4) projection ``P = K [I | t]`` into ``K`` (3x3) and the 4x4 ``[I | t]``.
+
+    KITTI-style rectified projection matrices carry the stereo baseline in their last column;
+    ``t = K^-1 P[:, 3]`` moves points from the rectified reference camera into this camera.
+    """
+    P = np.asarray(P, dtype=np.float64)[:3, :4]
+    K = P[:, :3].copy()
+    t = np.linalg.solve(K, P[:, 3])
+    T = np.eye(4)
+    T[:3, 3] = t
+    return K, T
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole camera: intrinsics from CameraInfo, extrinsics from /tf_static.
+
+    ``T_cam_base`` maps base_link coordinates into the camera_optical frame
+    (z forward, x right, y down).
+    """
+
+    K: np.ndarray
+    width: int
+    height: int
+    T_cam_base: np.ndarray
+
+    @staticmethod
+    def from_camera_info(
+        k: np.ndarray, width: int, height: int, T_cam_base: np.ndarray
+    ) -> CameraModel:
+        """Build from the 9 row-major floats of ``sensor_msgs/CameraInfo.k``."""
+        K = np.asarray(k, dtype=np.float64).reshape(3, 3)
+        return CameraModel(K, int(width), int(height), np.asarray(T_cam_base, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Per-point pixel coordinates (u right, v down), depth (m), and an in-image mask."""
+
+    uv: np.ndarray  # (N, 2) float64
+    depth_m: np.ndarray  # (N,) float64
+    valid: np.ndarray  # (N,) bool: in front of the camera, inside the image, not occluded
+
+    @property
+    def pixels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Integer (row, col) of the valid points, for indexing images."""
+        uv = self.uv[self.valid]
+        return (
+            np.floor(uv[:, 1]).astype(np.intp),
+            np.floor(uv[:, 0]).astype(np.intp),
+        )
+
+
+@dataclass(frozen=True)
+class PointSemantics:
+    """What the camera says about each point; masked points carry NaN / -1 / 0."""
+
+    free_prob: np.ndarray  # (N,) float32 in [0, 1], NaN where not seen by the camera
+    label: np.ndarray  # (N,) int32 class id, -1 where not seen
+    instance: np.ndarray  # (N,) int32 instance id, 0 = none or not seen
+    projection: Projection
+
+
+def project_points(
+    points: np.ndarray,
+    K: np.ndarray,
+    T_cam_src: np.ndarray,
+    width: int,
+    height: int,
+    cfg: ProjectionConfig | None = None,
+) -> Projection:
+    """Project (N, 3) points given in frame ``src`` into the image.
+
+    ``valid`` is False for points behind the camera (or nearer than ``min_depth_m``), farther
+    than ``max_depth_m``, outside ``[0, width) x [0, height)``, and, when enabled, occluded.
+    """
+    cfg = cfg or ProjectionConfig()
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    Pc = pts @ T_cam_src[:3, :3].T + T_cam_src[:3, 3]
+    depth = Pc[:, 2]
+    front = (depth > cfg.min_depth_m) & (depth < cfg.max_depth_m)
+    uvw = Pc @ np.asarray(K, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :2] / np.where(front, depth, 1.0)[:, None]
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    valid = inside
+    if cfg.occlusion_check and np.count_nonzero(inside) > 1:
+        valid = inside & _visible(uv, depth, inside, width, cfg)
+    return Projection(uv=uv, depth_m=depth, valid=valid)
+
+
+def _visible(
+    uv: np.ndarray, depth: np.ndarray, inside: np.ndarray, width: int, cfg: ProjectionConfig
+) -> np.ndarray:
+    """Coarse z-buffer: keep points near the nearest depth in their pixel block."""
+    idx = np.flatnonzero(inside)
+    b = cfg.occlusion_block_px
+    bw = width // b + 1
+    key = (uv[idx, 1] // b).astype(np.int64) * bw + (uv[idx, 0] // b).astype(np.int64)
+    uniq, inv = np.unique(key, return_inverse=True)
+    zmin = np.full(uniq.size, np.inf)
+    np.minimum.at(zmin, inv, depth[idx])
+    d = depth[idx]
+    ok = d <= zmin[inv] + cfg.occlusion_tolerance_m + cfg.occlusion_relative_tolerance * d
+    out = np.zeros(depth.shape, dtype=bool)
+    out[idx[ok]] = True
+    return out
+
+
+def sample_image(proj: Projection, image: np.ndarray, fill: float | int) -> np.ndarray:
+    """Nearest-pixel values of ``image`` (H, W) at the projected points; ``fill`` where masked."""
+    out = np.full(proj.valid.shape, fill, dtype=np.result_type(image.dtype, np.asarray(fill)))
+    if np.any(proj.valid):
+        rows, cols = proj.pixels
+        rows = np.clip(rows, 0, image.shape[0] - 1)
+        cols = np.clip(cols, 0, image.shape[1] - 1)
+        out[proj.valid] = image[rows, cols]
+    return out
+
+
+def label_points(
+    points_map: np.ndarray,
+    camera: CameraModel,
+    T_map_base: np.ndarray,
+    free_prob_image: np.ndarray | None = None,
+    label_image: np.ndarray | None = None,
+    instance_image: np.ndarray | None = None,
+    cfg: ProjectionConfig | None = None,
+) -> PointSemantics:
+    """Project map-frame points into the camera at pose ``T_map_base`` and sample the images.
+
+    Images may be at a lower resolution than the CameraInfo (a network output); pixel
+    coordinates are scaled to each image's own size.
+    """
+    T_cam_map = camera.T_cam_base @ invert_se3(np.asarray(T_map_base, dtype=np.float64))
+    proj = project_points(points_map, camera.K, T_cam_map, camera.width, camera.height, cfg)
+    n = proj.valid.shape[0]
+    free = np.full(n, np.nan, dtype=np.float32)
+    label = np.full(n, -1, dtype=np.int32)
+    inst = np.zeros(n, dtype=np.int32)
+    if free_prob_image is not None:
+        free = _sample_scaled(proj, free_prob_image, camera, np.nan).astype(np.float32)
+    if label_image is not None:
+        label = _sample_scaled(proj, label_image, camera, -1).astype(np.int32)
+    if instance_image is not None:
+        inst = _sample_scaled(proj, instance_image, camera, 0).astype(np.int32)
+    return PointSemantics(free_prob=free, label=label, instance=inst, projection=proj)
+
+
+def _sample_scaled(
+    proj: Projection, image: np.ndarray, camera: CameraModel, fill: float | int
+) -> np.ndarray:
+    h, w = image.shape[:2]
+    if (h, w) == (camera.height, camera.width):
+        return sample_image(proj, image, fill)
+    scale = np.array([w / camera.width, h / camera.height])
+    scaled = Projection(uv=proj.uv * scale, depth_m=proj.depth_m, valid=proj.valid)
+    return sample_image(scaled, image, fill)
+
+
+class PoseBuffer:
+    """Ring buffer of stamped poses ``T_map<-base_link`` with SE(3) interpolation.
+
+    Rotation is interpolated by slerp and translation linearly between the two poses that
+    bracket the query stamp. Queries slightly outside the buffered span (by at most
+    ``max_extrapolation_ns``) get the nearest pose; beyond that the answer is ``None`` so the
+    caller can mark its input stale instead of guessing.
+    """
+
+    def __init__(self, cfg: PoseBufferConfig | None = None) -> None:
+        self.cfg = cfg or PoseBufferConfig()
+        n = self.cfg.capacity
+        self._stamps = np.zeros(n, dtype=np.int64)
+        self._quat = np.zeros((n, 4))
+        self._trans = np.zeros((n, 3))
+        self._size = 0
+        self._head = 0  # next write position
+
+    def __len__(self) -> int:
+        return self._size
+
+    def push(self, stamp_ns: int, T_map_base: np.ndarray) -> bool:
+        """Add a pose; out-of-order stamps (older than the newest) are dropped, returns False."""
+        if self._size and stamp_ns <= self.latest_stamp_ns:
+            return False
+        T = np.asarray(T_map_base, dtype=np.float64)
+        i = self._head
+        self._stamps[i] = stamp_ns
+        self._quat[i] = Rotation.from_matrix(T[:3, :3]).as_quat()
+        self._trans[i] = T[:3, 3]
+        self._head = (i + 1) % self.cfg.capacity
+        self._size = min(self._size + 1, self.cfg.capacity)
+        return True
+
+    @property
+    def latest_stamp_ns(self) -> int:
+        """Stamp of the newest pose (0 when empty)."""
+        if not self._size:
+            return 0
+        return int(self._stamps[(self._head - 1) % self.cfg.capacity])
+
+    def is_stale(self, now_ns: int) -> bool:
+        """True when there is no pose newer than ``now_ns - stale_after_ns``."""
+        return not self._size or now_ns - self.latest_stamp_ns > self.cfg.stale_after_ns
+
+    def _ordered(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n, cap = self._size, self.cfg.capacity
+        idx = (np.arange(n) + (self._head - n)) % cap
+        return self._stamps[idx], self._quat[idx], self._trans[idx]
+
+    def interpolate(self, stamp_ns: int) -> np.ndarray | None:
+        """The pose at ``stamp_ns`` (4x4), or ``None`` when the buffer cannot answer."""
+        if not self._size:
+            return None
+        stamps, quat, trans = self._ordered()
+        tol = self.cfg.max_extrapolation_ns
+        if stamp_ns <= stamps[0]:
+            return _pose(quat[0], trans[0]) if stamps[0] - stamp_ns <= tol else None
+        if stamp_ns >= stamps[-1]:
+            return _pose(quat[-1], trans[-1]) if stamp_ns - stamps[-1] <= tol else None
+        j = int(np.searchsorted(stamps, stamp_ns, side="right"))
+        t0, t1 = stamps[j - 1], stamps[j]
+        a = float(stamp_ns - t0) / float(t1 - t0)
+        slerp = Slerp([0.0, 1.0], Rotation.from_quat(quat[j - 1 : j + 1]))
+        T = np.eye(4)
+        T[:3, :3] = slerp([a]).as_matrix()[0]
+        T[:3, 3] = (1.0 - a) * trans[j - 1] + a * trans[j]
+        return T
+
+
+def _pose(q: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def overlay_depth(
+    image: np.ndarray,
+    proj: Projection,
+    max_depth_m: float = 40.0,
+    radius_px: int = 1,
+) -> np.ndarray:
+    """RGB uint8 copy of ``image`` with the valid projected points drawn coloured by depth.
+
+    Near points are red, far points blue (a simple linear ramp through green), nearer points
+    drawn last so they stay on top. For checking calibration by eye.
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    out = img[..., :3].astype(np.uint8).copy()
+    if not np.any(proj.valid):
+        return out
+    rows, cols = proj.pixels
+    t = np.clip(proj.depth_m[proj.valid] / max_depth_m, 0.0, 1.0)
+    colour = np.stack([255 * (1 - t), 255 * (1 - np.abs(2 * t - 1)), 255 * t], axis=1).astype(
+        np.uint8
+    )
+    order = np.argsort(-t)
+    h, w = out.shape[:2]
+    for dr in range(-radius_px + 1, radius_px):
+        for dc in range(-radius_px + 1, radius_px):
+            r = np.clip(rows[order] + dr, 0, h - 1)
+            c = np.clip(cols[order] + dc, 0, w - 1)
+            out[r, c] = colour[order]
+    return out

@@ -1,0 +1,596 @@
+"""2.5D traversability grid: LiDAR geometry fused with camera free space, curbs and cost.
+
+The mapper accumulates registered LiDAR points (``map`` frame) into a grid of square cells
+(0.1 m by default). Per cell it keeps running statistics: point weight, mean and variance of z,
+the top surface, the number of scans that hit it, free-space log-odds (from the projected
+free-space probability of each point), semantic curb log-odds (from points labelled curb) and a
+decaying dynamic layer (points that belong to tracked agents, which stay out of the static
+statistics).
+
+Memory stays bounded: statistics live in fixed-size tiles. A dense window of tiles around the
+robot takes the updates (vectorised, no Python loop over points); when the robot nears its edge
+the window is written back to a sparse tile store (the persistent global map) and re-centred.
+
+From the statistics the derived layers of ``GridLayers`` are computed for a local square around
+the robot (or for the whole global map): elevation, step height, slope, roughness, curbs from
+geometry (a 5-25 cm step over one or two cells), from semantics (curb labels, or a thin non-free
+strip between free areas) and fused, a cost in [0, 1] (1 = untraversable, NaN = unknown) and
+the signed distance to the nearest untraversable cell.
+
+Two input failures are first-class: without free-space input the grid maps from geometry only
+and says so (``UpdateResult.geometry_only``); with stale odometry the caller passes
+``odometry_stale=True`` and the grid is frozen (``UpdateResult.frozen``), nothing is integrated.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy import ndimage
+
+from stack.config import Section
+
+__all__ = [
+    "CurbMode",
+    "GridLayers",
+    "TraversabilityConfig",
+    "TraversabilityMapper",
+    "UpdateResult",
+    "compute_layers",
+    "signed_distance",
+]
+
+log = logging.getLogger(__name__)
+
+CurbMode = Literal["geometry", "semantics", "fused"]
+
+# Accumulator channels (one float32 plane each).
+_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _DYN, _NSEM = range(9)
+_NCH = 9
+
+
+class TraversabilityConfig(Section):
+    """Grid geometry, fusion gains and the thresholds that turn layers into cost."""
+
+    resolution_m: float = Field(0.1, gt=0)
+    tile_cells: int = Field(64, ge=8)
+    window_tiles: int = Field(6, ge=3)
+    local_size_m: float = Field(20.0, gt=0)
+    max_range_m: float = Field(18.0, gt=0)
+    max_height_above_robot_m: float = Field(2.0, gt=0)
+    min_height_below_robot_m: float = Field(3.0, gt=0)
+    # Running statistics forget: the point weight of a cell saturates here (exponential memory).
+    max_point_weight: float = Field(60.0, gt=1)
+    top_surface_gain: float = Field(0.3, gt=0, le=1)
+    # Curbs from geometry.
+    curb_min_step_m: float = Field(0.05, gt=0)
+    curb_max_step_m: float = Field(0.25, gt=0)
+    curb_step_softness_m: float = Field(0.03, gt=0)
+    geometry_confidence_points: float = Field(10.0, gt=0)
+    shadow_cells: int = Field(6, ge=0)
+    rough_confidence_m: float = Field(0.05, gt=0)
+    geometry_logodds: float = Field(4.0, gt=0)
+    # Curbs and free space from semantics.
+    free_gain: float = Field(0.5, gt=0)
+    free_logodds_max: float = Field(4.0, gt=0)
+    nonfree_logodds: float = Field(1.0, gt=0)
+    fused_nonfree_logodds: float = Field(0.7, gt=0)
+    curb_gain: float = Field(1.0, gt=0)
+    curb_logodds_max: float = Field(3.0, gt=0)
+    curb_prior_logodds: float = Field(1.2, ge=0)
+    strip_cells: int = Field(2, ge=1)
+    strip_logodds: float = Field(1.5, ge=0)
+    # Dynamic layer.
+    dynamic_decay: float = Field(0.9, gt=0, le=1)
+    # Cost.
+    max_slope_rad: float = Field(0.35, gt=0)
+    max_roughness_m: float = Field(0.08, gt=0)
+    step_weight: float = Field(0.4, ge=0)
+    slope_weight: float = Field(0.2, ge=0)
+    roughness_weight: float = Field(0.1, ge=0)
+    free_weight: float = Field(0.2, ge=0)
+    dynamic_weight: float = Field(0.1, ge=0)
+    unknown_is_untraversable: bool = False
+    max_distance_m: float = Field(5.0, gt=0)
+    curb_mode: CurbMode = "fused"
+
+
+@dataclass
+class GridLayers:
+    """Layers of a square grid, each a 2-D array indexed ``[iy, ix]``.
+
+    ``origin_xy_m`` is the world (x, y) of the corner of cell ``[0, 0]``; cell ``[iy, ix]``
+    covers ``origin + res * [ix, iy] .. origin + res * [ix + 1, iy + 1]``. Unknown cells hold
+    NaN (float layers) or 0 (counts). ``curb`` and ``cost`` follow ``mode``; the geometric and
+    semantic curb layers are kept beside them for evaluation and display.
+    """
+
+    resolution_m: float
+    origin_xy_m: np.ndarray
+    elevation_m: np.ndarray
+    step_height_m: np.ndarray
+    slope_rad: np.ndarray
+    roughness_m: np.ndarray
+    free_space_logodds: np.ndarray
+    observations: np.ndarray
+    dynamic: np.ndarray
+    curb: np.ndarray
+    cost: np.ndarray
+    signed_distance_m: np.ndarray
+    curb_geometry: np.ndarray | None = None
+    curb_semantics: np.ndarray | None = None
+    mode: CurbMode = "fused"
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols) = (ny, nx)."""
+        return self.elevation_m.shape  # type: ignore[return-value]
+
+    def cell_of(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(iy, ix) integer cell indices of world points (may be outside the grid)."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        ij = np.floor((xy[:, :2] - self.origin_xy_m) / self.resolution_m).astype(np.int64)
+        return ij[:, 1], ij[:, 0]
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """World x (cols) and y (rows) of cell centres, as 1-D arrays."""
+        ny, nx = self.shape
+        r = self.resolution_m
+        return (
+            self.origin_xy_m[0] + r * (np.arange(nx) + 0.5),
+            self.origin_xy_m[1] + r * (np.arange(ny) + 0.5),
+        )
+
+    def traversable(self) -> np.ndarray:
+        """Known cells with cost below 1."""
+        return np.isfinite(self.cost) & (self.cost < 1.0)
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What one update did, for the node's diagnostics."""
+
+    integrated: bool
+    frozen: bool
+    geometry_only: bool
+    points_used: int
+    points_dynamic: int
+    window_moved: bool
+
+
+def signed_distance(untraversable: np.ndarray, resolution_m: float, clip_m: float) -> np.ndarray:
+    """Signed distance (m) from each cell centre to the traversable/untraversable boundary.
+
+    Positive in traversable cells (distance to the nearest untraversable cell centre minus half a
+    cell, so the zero level lies on the shared cell edge), negative inside untraversable cells.
+    Clipped to ``[-clip_m, clip_m]``; a grid without untraversable cells is ``clip_m``
+    everywhere.
+    """
+    occ = np.asarray(untraversable, dtype=bool)
+    half = 0.5 * resolution_m
+    out = np.full(occ.shape, clip_m, dtype=np.float32)
+    if occ.any():
+        d_out = ndimage.distance_transform_edt(~occ) * resolution_m - half
+        out[~occ] = d_out[~occ]
+    if (~occ).any() and occ.any():
+        d_in = ndimage.distance_transform_edt(occ) * resolution_m - half
+        out[occ] = -d_in[occ]
+    elif occ.all():
+        out[:] = -clip_m
+    return np.clip(out, -clip_m, clip_m).astype(np.float32)
+
+
+def _max3(a: np.ndarray) -> np.ndarray:
+    return ndimage.maximum_filter(a, size=3, mode="nearest")
+
+
+def _min3(a: np.ndarray) -> np.ndarray:
+    return ndimage.minimum_filter(a, size=3, mode="nearest")
+
+
+def compute_layers(
+    acc: np.ndarray,
+    origin_xy_m: np.ndarray,
+    cfg: TraversabilityConfig,
+    mode: CurbMode | None = None,
+) -> GridLayers:
+    """Derived layers from accumulator planes ``acc`` (9, ny, nx); a pure function."""
+    mode = mode or cfg.curb_mode
+    res = cfg.resolution_m
+    w = acc[_W]
+    geo = w > 0
+    sem = acc[_NSEM] > 0
+    nan = np.float32(np.nan)
+    elev = np.where(geo, acc[_MEAN], nan)
+    rough = np.where(geo, np.sqrt(np.maximum(acc[_VAR], 0.0)), nan)
+
+    # Step: largest height difference to a known cell within one (3x3) and two (5x5) cells;
+    # unknown cells take part as -inf / +inf so they never make a step.
+    e0 = np.where(geo, acc[_MEAN], np.float32(0.0))
+    inf = np.float32(np.inf)
+    hi3 = _max3(np.where(geo, e0, -inf))
+    lo3 = _min3(np.where(geo, e0, inf))
+    hi5 = _max3(hi3)
+    lo5 = _min3(lo3)
+    step3 = np.where(geo, np.maximum(hi3 - e0, e0 - lo3), nan)
+    step5 = np.where(geo, np.maximum(hi5 - e0, e0 - lo5), nan)
+
+    # Slope: Sobel plane fit over 3x3; unknown neighbours take the mean of their known
+    # neighbours (every neighbour of a known cell has at least one).
+    nb = ndimage.uniform_filter(geo.astype(np.float32), size=3)
+    mean_nb = ndimage.uniform_filter(e0, size=3) / np.maximum(nb, 1e-6)
+    fill = np.where(geo, e0, mean_nb)
+    gx = ndimage.sobel(fill, axis=1, mode="nearest") / np.float32(8.0 * res)
+    gy = ndimage.sobel(fill, axis=0, mode="nearest") / np.float32(8.0 * res)
+    slope = np.where(geo, np.arctan(np.hypot(gx, gy)), nan)
+
+    # Geometric curb: a 5-25 cm step over one or two cells, not beside a taller obstacle.
+    # Seen from the upper side, a curb hides the ground behind it: a known cell on the edge of an
+    # unobserved shadow that drops by a curb height to the known ground beyond it is a step too.
+    cmin, cmax = cfg.curb_min_step_m, cfg.curb_max_step_m
+    with np.errstate(invalid="ignore"):
+        s = np.where(geo, step5, 0.0)
+        s3 = np.where(geo, step3, 0.0)
+        in_band = s3 >= 0.5 * cmin
+        r = cfg.shadow_cells
+        if r > 2:
+            lo_ext = ndimage.minimum_filter(lo5, size=2 * r - 3, mode="nearest")
+            gap = ndimage.uniform_filter(1.0 - nb, size=3) > 0.3
+            flat_top = (hi5 - e0 < 0.5 * cmin) & (e0 - lo5 < 0.5 * cmin)
+            dense_top = nb >= 0.45  # near the sensor, not a sparse far cell
+            drop = np.where(geo & gap & flat_top & dense_top, e0 - lo_ext, 0.0)
+            shadow = (drop >= cmin) & (drop <= cmax) & (s < cmin)
+            s = np.where(shadow, drop, s)
+            in_band |= shadow
+        # Rough surfaces (grass, gravel) give weaker geometric evidence than a clean step.
+        rmin = ndimage.minimum_filter(np.where(geo, rough, np.inf), size=3)
+        conf_r = np.clip((cfg.rough_confidence_m - rmin) / cfg.rough_confidence_m * 2, 0.25, 1.0)
+        curb_geo = geo & in_band & (s >= cmin) & (s <= cmax)
+        # Geometric evidence (log-odds) for fusion, scaled by how well the cell is observed.
+        g = np.clip((s - cmin) / cfg.curb_step_softness_m, -1.0, 1.0)
+        g = np.where(s > cmax, -1.0, g)
+        # No step of half a curb to a direct neighbour: clear evidence of flat ground.
+        g = np.where(in_band, g, -1.0)
+        conf_pos = np.clip(w / cfg.geometry_confidence_points, 0.2, 1.0) * conf_r
+        conf_neg = np.clip(3.0 * w / cfg.geometry_confidence_points, 0.5, 1.0)
+        conf = np.where(g > 0, conf_pos, conf_neg)
+        lg = np.where(geo, cfg.geometry_logodds * g * conf, 0.0)
+
+    # Semantic curb: curb labels, or a thin non-free strip between free areas.
+    free_lo = np.where(sem, acc[_FREE], np.nan).astype(np.float32)
+    curb_lo = np.where(sem, acc[_CURB], 0.0)
+    free = sem & (acc[_FREE] > cfg.nonfree_logodds)
+    nonfree = sem & (acc[_FREE] < -cfg.nonfree_logodds)
+    k = 2 * cfg.strip_cells + 1
+    strip = nonfree & (acc[_CURB] == 0.0)  # only where no curb labels were given
+    if strip.any():
+        strip &= ndimage.binary_closing(free, structure=np.ones((k, k), bool))
+    ls = curb_lo + np.where(strip, cfg.strip_logodds + 1e-3, 0.0)
+    curb_sem = sem & (ls > cfg.curb_prior_logodds)
+    curb_fused = (geo | sem) & (lg + ls > cfg.curb_prior_logodds * sem)
+    curb = {"geometry": curb_geo, "semantics": curb_sem, "fused": curb_fused}[mode]
+
+    # Cost.
+    dyn = acc[_DYN].astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        soft = np.zeros(w.shape, dtype=np.float32)
+        lethal = curb.copy()
+        if mode != "semantics":
+            st = np.where(geo, step3, 0.0)
+            sl = np.where(geo, slope, 0.0)
+            ro = np.where(geo, rough, 0.0)
+            soft += cfg.step_weight * np.clip(st / cmax, 0, 1)
+            soft += cfg.slope_weight * np.clip(sl / cfg.max_slope_rad, 0, 1)
+            soft += cfg.roughness_weight * np.clip(ro / cfg.max_roughness_m, 0, 1)
+            lethal |= geo & ((st > cmax) | (sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
+        if mode != "geometry":
+            p_free = 1.0 / (1.0 + np.exp(-np.where(sem, acc[_FREE], 0.0)))
+            soft += cfg.free_weight * np.where(sem, 1.0 - p_free, 0.0)
+            if mode == "semantics":
+                lethal |= nonfree
+            else:
+                # Fused: an isolated non-free cell over known geometry is likely a label flip;
+                # non-free regions (grass, beds) are walls. Smooth over 3x3 known cells.
+                fl = np.where(sem, acc[_FREE], 0.0)
+                nb = ndimage.uniform_filter(sem.astype(np.float32), size=3)
+                smooth = ndimage.uniform_filter(fl, size=3) / np.maximum(nb, 1e-6)
+                region = sem & (smooth < -cfg.fused_nonfree_logodds) & (acc[_FREE] < 0)
+                lethal |= region | (nonfree & ~geo)
+        soft += cfg.dynamic_weight * dyn
+        known = geo if mode == "geometry" else (sem if mode == "semantics" else geo | sem)
+        cost = np.where(lethal, 1.0, np.minimum(soft, 0.99))
+        cost = np.where(known, cost, np.nan).astype(np.float32)
+    untrav = cost >= 1.0
+    if cfg.unknown_is_untraversable:
+        untrav |= ~known
+    sd = signed_distance(untrav, res, cfg.max_distance_m)
+
+    return GridLayers(
+        resolution_m=res,
+        origin_xy_m=np.asarray(origin_xy_m, dtype=np.float64).copy(),
+        elevation_m=elev,
+        step_height_m=step5.astype(np.float32),
+        slope_rad=slope,
+        roughness_m=rough,
+        free_space_logodds=free_lo,
+        observations=acc[_NFR].astype(np.int32),
+        dynamic=dyn,
+        curb=curb,
+        cost=cost,
+        signed_distance_m=sd,
+        curb_geometry=curb_geo,
+        curb_semantics=curb_sem,
+        mode=mode,
+    )
+
+
+class TraversabilityMapper:
+    """Rolling dense window of tiles plus a sparse persistent tile store.
+
+    ``update`` integrates one scan; ``local_layers`` gives the layers around the robot;
+    ``global_layers`` the whole map; ``memory_bytes`` what the map holds.
+    """
+
+    def __init__(self, cfg: TraversabilityConfig | None = None) -> None:
+        self.cfg = cfg or TraversabilityConfig()
+        c = self.cfg
+        self._T = c.tile_cells
+        self._n = c.window_tiles * c.tile_cells
+        self._win = np.zeros((_NCH, self._n, self._n), dtype=np.float32)
+        self._tile0: tuple[int, int] | None = None  # (tx, ty) of the window's first tile
+        self._store: dict[tuple[int, int], np.ndarray] = {}
+        self._robot_xy = np.zeros(2)
+        self._cache: dict[str, GridLayers] = {}
+        self.frames_integrated = 0
+        self.frames_frozen = 0
+        self.frames_geometry_only = 0
+
+    # ------------------------------------------------------------------ window management
+    @property
+    def window_origin_xy_m(self) -> np.ndarray:
+        """World (x, y) of the dense window's corner."""
+        assert self._tile0 is not None
+        return np.array(self._tile0, dtype=np.float64) * self._T * self.cfg.resolution_m
+
+    def _robot_tile(self, xy: np.ndarray) -> tuple[int, int]:
+        t = np.floor(xy / (self._T * self.cfg.resolution_m)).astype(np.int64)
+        return int(t[0]), int(t[1])
+
+    def _recentre(self, xy: np.ndarray) -> bool:
+        """Move the window (whole tiles) so the robot's local square stays inside it."""
+        c = self.cfg
+        tx, ty = self._robot_tile(xy)
+        half = c.window_tiles // 2
+        if self._tile0 is not None:
+            o = self.window_origin_xy_m
+            ext = self._n * c.resolution_m
+            margin = max(c.local_size_m / 2.0, c.max_range_m) * 0.5
+            lo, hi = xy - o, o + ext - xy
+            if min(lo.min(), hi.min()) > margin:
+                return False
+            self._flush()
+        self._tile0 = (tx - half, ty - half)
+        T = self._T
+        self._win[:] = 0.0
+        for i in range(c.window_tiles):
+            for j in range(c.window_tiles):
+                tile = self._store.pop((self._tile0[0] + i, self._tile0[1] + j), None)
+                if tile is not None:
+                    self._win[:, j * T : (j + 1) * T, i * T : (i + 1) * T] = tile
+        return True
+
+    def _flush(self) -> None:
+        """Write the window's non-empty tiles to the store."""
+        assert self._tile0 is not None
+        T = self._T
+        for i in range(self.cfg.window_tiles):
+            for j in range(self.cfg.window_tiles):
+                block = self._win[:, j * T : (j + 1) * T, i * T : (i + 1) * T]
+                if block[_NFR].any() or block[_NSEM].any():
+                    self._store[(self._tile0[0] + i, self._tile0[1] + j)] = block.copy()
+
+    # ------------------------------------------------------------------ update
+    def update(
+        self,
+        points_map: np.ndarray,
+        T_map_base: np.ndarray,
+        free_prob: np.ndarray | None = None,
+        curb_label: np.ndarray | None = None,
+        dynamic_mask: np.ndarray | None = None,
+        odometry_stale: bool = False,
+    ) -> UpdateResult:
+        """Integrate one registered scan.
+
+        ``points_map`` (N, 3) in the map frame; ``T_map_base`` the robot pose at the scan stamp.
+        ``free_prob`` (N,) free-space probability per point, NaN where the camera did not see
+        it, or ``None`` without a camera (geometry only). ``curb_label`` (N,) bool/float: the
+        point is labelled curb (only meaningful where ``free_prob`` is finite). ``dynamic_mask``
+        (N,) bool: the point belongs to a tracked agent and goes only to the dynamic layer.
+        ``odometry_stale``: freeze, integrate nothing.
+        """
+        c = self.cfg
+        geometry_only = free_prob is None
+        if odometry_stale:
+            self.frames_frozen += 1
+            return UpdateResult(False, True, geometry_only, 0, 0, False)
+        T = np.asarray(T_map_base, dtype=np.float64)
+        xy_r = T[:2, 3]
+        self._robot_xy = xy_r.copy()
+        moved = self._recentre(xy_r)
+        self._cache.clear()
+
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        o = self.window_origin_xy_m
+        n = self._n
+        ix = np.floor((pts[:, 0] - o[0]) / c.resolution_m).astype(np.int64)
+        iy = np.floor((pts[:, 1] - o[1]) / c.resolution_m).astype(np.int64)
+        dz = pts[:, 2] - T[2, 3]
+        d2 = (pts[:, 0] - xy_r[0]) ** 2 + (pts[:, 1] - xy_r[1]) ** 2
+        keep = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n) & (d2 <= c.max_range_m**2)
+        keep &= (dz <= c.max_height_above_robot_m) & (dz >= -c.min_height_below_robot_m)
+        dyn = np.zeros(pts.shape[0], bool) if dynamic_mask is None else np.asarray(dynamic_mask)
+        key = iy * n + ix
+        win = self._win.reshape(_NCH, -1)
+        win[_DYN] *= c.dynamic_decay
+
+        kd = keep & dyn
+        if kd.any():
+            win[_DYN, np.unique(key[kd])] = 1.0
+        ks = keep & ~dyn
+        k = key[ks]
+        z = pts[ks, 2]
+        if k.size:
+            self._integrate_geometry(win, k, z)
+            if free_prob is not None:
+                fp = np.asarray(free_prob, dtype=np.float64)[ks]
+                cl = None if curb_label is None else np.asarray(curb_label, np.float64)[ks]
+                self._integrate_semantics(win, k, fp, cl)
+        self.frames_integrated += 1
+        self.frames_geometry_only += int(geometry_only)
+        return UpdateResult(True, False, geometry_only, int(k.size), int(kd.sum()), moved)
+
+    def _integrate_geometry(self, win: np.ndarray, k: np.ndarray, z: np.ndarray) -> None:
+        c = self.cfg
+        cells, inv, cnt = np.unique(k, return_inverse=True, return_counts=True)
+        cnt = cnt.astype(np.float64)
+        s = np.bincount(inv, weights=z)
+        ss = np.bincount(inv, weights=z * z)
+        top = np.full(cells.size, -np.inf)
+        np.maximum.at(top, inv, z)
+        mf = s / cnt
+        vf = np.maximum(ss / cnt - mf * mf, 0.0)
+        w0 = win[_W, cells].astype(np.float64)
+        m0 = win[_MEAN, cells].astype(np.float64)
+        v0 = win[_VAR, cells].astype(np.float64)
+        n1 = w0 + cnt
+        d = mf - m0
+        m1 = m0 + d * cnt / n1
+        v1 = (w0 * v0 + cnt * vf + w0 * cnt / n1 * d * d) / n1
+        win[_W, cells] = np.minimum(n1, c.max_point_weight)
+        win[_MEAN, cells] = m1
+        win[_VAR, cells] = v1
+        t0 = win[_TOP, cells]
+        a = c.top_surface_gain
+        win[_TOP, cells] = np.where(w0 > 0, (1 - a) * t0 + a * top, top)
+        win[_NFR, cells] += 1.0
+
+    def _integrate_semantics(
+        self, win: np.ndarray, k: np.ndarray, fp: np.ndarray, cl: np.ndarray | None
+    ) -> None:
+        c = self.cfg
+        seen = np.isfinite(fp)
+        if not seen.any():
+            return
+        k = k[seen]
+        p = np.clip(fp[seen], 0.02, 0.98)
+        cells, inv, cnt = np.unique(k, return_inverse=True, return_counts=True)
+        lo = np.bincount(inv, weights=np.log(p / (1 - p))) / cnt
+        win[_FREE, cells] = np.clip(
+            win[_FREE, cells] + c.free_gain * lo, -c.free_logodds_max, c.free_logodds_max
+        )
+        if cl is not None:
+            f = np.bincount(inv, weights=np.clip(cl[seen], 0, 1)) / cnt
+            win[_CURB, cells] = np.clip(
+                win[_CURB, cells] + c.curb_gain * (2 * f - 1),
+                -c.curb_logodds_max,
+                c.curb_logodds_max,
+            )
+        win[_NSEM, cells] += 1.0
+
+    # ------------------------------------------------------------------ queries
+    def static_surface(
+        self, points_xy: np.ndarray, pool_cells: int = 1
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per query point: static top surface z, mean z, z spread and scans observed.
+
+        Pooled over the ``(2 * pool_cells + 1)^2`` cells around the point's cell (highest top,
+        mean of the means, largest standard deviation, summed scans; NaN / 0 where unknown),
+        since a single 0.1 m cell far from the sensor is hit
+        only now and then. Used by the agent detector to tell a new object above a known
+        surface from the static world. Points outside the window are unknown.
+        """
+        n = points_xy.shape[0]
+        top = np.full(n, -np.inf)
+        msum = np.zeros(n)
+        wsum = np.zeros(n)
+        obs = np.zeros(n)
+        spread = np.zeros(n)
+        if self._tile0 is None:
+            return np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan), obs
+        o = self.window_origin_xy_m
+        ix = np.floor((points_xy[:, 0] - o[0]) / self.cfg.resolution_m).astype(np.int64)
+        iy = np.floor((points_xy[:, 1] - o[1]) / self.cfg.resolution_m).astype(np.int64)
+        r = pool_cells
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                jx, jy = ix + dx, iy + dy
+                ok = (jx >= 0) & (jx < self._n) & (jy >= 0) & (jy < self._n)
+                jx, jy = np.where(ok, jx, 0), np.where(ok, jy, 0)
+                has = ok & (self._win[_W, jy, jx] > 0)
+                top = np.where(has, np.maximum(top, self._win[_TOP, jy, jx]), top)
+                msum += np.where(has, self._win[_MEAN, jy, jx], 0.0)
+                var = np.where(has, self._win[_VAR, jy, jx], 0.0)
+                spread = np.maximum(spread, var)
+                wsum += has
+                obs += np.where(has, self._win[_NFR, jy, jx], 0.0)
+        known = wsum > 0
+        top = np.where(known, top, np.nan)
+        mean = np.where(known, msum / np.maximum(wsum, 1), np.nan)
+        std = np.where(known, np.sqrt(spread), np.nan)
+        return top, mean, std, obs
+
+    def local_layers(self, mode: CurbMode | None = None) -> GridLayers:
+        """Layers of the ``local_size_m`` square centred on the robot's latest position."""
+        mode = mode or self.cfg.curb_mode
+        if mode in self._cache:
+            return self._cache[mode]
+        c = self.cfg
+        if self._tile0 is None:
+            self._recentre(self._robot_xy)
+        m = round(c.local_size_m / c.resolution_m)
+        o = self.window_origin_xy_m
+        ci = np.floor((self._robot_xy - o) / c.resolution_m).astype(np.int64) - m // 2
+        ci = np.clip(ci, 0, self._n - m)
+        acc = np.ascontiguousarray(self._win[:, ci[1] : ci[1] + m, ci[0] : ci[0] + m])
+        layers = compute_layers(acc, o + ci * c.resolution_m, c, mode)
+        self._cache[mode] = layers
+        return layers
+
+    def global_accumulator(self) -> tuple[np.ndarray, np.ndarray]:
+        """Dense accumulator planes over the bounding box of all tiles, and its origin."""
+        T = self._T
+        tiles = dict(self._store)
+        if self._tile0 is not None:
+            for i in range(self.cfg.window_tiles):
+                for j in range(self.cfg.window_tiles):
+                    block = self._win[:, j * T : (j + 1) * T, i * T : (i + 1) * T]
+                    if block[_NFR].any() or block[_NSEM].any():
+                        tiles[(self._tile0[0] + i, self._tile0[1] + j)] = block
+        if not tiles:
+            return np.zeros((_NCH, 0, 0), np.float32), np.zeros(2)
+        keys = np.array(list(tiles))
+        t0 = keys.min(axis=0)
+        span = keys.max(axis=0) - t0 + 1
+        acc = np.zeros((_NCH, span[1] * T, span[0] * T), dtype=np.float32)
+        for (tx, ty), block in tiles.items():
+            i, j = tx - t0[0], ty - t0[1]
+            acc[:, j * T : (j + 1) * T, i * T : (i + 1) * T] = block
+        return acc, t0.astype(np.float64) * T * self.cfg.resolution_m
+
+    def global_layers(self, mode: CurbMode | None = None) -> GridLayers:
+        """Layers of the whole persistent map (dense over its bounding box; for export)."""
+        acc, origin = self.global_accumulator()
+        return compute_layers(acc, origin, self.cfg, mode)
+
+    def memory_bytes(self) -> int:
+        """Bytes held by the map: the dense window plus every stored tile."""
+        return int(self._win.nbytes + sum(t.nbytes for t in self._store.values()))
+
+    @property
+    def n_tiles(self) -> int:
+        """Tiles in the persistent store plus the window's tiles."""
+        return len(self._store) + self.cfg.window_tiles**2

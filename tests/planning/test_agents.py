@@ -1,0 +1,110 @@
+"""Moving-point detection, grid clustering and Kalman/Hungarian tracking of walkers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planning.agents import (
+    AgentCluster,
+    AgentTracker,
+    AgentTrackerConfig,
+    cluster_points,
+    moving_point_mask,
+)
+from planning.mapper_eval import SyntheticStreet, TrackFrame, evaluate_against_ground_truth
+from planning.traversability import TraversabilityMapper
+
+SENSOR = np.array([-6.0, -6.0])
+
+
+def _walker_points(c: np.ndarray, rng: np.random.Generator, n: int = 80) -> np.ndarray:
+    """Points on the half of a 0.25 m radius, 1.7 m tall cylinder that faces the sensor."""
+    toward = np.arctan2(*(SENSOR - c)[::-1])
+    a = toward + rng.uniform(-np.pi / 2, np.pi / 2, n)
+    xy = c + 0.25 * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.02, (n, 2))
+    return np.c_[xy, rng.uniform(0.2, 1.7, n)]
+
+
+def _crossing(steps: int = 60, dt: float = 0.1):
+    t = dt * np.arange(steps)
+    a = np.c_[np.zeros(steps), -3.0 + 1.2 * t]  # walks +y
+    b = np.c_[-3.0 + 1.2 * t, np.full(steps, 0.9)]  # walks +x, passes 0.64 m from a
+    return t, a, b
+
+
+def test_tracker_keeps_ids_through_a_crossing() -> None:
+    rng = np.random.default_rng(0)
+    t, a, b = _crossing()
+    tracker = AgentTracker()
+    cfg = tracker.cfg
+    est, truth = [], []
+    for k, tk in enumerate(t):
+        stamp = round(tk * 1e9)
+        pts = np.vstack([_walker_points(a[k], rng), _walker_points(b[k], rng)])
+        clusters = cluster_points(pts, np.ones(len(pts), bool), cfg)
+        agents = tracker.update(clusters, stamp)
+        truth.append(TrackFrame(stamp, np.array([1, 2]), np.vstack([a[k], b[k]])))
+        if agents:
+            est.append(
+                TrackFrame(
+                    stamp,
+                    np.array([g.id for g in agents]),
+                    np.array([g.position_m for g in agents]),
+                )
+            )
+    m = evaluate_against_ground_truth(agent_estimates=est, agent_truth=truth)["agents"]
+    assert m["id_switches"] == 0, m
+    assert m["position_error_mean_m"] < 0.25, m
+    assert m["matches"] >= 2 * (len(t) - cfg.confirm_hits) - 4, m
+    final = tracker.agents()
+    assert len(final) == 2
+    v = {g.id: g.velocity_mps for g in final}
+    speeds = sorted(np.linalg.norm(x) for x in v.values())
+    np.testing.assert_allclose(speeds, [1.2, 1.2], atol=0.2)
+
+
+def test_prediction_is_constant_velocity() -> None:
+    tracker = AgentTracker(AgentTrackerConfig(confirm_hits=2))
+    for k in range(10):
+        c = AgentCluster(np.array([0.1 * k, 0.0]), 0.3, 50, np.arange(3))
+        agents = tracker.update([c], int(k * 1e8))
+    (g,) = agents
+    assert g.prediction_m.shape == (30, 2)
+    np.testing.assert_allclose(g.velocity_mps, [1.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(g.prediction_m[-1], [0.9 + 3.0, 0.0], atol=0.2)
+    assert np.all(np.diff(g.prediction_std_m) > 0)
+
+
+def test_unmatched_far_detection_spawns_a_new_track() -> None:
+    tracker = AgentTracker(AgentTrackerConfig(confirm_hits=1))
+    tracker.update([AgentCluster(np.array([0.0, 0.0]), 0.3, 20, np.arange(2))], 0)
+    agents = tracker.update(
+        [AgentCluster(np.array([5.0, 0.0]), 0.3, 20, np.arange(2))], 100_000_000
+    )
+    assert sorted(g.id for g in agents) == [1, 2]
+
+
+def test_moving_points_against_the_static_map() -> None:
+    street = SyntheticStreet(seed=4)
+    mapper = TraversabilityMapper()
+    sensor = np.array([8.0, 1.8, 0.57])
+    pose = np.eye(4)
+    pose[:3, 3] = [8.0, 1.8, 0.12]
+    for f in range(8):  # the robot waits: the static map learns an empty sidewalk
+        mapper.update(street.scan(sensor, frame=f, max_range_m=15.0).points, pose)
+    walker = np.array([[14.0, 1.2, 0.25, 1.7]])  # beyond the -7 deg ground ring (3.7 m)
+    scan = street.scan(sensor, frame=9, max_range_m=15.0, agents=walker)
+    top, mean, std, obs = mapper.static_surface(scan.points[:, :2])
+    cfg = AgentTrackerConfig()
+    mask = moving_point_mask(scan.points, top, mean, std, obs, cfg)
+    person = scan.agent_ids == 0
+    assert person.sum() > 30
+    assert mask[person].mean() > 0.7  # the lowest 25 cm of the body count as ground
+    assert mask[~person].mean() < 0.01
+    clusters = cluster_points(scan.points, mask, cfg)
+    assert len(clusters) == 1
+    # The visible half of the body biases the centroid toward the sensor by about r/2.
+    assert np.linalg.norm(clusters[0].position_m - walker[0, :2]) < 0.25
+    # Near a confirmed track the body stays moving even where the map has not seen the cell.
+    near = moving_point_mask(scan.points, top, mean, std, np.zeros_like(obs), cfg, walker[:, :2])
+    assert near[person].mean() > 0.7 and near[~person].mean() < 0.01

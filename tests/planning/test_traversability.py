@@ -1,0 +1,233 @@
+"""2.5D grid: curbs from geometry, semantics and fused on a synthetic street; signed distance;
+geometry-only and frozen updates; bounded tiles; the ground-truth evaluator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planning.mapper_eval import (
+    SyntheticStreet,
+    evaluate_against_ground_truth,
+    street_semantics,
+)
+from planning.traversability import (
+    GridLayers,
+    TraversabilityConfig,
+    TraversabilityMapper,
+    compute_layers,
+    signed_distance,
+)
+
+ROBOT_Y = 1.8
+MODES = ("geometry", "semantics", "fused")
+
+
+def _pose(x: float, y: float, z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def _drive(street: SyntheticStreet, frames: int, noisy: bool) -> dict:
+    """Robot walks the near sidewalk along +x at 0.2 m per scan; returns layers and metrics."""
+    mapper = TraversabilityMapper()
+    for f in range(frames):
+        x = 6.0 + 0.2 * f
+        scan = street.scan(
+            np.array([x, ROBOT_Y, street.curb_height_m + 0.45]), frame=f, max_range_m=20.0
+        )
+        kw = (
+            dict(flip_prob=0.15, crossing_as_curb=True, missed_curb_x_m=(18.0, 22.0))
+            if noisy
+            else {}
+        )
+        p, c = street_semantics(
+            scan.points, scan.classes, np.array([x, ROBOT_Y]), 0.0, street, seed=f, **kw
+        )
+        mapper.update(
+            scan.points, _pose(x, ROBOT_Y, street.curb_height_m), free_prob=p, curb_label=c
+        )
+    layers = {m: mapper.local_layers(m) for m in MODES}
+    ref = layers["fused"]
+    gt = street.class_grid(ref.origin_xy_m, ref.shape, ref.resolution_m)
+    metrics = evaluate_against_ground_truth(layers, gt, ref.origin_xy_m, ref.resolution_m)
+    return {"layers": layers, "metrics": metrics["grid"], "mapper": mapper}
+
+
+@pytest.fixture(scope="module")
+def plain() -> dict:
+    return _drive(SyntheticStreet(seed=2, grass_bump_m=0.0, grass_noise_m=0.0), 60, noisy=False)
+
+
+@pytest.fixture(scope="module")
+def noisy() -> dict:
+    return _drive(SyntheticStreet(seed=1), 80, noisy=True)
+
+
+def test_geometry_curbs_on_a_plain_street(plain) -> None:
+    g = plain["metrics"]["geometry"]
+    assert g["gt_curb_cells"] > 200
+    assert g["curb_recall"] >= 0.75, g
+    assert g["curb_precision"] >= 0.55, g
+    # Where the camera saw too, clean semantics confirm every fused curb cell.
+    f = plain["metrics"]["fused"]
+    assert f["curb_precision_common"] >= 0.95, f
+    assert f["curb_f1_common"] >= g["curb_f1_common"], (f, g)
+    s = plain["metrics"]["semantics"]
+    assert s["curb_precision"] >= 0.9 and s["curb_recall"] >= 0.4, s
+
+
+def test_fused_beats_geometry_and_semantics_on_noisy_semantics(noisy) -> None:
+    m = noisy["metrics"]
+    for key in ("curb_f1_common", "traversable_iou_common"):
+        assert m["fused"][key] > m["geometry"][key], (key, m)
+        assert m["fused"][key] > m["semantics"][key], (key, m)
+    assert m["fused"]["curb_f1_common"] > 0.7, m["fused"]
+
+
+def test_lowered_crossing_is_traversable_when_fused(noisy) -> None:
+    """Semantics call the lowered kerb a curb every frame; the flat geometry overrules them."""
+    lay = noisy["layers"]
+    xc, yc = lay["fused"].cell_centers()
+    cols = (xc > 14.5) & (xc < 16.0)  # inside the crossing, away from the flares
+    rows = (yc > -0.05) & (yc < 0.15)
+    sel = np.ix_(rows, cols)
+    seen = np.isfinite(lay["semantics"].cost[sel])
+    assert seen.sum() > 5
+    assert lay["semantics"].curb[sel][seen].mean() > 0.15  # the semantic error is there
+    assert lay["fused"].curb[sel][seen].mean() <= 0.05
+    assert lay["fused"].traversable()[sel][seen].mean() > 0.8
+
+
+def test_layers_are_consistent(noisy) -> None:
+    lay: GridLayers = noisy["layers"]["fused"]
+    assert lay.shape == (200, 200)
+    known = np.isfinite(lay.elevation_m)
+    assert np.array_equal(known, lay.observations > 0)
+    assert np.all(lay.cost[np.isfinite(lay.cost)] <= 1.0)
+    assert np.all(lay.cost[np.isfinite(lay.cost)] >= 0.0)
+    # Road and sidewalk heights are where the street puts them.
+    xc, yc = lay.cell_centers()
+    road = np.ix_((yc > -5) & (yc < -2), (xc > 8) & (xc < 18))
+    walk = np.ix_((yc > 1) & (yc < 2.5), (xc > 8) & (xc < 12))
+    assert np.nanmedian(lay.elevation_m[road]) == pytest.approx(0.0, abs=0.01)
+    assert np.nanmedian(lay.elevation_m[walk]) == pytest.approx(0.12, abs=0.01)
+    assert np.all(lay.signed_distance_m[lay.cost >= 1] < 0)
+    assert np.all(lay.signed_distance_m[lay.cost < 1] > 0)
+
+
+def test_signed_distance_hand_case() -> None:
+    occ = np.zeros((5, 7), bool)
+    occ[:, 3] = True  # a wall one cell wide in the middle column
+    sd = signed_distance(occ, 0.1, 5.0)
+    np.testing.assert_allclose(sd[2], [0.25, 0.15, 0.05, -0.05, 0.05, 0.15, 0.25], atol=1e-6)
+    occ2 = np.zeros((5, 5), bool)
+    occ2[1:4, 1:4] = True
+    sd2 = signed_distance(occ2, 0.2, 5.0)
+    assert sd2[2, 2] == pytest.approx(-0.3)  # two cells in, minus half a cell
+    assert sd2[0, 0] == pytest.approx(np.sqrt(2) * 0.2 - 0.1)
+    assert np.all(signed_distance(np.zeros((3, 3), bool), 0.1, 2.0) == 2.0)
+
+
+def test_geometry_only_and_frozen_updates() -> None:
+    street = SyntheticStreet(seed=3)
+    mapper = TraversabilityMapper()
+    scan = street.scan(np.array([6.0, ROBOT_Y, 0.57]), frame=0, max_range_m=15.0)
+    r = mapper.update(scan.points, _pose(6.0, ROBOT_Y, 0.12))
+    assert r.integrated and r.geometry_only and not r.frozen
+    lay = mapper.local_layers("fused")
+    assert np.all(np.isnan(lay.free_space_logodds))
+    np.testing.assert_array_equal(lay.curb, lay.curb_geometry)
+    before = mapper.local_layers("fused").elevation_m.copy()
+    scan2 = street.scan(np.array([7.0, ROBOT_Y, 0.57]), frame=1, max_range_m=15.0)
+    r2 = mapper.update(
+        scan2.points + np.array([0.0, 0.0, 1.0]), _pose(7.0, ROBOT_Y, 0.12), odometry_stale=True
+    )
+    assert r2.frozen and not r2.integrated and mapper.frames_frozen == 1
+    np.testing.assert_array_equal(mapper.local_layers("fused").elevation_m, before)
+
+
+def test_dynamic_points_stay_out_of_static_layers() -> None:
+    mapper = TraversabilityMapper()
+    ground = np.c_[np.random.default_rng(0).uniform(-2, 2, (4000, 2)), np.zeros(4000)]
+    person = np.c_[np.full(300, 1.0), np.full(300, 0.5), np.linspace(0.1, 1.7, 300)]
+    pts = np.vstack([ground, person])
+    dyn = np.r_[np.zeros(4000, bool), np.ones(300, bool)]
+    r = mapper.update(pts, _pose(0, 0, 0), dynamic_mask=dyn)
+    assert r.points_dynamic == 300
+    lay = mapper.local_layers("geometry")
+    iy, ix = lay.cell_of(np.array([[1.0, 0.5]]))
+    assert lay.dynamic[iy[0], ix[0]] == 1.0
+    assert np.nanmax(lay.elevation_m) < 1e-6
+    assert not np.any(lay.cost[np.isfinite(lay.cost)] >= 1.0)
+
+
+def test_global_map_is_tiled_and_bounded() -> None:
+    cfg = TraversabilityConfig(tile_cells=32, window_tiles=4, local_size_m=6.0, max_range_m=5.0)
+    mapper = TraversabilityMapper(cfg)
+    rng = np.random.default_rng(1)
+    sizes = []
+    for i in range(60):
+        x = 0.5 * i
+        pts = np.c_[rng.uniform(x - 4, x + 4, 3000), rng.uniform(-3, 3, 3000), np.zeros(3000)]
+        mapper.update(pts, _pose(x, 0, 0))
+        sizes.append(mapper.memory_bytes())
+    g = mapper.global_layers("geometry")
+    x0 = g.origin_xy_m[0]
+    assert x0 <= -3.0 and x0 + g.shape[1] * g.resolution_m >= 32.0
+    # Memory grows with the area driven over (one strip of tiles), not with time.
+    tile_bytes = 9 * 32 * 32 * 4
+    assert sizes[-1] <= mapper._win.nbytes + tile_bytes * 3 * (36 // 3.2 + 2)
+    assert sizes[-1] > sizes[0]
+    xc, _ = g.cell_centers()
+    assert np.isfinite(g.elevation_m[:, (xc > -1) & (xc < 0)]).any()  # the start is remembered
+
+
+def test_compute_layers_is_a_pure_function_of_the_accumulator(plain) -> None:
+    acc, origin = plain["mapper"].global_accumulator()
+    a = compute_layers(acc, origin, TraversabilityConfig(), "fused")
+    b = compute_layers(acc.copy(), origin, TraversabilityConfig(), "fused")
+    np.testing.assert_array_equal(a.cost, b.cost)
+    np.testing.assert_array_equal(a.curb, b.curb)
+
+
+def test_evaluator_hand_case() -> None:
+    classes = np.ones((10, 10), int)  # road
+    classes[:, 5] = 3  # curb column
+    nan = np.full((10, 10), np.nan, np.float32)
+    cost = np.where(classes == 3, 1.0, 0.1).astype(np.float32)
+    curb = classes == 3
+    lay = GridLayers(
+        0.1,
+        np.zeros(2),
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        np.ones((10, 10), int),
+        np.zeros((10, 10), np.float32),
+        curb,
+        cost,
+        nan,
+    )
+    wrong = GridLayers(
+        0.1,
+        np.zeros(2),
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        np.ones((10, 10), int),
+        np.zeros((10, 10), np.float32),
+        np.roll(curb, 3, axis=1),
+        np.roll(cost, 3, axis=1),
+        nan,
+    )
+    out = evaluate_against_ground_truth({"a": lay, "b": wrong}, classes, np.zeros(2), 0.1)
+    assert out["grid"]["a"]["curb_recall"] == 1.0 and out["grid"]["a"]["curb_precision"] == 1.0
+    assert out["grid"]["a"]["traversable_iou"] == 1.0
+    assert out["grid"]["b"]["curb_recall"] == 0.0
+    assert out["grid"]["b"]["traversable_iou"] == pytest.approx(80 / 100)
