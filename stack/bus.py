@@ -233,8 +233,9 @@ class Publisher:
         reliable = spec.qos.reliability is msgs.Reliability.RELIABLE
         self._pub = bus.session.declare_publisher(
             self.key,
+            # reliable topics wait for the link rather than lose samples; best effort drops
             congestion_control=zenoh.CongestionControl.BLOCK
-            if reliable and not spec.qos.ring
+            if reliable
             else zenoh.CongestionControl.DROP,
             express=spec.qos.ring,
         )

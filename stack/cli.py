@@ -278,16 +278,46 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("-t", "--times", type=int, default=None)
     add_bus_arguments(tp)
     tp.set_defaults(func=cmd_topic_pub)
+    _register_delegated(sp)
     for register in _EXTENSIONS:
         register(sp)
     return p
 
 
-# Subcommands of other packages register here once they exist (each adds its own parser).
+# Subcommands whose implementation lives in another package: (group, command) -> "module:func".
+# They are imported only when used, so that `curbside topic ...` does not load MuJoCo or torch.
+# Each func takes its own argv (the words after the command) and returns an exit status.
+DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
+    ("sim", "export"): ("stack.drivers.sim.export:main", "export a camera dataset from a scenario"),
+}
+
 _EXTENSIONS: list[Any] = []
 
 
+def _register_delegated(sp: Any) -> None:
+    groups: dict[str, Any] = {}
+    for (group, name), (target, help_) in DELEGATED.items():
+        if group not in groups:
+            groups[group] = sp.add_parser(group, help=f"{group} commands").add_subparsers(
+                dest=f"{group}_cmd", required=True
+            )
+        c = groups[group].add_parser(name, help=help_, add_help=False)
+        c.add_argument("rest", nargs=argparse.REMAINDER)
+        c.set_defaults(func=lambda a, target=target: _delegate(target, a.rest))
+
+
+def _delegate(target: str, argv: list[str]) -> int:
+    import importlib
+
+    module, func = target.split(":")
+    return int(getattr(importlib.import_module(module), func)(argv) or 0)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if len(argv) >= 2 and (argv[0], argv[1]) in DELEGATED:
+        setup_logging("curbside")
+        return _delegate(DELEGATED[(argv[0], argv[1])][0], argv[2:])
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging("curbside", args.log_level)

@@ -216,6 +216,8 @@ class QoS:
 
 
 SENSOR_QOS = QoS(Reliability.BEST_EFFORT, Durability.VOLATILE, depth=5, ring=True)
+#: high-rate inertial data: every sample matters to the IMU preintegration, so it is reliable
+IMU_QOS = QoS(Reliability.RELIABLE, Durability.VOLATILE, depth=400, ring=True)
 STATE_QOS = QoS(Reliability.RELIABLE, Durability.VOLATILE, depth=10, ring=True)
 COMMAND_QOS = QoS(Reliability.RELIABLE, Durability.VOLATILE, depth=10, ring=False)
 LATCHED_QOS = QoS(Reliability.RELIABLE, Durability.TRANSIENT_LOCAL, depth=1, ring=True)
@@ -240,7 +242,7 @@ _T = TopicSpec
 _REGISTRY: list[TopicSpec] = [
     # drivers
     _T("/lidar/points", "sensor_msgs/msg/PointCloud2", 10.0, SENSOR_QOS),
-    _T("/imu/data", "sensor_msgs/msg/Imu", 200.0, SENSOR_QOS),
+    _T("/imu/data", "sensor_msgs/msg/Imu", 200.0, IMU_QOS),
     _T("/camera/image_raw", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
     _T("/camera/camera_info", "sensor_msgs/msg/CameraInfo", 10.0, SENSOR_QOS),
     _T("/tf_static", "tf2_msgs/msg/TFMessage", None, LATCHED_QOS),
@@ -249,10 +251,10 @@ _REGISTRY: list[TopicSpec] = [
     _T("/cmd_vel", "geometry_msgs/msg/TwistStamped", 20.0, COMMAND_QOS),
     _T("/safety/estop", "std_msgs/msg/Bool", None, COMMAND_QOS),
     # simulator ground truth
-    _T("/sim/ground_truth/odom", "nav_msgs/msg/Odometry", 50.0, STATE_QOS),
+    _T("/sim/ground_truth/odom", "nav_msgs/msg/Odometry", 20.0, STATE_QOS),
     _T("/sim/ground_truth/semantic", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
     _T("/sim/ground_truth/depth", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
-    _T("/sim/agents", "curbside_msgs/msg/TrackedAgentArray", 10.0, STATE_QOS),
+    _T("/sim/agents", "curbside_msgs/msg/TrackedAgentArray", 20.0, STATE_QOS),
     _T("/sim/events", "curbside_msgs/msg/SimEvent", None, COMMAND_QOS),
     # slam
     _T("/odom", "nav_msgs/msg/Odometry", 200.0, STATE_QOS),

@@ -29,7 +29,7 @@ from typing import Any
 
 from stack import msgs
 from stack.bus import Bus, BusConfig, Received, Subscriber, add_bus_arguments, bus_config_from_args
-from stack.config import ConfigError, Section, dump_yaml, load_section
+from stack.config import ConfigError, Section, dump_yaml, load_section, parse_section
 
 __all__ = ["Input", "Node", "Timer", "node_main"]
 
@@ -256,18 +256,14 @@ class Node:
         self._diag.publish(DiagnosticArray(header=msgs.header(stamp, ""), status=[status]))
 
     # -- running ------------------------------------------------------------------------------
-    def spin_once(self, timeout_s: float = 0.1) -> None:
-        """Run the timers that are due, then sleep until the next one (at most ``timeout_s``)."""
-        if not self.clock.started:
-            self.stop_event.wait(min(timeout_s, 0.05))
-            return
+    def run_due_timers(self) -> int:
+        """Run the timers that are due on the node clock; returns the next deadline (ns)."""
         now = self.now_ns()
         for t in self.timers:
             if t.next_ns == 0:
                 t.next_ns = now
             if now >= t.next_ns:
-                lag_ms = (now - t.next_ns) / 1e6
-                t.lags_ms.append(lag_ms)
+                t.lags_ms.append((now - t.next_ns) / 1e6)
                 with self.lock:
                     try:
                         t.fn()
@@ -278,8 +274,14 @@ class Node:
                 if t.next_ns <= now:  # fell behind by more than a period: skip, don't burst
                     t.overruns += 1
                     t.next_ns = now + t.period_ns
-        nxt = min((t.next_ns for t in self.timers), default=now + int(timeout_s * 1e9))
-        self.clock.wait_until(nxt, self.stop_event, timeout_s)
+        return min((t.next_ns for t in self.timers), default=now + 100_000_000)
+
+    def spin_once(self, timeout_s: float = 0.1) -> None:
+        """Run the timers that are due, then sleep until the next one (at most ``timeout_s``)."""
+        if not self.clock.started:
+            self.stop_event.wait(min(timeout_s, 0.05))
+            return
+        self.clock.wait_until(self.run_due_timers(), self.stop_event, timeout_s)
 
     def spin(self) -> None:
         """Run until SIGINT/SIGTERM or ``shutdown()``."""
@@ -343,8 +345,12 @@ def node_main(
     argv: list[str] | None = None,
     description: str | None = None,
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    overrides: Callable[[argparse.Namespace], dict[str, Any]] | None = None,
 ) -> int:
     """The shared ``main()``: parse flags, validate config, open the bus, spin, shut down.
+
+    ``overrides(args)`` maps command-line flags onto config keys (None = not given); they are
+    validated like the YAML.
 
     Config errors exit with status 2 and a message naming the file, key and value, before any
     session opens.
@@ -356,6 +362,9 @@ def node_main(
     setup_logging(name, args.log_level)
     try:
         cfg = load_section(section, args.params, key=name)
+        over = {k: v for k, v in (overrides(args) if overrides else {}).items() if v is not None}
+        if over:
+            cfg = parse_section(section, {**cfg.model_dump(), **over}, "command line")
         bus_cfg = bus_config_from_args(args)
     except ConfigError as exc:
         logging.getLogger(name).error("%s", exc)

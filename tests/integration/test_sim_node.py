@@ -1,0 +1,80 @@
+"""The simulator process in lockstep, driven over the bus by this test acting as the planner."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stack import msgs
+from stack.bus import Bus, BusConfig
+from stack.drivers.sim.config import load_robot
+
+pytestmark = pytest.mark.integration
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str) -> None:
+    counts = {"/lidar/points": 0, "/imu/data": 0, "/camera/image_raw": 0}
+    odom: list[np.ndarray] = []
+    diag: dict[str, str] = {}
+    lock = threading.Lock()
+    with Bus("fake_planner", BusConfig(connect=[router_endpoint])) as bus:
+        cmd = bus.publisher("/cmd_vel")
+        ticks = [0]
+
+        def on_clock(item) -> None:
+            t = msgs.stamp_to_ns(item.message.clock)
+            ticks[0] += 1
+            # every 10th command is garbage: NaN speed, then an absurd one
+            v = float("nan") if ticks[0] % 10 == 3 else (1e6 if ticks[0] % 10 == 7 else 0.5)
+            cmd.publish(msgs.from_dict("geometry_msgs/msg/TwistStamped", {
+                "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}},
+                "twist": {"linear": {"x": v}}}))
+
+        def counter(topic):
+            def cb(_item) -> None:
+                with lock:
+                    counts[topic] += 1
+            return cb
+
+        def on_odom(item) -> None:
+            od = msgs.from_odometry(item.message)
+            odom.append(np.r_[od.stamp_ns / 1e9, od.position, od.linear])
+
+        def on_diag(item) -> None:
+            for s in item.message.status:
+                if s.name == "sim":
+                    diag.update({kv.key: kv.value for kv in s.values})
+
+        bus.subscriber("/clock", on_clock)
+        for t in counts:
+            bus.subscriber(t, counter(t))
+        bus.subscriber("/sim/ground_truth/odom", on_odom)
+        bus.subscriber("/diagnostics", on_diag)
+        time.sleep(0.3)
+        proc = subprocess.run(
+            [sys.executable, "-m", "stack.cli", "run", "sim", "--scenario", "empty_street",
+             "--clock", "lockstep", "--camera-rate", "2", "--duration", "4",
+             "--connect", router_endpoint],
+            cwd=REPO, capture_output=True, text=True, timeout=240,
+        )
+        time.sleep(0.5)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    # 4 s of sim time: LiDAR 10 Hz, IMU 200 Hz, camera at the configured 2 Hz
+    assert counts["/lidar/points"] in range(38, 41), counts
+    assert counts["/imu/data"] == 800, counts
+    assert counts["/camera/image_raw"] in range(8, 9), counts
+    o = np.array(odom)
+    assert len(o) == 80
+    # the robot accelerates to 0.5 m/s (huge commands refused, not obeyed) within its limits
+    limit = load_robot().limits.max_speed_mps
+    assert np.max(np.abs(o[:, 4])) <= min(limit, 0.5 * 1.05)
+    assert o[-1, 4] == pytest.approx(0.5, abs=0.02)
+    assert float(diag["cmd refused_nonfinite"]) >= 7 and float(diag["cmd refused_huge"]) >= 7
+    assert diag["lockstep_timeouts"] == "0"
