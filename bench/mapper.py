@@ -35,7 +35,10 @@ from planning.mapper_eval import (  # noqa: E402
     evaluate_against_ground_truth,
     street_semantics,
 )
-from planning.traversability import TraversabilityMapper  # noqa: E402
+from planning.traversability import (  # noqa: E402
+    TraversabilityMapper,
+    compute_layers_reference,
+)
 
 ROBOT_Y = 1.8
 TARGET_MS = 20.0
@@ -59,7 +62,20 @@ def _frames(street: SyntheticStreet, n: int, n_returns: int, step_m: float, x0: 
     return out
 
 
-def _time(frames, street, semantics: bool, layers: bool, repeats: int = 1) -> np.ndarray:
+def _reference_layers(mapper: TraversabilityMapper) -> None:
+    """The previous implementation's layers, for the same local square as ``local_layers``."""
+    c = mapper.cfg
+    m = round(c.local_size_m / c.resolution_m)
+    o = mapper.window_origin_xy_m
+    ci = np.floor((mapper._robot_xy - o) / c.resolution_m).astype(np.int64) - m // 2
+    ci = np.clip(ci, 0, mapper._n - m)
+    acc = np.ascontiguousarray(mapper._win[:, ci[1] : ci[1] + m, ci[0] : ci[0] + m])
+    compute_layers_reference(acc, o + ci * c.resolution_m, c, "fused")
+
+
+def _time(
+    frames, street, semantics: bool, layers: bool, repeats: int = 1, reference: bool = False
+) -> np.ndarray:
     ts = []
     for _ in range(repeats):
         mapper = TraversabilityMapper()
@@ -69,7 +85,9 @@ def _time(frames, street, semantics: bool, layers: bool, repeats: int = 1) -> np
                 mapper.update(pts, _pose(x, street), free_prob=p, curb_label=c)
             else:
                 mapper.update(pts, _pose(x, street))
-            if layers:
+            if layers and reference:
+                _reference_layers(mapper)
+            elif layers:
                 mapper.local_layers("fused")
             ts.append(time.perf_counter() - t0)
     return np.asarray(ts[3:]) * 1e3  # the first scans allocate the window
@@ -84,7 +102,11 @@ def _drive_memory(street: SyntheticStreet, length_m: float, step_m: float) -> di
         scan = street.scan(sensor, n_points=20_000, frame=f, max_range_m=40.0)
         mapper.update(scan.points, _pose(x, street))
     acc, _ = mapper.global_accumulator()
+    T = mapper.cfg.tile_cells
     return {
+        "float32_tiles_bytes": int(
+            mapper._win.nbytes + len(mapper._store) * acc.shape[0] * T * T * 4
+        ),
         "memory_bytes": mapper.memory_bytes(),
         "tiles": len(mapper._store),
         "window_bytes": mapper._win.nbytes,
@@ -145,6 +167,56 @@ def save_overlay(path: str | Path) -> dict:
     return {"points": len(pts), "in_image": int(proj.valid.sum()), "max_px_error": float(err)}
 
 
+def _sim_section(args: argparse.Namespace) -> dict:
+    """Curbs, traversable IoU, agents and objects against simulator ground truth."""
+    from planning.mapper_eval import SimEvalConfig, run_sim_evaluation
+
+    out: dict = {}
+    for name in args.sim_scenarios.split(","):
+        cfg = SimEvalConfig(
+            scenario=name, duration_s=args.sim_duration_s, camera_rate_hz=args.sim_camera_hz
+        )
+        bar = tqdm(total=round(cfg.duration_s / 0.05), desc=name, file=sys.stderr, leave=False)
+        r = run_sim_evaluation(cfg, progress=lambda k, n, b=bar: b.update(1))
+        bar.close()
+        run = r["run"]
+        print(
+            f"\nSimulator ground truth: {name} (world {run['world']}, {run['sim_s']:.0f} s sim, "
+            f"{run['crowd']} pedestrians, camera {cfg.camera_rate_hz:g} Hz "
+            f"{cfg.camera_width_px}x{cfg.camera_height_px}; cells every mode observed, "
+            "curb within 1 cell)"
+        )
+        print(f"{'mode':10s} {'recall':>7s} {'precision':>9s} {'F1':>6s} {'trav IoU':>9s}")
+        for mode, m in r["grid"].items():
+            print(
+                f"{mode:10s} {m['curb_recall_common']:7.3f} {m['curb_precision_common']:9.3f} "
+                f"{m['curb_f1_common']:6.3f} {m['traversable_iou_common']:9.3f}"
+            )
+            for k in ("curb_recall", "curb_precision", "curb_f1", "traversable_iou"):
+                out[f"sim_{name}_{mode}_{k}"] = m[f"{k}_common"]
+        a = r["agents"]
+        print(
+            f"agents: position error mean {a['position_error_mean_m']:.3f} m, "
+            f"RMSE {a['position_error_rmse_m']:.3f} m, ID switches {a['id_switches']}, "
+            f"misses {a['misses']}, false positives {a['false_positives']}, "
+            f"MOTA {a['mota']:.3f} ({a['matches']} matches)"
+        )
+        out[f"sim_{name}_agent_error_mean_m"] = a["position_error_mean_m"]
+        out[f"sim_{name}_agent_id_switches"] = a["id_switches"]
+        out[f"sim_{name}_agent_mota"] = a["mota"]
+        print(f"{'object class':16s} {'n_gt':>5s} {'recall':>7s} {'error m':>8s}")
+        for label, o in sorted(r["objects"].items()):
+            print(
+                f"{label:16s} {o['n_gt']:5d} {o['recall']:7.2f} "
+                f"{o['localisation_error_mean_m']:8.3f}"
+            )
+            out[f"sim_{name}_object_{label.replace(' ', '_')}_error_m"] = o[
+                "localisation_error_mean_m"
+            ]
+        print(f"mapper update per scan in this run: {run['update_ms_p50']:.2f} ms p50")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60, help="scans in the timing run")
@@ -153,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drive-step-m", type=float, default=1.0)
     ap.add_argument("--quality-frames", type=int, default=80)
     ap.add_argument("--overlay", type=str, default=None, help="save the KITTI overlay PNG here")
+    ap.add_argument("--sim", action="store_true", help="ground-truth runs in the simulator")
+    ap.add_argument("--sim-scenarios", default="narrow_sidewalks,campus_crowd")
+    ap.add_argument("--sim-duration-s", type=float, default=30.0)
+    ap.add_argument("--sim-camera-hz", type=float, default=2.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -161,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = [
         ("update, geometry only", _time(frames, street, semantics=False, layers=False)),
         ("update, geometry + semantics", _time(frames, street, semantics=True, layers=False)),
+        (
+            "baseline: update + previous layers",
+            _time(frames, street, semantics=True, layers=True, reference=True),
+        ),
         ("update + fused local layers", _time(frames, street, semantics=True, layers=True)),
     ]
     print(f"Mapper update per scan ({args.returns} points, one core; target p50 < {TARGET_MS} ms)")
@@ -173,8 +253,10 @@ def main(argv: list[str] | None = None) -> int:
         "scans_timed": int(rows[0][1].size),
         "update_geometry_ms_p50": float(np.percentile(rows[0][1], 50)),
         "update_semantics_ms_p50": float(np.percentile(rows[1][1], 50)),
-        "update_ms_p50": float(np.percentile(rows[2][1], 50)),
-        "update_ms_p99": float(np.percentile(rows[2][1], 99)),
+        "baseline_update_ms_p50": float(np.percentile(rows[2][1], 50)),
+        "update_ms_p50": float(np.percentile(rows[3][1], 50)),
+        "update_ms_p99": float(np.percentile(rows[3][1], 99)),
+        "speedup_vs_baseline": float(np.percentile(rows[2][1], 50) / np.percentile(rows[3][1], 50)),
         "target_ms_p50": TARGET_MS,
     }
 
@@ -185,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"  of which dense window: {mem['window_bytes'] / 2**20:.1f} MiB")
     print(
+        "  baseline, the same tiles stored dense float32 (previous store): "
+        f"{mem['float32_tiles_bytes'] / 2**20:.1f} MiB"
+    )
+    print(
         "  baseline, one dense grid over the bounding box: "
         f"{mem['dense_bbox_bytes'] / 2**20:.1f} MiB"
     )
@@ -194,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             "global_map_bytes": mem["memory_bytes"],
             "global_map_tiles": mem["tiles"],
             "dense_bbox_bytes": mem["dense_bbox_bytes"],
+            "baseline_float32_tiles_bytes": mem["float32_tiles_bytes"],
+            "memory_ratio_vs_baseline": mem["float32_tiles_bytes"] / mem["memory_bytes"],
         }
     )
 
@@ -210,6 +298,9 @@ def main(argv: list[str] | None = None) -> int:
             result[f"{mode}_curb_recall"] = m["curb_recall_common"]
             result[f"{mode}_curb_precision"] = m["curb_precision_common"]
             result[f"{mode}_traversable_iou"] = m["traversable_iou_common"]
+
+    if args.sim:
+        result.update(_sim_section(args))
 
     if args.overlay:
         ov = save_overlay(args.overlay)

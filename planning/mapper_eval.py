@@ -16,27 +16,36 @@ class, so the mapper's layers can be scored cell by cell.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from pydantic import Field
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
+from planning.mapper_node import MapperConfig, free_space_from_semantic
+from planning.objects import Detection2D, label_embedding
 from planning.traversability import GridLayers
+from stack.config import Section
 
 __all__ = [
+    "SIM_OBJECT_CLASSES",
     "STREET_CLASSES",
     "STREET_CURB_IDS",
     "STREET_FREE_IDS",
     "STREET_TRAVERSABLE_IDS",
     "GroundTruthObject",
+    "SimEvalConfig",
     "StreetScan",
     "SyntheticStreet",
     "TrackFrame",
     "evaluate_against_ground_truth",
     "mid360_directions",
+    "run_sim_evaluation",
     "street_semantics",
+    "world_class_grid",
 ]
 
 log = logging.getLogger(__name__)
@@ -509,3 +518,234 @@ def street_semantics(
     p = np.where(seen, p, np.nan).astype(np.float32)
     curb = seen & np.isin(lab, STREET_CURB_IDS)
     return p, curb
+
+
+# ---------------------------------------------------------------------------- simulator
+# Classes that perception would detect as objects (ground, structure, people and sky are not).
+SIM_OBJECT_CLASSES = (
+    "door",
+    "parking barrier",
+    "safety barrier",
+    "bollard",
+    "sign",
+    "bench",
+    "tree",
+    "lamp post",
+)
+
+
+class SimEvalConfig(Section):
+    """One ground-truth run of the mapper inside the simulator core."""
+
+    scenario: str = "narrow_sidewalks"
+    duration_s: float = Field(40.0, gt=0)
+    camera_rate_hz: float = Field(2.0, gt=0)
+    camera_width_px: int = Field(160, ge=16)
+    camera_height_px: int = Field(120, ge=12)
+    min_mask_px: int = Field(12, ge=1)
+    agent_range_m: float = Field(8.0, gt=0)
+    gt_ray_height_m: float = Field(1.0, gt=0)
+    crowd_count: int | None = Field(None, ge=0, le=60)
+    mapper: MapperConfig = MapperConfig()
+
+
+def world_class_grid(
+    world: Any,
+    origin_xy_m: np.ndarray,
+    shape: tuple[int, int],
+    resolution_m: float,
+    ray_height_m: float = 1.0,
+    where: np.ndarray | None = None,
+) -> np.ndarray:
+    """Ground-truth class id per cell centre, rasterised from the world geometry.
+
+    A static copy of the world (no robot, no pedestrians) is compiled and one vertical ray per
+    cell centre is cast down from ``ray_height_m`` (above road level): the first surface below
+    it gives the class, so a curb strip is ``curb``, a building or post footprint its own class
+    (a ray that starts inside a box hits its bottom face), and canopies or lamp heads above the
+    robot do not hide the ground, as for the mapper, which drops points far above the robot.
+    Only cells where ``where`` is True are cast (the rest, and cells with no hit, are 0).
+    """
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(
+        f"<mujoco><asset>{world.asset_xml}</asset><worldbody>{world.body_xml}</worldbody></mujoco>"
+    )
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    lut = np.zeros(model.ngeom, np.int64)
+    for g in range(model.ngeom):
+        info = world.geoms.get(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "")
+        if info is not None:
+            lut[g] = info.class_id
+    out = np.zeros(shape, np.int64)
+    cells = np.argwhere(np.ones(shape, bool) if where is None else where)
+    down = np.array([0.0, 0.0, -1.0])
+    gid = np.zeros(1, np.int32)
+    pnt = np.zeros(3)
+    pnt[2] = ray_height_m
+    ox, oy = float(origin_xy_m[0]), float(origin_xy_m[1])
+    for iy, ix in cells:
+        pnt[0] = ox + resolution_m * (ix + 0.5)
+        pnt[1] = oy + resolution_m * (iy + 0.5)
+        if mujoco.mj_ray(model, data, pnt, down, None, 1, -1, gid) >= 0 and gid[0] >= 0:
+            out[iy, ix] = lut[gid[0]]
+    return out
+
+
+def _sim_detections(frame: Any, world: Any, min_px: int, cls_ids: dict[int, str]) -> tuple:
+    """Detections from the ground-truth instance image: one per visible object instance."""
+    inst = frame.instance
+    dets, seen = [], set()
+    if inst is None:
+        return dets, seen
+    ids, counts = np.unique(inst[inst > 0], return_counts=True)
+    for iid, n in zip(ids.tolist(), counts.tolist(), strict=True):
+        info = world.instances.get(int(iid))
+        if info is None or info.class_id not in cls_ids or n < min_px:
+            continue
+        label = cls_ids[info.class_id]
+        dets.append(Detection2D(inst == iid, label, 0.9, label_embedding(label)))
+        seen.add(int(iid))
+    return dets, seen
+
+
+def run_sim_evaluation(
+    cfg: SimEvalConfig | None = None, progress: Callable[[int, int], None] | None = None
+) -> dict:
+    """Run the mapper on simulator ground truth along a scenario's route and score it.
+
+    The simulator core steps in-process along the scenario's scripted route for
+    ``duration_s`` of sim time (the camera at ``camera_rate_hz`` and a low resolution:
+    rendering is the slow part). The mapper pipeline (``planning.mapper_node.MapperPipeline``,
+    the code the mapper process runs) gets the ground-truth poses, each LiDAR frame deskewed
+    with them, free space and curbs from the ground-truth semantic image projected onto the
+    points, and one detection per visible object instance (its ground-truth mask, labelled by
+    class name). Three grids are scored against ``world_class_grid`` over the cells every mode
+    observed: geometry only, semantics only and fused. Agents are scored against the crowd's
+    ground truth within ``agent_range_m`` of the robot; objects against the instances that
+    were detected at least once. ``progress(tick, ticks)`` is called per control tick.
+    """
+    from planning.mapper_node import MapperPipeline
+    from planning.projection import CameraModel, invert_se3
+    from stack.drivers.sim.classes import CURB_ID, FREE_SPACE_IDS, class_id
+    from stack.drivers.sim.config import load_robot, load_scenario
+    from stack.drivers.sim.simulator import Simulator
+
+    cfg = cfg or SimEvalConfig()
+    scenario = load_scenario(cfg.scenario)
+    if cfg.crowd_count is not None:
+        scenario = scenario.model_copy(
+            update={"crowd": scenario.crowd.model_copy(update={"count": cfg.crowd_count})}
+        )
+    robot = load_robot()
+    cam = robot.camera.model_copy(
+        update={
+            "rate_hz": cfg.camera_rate_hz,
+            "width_px": cfg.camera_width_px,
+            "height_px": cfg.camera_height_px,
+            "ground_truth": True,
+            "enabled": True,
+        }
+    )
+    robot = robot.model_copy(update={"camera": cam})
+    sim = Simulator(scenario, robot)
+    mc = cfg.mapper.model_copy(
+        update={"semantic_max_age_s": max(cfg.mapper.semantic_max_age_s, 1.0 / cfg.camera_rate_hz)}
+    )
+    pipe = MapperPipeline(mc)
+    tfs = {t.child: t for t in sim.tf_static()}
+
+    def se3(xyz: Sequence[float], q_wxyz: Sequence[float]) -> np.ndarray:
+        from stack.drivers.sim.simulator import quat_to_mat
+
+        T = np.eye(4)
+        T[:3, :3] = quat_to_mat(np.asarray(q_wxyz, float))
+        T[:3, 3] = xyz
+        return T
+
+    T_base_lidar = se3(tfs["lidar"].xyz_m, tfs["lidar"].quat_wxyz)
+    T_base_cam = se3(tfs["camera_optical"].xyz_m, tfs["camera_optical"].quat_wxyz)
+    info = sim.camera_info()
+    pipe.set_camera(
+        CameraModel.from_camera_info(
+            np.asarray(info.K), info.width, info.height, invert_se3(T_base_cam)
+        )
+    )
+    od = sim.odom()
+    pipe.add_pose(od.stamp_ns, se3(od.position_m, od.quat_wxyz))
+    cls_ids = {class_id(n): n for n in SIM_OBJECT_CLASSES}
+    seen_instances: set[int] = set()
+    est_frames: list[TrackFrame] = []
+    gt_frames: list[TrackFrame] = []
+    update_ms: list[float] = []
+    labelled = total = 0
+    ticks = round(cfg.duration_s * 1e9 / sim.control_ns)
+    for k in range(ticks):
+        tick = sim.step(sim.route_command())
+        od = tick.odom
+        pipe.add_pose(od.stamp_ns, se3(od.position_m, od.quat_wxyz))
+        for cf in tick.camera:
+            free, curb = free_space_from_semantic(cf.semantic, FREE_SPACE_IDS, CURB_ID)
+            pipe.add_free_space(cf.stamp_ns, free, curb)
+            dets, seen = _sim_detections(cf, sim.world, cfg.min_mask_px, cls_ids)
+            pipe.add_detections(cf.stamp_ns, dets)
+            seen_instances |= seen
+        for lf in tick.lidar:
+            pts = pipe.register(lf.xyz, lf.time_offset_s, lf.stamp_ns, T_base_lidar)
+            if pts is None:
+                continue
+            rep = pipe.process_scan(lf.stamp_ns, pts)
+            update_ms.append(rep.update_ms)
+            labelled += rep.points_labelled
+            total += len(pts)
+        if tick.lidar and tick.agents is not None:
+            a = tick.agents
+            near = np.linalg.norm(a.xy_m - od.position_m[:2], axis=1) <= cfg.agent_range_m
+            gt_frames.append(TrackFrame(tick.stamp_ns, a.ids[near], a.xy_m[near]))
+            ags = pipe.last_agents
+            pos = np.array(
+                [x.position_m + x.velocity_mps * (tick.stamp_ns - x.stamp_ns) * 1e-9 for x in ags]
+            ).reshape(-1, 2)
+            keep = np.linalg.norm(pos - od.position_m[:2], axis=1) <= cfg.agent_range_m + 1.0
+            ids = np.array([x.id for x in ags], np.int64)
+            est_frames.append(TrackFrame(tick.stamp_ns, ids[keep], pos[keep]))
+        if progress is not None:
+            progress(k + 1, ticks)
+    sim.close()
+
+    layers = {m: pipe.grid.global_layers(m) for m in ("geometry", "semantics", "fused")}
+    ref = layers["fused"]
+    observed = np.isfinite(ref.cost)
+    gt = world_class_grid(
+        sim.world, ref.origin_xy_m, ref.shape, ref.resolution_m, cfg.gt_ray_height_m, observed
+    )
+    gt_objects = [
+        GroundTruthObject(sim.world.instances[i].class_name, sim.world.instances[i].position_m)
+        for i in sorted(seen_instances)
+    ]
+    result = evaluate_against_ground_truth(
+        layers,
+        gt,
+        ref.origin_xy_m,
+        ref.resolution_m,
+        curb_class_ids=(CURB_ID,),
+        traversable_class_ids=tuple(sorted(FREE_SPACE_IDS)),
+        agent_estimates=est_frames,
+        agent_truth=gt_frames,
+        objects=pipe.object_instances(),
+        gt_objects=gt_objects,
+    )
+    result["run"] = {
+        "scenario": cfg.scenario,
+        "world": scenario.world,
+        "sim_s": ticks * sim.control_ns * 1e-9,
+        "scans": len(update_ms),
+        "update_ms_p50": float(np.median(update_ms)) if update_ms else float("nan"),
+        "points_labelled_fraction": labelled / total if total else 0.0,
+        "objects_fused": len(pipe.objects.instances),
+        "gt_objects_seen": len(gt_objects),
+        "crowd": int(sim.crowd.n),
+        "gt_grid": f"vertical rays over the static world from {cfg.gt_ray_height_m:.1f} m",
+    }
+    return result

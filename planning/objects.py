@@ -14,6 +14,7 @@ same object (close and similar) are merged.
 from __future__ import annotations
 
 import logging
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,7 @@ __all__ = [
     "ObjectFusionConfig",
     "ObjectInstance",
     "ObjectMap",
+    "label_embedding",
     "lift_detections",
 ]
 
@@ -94,6 +96,16 @@ def _unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float32)
     n = float(np.linalg.norm(v))
     return v / n if n > 0 else v
+
+
+def label_embedding(label: str, dim: int = 32) -> np.ndarray:
+    """A deterministic unit vector per label, for detections that come without an embedding.
+
+    Association and merging then fall back to label agreement (equal labels have similarity 1,
+    different labels about 0), instead of never associating an empty embedding.
+    """
+    seed = zlib.crc32(label.strip().lower().encode("utf-8"))
+    return _unit(np.random.default_rng(seed).standard_normal(dim).astype(np.float32))
 
 
 def lift_detections(

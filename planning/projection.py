@@ -29,6 +29,7 @@ __all__ = [
     "Projection",
     "ProjectionConfig",
     "decompose_projection",
+    "deskew_points",
     "invert_se3",
     "label_points",
     "overlay_depth",
@@ -300,6 +301,63 @@ class PoseBuffer:
         T[:3, :3] = slerp([a]).as_matrix()[0]
         T[:3, 3] = (1.0 - a) * trans[j - 1] + a * trans[j]
         return T
+
+    def interpolate_many(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Poses at many stamps at once: rotations (K, 3, 3) and translations (K, 3).
+
+        The same slerp / linear interpolation as ``interpolate``, vectorised (for deskewing a
+        scan point by point); ``None`` when any stamp is beyond what the buffer can answer.
+        """
+        if not self._size:
+            return None
+        q = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        stamps, quat, trans = self._ordered()
+        tol = self.cfg.max_extrapolation_ns
+        if q.size == 0:
+            return np.zeros((0, 3, 3)), np.zeros((0, 3))
+        if q.min() < stamps[0] - tol or q.max() > stamps[-1] + tol:
+            return None
+        if stamps.size == 1:
+            R = np.repeat(Rotation.from_quat(quat[0]).as_matrix()[None], q.size, axis=0)
+            return R, np.repeat(trans[:1], q.size, axis=0)
+        j = np.clip(np.searchsorted(stamps, q, side="right"), 1, stamps.size - 1)
+        t0, t1 = stamps[j - 1], stamps[j]
+        a = np.clip((q - t0).astype(np.float64) / (t1 - t0).astype(np.float64), 0.0, 1.0)
+        r0 = Rotation.from_quat(quat[j - 1])
+        delta = (r0.inv() * Rotation.from_quat(quat[j])).as_rotvec() * a[:, None]
+        R = (r0 * Rotation.from_rotvec(delta)).as_matrix()
+        t = (1.0 - a)[:, None] * trans[j - 1] + a[:, None] * trans[j]
+        return R, t
+
+
+def deskew_points(
+    xyz_sensor: np.ndarray,
+    time_offset_s: np.ndarray | None,
+    stamp_ns: int,
+    poses: PoseBuffer,
+    T_base_sensor: np.ndarray,
+    step_s: float = 0.0025,
+) -> np.ndarray | None:
+    """Map-frame points of a raw scan, each moved with the pose at its own time.
+
+    ``xyz_sensor`` (N, 3) in the sensor frame, ``time_offset_s`` (N,) after ``stamp_ns`` (or
+    ``None``: all at the stamp); ``T_base_sensor`` the sensor's extrinsics (base_link <- sensor).
+    Point times are binned to ``step_s`` so only a few poses are interpolated. ``None`` when the
+    buffer cannot answer for the scan's time span.
+    """
+    pts = np.asarray(xyz_sensor, dtype=np.float64).reshape(-1, 3)
+    Tb = np.asarray(T_base_sensor, dtype=np.float64)
+    pb = pts @ Tb[:3, :3].T + Tb[:3, 3]
+    if time_offset_s is None or pts.shape[0] == 0:
+        T = poses.interpolate(stamp_ns)
+        return None if T is None else pb @ T[:3, :3].T + T[:3, 3]
+    k = np.round(np.asarray(time_offset_s, np.float64) / step_s).astype(np.int64)
+    bins, inv = np.unique(k, return_inverse=True)
+    got = poses.interpolate_many(stamp_ns + np.round(bins * step_s * 1e9).astype(np.int64))
+    if got is None:
+        return None
+    R, t = got
+    return np.einsum("nij,nj->ni", R[inv], pb) + t[inv]
 
 
 def _pose(q: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -7,9 +7,11 @@ free-space probability of each point), semantic curb log-odds (from points label
 decaying dynamic layer (points that belong to tracked agents, which stay out of the static
 statistics).
 
-Memory stays bounded: statistics live in fixed-size tiles. A dense window of tiles around the
-robot takes the updates (vectorised, no Python loop over points); when the robot nears its edge
-the window is written back to a sparse tile store (the persistent global map) and re-centred.
+Memory stays bounded: statistics live in fixed-size tiles. A dense float32 window of tiles
+around the robot takes the updates (vectorised, no Python loop over points); when the robot
+nears its edge the window's observed tiles are written back, compressed (float16 channels,
+heights relative to the tile, only the observed cells of sparsely covered tiles, no transient
+dynamic layer), to a tile store (the persistent global map) and the window is re-centred.
 
 From the statistics the derived layers of ``GridLayers`` are computed for a local square around
 the robot (or for the whole global map): elevation, step height, slope, roughness, curbs from
@@ -37,11 +39,16 @@ from stack.config import Section
 __all__ = [
     "CurbMode",
     "GridLayers",
+    "StoredTile",
     "TraversabilityConfig",
     "TraversabilityMapper",
     "UpdateResult",
     "compute_layers",
+    "compute_layers_reference",
+    "geometry_layers",
+    "pack_tile",
     "signed_distance",
+    "unpack_tile",
 ]
 
 log = logging.getLogger(__name__)
@@ -95,7 +102,12 @@ class TraversabilityConfig(Section):
     free_weight: float = Field(0.2, ge=0)
     dynamic_weight: float = Field(0.1, ge=0)
     unknown_is_untraversable: bool = False
+    # Fused: where semantics are confidently free, a steep or rough cell next to a curb-sized
+    # step (a 0.1 m Sobel slope across a curb edge) is not lethal; steps above the curb band
+    # stay lethal. None disables the veto.
+    free_vetoes_slope_logodds: float | None = 2.0
     max_distance_m: float = Field(5.0, gt=0)
+    inside_distance_clip_m: float = Field(1.0, gt=0)
     curb_mode: CurbMode = "fused"
 
 
@@ -162,13 +174,20 @@ class UpdateResult:
     window_moved: bool
 
 
-def signed_distance(untraversable: np.ndarray, resolution_m: float, clip_m: float) -> np.ndarray:
+def signed_distance(
+    untraversable: np.ndarray,
+    resolution_m: float,
+    clip_m: float,
+    inside_clip_m: float | None = None,
+) -> np.ndarray:
     """Signed distance (m) from each cell centre to the traversable/untraversable boundary.
 
     Positive in traversable cells (distance to the nearest untraversable cell centre minus half a
     cell, so the zero level lies on the shared cell edge), negative inside untraversable cells.
     Clipped to ``[-clip_m, clip_m]``; a grid without untraversable cells is ``clip_m``
-    everywhere.
+    everywhere. With ``inside_clip_m`` the depth inside untraversable regions is a chessboard
+    distance clipped there (a cheap transform: inside an obstacle the planner only needs the
+    sign and a push outwards); the traversable side stays exact Euclidean.
     """
     occ = np.asarray(untraversable, dtype=bool)
     half = 0.5 * resolution_m
@@ -177,7 +196,11 @@ def signed_distance(untraversable: np.ndarray, resolution_m: float, clip_m: floa
         d_out = ndimage.distance_transform_edt(~occ) * resolution_m - half
         out[~occ] = d_out[~occ]
     if (~occ).any() and occ.any():
-        d_in = ndimage.distance_transform_edt(occ) * resolution_m - half
+        if inside_clip_m is None:
+            d_in = ndimage.distance_transform_edt(occ) * resolution_m - half
+        else:
+            d_in = ndimage.distance_transform_cdt(occ, "chessboard") * resolution_m - half
+            d_in = np.minimum(d_in, inside_clip_m)
         out[occ] = -d_in[occ]
     elif occ.all():
         out[:] = -clip_m
@@ -192,13 +215,17 @@ def _min3(a: np.ndarray) -> np.ndarray:
     return ndimage.minimum_filter(a, size=3, mode="nearest")
 
 
-def compute_layers(
+def compute_layers_reference(
     acc: np.ndarray,
     origin_xy_m: np.ndarray,
     cfg: TraversabilityConfig,
     mode: CurbMode | None = None,
 ) -> GridLayers:
-    """Derived layers from accumulator planes ``acc`` (9, ny, nx); a pure function."""
+    """Derived layers from accumulator planes ``acc`` (9, ny, nx); a pure function.
+
+    The straightforward version (float64 temporaries, two exact distance transforms). It is the
+    oracle the fast ``compute_layers`` is tested against and the benchmark's baseline.
+    """
     mode = mode or cfg.curb_mode
     res = cfg.resolution_m
     w = acc[_W]
@@ -286,7 +313,10 @@ def compute_layers(
             soft += cfg.step_weight * np.clip(st / cmax, 0, 1)
             soft += cfg.slope_weight * np.clip(sl / cfg.max_slope_rad, 0, 1)
             soft += cfg.roughness_weight * np.clip(ro / cfg.max_roughness_m, 0, 1)
-            lethal |= geo & ((st > cmax) | (sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
+            steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
+            if mode == "fused" and cfg.free_vetoes_slope_logodds is not None:
+                steep &= ~(sem & (acc[_FREE] > cfg.free_vetoes_slope_logodds))
+            lethal |= (geo & (st > cmax)) | steep
         if mode != "geometry":
             p_free = 1.0 / (1.0 + np.exp(-np.where(sem, acc[_FREE], 0.0)))
             soft += cfg.free_weight * np.where(sem, 1.0 - p_free, 0.0)
@@ -328,6 +358,232 @@ def compute_layers(
     )
 
 
+def _filt(fn, a: np.ndarray, size: int) -> np.ndarray:
+    return fn(a, size=size, mode="nearest")
+
+
+def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.ndarray]:
+    """The geometric layers of accumulator planes ``acc`` (9, ny, nx), all float32.
+
+    Elevation, roughness, step over one (``step3``) and two cells (``step5``), slope, the
+    geometric curb mask and its fusion log-odds ``lg``. They depend only on the point
+    statistics (weight, mean, variance), so the mapper caches them per region and recomputes
+    only where those changed.
+    """
+    f32 = np.float32
+    res = cfg.resolution_m
+    w = acc[_W]
+    geo = w > 0
+    mean = acc[_MEAN]
+    nan, inf = f32(np.nan), f32(np.inf)
+    e0 = np.where(geo, mean, f32(0.0))
+    elev = np.where(geo, mean, nan)
+    rough = np.where(geo, np.sqrt(np.maximum(acc[_VAR], f32(0.0))), nan)
+    hi3 = _filt(ndimage.maximum_filter, np.where(geo, mean, -inf), 3)
+    lo3 = _filt(ndimage.minimum_filter, np.where(geo, mean, inf), 3)
+    hi5 = _filt(ndimage.maximum_filter, hi3, 3)
+    lo5 = _filt(ndimage.minimum_filter, lo3, 3)
+    with np.errstate(invalid="ignore"):
+        s3 = np.where(geo, np.maximum(hi3 - e0, e0 - lo3), f32(0.0))
+        s5 = np.where(geo, np.maximum(hi5 - e0, e0 - lo5), f32(0.0))
+    nb = ndimage.uniform_filter(geo.astype(f32), size=3)
+    mean_nb = ndimage.uniform_filter(e0, size=3) / np.maximum(nb, f32(1e-6))
+    fill = np.where(geo, e0, mean_nb)
+    k = f32(1.0 / (8.0 * res))
+    gx = ndimage.sobel(fill, axis=1, mode="nearest")
+    gy = ndimage.sobel(fill, axis=0, mode="nearest")
+    slope = np.where(geo, np.arctan(np.hypot(gx, gy) * k), nan)
+
+    cmin, cmax = f32(cfg.curb_min_step_m), f32(cfg.curb_max_step_m)
+    half = f32(0.5) * cmin
+    s = s5
+    in_band = s3 >= half
+    r = cfg.shadow_cells
+    with np.errstate(invalid="ignore"):
+        if r > 2:
+            gap = ndimage.uniform_filter(f32(1.0) - nb, size=3) > 0.3
+            cand = geo & gap & (nb >= 0.45) & (hi5 - e0 < half) & (e0 - lo5 < half)
+            if cand.any():
+                lo_ext = _filt(ndimage.minimum_filter, lo5, 2 * r - 3)
+                drop = np.where(cand, e0 - lo_ext, f32(0.0))
+                shadow = (drop >= cmin) & (drop <= cmax) & (s < cmin)
+                s = np.where(shadow, drop, s)
+                in_band = in_band | shadow
+        rmin = _filt(ndimage.minimum_filter, np.where(geo, rough, inf), 3)
+        rc = f32(cfg.rough_confidence_m)
+        conf_r = np.clip((rc - rmin) * (f32(2.0) / rc), f32(0.25), f32(1.0))
+        curb_geo = geo & in_band & (s >= cmin) & (s <= cmax)
+        g = np.clip((s - cmin) * f32(1.0 / cfg.curb_step_softness_m), f32(-1.0), f32(1.0))
+        g[(s > cmax) | ~in_band] = -1.0
+        gc = f32(cfg.geometry_confidence_points)
+        conf_pos = np.clip(w / gc, f32(0.2), f32(1.0)) * conf_r
+        conf_neg = np.clip(f32(3.0) * w / gc, f32(0.5), f32(1.0))
+        conf = np.where(g > 0, conf_pos, conf_neg)
+        lg = np.where(geo, f32(cfg.geometry_logodds) * g * conf, f32(0.0))
+    return {
+        "elevation_m": elev,
+        "roughness_m": rough,
+        "step3": np.where(geo, s3, nan),
+        "step_height_m": np.where(geo, s5, nan),
+        "slope_rad": slope,
+        "curb_geometry": curb_geo,
+        "lg": lg.astype(f32),
+    }
+
+
+def compute_layers(
+    acc: np.ndarray,
+    origin_xy_m: np.ndarray,
+    cfg: TraversabilityConfig,
+    mode: CurbMode | None = None,
+    geometry: dict[str, np.ndarray] | None = None,
+) -> GridLayers:
+    """Derived layers from accumulator planes ``acc`` (9, ny, nx); a pure function.
+
+    The same layers as ``compute_layers_reference`` (cost and curbs identical), in float32 with
+    fewer passes, and with the inside of untraversable regions measured by a chessboard distance
+    clipped at ``cfg.inside_distance_clip_m`` (one exact transform instead of two).
+    ``geometry`` may carry ``geometry_layers(acc, cfg)`` computed by the caller.
+    """
+    mode = mode or cfg.curb_mode
+    f32 = np.float32
+    res = cfg.resolution_m
+    geo_l = geometry if geometry is not None else geometry_layers(acc, cfg)
+    geo = acc[_W] > 0
+    sem = acc[_NSEM] > 0
+    nan = f32(np.nan)
+    curb_geo = geo_l["curb_geometry"]
+    fr = acc[_FREE]
+    cl = acc[_CURB]
+    any_sem = bool(sem.any())
+    if any_sem:
+        free_lo = np.where(sem, fr, nan)
+        nonfree = sem & (fr < -cfg.nonfree_logodds)
+        strip = nonfree & (cl == 0.0)
+        if strip.any():
+            k = 2 * cfg.strip_cells + 1
+            free = sem & (fr > cfg.nonfree_logodds)
+            strip &= ndimage.binary_closing(free, structure=np.ones((k, k), bool))
+        ls = np.where(sem, cl, f32(0.0))
+        ls[strip] += f32(cfg.strip_logodds + 1e-3)
+        curb_sem = sem & (ls > cfg.curb_prior_logodds)
+        curb_fused = (geo | sem) & (geo_l["lg"] + ls > f32(cfg.curb_prior_logodds) * sem)
+    else:
+        free_lo = np.full(fr.shape, nan, f32)
+        nonfree = np.zeros(fr.shape, bool)
+        curb_sem = nonfree
+        curb_fused = geo & (geo_l["lg"] > 0)
+    curb = {"geometry": curb_geo, "semantics": curb_sem, "fused": curb_fused}[mode]
+
+    dyn = acc[_DYN].astype(f32, copy=True)
+    cmax = f32(cfg.curb_max_step_m)
+    soft = np.zeros(fr.shape, f32)
+    lethal = curb.copy()
+    with np.errstate(invalid="ignore"):
+        if mode != "semantics":
+            st = np.nan_to_num(geo_l["step3"], nan=0.0)
+            sl = np.nan_to_num(geo_l["slope_rad"], nan=0.0)
+            ro = np.nan_to_num(geo_l["roughness_m"], nan=0.0)
+            soft += f32(cfg.step_weight) * np.clip(st / cmax, 0, 1)
+            soft += f32(cfg.slope_weight) * np.clip(sl / f32(cfg.max_slope_rad), 0, 1)
+            soft += f32(cfg.roughness_weight) * np.clip(ro / f32(cfg.max_roughness_m), 0, 1)
+            steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
+            if mode == "fused" and any_sem and cfg.free_vetoes_slope_logodds is not None:
+                steep &= ~(sem & (fr > cfg.free_vetoes_slope_logodds))
+            lethal |= (geo & (st > cmax)) | steep
+        if mode != "geometry" and any_sem:
+            fl = np.where(sem, fr, f32(0.0))
+            p_nonfree = f32(1.0) / (f32(1.0) + np.exp(fl))
+            soft += f32(cfg.free_weight) * np.where(sem, p_nonfree, f32(0.0))
+            if mode == "semantics":
+                lethal |= nonfree
+            else:
+                nb = ndimage.uniform_filter(sem.astype(f32), size=3)
+                smooth = ndimage.uniform_filter(fl, size=3) / np.maximum(nb, f32(1e-6))
+                region = sem & (smooth < -cfg.fused_nonfree_logodds) & (fr < 0)
+                lethal |= region | (nonfree & ~geo)
+    soft += f32(cfg.dynamic_weight) * dyn
+    known = geo if mode == "geometry" else (sem if mode == "semantics" else geo | sem)
+    cost = np.where(lethal, f32(1.0), np.minimum(soft, f32(0.99)))
+    cost[~known] = nan
+    untrav = cost >= 1.0
+    if cfg.unknown_is_untraversable:
+        untrav |= ~known
+    sd = signed_distance(untrav, res, cfg.max_distance_m, cfg.inside_distance_clip_m)
+    return GridLayers(
+        resolution_m=res,
+        origin_xy_m=np.asarray(origin_xy_m, dtype=np.float64).copy(),
+        elevation_m=geo_l["elevation_m"],
+        step_height_m=geo_l["step_height_m"],
+        slope_rad=geo_l["slope_rad"],
+        roughness_m=geo_l["roughness_m"],
+        free_space_logodds=free_lo,
+        observations=acc[_NFR].astype(np.int32),
+        dynamic=dyn,
+        curb=curb,
+        cost=cost,
+        signed_distance_m=sd,
+        curb_geometry=curb_geo,
+        curb_semantics=curb_sem,
+        mode=mode,
+    )
+
+
+# Channels kept in the persistent store (the dynamic layer is transient and not stored).
+_STORED = np.array([_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _NSEM])
+_F16_MAX_COUNT = 2048.0  # float16 counts are exact up to here; observation counts saturate
+
+
+@dataclass(frozen=True)
+class StoredTile:
+    """One tile of the persistent map, compressed.
+
+    Channels are float16 (heights relative to the tile's own reference height ``z_ref_m``,
+    so a tile far above sea level keeps millimetre steps); a tile with few observed cells keeps
+    only those cells (``index`` into the flattened tile), a well-covered tile is dense.
+    """
+
+    values: np.ndarray  # float16 (8, T*T) dense or (8, k) sparse
+    index: np.ndarray | None  # uint16 (k,) for a sparse tile
+    z_ref_m: float
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.values.nbytes + (0 if self.index is None else self.index.nbytes) + 8)
+
+
+def pack_tile(block: np.ndarray, sparse_below: float = 0.5) -> StoredTile:
+    """Compress accumulator planes (9, T, T) of one tile (see ``StoredTile``)."""
+    flat = block.reshape(_NCH, -1)
+    observed = (flat[_NFR] > 0) | (flat[_NSEM] > 0)
+    geo = flat[_W] > 0
+    z_ref = float(np.median(flat[_MEAN, geo])) if geo.any() else 0.0
+    vals = flat[_STORED].astype(np.float32, copy=True)
+    vals[1] = np.where(geo, vals[1] - z_ref, 0.0)
+    vals[3] = np.where(geo, vals[3] - z_ref, 0.0)
+    vals[4] = np.minimum(vals[4], _F16_MAX_COUNT)
+    vals[7] = np.minimum(vals[7], _F16_MAX_COUNT)
+    if observed.mean() < sparse_below:
+        idx = np.flatnonzero(observed).astype(np.uint16)
+        return StoredTile(vals[:, idx].astype(np.float16), idx, z_ref)
+    return StoredTile(vals.astype(np.float16), None, z_ref)
+
+
+def unpack_tile(tile: StoredTile, tile_cells: int) -> np.ndarray:
+    """Accumulator planes (9, T, T) float32 of a stored tile (dynamic layer zero)."""
+    n = tile_cells * tile_cells
+    out = np.zeros((_NCH, n), dtype=np.float32)
+    vals = tile.values.astype(np.float32)
+    geo = vals[0] > 0
+    vals[1] = np.where(geo, vals[1] + tile.z_ref_m, 0.0)
+    vals[3] = np.where(geo, vals[3] + tile.z_ref_m, 0.0)
+    if tile.index is None:
+        out[_STORED] = vals
+    else:
+        out[np.ix_(_STORED, tile.index.astype(np.int64))] = vals
+    return out.reshape(_NCH, tile_cells, tile_cells)
+
+
 class TraversabilityMapper:
     """Rolling dense window of tiles plus a sparse persistent tile store.
 
@@ -342,7 +598,7 @@ class TraversabilityMapper:
         self._n = c.window_tiles * c.tile_cells
         self._win = np.zeros((_NCH, self._n, self._n), dtype=np.float32)
         self._tile0: tuple[int, int] | None = None  # (tx, ty) of the window's first tile
-        self._store: dict[tuple[int, int], np.ndarray] = {}
+        self._store: dict[tuple[int, int], StoredTile] = {}
         self._robot_xy = np.zeros(2)
         self._cache: dict[str, GridLayers] = {}
         self.frames_integrated = 0
@@ -380,7 +636,7 @@ class TraversabilityMapper:
             for j in range(c.window_tiles):
                 tile = self._store.pop((self._tile0[0] + i, self._tile0[1] + j), None)
                 if tile is not None:
-                    self._win[:, j * T : (j + 1) * T, i * T : (i + 1) * T] = tile
+                    self._win[:, j * T : (j + 1) * T, i * T : (i + 1) * T] = unpack_tile(tile, T)
         return True
 
     def _flush(self) -> None:
@@ -391,7 +647,7 @@ class TraversabilityMapper:
             for j in range(self.cfg.window_tiles):
                 block = self._win[:, j * T : (j + 1) * T, i * T : (i + 1) * T]
                 if block[_NFR].any() or block[_NSEM].any():
-                    self._store[(self._tile0[0] + i, self._tile0[1] + j)] = block.copy()
+                    self._store[(self._tile0[0] + i, self._tile0[1] + j)] = pack_tile(block)
 
     # ------------------------------------------------------------------ update
     def update(
@@ -555,7 +811,7 @@ class TraversabilityMapper:
         o = self.window_origin_xy_m
         ci = np.floor((self._robot_xy - o) / c.resolution_m).astype(np.int64) - m // 2
         ci = np.clip(ci, 0, self._n - m)
-        acc = np.ascontiguousarray(self._win[:, ci[1] : ci[1] + m, ci[0] : ci[0] + m])
+        acc = self._win[:, ci[1] : ci[1] + m, ci[0] : ci[0] + m]
         layers = compute_layers(acc, o + ci * c.resolution_m, c, mode)
         self._cache[mode] = layers
         return layers
@@ -563,7 +819,7 @@ class TraversabilityMapper:
     def global_accumulator(self) -> tuple[np.ndarray, np.ndarray]:
         """Dense accumulator planes over the bounding box of all tiles, and its origin."""
         T = self._T
-        tiles = dict(self._store)
+        tiles = {k: unpack_tile(t, T) for k, t in self._store.items()}
         if self._tile0 is not None:
             for i in range(self.cfg.window_tiles):
                 for j in range(self.cfg.window_tiles):

@@ -87,12 +87,12 @@ def load_section(model: type[S], path: str | Path | None, key: str | None = None
     ``path=None`` gives the defaults in code.
     """
     if path is None:
-        return model()
+        return parse_section(model, {}, "defaults")
     data = load_yaml(path)
     source = str(path)
     if key is not None:
         if key not in data:
-            return model()
+            return parse_section(model, {}, f"{path} [{key}]")
         data = data[key]
         source = f"{path} [{key}]"
         if not isinstance(data, dict):

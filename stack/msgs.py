@@ -724,8 +724,13 @@ def to_grid_map(
 def from_grid_map(msg: Any) -> tuple[dict[str, np.ndarray], float, np.ndarray]:
     """(layers [iy, ix], resolution_m, origin_xy_m): the inverse of ``to_grid_map``."""
     res = float(msg.info.resolution)
-    w = round(msg.info.length_x / res)
-    h = round(msg.info.length_y / res)
+    lx, ly = float(msg.info.length_x), float(msg.info.length_y)
+    if not (math.isfinite(res) and res > 0 and math.isfinite(lx) and math.isfinite(ly)):
+        raise ValueError(f"GridMap has invalid geometry: resolution {res}, length {lx} x {ly}")
+    if lx < 0 or ly < 0 or lx / res > 1e6 or ly / res > 1e6:
+        raise ValueError(f"GridMap size {lx} x {ly} m at {res} m is out of range")
+    w = round(lx / res)
+    h = round(ly / res)
     c = msg.info.pose.position
     origin = np.array([c.x - w * res / 2, c.y - h * res / 2])
     if int(msg.outer_start_index) or int(msg.inner_start_index):
@@ -782,10 +787,25 @@ def _value_from(desc: Any, data: Any, where: str) -> Any:
                 raise ValueError(f"{where}: expected a string, got {data!r}")
             return data
         if base == "bool":
-            return bool(data)
+            if isinstance(data, bool) or data in (0, 1):
+                return bool(data)
+            raise ValueError(f"{where}: expected true or false, got {data!r}")
         if not isinstance(data, int | float) or isinstance(data, bool):
             raise ValueError(f"{where}: expected a number, got {data!r}")
-        return float(data) if base.startswith("float") else int(data)
+        if base.startswith("float"):
+            try:
+                value = float(data)
+            except OverflowError:
+                raise ValueError(f"{where}: {data!r} is out of range for {base}") from None
+            if base == "float32" and math.isfinite(value) and abs(value) > 3.4028234663852886e38:
+                raise ValueError(f"{where}: {data!r} is out of range for float32")
+            return value
+        if isinstance(data, float) and not data.is_integer():
+            raise ValueError(f"{where}: expected an integer, got {data!r}")
+        info = np.iinfo(_NUMPY_OF_BASE[base])
+        if not info.min <= int(data) <= info.max:
+            raise ValueError(f"{where}: {data!r} is out of range for {base}")
+        return int(data)
     (sub, count) = rest
     items = [] if data is None else data
     if not isinstance(items, list):

@@ -231,3 +231,73 @@ def test_evaluator_hand_case() -> None:
     assert out["grid"]["a"]["traversable_iou"] == 1.0
     assert out["grid"]["b"]["curb_recall"] == 0.0
     assert out["grid"]["b"]["traversable_iou"] == pytest.approx(80 / 100)
+
+
+def test_fast_layers_match_the_reference(noisy) -> None:
+    acc, origin = noisy["mapper"].global_accumulator()
+    cfg = TraversabilityConfig()
+    from planning.traversability import compute_layers_reference
+
+    for mode in MODES:
+        a = compute_layers_reference(acc, origin, cfg, mode)
+        b = compute_layers(acc, origin, cfg, mode)
+        for name in ("elevation_m", "step_height_m", "slope_rad", "roughness_m"):
+            np.testing.assert_allclose(
+                np.nan_to_num(getattr(a, name).astype(float), nan=-9.0),
+                np.nan_to_num(getattr(b, name).astype(float), nan=-9.0),
+                atol=1e-4,
+                err_msg=f"{mode} {name}",
+            )
+        # float32 rounding may flip a cell sitting exactly on a threshold, nothing more.
+        for name in ("cost", "curb"):
+            x = np.nan_to_num(getattr(a, name).astype(float), nan=-9.0)
+            y = np.nan_to_num(getattr(b, name).astype(float), nan=-9.0)
+            assert np.mean(np.abs(x - y) > 1e-4) < 1e-4, (mode, name)
+        untrav = b.cost >= 1.0
+        exact = signed_distance(untrav, cfg.resolution_m, cfg.max_distance_m)
+        out = ~untrav
+        np.testing.assert_allclose(b.signed_distance_m[out], exact[out], atol=1e-5)
+        assert np.all(b.signed_distance_m[untrav] < 0)
+        assert b.signed_distance_m.min() >= -cfg.inside_distance_clip_m - 1e-6
+
+
+def test_stored_tiles_are_compressed_and_round_trip() -> None:
+    from planning.traversability import pack_tile, unpack_tile
+
+    rng = np.random.default_rng(3)
+    block = np.zeros((9, 64, 64), np.float32)
+    seen = rng.random((64, 64)) < 0.3
+    block[0][seen] = rng.uniform(1, 60, seen.sum())
+    block[1][seen] = 42.0 + rng.normal(0, 0.1, seen.sum())  # far above sea level
+    block[2][seen] = rng.uniform(0, 0.01, seen.sum())
+    block[3][seen] = block[1][seen] + 0.05
+    block[4][seen] = rng.integers(1, 500, seen.sum())
+    block[5][seen] = rng.uniform(-4, 4, seen.sum())
+    block[7] = 0.7  # the dynamic layer is transient: not stored
+    tile = pack_tile(block)
+    assert tile.index is not None  # 30 % observed: only those cells are kept
+    assert tile.nbytes < block.nbytes / 5
+    back = unpack_tile(tile, 64)
+    np.testing.assert_allclose(back[1][seen], block[1][seen], atol=2e-3)  # mm-level heights
+    np.testing.assert_allclose(back[4], block[4], atol=0.5)
+    np.testing.assert_allclose(back[5], block[5], atol=5e-3)
+    assert not back[7].any()
+    dense = block.copy()
+    dense[4] = 3.0
+    assert pack_tile(dense).index is None
+
+
+def test_deskew_moves_each_point_with_its_own_pose() -> None:
+    from planning.projection import PoseBuffer, deskew_points
+
+    buf = PoseBuffer()
+    for k in range(5):  # 1 m/s along x, 0.1 s apart
+        T = np.eye(4)
+        T[0, 3] = 0.1 * k
+        buf.push(k * 100_000_000, T)
+    pts = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    T_bs = np.eye(4)
+    T_bs[2, 3] = 0.5
+    out = deskew_points(pts, np.array([0.0, 0.1]), 100_000_000, buf, T_bs)
+    np.testing.assert_allclose(out, [[1.1, 0.0, 0.5], [1.2, 0.0, 0.5]], atol=1e-3)
+    assert deskew_points(pts, np.array([0.0, 1.0]), 100_000_000, buf, T_bs) is None

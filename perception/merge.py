@@ -1,0 +1,170 @@
+"""Merge over-segmented proposals that agree on the same query into holistic objects.
+
+Paper section III-B, inference: SAM (or superpixel) proposals split one object into many
+pieces. Each region is scored against the query vocabulary; *adjacent* regions whose best query
+is the same (and whose embeddings agree, ``min_embedding_cos``) are joined, with a graph
+connected-components pass over the region adjacency graph. Every object keeps:
+
+- its label (best-matching query) and a score (area-weighted mean of the region probabilities);
+- its embedding (area-weighted mean of the region embeddings in the text encoder's space,
+  re-normalised), so any text embedded later with the same encoder can be matched against it
+  (``match_text``) without re-running the image.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from stack.config import Section
+
+__all__ = [
+    "MergeConfig",
+    "MergedObject",
+    "match_text",
+    "merge_regions",
+    "region_adjacency",
+    "segment_objects",
+    "softmax",
+]
+
+
+class MergeConfig(Section):
+    """Merging thresholds."""
+
+    min_embedding_cos: float = Field(0.0, ge=-1, le=1)  # adjacent regions must agree this much
+    min_area_px: int = Field(1, ge=1)  # smaller objects are dropped from the list (not the map)
+
+
+@dataclass
+class MergedObject:
+    """One holistic object at the resolution of the partition it came from."""
+
+    id: int
+    label: str
+    label_index: int
+    score: float
+    embedding: np.ndarray  # (Dt,) unit vector in the text encoder's space
+    mask: np.ndarray  # (h, w) bool
+    bbox_xyxy: tuple[int, int, int, int]  # exclusive upper corner
+    area_px: int
+    n_regions: int
+
+
+def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Numerically stable softmax."""
+    z = x - x.max(axis=axis, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=axis, keepdims=True)
+
+
+def region_adjacency(labels: np.ndarray) -> np.ndarray:
+    """Pairs (a, b), a < b, of regions that touch (4-connectivity): int64 (E, 2)."""
+    pairs = []
+    for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):
+        diff = a != b
+        lo = np.minimum(a[diff], b[diff])
+        hi = np.maximum(a[diff], b[diff])
+        pairs.append(np.stack([lo, hi], 1))
+    allp = np.concatenate(pairs, 0) if pairs else np.zeros((0, 2), np.int64)
+    return np.unique(allp, axis=0).astype(np.int64) if len(allp) else allp.astype(np.int64)
+
+
+def merge_regions(
+    labels: np.ndarray,
+    logits: np.ndarray,
+    embeddings: np.ndarray,
+    vocabulary: Sequence[str],
+    cfg: MergeConfig | None = None,
+) -> tuple[list[MergedObject], np.ndarray]:
+    """Join adjacent regions with the same best query into objects.
+
+    labels (h, w) partition 0..R-1; logits (R, C) region-query logits; embeddings (R, Dt) unit
+    region embeddings; vocabulary: the C query strings. Returns (objects, object map (h, w)
+    int64 with the object id of every pixel).
+    """
+    cfg = cfg or MergeConfig()
+    r = logits.shape[0]
+    if logits.shape[1] != len(vocabulary):
+        raise ValueError(f"{logits.shape[1]} logit columns for {len(vocabulary)} queries")
+    if int(labels.max()) >= r:
+        raise ValueError("partition has more regions than logits rows")
+    prob = softmax(logits.astype(np.float64), axis=1)
+    best = prob.argmax(1)
+    area = np.bincount(labels.ravel(), minlength=r).astype(np.float64)
+    edges = region_adjacency(labels)
+    if len(edges):
+        a, b = edges[:, 0], edges[:, 1]
+        emb = embeddings.astype(np.float64)
+        cos = np.einsum("ij,ij->i", emb[a], emb[b])
+        keep = (best[a] == best[b]) & (cos >= cfg.min_embedding_cos)
+        a, b = a[keep], b[keep]
+    else:
+        a = b = np.zeros(0, np.int64)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(r, r))
+    _, comp = connected_components(graph, directed=False)
+    # object ids in order of first region, areas and area-weighted aggregates (vectorised)
+    _, obj_of_region = np.unique(comp, return_inverse=True)
+    n_obj = int(obj_of_region.max()) + 1 if r else 0
+    obj_area = np.bincount(obj_of_region, weights=area, minlength=n_obj)
+    obj_label = np.zeros(n_obj, dtype=np.int64)
+    obj_label[obj_of_region] = best
+    score_num = np.bincount(obj_of_region, weights=area * prob[np.arange(r), best], minlength=n_obj)
+    emb_sum = np.zeros((n_obj, embeddings.shape[1]))
+    np.add.at(emb_sum, obj_of_region, embeddings.astype(np.float64) * area[:, None])
+    emb_obj = emb_sum / np.maximum(np.linalg.norm(emb_sum, axis=1, keepdims=True), 1e-12)
+    n_regions = np.bincount(obj_of_region[area > 0], minlength=n_obj)
+    obj_map = obj_of_region[labels]
+    objects = []
+    for o in range(n_obj):
+        if obj_area[o] < cfg.min_area_px:
+            continue
+        mask = obj_map == o
+        ys, xs = np.nonzero(mask)
+        objects.append(
+            MergedObject(
+                id=o,
+                label=str(vocabulary[obj_label[o]]),
+                label_index=int(obj_label[o]),
+                score=float(score_num[o] / max(obj_area[o], 1.0)),
+                embedding=emb_obj[o].astype(np.float32),
+                mask=mask,
+                bbox_xyxy=(int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1),
+                area_px=int(obj_area[o]),
+                n_regions=int(n_regions[o]),
+            )
+        )
+    return objects, obj_map.astype(np.int64)
+
+
+def segment_objects(
+    model: Any,
+    image: np.ndarray,
+    vocabulary: Sequence[str],
+    vocab_emb: np.ndarray,
+    cfg: MergeConfig | None = None,
+    labels: np.ndarray | None = None,
+) -> tuple[list[MergedObject], float]:
+    """Teacher + merging for one (H, W, 3) uint8 image: the objects of ``/perception/objects``.
+
+    ``model`` is a ``perception.vlm.Teacher``; ``vocab_emb`` (C, Dt) the text-encoder rows of
+    ``vocabulary`` (``perception.text.embed_vocabulary``). Masks are at the teacher's working
+    resolution; the returned float is that resolution's scale relative to the input (multiply
+    pixel coordinates by 1 / scale to get input pixels).
+    """
+    pred = model.predict_regions(image, vocab_emb, labels)
+    objects, _ = merge_regions(pred.labels, pred.logits, pred.embeddings, vocabulary, cfg)
+    return objects, pred.scale
+
+
+def match_text(embeddings: np.ndarray, text_emb: np.ndarray) -> np.ndarray:
+    """Cosine similarity (N, Q) between object embeddings (N, Dt) and text rows (Q, Dt)."""
+    e = embeddings / np.maximum(np.linalg.norm(embeddings, axis=-1, keepdims=True), 1e-12)
+    t = text_emb / np.maximum(np.linalg.norm(text_emb, axis=-1, keepdims=True), 1e-12)
+    return (e @ t.T).astype(np.float32)

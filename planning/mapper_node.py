@@ -1,0 +1,552 @@
+"""The mapper process: 2.5D traversability, fused objects and tracked pedestrians.
+
+Consumes ``/odom`` (a pose buffer for time alignment), ``/slam/cloud_registered`` (map-frame
+points), ``/perception/free_space`` (mono8 0..255 or 32FC1 probability image, camera_optical
+frame, stamped with its camera frame), ``/perception/objects`` (per detection: label, score,
+bbox, mono8 mask cropped to the bbox, embedding), ``/camera/camera_info`` and ``/tf_static``
+(base_link -> camera_optical, base_link -> lidar). Produces, at ``rate_hz`` (10 Hz),
+``/map/traversability`` (GridMap with every layer), ``/map/costmap`` (OccupancyGrid),
+``/map/objects`` and ``/map/agents`` (velocities and a 3 s constant-velocity prediction).
+
+``--ground-truth`` runs the mapper before SLAM and perception exist: ``/sim/ground_truth/odom``
+replaces ``/odom``, ``/sim/ground_truth/semantic`` (class ids, mono8) replaces the free-space
+image (free = ``FREE_SPACE_IDS``, curb = ``CURB_ID``), and the raw ``/lidar/points`` (lidar
+frame, per-point times) are deskewed with the ground-truth poses in place of the registered
+cloud.
+
+Why it is shaped this way: ``MapperPipeline`` holds the whole per-scan logic on arrays (pose
+alignment, projection, agents, grid, objects) with no bus and no clock, so the in-process
+ground-truth evaluation (``planning.mapper_eval``) runs exactly what this process runs. The node
+turns messages into arrays, integrates each scan as it arrives, and computes and publishes the
+layers on its own timer. Without free space for ``camera_timeout_s`` it maps from geometry
+only; with stale odometry it freezes the map (nothing is integrated) and keeps publishing the
+frozen map; both are flagged in ``/diagnostics``. Malformed messages are rejected (counted by
+the Node base) and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial.transform import Rotation
+
+from planning.agents import (
+    Agent,
+    AgentTracker,
+    AgentTrackerConfig,
+    cluster_points,
+    moving_point_mask,
+)
+from planning.messages import agents_to_msg, grid_to_msg, objects_to_msg
+from planning.objects import (
+    Detection2D,
+    ObjectFusionConfig,
+    ObjectInstance,
+    ObjectMap,
+    label_embedding,
+    lift_detections,
+)
+from planning.projection import (
+    CameraModel,
+    PoseBuffer,
+    PoseBufferConfig,
+    ProjectionConfig,
+    deskew_points,
+    invert_se3,
+    label_points,
+)
+from planning.traversability import (
+    GridLayers,
+    TraversabilityConfig,
+    TraversabilityMapper,
+    UpdateResult,
+)
+from stack import msgs
+from stack.bus import BusConfig
+from stack.config import Section
+from stack.node import OK, WARN, Node, node_main
+
+__all__ = [
+    "MapperConfig",
+    "MapperNode",
+    "MapperNodeConfig",
+    "MapperPipeline",
+    "ScanReport",
+    "detections_from_msg",
+    "free_space_from_semantic",
+    "main",
+    "pose_matrix",
+]
+
+log = logging.getLogger(__name__)
+
+
+class MapperConfig(Section):
+    """The per-scan pipeline: how old camera data may be, and the cores' sections."""
+
+    semantic_max_age_s: float = Field(0.3, gt=0)  # free space older than this is not projected
+    detection_max_age_s: float = Field(0.3, gt=0)
+    deskew_step_s: float = Field(0.0025, gt=0)
+    track_agents: bool = True
+    traversability: TraversabilityConfig = TraversabilityConfig()
+    projection: ProjectionConfig = ProjectionConfig()
+    poses: PoseBufferConfig = PoseBufferConfig()
+    agents: AgentTrackerConfig = AgentTrackerConfig()
+    objects: ObjectFusionConfig = ObjectFusionConfig()
+
+
+class MapperNodeConfig(Section):
+    """The mapper process: output rate, input timeouts, and the pipeline."""
+
+    rate_hz: float = Field(10.0, gt=0)
+    camera_timeout_s: float = Field(1.0, gt=0)  # no free space for longer: geometry only
+    odom_timeout_s: float = Field(0.5, gt=0)  # no odometry for longer: freeze the map
+    frame_id: str = "map"
+    publish_costmap: bool = True
+    mapper: MapperConfig = MapperConfig()
+
+
+def pose_matrix(position: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
+    """4x4 transform from a position and an (x, y, z, w) quaternion."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(position))):
+        raise ValueError("non-finite pose")
+    n = float(np.linalg.norm(q))
+    if not 0.5 < n < 1.5:
+        raise ValueError(f"quaternion norm {n:.3f} is not 1")
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q / n).as_matrix()
+    T[:3, 3] = position
+    return T
+
+
+def free_space_from_semantic(
+    class_ids: np.ndarray, free_ids: frozenset[int] | set[int], curb_id: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Free-space probability (float32, 0/1) and curb mask (uint8) from a class-id image."""
+    ids = np.asarray(class_ids)
+    free = np.isin(ids, np.fromiter(free_ids, dtype=np.int64)).astype(np.float32)
+    return free, (ids == curb_id).astype(np.uint8)
+
+
+def detections_from_msg(message: Any, width: int, height: int) -> list[Detection2D]:
+    """Detections with full-image masks from a ``curbside_msgs/ObjectDetectionArray``.
+
+    The mono8 mask cropped to the bbox is pasted into a (height, width) mask; detections whose
+    mask does not match their bbox are rejected with ``ValueError`` (a malformed message).
+    Detections without an embedding get ``label_embedding(label)``.
+    """
+    out = []
+    for d in message.detections:
+        x0, y0, x1, y1 = int(d.x_min), int(d.y_min), int(d.x_max), int(d.y_max)
+        if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+            raise ValueError(f"detection bbox {(x0, y0, x1, y1)} outside {width}x{height}")
+        crop = msgs.from_image(d.mask)
+        if crop.shape[:2] != (y1 - y0, x1 - x0):
+            raise ValueError(f"mask {crop.shape} does not match bbox {(x1 - x0, y1 - y0)}")
+        mask = np.zeros((height, width), bool)
+        mask[y0:y1, x0:x1] = crop.reshape(y1 - y0, x1 - x0) > 127
+        emb = np.asarray(d.embedding, np.float32)
+        if emb.size == 0:
+            emb = label_embedding(str(d.label))
+        elif not np.all(np.isfinite(emb)):
+            raise ValueError("non-finite embedding")
+        out.append(Detection2D(mask, str(d.label), float(d.score), emb))
+    return out
+
+
+@dataclass(frozen=True)
+class ScanReport:
+    """What one scan did: the grid update, points labelled by the camera, agents, objects."""
+
+    update: UpdateResult
+    points_labelled: int
+    agents: int
+    detections_lifted: int
+    update_ms: float
+
+
+@dataclass
+class _Frame:
+    stamp_ns: int
+    free_prob: np.ndarray | None = None
+    curb: np.ndarray | None = None
+    detections: list[Detection2D] = field(default_factory=list)
+
+
+class MapperPipeline:
+    """The mapper on arrays: poses, camera data and scans in; layers, objects, agents out.
+
+    Call ``add_pose`` for every odometry sample, ``set_camera`` once the intrinsics and
+    extrinsics are known, ``add_free_space`` / ``add_detections`` per camera frame, and
+    ``process_scan`` per registered scan. Nothing here reads a clock: staleness is judged from
+    the stamps (``odometry_stale`` lets the caller add its own, e.g. the node's input age).
+    """
+
+    def __init__(self, cfg: MapperConfig | None = None) -> None:
+        self.cfg = cfg or MapperConfig()
+        c = self.cfg
+        self.poses = PoseBuffer(c.poses)
+        self.grid = TraversabilityMapper(c.traversability)
+        self.tracker = AgentTracker(c.agents)
+        self.objects = ObjectMap(c.objects)
+        self.camera: CameraModel | None = None
+        self._free: _Frame | None = None
+        self._dets: _Frame | None = None
+        self.last_agents: list[Agent] = []
+        self.last_stamp_ns = 0
+
+    # -- inputs ---------------------------------------------------------------------------
+    def add_pose(self, stamp_ns: int, T_map_base: np.ndarray) -> bool:
+        return self.poses.push(int(stamp_ns), T_map_base)
+
+    def set_camera(self, camera: CameraModel) -> None:
+        self.camera = camera
+
+    def add_free_space(
+        self, stamp_ns: int, free_prob: np.ndarray, curb_mask: np.ndarray | None = None
+    ) -> None:
+        """A free-space probability image (H, W) in [0, 1], optionally a curb mask (H, W)."""
+        p = np.asarray(free_prob, dtype=np.float32)
+        if p.ndim != 2:
+            raise ValueError(f"free-space image must be 2-D, got shape {p.shape}")
+        if curb_mask is not None and np.shape(curb_mask) != p.shape:
+            raise ValueError("curb mask and free-space image differ in size")
+        self._free = _Frame(int(stamp_ns), p, None if curb_mask is None else np.asarray(curb_mask))
+
+    def add_detections(self, stamp_ns: int, detections: list[Detection2D]) -> None:
+        self._dets = _Frame(int(stamp_ns), detections=detections)
+
+    def free_space_stamp_ns(self) -> int | None:
+        return None if self._free is None else self._free.stamp_ns
+
+    # -- the scan -------------------------------------------------------------------------
+    def register(
+        self,
+        xyz_sensor: np.ndarray,
+        time_offset_s: np.ndarray | None,
+        stamp_ns: int,
+        T_base_sensor: np.ndarray,
+    ) -> np.ndarray | None:
+        """Map-frame points of a raw (sensor-frame) scan, deskewed; ``None`` without poses."""
+        return deskew_points(
+            xyz_sensor, time_offset_s, stamp_ns, self.poses, T_base_sensor, self.cfg.deskew_step_s
+        )
+
+    def process_scan(
+        self,
+        stamp_ns: int,
+        points_map: np.ndarray,
+        odometry_stale: bool = False,
+        clock: Any = time.perf_counter,
+    ) -> ScanReport:
+        """Integrate one map-frame scan: agents, camera labels, grid, objects.
+
+        The scan is frozen out (nothing integrated) when ``odometry_stale`` or when the pose
+        buffer has no pose near ``stamp_ns`` or is older than ``poses.stale_after_ns``.
+        ``clock`` only times the update for diagnostics.
+        """
+        t0 = clock()
+        c = self.cfg
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        T = self.poses.interpolate(int(stamp_ns))
+        stale = odometry_stale or T is None or self.poses.is_stale(int(stamp_ns))
+        if stale or T is None:
+            r = self.grid.update(pts, np.eye(4), odometry_stale=True)
+            return ScanReport(r, 0, len(self.last_agents), 0, (clock() - t0) * 1e3)
+        self.last_stamp_ns = int(stamp_ns)
+
+        dyn = None
+        if c.track_agents and pts.shape[0]:
+            top, mean, std, obs = self.grid.static_surface(pts[:, :2])
+            tracks = self.tracker.predicted_positions(int(stamp_ns))
+            moving = moving_point_mask(pts, top, mean, std, obs, c.agents, tracks)
+            clusters = cluster_points(pts, moving, c.agents)
+            self.last_agents = self.tracker.update(clusters, int(stamp_ns))
+            dyn = np.zeros(pts.shape[0], bool)
+            for cl in clusters:
+                dyn[cl.point_index] = True
+
+        free = curb = None
+        labelled = 0
+        f = self._free
+        if (
+            self.camera is not None
+            and f is not None
+            and abs(int(stamp_ns) - f.stamp_ns) <= c.semantic_max_age_s * 1e9
+        ):
+            T_cam = self.poses.interpolate(f.stamp_ns)
+            if T_cam is not None:
+                sem = label_points(pts, self.camera, T_cam, f.free_prob, f.curb, cfg=c.projection)
+                free = sem.free_prob
+                curb = None if f.curb is None else sem.label > 0
+                labelled = int(np.isfinite(free).sum())
+        r = self.grid.update(pts, T, free_prob=free, curb_label=curb, dynamic_mask=dyn)
+
+        lifted = 0
+        d = self._dets
+        if (
+            self.camera is not None
+            and d is not None
+            and d.detections
+            and abs(int(stamp_ns) - d.stamp_ns) <= c.detection_max_age_s * 1e9
+        ):
+            T_det = self.poses.interpolate(d.stamp_ns)
+            if T_det is not None:
+                static = pts if dyn is None else pts[~dyn]
+                proj = label_points(static, self.camera, T_det, cfg=c.projection).projection
+                det3 = lift_detections(d.detections, static, proj, c.objects)
+                self.objects.update(det3, d.stamp_ns)
+                lifted = len(det3)
+            self._dets = None  # each camera frame's detections are fused once
+        return ScanReport(r, labelled, len(self.last_agents), lifted, (clock() - t0) * 1e3)
+
+    # -- outputs --------------------------------------------------------------------------
+    def layers(self, mode: str | None = None) -> GridLayers:
+        return self.grid.local_layers(mode)  # type: ignore[arg-type]
+
+    def object_instances(self) -> list[ObjectInstance]:
+        return list(self.objects.instances)
+
+    def agent_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(ids, positions (A,2), velocities (A,2), radii, predictions (A,K,2)) of the tracks."""
+        a = self.last_agents
+        k = round(self.cfg.agents.prediction_horizon_s / self.cfg.agents.prediction_step_s)
+        return (
+            np.array([x.id for x in a], np.int64),
+            np.array([x.position_m for x in a]).reshape(-1, 2),
+            np.array([x.velocity_mps for x in a]).reshape(-1, 2),
+            np.array([x.radius_m for x in a], np.float64),
+            np.array([x.prediction_m for x in a]).reshape(len(a), k, 2),
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# The node
+
+
+class MapperNode(Node):
+    """Bus shell around ``MapperPipeline``; see the module docstring."""
+
+    def __init__(
+        self,
+        cfg: MapperNodeConfig,
+        bus_cfg: BusConfig | None = None,
+        use_sim_time: bool = False,
+        ground_truth: bool = False,
+        bus: Any = None,
+    ) -> None:
+        super().__init__("mapper", bus_cfg, use_sim_time, bus=bus)
+        self.cfg = cfg
+        self.ground_truth = ground_truth
+        self.pipeline = MapperPipeline(cfg.mapper)
+        self.T_base_cam: np.ndarray | None = None
+        self.T_base_lidar: np.ndarray | None = None
+        self._info: tuple[np.ndarray, int, int] | None = None
+        self._dirty = False
+        self._frozen = False
+        self._update_ms: collections.deque[float] = collections.deque(maxlen=100)
+        self._layers_ms: collections.deque[float] = collections.deque(maxlen=100)
+        self.scans = 0
+        self.scans_frozen = 0
+        odom_topic = "/sim/ground_truth/odom" if ground_truth else "/odom"
+        self.odom = self.subscribe(odom_topic, self._on_odom, max_age_s=cfg.odom_timeout_s)
+        if ground_truth:
+            self.cloud = self.subscribe("/lidar/points", self._on_cloud, max_age_s=1.0)
+            self.free_in = self.subscribe(
+                "/sim/ground_truth/semantic", self._on_semantic, max_age_s=cfg.camera_timeout_s
+            )
+        else:
+            self.cloud = self.subscribe("/slam/cloud_registered", self._on_cloud, max_age_s=1.0)
+            self.free_in = self.subscribe(
+                "/perception/free_space", self._on_free_space, max_age_s=cfg.camera_timeout_s
+            )
+        self.subscribe("/perception/objects", self._on_objects, max_age_s=cfg.camera_timeout_s)
+        self.subscribe("/camera/camera_info", self._on_camera_info, max_age_s=float("inf"))
+        self.subscribe("/tf_static", self._on_tf_static, max_age_s=float("inf"))
+        self.grid_pub = self.publisher("/map/traversability")
+        self.cost_pub = self.publisher("/map/costmap") if cfg.publish_costmap else None
+        self.objects_pub = self.publisher("/map/objects")
+        self.agents_pub = self.publisher("/map/agents")
+        self.every(cfg.rate_hz, self.publish_maps, name="maps")
+        self._update_status()
+
+    # -- inputs ---------------------------------------------------------------------------
+    def _on_odom(self, m: Any) -> None:
+        od = msgs.from_odometry(m)
+        self.pipeline.add_pose(od.stamp_ns, pose_matrix(od.position, od.q_xyzw))
+
+    def _on_tf_static(self, m: Any) -> None:
+        for parent, child, t, q, _ in msgs.from_tf(m):
+            if parent != "base_link":
+                continue
+            if child == "camera_optical":
+                self.T_base_cam = pose_matrix(t, q)
+            elif child == "lidar":
+                self.T_base_lidar = pose_matrix(t, q)
+        self._update_camera()
+
+    def _on_camera_info(self, m: Any) -> None:
+        k = np.asarray(m.k, np.float64)
+        w, h = int(m.width), int(m.height)
+        if k.size != 9 or not np.all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0 or w <= 0 or h <= 0:
+            raise ValueError("CameraInfo without valid intrinsics")
+        if self._info is None or self._info[1:] != (w, h) or not np.array_equal(self._info[0], k):
+            self._info = (k, w, h)
+            self._update_camera()
+
+    def _update_camera(self) -> None:
+        if self._info is not None and self.T_base_cam is not None:
+            k, w, h = self._info
+            self.pipeline.set_camera(
+                CameraModel.from_camera_info(k, w, h, invert_se3(self.T_base_cam))
+            )
+
+    def _on_free_space(self, m: Any) -> None:
+        img = msgs.from_image(m)
+        if img.ndim != 2:
+            raise ValueError(f"free space must be one channel, got {m.encoding}")
+        if m.encoding in ("mono8", "8UC1"):
+            prob = img.astype(np.float32) / 255.0
+        elif m.encoding == "32FC1":
+            prob = np.asarray(img, np.float32)
+            finite = prob[np.isfinite(prob)]
+            if finite.size and (finite.min() < -1e-3 or finite.max() > 1 + 1e-3):
+                raise ValueError("32FC1 free space outside [0, 1]")
+        else:
+            raise ValueError(f"free space encoding {m.encoding} is not mono8 or 32FC1")
+        self.pipeline.add_free_space(msgs.stamp_to_ns(m.header.stamp), prob)
+
+    def _on_semantic(self, m: Any) -> None:
+        from stack.drivers.sim.classes import CURB_ID, FREE_SPACE_IDS
+
+        img = msgs.from_image(m)
+        if img.ndim != 2 or m.encoding not in ("mono8", "8UC1"):
+            raise ValueError(f"ground-truth semantic image must be mono8, got {m.encoding}")
+        free, curb = free_space_from_semantic(img, FREE_SPACE_IDS, CURB_ID)
+        self.pipeline.add_free_space(msgs.stamp_to_ns(m.header.stamp), free, curb)
+
+    def _on_objects(self, m: Any) -> None:
+        if self._info is None:
+            return
+        _, w, h = self._info
+        dets = detections_from_msg(m, w, h)
+        self.pipeline.add_detections(msgs.stamp_to_ns(m.header.stamp), dets)
+
+    def _on_cloud(self, m: Any) -> None:
+        pts = msgs.from_pointcloud2(m)
+        stamp = msgs.stamp_to_ns(m.header.stamp)
+        xyz = np.column_stack([pts["x"], pts["y"], pts["z"]]).astype(np.float64)
+        frame = m.header.frame_id
+        stale = not self.odom.alive(self.now_ns())
+        if frame == "lidar":
+            if self.T_base_lidar is None:
+                raise ValueError("lidar-frame cloud before /tf_static gave base_link -> lidar")
+            reg = (
+                None
+                if stale
+                else self.pipeline.register(
+                    xyz, np.asarray(pts["t"], np.float64), stamp, self.T_base_lidar
+                )
+            )
+            stale = stale or reg is None
+            xyz = xyz if reg is None else reg
+        elif frame not in ("map", self.cfg.frame_id):
+            raise ValueError(f"cloud in frame '{frame}'; expected map (registered) or lidar")
+        report = self.pipeline.process_scan(stamp, xyz, odometry_stale=stale)
+        self.scans += 1
+        self._frozen = report.update.frozen
+        self.scans_frozen += int(self._frozen)
+        if report.update.integrated:
+            self._dirty = True
+            self._update_ms.append(report.update_ms)
+
+    # -- outputs --------------------------------------------------------------------------
+    def geometry_only(self) -> bool:
+        """No free space for ``camera_timeout_s`` (or no camera model): geometry only."""
+        return not self.free_in.alive(self.now_ns()) or self.pipeline.camera is None
+
+    def publish_maps(self) -> None:
+        """Compute the layers (when new scans arrived) and publish every map output."""
+        stamp = self.pipeline.last_stamp_ns or self.now_ns()
+        if self.pipeline.grid.frames_integrated == 0:
+            self._update_status()
+            return
+        t0 = time.perf_counter()
+        layers = self.pipeline.layers()
+        if self._dirty:
+            self._layers_ms.append((time.perf_counter() - t0) * 1e3)
+            self._dirty = False
+        fid = self.cfg.frame_id
+        self.grid_pub.publish(grid_to_msg(layers, stamp, fid))
+        if self.cost_pub is not None:
+            self.cost_pub.publish(
+                msgs.to_occupancy_grid(
+                    layers.cost, layers.resolution_m, layers.origin_xy_m, stamp, fid
+                )
+            )
+        self.objects_pub.publish(objects_to_msg(self.pipeline.object_instances(), stamp, fid))
+        ids, pos, vel, rad, pred = self.pipeline.agent_arrays()
+        dt = self.cfg.mapper.agents.prediction_step_s
+        self.agents_pub.publish(agents_to_msg(ids, pos, vel, rad, pred, dt, stamp, fid))
+        self._update_status()
+
+    def _update_status(self) -> None:
+        now = self.now_ns()
+        geometry_only = self.geometry_only()
+        frozen = self._frozen or not self.odom.alive(now)
+        self.status["geometry_only"] = geometry_only
+        self.status["frozen"] = frozen
+        self.status["ground_truth_inputs"] = self.ground_truth
+        self.status["scans"] = self.scans
+        self.status["scans_frozen"] = self.scans_frozen
+        self.status["objects"] = len(self.pipeline.objects.instances)
+        self.status["agents"] = len(self.pipeline.last_agents)
+        self.status["global_map_bytes"] = self.pipeline.grid.memory_bytes()
+        if self._update_ms:
+            self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
+        if self._layers_ms:
+            self.status["layers_ms_p50"] = f"{statistics.median(self._layers_ms):.2f}"
+        problems = []
+        if frozen:
+            problems.append("odometry stale: map frozen")
+        if geometry_only:
+            problems.append("no free space: geometry only")
+        self.level = WARN if problems else OK
+        self.message = "; ".join(problems) or "mapping"
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--ground-truth",
+        action="store_true",
+        help="simulator ground truth in place of /odom, free space and the registered cloud",
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    def build(cfg: Section, args: argparse.Namespace, bus_cfg: BusConfig) -> Node:
+        assert isinstance(cfg, MapperNodeConfig)
+        return MapperNode(cfg, bus_cfg, args.use_sim_time, ground_truth=args.ground_truth)
+
+    return node_main(
+        "mapper",
+        MapperNodeConfig,
+        build,
+        argv,
+        description=__doc__.splitlines()[0],
+        add_arguments=_add_arguments,
+    )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,113 @@
+"""Merging over-segmented proposals into holistic objects on a synthetic image."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.evaluate import segments_per_object
+from perception.merge import MergeConfig, match_text, merge_regions, region_adjacency
+
+
+def _synthetic():
+    """A 40x60 scene: left object (class 0), right object (class 1), bottom road (class 2),
+    and a second class-0 object not touching the first. Over-segmented into a 4x6 grid of
+    10x10 cells, each cell one region."""
+    h, w = 40, 60
+    labels = (np.arange(h)[:, None] // 10) * 6 + (np.arange(w)[None] // 10)
+    gt = np.zeros((h, w), np.int64)
+    gt[:30, :30] = 1  # object A (class 0)
+    gt[:30, 30:50] = 2  # object B (class 1)
+    gt[:30, 50:] = 4  # object D (class 0), separated from A by B
+    gt[30:] = 3  # road (class 2)
+    cls_of_obj = {1: 0, 2: 1, 3: 2, 4: 0}
+    r = int(labels.max()) + 1
+    region_obj = np.array([np.bincount(gt[labels == i]).argmax() for i in range(r)])
+    region_cls = np.array([cls_of_obj[o] for o in region_obj])
+    logits = np.full((r, 3), -2.0)
+    logits[np.arange(r), region_cls] = 3.0
+    emb_of_cls = np.eye(3, 8)
+    rng = np.random.default_rng(0)
+    emb = emb_of_cls[region_cls] + 0.05 * rng.standard_normal((r, 8))
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    return labels, gt, logits, emb, region_cls
+
+
+def test_adjacency_of_a_grid() -> None:
+    lab = np.array([[0, 1], [2, 3]])
+    assert region_adjacency(lab).tolist() == [[0, 1], [0, 2], [1, 3], [2, 3]]
+
+
+def test_merge_rebuilds_holistic_objects() -> None:
+    labels, gt, logits, emb, _ = _synthetic()
+    vocab = ["door", "tree", "road"]
+    objects, obj_map = merge_regions(labels, logits, emb, vocab)
+    assert len(objects) == 4  # A, B, road, D (D is not adjacent to A: its own object)
+    by_label = sorted((o.label, o.area_px, o.n_regions) for o in objects)
+    assert by_label == [("door", 300, 3), ("door", 900, 9), ("road", 600, 6), ("tree", 600, 6)]
+    for o in objects:
+        ids = np.unique(gt[o.mask])
+        assert len(ids) == 1  # each merged object is exactly one GT object
+        assert (gt == ids[0]).sum() == o.area_px
+        p = np.exp(3.0) / (np.exp(3.0) + 2 * np.exp(-2.0))
+        assert o.score == pytest.approx(p, abs=1e-9)
+        assert np.linalg.norm(o.embedding) == pytest.approx(1.0, abs=1e-5)
+    road = next(o for o in objects if o.label == "road")
+    assert road.bbox_xyxy == (0, 30, 60, 40)
+    raw = segments_per_object(labels, gt, min_area_px=1)
+    merged = segments_per_object(obj_map, gt, min_area_px=1)
+    assert raw == pytest.approx((9 + 6 + 6 + 3) / 4)
+    assert merged == pytest.approx(1.0)
+
+
+def test_embedding_threshold_blocks_disagreeing_neighbours() -> None:
+    labels, _, logits, emb, _ = _synthetic()
+    emb = emb.copy()
+    emb[0] = -emb[1]  # region 0 agrees on the query but its embedding points elsewhere
+    objs, _ = merge_regions(
+        labels, logits, emb, ["a", "b", "c"], MergeConfig(min_embedding_cos=0.5)
+    )
+    assert len(objs) == 5 and min(o.n_regions for o in objs) == 1
+    objs, _ = merge_regions(
+        labels, logits, emb, ["a", "b", "c"], MergeConfig(min_embedding_cos=-1.0)
+    )
+    assert len(objs) == 4
+
+
+def test_kept_embedding_matches_later_text() -> None:
+    labels, _, logits, emb, _ = _synthetic()
+    objects, _ = merge_regions(labels, logits, emb, ["door", "tree", "road"])
+    texts = np.eye(3, 8)  # later queries, in the same embedding space
+    sims = match_text(np.stack([o.embedding for o in objects]), texts)
+    assert sims.shape == (len(objects), 3)
+    for o, row in zip(objects, sims, strict=True):
+        assert int(row.argmax()) == o.label_index
+
+
+def test_merge_rejects_mismatched_inputs() -> None:
+    labels, _, logits, emb, _ = _synthetic()
+    with pytest.raises(ValueError):
+        merge_regions(labels, logits, emb, ["only", "two"])
+    with pytest.raises(ValueError):
+        merge_regions(labels, logits[:3], emb[:3], ["a", "b", "c"])
+
+
+def test_segment_objects_runs_the_teacher_and_merges() -> None:
+    import torch
+
+    from perception.merge import segment_objects
+    from perception.vlm import Teacher, TeacherConfig, free_space_probability
+
+    torch.manual_seed(0)
+    cfg = TeacherConfig(pixel_dim=8, cnn_widths=(8, 8, 8, 8), embed_dim=16, text_dim=12)
+    model = Teacher(cfg.model_copy(update={"work_width_px": 32})).eval()
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    emb = rng.standard_normal((3, 12)).astype(np.float32)
+    objects, scale = segment_objects(model, image, ["a", "b", "c"], emb)
+    assert scale == 0.5 and objects
+    assert sum(o.area_px for o in objects) == 24 * 32  # objects partition the working image
+    assert all(o.label in {"a", "b", "c"} and 0 < o.score <= 1 for o in objects)
+    img_t = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+    p = free_space_probability(model, img_t, torch.from_numpy(emb), (0, 1))
+    assert p.shape == (1, 48, 64) and float(p.min()) >= 0 and float(p.max()) <= 1

@@ -1,0 +1,252 @@
+"""The mapper process on a real router: synthetic odometry, clouds, camera info, /tf_static and
+free space from a Bus in the test; /map/traversability arrives with every layer; without free
+space the node flags geometry only; with stale odometry it freezes the map and says so."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from planning.mapper_eval import SyntheticStreet
+from planning.mapper_node import (
+    MapperConfig,
+    MapperNode,
+    MapperNodeConfig,
+    detections_from_msg,
+    free_space_from_semantic,
+)
+from planning.messages import GRID_LAYERS, agents_from_msg, grid_from_msg
+from stack import msgs
+from stack.bus import Bus, BusConfig
+
+CameraInfo = msgs.msg_class("sensor_msgs/msg/CameraInfo")
+RegionOfInterest = msgs.msg_class("sensor_msgs/msg/RegionOfInterest")
+W, H = 64, 48
+ROBOT = np.array([8.0, 1.8, 0.12])
+
+
+def camera_info(stamp_ns: int) -> object:
+    f = H / 2 / math.tan(math.radians(30))
+    k = np.array([f, 0, W / 2 - 0.5, 0, f, H / 2 - 0.5, 0, 0, 1.0])
+    p = np.zeros(12)
+    p[[0, 2, 5, 6, 10]] = [f, W / 2 - 0.5, f, H / 2 - 0.5, 1.0]
+    return CameraInfo(
+        header=msgs.header(stamp_ns, "camera_optical"),
+        height=H,
+        width=W,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=k,
+        r=np.eye(3).ravel(),
+        p=p,
+        binning_x=0,
+        binning_y=0,
+        roi=RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+    )
+
+
+def tf_static(stamp_ns: int) -> object:
+    # camera_optical: z forward (= base x), x right (= -base y), y down (= -base z).
+    R = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # columns: optical axes in base_link
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(R).as_quat()
+    return msgs.to_tf(
+        [
+            ("base_link", "camera_optical", np.array([0.2, 0.0, 0.4]), q),
+            ("base_link", "lidar", np.array([0.0, 0.0, 0.45]), np.array([0, 0, 0, 1.0])),
+        ],
+        stamp_ns,
+    )
+
+
+class Feeder:
+    """Publishes the mapper's inputs from the test, like slam, perception and a driver."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.bus = Bus("feeder", BusConfig(connect=[endpoint]))
+        names = (
+            "/odom",
+            "/slam/cloud_registered",
+            "/perception/free_space",
+            "/perception/objects",
+            "/camera/camera_info",
+            "/tf_static",
+        )
+        self.pub = {n: self.bus.publisher(n) for n in names}
+        self.grid = self.bus.subscriber("/map/traversability")
+        self.agents = self.bus.subscriber("/map/agents")
+        self.diag = self.bus.subscriber("/diagnostics")
+        street = SyntheticStreet(seed=5)
+        sensor = ROBOT + np.array([0.0, 0.0, 0.45])
+        self.scans = [
+            street.scan(sensor, n_points=6000, frame=f, max_range_m=12.0) for f in range(4)
+        ]
+        self.k = 0
+        self.odom_on = True
+        self.camera_on = True
+        self.z_offset = 0.0
+
+    def tick(self) -> None:
+        now = time.time_ns()
+        p = self.pub
+        if self.odom_on:
+            p["/odom"].publish(
+                msgs.to_odometry(now, "map", "base_link", ROBOT, np.array([0, 0, 0, 1.0]))
+            )
+        p["/tf_static"].publish(tf_static(now))
+        p["/camera/camera_info"].publish(camera_info(now))
+        if self.camera_on:
+            free = np.full((H, W), 0.9, np.float32)
+            p["/perception/free_space"].publish(msgs.to_image(free, now, "camera_optical", "32FC1"))
+        scan = self.scans[self.k % len(self.scans)]
+        self.k += 1
+        pts = scan.points + np.array([0.0, 0.0, self.z_offset])
+        cloud = msgs.to_pointcloud2(msgs.points_array(pts.astype(np.float32)), now, "map")
+        p["/slam/cloud_registered"].publish(cloud)
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def diag_values(feeder: Feeder, key=None, timeout_s: float = 4.0) -> dict[str, str]:
+    """The mapper's next /diagnostics values (the first for which ``key(values)`` holds)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        item = feeder.diag.recv(timeout_s=0.5)
+        if item is None:
+            continue
+        for st in item.message.status:
+            vals = {kv.key: kv.value for kv in st.values}
+            if st.name == "mapper" and "scans" in vals and (key is None or key(vals)):
+                return vals | {"_message": st.message}
+    raise AssertionError("no /diagnostics from the mapper")
+
+
+@pytest.fixture
+def running(router_endpoint: str) -> Iterator[tuple[MapperNode, Feeder]]:
+    cfg = MapperNodeConfig(camera_timeout_s=0.5, odom_timeout_s=0.3, mapper=MapperConfig())
+    node = MapperNode(cfg, BusConfig(connect=[router_endpoint]))
+    feeder = Feeder(router_endpoint)
+    thread = threading.Thread(target=node.spin, daemon=True)
+    thread.start()
+    yield node, feeder
+    node.shutdown()
+    thread.join(timeout=5.0)
+    node.close()
+    feeder.close()
+
+
+def feed_for(feeder: Feeder, seconds: float, rate_hz: float = 20.0) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        feeder.tick()
+        time.sleep(1.0 / rate_hz)
+
+
+def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
+    node, feeder = running
+    feed_for(feeder, 1.5)
+    item = None
+    for _ in range(20):
+        feeder.tick()
+        item = feeder.grid.recv(timeout_s=0.2)
+        if item is not None and node.pipeline.grid.frames_integrated > 3:
+            break
+    assert item is not None, "no /map/traversability"
+    assert list(item.message.layers) == GRID_LAYERS
+    grid = grid_from_msg(item.message)
+    assert grid.shape == (200, 200)
+    # The street's sidewalk under the robot is mapped at its height.
+    xc, yc = grid.cell_centers()
+    walk = np.ix_((yc > 1.0) & (yc < 2.5), (xc > 12.0) & (xc < 15.0))
+    assert np.isfinite(grid.elevation_m[walk]).sum() > 20
+    assert np.nanmedian(grid.elevation_m[walk]) == pytest.approx(0.12, abs=0.02)
+    assert grid.observations.max() > 0
+    # Free space from the camera reached the grid through the projection.
+    assert np.isfinite(grid.free_space_logodds).sum() > 50
+    assert np.nanmax(grid.free_space_logodds) > 0
+    assert node.pipeline.camera is not None
+    vals = diag_values(feeder, lambda v: int(v["scans"]) > 3)
+    assert vals["geometry_only"] == "False" and vals["frozen"] == "False", vals
+    ag = feeder.agents.recv(timeout_s=1.0)
+    assert ag is not None
+    assert agents_from_msg(ag.message).positions_xy.shape[1] == 2
+
+
+def test_geometry_only_without_camera_and_frozen_with_stale_odom(running) -> None:
+    node, feeder = running
+    feed_for(feeder, 1.0)
+    assert node.pipeline.grid.frames_integrated > 3
+    assert node.status.get("geometry_only") is False
+    feeder.camera_on = False
+    feed_for(feeder, 1.0)
+    assert node.status["geometry_only"] is True
+    vals = diag_values(feeder, lambda v: v["geometry_only"] == "True")
+    assert vals["geometry_only"] == "True" and "geometry only" in vals["_message"], vals
+    n_before = node.pipeline.grid.frames_integrated
+    assert node.pipeline.grid.frames_geometry_only > 0
+
+    with node.lock:
+        before = node.pipeline.layers().elevation_m.copy()
+    feeder.odom_on = False
+    feeder.z_offset = 1.0  # what a stale pose would smear into the map
+    feed_for(feeder, 1.0)
+    assert node.status["frozen"] is True
+    assert node.pipeline.grid.frames_frozen > 0
+    vals = diag_values(feeder, lambda v: v["frozen"] == "True")
+    assert vals["frozen"] == "True" and "map frozen" in vals["_message"], vals
+    with node.lock:
+        after = node.pipeline.layers().elevation_m
+        integrated = node.pipeline.grid.frames_integrated
+    assert integrated - n_before <= 2  # scans in flight when odometry stopped
+    np.testing.assert_allclose(np.nan_to_num(after), np.nan_to_num(before), atol=0.05)
+
+
+def test_malformed_inputs_are_counted_and_skipped(running) -> None:
+    node, feeder = running
+    feed_for(feeder, 0.8)
+    bad = msgs.to_image(np.zeros((H, W, 3), np.uint8), time.time_ns(), "camera_optical", "rgb8")
+    feeder.pub["/perception/free_space"].publish(bad)
+    bad_cloud = msgs.to_pointcloud2(
+        msgs.points_array(np.zeros((10, 3), np.float32)), time.time_ns(), "odom"
+    )
+    feeder.pub["/slam/cloud_registered"].publish(bad_cloud)
+    feed_for(feeder, 0.6)
+    assert node.inputs["/perception/free_space"].invalid >= 1
+    assert node.inputs["/slam/cloud_registered"].invalid >= 1
+    assert node.pipeline.grid.frames_integrated > 3  # the node went on
+
+
+def test_detections_and_semantic_helpers() -> None:
+    mask = msgs.to_image(np.full((4, 6), 255, np.uint8), 0, "camera_optical", "mono8")
+    Det = msgs.msg_class("curbside_msgs/msg/ObjectDetection")
+    Arr = msgs.msg_class("curbside_msgs/msg/ObjectDetectionArray")
+    d = Det(
+        id=1,
+        label="bench",
+        score=0.8,
+        x_min=10,
+        y_min=5,
+        x_max=16,
+        y_max=9,
+        mask=mask,
+        embedding=np.zeros(0, np.float32),
+    )
+    out = detections_from_msg(
+        Arr(header=msgs.header(0, "camera_optical"), detections=[d], vocabulary=[]), W, H
+    )
+    assert out[0].mask.shape == (H, W) and out[0].mask.sum() == 24
+    assert out[0].mask[5:9, 10:16].all()
+    assert np.linalg.norm(out[0].embedding) == pytest.approx(1.0)
+    d.x_max = W + 5
+    with pytest.raises(ValueError):
+        detections_from_msg(Arr(header=msgs.header(0, ""), detections=[d], vocabulary=[]), W, H)
+    free, curb = free_space_from_semantic(np.array([[1, 2, 4, 5]]), frozenset({1, 2, 3}), 4)
+    np.testing.assert_array_equal(free, [[1, 1, 0, 0]])
+    np.testing.assert_array_equal(curb, [[0, 0, 1, 0]])

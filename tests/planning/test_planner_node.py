@@ -1,0 +1,139 @@
+"""The planner process on loopback: text goals, commands, e-stop and stale odometry.
+
+This test is the world: it drives /clock (sim time), publishes /odom, a flat GridMap and an
+object map, and watches /cmd_vel and /goal/status.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from planning.messages import grid_to_msg, objects_to_msg
+from planning.objects import ObjectInstance
+from planning.planner_node import PlannerNode, PlannerNodeConfig
+from planning.traversability import GridLayers
+from stack import msgs
+from stack.bus import Bus, BusConfig
+
+pytestmark = pytest.mark.integration
+Clock = msgs.msg_class("rosgraph_msgs/msg/Clock")
+Bool = msgs.msg_class("std_msgs/msg/Bool")
+
+
+def flat_grid(size_m: float = 20.0, res: float = 0.1) -> GridLayers:
+    n = int(size_m / res)
+    z = np.zeros((n, n), np.float32)
+    return GridLayers(
+        resolution_m=res,
+        origin_xy_m=np.array([-size_m / 2, -size_m / 2]),
+        elevation_m=z,
+        step_height_m=z,
+        slope_rad=z,
+        roughness_m=z,
+        free_space_logodds=z + 2,
+        observations=z + 5,
+        dynamic=z,
+        curb=z,
+        cost=z + 0.05,
+        signed_distance_m=z + 3.0,
+    )
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    from perception.text import MiniLMEncoder
+
+    return MiniLMEncoder()
+
+
+def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> None:
+    cfg = BusConfig(connect=[router_endpoint])
+    node = PlannerNode(PlannerNodeConfig(), cfg, use_sim_time=True, encoder=encoder)
+    spinner = threading.Thread(target=node.spin, daemon=True)
+    spinner.start()
+    cmds: list[tuple[int, float, float]] = []
+    statuses: list[int] = []
+    with Bus("world", cfg) as w:
+        w.subscriber(
+            "/cmd_vel",
+            lambda it: cmds.append(
+                (
+                    msgs.stamp_to_ns(it.message.header.stamp),
+                    it.message.twist.linear.x,
+                    it.message.twist.angular.z,
+                )
+            ),
+        )
+        w.subscriber("/goal/status", lambda it: statuses.append(it.message.status))
+        clock, odom = w.publisher("/clock"), w.publisher("/odom")
+        grid, objs, estop = (
+            w.publisher(t) for t in ("/map/traversability", "/map/objects", "/safety/estop")
+        )
+        emb = encoder.encode(["red door"])[0]
+        door = ObjectInstance(
+            id=1,
+            label="door",
+            score=0.9,
+            position_m=np.array([6.0, 0.0, 1.0]),
+            extent_m=np.array([0.2, 1.0, 2.0]),
+            embedding=emb,
+            n_observations=5,
+            last_seen_ns=0,
+        )
+        time.sleep(0.3)
+        t = [10**9]
+
+        def step(n: int, with_odom: bool = True) -> None:
+            for _ in range(n):
+                t[0] += 50_000_000
+                if with_odom:
+                    odom.publish(
+                        msgs.to_odometry(
+                            t[0], "map", "base_link", np.zeros(3), np.array([0, 0, 0, 1.0])
+                        )
+                    )
+                clock.publish(Clock(clock=msgs.ns_to_stamp(t[0])))
+                if t[0] % 500_000_000 == 0:
+                    grid.publish(grid_to_msg(flat_grid(), t[0]))
+                    objs.publish(objects_to_msg([door], t[0]))
+                time.sleep(0.03)
+
+        step(12)
+        client = w.client("/goal/text")
+        moon = client.call(client.request(text="go to the moon"), timeout_s=10)
+        assert not moon.accepted and moon.reason
+        r = client.call(client.request(text="head over to the crimson door"), timeout_s=10)
+        assert r.accepted, r.reason
+        assert r.label == "door" and r.position.x == pytest.approx(6.0)
+        step(20)
+        moving = [c for c in cmds if c[0] > 0 and c[1] > 0.05]
+        assert moving, cmds[-5:]
+        # e-stop: every command from then on is zero, the first within one control tick
+        time.sleep(0.2)
+        n_before, t_estop = len(cmds), t[0]
+        estop.publish(Bool(data=True))
+        time.sleep(0.2)
+        step(3)
+        after = cmds[n_before:]
+        assert after and all(c[1] == 0.0 and c[2] == 0.0 for c in after)
+        assert after[0][0] - t_estop <= 50_000_000
+        estop.publish(Bool(data=False))
+        step(10)
+        assert any(c[1] > 0.05 for c in cmds if c[0] > t_estop + 100_000_000)
+        # odometry stops: the robot is commanded to zero within 0.3 s of sim time
+        t_lost = t[0]
+        step(10, with_odom=False)
+        zero_after = [c[0] for c in cmds if c[0] > t_lost and c[1] == 0.0 and c[2] == 0.0]
+        assert zero_after and zero_after[0] - t_lost <= 300_000_000
+        assert all(c[1] == 0.0 for c in cmds if c[0] >= zero_after[0])
+        stop = client.call(client.request(text="stop"), timeout_s=10)
+        assert stop.accepted
+        step(2)
+    node.shutdown()
+    spinner.join(2)
+    node.close()
+    assert 1 in statuses and 4 in statuses  # ACTIVE, then CANCELLED by "stop"
