@@ -49,7 +49,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         run_dir = REPO_ROOT / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "stack.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
-    sup = Supervisor(cfg, run_dir=run_dir, only=args.only or None)
+    secure = None
+    if args.secure:
+        from stack.security import SecureProfile
+
+        secure = SecureProfile(args.secure)  # ConfigError when the certificates are missing
+    sup = Supervisor(cfg, run_dir=run_dir, only=args.only or None, secure=secure)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: sup.stop_event.set())
     try:
@@ -239,6 +244,15 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--stack", type=Path, default=None)
     up.add_argument("--only", nargs="*", default=None, help="start only these processes")
     up.add_argument("--no-run-dir", action="store_true", help="do not create runs/<stamp>/")
+    up.add_argument(
+        "--secure",
+        nargs="?",
+        type=Path,
+        const=REPO_ROOT / "runs" / "certs",
+        default=None,
+        metavar="CERTS_DIR",
+        help="mutual TLS and access control (certificates from `curbside certs`)",
+    )
     up.set_defaults(func=cmd_up)
 
     run = sp.add_parser("run", help="run one process of the stack alone")
@@ -289,14 +303,29 @@ def build_parser() -> argparse.ArgumentParser:
 # Each func takes its own argv (the words after the command) and returns an exit status.
 DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
     ("sim", "export"): ("stack.drivers.sim.export:main", "export a camera dataset from a scenario"),
+    ("go", ""): ("planning.go:main", "send a text goal and follow it"),
+    ("perception", "train-teacher"): ("perception.train_teacher:main", "train the VLM teacher"),
+    ("perception", "eval"): ("perception.evaluate:main", "evaluate a perception model"),
 }
 
-_EXTENSIONS: list[Any] = []
+
+def _security_cli(sp: Any) -> None:
+    from stack.security import add_cli
+
+    add_cli(sp)
+
+
+_EXTENSIONS: list[Any] = [_security_cli]
 
 
 def _register_delegated(sp: Any) -> None:
     groups: dict[str, Any] = {}
     for (group, name), (target, help_) in DELEGATED.items():
+        if not name:
+            c = sp.add_parser(group, help=help_, add_help=False)
+            c.add_argument("rest", nargs=argparse.REMAINDER)
+            c.set_defaults(func=lambda a, target=target: _delegate(target, a.rest))
+            continue
         if group not in groups:
             groups[group] = sp.add_parser(group, help=f"{group} commands").add_subparsers(
                 dest=f"{group}_cmd", required=True
@@ -315,9 +344,11 @@ def _delegate(target: str, argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if len(argv) >= 2 and (argv[0], argv[1]) in DELEGATED:
-        setup_logging("curbside")
-        return _delegate(DELEGATED[(argv[0], argv[1])][0], argv[2:])
+    for n in (2, 1):
+        key = (argv[0], argv[1] if n == 2 else "") if len(argv) >= n else None
+        if key in DELEGATED:
+            setup_logging("curbside", "WARNING")
+            return _delegate(DELEGATED[key][0], argv[n:])
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging("curbside", args.log_level)

@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -133,8 +133,11 @@ class Supervisor:
         extra_args: dict[str, list[str]] | None = None,
         run_dir: Path | None = None,
         only: list[str] | None = None,
+        secure: Any = None,  # stack.security.SecureProfile: mutual TLS and access control
     ) -> None:
         self.cfg = cfg
+        self.secure = secure
+        self.endpoint = secure.endpoint(cfg.router.endpoint) if secure else cfg.router.endpoint
         self.extra_args = extra_args or {}
         self.run_dir = run_dir
         self.stop_event = threading.Event()
@@ -148,7 +151,9 @@ class Supervisor:
     # -- processes ----------------------------------------------------------------------------
     def _command(self, m: Managed) -> list[str]:
         cmd = [sys.executable, "-m", m.spec.module, *m.spec.args]
-        cmd += ["--connect", self.cfg.router.endpoint]
+        cmd += ["--connect", self.endpoint]
+        if self.secure is not None:
+            cmd += self.secure.process_args(m.spec.name)
         if self.run_dir is not None:
             cmd += ["--out", str(self.run_dir)]
         return cmd + self.extra_args.get(m.spec.name, [])
@@ -171,16 +176,24 @@ class Supervisor:
     def start_router(self) -> None:
         if not self.cfg.router.start:
             return
-        self.router = subprocess.Popen(
-            [sys.executable, "-m", "stack.router", "--listen", self.cfg.router.endpoint]
+        args = (
+            self.secure.router_args(self.cfg.router.endpoint)
+            if self.secure
+            else ["--listen", self.cfg.router.endpoint]
         )
-        if not wait_for_port(self.cfg.router.endpoint, 10.0):
-            raise RuntimeError(f"router did not come up on {self.cfg.router.endpoint}")
-        log.info("router up on %s (pid %d)", self.cfg.router.endpoint, self.router.pid)
+        self.router = subprocess.Popen([sys.executable, "-m", "stack.router", *args])
+        if not wait_for_port(self.endpoint, 10.0):
+            raise RuntimeError(f"router did not come up on {self.endpoint}")
+        log.info("router up on %s (pid %d)", self.endpoint, self.router.pid)
 
     def start(self) -> None:
         self.start_router()
-        self.bus = Bus(SUPERVISOR_NODE, BusConfig(connect=[self.cfg.router.endpoint]))
+        bus_cfg = (
+            self.secure.bus_config("launcher", self.cfg.router.endpoint)
+            if self.secure
+            else BusConfig(connect=[self.cfg.router.endpoint])
+        )
+        self.bus = Bus(SUPERVISOR_NODE, bus_cfg)
         self._diag = self.bus.publisher("/diagnostics")
         for m in self.procs:
             self._start(m)

@@ -7,6 +7,7 @@ stack depends on which. Consumes nothing, produces nothing: it routes.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import threading
@@ -35,6 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if json.loads(conf.get_json("access_control/enabled") or "false"):
+        from stack.security import watch_zenoh_log
+
+        watch_zenoh_log()  # turn zenoh's access-control decisions into log lines
     with zenoh.open(conf) as session:
         log.info("router %s listening on %s", session.zid(), args.listen or "config endpoints")
         stop.wait()

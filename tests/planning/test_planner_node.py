@@ -6,6 +6,8 @@ object map, and watches /cmd_vel and /goal/status.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 
@@ -106,6 +108,12 @@ def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> No
         client = w.client("/goal/text")
         moon = client.call(client.request(text="go to the moon"), timeout_s=10)
         assert not moon.accepted and moon.reason
+        # the same through the command a user types
+        out = subprocess.run(
+            [sys.executable, "-m", "stack.cli", "go", "go to the moon", "-e", router_endpoint],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert out.returncode == 1 and out.stdout.startswith("refused:"), out
         r = client.call(client.request(text="head over to the crimson door"), timeout_s=10)
         assert r.accepted, r.reason
         assert r.label == "door" and r.position.x == pytest.approx(6.0)
