@@ -1,0 +1,253 @@
+"""The perception process: camera frames in, free space and open-vocabulary objects out.
+
+Consumes ``/camera/image_raw`` (rgb8 or bgr8) and ``/camera/camera_info``. Produces
+``/perception/free_space`` (32FC1 probability of walkable ground per pixel, at camera rate, from
+the trimmed student run with onnxruntime; the teacher's own free-space prompts when no student
+is configured) and ``/perception/objects`` (instances with a bounding box, a mask, the label of
+the best-matching query, a score and the region embedding in the text encoder's space, from the
+teacher and merging, at ``objects_rate_hz``).
+
+The vocabulary is configurable and free-text queries can be added at run time on
+``--query TEXT``; every object keeps its embedding, so the planner can match any later phrase.
+Frames queue in a ring: when the teacher is slower than the camera the newest frame wins and the
+skipped ones are counted, never processed late.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from perception.text import (
+    FREE_SPACE_INDICES,
+    FREE_SPACE_PROMPTS,
+    TextEncoderConfig,
+    embed_vocabulary,
+    load_text_encoder,
+)
+from stack import msgs
+from stack.bus import BusConfig
+from stack.config import Section
+from stack.node import WARN, Node, node_main
+from stack.paths import MODELS_DIR
+
+ObjectDetection = msgs.msg_class("curbside_msgs/msg/ObjectDetection")
+ObjectDetectionArray = msgs.msg_class("curbside_msgs/msg/ObjectDetectionArray")
+
+DEFAULT_VOCABULARY = [
+    "door",
+    "red door",
+    "blue door",
+    "green door",
+    "yellow door",
+    "white door",
+    "building",
+    "window",
+    "parking barrier",
+    "safety barrier",
+    "bollard",
+    "sign",
+    "bench",
+    "tree",
+    "lamp post",
+    "person",
+    "road",
+    "sidewalk",
+    "curb",
+    "grass",
+]
+# Things on the ground that are places rather than objects are not published as objects.
+NOT_OBJECTS = {"road", "sidewalk", "curb", "grass", "walkway", "curb line", "sky", "building"}
+
+
+class PerceptionNodeConfig(Section):
+    teacher: str = "teacher"  # a name in data/models/ or a path
+    student_onnx: str | None = str(MODELS_DIR / "student_trimmed.onnx")  # None -> teacher
+    student_work_width_px: int | None = Field(160, ge=16)
+    onnx_threads: int = Field(1, ge=1)
+    objects_rate_hz: float = Field(2.0, gt=0)
+    vocabulary: list[str] = Field(default_factory=lambda: list(DEFAULT_VOCABULARY))
+    min_object_score: float = Field(0.3, ge=0, le=1)
+    min_object_area_px: int = Field(150, ge=1)
+    text_encoder: TextEncoderConfig = TextEncoderConfig()
+    torch_threads: int = Field(1, ge=1)
+
+
+class PerceptionNode(Node):
+    def __init__(self, cfg: PerceptionNodeConfig, bus_cfg: BusConfig, use_sim_time: bool) -> None:
+        super().__init__("perception", bus_cfg, use_sim_time)
+        import torch
+
+        from perception.vlm import load_teacher
+
+        torch.set_num_threads(cfg.torch_threads)
+        self.cfg = cfg
+        self.encoder = load_text_encoder(cfg.text_encoder)
+        self.teacher, _meta = load_teacher(cfg.teacher)
+        self.vocabulary = list(dict.fromkeys(cfg.vocabulary))
+        self.vocab_emb = embed_vocabulary(self.encoder, self.vocabulary)
+        self.free_emb = torch.from_numpy(embed_vocabulary(self.encoder, FREE_SPACE_PROMPTS))
+        self.student = None
+        if cfg.student_onnx:
+            path = Path(cfg.student_onnx)
+            if path.exists():
+                from perception.export import OnnxRunnerConfig, OnnxStudent
+
+                self.student = OnnxStudent(
+                    OnnxRunnerConfig(
+                        model_path=str(path),
+                        intra_op_threads=cfg.onnx_threads,
+                        work_width_px=cfg.student_work_width_px,
+                    )
+                )
+            else:
+                self.log.warning("student %s not found: free space comes from the teacher", path)
+        self.free_pub = self.publisher("/perception/free_space")
+        self.obj_pub = self.publisher("/perception/objects")
+        self.image_in = self.subscribe("/camera/image_raw", self._on_image, max_age_s=1.0)
+        self.subscribe("/camera/camera_info", None, max_age_s=2.0)
+        self._frame: tuple[int, str, np.ndarray] | None = None
+        self._cond = threading.Condition()
+        self._last_objects_ns = -(10**18)
+        self.skipped = 0
+        self.free_ms: list[float] = []
+        self.objects_ms: list[float] = []
+        self._worker = threading.Thread(target=self._work, name="perception", daemon=True)
+        self._worker.start()
+
+    def add_query(self, text: str) -> None:
+        """Add a free-text query to the vocabulary (objects are then labelled with it too)."""
+        text = text.strip()
+        if text and text not in self.vocabulary:
+            self.vocabulary.append(text)
+            self.vocab_emb = embed_vocabulary(self.encoder, self.vocabulary)
+
+    def _on_image(self, m: Any) -> None:
+        img = msgs.from_image(m)
+        if m.encoding == "bgr8":
+            img = img[..., ::-1]
+        elif m.encoding != "rgb8":
+            raise ValueError(f"unsupported camera encoding {m.encoding}")
+        with self._cond:
+            if self._frame is not None:
+                self.skipped += 1
+            self._frame = (msgs.stamp_to_ns(m.header.stamp), m.header.frame_id, img.copy())
+            self._cond.notify()
+
+    def _work(self) -> None:
+        while not self.stop_event.is_set():
+            with self._cond:
+                if not self._cond.wait_for(lambda: self._frame is not None, timeout=0.2):
+                    continue
+                stamp, frame_id, img = self._frame  # type: ignore[misc]
+                self._frame = None
+            try:
+                self.process(stamp, frame_id, img)
+            except Exception as exc:  # a bad frame never stops the process
+                self._count_handler_error("/camera/image_raw", exc)
+
+    def free_space(self, img: np.ndarray) -> np.ndarray:
+        if self.student is not None:
+            free, _ = self.student.run(img)
+            return free
+        import torch
+
+        from perception.vlm import free_space_probability
+
+        x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
+        with torch.no_grad():
+            p = free_space_probability(self.teacher, x, self.free_emb, FREE_SPACE_INDICES)
+        return p[0].numpy().astype(np.float32)
+
+    def detect(self, img: np.ndarray) -> list[Any]:
+        import torch
+
+        from perception.merge import segment_objects
+
+        with torch.no_grad():
+            objects, scale = segment_objects(self.teacher, img, self.vocabulary, self.vocab_emb)
+        h, w = img.shape[:2]
+        out = []
+        for o in objects:
+            if o.label in NOT_OBJECTS or o.score < self.cfg.min_object_score:
+                continue
+            x0, y0, x1, y1 = (round(v / scale) for v in o.bbox_xyxy)
+            x0, y0, x1, y1 = (
+                max(0, x0),
+                max(0, y0),
+                min(w, max(x1, x0 + 1)),
+                min(h, max(y1, y0 + 1)),
+            )
+            if (x1 - x0) * (y1 - y0) < self.cfg.min_object_area_px:
+                continue
+            # the mask at input resolution, cropped to the box (nearest-neighbour upsampling)
+            ys = np.minimum((np.arange(y0, y1) * scale).astype(int), o.mask.shape[0] - 1)
+            xs = np.minimum((np.arange(x0, x1) * scale).astype(int), o.mask.shape[1] - 1)
+            crop = (o.mask[np.ix_(ys, xs)] * 255).astype(np.uint8)
+            out.append(
+                ObjectDetection(
+                    id=int(o.id),
+                    label=o.label,
+                    score=float(o.score),
+                    x_min=x0,
+                    y_min=y0,
+                    x_max=x1,
+                    y_max=y1,
+                    mask=msgs.to_image(crop, 0, "camera_optical", "mono8"),
+                    embedding=np.asarray(o.embedding, np.float32),
+                )
+            )
+        return out
+
+    def process(self, stamp: int, frame_id: str, img: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        free = self.free_space(img)
+        self.free_pub.publish(msgs.to_image(free, stamp, frame_id, "32FC1"))
+        self.free_ms.append((time.perf_counter() - t0) * 1e3)
+        if (stamp - self._last_objects_ns) / 1e9 >= 1.0 / self.cfg.objects_rate_hz:
+            t1 = time.perf_counter()
+            dets = self.detect(img)
+            self.obj_pub.publish(
+                ObjectDetectionArray(
+                    header=msgs.header(stamp, frame_id),
+                    detections=dets,
+                    vocabulary=list(self.vocabulary),
+                )
+            )
+            self._last_objects_ns = stamp
+            self.objects_ms.append((time.perf_counter() - t1) * 1e3)
+        with self.lock:
+            self.status["free_space_ms_p50"] = f"{np.median(self.free_ms[-50:]):.1f}"
+            if self.objects_ms:
+                self.status["objects_ms_p50"] = f"{np.median(self.objects_ms[-20:]):.1f}"
+            self.status["frames_skipped"] = self.skipped
+            self.status["student"] = "onnx" if self.student is not None else "teacher"
+            self.level = WARN if self.student is None else 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--query", action="append", default=[], help="extra free-text query")
+    p.add_argument("--teacher-only", action="store_true", help="free space from the teacher")
+
+
+def main(argv: list[str] | None = None) -> int:
+    def build(cfg: Section, args: argparse.Namespace, bus_cfg: BusConfig) -> Node:
+        assert isinstance(cfg, PerceptionNodeConfig)
+        if args.teacher_only:
+            cfg = cfg.model_copy(update={"student_onnx": None})
+        node = PerceptionNode(cfg, bus_cfg, args.use_sim_time)
+        for q in args.query:
+            node.add_query(q)
+        return node
+
+    return node_main("perception", PerceptionNodeConfig, build, argv, __doc__, add_arguments)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
