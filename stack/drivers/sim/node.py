@@ -34,6 +34,12 @@ from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section
 from stack.drivers.sim.config import load_robot, load_scenario
+from stack.drivers.sim.metrics import (
+    curb_boxes_from_data,
+    distance_to_boxes,
+    footprint_points,
+    min_pedestrian_distance,
+)
 from stack.drivers.sim.simulator import Command, Simulator, Tick
 from stack.node import ERROR, WARN, Node, node_main
 
@@ -125,6 +131,14 @@ class SimNode(Node):
         ]
         self.pubs = {n: self.publisher(n) for n in names}
         self.every(1.0, self.publish_tf_static, name="tf_static")
+        base = robot.base
+        self._footprint_m = (base.length_m, base.width_m)
+        self._curbs = curb_boxes_from_data(self.sim.model, self.sim.data, self.sim.geom_class)
+        self.curb_clearance_m = float("inf")
+        self.min_curb_clearance_m = float("inf")
+        self.min_pedestrian_distance_m = float("inf")
+        self.path_length_m = 0.0
+        self._last_xy: np.ndarray | None = None
         self.lidar_frames = 0
         self.event_log: list[Any] = []
         self.lockstep_timeouts = 0
@@ -284,6 +298,7 @@ class SimNode(Node):
             with self.lock:
                 tick = self.sim.step(cmd)
                 self.publish_tick(tick)
+                self._ground_truth_metrics(tick)
             if cfg.clock == "lockstep" and cfg.lockstep_on == "slam" and tick.lidar:
                 self._wait_for_slam()
             elapsed_sim = (self.sim.time_ns - sim0) / 1e9
@@ -307,6 +322,23 @@ class SimNode(Node):
         )
         self.publish_diagnostics()
         self.write_summary(reason)
+
+    def _ground_truth_metrics(self, tick: Tick) -> None:
+        o = tick.odom
+        if o is None:
+            return
+        w, x, y, z = o.quat_wxyz
+        yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+        xy = np.asarray(o.position_m[:2], float)
+        pts = footprint_points(xy, yaw, *self._footprint_m)
+        self.curb_clearance_m = distance_to_boxes(pts, self._curbs)
+        self.min_curb_clearance_m = min(self.min_curb_clearance_m, self.curb_clearance_m)
+        if tick.agents is not None:
+            d = min_pedestrian_distance(xy, tick.agents.xy_m, tick.agents.radius_m)
+            self.min_pedestrian_distance_m = min(self.min_pedestrian_distance_m, d)
+        if self._last_xy is not None:
+            self.path_length_m += float(np.linalg.norm(xy - self._last_xy))
+        self._last_xy = xy
 
     def _update_status(self) -> None:
         st = self.sim.cmd_stats
@@ -342,6 +374,9 @@ class SimNode(Node):
             "sim_time_s": self.sim.time_ns / 1e9,
             "real_time_factor": self.rtf,
             "lidar_frames": self.lidar_frames,
+            "path_length_m": self.path_length_m,
+            "min_curb_clearance_m": self.min_curb_clearance_m,
+            "min_pedestrian_distance_m": self.min_pedestrian_distance_m,
             "events": dict(self.sim.events.counts),
             "event_log": [
                 {
