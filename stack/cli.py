@@ -304,6 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
 DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
     ("sim", "export"): ("stack.drivers.sim.export:main", "export a camera dataset from a scenario"),
     ("go", ""): ("planning.go:main", "send a text goal and follow it"),
+    ("demo", ""): ("stack.demo:demo_main", "the whole stack in simulation with a text goal"),
+    ("bench", "nav"): ("stack.demo:bench_nav_main", "navigation benchmark over scenarios"),
     ("perception", "train-teacher"): ("perception.train_teacher:main", "train the VLM teacher"),
     ("perception", "eval"): ("perception.evaluate:main", "evaluate a perception model"),
 }
@@ -315,7 +317,15 @@ def _security_cli(sp: Any) -> None:
     add_cli(sp)
 
 
-_EXTENSIONS: list[Any] = [_security_cli]
+def _record_cli(sp: Any) -> None:
+    from stack import record
+    from stack.drivers import bag
+
+    record.add_cli(sp)
+    bag.add_cli(sp)
+
+
+_EXTENSIONS: list[Any] = [_security_cli, _record_cli]
 
 
 def _register_delegated(sp: Any) -> None:

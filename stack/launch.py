@@ -102,6 +102,7 @@ class Managed:
     restart_at: float | None = None
     started_at: float = 0.0
     last_start_latency_s: float | None = None  # start -> healthy
+    peak_rss_bytes: int = 0
 
     @property
     def node_name(self) -> str:
@@ -112,6 +113,19 @@ def _endpoint_port(endpoint: str) -> tuple[str, int]:
     host_port = endpoint.split("/", 1)[1]
     host, _, port = host_port.rpartition(":")
     return host.strip("[]"), int(port)
+
+
+def _rss(proc: subprocess.Popen | None) -> int:
+    """Resident memory of a child and its own children, bytes (0 when gone)."""
+    if proc is None:
+        return 0
+    import psutil
+
+    try:
+        p = psutil.Process(proc.pid)
+        return p.memory_info().rss + sum(c.memory_info().rss for c in p.children(recursive=True))
+    except psutil.Error:
+        return 0
 
 
 def wait_for_port(endpoint: str, timeout_s: float) -> bool:
@@ -147,6 +161,8 @@ class Supervisor:
         ]
         self.bus: Bus | None = None
         self._diag = None
+        self.router_peak_rss_bytes = 0
+        self.peak_total_rss_bytes = 0  # the largest sum of all processes' RSS at one instant
 
     # -- processes ----------------------------------------------------------------------------
     def _command(self, m: Managed) -> list[str]:
@@ -223,9 +239,20 @@ class Supervisor:
         m.restart_at = now + m.spec.restart_delay_s
         log.warning("%s: exited with %d; restarting", m.spec.name, code)
 
+    def _sample_memory(self) -> None:
+        total = 0
+        for m in self.procs:
+            rss = _rss(m.proc)
+            m.peak_rss_bytes = max(m.peak_rss_bytes, rss)
+            total += rss
+        r = _rss(self.router)
+        self.router_peak_rss_bytes = max(self.router_peak_rss_bytes, r)
+        self.peak_total_rss_bytes = max(self.peak_total_rss_bytes, total + r)
+
     def poll(self) -> None:
-        """One supervision step: reap, restart, update health."""
+        """One supervision step: reap, restart, update health, sample memory."""
         now = time.monotonic()
+        self._sample_memory()
         live_nodes: set[str] = set()
         if self.bus is not None:
             with contextlib.suppress(Exception):

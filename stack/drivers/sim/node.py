@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import threading
 import time
 from pathlib import Path
@@ -139,6 +140,11 @@ class SimNode(Node):
         self.min_pedestrian_distance_m = float("inf")
         self.path_length_m = 0.0
         self._last_xy: np.ndarray | None = None
+        self._track = None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            self._track = (out / "sim_track.csv").open("w", buffering=1 << 16)
+            self._track.write("t_s,x_m,y_m,yaw_rad,v_mps,curb_clearance_m,pedestrian_distance_m\n")
         self.lidar_frames = 0
         self.event_log: list[Any] = []
         self.lockstep_timeouts = 0
@@ -333,9 +339,15 @@ class SimNode(Node):
         pts = footprint_points(xy, yaw, *self._footprint_m)
         self.curb_clearance_m = distance_to_boxes(pts, self._curbs)
         self.min_curb_clearance_m = min(self.min_curb_clearance_m, self.curb_clearance_m)
+        d = math.inf
         if tick.agents is not None:
             d = min_pedestrian_distance(xy, tick.agents.xy_m, tick.agents.radius_m)
             self.min_pedestrian_distance_m = min(self.min_pedestrian_distance_m, d)
+        if self._track is not None:
+            self._track.write(
+                f"{o.stamp_ns / 1e9:.3f},{xy[0]:.4f},{xy[1]:.4f},{yaw:.4f},{o.linear_mps[0]:.4f},"
+                f"{self.curb_clearance_m:.4f},{min(d, 1e3):.4f}\n"
+            )
         if self._last_xy is not None:
             self.path_length_m += float(np.linalg.norm(xy - self._last_xy))
         self._last_xy = xy
@@ -392,6 +404,8 @@ class SimNode(Node):
         (self.out / "sim_summary.json").write_text(json.dumps(summary, indent=1))
 
     def on_close(self) -> None:
+        if self._track is not None:
+            self._track.close()
         self.sim.close()
 
 
