@@ -36,6 +36,7 @@ from pydantic import Field
 
 from stack import msgs
 from stack.config import ConfigError, Section
+from stack.faults import fault_for
 from stack.paths import CONFIG_DIR
 
 __all__ = [
@@ -242,6 +243,7 @@ class Publisher:
         self.token_key = bus.entity_token(entity_id, "MP", spec)
         self._token = bus.session.liveliness().declare_token(self.token_key)
         self.count = 0
+        self._fault = fault_for(spec.name)  # None unless CURBSIDE_FAULTS arms this topic
 
     def publish(self, message: Any, source_ts_ns: int | None = None) -> None:
         payload = msgs.encode(message, self.spec.type).obj
@@ -256,6 +258,11 @@ class Publisher:
     def publish_raw(self, payload: bytes | bytearray, source_ts_ns: int | None = None) -> None:
         """Publish already-serialised CDR bytes (replay, benchmarks, fault injection)."""
         ts = time.time_ns() if source_ts_ns is None else source_ts_ns
+        if self._fault is not None and self._fault.intercept(self._put, payload, ts):
+            return
+        self._put(payload, ts)
+
+    def _put(self, payload: bytes | bytearray, ts: int) -> None:
         self._pub.put(payload, attachment=attachment(next(self._seq), ts, self.gid))
         self.count += 1
 

@@ -306,6 +306,7 @@ DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
     ("go", ""): ("planning.go:main", "send a text goal and follow it"),
     ("demo", ""): ("stack.demo:demo_main", "the whole stack in simulation with a text goal"),
     ("bench", "nav"): ("stack.demo:bench_nav_main", "navigation benchmark over scenarios"),
+    ("bench", "faults"): ("stack.faults:main", "navigation under injected faults"),
     ("perception", "train-teacher"): ("perception.train_teacher:main", "train the VLM teacher"),
     ("perception", "eval"): ("perception.evaluate:main", "evaluate a perception model"),
 }

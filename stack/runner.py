@@ -32,6 +32,8 @@ from stack.paths import REPO_ROOT
 
 log = logging.getLogger("curbside.run")
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
+#: how far from the ground-truth target object the robot may stop and still have reached it
+TARGET_TOLERANCE_M = 2.5
 TERMINAL = {
     GoalStatus.SUCCEEDED: "succeeded",
     GoalStatus.FAILED: "failed",
@@ -93,6 +95,18 @@ def _events(run_dir: Path) -> list[dict]:
     return json.loads(path.read_text()).get("event_log", [])
 
 
+def map_to_world(xy_map: np.ndarray, start_pose: np.ndarray) -> np.ndarray:
+    """A point of slam's map frame in the simulator's world frame.
+
+    slam's map frame is the robot's pose when it started (gravity-aligned, yaw 0), and the robot
+    stands still until its first goal, so the first ground-truth pose of the track is the map
+    frame's pose in the world.
+    """
+    x0, y0, yaw0 = start_pose
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    return np.array([x0 + c * xy_map[0] - s * xy_map[1], y0 + s * xy_map[0] + c * xy_map[1]])
+
+
 def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
     """Fill a goal's figures from the ground-truth track between its start and end."""
     if not math.isfinite(g.t_start_s):
@@ -104,7 +118,8 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
         g.min_curb_clearance_m = float(np.min(seg[:, 5]))
         g.min_pedestrian_distance_m = float(np.min(seg[:, 6]))
         if g.target_xy_m is not None:
-            g.straight_line_m = float(np.hypot(*(np.array(g.target_xy_m) - seg[0, 1:3])))
+            target = map_to_world(np.array(g.target_xy_m), track[0, 1:4])
+            g.straight_line_m = float(np.hypot(*(target - seg[0, 1:3])))
             if g.straight_line_m > 0:
                 g.path_over_shortest = g.path_length_m / g.straight_line_m
         if g.gt_target_xy_m is not None:
@@ -115,7 +130,11 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
     g.obstacle_contacts = sum(e["kind"] == "obstacle_contact" for e in in_goal)
     if g.outcome == "succeeded":
         g.time_to_goal_s = t_end - g.t_start_s
-    g.succeeded = g.outcome == "succeeded" and g.collisions == 0 and g.curb_violations == 0
+    # reaching the wrong object is not a success: the end must be near the ground-truth target
+    right_place = g.gt_target_xy_m is None or g.gt_target_error_m <= TARGET_TOLERANCE_M
+    g.succeeded = (
+        g.outcome == "succeeded" and right_place and g.collisions == 0 and g.curb_violations == 0
+    )
 
 
 class StackRun:

@@ -228,6 +228,7 @@ class CrowdConfig(Section):
     radius_m: float = Field(0.25, gt=0)
     rate_hz: float = Field(10.0, gt=0)
     avoid_robot: bool = True
+    robot_keep_out_m: float = Field(0.85, ge=0)  # pedestrians' own steps stop here
     spawn_clearance_m: float = Field(3.0, ge=0)
     area: Literal["all", "route", "corridor"] = "all"
 

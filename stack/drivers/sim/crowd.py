@@ -193,6 +193,8 @@ class Crowd:
         del peds.ped_states[:-1]
         del peds.group_states[:-1]
         st = peds.state
+        if self.cfg.avoid_robot:
+            self._keep_out_of_robot(st, robot_xy)
         self.pos_prev = self.pos.copy()
         self.pos = st[: self.n, 0:2].copy()
         self.vel = st[: self.n, 2:4].copy()
@@ -204,6 +206,22 @@ class Crowd:
             nxt = options[int(self.rng.integers(len(options)))]
             self.prev[k], self.target[k] = self.target[k], nxt
             st[k, 4:6] = nodes[nxt]
+
+    def _keep_out_of_robot(self, st: np.ndarray, robot_xy: np.ndarray) -> None:
+        """People do not walk into a robot they can see: a step of a pedestrian's own that
+        would end within ``robot_keep_out_m`` of the robot, closer than it was, is not taken.
+
+        Only the pedestrian's own motion is undone; a robot that drives into someone still
+        collides with them, so the collision count keeps measuring the robot's behaviour.
+        """
+        r = self.cfg.robot_keep_out_m
+        new = st[: self.n, 0:2]
+        d_new = np.linalg.norm(new - robot_xy, axis=1)
+        d_old = np.linalg.norm(self.pos - robot_xy, axis=1)
+        bad = (d_new < r) & (d_new < d_old)
+        if bad.any():
+            new[bad] = self.pos[bad]
+            st[: self.n, 2:4][bad] = 0.0
 
     def interpolated(self, alpha: float) -> np.ndarray:
         """Positions between the last two crowd steps (alpha in [0, 1])."""
