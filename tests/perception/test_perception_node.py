@@ -54,7 +54,7 @@ def test_free_space_and_objects_published(router_endpoint: str) -> None:
     node.close()
     free = msgs.from_image(got["free"])
     assert free.shape == img.shape[:2] and free.dtype == np.float32
-    assert 0.0 <= float(free.min()) and float(free.max()) <= 1.0
+    assert float(free.min()) >= 0.0 and float(free.max()) <= 1.0
     # CamVid frames are street scenes: the bottom centre is road or pavement
     h, w = free.shape
     assert free[int(0.85 * h) :, w // 3 : 2 * w // 3].mean() > 0.5
