@@ -57,6 +57,8 @@ class SimNodeConfig(Section):
     lockstep_on: Literal["cmd_vel", "slam"] = "cmd_vel"
     lockstep_timeout_s: float = Field(5.0, gt=0)  # then step anyway (the robot times out)
     drive: Literal["cmd_vel", "route"] = "cmd_vel"
+    # with --drive route: stand still this long first (slam aligns to gravity on a static start)
+    route_hold_s: float = Field(2.0, ge=0)
     camera: bool | None = None  # None -> robot.yaml
     camera_rate_hz: float | None = Field(None, gt=0)
     ground_truth_images: bool = True
@@ -145,6 +147,7 @@ class SimNode(Node):
             out.mkdir(parents=True, exist_ok=True)
             self._track = (out / "sim_track.csv").open("w", buffering=1 << 16)
             self._track.write("t_s,x_m,y_m,yaw_rad,v_mps,curb_clearance_m,pedestrian_distance_m\n")
+        self._t0_ns = self.sim.time_ns
         self.lidar_frames = 0
         self.event_log: list[Any] = []
         self.lockstep_timeouts = 0
@@ -167,6 +170,8 @@ class SimNode(Node):
         """The command for the tick starting at ``tick_start_ns`` (lockstep waits for it)."""
         cfg = self.cfg
         if cfg.drive == "route":
+            if (tick_start_ns - self._t0_ns) / 1e9 < cfg.route_hold_s:
+                return Command(0.0, 0.0)
             return self.sim.route_command()
         with self._cmd_cond:
             if cfg.clock == "lockstep" and cfg.lockstep_on == "cmd_vel":
