@@ -307,9 +307,25 @@ DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
     ("demo", ""): ("stack.demo:demo_main", "the whole stack in simulation with a text goal"),
     ("bench", "nav"): ("stack.demo:bench_nav_main", "navigation benchmark over scenarios"),
     ("bench", "faults"): ("stack.faults:main", "navigation under injected faults"),
+    ("slam", "eval"): ("slam.evaluate:main", "ATE/RPE of slam against ground truth"),
+    ("slam", "save"): ("stack.cli:slam_save_main", "make the running slam write its map"),
     ("perception", "train-teacher"): ("perception.train_teacher:main", "train the VLM teacher"),
     ("perception", "eval"): ("perception.evaluate:main", "evaluate a perception model"),
+    ("perception", "distill"): ("perception.distill:main", "distil the teacher into the student"),
+    ("perception", "trim"): ("perception.trim:main", "trim the student (Algorithm 1)"),
 }
+
+
+def slam_save_main(argv: list[str]) -> int:
+    """``curbside slam save --out DIR``: the running slam process writes map and trajectory."""
+    p = argparse.ArgumentParser(prog="curbside slam save", description=slam_save_main.__doc__)
+    p.add_argument("--out", type=Path, required=True, help="folder for map.ply/.pcd, TUM")
+    p.add_argument("--pid-file", default=None, help="the slam process's pid file")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S")
+    args = p.parse_args(argv)
+    from slam.cli import run_save
+
+    return run_save(args)
 
 
 def _security_cli(sp: Any) -> None:
