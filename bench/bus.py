@@ -93,6 +93,17 @@ def sender(args: argparse.Namespace) -> int:
     return 0
 
 
+def _merge(parts: list[dict]) -> dict:
+    lat = np.concatenate([p["latencies_ms"] for p in parts])
+    return {
+        "received": int(sum(p["received"] for p in parts)),
+        "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+        "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "throughput_msg_s": float(np.mean([p["throughput_msg_s"] for p in parts])),
+        "throughput_mb_s": float(np.mean([p["throughput_mb_s"] for p in parts])),
+    }
+
+
 def measure(endpoint: str, mode: str, payload: str, rate: float, count: int) -> dict[str, float]:
     topic, _kind = PAYLOADS[payload]
     spec = msgs.topic(topic)
@@ -138,6 +149,7 @@ def measure(endpoint: str, mode: str, payload: str, rate: float, count: int) -> 
         "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "throughput_msg_s": (len(times) - 1) / span if len(times) > 1 else 0.0,
         "throughput_mb_s": sum(nbytes[1:]) / span / 1e6 if len(times) > 1 else 0.0,
+        "latencies_ms": lat,
     }
 
 
@@ -150,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=100)
     p.add_argument("--connect", default="")
     p.add_argument("--quick", action="store_true", help="fewer samples per row")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds per mode and row")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.role == "sender":
@@ -167,12 +180,15 @@ def main(argv: list[str] | None = None) -> int:
             raise RuntimeError("router did not start")
         for payload in PAYLOADS:
             for rate in (10.0, 100.0):
-                count = int(rate * (3 if args.quick else 10))
-                res = {}
-                for mode in MODES:
-                    print(f"measuring {payload} at {rate:g} Hz, {mode} ...", file=sys.stderr)
-                    res[mode] = measure(endpoint, mode, payload, rate, count)
-                rows.append((payload, rate, res))
+                count = int(rate * (3 if args.quick else 10)) // args.rounds
+                parts: dict[str, list[dict]] = {m: [] for m in MODES}
+                # the modes alternate, round after round, so that drift in the machine's load
+                # lands on all of them alike
+                for k in range(args.rounds):
+                    for mode in MODES:
+                        print(f"{payload} at {rate:g} Hz, {mode}, round {k + 1}", file=sys.stderr)
+                        parts[mode].append(measure(endpoint, mode, payload, rate, count))
+                rows.append((payload, rate, {m: _merge(v) for m, v in parts.items()}))
     finally:
         router.terminate()
         router.wait(5)
@@ -195,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{o['received']:>5d} | {ln['latency_ms_p50']:>9.3f}{ln['latency_ms_p99']:>7.2f}"
             f"{ln['received']:>5d} | {ratio_o:>8.2f}{ratio_l:>9.2f}"
         )
-        row = {"payload": payload, "rate_hz": rate, "sent": int(rate * (3 if args.quick else 10))}
+        sent = int(rate * (3 if args.quick else 10)) // args.rounds * args.rounds
+        row = {"payload": payload, "rate_hz": rate, "sent": sent}
         for mode, res_m in (("raw", r), ("ours", o), ("loan", ln)):
             for k, v in res_m.items():
                 row[f"{mode}_{k}"] = v

@@ -64,6 +64,45 @@ def _mid360(threads: int, frames: int, points: int) -> tuple[float, np.ndarray]:
     return float(np.median(durations)), np.array(lat)
 
 
+def _sim_mid360(threads: int, frames: int, hold_s: float = 1.2) -> tuple[float, np.ndarray]:
+    """Median add_scan time on the simulator's Mid-360 frames (campus_crowd route), and the
+    IMU-rate output latency (add_imu + latest_pose) while the graph runs."""
+    from scipy.spatial.transform import Rotation
+
+    from stack.drivers.sim.simulator import Simulator
+
+    sim = Simulator.from_name("campus_crowd")
+    T = {}
+    for t in sim.tf_static():
+        M = np.eye(4)
+        M[:3, :3] = Rotation.from_quat(np.r_[t.quat_wxyz[1:], t.quat_wxyz[0]]).as_matrix()
+        M[:3, 3] = t.xyz_m
+        T[t.child] = M
+    cfg = SlamConfig(odometry=OdometryConfig(max_num_threads=threads))
+    p = SlamPipeline(cfg)
+    p.set_extrinsics(T.get("lidar", np.eye(4)), T.get("imu", np.eye(4)))
+    durations, lat, done = [], [], 0
+    bar = tqdm(total=frames, desc=f"sim Mid-360 frames ({threads} thr)", file=sys.stderr)
+    while done < frames and sim.time_ns < 120e9:
+        tick = sim.step(sim.route_command() if sim.time_ns > hold_s * 1e9 else None)
+        for k in range(len(tick.imu.stamp_ns)):
+            t0 = time.perf_counter()
+            p.add_imu(int(tick.imu.stamp_ns[k]), tick.imu.accel_mps2[k], tick.imu.gyro_radps[k])
+            p.latest_pose()
+            if p.graph.active:
+                lat.append(time.perf_counter() - t0)
+        for f in tick.lidar:
+            t0 = time.perf_counter()
+            r = p.add_scan(int(f.stamp_ns), np.asarray(f.xyz, float), f.time_offset_s)
+            if r.status == "ok" and r.mode == "lidar_inertial":
+                durations.append(time.perf_counter() - t0)
+                done += 1
+                bar.update()
+    bar.close()
+    sim.close()
+    return float(np.median(durations)), np.array(lat)
+
+
 def _kitti(threads: int, frames: int) -> float | None:
     path = data_root() / "lidar" / "kitti00_frames_0_1.npz"
     if not path.exists():
@@ -86,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its table."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=40, help="Mid-360 frames per run")
+    ap.add_argument("--sim-frames", type=int, default=40, help="simulator frames per run")
     ap.add_argument("--kitti-frames", type=int, default=10)
     ap.add_argument("--points", type=int, default=20000)
     ap.add_argument("--json", action="store_true")
@@ -102,6 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("Mid-360 synthetic (LiDAR+IMU)", label, med * 1e3, 1.0 / med))
         if threads == 1:
             lat_all = lat
+        sm, slat = _sim_mid360(threads, args.sim_frames)
+        out[f"sim_mid360_fps_{key}"] = 1.0 / sm
+        out[f"sim_mid360_frame_ms_p50_{key}"] = sm * 1e3
+        rows.append(("Mid-360 simulator campus_crowd", label, sm * 1e3, 1.0 / sm))
+        if threads == 1:
+            out["sim_imu_output_latency_ms_p50"] = float(np.percentile(slat, 50) * 1e3)
+            out["sim_imu_output_latency_ms_p99"] = float(np.percentile(slat, 99) * 1e3)
         km = _kitti(threads, args.kitti_frames)
         if km is not None:
             out[f"kitti_fps_{key}"] = 1.0 / km
@@ -117,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"IMU-rate output latency: p50 {out['imu_output_latency_ms_p50']:.3f} ms, "
         f"p99 {out['imu_output_latency_ms_p99']:.3f} ms (target < 2 ms)"
+    )
+    print(
+        f"IMU-rate output latency (simulator): p50 {out['sim_imu_output_latency_ms_p50']:.3f} ms,"
+        f" p99 {out['sim_imu_output_latency_ms_p99']:.3f} ms"
     )
     print(f"Mid-360 target 30 fps; 1-thread ratio {out['mid360_fps_ratio_to_target_1thread']:.2f}")
     if args.json:

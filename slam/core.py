@@ -30,7 +30,7 @@ from slam.mapping import GlobalMap, MapConfig, transform_points
 from slam.odometry import LidarOdometry, OdometryConfig
 from stack.config import Section
 
-__all__ = ["ScanResult", "SlamConfig", "SlamPipeline"]
+__all__ = ["ImuRateOutput", "ScanResult", "SlamConfig", "SlamPipeline"]
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +89,47 @@ def _gtsam_to_ros_cov(cov: np.ndarray) -> np.ndarray:
     return np.asarray(cov)[np.ix_(idx, idx)]
 
 
+class ImuRateOutput:
+    """The fused pose propagated at IMU rate from one optimised state, apart from the pipeline.
+
+    The slam node seeds one after every scan (``SlamPipeline.output_seed``) and feeds it each
+    IMU sample as it arrives, so ``/odom`` is published at IMU rate with microseconds of work,
+    even while the next scan is being registered in the worker thread.
+    """
+
+    def __init__(self, graph: ImuGraph, samples: list[ImuSample], covariance: np.ndarray):
+        self._state = graph.state
+        self._bias = graph.bias
+        self._t0 = graph.t_s
+        self._pim = graph.new_pim()
+        self._t = graph.t_s
+        self._cov = covariance
+        later = [x for x in samples if x.t_s > self._t0]
+        if later:
+            graph.integrate(self._pim, later, self._t0, later[-1].t_s)
+            self._t = later[-1].t_s
+
+    def add_imu(self, t_s: float, accel: np.ndarray, gyro: np.ndarray, max_gap_s: float) -> bool:
+        """Integrate one sample; False when it is out of order or after a gap (output holds)."""
+        if t_s <= self._t or t_s - self._t > max_gap_s:
+            return False
+        self._pim.integrateMeasurement(accel, gyro, t_s - self._t)
+        self._t = t_s
+        return True
+
+    def pose(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """(stamp_ns, 4x4 pose, 6x6 ROS covariance, world velocity) at the newest sample."""
+        nav = self._pim.predict(self._state, self._bias) if self._t > self._t0 else self._state
+        dt = self._t - self._t0
+        cov = self._cov + np.eye(6) * (1e-4 * dt)
+        return (
+            round(self._t * NS),
+            np.asarray(nav.pose().matrix()),
+            cov,
+            np.asarray(nav.velocity()),
+        )
+
+
 class SlamPipeline:
     """KISS-ICP + GTSAM IMU graph + keyframe map, frame by frame."""
 
@@ -99,7 +140,7 @@ class SlamPipeline:
         self.map = GlobalMap(self.cfg.map)
         self._T_base_lidar = _rpy_matrix(
             self.cfg.lidar_to_base_xyz_m, self.cfg.lidar_to_base_rpy_rad
-        )
+        )  # base_link <- lidar
         self._imu: deque[ImuSample] = deque()
         self._init_window: list[ImuSample] = []
         self._started = False
@@ -120,6 +161,18 @@ class SlamPipeline:
         self._poses: deque[np.ndarray] = deque(maxlen=self.cfg.max_trajectory)
         self._out_pim = None
         self._out_t = 0.0
+
+    def set_extrinsics(self, T_base_lidar: np.ndarray, T_base_imu: np.ndarray | None) -> None:
+        """Mounting of the LiDAR and the IMU in base_link (e.g. from /tf_static), 4x4 each."""
+        self._T_base_lidar = np.array(T_base_lidar, dtype=float)
+        if T_base_imu is not None:
+            self.graph.set_body_p_sensor(np.asarray(T_base_imu, dtype=float))
+
+    def output_seed(self) -> ImuRateOutput | None:
+        """A fresh IMU-rate propagator from the latest optimised state (None: not fused)."""
+        if not self.graph.active:
+            return None
+        return ImuRateOutput(self.graph, list(self._imu), self._covariance())
 
     # ------------------------------------------------------------------------ IMU
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:

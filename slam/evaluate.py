@@ -22,7 +22,15 @@ import numpy as np
 from evo.core import metrics, sync
 from evo.core.trajectory import PoseTrajectory3D
 
-__all__ = ["evaluate_trajectories", "main", "plot_trajectories"]
+__all__ = [
+    "add_cli",
+    "evaluate_trajectories",
+    "main",
+    "odometry_arrays",
+    "plot_trajectories",
+    "read_bag",
+    "run_lockstep",
+]
 
 log = logging.getLogger(__name__)
 
@@ -110,43 +118,206 @@ def plot_trajectories(
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Evaluate an estimated TUM trajectory against a ground-truth TUM trajectory."""
-    from slam.io import load_tum
+def odometry_arrays(states: list) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps_s, poses (N, 4, 4)) from ``msgs.from_odometry`` states, sorted, deduplicated."""
+    from scipy.spatial.transform import Rotation
 
-    ap = argparse.ArgumentParser(prog="curbside slam eval", description=__doc__.split("\n")[0])
-    ap.add_argument("estimate", type=Path, help="estimated trajectory, TUM format")
-    ap.add_argument("ground_truth", type=Path, help="ground-truth trajectory, TUM format")
-    ap.add_argument("--no-align", action="store_true", help="align first poses, not Umeyama")
-    ap.add_argument("--max-time-diff-s", type=float, default=0.02)
-    ap.add_argument("--plot", type=Path, default=None, help="PNG of both trajectories")
-    ap.add_argument("--json", action="store_true", help="last line: JSON of the figures")
-    args = ap.parse_args(argv)
+    if not states:
+        return np.zeros(0), np.zeros((0, 4, 4))
+    states = sorted(states, key=lambda o: o.stamp_ns)
+    stamps = np.array([o.stamp_ns for o in states], dtype=np.int64)
+    keep = np.r_[True, np.diff(stamps) > 0]
+    P = np.tile(np.eye(4), (int(keep.sum()), 1, 1))
+    sel = [o for o, k in zip(states, keep, strict=True) if k]
+    P[:, :3, :3] = Rotation.from_quat([o.q_xyzw for o in sel]).as_matrix()
+    P[:, :3, 3] = [o.position for o in sel]
+    return stamps[keep] * 1e-9, P
+
+
+def read_bag(path: str | Path, estimate: str = "/odom", truth: str = "/sim/ground_truth/odom"):
+    """(est stamps, est poses, gt stamps, gt poses) from a ROS 2 bag or MCAP (AnyReader)."""
+    from rosbags.highlevel import AnyReader
+
+    from stack import msgs
+
+    got: dict[str, list] = {estimate: [], truth: []}
+    with AnyReader([Path(path)]) as reader:
+        conns = [c for c in reader.connections if c.topic in got]
+        for conn, _t, raw in reader.messages(connections=conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            got[conn.topic].append(msgs.from_odometry(m))
+    if not got[estimate] or not got[truth]:
+        raise ValueError(f"{path}: needs nav_msgs/Odometry on {estimate} and {truth}")
+    return (*odometry_arrays(got[estimate]), *odometry_arrays(got[truth]))
+
+
+def run_lockstep(
+    scenario: str,
+    use_imu: bool = True,
+    duration_s: float | None = None,
+    out: Path | None = None,
+    timeout_s: float = 3600.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run router, sim (route, lockstep on slam) and slam as processes; collect both odometries.
+
+    Returns (est stamps, est poses, gt stamps, gt poses). The sim waits for slam's
+    ``/slam/cloud_registered`` after every LiDAR frame, so the result does not depend on the
+    machine's speed.
+    """
+    import os
+    import signal
+    import socket
+    import subprocess
+    import time
+
+    from stack import msgs
+    from stack.bus import Bus, BusConfig
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    py = sys.executable
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    procs: list[subprocess.Popen] = []
+    est: list = []
+    gt: list = []
+    logs = out if out is not None else Path(os.devnull)
+
+    def start(args: list[str], name: str) -> subprocess.Popen:
+        f = open(logs / f"{name}.log", "w") if out is not None else subprocess.DEVNULL  # noqa: SIM115
+        p = subprocess.Popen([py, "-m", *args], stdout=f, stderr=subprocess.STDOUT, env=env)
+        procs.append(p)
+        return p
+
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     try:
-        ts_e, P_e = load_tum(args.estimate)
-        ts_g, P_g = load_tum(args.ground_truth)
-        res, gt, est = evaluate_trajectories(
-            ts_e, P_e, ts_g, P_g, align=not args.no_align, max_time_diff_s=args.max_time_diff_s
-        )
-    except (OSError, ValueError) as exc:
-        print(f"slam eval: {exc}", file=sys.stderr)
-        return 2
-    except Exception as exc:  # evo raises its own exception types on unusable trajectories
-        print(f"slam eval: cannot evaluate: {exc}", file=sys.stderr)
-        return 2
-    plot = args.plot or args.estimate.with_suffix(".png")
-    plot_trajectories(gt, est, plot, title=args.estimate.name)
-    res["plot"] = str(plot)
+        start(["stack.router", "--listen", endpoint], "router")
+        time.sleep(1.0)
+        slam_args = ["slam.node", "--connect", endpoint, "--pid-file", str(logs / "slam.pid")]
+        if out is not None:
+            slam_args += ["--out", str(out / "slam")]
+        if not use_imu:
+            slam_args.append("--no-imu")
+        start(slam_args, "slam")
+        with Bus("slam_eval", BusConfig(connect=[endpoint])) as bus:
+            bus.subscriber("/odom", lambda it: est.append(msgs.from_odometry(it.message)))
+            bus.subscriber(
+                "/sim/ground_truth/odom", lambda it: gt.append(msgs.from_odometry(it.message))
+            )
+            time.sleep(2.0)  # the slam node's subscriptions must be routed before frame 1
+            sim_args = [
+                "stack.drivers.sim.node", "--connect", endpoint, "--scenario", scenario,
+                "--drive", "route", "--clock", "lockstep", "--lockstep-on", "slam", "--no-camera",
+            ]  # fmt: skip
+            if duration_s is not None:
+                sim_args += ["--duration", str(duration_s)]
+            sim = start(sim_args, "sim")
+            sim.wait(timeout=timeout_s)
+            time.sleep(0.5)
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    if not est or not gt:
+        raise RuntimeError(f"no {'/odom' if not est else 'ground truth'} received")
+    return (*odometry_arrays(est), *odometry_arrays(gt))
+
+
+def _report(res: dict, title: str, as_json: bool) -> None:
+    print(f"{title}")
     print(f"poses            {res['poses']}")
     print(f"path length [m]  {res['path_length_m']:.2f}")
     print(f"ATE RMSE [m]     {res['ate_rmse_m']:.4f}")
     print(f"RPE [%]          {res['rpe_pct']:.3f}")
     for seg, val in res["rpe_pct_per_segment"].items():
         print(f"  RPE @ {seg:>6} m  {val:.3f} %")
-    print(f"plot             {plot}")
-    if args.json:
+    print(f"plot             {res.get('plot', '')}")
+    if as_json:
         print(json.dumps(res))
+
+
+def _add_eval_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("estimate", type=Path, nargs="?", help="estimated trajectory, TUM format")
+    ap.add_argument("ground_truth", type=Path, nargs="?", help="ground truth, TUM format")
+    ap.add_argument("--scenario", default=None, help="run this sim scenario in lockstep")
+    ap.add_argument("--bag", type=Path, default=None, help="a bag/MCAP with /odom + ground truth")
+    ap.add_argument("--no-imu", action="store_true", help="slam without the IMU graph")
+    ap.add_argument("--duration", type=float, default=None, metavar="S")
+    ap.add_argument("--out", type=Path, default=None, help="folder for logs, plot, trajectories")
+    ap.add_argument("--no-align", action="store_true", help="align first poses, not Umeyama")
+    ap.add_argument("--max-time-diff-s", type=float, default=0.02)
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of both trajectories")
+    ap.add_argument("--json", action="store_true", help="last line: JSON of the figures")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from slam.io import load_tum, save_tum
+
+    try:
+        if args.scenario:
+            out = args.out or Path("runs") / f"slam_eval_{Path(args.scenario).stem}"
+            ts_e, P_e, ts_g, P_g = run_lockstep(
+                args.scenario, not args.no_imu, args.duration, out=out
+            )
+            save_tum(out / "estimate.tum", (ts_e * 1e9).astype(np.int64), P_e)
+            save_tum(out / "ground_truth.tum", (ts_g * 1e9).astype(np.int64), P_g)
+            plot = args.plot or out / "trajectories.png"
+            title = f"{args.scenario} ({'lidar only' if args.no_imu else 'lidar + IMU graph'})"
+        elif args.bag:
+            ts_e, P_e, ts_g, P_g = read_bag(args.bag)
+            plot = args.plot or args.bag.with_suffix(".png")
+            title = str(args.bag)
+        elif args.estimate and args.ground_truth:
+            ts_e, P_e = load_tum(args.estimate)
+            ts_g, P_g = load_tum(args.ground_truth)
+            plot = args.plot or args.estimate.with_suffix(".png")
+            title = args.estimate.name
+        else:
+            print("slam eval: give --scenario, --bag, or two TUM files", file=sys.stderr)
+            return 2
+        res, gt, est = evaluate_trajectories(
+            ts_e, P_e, ts_g, P_g, align=not args.no_align, max_time_diff_s=args.max_time_diff_s
+        )
+    except (OSError, ValueError, RuntimeError) as exc:
+        print(f"slam eval: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # evo raises its own exception types on unusable trajectories
+        print(f"slam eval: cannot evaluate: {exc}", file=sys.stderr)
+        return 2
+    plot_trajectories(gt, est, plot, title=title)
+    res["plot"] = str(plot)
+    _report(res, title, args.json)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``curbside slam eval``: a sim scenario in lockstep, a bag, or two TUM files."""
+    ap = argparse.ArgumentParser(prog="curbside slam eval", description=__doc__.split("\n")[0])
+    _add_eval_arguments(ap)
+    return _run_eval(ap.parse_args(argv))
+
+
+def add_cli(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``curbside slam eval`` and ``curbside slam save``."""
+    from slam.cli import run_save
+
+    slam = subparsers.add_parser("slam", help="SLAM evaluation and map saving")
+    sub = slam.add_subparsers(dest="slam_command", required=True)
+    ev = sub.add_parser("eval", help="ATE/RPE against ground truth (evo), with a plot")
+    _add_eval_arguments(ev)
+    ev.set_defaults(func=_run_eval)
+    sv = sub.add_parser("save", help="make the running slam process write map + trajectory")
+    sv.add_argument("--out", type=Path, required=True, help="folder for map.ply/.pcd, TUM")
+    sv.add_argument("--pid-file", default=None, help="the slam process's pid file")
+    sv.add_argument("--timeout", type=float, default=10.0, metavar="S")
+    sv.set_defaults(func=run_save)
 
 
 if __name__ == "__main__":

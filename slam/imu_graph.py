@@ -111,6 +111,10 @@ class ImuGraph:
         self.covariance = np.eye(6) * 1e-6
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
 
+    def set_body_p_sensor(self, T_base_imu: np.ndarray) -> None:
+        """Place the IMU in base_link (4x4, base_link <- imu); applies to new preintegrations."""
+        self.params.setBodyPSensor(gtsam.Pose3(np.asarray(T_base_imu, dtype=float)))
+
     # ---------------------------------------------------------------- preintegration helpers
     def coverage_ok(self, samples: list[ImuSample], t0: float, t1: float) -> bool:
         """True when ``samples`` (sorted) cover [t0, t1] with no gap above ``max_imu_gap_s``."""

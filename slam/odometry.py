@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
@@ -28,6 +29,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from pydantic import Field
 from scipy.spatial import cKDTree
 
+from slam.planemap import PlaneMap, align_point_to_plane
 from stack.config import Section
 
 __all__ = [
@@ -52,9 +54,9 @@ MIN_TIME_SPAN_S = 1e-6
 class OdometryConfig(Section):
     """KISS-ICP settings (the names of kiss-icp's own config, with units)."""
 
-    max_range_m: float = Field(100.0, gt=0)
+    max_range_m: float = Field(40.0, gt=0)
     min_range_m: float = Field(0.5, ge=0)
-    voxel_size_m: float = Field(1.0, gt=0)
+    voxel_size_m: float = Field(0.5, gt=0)
     max_points_per_voxel: int = Field(20, ge=1)
     deskew: bool = True
     max_num_iterations: int = Field(500, ge=1)
@@ -74,6 +76,18 @@ class OdometryConfig(Section):
         1.0, gt=0, description="added to the information diagonal (1/sigma^2 of a 1 m, 1 rad prior)"
     )
     normal_neighbours: int = Field(8, ge=4)
+    registration: Literal["point_to_plane", "point_to_point", "both"] = Field(
+        "both",
+        description="point_to_point: KISS-ICP alone; point_to_plane: on the plane map, from "
+        "the initial guess; both: KISS-ICP, then point-to-plane from its result",
+    )
+    plane_voxel_size_m: float = Field(0.5, gt=0, description="voxel of the plane map")
+    plane_coarse_voxel_size_m: float = Field(
+        2.0, ge=0, description="voxel of the coarse plane map run first (0: none); widens the basin"
+    )
+    plane_kernel_m: float = Field(0.1, gt=0, description="Cauchy kernel of point-to-plane")
+    plane_max_distance_m: float = Field(0.5, gt=0, description="residual gate")
+    plane_max_iterations: int = Field(15, ge=1)
 
 
 @dataclass
@@ -196,6 +210,12 @@ class LidarOdometry:
             max_num_threads=c.max_num_threads,
         )
         self._map = VoxelHashMap(c.voxel_size_m, c.max_range_m, c.max_points_per_voxel)
+        self._planes = PlaneMap(c.plane_voxel_size_m, c.max_range_m)
+        self._coarse = (
+            PlaneMap(c.plane_coarse_voxel_size_m, c.max_range_m)
+            if c.plane_coarse_voxel_size_m > 0
+            else None
+        )
         self._threshold = (
             None
             if c.fixed_threshold_m is not None
@@ -210,6 +230,9 @@ class LidarOdometry:
     def reset(self, pose: np.ndarray | None = None) -> None:
         """Forget the local map and the motion model; the next scan starts a new map at ``pose``."""
         self._map.clear()
+        self._planes.clear()
+        if self._coarse is not None:
+            self._coarse.clear()
         self.last_pose = np.eye(4) if pose is None else orthonormalize(pose)
         self.last_delta = np.eye(4)
         self.last_dt_s = 0.0
@@ -217,11 +240,22 @@ class LidarOdometry:
     @property
     def has_map(self) -> bool:
         """True once a scan has been added to the local map."""
-        return not self._map.empty()
+        return not self._planes.empty
 
     def local_map(self) -> np.ndarray:
-        """The local voxel map's points (odometry frame), for display only."""
+        """The local map's points (odometry frame), for display only."""
+        if self.cfg.registration == "point_to_plane":
+            return self._planes.points()
         return self._map.point_cloud()
+
+    def _information(self, H: np.ndarray, used: int) -> tuple[np.ndarray, float]:
+        """The registration's normal equations, scaled like ``point_to_plane_information``."""
+        c = self.cfg
+        Hn = H / max(used, 1)
+        info = Hn * c.information_effective_points / c.registration_sigma_m**2
+        info = info + c.information_floor * np.eye(6)
+        ev = np.linalg.eigvalsh(Hn[3:, 3:])
+        return info, float(max(ev[0], 0.0) / max(ev[-1], 1e-12))
 
     def constant_velocity_delta(self, dt_s: float) -> np.ndarray:
         """Relative motion over ``dt_s`` under the constant-velocity model."""
@@ -293,27 +327,63 @@ class LidarOdometry:
                 deskewed_with_times=bool(times.size),
                 reason=f"too few keypoints ({len(source)})",
             )
+        mode = self.cfg.registration
+        plane_info = None
         if not self.has_map:
             new_pose = guess
         else:
-            new_pose = np.asarray(
-                self._registration._align_points_to_map(
-                    points=kiss_icp_pybind._Vector3dVector(source),
-                    voxel_map=self._map._internal_map,
-                    initial_guess=guess,
-                    max_correspondance_distance=3.0 * sigma,
-                    kernel=sigma,
+            new_pose = guess
+            if mode in ("point_to_point", "both"):
+                new_pose = np.asarray(
+                    self._registration._align_points_to_map(
+                        points=kiss_icp_pybind._Vector3dVector(source),
+                        voxel_map=self._map._internal_map,
+                        initial_guess=guess,
+                        max_correspondance_distance=3.0 * sigma,
+                        kernel=sigma,
+                    )
                 )
-            )
+            if mode in ("point_to_plane", "both"):
+                if self._coarse is not None:
+                    pose_c, _, used_c = align_point_to_plane(
+                        source,
+                        self._coarse,
+                        new_pose,
+                        kernel_m=3.0 * self.cfg.plane_kernel_m,
+                        max_distance_m=max(1.0, 3.0 * sigma),
+                        max_iterations=self.cfg.plane_max_iterations,
+                    )
+                    if used_c >= self.cfg.min_keypoints:
+                        new_pose = pose_c
+                pose_pl, H, used = align_point_to_plane(
+                    source,
+                    self._planes,
+                    new_pose,
+                    kernel_m=self.cfg.plane_kernel_m,
+                    max_distance_m=max(self.cfg.plane_max_distance_m, 3.0 * sigma),
+                    max_iterations=self.cfg.plane_max_iterations,
+                )
+                if used >= self.cfg.min_keypoints:
+                    new_pose = pose_pl
+                    plane_info = (H, used)
+        new_pose = orthonormalize(new_pose)
         correction = np.linalg.inv(guess) @ new_pose
         if self._threshold is not None and self.has_map:
             self._threshold._update_model_deviation(model_deviation=correction)
-        self._map.update(frame_ds, new_pose)
+        if mode != "point_to_plane":
+            self._map.update(frame_ds, new_pose)
+        in_map = frame_ds @ new_pose[:3, :3].T + new_pose[:3, 3]
+        self._planes.add(in_map, new_pose[:3, 3])
+        if self._coarse is not None:
+            self._coarse.add(in_map, new_pose[:3, 3])
         if dt_s > 0:
             self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
             self.last_dt_s = dt_s
-        self.last_pose = orthonormalize(new_pose)
-        info, degeneracy = point_to_plane_information(source, self.cfg)
+        self.last_pose = new_pose
+        if plane_info is not None:
+            info, degeneracy = self._information(*plane_info)
+        else:
+            info, degeneracy = point_to_plane_information(source, self.cfg)
         return RegistrationResult(
             ok=True,
             pose=new_pose,

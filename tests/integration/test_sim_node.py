@@ -33,14 +33,21 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
             ticks[0] += 1
             # every 10th command is garbage: NaN speed, then an absurd one
             v = float("nan") if ticks[0] % 10 == 3 else (1e6 if ticks[0] % 10 == 7 else 0.5)
-            cmd.publish(msgs.from_dict("geometry_msgs/msg/TwistStamped", {
-                "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}},
-                "twist": {"linear": {"x": v}}}))
+            cmd.publish(
+                msgs.from_dict(
+                    "geometry_msgs/msg/TwistStamped",
+                    {
+                        "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}},
+                        "twist": {"linear": {"x": v}},
+                    },
+                )
+            )
 
         def counter(topic):
             def cb(_item) -> None:
                 with lock:
                     counts[topic] += 1
+
             return cb
 
         def on_odom(item) -> None:
@@ -59,10 +66,27 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
         bus.subscriber("/diagnostics", on_diag)
         time.sleep(0.3)
         proc = subprocess.run(
-            [sys.executable, "-m", "stack.cli", "run", "sim", "--scenario", "empty_street",
-             "--clock", "lockstep", "--camera-rate", "2", "--duration", "4",
-             "--connect", router_endpoint],
-            cwd=REPO, capture_output=True, text=True, timeout=240,
+            [
+                sys.executable,
+                "-m",
+                "stack.cli",
+                "run",
+                "sim",
+                "--scenario",
+                "empty_street",
+                "--clock",
+                "lockstep",
+                "--camera-rate",
+                "2",
+                "--duration",
+                "4",
+                "--connect",
+                router_endpoint,
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=240,
         )
         time.sleep(0.5)
     assert proc.returncode == 0, proc.stderr[-2000:]

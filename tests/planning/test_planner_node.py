@@ -111,7 +111,9 @@ def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> No
         # the same through the command a user types
         out = subprocess.run(
             [sys.executable, "-m", "stack.cli", "go", "go to the moon", "-e", router_endpoint],
-            capture_output=True, text=True, timeout=60,
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
         assert out.returncode == 1 and out.stdout.startswith("refused:"), out
         r = client.call(client.request(text="head over to the crimson door"), timeout_s=10)
