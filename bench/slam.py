@@ -147,15 +147,15 @@ def main(argv: list[str] | None = None) -> int:
         out[f"sim_mid360_frame_ms_p50_{key}"] = sm * 1e3
         rows.append(("Mid-360 simulator campus_crowd", label, sm * 1e3, 1.0 / sm))
         if threads == 1:
-            out["sim_imu_output_latency_ms_p50"] = float(np.percentile(slat, 50) * 1e3)
-            out["sim_imu_output_latency_ms_p99"] = float(np.percentile(slat, 99) * 1e3)
+            out["sim_imu_output_latency_ms_p50"] = _pct_ms(slat, 50)
+            out["sim_imu_output_latency_ms_p99"] = _pct_ms(slat, 99)
         km = _kitti(threads, args.kitti_frames)
         if km is not None:
             out[f"kitti_fps_{key}"] = 1.0 / km
             out[f"kitti_frame_ms_p50_{key}"] = km * 1e3
             rows.append(("KITTI 00 (LiDAR only)", label, km * 1e3, 1.0 / km))
-    out["imu_output_latency_ms_p50"] = float(np.percentile(lat_all, 50) * 1e3)
-    out["imu_output_latency_ms_p99"] = float(np.percentile(lat_all, 99) * 1e3)
+    out["imu_output_latency_ms_p50"] = _pct_ms(lat_all, 50)
+    out["imu_output_latency_ms_p99"] = _pct_ms(lat_all, 99)
     out["mid360_target_fps"] = 30.0
     out["mid360_fps_ratio_to_target_1thread"] = out["mid360_fps_1thread"] / 30.0
     print(f"{'frames':<32}{'threads':<10}{'ms/frame p50':>14}{'fps':>8}")
@@ -173,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out))
     return 0
+
+
+def _pct_ms(latencies_s: list[float], q: float) -> float:
+    """A percentile in ms; NaN when the IMU graph never started (too few frames)."""
+    return float(np.percentile(latencies_s, q) * 1e3) if len(latencies_s) else float("nan")
 
 
 if __name__ == "__main__":
