@@ -5,7 +5,12 @@ For each dataset (CamVid val; held-out simulator worlds when an export is given 
   objects; the same with held-out words that never appeared in training captions (zero-shot);
 - segments per ground-truth object for the raw proposals and after merging;
 - free-space IoU (the dataset's free-space classes: CamVid road + pavement);
-- the baseline in the same run: the same architecture untrained (random weights, seed 0).
+- the baseline in the same run: the same architecture untrained (random weights, seed 0);
+- on simulator worlds, object recognition as the perception process sees it: with its default
+  vocabulary (``perception.node.DEFAULT_VOCABULARY``, door colours included) and its filters
+  (score >= 0.3, not a ground/stuff label), the fraction of ground-truth object instances that
+  get a published object of the right class covering at least half of them, per class, and for
+  doors whose colour is in the vocabulary, the fraction labelled with the right colour.
 Latency: the whole teacher (proposals + network + merging) per 640x480 frame on this CPU, and its
 parts. Prints a table; with --json the last line is a JSON object of the figures.
 """
@@ -38,7 +43,7 @@ from perception.evaluate import (  # noqa: E402
     predict_frame,
     segments_per_object,
 )
-from perception.merge import merge_regions  # noqa: E402
+from perception.merge import merge_regions, segment_objects  # noqa: E402
 from perception.text import embed_vocabulary, load_text_encoder  # noqa: E402
 from perception.vlm import Teacher, load_teacher  # noqa: E402
 from stack.paths import data_root  # noqa: E402
@@ -66,6 +71,113 @@ def gt_objects(ds: LabelledDataset, sample, size_hw: tuple[int, int]) -> np.ndar
         obj[comp > 0] = comp[comp > 0] + nxt - 1
         nxt += n
     return obj
+
+
+OBJECT_CLASSES = (
+    "door",
+    "window",
+    "bench",
+    "tree",
+    "lamp post",
+    "bollard",
+    "sign",
+    "parking barrier",
+    "safety barrier",
+)
+
+
+def _label_class(label: str, names: set[str]) -> str:
+    """Class of a query label: its longest suffix that is a class name ("red door" -> door)."""
+    words = label.split()
+    for k in range(len(words)):
+        tail = " ".join(words[k:])
+        if tail in names:
+            return tail
+    return {"person": "pedestrian"}.get(label, label)
+
+
+def bench_objects(
+    model: Teacher, ds: SimExportDataset, limit: int, label: str, min_px: int = 60
+) -> dict:
+    """Object recognition with the perception process's vocabulary and filters (see top)."""
+    from perception.node import DEFAULT_VOCABULARY, NOT_OBJECTS
+
+    enc = load_text_encoder()
+    vocab = list(DEFAULT_VOCABULARY)
+    emb = embed_vocabulary(enc, vocab)
+    names = {c.name for c in ds.classes}
+    door_colors = {v.split()[0] for v in vocab if v.endswith(" door")}
+    seen: dict[str, int] = {c: 0 for c in OBJECT_CLASSES}
+    found: dict[str, int] = {c: 0 for c in OBJECT_CLASSES}
+    col_n = col_ok = 0
+    count = min(limit, len(ds)) if limit else len(ds)
+    for i in tqdm(range(count), file=sys.stderr, desc=f"{label} objects"):
+        s = ds[i]
+        if s.instance is None:
+            continue
+        objects, _ = segment_objects(model, s.image, vocab, emb)
+        h, w = objects[0].mask.shape
+        inst = np.asarray(Image.fromarray(s.instance.astype(np.int32)).resize((w, h), 0))
+        pub = [o for o in objects if o.label not in NOT_OBJECTS and o.score >= 0.3]
+        for rec in s.objects:
+            cls = rec["class"]
+            m = inst == int(rec["instance"])
+            if cls not in seen or m.sum() < min_px:
+                continue
+            seen[cls] += 1
+            hits = [
+                o
+                for o in pub
+                if _label_class(o.label, names) == cls and (o.mask & m).sum() >= 0.5 * m.sum()
+            ]
+            if not hits:  # also count an object whose union of same-class pieces covers it
+                cover = np.zeros_like(m)
+                for o in pub:
+                    if _label_class(o.label, names) == cls:
+                        cover |= o.mask
+                if (cover & m).sum() >= 0.5 * m.sum():
+                    hits = [o for o in pub if _label_class(o.label, names) == cls]
+            if hits:
+                found[cls] += 1
+            if cls == "door" and rec.get("color") in door_colors:
+                col_n += 1
+                best = max(hits, key=lambda o: (o.mask & m).sum()) if hits else None
+                col_ok += int(best is not None and best.label == f"{rec['color']} door")
+    rec_cls = {c: found[c] / seen[c] for c in OBJECT_CLASSES if seen[c]}
+    tot = sum(seen.values())
+    return {
+        "frames": count,
+        "instances": {c: seen[c] for c in OBJECT_CLASSES if seen[c]},
+        "recall_per_class": rec_cls,
+        "object_recall": sum(found.values()) / tot if tot else float("nan"),
+        "object_recall_class_mean": float(np.mean(list(rec_cls.values())))
+        if rec_cls
+        else float("nan"),
+        "door_color_instances": col_n,
+        "door_color_accuracy": col_ok / col_n if col_n else float("nan"),
+    }
+
+
+def _print_objects(r: dict, base: dict) -> None:
+    print(
+        f"objects (node vocabulary, score >= 0.3): {'class':<16}{'instances':>9}"
+        f"{'recall':>8}{'untrained':>10}"
+    )
+    for c, n in r["instances"].items():
+        print(
+            f"{'':<41}{c:<16}{n:>9}{r['recall_per_class'][c]:>8.3f}"
+            f"{base['recall_per_class'][c]:>10.3f}"
+        )
+    print(
+        f"{'object recall, all / class mean':<44}{r['object_recall']:>8.3f} / "
+        f"{r['object_recall_class_mean']:.3f}  (untrained {base['object_recall']:.3f} / "
+        f"{base['object_recall_class_mean']:.3f})"
+    )
+    print(
+        f"{'door colour correct (doors of a vocab colour)':<44}"
+        f"{r['door_color_accuracy']:>8.3f}  ({r['door_color_instances']} doors; untrained "
+        f"{base['door_color_accuracy']:.3f})"
+    )
 
 
 def _miou(cm: np.ndarray, ids: list[int]) -> tuple[float, dict[int, float]]:
@@ -241,6 +353,11 @@ def main(argv: list[str] | None = None) -> int:
             model, baseline, ds, args.frames, sim.name, trained
         )
         _print_dataset(f"simulator world {sim.name}", results[f"sim_{sim.name}"])
+        obj = bench_objects(model, ds, args.frames, sim.name)
+        obj_base = bench_objects(baseline, ds, args.frames, f"{sim.name} untrained")
+        results[f"sim_{sim.name}"]["objects"] = obj
+        results[f"sim_{sim.name}"]["objects_untrained"] = obj_base
+        _print_objects(obj, obj_base)
     if not args.sim:
         print("\nno held-out simulator export given (--sim DIR): sim rows not measured")
     if "latency" in results:

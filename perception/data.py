@@ -230,6 +230,15 @@ class SimExportDataset(LabelledDataset):
     def _names(self) -> list[str]:
         return self._frames
 
+    def object_colors(self) -> set[tuple[str, str]]:
+        """(class name, colour) of every captioned object instance of the export."""
+        return {
+            (str(o["class"]), str(o["color"]))
+            for rec in self._captions.values()
+            for o in rec.get("objects", ())
+            if o.get("color")
+        }
+
     def __getitem__(self, i: int) -> Sample:
         f = self._frames[i]
         image = _read_rgb(self.root / "images" / f"{f}.png")

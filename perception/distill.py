@@ -6,11 +6,12 @@ per-pixel distribution over the free-space prompts:
 
     L_dist = 1/N sum_i KL(Y_VL,i || Y_light,i)
 
-over the N pixels of a batch. Teacher targets are computed once, at the training resolution,
-and kept in memory as float16 probability arrays, so the (expensive) teacher runs once per frame
-rather than once per step. ``--mode supervised`` trains the same network on the CamVid labels
-mapped onto the prompt classes (road and pavement free), the supervised reference of the
-benchmark.
+over the N pixels of a batch. Teacher targets are computed once (the teacher sees each frame at
+its native size; its probabilities are resized to the training resolution), kept in memory as
+float16 probability arrays and optionally cached in an npz (``--targets-cache``), so the
+(expensive) teacher runs once per frame rather than once per step. ``--mode supervised`` trains
+the same network on the labels of the same frames (CamVid train, and the simulator exports'
+semantic images) mapped onto the prompt classes, the supervised reference of the benchmark.
 
 The teacher is any callable ``images (B,3,H,W) float [0,1] -> logits (B,C,H,W)`` over the same
 prompts; :func:`load_teacher` builds one from ``data/models/teacher.pt`` through
@@ -26,7 +27,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -64,6 +65,7 @@ __all__ = [
     "load_teacher",
     "main",
     "predict_free",
+    "sim_to_prompt_labels",
     "to_tensor",
     "train_student",
 ]
@@ -90,6 +92,21 @@ _CAMVID_TO_PROMPT: dict[int, tuple[str, ...]] = {
     9: ("person", "obstacle"),
     10: ("person", "obstacle"),
 }
+#: Simulator class name -> candidate prompt names (first one present wins); any other named
+#: class is an obstacle, class 0 (unlabelled) is ignored.
+_SIM_TO_PROMPT: dict[str, tuple[str, ...]] = {
+    "road": ("road",),
+    "crossing": ("road",),
+    "sidewalk": ("walkway", "sidewalk", "pavement"),
+    "curb": ("curb line", "obstacle"),
+    "grass": ("grass", "obstacle"),
+    "building": ("building", "obstacle"),
+    "wall": ("building", "obstacle"),
+    "door": ("building", "obstacle"),
+    "window": ("building", "obstacle"),
+    "pedestrian": ("person", "obstacle"),
+    "sky": ("sky", "obstacle"),
+}
 
 
 class DistillConfig(Section):
@@ -105,6 +122,11 @@ class DistillConfig(Section):
     hflip: bool = True
     seed: int = 0
     teacher_batch_size: int = Field(4, ge=1)
+    #: The teacher sees each frame at its native size (it resizes to its own working width,
+    #: 240 px) and its probabilities are resized to the training size; "train" feeds it the
+    #: already shrunk training frame (faster, but blurrier: CamVid val free-space IoU of the
+    #: shipped teacher 0.83 instead of 0.88 on 30 frames).
+    teacher_input: Literal["native", "train"] = "native"
 
 
 @dataclass
@@ -249,17 +271,43 @@ def load_camvid(
     )
 
 
+def sim_to_prompt_labels(
+    ids: np.ndarray, classes: Sequence[dict[str, Any]], prompts: Sequence[str]
+) -> np.ndarray:
+    """Map simulator semantic ids (``classes.json`` entries) onto prompt indices.
+
+    road and crossing -> "road", sidewalk -> "walkway", curb -> "curb line", wall, door and
+    window -> "building", pedestrian -> "person", the other named classes -> "obstacle";
+    unlabelled (id 0) and classes with no matching prompt become -1 (ignored).
+    """
+    lut = np.full(256, -1, dtype=np.int64)
+    index = {p: i for i, p in enumerate(prompts)}
+    for c in classes:
+        cid = int(c["id"])
+        if cid == 0:
+            continue
+        for n in _SIM_TO_PROMPT.get(str(c["name"]), ("obstacle",)):
+            if n in index:
+                lut[cid] = index[n]
+                break
+    return lut[np.asarray(ids, dtype=np.int64).clip(0, 255)]
+
+
 def _sim_frame_names(root: Path) -> list[str]:
     return sorted(p.stem for p in (root / "images").glob("*.png"))
 
 
 def load_sim_export(
-    root: str | Path, size_wh: tuple[int, int] | None, limit: int | None = None
+    root: str | Path,
+    size_wh: tuple[int, int] | None,
+    limit: int | None = None,
+    prompts: Sequence[str] | None = None,
 ) -> FrameSet:
     """A simulator export (layout agreed in the team): frames and free-space truth.
 
     Free pixels are those whose semantic class has ``free_space`` true in classes.json; class 0
-    (unlabelled) is invalid.
+    (unlabelled) is invalid. With ``prompts``, prompt-class labels are filled too
+    (:func:`sim_to_prompt_labels`), for the supervised reference.
     """
     root = Path(root)
     classes = json.loads((root / "classes.json").read_text())
@@ -269,7 +317,13 @@ def load_sim_export(
         raise FileNotFoundError(f"no frames under {root / 'images'}")
     images = np.stack([_load_rgb(root / "images" / f"{n}.png", size_wh) for n in names])
     ids = np.stack([_load_ids(root / "semantic" / f"{n}.png", size_wh) for n in names])
-    return FrameSet(images=images, free=np.isin(ids, free_ids), valid=ids != 0, names=tuple(names))
+    return FrameSet(
+        images=images,
+        free=np.isin(ids, free_ids),
+        valid=ids != 0,
+        labels=sim_to_prompt_labels(ids, classes, prompts) if prompts is not None else None,
+        names=tuple(names),
+    )
 
 
 # ----------------------------------------------------------------------------- teacher
@@ -303,13 +357,15 @@ def compute_teacher_targets(
     batch_size: int = 4,
     temperature: float = 1.0,
     progress: bool = False,
+    out_hw: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Teacher class probabilities for every frame: float16 (N,C,H,W), in memory.
 
-    Teacher logits are resized to the frame size if the teacher returns another resolution.
+    Teacher logits are resized (bilinear) to ``out_hw`` (default: the frame size) before the
+    softmax.
     """
     out: list[np.ndarray] = []
-    h, w = images.shape[1:3]
+    h, w = out_hw if out_hw is not None else images.shape[1:3]
     it = range(0, len(images), batch_size)
     for i in tqdm(it, desc="teacher targets", disable=not progress, unit="batch"):
         logits = teacher(to_tensor(images[i : i + batch_size]))
@@ -419,25 +475,40 @@ def load_or_compute_targets(
     cache = args.targets_cache
     if cache is not None and cache.exists():
         data = np.load(cache)
-        if data["probs"].shape[0] == len(frames) and data["probs"].shape[2:] == (
-            cfg.train_height_px,
-            cfg.train_width_px,
+        mode = str(data["teacher_input"]) if "teacher_input" in data else "train"
+        if (
+            data["probs"].shape[0] == len(frames)
+            and data["probs"].shape[2:] == (cfg.train_height_px, cfg.train_width_px)
+            and mode == cfg.teacher_input
         ):
             log.info("teacher targets from %s", cache)
             return data["probs"]
         log.warning("%s does not match the frames; recomputing", cache)
     teacher = load_teacher(args.teacher, prompts)
-    probs = compute_teacher_targets(
-        teacher, frames.images, cfg.teacher_batch_size, cfg.temperature, progress=True
+    hw = (cfg.train_height_px, cfg.train_width_px)
+    if cfg.teacher_input == "train":
+        sources = [frames.images]
+    else:  # same frames and order as gather_unlabelled, at their native sizes
+        sources = [load_sim_export(d, None).images for d in args.sim_dir]
+        sources.append(load_camvid("train", None, limit=args.camvid_limit).images)
+    probs = np.concatenate(
+        [
+            compute_teacher_targets(
+                teacher, imgs, cfg.teacher_batch_size, cfg.temperature, True, out_hw=hw
+            )
+            for imgs in sources
+        ]
     )
+    if len(probs) != len(frames):
+        raise ValueError(f"{len(probs)} teacher targets for {len(frames)} frames")
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, probs=probs)
+        np.savez(cache, probs=probs, teacher_input=np.array(cfg.teacher_input))
     return probs
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Train a student by distillation (default) or on CamVid labels (``--mode supervised``)."""
+    """Train a student by distillation (default) or on labels (``--mode supervised``)."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     torch.set_num_threads(args.threads)
@@ -460,7 +531,12 @@ def main(argv: list[str] | None = None) -> int:
         losses = train_student(model, frames.images, cfg, teacher_probs=probs, progress=True)
         default_out = MODELS_DIR / "student_distilled.pt"
     else:
-        frames = load_camvid("train", size, prompts=prompts, limit=args.camvid_limit)
+        parts = [load_sim_export(d, size, prompts=prompts) for d in args.sim_dir]
+        parts.append(load_camvid("train", size, prompts=prompts, limit=args.camvid_limit))
+        frames = FrameSet(
+            images=np.concatenate([f.images for f in parts]),
+            labels=np.concatenate([f.labels for f in parts]),
+        )
         t_targets = 0.0
         losses = train_student(model, frames.images, cfg, labels=frames.labels, progress=True)
         default_out = MODELS_DIR / "student_supervised.pt"
@@ -489,13 +565,15 @@ def main(argv: list[str] | None = None) -> int:
 def eval_main(argv: list[str] | None = None) -> int:
     """``curbside perception eval --model distilled|trimmed|supervised``: free-space IoU.
 
-    Evaluates a shipped student at CamVid's native 480x360 on the val split (and on a sim
-    export when ``--sim-dir`` is given); prints one JSON line.
+    Evaluates a shipped student on CamVid val (and on sim exports given with ``--sim-dir``,
+    pixels pooled) with frames resized to ``--eval-size`` (default 160x120, the students'
+    training and working resolution; ``0 0`` = native); prints one JSON line.
     """
     p = argparse.ArgumentParser(prog="curbside perception eval")
     p.add_argument("--model", choices=("distilled", "trimmed", "supervised"), default="trimmed")
     p.add_argument("--checkpoint", type=Path, default=None, help="overrides --model")
-    p.add_argument("--sim-dir", type=Path, default=None)
+    p.add_argument("--sim-dir", type=Path, action="append", default=[])
+    p.add_argument("--eval-size", type=int, nargs=2, default=(160, 120), metavar=("W", "H"))
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
@@ -505,12 +583,18 @@ def eval_main(argv: list[str] | None = None) -> int:
         log.error("%s not found", ckpt)
         return 2
     model, _ = load_student(ckpt)
-    result: dict[str, Any] = {"checkpoint": str(ckpt)}
-    val = load_camvid("val", None, limit=args.limit)
+    size = tuple(args.eval_size) if all(args.eval_size) else None
+    result: dict[str, Any] = {"checkpoint": str(ckpt), "eval_size": size}
+    val = load_camvid("val", size, limit=args.limit)
     result["camvid_val_iou"] = evaluate_free_space(model, val, model.free_indices, 2)
     result["camvid_val_frames"] = len(val)
-    if args.sim_dir is not None:
-        sim = load_sim_export(args.sim_dir, None, limit=args.limit)
+    if args.sim_dir:
+        parts = [load_sim_export(d, size, limit=args.limit) for d in args.sim_dir]
+        sim = FrameSet(
+            images=np.concatenate([f.images for f in parts]),
+            free=np.concatenate([f.free for f in parts]),
+            valid=np.concatenate([f.valid for f in parts]),
+        )
         result["sim_iou"] = evaluate_free_space(model, sim, model.free_indices, 2)
         result["sim_frames"] = len(sim)
     print(json.dumps(result))

@@ -30,6 +30,10 @@ __all__ = [
     "OnnxStudent",
     "export_onnx",
     "main",
+    "onnx_bytes",
+    "onnx_latency_ms",
+    "to_network_input",
+    "upsample_bilinear",
     "verify_onnx",
 ]
 
@@ -44,10 +48,14 @@ class OnnxRunnerConfig(Section):
     model_path: str = str(MODELS_DIR / "student_trimmed.onnx")
     intra_op_threads: int = Field(2, ge=1)
     inter_op_threads: int = Field(1, ge=1)
-    #: Resize frames to this width (aspect kept) before the network, and the outputs back, in
-    #: ``run``; the shipped students were trained at 160x120, so a 640x480 camera frame is
-    #: otherwise seen at 4x the training scale. None = run at the frame's own size.
+    #: Resize frames to this width (aspect kept, PIL bilinear as in training) before the
+    #: network, and the free-space map back, in ``run``. The shipped students were trained at
+    #: 160x120, so the perception node uses 160 for a 640x480 camera. None = frame's own size.
     work_width_px: int | None = Field(None, ge=16)
+    #: Upsample the class probabilities returned by ``run`` to the frame size too (8 channels:
+    #: several ms at 640x480); by default they stay at the network's resolution and only the
+    #: free-space map is upsampled.
+    full_res_class_probs: bool = False
 
 
 @dataclass(frozen=True)
@@ -121,26 +129,103 @@ class OnnxStudent:
         return self.session.run(["logits"], {"image": np.ascontiguousarray(images, np.float32)})[0]
 
     def run(self, image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """uint8 (H, W, 3) RGB -> (free-space probability (H, W), class probabilities (C, H, W))."""
+        """uint8 (H, W, 3) RGB -> (free-space probability (H, W), class probabilities).
+
+        The frame is resized to ``work_width_px`` (if set), the network runs, the class
+        softmax is taken at the network's resolution and the free-space mass is upsampled
+        (bilinear) to (H, W). Class probabilities are (C, h, w) at the network's resolution,
+        or (C, H, W) with ``full_res_class_probs``. This whole path is what the benchmark
+        times as "640x480 input".
+        """
         if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
             raise ValueError(f"expected an HxWx3 image, got shape {image_rgb.shape}")
         h, w = image_rgb.shape[:2]
-        ww = self.cfg.work_width_px
-        img = image_rgb
-        if ww is not None and ww != w:
-            from PIL import Image
-
-            wh = max(8, round(h * ww / w))
-            img = np.asarray(Image.fromarray(image_rgb).resize((ww, wh), Image.BILINEAR))
-        x = (img.astype(np.float32) * (1.0 / 255.0)).transpose(2, 0, 1)[None]
+        x = to_network_input(image_rgb, self.cfg.work_width_px)
         probs = _softmax(self.logits(x)[0], axis=0)
-        if probs.shape[1:] != (h, w):
-            t = torch.from_numpy(probs)[None]
-            probs = torch.nn.functional.interpolate(
-                t, size=(h, w), mode="bilinear", align_corners=False
-            )[0].numpy()
-        free = probs[self.free_indices].sum(axis=0).astype(np.float32)
-        return free, probs.astype(np.float32)
+        free = probs[self.free_indices].sum(axis=0)
+        if free.shape != (h, w):
+            free = upsample_bilinear(free[None], h, w)[0]
+            if self.cfg.full_res_class_probs:
+                probs = upsample_bilinear(probs, h, w)
+        return free.astype(np.float32, copy=False), probs.astype(np.float32, copy=False)
+
+
+def to_network_input(image_rgb: np.ndarray, work_width_px: int | None) -> np.ndarray:
+    """uint8 (H, W, 3) -> float32 (1, 3, h, w) in [0, 1], resized to ``work_width_px``.
+
+    PIL bilinear (antialiased when shrinking), the same resize the training frames went
+    through; None keeps the frame's size.
+    """
+    h, w = image_rgb.shape[:2]
+    img = image_rgb
+    if work_width_px is not None and work_width_px != w:
+        from PIL import Image
+
+        wh = max(8, round(h * work_width_px / w))
+        img = np.asarray(Image.fromarray(image_rgb).resize((work_width_px, wh), Image.BILINEAR))
+    chw = np.ascontiguousarray(img.transpose(2, 0, 1))[None]  # contiguous: no copy in the runtime
+    return np.multiply(chw, np.float32(1.0 / 255.0), dtype=np.float32)
+
+
+def upsample_bilinear(chw: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(C, h0, w0) -> (C, h, w), bilinear (half-pixel centres, as the network's own resize)."""
+    t = torch.from_numpy(np.ascontiguousarray(chw, np.float32))[None]
+    return torch.nn.functional.interpolate(t, size=(h, w), mode="bilinear", align_corners=False)[
+        0
+    ].numpy()
+
+
+def onnx_bytes(model: FreeSpaceStudent, height_px: int = 120, width_px: int = 160) -> bytes:
+    """The model as an in-memory ONNX graph (same settings as :func:`export_onnx`)."""
+    import io
+
+    buf = io.BytesIO()
+    torch.onnx.export(
+        model.eval(),
+        (torch.rand(1, 3, height_px, width_px),),
+        buf,
+        opset_version=OPSET,
+        input_names=["image"],
+        output_names=["logits"],
+        dynamic_axes={
+            "image": {0: "batch", 2: "height", 3: "width"},
+            "logits": {0: "batch", 2: "height", 3: "width"},
+        },
+        dynamo=False,
+    )
+    return buf.getvalue()
+
+
+def onnx_latency_ms(
+    model: FreeSpaceStudent,
+    height_px: int = 120,
+    width_px: int = 160,
+    repeats: int = 20,
+    threads: int = 1,
+) -> float:
+    """Median onnxruntime latency (ms) of one (1, 3, H, W) forward pass, after a warm-up.
+
+    Used for the per-round trimming curve; exports in memory, nothing is written.
+    """
+    import time
+
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    sess = ort.InferenceSession(
+        onnx_bytes(model, height_px, width_px), so, providers=["CPUExecutionProvider"]
+    )
+    x = np.random.default_rng(0).random((1, 3, height_px, width_px), dtype=np.float32)
+    sess.run(None, {"image": x})
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        sess.run(None, {"image": x})
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e3)
 
 
 def verify_onnx(

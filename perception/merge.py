@@ -6,6 +6,10 @@ is the same (and whose embeddings agree, ``min_embedding_cos``) are joined, with
 connected-components pass over the region adjacency graph. Every object keeps:
 
 - its label (best-matching query) and a score (area-weighted mean of the region probabilities);
+  with ``group_specialisations``, a query and its specialisations in the vocabulary ("door" and
+  "red door", "blue door") count as one class: a region's class probability is their summed
+  softmax mass, and it takes the specific label only when that one holds at least
+  ``min_specific_share`` of the mass (the colour is clear), else the generic one;
 - its embedding (area-weighted mean of the region embeddings in the text encoder's space,
   re-normalised), so any text embedded later with the same encoder can be matched against it
   (``match_text``) without re-running the image.
@@ -27,11 +31,13 @@ from stack.config import Section
 __all__ = [
     "MergeConfig",
     "MergedObject",
+    "group_scores",
     "match_text",
     "merge_regions",
     "region_adjacency",
     "segment_objects",
     "softmax",
+    "specialisations",
 ]
 
 
@@ -40,6 +46,8 @@ class MergeConfig(Section):
 
     min_embedding_cos: float = Field(0.0, ge=-1, le=1)  # adjacent regions must agree this much
     min_area_px: int = Field(1, ge=1)  # smaller objects are dropped from the list (not the map)
+    group_specialisations: bool = True  # "door" + "red door" + ... score as one class
+    min_specific_share: float = Field(0.5, gt=0, le=1)  # of the class mass, for "red door"
 
 
 @dataclass
@@ -76,6 +84,39 @@ def region_adjacency(labels: np.ndarray) -> np.ndarray:
     return np.unique(allp, axis=0).astype(np.int64) if len(allp) else allp.astype(np.int64)
 
 
+def specialisations(vocabulary: Sequence[str]) -> dict[int, list[int]]:
+    """Generic query index -> indices of the queries that specialise it ("red door" of "door")."""
+    out: dict[int, list[int]] = {}
+    for j, g in enumerate(vocabulary):
+        spec = [k for k, q in enumerate(vocabulary) if k != j and q.endswith(" " + g)]
+        if spec:
+            out[j] = spec
+    return out
+
+
+def group_scores(
+    prob: np.ndarray, vocabulary: Sequence[str], min_specific_share: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Best query and its class probability per row of ``prob`` (R, C), grouping each generic
+    query with its specialisations (see the module docstring): ((R,) int64, (R,) float64)."""
+    groups = specialisations(vocabulary)
+    eff = prob.copy()
+    for j, spec in groups.items():
+        eff[:, j] = prob[:, j] + prob[:, spec].sum(1)
+        eff[:, spec] = 0.0  # represented by their generic query
+    best = eff.argmax(1)
+    score = eff[np.arange(len(best)), best]
+    for j, spec in groups.items():
+        rows = np.nonzero(best == j)[0]
+        if not len(rows):
+            continue
+        sub = prob[np.ix_(rows, spec)]
+        k = sub.argmax(1)
+        clear = sub[np.arange(len(rows)), k] >= min_specific_share * score[rows]
+        best[rows[clear]] = np.asarray(spec)[k[clear]]
+    return best.astype(np.int64), score
+
+
 def merge_regions(
     labels: np.ndarray,
     logits: np.ndarray,
@@ -96,7 +137,11 @@ def merge_regions(
     if int(labels.max()) >= r:
         raise ValueError("partition has more regions than logits rows")
     prob = softmax(logits.astype(np.float64), axis=1)
-    best = prob.argmax(1)
+    if cfg.group_specialisations:
+        best, region_score = group_scores(prob, vocabulary, cfg.min_specific_share)
+    else:
+        best = prob.argmax(1)
+        region_score = prob[np.arange(r), best]
     area = np.bincount(labels.ravel(), minlength=r).astype(np.float64)
     edges = region_adjacency(labels)
     if len(edges):
@@ -115,7 +160,7 @@ def merge_regions(
     obj_area = np.bincount(obj_of_region, weights=area, minlength=n_obj)
     obj_label = np.zeros(n_obj, dtype=np.int64)
     obj_label[obj_of_region] = best
-    score_num = np.bincount(obj_of_region, weights=area * prob[np.arange(r), best], minlength=n_obj)
+    score_num = np.bincount(obj_of_region, weights=area * region_score, minlength=n_obj)
     emb_sum = np.zeros((n_obj, embeddings.shape[1]))
     np.add.at(emb_sum, obj_of_region, embeddings.astype(np.float64) * area[:, None])
     emb_obj = emb_sum / np.maximum(np.linalg.norm(emb_sum, axis=1, keepdims=True), 1e-12)

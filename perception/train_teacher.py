@@ -33,9 +33,28 @@ from perception.regions import OverSegmentationProposer, ProposalConfig, region_
 from perception.text import PROMPT_TEMPLATES, embed_vocabulary, load_text_encoder
 from perception.vlm import Teacher, TeacherConfig, pretrain_loss, save_teacher
 
-__all__ = ["GlobalVocab", "build_vocab", "main", "prepare_item"]
+__all__ = [
+    "ATTRIBUTE_CLASSES",
+    "GlobalVocab",
+    "attribute_words",
+    "build_vocab",
+    "main",
+    "prepare_item",
+]
 
 log = logging.getLogger("perception.train_teacher")
+
+# Object classes whose colour is trained into attribute words ("red door", "green bench").
+ATTRIBUTE_CLASSES: tuple[str, ...] = (
+    "door",
+    "window",
+    "bench",
+    "sign",
+    "bollard",
+    "lamp post",
+    "parking barrier",
+    "safety barrier",
+)
 
 
 @dataclass
@@ -77,6 +96,25 @@ def build_vocab(datasets: list[Any]) -> tuple[GlobalVocab, list[dict[int, int]]]
     return GlobalVocab(names, train, held), maps
 
 
+def attribute_words(
+    datasets: list[Any], vocab: GlobalVocab
+) -> tuple[list[str], list[tuple[int, int]]]:
+    """Colours and (global class, colour index) pairs of the exports' ``ATTRIBUTE_CLASSES``.
+
+    Only datasets that record instance colours (simulator exports) contribute; each pair
+    becomes an attribute word "<colour> <class word>" during training.
+    """
+    found: set[tuple[str, str]] = set()
+    for ds in datasets:
+        if hasattr(ds, "object_colors"):
+            found |= {(c, col) for c, col in ds.object_colors() if c in ATTRIBUTE_CLASSES}
+    colors = sorted({col for _, col in found})
+    pairs = sorted(
+        (vocab.names.index(c), colors.index(col)) for c, col in found if c in vocab.names
+    )
+    return colors, pairs
+
+
 @dataclass
 class Item:
     image: np.ndarray  # (h, w, 3) uint8
@@ -85,6 +123,7 @@ class Item:
     boxes: np.ndarray | None  # (R, 4) normalised xyxy
     box_valid: np.ndarray | None  # (R,) bool
     caption: str | None  # caption-only data
+    region_attr: np.ndarray | None = None  # (R,) colour index or -1; None = no colours known
 
 
 def prepare_item(
@@ -93,8 +132,13 @@ def prepare_item(
     proposer: OverSegmentationProposer,
     id_map: dict[int, int] | None,
     min_purity: float = 0.6,
+    colors: list[str] | None = None,
 ) -> Item:
-    """Resize a ``Sample``, over-segment it and derive region targets from its labels."""
+    """Resize a ``Sample``, over-segment it and derive region targets from its labels.
+
+    With ``colors`` and a sample whose ``objects`` record instance colours, each region also
+    gets the colour index of its majority instance (``region_attr``, -1 where unknown).
+    """
     h, w = size_hw
     img = np.array(Image.fromarray(sample.image).resize((w, h), Image.BILINEAR))
     labels = proposer.propose(img)
@@ -132,7 +176,16 @@ def prepare_item(
         if len(xs):
             boxes[o] = (xs.min() / w, ys.min() / h, (xs.max() + 1) / w, (ys.max() + 1) / h)
     rb = boxes[omaj]
-    return Item(img, labels, region_class, rb, (omaj > 0) & (region_class >= 0), None)
+    region_attr = None
+    if colors is not None and inst is not None and sample.objects:
+        col_of = {int(o["instance"]): str(o.get("color", "")) for o in sample.objects}
+        lut_c = np.full(int(inst.max()) + 1, -1, dtype=np.int64)
+        for iid, col in col_of.items():
+            if iid < len(lut_c) and col in colors:
+                lut_c[iid] = colors.index(col)
+        imaj, ipur = region_majority(labels, inst, n, int(inst.max()) + 1)
+        region_attr = np.where((ipur >= min_purity) & (region_class >= 0), lut_c[imaj], -1)
+    return Item(img, labels, region_class, rb, (omaj > 0) & (region_class >= 0), None, region_attr)
 
 
 def _flip(item: Item) -> Item:
@@ -147,6 +200,7 @@ def _flip(item: Item) -> Item:
         boxes,
         item.box_valid,
         item.caption,
+        item.region_attr,
     )
 
 
@@ -163,14 +217,19 @@ def _collate(items: list[Item]) -> dict[str, torch.Tensor | list[str] | None]:
     }
     if items[0].region_class is not None:
         rc = torch.full((len(items), r), -1, dtype=torch.long)
+        ra = torch.full((len(items), r), -1, dtype=torch.long)
         bx = torch.zeros(len(items), r, 4)
         bv = torch.zeros(len(items), r, dtype=torch.bool)
+        has_attr = torch.zeros(len(items), dtype=torch.bool)
         for i, it in enumerate(items):
             n = len(it.region_class)
             rc[i, :n] = torch.from_numpy(it.region_class)
             bx[i, :n] = torch.from_numpy(it.boxes)
             bv[i, :n] = torch.from_numpy(it.box_valid)
-        out.update(region_class=rc, boxes=bx, box_valid=bv)
+            if it.region_attr is not None:
+                ra[i, :n] = torch.from_numpy(it.region_attr)
+                has_attr[i] = True
+        out.update(region_class=rc, boxes=bx, box_valid=bv, region_attr=ra, has_attr=has_attr)
     return out
 
 
@@ -195,6 +254,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--clip-model", type=str, default="ViT-B-32")
     p.add_argument("--embed-dim", type=int, default=128)
     p.add_argument("--resume", type=str, help="checkpoint path, or 'auto' for OUT/last.pt")
+    p.add_argument("--init", type=str, help="start from this saved teacher's weights")
+    p.add_argument(
+        "--attribute-words",
+        type=int,
+        default=16,
+        help="colour words ('red door') per step, from the exports' object colours (0 = none)",
+    )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if not args.data:
@@ -263,6 +329,19 @@ def main(argv: list[str] | None = None) -> int:
         if vocab.names
         else None
     )
+    colors, attr_pairs = attribute_words(labelled, vocab) if args.attribute_words else ([], [])
+    attr_emb = [
+        torch.from_numpy(
+            encoder.encode(
+                [
+                    t.format(f"{colors[a]} {w}")
+                    for w in vocab.train_words[c]
+                    for t in PROMPT_TEMPLATES
+                ]
+            )
+        )
+        for c, a in attr_pairs
+    ]
 
     cfg = TeacherConfig(
         backbone="clip" if args.clip_checkpoint else "cnn",
@@ -272,7 +351,17 @@ def main(argv: list[str] | None = None) -> int:
         text_dim=encoder.dim,
         work_width_px=args.work_width,
     )
-    model = Teacher(cfg).to(device)
+    model = Teacher(cfg)
+    if args.init:
+        from perception.vlm import load_teacher
+
+        init, _ = load_teacher(args.init)
+        if init.cfg != cfg:
+            print(f"train-teacher: {args.init}: config differs from this run's", file=sys.stderr)
+            return 2
+        model.load_state_dict(init.state_dict())
+        log.info("initialised from %s", args.init)
+    model = model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     out_dir: Path = args.out
@@ -312,11 +401,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     n_cls = len(vocab.names)
     log.info(
-        "training on %s: %d labelled + %d caption images, %d classes, world %d",
+        "training on %s: %d labelled + %d caption images, %d classes, %d colour words, world %d",
         ", ".join(str(d) for d in args.data),
         len(pools.get("labelled", [])),
         len(pools.get("captions", [])),
         n_cls,
+        len(attr_pairs),
         world,
     )
     from tqdm import tqdm
@@ -343,7 +433,9 @@ def main(argv: list[str] | None = None) -> int:
             for di, i in idxs:
                 it = cache.get((di, i))
                 if it is None:
-                    it = prepare_item(datasets[di][i], size, proposer, id_maps[di])
+                    it = prepare_item(
+                        datasets[di][i], size, proposer, id_maps[di], colors=colors or None
+                    )
                     cache[(di, i)] = it
                 items.append(_flip(it) if rng.random() < 0.5 else it)
             batch = _collate(items)
@@ -354,9 +446,30 @@ def main(argv: list[str] | None = None) -> int:
                 pick = [
                     e[rng.randrange(len(e))] for e in word_emb
                 ]  # one random caption word + template per class
+                w_class = list(range(n_cls))
+                w_attr = [-1] * n_cls
+                if attr_pairs and bool(batch["has_attr"].any()):
+                    # the colour words of the batch's objects, then random others up to the cap
+                    rc_, ra_ = batch["region_class"], batch["region_attr"]
+                    known = ra_ >= 0
+                    seen = set(zip(rc_[known].tolist(), ra_[known].tolist(), strict=True))
+                    present = [k for k, pa in enumerate(attr_pairs) if pa in seen]
+                    rng.shuffle(present)
+                    rest = [k for k in range(len(attr_pairs)) if k not in present]
+                    rng.shuffle(rest)
+                    chosen = (present + rest)[: args.attribute_words]
+                    for k in chosen:
+                        e = attr_emb[k]
+                        pick.append(e[rng.randrange(len(e))])
+                        w_class.append(attr_pairs[k][0])
+                        w_attr.append(attr_pairs[k][1])
+                n_w = len(w_class)
                 text = torch.stack(pick).to(device)
-                text_valid = torch.ones(b, n_cls, dtype=torch.bool, device=device)
-                text_class = torch.arange(n_cls, device=device)[None].expand(b, -1)
+                text_valid = torch.ones(b, n_w, dtype=torch.bool, device=device)
+                # colour words only for images whose object colours are known
+                text_valid[:, n_cls:] = batch["has_attr"].to(device)[:, None]
+                text_class = torch.tensor(w_class, device=device)[None].expand(b, -1)
+                text_attr = torch.tensor(w_attr, device=device)[None].expand(b, -1)
                 out = net(images, labels, text, text_valid, batch["n_regions"])
                 terms = pretrain_loss(
                     out,
@@ -368,6 +481,8 @@ def main(argv: list[str] | None = None) -> int:
                     batch["box_valid"].to(device),
                     None,
                     vocab_emb,
+                    batch["region_attr"].to(device),
+                    text_attr,
                 )
             else:
                 text = torch.from_numpy(encoder.encode(batch["captions"])).to(device)
@@ -418,6 +533,8 @@ def main(argv: list[str] | None = None) -> int:
             "vocab": vocab.names,
             "train_words": [list(w) for w in vocab.train_words],
             "heldout_words": [list(w) for w in vocab.heldout_words],
+            "attribute_words": [f"{colors[a]} {vocab.train_words[c][0]}" for c, a in attr_pairs],
+            "init": args.init,
             "data": [str(d) for d in args.data],
             "epochs_done": epoch + 1,
             "steps": step,

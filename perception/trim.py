@@ -9,6 +9,11 @@ repeats rounds until the FLOPs (multiply-accumulates at 640x480) have dropped by
    dependency graph, so the consumers' input channels and the BatchNorms shrink with them),
 3. fine-tune with the distillation loss L_dist, and recompute the FLOPs reduction.
 
+After each fine-tune the BatchNorm running statistics are re-estimated on training frames
+(:func:`recalibrate_batchnorm`): a short fine-tune after a surgery otherwise leaves them stale,
+which made the per-round IoU swing. A longer fine-tune follows the last round. FLOPs are counted
+at the working resolution (the distillation's training size, where the node runs the network).
+
 The importance criterion is our own and is a pure numpy function. Normalisation: the four terms
 have different scales (l1 grows with the filter length, cosine distance lies in [0, 2]), so
 within a layer each term is divided by its mean over the layer's filters before they are
@@ -47,6 +52,7 @@ from perception.distill import (
     load_or_compute_targets,
     train_student,
 )
+from perception.export import onnx_latency_ms
 from perception.student import FreeSpaceStudent, load_student, save_student, student_prompts
 from stack.config import Section
 from stack.paths import MODELS_DIR
@@ -61,6 +67,7 @@ __all__ = [
     "importance_terms",
     "main",
     "prunable_groups",
+    "recalibrate_batchnorm",
     "select_filters_to_remove",
     "trim",
     "trim_round",
@@ -77,10 +84,13 @@ class TrimConfig(Section):
     target_flops_reduction: float = Field(0.9, gt=0, lt=1)
     filters_per_round: int = Field(3, ge=1)
     min_channels: int = Field(8, ge=1)
-    finetune_steps: int = Field(6, ge=0)
+    finetune_steps: int = Field(16, ge=0)
     finetune_lr: float = Field(1e-3, gt=0)
-    final_finetune_steps: int = Field(150, ge=0)
+    final_finetune_steps: int = Field(400, ge=0)
     final_finetune_lr: float = Field(1e-3, gt=0)
+    #: After every fine-tune, BatchNorm running statistics are re-estimated on this many
+    #: training frames (a short fine-tune leaves them stale after the surgery; 0 = off).
+    bn_recalibration_frames: int = Field(64, ge=0)
     max_rounds: int = Field(200, ge=1)
     flops_height_px: int = Field(480, ge=16)
     flops_width_px: int = Field(640, ge=16)
@@ -228,6 +238,36 @@ def trim_round(
     return removed
 
 
+@torch.no_grad()
+def recalibrate_batchnorm(
+    model: nn.Module, images: np.ndarray, batch_size: int = 16, seed: int = 0
+) -> None:
+    """Re-estimate every BatchNorm's running mean and variance on ``images`` (uint8 NHWC).
+
+    Removing filters changes the inputs of the following layers, and a few fine-tune steps
+    (momentum 0.1) leave the running statistics half way between the old and the new network,
+    so an eval-mode forward pass would use stale statistics. Here they are reset and
+    accumulated as an exact average over the given frames (weights are not touched).
+    """
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not bns or len(images) == 0:
+        return
+    saved = [(m, m.momentum) for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative moving average
+    was_training = model.training
+    model.train()
+    order = np.random.default_rng(seed).permutation(len(images))
+    for i in range(0, len(order), batch_size):
+        idx = np.sort(order[i : i + batch_size])
+        x = torch.from_numpy(np.ascontiguousarray(images[idx])).permute(0, 3, 1, 2).float() / 255
+        model(x)
+    for m, mom in saved:
+        m.momentum = mom
+    model.train(was_training)
+
+
 def count_macs(model: nn.Module, height_px: int = 480, width_px: int = 640) -> tuple[int, int]:
     """(multiply-accumulates, parameters) of one forward pass at the given size."""
     example = torch.zeros(1, 3, height_px, width_px)
@@ -319,8 +359,18 @@ def torch_latency_ms(
     return float(np.min(ts) * 1e3)
 
 
-def save_curve(records: Sequence[RoundRecord], path: Path) -> None:
-    """PNG of IoU and latency against FLOPs reduction, one point per round."""
+def save_curve(
+    records: Sequence[RoundRecord],
+    path: Path,
+    iou_label: str = "free-space IoU (CamVid val)",
+    latency_label: str = "latency (ms)",
+    final_iou: float | None = None,
+) -> None:
+    """PNG of IoU and latency against FLOPs reduction, one point per round.
+
+    ``final_iou`` (after the final fine-tune) is drawn as a separate marker at the last
+    round's reduction.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -330,10 +380,14 @@ def save_curve(records: Sequence[RoundRecord], path: Path) -> None:
     fig, ax1 = plt.subplots(figsize=(7, 4))
     ax1.plot(x, [r.iou for r in records], "o-", color="tab:blue", label="free-space IoU")
     ax1.set_xlabel("FLOPs reduction (%)")
-    ax1.set_ylabel("free-space IoU (CamVid val subset)", color="tab:blue")
+    if final_iou is not None:
+        ax1.plot([x[-1]], [final_iou], "*", ms=14, color="tab:green", label="after final fine-tune")
+        ax1.legend(loc="lower left")
+    ax1.set_ylabel(iou_label, color="tab:blue")
     ax2 = ax1.twinx()
     ax2.plot(x, [r.latency_ms for r in records], "s-", color="tab:red", label="latency")
-    ax2.set_ylabel("torch latency at 640x480, best of 5 (ms)", color="tab:red")
+    ax2.set_yscale("log")
+    ax2.set_ylabel(latency_label, color="tab:red")
     ax1.set_title("Algorithm 1 trimming curve (one point per round)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -352,7 +406,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--camvid-limit", type=int, default=None)
     p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
     p.add_argument("--final-finetune-steps", type=int, default=d.final_finetune_steps)
-    p.add_argument("--eval-frames", type=int, default=24, help="CamVid val frames per round")
+    p.add_argument("--eval-frames", type=int, default=None, help="CamVid val frames per round")
+    p.add_argument("--latency-repeats", type=int, default=20)
+    p.add_argument("--bn-frames", type=int, default=d.bn_recalibration_frames)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=MODELS_DIR / "student_trimmed.pt")
@@ -366,13 +422,17 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    model, dmeta = load_student(args.distilled)
+    dcfg = DistillConfig.model_validate(dmeta.get("config", {}))
     cfg = TrimConfig(
         target_flops_reduction=args.target_flops_reduction,
         finetune_steps=args.finetune_steps,
         final_finetune_steps=args.final_finetune_steps,
+        bn_recalibration_frames=args.bn_frames,
+        # FLOPs at the working resolution (the training size), where the network runs
+        flops_height_px=dcfg.train_height_px,
+        flops_width_px=dcfg.train_width_px,
     )
-    model, dmeta = load_student(args.distilled)
-    dcfg = DistillConfig.model_validate(dmeta.get("config", {}))
     prompts, _ = student_prompts()
     t0 = time.perf_counter()
     frames = gather_unlabelled(dcfg, args.sim_dir, args.camvid_limit)
@@ -380,18 +440,23 @@ def main(argv: list[str] | None = None) -> int:
     size = (dcfg.train_width_px, dcfg.train_height_px)
     val: FrameSet = load_camvid("val", size, limit=args.eval_frames)
     step_seed = [args.seed]
+    n_bn = min(cfg.bn_recalibration_frames, len(frames))
 
     def finetune(m: FreeSpaceStudent, steps: int, lr: float = cfg.finetune_lr) -> None:
         step_seed[0] += 1
         c = dcfg.model_copy(update={"seed": step_seed[0]})
         train_student(m, frames.images, c, teacher_probs=probs, steps=steps, lr=lr)
+        if n_bn:
+            pick = np.random.default_rng(step_seed[0]).choice(len(frames), n_bn, replace=False)
+            recalibrate_batchnorm(m, frames.images[np.sort(pick)], seed=step_seed[0])
 
+    h, w = dcfg.train_height_px, dcfg.train_width_px
     trimmed, records = trim(
         model,
         cfg,
         finetune,
         lambda m: evaluate_free_space(m, val, m.free_indices),
-        torch_latency_ms,
+        lambda m: onnx_latency_ms(m, h, w, repeats=args.latency_repeats, threads=1),
         progress=True,
     )
     if cfg.final_finetune_steps:
@@ -405,13 +470,19 @@ def main(argv: list[str] | None = None) -> int:
         "distill_config": dcfg.model_dump(),
         "rounds": len(records) - 1,
         "flops_reduction": records[-1].flops_reduction,
-        "final_iou_val_subset": final_iou,
+        "final_iou_val": final_iou,
         "elapsed_s": round(elapsed, 1),
         "threads": args.threads,
         "records": [asdict(r) for r in records],
     }
     save_student(trimmed, args.out, meta)
-    save_curve(records, args.curve)
+    save_curve(
+        records,
+        args.curve,
+        iou_label=f"free-space IoU (CamVid val, {len(val)} frames, {w}x{h})",
+        latency_label=f"onnxruntime latency at {w}x{h}, median of {args.latency_repeats} (ms)",
+        final_iou=final_iou,
+    )
     summary = {k: v for k, v in meta.items() if k != "records"}
     print(json.dumps({"checkpoint": str(args.out), "curve": str(args.curve), **summary}))
     return 0

@@ -452,6 +452,8 @@ def regional_contrastive_loss(
     tau: float = 0.07,
     top_k: int = 3,
     exclude: torch.Tensor | None = None,
+    word_match: torch.Tensor | None = None,
+    word_specific: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """L_I->T + L_T->I over a batch, positives by top-K cosine similarity.
 
@@ -461,6 +463,14 @@ def regional_contrastive_loss(
     region of the batch, averaged over its positives; L_I->T: each positive region against the
     valid words of its image. ``exclude`` (B, C, B, R) bool removes known false negatives from
     the L_T->I denominators (e.g. same-class regions of other images).
+
+    ``word_match`` (B, R, C) bool marks every word a region truly matches (several when the
+    vocabulary holds both "door" and "red door"); ``word_specific`` (B, C) bool marks the
+    attribute-qualified words ("red door"). With them, L_I->T of a region for a generic word
+    leaves its other matching words out of the denominator, and for a specific word leaves out
+    only the other matching *specific* words: a red door then scores "red door" above "door"
+    above "blue door", instead of the two matching words competing to a tie. Without them,
+    every valid word of the image is in the denominator.
 
     Returns (total, L_I->T, L_T->I, positives (B, R, C) bool).
     """
@@ -496,7 +506,27 @@ def regional_contrastive_loss(
         l_t2i = zero
     # L_I->T: each positive region vs the words of its image
     logits_i = (sim / tau).masked_fill(~text_valid[:, None, :], float("-inf"))
-    logq = torch.log_softmax(logits_i, dim=-1)
+    if word_match is None:
+        logq = torch.log_softmax(logits_i, dim=-1)
+    else:
+        # finite "minus infinity" keeps every gradient of the log-sum-exps below finite
+        ninf = torch.tensor(-1e9, device=sim.device, dtype=logits_i.dtype)
+        fin = torch.where(text_valid[:, None, :], sim / tau, ninf)
+        match = word_match & text_valid[:, None, :]
+        spec = torch.zeros_like(text_valid) if word_specific is None else word_specific & text_valid
+        neg = torch.logsumexp(torch.where(match, ninf, fin), dim=-1, keepdim=True)
+        gen = torch.logsumexp(
+            torch.where(match & ~spec[:, None, :], fin, ninf), dim=-1, keepdim=True
+        )
+        # generic word: itself + true negatives; specific word: also the matching generic words
+        spec_b = spec[:, None, :].expand_as(fin)
+        own = torch.where(match, fin, ninf)
+        den_gen = torch.logaddexp(neg.expand_as(fin), own)
+        den_spec = torch.logaddexp(torch.logaddexp(neg, gen).expand_as(fin), own)
+        den = torch.where(spec_b, den_spec, den_gen)
+        # a positive outside ``match`` (top-K from candidates only) uses the plain softmax
+        plain = torch.log_softmax(logits_i, dim=-1)
+        logq = torch.where(match, fin - den, plain)
     l_i2t = -logq[pos].mean() if pos.any() else zero
     return l_i2t + l_t2i, l_i2t, l_t2i, pos
 
@@ -569,6 +599,8 @@ def pretrain_loss(
     box_valid: torch.Tensor | None = None,
     candidates: torch.Tensor | None = None,
     vocab_emb: torch.Tensor | None = None,
+    region_attr: torch.Tensor | None = None,
+    text_attr: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """L_pretrain = L_loc + L_ctra (+ the embedding alignment term), as a dict of terms.
 
@@ -577,18 +609,33 @@ def pretrain_loss(
     focal targets are region-word class agreement, and same-class regions of other images are
     not used as negatives. box_target (B, R, 4) normalised xyxy with box_valid (B, R).
     vocab_emb (K, Dt): raw text embeddings of the class names for the alignment term.
+    region_attr (B, R) and text_attr (B, C): an attribute index (a colour) per region and per
+    word, -1 = none/unknown. A word with an attribute ("red door") matches the regions of its
+    class with that attribute only; a word without one ("door") matches all of its class.
+    Regions of the class whose attribute is unknown are neither positives nor negatives of an
+    attribute word.
     """
     exclude = None
     focal_t = None
+    word_match = word_specific = None
+    unsure = None
     if region_class is not None and text_class is not None:
         same = (region_class[:, :, None] == text_class[:, None, :]) & (
             region_class[:, :, None] >= 0
         )
-        candidates = same if candidates is None else candidates & same
         # a word's same-class regions in other images are not negatives
         exclude = (text_class[:, :, None, None] == region_class[None, None, :, :]) & (
             region_class[None, None] >= 0
         )
+        if region_attr is not None and text_attr is not None:
+            word_specific = text_attr >= 0
+            ta, ra = text_attr[:, None, :], region_attr[:, :, None]
+            unsure = same & (ta >= 0) & (ra < 0)
+            same = same & ((ta < 0) | (ta == ra))
+            ta4, ra4 = text_attr[:, :, None, None], region_attr[None, None, :, :]
+            exclude = exclude & ((ta4 < 0) | (ta4 == ra4) | (ra4 < 0))
+            word_match = same
+        candidates = same if candidates is None else candidates & same
         focal_t = same
     l_ctra, l_i2t, l_t2i, _ = regional_contrastive_loss(
         out.region_emb,
@@ -599,12 +646,16 @@ def pretrain_loss(
         cfg.tau,
         cfg.top_k,
         exclude,
+        word_match,
+        word_specific,
     )
     zero = out.sim.sum() * 0.0
     terms = {"ctra": l_ctra, "i2t": l_i2t, "t2i": l_t2i}
     if focal_t is not None:
         known = (region_class >= 0) & out.region_valid
         valid = known[:, :, None] & text_valid[:, None, :]
+        if unsure is not None:
+            valid = valid & ~unsure
         terms["focal"] = sigmoid_focal_loss(
             out.det_logits, focal_t, cfg.focal_alpha, cfg.focal_gamma, valid
         )

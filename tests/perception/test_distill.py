@@ -17,6 +17,7 @@ from perception.distill import (
     free_space_iou,
     kl_distillation_loss,
     load_camvid,
+    sim_to_prompt_labels,
     train_student,
 )
 from perception.student import FreeSpaceStudent, StudentConfig
@@ -62,6 +63,25 @@ def test_camvid_label_mapping() -> None:
     assert got.tolist() == [[1, 0, -1, 2, 2, 2]]
 
 
+def test_sim_label_mapping() -> None:
+    classes = [
+        {"id": 0, "name": "unlabelled", "free_space": False},
+        {"id": 1, "name": "road", "free_space": True},
+        {"id": 2, "name": "sidewalk", "free_space": True},
+        {"id": 3, "name": "crossing", "free_space": True},
+        {"id": 4, "name": "curb", "free_space": False},
+        {"id": 7, "name": "wall", "free_space": False},
+        {"id": 12, "name": "bollard", "free_space": False},
+        {"id": 17, "name": "pedestrian", "free_space": False},
+        {"id": 19, "name": "sky", "free_space": False},
+    ]
+    ids = np.array([[0, 1, 2, 3, 4, 7, 12, 17, 19, 30]])
+    got = sim_to_prompt_labels(ids, classes, PROMPTS)
+    assert got.tolist() == [[-1, 1, 0, 1, 2, 5, 4, 6, 7, -1]]
+    got = sim_to_prompt_labels(ids, classes, ["walkway", "road", "obstacle"])
+    assert got.tolist() == [[-1, 1, 0, 1, 2, 2, 2, 2, 2, -1]]
+
+
 def _stripe_teacher(images: torch.Tensor) -> torch.Tensor:
     """A fixed, fully specified teacher: 'sky' above the image middle, 'road' below."""
     b, _, h, w = images.shape
@@ -77,6 +97,10 @@ def test_teacher_targets_resized_and_normalised() -> None:
     assert probs.shape == (3, len(PROMPTS), 16, 24) and probs.dtype == np.float16
     np.testing.assert_allclose(probs.astype(np.float32).sum(1), 1.0, atol=2e-3)
     assert probs[0, 7, 0, 0] > 0.99 and probs[0, 1, -1, 0] > 0.99
+    # native-size frames, targets at the (smaller) training size
+    small = compute_teacher_targets(_stripe_teacher, images, batch_size=2, out_hw=(8, 12))
+    assert small.shape == (3, len(PROMPTS), 8, 12)
+    assert small[0, 7, 0, 0] > 0.99 and small[0, 1, -1, 0] > 0.99
 
 
 def test_short_distillation_learns_the_teacher() -> None:

@@ -84,6 +84,33 @@ def test_kept_embedding_matches_later_text() -> None:
         assert int(row.argmax()) == o.label_index
 
 
+def test_specialisations_score_as_one_class() -> None:
+    from perception.merge import group_scores, specialisations
+
+    vocab = ["door", "red door", "blue door", "wall"]
+    assert specialisations(vocab) == {0: [1, 2]}
+    prob = np.array(
+        [
+            [0.30, 0.25, 0.20, 0.25],  # a door of unclear colour: "door", class mass 0.75
+            [0.20, 0.60, 0.10, 0.10],  # a clearly red door: "red door", mass 0.9
+            [0.10, 0.10, 0.10, 0.70],  # a wall
+        ]
+    )
+    best, score = group_scores(prob, vocab)
+    assert best.tolist() == [0, 1, 3]
+    np.testing.assert_allclose(score, [0.75, 0.9, 0.7])
+    # two adjacent pieces of a door whose mass is split over the door words: ungrouped, each
+    # piece's single best query is "wall"; grouped, they are one "door" object
+    labels = np.array([[0, 1]])
+    logits = np.log(np.array([[0.30, 0.10, 0.25, 0.35], [0.28, 0.05, 0.27, 0.40]]))
+    emb = np.ones((2, 4)) / 2
+    plain, _ = merge_regions(labels, logits, emb, vocab, MergeConfig(group_specialisations=False))
+    assert [o.label for o in plain] == ["wall"]
+    objs, _ = merge_regions(labels, logits, emb, vocab)
+    assert len(objs) == 1 and objs[0].label == "door"
+    assert objs[0].score == pytest.approx((0.65 + 0.60) / 2)
+
+
 def test_merge_rejects_mismatched_inputs() -> None:
     labels, _, logits, emb, _ = _synthetic()
     with pytest.raises(ValueError):
@@ -111,3 +138,82 @@ def test_segment_objects_runs_the_teacher_and_merges() -> None:
     img_t = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
     p = free_space_probability(model, img_t, torch.from_numpy(emb), (0, 1))
     assert p.shape == (1, 48, 64) and float(p.min()) >= 0 and float(p.max()) <= 1
+
+
+# Rendered in a child process: the headless GL stack of the simulator and the text encoder's
+# imports do not share one process safely in every order.
+_RENDER_DEMO = """
+import sys
+import numpy as np
+import stack.drivers.sim
+from stack.drivers.sim.classes import class_id
+from stack.drivers.sim.config import load_robot, load_scenario
+from stack.drivers.sim.simulator import Simulator
+
+sc = load_scenario("demo_red_door")
+sc = sc.model_copy(update={"crowd": sc.crowd.model_copy(update={"count": 0})})
+rc = load_robot(None)
+rc = rc.model_copy(update={
+    "lidar": rc.lidar.model_copy(update={"enabled": False}),
+    "camera": rc.camera.model_copy(update={"enabled": True, "ground_truth": True}),
+})
+sim = Simulator(sc, rc)
+frame = sim.step(None).camera[0]
+sim.close()
+np.savez(sys.argv[1], rgb=frame.rgb, door=frame.semantic == class_id("door"))
+"""
+
+
+def test_shipped_teacher_finds_the_demo_red_door(tmp_path) -> None:
+    """Regression: on the demo's first camera frame (5 m south of the red door, campus seed 7,
+    a world layout never trained on) the shipped teacher with the perception node's default
+    vocabulary yields a published 'door'/'red door' object over the door."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torch
+    from PIL import Image
+
+    from perception.merge import segment_objects
+    from perception.node import DEFAULT_VOCABULARY, NOT_OBJECTS
+    from perception.text import embed_vocabulary, load_text_encoder
+    from perception.vlm import load_teacher
+
+    torch.set_num_threads(1)
+    out = tmp_path / "demo.npz"
+    proc = subprocess.run(
+        [sys.executable, "-c", _RENDER_DEMO, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    blob = np.load(out)
+    rgb, door = blob["rgb"], blob["door"]
+    assert door.mean() > 0.05  # the red door is in view
+    model, _ = load_teacher("teacher")
+    emb = embed_vocabulary(load_text_encoder(), DEFAULT_VOCABULARY)
+    objects, scale = segment_objects(model, rgb, DEFAULT_VOCABULARY, emb)
+    h, w = objects[0].mask.shape
+    gt = np.asarray(Image.fromarray(door.astype(np.uint8)).resize((w, h), Image.NEAREST)) > 0
+
+    def box_area_px(o) -> float:  # the node's area filter works on input-pixel boxes
+        x0, y0, x1, y1 = o.bbox_xyxy
+        return (x1 - x0) * (y1 - y0) / scale**2
+
+    published = [
+        o
+        for o in objects
+        if o.label not in NOT_OBJECTS and o.score >= 0.3 and box_area_px(o) >= 150
+    ]
+    doors = [o for o in published if o.label in ("door", "red door")]
+    assert doors, [(o.label, round(o.score, 2), o.area_px) for o in published]
+    best = max(doors, key=lambda o: (o.mask & gt).sum())
+    inter = float((best.mask & gt).sum())
+    assert inter / gt.sum() >= 0.6  # covers most of the door
+    assert inter / best.area_px >= 0.6  # and is mostly door
+    # no published object of another door colour over the door
+    others = [o for o in published if o.label.endswith("door") and o.label != best.label]
+    assert all((o.mask & gt).sum() < 0.2 * gt.sum() for o in others)

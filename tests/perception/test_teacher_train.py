@@ -210,3 +210,32 @@ def test_runs_under_torchrun_ddp(data, tmp_path) -> None:
     _, meta = load_teacher(out / "teacher.pt")
     # 6 labelled images = 3 batches, cut to 2 so both ranks step together: 1 step each
     assert meta["world_size"] == 2 and meta["steps"] == 1
+
+
+def test_prepare_item_gives_regions_their_instance_colour(tmp_path) -> None:
+    from perception.data import Sample, SimExportDataset
+    from perception.regions import OverSegmentationProposer, ProposalConfig
+
+    root = _sim(tmp_path / "sim", 1)
+    lines = (root / "captions.jsonl").read_text().splitlines()
+    rec = json.loads(lines[0])
+    rec["objects"] = [{"instance": 3, "class": "door", "color": "red"}]
+    (root / "captions.jsonl").write_text(json.dumps(rec) + "\n")
+    ds = SimExportDataset(root)
+    assert ds.object_colors() == {("door", "red")}
+    vocab, maps = train_teacher.build_vocab([ds])
+    colors, pairs = train_teacher.attribute_words([ds], vocab)
+    assert colors == ["red"] and pairs == [(vocab.names.index("door"), 0)]
+    s: Sample = ds[0]
+    item = train_teacher.prepare_item(
+        s, (48, 64), OverSegmentationProposer(ProposalConfig()), maps[0], colors=colors
+    )
+    door = vocab.names.index("door")
+    is_door = item.region_class == door
+    assert is_door.any() and (item.region_attr[is_door] == 0).all()
+    assert (item.region_attr[~is_door] == -1).all()
+    # without colours the item has no attribute row (CamVid)
+    plain = train_teacher.prepare_item(
+        s, (48, 64), OverSegmentationProposer(ProposalConfig()), maps[0]
+    )
+    assert plain.region_attr is None

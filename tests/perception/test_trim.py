@@ -18,6 +18,7 @@ from perception.trim import (
     filter_scores,
     importance_terms,
     prunable_groups,
+    recalibrate_batchnorm,
     select_filters_to_remove,
     trim,
     trim_round,
@@ -164,3 +165,20 @@ def test_algorithm1_loop_reaches_target() -> None:
 def test_select_never_empties_a_layer(k: int) -> None:
     w = np.ones((2, 4))
     assert len(select_filters_to_remove(w, k)) == 1
+
+
+def test_batchnorm_recalibration_matches_the_data_statistics() -> None:
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(3, 4, 1, bias=False), nn.BatchNorm2d(4))
+    model[1].running_mean.fill_(5.0)  # stale statistics, as after a pruning surgery
+    model[1].running_var.fill_(9.0)
+    images = np.random.default_rng(0).integers(0, 255, (10, 8, 8, 3), dtype=np.uint8)
+    w_before = model[0].weight.detach().clone()
+    recalibrate_batchnorm(model.eval(), images, batch_size=10)
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255
+    with torch.no_grad():
+        y = model[0](x)
+    torch.testing.assert_close(model[1].running_mean, y.mean(dim=(0, 2, 3)))
+    torch.testing.assert_close(model[1].running_var, y.var(dim=(0, 2, 3), unbiased=True))
+    assert model[1].momentum == 0.1 and not model.training
+    torch.testing.assert_close(model[0].weight, w_before)

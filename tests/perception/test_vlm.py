@@ -75,6 +75,50 @@ def test_contrastive_excludes_false_negatives_across_images() -> None:
     assert t2i.item() == pytest.approx(0.0, abs=1e-6)
 
 
+def test_contrastive_generic_and_colour_words_by_hand() -> None:
+    # one region (a red door) and the words "door" (generic), "red door", "blue door"
+    region = torch.tensor([[[1.0, 0.0, 0.0]]])
+    words = torch.tensor([[[1.0, 0.0, 0.0], [0.5, math.sqrt(0.75), 0.0], [0.0, 0.0, 1.0]]])
+    rv = torch.ones(1, 1, dtype=torch.bool)
+    tv = torch.ones(1, 3, dtype=torch.bool)
+    match = torch.tensor([[[True, True, False]]])
+    specific = torch.tensor([[False, True, True]])
+    _, i2t, _, pos = regional_contrastive_loss(
+        region, words, rv, tv, match, tau=1.0, top_k=1, word_match=match, word_specific=specific
+    )
+    assert pos[0, 0].tolist() == [True, True, False]
+    e = math.e
+    # "door": only itself and the true negative "blue door" (sim 0) in the denominator
+    l_door = -(1.0 - math.log(e + 1.0))
+    # "red door" (sim 0.5): also competes with the matching generic "door"
+    l_red = -(0.5 - math.log(1.0 + e + math.exp(0.5)))
+    assert i2t.item() == pytest.approx((l_door + l_red) / 2, abs=1e-5)
+    # without word_match both matching words are in each other's denominator
+    _, plain, _, _ = regional_contrastive_loss(region, words, rv, tv, match, tau=1.0, top_k=1)
+    den = math.log(e + math.exp(0.5) + 1.0)
+    assert plain.item() == pytest.approx(((den - 1.0) + (den - 0.5)) / 2, abs=1e-5)
+
+
+def test_pretrain_loss_colour_words_match_only_their_colour() -> None:
+    torch.manual_seed(0)
+    model = Teacher(SMALL)
+    img = torch.rand(1, 3, 16, 24)
+    labels = torch.arange(3).repeat_interleave(8)[None, None].expand(1, 16, 24).contiguous()
+    text = torch.randn(3, SMALL.text_dim)
+    tv = torch.ones(1, 3, dtype=torch.bool)
+    out = model(img, labels, text, tv)
+    region_class = torch.tensor([[0, 0, 1]])  # two doors (red, colour unknown) and a wall
+    region_attr = torch.tensor([[2, -1, -1]])
+    text_class = torch.tensor([[0, 0, 0]])  # "door", "red door", "blue door"
+    text_attr = torch.tensor([[-1, 2, 5]])
+    terms = pretrain_loss(
+        out, SMALL, tv, region_class, text_class, region_attr=region_attr, text_attr=text_attr
+    )
+    assert torch.isfinite(terms["total"])
+    terms["total"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
 def test_focal_loss_by_hand() -> None:
     logits = torch.zeros(2)
     targets = torch.tensor([1.0, 0.0])
