@@ -15,6 +15,7 @@ it publishes is one the safety layer let through.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -42,6 +43,10 @@ class PlannerNodeConfig(Section):
     no_path_timeout_s: float = Field(10.0, gt=0)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
+    # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
+    # at most): unobserved cells this close to the robot are taken as the ground it stands on.
+    blind_zone_m: float = Field(3.5, ge=0)
+    blind_zone_cost: float = Field(0.3, ge=0, lt=1)
     goals: GoalConfig = GoalConfig()
     global_planner: PlannerConfig = PlannerConfig()
     mpc: MpcConfig = MpcConfig()
@@ -63,6 +68,18 @@ class ActiveGoal:
 def _yaw(q: np.ndarray) -> float:
     x, y, z, w = q
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def assume_blind_zone(grid: Any, xy: np.ndarray, radius_m: float, cost: float) -> Any:
+    """Unobserved cells within ``radius_m`` of ``xy`` become traversable at ``cost``."""
+    cx, cy = grid.cell_centers()
+    near = np.hypot(cx[None, :] - xy[0], cy[:, None] - xy[1]) <= radius_m
+    fill = near & ~np.isfinite(grid.cost)
+    if not fill.any():
+        return grid
+    new_cost = grid.cost.copy()
+    new_cost[fill] = cost
+    return dataclasses.replace(grid, cost=new_cost)
 
 
 def twist(stamp_ns: int, v: float, w: float) -> Any:
@@ -127,7 +144,12 @@ class PlannerNode(Node):
             self.start_pose = pose.copy()
 
     def _on_grid(self, m: Any) -> None:
-        self.grid = grid_from_msg(m)
+        grid = grid_from_msg(m)
+        if self.pose is not None and self.cfg.blind_zone_m > 0:
+            grid = assume_blind_zone(
+                grid, self.pose[:2], self.cfg.blind_zone_m, self.cfg.blind_zone_cost
+            )
+        self.grid = grid
 
     def _on_objects(self, m: Any) -> None:
         self.objects = objects_from_msg(m)
