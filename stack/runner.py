@@ -117,7 +117,10 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
         g.path_length_m = float(np.sum(np.linalg.norm(np.diff(seg[:, 1:3], axis=0), axis=1)))
         g.min_curb_clearance_m = float(np.min(seg[:, 5]))
         g.min_pedestrian_distance_m = float(np.min(seg[:, 6]))
-        if g.target_xy_m is not None:
+        if g.outcome == "succeeded":
+            # the planner stops at a standoff pose in front of the object: that is the goal
+            g.straight_line_m = float(np.hypot(*(seg[-1, 1:3] - seg[0, 1:3])))
+        elif g.target_xy_m is not None:
             target = map_to_world(np.array(g.target_xy_m), track[0, 1:4])
             g.straight_line_m = float(np.hypot(*(target - seg[0, 1:3])))
             if g.straight_line_m > 0:
