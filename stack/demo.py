@@ -92,11 +92,12 @@ def print_goals(results: list[RunResult]) -> None:
     print("-" * len(hdr))
     for r in results:
         if r.error:
-            print(f"{r.scenario:<18}{'(run failed)':<34}{r.error}")
+            print(f"{Path(r.scenario).stem:<18}{'(run failed)':<34}{r.error}")
+        name = Path(r.scenario).stem
         for g in r.goals:
             ok = "y" if g.succeeded else "n"
             print(
-                f"{r.scenario[:17]:<18}{g.text[:33]:<34}{g.outcome:<11}{ok:>3}"
+                f"{name[:17]:<18}{g.text[:33]:<34}{g.outcome:<11}{ok:>3}"
                 f"{g.collisions:>5}{g.curb_violations:>5}{_fmt(g.min_curb_clearance_m):>11}"
                 f"{_fmt(g.min_pedestrian_distance_m):>7}{_fmt(g.path_over_shortest):>11}"
                 f"{_fmt(g.time_to_goal_s, 1):>8}"
@@ -129,7 +130,7 @@ def plot_trajectories(results: list[RunResult], path: Path) -> None:
             if g.gt_target_xy_m:
                 ax.plot(*g.gt_target_xy_m, "r*", ms=12)
                 ax.annotate(g.text, g.gt_target_xy_m, fontsize=7)
-        ax.set_title(r.scenario)
+        ax.set_title(Path(r.scenario).stem)
         ax.set_aspect("equal")
         ax.grid(True, alpha=0.3)
     fig.tight_layout()

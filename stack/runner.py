@@ -116,7 +116,8 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
     if len(seg) >= 2:
         g.path_length_m = float(np.sum(np.linalg.norm(np.diff(seg[:, 1:3], axis=0), axis=1)))
         g.min_curb_clearance_m = float(np.min(seg[:, 5]))
-        g.min_pedestrian_distance_m = float(np.min(seg[:, 6]))
+        ped = float(np.min(seg[:, 6]))
+        g.min_pedestrian_distance_m = ped if ped < 999.0 else math.inf  # 1e3: no pedestrians
         if g.outcome == "succeeded":
             # the planner stops at a standoff pose in front of the object: that is the goal
             g.straight_line_m = float(np.hypot(*(seg[-1, 1:3] - seg[0, 1:3])))
@@ -125,8 +126,11 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
             g.straight_line_m = float(np.hypot(*(target - seg[0, 1:3])))
             if g.straight_line_m > 0:
                 g.path_over_shortest = g.path_length_m / g.straight_line_m
-        if g.gt_target_xy_m is not None:
-            g.gt_target_error_m = float(np.hypot(*(np.array(g.gt_target_xy_m) - seg[-1, 1:3])))
+
+    if len(track) and g.gt_target_xy_m is not None:
+        # where the robot was when the goal ended (a goal can end at once when already there)
+        end = track[int(np.argmin(np.abs(track[:, 0] - t_end))), 1:3]
+        g.gt_target_error_m = float(np.hypot(*(np.array(g.gt_target_xy_m) - end)))
     in_goal = [e for e in events if g.t_start_s <= e["t_s"] <= t_end]
     g.collisions = sum(e["kind"] == "pedestrian_collision" for e in in_goal)
     g.curb_violations = sum(e["kind"] == "curb_contact" for e in in_goal)
