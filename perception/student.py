@@ -33,7 +33,6 @@ from torch import nn
 from stack.config import Section
 
 __all__ = [
-    "DEFAULT_FREE_SPACE_PROMPTS",
     "FreeSpaceStudent",
     "StudentConfig",
     "build_student",
@@ -45,38 +44,16 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: The agreed prompt list (layout: indices 0..1 are free). Used only when perception/text.py,
-#: which owns the canonical list, cannot be imported.
-DEFAULT_FREE_SPACE_PROMPTS: tuple[str, ...] = (
-    "walkway",
-    "road",
-    "curb line",
-    "grass",
-    "obstacle",
-    "building",
-    "person",
-    "sky",
-)
-
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
 CHECKPOINT_FORMAT = "curbside-student-v1"
 
 
 def student_prompts() -> tuple[list[str], list[int]]:
-    """The free-space prompt list and the indices of its free classes.
+    """The free-space prompt list and the indices of its free classes (perception.text)."""
+    from perception.text import FREE_SPACE_INDICES, FREE_SPACE_PROMPTS
 
-    Takes ``FREE_SPACE_PROMPTS`` (and ``FREE_SPACE_INDICES`` if defined) from perception.text;
-    falls back to :data:`DEFAULT_FREE_SPACE_PROMPTS` with free indices (0, 1) otherwise.
-    """
-    try:
-        from perception import text as _text
-
-        prompts = list(_text.FREE_SPACE_PROMPTS)
-        free = list(getattr(_text, "FREE_SPACE_INDICES", (0, 1)))
-    except (ImportError, AttributeError):
-        prompts, free = list(DEFAULT_FREE_SPACE_PROMPTS), [0, 1]
-    return prompts, free
+    return list(FREE_SPACE_PROMPTS), list(FREE_SPACE_INDICES)
 
 
 class StudentConfig(Section):

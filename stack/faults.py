@@ -114,7 +114,8 @@ class FaultRun:
     reached: int = 0
     collisions: int = 0
     curb_violations: int = 0
-    moved_on_stale_s: float = math.nan  # sim seconds from the fault to standstill
+    moved_on_stale_s: float = math.nan  # sim s the robot moved while the fault lasted
+    fault_end_sim_s: float = math.nan
     recovery_s: float = math.nan  # wall seconds
     notes: list[str] = field(default_factory=list)
 
@@ -201,15 +202,18 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
             while time.monotonic() - t_wall < 60 and m.state != State.HEALTHY:
                 time.sleep(0.05)
             fr.recovery_s = time.monotonic() - t_wall
+            fr.fault_end_sim_s = run.sim_time_ns / 1e9
         elif kind == "stall" and m is not None and m.proc is not None:
             secs = rng.uniform(1.0, 3.0)
             os.kill(m.proc.pid, signal.SIGSTOP)
             time.sleep(secs)
             os.kill(m.proc.pid, signal.SIGCONT)
+            fr.fault_end_sim_s = run.sim_time_ns / 1e9
             fr.notes.append(f"stalled {secs:.1f} s")
             fr.recovery_s = 0.0
         elif kind in ("drop_odom", "delay_odom") and m is not None and m.proc is not None:
             os.kill(m.proc.pid, signal.SIGUSR2)
+            fr.fault_end_sim_s = fr.injected_sim_s + 2.0
         elif kind == "flood_lidar":
             threading.Thread(
                 target=_flood, args=(run.sup.endpoint, stop_flood, 10), daemon=True
@@ -225,7 +229,11 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
     fr.collisions = sum(g.collisions for g in res.goals)
     fr.curb_violations = sum(g.curb_violations for g in res.goals)
     if target in ("slam", "planner") and math.isfinite(fr.injected_sim_s):
-        fr.moved_on_stale_s = _standstill_after(_track(Path(res.run_dir)), fr.injected_sim_s)
+        # the robot moving on stale data: from the fault until it stood still, but no longer
+        # than the fault lasted (after it the inputs are fresh again and driving on is right)
+        t_still = _standstill_after(_track(Path(res.run_dir)), fr.injected_sim_s)
+        lasted = fr.fault_end_sim_s - fr.injected_sim_s
+        fr.moved_on_stale_s = min(t_still, lasted) if math.isfinite(lasted) else t_still
     return fr
 
 
@@ -237,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default=str(CONFIG_DIR / "scenarios" / "demo_red_door.yaml"))
     p.add_argument("--kinds", nargs="+", choices=KINDS, default=KINDS)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--target", choices=TARGETS, default=None, help="process for kill/stall")
     p.add_argument("--stack", type=Path, default=None)
     p.add_argument("--camera-rate", type=float, default=None)
     p.add_argument("--warmup-s", type=float, default=3.0)
