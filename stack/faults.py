@@ -158,7 +158,7 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
 
     cfg = load_stack(args.stack)
     target = (
-        rng.choice(TARGETS)
+        (args.target or rng.choice(TARGETS))
         if kind in ("kill", "stall")
         else ("slam" if kind.endswith("odom") else "bus")
     )
