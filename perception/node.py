@@ -121,6 +121,11 @@ class PerceptionNode(Node):
         self._worker = threading.Thread(target=self._work, name="perception", daemon=True)
         self._worker.start()
 
+    def on_close(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+        self._worker.join(timeout=1.0)  # a frame in the teacher finishes, nothing new starts
+
     def add_query(self, text: str) -> None:
         """Add a free-text query to the vocabulary (objects are then labelled with it too)."""
         text = text.strip()

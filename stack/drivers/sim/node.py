@@ -408,6 +408,11 @@ class SimNode(Node):
         }
         (self.out / "sim_summary.json").write_text(json.dumps(summary, indent=1))
 
+    def shutdown(self) -> None:
+        super().shutdown()
+        with self._cmd_cond:  # wake a lockstep wait for a command that will not come
+            self._cmd_cond.notify_all()
+
     def on_close(self) -> None:
         if self._track is not None:
             self._track.close()
