@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -287,6 +288,7 @@ class PlannerNode(Node):
                     yaw = np.zeros(len(plan.path_xy))
                     self.global_pub.publish(msgs.to_path(now, "map", np.c_[plan.path_xy, yaw]))
                 peds, radii = self._pedestrians()
+                t_solve = time.perf_counter()
                 res = self.mpc.solve(
                     pose,
                     self.velocity,
@@ -298,6 +300,7 @@ class PlannerNode(Node):
                     radii,
                 )
                 command = res.command
+                self.status["mpc solve_ms"] = f"{(time.perf_counter() - t_solve) * 1e3:.2f}"
                 self.status["mpc status"] = res.status
                 self.status["mpc min_curb_distance_m"] = f"{res.min_curb_distance_m:.3f}"
                 st = res.states
