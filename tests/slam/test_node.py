@@ -158,8 +158,8 @@ def test_node_publishes_fused_odom_at_imu_rate_and_saves(router_endpoint: str, t
     ("faults", "seconds"),
     [
         ({"imu_drop_s": (2.0, 4.0)}, 5.0),
-        ({"nan_frame": 20}, 3.5),
-        ({"jump_at_s": 2.5, "jump_s": 20.0}, 3.5),
+        ({"nan_frame": 20}, 5.0),
+        ({"jump_at_s": 2.5, "jump_s": 20.0}, 5.0),
     ],
     ids=["imu_drop_2s", "nan_frame", "time_backwards"],
 )
