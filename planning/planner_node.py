@@ -358,7 +358,7 @@ class PlannerNode(Node):
                 status=g.status,
                 reason=g.reason,
                 target_label=g.label,
-                target_pose=msgs._pose(np.r_[g.pose[:2], 0.0], q),
+                target_pose=msgs.to_pose(np.r_[g.pose[:2], 0.0], q),
                 progress=0.0,
                 distance_remaining_m=dist,
             )

@@ -406,7 +406,6 @@ class Service:
         self.counters = Counters()
         self._bad = _BadInput(self.counters, f"{bus.node_name} {spec.name}")
         self._handler = handler
-        self._gid = secrets.token_bytes(16)
         self._q = bus.session.declare_queryable(self.key, self._on_query, complete=True)
         self.token_key = bus.entity_token(entity_id, "SS", spec)
         self._token = bus.session.liveliness().declare_token(self.token_key)

@@ -305,6 +305,9 @@ DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
     ("sim", "export"): ("stack.drivers.sim.export:main", "export a camera dataset from a scenario"),
     ("go", ""): ("planning.go:main", "send a text goal and follow it"),
     ("demo", ""): ("stack.demo:demo_main", "the whole stack in simulation with a text goal"),
+    ("record", ""): ("stack.record:main", "record every topic to Rerun (and raw MCAP)"),
+    ("view", ""): ("stack.record:view_main", "open a recording in the Rerun viewer"),
+    ("replay", ""): ("stack.drivers.bag:main", "play a ROS 1/2 bag or MCAP onto the bus"),
     ("bench", "nav"): ("stack.demo:bench_nav_main", "navigation benchmark over scenarios"),
     ("bench", "faults"): ("stack.faults:main", "navigation under injected faults"),
     ("slam", "eval"): ("slam.evaluate:main", "ATE/RPE of slam against ground truth"),
@@ -334,15 +337,7 @@ def _security_cli(sp: Any) -> None:
     add_cli(sp)
 
 
-def _record_cli(sp: Any) -> None:
-    from stack import record
-    from stack.drivers import bag
-
-    record.add_cli(sp)
-    bag.add_cli(sp)
-
-
-_EXTENSIONS: list[Any] = [_security_cli, _record_cli]
+_EXTENSIONS: list[Any] = [_security_cli]
 
 
 def _register_delegated(sp: Any) -> None:

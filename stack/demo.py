@@ -118,12 +118,12 @@ def plot_trajectories(results: list[RunResult], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stack.runner import _track
+    from stack.runner import read_track
 
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(5 * n, 5), squeeze=False)
     for ax, r in zip(axes[0], results, strict=True):
-        tr = _track(Path(r.run_dir))
+        tr = read_track(Path(r.run_dir))
         if len(tr):
             ax.plot(tr[:, 1], tr[:, 2], "-", lw=1.5, label="robot (ground truth)")
         for g in r.goals:

@@ -154,7 +154,7 @@ def _flood(endpoint: str, stop: threading.Event, factor: int) -> None:
 
 def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng: random.Random):
     from stack.launch import State, load_stack
-    from stack.runner import StackRun, _track, score_run
+    from stack.runner import StackRun, read_track, score_run
 
     cfg = load_stack(args.stack)
     target = (
@@ -231,7 +231,7 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
     if target in ("slam", "planner") and math.isfinite(fr.injected_sim_s):
         # the robot moving on stale data: from the fault until it stood still, but no longer
         # than the fault lasted (after it the inputs are fresh again and driving on is right)
-        t_still = _standstill_after(_track(Path(res.run_dir)), fr.injected_sim_s)
+        t_still = _standstill_after(read_track(Path(res.run_dir)), fr.injected_sim_s)
         lasted = fr.fault_end_sim_s - fr.injected_sim_s
         fr.moved_on_stale_s = min(t_still, lasted) if math.isfinite(lasted) else t_still
     return fr

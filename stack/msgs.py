@@ -487,7 +487,7 @@ def _quat(q_xyzw: np.ndarray) -> Any:
     )
 
 
-def _pose(position: np.ndarray, q_xyzw: np.ndarray) -> Any:
+def to_pose(position: np.ndarray, q_xyzw: np.ndarray) -> Any:
     p = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
     return Pose(position=p, orientation=_quat(q_xyzw))
 
@@ -541,7 +541,7 @@ def to_odometry(
     return Odometry(
         header=header(stamp_ns, frame_id),
         child_frame_id=child_frame_id,
-        pose=PoseWithCovariance(pose=_pose(position, q_xyzw), covariance=pcov),
+        pose=PoseWithCovariance(pose=to_pose(position, q_xyzw), covariance=pcov),
         twist=TwistWithCovariance(
             twist=Twist(linear=_v3(lin), angular=_v3(ang)), covariance=_ZERO36.copy()
         ),
@@ -580,7 +580,7 @@ def to_path(stamp_ns: int, frame_id: str, xy_yaw: np.ndarray, z: float = 0.0) ->
     poses = []
     for x, y, yaw in np.asarray(xy_yaw, float).reshape(-1, 3):
         q = np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
-        poses.append(PoseStamped(header=header(stamp_ns, frame_id), pose=_pose([x, y, z], q)))
+        poses.append(PoseStamped(header=header(stamp_ns, frame_id), pose=to_pose([x, y, z], q)))
     return Path_(header=header(stamp_ns, frame_id), poses=poses)
 
 
@@ -653,7 +653,7 @@ def to_occupancy_grid(
         resolution=float(resolution_m),
         width=w,
         height=h,
-        origin=_pose([origin_xy_m[0], origin_xy_m[1], 0.0], _IDENTITY_Q),
+        origin=to_pose([origin_xy_m[0], origin_xy_m[1], 0.0], _IDENTITY_Q),
     )
     return OccupancyGrid(header=header(stamp_ns, frame_id), info=info, data=data.ravel())
 
@@ -691,7 +691,7 @@ def to_grid_map(
         resolution=float(resolution_m),
         length_x=float(length_x),
         length_y=float(length_y),
-        pose=_pose(center, _IDENTITY_Q),
+        pose=to_pose(center, _IDENTITY_Q),
     )
     data = []
     for name in names:

@@ -49,8 +49,8 @@ __all__ = [
     "Recorder",
     "RecorderConfig",
     "RerunLogger",
-    "add_cli",
     "main",
+    "view_main",
 ]
 
 log = logging.getLogger(__name__)
@@ -930,7 +930,12 @@ def main(argv: list[str] | None = None) -> int:
     return node_main(NODE_NAME, RecorderConfig, _build, argv, __doc__, _add_arguments)
 
 
-def _cmd_view(args: argparse.Namespace) -> int:
+def view_main(argv: list[str] | None = None) -> int:
+    """``curbside view RUN.rrd [--web]``: open a recording in the Rerun viewer."""
+    p = argparse.ArgumentParser(prog="curbside view", description=view_main.__doc__)
+    p.add_argument("rrd", help="a .rrd file, e.g. runs/<stamp>/run.rrd")
+    p.add_argument("--web", action="store_true", help="serve the web viewer instead")
+    args = p.parse_args(argv)
     import subprocess
     import sys
 
@@ -943,22 +948,6 @@ def _cmd_view(args: argparse.Namespace) -> int:
     if args.web:
         cmd.append("--web-viewer")
     return subprocess.call(cmd)
-
-
-def add_cli(subparsers: Any) -> None:
-    """``curbside record ...`` (this module's flags, passed through) and ``curbside view F``."""
-    rec = subparsers.add_parser(
-        "record",
-        help="record every topic to Rerun (and --mcap raw); --help for its flags",
-        add_help=False,
-        prefix_chars="\x00",
-    )
-    rec.add_argument("args", nargs=argparse.REMAINDER)
-    rec.set_defaults(func=lambda a: main(a.args))
-    view = subparsers.add_parser("view", help="open a recording in the Rerun viewer")
-    view.add_argument("rrd", help="a .rrd file, e.g. runs/<stamp>/run.rrd")
-    view.add_argument("--web", action="store_true", help="serve the web viewer instead")
-    view.set_defaults(func=_cmd_view)
 
 
 if __name__ == "__main__":

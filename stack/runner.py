@@ -78,7 +78,7 @@ class RunResult:
     error: str = ""
 
 
-def _track(run_dir: Path) -> np.ndarray:
+def read_track(run_dir: Path) -> np.ndarray:
     """The simulator's ground-truth track: t, x, y, yaw, v, curb clearance, pedestrian distance."""
     path = run_dir / "sim_track.csv"
     if not path.exists():
@@ -258,7 +258,7 @@ class StackRun:
             self.client.call(self.client.request(text="cancel"), timeout_s=5.0)
         return g
 
-    def finish(self, goals: list[GoalResult], gt_targets: list | None = None) -> RunResult:
+    def finish(self, goals: list[GoalResult]) -> RunResult:
         res = RunResult(self.scenario, str(self.run_dir), goals)
         res.sim_time_s = self.sim_time_ns / 1e9
         res.wall_time_s = time.monotonic() - self.t0
@@ -272,7 +272,7 @@ class StackRun:
 def score_run(res: RunResult, gt_targets: list[tuple[float, float] | None]) -> RunResult:
     """Score every goal from the files the simulator left in the run folder."""
     run_dir = Path(res.run_dir)
-    track, events = _track(run_dir), _events(run_dir)
+    track, events = read_track(run_dir), _events(run_dir)
     for g, gt in zip(res.goals, gt_targets, strict=False):
         g.gt_target_xy_m = gt
         score_goal(g, track, events)

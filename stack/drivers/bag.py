@@ -31,7 +31,7 @@ from stack.bus import BusConfig, Publisher
 from stack.config import ConfigError, Section
 from stack.node import Node, node_main
 
-__all__ = ["BagPlan", "ReplayConfig", "Replayer", "add_cli", "main", "open_plan"]
+__all__ = ["BagPlan", "ReplayConfig", "Replayer", "main", "open_plan"]
 
 log = logging.getLogger(__name__)
 
@@ -303,18 +303,6 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         logging.getLogger(NODE_NAME).error("%s", exc)
         return 2
-
-
-def add_cli(subparsers: Any) -> None:
-    """``curbside replay FILE ...`` (this module's flags, passed through)."""
-    rep = subparsers.add_parser(
-        "replay",
-        help="play a ROS 1/2 bag or an MCAP file onto the bus; --help for its flags",
-        add_help=False,
-        prefix_chars="\x00",
-    )
-    rep.add_argument("args", nargs=argparse.REMAINDER)
-    rep.set_defaults(func=lambda a: main(a.args))
 
 
 if __name__ == "__main__":
