@@ -1,15 +1,22 @@
 """Mapper benchmark: update time per Mid-360-like scan, global map memory, curb/IoU metrics.
 
-    python bench/mapper.py [--frames 60] [--drive-m 300] [--overlay out.png] [--json]
+    python bench/mapper.py [--frames 60] [--repeats 2] [--drive-m 300] [--sim]
+                           [--overlay out.png] [--json]
 
-1. Timing, one core: synthetic street scans (~20k returns, 360 x -7..52 deg non-repetitive
+1. Timing, one thread: synthetic street scans (~20k returns, 360 x -7..52 deg non-repetitive
    pattern) are ray-cast first; then each is integrated and the fused local layers are computed,
-   against the 20 ms p50 target. Baselines in the same run: the update alone, geometry-only.
+   against the 20 ms p50 target. Wall time and thread CPU time (on a shared, loaded machine wall
+   time includes waiting for a core). Baselines in the same run, the stages interleaved: the
+   update alone, geometry-only, and the update with the reference (previous-speed) layers.
 2. Memory: scans fed along a straight drive of ``--drive-m`` metres; the global map's bytes.
 3. Quality: geometry / semantics / fused curb recall, precision and traversable IoU on the
    synthetic street with noisy semantics (lowered-curb crossing labelled curb, a missed curb
    stretch, 15 % label flips).
-4. ``--overlay PATH``: the KITTI object frame's LiDAR points drawn over its image by depth.
+4. ``--sim``: the same scores against simulator ground truth on held-out worlds, with the
+   semantics of the shipped trimmed student run on the rendered frames, and as an upper bound
+   the ground-truth semantic images of the same frames; agent tracking and object errors; the
+   per-scan time of the whole pipeline with the layers.
+5. ``--overlay PATH``: the KITTI object frame's LiDAR points drawn over its image by depth.
 """
 
 from __future__ import annotations
@@ -75,12 +82,13 @@ def _reference_layers(mapper: TraversabilityMapper) -> None:
 
 def _time(
     frames, street, semantics: bool, layers: bool, repeats: int = 1, reference: bool = False
-) -> np.ndarray:
-    ts = []
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and thread-CPU milliseconds per scan (the first scans allocate the window)."""
+    ts, cpu = [], []
     for _ in range(repeats):
         mapper = TraversabilityMapper()
         for x, pts, p, c in frames:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             if semantics:
                 mapper.update(pts, _pose(x, street), free_prob=p, curb_label=c)
             else:
@@ -90,7 +98,8 @@ def _time(
             elif layers:
                 mapper.local_layers("fused")
             ts.append(time.perf_counter() - t0)
-    return np.asarray(ts[3:]) * 1e3  # the first scans allocate the window
+            cpu.append(time.thread_time() - c0)
+    return np.asarray(ts[3:]) * 1e3, np.asarray(cpu[3:]) * 1e3
 
 
 def _drive_memory(street: SyntheticStreet, length_m: float, step_m: float) -> dict:
@@ -167,14 +176,31 @@ def save_overlay(path: str | Path) -> dict:
     return {"points": len(pts), "in_image": int(proj.valid.sum()), "max_px_error": float(err)}
 
 
+def _grid_rows(title: str, grid: dict, out: dict, prefix: str) -> None:
+    print(title)
+    print(f"{'mode':10s} {'recall':>7s} {'precision':>9s} {'F1':>6s} {'trav IoU':>9s}")
+    for mode, m in grid.items():
+        print(
+            f"{mode:10s} {m['curb_recall_common']:7.3f} {m['curb_precision_common']:9.3f} "
+            f"{m['curb_f1_common']:6.3f} {m['traversable_iou_common']:9.3f}"
+        )
+        for k in ("curb_recall", "curb_precision", "curb_f1", "traversable_iou"):
+            out[f"{prefix}_{mode}_{k}"] = m[f"{k}_common"]
+
+
 def _sim_section(args: argparse.Namespace) -> dict:
     """Curbs, traversable IoU, agents and objects against simulator ground truth."""
+    # The student's loader imports torch, which must come before MuJoCo's renderer.
+    import perception.export  # noqa: F401
     from planning.mapper_eval import SimEvalConfig, run_sim_evaluation
 
     out: dict = {}
     for name in args.sim_scenarios.split(","):
         cfg = SimEvalConfig(
-            scenario=name, duration_s=args.sim_duration_s, camera_rate_hz=args.sim_camera_hz
+            scenario=name,
+            duration_s=args.sim_duration_s,
+            camera_rate_hz=args.sim_camera_hz,
+            ground_truth_reference=True,
         )
         bar = tqdm(total=round(cfg.duration_s / 0.05), desc=name, file=sys.stderr, leave=False)
         r = run_sim_evaluation(cfg, progress=lambda k, n, b=bar: b.update(1))
@@ -186,14 +212,20 @@ def _sim_section(args: argparse.Namespace) -> dict:
             f"{cfg.camera_width_px}x{cfg.camera_height_px}; cells every mode observed, "
             "curb within 1 cell)"
         )
-        print(f"{'mode':10s} {'recall':>7s} {'precision':>9s} {'F1':>6s} {'trav IoU':>9s}")
-        for mode, m in r["grid"].items():
-            print(
-                f"{mode:10s} {m['curb_recall_common']:7.3f} {m['curb_precision_common']:9.3f} "
-                f"{m['curb_f1_common']:6.3f} {m['traversable_iou_common']:9.3f}"
+        _grid_rows(
+            f"semantics = trimmed student free space ({Path(run['student_onnx']).name}, "
+            f"free-space IoU on these frames {run['student_free_iou']:.3f})",
+            r["grid"],
+            out,
+            f"sim_{name}",
+        )
+        if "grid_gt_semantics" in r:
+            _grid_rows(
+                "upper bound, same frames: ground-truth semantic images (curb labels included)",
+                r["grid_gt_semantics"],
+                out,
+                f"sim_{name}_gt_semantics",
             )
-            for k in ("curb_recall", "curb_precision", "curb_f1", "traversable_iou"):
-                out[f"sim_{name}_{mode}_{k}"] = m[f"{k}_common"]
         a = r["agents"]
         print(
             f"agents: position error mean {a['position_error_mean_m']:.3f} m, "
@@ -203,6 +235,7 @@ def _sim_section(args: argparse.Namespace) -> dict:
         )
         out[f"sim_{name}_agent_error_mean_m"] = a["position_error_mean_m"]
         out[f"sim_{name}_agent_id_switches"] = a["id_switches"]
+        out[f"sim_{name}_agent_false_positives"] = a["false_positives"]
         out[f"sim_{name}_agent_mota"] = a["mota"]
         print(f"{'object class':16s} {'n_gt':>5s} {'recall':>7s} {'error m':>8s}")
         for label, o in sorted(r["objects"].items()):
@@ -213,7 +246,15 @@ def _sim_section(args: argparse.Namespace) -> dict:
             out[f"sim_{name}_object_{label.replace(' ', '_')}_error_m"] = o[
                 "localisation_error_mean_m"
             ]
-        print(f"mapper update per scan in this run: {run['update_ms_p50']:.2f} ms p50")
+        print(
+            f"mapper per scan in this run: integration (agents, projection, grid, objects) "
+            f"{run['update_ms_p50']:.2f} ms p50 wall; with the fused layers "
+            f"{run['update_incl_layers_ms_p50']:.2f} ms p50 / "
+            f"{run['update_incl_layers_ms_p99']:.2f} ms p99 wall, "
+            f"{run['update_incl_layers_cpu_ms_p50']:.2f} ms p50 thread CPU"
+        )
+        out[f"sim_{name}_update_incl_layers_ms_p50"] = run["update_incl_layers_ms_p50"]
+        out[f"sim_{name}_update_incl_layers_cpu_ms_p50"] = run["update_incl_layers_cpu_ms_p50"]
     return out
 
 
@@ -221,42 +262,74 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60, help="scans in the timing run")
     ap.add_argument("--returns", type=int, default=20_000, help="points per scan")
+    ap.add_argument("--repeats", type=int, default=2, help="timing passes over the scans")
     ap.add_argument("--drive-m", type=float, default=300.0)
     ap.add_argument("--drive-step-m", type=float, default=1.0)
     ap.add_argument("--quality-frames", type=int, default=80)
     ap.add_argument("--overlay", type=str, default=None, help="save the KITTI overlay PNG here")
     ap.add_argument("--sim", action="store_true", help="ground-truth runs in the simulator")
-    ap.add_argument("--sim-scenarios", default="narrow_sidewalks,campus_crowd")
-    ap.add_argument("--sim-duration-s", type=float, default=30.0)
+    ap.add_argument("--sim-scenarios", default="narrow_sidewalks,street_light_crowd")
+    ap.add_argument("--sim-duration-s", type=float, default=15.0)
     ap.add_argument("--sim-camera-hz", type=float, default=2.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
     street = SyntheticStreet(seed=0)
     frames = _frames(street, args.frames, args.returns, 0.1)
-    rows = [
-        ("update, geometry only", _time(frames, street, semantics=False, layers=False)),
-        ("update, geometry + semantics", _time(frames, street, semantics=True, layers=False)),
-        (
-            "baseline: update + previous layers",
-            _time(frames, street, semantics=True, layers=True, reference=True),
-        ),
-        ("update + fused local layers", _time(frames, street, semantics=True, layers=True)),
+    load0 = os.getloadavg()
+    stages = [
+        ("update, geometry only", dict(semantics=False, layers=False)),
+        ("update, geometry + semantics", dict(semantics=True, layers=False)),
+        ("baseline: update + reference layers", dict(semantics=True, layers=True, reference=True)),
+        ("update + fused local layers", dict(semantics=True, layers=True)),
     ]
-    print(f"Mapper update per scan ({args.returns} points, one core; target p50 < {TARGET_MS} ms)")
-    print(f"{'stage':34s} {'p50 ms':>8s} {'p99 ms':>8s} {'p50/target':>11s}")
-    for name, t in rows:
+    # Interleave the stages (round-robin over repeats) so machine load hits them alike.
+    walls: dict[str, list] = {n: [] for n, _ in stages}
+    cpus: dict[str, list] = {n: [] for n, _ in stages}
+    for _ in tqdm(range(args.repeats), desc="timing", file=sys.stderr, leave=False):
+        for name, kw in stages:
+            w, c = _time(frames, street, **kw)
+            walls[name].append(w)
+            cpus[name].append(c)
+    rows = [(n, np.concatenate(walls[n]), np.concatenate(cpus[n])) for n, _ in stages]
+    load1 = os.getloadavg()
+    print(
+        f"Mapper update per scan ({args.returns} points, one thread; target p50 < {TARGET_MS} ms)"
+    )
+    print(
+        f"load average {load0[0]:.1f} at start, {load1[0]:.1f} at end on {os.cpu_count()} cores: "
+        "wall time includes waiting for a core, thread CPU time does not"
+    )
+    print(
+        f"{'stage':34s} {'wall p50':>9s} {'wall p99':>9s} {'cpu p50':>8s} {'cpu p99':>8s} "
+        f"{'cpu p50/target':>15s}"
+    )
+    for name, t, c in rows:
         p50, p99 = np.percentile(t, 50), np.percentile(t, 99)
-        print(f"{name:34s} {p50:8.2f} {p99:8.2f} {p50 / TARGET_MS:11.2f}")
+        c50, c99 = np.percentile(c, 50), np.percentile(c, 99)
+        print(f"{name:34s} {p50:9.2f} {p99:9.2f} {c50:8.2f} {c99:8.2f} {c50 / TARGET_MS:15.2f}")
+    base, new = rows[2], rows[3]
+    print(
+        "speed-up of the layers path vs the baseline: "
+        f"wall p50 {np.percentile(base[1], 50) / np.percentile(new[1], 50):.2f}x, "
+        f"cpu p50 {np.percentile(base[2], 50) / np.percentile(new[2], 50):.2f}x"
+    )
     result: dict = {
         "points_per_scan": args.returns,
         "scans_timed": int(rows[0][1].size),
+        "load_average_start": load0[0],
+        "load_average_end": load1[0],
         "update_geometry_ms_p50": float(np.percentile(rows[0][1], 50)),
         "update_semantics_ms_p50": float(np.percentile(rows[1][1], 50)),
-        "baseline_update_ms_p50": float(np.percentile(rows[2][1], 50)),
-        "update_ms_p50": float(np.percentile(rows[3][1], 50)),
-        "update_ms_p99": float(np.percentile(rows[3][1], 99)),
-        "speedup_vs_baseline": float(np.percentile(rows[2][1], 50) / np.percentile(rows[3][1], 50)),
+        "baseline_update_ms_p50": float(np.percentile(base[1], 50)),
+        "baseline_update_ms_p99": float(np.percentile(base[1], 99)),
+        "baseline_update_cpu_ms_p50": float(np.percentile(base[2], 50)),
+        "update_ms_p50": float(np.percentile(new[1], 50)),
+        "update_ms_p99": float(np.percentile(new[1], 99)),
+        "update_cpu_ms_p50": float(np.percentile(new[2], 50)),
+        "update_cpu_ms_p99": float(np.percentile(new[2], 99)),
+        "speedup_vs_baseline": float(np.percentile(base[1], 50) / np.percentile(new[1], 50)),
+        "cpu_speedup_vs_baseline": float(np.percentile(base[2], 50) / np.percentile(new[2], 50)),
         "target_ms_p50": TARGET_MS,
     }
 

@@ -48,6 +48,9 @@ class AgentTrackerConfig(Section):
     min_cluster_points: int = Field(5, ge=1)
     max_cluster_radius_m: float = Field(1.2, gt=0)
     min_radius_m: float = Field(0.2, gt=0)
+    # People stand on the ground: a cluster whose lowest point is higher than this above the
+    # static surface (a tree canopy over a lawn seen empty before) is not an agent.
+    max_cluster_base_m: float | None = Field(0.8, gt=0)
     accel_noise_mps2: float = Field(1.5, gt=0)
     measurement_noise_m: float = Field(0.1, gt=0)
     initial_speed_std_mps: float = Field(1.5, gt=0)
@@ -123,9 +126,17 @@ def moving_point_mask(
 
 
 def cluster_points(
-    points: np.ndarray, mask: np.ndarray, cfg: AgentTrackerConfig
+    points: np.ndarray,
+    mask: np.ndarray,
+    cfg: AgentTrackerConfig,
+    surface_m: np.ndarray | None = None,
 ) -> list[AgentCluster]:
-    """Grid connected-component clustering of the masked points (8-connected cells)."""
+    """Grid connected-component clustering of the masked points (8-connected cells).
+
+    With ``surface_m`` (N,) (the static surface height under each point, NaN unknown), a
+    cluster whose lowest point stands more than ``max_cluster_base_m`` above the surface is
+    dropped: it floats (foliage, an awning), it does not walk.
+    """
     idx = np.flatnonzero(mask)
     if idx.size < cfg.min_cluster_points:
         return []
@@ -153,6 +164,10 @@ def cluster_points(
         r = float(np.percentile(np.linalg.norm(xy[members] - cen, axis=1), 90))
         if r > cfg.max_cluster_radius_m:
             continue
+        if surface_m is not None and cfg.max_cluster_base_m is not None:
+            h = points[idx[members], 2] - surface_m[idx[members]]
+            if np.isfinite(h).any() and np.nanmin(h) > cfg.max_cluster_base_m:
+                continue
         out.append(AgentCluster(cen, max(r, cfg.min_radius_m), int(counts[k]), idx[members]))
     return out
 

@@ -16,9 +16,10 @@ class, so the mapper's layers can be scored cell by cell.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -29,6 +30,7 @@ from planning.mapper_node import MapperConfig, free_space_from_semantic
 from planning.objects import Detection2D, label_embedding
 from planning.traversability import GridLayers
 from stack.config import Section
+from stack.paths import MODELS_DIR
 
 __all__ = [
     "SIM_OBJECT_CLASSES",
@@ -546,6 +548,18 @@ class SimEvalConfig(Section):
     agent_range_m: float = Field(8.0, gt=0)
     gt_ray_height_m: float = Field(1.0, gt=0)
     crowd_count: int | None = Field(None, ge=0, le=60)
+    # Where the per-frame semantics come from. "student": the shipped trimmed student (ONNX,
+    # onnxruntime) run on the rendered RGB frame, its free-space probability projected onto the
+    # points, exactly what /perception/free_space carries (no curb labels). "ground_truth": the
+    # simulator's semantic image (free = FREE_SPACE_IDS, curb = CURB_ID), an upper bound.
+    semantics: Literal["student", "ground_truth"] = "student"
+    student_onnx: str = str(MODELS_DIR / "student_trimmed.onnx")
+    student_work_width_px: int | None = Field(160, ge=16)
+    # With student semantics, also feed a second pipeline the ground-truth semantic images of the
+    # same frames (same points, same poses): its rows are the upper-bound reference.
+    ground_truth_reference: bool = False
+    # Also compute the fused local layers after every scan, as the node does, and time both.
+    time_layers: bool = True
     mapper: MapperConfig = MapperConfig()
 
 
@@ -562,7 +576,8 @@ def world_class_grid(
     A static copy of the world (no robot, no pedestrians) is compiled and one vertical ray per
     cell centre is cast down from ``ray_height_m`` (above road level): the first surface below
     it gives the class, so a curb strip is ``curb``, a building or post footprint its own class
-    (a ray that starts inside a box hits its bottom face), and canopies or lamp heads above the
+    (a ray starting inside a box passes through it in MuJoCo, so a cell centre at the ray height
+    inside a box geom takes that box's class), and canopies or lamp heads above the
     robot do not hide the ground, as for the mapper, which drops points far above the robot.
     Only cells where ``where`` is True are cast (the rest, and cells with no hit, are 0).
     """
@@ -590,6 +605,19 @@ def world_class_grid(
         pnt[1] = oy + resolution_m * (iy + 0.5)
         if mujoco.mj_ray(model, data, pnt, down, None, 1, -1, gid) >= 0 and gid[0] >= 0:
             out[iy, ix] = lut[gid[0]]
+    # Ray origins inside a box (walls, buildings, tall posts that span the ray height).
+    if cells.size:
+        xyz = np.c_[
+            ox + resolution_m * (cells[:, 1] + 0.5),
+            oy + resolution_m * (cells[:, 0] + 0.5),
+            np.full(len(cells), float(ray_height_m)),
+        ]
+        for g in np.flatnonzero((model.geom_type == mujoco.mjtGeom.mjGEOM_BOX) & (lut > 0)):
+            R = data.geom_xmat[g].reshape(3, 3)
+            local = (xyz - data.geom_xpos[g]) @ R
+            inside = np.all(np.abs(local) <= model.geom_size[g], axis=1)
+            if inside.any():
+                out[cells[inside, 0], cells[inside, 1]] = lut[g]
     return out
 
 
@@ -610,6 +638,24 @@ def _sim_detections(frame: Any, world: Any, min_px: int, cls_ids: dict[int, str]
     return dets, seen
 
 
+def _load_student(cfg: SimEvalConfig) -> Any:
+    """The shipped student through perception's loader (``perception.export.OnnxStudent``)."""
+    import sys
+
+    if "mujoco" in sys.modules and "torch._dynamo" not in sys.modules:
+        raise RuntimeError(
+            "import perception.export before MuJoCo (stack.drivers.sim): torch imported after "
+            "MuJoCo's OSMesa renderer crashes the process"
+        )
+    from perception.export import OnnxRunnerConfig, OnnxStudent
+
+    return OnnxStudent(
+        OnnxRunnerConfig(
+            model_path=cfg.student_onnx, intra_op_threads=1, work_width_px=cfg.student_work_width_px
+        )
+    )
+
+
 def run_sim_evaluation(
     cfg: SimEvalConfig | None = None, progress: Callable[[int, int], None] | None = None
 ) -> dict:
@@ -619,20 +665,27 @@ def run_sim_evaluation(
     ``duration_s`` of sim time (the camera at ``camera_rate_hz`` and a low resolution:
     rendering is the slow part). The mapper pipeline (``planning.mapper_node.MapperPipeline``,
     the code the mapper process runs) gets the ground-truth poses, each LiDAR frame deskewed
-    with them, free space and curbs from the ground-truth semantic image projected onto the
-    points, and one detection per visible object instance (its ground-truth mask, labelled by
-    class name). Three grids are scored against ``world_class_grid`` over the cells every mode
-    observed: geometry only, semantics only and fused. Agents are scored against the crowd's
-    ground truth within ``agent_range_m`` of the robot; objects against the instances that
-    were detected at least once. ``progress(tick, ticks)`` is called per control tick.
+    with them, the per-frame semantics of ``cfg.semantics`` (by default the trimmed student's
+    free-space probability on the rendered frame, what the perception process publishes) and
+    one detection per visible object instance (its ground-truth mask, labelled by class name).
+    Three grids are scored against ``world_class_grid`` over the cells every mode observed:
+    geometry only, semantics only and fused. With ``ground_truth_reference`` a second pipeline
+    gets the ground-truth semantic images of the same frames; its scores are returned under
+    ``grid_gt_semantics`` (an upper bound: perfect semantics). Agents are scored against the
+    crowd's ground truth within ``agent_range_m`` of the robot; objects against the instances
+    that were detected at least once. ``progress(tick, ticks)`` is called per control tick.
     """
+    cfg = cfg or SimEvalConfig()
+    # The student first: its module imports torch, which must come before MuJoCo's OSMesa
+    # renderer is loaded (the other order crashes the process inside triton's import).
+    student = _load_student(cfg) if cfg.semantics == "student" else None
+
     from planning.mapper_node import MapperPipeline
     from planning.projection import CameraModel, invert_se3
     from stack.drivers.sim.classes import CURB_ID, FREE_SPACE_IDS, class_id
     from stack.drivers.sim.config import load_robot, load_scenario
     from stack.drivers.sim.simulator import Simulator
 
-    cfg = cfg or SimEvalConfig()
     scenario = load_scenario(cfg.scenario)
     if cfg.crowd_count is not None:
         scenario = scenario.model_copy(
@@ -654,6 +707,12 @@ def run_sim_evaluation(
         update={"semantic_max_age_s": max(cfg.mapper.semantic_max_age_s, 1.0 / cfg.camera_rate_hz)}
     )
     pipe = MapperPipeline(mc)
+    # The upper-bound reference: the same inputs with ground-truth semantics (no agents or
+    # objects of its own: those do not depend on the free-space source).
+    ref_pipe = None
+    if student is not None and cfg.ground_truth_reference:
+        ref_pipe = MapperPipeline(mc.model_copy(update={"track_agents": False}))
+    pipes = [p for p in (pipe, ref_pipe) if p is not None]
     tfs = {t.child: t for t in sim.tf_static()}
 
     def se3(xyz: Sequence[float], q_wxyz: Sequence[float]) -> np.ndarray:
@@ -667,27 +726,41 @@ def run_sim_evaluation(
     T_base_lidar = se3(tfs["lidar"].xyz_m, tfs["lidar"].quat_wxyz)
     T_base_cam = se3(tfs["camera_optical"].xyz_m, tfs["camera_optical"].quat_wxyz)
     info = sim.camera_info()
-    pipe.set_camera(
-        CameraModel.from_camera_info(
-            np.asarray(info.K), info.width, info.height, invert_se3(T_base_cam)
-        )
+    camera = CameraModel.from_camera_info(
+        np.asarray(info.K), info.width, info.height, invert_se3(T_base_cam)
     )
     od = sim.odom()
-    pipe.add_pose(od.stamp_ns, se3(od.position_m, od.quat_wxyz))
+    for p in pipes:
+        p.set_camera(camera)
+        p.add_pose(od.stamp_ns, se3(od.position_m, od.quat_wxyz))
     cls_ids = {class_id(n): n for n in SIM_OBJECT_CLASSES}
     seen_instances: set[int] = set()
     est_frames: list[TrackFrame] = []
     gt_frames: list[TrackFrame] = []
     update_ms: list[float] = []
+    full_ms: list[float] = []
+    full_cpu_ms: list[float] = []
     labelled = total = 0
+    free_iou_num = free_iou_den = 0
     ticks = round(cfg.duration_s * 1e9 / sim.control_ns)
     for k in range(ticks):
         tick = sim.step(sim.route_command())
         od = tick.odom
-        pipe.add_pose(od.stamp_ns, se3(od.position_m, od.quat_wxyz))
+        T_od = se3(od.position_m, od.quat_wxyz)
+        for p in pipes:
+            p.add_pose(od.stamp_ns, T_od)
         for cf in tick.camera:
-            free, curb = free_space_from_semantic(cf.semantic, FREE_SPACE_IDS, CURB_ID)
-            pipe.add_free_space(cf.stamp_ns, free, curb)
+            gt_free, gt_curb = free_space_from_semantic(cf.semantic, FREE_SPACE_IDS, CURB_ID)
+            if student is not None:
+                free, _ = student.run(cf.rgb)
+                pipe.add_free_space(cf.stamp_ns, free)
+                pred, truth = free >= 0.5, gt_free > 0.5
+                free_iou_num += int((pred & truth).sum())
+                free_iou_den += int((pred | truth).sum())
+                if ref_pipe is not None:
+                    ref_pipe.add_free_space(cf.stamp_ns, gt_free, gt_curb)
+            else:
+                pipe.add_free_space(cf.stamp_ns, gt_free, gt_curb)
             dets, seen = _sim_detections(cf, sim.world, cfg.min_mask_px, cls_ids)
             pipe.add_detections(cf.stamp_ns, dets)
             seen_instances |= seen
@@ -695,7 +768,17 @@ def run_sim_evaluation(
             pts = pipe.register(lf.xyz, lf.time_offset_s, lf.stamp_ns, T_base_lidar)
             if pts is None:
                 continue
+            c0, t0 = time.thread_time(), time.perf_counter()
             rep = pipe.process_scan(lf.stamp_ns, pts)
+            if cfg.time_layers:  # what the node does per scan: integrate, then the layers
+                pipe.layers("fused")
+                full_ms.append((time.perf_counter() - t0) * 1e3)
+                full_cpu_ms.append((time.thread_time() - c0) * 1e3)
+            if ref_pipe is not None:
+                # The same static / dynamic split as the main pipeline (its agents).
+                ref_pipe.process_scan(
+                    lf.stamp_ns, pts, dynamic_mask=pipe.last_dynamic_mask, cleared=pipe.last_cleared
+                )
             update_ms.append(rep.update_ms)
             labelled += rep.points_labelled
             total += len(pts)
@@ -714,7 +797,8 @@ def run_sim_evaluation(
             progress(k + 1, ticks)
     sim.close()
 
-    layers = {m: pipe.grid.global_layers(m) for m in ("geometry", "semantics", "fused")}
+    modes = ("geometry", "semantics", "fused")
+    layers = {m: pipe.grid.global_layers(m) for m in modes}
     ref = layers["fused"]
     observed = np.isfinite(ref.cost)
     gt = world_class_grid(
@@ -724,24 +808,44 @@ def run_sim_evaluation(
         GroundTruthObject(sim.world.instances[i].class_name, sim.world.instances[i].position_m)
         for i in sorted(seen_instances)
     ]
+    ids_kw = dict(curb_class_ids=(CURB_ID,), traversable_class_ids=tuple(sorted(FREE_SPACE_IDS)))
     result = evaluate_against_ground_truth(
         layers,
         gt,
         ref.origin_xy_m,
         ref.resolution_m,
-        curb_class_ids=(CURB_ID,),
-        traversable_class_ids=tuple(sorted(FREE_SPACE_IDS)),
         agent_estimates=est_frames,
         agent_truth=gt_frames,
         objects=pipe.object_instances(),
         gt_objects=gt_objects,
+        **ids_kw,
     )
+    if ref_pipe is not None:
+        ref_layers = {m: ref_pipe.grid.global_layers(m) for m in modes}
+        # Score the reference over the same cells as the main run (same grid when it covers
+        # the same tiles, which it does: the same points went into both).
+        r0 = ref_layers["fused"]
+        if r0.shape == ref.shape and np.allclose(r0.origin_xy_m, ref.origin_xy_m):
+            out = evaluate_against_ground_truth(
+                ref_layers, gt, ref.origin_xy_m, ref.resolution_m, **ids_kw
+            )
+            result["grid_gt_semantics"] = out["grid"]
     result["run"] = {
         "scenario": cfg.scenario,
         "world": scenario.world,
+        "semantics": cfg.semantics,
+        "student_onnx": cfg.student_onnx if student is not None else None,
+        "student_free_iou": free_iou_num / free_iou_den if free_iou_den else float("nan"),
         "sim_s": ticks * sim.control_ns * 1e-9,
         "scans": len(update_ms),
         "update_ms_p50": float(np.median(update_ms)) if update_ms else float("nan"),
+        "update_incl_layers_ms_p50": float(np.median(full_ms)) if full_ms else float("nan"),
+        "update_incl_layers_ms_p99": (
+            float(np.percentile(full_ms, 99)) if full_ms else float("nan")
+        ),
+        "update_incl_layers_cpu_ms_p50": (
+            float(np.median(full_cpu_ms)) if full_cpu_ms else float("nan")
+        ),
         "points_labelled_fraction": labelled / total if total else 0.0,
         "objects_fused": len(pipe.objects.instances),
         "gt_objects_seen": len(gt_objects),

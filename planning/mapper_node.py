@@ -93,6 +93,11 @@ class MapperConfig(Section):
     """The per-scan pipeline: how old camera data may be, and the cores' sections."""
 
     semantic_max_age_s: float = Field(0.3, gt=0)  # free space older than this is not projected
+    # A confirmed track that has moved this far from where it was first seen is a moving agent:
+    # the static statistics of the cells along its path (integrated before it was tracked, or
+    # in scans where it was missed) are forgotten within its radius plus the margin. None: off.
+    clear_track_motion_m: float | None = Field(1.0, gt=0)
+    clear_track_margin_m: float = Field(0.1, ge=0)
     detection_max_age_s: float = Field(0.3, gt=0)
     deskew_step_s: float = Field(0.0025, gt=0)
     track_agents: bool = True
@@ -175,6 +180,15 @@ class ScanReport:
 
 
 @dataclass
+class _TrackPath:
+    """Where a track was first seen, its positions not cleared yet, whether it has moved."""
+
+    first: np.ndarray
+    pending: list[np.ndarray] = field(default_factory=list)
+    moving: bool = False
+
+
+@dataclass
 class _Frame:
     stamp_ns: int
     free_prob: np.ndarray | None = None
@@ -202,6 +216,11 @@ class MapperPipeline:
         self._free: _Frame | None = None
         self._dets: _Frame | None = None
         self.last_agents: list[Agent] = []
+        self.last_dynamic_mask: np.ndarray | None = None
+        self._paths: dict[int, _TrackPath] = {}
+        self.cells_cleared = 0
+        # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
+        self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
 
     # -- inputs ---------------------------------------------------------------------------
@@ -247,34 +266,52 @@ class MapperPipeline:
         points_map: np.ndarray,
         odometry_stale: bool = False,
         clock: Any = time.perf_counter,
+        dynamic_mask: np.ndarray | None = None,
+        cleared: list[tuple[np.ndarray, float]] | None = None,
     ) -> ScanReport:
         """Integrate one map-frame scan: agents, camera labels, grid, objects.
 
         The scan is frozen out (nothing integrated) when ``odometry_stale`` or when the pose
         buffer has no pose near ``stamp_ns`` or is older than ``poses.stale_after_ns``.
-        ``clock`` only times the update for diagnostics.
+        ``clock`` only times the update for diagnostics. ``dynamic_mask`` (N,) marks points
+        of moving agents when this pipeline does not track them itself (``track_agents``
+        False; e.g. a second grid fed the same scans); ``last_dynamic_mask`` is the mask the
+        scan used. ``cleared`` likewise replays another pipeline's ``last_cleared`` (the
+        track-path clearing), at the same point of the scan.
         """
         t0 = clock()
         c = self.cfg
+        self.last_cleared = []
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        finite = np.all(np.isfinite(pts), axis=1)
+        pts = pts[finite]
         T = self.poses.interpolate(int(stamp_ns))
         stale = odometry_stale or T is None or self.poses.is_stale(int(stamp_ns))
         if stale or T is None:
+            self.last_dynamic_mask = None
             r = self.grid.update(pts, np.eye(4), odometry_stale=True)
             return ScanReport(r, 0, len(self.last_agents), 0, (clock() - t0) * 1e3)
         self.last_stamp_ns = int(stamp_ns)
 
         dyn = None
-        if c.track_agents and pts.shape[0]:
-            top, mean, std, obs = self.grid.static_surface(pts[:, :2])
+        if dynamic_mask is not None and not c.track_agents:
+            dyn = np.asarray(dynamic_mask, bool).reshape(-1)
+            if dyn.shape != finite.shape:
+                raise ValueError("dynamic mask and scan differ in length")
+            dyn = dyn[finite]
+            for xy, radius in cleared or []:
+                self.grid.clear_static(xy, radius)
+                self.last_cleared.append((xy, radius))
+        elif c.track_agents and pts.shape[0]:
             tracks = self.tracker.predicted_positions(int(stamp_ns))
+            top, mean, std, obs = self._surface_under(pts, tracks)
             moving = moving_point_mask(pts, top, mean, std, obs, c.agents, tracks)
-            clusters = cluster_points(pts, moving, c.agents)
+            clusters = cluster_points(pts, moving, c.agents, surface_m=mean)
             self.last_agents = self.tracker.update(clusters, int(stamp_ns))
             dyn = np.zeros(pts.shape[0], bool)
             for cl in clusters:
                 dyn[cl.point_index] = True
+            self._clear_track_paths()
 
         free = curb = None
         labelled = 0
@@ -291,6 +328,9 @@ class MapperPipeline:
                 curb = None if f.curb is None else sem.label > 0
                 labelled = int(np.isfinite(free).sum())
         r = self.grid.update(pts, T, free_prob=free, curb_label=curb, dynamic_mask=dyn)
+        self.last_dynamic_mask = np.zeros(finite.shape, bool)
+        if dyn is not None:
+            self.last_dynamic_mask[finite] = dyn
 
         lifted = 0
         d = self._dets
@@ -309,6 +349,53 @@ class MapperPipeline:
                 lifted = len(det3)
             self._dets = None  # each camera frame's detections are fused once
         return ScanReport(r, labelled, len(self.last_agents), lifted, (clock() - t0) * 1e3)
+
+    def _surface_under(
+        self, pts: np.ndarray, tracks: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``grid.static_surface`` for the points that could be moving, cheap for the rest.
+
+        The pooled top is at least the own cell's top and the pooled spread at least its
+        spread, so a point in a known cell that is less than ``min_height_above_surface_m``
+        above its own cell's top (and away from the tracks), or whose own cell spreads as a
+        wall or post does, is not moving by ``moving_point_mask`` either; it keeps its own
+        cell's values. Only the rest (a small part of a scan) pays for the 3x3 pooling.
+        """
+        a = self.cfg.agents
+        lo = a.min_height_above_surface_m
+        top, mean, std, obs = self.grid.static_surface(pts[:, :2], pool_cells=0)
+        with np.errstate(invalid="ignore"):
+            rises = pts[:, 2] >= top + lo
+            if len(tracks):
+                d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
+                rises |= (d2 <= a.track_capture_radius_m**2).any(axis=1)
+            cand = ~np.isfinite(top) | (rises & (std < 0.5 * lo))
+        if cand.any():
+            pooled = self.grid.static_surface(pts[cand, :2])
+            for dst, src in zip((top, mean, std, obs), pooled, strict=True):
+                dst[cand] = src
+        return top, mean, std, obs
+
+    def _clear_track_paths(self) -> None:
+        """Forget the static statistics along the paths of tracks that move (see config)."""
+        c = self.cfg
+        if c.clear_track_motion_m is None:
+            return
+        alive = set()
+        for a in self.tracker.agents(confirmed_only=False):
+            alive.add(a.id)
+            path = self._paths.setdefault(a.id, _TrackPath(a.position_m.copy()))
+            path.pending.append(a.position_m.copy())
+            path.moving |= bool(np.linalg.norm(a.position_m - path.first) >= c.clear_track_motion_m)
+            if not (a.confirmed and path.moving):
+                continue
+            todo = np.asarray(path.pending)
+            radius = a.radius_m + c.clear_track_margin_m
+            self.cells_cleared += self.grid.clear_static(todo, radius)
+            self.last_cleared.append((todo, radius))
+            path.pending = []
+        for k in [k for k in self._paths if k not in alive]:
+            del self._paths[k]
 
     # -- outputs --------------------------------------------------------------------------
     def layers(self, mode: str | None = None) -> GridLayers:

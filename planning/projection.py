@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from stack.config import Section
 
@@ -296,9 +296,8 @@ class PoseBuffer:
         j = int(np.searchsorted(stamps, stamp_ns, side="right"))
         t0, t1 = stamps[j - 1], stamps[j]
         a = float(stamp_ns - t0) / float(t1 - t0)
-        slerp = Slerp([0.0, 1.0], Rotation.from_quat(quat[j - 1 : j + 1]))
         T = np.eye(4)
-        T[:3, :3] = slerp([a]).as_matrix()[0]
+        T[:3, :3] = _quat_to_matrix(_slerp(quat[j - 1], quat[j], np.array([a])))[0]
         T[:3, 3] = (1.0 - a) * trans[j - 1] + a * trans[j]
         return T
 
@@ -318,16 +317,53 @@ class PoseBuffer:
         if q.min() < stamps[0] - tol or q.max() > stamps[-1] + tol:
             return None
         if stamps.size == 1:
-            R = np.repeat(Rotation.from_quat(quat[0]).as_matrix()[None], q.size, axis=0)
+            R = np.repeat(_quat_to_matrix(quat[:1]), q.size, axis=0)
             return R, np.repeat(trans[:1], q.size, axis=0)
         j = np.clip(np.searchsorted(stamps, q, side="right"), 1, stamps.size - 1)
         t0, t1 = stamps[j - 1], stamps[j]
         a = np.clip((q - t0).astype(np.float64) / (t1 - t0).astype(np.float64), 0.0, 1.0)
-        r0 = Rotation.from_quat(quat[j - 1])
-        delta = (r0.inv() * Rotation.from_quat(quat[j])).as_rotvec() * a[:, None]
-        R = (r0 * Rotation.from_rotvec(delta)).as_matrix()
+        R = _quat_to_matrix(_slerp(quat[j - 1], quat[j], a))
         t = (1.0 - a)[:, None] * trans[j - 1] + a[:, None] * trans[j]
         return R, t
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Spherical interpolation of (x, y, z, w) unit quaternions, (K, 4) or (4,) by (K,) ``a``.
+
+    The shorter arc (the geodesic scipy's ``Slerp`` follows), in plain numpy: one pose query
+    costs microseconds instead of the tens that building ``Rotation`` objects takes.
+    """
+    q0 = np.atleast_2d(q0)
+    q1 = np.atleast_2d(q1)
+    dot = np.sum(q0 * q1, axis=1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)
+    dot = np.abs(dot)
+    a = np.asarray(a, dtype=np.float64).reshape(-1)[:, None]
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))[:, None]
+    sin = np.sin(theta)
+    near = sin[:, 0] < 1e-6
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w0 = np.where(near[:, None], 1.0 - a, np.sin((1.0 - a) * theta) / sin)
+        w1 = np.where(near[:, None], a, np.sin(a * theta) / sin)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotation matrices of (K, 4) (x, y, z, w) unit quaternions."""
+    q = np.atleast_2d(q)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((q.shape[0], 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def deskew_points(
@@ -362,7 +398,7 @@ def deskew_points(
 
 def _pose(q: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    T[:3, :3] = _quat_to_matrix(q)[0]
     T[:3, 3] = t
     return T
 

@@ -13,11 +13,29 @@ nears its edge the window's observed tiles are written back, compressed (float16
 heights relative to the tile, only the observed cells of sparsely covered tiles, no transient
 dynamic layer), to a tile store (the persistent global map) and the window is re-centred.
 
+Moving things must not stay in the static statistics: a cell whose recent top surface falls
+well below its long-run mean restarts from the current scan (what raised it has gone), and the
+pipeline forgets the cells along the path of a tracked, moving agent (``clear_static``). Points
+higher than the robot could touch (``max_height_above_robot_m``) are not mapped.
+
 From the statistics the derived layers of ``GridLayers`` are computed for a local square around
 the robot (or for the whole global map): elevation, step height, slope, roughness, curbs from
 geometry (a 5-25 cm step over one or two cells), from semantics (curb labels, or a thin non-free
 strip between free areas) and fused, a cost in [0, 1] (1 = untraversable, NaN = unknown) and
 the signed distance to the nearest untraversable cell.
+
+Fusion is a sum of log-odds per cell. Curbs: the geometric step evidence (signed, scaled by the
+cell's point weight and roughness) plus the semantic curb evidence (labels, strips, and, for a
+free-space-only source, evidence against a curb in firmly non-free cells) against a prior where
+semantics observed the cell. Cost: a geometric obstacle (a step above the curb band, too steep
+or rough) weighs ``geometry_obstacle_logodds`` times its observation confidence against the
+free-space log-odds; non-free regions come from the free-space log-odds (3x3 smoothed).
+
+Speed: the layers are recomputed over the local square after each update (a scan of a
+Mid-360 touches about a tenth of its cells but more than four fifths of its 16 x 16 blocks, so
+dirty-region bookkeeping would not pay); 3x3 maxima, minima, sums, Sobel and morphology run on
+shifted views in float32 instead of scipy's per-line filters, the geometric layers are shared
+by the three modes, and the inside of obstacles uses a clipped chessboard distance.
 
 Two input failures are first-class: without free-space input the grid maps from geometry only
 and says so (``UpdateResult.geometry_only``); with stale odometry the caller passes
@@ -68,11 +86,17 @@ class TraversabilityConfig(Section):
     window_tiles: int = Field(6, ge=3)
     local_size_m: float = Field(20.0, gt=0)
     max_range_m: float = Field(18.0, gt=0)
-    max_height_above_robot_m: float = Field(2.0, gt=0)
+    # Points higher than this above the robot's base are not ground or obstacle for it (the
+    # robot is 0.3 m tall, its LiDAR at 0.48 m): canopies, lintels and awnings it can drive
+    # under stay out of the height statistics instead of raising the cells beneath them.
+    max_height_above_robot_m: float = Field(1.2, gt=0)
     min_height_below_robot_m: float = Field(3.0, gt=0)
     # Running statistics forget: the point weight of a cell saturates here (exponential memory).
     max_point_weight: float = Field(60.0, gt=1)
     top_surface_gain: float = Field(0.3, gt=0, le=1)
+    # Restart a cell's height statistics when its recent top surface falls this far below its
+    # mean (the obstacle that was there moved away). None disables it.
+    stale_surface_drop_m: float | None = Field(0.25, gt=0)
     # Curbs from geometry.
     curb_min_step_m: float = Field(0.05, gt=0)
     curb_max_step_m: float = Field(0.25, gt=0)
@@ -106,6 +130,17 @@ class TraversabilityConfig(Section):
     # step (a 0.1 m Sobel slope across a curb edge) is not lethal; steps above the curb band
     # stay lethal. None disables the veto.
     free_vetoes_slope_logodds: float | None = 2.0
+    # Fused, as log-odds: a geometric obstacle (a step above the curb band, too steep or rough)
+    # carries this evidence at full observation confidence (point weight >=
+    # geometry_confidence_points, down to a fifth for a sparsely hit cell); free-space
+    # evidence above it overrules it. Semantic non-free regions mix each cell's log-odds with
+    # its 3x3 mean by fused_free_smoothing (0 = per cell, 1 = smoothed; label flips).
+    geometry_obstacle_logodds: float = Field(2.0, gt=0)
+    fused_free_smoothing: float = Field(1.0, ge=0, le=1)
+    # Fused curbs with a free-space-only semantic source (no curb labels in a cell): a curb is a
+    # step between walkable surfaces, so firmly non-free cells (log-odds below
+    # -nonfree_logodds) argue against one, with this gain per unit of log-odds.
+    semantic_curb_veto_gain: float = Field(1.0, ge=0)
     max_distance_m: float = Field(5.0, gt=0)
     inside_distance_clip_m: float = Field(1.0, gt=0)
     curb_mode: CurbMode = "fused"
@@ -207,12 +242,107 @@ def signed_distance(
     return np.clip(out, -clip_m, clip_m).astype(np.float32)
 
 
-def _max3(a: np.ndarray) -> np.ndarray:
+def _max3_ref(a: np.ndarray) -> np.ndarray:
     return ndimage.maximum_filter(a, size=3, mode="nearest")
 
 
-def _min3(a: np.ndarray) -> np.ndarray:
+def _min3_ref(a: np.ndarray) -> np.ndarray:
     return ndimage.minimum_filter(a, size=3, mode="nearest")
+
+
+# Fast 3x3 neighbourhood operators on shifted views. Each gives the same values as its scipy
+# counterpart (maximum/minimum_filter mode "nearest", uniform_filter's sum, sobel mode "nearest",
+# binary dilation/erosion with a zero border) for a fraction of the cost on a 200 x 200 window,
+# where scipy's per-call and per-line overhead dominates.
+def _shift_reduce3(a: np.ndarray, op: np.ufunc) -> np.ndarray:
+    r = a.copy()
+    if a.shape[1] > 1:
+        op(r[:, 1:], a[:, :-1], out=r[:, 1:])
+        op(r[:, :-1], a[:, 1:], out=r[:, :-1])
+    c = r.copy()
+    if a.shape[0] > 1:
+        op(c[1:], r[:-1], out=c[1:])
+        op(c[:-1], r[1:], out=c[:-1])
+    return c
+
+
+def _max3(a: np.ndarray) -> np.ndarray:
+    """3x3 maximum, edges replicated (``maximum_filter(a, 3, mode="nearest")``)."""
+    return _shift_reduce3(a, np.maximum)
+
+
+def _min3(a: np.ndarray) -> np.ndarray:
+    """3x3 minimum, edges replicated (``minimum_filter(a, 3, mode="nearest")``)."""
+    return _shift_reduce3(a, np.minimum)
+
+
+def _box3(a: np.ndarray) -> np.ndarray:
+    """3x3 sum, edges replicated (9 x ``uniform_filter(a, 3)``, whose reflect mode is the same
+    as replication for a 3-wide window)."""
+    p = np.pad(a, 1, mode="edge")
+    rows = p[:-2] + p[1:-1] + p[2:]
+    return rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]
+
+
+def _sobel_xy(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``ndimage.sobel`` along x (axis 1) and y (axis 0), mode "nearest", from one padding."""
+    p = np.pad(a, 1, mode="edge")
+    dx = p[:, 2:] - p[:, :-2]
+    gx = dx[:-2] + 2 * dx[1:-1] + dx[2:]
+    dy = p[2:] - p[:-2]
+    gy = dy[:, :-2] + 2 * dy[:, 1:-1] + dy[:, 2:]
+    return gx, gy
+
+
+def _square_morph(mask: np.ndarray, r: int, dilate: bool) -> np.ndarray:
+    """Binary dilation / erosion by a (2r+1)^2 square, outside the grid False (scipy's).
+
+    Computed on a frame padded by ``r`` with False, so an eroded cell near the edge sees the
+    outside as False, and cropped back.
+    """
+    ny, nx = mask.shape
+    p = np.zeros((ny + 2 * r, nx + 2 * r), bool)
+    p[r : r + ny, r : r + nx] = mask
+    op = np.logical_or if dilate else np.logical_and
+    q = p.copy()
+    for s in range(1, r + 1):
+        op(q[:, s:], p[:, :-s], out=q[:, s:])
+        op(q[:, :-s], p[:, s:], out=q[:, :-s])
+    out = q.copy()
+    for s in range(1, r + 1):
+        op(out[s:], q[:-s], out=out[s:])
+        op(out[:-s], q[s:], out=out[:-s])
+    return out[r : r + ny, r : r + nx]
+
+
+def _binary_closing_square(mask: np.ndarray, k: int) -> np.ndarray:
+    """``ndimage.binary_closing(mask, np.ones((k, k), bool))`` for odd ``k``."""
+    r = k // 2
+    return _square_morph(_square_morph(mask, r, True), r, False)
+
+
+def _prior_threshold(cfg: TraversabilityConfig) -> np.float32:
+    """The fused curb threshold where semantics observed a cell.
+
+    A hair below the prior so evidence exactly at it counts as a curb: a full step seen by
+    three points carries 4 x 0.3 = 1.2, the default prior.
+    """
+    return np.float32(cfg.curb_prior_logodds - 1e-4)
+
+
+def _geometry_obstacle_holds(
+    w: np.ndarray, free_logodds: np.ndarray, sem: np.ndarray, cfg: TraversabilityConfig
+) -> np.ndarray:
+    """Fused: where a geometric obstacle's evidence outweighs the free-space evidence.
+
+    The obstacle's log-odds is ``geometry_obstacle_logodds`` scaled by how well the cell was
+    observed (point weight over ``geometry_confidence_points``, clipped to [0.2, 1]); only
+    free evidence (positive log-odds) counts against it.
+    """
+    f32 = np.float32
+    conf = np.clip(w / f32(cfg.geometry_confidence_points), f32(0.2), f32(1.0))
+    free = np.where(sem, np.maximum(free_logodds, f32(0.0)), f32(0.0))
+    return f32(cfg.geometry_obstacle_logodds) * conf > free
 
 
 def compute_layers_reference(
@@ -239,10 +369,10 @@ def compute_layers_reference(
     # unknown cells take part as -inf / +inf so they never make a step.
     e0 = np.where(geo, acc[_MEAN], np.float32(0.0))
     inf = np.float32(np.inf)
-    hi3 = _max3(np.where(geo, e0, -inf))
-    lo3 = _min3(np.where(geo, e0, inf))
-    hi5 = _max3(hi3)
-    lo5 = _min3(lo3)
+    hi3 = _max3_ref(np.where(geo, e0, -inf))
+    lo3 = _min3_ref(np.where(geo, e0, inf))
+    hi5 = _max3_ref(hi3)
+    lo5 = _min3_ref(lo3)
     step3 = np.where(geo, np.maximum(hi3 - e0, e0 - lo3), nan)
     step5 = np.where(geo, np.maximum(hi5 - e0, e0 - lo5), nan)
 
@@ -298,7 +428,9 @@ def compute_layers_reference(
         strip &= ndimage.binary_closing(free, structure=np.ones((k, k), bool))
     ls = curb_lo + np.where(strip, cfg.strip_logodds + 1e-3, 0.0)
     curb_sem = sem & (ls > cfg.curb_prior_logodds)
-    curb_fused = (geo | sem) & (lg + ls > cfg.curb_prior_logodds * sem)
+    veto = np.minimum(0.0, acc[_FREE].astype(np.float64) + cfg.nonfree_logodds)
+    lv = np.where(sem & (acc[_CURB] == 0.0), cfg.semantic_curb_veto_gain * veto, 0.0)
+    curb_fused = (geo | sem) & (lg + ls + lv > (cfg.curb_prior_logodds - 1e-4) * sem)
     curb = {"geometry": curb_geo, "semantics": curb_sem, "fused": curb_fused}[mode]
 
     # Cost.
@@ -314,9 +446,16 @@ def compute_layers_reference(
             soft += cfg.slope_weight * np.clip(sl / cfg.max_slope_rad, 0, 1)
             soft += cfg.roughness_weight * np.clip(ro / cfg.max_roughness_m, 0, 1)
             steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
-            if mode == "fused" and cfg.free_vetoes_slope_logodds is not None:
-                steep &= ~(sem & (acc[_FREE] > cfg.free_vetoes_slope_logodds))
-            lethal |= (geo & (st > cmax)) | steep
+            obstacle = geo & (st > cmax)
+            if mode == "fused" and sem.any():
+                if cfg.free_vetoes_slope_logodds is not None:
+                    steep &= ~(sem & (acc[_FREE] > cfg.free_vetoes_slope_logodds))
+                conf = np.clip(w / cfg.geometry_confidence_points, 0.2, 1.0)
+                free_ev = np.where(sem, np.maximum(acc[_FREE], 0.0), 0.0)
+                held = cfg.geometry_obstacle_logodds * conf > free_ev
+                steep &= held
+                obstacle &= held
+            lethal |= obstacle | steep
         if mode != "geometry":
             p_free = 1.0 / (1.0 + np.exp(-np.where(sem, acc[_FREE], 0.0)))
             soft += cfg.free_weight * np.where(sem, 1.0 - p_free, 0.0)
@@ -328,7 +467,9 @@ def compute_layers_reference(
                 fl = np.where(sem, acc[_FREE], 0.0)
                 nb = ndimage.uniform_filter(sem.astype(np.float32), size=3)
                 smooth = ndimage.uniform_filter(fl, size=3) / np.maximum(nb, 1e-6)
-                region = sem & (smooth < -cfg.fused_nonfree_logodds) & (acc[_FREE] < 0)
+                a = cfg.fused_free_smoothing
+                mixed = (1.0 - a) * fl + a * smooth
+                region = sem & (mixed < -cfg.fused_nonfree_logodds) & (acc[_FREE] < 0)
                 lethal |= region | (nonfree & ~geo)
         soft += cfg.dynamic_weight * dyn
         known = geo if mode == "geometry" else (sem if mode == "semantics" else geo | sem)
@@ -358,17 +499,13 @@ def compute_layers_reference(
     )
 
 
-def _filt(fn, a: np.ndarray, size: int) -> np.ndarray:
-    return fn(a, size=size, mode="nearest")
-
-
 def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.ndarray]:
     """The geometric layers of accumulator planes ``acc`` (9, ny, nx), all float32.
 
     Elevation, roughness, step over one (``step3``) and two cells (``step5``), slope, the
     geometric curb mask and its fusion log-odds ``lg``. They depend only on the point
-    statistics (weight, mean, variance), so the mapper caches them per region and recomputes
-    only where those changed.
+    statistics (weight, mean, variance). The same values as the reference, computed with the
+    shifted-view operators above in float32 (about 30 array passes for a whole window).
     """
     f32 = np.float32
     res = cfg.resolution_m
@@ -379,20 +516,24 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
     e0 = np.where(geo, mean, f32(0.0))
     elev = np.where(geo, mean, nan)
     rough = np.where(geo, np.sqrt(np.maximum(acc[_VAR], f32(0.0))), nan)
-    hi3 = _filt(ndimage.maximum_filter, np.where(geo, mean, -inf), 3)
-    lo3 = _filt(ndimage.minimum_filter, np.where(geo, mean, inf), 3)
-    hi5 = _filt(ndimage.maximum_filter, hi3, 3)
-    lo5 = _filt(ndimage.minimum_filter, lo3, 3)
+    hi3 = _max3(np.where(geo, mean, -inf))
+    lo3 = _min3(np.where(geo, mean, inf))
+    hi5 = _max3(hi3)
+    lo5 = _min3(lo3)
     with np.errstate(invalid="ignore"):
+        up5, down5 = hi5 - e0, e0 - lo5
         s3 = np.where(geo, np.maximum(hi3 - e0, e0 - lo3), f32(0.0))
-        s5 = np.where(geo, np.maximum(hi5 - e0, e0 - lo5), f32(0.0))
-    nb = ndimage.uniform_filter(geo.astype(f32), size=3)
-    mean_nb = ndimage.uniform_filter(e0, size=3) / np.maximum(nb, f32(1e-6))
+        s5 = np.where(geo, np.maximum(up5, down5), f32(0.0))
+    # Known neighbours per 3x3 (an integer count: nb = cnt / 9 of the reference).
+    cnt = _box3(geo.astype(f32))
+    mean_nb = np.divide(_box3(e0), cnt, out=np.zeros_like(e0), where=cnt > 0)
     fill = np.where(geo, e0, mean_nb)
+    gx, gy = _sobel_xy(fill)
     k = f32(1.0 / (8.0 * res))
-    gx = ndimage.sobel(fill, axis=1, mode="nearest")
-    gy = ndimage.sobel(fill, axis=0, mode="nearest")
-    slope = np.where(geo, np.arctan(np.hypot(gx, gy) * k), nan)
+    slope0 = np.arctan(np.hypot(gx, gy) * k)
+    slope0[~geo] = 0.0
+    slope = np.where(geo, slope0, nan)
+    rough0 = np.where(geo, rough, f32(0.0))
 
     cmin, cmax = f32(cfg.curb_min_step_m), f32(cfg.curb_max_step_m)
     half = f32(0.5) * cmin
@@ -401,15 +542,18 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
     r = cfg.shadow_cells
     with np.errstate(invalid="ignore"):
         if r > 2:
-            gap = ndimage.uniform_filter(f32(1.0) - nb, size=3) > 0.3
-            cand = geo & gap & (nb >= 0.45) & (hi5 - e0 < half) & (e0 - lo5 < half)
+            # gap: uniform_filter(1 - nb) > 0.3  <=>  (81 - box3(cnt)) / 81 > 0.3
+            gap = _box3(f32(9.0) - cnt) > f32(0.3 * 81.0)
+            cand = geo & gap & (cnt >= f32(0.45 * 9.0)) & (up5 < half) & (down5 < half)
             if cand.any():
-                lo_ext = _filt(ndimage.minimum_filter, lo5, 2 * r - 3)
+                lo_ext = lo5
+                for _ in range(r - 2):  # a (2r - 3)-wide minimum as r - 2 3x3 minima
+                    lo_ext = _min3(lo_ext)
                 drop = np.where(cand, e0 - lo_ext, f32(0.0))
                 shadow = (drop >= cmin) & (drop <= cmax) & (s < cmin)
                 s = np.where(shadow, drop, s)
                 in_band = in_band | shadow
-        rmin = _filt(ndimage.minimum_filter, np.where(geo, rough, inf), 3)
+        rmin = _min3(np.where(geo, rough, inf))
         rc = f32(cfg.rough_confidence_m)
         conf_r = np.clip((rc - rmin) * (f32(2.0) / rc), f32(0.25), f32(1.0))
         curb_geo = geo & in_band & (s >= cmin) & (s <= cmax)
@@ -428,6 +572,10 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         "slope_rad": slope,
         "curb_geometry": curb_geo,
         "lg": lg.astype(f32),
+        # Zero where unknown, for the cost (no NaN handling there).
+        "step3_0": s3,
+        "slope_0": slope0,
+        "roughness_0": rough0,
     }
 
 
@@ -463,11 +611,13 @@ def compute_layers(
         if strip.any():
             k = 2 * cfg.strip_cells + 1
             free = sem & (fr > cfg.nonfree_logodds)
-            strip &= ndimage.binary_closing(free, structure=np.ones((k, k), bool))
+            strip &= _binary_closing_square(free, k)
         ls = np.where(sem, cl, f32(0.0))
         ls[strip] += f32(cfg.strip_logodds + 1e-3)
         curb_sem = sem & (ls > cfg.curb_prior_logodds)
-        curb_fused = (geo | sem) & (geo_l["lg"] + ls > f32(cfg.curb_prior_logodds) * sem)
+        veto = np.minimum(f32(0.0), fr + f32(cfg.nonfree_logodds))
+        lv = np.where(sem & (cl == 0.0), f32(cfg.semantic_curb_veto_gain) * veto, f32(0.0))
+        curb_fused = (geo | sem) & (geo_l["lg"] + ls + lv > _prior_threshold(cfg) * sem)
     else:
         free_lo = np.full(fr.shape, nan, f32)
         nonfree = np.zeros(fr.shape, bool)
@@ -481,16 +631,19 @@ def compute_layers(
     lethal = curb.copy()
     with np.errstate(invalid="ignore"):
         if mode != "semantics":
-            st = np.nan_to_num(geo_l["step3"], nan=0.0)
-            sl = np.nan_to_num(geo_l["slope_rad"], nan=0.0)
-            ro = np.nan_to_num(geo_l["roughness_m"], nan=0.0)
+            st, sl, ro = geo_l["step3_0"], geo_l["slope_0"], geo_l["roughness_0"]
             soft += f32(cfg.step_weight) * np.clip(st / cmax, 0, 1)
             soft += f32(cfg.slope_weight) * np.clip(sl / f32(cfg.max_slope_rad), 0, 1)
             soft += f32(cfg.roughness_weight) * np.clip(ro / f32(cfg.max_roughness_m), 0, 1)
             steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
-            if mode == "fused" and any_sem and cfg.free_vetoes_slope_logodds is not None:
-                steep &= ~(sem & (fr > cfg.free_vetoes_slope_logodds))
-            lethal |= (geo & (st > cmax)) | steep
+            obstacle = geo & (st > cmax)
+            if mode == "fused" and any_sem:
+                if cfg.free_vetoes_slope_logodds is not None:
+                    steep &= ~(sem & (fr > cfg.free_vetoes_slope_logodds))
+                held = _geometry_obstacle_holds(acc[_W], fr, sem, cfg)
+                steep &= held
+                obstacle &= held
+            lethal |= obstacle | steep
         if mode != "geometry" and any_sem:
             fl = np.where(sem, fr, f32(0.0))
             p_nonfree = f32(1.0) / (f32(1.0) + np.exp(fl))
@@ -498,9 +651,11 @@ def compute_layers(
             if mode == "semantics":
                 lethal |= nonfree
             else:
-                nb = ndimage.uniform_filter(sem.astype(f32), size=3)
-                smooth = ndimage.uniform_filter(fl, size=3) / np.maximum(nb, f32(1e-6))
-                region = sem & (smooth < -cfg.fused_nonfree_logodds) & (fr < 0)
+                nb = _box3(sem.astype(f32))
+                smooth = np.divide(_box3(fl), nb, out=np.zeros_like(fl), where=nb > 0)
+                a = f32(cfg.fused_free_smoothing)
+                mixed = (f32(1.0) - a) * fl + a * smooth
+                region = sem & (mixed < -cfg.fused_nonfree_logodds) & (fr < 0)
                 lethal |= region | (nonfree & ~geo)
     soft += f32(cfg.dynamic_weight) * dyn
     known = geo if mode == "geometry" else (sem if mode == "semantics" else geo | sem)
@@ -601,6 +756,7 @@ class TraversabilityMapper:
         self._store: dict[tuple[int, int], StoredTile] = {}
         self._robot_xy = np.zeros(2)
         self._cache: dict[str, GridLayers] = {}
+        self._geometry_cache: tuple[tuple[int, int], dict[str, np.ndarray]] | None = None
         self.frames_integrated = 0
         self.frames_frozen = 0
         self.frames_geometry_only = 0
@@ -678,6 +834,7 @@ class TraversabilityMapper:
         self._robot_xy = xy_r.copy()
         moved = self._recentre(xy_r)
         self._cache.clear()
+        self._geometry_cache = None
 
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
         o = self.window_origin_xy_m
@@ -731,8 +888,20 @@ class TraversabilityMapper:
         win[_VAR, cells] = v1
         t0 = win[_TOP, cells]
         a = c.top_surface_gain
-        win[_TOP, cells] = np.where(w0 > 0, (1 - a) * t0 + a * top, top)
+        t1 = np.where(w0 > 0, (1 - a) * t0 + a * top, top)
+        win[_TOP, cells] = t1
         win[_NFR, cells] += 1.0
+        if c.stale_surface_drop_m is not None:
+            # The top surface follows the recent scans quickly, the mean slowly: when the recent
+            # tops lie well below the long-run mean, what raised the mean has gone (a person
+            # walked on) and the slow statistics restart from this scan.
+            stale = (w0 > 0) & (t1 < m1 - c.stale_surface_drop_m)
+            if stale.any():
+                sc = cells[stale]
+                win[_W, sc] = cnt[stale]
+                win[_MEAN, sc] = mf[stale]
+                win[_VAR, sc] = vf[stale]
+                win[_TOP, sc] = top[stale]
 
     def _integrate_semantics(
         self, win: np.ndarray, k: np.ndarray, fp: np.ndarray, cl: np.ndarray | None
@@ -757,6 +926,54 @@ class TraversabilityMapper:
             )
         win[_NSEM, cells] += 1.0
 
+    def clear_static(self, xy_m: np.ndarray, radius_m: float) -> int:
+        """Replace the point statistics within ``radius_m`` of each (x, y) by the ground.
+
+        For cells a moving agent passed through before it was tracked: its points went into
+        the static statistics then. Each disk takes the ground height around it (the median
+        mean height of the smooth, observed cells in a 0.3 m ring outside it) at the weight of
+        a single point, so the next real returns overwrite it and the agent detector still
+        sees known free ground there; a disk with no such ring becomes unknown to geometry.
+        Semantics, counts and the dynamic layer stay. Returns the number of cells changed;
+        points outside the window are ignored.
+        """
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        if self._tile0 is None or xy.shape[0] == 0:
+            return 0
+        res = self.cfg.resolution_m
+        ring_m = 0.3
+        r = int(np.ceil((radius_m + ring_m) / res))
+        d = np.arange(-r, r + 1)
+        dx, dy = np.meshgrid(d, d)
+        rr = np.hypot(dx, dy) * res
+        inner, ring = rr <= radius_m, (rr > radius_m) & (rr <= radius_m + ring_m)
+        c = np.floor((xy - self.window_origin_xy_m) / res).astype(np.int64)
+        win = self._win.reshape(_NCH, -1)
+        n = self._n
+        changed = 0
+        for cx, cy in c:
+            jx, jy = cx + dx, cy + dy
+            ok = (jx >= 0) & (jx < n) & (jy >= 0) & (jy < n)
+            k_in = (jy * n + jx)[inner & ok]
+            k_in = k_in[win[_W, k_in] > 0]
+            if k_in.size == 0:
+                continue
+            k_ring = (jy * n + jx)[ring & ok]
+            smooth = (win[_W, k_ring] > 0) & (win[_VAR, k_ring] < 0.05**2)
+            if np.count_nonzero(smooth) >= 3:
+                z = float(np.median(win[_MEAN, k_ring[smooth]]))
+                win[_W, k_in] = 1.0
+                win[_MEAN, k_in] = z
+                win[_TOP, k_in] = z
+                win[_VAR, k_in] = 0.0
+            else:
+                win[np.ix_([_W, _MEAN, _VAR, _TOP], k_in)] = 0.0
+            changed += int(k_in.size)
+        if changed:
+            self._cache.clear()
+            self._geometry_cache = None
+        return changed
+
     # ------------------------------------------------------------------ queries
     def static_surface(
         self, points_xy: np.ndarray, pool_cells: int = 1
@@ -770,34 +987,52 @@ class TraversabilityMapper:
         surface from the static world. Points outside the window are unknown.
         """
         n = points_xy.shape[0]
-        top = np.full(n, -np.inf)
-        msum = np.zeros(n)
-        wsum = np.zeros(n)
-        obs = np.zeros(n)
-        spread = np.zeros(n)
-        if self._tile0 is None:
-            return np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan), obs
+        if self._tile0 is None or n == 0:
+            nan = np.full(n, np.nan)
+            return nan, nan.copy(), nan.copy(), np.zeros(n)
         o = self.window_origin_xy_m
+        nw = self._n
         ix = np.floor((points_xy[:, 0] - o[0]) / self.cfg.resolution_m).astype(np.int64)
         iy = np.floor((points_xy[:, 1] - o[1]) / self.cfg.resolution_m).astype(np.int64)
         r = pool_cells
-        for dy in range(-r, r + 1):
-            for dx in range(-r, r + 1):
-                jx, jy = ix + dx, iy + dy
-                ok = (jx >= 0) & (jx < self._n) & (jy >= 0) & (jy < self._n)
-                jx, jy = np.where(ok, jx, 0), np.where(ok, jy, 0)
-                has = ok & (self._win[_W, jy, jx] > 0)
-                top = np.where(has, np.maximum(top, self._win[_TOP, jy, jx]), top)
-                msum += np.where(has, self._win[_MEAN, jy, jx], 0.0)
-                var = np.where(has, self._win[_VAR, jy, jx], 0.0)
-                spread = np.maximum(spread, var)
-                wsum += has
-                obs += np.where(has, self._win[_NFR, jy, jx], 0.0)
+        if r == 0:  # each point's own cell: one gather, no pooling
+            inside = (ix >= 0) & (ix < nw) & (iy >= 0) & (iy < nw)
+            j = np.where(inside, iy * nw + ix, 0)
+            win = self._win.reshape(_NCH, -1)
+            known = inside & (win[_W, j] > 0)
+            top = np.where(known, win[_TOP, j], np.nan).astype(np.float64)
+            mean = np.where(known, win[_MEAN, j], np.nan).astype(np.float64)
+            std = np.where(known, np.sqrt(np.maximum(win[_VAR, j], 0.0)), np.nan)
+            return top, mean, std.astype(np.float64), np.where(known, win[_NFR, j], 0.0)
+        # Points whose pooling square touches the window (a point just outside it still has
+        # neighbours inside).
+        inside = (ix >= -r) & (ix < nw + r) & (iy >= -r) & (iy < nw + r)
+        # Pool once per distinct cell (a scan has several points per cell), then scatter back.
+        span = nw + 2 * r
+        cells, inv = np.unique((iy[inside] + r) * span + (ix[inside] + r), return_inverse=True)
+        cy, cx = np.divmod(cells, span)
+        d = np.arange(-r, r + 1)
+        jx = (cx - r)[:, None] + np.tile(d, d.size)[None, :]
+        jy = (cy - r)[:, None] + np.repeat(d, d.size)[None, :]
+        ok = (jx >= 0) & (jx < nw) & (jy >= 0) & (jy < nw)
+        j = np.where(ok, jy * nw + jx, 0)
+        win = self._win.reshape(_NCH, -1)
+        has = ok & (win[_W].take(j) > 0)
+        top = np.where(has, win[_TOP].take(j), -np.inf).max(axis=1)
+        msum = np.where(has, win[_MEAN].take(j), 0.0).sum(axis=1)
+        var = np.where(has, win[_VAR].take(j), 0.0).max(axis=1)
+        wsum = has.sum(axis=1)
+        obs = np.where(has, win[_NFR].take(j), 0.0).sum(axis=1)
         known = wsum > 0
-        top = np.where(known, top, np.nan)
-        mean = np.where(known, msum / np.maximum(wsum, 1), np.nan)
-        std = np.where(known, np.sqrt(spread), np.nan)
-        return top, mean, std, obs
+        out_top = np.full(n, np.nan)
+        out_mean = np.full(n, np.nan)
+        out_std = np.full(n, np.nan)
+        out_obs = np.zeros(n)
+        out_top[inside] = np.where(known, top, np.nan)[inv]
+        out_mean[inside] = np.where(known, msum / np.maximum(wsum, 1), np.nan)[inv]
+        out_std[inside] = np.where(known, np.sqrt(var), np.nan)[inv]
+        out_obs[inside] = obs[inv]
+        return out_top, out_mean, out_std, out_obs
 
     def local_layers(self, mode: CurbMode | None = None) -> GridLayers:
         """Layers of the ``local_size_m`` square centred on the robot's latest position."""
@@ -812,7 +1047,11 @@ class TraversabilityMapper:
         ci = np.floor((self._robot_xy - o) / c.resolution_m).astype(np.int64) - m // 2
         ci = np.clip(ci, 0, self._n - m)
         acc = self._win[:, ci[1] : ci[1] + m, ci[0] : ci[0] + m]
-        layers = compute_layers(acc, o + ci * c.resolution_m, c, mode)
+        # The geometric layers are shared by every mode: computed once per update.
+        key = (int(ci[0]), int(ci[1]))
+        if self._geometry_cache is None or self._geometry_cache[0] != key:
+            self._geometry_cache = (key, geometry_layers(acc, c))
+        layers = compute_layers(acc, o + ci * c.resolution_m, c, mode, self._geometry_cache[1])
         self._cache[mode] = layers
         return layers
 

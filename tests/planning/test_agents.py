@@ -108,3 +108,19 @@ def test_moving_points_against_the_static_map() -> None:
     # Near a confirmed track the body stays moving even where the map has not seen the cell.
     near = moving_point_mask(scan.points, top, mean, std, np.zeros_like(obs), cfg, walker[:, :2])
     assert near[person].mean() > 0.7 and near[~person].mean() < 0.01
+
+
+def test_floating_clusters_are_not_agents() -> None:
+    """Foliage over a lawn seen empty before is new above known ground, but it does not walk."""
+    rng = np.random.default_rng(9)
+    person = _walker_points(np.array([0.0, 0.0]), rng)
+    canopy = np.c_[rng.normal([3.0, 0.0], 0.2, (80, 2)), rng.uniform(1.8, 2.2, 80)]
+    pts = np.vstack([person, canopy])
+    surface = np.zeros(len(pts))
+    cfg = AgentTrackerConfig()
+    mask = np.ones(len(pts), bool)
+    assert len(cluster_points(pts, mask, cfg)) == 2
+    kept = cluster_points(pts, mask, cfg, surface_m=surface)
+    assert len(kept) == 1 and np.linalg.norm(kept[0].position_m) < 0.3
+    # Unknown surface (NaN) under a cluster does not drop it.
+    assert len(cluster_points(pts, mask, cfg, surface_m=np.full(len(pts), np.nan))) == 2

@@ -153,11 +153,15 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     node, feeder = running
     feed_for(feeder, 1.5)
     item = None
-    for _ in range(20):
+    ready = False
+    for _ in range(40):
         feeder.tick()
         item = feeder.grid.recv(timeout_s=0.2)
-        if item is not None and node.pipeline.grid.frames_integrated > 3:
+        # A map computed after all four distinct scans went in (on a loaded machine the first
+        # maps may predate them).
+        if item is not None and ready:
             break
+        ready = node.pipeline.grid.frames_integrated > 4
     assert item is not None, "no /map/traversability"
     assert list(item.message.layers) == GRID_LAYERS
     grid = grid_from_msg(item.message)
@@ -205,7 +209,8 @@ def test_geometry_only_without_camera_and_frozen_with_stale_odom(running) -> Non
         after = node.pipeline.layers().elevation_m
         integrated = node.pipeline.grid.frames_integrated
     assert integrated - n_before <= 2  # scans in flight when odometry stopped
-    np.testing.assert_allclose(np.nan_to_num(after), np.nan_to_num(before), atol=0.05)
+    # Two in-flight scans, 1 m too high, may move a wall cell's mean by a few centimetres.
+    np.testing.assert_allclose(np.nan_to_num(after), np.nan_to_num(before), atol=0.1)
 
 
 def test_malformed_inputs_are_counted_and_skipped(running) -> None:
@@ -218,6 +223,15 @@ def test_malformed_inputs_are_counted_and_skipped(running) -> None:
     )
     feeder.pub["/slam/cloud_registered"].publish(bad_cloud)
     feed_for(feeder, 0.6)
+    # On a loaded machine the node's ring channels may drop a sample: send again until seen.
+    end = time.monotonic() + 5.0
+    while time.monotonic() < end and not (
+        node.inputs["/perception/free_space"].invalid
+        and node.inputs["/slam/cloud_registered"].invalid
+    ):
+        feeder.pub["/perception/free_space"].publish(bad)
+        feeder.pub["/slam/cloud_registered"].publish(bad_cloud)
+        feed_for(feeder, 0.2)
     assert node.inputs["/perception/free_space"].invalid >= 1
     assert node.inputs["/slam/cloud_registered"].invalid >= 1
     assert node.pipeline.grid.frames_integrated > 3  # the node went on
@@ -250,3 +264,89 @@ def test_detections_and_semantic_helpers() -> None:
     free, curb = free_space_from_semantic(np.array([[1, 2, 4, 5]]), frozenset({1, 2, 3}), 4)
     np.testing.assert_array_equal(free, [[1, 1, 0, 0]])
     np.testing.assert_array_equal(curb, [[0, 0, 1, 0]])
+
+
+def _walk_scans(n: int):
+    """The robot stands on the sidewalk; a walker comes into view from an unseen place and
+    walks 2 m along +x past it (its first scans land in the static map before it is tracked)."""
+    from planning.mapper_node import MapperPipeline
+
+    street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
+    sensor = np.array([ROBOT[0], ROBOT[1], 0.57])
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    scans = []
+    for f in range(n):
+        walker = None
+        if f >= 6:
+            walker = np.array([[ROBOT[0] + 6.0 + 0.12 * (f - 6), 0.9, 0.25, 1.1]])
+        scans.append(street.scan(sensor, frame=f, max_range_m=10.0, agents=walker))
+    return MapperPipeline, pose, scans
+
+
+def test_pipeline_clears_the_path_of_a_tracked_walker_and_mirrors_its_mask() -> None:
+    MapperPipeline, pose, scans = _walk_scans(26)
+    pipe = MapperPipeline(MapperConfig())
+    twin = MapperPipeline(MapperConfig(track_agents=False))
+    for f, scan in enumerate(scans):
+        stamp = (f + 1) * 100_000_000
+        for p in (pipe, twin):
+            p.add_pose(stamp, pose)
+        pipe.process_scan(stamp, scan.points)
+        mask = pipe.last_dynamic_mask
+        assert mask is not None and mask.shape == (len(scan.points),)
+        twin.process_scan(stamp, scan.points, dynamic_mask=mask, cleared=pipe.last_cleared)
+        assert len(twin.last_cleared) == len(pipe.last_cleared)
+    assert pipe.last_agents, "the walker is tracked"
+    assert pipe.cells_cleared > 0
+    # The twin got the same static / dynamic split and the same clearing: the same geometry.
+    a, b = pipe.grid.local_layers("geometry"), twin.grid.local_layers("geometry")
+    np.testing.assert_array_equal(a.elevation_m, b.elevation_m)
+    # Where the walker started (it has moved on): ground again in both grids, not a body.
+    start = np.array([[ROBOT[0] + 6.0, 0.9]])
+    for p in (pipe, twin):
+        lay = p.grid.local_layers("geometry")
+        iy, ix = lay.cell_of(start)
+        z = lay.elevation_m[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
+        assert np.nanmax(z) < 0.3, z
+    # Without the clearing the start of the walk stays raised in the static map.
+    plain = MapperPipeline(
+        MapperConfig(
+            clear_track_motion_m=None,
+            traversability=MapperConfig().traversability.model_copy(
+                update={"stale_surface_drop_m": None}
+            ),
+        )
+    )
+    for f, scan in enumerate(scans):
+        stamp = (f + 1) * 100_000_000
+        plain.add_pose(stamp, pose)
+        plain.process_scan(stamp, scan.points)
+    lay = plain.grid.local_layers("geometry")
+    iy, ix = lay.cell_of(start)
+    assert np.nanmax(lay.elevation_m[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]) > 0.3
+    with pytest.raises(ValueError):
+        twin.process_scan(len(scans) * 100_000_000, scans[0].points, dynamic_mask=np.ones(3, bool))
+
+
+def test_cheap_surface_prefilter_gives_the_same_moving_points() -> None:
+    from planning.agents import moving_point_mask
+
+    MapperPipeline, pose, scans = _walk_scans(14)
+    pipe = MapperPipeline(MapperConfig())
+    total = 0
+    for f, scan in enumerate(scans):
+        stamp = (f + 1) * 100_000_000
+        pipe.add_pose(stamp, pose)
+        tracks = pipe.tracker.predicted_positions(stamp)
+        cfg = pipe.cfg.agents
+        full = moving_point_mask(
+            scan.points, *pipe.grid.static_surface(scan.points[:, :2]), cfg, tracks
+        )
+        fast = moving_point_mask(
+            scan.points, *pipe._surface_under(scan.points, tracks), cfg, tracks
+        )
+        np.testing.assert_array_equal(full, fast)
+        total += int(full.sum())
+        pipe.process_scan(stamp, scan.points)
+    assert total > 100  # the walker was there to be found

@@ -129,3 +129,22 @@ def test_kitti_projection_matches_calibration(tmp_path) -> None:
     mpimg.imsave(out, over)
     assert out.stat().st_size > 10_000
     assert over.shape == (h, w, 3) and (over != (img[..., :3] * 255).astype(np.uint8)).any()
+
+
+def test_pose_interpolation_matches_scipy_slerp() -> None:
+    from scipy.spatial.transform import Rotation, Slerp
+
+    rng = np.random.default_rng(8)
+    buf = PoseBuffer()
+    rots = Rotation.from_rotvec(rng.normal(size=(20, 3)) * 1.5)
+    for k in range(20):
+        T = np.eye(4)
+        T[:3, :3] = rots[k].as_matrix()
+        T[:3, 3] = rng.normal(size=3)
+        buf.push(k * 10_000_000, T)
+    q = rng.integers(0, 190_000_000, 50)
+    ref = Slerp(np.arange(20) * 10_000_000.0, rots)(q.astype(float)).as_matrix()
+    R, _ = buf.interpolate_many(q)
+    np.testing.assert_allclose(R, ref, atol=1e-9)
+    for i in range(5):
+        np.testing.assert_allclose(buf.interpolate(int(q[i]))[:3, :3], ref[i], atol=1e-9)

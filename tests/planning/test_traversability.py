@@ -155,7 +155,8 @@ def test_dynamic_points_stay_out_of_static_layers() -> None:
     pts = np.vstack([ground, person])
     dyn = np.r_[np.zeros(4000, bool), np.ones(300, bool)]
     r = mapper.update(pts, _pose(0, 0, 0), dynamic_mask=dyn)
-    assert r.points_dynamic == 300
+    # Points above the robot's clearance height are not mapped at all.
+    assert r.points_dynamic == np.count_nonzero(person[:, 2] <= mapper.cfg.max_height_above_robot_m)
     lay = mapper.local_layers("geometry")
     iy, ix = lay.cell_of(np.array([[1.0, 0.5]]))
     assert lay.dynamic[iy[0], ix[0]] == 1.0
@@ -301,3 +302,81 @@ def test_deskew_moves_each_point_with_its_own_pose() -> None:
     out = deskew_points(pts, np.array([0.0, 0.1]), 100_000_000, buf, T_bs)
     np.testing.assert_allclose(out, [[1.1, 0.0, 0.5], [1.2, 0.0, 0.5]], atol=1e-3)
     assert deskew_points(pts, np.array([0.0, 1.0]), 100_000_000, buf, T_bs) is None
+
+
+def test_fast_neighbourhood_operators_match_scipy() -> None:
+    from scipy import ndimage
+
+    from planning.traversability import (
+        _binary_closing_square,
+        _box3,
+        _max3,
+        _min3,
+        _sobel_xy,
+    )
+
+    rng = np.random.default_rng(5)
+    for shape in [(60, 47), (7, 5), (1, 4), (3, 1)]:
+        a = rng.normal(size=shape).astype(np.float32)
+        np.testing.assert_array_equal(_max3(a), ndimage.maximum_filter(a, 3, mode="nearest"))
+        np.testing.assert_array_equal(_min3(a), ndimage.minimum_filter(a, 3, mode="nearest"))
+        np.testing.assert_allclose(_box3(a) / 9, ndimage.uniform_filter(a, 3), atol=1e-5)
+        gx, gy = _sobel_xy(a)
+        np.testing.assert_allclose(gx, ndimage.sobel(a, axis=1, mode="nearest"), atol=1e-5)
+        np.testing.assert_allclose(gy, ndimage.sobel(a, axis=0, mode="nearest"), atol=1e-5)
+        m = rng.random(shape) < 0.4
+        for k in (3, 5, 7):
+            want = ndimage.binary_closing(m, structure=np.ones((k, k), bool))
+            np.testing.assert_array_equal(_binary_closing_square(m, k), want)
+
+
+def test_static_surface_pools_the_neighbourhood() -> None:
+    mapper = TraversabilityMapper()
+    rng = np.random.default_rng(6)
+    ground = np.c_[rng.uniform(-3, 3, (6000, 2)), rng.normal(0, 0.005, 6000)]
+    post = np.c_[np.full(50, 1.05), np.full(50, 0.05), np.linspace(0.0, 1.5, 50)]
+    mapper.update(np.vstack([ground, post]), _pose(0, 0, 0))
+    q = np.array([[1.15, 0.05], [1.35, 0.05], [-2.0, -2.0], [40.0, 40.0]])
+    top, mean, std, obs = mapper.static_surface(q)
+    assert top[0] > 1.0 and std[0] > 0.2  # beside the post: its cell is in the 3x3 pool
+    assert abs(top[1]) < 0.05  # two cells away: ground only
+    assert abs(mean[2]) < 0.02 and obs[2] >= 1
+    assert np.isnan(top[3]) and obs[3] == 0  # outside the window
+    # The pooled values equal a brute-force pass over the nine neighbours.
+    win, o, res = mapper._win, mapper.window_origin_xy_m, mapper.cfg.resolution_m
+    ix, iy = np.floor((q[0] - o) / res).astype(int)
+    cells = [(iy + dy, ix + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    known = [(j, i) for j, i in cells if win[0, j, i] > 0]
+    assert top[0] == pytest.approx(max(win[3, j, i] for j, i in known))
+    assert mean[0] == pytest.approx(np.mean([win[1, j, i] for j, i in known]), abs=1e-5)
+
+
+def test_a_departed_obstacle_restarts_the_cell_and_clear_static_inpaints() -> None:
+    rng = np.random.default_rng(7)
+    ground = np.c_[rng.uniform(-3, 3, (6000, 2)), rng.normal(0, 0.005, 6000)]
+    person = np.c_[rng.normal([1.0, 0.5], 0.1, (400, 2)), rng.uniform(0.0, 1.7, 400)]
+    iy_ix = None
+    for restart in (None, 0.25):
+        mapper = TraversabilityMapper(TraversabilityConfig(stale_surface_drop_m=restart))
+        for _ in range(5):  # someone stands there, unflagged
+            mapper.update(np.vstack([ground, person]), _pose(0, 0, 0))
+        lay = mapper.local_layers("geometry")
+        iy_ix = lay.cell_of(np.array([[1.0, 0.5]]))
+        assert lay.elevation_m[iy_ix][0] > 0.3
+        for _ in range(8):  # then only the ground is seen there
+            mapper.update(ground, _pose(0, 0, 0))
+        z = mapper.local_layers("geometry").elevation_m[iy_ix][0]
+        if restart is None:
+            assert z > 0.2  # the slow mean still remembers the person
+        else:
+            assert abs(z) < 0.02
+    # Clearing a disk gives it the ground height of the ring around it, at a weight of one.
+    mapper = TraversabilityMapper()
+    mapper.update(np.vstack([ground, person]), _pose(0, 0, 0))
+    n = mapper.clear_static(np.array([[1.0, 0.5]]), 0.4)
+    assert n > 30
+    lay = mapper.local_layers("geometry")
+    assert abs(lay.elevation_m[iy_ix][0]) < 0.02
+    win = mapper._win.reshape(9, -1)
+    assert win[0].max() > 1 and np.count_nonzero(win[0] == 1.0) >= n
+    assert mapper.clear_static(np.array([[50.0, 50.0]]), 0.4) == 0
