@@ -19,16 +19,33 @@ slacks. Constraints:
   (it is zero whenever the margin can be kept).
 - pedestrians: the distance to every predicted pedestrian at every step is at least
   ``robot_radius_m + radius + pedestrian_margin_m``, soft, with a heavy L1 + quadratic slack
-  penalty so that a crowd can never make the problem infeasible.
+  penalty so that a crowd can never make the problem infeasible. Only constraints that can
+  matter enter the NLP: a pedestrian whose every predicted position is farther from the robot
+  than the robot can travel by then (speed and acceleration limits) plus the clearance is
+  dropped (exact), and each step carries ``pedestrian_slots`` constraints, given to the
+  pedestrians nearest the warm-start trajectory at that step. After a solve the trajectory is
+  checked against every candidate pedestrian; when one left out of the slots is violated, the
+  slots are re-assigned and the NLP re-solved (as for the curb half-planes). By default one
+  slack per step is shared by that step's pedestrian constraints (an exact L-infinity
+  penalty): with the slots this keeps the stage small (4 controls instead of 13 at 10
+  pedestrians), which is what the structure-exploiting solver's time depends on.
 
-The NLP is built once, with everything that changes per tick as parameters; each solve only
-sets parameters and the warm start (the previous solution shifted by one step). When the solver
-fails or returns a trajectory that violates the constraints, the command falls back to braking.
+The NLP is built once on SX with ``nlpsol``, with everything that changes per tick in one
+parameter vector; each solve only sets parameters and the warm start (the previous solution
+shifted by one step; IPOPT also gets the previous multipliers; with no previous solution, a
+rollout of the model within the limits that steers towards the reference). The default
+solver, fatrop with manual stage structure, a small initial barrier parameter and bound push
+(the warm start is good), was chosen by measurement in ``bench/mpc.py`` against IPOPT, tuned
+and with its defaults, and sqpmethod. Every solution is verified (dynamics, bounds, the curb
+on the true grid); an iterate stopped at the iteration limit is replaced by the rollout of its
+controls through the model and verified the same way. When the solver fails or the
+verification rejects the trajectory, the command falls back to braking.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -43,6 +60,7 @@ __all__ = [
     "MpcController",
     "MpcResult",
     "bilinear_sample",
+    "pedestrian_violation",
     "reference_from_path",
 ]
 
@@ -58,6 +76,9 @@ class MpcConfig(Section):
 
     ``curb_margin_m`` is the signed distance required of the robot *centre* (robot half-width
     plus a safety margin), the same quantity the global planner keeps as a hard clearance.
+    ``max_pedestrians`` is how many of the nearest reachable pedestrians are checked,
+    ``pedestrian_slots`` how many of them constrain each horizon step (see the module
+    docstring). ``mu_init`` and ``bound_push`` are fatrop's interior-point settings.
     """
 
     horizon_steps: int = Field(20, ge=5, le=60)
@@ -73,6 +94,8 @@ class MpcConfig(Section):
     pedestrian_radius_m: float = Field(0.3, ge=0)
     pedestrian_margin_m: float = Field(0.3, ge=0)
     max_pedestrians: int = Field(10, ge=0, le=64)
+    pedestrian_slots: int = Field(4, ge=0, le=64)
+    pedestrian_slack: Literal["shared", "per_slot"] = "shared"
     reference_speed_mps: float = Field(1.0, gt=0)
     w_track: float = Field(4.0, ge=0)
     w_terminal: float = Field(20.0, ge=0)
@@ -83,7 +106,7 @@ class MpcConfig(Section):
     w_yaw_accel: float = Field(0.05, ge=0)
     w_ped_slack_l1: float = Field(2.0e3, ge=0)
     w_ped_slack_l2: float = Field(2.0e4, ge=0)
-    w_curb_slack_l1: float = Field(1.0e4, ge=0)
+    w_curb_slack_l1: float = Field(1.0e5, ge=0)
     w_curb_slack_l2: float = Field(1.0e5, ge=0)
     curb_model: Literal["linearised", "interpolant"] = "linearised"
     curb_relinearise_iters: int = Field(2, ge=0, le=5)
@@ -94,6 +117,8 @@ class MpcConfig(Section):
     ipopt_defaults: bool = False
     max_iter: int = Field(60, ge=1)
     tol: float = Field(1e-4, gt=0)
+    mu_init: float = Field(1e-2, gt=0)
+    bound_push: float = Field(1e-4, gt=0)
     constraint_tol_m: float = Field(0.02, gt=0)
 
 
@@ -103,6 +128,12 @@ class MpcResult:
 
     ``ok`` is False when the solver failed and ``command`` is the braking fallback.
     ``states`` is (N+1, 5) ``px, py, yaw, v, omega``; ``controls`` (N, 2) ``a, alpha``.
+    ``cost`` is the solver's objective; ``task_cost`` the same without the slack penalties
+    (tracking, goal, effort, smoothness), comparable across pedestrian formulations.
+    ``max_pedestrian_violation_m`` is measured against every candidate pedestrian. A
+    ``status`` ending in "(controls rolled out)" marks an iterate stopped at the iteration
+    limit whose controls were rolled out through the model (``states`` is that rollout, and
+    it passed the same checks).
     """
 
     ok: bool
@@ -116,6 +147,8 @@ class MpcResult:
     max_pedestrian_violation_m: float = 0.0
     curb_violation_m: float = 0.0
     reference: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    cost: float = float("nan")
+    task_cost: float = float("nan")
 
 
 def bilinear_sample(
@@ -181,10 +214,10 @@ def reference_from_path(
     i = int(np.argmin(np.linalg.norm(proj - position_xy, axis=1)))
     s0 = cum[i] + t[i] * seg_len[i]
     s = np.empty(steps)
-    pos = s0
+    pos = float(s0)
+    total = float(total)
     for k in range(steps):
-        remaining = max(total - pos, 0.0)
-        v = min(speed_mps, np.sqrt(2.0 * decel_mps2 * remaining))
+        v = min(speed_mps, math.sqrt(2.0 * decel_mps2 * max(total - pos, 0.0)))
         pos = min(pos + v * dt_s, total)
         s[k] = pos
     x = np.interp(s, cum, path[:, 0])
@@ -193,6 +226,14 @@ def reference_from_path(
     j = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
     reaches_end = bool(total - s[-1] < 1e-6)
     return np.stack([x, y], axis=1), seg_yaw[j], reaches_end
+
+
+def pedestrian_violation(traj_xy: np.ndarray, peds_xy: np.ndarray, clear_m: np.ndarray) -> float:
+    """Largest clearance violation (m) of a trajectory (N, 2) to pedestrians (M, N, 2)."""
+    if len(peds_xy) == 0:
+        return 0.0
+    d = np.linalg.norm(peds_xy - traj_xy[None], axis=2)
+    return float(max(0.0, np.max(clear_m[:, None] - d)))
 
 
 def _wrap(a: ca.SX) -> ca.SX:
@@ -207,6 +248,8 @@ class MpcController:
         c = self.cfg
         self.N = c.horizon_steps
         self.P = c.max_pedestrians
+        self.K = min(c.pedestrian_slots, c.max_pedestrians)
+        self.S = self.K if c.pedestrian_slack == "per_slot" else min(self.K, 1)
         half = c.patch_half_size_m
         self._patch_n = round(2 * half / c.patch_resolution_m) + 1
         self._warm: np.ndarray | None = None
@@ -217,16 +260,16 @@ class MpcController:
     # ----------------------------------------------------------------------------- building
     def _build(self) -> None:
         c = self.cfg
-        N, P, dt = self.N, self.P, c.dt_s
-        nsl = P + 1  # pedestrian slacks + curb slack per stage
+        N, K, S, dt = self.N, self.K, self.S, c.dt_s
+        nsl = S + 1  # pedestrian slacks + curb slack per stage
         nuk = NU + nsl
         X = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
         U = [ca.SX.sym(f"u{k}", nuk) for k in range(N)]
         # parameters
         p_ref = ca.SX.sym("ref", 3, N)  # x, y, yaw per step k=1..N
         p_goal = ca.SX.sym("goalflag", 1)
-        p_ped = ca.SX.sym("ped", 2 * P, N) if P else ca.SX(0, N)
-        p_pedr = ca.SX.sym("pedr", P) if P else ca.SX(0, 1)
+        p_ped = ca.SX.sym("ped", 2 * K, N) if K else ca.SX(0, N)
+        p_pedr = ca.SX.sym("pedr", K, N) if K else ca.SX(0, N)
         if c.curb_model == "linearised":
             p_curb = ca.SX.sym("curb", 3, N)  # nx, ny, b: sd(p) ~= n.p + b
             params = [p_ref, p_goal, p_ped, p_pedr, p_curb]
@@ -257,7 +300,8 @@ class MpcController:
         w: list[ca.SX] = []
         g: list[ca.SX] = []
         self._g_kind: list[str] = []
-        J = 0
+        J = 0  # the objective
+        J_slack = 0  # its slack penalties
         for k in range(N):
             xk, uk = X[k], U[k]
             w += [xk, uk]
@@ -275,11 +319,12 @@ class MpcController:
             J += c.w_goal_speed * p_goal[0] * (k + 1) / N * xk1[3] ** 2
             J += c.w_yaw_rate * xk1[4] ** 2
             J += c.w_accel * uk[0] ** 2 + c.w_yaw_accel * uk[1] ** 2
-            s_ped = uk[NU : NU + P]
-            s_curb = uk[NU + P]
-            if P:
-                J += c.w_ped_slack_l1 * ca.sum1(s_ped) + c.w_ped_slack_l2 * ca.sumsqr(s_ped)
-            J += c.w_curb_slack_l1 * s_curb + c.w_curb_slack_l2 * s_curb**2
+            s_ped = uk[NU : NU + S]
+            s_curb = uk[NU + S]
+            if S:
+                J_slack += c.w_ped_slack_l1 * ca.sum1(s_ped)
+                J_slack += c.w_ped_slack_l2 * ca.sumsqr(s_ped)
+            J_slack += c.w_curb_slack_l1 * s_curb + c.w_curb_slack_l2 * s_curb**2
         w.append(X[N])
         self._w = ca.vertcat(*w)
         self._g = ca.vertcat(*g)
@@ -287,7 +332,7 @@ class MpcController:
         self._param_shapes = [p.shape for p in params]
         self._nw = self._w.shape[0]
         self._nuk = nuk
-        nlp = {"x": self._w, "p": self._p, "f": J, "g": self._g}
+        nlp = {"x": self._w, "p": self._p, "f": J + J_slack, "g": self._g}
         self._solver = ca.nlpsol("mpc", *self._solver_args(), nlp | {}, self._solver_opts())
         self._bounds()
 
@@ -302,9 +347,9 @@ class MpcController:
     ) -> None:
         """Curb and pedestrian constraints on state ``xk`` = x_{k+1}, slacks from ``uk``."""
         c = self.cfg
-        P = self.P
-        s_ped = uk[NU : NU + P]
-        s_curb = uk[NU + P]
+        K, S = self.K, self.S
+        s_ped = uk[NU : NU + S]
+        s_curb = uk[NU + S]
         if c.curb_model == "linearised":
             curb = params[4][:, k]
             sd = curb[0] * xk[0] + curb[1] * xk[1] + curb[2]
@@ -313,12 +358,12 @@ class MpcController:
             sd = sd_fun(ca.vertcat(rel[0], rel[1]), params[4])
         g.append(sd - c.curb_margin_m + s_curb)
         self._g_kind.append("curb")
-        if P:
+        if K:
             ped = params[2][:, k]
-            rad = params[3]
-            for j in range(P):
+            rad = params[3][:, k]
+            for j in range(K):
                 d = ca.sqrt((xk[0] - ped[2 * j]) ** 2 + (xk[1] - ped[2 * j + 1]) ** 2 + 1e-6)
-                g.append(d - rad[j] + s_ped[j])
+                g.append(d - rad[j] + s_ped[j if S > 1 else 0])
                 self._g_kind.append("ped")
 
     def _solver_args(self) -> tuple[str]:
@@ -358,7 +403,13 @@ class MpcController:
                 "nu": nu,
                 "ng": self._stage_ng(),
                 "N": self.N,
-                "fatrop": {"print_level": 0, "max_iter": c.max_iter, "tol": c.tol},
+                "fatrop": {
+                    "print_level": 0,
+                    "max_iter": c.max_iter,
+                    "tol": c.tol,
+                    "mu_init": c.mu_init,
+                    "bound_push": c.bound_push,
+                },
             }
         return common | {
             "qpsol": "qrqp",
@@ -373,18 +424,18 @@ class MpcController:
         }
 
     def _stage_ng(self) -> list[int]:
-        return [1 + self.P] * self.N + [0]
+        return [1 + self.K] * self.N + [0]
 
     def _bounds(self) -> None:
         c = self.cfg
-        N, P = self.N, self.P
+        N, S = self.N, self.S
         lbx, ubx = [], []
         big = np.inf
         for _k in range(N):
             xl = [-big, -big, -big, c.min_speed_mps, -c.max_yaw_rate_radps]
             xu = [big, big, big, c.max_speed_mps, c.max_yaw_rate_radps]
-            lbx += xl + [-c.max_accel_mps2, -c.max_yaw_accel_radps2] + [0.0] * (P + 1)
-            ubx += xu + [c.max_accel_mps2, c.max_yaw_accel_radps2] + [big] * (P + 1)
+            lbx += xl + [-c.max_accel_mps2, -c.max_yaw_accel_radps2] + [0.0] * (S + 1)
+            ubx += xu + [c.max_accel_mps2, c.max_yaw_accel_radps2] + [big] * (S + 1)
         lbx += [-big, -big, -big, c.min_speed_mps, -c.max_yaw_rate_radps]
         ubx += [big, big, big, c.max_speed_mps, c.max_yaw_rate_radps]
         self._lbx = np.array(lbx)
@@ -421,18 +472,39 @@ class MpcController:
             w[self._ix_state] = st
             w[self._ix_ctrl] = ct
             return w
-        # cold: roll the current velocity forward, heading towards the reference
+        # cold: a rollout of the model within the limits that steers towards the reference
+        c = self.cfg
+        dt = c.dt_s
         st = np.zeros((N + 1, NX))
+        ct = np.zeros((N, NU))
         st[0] = x0
         for k in range(N):
-            th, v = st[k, 2], st[k, 3]
+            x = st[k]
+            dx, dy = ref[k, 0] - x[0], ref[k, 1] - x[1]
+            err = math.atan2(
+                math.sin(math.atan2(dy, dx) - x[2]), math.cos(math.atan2(dy, dx) - x[2])
+            )
+            dist = math.hypot(dx, dy)
+            w_des = min(max(2.0 * err, -c.max_yaw_rate_radps), c.max_yaw_rate_radps)
+            v_des = min(c.reference_speed_mps, dist / max((k + 1) * dt, dt)) * max(
+                math.cos(err), 0.0
+            )
+            a = min(max((v_des - x[3]) / dt, -c.max_accel_mps2), c.max_accel_mps2)
+            al = min(max((w_des - x[4]) / dt, -c.max_yaw_accel_radps2), c.max_yaw_accel_radps2)
+            v_new = min(max(x[3] + dt * a, c.min_speed_mps), c.max_speed_mps)
+            w_new = min(max(x[4] + dt * al, -c.max_yaw_rate_radps), c.max_yaw_rate_radps)
+            a, al = (v_new - x[3]) / dt, (w_new - x[4]) / dt
+            v_mid, w_mid = 0.5 * (x[3] + v_new), 0.5 * (x[4] + w_new)
+            th_mid = x[2] + 0.5 * dt * w_mid
             st[k + 1] = [
-                st[k, 0] + self.cfg.dt_s * v * np.cos(th),
-                st[k, 1] + self.cfg.dt_s * v * np.sin(th),
-                th + self.cfg.dt_s * st[k, 4],
-                v,
-                st[k, 4],
+                x[0] + dt * v_mid * math.cos(th_mid),
+                x[1] + dt * v_mid * math.sin(th_mid),
+                x[2] + dt * w_mid,
+                v_new,
+                w_new,
             ]
+            ct[k] = [a, al]
+        w[self._ix_ctrl] = ct
         w[self._ix_state] = st
         return w
 
@@ -470,22 +542,24 @@ class MpcController:
         ref_yaw = pose[2] + np.arctan2(np.sin(ref_yaw - pose[2]), np.cos(ref_yaw - pose[2]))
         ref = np.vstack([ref_xy.T, ref_yaw[None]])
         goal_flag = 1.0 if at_end else 0.0
-        ped_p, ped_r = self._pedestrian_params(pose[:2], pedestrians_xy, pedestrian_radii_m)
+        peds, clear = self._candidates(pose[:2], v0, pedestrians_xy, pedestrian_radii_m)
         sd_grid = (np.asarray(signed_distance_m, dtype=np.float64), float(resolution_m))
         origin = np.asarray(origin_xy_m, dtype=np.float64)
 
-        w0 = self._initial_guess(x0, ref_xy)
+        w_init = self._initial_guess(x0, ref_xy)
         lbx = self._lbx.copy()
         ubx = self._ubx.copy()
         lbx[self._ix_state[0]] = x0
         ubx[self._ix_state[0]] = x0
         total_iter = 0
         solves = 0
-        traj = w0[self._ix_state][1:, :2]
+        traj = w_init[self._ix_state][1:, :2]
         result_w = None
         status = "not solved"
         curb_params = None
-        for _ in range(1 + (c.curb_relinearise_iters if c.curb_model == "linearised" else 0)):
+        fixed = [ref, [goal_flag]]
+        for _ in range(1 + c.curb_relinearise_iters):
+            ped_p, ped_r = self._assign_slots(traj, peds, clear)
             if c.curb_model == "linearised":
                 val, grad = bilinear_sample(
                     sd_grid[0], sd_grid[1], origin, traj, fill=c.unknown_signed_distance_m
@@ -495,11 +569,16 @@ class MpcController:
                 extra = [curb_params]
             else:
                 extra = list(self._patch_params(pose[:2], sd_grid, origin))
-            self._init_slacks(w0, ped_p, ped_r, curb_params)
-            p = np.concatenate(
-                [np.ravel(a, order="F") for a in [ref, [goal_flag], ped_p, ped_r, *extra]]
-            )
-            args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
+            self._init_slacks(w_init, ped_p, ped_r, curb_params)
+            p = np.concatenate([np.ravel(a, order="F") for a in [*fixed, ped_p, ped_r, *extra]])
+            args = {
+                "x0": w_init,
+                "p": p,
+                "lbx": lbx,
+                "ubx": ubx,
+                "lbg": self._lbg,
+                "ubg": self._ubg,
+            }
             if self._lam_g is not None and c.solver == "ipopt":
                 args["lam_x0"] = self._lam_x
                 args["lam_g0"] = self._lam_g
@@ -508,38 +587,56 @@ class MpcController:
             solves += 1
             total_iter += int(stats.get("iter_count", 0))
             status = str(stats.get("return_status", stats.get("success", "")))
-            wsol = np.asarray(sol["x"]).ravel()
+            wsol = sol["x"].full().ravel()
             if not np.all(np.isfinite(wsol)):
                 result_w = None
                 break
             result_w = wsol
-            self._lam_x = np.asarray(sol["lam_x"]).ravel()
-            self._lam_g = np.asarray(sol["lam_g"]).ravel()
+            cost = float(sol["f"])
+            if c.solver == "ipopt":
+                self._lam_x = sol["lam_x"].full().ravel()
+                self._lam_g = sol["lam_g"].full().ravel()
             traj_new = wsol[self._ix_state][1:, :2]
-            if c.curb_model != "linearised":
-                break
-            true_sd, _ = bilinear_sample(
-                sd_grid[0], sd_grid[1], origin, traj_new, fill=c.unknown_signed_distance_m
+            # the curb on the true grid at the start and along the new trajectory
+            sd_now, _ = bilinear_sample(
+                sd_grid[0],
+                sd_grid[1],
+                origin,
+                np.vstack([pose[None, :2], traj_new]),
+                fill=c.unknown_signed_distance_m,
             )
+            again = self._missed_pedestrian(traj_new, peds, clear, ped_p, ped_r)
             # re-linearise only where the half-planes were optimistic (the true grid is violated)
-            if np.min(true_sd) >= c.curb_margin_m - c.constraint_tol_m:
+            again = again or (
+                c.curb_model == "linearised"
+                and np.min(sd_now[1:]) < c.curb_margin_m - c.constraint_tol_m
+            )
+            if not again:
                 break
             traj = traj_new
-            w0 = wsol
+            w_init = wsol
         if result_w is None:
             return self._fallback(pose, velocity, f"solver failed: {status}", ref_xy)
         states = result_w[self._ix_state]
         controls = result_w[self._ix_ctrl]
         # verify the solution: dynamics, bounds and curb on the true grid
-        true_sd, _ = bilinear_sample(
-            sd_grid[0], sd_grid[1], origin, states[1:, :2], fill=c.unknown_signed_distance_m
-        )
-        start_sd, _ = bilinear_sample(
-            sd_grid[0], sd_grid[1], origin, pose[None, :2], fill=c.unknown_signed_distance_m
-        )
-        curb_viol = float(max(0.0, np.max(c.curb_margin_m - true_sd)))
-        ped_viol = self._pedestrian_violation(states, ped_p, ped_r)
+        start_sd, true_sd = sd_now[:1], sd_now[1:]
         dyn_ok = self._dynamics_ok(x0, states, controls)
+        if not dyn_ok and np.max(np.abs(states[0] - x0)) <= 1e-5:
+            # an iterate stopped short of convergence (iteration limit) keeps the dynamics
+            # only approximately: its controls, within their bounds, are rolled out through
+            # the model, and that exact trajectory is what is verified and followed
+            states = self._rollout(x0, controls)
+            result_w = result_w.copy()
+            result_w[self._ix_state] = states
+            sd_roll, _ = bilinear_sample(
+                sd_grid[0], sd_grid[1], origin, states[1:, :2], fill=c.unknown_signed_distance_m
+            )
+            true_sd = sd_roll
+            dyn_ok = True
+            status = f"{status} (controls rolled out)"
+        curb_viol = float(max(0.0, np.max(c.curb_margin_m - true_sd)))
+        ped_viol = pedestrian_violation(states[1:, :2], peds, clear)
         bounds_ok = bool(np.all(result_w >= lbx - 1e-4) and np.all(result_w <= ubx + 1e-4))
         # starting inside the margin is tolerated while the robot is moving out of it
         curb_ok = curb_viol <= c.constraint_tol_m or (
@@ -563,6 +660,8 @@ class MpcController:
             max_pedestrian_violation_m=ped_viol,
             curb_violation_m=curb_viol,
             reference=ref_xy,
+            cost=cost,
+            task_cost=cost - self._slack_penalty(result_w),
         )
 
     # ------------------------------------------------------------------------------ helpers
@@ -570,70 +669,132 @@ class MpcController:
         self, w: np.ndarray, ped_p: np.ndarray, rad: np.ndarray, curb: np.ndarray | None
     ) -> None:
         """Start the slacks where the initial guess makes the soft constraints hold."""
-        N, P = self.N, self.P
+        N, K, S = self.N, self.K, self.S
         stride = NX + self._nuk
         base = np.arange(N) * stride + NX + NU
         xy = w[self._ix_state][1:, :2]
-        if P:
-            peds = ped_p.reshape(P, 2, N).transpose(0, 2, 1)
-            d = np.linalg.norm(xy[None] - peds, axis=2)  # (P, N)
-            viol = np.maximum(rad[:, None] - d, 0.0)
-            w[base[None, :] + np.arange(P)[:, None]] = viol + 1e-3 * (viol > 0)
+        if K:
+            slots = ped_p.reshape(K, 2, N).transpose(0, 2, 1)
+            d = np.linalg.norm(xy[None] - slots, axis=2)  # (K, N)
+            viol = np.maximum(rad - d, 0.0)
+            if S == 1:
+                viol = viol.max(axis=0, keepdims=True)
+            w[base[None, :] + np.arange(S)[:, None]] = viol + 1e-3 * (viol > 0)
         if curb is not None:
             sd = np.einsum("ij,ij->i", curb[:2].T, xy) + curb[2]
-            w[base + P] = np.maximum(self.cfg.curb_margin_m - sd, 0.0)
+            w[base + S] = np.maximum(self.cfg.curb_margin_m - sd, 0.0)
 
-    def _pedestrian_params(
-        self, robot_xy: np.ndarray, peds: np.ndarray | None, radii: np.ndarray | None
+    def _slack_penalty(self, w: np.ndarray) -> float:
+        """The slack penalties of the objective at ``w`` (what the task cost leaves out)."""
+        c = self.cfg
+        stride = NX + self._nuk
+        base = np.arange(self.N) * stride + NX + NU
+        s_ped = w[base[:, None] + np.arange(self.S)[None, :]]
+        s_curb = w[base + self.S]
+        ped = c.w_ped_slack_l1 * np.sum(s_ped) + c.w_ped_slack_l2 * np.sum(s_ped**2)
+        return float(
+            ped + c.w_curb_slack_l1 * np.sum(s_curb) + c.w_curb_slack_l2 * np.sum(s_curb**2)
+        )
+
+    def _reach_m(self, v0: float) -> np.ndarray:
+        """Upper bound (N,) on the distance the robot centre can travel by steps 1..N."""
+        c = self.cfg
+        vmax = max(c.max_speed_mps, -c.min_speed_mps)
+        steps = np.arange(1, self.N + 1)
+        speed = np.minimum(vmax, abs(v0) + c.max_accel_mps2 * c.dt_s * steps)
+        return np.cumsum(speed) * c.dt_s
+
+    def _candidates(
+        self,
+        robot_xy: np.ndarray,
+        v0: float,
+        peds: np.ndarray | None,
+        radii: np.ndarray | None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Pack the ``max_pedestrians`` nearest predicted pedestrians into (2P, N), (P,)."""
+        """The ``max_pedestrians`` nearest predicted pedestrians that the robot can reach.
+
+        Returns ``(xy (M, N, 2), clearance (M,))`` with the required centre distance
+        ``robot_radius_m + radius + pedestrian_margin_m``; a pedestrian whose every predicted
+        position lies farther from the robot than it can travel plus that clearance can never
+        constrain the trajectory and is dropped.
+        """
         c = self.cfg
         N, P = self.N, self.P
-        out = np.full((P, N, 2), FAR_M)
-        out[:, :, 0] += robot_xy[0]
-        rad = np.full(P, c.robot_radius_m + c.pedestrian_radius_m + c.pedestrian_margin_m)
-        if peds is not None and P:
-            arr = np.asarray(peds, dtype=np.float64)
-            if arr.ndim == 2:
-                arr = np.repeat(arr[:, None, :], N, axis=1)
-            if arr.shape[1] < N:
-                arr = np.concatenate([arr, np.repeat(arr[:, -1:], N - arr.shape[1], 1)], 1)
-            arr = arr[:, :N]
-            r = (
-                np.full(len(arr), c.pedestrian_radius_m)
-                if radii is None
-                else np.asarray(radii, dtype=np.float64).reshape(-1)
-            )
-            finite = np.all(np.isfinite(arr), axis=(1, 2)) & np.isfinite(r)
-            arr, r = arr[finite], r[finite]
-            if len(arr):
-                dmin = np.min(np.linalg.norm(arr - robot_xy, axis=2), axis=1)
-                keep = np.argsort(dmin)[:P]
-                out[: len(keep)] = arr[keep]
-                rad[: len(keep)] = c.robot_radius_m + r[keep] + c.pedestrian_margin_m
-        # rows: [x_j, y_j] interleaved per pedestrian, columns: steps
-        packed = out.transpose(0, 2, 1).reshape(2 * P, N)
-        return packed, rad
+        empty = (np.zeros((0, N, 2)), np.zeros(0))
+        if peds is None or not P:
+            return empty
+        arr = np.asarray(peds, dtype=np.float64)
+        if arr.size == 0:
+            return empty
+        if arr.ndim == 2:
+            arr = np.repeat(arr[:, None, :], N, axis=1)
+        if arr.shape[1] < N:
+            arr = np.concatenate([arr, np.repeat(arr[:, -1:], N - arr.shape[1], 1)], 1)
+        arr = arr[:, :N]
+        r = (
+            np.full(len(arr), c.pedestrian_radius_m)
+            if radii is None
+            else np.asarray(radii, dtype=np.float64).reshape(-1)
+        )
+        finite = np.all(np.isfinite(arr), axis=(1, 2)) & np.isfinite(r)
+        arr, r = arr[finite], r[finite]
+        clear = c.robot_radius_m + r + c.pedestrian_margin_m
+        d = np.linalg.norm(arr - robot_xy, axis=2)  # (M, N)
+        reachable = np.any(d - clear[:, None] <= self._reach_m(v0)[None, :], axis=1)
+        arr, clear, d = arr[reachable], clear[reachable], d[reachable]
+        keep = np.argsort(np.min(d, axis=1))[:P]
+        return arr[keep], clear[keep]
 
-    def _pedestrian_violation(
-        self, states: np.ndarray, ped_p: np.ndarray, rad: np.ndarray
-    ) -> float:
-        if not self.P:
-            return 0.0
-        peds = ped_p.reshape(self.P, 2, self.N).transpose(0, 2, 1)  # (P, N, 2)
-        d = np.linalg.norm(states[None, 1:, :2] - peds, axis=2)
-        return float(max(0.0, np.max(rad[:, None] - d)))
+    def _assign_slots(
+        self, traj: np.ndarray, peds: np.ndarray, clear: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Give each step's ``pedestrian_slots`` to the pedestrians nearest the trajectory.
 
-    def _dynamics_ok(self, x0: np.ndarray, states: np.ndarray, controls: np.ndarray) -> bool:
+        ``traj`` (N, 2) is the trajectory the solve starts from. Returns ``(xy (2K, N),
+        clearance (K, N))``; unused slots are parked ``FAR_M`` away.
+        """
+        N, K = self.N, self.K
+        xy = np.full((K, N, 2), FAR_M)
+        xy[:, :, 0] += traj[None, :, 0]
+        xy[:, :, 1] = traj[None, :, 1]
+        rad = np.zeros((K, N))
+        M = len(peds)
+        if K and M:
+            gap = np.linalg.norm(peds - traj[None], axis=2) - clear[:, None]  # (M, N)
+            n = min(K, M)
+            order = np.argsort(gap, axis=0)[:n]  # (n, N)
+            cols = np.arange(N)[None, :]
+            xy[:n] = peds[order, cols]
+            rad[:n] = clear[order]
+        # rows: [x_j, y_j] interleaved per slot, columns: steps
+        return xy.transpose(0, 2, 1).reshape(2 * K, N), rad
+
+    def _missed_pedestrian(
+        self,
+        traj: np.ndarray,
+        peds: np.ndarray,
+        clear: np.ndarray,
+        ped_p: np.ndarray,
+        ped_r: np.ndarray,
+    ) -> bool:
+        """True when a pedestrian left out of the slots is violated more than the slotted ones."""
+        if len(peds) <= self.K:
+            return False
+        K, N = self.K, self.N
+        slots = ped_p.reshape(K, 2, N).transpose(0, 2, 1)
+        slotted = np.max(np.maximum(ped_r - np.linalg.norm(slots - traj[None], axis=2), 0), 0)
+        every = np.max(np.maximum(clear[:, None] - np.linalg.norm(peds - traj[None], axis=2), 0), 0)
+        return bool(np.any(every > slotted + self.cfg.constraint_tol_m))
+
+    def _model(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The discrete model of the NLP on rows of states (M, 5) and controls (M, 2)."""
         dt = self.cfg.dt_s
-        x = states[:-1]
-        u = controls
         v_new = x[:, 3] + dt * u[:, 0]
         w_new = x[:, 4] + dt * u[:, 1]
         v_mid = 0.5 * (x[:, 3] + v_new)
         w_mid = 0.5 * (x[:, 4] + w_new)
         th_mid = x[:, 2] + 0.5 * dt * w_mid
-        nxt = np.stack(
+        return np.stack(
             [
                 x[:, 0] + dt * v_mid * np.cos(th_mid),
                 x[:, 1] + dt * v_mid * np.sin(th_mid),
@@ -643,8 +804,19 @@ class MpcController:
             ],
             axis=1,
         )
+
+    def _rollout(self, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """States (N+1, 5) of the model driven from ``x0`` by ``controls`` (N, 2)."""
+        st = np.empty((self.N + 1, NX))
+        st[0] = x0
+        for k in range(self.N):
+            st[k + 1] = self._model(st[k : k + 1], controls[k : k + 1])[0]
+        return st
+
+    def _dynamics_ok(self, x0: np.ndarray, states: np.ndarray, controls: np.ndarray) -> bool:
+        nxt = self._model(states[:-1], controls)
         return bool(
-            np.allclose(states[0], x0, atol=1e-5) and np.max(np.abs(nxt - states[1:])) < 1e-3
+            np.max(np.abs(states[0] - x0)) <= 1e-5 and np.max(np.abs(nxt - states[1:])) < 1e-3
         )
 
     def _patch_params(

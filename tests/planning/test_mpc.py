@@ -172,12 +172,16 @@ def test_warm_start_reduces_iterations():
     np.testing.assert_allclose(warm.command, cold.command, atol=0.05)
 
 
-def test_fallback_brakes_on_failure():
-    cfg = MpcConfig(max_iter=1, max_pedestrians=0, curb_relinearise_iters=0)
+@pytest.mark.parametrize("max_iter", [1, 60])
+def test_fallback_brakes_on_failure(max_iter):
+    # driving at the curb too fast to stop or turn within the margin: no solve can keep it
+    # (the rollout cold start makes even one iteration dynamically feasible, so the failure
+    # comes from the verification of the curb on the true grid)
+    cfg = MpcConfig(max_iter=max_iter, max_pedestrians=0, curb_relinearise_iters=0)
     mpc = MpcController(cfg)
     sd = corridor(1.5)
     path = np.stack([np.linspace(0, 20, 201), np.full(201, 0.8)], axis=1)
-    r = mpc.solve(np.array([0.0, -0.5, 0.8]), np.array([1.0, 0.5]), path, sd, RES, ORIGIN)
+    r = mpc.solve(np.array([0.0, 0.8, 1.2]), np.array([1.0, 0.5]), path, sd, RES, ORIGIN)
     assert not r.ok
     assert r.command[0] == pytest.approx(1.0 - cfg.brake_decel_mps2 * cfg.dt_s)
     assert abs(r.command[1]) < 0.5
@@ -185,3 +189,103 @@ def test_fallback_brakes_on_failure():
         np.array([np.nan, 0.0, 0.0]), np.zeros(2), path, sd, RES, ORIGIN
     )
     assert not nan.ok and np.all(np.isfinite(nan.command))
+
+
+def _side_walk_scene():
+    """Four people standing in a row beside the path, on its right: the robot moves left."""
+    sd = corridor(2.5)
+    xs = np.linspace(0, 20, 201)
+    path = np.stack([xs, np.zeros_like(xs)], axis=1)
+    peds = np.array([[2.0, -0.6], [2.8, -0.5], [3.6, -0.6], [4.4, -0.5]])
+    pose = np.array([0.5, 0.0, 0.0])
+    vel = np.array([0.8, 0.0])
+    return sd, path, peds, pose, vel
+
+
+@pytest.mark.parametrize(
+    "reference",
+    [
+        {"solver": "fatrop"},
+        {"solver": "ipopt", "ipopt_defaults": True},
+    ],
+)
+def test_slots_give_the_full_formulation_solution(reference):
+    # the tuned NLP (2 slots per step, one shared slack) against the full one (every
+    # pedestrian at every step, one slack each): same problem, same solution
+    sd, path, peds, pose, vel = _side_walk_scene()
+    tuned = MpcController(MpcConfig(max_pedestrians=4, pedestrian_slots=2))
+    full = MpcController(
+        MpcConfig(max_pedestrians=4, pedestrian_slots=4, pedestrian_slack="per_slot", **reference)
+    )
+    a = tuned.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+    b = full.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+    assert a.ok and b.ok, (a.status, b.status)
+    need = tuned.cfg.robot_radius_m + tuned.cfg.pedestrian_radius_m
+    need += tuned.cfg.pedestrian_margin_m
+    d = np.linalg.norm(a.states[1:, None, :2] - peds[None], axis=2)
+    assert np.min(d) >= need - 0.03  # every one of the four is kept clear, not only the slots
+    assert a.max_pedestrian_violation_m <= 0.03
+    assert np.max(a.states[:, 1]) > 0.3  # it did move aside for them
+    np.testing.assert_allclose(a.states[:, :2], b.states[:, :2], atol=0.05)
+    np.testing.assert_allclose(a.command, b.command, atol=0.05)
+    assert a.task_cost == pytest.approx(b.task_cost, rel=0.02, abs=1e-3)
+
+
+def test_unreachable_pedestrians_are_dropped_exactly():
+    # a pedestrian the robot cannot reach within the horizon leaves the NLP unchanged
+    sd, path, _, pose, vel = _side_walk_scene()
+    cfg = MpcConfig(max_pedestrians=4, pedestrian_slots=2)
+    reach = cfg.max_speed_mps * cfg.horizon_steps * cfg.dt_s
+    far = np.array([[pose[0], pose[1] + reach + 1.5]])  # beyond reach plus clearance
+    near = np.array([[pose[0] + 1.5, 0.3]])
+    none = MpcController(cfg).solve(pose, vel, path, sd, RES, ORIGIN, None)
+    with_far = MpcController(cfg).solve(pose, vel, path, sd, RES, ORIGIN, far)
+    with_near = MpcController(cfg).solve(pose, vel, path, sd, RES, ORIGIN, near)
+    assert none.ok and with_far.ok and with_near.ok
+    np.testing.assert_allclose(with_far.states, none.states, atol=1e-12)
+    assert np.max(np.abs(with_near.states[:, :2] - none.states[:, :2])) > 0.05
+
+
+def test_cold_start_rollout_respects_limits():
+    cfg = MpcConfig(max_pedestrians=0)
+    mpc = MpcController(cfg)
+    path = np.stack([np.linspace(0, 20, 201), np.full(201, 1.0)], axis=1)
+    x0 = np.array([0.0, 0.0, 0.5, 0.3, 0.0])
+    ref, _, _ = reference_from_path(path, x0[:2], cfg.horizon_steps, cfg.dt_s, 1.0, 0.5)
+    w = mpc._initial_guess(x0, ref)
+    st, ct = w[mpc._ix_state], w[mpc._ix_ctrl]
+    assert mpc._dynamics_ok(x0, st, ct)
+    assert np.all(np.abs(ct[:, 0]) <= cfg.max_accel_mps2 + 1e-9)
+    assert np.all(np.abs(ct[:, 1]) <= cfg.max_yaw_accel_radps2 + 1e-9)
+    assert np.all(st[:, 3] <= cfg.max_speed_mps + 1e-9)
+    assert np.all(np.abs(st[:, 4]) <= cfg.max_yaw_rate_radps + 1e-9)
+    # it heads for the reference: closer to it at the end than standing still
+    assert np.linalg.norm(st[-1, :2] - ref[-1]) < np.linalg.norm(x0[:2] - ref[-1])
+
+
+def test_unconverged_iterate_is_rolled_out_through_the_model():
+    # a warm start whose headings are off leaves the iterate of a 2-iteration solve with
+    # dynamics gaps; its controls are rolled out, verified and followed instead of braking
+    sd = corridor(2.0)
+    path = np.stack([np.linspace(0, 20, 201), np.full(201, 0.5)], axis=1)
+    peds = np.array([[2.0, 0.4], [3.0, -0.5]])
+    ref = MpcController(MpcConfig(max_pedestrians=4))
+    r = ref.solve(np.array([0.0, 0.0, 0.3]), np.array([0.8, 0.2]), path, sd, RES, ORIGIN, peds)
+    assert r.ok and "rolled out" not in r.status
+    cfg = MpcConfig(max_pedestrians=4, max_iter=2)
+    mpc = MpcController(cfg)
+    warm = np.zeros(mpc._nw)
+    warm[mpc._ix_state] = r.states
+    warm[mpc._ix_state[:, 2]] += 0.5
+    warm[mpc._ix_ctrl] = r.controls
+    mpc._warm = warm
+    pose, vel = r.states[1, :3], r.states[1, 3:]
+    out = mpc.solve(pose, vel, path, sd, RES, ORIGIN, peds)
+    assert out.ok, out.status
+    assert "rolled out" in out.status
+    x0 = np.concatenate([pose, vel])
+    assert mpc._dynamics_ok(x0, out.states, out.controls)
+    assert np.max(np.abs(out.states - mpc._rollout(x0, out.controls))) < 1e-12
+    assert np.all(np.abs(out.controls[:, 0]) <= cfg.max_accel_mps2 + 1e-4)
+    assert np.all(out.states[:, 3] <= cfg.max_speed_mps + 1e-4)
+    assert out.min_curb_distance_m >= cfg.curb_margin_m - cfg.constraint_tol_m
