@@ -12,6 +12,12 @@ the same router see our nodes and topics and exchange messages with us:
 Receiving never raises on bad input: a sample without a valid attachment, a payload that does not
 decode, or a sample of another type on the same topic is counted per kind, logged once per kind,
 and skipped. Sensor streams queue in a ring (latest wins); commands in a FIFO.
+
+Latency: samples are checked and decoded in Zenoh's callback, with no thread hand-off (a
+callback subscriber gets the message on that thread; a queue subscriber's ``recv`` wakes on it).
+Payloads of ``BusConfig.shm_threshold_bytes`` (64 KiB) or more are published through Zenoh shared
+memory when the session has it enabled, so a subscriber on the same host maps the bytes rather
+than reading them through a socket; without it, or for a remote peer, the same bytes go as usual.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ __all__ = [
     "Client",
     "GraphEntity",
     "Publisher",
+    "PublisherWatch",
     "Service",
     "ServiceError",
     "Subscriber",
@@ -59,6 +66,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 ATTACHMENT = struct.Struct("<qqB16s")
+ATTACHMENT_SIZE = ATTACHMENT.size
+_unpack_attachment = ATTACHMENT.unpack
 ADMIN_SPACE = "@ros2_lv"
 DEFAULT_ZENOH_CONFIG = CONFIG_DIR / "zenoh.json5"
 
@@ -72,6 +81,12 @@ class BusConfig(Section):
     mode: str | None = Field(None, pattern="^(peer|client|router)$")
     domain_id: int = Field(0, ge=0, le=232)
     namespace: str = ""
+    # Payloads of at least shm_threshold_bytes are published through Zenoh shared memory when
+    # the session has it enabled (transport/shared_memory/enabled): one copy into the pool,
+    # none through the socket. Peers without it (another host, no shm) get the bytes as usual.
+    shm: bool = True
+    shm_threshold_bytes: int = Field(64 * 1024, ge=0)
+    shm_pool_bytes: int = Field(32 * 1024 * 1024, gt=0)
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -222,8 +237,74 @@ class _BadInput:
 # Entities
 
 
+def publisher_options(qos: msgs.QoS) -> dict[str, Any]:
+    """The zenoh publisher options of a topic's QoS (also the bench's raw baseline).
+
+    Reliable topics wait for the link rather than lose samples; best-effort ones drop. Sensor
+    streams (ring QoS) are ``express``: sent at once, not held back for batching.
+    """
+    reliable = qos.reliability is msgs.Reliability.RELIABLE
+    return {
+        "congestion_control": zenoh.CongestionControl.BLOCK
+        if reliable
+        else zenoh.CongestionControl.DROP,
+        "express": qos.ring,
+    }
+
+
+class _ShmPool:
+    """One bus's Zenoh shared-memory pool for large payloads, created on first use.
+
+    A payload is copied once into a pool buffer and published as that buffer: a subscriber on
+    the same host maps it instead of reading it through the socket. Whenever shared memory
+    cannot serve (no ``zenoh.shm`` in the wheel, a failed pool, a full pool, a payload larger
+    than the pool) ``copy_in`` returns None and the caller publishes the bytes as usual.
+    """
+
+    def __init__(self, pool_bytes: int) -> None:
+        self.pool_bytes = pool_bytes
+        self.used = 0  # samples published from the pool
+        self.fallbacks = 0  # large samples that went the normal way
+        self._provider: Any = None
+        self._policy: Any = None
+        self._broken = False
+        self._lock = threading.Lock()
+
+    def _open(self) -> bool:
+        with self._lock:
+            if self._provider is None and not self._broken:
+                try:
+                    import zenoh.shm as zshm
+
+                    self._provider = zshm.ShmProvider.default_backend(self.pool_bytes)
+                    # collect buffers the subscribers have released, then defragment, then fail
+                    self._policy = zshm.GarbageCollect(zshm.JustAlloc(), zshm.Defragment())
+                except Exception as exc:
+                    self._broken = True
+                    log.info("no zenoh shared memory (%s); large payloads use the socket", exc)
+            return self._provider is not None
+
+    def copy_in(self, payload: bytes | bytearray) -> Any:
+        """A ``zenoh.shm.ZShmMut`` holding ``payload``, or None when shared memory cannot."""
+        if (self._provider is None and not self._open()) or len(payload) > self.pool_bytes:
+            self.fallbacks += 1
+            return None
+        try:
+            buf = self._provider.alloc(len(payload), self._policy)
+        except zenoh.ZError:
+            self.fallbacks += 1  # pool full: subscribers still hold its buffers
+            return None
+        buf[:] = payload
+        self.used += 1
+        return buf
+
+
 class Publisher:
-    """Publishes one registry topic. ``publish`` serialises once and hands the bytes to Zenoh."""
+    """Publishes one registry topic. ``publish`` serialises once and hands the bytes to Zenoh.
+
+    Payloads of at least ``BusConfig.shm_threshold_bytes`` go through the bus's shared-memory
+    pool when it has one (see ``_ShmPool``); the wire bytes are the same either way.
+    """
 
     def __init__(self, bus: Bus, spec: msgs.TopicSpec, entity_id: int) -> None:
         self.spec = spec
@@ -231,15 +312,10 @@ class Publisher:
         self.key = data_key(bus.domain_id, spec.name, spec.type, self.type_hash)
         self.gid = secrets.token_bytes(16)
         self._seq = itertools.count(1)
-        reliable = spec.qos.reliability is msgs.Reliability.RELIABLE
-        self._pub = bus.session.declare_publisher(
-            self.key,
-            # reliable topics wait for the link rather than lose samples; best effort drops
-            congestion_control=zenoh.CongestionControl.BLOCK
-            if reliable
-            else zenoh.CongestionControl.DROP,
-            express=spec.qos.ring,
-        )
+        self.options = publisher_options(spec.qos)
+        self._pub = bus.session.declare_publisher(self.key, **self.options)
+        self._shm = bus.shm
+        self._shm_min = bus.cfg.shm_threshold_bytes
         self.token_key = bus.entity_token(entity_id, "MP", spec)
         self._token = bus.session.liveliness().declare_token(self.token_key)
         self.count = 0
@@ -250,10 +326,18 @@ class Publisher:
         self.publish_raw(payload, source_ts_ns)
 
     def publish_loan(self, loan: msgs.Loan, source_ts_ns: int | None = None) -> None:
-        """Publish a message serialised in place (``msgs.loan_*``): no copy on our side."""
+        """Publish a message serialised in place (``msgs.loan_*``): no copy on our side.
+
+        With shared memory the buffer is copied once into the pool (zenoh-python's pool buffers
+        cannot be written through numpy, so the loan cannot live there); without, Zenoh copies
+        it into its own send buffers.
+        """
         if loan.typename != self.spec.type:
             raise TypeError(f"{self.spec.name} carries {self.spec.type}, not {loan.typename}")
-        self.publish_raw(loan.buffer, source_ts_ns)
+        if self._fault is not None or source_ts_ns is None:
+            self.publish_raw(loan.buffer, source_ts_ns)
+        else:
+            self._put(loan.buffer, source_ts_ns)
 
     def publish_raw(self, payload: bytes | bytearray, source_ts_ns: int | None = None) -> None:
         """Publish already-serialised CDR bytes (replay, benchmarks, fault injection)."""
@@ -263,7 +347,14 @@ class Publisher:
         self._put(payload, ts)
 
     def _put(self, payload: bytes | bytearray, ts: int) -> None:
-        self._pub.put(payload, attachment=attachment(next(self._seq), ts, self.gid))
+        att = ATTACHMENT.pack(next(self._seq), ts, 16, self.gid)
+        if self._shm is not None and len(payload) >= self._shm_min:
+            buf = self._shm.copy_in(payload)
+            if buf is not None:
+                self._pub.put(buf, attachment=att)
+                self.count += 1
+                return
+        self._pub.put(payload, attachment=att)
         self.count += 1
 
     def close(self) -> None:
@@ -302,6 +393,8 @@ class Subscriber:
         self.type_hash = msgs.ros_type_hash(spec.type)
         self.key = data_key(bus.domain_id, spec.name, spec.type, self.type_hash)
         self._dds_type = dds_type_name(spec.type)
+        self._key_expr = zenoh.KeyExpr(self.key)
+        self._decode = msgs.decoder(spec.type)
         self.counters = Counters()
         self._bad = _BadInput(self.counters, f"{bus.node_name} {spec.name}")
         self._callback = callback
@@ -318,40 +411,58 @@ class Subscriber:
         self._token = bus.session.liveliness().declare_token(self.token_key)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        # The hot path, run on Zenoh's thread for every sample: one key comparison, one
+        # attachment read, one decode, the delivery inline. It runs with cold caches (a sample
+        # every 10-100 ms), where each Python call and lookup costs microseconds.
         try:
-            self._handle(sample)
+            if sample.key_expr != self._key_expr and not self._is_ours(str(sample.key_expr)):
+                return
+            self.counters.received += 1
+            att = sample.attachment
+            raw_att = att.to_bytes() if att is not None else None
+            if raw_att is None or len(raw_att) != ATTACHMENT_SIZE:
+                self._bad_attachment(raw_att)
+                return
+            seq, ts, n, gid = _unpack_attachment(raw_att)
+            if n != 16:
+                self._bad_attachment(raw_att)
+                return
+            try:
+                message = self._decode(sample.payload.to_bytes())
+            except Exception as exc:
+                self._bad("undecodable", f"{type(exc).__name__}: {exc}")
+                return
+            now = time.time_ns()
+            item = Received(message, seq, ts, gid, now)
+            self.last_receive_ns = now
+            if self._callback is not None:
+                self.counters.delivered += 1
+                self._callback(item)
+            else:
+                self._enqueue(item)
         except Exception as exc:  # never let a callback kill Zenoh's thread
             self._bad("unexpected", f"{type(exc).__name__}: {exc}")
 
-    def _handle(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+    def _is_ours(self, key: str) -> bool:
+        """For a sample on another key of this topic's wildcard: count a wrong type."""
         type_part, hash_part = key.rsplit("/", 2)[-2:]
         if "::dds_::" not in type_part:
-            return  # another topic whose name merely extends ours
+            return False  # another topic whose name merely extends ours
+        if type_part == self._dds_type and hash_part == self.type_hash:
+            return True
         self.counters.received += 1
-        if type_part != self._dds_type or hash_part != self.type_hash:
-            self._bad("wrong-type", f"got {type_part}/{hash_part}")
-            return
+        self._bad("wrong-type", f"got {type_part}/{hash_part}")
+        return False
+
+    def _bad_attachment(self, raw: bytes | None) -> None:
         try:
-            seq, ts, gid = parse_attachment(
-                sample.attachment.to_bytes() if sample.attachment is not None else None
-            )
+            parse_attachment(raw)
+            detail = "malformed attachment"
         except ValueError as exc:
-            self._bad("no-attachment", str(exc))
-            return
-        raw = sample.payload.to_bytes()
-        try:
-            message = msgs.decode(raw, self.spec.type)
-        except Exception as exc:
-            self._bad("undecodable", f"{type(exc).__name__}: {exc}")
-            return
-        now = time.time_ns()
-        item = Received(message, seq, ts, gid, now)
-        self.last_receive_ns = now
-        if self._callback is not None:
-            self.counters.delivered += 1
-            self._callback(item)
-            return
+            detail = str(exc)
+        self._bad("no-attachment", detail)
+
+    def _enqueue(self, item: Received) -> None:
         with self._cond:
             if len(self._queue) >= self._depth:
                 self._queue.popleft()
@@ -491,7 +602,9 @@ class Bus:
         self.node_name = node_name
         self.domain_id = cfg.domain_id
         self.namespace = cfg.namespace
-        self.session = zenoh.open(zenoh_config(cfg))
+        conf = zenoh_config(cfg)
+        self.shm = _ShmPool(cfg.shm_pool_bytes) if cfg.shm and _shm_enabled(conf) else None
+        self.session = zenoh.open(conf)
         self.zid = str(self.session.zid())
         self._ids = itertools.count(0)
         self.node_id = next(self._ids)
@@ -553,6 +666,15 @@ class Bus:
         self.close()
 
 
+def _shm_enabled(conf: zenoh.Config) -> bool:
+    """Whether a session of ``conf`` exchanges shared memory (zenoh's default: yes)."""
+    try:
+        raw = conf.get_json("transport/shared_memory/enabled")
+    except zenoh.ZError:
+        return False
+    return bool(json.loads(raw)) if raw else False
+
+
 def _spec(spec: msgs.TopicSpec | str) -> msgs.TopicSpec:
     return msgs.topic(spec) if isinstance(spec, str) else spec
 
@@ -599,3 +721,53 @@ def graph(bus: Bus, domain_id: int | None = None, timeout_s: float = 1.0) -> lis
             if ent is not None:
                 out.append(ent)
     return out
+
+
+class PublisherWatch:
+    """The live publishers of one topic, from their liveliness tokens.
+
+    A process that dies (even by ``kill -9``) loses its session, and the router drops its tokens
+    at once; a subscriber learns that here in milliseconds, long before its input goes stale.
+    ``on_change(alive)`` runs on the session's thread with the new count. ``lost`` is true once
+    a publisher was seen and none is left. Closed with its bus.
+    """
+
+    def __init__(
+        self, bus: Bus, topic: str, on_change: Callable[[int], None] | None = None
+    ) -> None:
+        self.topic = topic
+        self._keys: set[str] = set()
+        self._lock = threading.Lock()
+        self._on_change = on_change
+        self.seen = False
+        self.losses = 0
+        key = f"{ADMIN_SPACE}/{bus.domain_id}/*/*/*/MP/*/*/*/{_mangle(topic)}/**"
+        self._sub = bus.session.liveliness().declare_subscriber(key, self._on_token, history=True)
+        bus._add(self)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            before = len(self._keys)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._keys.add(key)
+                self.seen = True
+            else:
+                self._keys.discard(key)
+            alive = len(self._keys)
+            if before and not alive:
+                self.losses += 1
+        if alive != before and self._on_change is not None:
+            self._on_change(alive)
+
+    @property
+    def alive(self) -> int:
+        return len(self._keys)
+
+    @property
+    def lost(self) -> bool:
+        return self.seen and not self._keys
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()

@@ -11,7 +11,9 @@ array (serialisation is the one copy), and an incoming one is decoded as a view 
 from __future__ import annotations
 
 import math
+import operator
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
@@ -94,26 +96,81 @@ def ros_type_hash(typename: str) -> str:
 # Types whose bulk is one uint8[] ``data`` field followed only by ``suffix_fields``: for them
 # the bulk is copied exactly once, straight into the output, with no zero-filled staging buffer.
 _BLOB_TYPES = {"sensor_msgs/msg/Image": (), "sensor_msgs/msg/PointCloud2": ("is_dense",)}
-_BLOB_MIN_BYTES = 64 * 1024
+# Serialised layouts (everything but the stamp and the bulk) of recent blob messages: a stream
+# repeats its frame, sizes and fields, so a send costs a key, two small copies and the bulk.
+_LAYOUTS: dict[tuple, tuple[bytes, bytes]] = {}
+_LAYOUTS_MAX = 64
 
 
 def encode(message: Any, typename: str) -> memoryview:
     """CDR bytes with the 4-byte encapsulation header, as ROS 2 puts them on the wire."""
-    if typename in _BLOB_TYPES and getattr(message, "data", b"").__len__() >= _BLOB_MIN_BYTES:
+    if typename in _BLOB_TYPES and hasattr(message, "data"):
         return _encode_blob(message, typename)
     return TYPESTORE.serialize_cdr(message, typename)
 
 
+def _layout_key(message: Any, typename: str) -> tuple:
+    """What the serialised bytes other than stamp and bulk depend on.
+
+    Integers go through ``operator.index``, so that a float where the type wants an integer
+    raises ``TypeError`` here (and then the generic serialiser's error) instead of matching an
+    integer's layout.
+    """
+    ix = operator.index
+    h = message.header
+    m = message
+    if typename == "sensor_msgs/msg/Image":
+        return (
+            typename,
+            h.frame_id,
+            ix(m.height),
+            ix(m.width),
+            m.encoding,
+            ix(m.is_bigendian),
+            ix(m.step),
+        )
+    fields = tuple((f.name, ix(f.offset), ix(f.datatype), ix(f.count)) for f in m.fields)
+    return (
+        typename,
+        h.frame_id,
+        ix(m.height),
+        ix(m.width),
+        fields,
+        m.is_bigendian,
+        ix(m.point_step),
+        ix(m.row_step),
+        m.is_dense,
+    )
+
+
+def _blob_layout(message: Any, typename: str) -> tuple[bytes, bytes]:
+    """(bytes before the data length, bytes after the data) of ``message``, stamp zeroed."""
+    try:
+        key: tuple | None = _layout_key(message, typename)
+        hit = _LAYOUTS.get(key)  # type: ignore[arg-type]
+    except TypeError:  # unusual field values: serialise them without remembering
+        key, hit = None, None
+    if hit is not None:
+        return hit
+    head = replace(message.header, stamp=Time(sec=0, nanosec=0))
+    empty = TYPESTORE.serialize_cdr(replace(message, header=head, data=_EMPTY_U8), typename)
+    split = len(empty) - len(_BLOB_TYPES[typename])  # suffix fields are single bytes (bool)
+    hit = (bytes(empty[: split - 4]), bytes(empty[split:]))
+    if key is not None:
+        if len(_LAYOUTS) >= _LAYOUTS_MAX:
+            _LAYOUTS.clear()
+        _LAYOUTS[key] = hit
+    return hit
+
+
 def _encode_blob(message: Any, typename: str) -> memoryview:
     data = np.ascontiguousarray(message.data, dtype=np.uint8).reshape(-1)
-    empty = TYPESTORE.serialize_cdr(replace(message, data=_EMPTY_U8), typename)
-    n_suffix = len(_BLOB_TYPES[typename])  # suffix fields are single bytes (bool)
-    split = len(empty) - n_suffix
-    out = bytearray(empty[: split - 4])  # everything before the data length
-    out += len(data).to_bytes(4, "little")
-    out += data.data  # the one copy of the bulk
-    out += empty[split:]
-    return memoryview(out).toreadonly()
+    stamp = message.header.stamp
+    stamp_bytes = _STAMP.pack(stamp.sec, stamp.nanosec)  # int32, uint32, checked as rosbags does
+    head, tail = _blob_layout(message, typename)
+    # one allocation, one copy of the bulk
+    parts = (head[:4], stamp_bytes, head[12:], _U32.pack(len(data)), data.data, tail)
+    return memoryview(bytearray().join(parts)).toreadonly()
 
 
 @dataclass
@@ -181,6 +238,153 @@ def decode(payload: bytes | memoryview, typename: str) -> Any:
     memoryview so that the decoder's slicing does not copy it.
     """
     return TYPESTORE.deserialize_cdr(memoryview(payload), typename)
+
+
+def decoder(typename: str) -> Callable[[bytes], Any]:
+    """The receive path's decoder of ``typename``: ``decoder(t)(payload) == decode(payload, t)``.
+
+    Image and PointCloud2 get a hand-written little-endian decoder (``_BlobDecoder``): a
+    subscriber runs it once per sample, right after the payload copy has flushed the CPU caches,
+    where the generic per-field code costs a hundred microseconds or more for a cloud. It
+    accepts only what the generic decoder accepts; anything else (big-endian, malformed,
+    truncated) goes to ``decode``, which returns the same message or raises its own error.
+    Each call returns a new decoder with its own layout memory (one per subscriber).
+    """
+    if typename in _FAST_DECODERS:
+        return _BlobDecoder(typename)
+    return lambda payload: decode(payload, typename)
+
+
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")  # header.stamp.sec, .nanosec
+_U32X2 = struct.Struct("<II")
+_U32X3 = struct.Struct("<III")
+_POINTFIELD_TAIL = struct.Struct("<IB")  # offset, datatype (count follows, aligned)
+_CDR_LE = b"\x00\x01"
+_META = 12  # where a header's frame_id starts: after encapsulation (4) and stamp (8)
+
+
+def _string(raw: bytes, pos: int) -> tuple[str, int]:
+    """The CDR string at ``pos`` (aligned), strict as rosbags is, and the offset after it."""
+    (n,) = _U32.unpack_from(raw, pos)
+    end = pos + 4 + n
+    if n < 1 or end > len(raw) or raw[end - 1] != 0:
+        raise ValueError("bad string")
+    return raw[pos + 4 : end - 1].decode(), end
+
+
+def _image_layout(raw: bytes) -> tuple[int, tuple]:
+    """An Image's fields from frame_id to the data length: (offset of the data, values)."""
+    frame, pos = _string(raw, _META)
+    pos = (pos + 3) & -4
+    height, width = _U32X2.unpack_from(raw, pos)
+    encoding, pos = _string(raw, pos + 8)
+    is_bigendian = raw[pos]
+    pos = (pos + 4) & -4
+    step, n = _U32X2.unpack_from(raw, pos)
+    return pos + 8, (frame, height, width, encoding, is_bigendian, step, n)
+
+
+def _image(values: tuple, stamp: Any, data: np.ndarray, raw: bytes, end: int) -> Any:
+    frame, height, width, encoding, is_bigendian, step, _n = values
+    if end + 3 < len(raw):  # rosbags allows up to 3 bytes of trailing padding
+        raise ValueError("size mismatch")
+    return Image(
+        header=Header(stamp=stamp, frame_id=frame),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=is_bigendian,
+        step=step,
+        data=data,
+    )
+
+
+def _cloud_layout(raw: bytes) -> tuple[int, tuple]:
+    """A PointCloud2's fields from frame_id to the data length: (offset of the data, values)."""
+    frame, pos = _string(raw, _META)
+    pos = (pos + 3) & -4
+    height, width, count = _U32X3.unpack_from(raw, pos)
+    pos += 12
+    if pos + count > len(raw):
+        raise ValueError("bad sequence length")
+    fields = []
+    for _ in range(count):
+        pos = (pos + 3) & -4
+        name, pos = _string(raw, pos)
+        pos = (pos + 3) & -4
+        offset, datatype = _POINTFIELD_TAIL.unpack_from(raw, pos)
+        pos = (pos + 8) & -4
+        (cnt,) = _U32.unpack_from(raw, pos)
+        pos += 4
+        fields.append(PointField(name=name, offset=offset, datatype=datatype, count=cnt))
+    is_bigendian = raw[pos] != 0
+    pos = (pos + 4) & -4
+    point_step, row_step, n = _U32X3.unpack_from(raw, pos)
+    return pos + 12, (frame, height, width, fields, is_bigendian, point_step, row_step, n)
+
+
+def _cloud(values: tuple, stamp: Any, data: np.ndarray, raw: bytes, end: int) -> Any:
+    frame, height, width, fields, is_bigendian, point_step, row_step, _n = values
+    is_dense = raw[end] != 0
+    if end + 1 + 3 < len(raw):
+        raise ValueError("size mismatch")
+    return PointCloud2(
+        header=Header(stamp=stamp, frame_id=frame),
+        height=height,
+        width=width,
+        fields=list(fields),
+        is_bigendian=is_bigendian,
+        point_step=point_step,
+        row_step=row_step,
+        data=data,
+        is_dense=is_dense,
+    )
+
+
+class _BlobDecoder:
+    """Decodes one blob type (Image, PointCloud2), remembering the last layout it parsed.
+
+    Consecutive messages of a stream differ only in the stamp and the bulk: everything from
+    ``frame_id`` to the data length (encoding, sizes, point fields) repeats byte for byte. When
+    it does, the parsed values are reused after one ``bytes.startswith`` check, and a message
+    costs a stamp read, a ``numpy.frombuffer`` view and the message objects. PointField objects
+    of a repeated layout are shared between messages (treat them as read-only).
+    """
+
+    def __init__(self, typename: str) -> None:
+        self.typename = typename
+        self._layout, self._build = _FAST_DECODERS[typename]
+        self._last: tuple[bytes, int, tuple] = (b"", 0, ())
+
+    def __call__(self, raw: bytes) -> Any:
+        try:
+            return self.fast(raw)
+        except Exception:  # not the common case: let the generic decoder decide
+            return decode(raw, self.typename)
+
+    def fast(self, raw: bytes) -> Any:
+        """The hand-written path alone; raises on anything it does not take."""
+        if raw[:2] != _CDR_LE:
+            raise ValueError("not little-endian CDR")
+        sec, nsec = _STAMP.unpack_from(raw, 4)
+        meta, start, values = self._last
+        if not meta or not raw.startswith(meta, _META):
+            start, values = self._layout(raw)
+            meta = raw[_META:start]
+            self._last = (meta, start, values)
+        n = values[-1]
+        end = start + n
+        if end > len(raw):
+            raise ValueError("bad sequence length")
+        data = np.frombuffer(raw, np.uint8, n, start)
+        return self._build(values, Time(sec=sec, nanosec=nsec), data, raw, end)
+
+
+_FAST_DECODERS: dict[str, tuple[Callable, Callable]] = {
+    "sensor_msgs/msg/Image": (_image_layout, _image),
+    "sensor_msgs/msg/PointCloud2": (_cloud_layout, _cloud),
+}
 
 
 # ---------------------------------------------------------------------------------------------
