@@ -561,6 +561,19 @@ def to_pointcloud2(points: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
     )
 
 
+_NATIVE_FIELDS = tuple((name, POINT_DTYPE.fields[name][1]) for name in POINT_DTYPE.names)
+
+
+def _has_native_layout(fields: Any, step: int, big_endian: bool) -> bool:
+    """Whether a cloud's fields are exactly ours, in order: the cheap check on the hot path."""
+    if big_endian or step != POINT_DTYPE.itemsize or len(fields) != len(_NATIVE_FIELDS):
+        return False
+    return all(
+        f.name == name and f.offset == offset and f.datatype == _FLOAT32 and f.count == 1
+        for f, (name, offset) in zip(fields, _NATIVE_FIELDS, strict=True)
+    )
+
+
 def from_pointcloud2(msg: Any) -> np.ndarray:
     """A structured view (no copy when the layout is ours) of a PointCloud2's points.
 
@@ -572,6 +585,8 @@ def from_pointcloud2(msg: Any) -> np.ndarray:
     data = np.asarray(msg.data, dtype=np.uint8)
     if n * step != data.size:
         raise ValueError(f"PointCloud2 data has {data.size} bytes, expected {n}x{step}")
+    if _has_native_layout(msg.fields, step, msg.is_bigendian):
+        return data.view(POINT_DTYPE)
     fields = {f.name: f for f in msg.fields}
     for name in ("x", "y", "z"):
         if name not in fields:
@@ -620,6 +635,9 @@ _ENCODINGS: dict[str, tuple[str, int]] = {
 }
 
 
+_ENCODING_DTYPES = {enc: (np.dtype(t), c) for enc, (t, c) in _ENCODINGS.items()}
+
+
 def to_image(array: np.ndarray, stamp_ns: int, frame_id: str, encoding: str) -> Any:
     """An Image whose data is a byte view of ``array`` (HxW or HxWxC, C-contiguous)."""
     if encoding not in _ENCODINGS:
@@ -642,20 +660,19 @@ def to_image(array: np.ndarray, stamp_ns: int, frame_id: str, encoding: str) -> 
 
 def from_image(msg: Any) -> np.ndarray:
     """A view of an Image's pixels, HxW or HxWxC; raises ``ValueError`` when inconsistent."""
-    if msg.encoding not in _ENCODINGS:
+    spec = _ENCODING_DTYPES.get(msg.encoding)
+    if spec is None:
         raise ValueError(f"unsupported image encoding '{msg.encoding}'")
-    dtype, channels = _ENCODINGS[msg.encoding]
-    itemsize = np.dtype(dtype).itemsize
+    dtype, channels = spec
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row_bytes = w * channels * dtype.itemsize
     data = np.asarray(msg.data, dtype=np.uint8)
-    if step < w * channels * itemsize or data.size != h * step:
+    if step < row_bytes or data.size != h * step:
         raise ValueError(f"image data has {data.size} bytes, expected {h} rows of {step}")
-    rows = data.reshape(h, step)[:, : w * channels * itemsize]
-    arr = (
-        np.ascontiguousarray(rows).view(np.dtype(dtype))
-        if step != w * channels * itemsize
-        else (rows.view(np.dtype(dtype)))
-    )
+    if step == row_bytes:
+        arr = data.view(dtype)
+    else:
+        arr = np.ascontiguousarray(data.reshape(h, step)[:, :row_bytes]).view(dtype)
     return arr.reshape((h, w, channels) if channels > 1 else (h, w))
 
 
