@@ -3,19 +3,23 @@
 Rows: the teacher, the distilled student, the trimmed student (Algorithm 1) and a student trained
 directly on labels (supervised reference). Columns: free-space IoU on held-out simulator worlds
 (``--sim-dir``, repeatable, pixels pooled) and on CamVid val (road + pavement, unlabelled
-ignored), on frames resized to ``--eval-size`` (default 160x120, the students' training and
-working resolution); parameters; GFLOPs (2 x multiply-accumulates) of the network at its
-working resolution for a 640x480 frame; latency p50 for a 640x480 and a 1280x720 *input frame*,
-with torch and with onnxruntime (CPU EP).
+ignored), at the frames' native resolution (640x480 sim, 480x360 CamVid), each student through
+its deployed onnxruntime path; parameters; GFLOPs (2 x multiply-accumulates) of the network at
+its 160x120 working size; latency p50 for a 640x480 and a 1280x720 *input frame*, with torch and
+with onnxruntime (CPU EP), and of the network alone.
 
-A student's latency is the whole path the perception node runs (``OnnxStudent.run``): uint8
-frame -> resize to ``--work-width`` (aspect kept) -> network -> softmax -> free-space map
-upsampled back to the frame size; the torch column runs the same path with the torch model.
-``--work-width 0`` runs the network on the full frame instead. The teacher runs on the full
-frame (torch only). Latencies are measured with the models taking turns in short blocks (a
-warm-up call, then ``--block`` timed calls) so that load from other processes affects every row
-alike while each model runs warm, as in the node; the load average is printed. The last lines
-compare trimmed vs distilled.
+End to end ("torch 640", "ort 640", ...) is the whole path the perception node runs
+(``OnnxStudent.run``): uint8 frame -> integer-stride subsampling to ``--work-width`` (stride 4 at
+640, 8 at 1280) -> the exported graph (cast + normalisation, network, class softmax at the head's
+resolution, free-space mass upsampled to the working size) -> free-space map repeated back to the
+frame size (nearest, integer strides); the torch columns run the same path with the torch
+module of the graph. "ort net" is the bare network (float (1, 3, 120, 160) in, logits out, as
+exported by ``onnx_bytes``), what trimming changes. The teacher runs on the full frame (torch
+only). Latencies are measured with the models taking turns in short blocks (a warm-up call,
+then ``--block`` timed calls) so that load from other processes affects every row alike while
+each model runs warm, as in the node; process CPU time is reported beside wall time, and the
+load average is printed. The last lines compare trimmed vs distilled, end to end and network
+alone, each ratio named by what it divides.
 
     .venv/bin/python bench/free_space.py --sim-dir DIR [--sim-dir DIR ...] [--threads 1] [--json]
 """
@@ -38,7 +42,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from perception.distill import (
     FrameSet,
-    evaluate_free_space,
     free_space_iou,
     load_camvid,
     load_sim_export,
@@ -46,17 +49,19 @@ from perception.distill import (
     to_tensor,
 )
 from perception.export import (
+    DeployGraph,
     OnnxRunnerConfig,
     OnnxStudent,
     export_onnx,
-    to_network_input,
-    upsample_bilinear,
+    onnx_bytes,
+    upsample_nearest,
 )
 from perception.student import (
-    FreeSpaceStudent,
+    frame_stride,
     free_space_probability,
     load_student,
     student_prompts,
+    subsample_frame,
 )
 from perception.trim import count_macs
 from stack.paths import MODELS_DIR
@@ -97,33 +102,29 @@ def _interleaved(
 
 
 def _torch_student_path(
-    model: FreeSpaceStudent, image: np.ndarray, work_width: int | None
+    graph: DeployGraph, image: np.ndarray, work_width: int | None
 ) -> np.ndarray:
-    """The node's path (resize, network, softmax, free map upsampled) with the torch model."""
+    """The node's path (subsample, graph, free map repeated to the frame) with torch."""
     h, w = image.shape[:2]
+    stride = frame_stride(w, work_width)
+    frame = torch.from_numpy(np.ascontiguousarray(subsample_frame(image, stride))[None])
     with torch.inference_mode():
-        logits = model(torch.from_numpy(to_network_input(image, work_width)))
-        free = free_space_probability(logits, model.free_indices).numpy()
-    return upsample_bilinear(free, h, w) if free.shape[1:] != (h, w) else free
+        free, _ = graph(frame)
+    return upsample_nearest(free[0].numpy(), stride, h, w)
 
 
-def _native_iou(
-    teacher: Callable[[torch.Tensor], torch.Tensor],
-    native: FrameSet | list[FrameSet],
-    small: FrameSet,
-    free: list[int],
-) -> float:
-    """Free-space IoU of a model run on native frames, its output resized to ``small``'s size."""
-    parts = native if isinstance(native, list) else [native]
-    h, w = small.images.shape[1:3]
-    probs = []
-    for part in parts:
-        for i in range(0, len(part), 2):
-            with torch.inference_mode():
-                logits = teacher(to_tensor(part.images[i : i + 2]))
-            probs.append(free_space_probability(logits, free).numpy())
-    prob = upsample_bilinear(np.concatenate(probs), h, w) if probs else np.zeros((0, h, w))
-    return free_space_iou(prob > 0.5, small.free, small.valid)
+def _iou(predict: Callable[[np.ndarray], np.ndarray], frames: FrameSet, batch: int = 1) -> float:
+    """Pooled free-space IoU of ``predict`` (uint8 (B, H, W, 3) -> probability (B, H, W))."""
+    probs = [predict(frames.images[i : i + batch]) for i in range(0, len(frames), batch)]
+    return free_space_iou(np.concatenate(probs) > 0.5, frames.free, frames.valid)
+
+
+def _teacher_free(teacher: Callable[[torch.Tensor], torch.Tensor], free: list[int]):
+    def fn(images: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return free_space_probability(teacher(to_tensor(images)), free).numpy()
+
+    return fn
 
 
 def _load() -> str:
@@ -136,14 +137,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--teacher", type=Path, default=None, help="default: MODELS_DIR/teacher.pt")
     p.add_argument("--sim-dir", type=Path, action="append", default=[], help="held-out export")
     p.add_argument("--camvid-limit", type=int, default=None)
-    p.add_argument(
-        "--eval-size",
-        type=int,
-        nargs=2,
-        default=(160, 120),
-        metavar=("W", "H"),
-        help="IoU resolution (the students' training resolution); 0 0 = native",
-    )
     p.add_argument("--work-width", type=int, default=160, help="students' width; 0 = frame's")
     p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
     p.add_argument("--repeats", type=int, default=100, help="onnxruntime repetitions")
@@ -158,8 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     load_start = _load()
 
     teacher = None
-    students: dict[str, FreeSpaceStudent] = {}
+    graphs: dict[str, DeployGraph] = {}
     onnx: dict[str, OnnxStudent] = {}
+    nets: dict[str, object] = {}
     info: dict[str, dict] = {}
     teacher_path = args.teacher or args.models_dir / "teacher.pt"
     if teacher_path.exists():
@@ -168,15 +162,21 @@ def main(argv: list[str] | None = None) -> int:
         teacher = load_teacher(teacher_path, prompts)
         t, _ = vlm.load_teacher(teacher_path)
         info["teacher"] = {"params": sum(p.numel() for p in t.parameters()), "gflops": None}
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = args.threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    net_hw = (round(480 * (ww or 640) / 640), ww or 640)
     for kind in STUDENTS:
         ckpt = args.models_dir / f"student_{kind}.pt"
         if not ckpt.exists():
             print(f"# {ckpt} not found: row skipped", file=sys.stderr)
             continue
         model, _ = load_student(ckpt)
-        students[kind] = model
-        net_w = ww or 640
-        macs, params = count_macs(model, round(480 * net_w / 640), net_w)
+        graphs[kind] = DeployGraph(model).eval()
+        macs, params = count_macs(model, *net_hw)
         info[kind] = {"params": params, "gflops": 2 * macs / 1e9}
         onnx_path = ckpt.with_suffix(".onnx")
         if not onnx_path.exists():
@@ -188,39 +188,39 @@ def main(argv: list[str] | None = None) -> int:
                 work_width_px=ww,
             )
         )
+        nets[kind] = ort.InferenceSession(
+            onnx_bytes(model, *net_hw), so, providers=["CPUExecutionProvider"]
+        )
 
-    size = tuple(args.eval_size) if all(args.eval_size) else None
-    val = load_camvid("val", size, limit=args.camvid_limit)
+    # IoU at native resolution: students through their deployed onnxruntime path
+    val = load_camvid("val", None, limit=args.camvid_limit)
     sim: FrameSet | None = None
     if args.sim_dir:
-        parts = [load_sim_export(d, size) for d in args.sim_dir]
+        parts = [load_sim_export(d, None) for d in args.sim_dir]
         sim = FrameSet(
             images=np.concatenate([f.images for f in parts]),
             free=np.concatenate([f.free for f in parts]),
             valid=np.concatenate([f.valid for f in parts]),
         )
-    if teacher is not None:  # the teacher sees native frames (it resizes to its own width)
-        val_n = load_camvid("val", None, limit=args.camvid_limit)
-        info["teacher"]["iou_camvid"] = _native_iou(teacher, val_n, val, free)
-        info["teacher"]["iou_sim"] = None
-        if sim is not None:
-            sim_n = [load_sim_export(d, None) for d in args.sim_dir]
-            info["teacher"]["iou_sim"] = _native_iou(teacher, sim_n, sim, free)
-    for name, fn in tqdm(students.items(), desc="IoU", file=sys.stderr, leave=False):
-        info[name]["iou_camvid"] = evaluate_free_space(fn, val, free, batch_size=2)
-        info[name]["iou_sim"] = (
-            evaluate_free_space(fn, sim, free, batch_size=2) if sim is not None else None
-        )
+    evals: dict[str, Callable[[np.ndarray], np.ndarray]] = {}
+    if teacher is not None:
+        evals["teacher"] = _teacher_free(teacher, free)
+    for kind, r in onnx.items():
+        evals[kind] = lambda imgs, r=r: np.stack([r.run(im)[0] for im in imgs])
+    for name, fn in tqdm(evals.items(), desc="IoU", file=sys.stderr, leave=False):
+        bs = 2 if name == "teacher" else 1
+        info[name]["iou_camvid"] = _iou(fn, val, bs)
+        info[name]["iou_sim"] = _iou(fn, sim, bs) if sim is not None else None
 
     rng = np.random.default_rng(0)
     for h, w in SIZES:
         img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
         fns: dict[str, Callable[[], object]] = {}
         if teacher is not None and not args.no_teacher_latency:
-            x = torch.from_numpy(to_network_input(img, None))
+            x = to_tensor(img[None])
             fns["teacher"] = lambda x=x: teacher(x)
-        for n, m in students.items():
-            fns[n] = lambda m=m, img=img: _torch_student_path(m, img, ww)
+        for n, g in graphs.items():
+            fns[n] = lambda g=g, img=img: _torch_student_path(g, img, ww)
         res = _interleaved(fns, args.torch_repeats, f"torch {w}x{h}", block=min(5, args.block))
         for n, (p50, p99, c50) in res.items():
             info[n][f"torch_{w}x{h}_ms_p50"] = p50
@@ -232,13 +232,13 @@ def main(argv: list[str] | None = None) -> int:
             info[n][f"ort_{w}x{h}_ms_p50"] = p50
             info[n][f"ort_{w}x{h}_ms_p99"] = p99
             info[n][f"ort_{w}x{h}_cpu_ms_p50"] = c50
-    # the network alone at its working size (what trimming changes), for reference
-    net_hw = (round(480 * (ww or 640) / 640), ww or 640)
+    # the bare network at its working size (float input, logits out): what trimming changes
     xn = rng.random((1, 3, *net_hw), dtype=np.float32)
-    fns = {n: (lambda r=r: r.logits(xn)) for n, r in onnx.items()}
+    fns = {n: (lambda s=s: s.run(None, {"image": xn})) for n, s in nets.items()}
     res = _interleaved(fns, args.repeats, "onnxruntime network only", block=args.block)
-    for n, (p50, _, c50) in res.items():
+    for n, (p50, p99, c50) in res.items():
         info[n]["ort_net_ms_p50"] = p50
+        info[n]["ort_net_ms_p99"] = p99
         info[n]["ort_net_cpu_ms_p50"] = c50
     load_end = _load()
 
@@ -251,22 +251,23 @@ def main(argv: list[str] | None = None) -> int:
         f"{load_start} at start, {load_end} at end; 2-core shared CPU"
     )
     print(
-        f"  IoU on frames at {val.images.shape[2]}x{val.images.shape[1]}: CamVid val {len(val)}"
-        f" frames, sim {len(sim) if sim is not None else 0} frames"
-        f" ({', '.join(d.name for d in args.sim_dir) or 'no sim export given: n/a'})"
+        f"  IoU at native resolution: CamVid val {len(val)} frames (480x360), sim"
+        f" {len(sim) if sim is not None else 0} frames (640x480;"
+        f" {', '.join(d.name for d in args.sim_dir) or 'no sim export given: n/a'});"
+        f" students through onnxruntime run()"
     )
     print(
-        f"  latency p50 per input frame (ms): students = resize to {work} + network + softmax +"
-        f" free map upsampled to the frame;\n  teacher = full frame (also for its IoU);"
-        f" torch p50 of {args.torch_repeats}, onnxruntime p50 of {args.repeats} runs,\n  models"
-        f" taking turns in blocks of {args.block} (torch {min(5, args.block)}) after a warm-up"
-        f" call;\n  'ort 640 cpu' = process CPU time of the same calls;"
-        f" GFLOPs of the network at {work}; 'ort net' = network alone at {work}"
+        f"  latency p50 (ms). End to end, per input frame: students = stride subsampling to"
+        f" {work} + graph (cast/normalise,\n  network, softmax, free mass) + free map repeated"
+        f" to the frame; teacher = full frame. 'ort net' = bare network at {work}\n  (float in,"
+        f" logits out). torch p50 of {args.torch_repeats}, onnxruntime p50 of {args.repeats}"
+        f" runs, models taking turns in blocks of\n  {args.block} (torch {min(5, args.block)})"
+        f" after a warm-up call; 'cpu' = process CPU time of the same calls; GFLOPs at {work}"
     )
     head = (
         f"{'model':<11}{'IoU sim':>8}{'IoU CamVid':>11}{'params M':>9}{'GFLOPs':>8}"
         f"{'torch 640':>10}{'torch 1280':>11}{'ort 640':>9}{'ort 1280':>9}{'ort net':>8}"
-        f"{'ort FPS 640':>12}{'ort 640 cpu':>12}"
+        f"{'FPS 640':>8}{'cpu 640':>8}{'cpu net':>8}"
     )
     print(head)
     print("-" * len(head))
@@ -280,8 +281,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{f(r.get('torch_1280x720_ms_p50'), '.1f'):>11}"
             f"{f(ort640, '.2f'):>9}{f(r.get('ort_1280x720_ms_p50'), '.2f'):>9}"
             f"{f(r.get('ort_net_ms_p50'), '.2f'):>8}"
-            f"{f(1000 / ort640 if ort640 else None, '.1f'):>12}"
-            f"{f(r.get('ort_640x480_cpu_ms_p50'), '.2f'):>12}"
+            f"{f(1000 / ort640 if ort640 else None, '.1f'):>8}"
+            f"{f(r.get('ort_640x480_cpu_ms_p50'), '.2f'):>8}"
+            f"{f(r.get('ort_net_cpu_ms_p50'), '.2f'):>8}"
         )
     summary: dict[str, object] = {
         "threads": args.threads,
@@ -297,20 +299,26 @@ def main(argv: list[str] | None = None) -> int:
             summary[f"{n}_{k}"] = v
     if "distilled" in info and "trimmed" in info:
         d, t = info["distilled"], info["trimmed"]
-        print("\ntrimmed vs distilled (same input, same runtime, same run):")
-        for key in ("torch_640x480", "torch_1280x720", "ort_640x480", "ort_1280x720", "ort_net"):
+        print("\ntrimmed vs distilled (same input, same runtime, same run; p50 wall / p50 wall):")
+        for key, what in (
+            ("ort_640x480", "end to end, onnxruntime, 640x480 frame  <- the target's ratio"),
+            ("ort_1280x720", "end to end, onnxruntime, 1280x720 frame"),
+            ("torch_640x480", "end to end, torch, 640x480 frame"),
+            ("torch_1280x720", "end to end, torch, 1280x720 frame"),
+            ("ort_net", f"network alone, onnxruntime, {work}"),
+        ):
             ratio = d[f"{key}_ms_p50"] / t[f"{key}_ms_p50"]
             summary[f"latency_ratio_{key}"] = ratio
-            print(f"  latency ratio {key:<15} {ratio:6.2f}x  (target >= 7.5x)")
-        for key in ("ort_640x480", "ort_net"):
+            print(f"  latency ratio {ratio:6.2f}x  {what}  (target >= 7.5x)")
+        for key, what in (("ort_640x480", "end to end, 640x480"), ("ort_net", "network alone")):
             ratio = d[f"{key}_cpu_ms_p50"] / t[f"{key}_cpu_ms_p50"]
             summary[f"cpu_time_ratio_{key}"] = ratio
-            print(f"  CPU-time ratio {key:<14} {ratio:6.2f}x  (process CPU time, same calls)")
+            print(f"  CPU-time ratio {ratio:5.2f}x  onnxruntime, {what} (process CPU time)")
         for key in ("iou_camvid", "iou_sim"):
             if d.get(key) is not None:
                 loss = (d[key] - t[key]) / d[key]
                 summary[f"relative_{key}_loss"] = loss
-                print(f"  relative {key} loss    {100 * loss:6.2f}%  (target <= 5%)")
+                print(f"  relative {key} loss {100 * loss:6.2f}%  (target <= 5%)")
         summary["flops_ratio"] = d["gflops"] / t["gflops"]
         fps = 1000 / t["ort_640x480_ms_p50"]
         summary["trimmed_ort_640x480_fps"] = fps

@@ -40,10 +40,12 @@ from perception.student import (
     FreeSpaceStudent,
     StudentConfig,
     build_student,
+    frame_stride,
     free_space_probability,
     load_student,
     save_student,
     student_prompts,
+    subsample_frame,
 )
 from stack.config import Section
 from stack.paths import MODELS_DIR, data_root
@@ -127,6 +129,11 @@ class DistillConfig(Section):
     #: already shrunk training frame (faster, but blurrier: CamVid val free-space IoU of the
     #: shipped teacher 0.83 instead of 0.88 on 30 frames).
     teacher_input: Literal["native", "train"] = "native"
+    #: How the student's frames are brought to the training size: "stride" subsamples the
+    #: native frame by an integer stride (``perception.student.subsample_frame``: what the
+    #: deployed runner does, because it costs ~0.1 ms against ~1.8 ms for an antialiased
+    #: resize at 640x480); "bilinear" is a PIL bilinear resize (the students before v3).
+    input_resize: Literal["stride", "bilinear"] = "stride"
 
 
 @dataclass
@@ -216,18 +223,40 @@ def evaluate_free_space(
 # ----------------------------------------------------------------------------- data
 
 
-def _load_rgb(path: Path, size_wh: tuple[int, int] | None) -> np.ndarray:
+Resample = Literal["stride", "bilinear"]
+
+
+def _stride_to(arr: np.ndarray, size_wh: tuple[int, int], path: Path) -> np.ndarray:
+    """Subsample ``arr`` (H, W, ...) by the integer stride that gives exactly ``size_wh``."""
+    out = subsample_frame(arr, frame_stride(arr.shape[1], size_wh[0]))
+    if (out.shape[1], out.shape[0]) != tuple(size_wh):
+        raise ValueError(
+            f"{path}: {arr.shape[1]}x{arr.shape[0]} has no integer stride to "
+            f"{size_wh[0]}x{size_wh[1]}; use resample='bilinear'"
+        )
+    return np.ascontiguousarray(out)
+
+
+def _load_rgb(
+    path: Path, size_wh: tuple[int, int] | None, resample: Resample = "bilinear"
+) -> np.ndarray:
     img = Image.open(path).convert("RGB")
-    if size_wh is not None and img.size != size_wh:
-        img = img.resize(size_wh, Image.BILINEAR)
-    return np.asarray(img, dtype=np.uint8)
+    if size_wh is None or img.size == tuple(size_wh):
+        return np.asarray(img, dtype=np.uint8)
+    if resample == "stride":
+        return _stride_to(np.asarray(img, dtype=np.uint8), size_wh, path)
+    return np.asarray(img.resize(size_wh, Image.BILINEAR), dtype=np.uint8)
 
 
-def _load_ids(path: Path, size_wh: tuple[int, int] | None) -> np.ndarray:
+def _load_ids(
+    path: Path, size_wh: tuple[int, int] | None, resample: Resample = "bilinear"
+) -> np.ndarray:
     img = Image.open(path)
-    if size_wh is not None and img.size != size_wh:
-        img = img.resize(size_wh, Image.NEAREST)
-    return np.asarray(img).astype(np.int64)
+    if size_wh is None or img.size == tuple(size_wh):
+        return np.asarray(img).astype(np.int64)
+    if resample == "stride":  # the label of the very pixel the image sample was taken from
+        return _stride_to(np.asarray(img), size_wh, path).astype(np.int64)
+    return np.asarray(img.resize(size_wh, Image.NEAREST)).astype(np.int64)
 
 
 def camvid_to_prompt_labels(labels: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
@@ -251,17 +280,19 @@ def load_camvid(
     prompts: Sequence[str] | None = None,
     limit: int | None = None,
     root: Path | None = None,
+    resample: Resample = "bilinear",
 ) -> FrameSet:
-    """CamVid frames of ``split`` (train/val) resized to ``size_wh`` (None = native 480x360).
+    """CamVid frames of ``split`` (train/val) at ``size_wh`` (None = native 480x360).
 
-    Free-space truth is road + pavement; unlabelled pixels are invalid.
+    ``resample``: "bilinear" (PIL resize; labels nearest) or "stride" (integer subsampling,
+    labels at the same pixels). Free-space truth is road + pavement; unlabelled is invalid.
     """
     base = (root or data_root()) / "camvid" / split
     paths = sorted((base / "images").glob("*.jpg"))[:limit]
     if not paths:
         raise FileNotFoundError(f"no CamVid images under {base / 'images'}")
-    images = np.stack([_load_rgb(p, size_wh) for p in paths])
-    ids = np.stack([_load_ids(base / "labels" / f"{p.stem}.png", size_wh) for p in paths])
+    images = np.stack([_load_rgb(p, size_wh, resample) for p in paths])
+    ids = np.stack([_load_ids(base / "labels" / f"{p.stem}.png", size_wh, resample) for p in paths])
     return FrameSet(
         images=images,
         free=np.isin(ids, CAMVID_FREE_IDS),
@@ -302,8 +333,11 @@ def load_sim_export(
     size_wh: tuple[int, int] | None,
     limit: int | None = None,
     prompts: Sequence[str] | None = None,
+    resample: Resample = "bilinear",
 ) -> FrameSet:
     """A simulator export (layout agreed in the team): frames and free-space truth.
+
+    ``resample`` as in :func:`load_camvid`.
 
     Free pixels are those whose semantic class has ``free_space`` true in classes.json; class 0
     (unlabelled) is invalid. With ``prompts``, prompt-class labels are filled too
@@ -315,8 +349,8 @@ def load_sim_export(
     names = _sim_frame_names(root)[:limit]
     if not names:
         raise FileNotFoundError(f"no frames under {root / 'images'}")
-    images = np.stack([_load_rgb(root / "images" / f"{n}.png", size_wh) for n in names])
-    ids = np.stack([_load_ids(root / "semantic" / f"{n}.png", size_wh) for n in names])
+    images = np.stack([_load_rgb(root / "images" / f"{n}.png", size_wh, resample) for n in names])
+    ids = np.stack([_load_ids(root / "semantic" / f"{n}.png", size_wh, resample) for n in names])
     return FrameSet(
         images=images,
         free=np.isin(ids, free_ids),
@@ -439,9 +473,10 @@ def gather_unlabelled(
     """Unlabelled training frames: every sim export given plus the CamVid train images."""
     size = (cfg.train_width_px, cfg.train_height_px)
     parts = []
+    r = cfg.input_resize
     for d in sim_dirs:
-        parts.append(load_sim_export(d, size).images)
-    parts.append(load_camvid("train", size, limit=camvid_limit).images)
+        parts.append(load_sim_export(d, size, resample=r).images)
+    parts.append(load_camvid("train", size, limit=camvid_limit, resample=r).images)
     return FrameSet(images=np.concatenate(parts))
 
 
@@ -458,6 +493,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=DistillConfig().lr)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--input-resize",
+        choices=("stride", "bilinear"),
+        default=DistillConfig().input_resize,
+        help="how frames are brought to the training size (see DistillConfig.input_resize)",
+    )
     p.add_argument(
         "--targets-cache",
         type=Path,
@@ -513,7 +554,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    cfg = DistillConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        input_resize=args.input_resize,
+    )
     prompts, free = student_prompts()
     if args.init is not None:
         model, _ = load_student(args.init)
@@ -531,8 +578,11 @@ def main(argv: list[str] | None = None) -> int:
         losses = train_student(model, frames.images, cfg, teacher_probs=probs, progress=True)
         default_out = MODELS_DIR / "student_distilled.pt"
     else:
-        parts = [load_sim_export(d, size, prompts=prompts) for d in args.sim_dir]
-        parts.append(load_camvid("train", size, prompts=prompts, limit=args.camvid_limit))
+        r = cfg.input_resize
+        parts = [load_sim_export(d, size, prompts=prompts, resample=r) for d in args.sim_dir]
+        parts.append(
+            load_camvid("train", size, prompts=prompts, limit=args.camvid_limit, resample=r)
+        )
         frames = FrameSet(
             images=np.concatenate([f.images for f in parts]),
             labels=np.concatenate([f.labels for f in parts]),
@@ -541,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
         losses = train_student(model, frames.images, cfg, labels=frames.labels, progress=True)
         default_out = MODELS_DIR / "student_supervised.pt"
     train_s = time.perf_counter() - t0 - t_targets
-    val = load_camvid("val", size)
+    val = load_camvid("val", size, resample=cfg.input_resize)
     iou = evaluate_free_space(model, val, model.free_indices)
     meta: dict[str, Any] = {
         "kind": args.mode,
@@ -565,37 +615,50 @@ def main(argv: list[str] | None = None) -> int:
 def eval_main(argv: list[str] | None = None) -> int:
     """``curbside perception eval --model distilled|trimmed|supervised``: free-space IoU.
 
-    Evaluates a shipped student on CamVid val (and on sim exports given with ``--sim-dir``,
-    pixels pooled) with frames resized to ``--eval-size`` (default 160x120, the students'
-    training and working resolution; ``0 0`` = native); prints one JSON line.
+    Evaluates a shipped student the way it is deployed: its ONNX graph through
+    ``perception.export.OnnxStudent.run`` (integer-stride subsampling to ``--work-width``,
+    free-space map repeated back), on CamVid val and on the sim exports given with
+    ``--sim-dir`` (pixels pooled), at the frames' native resolution, as ``bench/free_space.py``
+    does; prints one JSON line.
     """
+    from perception.export import OnnxRunnerConfig, OnnxStudent
+
     p = argparse.ArgumentParser(prog="curbside perception eval")
     p.add_argument("--model", choices=("distilled", "trimmed", "supervised"), default="trimmed")
-    p.add_argument("--checkpoint", type=Path, default=None, help="overrides --model")
+    p.add_argument("--onnx", type=Path, default=None, help="an exported student; overrides --model")
     p.add_argument("--sim-dir", type=Path, action="append", default=[])
-    p.add_argument("--eval-size", type=int, nargs=2, default=(160, 120), metavar=("W", "H"))
+    p.add_argument("--work-width", type=int, default=160, help="0 = the frame's own width")
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    ckpt = args.checkpoint or MODELS_DIR / f"student_{args.model}.pt"
-    if not ckpt.exists():
-        log.error("%s not found", ckpt)
+    path = args.onnx or MODELS_DIR / f"student_{args.model}.onnx"
+    if not path.exists():
+        log.error("%s not found", path)
         return 2
-    model, _ = load_student(ckpt)
-    size = tuple(args.eval_size) if all(args.eval_size) else None
-    result: dict[str, Any] = {"checkpoint": str(ckpt), "eval_size": size}
-    val = load_camvid("val", size, limit=args.limit)
-    result["camvid_val_iou"] = evaluate_free_space(model, val, model.free_indices, 2)
+    runner = OnnxStudent(
+        OnnxRunnerConfig(
+            model_path=str(path),
+            intra_op_threads=args.threads,
+            work_width_px=args.work_width or None,
+        )
+    )
+
+    def iou(frames: FrameSet) -> float:
+        pred = np.stack([runner.run(img)[0] for img in frames.images])
+        return free_space_iou(pred > 0.5, frames.free, frames.valid)
+
+    result: dict[str, Any] = {"onnx": str(path), "work_width_px": args.work_width or None}
+    val = load_camvid("val", None, limit=args.limit)
+    result["camvid_val_iou"] = iou(val)
     result["camvid_val_frames"] = len(val)
     if args.sim_dir:
-        parts = [load_sim_export(d, size, limit=args.limit) for d in args.sim_dir]
+        parts = [load_sim_export(d, None, limit=args.limit) for d in args.sim_dir]
         sim = FrameSet(
             images=np.concatenate([f.images for f in parts]),
             free=np.concatenate([f.free for f in parts]),
             valid=np.concatenate([f.valid for f in parts]),
         )
-        result["sim_iou"] = evaluate_free_space(model, sim, model.free_indices, 2)
+        result["sim_iou"] = iou(sim)
         result["sim_frames"] = len(sim)
     print(json.dumps(result))
     return 0

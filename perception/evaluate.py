@@ -205,8 +205,23 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+#: ``--model`` values that name a free-space student rather than a teacher.
+STUDENT_MODELS = ("distilled", "trimmed", "supervised")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; returns the exit status."""
+    """CLI entry point; returns the exit status.
+
+    ``--model distilled|trimmed|supervised`` evaluates a shipped free-space student instead
+    (``perception.distill.eval_main``: its deployed ONNX path, CamVid val and ``--sim-dir``).
+    """
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--model", default="teacher")
+    known, _ = pre.parse_known_args(argv)
+    if known.model in STUDENT_MODELS:
+        from perception.distill import eval_main
+
+        return eval_main(argv)
     p = argparse.ArgumentParser(prog="curbside perception eval", description=__doc__)
     p.add_argument("--data", required=True, help="CamVid-layout folder or simulator export")
     p.add_argument("--model", default="teacher", help="model name in data/models/ or a path")

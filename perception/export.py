@@ -1,10 +1,22 @@
 """ONNX export of the free-space students and the onnxruntime runner the perception node uses.
 
-The exported graph takes ``image`` (B, 3, H, W) float RGB in [0, 1], with B, H and W dynamic,
-and returns ``logits`` (B, C, H, W). :class:`OnnxStudent` wraps an onnxruntime session on the
-CPU execution provider: ``run(rgb_uint8 HxWx3)`` -> (free-space probability HxW float32, class
-probabilities CxHxW float32). The class list and free indices travel in the ONNX metadata, so
-the runner needs no other file.
+The exported graph is the deployed path, not just the network. It takes ``frame``: uint8 RGB
+(B, h, w, 3), HWC as a camera delivers it, already subsampled to the working size by an integer
+stride (``perception.student.subsample_frame``: a strided view, ~0.1 ms at 640x480). The graph
+casts and normalises it (one multiply-add), runs the network up to its head, takes the class
+softmax at the head's resolution and returns ``free`` (B, h, w), the free-space mass upsampled
+to the working size, and ``probs`` (B, C, h/4, w/4), the class probabilities at the head's
+resolution (:class:`DeployGraph`); B, h and w are dynamic. The class list, free indices and
+training size travel in the ONNX metadata, so the runner needs no other file.
+
+Why: at 640x480 an antialiased resize of the frame (PIL, 1.8 ms) and a bilinear upsampling of
+the output (0.5 ms) cost more than the whole trimmed network, which capped the
+trimmed/distilled latency ratio end to end at 4.6x. The students are therefore trained on
+stride-subsampled frames (``DistillConfig.input_resize``), and :class:`OnnxStudent` brings the
+free-space map to the frame size by repeating each value over its stride x stride block
+(nearest by integer strides, ~0.2 ms), or leaves it at the working size with its stride
+(:meth:`OnnxStudent.run_lowres`) for a consumer that indexes it directly. Graphs exported
+before (float ``image`` in, ``logits`` out) still run, through their old numpy path.
 """
 
 from __future__ import annotations
@@ -18,22 +30,33 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from pydantic import Field
+from torch import nn
 
-from perception.student import FreeSpaceStudent, load_student
+from perception.student import (
+    MEAN_RGB,
+    STD_RGB,
+    FreeSpaceStudent,
+    frame_stride,
+    load_student,
+    subsample_frame,
+)
 from stack.config import Section
 from stack.paths import MODELS_DIR
 
 __all__ = [
+    "DeployGraph",
     "ExportCheck",
+    "LowResFreeSpace",
     "OnnxRunnerConfig",
     "OnnxStudent",
     "export_onnx",
     "main",
     "onnx_bytes",
     "onnx_latency_ms",
-    "to_network_input",
     "upsample_bilinear",
+    "upsample_nearest",
     "verify_onnx",
 ]
 
@@ -48,55 +71,118 @@ class OnnxRunnerConfig(Section):
     model_path: str = str(MODELS_DIR / "student_trimmed.onnx")
     intra_op_threads: int = Field(2, ge=1)
     inter_op_threads: int = Field(1, ge=1)
-    #: Resize frames to this width (aspect kept, PIL bilinear as in training) before the
-    #: network, and the free-space map back, in ``run``. The shipped students were trained at
-    #: 160x120, so the perception node uses 160 for a 640x480 camera. None = frame's own size.
+    #: Subsample frames by the integer stride round(W / work_width_px) before the network
+    #: (``perception.student.frame_stride``), and repeat the output back over each
+    #: stride x stride block in ``run``. The shipped students were trained at 160x120 on frames
+    #: subsampled this way, so the perception node uses 160 (stride 4 for a 640x480 camera).
+    #: None = the frame's own size (stride 1).
     work_width_px: int | None = Field(None, ge=16)
-    #: Upsample the class probabilities returned by ``run`` to the frame size too (8 channels:
-    #: several ms at 640x480); by default they stay at the network's resolution and only the
-    #: free-space map is upsampled.
+    #: Repeat the class probabilities returned by ``run`` up to the frame size too; by default
+    #: they stay at the network's resolution and only the free-space map is brought back.
     full_res_class_probs: bool = False
 
 
 @dataclass(frozen=True)
 class ExportCheck:
-    """Agreement of the ONNX model with torch on one input."""
+    """Agreement of the ONNX graph with torch (:class:`DeployGraph`) on random frames."""
 
-    max_abs_logit_diff: float
+    max_abs_free_diff: float
     max_abs_prob_diff: float
     argmax_agreement: float
 
 
+@dataclass(frozen=True)
+class LowResFreeSpace:
+    """The student's output at its working resolution.
+
+    Frame pixel (row r, column c) maps to ``free[r // stride, c // stride]`` (clipped to the
+    array): each value stands for the stride x stride block it was sampled at the centre of.
+    ``probs`` are at the head's resolution, ``probs_stride`` frame pixels per value.
+    """
+
+    free: np.ndarray  # (h, w) float32 probability of free space
+    probs: np.ndarray  # (C, h', w') float32 class probabilities
+    stride: int
+    probs_stride: int
+    frame_hw: tuple[int, int]
+
+
+class DeployGraph(nn.Module):
+    """What is exported: uint8 (B, h, w, 3) frame -> (free (B, h, w), probs (B, C, h/4, w/4)).
+
+    The cast and the normalisation are one multiply-add in the graph. The class softmax is
+    taken at the head's own resolution (stride 4 of the input for the plain backbone, before
+    ``FreeSpaceStudent.forward`` would upsample C channels of logits), written out as exp/sum
+    (onnxruntime's Softmax on the class axis of an NCHW tensor cost ~10x the rest of the
+    trimmed graph), and only the one-channel free-space mass is upsampled (bilinear) to
+    (h, w). That differs from softmax-after-upsampling only where classes change within a
+    head pixel; the benchmark's IoU is measured on this graph.
+    """
+
+    def __init__(self, model: FreeSpaceStudent) -> None:
+        super().__init__()
+        self.model = model
+        self.register_buffer(
+            "free_idx", torch.tensor(model.free_indices, dtype=torch.long), persistent=False
+        )
+        std = torch.tensor(STD_RGB).view(1, 3, 1, 1)
+        self.register_buffer("scale", 1.0 / (255.0 * std), persistent=False)
+        self.register_buffer(
+            "shift", -torch.tensor(MEAN_RGB).view(1, 3, 1, 1) / std, persistent=False
+        )
+
+    def forward(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = frame.permute(0, 3, 1, 2).to(torch.float32) * self.scale + self.shift
+        logits = self.model.head_logits(x)
+        e = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+        total = e.sum(dim=1, keepdim=True)
+        probs = e / total
+        free = e.index_select(1, self.free_idx).sum(dim=1, keepdim=True) / total
+        free = F.interpolate(free, size=frame.shape[1:3], mode="bilinear", align_corners=False)
+        return free[:, 0], probs
+
+
+def _add_metadata(proto: object, model: FreeSpaceStudent, train_wh: tuple[int, int]) -> None:
+    for key, value in (
+        ("classes", json.dumps(model.classes)),
+        ("free_indices", json.dumps(model.free_indices)),
+        ("train_size_wh", json.dumps(list(train_wh))),
+        ("input", "uint8 RGB (B,h,w,3), frame subsampled by an integer stride"),
+    ):
+        entry = proto.metadata_props.add()  # type: ignore[attr-defined]
+        entry.key, entry.value = key, value
+
+
 def export_onnx(
-    model: FreeSpaceStudent, path: str | Path, height_px: int = 480, width_px: int = 640
+    model: FreeSpaceStudent, path: str | Path, height_px: int = 120, width_px: int = 160
 ) -> Path:
-    """Export ``model`` to ``path`` (opset 17, dynamic batch/H/W, classes in the metadata)."""
+    """Export the deployed path of ``model`` (:class:`DeployGraph`) to ``path``.
+
+    Opset 17, dynamic batch/h/w, classes, free indices and the training size (``width_px`` x
+    ``height_px``, also the size of the example frame) in the metadata.
+    """
     import onnx
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    model = model.eval()
-    example = torch.rand(1, 3, height_px, width_px)
+    graph = DeployGraph(model.eval()).eval()
+    example = torch.randint(0, 256, (1, height_px, width_px, 3), dtype=torch.uint8)
     torch.onnx.export(
-        model,
+        graph,
         (example,),
         str(path),
         opset_version=OPSET,
-        input_names=["image"],
-        output_names=["logits"],
+        input_names=["frame"],
+        output_names=["free", "probs"],
         dynamic_axes={
-            "image": {0: "batch", 2: "height", 3: "width"},
-            "logits": {0: "batch", 2: "height", 3: "width"},
+            "frame": {0: "batch", 1: "height", 2: "width"},
+            "free": {0: "batch", 1: "height", 2: "width"},
+            "probs": {0: "batch", 2: "head_height", 3: "head_width"},
         },
         dynamo=False,
     )
     proto = onnx.load(str(path))
-    for key, value in (
-        ("classes", json.dumps(model.classes)),
-        ("free_indices", json.dumps(model.free_indices)),
-    ):
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
+    _add_metadata(proto, model, (width_px, height_px))
     onnx.checker.check_model(proto)
     onnx.save(proto, str(path))
     return path
@@ -123,24 +209,77 @@ class OnnxStudent:
         meta = self.session.get_modelmeta().custom_metadata_map
         self.classes: list[str] = json.loads(meta.get("classes", "[]"))
         self.free_indices: list[int] = json.loads(meta.get("free_indices", "[0, 1]"))
+        self.input_name = self.session.get_inputs()[0].name
+        #: True for graphs of :func:`export_onnx` (uint8 frame in, free and probs out); False
+        #: for the older network-only graphs (float ``image`` in, ``logits`` out).
+        self.takes_frame = self.input_name == "frame"
+
+    def outputs(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """uint8 (B, h, w, 3) frames at the working size -> (free (B, h, w), probs).
+
+        ``probs`` is (B, C, h', w') at the head's resolution (older graphs: at (h, w)).
+        """
+        frames = np.ascontiguousarray(frames, dtype=np.uint8)
+        if self.takes_frame:
+            free, probs = self.session.run(["free", "probs"], {"frame": frames})
+            return free, probs
+        x = np.multiply(frames.transpose(0, 3, 1, 2), np.float32(1.0 / 255.0), dtype=np.float32)
+        probs = _softmax(self.logits(x), axis=1)
+        return probs[:, self.free_indices].sum(axis=1), probs
 
     def logits(self, images: np.ndarray) -> np.ndarray:
-        """(B, 3, H, W) float32 in [0, 1] -> (B, C, H, W) logits."""
-        return self.session.run(["logits"], {"image": np.ascontiguousarray(images, np.float32)})[0]
+        """Older network-only graphs: (B, 3, H, W) float32 in [0, 1] -> (B, C, H, W) logits."""
+        if self.takes_frame:
+            raise ValueError(f"{self.path}: a frame graph; use outputs() or run()")
+        x = np.ascontiguousarray(images, np.float32)
+        return self.session.run(["logits"], {self.input_name: x})[0]
 
-    def run(self, image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """uint8 (H, W, 3) RGB -> (free-space probability (H, W), class probabilities).
+    def run_lowres(self, image_rgb: np.ndarray) -> LowResFreeSpace:
+        """uint8 (H, W, 3) RGB -> the free-space map at the working size, with its stride.
 
-        The frame is resized to ``work_width_px`` (if set), the network runs, the class
-        softmax is taken at the network's resolution and the free-space mass is upsampled
-        (bilinear) to (H, W). Class probabilities are (C, h, w) at the network's resolution,
-        or (C, H, W) with ``full_res_class_probs``. This whole path is what the benchmark
-        times as "640x480 input".
+        The frame is subsampled by the integer stride for ``work_width_px`` (one strided
+        copy, ~0.03 ms at 640x480) and the graph does everything else.
         """
         if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
             raise ValueError(f"expected an HxWx3 image, got shape {image_rgb.shape}")
         h, w = image_rgb.shape[:2]
-        x = to_network_input(image_rgb, self.cfg.work_width_px)
+        stride = frame_stride(w, self.cfg.work_width_px)
+        small = _subsampled_copy(image_rgb, stride)
+        free, probs = self.outputs(small[None])
+        head = max(1, round(small.shape[0] / probs.shape[2]))
+        return LowResFreeSpace(free[0], probs[0], stride, stride * head, (h, w))
+
+    def run(self, image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """uint8 (H, W, 3) RGB -> (free-space probability (H, W) float32, class probabilities).
+
+        :meth:`run_lowres`, then each free-space value repeated over its stride x stride block
+        (:func:`upsample_nearest`). Class probabilities stay at the head's resolution, or are
+        repeated up to (C, H, W) with ``full_res_class_probs``. This whole path is what the
+        benchmark times as "640x480 input". Older network-only graphs run their old path
+        (PIL bilinear resize, softmax, bilinear upsampling), as they were trained.
+        """
+        if not self.takes_frame:
+            return self._run_legacy(image_rgb)
+        lo = self.run_lowres(image_rgb)
+        h, w = lo.frame_hw
+        free = upsample_nearest(lo.free, lo.stride, h, w)
+        probs = lo.probs
+        if self.cfg.full_res_class_probs:
+            probs = upsample_nearest(probs, lo.probs_stride, h, w)
+        return free, probs
+
+    def _run_legacy(self, image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+            raise ValueError(f"expected an HxWx3 image, got shape {image_rgb.shape}")
+        h, w = image_rgb.shape[:2]
+        img = image_rgb
+        ww = self.cfg.work_width_px
+        if ww is not None and ww != w:
+            from PIL import Image
+
+            wh = max(8, round(h * ww / w))
+            img = np.asarray(Image.fromarray(image_rgb).resize((ww, wh), Image.BILINEAR))
+        x = np.multiply(img.transpose(2, 0, 1)[None], np.float32(1.0 / 255.0), dtype=np.float32)
         probs = _softmax(self.logits(x)[0], axis=0)
         free = probs[self.free_indices].sum(axis=0)
         if free.shape != (h, w):
@@ -150,21 +289,35 @@ class OnnxStudent:
         return free.astype(np.float32, copy=False), probs.astype(np.float32, copy=False)
 
 
-def to_network_input(image_rgb: np.ndarray, work_width_px: int | None) -> np.ndarray:
-    """uint8 (H, W, 3) -> float32 (1, 3, h, w) in [0, 1], resized to ``work_width_px``.
+def _subsampled_copy(image_rgb: np.ndarray, stride: int) -> np.ndarray:
+    """Contiguous copy of ``subsample_frame(image_rgb, stride)`` for a uint8 (H, W, 3) frame.
 
-    PIL bilinear (antialiased when shrinking), the same resize the training frames went
-    through; None keeps the frame's size.
+    The copy is made with each pixel seen as one 3-byte item, which is 2.5x faster than
+    numpy's copy of a strided array whose innermost axis has 3 one-byte items.
     """
-    h, w = image_rgb.shape[:2]
-    img = image_rgb
-    if work_width_px is not None and work_width_px != w:
-        from PIL import Image
+    if stride > 1 and image_rgb.dtype == np.uint8 and image_rgb.flags.c_contiguous:
+        pixels = image_rgb.view(np.dtype("V3"))[..., 0]  # (H, W) of 3-byte items
+        small = np.ascontiguousarray(subsample_frame(pixels, stride))
+        return small.view(np.uint8).reshape(*small.shape, 3)
+    return np.ascontiguousarray(subsample_frame(image_rgb, stride))
 
-        wh = max(8, round(h * work_width_px / w))
-        img = np.asarray(Image.fromarray(image_rgb).resize((work_width_px, wh), Image.BILINEAR))
-    chw = np.ascontiguousarray(img.transpose(2, 0, 1))[None]  # contiguous: no copy in the runtime
-    return np.multiply(chw, np.float32(1.0 / 255.0), dtype=np.float32)
+
+def upsample_nearest(a: np.ndarray, stride: int, h: int, w: int) -> np.ndarray:
+    """(..., h0, w0) -> (..., h, w): each value repeated over its stride x stride block.
+
+    The inverse of :func:`perception.student.subsample_frame`: output pixel (r, c) takes
+    ``a[..., r // stride, c // stride]`` (clipped to the array where the blocks do not cover
+    (h, w)). Two ``np.repeat`` calls in the camera case (~0.07 ms for 160x120 -> 640x480).
+    """
+    h0, w0 = a.shape[-2:]
+    if (h0, w0) == (h, w):
+        return a
+    if h0 * stride >= h and w0 * stride >= w:  # np.repeat: 4x faster than a broadcast copy
+        out = np.repeat(np.repeat(a, stride, axis=-1), stride, axis=-2)
+        return out if out.shape[-2:] == (h, w) else np.ascontiguousarray(out[..., :h, :w])
+    rows = np.minimum(np.arange(h) // stride, h0 - 1)
+    cols = np.minimum(np.arange(w) // stride, w0 - 1)
+    return a[..., rows[:, None], cols[None, :]]
 
 
 def upsample_bilinear(chw: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -176,7 +329,8 @@ def upsample_bilinear(chw: np.ndarray, h: int, w: int) -> np.ndarray:
 
 
 def onnx_bytes(model: FreeSpaceStudent, height_px: int = 120, width_px: int = 160) -> bytes:
-    """The model as an in-memory ONNX graph (same settings as :func:`export_onnx`)."""
+    """The bare network as an in-memory ONNX graph: float ``image`` (B, 3, H, W) in [0, 1] in,
+    ``logits`` out (opset 17, dynamic sizes). What the network-only latencies time."""
     import io
 
     buf = io.BytesIO()
@@ -231,24 +385,24 @@ def onnx_latency_ms(
 def verify_onnx(
     model: FreeSpaceStudent,
     path: str | Path,
-    sizes: Sequence[tuple[int, int]] = ((480, 640), (240, 320)),
+    sizes: Sequence[tuple[int, int]] = ((120, 160), (90, 160), (60, 80)),
     seed: int = 0,
 ) -> ExportCheck:
-    """Compare onnxruntime and torch outputs on random frames of the given (H, W) sizes."""
+    """Compare onnxruntime and torch (:class:`DeployGraph`) on random uint8 (h, w) frames."""
     runner = OnnxStudent(path=path)
+    graph = DeployGraph(model.eval()).eval()
     rng = np.random.default_rng(seed)
-    d_logit = d_prob = 0.0
+    d_prob = d_free = 0.0
     agree = []
-    model = model.eval()
     for h, w in sizes:
-        x = rng.random((1, 3, h, w), dtype=np.float32)
+        frame = rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8)
         with torch.no_grad():
-            ref = model(torch.from_numpy(x)).numpy()
-        got = runner.logits(x)
-        d_logit = max(d_logit, float(np.abs(ref - got).max()))
-        d_prob = max(d_prob, float(np.abs(_softmax(ref, 1) - _softmax(got, 1)).max()))
-        agree.append(float((ref.argmax(1) == got.argmax(1)).mean()))
-    return ExportCheck(d_logit, d_prob, float(np.mean(agree)))
+            free, probs = (t.numpy() for t in graph(torch.from_numpy(frame)))
+        got_free, got_probs = runner.outputs(frame)
+        d_prob = max(d_prob, float(np.abs(probs - got_probs).max()))
+        d_free = max(d_free, float(np.abs(free - got_free).max()))
+        agree.append(float((probs.argmax(1) == got_probs.argmax(1)).mean()))
+    return ExportCheck(d_free, d_prob, float(np.mean(agree)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -264,8 +418,10 @@ def main(argv: list[str] | None = None) -> int:
         if not ckpt.exists():
             log.warning("%s: not found, skipped", ckpt)
             continue
-        model, _ = load_student(ckpt)
-        out = export_onnx(model, ckpt.with_suffix(".onnx"))
+        model, meta = load_student(ckpt)
+        cfg = meta.get("config") or meta.get("distill_config") or {}
+        h, w = int(cfg.get("train_height_px", 120)), int(cfg.get("train_width_px", 160))
+        out = export_onnx(model, ckpt.with_suffix(".onnx"), height_px=h, width_px=w)
         check = verify_onnx(model, out)
         print(json.dumps({"onnx": str(out), **check.__dict__}))
     return 0

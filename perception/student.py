@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 import torch_pruning as tp
@@ -36,16 +37,19 @@ __all__ = [
     "FreeSpaceStudent",
     "StudentConfig",
     "build_student",
+    "frame_stride",
     "free_space_probability",
     "load_student",
     "save_student",
     "student_prompts",
+    "subsample_frame",
 ]
 
 log = logging.getLogger(__name__)
 
-_MEAN = (0.485, 0.456, 0.406)
-_STD = (0.229, 0.224, 0.225)
+#: Input normalisation (ImageNet statistics), applied inside the network.
+MEAN_RGB = (0.485, 0.456, 0.406)
+STD_RGB = (0.229, 0.224, 0.225)
 CHECKPOINT_FORMAT = "curbside-student-v1"
 
 
@@ -54,6 +58,32 @@ def student_prompts() -> tuple[list[str], list[int]]:
     from perception.text import FREE_SPACE_INDICES, FREE_SPACE_PROMPTS
 
     return list(FREE_SPACE_PROMPTS), list(FREE_SPACE_INDICES)
+
+
+def frame_stride(width_px: int, work_width_px: int | None) -> int:
+    """Integer subsampling stride that brings a frame ``width_px`` wide to ~``work_width_px``.
+
+    The students see frames subsampled by an integer stride (every s-th pixel of every s-th
+    row), not resized: a strided view costs ~0.1 ms at 640x480, an antialiased resize ~1.8 ms,
+    which is more than the whole trimmed network. None (or a wider work width) gives 1.
+    """
+    if work_width_px is None or work_width_px >= width_px:
+        return 1
+    return max(1, round(width_px / work_width_px))
+
+
+def subsample_frame(image: np.ndarray, stride: int) -> np.ndarray:
+    """Every ``stride``-th pixel of an (H, W, ...) array, starting at ``stride // 2``.
+
+    The offset puts each sample at the centre of its stride x stride block, so that block
+    (rows ``i*s .. i*s+s-1``) is what the sample stands for when the output is upsampled back
+    by repetition. Returns a view (no copy); training frames, labels and the deployed runner
+    all go through this one function.
+    """
+    if stride <= 1:
+        return image
+    o = stride // 2
+    return image[o::stride, o::stride]
 
 
 class StudentConfig(Section):
@@ -154,20 +184,28 @@ class FreeSpaceStudent(nn.Module):
         self.fuse_mid = _cbr(d + c_mid, d)
         self.fuse_lo = _cbr(d + c_lo, d)
         self.head = nn.Conv2d(d, len(self.classes), 1)
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(MEAN_RGB).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(STD_RGB).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) RGB in [0, 1] -> (B, C, H, W) logits."""
-        size = x.shape[-2:]
-        x = (x - self.mean) / self.std
-        f_lo, f_mid, f_hi = self.encoder(x)
+    def head_logits(self, x_normalised: torch.Tensor) -> torch.Tensor:
+        """Normalised (B, 3, H, W) input -> (B, C, H/4, W/4) logits at the head's resolution.
+
+        (H/8 for ResNet-50.) ``forward`` upsamples these to the input size; the deployed graph
+        (``perception.export.DeployGraph``) takes the softmax here instead and upsamples only
+        the one-channel free-space mass, which costs far less than resizing C channels.
+        """
+        f_lo, f_mid, f_hi = self.encoder(x_normalised)
         y = self.reduce(f_hi)
         y = F.interpolate(y, size=f_mid.shape[-2:], mode="bilinear", align_corners=False)
         y = self.fuse_mid(torch.cat([y, f_mid], dim=1))
         y = F.interpolate(y, size=f_lo.shape[-2:], mode="bilinear", align_corners=False)
         y = self.fuse_lo(torch.cat([y, f_lo], dim=1))
-        y = self.head(y)
+        return self.head(y)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) RGB in [0, 1] -> (B, C, H, W) logits."""
+        size = x.shape[-2:]
+        y = self.head_logits((x - self.mean) / self.std)
         return F.interpolate(y, size=size, mode="bilinear", align_corners=False)
 
 

@@ -438,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = gather_unlabelled(dcfg, args.sim_dir, args.camvid_limit)
     probs = load_or_compute_targets(args, dcfg, frames, prompts)
     size = (dcfg.train_width_px, dcfg.train_height_px)
-    val: FrameSet = load_camvid("val", size, limit=args.eval_frames)
+    val: FrameSet = load_camvid("val", size, limit=args.eval_frames, resample=dcfg.input_resize)
     step_seed = [args.seed]
     n_bn = min(cfg.bn_recalibration_frames, len(frames))
 

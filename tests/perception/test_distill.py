@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -138,3 +139,39 @@ def test_camvid_loader_and_supervised_labels() -> None:
     assert set(np.unique(frames.labels)) <= set(range(-1, len(PROMPTS)))
     free_lab = np.isin(frames.labels, [0, 1])
     np.testing.assert_array_equal(free_lab, frames.free)
+
+
+def test_stride_loader_takes_the_native_pixels_and_their_labels(tmp_path) -> None:
+    from PIL import Image
+
+    from perception.distill import load_sim_export
+    from perception.student import subsample_frame
+
+    rng = np.random.default_rng(3)
+    root = tmp_path / "export"
+    (root / "images").mkdir(parents=True)
+    (root / "semantic").mkdir()
+    classes = [
+        {"id": 0, "name": "unlabelled"},
+        {"id": 1, "name": "sidewalk", "free_space": True},
+        {"id": 2, "name": "wall"},
+    ]
+    (root / "classes.json").write_text(json.dumps(classes))
+    img = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    ids = rng.integers(0, 3, (48, 64), dtype=np.uint8)
+    Image.fromarray(img).save(root / "images" / "000000.png")
+    Image.fromarray(ids).save(root / "semantic" / "000000.png")
+    got = load_sim_export(root, (16, 12), prompts=PROMPTS, resample="stride")
+    np.testing.assert_array_equal(got.images[0], subsample_frame(img, 4))
+    sub_ids = subsample_frame(ids, 4)
+    np.testing.assert_array_equal(got.free[0], sub_ids == 1)
+    np.testing.assert_array_equal(got.valid[0], sub_ids != 0)
+    assert got.labels[0][sub_ids == 2].tolist() == [PROMPTS.index("building")] * int(
+        (sub_ids == 2).sum()
+    )
+    # the bilinear loader gives a resized image of the same size, not the same pixels
+    bil = load_sim_export(root, (16, 12), resample="bilinear")
+    assert bil.images.shape == got.images.shape
+    assert not np.array_equal(bil.images, got.images)
+    with pytest.raises(ValueError, match="integer stride"):
+        load_sim_export(root, (20, 15), resample="stride")

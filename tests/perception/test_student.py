@@ -70,3 +70,33 @@ def test_checkpoint_round_trip_of_a_trimmed_model(tmp_path: Path) -> None:
     torch.save({"x": 1}, tmp_path / "bad.pt")
     with pytest.raises(ValueError):
         load_student(tmp_path / "bad.pt")
+
+
+def test_frame_stride_and_subsampling_hand_cases() -> None:
+    import numpy as np
+
+    from perception.student import frame_stride, subsample_frame
+
+    assert frame_stride(640, 160) == 4 and frame_stride(1280, 160) == 8
+    assert frame_stride(480, 160) == 3 and frame_stride(160, 160) == 1
+    assert frame_stride(100, None) == 1 and frame_stride(100, 400) == 1
+    img = np.arange(8 * 12).reshape(8, 12)
+    sub = subsample_frame(img, 4)
+    # every 4th pixel, starting at the centre (offset 2) of each 4x4 block
+    np.testing.assert_array_equal(sub, img[2::4, 2::4])
+    assert sub.shape == (2, 3) and sub[1, 2] == img[6, 10]
+    assert np.shares_memory(sub, img)  # a view, no copy
+    assert subsample_frame(img, 1) is img
+    assert subsample_frame(np.zeros((360, 480, 3)), 3).shape == (120, 160, 3)
+
+
+def test_forward_is_the_upsampled_head() -> None:
+    model = FreeSpaceStudent(["a", "b", "c"], StudentConfig(widths=(8, 8, 8, 8), decoder_width=8))
+    model.eval()
+    x = torch.rand(1, 3, 48, 64)
+    with torch.no_grad():
+        low = model.head_logits((x - model.mean) / model.std)
+        full = model(x)
+    assert low.shape == (1, 3, 12, 16)  # stride 4 of the input
+    up = torch.nn.functional.interpolate(low, size=(48, 64), mode="bilinear", align_corners=False)
+    torch.testing.assert_close(full, up)
