@@ -161,6 +161,7 @@ class SlamPipeline:
         self._poses: deque[np.ndarray] = deque(maxlen=self.cfg.max_trajectory)
         self._out_pim = None
         self._out_t = 0.0
+        self._out_cov = np.eye(6) * 1e-6
 
     def set_extrinsics(self, T_base_lidar: np.ndarray, T_base_imu: np.ndarray | None) -> None:
         """Mounting of the LiDAR and the IMU in base_link (e.g. from /tf_static), 4x4 each."""
@@ -172,7 +173,7 @@ class SlamPipeline:
         """A fresh IMU-rate propagator from the latest optimised state (None: not fused)."""
         if not self.graph.active:
             return None
-        return ImuRateOutput(self.graph, list(self._imu), self._covariance())
+        return ImuRateOutput(self.graph, self._samples_after(self.graph.t_s), self._covariance())
 
     # ------------------------------------------------------------------------ IMU
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
@@ -224,16 +225,40 @@ class SlamPipeline:
         if self.graph.active and t > self.graph.t_s:
             self._propagate_output(s)
 
+    def _samples_after(self, t: float) -> list[ImuSample]:
+        """Buffered samples later than ``t``, scanning from the newest (a few, not 5 s)."""
+        out = []
+        for x in reversed(self._imu):
+            if x.t_s <= t:
+                break
+            out.append(x)
+        out.reverse()
+        return out
+
+    def _seed_output(self) -> None:
+        """Start the IMU-rate propagation at the newest optimised state (scan time work).
+
+        Done once per scan, in the scan's thread, so that each later IMU sample costs one
+        preintegration step and ``latest_pose`` one prediction: the IMU-rate output never
+        re-integrates a backlog.
+        """
+        self._out_cov = _gtsam_to_ros_cov(self.graph.covariance)
+        if not self.graph.active:
+            self._out_pim = None
+            return
+        self._out_pim = self.graph.new_pim()
+        self._out_t = self.graph.t_s
+        later = self._samples_after(self._out_t)
+        if later:
+            self.graph.integrate(self._out_pim, later, self._out_t, later[-1].t_s)
+            self._out_t = later[-1].t_s
+
     def _propagate_output(self, s: ImuSample) -> None:
         if self._out_pim is None or self._out_t < self.graph.t_s:
-            self._out_pim = self.graph.new_pim()
-            self._out_t = self.graph.t_s
-            self.graph.integrate(
-                self._out_pim, [x for x in self._imu if x.t_s > self._out_t], self._out_t, s.t_s
-            )
+            self._seed_output()
         elif s.t_s > self._out_t:
             self._out_pim.integrateMeasurement(s.accel, s.gyro, s.t_s - self._out_t)
-        self._out_t = s.t_s
+            self._out_t = s.t_s
 
     def _imu_fresh(self, t: float) -> bool:
         return self._last_imu_t is not None and abs(t - self._last_imu_t) < self.cfg.imu_timeout_s
@@ -244,7 +269,7 @@ class SlamPipeline:
         if self.graph.active and self._out_pim is not None and self._out_t > self.graph.t_s:
             nav = self._out_pim.predict(self.graph.state, self.graph.bias)
             dt = self._out_t - self.graph.t_s
-            cov = _gtsam_to_ros_cov(self.graph.covariance) + np.eye(6) * (1e-4 * dt)
+            cov = self._out_cov + np.eye(6) * (1e-4 * dt)
             return round(self._out_t * NS), np.asarray(nav.pose().matrix()), cov
         return round(self.pose_t_s * NS), self.pose.copy(), self._covariance()
 
@@ -411,6 +436,10 @@ class SlamPipeline:
             self.counts["imu_gaps"] += 1
             self.reasons.append("IMU gap")
         if fused:
+            if self._last_imu_t is not None and self._last_imu_t < t_end - 1e-4:
+                # the IMU does not reach the scan end yet: its last sample is held over the
+                # rest (the slam node waits for coverage first; see SlamNode._hold_for_imu)
+                self.counts["imu_extrapolated_scans"] += 1
             nav_end = self.graph.predict(imu, t_end)
             X_last = self.graph.pose_matrix()
             X_end = np.asarray(nav_end.pose().matrix())
@@ -420,7 +449,9 @@ class SlamPipeline:
                     self.graph.predict(imu, max(t_start, self.graph.t_s)).pose().matrix()
                 )
                 motion = np.linalg.inv(X_start) @ X_end
-        reg = self.odometry.register(body, tt, dt, initial_guess=guess, scan_motion=motion)
+        reg = self.odometry.register(
+            body, tt, dt, initial_guess=guess, scan_motion=motion, predicted=fused
+        )
         if not reg.ok:
             self.counts["registrations_failed"] += 1
             self.reasons.append(f"registration refused: {reg.reason}")
@@ -464,7 +495,7 @@ class SlamPipeline:
             elif self.cfg.use_imu:
                 self.reasons.append("no IMU")
         self.pose_t_s = t_end
-        self._out_pim = None
+        self._seed_output()
         registered = transform_points(self.pose, reg.deskewed)
         self.map.maybe_add(self.pose, reg.deskewed)
         self._stamps.append(round(t_end * NS))

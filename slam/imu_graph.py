@@ -4,7 +4,12 @@ States per LiDAR keyframe k: pose X(k), velocity V(k), IMU bias B(k). Factors: a
 first state (attitude aligned to gravity from a static IMU window, or the pose handed in on a
 re-initialisation), a CombinedImuFactor between consecutive keyframes from preintegrated IMU,
 and a BetweenFactorPose3 from the ICP relative pose whose noise model is the registration's
-information matrix. An IncrementalFixedLagSmoother keeps the problem bounded.
+information matrix. ISAM2 solves it incrementally; every ``window_keyframes`` keyframes the
+graph is re-anchored (as LIO-SAM does): a new ISAM2 starts at the latest keyframe with priors on
+its pose, velocity and bias taken from their marginal covariances, so the problem stays bounded.
+Why not gtsam's IncrementalFixedLagSmoother: its marginalisation raised
+IndeterminantLinearSystem at the first marginalised velocity (measured: five graph restarts in
+three minutes of the aggressive-turns scenario, each one a LiDAR-only scan and a loose velocity).
 
 Between keyframes the fused pose is propagated at IMU rate from the latest optimised state with
 the same preintegration: that is the ``/odom`` output (microseconds per sample).
@@ -49,7 +54,12 @@ class ImuGraphConfig(Section):
     reinit_velocity_sigma_mps: float = Field(0.5, gt=0)
     prior_accel_bias_sigma_mps2: float = Field(0.1, gt=0)
     prior_gyro_bias_sigma_radps: float = Field(0.01, gt=0)
-    lag_s: float = Field(3.0, gt=0)
+    window_keyframes: int = Field(
+        50, ge=2, description="keyframes per ISAM2 epoch before it is re-anchored on marginals"
+    )
+    icp_huber_k: float = Field(
+        3.0, gt=0, description="Huber threshold (whitened sigmas) of the ICP between-factor"
+    )
     max_imu_gap_s: float = Field(0.05, gt=0, description="larger IMU gaps break the IMU chain")
     max_keyframe_interval_s: float = Field(1.0, gt=0)
     imu_to_base_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -109,7 +119,8 @@ class ImuGraph:
         self.state = gtsam.NavState()
         self.bias = gtsam.imuBias.ConstantBias()
         self.covariance = np.eye(6) * 1e-6
-        self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self._smoother: gtsam.ISAM2 | None = None
+        self._epoch_start = 0
 
     def set_body_p_sensor(self, T_base_imu: np.ndarray) -> None:
         """Place the IMU in base_link (4x4, base_link <- imu); applies to new preintegrations."""
@@ -177,36 +188,89 @@ class ImuGraph:
         self.bias = gtsam.imuBias.ConstantBias(ab, gb)
         P = gtsam.Pose3(np.asarray(pose, dtype=float))
         self.state = gtsam.NavState(P.rotation(), P.translation(), np.asarray(velocity, float))
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.05)
-        params.relinearizeSkip = 1
-        self._smoother = gtsam.IncrementalFixedLagSmoother(c.lag_s, params)
         self.k = 0
         self.t_s = float(t_s)
         vs = c.prior_velocity_sigma_mps if velocity_sigma_mps is None else velocity_sigma_mps
         rp, yw, ps = c.prior_roll_pitch_sigma_rad, c.prior_yaw_sigma_rad, c.prior_position_sigma_m
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(
-            gtsam.PriorFactorPose3(
-                X(0), P, gtsam.noiseModel.Diagonal.Sigmas(np.array([rp, rp, yw, ps, ps, ps]))
-            )
-        )
-        graph.add(
-            gtsam.PriorFactorVector(
-                V(0), self.state.velocity(), gtsam.noiseModel.Isotropic.Sigma(3, vs)
-            )
-        )
         bs = np.r_[[c.prior_accel_bias_sigma_mps2] * 3, [c.prior_gyro_bias_sigma_radps] * 3]
-        graph.add(
-            gtsam.PriorFactorConstantBias(B(0), self.bias, gtsam.noiseModel.Diagonal.Sigmas(bs))
+        self._anchor(
+            gtsam.noiseModel.Diagonal.Sigmas(np.array([rp, rp, yw, ps, ps, ps])),
+            gtsam.noiseModel.Isotropic.Sigma(3, vs),
+            gtsam.noiseModel.Diagonal.Sigmas(bs),
         )
-        values = gtsam.Values()
-        values.insert(X(0), P)
-        values.insert(V(0), self.state.velocity())
-        values.insert(B(0), self.bias)
-        self._smoother.update(graph, values, {X(0): t_s, V(0): t_s, B(0): t_s})
         self._read(0)
         self.active = True
+
+    def _new_isam(self) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.05)
+        params.relinearizeSkip = 1
+        params.setFactorization("QR")
+        self._smoother = gtsam.ISAM2(params)
+        self._epoch_start = self.k
+
+    def _state_values(self) -> gtsam.Values:
+        k, values = self.k, gtsam.Values()
+        values.insert(X(k), self.state.pose())
+        values.insert(V(k), self.state.velocity())
+        values.insert(B(k), self.bias)
+        return values
+
+    def _anchor(self, pose_noise, velocity_noise, bias_noise) -> None:
+        """A new ISAM2 holding only independent priors on the current state (keyframe ``k``)."""
+        self._new_isam()
+        k = self.k
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose3(X(k), self.state.pose(), pose_noise))
+        graph.add(gtsam.PriorFactorVector(V(k), self.state.velocity(), velocity_noise))
+        graph.add(gtsam.PriorFactorConstantBias(B(k), self.bias, bias_noise))
+        self._smoother.update(graph, self._state_values())
+
+    def _reanchor(self) -> None:
+        """Restart ISAM2 at keyframe ``k`` with the marginal of its state as prior (bounded).
+
+        The prior is the joint marginal information of pose, velocity and bias (a linear
+        factor at the current estimate), so their correlations survive the restart: with
+        independent per-variable priors the vertical drift of the fused pose doubled at each
+        re-anchoring (measured on the synthetic fusion test). ISAM2 factorises by QR: with
+        Cholesky these long IMU chains (condition number ~1e10, bias random walk against the
+        unobserved absolute pose) raised IndeterminantLinearSystem in updates and marginals.
+        Should the marginal still fail, the priors of a re-initialisation are used.
+        """
+        c, k = self.cfg, self.k
+        keys = [X(k), V(k), B(k)]
+        try:
+            jm = self._smoother.jointMarginalInformation(gtsam.KeyVector(keys))
+            blocks = [[np.asarray(jm.at(a, b), dtype=float) for b in keys] for a in keys]
+            L = np.block(blocks)
+            L = 0.5 * (L + L.T)
+            np.linalg.cholesky(L)  # positive definite, or LinAlgError
+            dims = (6, 3, 6)
+            o = np.cumsum((0, *dims))
+            G = [[L[o[i] : o[i + 1], o[j] : o[j + 1]] for j in range(3)] for i in range(3)]
+            z = [np.zeros((d, 1)) for d in dims]
+            hf = gtsam.HessianFactor(
+                keys[0], keys[1], keys[2],
+                G[0][0], G[0][1], G[0][2], z[0],
+                G[1][1], G[1][2], z[1],
+                G[2][2], z[2], 0.0,
+            )  # fmt: skip
+            values = self._state_values()
+            self._new_isam()
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(gtsam.LinearContainerFactor(hf, values))
+            self._smoother.update(graph, values)
+            return
+        except (RuntimeError, np.linalg.LinAlgError) as exc:
+            log.warning("IMU graph marginal failed (%s); re-anchored on default priors", exc)
+        ps = np.sqrt(max(float(np.max(np.diag(self.covariance)[3:])), 1e-6))
+        rs = np.sqrt(max(float(np.max(np.diag(self.covariance)[:3])), 1e-8))
+        bs = np.r_[[c.prior_accel_bias_sigma_mps2] * 3, [c.prior_gyro_bias_sigma_radps] * 3]
+        self._anchor(
+            gtsam.noiseModel.Diagonal.Sigmas(np.r_[[rs] * 3, [ps] * 3]),
+            gtsam.noiseModel.Isotropic.Sigma(3, c.reinit_velocity_sigma_mps),
+            gtsam.noiseModel.Diagonal.Sigmas(bs),
+        )
 
     def _read(self, k: int) -> None:
         est = self._smoother.calculateEstimate()
@@ -245,12 +309,13 @@ class ImuGraph:
         graph.add(gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), pim))
         if relative_pose is not None and information is not None:
             info = 0.5 * (information + information.T)
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.icp_huber_k),
+                gtsam.noiseModel.Gaussian.Information(info),
+            )
             graph.add(
                 gtsam.BetweenFactorPose3(
-                    X(i),
-                    X(j),
-                    gtsam.Pose3(np.asarray(relative_pose, dtype=float)),
-                    gtsam.noiseModel.Gaussian.Information(info),
+                    X(i), X(j), gtsam.Pose3(np.asarray(relative_pose, dtype=float)), noise
                 )
             )
         values = gtsam.Values()
@@ -258,9 +323,11 @@ class ImuGraph:
         values.insert(V(j), pred.velocity())
         values.insert(B(j), self.bias)
         try:
-            self._smoother.update(graph, values, {X(j): t_s, V(j): t_s, B(j): t_s})
+            self._smoother.update(graph, values)
             self.k, self.t_s = j, float(t_s)
             self._read(j)
+            if self.k - self._epoch_start >= self.cfg.window_keyframes:
+                self._reanchor()
         except RuntimeError as exc:
             log.warning("IMU graph optimisation failed (%s); the graph restarts", exc)
             self.active = False

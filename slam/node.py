@@ -9,6 +9,13 @@ LiDAR-only mode; the pose covariance comes from the pipeline and grows when degr
 per processed frame, empty when the frame was skipped: the simulator's lockstep waits for it)
 and ``/slam/map`` at ``map_rate_hz`` (the voxelised global map).
 
+A frame can arrive before the IMU samples covering its time span (separate topics, separate
+transport queues); processed at once, its IMU prediction and deskew would extrapolate the last
+sample. So the worker holds it until an IMU sample at or after its end stamp has arrived, for at
+most ``imu_hold_max_s``, then processes it anyway (``frames_held_for_imu``,
+``frames_imu_hold_timeout``). No hold when the IMU is off, has never been seen, or is stale (a
+dropped IMU must not delay every frame).
+
 Each LiDAR frame is registered in a worker thread; a newer frame replaces one still waiting
 (latest wins, counted as ``frames_dropped``), so the IMU handler stays a few microseconds of
 preintegration and ``/odom`` stays low-latency. Bad input (empty or NaN scans, IMU gaps, time
@@ -64,6 +71,12 @@ class SlamNodeConfig(Section):
     wait_tf_static: bool = Field(
         True, description="wait for base_link -> lidar/imu on /tf_static before using data"
     )
+    imu_hold_max_s: float = Field(
+        0.1,
+        ge=0,
+        description="a frame waits at most this long (wall time) for the IMU samples that "
+        "cover its end stamp; then it is processed anyway (counted frames_imu_hold_timeout)",
+    )
 
 
 def request_path(pid_file: str | Path) -> Path:
@@ -112,6 +125,8 @@ class SlamNode(Node):
         self._output: ImuRateOutput | None = None
         self._frame: tuple[int, np.ndarray, np.ndarray] | None = None
         self._frame_cond = threading.Condition()
+        self._imu_cond = threading.Condition()
+        self._last_imu_ns: int | None = None
         self.T_base_lidar: np.ndarray | None = None if cfg.wait_tf_static else np.eye(4)
         self.T_base_imu: np.ndarray | None = None if cfg.wait_tf_static else np.eye(4)
         self.counts = {
@@ -122,6 +137,8 @@ class SlamNode(Node):
             "frames_malformed": 0,
             "imu_waiting_tf": 0,
             "imu_malformed": 0,
+            "frames_held_for_imu": 0,
+            "frames_imu_hold_timeout": 0,
             "saves": 0,
         }
         self.scan_ms: list[float] = []
@@ -172,6 +189,10 @@ class SlamNode(Node):
         if out is not None and finite and out.add_imu(stamp / NS, acc, gyr, gap):
             self._publish_odom(*out.pose())
         self._pending_imu.append((stamp, acc, gyr))
+        if finite and (self._last_imu_ns is None or stamp > self._last_imu_ns):
+            with self._imu_cond:
+                self._last_imu_ns = stamp
+                self._imu_cond.notify_all()
         if self._plock.acquire(blocking=False):
             try:
                 self._drain_imu()
@@ -210,6 +231,35 @@ class SlamNode(Node):
             self._frame_cond.notify()
 
     # -- worker ------------------------------------------------------------------------------
+    def imu_covers(self, end_ns: int) -> bool | None:
+        """Whether the IMU received so far reaches ``end_ns``; None: do not wait for it.
+
+        None when the IMU is off, has never been seen, or its newest sample is older than
+        ``imu_timeout_s`` before ``end_ns`` (missing IMU: the core falls back to LiDAR only).
+        """
+        last = self._last_imu_ns
+        if not self.cfg.pipeline.use_imu or last is None:
+            return None
+        if end_ns - last > self.cfg.pipeline.imu_timeout_s * NS:
+            return None
+        return last >= end_ns
+
+    def _hold_for_imu(self, stamp: int, tt: np.ndarray) -> None:
+        """Block until the IMU covers the frame's end stamp, for at most ``imu_hold_max_s``."""
+        finite = tt[np.isfinite(tt)] if len(tt) else tt
+        end_ns = stamp + (round(float(finite.max()) * NS) if len(finite) else 0)
+        if self.imu_covers(end_ns) is not False:
+            return
+        self.counts["frames_held_for_imu"] += 1
+        deadline = time.monotonic() + self.cfg.imu_hold_max_s
+        with self._imu_cond:
+            while self.imu_covers(end_ns) is False and not self.stop_event.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.counts["frames_imu_hold_timeout"] += 1
+                    return
+                self._imu_cond.wait(timeout=left)
+
     def _work(self) -> None:
         while not self.stop_event.is_set():
             with self._frame_cond:
@@ -232,6 +282,7 @@ class SlamNode(Node):
         """Register one frame and publish what it gave."""
         if True:
             stamp, xyz, tt = frame
+            self._hold_for_imu(stamp, tt)
             t0 = time.perf_counter()
             with self._plock:
                 self._drain_imu()

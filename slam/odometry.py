@@ -76,6 +76,18 @@ class OdometryConfig(Section):
         1.0, gt=0, description="added to the information diagonal (1/sigma^2 of a 1 m, 1 rad prior)"
     )
     normal_neighbours: int = Field(8, ge=4)
+    predicted_point_to_point: bool = Field(
+        True,
+        description="run KISS-ICP's point-to-point step also when the guess is predicted (IMU); "
+        "False: only the coarse and fine point-to-plane steps, from the prediction",
+    )
+    predicted_min_threshold_m: float = Field(
+        0.25,
+        gt=0,
+        description="floor of the ICP threshold when the guess is predicted (IMU): KISS-ICP's "
+        "adaptive threshold ignores corrections under min_motion_th_m, so with a good IMU "
+        "guess it never leaves initial_threshold_m (6 m correspondences, slow and loose)",
+    )
     registration: Literal["point_to_plane", "point_to_point", "both"] = Field(
         "both",
         description="point_to_point: KISS-ICP alone; point_to_plane: on the plane map, from "
@@ -225,7 +237,30 @@ class LidarOdometry:
                 max_range=c.max_range_m,
             )
         )
+        self._pred_sse = 0.0
+        self._pred_n = 0
         self.reset(initial_pose)
+
+    def _model_error(self, correction: np.ndarray) -> float:
+        """KISS-ICP's model deviation: translation plus the rotation's arc at max range."""
+        cos = np.clip((np.trace(correction[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        theta = float(np.arccos(cos))
+        return 2.0 * self.cfg.max_range_m * np.sin(theta / 2.0) + float(
+            np.linalg.norm(correction[:3, 3])
+        )
+
+    def predicted_threshold(self) -> float:
+        """ICP threshold for a predicted guess: the RMS of past prediction corrections.
+
+        Every correction counts (no minimum motion: an IMU prediction stays good when the robot
+        starts to move), floored at ``predicted_min_threshold_m`` and capped at the initial
+        threshold; before the first predicted registration it is the initial threshold.
+        """
+        c = self.cfg
+        if self._pred_n == 0:
+            return c.initial_threshold_m
+        rms = float(np.sqrt(self._pred_sse / self._pred_n))
+        return float(np.clip(rms, c.predicted_min_threshold_m, c.initial_threshold_m))
 
     def reset(self, pose: np.ndarray | None = None) -> None:
         """Forget the local map and the motion model; the next scan starts a new map at ``pose``."""
@@ -270,13 +305,16 @@ class LidarOdometry:
         dt_s: float = 0.1,
         initial_guess: np.ndarray | None = None,
         scan_motion: np.ndarray | None = None,
+        predicted: bool = False,
     ) -> RegistrationResult:
         """Deskew, register and add one scan (body-frame points) to the local map.
 
         ``dt_s`` is the time since the previous registered scan's end. ``initial_guess`` is the
         absolute pose of this scan's end in the odometry frame (default: constant velocity).
         ``scan_motion`` is the relative motion from the earliest to the latest point time
-        (default: constant velocity scaled to the scan's time span).
+        (default: constant velocity scaled to the scan's time span). ``predicted``: the guess
+        comes from a motion sensor (IMU), so the ICP threshold follows that prediction's own
+        corrections (``predicted_threshold``) instead of KISS-ICP's constant-velocity model.
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         times = np.zeros(0) if times_s is None else np.asarray(times_s, dtype=np.float64).ravel()
@@ -309,11 +347,12 @@ class LidarOdometry:
         vs = self.cfg.voxel_size_m
         frame_ds = voxel_down_sample(frame, vs * 0.5) if len(frame) else frame
         source = voxel_down_sample(frame_ds, vs * 1.5) if len(frame_ds) else frame_ds
-        sigma = (
-            self.cfg.fixed_threshold_m
-            if self._threshold is None
-            else float(self._threshold._compute_threshold())
-        )
+        if self.cfg.fixed_threshold_m is not None:
+            sigma = self.cfg.fixed_threshold_m
+        elif predicted:
+            sigma = self.predicted_threshold()
+        else:
+            sigma = float(self._threshold._compute_threshold())
         if len(source) < self.cfg.min_keypoints:
             return RegistrationResult(
                 ok=False,
@@ -333,7 +372,8 @@ class LidarOdometry:
             new_pose = guess
         else:
             new_pose = guess
-            if mode in ("point_to_point", "both"):
+            skip_p2p = predicted and mode == "both" and not self.cfg.predicted_point_to_point
+            if mode in ("point_to_point", "both") and not skip_p2p:
                 new_pose = np.asarray(
                     self._registration._align_points_to_map(
                         points=kiss_icp_pybind._Vector3dVector(source),
@@ -369,7 +409,11 @@ class LidarOdometry:
         new_pose = orthonormalize(new_pose)
         correction = np.linalg.inv(guess) @ new_pose
         if self._threshold is not None and self.has_map:
-            self._threshold._update_model_deviation(model_deviation=correction)
+            if predicted:
+                self._pred_sse += self._model_error(correction) ** 2
+                self._pred_n += 1
+            else:
+                self._threshold._update_model_deviation(model_deviation=correction)
         if mode != "point_to_plane":
             self._map.update(frame_ds, new_pose)
         in_map = frame_ds @ new_pose[:3, :3].T + new_pose[:3, 3]

@@ -53,7 +53,11 @@ class PlaneMap:
         self._n = np.zeros(0)
         self._s = np.zeros((0, 3))
         self._ss = np.zeros((0, 3, 3))
-        self._planes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # cached planes, aligned with the keys; only voxels that changed are refitted
+        self._mean = np.zeros((0, 3))
+        self._normal = np.zeros((0, 3))
+        self._usable = np.zeros(0, bool)
+        self._dirty = np.zeros(0, bool)
 
     def __len__(self) -> int:
         return len(self._keys)
@@ -69,51 +73,64 @@ class PlaneMap:
             k = _keys(np.floor(pts / self.voxel).astype(np.int64))
             uk, inv = np.unique(k, return_inverse=True)
             n = np.bincount(inv, minlength=len(uk)).astype(float)
-            s = np.zeros((len(uk), 3))
-            np.add.at(s, inv, pts)
-            outer = pts[:, :, None] * pts[:, None, :]
-            ss = np.zeros((len(uk), 3, 3))
-            np.add.at(ss, inv, outer)
+            s = np.stack([np.bincount(inv, pts[:, i], len(uk)) for i in range(3)], axis=1)
+            ss = np.empty((len(uk), 3, 3))
+            for i in range(3):
+                for j in range(i, 3):
+                    ss[:, i, j] = np.bincount(inv, pts[:, i] * pts[:, j], len(uk))
+                    ss[:, j, i] = ss[:, i, j]
             pos = np.searchsorted(self._keys, uk)
             pos_c = np.minimum(pos, max(len(self._keys) - 1, 0))
-            hit = (
-                (len(self._keys) > 0) & (self._keys[pos_c] == uk)
-                if len(self._keys)
-                else (np.zeros(len(uk), bool))
-            )
+            hit = (self._keys[pos_c] == uk) if len(self._keys) else np.zeros(len(uk), bool)
             if hit.any():
                 idx = pos_c[hit]
                 self._n[idx] += n[hit]
                 self._s[idx] += s[hit]
                 self._ss[idx] += ss[hit]
+                self._dirty[idx] = True
             new = ~hit
             if new.any():
+                m = int(new.sum())
                 keys = np.concatenate([self._keys, uk[new]])
                 order = np.argsort(keys, kind="stable")
                 self._keys = keys[order]
                 self._n = np.concatenate([self._n, n[new]])[order]
                 self._s = np.concatenate([self._s, s[new]])[order]
                 self._ss = np.concatenate([self._ss, ss[new]])[order]
+                self._mean = np.concatenate([self._mean, np.zeros((m, 3))])[order]
+                self._normal = np.concatenate([self._normal, np.zeros((m, 3))])[order]
+                self._usable = np.concatenate([self._usable, np.zeros(m, bool)])[order]
+                self._dirty = np.concatenate([self._dirty, np.ones(m, bool)])[order]
         if len(self._keys):
             mean = self._s / self._n[:, None]
             keep = np.linalg.norm(mean - np.asarray(origin, float), axis=1) <= self.max_range
             if not keep.all():
                 self._keys, self._n = self._keys[keep], self._n[keep]
                 self._s, self._ss = self._s[keep], self._ss[keep]
-        self._planes = None
+                self._mean, self._normal = self._mean[keep], self._normal[keep]
+                self._usable, self._dirty = self._usable[keep], self._dirty[keep]
 
     def planes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(mean (V, 3), unit normal (V, 3), usable (V,) bool) per voxel."""
-        if self._planes is None:
-            n = np.maximum(self._n, 1.0)
-            mean = self._s / n[:, None]
-            cov = self._ss / n[:, None, None] - mean[:, :, None] * mean[:, None, :]
-            evals, evecs = np.linalg.eigh(cov) if len(cov) else (np.zeros((0, 3)), cov)
-            normal = evecs[:, :, 0]
+        """(mean (V, 3), unit normal (V, 3), usable (V,) bool) per voxel.
+
+        Refits only the voxels that received points since the last call (a scan touches a
+        small part of the map), so a registration does not pay an eigendecomposition per
+        voxel of the whole local map.
+        """
+        d = np.flatnonzero(self._dirty)
+        if len(d):
+            n = np.maximum(self._n[d], 1.0)
+            mean = self._s[d] / n[:, None]
+            cov = self._ss[d] / n[:, None, None] - mean[:, :, None] * mean[:, None, :]
+            evals, evecs = np.linalg.eigh(cov)
             flat = evals[:, 0] < 0.1 * np.maximum(evals[:, 1], 1e-12)
-            usable = (self._n >= self.min_points) & flat & (evals[:, 1] > (0.05 * self.voxel) ** 2)
-            self._planes = (mean, normal, usable)
-        return self._planes
+            self._mean[d] = mean
+            self._normal[d] = evecs[:, :, 0]
+            self._usable[d] = (
+                (self._n[d] >= self.min_points) & flat & (evals[:, 1] > (0.05 * self.voxel) ** 2)
+            )
+            self._dirty[d] = False
+        return self._mean, self._normal, self._usable
 
     def lookup(self, points_map: np.ndarray) -> np.ndarray:
         """Index of the voxel holding each point, -1 where there is none or it is not planar."""

@@ -49,12 +49,14 @@ def run(
         ts = k * 0.1
         if faults.get("time_jump_at") is not None and k >= faults["time_jump_at"]:
             shift = -faults["time_jump_s"]
-        while j < len(ti) and ti[j] <= ts + 0.1:
+        pts, tt = sy.scan_at(traj, boxes, ts, n_points, frame_index=k)
+        # like the slam node: the scan waits for an IMU sample at or after its end stamp
+        t_end = ts + (float(tt.max()) if len(tt) else 0.0)
+        while j < len(ti) and (j == 0 or ti[j - 1] < t_end):
             if not (drop and drop[0] <= ti[j] < drop[1]):
                 p.add_imu(int((ti[j] + shift) * 1e9), acc[j], gyr[j])
                 outs.append(p.latest_pose())
             j += 1
-        pts, tt = sy.scan_at(traj, boxes, ts, n_points, frame_index=k)
         if k == faults.get("nan_frame"):
             pts = np.full_like(pts, np.nan)
         if k == faults.get("empty_frame"):

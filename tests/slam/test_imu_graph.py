@@ -44,7 +44,9 @@ def test_graph_fuses_imu_and_noisy_relative_poses() -> None:
         assert g.add_keyframe(t1, imu, rel, info)
         # the IMU-rate output is propagated from the optimised state
         mid = g.predict(imu, t1 + 0.05).pose().matrix()
-        assert np.linalg.norm(mid[:3, 3] - traj.pose(t1 + 0.05)[0][:3, 3]) < 0.4
+        # (measured max 0.393 m with a Gaussian ICP factor, 0.400 m with the Huber kernel:
+        # on exactly Gaussian relative poses the kernel costs a little efficiency)
+        assert np.linalg.norm(mid[:3, 3] - traj.pose(t1 + 0.05)[0][:3, 3]) < 0.42
     err = np.linalg.norm(g.pose_matrix()[:3, 3] - traj.pose(6.9)[0][:3, 3])
     err_chain = np.linalg.norm(chain[:3, 3] - traj.pose(6.9)[0][:3, 3])
     # the noisy relative poses alone drift; fused with the (biased) IMU it is no worse
@@ -61,3 +63,50 @@ def test_gap_in_imu_deactivates_graph() -> None:
     g.initialize(0.9, traj.pose(0.9)[0], np.array([1.0, 0, 0]))
     assert not g.add_keyframe(1.6, imu, np.eye(4), np.eye(6))
     assert not g.active
+
+
+def test_graph_stays_up_across_reanchoring() -> None:
+    """15 s of keyframes through six ISAM2 epochs: no failure, the state stays right.
+
+    Before: gtsam's IncrementalFixedLagSmoother (and ISAM2 with Cholesky) raised
+    IndeterminantLinearSystem at the first marginalised or re-anchored keyframe.
+    """
+    traj = sy.unicycle(lambda t: 1.0 + 0 * t, lambda t: 0.5 * np.sin(t), 16.0)
+    imu = _samples(traj)
+    g = ImuGraph(ImuGraphConfig(window_keyframes=25))
+    g.initialize(0.0, traj.pose(0.0)[0], np.array([1.0, 0.0, 0.0]))
+    info = np.diag([1e4] * 3 + [2.5e3] * 3)
+    for k in range(1, 150):
+        t0, t1 = (k - 1) * 0.1, k * 0.1
+        rel = np.linalg.inv(traj.pose(t0)[0]) @ traj.pose(t1)[0]
+        assert g.add_keyframe(t1, imu, rel, info), k
+    assert g.active and g.k == 149
+    # 15 m with a biased IMU (5 cm/s^2) and 2 cm relative-pose noise: measured 0.10 m
+    assert np.linalg.norm(g.pose_matrix()[:3, 3] - traj.pose(14.9)[0][:3, 3]) < 0.2
+    v_true = traj.pose(14.9)[0][:3, :3] @ np.array([1.0, 0.0, 0.0])
+    assert np.linalg.norm(np.asarray(g.state.velocity()) - v_true) < 0.05
+    assert np.all(np.isfinite(g.covariance)) and np.all(np.diag(g.covariance) > 0)
+
+
+def test_icp_outlier_is_down_weighted_against_the_imu() -> None:
+    """An ICP relative pose 0.5 m off while the IMU says "standing still" barely moves the pose.
+
+    The case measured on the synthetic S-turns: while the local map is young, KISS-ICP slipped
+    by up to 0.6 m per scan with an information matrix claiming 4 cm; the Huber kernel on the
+    between-factor keeps such a scan from dragging the fused pose.
+    """
+    traj = sy.unicycle(lambda t: 0 * t, lambda t: 0 * t, 3.0)
+    imu = _samples(traj)
+    info = np.diag([3.6e4] * 3 + [600.0] * 3)  # what the registration claimed: 4 cm, 0.3 deg
+    slip = np.eye(4)
+    slip[0, 3] = 0.5
+    moved = {}
+    for name, k in (("huber", ImuGraphConfig().icp_huber_k), ("gaussian", 1e9)):
+        g = ImuGraph(ImuGraphConfig(icp_huber_k=k))
+        g.initialize(0.0, np.eye(4), np.zeros(3))
+        for i in range(1, 10):
+            assert g.add_keyframe(i * 0.1, imu, np.eye(4), info)
+        assert g.add_keyframe(1.0, imu, slip, info)
+        moved[name] = abs(g.pose_matrix()[0, 3])
+    # measured 0.11 m with the kernel against 0.38 m for a Gaussian factor
+    assert moved["huber"] < 0.5 * moved["gaussian"], moved

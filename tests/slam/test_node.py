@@ -46,7 +46,9 @@ def _wait(cond, timeout_s: float) -> bool:
 
 def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list, SlamNode, dict]:
     """Run a slam node and feed it the sim's streams in lockstep; returns /odom states."""
-    cfg = SlamNodeConfig(pid_file=str(tmp_path / "slam.pid"))
+    cfg = SlamNodeConfig(
+        pid_file=str(tmp_path / "slam.pid"), imu_hold_max_s=faults.get("imu_hold_max_s", 0.1)
+    )
     node = SlamNode(cfg, BusConfig(connect=[endpoint]), out=tmp_path / "run")
     spin = threading.Thread(target=node.spin, daemon=True)
     spin.start()
@@ -82,14 +84,23 @@ def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list,
                 shift = -int(faults["jump_s"] * 1e9)
             imu = tick.imu
             drop = faults.get("imu_drop_s")
-            for k in range(len(imu.stamp_ns)):
-                if drop and drop[0] <= imu.stamp_ns[k] / 1e9 < drop[1]:
-                    continue
-                pubs["/imu/data"].publish(
-                    msgs.to_imu(
-                        int(imu.stamp_ns[k]) + shift, "imu", imu.accel_mps2[k], imu.gyro_radps[k]
+
+            def send_imu(imu=imu, drop=drop, shift=shift) -> None:
+                for k in range(len(imu.stamp_ns)):
+                    if drop and drop[0] <= imu.stamp_ns[k] / 1e9 < drop[1]:
+                        continue
+                    pubs["/imu/data"].publish(
+                        msgs.to_imu(
+                            int(imu.stamp_ns[k]) + shift,
+                            "imu",
+                            imu.accel_mps2[k],
+                            imu.gyro_radps[k],
+                        )
                     )
-                )
+
+            lidar_first = faults.get("lidar_first", False)
+            if not lidar_first:
+                send_imu()
             for f in tick.lidar:
                 xyz = f.xyz
                 if fed["frames"] == faults.get("nan_frame"):
@@ -102,6 +113,10 @@ def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list,
                 fed["frames"] += 1
                 # lockstep on what the node counts (a frame lost in transport costs 1 s)
                 _wait(lambda: c["frames_received"] >= fed["frames"], 1.0)
+                if lidar_first:  # the frame is in; its IMU comes a little later
+                    time.sleep(0.01)
+                    send_imu()
+                    lidar_first = "sent"
                 _wait(
                     lambda: (
                         node._frame is None
@@ -110,6 +125,8 @@ def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list,
                     ),
                     10.0,
                 )
+            if lidar_first is True:  # a tick without a frame
+                send_imu()
         time.sleep(0.2)
         sim.close()
     node.shutdown()
@@ -183,3 +200,22 @@ def test_node_survives_faults_with_continuous_pose(
     if "jump_at_s" in faults:
         assert d["counts"].get("scan_time_resets", 0) == 1
     assert d["mode"] == "lidar_inertial", d  # it recovered by itself
+
+
+def test_node_holds_a_frame_until_its_imu_arrives(router_endpoint: str, tmp_path) -> None:
+    """Each frame is published before the IMU samples that cover it (the race of two topics).
+
+    The worker holds it until an IMU sample at or after its end stamp is in, so the IMU
+    prediction and deskew never extrapolate, and the fusion stays up.
+    """
+    # a generous hold: on a loaded test machine the IMU may take more than 0.1 s to come through
+    faults = {"lidar_first": True, "imu_hold_max_s": 1.0}
+    odoms, node, fed = _drive(router_endpoint, tmp_path, 3.0, faults)
+    _check_counts(node, fed)
+    c = node.counts
+    assert c["frames_held_for_imu"] >= 0.5 * c["frames_processed"], c
+    assert c["frames_imu_hold_timeout"] <= 2, c  # a sample lost in transport, at most
+    d = node.pipeline.diagnostics()
+    assert d["counts"].get("imu_extrapolated_scans", 0) <= c["frames_imu_hold_timeout"], d
+    assert d["mode"] == "lidar_inertial", d
+    assert _max_step(odoms) < MAX_STEP_M

@@ -152,3 +152,32 @@ def test_information_is_weak_along_a_corridor() -> None:
     traj_pts, _ = sy.scan_at(traj, sy.campus_boxes(0), 0.0, 6000)
     _, d2 = point_to_plane_information(traj_pts, OdometryConfig())
     assert d2 > 3 * degeneracy
+
+
+def test_predicted_threshold_follows_the_prediction_corrections() -> None:
+    """With an IMU guess the ICP threshold leaves KISS-ICP's initial 2 m (6 m correspondences).
+
+    KISS-ICP's adaptive threshold only counts corrections above ``min_motion_th_m``; a good
+    prediction never has one, so before this the threshold stayed at 2 m for a whole run.
+    """
+    traj = sy.unicycle(lambda t: 1.0 + 0 * t, lambda t: 0.3 + 0 * t, 3.0)
+    boxes = sy.campus_boxes(0)
+    odo = LidarOdometry(OdometryConfig(max_num_threads=1))
+    assert odo.predicted_threshold() == odo.cfg.initial_threshold_m
+    rng = np.random.default_rng(0)
+    thresholds = []
+    for k in range(12):
+        pts, tt = sy.scan_at(traj, boxes, k * 0.1, 3000, frame_index=k)
+        T = traj.pose(k * 0.1 + tt.max())[0]
+        noisy = T.copy()
+        noisy[:3, 3] += rng.normal(0, 0.02, 3)  # a prediction good to ~2 cm
+        rel = np.linalg.inv(traj.pose(k * 0.1)[0]) @ T
+        res = odo.register(pts, tt, 0.1, initial_guess=noisy, scan_motion=rel, predicted=True)
+        assert res.ok
+        thresholds.append(res.threshold_m)
+        assert np.linalg.norm(res.pose[:3, 3] - T[:3, 3]) < 0.1
+    assert thresholds[1] == odo.cfg.initial_threshold_m  # no predicted correction yet
+    # the RMS of the corrections: ~2 cm translation plus the rotation arc at max range
+    assert odo.cfg.predicted_min_threshold_m <= thresholds[-1] < 0.6, thresholds
+    # the constant-velocity model's threshold was left alone
+    assert odo._threshold._compute_threshold() == pytest.approx(odo.cfg.initial_threshold_m)

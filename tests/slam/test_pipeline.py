@@ -33,20 +33,19 @@ def test_aggressive_turns_with_imu_stay_fused_and_bounded(turns: dict) -> None:
     assert p_imu.diagnostics()["mode"] == "lidar_inertial"
     assert not p_imu.diagnostics()["degraded"]
     assert turns["lo"][2].diagnostics()["mode"] == "lidar_only"
-    assert turns["e_imu"] < 1.2, turns["e_imu"]  # measured 0.50 m
+    assert turns["e_imu"] < 0.3, turns["e_imu"]  # measured 0.19 m
     assert turns["e_lo"] < 1.2, turns["e_lo"]  # measured 0.39 m
+    # the scans were fed after the IMU covering them: no prediction was extrapolated
+    assert p_imu.diagnostics()["counts"].get("imu_extrapolated_scans", 0) == 0
     # IMU-rate output exists between scans
     stamps = [o[0] for o in outs[-40:]]
     assert len(set(stamps)) > 30
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not met yet: since point-to-plane refinement, LiDAR-only drifts 0.39 m and the IMU "
-    "graph 0.50 m (max relative error, 6 s S-turns), so the IMU is not 30 % better here",
-)
 def test_aggressive_turns_are_better_with_imu(turns: dict) -> None:
-    # the issue: with the IMU graph at least 30 % lower error in aggressive turns
+    # the issue: with the IMU graph at least as good as KISS-ICP alone everywhere, and here
+    # clearly better (measured 0.19 m vs 0.39 m; it was 0.50 m vs 0.39 m before the ICP factor
+    # got a Huber kernel and the ICP threshold followed the IMU prediction)
     assert turns["e_imu"] < 0.7 * turns["e_lo"], (turns["e_imu"], turns["e_lo"])
 
 
@@ -55,7 +54,7 @@ def test_featureless_corridor_is_better_with_imu() -> None:
     r_lo, gt2, _, _ = run("corridor", False, duration_s=8.0)
     e_imu = relative_errors(r_imu, gt)
     e_lo = relative_errors(r_lo, gt2)
-    assert e_imu[-1] < 0.7 * e_lo[-1], (e_imu[-1], e_lo[-1])  # measured 0.18 m vs 0.88 m
+    assert e_imu[-1] < 0.7 * e_lo[-1], (e_imu[-1], e_lo[-1])  # measured 0.019 m vs 109 m
     assert e_imu.max() < 0.7 * e_lo.max(), (e_imu.max(), e_lo.max())
 
 
