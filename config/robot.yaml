@@ -16,7 +16,11 @@ limits:
   max_accel_mps2: 1.0
   max_decel_mps2: 2.0
   max_yaw_accel_radps2: 3.0
-  cmd_timeout_s: 0.5
+  # emergency braking (zero command, timeout, lost command source): 0.51 g, within the motors'
+  # 8.6 m/s^2, the tyres' ~8 m/s^2 and the 11 m/s^2 that would tip the robot forward
+  estop_decel_mps2: 5.0
+  estop_yaw_decel_radps2: 10.0
+  cmd_timeout_s: 0.2
 lidar:                      # Livox Mid-360-like
   rate_hz: 10.0
   points_per_s: 200000

@@ -177,6 +177,43 @@ class GlobalPlanner:
         path = _resample(pts, c.path_spacing_m)
         return PlanResult(True, path, total * resolution_m, "", expanded)
 
+    def reachable_toward(
+        self,
+        cost: np.ndarray,
+        signed_distance_m: np.ndarray,
+        resolution_m: float,
+        origin_xy_m: np.ndarray,
+        start_xy: np.ndarray,
+        goal_xy: np.ndarray,
+    ) -> np.ndarray | None:
+        """The point nearest ``goal_xy`` that a path from ``start_xy`` can reach on these layers.
+
+        ``goal_xy`` itself when it is passable and connected to the start; else the centre of
+        the closest cell of the start's passable component (a goal beyond the local map, or one
+        the map now shows blocked, is approached as far as the map allows). None when the start
+        has no passable cell near it.
+        """
+        origin = np.asarray(origin_xy_m, dtype=np.float64)
+        free = self.passable(np.asarray(cost, dtype=np.float64), signed_distance_m)
+        ny, nx = free.shape
+        s = cell_of(start_xy, resolution_m, origin)
+        if not (0 <= s[0] < nx and 0 <= s[1] < ny):
+            return None
+        if not free[s[1], s[0]]:
+            esc = self._escape(free, s, resolution_m)
+            if esc is None:
+                return None
+            s = esc
+        labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+        comp = labels == labels[s[1], s[0]]
+        g = cell_of(goal_xy, resolution_m, origin)
+        if 0 <= g[0] < nx and 0 <= g[1] < ny and comp[g[1], g[0]]:
+            return np.asarray(goal_xy, dtype=np.float64).copy()
+        iy, ix = np.nonzero(comp)
+        centres = cell_centre(np.stack([ix, iy], axis=1), resolution_m, origin)
+        k = int(np.argmin(np.linalg.norm(centres - np.asarray(goal_xy, dtype=np.float64), axis=1)))
+        return centres[k]
+
     def _escape(self, free: np.ndarray, s: np.ndarray, res: float) -> np.ndarray | None:
         """The nearest passable cell to ``s`` within ``max_start_escape_m``."""
         r = math.ceil(self.cfg.max_start_escape_m / res)

@@ -14,9 +14,17 @@ on all-MiniLM-L6-v2: paraphrases of map labels ("entrance" -> door 0.65, "doorwa
 0.80) score above it, unrelated words ("moon" 0.41, "car" -> road 0.57, "asdf qwer" 0.29)
 below it.
 
+Known kinds: an object labelled with one of the perception's kinds (``GoalConfig.vocabulary``)
+matches only if no other kind fits the phrase clearly better, so "parking barrier" never
+resolves to a safety barrier although MiniLM puts the two at 0.63.
+
 ``standoff_pose`` turns the chosen object into a reachable pose in front of it (the side facing
-the robot), on traversable ground, at least the curb margin from any untraversable cell, and in
-the same free component as the robot.
+the robot), between ``standoff_m`` and ``max_standoff_m`` from its footprint box, on traversable
+ground, at least the curb margin from any untraversable cell, and in the same free component as
+the robot. An object whose surroundings are not mapped yet (beyond the planner's local map, or
+unseen ground) is accepted with an unchecked nominal pose (``GoalAccepted.pose_checked`` False);
+the planner makes the real pose once the ground is mapped. An object whose surroundings are
+mapped but hold no reachable pose is refused.
 """
 
 from __future__ import annotations
@@ -49,15 +57,38 @@ __all__ = [
     "parse_command",
     "parse_target",
     "standoff_pose",
+    "surroundings_mapped",
 ]
 
 log = logging.getLogger(__name__)
+
+
+#: Object kinds of the perception's default vocabulary (``perception.node``), colour-free.
+DEFAULT_KINDS: tuple[str, ...] = (
+    "door",
+    "window",
+    "parking barrier",
+    "safety barrier",
+    "bollard",
+    "sign",
+    "bench",
+    "tree",
+    "lamp post",
+    "person",
+    "building",
+)
 
 
 class GoalConfig(Section):
     """Parsing defaults, matching thresholds and standoff geometry."""
 
     match_threshold: float = Field(0.6, ge=-1, le=1)
+    #: The kinds of object the perception names. An object labelled with one of them matches a
+    #: phrase only if no other kind fits the phrase better by more than ``kind_margin``: with
+    #: both "parking barrier" and "safety barrier" known kinds, "parking barrier" (0.63 to the
+    #: other) never resolves to a safety barrier, while "barrier" still resolves to either.
+    vocabulary: tuple[str, ...] = DEFAULT_KINDS
+    kind_margin: float = Field(0.1, ge=0)
     region_threshold: float = Field(0.6, ge=-1, le=1)
     ambiguity_margin: float = Field(0.05, ge=0)
     unknown_colour_penalty: float = Field(0.05, ge=0)
@@ -69,10 +100,12 @@ class GoalConfig(Section):
     standoff_m: float = Field(0.8, gt=0)
     max_standoff_m: float = Field(2.5, gt=0)
     standoff_step_m: float = Field(0.25, gt=0)
-    standoff_angles: int = Field(36, ge=4)
     curb_margin_m: float = Field(0.45, ge=0)
     lethal_cost: float = Field(1.0, gt=0, le=1)
     allow_unknown: bool = False
+    #: Below this fraction of known cells in the standoff band an object's surroundings count
+    #: as not mapped yet (a goal is then accepted with an unchecked pose and made later).
+    min_mapped_fraction: float = Field(0.6, ge=0, le=1)
 
 
 class ObjectLike(Protocol):
@@ -448,14 +481,22 @@ class GoalResolver:
     # ---------------------------------------------------------------------------- scores
     def _scores(
         self, noun: str, objects: Sequence[ObjectLike]
-    ) -> tuple[np.ndarray, list[str | None]]:
-        """Match score of each object for a noun, and each object's colour (or None)."""
+    ) -> tuple[np.ndarray, list[str | None], np.ndarray]:
+        """Match score of each object for a noun, each object's colour (or None), and whether
+        the object is of the kind the noun names best (see ``GoalConfig.vocabulary``)."""
         labels = [_label_colour(o.label) for o in objects]
-        texts = [noun] + [lab for _, lab in labels]
+        kinds = list(self.cfg.vocabulary)
+        texts = [noun] + [lab for _, lab in labels] + kinds
         emb = self.encoder.encode(texts)
         q = emb[0]
-        label_sim = emb[1:] @ q
+        n_obj = len(objects)
+        label_sim = emb[1 : 1 + n_obj] @ q
+        kind_sim = emb[1 + n_obj :] @ q
         score = label_sim.astype(np.float64)
+        # an object labelled with a known kind is out when another kind names the noun better
+        best_kind = float(np.max(kind_sim)) if kinds else -np.inf
+        known_kind = np.array([lab in kinds for _, lab in labels], dtype=bool)
+        right_kind = ~known_kind | (label_sim >= best_kind - self.cfg.kind_margin)
         colours = [c for c, _ in labels]
         dim = emb.shape[1]
         for i, o in enumerate(objects):
@@ -469,7 +510,7 @@ class GoalResolver:
                 score[i] = max(score[i], region)
             if colours[i] is None:
                 colours[i] = self._region_colour(e, labels[i][1])
-        return score, colours
+        return score, colours, right_kind
 
     def _region_colour(self, e: np.ndarray, label: str) -> str | None:
         """The colour whose "<colour> <label>" phrase best matches a region embedding."""
@@ -505,7 +546,7 @@ class GoalResolver:
             return [], np.zeros(0), GoalRefused("the object map is empty")
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
         noun = phrase.noun or "object"
-        score, colours = self._scores(noun, objects)
+        score, colours, right_kind = self._scores(noun, objects)
         eff = score.copy()
         ok = score >= c.match_threshold
         if not np.any(ok):
@@ -518,6 +559,18 @@ class GoalResolver:
                     self._candidates(objects, score, colours),
                 ),
             )
+        if not np.any(ok & right_kind):
+            best = int(np.argmax(np.where(ok, score, -np.inf)))
+            return (
+                [],
+                score,
+                GoalRefused(
+                    f"nothing known matches '{noun}': the closest, {objects[best].label} "
+                    f"({score[best]:.2f}), is another kind",
+                    self._candidates(objects, score, colours),
+                ),
+            )
+        ok &= right_kind
         if phrase.colours:
             want = set(phrase.colours)
             for i in np.nonzero(ok)[0]:
@@ -649,11 +702,17 @@ class GoalResolver:
         for i in idx:
             obj = objects[i]
             pose = standoff_pose(obj, robot_xy, grid, self.cfg)
+            if pose is None and grid is not None and not surroundings_mapped(obj, grid, self.cfg):
+                # the object is known but the ground in front of it is not mapped yet (beyond
+                # the local map, or unseen): head for it; the pose is made once it is mapped
+                pose = standoff_pose(obj, robot_xy, None, self.cfg)
+                assert pose is not None
+                return GoalAccepted(obj, pose, float(score[i]), False, phrase.describe())
             if pose is None:
                 last = f"no reachable pose in front of {obj.label} #{obj.id}"
                 continue
             return GoalAccepted(obj, pose, float(score[i]), grid is not None, phrase.describe())
-        _, colours = self._scores(phrase.noun or "object", objects)
+        _, colours, _ = self._scores(phrase.noun or "object", objects)
         return GoalRefused(last, self._candidates(objects, score, colours))
 
     def handle(
@@ -693,30 +752,81 @@ def _grid_fields(grid: Any) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     )
 
 
+def _box_distance(q: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Distance of points (..., 2) to an axis-aligned box (0 inside it)."""
+    d = np.maximum(np.abs(q - centre) - half, 0.0)
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def _band_cells(
+    obj: ObjectLike, shape: tuple[int, int], res: float, org: np.ndarray, cfg: GoalConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Cells of the standoff band around an object that lie in the grid.
+
+    Returns (ix, iy, centres (K, 2), box distances (K,), the fraction of the band's area that
+    lies inside the grid).
+    """
+    p = np.asarray(obj.position_m, dtype=np.float64)[:2]
+    half = _half_extent(obj)
+    ny, nx = shape
+    reach = half + cfg.max_standoff_m
+    lo = np.floor((p - reach - org) / res).astype(int)
+    hi = np.floor((p + reach - org) / res).astype(int)
+    ix, iy = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+    q = (np.stack([ix, iy], axis=-1) + 0.5) * res + org
+    d = _box_distance(q, p, half)
+    band = (d >= cfg.standoff_m) & (d <= cfg.max_standoff_m + 1e-9)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    frac = float(np.count_nonzero(band & inside)) / max(1, int(np.count_nonzero(band)))
+    keep = band & inside
+    return ix[keep], iy[keep], q[keep], d[keep], frac
+
+
+def _half_extent(obj: ObjectLike) -> np.ndarray:
+    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
+    if ext.size >= 2 and np.all(np.isfinite(ext[:2])):
+        return 0.5 * np.clip(ext[:2], 0.0, None)
+    return np.zeros(2)
+
+
+def surroundings_mapped(obj: ObjectLike, grid: Any, cfg: GoalConfig) -> bool:
+    """Whether the ground in front of an object is mapped well enough to judge a standoff pose.
+
+    False when less than ``min_mapped_fraction`` of the standoff band lies inside the grid
+    with a known cost: the object is beyond the local map or its surroundings were not seen.
+    """
+    cost, _, res, org = _grid_fields(grid)
+    ix, iy, _, _, frac = _band_cells(obj, cost.shape, res, org, cfg)
+    if frac <= 0.0 or ix.size == 0:
+        return False
+    known = float(np.mean(np.isfinite(cost[iy, ix])))
+    return frac * known >= cfg.min_mapped_fraction
+
+
 def standoff_pose(
     obj: ObjectLike, robot_xy: np.ndarray, grid: Any | None, cfg: GoalConfig
 ) -> np.ndarray | None:
     """A pose (x, y, yaw facing the object) in front of an object, or None if none is reachable.
 
-    Candidates lie on rings around the object's footprint, from ``standoff_m`` outwards, and
-    the one closest in bearing to the robot's side (then the lowest cost) wins. A candidate must
-    be a known traversable cell with signed distance >= ``curb_margin_m`` that is connected to
-    the robot's cell through such cells.
+    Candidates are the grid cells whose distance to the object's footprint (its extent as a box
+    in the map frame) lies between ``standoff_m`` and ``max_standoff_m``; measuring to the box
+    and not to its circumscribed circle lets the robot stop in front of a wide, flat object (a
+    door in a corridor wall) instead of a door's width away from it. Closer bands
+    (``standoff_step_m`` wide) win, then the bearing closest to the robot's side (10-degree
+    bins), then the lowest cost. A candidate must be a known traversable cell with signed
+    distance >= ``curb_margin_m`` that is connected to the robot's cell through such cells.
     """
     p = np.asarray(obj.position_m, dtype=np.float64)[:2]
-    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
-    half = 0.5 * float(np.max(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else 0.0
+    half = _half_extent(obj)
     to_robot = np.asarray(robot_xy, dtype=np.float64)[:2] - p
     base = math.atan2(to_robot[1], to_robot[0]) if np.linalg.norm(to_robot) > 1e-6 else 0.0
-    n = cfg.standoff_angles
-    offs = np.arange(n) * (2 * math.pi / n)
-    offs = np.where(offs > math.pi, offs - 2 * math.pi, offs)
-    order = np.argsort(np.abs(offs), kind="stable")
-    angles = base + offs[order]
-    dev = np.abs(offs[order])
     if grid is None:
-        r = half + cfg.standoff_m
-        q = p + r * np.array([math.cos(base), math.sin(base)])
+        u = np.array([math.cos(base), math.sin(base)])
+        # the first point along the bearing at the standoff distance from the box
+        t = np.arange(0.0, float(np.linalg.norm(half)) + cfg.standoff_m + 0.05, 0.02)
+        d = _box_distance(p[None] + t[:, None] * u[None], p, half)
+        r = float(t[int(np.argmax(d >= cfg.standoff_m - 1e-6))])
+        q = p + r * u
         return np.array([q[0], q[1], math.atan2(p[1] - q[1], p[0] - q[0])])
     cost, sd, res, org = _grid_fields(grid)
     ny, nx = cost.shape
@@ -734,22 +844,18 @@ def standoff_pose(
             win = labels[max(0, rc[1] - r) : rc[1] + r + 1, max(0, rc[0] - r) : rc[0] + r + 1]
             vals = win[win > 0]
             robot_label = int(np.bincount(vals).argmax()) if vals.size else 0
-    radius = half + cfg.standoff_m
-    while radius <= half + cfg.max_standoff_m + 1e-9:
-        q = p[None] + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        cell = np.floor((q - org) / res).astype(int)
-        inside = (cell[:, 0] >= 0) & (cell[:, 0] < nx) & (cell[:, 1] >= 0) & (cell[:, 1] < ny)
-        good = np.zeros(len(q), dtype=bool)
-        cc = np.full(len(q), np.inf)
-        ci = cell[inside]
-        good[inside] = free[ci[:, 1], ci[:, 0]]
-        if robot_label:
-            good[inside] &= labels[ci[:, 1], ci[:, 0]] == robot_label
-        cc[inside] = np.nan_to_num(cost[ci[:, 1], ci[:, 0]], nan=1.0)
-        if np.any(good):
-            # bearing first (in 10-degree bins), then cost
-            score = np.round(dev / math.radians(10.0)) + cc
-            k = int(np.argmin(np.where(good, score, np.inf)))
-            return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])])
-        radius += cfg.standoff_step_m
-    return None
+    # the grid cells of the band around the object that can hold a candidate
+    ix, iy, q, d, _ = _band_cells(obj, cost.shape, res, org, cfg)
+    good = free[iy, ix]
+    if robot_label:
+        good &= labels[iy, ix] == robot_label
+    if not np.any(good):
+        return None
+    q, d = q[good], d[good]
+    c = np.nan_to_num(cost[iy[good], ix[good]], nan=1.0)
+    bearing = np.arctan2(q[:, 1] - p[1], q[:, 0] - p[0])
+    dev = np.abs(np.angle(np.exp(1j * (bearing - base))))
+    band = np.floor((d - cfg.standoff_m) / cfg.standoff_step_m)
+    # nearest band first, then bearing (in 10-degree bins), then cost, then exact distance
+    k = int(np.lexsort((d, c, np.round(dev / math.radians(10.0)), band))[0])
+    return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])])

@@ -19,18 +19,27 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import Field
 
 from planning.global_planner import GlobalPlanner, PlannerConfig, Replanner
-from planning.goals import GoalAccepted, GoalConfig, GoalRefused, GoalResolver, Intent
+from planning.goal_state import SavedGoal, load_goal, save_goal
+from planning.goals import (
+    GoalAccepted,
+    GoalConfig,
+    GoalRefused,
+    GoalResolver,
+    Intent,
+    standoff_pose,
+)
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import MpcConfig, MpcController
 from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
 from stack import msgs
-from stack.bus import BusConfig
+from stack.bus import BusConfig, PublisherWatch
 from stack.config import Section
 from stack.node import WARN, Node, node_main
 
@@ -48,6 +57,11 @@ class PlannerNodeConfig(Section):
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
     blind_zone_m: float = Field(3.5, ge=0)
     blind_zone_cost: float = Field(0.3, ge=0, lt=1)
+    # how often the goal pose is checked against the refined object and the current map
+    goal_refresh_s: float = Field(1.0, gt=0)
+    # a restarted planner resumes the active goal it saved (at the status rate) in its run
+    # folder this recently; generous, as a restart on a loaded machine can take a minute
+    resume_max_age_s: float = Field(120.0, ge=0)
     goals: GoalConfig = GoalConfig()
     global_planner: PlannerConfig = PlannerConfig()
     mpc: MpcConfig = MpcConfig()
@@ -64,6 +78,11 @@ class ActiveGoal:
     status: int = GoalStatus.ACTIVE
     reason: str = ""
     last_path_ns: int = 0
+    object_id: int | None = None  # the object map's id of the target (None: the start)
+    object_xy: np.ndarray | None = None  # where the target was when the pose was made
+    last_refresh_ns: int = 0
+    pose_checked: bool = True  # False: made before the ground in front of the object was mapped
+    waypoint: np.ndarray | None = None  # where to head while the pose is beyond the map
 
 
 def _yaw(q: np.ndarray) -> float:
@@ -95,7 +114,12 @@ def twist(stamp_ns: int, v: float, w: float) -> Any:
 
 class PlannerNode(Node):
     def __init__(
-        self, cfg: PlannerNodeConfig, bus_cfg: BusConfig, use_sim_time: bool, encoder: Any = None
+        self,
+        cfg: PlannerNodeConfig,
+        bus_cfg: BusConfig,
+        use_sim_time: bool,
+        encoder: Any = None,
+        state_path: Path | None = None,
     ) -> None:
         super().__init__("planner", bus_cfg, use_sim_time)
         self.cfg = cfg
@@ -117,6 +141,9 @@ class PlannerNode(Node):
         self.agents = None
         self.last_command = np.zeros(2)
         self.odom = self.subscribe("/odom", self._on_odom, max_age_s=cfg.safety.odom_timeout_s)
+        # slam's /odom publisher token: a dead slam stops the robot now, not when /odom is stale
+        self.odom_source = PublisherWatch(self.bus, "/odom", self._on_odom_source)
+        self.odom_stamp_ns: int | None = None  # header stamp of the latest /odom
         self.map_in = self.subscribe(
             "/map/traversability", self._on_grid, max_age_s=cfg.safety.map_timeout_s
         )
@@ -132,6 +159,8 @@ class PlannerNode(Node):
         self.every(cfg.status_rate_hz, self.publish_status, name="status")
         self.pose: np.ndarray | None = None
         self.velocity = np.zeros(2)
+        self.state_path = state_path
+        self._resume()
 
     # -- inputs ---------------------------------------------------------------------------
     def _on_odom(self, m: Any) -> None:
@@ -140,6 +169,7 @@ class PlannerNode(Node):
         if not np.all(np.isfinite(pose)):
             raise ValueError("non-finite pose")
         self.pose = pose
+        self.odom_stamp_ns = int(od.stamp_ns)
         self.velocity = np.array([od.linear[0], od.angular[2]])
         if self.start_pose is None:
             self.start_pose = pose.copy()
@@ -157,6 +187,65 @@ class PlannerNode(Node):
 
     def _on_agents(self, m: Any) -> None:
         self.agents = agents_from_msg(m)
+
+    def _odom_age_s(self, now: int) -> float:
+        """How old the pose is: since it arrived, or since it was measured if that is longer
+        (delayed odometry arrives steadily but old); infinite once slam's publisher is gone."""
+        if self.odom_source.lost:
+            return math.inf
+        age = self.odom.age_s(now)
+        if self.odom_stamp_ns is not None:
+            age = max(age, (now - self.odom_stamp_ns) / 1e9)
+        return age
+
+    def _on_odom_source(self, alive: int) -> None:
+        if alive == 0:
+            with self.lock:
+                self._publish_command(0.0, 0.0)
+            self.log.warning("localisation lost: no /odom publisher left; stopping")
+
+    # -- the goal across restarts -----------------------------------------------------------
+    def _save_goal(self) -> None:
+        g = self.goal
+        if self.state_path is None or g is None:
+            return
+        sp, oxy = self.start_pose, g.object_xy
+        saved = SavedGoal(
+            goal_id=g.goal_id,
+            next_goal_id=self._next_goal_id,
+            text=g.text,
+            label=g.label,
+            pose=(float(g.pose[0]), float(g.pose[1]), float(g.pose[2])),
+            started_ns=int(g.started_ns),
+            active=g.status == GoalStatus.ACTIVE,
+            saved_wall_s=time.time(),
+            start_pose=None if sp is None else (float(sp[0]), float(sp[1]), float(sp[2])),
+            object_id=g.object_id,
+            object_xy=None if oxy is None else (float(oxy[0]), float(oxy[1])),
+            pose_checked=g.pose_checked,
+        )
+        try:
+            save_goal(self.state_path, saved)
+        except OSError as exc:
+            self.log.warning("could not save the goal to %s: %s", self.state_path, exc)
+
+    def _resume(self) -> None:
+        if self.state_path is None:
+            return
+        saved = load_goal(self.state_path, time.time(), self.cfg.resume_max_age_s)
+        if saved is None:
+            return
+        self._next_goal_id = max(self._next_goal_id, saved.next_goal_id)
+        if saved.start_pose is not None:
+            self.start_pose = np.array(saved.start_pose)
+        if saved.active:
+            self.goal = ActiveGoal(
+                saved.goal_id, saved.text, saved.label, np.array(saved.pose), saved.started_ns
+            )
+            self.goal.object_id = saved.object_id
+            self.goal.object_xy = None if saved.object_xy is None else np.array(saved.object_xy)
+            self.goal.pose_checked = saved.pose_checked
+            self.log.warning("resumed goal %d %r -> %s", saved.goal_id, saved.text, saved.label)
 
     def _on_estop(self, m: Any) -> None:
         self.estop = bool(m.data)
@@ -190,7 +279,15 @@ class PlannerNode(Node):
         )
         if isinstance(outcome, GoalRefused):
             cands = [f"{c.label} ({c.score:.2f})" for c in outcome.candidates]
-            self.log.info("refused %r: %s", text, outcome.reason)
+            self.log.info("refused %r: %s (candidates: %s)", text, outcome.reason, cands)
+            self.log.info(
+                "object map: %s",
+                [
+                    f"#{o.id} {o.label} at {np.round(o.position_m[:2], 1).tolist()}"
+                    f" ext {np.round(o.extent_m[:2], 1).tolist()} n={o.n_observations}"
+                    for o in self.objects
+                ],
+            )
             return self._response(False, outcome.reason, candidates=cands)
         assert cmd is not None
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
@@ -209,11 +306,23 @@ class PlannerNode(Node):
         gid = self._next_goal_id
         self._next_goal_id += 1
         self.goal = ActiveGoal(gid, text, label, np.asarray(outcome.pose, float), self.now_ns())
+        if obj is not None:
+            self.goal.object_id = int(obj.id)
+            self.goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
+            self.goal.pose_checked = bool(outcome.pose_checked)
         self.replanner.reset()
         self.mpc.reset()
         self.paused_until_ns = 0
+        self._save_goal()
         pos = obj.position_m if obj is not None else np.r_[outcome.pose[:2], 0.0]
-        self.log.info("goal %d %r -> %s at %s", gid, text, label, np.round(outcome.pose, 2))
+        self.log.info(
+            "goal %d %r -> %s at %s (pose %s)",
+            gid,
+            text,
+            label,
+            np.round(pos[:2], 2).tolist(),
+            np.round(outcome.pose, 2).tolist(),
+        )
         self.publish_status()
         return self._response(
             True,
@@ -229,6 +338,7 @@ class PlannerNode(Node):
         if self.goal is None:
             return
         self.goal.status, self.goal.reason = status, reason
+        self._save_goal()
         self.publish_status()
         self.log.info("goal %d ended: %s", self.goal.goal_id, reason)
         self.goal = None
@@ -266,7 +376,10 @@ class PlannerNode(Node):
         if active:
             assert goal is not None and pose is not None and grid is not None
             dist = float(np.hypot(*(goal.pose[:2] - pose[:2])))
-            if dist <= self.cfg.goal_tolerance_m:
+            reached = dist <= self.cfg.goal_tolerance_m
+            if reached and goal.object_id is not None and not goal.pose_checked:
+                reached = False  # a provisional pose is never the goal: wait for the real one
+            if reached:
                 self._publish_command(0.0, 0.0)
                 self._end_goal(GoalStatus.SUCCEEDED, f"reached the {goal.label}")
                 return
@@ -274,13 +387,14 @@ class PlannerNode(Node):
                 self._publish_command(0.0, 0.0)
                 self._end_goal(GoalStatus.FAILED, "timed out")
                 return
+            self._refresh_goal_pose(goal, grid, pose, now)
             plan, decision = self.replanner.update(
                 grid.cost,
                 grid.signed_distance_m,
                 grid.resolution_m,
                 grid.origin_xy_m,
                 pose[:2],
-                goal.pose[:2],
+                self._nav_target(goal, grid, pose, now),
             )
             if plan.ok:
                 goal.last_path_ns = now
@@ -322,7 +436,7 @@ class PlannerNode(Node):
             SafetyInputs(
                 stamp_ns=now,
                 command=command,
-                odom_age_s=self.odom.age_s(now),
+                odom_age_s=self._odom_age_s(now),
                 map_age_s=self.map_in.age_s(now) if active else 0.0,
                 estop=self.estop,
                 pose=pose,
@@ -342,10 +456,84 @@ class PlannerNode(Node):
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
 
+    def _nav_target(self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int) -> np.ndarray:
+        """Where the global planner plans to: the goal, or the reachable point nearest to it.
+
+        A goal beyond the local map (a provisional pose, or a far one) or one the map now shows
+        blocked is approached through the point of the robot's free component nearest to it,
+        chosen again at each goal refresh or when the robot comes within 1.5 m of it.
+        """
+        gp = self.replanner.planner
+        cell = np.floor((goal.pose[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
+        ny, nx = grid.cost.shape
+        inside = 0 <= cell[0] < nx and 0 <= cell[1] < ny
+        if inside and bool(
+            gp.passable(grid.cost[cell[1], cell[0]], grid.signed_distance_m[cell[1], cell[0]])
+        ):
+            goal.waypoint = None
+            return goal.pose[:2]
+        wp = goal.waypoint
+        if wp is None or goal.last_refresh_ns == now or np.hypot(*(wp - pose[:2])) < 1.5:
+            wp = gp.reachable_toward(
+                grid.cost,
+                grid.signed_distance_m,
+                grid.resolution_m,
+                grid.origin_xy_m,
+                pose[:2],
+                goal.pose[:2],
+            )
+            if wp is not None and float(np.hypot(*(wp - pose[:2]))) < 0.5:
+                wp = None  # nowhere closer to go on this map: plan to the goal and let it fail
+            goal.waypoint = wp
+        return goal.pose[:2] if wp is None else wp
+
+    def _refresh_goal_pose(self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int) -> None:
+        """Move the standoff pose when the target's estimate moved or the pose became blocked.
+
+        The object map refines an object's position as the robot comes closer, and the
+        traversability map fills in around the goal: a pose made from the first sighting can end
+        up inside the curb margin or in front of where the object is not. At most once per
+        ``goal_refresh_s``, the pose is made again for the same object on the current map.
+        """
+        if goal.object_id is None or (now - goal.last_refresh_ns) / 1e9 < self.cfg.goal_refresh_s:
+            return
+        goal.last_refresh_ns = now
+        obj = next((o for o in self.objects if int(o.id) == goal.object_id), None)
+        if obj is None:
+            return
+        xy = np.asarray(obj.position_m, float)[:2]
+        moved = goal.object_xy is None or float(np.hypot(*(xy - goal.object_xy))) > 0.3
+        cell = np.floor((goal.pose[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
+        ny, nx = grid.cost.shape
+        blocked = not (0 <= cell[0] < nx and 0 <= cell[1] < ny) or not bool(
+            self.replanner.planner.passable(
+                grid.cost[cell[1], cell[0]], grid.signed_distance_m[cell[1], cell[0]]
+            )
+        )
+        if not (moved or blocked or not goal.pose_checked):
+            return
+        new = standoff_pose(obj, pose[:2], grid, self.cfg.goals)
+        if new is None:
+            if not goal.pose_checked and float(np.hypot(*(xy - goal.object_xy))) > 0.3:
+                # still unmapped, but the object's estimate moved: head for where it is now
+                nominal = standoff_pose(obj, pose[:2], None, self.cfg.goals)
+                if nominal is not None:
+                    goal.pose, goal.object_xy = nominal, xy.copy()
+            return
+        if not goal.pose_checked:
+            self.log.info("goal %d: pose checked on the map", goal.goal_id)
+        goal.pose_checked = True
+        goal.object_xy = xy.copy()
+        if blocked or float(np.hypot(*(new[:2] - goal.pose[:2]))) > 0.2:
+            why = "blocked" if blocked else "target moved"
+            self.log.info("goal %d: new pose %s (%s)", goal.goal_id, np.round(new, 2).tolist(), why)
+            goal.pose = new
+
     def publish_status(self) -> None:
         g = self.goal
         if g is None:
             return
+        self._save_goal()  # at the status rate: the saved time says "still active as of"
         dist = float("nan")
         if self.pose is not None:
             dist = float(np.hypot(*(g.pose[:2] - self.pose[:2])))
@@ -368,7 +556,8 @@ class PlannerNode(Node):
 def main(argv: list[str] | None = None) -> int:
     def build(cfg: Section, args: argparse.Namespace, bus_cfg: BusConfig) -> Node:
         assert isinstance(cfg, PlannerNodeConfig)
-        return PlannerNode(cfg, bus_cfg, args.use_sim_time)
+        state = args.out / "planner_state.json" if args.out else None
+        return PlannerNode(cfg, bus_cfg, args.use_sim_time, state_path=state)
 
     return node_main("planner", PlannerNodeConfig, build, argv, __doc__)
 

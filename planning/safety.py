@@ -50,7 +50,11 @@ class SafetyConfig(Section):
     """Timeouts, footprint, limits and recovery of the safety layer."""
 
     rate_hz: float = Field(20.0, gt=0)
-    odom_timeout_s: float = Field(0.2, gt=0)
+    # slam publishes /odom at IMU rate (200 Hz): 0.15 s is 30 missed samples, three control
+    # ticks. 0.1 s stopped the robot ~1/s on a loaded 2-core machine, where slam's /odom lags
+    # the simulator by up to 0.15 s in normal running (a dead slam is caught by its liveliness
+    # token at once, whatever this is).
+    odom_timeout_s: float = Field(0.15, gt=0)
     map_timeout_s: float = Field(1.0, gt=0)
     footprint_length_m: float = Field(0.7, gt=0)
     footprint_width_m: float = Field(0.55, gt=0)
@@ -170,6 +174,9 @@ class SafetyMonitor:
         self._history: deque[tuple[int, float, float, float, float]] = deque()
         self._backup_until_ns: int | None = None
         self.recoveries = 0
+        self._odom_stale = False
+        self._stale_max_age_s = 0.0
+        self.stale_odom_episodes = 0  # times /odom went stale (each logged once)
 
     def reset(self) -> None:
         """Forget history and recovery (new goal)."""
@@ -243,8 +250,28 @@ class SafetyMonitor:
             reasons.append("non-finite command")
         if inp.estop:
             reasons.append("e-stop")
-        if not (math.isfinite(inp.odom_age_s) and 0.0 <= inp.odom_age_s <= c.odom_timeout_s):
+        stale_odom = not (
+            math.isfinite(inp.odom_age_s) and 0.0 <= inp.odom_age_s <= c.odom_timeout_s
+        )
+        if stale_odom:
             reasons.append(f"stale odom ({inp.odom_age_s:.3f} s)")
+            age = inp.odom_age_s if math.isfinite(inp.odom_age_s) else math.inf
+            self._stale_max_age_s = max(self._stale_max_age_s, age) if self._odom_stale else age
+            if not self._odom_stale:
+                self.stale_odom_episodes += 1
+                log.warning(
+                    "stale odom (%.3f s > %.3f s) at %.3f s: stopping",
+                    inp.odom_age_s,
+                    c.odom_timeout_s,
+                    inp.stamp_ns / 1e9,
+                )
+        elif self._odom_stale:
+            log.info(
+                "odom fresh again at %.3f s (oldest age seen %.3f s)",
+                inp.stamp_ns / 1e9,
+                self._stale_max_age_s,
+            )
+        self._odom_stale = stale_odom
         if not (math.isfinite(inp.map_age_s) and 0.0 <= inp.map_age_s <= c.map_timeout_s):
             reasons.append(f"stale map ({inp.map_age_s:.3f} s)")
         obstacles = np.vstack([_finite_points(inp.obstacles_xy), self._grid_obstacles(inp)])

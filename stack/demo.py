@@ -18,6 +18,7 @@ import argparse
 import json
 import logging
 import math
+import signal
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -156,6 +157,15 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true")
 
 
+def _exit_on_sigterm() -> None:
+    """SIGTERM ends the run like Ctrl-C: the supervisor then stops every process it started."""
+
+    def _handler(signum: int, _frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _handler)
+
+
 def demo_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="curbside demo", description=__doc__.splitlines()[0])
     p.add_argument("--goal", action="append", default=None, help="a goal in words (repeatable)")
@@ -163,6 +173,7 @@ def demo_main(argv: list[str] | None = None) -> int:
     _common(p)
     args = p.parse_args(argv)
     setup_logging("demo", "INFO")
+    _exit_on_sigterm()
     run_dir = REPO_ROOT / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
     res = run_scenario(args.scenario, args.goal, args, run_dir)
     print_goals([res])
@@ -201,6 +212,7 @@ def bench_nav_main(argv: list[str] | None = None) -> int:
     _common(p)
     args = p.parse_args(argv)
     setup_logging("bench-nav", "INFO")
+    _exit_on_sigterm()
     files = sorted(args.scenarios.glob("*.yaml")) if args.scenarios.is_dir() else [args.scenarios]
     files = [f for f in files if load_scenario(f).goals]
     if not files:

@@ -4,24 +4,46 @@ A process started with ``CURBSIDE_FAULTS`` set (JSON: a list of ``{"topic": "/od
 "drop" | "delay", "duration_s": 2.0, "delay_s": 0.5}``) arms those faults on its publishers of
 the named topics; ``SIGUSR2`` starts them, and each lasts ``duration_s``. Without the variable the
 hook costs one ``None`` check per publish. Other faults need no cooperation from the process:
-``kill -9`` (the supervisor restarts it), ``SIGSTOP``/``SIGCONT`` (a stall), and a flood of
-LiDAR frames at ten times the nominal rate from a separate publisher.
+``kill -9`` (the supervisor restarts it), ``SIGSTOP``/``SIGCONT`` (a stall), a flood of
+LiDAR frames at ten times the nominal rate from a separate publisher, and a network partition:
+the process runs in a network namespace of its own (``NetnsPartition``: one veth pair with a
+private /30, no other route, so its traffic reaches only the router's listener on the host end
+of the pair), and the host end is set down for 1-3 s, then up again.
 
-``curbside bench faults`` runs a navigation scenario once per fault kind while injecting it, and
-prints per kind: runs, goals reached, collisions, curb violations, the longest time the robot
-moved on stale data (from a fault on localisation or planning to the robot standing still, in sim
-time), and the recovery time (a killed process back to healthy; a stalled one back to work).
+``curbside bench faults`` runs a navigation scenario once per fault kind while injecting it, on a
+router port of its own, and prints per kind: runs, goals reached, collisions, curb violations,
+the time to standstill, the longest time the robot moved on stale data, and the recovery time.
+Definitions, all measured on the simulator's ground truth (``sim_track.csv``, one row per 50 ms
+control tick) in sim time:
+
+- the moment of loss is the sim time (the latest ``/clock``) at which the harness injects the
+  fault: the kill, the SIGSTOP, the link going down, the start of the drop or delay window;
+- the robot is stationary once its ground-truth forward speed is below ``STATIONARY_MPS``
+  (0.05 m/s); "stop s" is the sim time from the loss to the first such row (0 when it was
+  already stationary), for faults that take localisation or planning away;
+- "moved stale s" is the same, but no longer than the fault lasted (after it the inputs are
+  fresh again, and driving on is right);
+- recovery (wall seconds): a killed process back to healthy (its node's liveliness token seen
+  by the supervisor, which polls every 0.5 s); a partitioned one from the link up to the first
+  sample it published after that reaching the harness;
+- output (wall seconds): from a kill to the first sample of the process's output topic
+  (``OUTPUT``) from a publisher not seen before the kill: the new process back at work, which
+  for the planner comes after loading its text encoder, long after its token.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import random
+import re
+import shutil
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -101,7 +123,124 @@ def fault_for(topic: str) -> TopicFault | None:
 
 
 # ---------------------------------------------------------------------------------------------
+# Network partition
+
+
+class NetnsError(RuntimeError):
+    """An ``ip`` command failed; the message is its exact error."""
+
+
+def _ip(*args: str) -> str:
+    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+    if r.returncode != 0:
+        raise NetnsError(f"ip {' '.join(args)}: {r.stderr.strip() or f'exit {r.returncode}'}")
+    return r.stdout
+
+
+class NetnsPartition:
+    """A network namespace joined to the host by one veth pair, for cutting a process off.
+
+    The namespace gets the pair's far end with ``ns_ip`` and its own loopback, nothing else: no
+    default route, no other interface, so a process inside can reach only ``host_ip`` (where the
+    router listens) and nothing of the host's or anyone else's network. ``cut()`` sets the host
+    end down (packets both ways are lost; TCP connections stay open and retransmit), ``restore()``
+    sets it up. ``close()`` (also on any failure while opening, and on leaving the ``with``)
+    kills what still runs inside, deletes the pair and the namespace. Root only.
+    """
+
+    def __init__(self, tag: int | None = None) -> None:
+        n = os.getpid() if tag is None else tag
+        octet = n % 250 + 1
+        self.ns = f"cbpart{n}"
+        self.host_if = f"cbh{n}"[:15]
+        self.ns_if = f"cbn{n}"[:15]
+        self.host_ip = f"10.213.{octet}.1"
+        self.ns_ip = f"10.213.{octet}.2"
+        self.cuts = 0
+        self.is_open = False
+        self._made_ns = self._made_link = False  # close() removes only what open() made
+
+    def open(self) -> NetnsPartition:
+        try:
+            _ip("netns", "add", self.ns)
+            self._made_ns = True
+            _ip("link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if)
+            self._made_link = True
+            _ip("link", "set", self.ns_if, "netns", self.ns)
+            _ip("addr", "add", f"{self.host_ip}/30", "dev", self.host_if)
+            _ip("link", "set", self.host_if, "up")
+            _ip("-n", self.ns, "addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if)
+            _ip("-n", self.ns, "link", "set", self.ns_if, "up")
+            _ip("-n", self.ns, "link", "set", "lo", "up")
+        except BaseException:
+            self.close()
+            raise
+        self.is_open = True
+        return self
+
+    def cut(self) -> None:
+        _ip("link", "set", self.host_if, "down")
+        self.cuts += 1
+
+    def restore(self) -> None:
+        _ip("link", "set", self.host_if, "up")
+
+    def pids(self) -> list[int]:
+        """Processes running inside the namespace."""
+        try:
+            return [int(x) for x in _ip("netns", "pids", self.ns).split()]
+        except NetnsError:
+            return []
+
+    def close(self) -> None:
+        if self._made_ns:
+            for pid in self.pids():  # only what was started in our own namespace
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+        if self._made_link:
+            with contextlib.suppress(NetnsError):
+                _ip("link", "del", self.host_if)  # deletes both ends of the pair
+            self._made_link = False
+        if self._made_ns:
+            with contextlib.suppress(NetnsError):
+                _ip("netns", "del", self.ns)
+            self._made_ns = False
+        self.is_open = False
+
+    def exists(self) -> bool:
+        """Whether the namespace is still there (for checking the clean-up)."""
+        try:
+            return self.ns in _ip("netns", "list").split()
+        except NetnsError:
+            return False
+
+    def __enter__(self) -> NetnsPartition:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def netns_unavailable() -> str | None:
+    """Why a ``NetnsPartition`` cannot be made here (the exact error), or None when it can."""
+    if os.geteuid() != 0:
+        return "not root: network namespaces need CAP_NET_ADMIN"
+    if shutil.which("ip") is None:
+        return "no `ip` command (iproute2)"
+    probe = NetnsPartition(tag=os.getpid() + 100_000)
+    try:
+        probe.open()
+    except NetnsError as exc:
+        return str(exc)
+    finally:
+        probe.close()
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
 # The benchmark
+
+STATIONARY_MPS = 0.05  # ground-truth forward speed below which the robot counts as stationary
 
 
 @dataclass
@@ -114,27 +253,58 @@ class FaultRun:
     reached: int = 0
     collisions: int = 0
     curb_violations: int = 0
-    moved_on_stale_s: float = math.nan  # sim s the robot moved while the fault lasted
+    speed_at_loss_mps: float = math.nan  # ground truth, at the moment of loss
+    stop_s: float = math.nan  # sim s from the loss to stationary
+    moved_on_stale_s: float = math.nan  # the same, bounded by the fault's duration
     fault_end_sim_s: float = math.nan
     recovery_s: float = math.nan  # wall seconds
+    output_back_s: float = math.nan  # wall s from a kill to the new process's first output
+    false_stops: int = -1  # stale-odom stops outside the fault (planner log); -1: no log
     notes: list[str] = field(default_factory=list)
 
 
-KINDS = ["kill", "stall", "drop_odom", "delay_odom", "flood_lidar"]
+#: what each process produces first when it is back at work (its first output after a restart)
+OUTPUT = {
+    "slam": "/odom",
+    "planner": "/cmd_vel",
+    "mapper": "/map/traversability",
+    "perception": "/perception/free_space",
+}
+
+KINDS = ["kill", "stall", "drop_odom", "delay_odom", "partition", "flood_lidar"]
 TARGETS = ["slam", "perception", "mapper", "planner"]
 
 
-def _standstill_after(track: Any, t0: float, v_eps: float = 0.05) -> float:
-    """Sim seconds from ``t0`` until the robot's speed is below ``v_eps`` (0 if not moving)."""
+def standstill_after(track: Any, t0: float, v_eps: float = STATIONARY_MPS) -> float:
+    """Sim seconds from ``t0`` to the first track row with ``|v| < v_eps`` (0 if already so)."""
     import numpy as np
 
-    seg = track[track[:, 0] >= t0]
+    seg = track[track[:, 0] >= t0 - 1e-9]
     if len(seg) == 0:
         return math.nan
     slow = np.flatnonzero(np.abs(seg[:, 4]) < v_eps)
     if len(slow) == 0:
         return float(seg[-1, 0] - t0)
-    return float(seg[slow[0], 0] - t0)
+    return max(0.0, float(seg[slow[0], 0] - t0))
+
+
+_STALE = re.compile(r"stale odom \(([0-9.]+) s > [0-9.]+ s\) at ([0-9.]+) s")
+
+
+def false_stops(planner_log: Path, fault_from_s: float, fault_to_s: float, grace_s: float) -> int:
+    """Stale-odom stops the planner logged outside ``[fault_from_s, fault_to_s + grace_s]``.
+
+    These are stops no fault asked for: /odom arriving later than the timeout in normal running.
+    The first one before any /odom at all (an infinite age) is not in the count.
+    """
+    if not planner_log.exists():
+        return -1
+    n = 0
+    for m in _STALE.finditer(planner_log.read_text(errors="replace")):
+        t = float(m.group(2))
+        if not (fault_from_s <= t <= fault_to_s + grace_s):
+            n += 1
+    return n
 
 
 def _flood(endpoint: str, stop: threading.Event, factor: int) -> None:
@@ -152,31 +322,89 @@ def _flood(endpoint: str, stop: threading.Event, factor: int) -> None:
                 pub.publish(item.message)
 
 
-def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng: random.Random):
-    from stack.launch import State, load_stack
-    from stack.runner import StackRun, read_track, score_run
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _target(kind: str, args: argparse.Namespace, rng: random.Random) -> str:
+    if kind in ("kill", "stall"):
+        return args.target or rng.choice(TARGETS)
+    if kind.endswith("odom") or kind == "partition":
+        return "slam"
+    return "bus"
+
+
+def _stack_for(kind: str, target: str, args: argparse.Namespace, part: NetnsPartition | None):
+    """The stack config of one run: a router port of its own, the fault's process changes."""
+    from stack.launch import load_stack
 
     cfg = load_stack(args.stack)
-    target = (
-        (args.target or rng.choice(TARGETS))
-        if kind in ("kill", "stall")
-        else ("slam" if kind.endswith("odom") else "bus")
-    )
+    port = _free_port()
+    router = cfg.router.model_copy(update={"endpoint": f"tcp/127.0.0.1:{port}"})
+    if part is not None:
+        router = router.model_copy(update={"listen_extra": [f"tcp/{part.host_ip}:{port}"]})
     procs = []
     for p in cfg.processes:
-        if p.name == "slam" and kind in ("drop_odom", "delay_odom"):
+        if p.name == target and kind in ("drop_odom", "delay_odom"):
             plan = [
                 {"topic": "/odom", "kind": kind.split("_")[0], "duration_s": 2.0, "delay_s": 0.5}
             ]
             p = p.model_copy(update={"env": {**p.env, ENV: json.dumps(plan)}})
+        if p.name == target and part is not None:
+            p = p.model_copy(
+                update={
+                    "netns": part.ns,
+                    "connect": f"tcp/{part.host_ip}:{port}",
+                    # its own listener inside the namespace: what it gossips is reachable only
+                    # through the pair, never a loopback port of some other process
+                    "args": [*p.args, "--listen", f"tcp/{part.ns_ip}:0"],
+                }
+            )
         procs.append(p)
-    cfg = cfg.model_copy(update={"processes": procs})
-    fr = FaultRun(kind, target, scenario)
-    run = StackRun(scenario, cfg, run_dir=out / kind, record=False, camera_rate_hz=args.camera_rate)
-    from stack.drivers.sim.config import load_scenario
+    return cfg.model_copy(update={"router": router, "processes": procs})
 
+
+def run_fault(
+    kind: str, scenario: str, args: argparse.Namespace, out: Path, rng: random.Random
+) -> FaultRun:
+    """One run of ``scenario`` with one fault of ``kind`` injected (run folder ``out``)."""
+    target = _target(kind, args, rng)
+    fr = FaultRun(kind, target, scenario)
+    if kind == "partition":
+        why = netns_unavailable()
+        if why is not None:
+            fr.notes.append(f"not run: {why}")
+            return fr
+        with NetnsPartition() as part:
+            _run(fr, part, args, out, rng)
+            left = part.pids()
+        if part.exists() or left:
+            fr.notes.append(f"clean-up incomplete: namespace {part.ns}, pids {left}")
+    else:
+        _run(fr, None, args, out, rng)
+    return fr
+
+
+def _run(
+    fr: FaultRun,
+    part: NetnsPartition | None,
+    args: argparse.Namespace,
+    out: Path,
+    rng: random.Random,
+) -> None:
+    from stack.drivers.sim.config import load_scenario
+    from stack.launch import State
+    from stack.runner import StackRun, read_track, score_run
+
+    kind, target, scenario = fr.kind, fr.target, fr.scenario
+    cfg = _stack_for(kind, target, args, part)
+    run = StackRun(scenario, cfg, run_dir=out, record=False, camera_rate_hz=args.camera_rate)
     texts = [g.text for g in load_scenario(scenario).goals]
-    result = {}
+    result: dict[str, Any] = {}
 
     def goals() -> None:
         result["goals"] = [
@@ -187,22 +415,44 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
         bad = run.wait_healthy(args.startup_timeout)
         if bad:
             fr.notes.append(f"not healthy: {bad}")
-            return fr
+            return
         run.wait_sim_time(args.warmup_s, args.wall_timeout)
         worker = threading.Thread(target=goals, daemon=True)
         worker.start()
         run.wait_sim_time(args.fault_after_s, args.wall_timeout)
-        fr.injected_sim_s = run.sim_time_ns / 1e9
         m = next((x for x in run.sup.procs if x.spec.name == target), None)
         stop_flood = threading.Event()
+        fr.injected_sim_s = run.sim_time_ns / 1e9
         t_wall = time.monotonic()
         if kind == "kill" and m is not None and m.proc is not None:
-            os.kill(m.proc.pid, signal.SIGKILL)
-            time.sleep(0.5)
-            while time.monotonic() - t_wall < 60 and m.state != State.HEALTHY:
-                time.sleep(0.05)
-            fr.recovery_s = time.monotonic() - t_wall
-            fr.fault_end_sim_s = run.sim_time_ns / 1e9
+            from stack.bus import Bus, BusConfig
+
+            back = threading.Event()
+            gids: set[bytes] = set()
+            killed = [False]
+
+            def on_output(item: Any) -> None:
+                if not killed[0]:
+                    gids.add(item.gid)
+                elif item.gid not in gids:
+                    back.set()  # a publisher we had not seen: the new process at work
+
+            with Bus("fault_watch", BusConfig(connect=[run.sup.endpoint])) as watch:
+                watch.subscriber(OUTPUT[target], on_output)
+                time.sleep(1.0)
+                fr.injected_sim_s = run.sim_time_ns / 1e9
+                t_wall = time.monotonic()
+                killed[0] = True
+                os.kill(m.proc.pid, signal.SIGKILL)
+                time.sleep(0.5)
+                while time.monotonic() - t_wall < 120 and m.state != State.HEALTHY:
+                    time.sleep(0.05)
+                fr.recovery_s = time.monotonic() - t_wall
+                fr.fault_end_sim_s = run.sim_time_ns / 1e9
+                if back.wait(max(0.0, 180.0 - (time.monotonic() - t_wall))):
+                    fr.output_back_s = time.monotonic() - t_wall
+                else:
+                    fr.notes.append(f"no {OUTPUT[target]} from the restarted process")
         elif kind == "stall" and m is not None and m.proc is not None:
             secs = rng.uniform(1.0, 3.0)
             os.kill(m.proc.pid, signal.SIGSTOP)
@@ -214,6 +464,8 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
         elif kind in ("drop_odom", "delay_odom") and m is not None and m.proc is not None:
             os.kill(m.proc.pid, signal.SIGUSR2)
             fr.fault_end_sim_s = fr.injected_sim_s + 2.0
+        elif kind == "partition" and part is not None:
+            _partition(fr, part, run, rng)
         elif kind == "flood_lidar":
             threading.Thread(
                 target=_flood, args=(run.sup.endpoint, stop_flood, 10), daemon=True
@@ -228,13 +480,45 @@ def run_fault(kind: str, scenario: str, args: argparse.Namespace, out: Path, rng
     fr.reached = sum(g.succeeded for g in res.goals)
     fr.collisions = sum(g.collisions for g in res.goals)
     fr.curb_violations = sum(g.curb_violations for g in res.goals)
+    end = fr.fault_end_sim_s if math.isfinite(fr.fault_end_sim_s) else fr.injected_sim_s
+    fr.false_stops = false_stops(Path(res.run_dir) / "planner.log", fr.injected_sim_s, end, 3.0)
     if target in ("slam", "planner") and math.isfinite(fr.injected_sim_s):
-        # the robot moving on stale data: from the fault until it stood still, but no longer
-        # than the fault lasted (after it the inputs are fresh again and driving on is right)
-        t_still = _standstill_after(read_track(Path(res.run_dir)), fr.injected_sim_s)
+        track = read_track(Path(res.run_dir))
+        at = track[track[:, 0] >= fr.injected_sim_s - 1e-9]
+        fr.speed_at_loss_mps = float(at[0, 4]) if len(at) else math.nan
+        fr.stop_s = standstill_after(track, fr.injected_sim_s)
         lasted = fr.fault_end_sim_s - fr.injected_sim_s
-        fr.moved_on_stale_s = min(t_still, lasted) if math.isfinite(lasted) else t_still
-    return fr
+        fr.moved_on_stale_s = min(fr.stop_s, lasted) if math.isfinite(lasted) else fr.stop_s
+
+
+def _partition(fr: FaultRun, part: NetnsPartition, run: Any, rng: random.Random) -> None:
+    """Cut the target's link for 1-3 s; recovery: link up to its first fresh /odom here."""
+    from stack.bus import Bus, BusConfig
+
+    fresh = threading.Event()
+    t_up_ns = [math.inf]
+
+    def on_odom(item: Any) -> None:
+        if item.source_ts_ns >= t_up_ns[0]:
+            fresh.set()
+
+    with Bus("fault_watch", BusConfig(connect=[run.sup.endpoint])) as bus:
+        bus.subscriber("/odom", on_odom)
+        time.sleep(0.3)
+        secs = rng.uniform(1.0, 3.0)
+        fr.injected_sim_s = run.sim_time_ns / 1e9
+        part.cut()
+        time.sleep(secs)
+        t_up_ns[0] = time.time_ns()
+        t_up = time.monotonic()
+        part.restore()
+        ok = fresh.wait(30.0)
+        fr.fault_end_sim_s = run.sim_time_ns / 1e9
+        fr.notes.append(f"cut {secs:.1f} s")
+        if ok:
+            fr.recovery_s = time.monotonic() - t_up
+        else:
+            fr.notes.append("no fresh /odom within 30 s of the link coming back")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -246,6 +530,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kinds", nargs="+", choices=KINDS, default=KINDS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--target", choices=TARGETS, default=None, help="process for kill/stall")
+    p.add_argument(
+        "--targets",
+        nargs="+",
+        choices=TARGETS,
+        default=None,
+        help="run kill and stall once per listed process (overrides --target)",
+    )
     p.add_argument("--stack", type=Path, default=None)
     p.add_argument("--camera-rate", type=float, default=None)
     p.add_argument("--warmup-s", type=float, default=3.0)
@@ -260,27 +551,45 @@ def main(argv: list[str] | None = None) -> int:
     out = REPO_ROOT / "runs" / f"faults-{datetime.now():%Y%m%d-%H%M%S}"
     out.mkdir(parents=True, exist_ok=True)
     rng = random.Random(args.seed)
+    plan: list[tuple[str, str | None]] = []
+    for kind in args.kinds:
+        if kind in ("kill", "stall") and args.targets:
+            plan += [(kind, t) for t in args.targets]
+        else:
+            plan.append((kind, args.target))
     rows = []
-    for i, kind in enumerate(args.kinds):
-        print(f"[{i + 1}/{len(args.kinds)}] {kind}", flush=True)
-        rows.append(run_fault(kind, args.scenario, args, out, rng))
+    for i, (kind, tgt) in enumerate(plan):
+        print(f"[{i + 1}/{len(plan)}] {kind} {tgt or ''}", flush=True)
+        one = argparse.Namespace(**{**vars(args), "target": tgt})
+        rows.append(run_fault(kind, args.scenario, one, out / f"{kind}_{tgt or 'auto'}", rng))
 
     def f(v: float) -> str:
         return "-" if not math.isfinite(v) else f"{v:.2f}"
 
     hdr = (
         f"{'fault':<12}{'target':<12}{'runs':>5}{'reached':>8}{'coll':>6}{'curb':>6}"
-        f"{'moved stale s':>14}{'recovery s':>11}  notes"
+        f"{'v0 m/s':>8}{'stop s':>8}{'moved stale s':>14}{'recovery s':>11}{'output s':>9}"
+        f"{'false stops':>12}  notes"
     )
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
+        fs = str(r.false_stops) if r.false_stops >= 0 else "-"
         print(
             f"{r.kind:<12}{r.target:<12}{1:>5}{r.reached:>5}/{r.goals:<2}{r.collisions:>6}"
-            f"{r.curb_violations:>6}{f(r.moved_on_stale_s):>14}{f(r.recovery_s):>11}  "
-            f"{'; '.join(r.notes)}"
+            f"{r.curb_violations:>6}{f(r.speed_at_loss_mps):>8}{f(r.stop_s):>8}"
+            f"{f(r.moved_on_stale_s):>14}{f(r.recovery_s):>11}{f(r.output_back_s):>9}{fs:>12}"
+            f"  {'; '.join(r.notes)}"
         )
+    print(
+        f"stationary: ground-truth speed < {STATIONARY_MPS} m/s; v0: ground-truth speed at the "
+        "fault; stop s: sim s from the fault's "
+        "injection to stationary; recovery: wall s (kill: back to healthy; partition: link up "
+        "to its first fresh /odom); output: wall s from a kill to the new process's first "
+        "output (slam /odom, planner /cmd_vel); false stops: stale-odom stops outside the fault"
+    )
     stale = [r.moved_on_stale_s for r in rows if math.isfinite(r.moved_on_stale_s)]
+    stops = [r.stop_s for r in rows if math.isfinite(r.stop_s)]
     rec = [r.recovery_s for r in rows if r.kind == "kill" and math.isfinite(r.recovery_s)]
     summary = {
         "runs": len(rows),
@@ -288,8 +597,14 @@ def main(argv: list[str] | None = None) -> int:
         "goals": sum(r.goals for r in rows),
         "collisions": sum(r.collisions for r in rows),
         "curb_violations": sum(r.curb_violations for r in rows),
+        "stop_s_max": max(stops) if stops else math.nan,
         "moved_on_stale_s_max": max(stale) if stale else math.nan,
         "kill_recovery_s_max": max(rec) if rec else math.nan,
+        "kill_output_back_s_max": max(
+            (r.output_back_s for r in rows if math.isfinite(r.output_back_s)), default=math.nan
+        ),
+        "false_stops": sum(max(r.false_stops, 0) for r in rows),
+        "stationary_below_mps": STATIONARY_MPS,
         "rows": [r.__dict__ for r in rows],
     }
     (out / "faults.json").write_text(json.dumps(summary, indent=1, default=str))

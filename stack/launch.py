@@ -49,11 +49,17 @@ class ProcessSpec(Section):
     node_name: str | None = None  # the ROS node it declares; defaults to name
     env: dict[str, str] = Field(default_factory=dict)
     enabled: bool = True
+    # run inside this network namespace (``ip netns exec``; root only), connecting to the
+    # router at ``connect`` (an endpoint the router listens on, see RouterSpec.listen_extra)
+    netns: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,32}$")
+    connect: str | None = None
 
 
 class RouterSpec(Section):
     start: bool = True
     endpoint: str = "tcp/127.0.0.1:7447"
+    # more endpoints to listen on, e.g. the host side of a veth pair to a network namespace
+    listen_extra: list[str] = Field(default_factory=list)
 
 
 class StackConfig(Section):
@@ -155,6 +161,7 @@ class Supervisor:
         self.extra_args = extra_args or {}
         self.run_dir = run_dir
         self.stop_event = threading.Event()
+        self._wake = threading.Event()  # a child exited, or stop: poll now, not at the period
         self.router: subprocess.Popen | None = None
         self.procs = [
             Managed(p) for p in cfg.processes if p.enabled and (only is None or p.name in only)
@@ -167,7 +174,9 @@ class Supervisor:
     # -- processes ----------------------------------------------------------------------------
     def _command(self, m: Managed) -> list[str]:
         cmd = [sys.executable, "-m", m.spec.module, *m.spec.args]
-        cmd += ["--connect", self.endpoint]
+        cmd += ["--connect", m.spec.connect or self.endpoint]
+        if m.spec.netns:  # `ip netns exec` execs the command: the pid stays the process's own
+            cmd = ["ip", "netns", "exec", m.spec.netns, *cmd]
         if self.secure is not None:
             cmd += self.secure.process_args(m.spec.name)
         if self.run_dir is not None:
@@ -184,10 +193,17 @@ class Supervisor:
         )
         if stdout is not None:
             stdout.close()
+        threading.Thread(target=self._reap, args=(m.proc,), daemon=True).start()
         m.state = State.RUNNING
         m.exit_code = None
         m.started_at = time.monotonic()
         log.info("%s: started (pid %d)", m.spec.name, m.proc.pid)
+
+    def _reap(self, proc: subprocess.Popen) -> None:
+        """Wake the supervision loop the moment ``proc`` exits (a kill -9 restarts at once)."""
+        with contextlib.suppress(Exception):
+            proc.wait()
+        self._wake.set()
 
     def start_router(self) -> None:
         if not self.cfg.router.start:
@@ -197,6 +213,10 @@ class Supervisor:
             if self.secure
             else ["--listen", self.cfg.router.endpoint]
         )
+        if self.cfg.router.listen_extra and self.secure:
+            raise ConfigError("router.listen_extra is not supported with the secure profile")
+        for ep in self.cfg.router.listen_extra:
+            args += ["--listen", ep]
         self.router = subprocess.Popen([sys.executable, "-m", "stack.router", *args])
         if not wait_for_port(self.endpoint, 10.0):
             raise RuntimeError(f"router did not come up on {self.endpoint}")
@@ -317,11 +337,17 @@ class Supervisor:
             if t != last_table:
                 log.info("process table\n%s", t)
                 last_table = t
-            self.stop_event.wait(self.cfg.status_period_s / 2)
+            timeout = self.cfg.status_period_s / 2
+            due = [m.restart_at for m in self.procs if m.restart_at is not None]
+            if due:
+                timeout = min(timeout, max(0.0, min(due) - time.monotonic()))
+            self._wake.wait(timeout)
+            self._wake.clear()
 
     def stop(self) -> None:
         """Stop processes in reverse order (SIGTERM, then SIGKILL after the timeout)."""
         self.stop_event.set()
+        self._wake.set()
         for m in reversed(self.procs):
             if m.proc is None:
                 continue

@@ -34,6 +34,8 @@ log = logging.getLogger("curbside.run")
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
 #: how far from the ground-truth target object the robot may stop and still have reached it
 TARGET_TOLERANCE_M = 2.5
+#: wall seconds without a new /clock after which the simulation counts as ended
+CLOCK_STOPPED_S = 60.0
 TERMINAL = {
     GoalStatus.SUCCEEDED: "succeeded",
     GoalStatus.FAILED: "failed",
@@ -118,14 +120,16 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
         g.min_curb_clearance_m = float(np.min(seg[:, 5]))
         ped = float(np.min(seg[:, 6]))
         g.min_pedestrian_distance_m = ped if ped < 999.0 else math.inf  # 1e3: no pedestrians
+        # the straight line is a lower bound of the shortest path, so the ratio is an upper
+        # bound of path length over the shortest path
         if g.outcome == "succeeded":
             # the planner stops at a standoff pose in front of the object: that is the goal
             g.straight_line_m = float(np.hypot(*(seg[-1, 1:3] - seg[0, 1:3])))
         elif g.target_xy_m is not None:
             target = map_to_world(np.array(g.target_xy_m), track[0, 1:4])
             g.straight_line_m = float(np.hypot(*(target - seg[0, 1:3])))
-            if g.straight_line_m > 0:
-                g.path_over_shortest = g.path_length_m / g.straight_line_m
+        if g.straight_line_m > 0.5:  # a goal reached where it started has no meaningful ratio
+            g.path_over_shortest = g.path_length_m / g.straight_line_m
 
     if len(track) and g.gt_target_xy_m is not None:
         # where the robot was when the goal ended (a goal can end at once when already there)
@@ -174,6 +178,7 @@ class StackRun:
         self._thread: threading.Thread | None = None
         self.bus: Bus | None = None
         self.sim_time_ns = 0
+        self.clock_wall_s = time.monotonic()
 
     def __enter__(self) -> StackRun:
         self.t0 = time.monotonic()
@@ -187,7 +192,10 @@ class StackRun:
         return self
 
     def _on_clock(self, item) -> None:
-        self.sim_time_ns = msgs.stamp_to_ns(item.message.clock)
+        t = msgs.stamp_to_ns(item.message.clock)
+        if t != self.sim_time_ns:
+            self.clock_wall_s = time.monotonic()
+        self.sim_time_ns = t
 
     def __exit__(self, *exc: object) -> None:
         if self.bus is not None:
@@ -244,6 +252,10 @@ class StackRun:
         g.target_xy_m = (float(r.position.x), float(r.position.y))
         sim_deadline = self.sim_time_ns + int(sim_timeout_s * 1e9)
         while time.monotonic() < wall_deadline and self.sim_time_ns < sim_deadline:
+            if time.monotonic() - self.clock_wall_s > CLOCK_STOPPED_S:
+                g.outcome, g.reason = "timeout", "the simulation stopped (scenario duration)"
+                g.t_end_s = self.sim_time_ns / 1e9
+                return g
             item = self.status.recv(timeout_s=1.0)
             if item is None or item.message.goal_id != r.goal_id:
                 continue

@@ -158,3 +158,25 @@ def test_replanner_triggers():
     cost3 = np.where(occ2, 1.0, 0.9).astype(np.float32)
     _, dec = rp.update(cost3, sd2, RES, np.zeros(2), rp.path[0], goal + np.array([0.0, 1.0]))
     assert dec.replan and dec.reason == "map_changed"
+
+
+def test_reachable_toward_a_goal_beyond_the_map():
+    # a 6 m walkway between curbs, 20 m long; the goal lies 10 m beyond the map's east edge
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:10, :] = True
+    occ[50:, :] = True
+    cost, sd = layers(occ)
+    p = GlobalPlanner()
+    start, far = np.array([1.0, 3.0]), np.array([30.0, 3.0])
+    wp = p.reachable_toward(cost, sd, RES, np.zeros(2), start, far)
+    assert wp is not None
+    assert wp[0] > 19.5 and abs(wp[1] - 3.0) < 0.2  # the map's edge, straight ahead
+    r = p.plan(cost, sd, RES, np.zeros(2), start, wp)
+    assert r.ok and np.min(sd_along(r.path_xy, sd)) >= 0.45 - 1e-6
+    # a goal inside the map and reachable is returned as it is
+    near = np.array([12.0, 2.5])
+    np.testing.assert_allclose(p.reachable_toward(cost, sd, RES, np.zeros(2), start, near), near)
+    # a goal across the curb (inside the margin): the nearest point that keeps the margin
+    wp2 = p.reachable_toward(cost, sd, RES, np.zeros(2), start, np.array([12.0, 0.5]))
+    i = cell_of(wp2, RES, np.zeros(2))
+    assert sd[i[1], i[0]] >= 0.45 and abs(wp2[0] - 12.0) < 0.2 and wp2[1] < 1.6

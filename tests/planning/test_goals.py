@@ -16,6 +16,7 @@ from planning.goals import (
     parse_command,
     parse_target,
     standoff_pose,
+    surroundings_mapped,
 )
 from planning.traversability import GridLayers, signed_distance
 
@@ -274,3 +275,58 @@ def test_standoff_pose_unreachable_region_refused(resolver):
     assert standoff_pose(obj, np.array([1.0, 3.0]), grid, GoalConfig()) is None
     _, out = resolver.handle("go to the bench", [obj], np.array([1.0, 3.0, 0.0]), grid)
     assert isinstance(out, GoalRefused) and "reachable" in out.reason
+
+
+def test_other_kind_is_not_a_match(resolver):
+    # "parking barrier" and "safety barrier" are close in MiniLM (0.63) but different kinds
+    objs = [make_object(1, "safety barrier", 5.0, 0.0), make_object(2, "door", 8.0, 3.0)]
+    _, out = resolver.handle("take me to the parking barrier", objs, ROBOT)
+    assert isinstance(out, GoalRefused)
+    assert "another kind" in out.reason
+    assert out.candidates and out.candidates[0].label == "safety barrier"
+    # the generic word still resolves to either kind
+    _, any_barrier = resolver.handle("go to the barrier", objs, ROBOT)
+    assert isinstance(any_barrier, GoalAccepted) and any_barrier.object.id == 1
+    both = [*objs, make_object(3, "parking barrier", 12.0, 0.0)]
+    _, parking = resolver.handle("take me to the parking barrier", both, ROBOT)
+    assert isinstance(parking, GoalAccepted) and parking.object.id == 3
+
+
+def test_standoff_pose_in_front_of_a_door_in_a_narrow_corridor():
+    # a 1.8 m corridor (walls at y = +-0.9) and a 1 m wide door in the left wall, 2.6 m ahead:
+    # the pose is in front of the door, not a door's width back towards the robot
+    untrav = np.zeros((40, 200), dtype=bool)
+    untrav[:11, :] = True  # wall below y = -0.9 (origin y = -2)
+    untrav[29:, :] = True  # wall above y = +0.9
+    grid = make_grid(untrav, origin=(0.0, -2.0))
+    cfg = GoalConfig()
+    door = make_object(1, "door", 4.0, 0.95, size=1.0)
+    door.extent_m = np.array([1.0, 0.2, 2.0])
+    robot = np.array([1.5, 0.0])
+    pose = standoff_pose(door, robot, grid, cfg)
+    assert pose is not None
+    ix, iy = int(pose[0] / 0.1), int((pose[1] + 2.0) / 0.1)
+    assert grid.signed_distance_m[iy, ix] >= cfg.curb_margin_m
+    assert np.hypot(pose[0] - 4.0, pose[1] - 0.95) < 1.5
+    assert np.hypot(*(pose[:2] - robot)) > 1.0
+    # at least the standoff from the door's footprint, at most the largest standoff
+    dx = max(abs(pose[0] - 4.0) - 0.5, 0.0)
+    dy = max(abs(pose[1] - 0.95) - 0.1, 0.0)
+    assert cfg.standoff_m <= np.hypot(dx, dy) <= cfg.max_standoff_m
+
+
+def test_object_beyond_the_map_is_accepted_with_an_unchecked_pose(resolver):
+    # a 20 x 6 m local map; the door is 25 m ahead, beyond it: known object, ground unmapped
+    untrav = np.zeros((60, 200), dtype=bool)
+    untrav[:5, :] = True
+    grid = make_grid(untrav)
+    door = make_object(1, "door", 25.0, 3.0)
+    assert not surroundings_mapped(door, grid, GoalConfig())
+    _, out = resolver.handle("go to the door", [door], np.array([1.0, 3.0, 0.0]), grid)
+    assert isinstance(out, GoalAccepted) and not out.pose_checked
+    assert np.hypot(out.pose[0] - 25.0, out.pose[1] - 3.0) < 1.5  # on the robot's side
+    # once mapped, the same object gets a checked pose on the map
+    near = make_object(1, "door", 12.0, 3.0)
+    assert surroundings_mapped(near, grid, GoalConfig())
+    _, out2 = resolver.handle("go to the door", [near], np.array([1.0, 3.0, 0.0]), grid)
+    assert isinstance(out2, GoalAccepted) and out2.pose_checked

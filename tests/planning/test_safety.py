@@ -173,3 +173,25 @@ def test_monitor_output_always_within_limits(cmds):
         if out.state != SafetyState.STOP:
             assert abs(out.command[0] - prev[0]) <= cfg.max_accel_mps2 * 0.05 + 1e-9
         prev = out.command
+
+
+def test_stale_odom_stops_within_two_ticks_of_the_last_sample():
+    """/odom at 200 Hz: a stall is caught by the tick after 0.1 s, each episode counted once."""
+    cfg = SafetyConfig()
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    last_odom_ns = 20 * TICK_NS
+    stopped_at = None
+    for k in range(20, 30):
+        age = (k * TICK_NS - last_odom_ns) / 1e9
+        out = mon.step(inputs(k, odom_age_s=age, pose=np.array([0.8, 0.0, 0.0])))
+        if out.state == SafetyState.STOP and stopped_at is None:
+            stopped_at = k * TICK_NS
+            np.testing.assert_array_equal(out.command, [0.0, 0.0])
+    assert stopped_at is not None
+    assert stopped_at - last_odom_ns <= cfg.odom_timeout_s * 1e9 + TICK_NS
+    assert mon.stale_odom_episodes == 1
+    out = mon.step(inputs(30, odom_age_s=0.0, pose=np.array([0.8, 0.0, 0.0])))
+    assert out.state != SafetyState.STOP
+    mon.step(inputs(31, odom_age_s=float("inf")))  # lost again: a second episode
+    assert mon.stale_odom_episodes == 2

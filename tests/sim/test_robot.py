@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from stack.drivers.sim.config import BaseConfig, CrowdConfig, LimitsConfig, StartConfig
 from stack.drivers.sim.robot import DiffDriveController
@@ -49,19 +50,72 @@ def test_speed_never_exceeds_limits_under_bad_commands():
     assert w_max <= lim.max_yaw_rate_radps * 1.05
 
 
+def _cruise(sim: Simulator, v: float = 1.0) -> None:
+    for _ in range(40):
+        od = sim.step((v, 0.0)).odom
+    assert od.linear_mps[0] > 0.9 * v
+
+
+def _time_to_standstill(sim: Simulator, cmd: tuple[float, float] | None, v_eps: float) -> float:
+    """Sim seconds from now until the ground-truth forward speed is below ``v_eps``."""
+    t0 = sim.time_ns
+    for _ in range(40):
+        od = sim.step(cmd).odom
+        if abs(od.linear_mps[0]) < v_eps:
+            return (od.stamp_ns - t0) / 1e9
+    return math.inf
+
+
 def test_command_timeout_stops_the_robot():
     sim = _plaza_sim()
-    for _ in range(40):
-        od = sim.step((1.0, 0.0)).odom
-    assert od.linear_mps[0] > 0.9
+    lim = sim.robot_cfg.limits
+    _cruise(sim)
     speeds = [abs(sim.step(None).odom.linear_mps[0]) for _ in range(30)]  # 1.5 s of silence
-    assert speeds[8] > 0.5  # still driving within the 0.5 s timeout
+    n_before = int(lim.cmd_timeout_s / (sim.control_ns / 1e9)) - 1
+    assert speeds[n_before - 1] > 0.8  # still driving within the timeout
     assert max(speeds[-6:]) < 0.02
     assert sim.cmd_stats.timeouts == 1
     p0 = sim.pose()[0]
     for _ in range(10):
         sim.step(None)
     assert np.linalg.norm(sim.pose()[0][:2] - p0[:2]) < 0.01
+
+
+def test_zero_command_brakes_at_the_emergency_deceleration():
+    lim = robot(lidar=False).limits
+    v_eps = 0.05
+    # the wheels' servos and tyres follow the emergency ramp: standstill from 1 m/s within the
+    # ramp's time plus two control ticks of actuation lag
+    ramp_s = (1.0 - v_eps) / lim.estop_decel_mps2
+    sim = _plaza_sim()
+    _cruise(sim)
+    t_hard = _time_to_standstill(sim, (0.0, 0.0), v_eps)
+    assert t_hard <= ramp_s + 2 * (sim.control_ns / 1e9)
+    # a small non-zero command slows down at the comfortable deceleration: much later
+    sim = _plaza_sim()
+    _cruise(sim)
+    t_soft = _time_to_standstill(sim, (0.01, 0.0), v_eps)
+    assert t_soft >= (1.0 - v_eps) / lim.max_decel_mps2 - (sim.control_ns / 1e9)
+    assert t_soft > 1.5 * t_hard
+
+
+def test_lost_command_source_brakes_at_once():
+    c = DiffDriveController(LimitsConfig(), BaseConfig())
+    dt = 0.005
+    for k in range(400):  # commands at 200 Hz: never timed out
+        assert c.command(1.0, 0.5, k * 5_000_000)
+        c.update(k * 5_000_000, dt)
+    assert c.v_ref == 1.0 and not c.braking
+    now = 400 * 5_000_000
+    c.source_lost()  # well within the command timeout: only the lost token says stop
+    assert c.stats.sources_lost == 1 and c.braking
+    steps = 0
+    while c.v_ref > 0.0:
+        c.update(now + steps * 5_000_000, dt)
+        steps += 1
+    assert steps * dt == pytest.approx(1.0 / LimitsConfig().estop_decel_mps2, abs=dt)
+    assert c.w_ref == 0.0
+    assert c.command(0.5, 0.0, now + steps * 5_000_000) and not c.braking  # a new command
 
 
 def test_curb_is_hit_and_logged():

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
+import pytest
 
 from stack import faults, msgs
-from stack.bus import Bus
+from stack.bus import Bus, BusConfig
+from tests.conftest import free_port
 
 
 def test_drop_then_delay_window(monkeypatch, bus_pair: tuple[Bus, Bus]) -> None:
@@ -48,3 +53,143 @@ def test_invalid_plan_arms_nothing(monkeypatch) -> None:
     monkeypatch.setenv(faults.ENV, json.dumps([{"topic": "/odom", "kind": "explode"}]))
     monkeypatch.setattr(faults, "_ARMED", None)
     assert faults.fault_for("/odom") is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Network partition (root and network namespaces needed; skipped otherwise)
+
+_NS_CHILD = """
+import sys, time
+import numpy as np
+from stack import msgs
+from stack.bus import Bus, BusConfig
+bus = Bus("cut_off", BusConfig(connect=[sys.argv[1]], listen=[sys.argv[2]]))
+pub = bus.publisher("/imu/data")
+print("ready", flush=True)
+k = 0
+while True:
+    k += 1
+    pub.publish(msgs.to_imu(k, "imu", np.zeros(3), np.zeros(3)))
+    time.sleep(0.01)
+"""
+
+
+def _needs_netns() -> None:
+    why = faults.netns_unavailable()
+    if why is not None:
+        pytest.skip(f"network namespaces unavailable here: {why}")
+
+
+def test_partition_cuts_and_restores_a_process_in_its_namespace() -> None:
+    _needs_netns()
+    port = free_port()
+    part = faults.NetnsPartition(tag=os.getpid() % 50_000 + 200_000)
+    arrivals: list[tuple[float, int]] = []  # (monotonic s, source wall ns)
+    with part:
+        assert part.exists()
+        router = Bus(
+            "test_router",
+            BusConfig(
+                config_path="config/zenoh-router.json5",
+                listen=[f"tcp/127.0.0.1:{port}", f"tcp/{part.host_ip}:{port}"],
+                mode="router",
+            ),
+        )
+        child = subprocess.Popen(
+            ["ip", "netns", "exec", part.ns, sys.executable, "-c", _NS_CHILD,
+             f"tcp/{part.host_ip}:{port}", f"tcp/{part.ns_ip}:0"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        try:
+            assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+            assert part.pids() == [child.pid]  # `ip netns exec` execs: the pid is the child's
+            with Bus("host", BusConfig(connect=[f"tcp/127.0.0.1:{port}"])) as host:
+                host.subscriber(
+                    "/imu/data",
+                    lambda it: arrivals.append((time.monotonic(), it.source_ts_ns)),
+                )
+                deadline = time.monotonic() + 10.0
+                while time.monotonic() < deadline and len(arrivals) < 20:
+                    time.sleep(0.05)
+                assert len(arrivals) >= 20  # flows through the pair
+                part.cut()
+                time.sleep(0.3)  # what was in flight lands
+                n_cut, t_cut = len(arrivals), time.monotonic()
+                time.sleep(1.0)
+                assert len(arrivals) == n_cut  # nothing gets through while cut
+                t_up_ns, t_up = time.time_ns(), time.monotonic()
+                part.restore()
+                deadline = t_up + 20.0
+                while time.monotonic() < deadline and not any(
+                    ts >= t_up_ns for _, ts in arrivals[n_cut:]
+                ):
+                    time.sleep(0.02)
+                fresh = [t for t, ts in arrivals[n_cut:] if ts >= t_up_ns]
+                assert fresh, "no sample published after the link came back arrived"
+                assert fresh[0] > t_cut
+        finally:
+            router.close()
+    assert child.wait(5.0) is not None  # killed by the clean-up
+    assert not part.exists()
+
+
+def test_partition_cleans_up_when_opening_fails() -> None:
+    _needs_netns()
+    part = faults.NetnsPartition(tag=os.getpid() % 50_000 + 250_000)
+    # an interface of that name already exists: the pair cannot be made
+    other = f"cbz{os.getpid() % 50_000}"
+    subprocess.run(
+        ["ip", "link", "add", part.host_if, "type", "veth", "peer", "name", other], check=True
+    )
+    try:
+        with pytest.raises(faults.NetnsError, match="ip link add"):
+            part.open()
+        assert not part.exists()  # the namespace made before the failure is gone
+        out = subprocess.run(["ip", "link", "show", part.host_if], capture_output=True)
+        assert out.returncode == 0  # and what was not ours is untouched
+    finally:
+        subprocess.run(["ip", "link", "del", part.host_if], check=False)
+
+
+def test_standstill_and_false_stops_definitions(tmp_path) -> None:
+    # t, x, y, yaw, v, curb, ped: 1 m/s until 1.0 s, then braking at 5 m/s^2
+    t = np.round(np.arange(0.0, 2.0, 0.05), 3)
+    v = np.where(t <= 1.0, 1.0, np.maximum(1.0 - 5.0 * (t - 1.0), 0.0))
+    track = np.c_[t, np.zeros((len(t), 3)), v, np.ones((len(t), 2))]
+    # stationary below 0.05 m/s: 1.0 + 0.95 / 5 = 1.19 -> the 1.20 s row
+    assert faults.standstill_after(track, 1.0) == pytest.approx(0.20)
+    assert faults.standstill_after(track, 1.9) == 0.0  # already stationary
+    assert faults.standstill_after(track, 0.5) == pytest.approx(0.70)
+    log = tmp_path / "planner.log"
+    assert faults.false_stops(log, 1.0, 2.0, 1.0) == -1  # no log: unknown, not zero
+    log.write_text(
+        "x WARNING planning.safety: stale odom (inf s > 0.100 s) at 0.000 s: stopping\n"
+        "x WARNING planning.safety: stale odom (0.150 s > 0.100 s) at 0.700 s: stopping\n"
+        "x WARNING planning.safety: stale odom (0.150 s > 0.100 s) at 1.500 s: stopping\n"
+        "x WARNING planning.safety: stale odom (0.150 s > 0.100 s) at 3.500 s: stopping\n"
+        "x WARNING planning.safety: stale odom (0.200 s > 0.100 s) at 4.200 s: stopping\n"
+    )
+    assert faults.false_stops(log, 1.0, 2.0, 2.0) == 2  # 0.7 and 4.2; the inf one is startup
+
+
+def test_partition_run_puts_its_target_in_the_namespace() -> None:
+    import argparse
+
+    from stack.launch import Supervisor
+
+    part = faults.NetnsPartition(tag=4242)  # not opened: only its names and addresses
+    args = argparse.Namespace(stack=None)
+    cfg = faults._stack_for("partition", "slam", args, part)
+    port = cfg.router.endpoint.rsplit(":", 1)[1]
+    assert cfg.router.endpoint.startswith("tcp/127.0.0.1:")  # a port of its own, not 7447
+    assert cfg.router.listen_extra == [f"tcp/{part.host_ip}:{port}"]
+    sup = Supervisor(cfg)
+    by_name = {m.spec.name: sup._command(m) for m in sup.procs}
+    slam = by_name["slam"]
+    assert slam[:4] == ["ip", "netns", "exec", part.ns]
+    assert slam[slam.index("--connect") + 1] == f"tcp/{part.host_ip}:{port}"
+    assert slam[slam.index("--listen") + 1] == f"tcp/{part.ns_ip}:0"
+    others = [c for n, c in by_name.items() if n != "slam"]
+    assert others and all(c[0] == sys.executable and "netns" not in c for c in others)
+    assert all(c[c.index("--connect") + 1] == cfg.router.endpoint for c in others)

@@ -83,7 +83,14 @@ class LimitsConfig(Section):
     max_accel_mps2: float = Field(1.0, gt=0)
     max_decel_mps2: float = Field(2.0, gt=0)
     max_yaw_accel_radps2: float = Field(3.0, gt=0)
-    cmd_timeout_s: float = Field(0.5, gt=0)
+    # Emergency braking: used when the command is zero, when commands time out, and when the
+    # command source's liveliness is lost. 5 m/s^2 (0.51 g) is below what the drive can do: the
+    # motors' 2 x 12 N m on 0.1 m wheels give 240 N on the 28 kg robot (8.6 m/s^2), tyre
+    # friction 1.2 on the drive wheels' share of the weight about 8 m/s^2, and tipping forward
+    # needs g x 0.24 m caster offset / 0.21 m centre of mass height (11 m/s^2).
+    estop_decel_mps2: float = Field(5.0, gt=0)
+    estop_yaw_decel_radps2: float = Field(10.0, gt=0)
+    cmd_timeout_s: float = Field(0.2, gt=0)
     refuse_above_factor: float = Field(10.0, gt=1)
 
 
@@ -261,9 +268,20 @@ class RouteConfig(Section):
     laps: int = Field(1, ge=1)
     speed_mps: float = Field(1.0, gt=0)
     lookahead_m: float = Field(0.8, gt=0)
+    # The scripted driver yields to people in its lane, as the person steering a data-collection
+    # robot would: full speed beyond yield_distance_m, standing at stop_distance_m (centre to
+    # centre), for pedestrians within yield_half_width_m of the robot's heading line.
+    yield_distance_m: float = Field(2.5, gt=0)
+    stop_distance_m: float = Field(1.0, gt=0)
+    yield_half_width_m: float = Field(0.7, gt=0)
 
     @model_validator(mode="after")
     def _waypoints(self) -> RouteConfig:
+        if self.stop_distance_m >= self.yield_distance_m:
+            raise ValueError(
+                f"stop_distance_m ({self.stop_distance_m}) must be below "
+                f"yield_distance_m ({self.yield_distance_m})"
+            )
         if self.preset == "waypoints" and len(self.waypoints_xy_m) < 2:
             raise ValueError("preset 'waypoints' needs at least two waypoints_xy_m")
         return self

@@ -208,20 +208,32 @@ class Crowd:
             st[k, 4:6] = nodes[nxt]
 
     def _keep_out_of_robot(self, st: np.ndarray, robot_xy: np.ndarray) -> None:
-        """People do not walk into a robot they can see: a step of a pedestrian's own that
-        would end within ``robot_keep_out_m`` of the robot, closer than it was, is not taken.
+        """People do not walk into a robot they can see: within ``robot_keep_out_m`` of the
+        robot, the part of a pedestrian's own step (and velocity) towards it is removed, so they
+        slide around it; one who was heading straight at it sidesteps to their right.
 
-        Only the pedestrian's own motion is undone; a robot that drives into someone still
+        Only the pedestrian's own motion is changed; a robot that drives into someone still
         collides with them, so the collision count keeps measuring the robot's behaviour.
         """
         r = self.cfg.robot_keep_out_m
         new = st[: self.n, 0:2]
         d_new = np.linalg.norm(new - robot_xy, axis=1)
         d_old = np.linalg.norm(self.pos - robot_xy, axis=1)
-        bad = (d_new < r) & (d_new < d_old)
-        if bad.any():
-            new[bad] = self.pos[bad]
-            st[: self.n, 2:4][bad] = 0.0
+        idx = np.flatnonzero((d_new < r) & (d_new < d_old))
+        if not len(idx):
+            return
+        old = self.pos[idx]
+        u = (old - robot_xy) / np.maximum(d_old[idx], 1e-6)[:, None]  # robot -> pedestrian
+        right = np.column_stack([-u[:, 1], u[:, 0]])  # their right, facing the robot
+        step = new[idx] - old
+        vel = st[idx, 2:4]
+        step_t = step - np.minimum(np.sum(step * u, axis=1), 0.0)[:, None] * u
+        vel_t = vel - np.minimum(np.sum(vel * u, axis=1), 0.0)[:, None] * u
+        head_on = np.linalg.norm(vel_t, axis=1) < 0.3 * np.linalg.norm(vel, axis=1)
+        step_t[head_on] += 0.5 * np.linalg.norm(step[head_on], axis=1)[:, None] * right[head_on]
+        vel_t[head_on] += 0.5 * np.linalg.norm(vel[head_on], axis=1)[:, None] * right[head_on]
+        new[idx] = old + step_t  # perpendicular to u: never closer than before
+        st[idx, 2:4] = vel_t
 
     def interpolated(self, alpha: float) -> np.ndarray:
         """Positions between the last two crowd steps (alpha in [0, 1])."""

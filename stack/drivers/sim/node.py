@@ -1,7 +1,10 @@
 """The simulator process: the stack's default driver when there is no robot.
 
 Consumes ``/cmd_vel`` (TwistStamped; NaN, huge and over-limit commands are refused or clamped by
-the robot model and counted). Produces ``/lidar/points`` (Mid-360-like, per-point times, 10 Hz),
+the robot model and counted) and watches the liveliness tokens of its publishers: when the last
+one goes (the planner died), the robot brakes at once at its emergency deceleration, and in
+lockstep the world steps on at its own pace instead of waiting for a command that cannot come.
+Produces ``/lidar/points`` (Mid-360-like, per-point times, 10 Hz),
 ``/imu/data`` (200 Hz), ``/camera/image_raw`` and ``/camera/camera_info`` (10 Hz by default),
 ``/tf_static`` (re-sent at 1 Hz: the bus has no latching), ``/clock``, and the ground truth
 ``/sim/ground_truth/odom``, ``/sim/ground_truth/semantic``, ``/sim/ground_truth/depth``,
@@ -32,7 +35,7 @@ import numpy as np
 from pydantic import Field
 
 from stack import msgs
-from stack.bus import BusConfig
+from stack.bus import BusConfig, PublisherWatch
 from stack.config import Section
 from stack.drivers.sim.config import load_robot, load_scenario
 from stack.drivers.sim.metrics import (
@@ -117,6 +120,8 @@ class SimNode(Node):
         self._cmd_stamp_ns = -1
         self._slam_frames = 0
         self.cmd_in = self.subscribe("/cmd_vel", self._on_cmd, max_age_s=0.5)
+        self._brake_pending = False
+        self.cmd_source = PublisherWatch(self.bus, "/cmd_vel", self._on_cmd_source)
         if cfg.clock == "lockstep" and cfg.lockstep_on == "slam":
             self.subscribe("/slam/cloud_registered", self._on_slam_frame, max_age_s=5.0)
         names = [
@@ -161,6 +166,14 @@ class SimNode(Node):
             self._cmd_stamp_ns = msgs.stamp_to_ns(m.header.stamp)
             self._cmd_cond.notify_all()
 
+    def _on_cmd_source(self, alive: int) -> None:
+        if alive:
+            return
+        with self._cmd_cond:  # applied by the loop at the next tick's start (or now, if waiting)
+            self._brake_pending = True
+            self._cmd_cond.notify_all()
+        self.log.warning("no /cmd_vel publisher left: emergency braking")
+
     def _on_slam_frame(self, _m: Any) -> None:
         with self._cmd_cond:
             self._slam_frames += 1
@@ -174,9 +187,19 @@ class SimNode(Node):
                 return Command(0.0, 0.0)
             return self.sim.route_command()
         with self._cmd_cond:
-            if cfg.clock == "lockstep" and cfg.lockstep_on == "cmd_vel":
-                ok = self._cmd_cond.wait_for(
+            if cfg.clock == "lockstep" and cfg.lockstep_on == "cmd_vel" and self.cmd_source.lost:
+                # the planner is gone: the world goes on in real time until one is back
+                self._cmd_cond.wait_for(
                     lambda: self._cmd_stamp_ns >= tick_start_ns or self.stop_event.is_set(),
+                    timeout=self.sim.control_ns / 1e9,
+                )
+            elif cfg.clock == "lockstep" and cfg.lockstep_on == "cmd_vel":
+                ok = self._cmd_cond.wait_for(
+                    lambda: (
+                        self._cmd_stamp_ns >= tick_start_ns
+                        or self.stop_event.is_set()
+                        or self._brake_pending
+                    ),
                     timeout=cfg.lockstep_timeout_s,
                 )
                 if not ok:
@@ -188,6 +211,10 @@ class SimNode(Node):
                             cfg.lockstep_timeout_s,
                         )
             cmd, self._cmd = self._cmd, None
+            if self._brake_pending:
+                self._brake_pending = False
+                self.sim.controller.source_lost()
+                cmd = None  # the dead planner's last word is not obeyed after its loss
             return cmd
 
     def _wait_for_slam(self) -> None:
@@ -370,6 +397,7 @@ class SimNode(Node):
                 "cmd refused_nonfinite": st.refused_nonfinite,
                 "cmd refused_huge": st.refused_huge,
                 "cmd timeouts": st.timeouts,
+                "cmd sources_lost": st.sources_lost,
             }
         )
         for k, v in self.sim.events.counts.items():

@@ -7,7 +7,10 @@ climb stops the robot. base_link is on the ground plane midway between the wheel
 ``DiffDriveController`` turns ``/cmd_vel`` commands into wheel speeds: non-finite or absurd
 commands (beyond ``refuse_above_factor`` x the limit) are refused, out-of-limit ones clamped,
 both counted; the reference velocity ramps with the acceleration limits, and falls to zero when no
-command was accepted for ``cmd_timeout_s``.
+command was accepted for ``cmd_timeout_s``. A stop (a zero command, a command timeout, or
+``source_lost()`` when the command publisher's liveliness token disappears) brakes at the
+emergency deceleration ``estop_decel_mps2`` rather than the comfortable ``max_decel_mps2``: the
+planner's safety layer commands zero exactly when it wants the robot stopped at once.
 """
 
 from __future__ import annotations
@@ -109,6 +112,7 @@ class CommandStats:
     refused_nonfinite: int = 0
     refused_huge: int = 0
     timeouts: int = 0
+    sources_lost: int = 0
 
 
 class DiffDriveController:
@@ -124,6 +128,15 @@ class DiffDriveController:
         self.w_ref = 0.0
         self._last_ns: int | None = None
         self._timed_out = True
+        self.braking = False  # emergency braking towards standstill
+
+    def source_lost(self) -> None:
+        """The command publisher is gone (its liveliness token was dropped): brake now."""
+        self.stats.sources_lost += 1
+        self.v_cmd = self.w_cmd = 0.0
+        self._last_ns = None
+        self._timed_out = True
+        self.braking = True
 
     def command(self, linear_mps: float, angular_radps: float, now_ns: int) -> bool:
         """Submit a command received at ``now_ns``; returns whether it was accepted."""
@@ -145,6 +158,7 @@ class DiffDriveController:
         self.v_cmd, self.w_cmd = vc, wc
         self._last_ns = now_ns
         self._timed_out = False
+        self.braking = vc == 0.0 and wc == 0.0
         return True
 
     def update(self, now_ns: int, dt_s: float) -> tuple[float, float]:
@@ -156,9 +170,12 @@ class DiffDriveController:
                 self.stats.timeouts += 1
                 self._timed_out = True
             self.v_cmd = self.w_cmd = 0.0
-        self.v_ref = _ramp(self.v_ref, self.v_cmd, lim.max_accel_mps2, lim.max_decel_mps2, dt_s)
+            self.braking = True
+        decel = lim.estop_decel_mps2 if self.braking else lim.max_decel_mps2
+        self.v_ref = _ramp(self.v_ref, self.v_cmd, lim.max_accel_mps2, decel, dt_s)
         a = lim.max_yaw_accel_radps2
-        self.w_ref = _ramp(self.w_ref, self.w_cmd, a, a, dt_s)
+        yaw_decel = lim.estop_yaw_decel_radps2 if self.braking else a
+        self.w_ref = _ramp(self.w_ref, self.w_cmd, a, yaw_decel, dt_s)
         return self.v_ref, self.w_ref
 
     def wheel_speeds(self) -> tuple[float, float]:

@@ -32,6 +32,7 @@ from stack.drivers.sim.camera import Camera, CameraFrame, CameraInfo, camera_inf
 from stack.drivers.sim.classes import class_by_name, class_id
 from stack.drivers.sim.config import (
     RobotConfig,
+    RouteConfig,
     ScenarioConfig,
     WorldConfig,
     load_robot,
@@ -130,6 +131,24 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def yield_scale(xy: np.ndarray, yaw: float, peds_xy: np.ndarray, route: RouteConfig) -> float:
+    """Speed factor in [0, 1] for the scripted driver with pedestrians ``peds_xy`` around it.
+
+    Only people ahead and within ``yield_half_width_m`` of the heading line count; the factor
+    falls linearly from 1 at ``yield_distance_m`` to 0 at ``stop_distance_m``.
+    """
+    rel = np.asarray(peds_xy, float).reshape(-1, 2) - xy
+    c, s = math.cos(yaw), math.sin(yaw)
+    ahead = rel @ np.array([c, s])
+    lateral = rel @ np.array([-s, c])
+    lane = (ahead > 0.0) & (np.abs(lateral) < route.yield_half_width_m)
+    if not lane.any():
+        return 1.0
+    nearest = float(ahead[lane].min())
+    span = route.yield_distance_m - route.stop_distance_m
+    return float(np.clip((nearest - route.stop_distance_m) / span, 0.0, 1.0))
 
 
 class PathFollower:
@@ -417,7 +436,12 @@ class Simulator:
         if self.follower is None:
             return Command(0.0, 0.0)
         p, R, _, _ = self._base_state()
-        return self.follower.command(p[:2], math.atan2(R[1, 0], R[0, 0]))
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        cmd = self.follower.command(p[:2], yaw)
+        if not self.crowd.n or cmd.linear_mps <= 0.0:
+            return cmd
+        scale = yield_scale(p[:2], yaw, self.crowd.pos, self.scenario.route)
+        return Command(cmd.linear_mps * scale, cmd.angular_radps * scale)
 
     @property
     def route_done(self) -> bool:
