@@ -161,7 +161,13 @@ def main(argv: list[str] | None = None) -> int:
 
         teacher = load_teacher(teacher_path, prompts)
         t, _ = vlm.load_teacher(teacher_path)
-        info["teacher"] = {"params": sum(p.numel() for p in t.parameters()), "gflops": None}
+        # the teacher's FLOPs are its backbone's on the full frame (the per-region heads and the
+        # image-space proposals are not network layers Torch-Pruning can count)
+        teacher_macs, _ = count_macs(t.backbone, 480, 640)
+        info["teacher"] = {
+            "params": sum(p.numel() for p in t.parameters()),
+            "gflops": 2 * teacher_macs / 1e9,
+        }
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -262,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         f" to the frame; teacher = full frame. 'ort net' = bare network at {work}\n  (float in,"
         f" logits out). torch p50 of {args.torch_repeats}, onnxruntime p50 of {args.repeats}"
         f" runs, models taking turns in blocks of\n  {args.block} (torch {min(5, args.block)})"
-        f" after a warm-up call; 'cpu' = process CPU time of the same calls; GFLOPs at {work}"
+        f" after a warm-up call; 'cpu' = process CPU time of the same calls;\n  GFLOPs:"
+        f" students at {work}, teacher backbone at 640x480"
     )
     head = (
         f"{'model':<11}{'IoU sim':>8}{'IoU CamVid':>11}{'params M':>9}{'GFLOPs':>8}"
