@@ -306,7 +306,9 @@ def print_tables(rows: list[dict], args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument(
+        "--scenes", type=int, default=8, help="scenes per row (8 x 50 ticks: p99 of 400 solves)"
+    )
     ap.add_argument("--ticks", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scene", default="interact", choices=["interact", "walkway"])
