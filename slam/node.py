@@ -280,32 +280,31 @@ class SlamNode(Node):
 
     def _process(self, frame: tuple[int, np.ndarray, np.ndarray]) -> None:
         """Register one frame and publish what it gave."""
-        if True:
-            stamp, xyz, tt = frame
-            self._hold_for_imu(stamp, tt)
-            t0 = time.perf_counter()
-            with self._plock:
-                self._drain_imu()
-                res = self.pipeline.add_scan(stamp, xyz, tt)
-                out = self.pipeline.output_seed()
-                if out is not None:  # samples that came in during the registration
-                    gap = self.cfg.pipeline.imu.max_imu_gap_s
-                    for st, acc, gyr in list(self._pending_imu):
-                        out.add_imu(st / NS, acc, gyr, gap)
-                self._output = out
-                velocity = self.pipeline.velocity.copy()
-                map_pts = self.pipeline.global_map() if self._map_due else None
-            self.scan_ms.append((time.perf_counter() - t0) * 1e3)
-            del self.scan_ms[:-200]
-            self.counts["frames_processed"] += 1
-            with self.lock:
-                if self._output is None or res.status != "ok":
-                    self._publish_odom(res.stamp_ns, res.pose, res.covariance, velocity)
-                self._publish_cloud(res.stamp_ns, res.registered)
-                if map_pts is not None:
-                    self._map_due = False
-                    self._publish_map_points(map_pts, res.stamp_ns)
-                self._refresh_status(res.status)
+        stamp, xyz, tt = frame
+        self._hold_for_imu(stamp, tt)
+        t0 = time.perf_counter()
+        with self._plock:
+            self._drain_imu()
+            res = self.pipeline.add_scan(stamp, xyz, tt)
+            out = self.pipeline.output_seed()
+            if out is not None:  # samples that came in during the registration
+                gap = self.cfg.pipeline.imu.max_imu_gap_s
+                for st, acc, gyr in list(self._pending_imu):
+                    out.add_imu(st / NS, acc, gyr, gap)
+            self._output = out
+            velocity = self.pipeline.velocity.copy()
+            map_pts = self.pipeline.global_map() if self._map_due else None
+        self.scan_ms.append((time.perf_counter() - t0) * 1e3)
+        del self.scan_ms[:-200]
+        self.counts["frames_processed"] += 1
+        with self.lock:
+            if self._output is None or res.status != "ok":
+                self._publish_odom(res.stamp_ns, res.pose, res.covariance, velocity)
+            self._publish_cloud(res.stamp_ns, res.registered)
+            if map_pts is not None:
+                self._map_due = False
+                self._publish_map_points(map_pts, res.stamp_ns)
+            self._refresh_status(res.status)
 
     # -- outputs -----------------------------------------------------------------------------
     def _publish_odom(

@@ -2,7 +2,7 @@
 
 Run 1 (live): router, slam and the recorder (``--mcap``) under the supervisor, then the
 simulator in lockstep on slam following the scenario's route. Run 2 (replay): a fresh router
-and slam, fed only by ``stack.drivers.bag`` playing that MCAP at half speed. The two
+and slam, fed only by ``stack.drivers.bag`` playing that MCAP at a quarter speed. The two
 ``trajectory.tum`` files slam writes on SIGTERM are compared pose by pose.
 
 Why the trajectories can be compared at all: the MCAP holds the raw CDR payloads as they came
@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 SCENARIO = "campus_crowd"  # the campus loop at 1.2 m/s among 30 pedestrians
 DURATION_S = 6.0  # the first 2 s the robot stands still (gravity alignment), then 4 m of route
-REPLAY_RATE = 0.5  # half the recorded pace: slam, alone, has twice the time per frame it had
+REPLAY_RATE = 0.25  # a quarter of the recorded pace: slam, alone, has 4x the time per frame
 REQUIRED_TOPICS = ("/lidar/points", "/imu/data", "/tf_static", "/clock")
 # What the tolerances absorb: which IMU samples of a scan's own window are already in the
 # pipeline when its registration starts (a race between slam's IMU handler and its worker).
