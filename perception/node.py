@@ -31,6 +31,7 @@ from perception.text import (
     embed_vocabulary,
     load_text_encoder,
 )
+from perception.vocabulary import DEFAULT_VOCABULARY, NOT_OBJECTS
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section
@@ -39,31 +40,6 @@ from stack.paths import MODELS_DIR
 
 ObjectDetection = msgs.msg_class("curbside_msgs/msg/ObjectDetection")
 ObjectDetectionArray = msgs.msg_class("curbside_msgs/msg/ObjectDetectionArray")
-
-DEFAULT_VOCABULARY = [
-    "door",
-    "red door",
-    "blue door",
-    "green door",
-    "yellow door",
-    "white door",
-    "building",
-    "window",
-    "parking barrier",
-    "safety barrier",
-    "bollard",
-    "sign",
-    "bench",
-    "tree",
-    "lamp post",
-    "person",
-    "road",
-    "sidewalk",
-    "curb",
-    "grass",
-]
-# Things on the ground that are places rather than objects are not published as objects.
-NOT_OBJECTS = {"road", "sidewalk", "curb", "grass", "walkway", "curb line", "sky", "building"}
 
 
 class PerceptionNodeConfig(Section):

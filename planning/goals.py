@@ -41,6 +41,7 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
+from perception.vocabulary import OBJECT_KINDS
 from stack.config import Section
 
 __all__ = [
@@ -63,20 +64,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-#: Object kinds of the perception's default vocabulary (``perception.node``), colour-free.
-DEFAULT_KINDS: tuple[str, ...] = (
-    "door",
-    "window",
-    "parking barrier",
-    "safety barrier",
-    "bollard",
-    "sign",
-    "bench",
-    "tree",
-    "lamp post",
-    "person",
-    "building",
-)
+#: Object kinds of the perception's default vocabulary, colour-free.
+DEFAULT_KINDS: tuple[str, ...] = OBJECT_KINDS
 
 
 class GoalConfig(Section):
