@@ -17,9 +17,11 @@ after round so that drift in the machine's load lands on all of them alike:
 
 Both raw modes use our publisher options for the topic (``stack.bus.publisher_options``: the
 congestion control and ``express`` of its QoS; sensor streams are best effort and express).
+Each send first writes the payload's points or pixels afresh, as a producer that has just
+computed them would (not timed: a sensor driver's or a filter's work, the same in every mode).
 Latency is one-way: the sender reads the clock before it serialises or copies anything; the
 receiver reads it after it has the payload as numpy (raw: ``to_bytes`` and ``np.frombuffer``;
-ours: decode, then ``from_pointcloud2`` / ``from_image``). Both processes share this machine's
+ours: decode, then ``pointcloud2_view`` / ``from_image``). Both processes share this machine's
 clock. The first samples of every round are not counted (warm-up of a fresh pair of sessions).
 
     python bench/bus.py [--quick] [--rounds N] [--json]
@@ -49,7 +51,7 @@ from stack.launch import wait_for_port
 
 PAYLOADS = {
     "1KiB image (32x32 mono8)": ("/camera/image_raw", "small"),
-    "PointCloud2 120k pts": ("/lidar/points", "cloud"),
+    "PointCloud2 120k pts (1.9 MB)": ("/lidar/points", "cloud"),
     "Image 640x480 rgb8": ("/camera/image_raw", "image"),
 }
 RAW_KEY = "bench/raw"
@@ -63,8 +65,11 @@ def make_message(kind: str) -> Any:
     if kind == "small":
         return msgs.to_image(rng.integers(0, 255, (32, 32), np.uint8), 0, "camera", "mono8")
     if kind == "cloud":
-        xyz = rng.normal(size=(120_000, 3)).astype(np.float32)
-        return msgs.to_pointcloud2(msgs.points_array(xyz), 0, "lidar")
+        # KITTI's layout (x y z reflectance, float32): 120k points are a 64-beam sweep, 1.9 MB
+        pts = np.zeros(120_000, msgs.XYZI_DTYPE)
+        for name in msgs.XYZI_DTYPE.names:
+            pts[name] = rng.normal(size=len(pts))
+        return msgs.to_pointcloud2(pts, 0, "lidar")
     return msgs.to_image(rng.integers(0, 255, (480, 640, 3), np.uint8), 0, "camera", "rgb8")
 
 
@@ -72,8 +77,8 @@ def _raw_view(kind: str) -> Any:
     """For the raw receiver: the points or pixels of an opaque buffer laid out like our CDR."""
     message = make_message(kind)
     if kind == "cloud":
-        n, step = message.width, msgs.POINT_DTYPE.itemsize
-        return lambda data: np.frombuffer(data, msgs.POINT_DTYPE, n, len(data) - 1 - step * n)
+        n, step = message.width, msgs.XYZI_DTYPE.itemsize
+        return lambda data: np.frombuffer(data, msgs.XYZI_DTYPE, n, len(data) - 1 - step * n)
     shape = msgs.from_image(message).shape
     size = int(np.prod(shape))
     return lambda data: np.frombuffer(data, np.uint8, size, len(data) - size).reshape(shape)
@@ -90,11 +95,14 @@ def sender(args: argparse.Namespace) -> int:
     spec = msgs.topic(topic)
     message = make_message(kind)
     size = len(msgs.encode(message, spec.type))
+    bulk = np.array(np.asarray(message.data, np.uint8))  # the points or pixels, a copy
     if args.mode.startswith("raw"):
         shm = args.mode == "raw_shm"
         session = raw_session(args.connect, shm)
         zpub = session.declare_publisher(RAW_KEY, **publisher_options(spec.qos))
         buf = bytearray(size)
+        tail = 1 if kind == "cloud" else 0  # where our CDR puts the bulk: is_dense follows it
+        target = np.frombuffer(buf, np.uint8, bulk.size, size - tail - bulk.size)
         pool: Any = None
         if shm and size >= SHM_MIN:
             import zenoh.shm as zshm
@@ -122,6 +130,7 @@ def sender(args: argparse.Namespace) -> int:
         pub = bus.publisher(spec)
         close = bus.close
         if args.mode == "ours":
+            target = np.asarray(message.data)
 
             def send() -> None:
                 t = time.time_ns()
@@ -129,12 +138,14 @@ def sender(args: argparse.Namespace) -> int:
                 pub.publish(message, source_ts_ns=t)
         else:
             if spec.type.endswith("PointCloud2"):
-                loan = msgs.loan_pointcloud2(message.width, 0, message.header.frame_id)
-                loan.array[:] = msgs.from_pointcloud2(message)
+                points = msgs.pointcloud2_view(message)
+                loan = msgs.loan_pointcloud2(len(points), 0, message.header.frame_id, points.dtype)
+                loan.array[:] = points
             else:
                 img = msgs.from_image(message)
                 loan = msgs.loan_image(*img.shape[:2], 0, "camera", message.encoding)
                 loan.array[:] = img
+            target = loan.array.reshape(-1).view(np.uint8)
 
             def send() -> None:
                 t = time.time_ns()
@@ -146,6 +157,9 @@ def sender(args: argparse.Namespace) -> int:
         period = 1.0 / args.rate
         next_t = time.perf_counter()
         for _ in range(args.count):
+            # A producer publishes what it has just computed: write the bulk afresh (not
+            # timed), so that the send starts from data in the cache as it would in a node.
+            np.copyto(target, bulk)
             send()
             next_t += period
             time.sleep(max(0.0, next_t - time.perf_counter()))
@@ -198,7 +212,7 @@ def measure(endpoint: str, mode: str, payload: str, rate: float, count: int) -> 
     else:
         bus = Bus("bench_receiver", BusConfig(connect=[endpoint]))
         close = bus.close
-        view = msgs.from_pointcloud2 if topic == "/lidar/points" else msgs.from_image
+        view = msgs.pointcloud2_view if topic == "/lidar/points" else msgs.from_image
 
         def on_msg(item: Any) -> None:
             arr = view(item.message)  # touch the data as a node would: a numpy view
@@ -236,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--role", choices=["bench", "sender"], default="bench")
     p.add_argument("--mode", choices=MODES, default="loan")
-    p.add_argument("--payload", choices=list(PAYLOADS), default="PointCloud2 120k pts")
+    p.add_argument("--payload", choices=list(PAYLOADS), default="PointCloud2 120k pts (1.9 MB)")
     p.add_argument("--rate", type=float, default=10.0)
     p.add_argument("--count", type=int, default=100)
     p.add_argument("--connect", default="")
@@ -280,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         router.wait(5)
 
     hdr = (
-        f"{'payload':<26}{'rate':>6} | {'tcp p50':>8}{'p99':>7} | {'shm p50':>8}{'p99':>7}"
+        f"{'payload':<30}{'rate':>6} | {'tcp p50':>8}{'p99':>7} | {'shm p50':>8}{'p99':>7}"
         f"{'MB/s':>7} | {'ours p50':>9}{'p99':>7} | {'loan p50':>9}{'p99':>7}{'recv':>5} | "
         f"{'ours/shm':>8}{'loan/shm':>9}{'loan/tcp':>9}"
     )
@@ -293,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         ratio_l = ln["latency_ms_p50"] / s["latency_ms_p50"]
         ratio_lt = ln["latency_ms_p50"] / t["latency_ms_p50"]
         print(
-            f"{payload:<26}{rate:>4g}Hz | {t['latency_ms_p50']:>8.3f}{t['latency_ms_p99']:>7.2f}"
+            f"{payload:<30}{rate:>4g}Hz | {t['latency_ms_p50']:>8.3f}{t['latency_ms_p99']:>7.2f}"
             f" | {s['latency_ms_p50']:>8.3f}{s['latency_ms_p99']:>7.2f}{s['throughput_mb_s']:>7.1f}"
             f" | {o['latency_ms_p50']:>9.3f}{o['latency_ms_p99']:>7.2f}"
             f" | {ln['latency_ms_p50']:>9.3f}{ln['latency_ms_p99']:>7.2f}{ln['received']:>5d}"

@@ -206,12 +206,16 @@ def _loan(message: Any, typename: str, nbytes: int, view_dtype: np.dtype, shape:
     return Loan(typename, buf, arr.reshape(shape))
 
 
-def loan_pointcloud2(n_points: int, stamp_ns: int, frame_id: str) -> Loan:
-    """A PointCloud2 of ``n_points`` (POINT_DTYPE) serialised in place; fill ``loan.array``."""
-    proto = to_pointcloud2(np.zeros(0, POINT_DTYPE), stamp_ns, frame_id)
-    step = POINT_DTYPE.itemsize
+def loan_pointcloud2(
+    n_points: int, stamp_ns: int, frame_id: str, dtype: np.dtype | None = None
+) -> Loan:
+    """A PointCloud2 of ``n_points`` (of ``dtype``, ``POINT_DTYPE`` unless told) serialised in
+    place; fill ``loan.array``."""
+    dtype = POINT_DTYPE if dtype is None else np.dtype(dtype)
+    proto = to_pointcloud2(np.zeros(0, dtype), stamp_ns, frame_id)
+    step = dtype.itemsize
     proto = replace(proto, width=n_points, row_step=step * n_points)
-    return _loan(proto, "sensor_msgs/msg/PointCloud2", n_points * step, POINT_DTYPE, (n_points,))
+    return _loan(proto, "sensor_msgs/msg/PointCloud2", n_points * step, dtype, (n_points,))
 
 
 def loan_image(height: int, width: int, stamp_ns: int, frame_id: str, encoding: str) -> Loan:
@@ -543,19 +547,49 @@ def points_array(
     return pts
 
 
+#: KITTI's Velodyne layout (x, y, z, reflectance as float32; 16 bytes a point), which many ROS
+#: LiDAR drivers publish too: 120k points make the ~1.9 MB cloud of a 64-beam sweep.
+XYZI_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+_POINTFIELD_OF_NP = {np.dtype(f"<{t}"): code for code, t in _NP_OF_POINTFIELD.items()}
+
+
+def point_fields(dtype: np.dtype) -> list[Any]:
+    """The PointField list describing a structured point dtype (scalar fields, little-endian).
+
+    Raises ``TypeError`` for a dtype PointCloud2 cannot describe (not structured, a nested or
+    array field, a type without a PointField datatype, big-endian).
+    """
+    if dtype == POINT_DTYPE:
+        return _POINT_FIELDS
+    if dtype.names is None:
+        raise TypeError(f"points must have a structured dtype, got {dtype}")
+    out = []
+    for name in dtype.names:
+        fdt, offset = dtype.fields[name][:2]
+        code = _POINTFIELD_OF_NP.get(fdt.newbyteorder("<") if fdt.byteorder == "=" else fdt)
+        if code is None or fdt.shape:
+            raise TypeError(f"point field {name!r} has type {fdt}, which PointCloud2 cannot carry")
+        out.append(PointField(name=name, offset=offset, datatype=code, count=1))
+    return out
+
+
 def to_pointcloud2(points: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
-    """A PointCloud2 whose data is a byte view of ``points`` (structured POINT_DTYPE array)."""
-    if points.dtype != POINT_DTYPE:
-        raise TypeError(f"points must have dtype {POINT_DTYPE}, got {points.dtype}")
+    """A PointCloud2 whose data is a byte view of ``points``, a structured array.
+
+    The stack's own layout is ``POINT_DTYPE`` (x y z intensity t); any other layout of scalar
+    little-endian fields (e.g. ``XYZI_DTYPE``) is described by its own PointFields.
+    """
+    fields = point_fields(points.dtype)
     points = np.ascontiguousarray(points)
+    step = points.dtype.itemsize
     return PointCloud2(
         header=header(stamp_ns, frame_id),
         height=1,
         width=len(points),
-        fields=_POINT_FIELDS,
+        fields=fields,
         is_bigendian=False,
-        point_step=POINT_DTYPE.itemsize,
-        row_step=POINT_DTYPE.itemsize * len(points),
+        point_step=step,
+        row_step=step * len(points),
         data=points.view(np.uint8).reshape(-1),
         is_dense=True,
     )
@@ -617,6 +651,42 @@ def from_pointcloud2(msg: Any) -> np.ndarray:
     if "t" not in src_dtype.names and "time" in src_dtype.names:
         out["t"] = src["time"]
     return out
+
+
+def pointcloud2_view(msg: Any) -> np.ndarray:
+    """The points of a PointCloud2 as a structured view in the message's own layout (no copy).
+
+    Where ``from_pointcloud2`` converts other layouts to ``POINT_DTYPE``, this keeps the sender's
+    fields as they are: for a consumer that knows the layout it wants, or reads fields by name.
+    Fields of a datatype numpy has no type for are left out. Raises ``ValueError`` on
+    inconsistent sizes, overlapping fields or a big-endian cloud.
+    """
+    n = int(msg.width) * int(msg.height)
+    step = int(msg.point_step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if n * step != data.size:
+        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected {n}x{step}")
+    if _has_native_layout(msg.fields, step, msg.is_bigendian):
+        return data.view(POINT_DTYPE)
+    if msg.is_bigendian:
+        raise ValueError("big-endian PointCloud2 is not supported")
+    layout = [
+        (f.name, int(f.offset), _NP_OF_POINTFIELD.get(int(f.datatype)), int(f.count))
+        for f in msg.fields
+    ]
+    layout = [(name, off, t, c) for name, off, t, c in layout if t]
+    try:
+        dtype = np.dtype(
+            {
+                "names": [name for name, *_ in layout],
+                "formats": [("<" + t) if c == 1 else (f"<{t}", (c,)) for _, _, t, c in layout],
+                "offsets": [off for _, off, _, _ in layout],
+                "itemsize": step,
+            }
+        )
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"PointCloud2 fields do not form a point layout: {exc}") from None
+    return data.view(dtype) if n else np.zeros(0, dtype)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -48,6 +48,64 @@ def test_pointcloud_foreign_layout_converted() -> None:
     assert (out["t"] == 0).all()
 
 
+def test_pointcloud_xyzi_layout_roundtrips_as_its_own_view() -> None:
+    """A KITTI-layout cloud (16 bytes a point) keeps its own fields on the wire and back."""
+    rng = np.random.default_rng(1)
+    pts = np.zeros(500, msgs.XYZI_DTYPE)
+    for name in msgs.XYZI_DTYPE.names:
+        pts[name] = rng.normal(size=500)
+    message = msgs.to_pointcloud2(pts, 3, "velodyne")
+    assert message.point_step == 16
+    assert [(f.name, f.offset, f.datatype) for f in message.fields] == [
+        ("x", 0, 7),
+        ("y", 4, 7),
+        ("z", 8, 7),
+        ("intensity", 12, 7),
+    ]
+    typename = "sensor_msgs/msg/PointCloud2"
+    for back_msg in (
+        _roundtrip(message, typename),
+        msgs.decoder(typename)(bytes(msgs.encode(message, typename))),
+    ):
+        view = msgs.pointcloud2_view(back_msg)
+        assert view.dtype.names == msgs.XYZI_DTYPE.names
+        assert view.tobytes() == pts.tobytes()
+        assert view.base is not None  # no copy
+        ours = msgs.from_pointcloud2(back_msg)  # converted to the stack's layout, t = 0
+        assert np.array_equal(ours["intensity"], pts["intensity"]) and not ours["t"].any()
+
+
+def test_loan_of_another_layout_equals_encode() -> None:
+    pts = np.zeros(7, msgs.XYZI_DTYPE)
+    pts["z"] = np.arange(7)
+    loan = msgs.loan_pointcloud2(7, 11, "velodyne", msgs.XYZI_DTYPE)
+    loan.array[:] = pts
+    assert bytes(loan.buffer) == bytes(
+        msgs.encode(msgs.to_pointcloud2(pts, 11, "velodyne"), "sensor_msgs/msg/PointCloud2")
+    )
+
+
+@pytest.mark.parametrize(
+    "dtype",
+    [np.dtype("<f4"), np.dtype([("x", ">f4")]), np.dtype([("x", "<f4"), ("v", "<f4", (3,))])],
+)
+def test_pointcloud_refuses_layouts_it_cannot_describe(dtype: np.dtype) -> None:
+    with pytest.raises(TypeError, match=r"PointCloud2|structured"):
+        msgs.to_pointcloud2(np.zeros(2, dtype), 0, "lidar")
+
+
+def test_pointcloud_view_keeps_other_types_and_rejects_bad_sizes() -> None:
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("ring", "<u2"), ("time", "<f8")])
+    pts = np.zeros(4, dt)
+    pts["ring"], pts["time"] = [1, 2, 3, 4], [0.5, 0.6, 0.7, 0.8]
+    message = msgs.to_pointcloud2(pts, 0, "ouster")
+    view = msgs.pointcloud2_view(message)
+    assert view["ring"].tolist() == [1, 2, 3, 4] and view["time"].tolist() == [0.5, 0.6, 0.7, 0.8]
+    message.width = 5
+    with pytest.raises(ValueError, match="bytes"):
+        msgs.pointcloud2_view(message)
+
+
 def test_pointcloud_inconsistent_size_rejected() -> None:
     m = msgs.to_pointcloud2(msgs.points_array(np.zeros((4, 3), "f4")), 0, "lidar")
     m.width = 5
