@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quality-frames", type=int, default=80)
     ap.add_argument("--overlay", type=str, default=None, help="save the KITTI overlay PNG here")
     ap.add_argument("--sim", action="store_true", help="ground-truth runs in the simulator")
-    ap.add_argument("--sim-scenarios", default="narrow_sidewalks,street_light_crowd")
+    ap.add_argument("--sim-scenarios", default="narrow_sidewalks,street_light_crowd,campus_crowd")
     ap.add_argument("--sim-duration-s", type=float, default=15.0)
     ap.add_argument("--sim-camera-hz", type=float, default=2.0)
     ap.add_argument("--json", action="store_true")

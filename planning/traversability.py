@@ -27,9 +27,15 @@ the signed distance to the nearest untraversable cell.
 Fusion is a sum of log-odds per cell. Curbs: the geometric step evidence (signed, scaled by the
 cell's point weight and roughness) plus the semantic curb evidence (labels, strips, and, for a
 free-space-only source, evidence against a curb in firmly non-free cells) against a prior where
-semantics observed the cell. Cost: a geometric obstacle (a step above the curb band, too steep
-or rough) weighs ``geometry_obstacle_logodds`` times its observation confidence against the
-free-space log-odds; non-free regions come from the free-space log-odds (3x3 smoothed).
+the semantic source labels curbs (a free-space-only source cannot see curbs: its silence is no
+evidence against one, and it argues only through the veto). At a LiDAR shadow (a curb seen
+from its upper side hides the ground below it) the drop to the lower ground counts as step
+evidence when semantics calls both surfaces free, where geometry alone needs a wide, dense gap.
+Cost: a geometric obstacle (a step above the curb band, too steep or rough) carries
+``geometry_obstacle_logodds`` times its observation confidence; minus the free-space log-odds,
+it must pass ``nonfree_logodds`` (the semantic threshold), so a sparsely hit leftover of a
+passing pedestrian gives way to a clear free view while a well-observed obstacle stays;
+non-free regions come from the free-space log-odds (3x3 smoothed).
 
 Speed: the layers are recomputed over the local square after each update (a scan of a
 Mid-360 touches about a tenth of its cells but more than four fifths of its 16 x 16 blocks, so
@@ -112,7 +118,12 @@ class TraversabilityConfig(Section):
     fused_nonfree_logodds: float = Field(0.7, gt=0)
     curb_gain: float = Field(1.0, gt=0)
     curb_logodds_max: float = Field(3.0, gt=0)
+    # The fused curb threshold (a prior against curbs) where the semantic source labels curbs
+    # and observed the cell; where it gives no curb labels (a free-space-only source, such as
+    # the student) its silence is no evidence against a curb, and the threshold is this one
+    # (0: the geometric threshold; such a source argues only through the veto below).
     curb_prior_logodds: float = Field(1.2, ge=0)
+    curb_prior_free_space_logodds: float = Field(0.0, ge=0)
     strip_cells: int = Field(2, ge=1)
     strip_logodds: float = Field(1.5, ge=0)
     # Dynamic layer.
@@ -131,16 +142,27 @@ class TraversabilityConfig(Section):
     # stay lethal. None disables the veto.
     free_vetoes_slope_logodds: float | None = 2.0
     # Fused, as log-odds: a geometric obstacle (a step above the curb band, too steep or rough)
-    # carries this evidence at full observation confidence (point weight >=
-    # geometry_confidence_points, down to a fifth for a sparsely hit cell); free-space
-    # evidence above it overrules it. Semantic non-free regions mix each cell's log-odds with
-    # its 3x3 mean by fused_free_smoothing (0 = per cell, 1 = smoothed; label flips).
+    # carries this evidence of "not free" at full observation confidence (point weight >=
+    # geometry_confidence_points, down to a fifth for a sparsely hit cell); it is summed with
+    # the cell's semantic evidence (minus its free-space log-odds) and the cell is an obstacle
+    # when the sum exceeds nonfree_logodds, the threshold semantics alone uses. So without an
+    # obstacle the rule is the semantic one, without semantics the geometric one, and a weakly
+    # observed obstacle (a passing pedestrian's few returns) gives way to a clear free view.
+    # Semantic non-free regions mix each cell's log-odds with its 3x3 mean by
+    # fused_free_smoothing (0 = per cell, 1 = smoothed; label flips).
     geometry_obstacle_logodds: float = Field(2.0, gt=0)
     fused_free_smoothing: float = Field(1.0, ge=0, le=1)
     # Fused curbs with a free-space-only semantic source (no curb labels in a cell): a curb is a
     # step between walkable surfaces, so firmly non-free cells (log-odds below
     # -nonfree_logodds) argue against one, with this gain per unit of log-odds.
     semantic_curb_veto_gain: float = Field(1.0, ge=0)
+    # Fused curbs at a LiDAR shadow: seen from the upper side a curb hides the ground below it,
+    # so its edge is a flat cell next to unobserved cells with lower ground beyond. Geometry
+    # alone demands a wide, dense gap there (sparse far cells and grass edges look alike);
+    # where the camera calls the edge cell (or labels it curb) and the lower ground beyond it
+    # free (log-odds above this), the drop is a step between two walkable surfaces and counts
+    # as step evidence. None disables it.
+    fused_shadow_free_logodds: float | None = 0.0
     max_distance_m: float = Field(5.0, gt=0)
     inside_distance_clip_m: float = Field(1.0, gt=0)
     curb_mode: CurbMode = "fused"
@@ -321,28 +343,98 @@ def _binary_closing_square(mask: np.ndarray, k: int) -> np.ndarray:
     return _square_morph(_square_morph(mask, r, True), r, False)
 
 
-def _prior_threshold(cfg: TraversabilityConfig) -> np.float32:
-    """The fused curb threshold where semantics observed a cell.
+def _prior_threshold(cl: np.ndarray, sem: np.ndarray, cfg: TraversabilityConfig) -> np.ndarray:
+    """The fused curb threshold per cell (float32): fused curb where the evidence exceeds it.
 
-    A hair below the prior so evidence exactly at it counts as a curb: a full step seen by
-    three points carries 4 x 0.3 = 1.2, the default prior.
+    Where semantics observed the cell with curb labels (``cl`` non-zero), a hair below
+    ``curb_prior_logodds`` so evidence exactly at it counts as a curb (a full step seen by
+    three points carries 4 x 0.3 = 1.2, the default prior); where it observed the cell without
+    curb labels, ``curb_prior_free_space_logodds`` (likewise, or exactly 0); elsewhere 0, the
+    geometric threshold.
     """
-    return np.float32(cfg.curb_prior_logodds - 1e-4)
+    f32 = np.float32
+
+    def below(x: float) -> np.float32:
+        return f32(x - 1e-4) if x > 0 else f32(0.0)
+
+    fs = np.where(sem, below(cfg.curb_prior_free_space_logodds), f32(0.0))
+    return np.where(sem & (cl != 0.0), below(cfg.curb_prior_logodds), fs).astype(f32)
 
 
 def _geometry_obstacle_holds(
     w: np.ndarray, free_logodds: np.ndarray, sem: np.ndarray, cfg: TraversabilityConfig
 ) -> np.ndarray:
-    """Fused: where a geometric obstacle's evidence outweighs the free-space evidence.
+    """Fused: where a geometric obstacle, with the semantic evidence, makes the cell non-free.
 
     The obstacle's log-odds is ``geometry_obstacle_logodds`` scaled by how well the cell was
-    observed (point weight over ``geometry_confidence_points``, clipped to [0.2, 1]); only
-    free evidence (positive log-odds) counts against it.
+    observed (point weight over ``geometry_confidence_points``, clipped to [0.2, 1]). Where
+    semantics observed the cell its free-space log-odds is subtracted (free evidence argues
+    against the obstacle, non-free evidence for it) and the sum must pass ``nonfree_logodds``,
+    the semantic non-free threshold; where semantics did not observe the cell, the obstacle
+    holds.
     """
     f32 = np.float32
     conf = np.clip(w / f32(cfg.geometry_confidence_points), f32(0.2), f32(1.0))
-    free = np.where(sem, np.maximum(free_logodds, f32(0.0)), f32(0.0))
-    return f32(cfg.geometry_obstacle_logodds) * conf > free
+    evidence = f32(cfg.geometry_obstacle_logodds) * conf - free_logodds
+    return ~sem | (evidence > f32(cfg.nonfree_logodds))
+
+
+def _semantic_shadow_logodds(
+    acc: np.ndarray, sem: np.ndarray, edge: np.ndarray, scale: np.ndarray, cfg: TraversabilityConfig
+) -> np.ndarray | None:
+    """Fused curb evidence at a LiDAR shadow between two surfaces semantics calls free.
+
+    ``edge``: flat, densely observed cells that border an unobserved cell (the upper side of a
+    possible curb, ``geometry_layers``' ``shadow_edge``). Where such a cell is free by semantics
+    (or labelled curb) and the lowest semantically free ground within ``shadow_cells`` lies a
+    curb height (``curb_min_step_m``..``curb_max_step_m``) below it, the drop gives step
+    evidence as a seen step would (``scale`` = ``geometry_logodds`` times the cell's positive
+    confidence, times the soft step margin). Returns None when the rule is off or nothing
+    qualifies, else the evidence (-inf elsewhere, to be combined with ``np.maximum``).
+    """
+    t = cfg.fused_shadow_free_logodds
+    if t is None or cfg.shadow_cells < 1:
+        return None
+    f32 = np.float32
+    fr = acc[_FREE]
+    freeg = (acc[_W] > 0) & sem & (fr > f32(t))
+    top = edge & (freeg | (sem & (acc[_CURB] > 0)))
+    if not top.any():
+        return None
+    lo = np.where(freeg, acc[_MEAN], f32(np.inf))
+    for _ in range(cfg.shadow_cells):
+        lo = _min3(lo)
+    with np.errstate(invalid="ignore"):
+        drop = np.where(top, acc[_MEAN] - lo, f32(0.0))
+    cmin, cmax = f32(cfg.curb_min_step_m), f32(cfg.curb_max_step_m)
+    ok = top & (drop >= cmin) & (drop <= cmax)
+    if not ok.any():
+        return None
+    g = np.clip((drop - cmin) * f32(1.0 / cfg.curb_step_softness_m), f32(-1.0), f32(1.0))
+    return np.where(ok, scale * g, f32(-np.inf))
+
+
+def _semantic_shadow_logodds_reference(
+    acc: np.ndarray, sem: np.ndarray, edge: np.ndarray, scale: np.ndarray, cfg: TraversabilityConfig
+) -> np.ndarray:
+    """``_semantic_shadow_logodds`` with scipy's minimum filter, in float64 (the oracle)."""
+    t = cfg.fused_shadow_free_logodds
+    out = np.full(acc.shape[1:], -np.inf)
+    if t is None or cfg.shadow_cells < 1:
+        return out
+    fr = acc[_FREE].astype(np.float64)
+    freeg = (acc[_W] > 0) & sem & (fr > t)
+    top = edge & (freeg | (sem & (acc[_CURB] > 0)))
+    lo = ndimage.minimum_filter(
+        np.where(freeg, acc[_MEAN].astype(np.float64), np.inf),
+        size=2 * cfg.shadow_cells + 1,
+        mode="nearest",
+    )
+    with np.errstate(invalid="ignore"):
+        drop = np.where(top, acc[_MEAN] - lo, 0.0)
+    ok = top & (drop >= cfg.curb_min_step_m) & (drop <= cfg.curb_max_step_m)
+    g = np.clip((drop - cfg.curb_min_step_m) / cfg.curb_step_softness_m, -1.0, 1.0)
+    return np.where(ok, scale * g, -np.inf)
 
 
 def compute_layers_reference(
@@ -416,6 +508,8 @@ def compute_layers_reference(
         conf_neg = np.clip(3.0 * w / cfg.geometry_confidence_points, 0.5, 1.0)
         conf = np.where(g > 0, conf_pos, conf_neg)
         lg = np.where(geo, cfg.geometry_logodds * g * conf, 0.0)
+        flat = (hi5 - e0 < 0.5 * cmin) & (e0 - lo5 < 0.5 * cmin)
+        edge = geo & (nb >= 0.45) & (nb < 1.0 - 1e-6) & flat
 
     # Semantic curb: curb labels, or a thin non-free strip between free areas.
     free_lo = np.where(sem, acc[_FREE], np.nan).astype(np.float32)
@@ -430,7 +524,18 @@ def compute_layers_reference(
     curb_sem = sem & (ls > cfg.curb_prior_logodds)
     veto = np.minimum(0.0, acc[_FREE].astype(np.float64) + cfg.nonfree_logodds)
     lv = np.where(sem & (acc[_CURB] == 0.0), cfg.semantic_curb_veto_gain * veto, 0.0)
-    curb_fused = (geo | sem) & (lg + ls + lv > (cfg.curb_prior_logodds - 1e-4) * sem)
+    if sem.any():
+        shadow = _semantic_shadow_logodds_reference(
+            acc, sem, edge, cfg.geometry_logodds * conf_pos, cfg
+        )
+        lg = np.maximum(lg, shadow)
+    labelled = sem & (acc[_CURB] != 0.0)
+    p_fs = cfg.curb_prior_free_space_logodds
+    thr = np.where(sem, p_fs - 1e-4 if p_fs > 0 else 0.0, 0.0)
+    thr = np.where(
+        labelled, cfg.curb_prior_logodds - 1e-4 if cfg.curb_prior_logodds > 0 else 0, thr
+    )
+    curb_fused = (geo | sem) & (lg + ls + lv > thr)
     curb = {"geometry": curb_geo, "semantics": curb_sem, "fused": curb_fused}[mode]
 
     # Cost.
@@ -451,8 +556,8 @@ def compute_layers_reference(
                 if cfg.free_vetoes_slope_logodds is not None:
                     steep &= ~(sem & (acc[_FREE] > cfg.free_vetoes_slope_logodds))
                 conf = np.clip(w / cfg.geometry_confidence_points, 0.2, 1.0)
-                free_ev = np.where(sem, np.maximum(acc[_FREE], 0.0), 0.0)
-                held = cfg.geometry_obstacle_logodds * conf > free_ev
+                evidence = cfg.geometry_obstacle_logodds * conf - acc[_FREE].astype(np.float64)
+                held = ~sem | (evidence > cfg.nonfree_logodds)
                 steep &= held
                 obstacle &= held
             lethal |= obstacle | steep
@@ -564,6 +669,9 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         conf_neg = np.clip(f32(3.0) * w / gc, f32(0.5), f32(1.0))
         conf = np.where(g > 0, conf_pos, conf_neg)
         lg = np.where(geo, f32(cfg.geometry_logodds) * g * conf, f32(0.0))
+        # The upper side of a possible curb shadow (for the fused rule): flat, dense, and
+        # next to an unobserved cell.
+        edge = geo & (cnt >= f32(0.45 * 9.0)) & (cnt < f32(9.0)) & (up5 < half) & (down5 < half)
     return {
         "elevation_m": elev,
         "roughness_m": rough,
@@ -572,6 +680,8 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         "slope_rad": slope,
         "curb_geometry": curb_geo,
         "lg": lg.astype(f32),
+        "shadow_edge": edge,
+        "lg_pos_scale": (f32(cfg.geometry_logodds) * conf_pos).astype(f32),
         # Zero where unknown, for the cost (no NaN handling there).
         "step3_0": s3,
         "slope_0": slope0,
@@ -617,7 +727,12 @@ def compute_layers(
         curb_sem = sem & (ls > cfg.curb_prior_logodds)
         veto = np.minimum(f32(0.0), fr + f32(cfg.nonfree_logodds))
         lv = np.where(sem & (cl == 0.0), f32(cfg.semantic_curb_veto_gain) * veto, f32(0.0))
-        curb_fused = (geo | sem) & (geo_l["lg"] + ls + lv > _prior_threshold(cfg) * sem)
+        lg = geo_l["lg"]
+        edge, scale = geo_l["shadow_edge"], geo_l["lg_pos_scale"]
+        shadow = _semantic_shadow_logodds(acc, sem, edge, scale, cfg)
+        if shadow is not None:
+            lg = np.maximum(lg, shadow)
+        curb_fused = (geo | sem) & (lg + ls + lv > _prior_threshold(cl, sem, cfg))
     else:
         free_lo = np.full(fr.shape, nan, f32)
         nonfree = np.zeros(fr.shape, bool)

@@ -49,8 +49,10 @@ def test_grid_scores_with_student_semantics(short_run) -> None:
     # The student's free space separates walkways from lawns; geometry finds the curbs.
     assert g["semantics"]["traversable_iou_common"] > g["geometry"]["traversable_iou_common"]
     assert g["geometry"]["curb_recall_common"] > 0.5, g["geometry"]
-    # Fused keeps the curbs of geometry and the free space of the student.
-    assert g["fused"]["curb_f1_common"] > 0.6, g["fused"]
+    # Fused keeps the curbs of geometry (and drops some of its false ones: the student's free
+    # space argues against steps on walls and lawns) and the free space of the student.
+    assert g["fused"]["curb_f1_common"] > g["geometry"]["curb_f1_common"], g
+    assert g["fused"]["curb_recall_common"] >= g["geometry"]["curb_recall_common"], g
     assert g["fused"]["curb_f1_common"] > g["semantics"]["curb_f1_common"]
     assert g["fused"]["traversable_iou_common"] > g["geometry"]["traversable_iou_common"]
     assert g["fused"]["traversable_iou_common"] > 0.7, g["fused"]

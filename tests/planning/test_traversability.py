@@ -380,3 +380,105 @@ def test_a_departed_obstacle_restarts_the_cell_and_clear_static_inpaints() -> No
     win = mapper._win.reshape(9, -1)
     assert win[0].max() > 1 and np.count_nonzero(win[0] == 1.0) >= n
     assert mapper.clear_static(np.array([[50.0, 50.0]]), 0.4) == 0
+
+
+def _hand_accumulator(mean: np.ndarray, weight: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """Accumulator planes for a hand-made grid: heights, point weights and free log-odds.
+
+    Cells with weight 0 are unobserved; every observed cell was seen by the camera (free
+    log-odds NaN: observed by LiDAR only).
+    """
+    from planning.traversability import _MEAN, _NCH, _NFR, _NSEM, _TOP, _W
+
+    acc = np.zeros((_NCH, *mean.shape), np.float32)
+    seen = weight > 0
+    acc[_W] = weight
+    acc[_MEAN] = np.where(seen, mean, 0.0)
+    acc[_TOP] = acc[_MEAN]
+    acc[_NFR] = np.where(seen, 3.0, 0.0)
+    cam = seen & np.isfinite(free)
+    acc[5] = np.where(cam, free, 0.0)  # _FREE
+    acc[_NSEM] = np.where(cam, 3.0, 0.0)
+    return acc
+
+
+def _both_implementations(acc: np.ndarray, mode: str) -> list[GridLayers]:
+    from planning.traversability import compute_layers_reference
+
+    cfg = TraversabilityConfig()
+    return [f(acc, np.zeros(2), cfg, mode) for f in (compute_layers, compute_layers_reference)]
+
+
+def test_fused_obstacle_sums_geometric_and_semantic_evidence() -> None:
+    """A sparsely hit obstacle the camera sees clearly free gives way (a pedestrian's leftover
+    returns); a well-observed one the camera is unsure about stays; no camera, geometry rules."""
+    n = 24
+    mean = np.zeros((n, n))
+    weight = np.full((n, n), 10.0)
+    free = np.full((n, n), 1.5)
+    # Left: a ghost, 0.5 m high from 2 points per cell, the camera sees free ground (+1.5).
+    mean[5:7, 4:6] = 0.5
+    weight[5:7, 4:6] = 2.0
+    # Middle: a well-observed 0.5 m block the camera is unsure about (+0.5).
+    mean[5:7, 11:13] = 0.5
+    free[5:7, 11:13] = 0.5
+    # Right: a sparsely hit block the camera never saw.
+    mean[5:7, 18:20] = 0.5
+    weight[5:7, 18:20] = 2.0
+    free[3:9, 16:22] = np.nan
+    acc = _hand_accumulator(mean, weight, free)
+    for fused in _both_implementations(acc, "fused"):
+        trav = fused.traversable()
+        assert trav[5:7, 4:6].all() and trav[3:9, 2:8].all()  # ghost and its rim
+        assert not trav[5:7, 11:13].any()  # 2.0 - 0.5 = 1.5 > 1: still an obstacle
+        assert not trav[5:7, 18:20].any()  # geometry alone
+    geometry = compute_layers(acc, np.zeros(2), TraversabilityConfig(), "geometry")
+    assert not geometry.traversable()[5:7, 4:6].any()
+
+
+def test_fused_finds_a_shadowed_curb_between_two_free_surfaces() -> None:
+    """A 15 cm curb seen from the sidewalk hides the road below it; stray returns in the shadow
+    defeat the geometric shadow test, and free semantics on both sides restore the edge. With a
+    non-free surface below (a planter bed), the drop adds no curb evidence to geometry's."""
+    n = 40
+    rows = np.arange(n)[:, None] * np.ones((1, n))
+    mean = np.where(rows >= 20, 0.15, 0.0)
+    weight = np.where((rows == 18) | (rows == 19), 0.0, 6.0)
+    strays = np.arange(3, n, 5)
+    weight[19, strays] = 1.0  # face hits at curb-top height inside the shadow
+    mean[19, strays] = 0.15
+    free = np.full((n, n), 1.5)
+    acc = _hand_accumulator(mean, weight, free)
+    geometry = compute_layers(acc, np.zeros(2), TraversabilityConfig(), "geometry")
+    edge_geo = geometry.curb[20, 2:-2]
+    assert edge_geo.mean() < 0.5  # the strays break the geometric shadow test
+    for fused in _both_implementations(acc, "fused"):
+        assert fused.curb[20, 2:-2].all()
+        assert not fused.curb[22:, :].any() and not fused.curb[:18, :].any()
+        assert not fused.traversable()[20, 2:-2].any()
+    bed = _hand_accumulator(mean, weight, np.where(rows < 18, -2.0, 1.5))
+    geometry_bed = compute_layers(bed, np.zeros(2), TraversabilityConfig(), "geometry")
+    assert np.array_equal(geometry_bed.curb, geometry.curb)
+    for fused in _both_implementations(bed, "fused"):
+        assert not (fused.curb[20] & ~geometry_bed.curb[20]).any()  # nothing added
+
+
+def test_a_free_space_only_source_does_not_raise_the_curb_threshold() -> None:
+    """A sparsely seen 15 cm step is a geometric curb. The student's free space cannot see
+    curbs, so its silence leaves the step a fused curb; a source that labels curbs and saw
+    none there argues against it (the prior)."""
+    n = 30
+    rows = np.arange(n)[:, None] * np.ones((1, n))
+    mean = np.where(rows >= 15, 0.15, 0.0)
+    weight = np.full((n, n), 2.0)  # two points per cell: weak step evidence
+    acc = _hand_accumulator(mean, weight, np.full((n, n), 1.5))
+    cfg = TraversabilityConfig()
+    geometry = compute_layers(acc, np.zeros(2), cfg, "geometry")
+    edge = geometry.curb[13:17, 2:-2].any(axis=0)
+    assert edge.all()
+    for fused in _both_implementations(acc, "fused"):
+        assert np.array_equal(fused.curb[13:17, 2:-2].any(axis=0), edge)
+    labelled = acc.copy()
+    labelled[6] = -1.0  # _CURB: every cell seen, none labelled curb
+    for fused in _both_implementations(labelled, "fused"):
+        assert not fused.curb.any()
