@@ -1,5 +1,7 @@
 # The process table `curbside up` starts, in order (stopped in reverse).
 # restart: never | on-failure | always; max_restarts within restart_window_s, then give up.
+# standby: keep a warm spare (imported, waiting) and hand each restart to it, so a killed
+# process is back in well under the 3 s target instead of re-importing everything.
 # Arguments after the module are the process's own flags (see `python -m MODULE --help`);
 # `curbside demo` and `curbside bench nav` add the scenario and the clock mode to the sim's.
 router:
@@ -16,21 +18,25 @@ processes:
     args: [--use-sim-time]
     restart: always
     max_restarts: 5
+    standby: true
   - name: perception
     module: perception.node
     args: [--use-sim-time]
     restart: always
     max_restarts: 5
+    standby: true
   - name: mapper
     module: planning.mapper_node
     args: [--use-sim-time]
     restart: always
     max_restarts: 5
+    standby: true
   - name: planner
     module: planning.planner_node
     args: [--use-sim-time]
     restart: always
     max_restarts: 5
+    standby: true
   - name: recorder
     module: stack.record
     args: [--use-sim-time]

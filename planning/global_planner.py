@@ -44,6 +44,7 @@ __all__ = [
     "Replanner",
     "cell_centre",
     "cell_of",
+    "fill_blind_zone",
 ]
 
 log = logging.getLogger(__name__)
@@ -97,6 +98,80 @@ def cell_of(xy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -> np.
 def cell_centre(ixy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -> np.ndarray:
     """World centre of cells (..., 2) given as (ix, iy)."""
     return (np.asarray(ixy, dtype=np.float64) + 0.5) * resolution_m + origin_xy_m
+
+
+def fill_blind_zone(
+    cost: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    robot_xy: np.ndarray,
+    radius_m: float,
+    fill_cost: float,
+    lethal_cost: float = 1.0,
+    min_structure_m: float = 1.0,
+    max_thickness_m: float = 0.45,
+    keep_free_m: float = 0.4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unobserved cells near the robot become ground, with observed curb lines continued.
+
+    The LiDAR cannot see the ground within a few metres of the robot, so the unobserved
+    cells there are taken as the ground the robot stands on (traversable at ``fill_cost``).
+    But a robot that starts beside a curb never observes the stretch of curb next to it:
+    plain ground there lets a path run straight over the curb. So every thin, straight
+    untraversable structure seen around the blind disc (a curb strip or a wall: a connected
+    lethal region at least ``min_structure_m`` long and at most ``max_thickness_m`` thick by
+    its principal axes) whose line crosses the disc is continued through it, one cell wide on
+    each side of the line. Regions (a lawn, a building) and isolated specks (LiDAR noise,
+    pedestrians' traces) are not extended. Cells within ``keep_free_m`` of the robot stay
+    traversable: the robot stands on them.
+
+    Returns the new cost layer and the mask of cells that were filled.
+    """
+    cost = np.asarray(cost)
+    origin = np.asarray(origin_xy_m, dtype=np.float64)
+    rxy = np.asarray(robot_xy, dtype=np.float64)[:2]
+    ny, nx = cost.shape
+    cx = origin[0] + (np.arange(nx) + 0.5) * resolution_m
+    cy = origin[1] + (np.arange(ny) + 0.5) * resolution_m
+    dx, dy = cx[None, :] - rxy[0], cy[:, None] - rxy[1]
+    r2 = dx**2 + dy**2
+    unknown = ~np.isfinite(cost)
+    fill = unknown & (r2 <= radius_m**2)
+    if not fill.any():
+        return cost, fill
+    out = cost.copy()
+    out[fill] = fill_cost
+    # lethal structures near the disc (within 2 m of its rim)
+    reach = radius_m + 2.0
+    lethal = ~unknown & (cost >= lethal_cost) & (r2 <= reach**2)
+    if not lethal.any():
+        return out, fill
+    labels, _ = ndimage.label(lethal, structure=np.ones((3, 3), dtype=bool))
+    wall = np.zeros_like(fill)
+    for k, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if sl is None:
+            continue
+        iy, ix = np.nonzero(labels[sl] == k)
+        if len(iy) * resolution_m < min_structure_m:  # fewer cells than a line that long
+            continue
+        pts = np.stack([cx[ix + sl[1].start], cy[iy + sl[0].start]], axis=1)
+        mean = pts.mean(axis=0)
+        _, evecs = np.linalg.eigh(np.cov((pts - mean).T) + 1e-12 * np.eye(2))
+        u = evecs[:, 1]  # principal direction
+        along = (pts - mean) @ u
+        across = (pts - mean) @ evecs[:, 0]
+        length = float(along.max() - along.min()) + resolution_m
+        thick = float(across.max() - across.min()) + resolution_m
+        if length < min_structure_m or thick > max_thickness_m:
+            continue
+        # the structure's line through the blind disc, one cell either side of it
+        d_line = np.abs(
+            (cx[None, :] - mean[0]) * evecs[0, 0] + (cy[:, None] - mean[1]) * evecs[1, 0]
+        )
+        wall |= fill & (d_line <= max(0.5 * thick, resolution_m))
+    wall &= r2 > keep_free_m**2
+    out[wall] = 1.0
+    return out, fill
 
 
 class GlobalPlanner:

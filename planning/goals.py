@@ -57,6 +57,7 @@ __all__ = [
     "TargetPhrase",
     "parse_command",
     "parse_target",
+    "standoff_distance",
     "standoff_pose",
     "surroundings_mapped",
 ]
@@ -95,6 +96,16 @@ class GoalConfig(Section):
     #: Below this fraction of known cells in the standoff band an object's surroundings count
     #: as not mapped yet (a goal is then accepted with an unchecked pose and made later).
     min_mapped_fraction: float = Field(0.6, ge=0, le=1)
+    #: A pose made again on a newer map replaces the current one when it is this much nearer
+    #: the object's footprint: far from the robot the map is sparse and noisy, so the first
+    #: pose often lies at the band's far edge, and the ground nearer the object is only seen
+    #: (and found traversable) on the way.
+    closer_pose_m: float = Field(0.25, ge=0)
+    #: An object fused from fewer detections than this is only glimpsed: a single detection is
+    #: as often a mislabelled region or a pedestrian as a real object. Glimpsed objects are
+    #: matched only when no confirmed object matches, and then refused ("seen only n times")
+    #: so that the caller asks again once the object map has seen more; never a guess.
+    min_observations: int = Field(3, ge=1)
 
 
 class ObjectLike(Protocol):
@@ -530,9 +541,17 @@ class GoalResolver:
         self, phrase: TargetPhrase, objects: Sequence[ObjectLike], robot_xy: np.ndarray
     ) -> tuple[list[int], np.ndarray, GoalRefused | None]:
         """Indices of the objects a phrase denotes, best first, with scores; or a refusal."""
+        idx, score, refused, _ = self._match(phrase, objects, robot_xy)
+        return idx, score, refused
+
+    def _match(
+        self, phrase: TargetPhrase, objects: Sequence[ObjectLike], robot_xy: np.ndarray
+    ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
+        """``match`` plus how many of the indices are equally good (within the ambiguity
+        margin of the best; 1 for an ordinal): those the distance alone put in order."""
         c = self.cfg
         if not objects:
-            return [], np.zeros(0), GoalRefused("the object map is empty")
+            return [], np.zeros(0), GoalRefused("the object map is empty"), 0
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
         noun = phrase.noun or "object"
         score, colours, right_kind = self._scores(noun, objects)
@@ -547,6 +566,7 @@ class GoalResolver:
                     f"{c.match_threshold:.2f})",
                     self._candidates(objects, score, colours),
                 ),
+                0,
             )
         if not np.any(ok & right_kind):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
@@ -558,8 +578,24 @@ class GoalResolver:
                     f"({score[best]:.2f}), is another kind",
                     self._candidates(objects, score, colours),
                 ),
+                0,
             )
         ok &= right_kind
+        n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
+        confirmed = n_obs >= c.min_observations
+        if not np.any(ok & confirmed):
+            best = int(np.argmax(np.where(ok, score, -np.inf)))
+            return (
+                [],
+                score,
+                GoalRefused(
+                    f"'{noun}' only glimpsed so far: {objects[best].label} #{objects[best].id} "
+                    f"seen {n_obs[best]} times (< {c.min_observations})",
+                    self._candidates(objects, np.where(ok, score, -np.inf), colours),
+                ),
+                0,
+            )
+        ok &= confirmed
         if phrase.colours:
             want = set(phrase.colours)
             for i in np.nonzero(ok)[0]:
@@ -576,6 +612,7 @@ class GoalResolver:
                         f"no {'/'.join(phrase.colours)} {noun} known",
                         self._candidates(objects, masked, colours),
                     ),
+                    0,
                 )
         idx = np.nonzero(ok)[0]
         pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
@@ -583,7 +620,7 @@ class GoalResolver:
             a_idx, _, refused = self.match(phrase.anchor, objects, robot_xy)
             if refused is not None:
                 refused.reason = f"anchor '{phrase.anchor.describe()}': {refused.reason}"
-                return [], score, refused
+                return [], score, refused, 0
             anchors = np.array(
                 [np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in a_idx]
             )
@@ -597,6 +634,7 @@ class GoalResolver:
                         f"{phrase.anchor.describe()}",
                         self._candidates(objects, np.where(ok, score, -np.inf), colours),
                     ),
+                    0,
                 )
             idx, pos, rank = idx[keep], pos[keep], rank[keep]
         else:
@@ -607,7 +645,7 @@ class GoalResolver:
             order = np.argsort(dist)
             k = phrase.ordinal
             if k == -1:
-                return [int(idx[order[-1]])], score, None
+                return [int(idx[order[-1]])], score, None, 1
             if k > len(order):
                 what = phrase.describe()
                 return (
@@ -617,14 +655,15 @@ class GoalResolver:
                         f"asked for '{what}' but only {len(order)} {noun} known",
                         self._candidates(objects, np.where(ok, score, -np.inf), colours),
                     ),
+                    0,
                 )
-            return [int(idx[order[k - 1]])], score, None
+            return [int(idx[order[k - 1]])], score, None, 1
         e = eff[idx]
         best = float(np.max(e))
         pool = e >= best - c.ambiguity_margin
         key = rank if rank is not None else dist
         order = np.lexsort((key, ~pool))
-        return [int(i) for i in idx[order]], score, None
+        return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
 
     def _relation(
         self,
@@ -704,6 +743,42 @@ class GoalResolver:
         _, colours, _ = self._scores(phrase.noun or "object", objects)
         return GoalRefused(last, self._candidates(objects, score, colours))
 
+    def reresolve(
+        self,
+        phrase: TargetPhrase,
+        objects: Sequence[ObjectLike],
+        origin_xy: np.ndarray,
+        robot_xy: np.ndarray,
+        current_id: int | None,
+        grid: Any | None = None,
+    ) -> GoalAccepted | None:
+        """A better object for a goal under way, or None to keep the current one.
+
+        The object map a goal was resolved on was made from a few frames far away: the object
+        picked then may be merged into another one, dropped, relabelled, or outscored by one
+        seen better on the way. The phrase is matched again (distances and ordinals still
+        counted from ``origin_xy``, where the command was given, so "the second door" does not
+        change meaning as the robot drives); while the current object is among the equally
+        good best matches it stays (no flip-flopping between near-equal objects), else the
+        best match with a reachable (or not yet mapped) standoff pose replaces it. A phrase
+        that matches nothing on the current map keeps the goal: the map only lost sight of it.
+        """
+        idx, score, refused, n_best = self._match(phrase, objects, origin_xy)
+        if refused is not None or not idx:
+            return None
+        if current_id is not None and any(int(objects[i].id) == current_id for i in idx[:n_best]):
+            return None
+        robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
+        for i in idx[:n_best]:
+            obj = objects[i]
+            pose = standoff_pose(obj, robot_xy, grid, self.cfg)
+            checked = grid is not None
+            if pose is None and grid is not None and not surroundings_mapped(obj, grid, self.cfg):
+                pose, checked = standoff_pose(obj, robot_xy, None, self.cfg), False
+            if pose is not None:
+                return GoalAccepted(obj, pose, float(score[i]), checked, phrase.describe())
+        return None
+
     def handle(
         self,
         text: str,
@@ -776,6 +851,16 @@ def _half_extent(obj: ObjectLike) -> np.ndarray:
     if ext.size >= 2 and np.all(np.isfinite(ext[:2])):
         return 0.5 * np.clip(ext[:2], 0.0, None)
     return np.zeros(2)
+
+
+def standoff_distance(obj: ObjectLike, xy: np.ndarray) -> float:
+    """Distance (m) of a point to an object's footprint box (0 inside it).
+
+    The measure ``standoff_pose`` ranks its candidates by: the planner compares the current
+    pose with a fresh one by it, to move closer when the map near the object fills in.
+    """
+    p = np.asarray(obj.position_m, dtype=np.float64)[:2]
+    return float(_box_distance(np.asarray(xy, dtype=np.float64)[:2], p, _half_extent(obj)))
 
 
 def surroundings_mapped(obj: ObjectLike, grid: Any, cfg: GoalConfig) -> bool:

@@ -25,25 +25,35 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from planning.global_planner import GlobalPlanner, PlannerConfig, Replanner
+from planning.encoder_loader import BackgroundEncoder, EncoderNotReadyError
+from planning.global_planner import GlobalPlanner, PlannerConfig, Replanner, fill_blind_zone
 from planning.goal_state import SavedGoal, load_goal, save_goal
 from planning.goals import (
     GoalAccepted,
+    GoalCommand,
     GoalConfig,
     GoalRefused,
     GoalResolver,
     Intent,
+    TargetPhrase,
+    parse_command,
+    standoff_distance,
     standoff_pose,
 )
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import MpcConfig, MpcController
+from planning.odom_gate import OdomGate, OdomGateConfig
 from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
+from planning.traversability import TraversabilityConfig, signed_distance
 from stack import msgs
 from stack.bus import BusConfig, PublisherWatch
 from stack.config import Section
 from stack.node import WARN, Node, node_main
 
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
+#: the mapper's signed-distance clipping, for a signed distance made again after a blind fill
+BLIND_ZONE_SD_CLIP_M = TraversabilityConfig().max_distance_m
+BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 
 
@@ -62,10 +72,14 @@ class PlannerNodeConfig(Section):
     # a restarted planner resumes the active goal it saved (at the status rate) in its run
     # folder this recently; generous, as a restart on a loaded machine can take a minute
     resume_max_age_s: float = Field(120.0, ge=0)
+    # a text goal that comes while the encoder still loads waits this long (in the service's
+    # thread, outside the node lock), then is refused with "still loading; try again"
+    encoder_wait_s: float = Field(0.5, ge=0)
     goals: GoalConfig = GoalConfig()
     global_planner: PlannerConfig = PlannerConfig()
     mpc: MpcConfig = MpcConfig()
     safety: SafetyConfig = SafetyConfig()
+    odom_gate: OdomGateConfig = OdomGateConfig()
 
 
 @dataclass
@@ -83,6 +97,8 @@ class ActiveGoal:
     last_refresh_ns: int = 0
     pose_checked: bool = True  # False: made before the ground in front of the object was mapped
     waypoint: np.ndarray | None = None  # where to head while the pose is beyond the map
+    phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
+    origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
 
 
 def _yaw(q: np.ndarray) -> float:
@@ -91,14 +107,23 @@ def _yaw(q: np.ndarray) -> float:
 
 
 def assume_blind_zone(grid: Any, xy: np.ndarray, radius_m: float, cost: float) -> Any:
-    """Unobserved cells within ``radius_m`` of ``xy`` become traversable at ``cost``."""
-    cx, cy = grid.cell_centers()
-    near = np.hypot(cx[None, :] - xy[0], cy[:, None] - xy[1]) <= radius_m
-    fill = near & ~np.isfinite(grid.cost)
+    """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
+
+    Ground becomes traversable at ``cost``; a blind cell next to an observed curb or wall
+    continues it (``planning.global_planner.fill_blind_zone``), and the signed distance is
+    made again so that the global planner and the MPC keep the margin from it too.
+    """
+    new_cost, fill = fill_blind_zone(
+        grid.cost, grid.resolution_m, grid.origin_xy_m, np.asarray(xy)[:2], radius_m, cost
+    )
     if not fill.any():
         return grid
-    new_cost = grid.cost.copy()
-    new_cost[fill] = cost
+    if np.any(fill & (new_cost >= 1.0)):
+        untrav = np.isfinite(new_cost) & (new_cost >= 1.0)
+        sd = signed_distance(
+            untrav, grid.resolution_m, BLIND_ZONE_SD_CLIP_M, BLIND_ZONE_SD_INSIDE_CLIP_M
+        )
+        return dataclasses.replace(grid, cost=new_cost, signed_distance_m=sd)
     return dataclasses.replace(grid, cost=new_cost)
 
 
@@ -123,14 +148,13 @@ class PlannerNode(Node):
     ) -> None:
         super().__init__("planner", bus_cfg, use_sim_time)
         self.cfg = cfg
-        if encoder is None:
-            from perception.text import load_text_encoder
-
-            encoder = load_text_encoder()
+        if encoder is None:  # loaded in a thread: control starts now (planning/encoder_loader.py)
+            encoder = BackgroundEncoder(_load_text_encoder).start()
         self.resolver = GoalResolver(encoder, cfg.goals)
         self.replanner = Replanner(GlobalPlanner(cfg.global_planner))
         self.mpc = MpcController(cfg.mpc)
         self.safety = SafetyMonitor(cfg.safety)
+        self.odom_gate = OdomGate(cfg.odom_gate)  # each tick waits (bounded) for its /odom
         self.goal: ActiveGoal | None = None
         self._next_goal_id = 1
         self.paused_until_ns = 0
@@ -155,7 +179,7 @@ class PlannerNode(Node):
         self.local_pub = self.publisher("/plan/local")
         self.status_pub = self.publisher("/goal/status")
         self.bus.service("/goal/text", self._on_text_goal)
-        self.every(cfg.rate_hz, self.control, name="control")
+        self._control_timer = self.every(cfg.rate_hz, self.control, name="control")
         self.every(cfg.status_rate_hz, self.publish_status, name="status")
         self.pose: np.ndarray | None = None
         self.velocity = np.zeros(2)
@@ -170,6 +194,7 @@ class PlannerNode(Node):
             raise ValueError("non-finite pose")
         self.pose = pose
         self.odom_stamp_ns = int(od.stamp_ns)
+        self.odom_gate.note(self.odom_stamp_ns)
         self.velocity = np.array([od.linear[0], od.angular[2]])
         if self.start_pose is None:
             self.start_pose = pose.copy()
@@ -203,6 +228,19 @@ class PlannerNode(Node):
             with self.lock:
                 self._publish_command(0.0, 0.0)
             self.log.warning("localisation lost: no /odom publisher left; stopping")
+
+    def run_due_timers(self) -> int:
+        """Before a control tick, its /odom (bounded wait, no lock held: planning/odom_gate.py)."""
+        t, now = self._control_timer, self.now_ns()
+        if t.next_ns == 0 or now >= t.next_ns:
+            self.odom_gate.wait_for_tick(
+                now, not self.odom_source.lost, self.stop_event, self.now_ns
+            )
+            g = self.odom_gate
+            self.status["odom late_ticks"] = g.late_ticks
+            self.status["odom waits"] = g.waits
+            self.status["odom wait_ms_max"] = f"{g.waited_s_max * 1e3:.1f}"
+        return super().run_due_timers()
 
     # -- the goal across restarts -----------------------------------------------------------
     def _save_goal(self) -> None:
@@ -268,8 +306,15 @@ class PlannerNode(Node):
         )
 
     def _on_text_goal(self, req: Any) -> Any:
+        enc = self.resolver.encoder
+        if isinstance(enc, BackgroundEncoder) and not enc.ready:
+            enc.wait(self.cfg.encoder_wait_s)  # outside the lock: control goes on meanwhile
         with self.lock:
-            return self._handle_text(str(req.text))
+            try:
+                return self._handle_text(str(req.text))
+            except EncoderNotReadyError as exc:
+                self.log.info("text goal %r before the encoder was ready: %s", req.text, exc)
+                return self._response(False, f"{exc}; try again in a few seconds")
 
     def _handle_text(self, text: str) -> Any:
         if self.pose is None:
@@ -310,8 +355,11 @@ class PlannerNode(Node):
             self.goal.object_id = int(obj.id)
             self.goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
             self.goal.pose_checked = bool(outcome.pose_checked)
+            self.goal.phrase = cmd.target
+            self.goal.origin_xy = self.pose[:2].copy()
         self.replanner.reset()
         self.mpc.reset()
+        self.safety.reset()  # a new goal starts with its own stuck-recovery budget
         self.paused_until_ns = 0
         self._save_goal()
         pos = obj.position_m if obj is not None else np.r_[outcome.pose[:2], 0.0]
@@ -437,6 +485,7 @@ class PlannerNode(Node):
                 stamp_ns=now,
                 command=command,
                 odom_age_s=self._odom_age_s(now),
+                odom_late=self.odom_gate.late,
                 map_age_s=self.map_in.age_s(now) if active else 0.0,
                 estop=self.estop,
                 pose=pose,
@@ -488,7 +537,8 @@ class PlannerNode(Node):
         return goal.pose[:2] if wp is None else wp
 
     def _refresh_goal_pose(self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int) -> None:
-        """Move the standoff pose when the target's estimate moved or the pose became blocked.
+        """Move the standoff pose when the target's estimate moved, the pose became blocked, or
+        the current map holds a pose nearer the object (``GoalConfig.closer_pose_m``).
 
         The object map refines an object's position as the robot comes closer, and the
         traversability map fills in around the goal: a pose made from the first sighting can end
@@ -498,6 +548,7 @@ class PlannerNode(Node):
         if goal.object_id is None or (now - goal.last_refresh_ns) / 1e9 < self.cfg.goal_refresh_s:
             return
         goal.last_refresh_ns = now
+        self._rematch_goal(goal, grid, pose)
         obj = next((o for o in self.objects if int(o.id) == goal.object_id), None)
         if obj is None:
             return
@@ -510,9 +561,15 @@ class PlannerNode(Node):
                 grid.cost[cell[1], cell[0]], grid.signed_distance_m[cell[1], cell[0]]
             )
         )
-        if not (moved or blocked or not goal.pose_checked):
-            return
         new = standoff_pose(obj, pose[:2], grid, self.cfg.goals)
+        closer = (
+            new is not None
+            and goal.pose_checked
+            and standoff_distance(obj, new[:2])
+            < standoff_distance(obj, goal.pose[:2]) - self.cfg.goals.closer_pose_m
+        )
+        if not (moved or blocked or closer or not goal.pose_checked):
+            return
         if new is None:
             if not goal.pose_checked and float(np.hypot(*(xy - goal.object_xy))) > 0.3:
                 # still unmapped, but the object's estimate moved: head for where it is now
@@ -524,10 +581,48 @@ class PlannerNode(Node):
             self.log.info("goal %d: pose checked on the map", goal.goal_id)
         goal.pose_checked = True
         goal.object_xy = xy.copy()
-        if blocked or float(np.hypot(*(new[:2] - goal.pose[:2]))) > 0.2:
-            why = "blocked" if blocked else "target moved"
+        if blocked or closer or float(np.hypot(*(new[:2] - goal.pose[:2]))) > 0.2:
+            why = "blocked" if blocked else "closer" if closer else "target moved"
             self.log.info("goal %d: new pose %s (%s)", goal.goal_id, np.round(new, 2).tolist(), why)
             goal.pose = new
+
+    def _rematch_goal(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> None:
+        """Switch the goal to a better object when the object map has changed its mind.
+
+        The first match was made on a map from a few frames far away; ``reresolve`` keeps the
+        current object while it is still among the best matches of the phrase.
+        """
+        if goal.phrase is None:  # a resumed goal: parse its text again
+            cmd = parse_command(goal.text, self.cfg.goals)
+            if not isinstance(cmd, GoalCommand) or cmd.target is None:
+                return
+            goal.phrase = cmd.target
+        origin = goal.origin_xy if goal.origin_xy is not None else pose[:2]
+        try:
+            new = self.resolver.reresolve(
+                goal.phrase, self.objects, origin, pose[:2], goal.object_id, grid
+            )
+        except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
+            return
+        if new is None or new.object is None:
+            return
+        obj = new.object
+        self.log.info(
+            "goal %d: target now %s #%d at %s (was #%s), pose %s",
+            goal.goal_id,
+            obj.label,
+            int(obj.id),
+            np.round(np.asarray(obj.position_m)[:2], 2).tolist(),
+            goal.object_id,
+            np.round(new.pose, 2).tolist(),
+        )
+        goal.object_id = int(obj.id)
+        goal.label = str(obj.label)
+        goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
+        goal.pose = np.asarray(new.pose, float)
+        goal.pose_checked = bool(new.pose_checked)
+        goal.waypoint = None
+        self._save_goal()
 
     def publish_status(self) -> None:
         g = self.goal
@@ -551,6 +646,12 @@ class PlannerNode(Node):
                 distance_remaining_m=dist,
             )
         )
+
+
+def _load_text_encoder() -> Any:
+    from perception.text import load_text_encoder
+
+    return load_text_encoder()
 
 
 def main(argv: list[str] | None = None) -> int:

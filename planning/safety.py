@@ -101,6 +101,9 @@ class SafetyInputs:
     odom_age_s: float
     map_age_s: float
     estop: bool = False
+    # this tick's odometry did not come within the planner's bounded wait (planning/odom_gate.py):
+    # the stream stopped, whatever the age of the last pose says
+    odom_late: bool = False
     pose: np.ndarray | None = None  # (x, y, yaw) map frame
     velocity: np.ndarray | None = None  # measured (v, omega)
     obstacles_xy: np.ndarray | None = None  # (K, 2) base_link
@@ -250,21 +253,22 @@ class SafetyMonitor:
             reasons.append("non-finite command")
         if inp.estop:
             reasons.append("e-stop")
-        stale_odom = not (
-            math.isfinite(inp.odom_age_s) and 0.0 <= inp.odom_age_s <= c.odom_timeout_s
-        )
+        too_old = not (math.isfinite(inp.odom_age_s) and 0.0 <= inp.odom_age_s <= c.odom_timeout_s)
+        stale_odom = too_old or inp.odom_late
         if stale_odom:
-            reasons.append(f"stale odom ({inp.odom_age_s:.3f} s)")
+            reasons.append(
+                f"stale odom ({inp.odom_age_s:.3f} s{', late' if inp.odom_late else ''})"
+            )
             age = inp.odom_age_s if math.isfinite(inp.odom_age_s) else math.inf
             self._stale_max_age_s = max(self._stale_max_age_s, age) if self._odom_stale else age
             if not self._odom_stale:
                 self.stale_odom_episodes += 1
-                log.warning(
-                    "stale odom (%.3f s > %.3f s) at %.3f s: stopping",
-                    inp.odom_age_s,
-                    c.odom_timeout_s,
-                    inp.stamp_ns / 1e9,
+                why = (
+                    f"{inp.odom_age_s:.3f} s > {c.odom_timeout_s:.3f} s"
+                    if too_old
+                    else f"{inp.odom_age_s:.3f} s, late: none for this tick"
                 )
+                log.warning("stale odom (%s) at %.3f s: stopping", why, inp.stamp_ns / 1e9)
         elif self._odom_stale:
             log.info(
                 "odom fresh again at %.3f s (oldest age seen %.3f s)",

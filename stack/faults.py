@@ -22,13 +22,21 @@ control tick) in sim time:
   (0.05 m/s); "stop s" is the sim time from the loss to the first such row (0 when it was
   already stationary), for faults that take localisation or planning away;
 - "moved stale s" is the same, but no longer than the fault lasted (after it the inputs are
-  fresh again, and driving on is right);
+  fresh again, and driving on is right); when they were fresh again before the robot was
+  stationary, "stop s" is left empty (a later stop is not this fault's) and a note gives the
+  speed at the fault and at its end. In lockstep the planner waits, each control tick, up to
+  ``odom_wait_s`` of wall time for that tick's /odom (``planning/odom_gate.py``), so a 1-3 s
+  stall or drop of slam lasts (its wall length / that wait) control ticks of sim time;
 - recovery (wall seconds): a killed process back to healthy (its node's liveliness token seen
   by the supervisor, which polls every 0.5 s); a partitioned one from the link up to the first
   sample it published after that reaching the harness;
-- output (wall seconds): from a kill to the first sample of the process's output topic
-  (``OUTPUT``) from a publisher not seen before the kill: the new process back at work, which
-  for the planner comes after loading its text encoder, long after its token.
+- back (the "killed process is back within 3 s" target): from the kill to the first sample on
+  the process's main output topic (``OUTPUT``: slam ``/odom``, planner ``/cmd_vel``, mapper
+  ``/map/traversability``, perception ``/perception/free_space``) from a publisher not seen
+  before the kill, i.e. the restarted process at work again. Measured as it reaches the harness,
+  in wall seconds ("output s", what the target uses: restarting is a wall-clock matter, and in
+  lockstep sim time runs at whatever pace the survivors set) and in sim seconds ("output sim s",
+  the harness's latest /clock then, minus the one at the kill).
 """
 
 from __future__ import annotations
@@ -259,6 +267,7 @@ class FaultRun:
     fault_end_sim_s: float = math.nan
     recovery_s: float = math.nan  # wall seconds
     output_back_s: float = math.nan  # wall s from a kill to the new process's first output
+    output_back_sim_s: float = math.nan  # the same in sim s
     false_stops: int = -1  # stale-odom stops outside the fault (planner log); -1: no log
     notes: list[str] = field(default_factory=list)
 
@@ -288,7 +297,7 @@ def standstill_after(track: Any, t0: float, v_eps: float = STATIONARY_MPS) -> fl
     return max(0.0, float(seg[slow[0], 0] - t0))
 
 
-_STALE = re.compile(r"stale odom \(([0-9.]+) s > [0-9.]+ s\) at ([0-9.]+) s")
+_STALE = re.compile(r"stale odom \(([0-9.inf]+) s[^)]*\) at ([0-9.]+) s")
 
 
 def false_stops(planner_log: Path, fault_from_s: float, fault_to_s: float, grace_s: float) -> int:
@@ -301,6 +310,8 @@ def false_stops(planner_log: Path, fault_from_s: float, fault_to_s: float, grace
         return -1
     n = 0
     for m in _STALE.finditer(planner_log.read_text(errors="replace")):
+        if m.group(1) == "inf":  # no /odom publisher (yet): not a stop on late data
+            continue
         t = float(m.group(2))
         if not (fault_from_s <= t <= fault_to_s + grace_s):
             n += 1
@@ -428,14 +439,17 @@ def _run(
             from stack.bus import Bus, BusConfig
 
             back = threading.Event()
+            back_at: list[float] = []  # wall (monotonic) and sim s of the first new output
             gids: set[bytes] = set()
             killed = [False]
 
             def on_output(item: Any) -> None:
                 if not killed[0]:
                     gids.add(item.gid)
-                elif item.gid not in gids:
-                    back.set()  # a publisher we had not seen: the new process at work
+                elif item.gid not in gids and not back.is_set():
+                    # a publisher we had not seen: the new process at work
+                    back_at[:] = [time.monotonic(), run.sim_time_ns / 1e9]
+                    back.set()
 
             with Bus("fault_watch", BusConfig(connect=[run.sup.endpoint])) as watch:
                 watch.subscriber(OUTPUT[target], on_output)
@@ -450,7 +464,8 @@ def _run(
                 fr.recovery_s = time.monotonic() - t_wall
                 fr.fault_end_sim_s = run.sim_time_ns / 1e9
                 if back.wait(max(0.0, 180.0 - (time.monotonic() - t_wall))):
-                    fr.output_back_s = time.monotonic() - t_wall
+                    fr.output_back_s = back_at[0] - t_wall
+                    fr.output_back_sim_s = back_at[1] - fr.injected_sim_s
                 else:
                     fr.notes.append(f"no {OUTPUT[target]} from the restarted process")
         elif kind == "stall" and m is not None and m.proc is not None:
@@ -463,7 +478,9 @@ def _run(
             fr.recovery_s = 0.0
         elif kind in ("drop_odom", "delay_odom") and m is not None and m.proc is not None:
             os.kill(m.proc.pid, signal.SIGUSR2)
-            fr.fault_end_sim_s = fr.injected_sim_s + 2.0
+            # the window is 2 s of the process's wall time (and a delayed sample 0.5 s more)
+            time.sleep(2.0 + (0.5 if kind == "delay_odom" else 0.0))
+            fr.fault_end_sim_s = run.sim_time_ns / 1e9
         elif kind == "partition" and part is not None:
             _partition(fr, part, run, rng)
         elif kind == "flood_lidar":
@@ -489,6 +506,15 @@ def _run(
         fr.stop_s = standstill_after(track, fr.injected_sim_s)
         lasted = fr.fault_end_sim_s - fr.injected_sim_s
         fr.moved_on_stale_s = min(fr.stop_s, lasted) if math.isfinite(lasted) else fr.stop_s
+        if kind != "kill" and math.isfinite(lasted) and fr.stop_s > lasted + 1e-6:
+            # fresh data again before standstill: a later stop is not this fault's
+            end = track[track[:, 0] >= fr.fault_end_sim_s - 1e-9]
+            v_end = float(end[0, 4]) if len(end) else math.nan
+            fr.notes.append(
+                f"inputs fresh again {lasted:.2f} sim s after the fault, before standstill "
+                f"({fr.speed_at_loss_mps:.2f} -> {v_end:.2f} m/s)"
+            )
+            fr.stop_s = math.nan
 
 
 def _partition(fr: FaultRun, part: NetnsPartition, run: Any, rng: random.Random) -> None:
@@ -569,7 +595,7 @@ def main(argv: list[str] | None = None) -> int:
     hdr = (
         f"{'fault':<12}{'target':<12}{'runs':>5}{'reached':>8}{'coll':>6}{'curb':>6}"
         f"{'v0 m/s':>8}{'stop s':>8}{'moved stale s':>14}{'recovery s':>11}{'output s':>9}"
-        f"{'false stops':>12}  notes"
+        f"{'output sim s':>13}{'false stops':>12}  notes"
     )
     print(hdr)
     print("-" * len(hdr))
@@ -578,15 +604,17 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r.kind:<12}{r.target:<12}{1:>5}{r.reached:>5}/{r.goals:<2}{r.collisions:>6}"
             f"{r.curb_violations:>6}{f(r.speed_at_loss_mps):>8}{f(r.stop_s):>8}"
-            f"{f(r.moved_on_stale_s):>14}{f(r.recovery_s):>11}{f(r.output_back_s):>9}{fs:>12}"
+            f"{f(r.moved_on_stale_s):>14}{f(r.recovery_s):>11}{f(r.output_back_s):>9}"
+            f"{f(r.output_back_sim_s):>13}{fs:>12}"
             f"  {'; '.join(r.notes)}"
         )
     print(
         f"stationary: ground-truth speed < {STATIONARY_MPS} m/s; v0: ground-truth speed at the "
         "fault; stop s: sim s from the fault's "
         "injection to stationary; recovery: wall s (kill: back to healthy; partition: link up "
-        "to its first fresh /odom); output: wall s from a kill to the new process's first "
-        "output (slam /odom, planner /cmd_vel); false stops: stale-odom stops outside the fault"
+        "to its first fresh /odom); output: wall s (output sim s: sim s) from a kill to the "
+        "restarted process's first output on its main topic (slam /odom, planner /cmd_vel): "
+        "'back', the 3 s target is on the wall s; false stops: stale-odom stops outside the fault"
     )
     stale = [r.moved_on_stale_s for r in rows if math.isfinite(r.moved_on_stale_s)]
     stops = [r.stop_s for r in rows if math.isfinite(r.stop_s)]
@@ -602,6 +630,10 @@ def main(argv: list[str] | None = None) -> int:
         "kill_recovery_s_max": max(rec) if rec else math.nan,
         "kill_output_back_s_max": max(
             (r.output_back_s for r in rows if math.isfinite(r.output_back_s)), default=math.nan
+        ),
+        "kill_output_back_sim_s_max": max(
+            (r.output_back_sim_s for r in rows if math.isfinite(r.output_back_sim_s)),
+            default=math.nan,
         ),
         "false_stops": sum(max(r.false_stops, 0) for r in rows),
         "stationary_below_mps": STATIONARY_MPS,

@@ -5,6 +5,11 @@ on-failure, always) and how many restarts are allowed in a time window. The supe
 Zenoh router and then each process in order, watches their exit codes and their liveliness
 tokens (health), restarts them by policy, gives up on one that keeps crashing, publishes the
 table on ``/diagnostics`` (so ``curbside status`` shows it), and stops everything in reverse order.
+
+A process with ``standby: true`` runs through ``stack.standby``, and the supervisor keeps one warm
+spare of it (started once the process is healthy: imported, waiting on its stdin, no session).
+A restart hands over to the spare (one line, ``go``), so the new process skips the interpreter's
+start and its imports, seconds on a loaded machine; a new spare follows once it is healthy.
 """
 
 from __future__ import annotations
@@ -53,6 +58,8 @@ class ProcessSpec(Section):
     # router at ``connect`` (an endpoint the router listens on, see RouterSpec.listen_extra)
     netns: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,32}$")
     connect: str | None = None
+    # keep a warm spare (stack.standby: imported, waiting) and hand each restart to it
+    standby: bool = False
 
 
 class RouterSpec(Section):
@@ -109,6 +116,8 @@ class Managed:
     started_at: float = 0.0
     last_start_latency_s: float | None = None  # start -> healthy
     peak_rss_bytes: int = 0
+    spare: subprocess.Popen | None = None  # warm spare (standby), waiting for "go"
+    started_warm: bool = False  # the running process was a spare
 
     @property
     def node_name(self) -> str:
@@ -173,7 +182,8 @@ class Supervisor:
 
     # -- processes ----------------------------------------------------------------------------
     def _command(self, m: Managed) -> list[str]:
-        cmd = [sys.executable, "-m", m.spec.module, *m.spec.args]
+        entry = ["stack.standby", m.spec.module] if m.spec.standby else [m.spec.module]
+        cmd = [sys.executable, "-m", *entry, *m.spec.args]
         cmd += ["--connect", m.spec.connect or self.endpoint]
         if m.spec.netns:  # `ip netns exec` execs the command: the pid stays the process's own
             cmd = ["ip", "netns", "exec", m.spec.netns, *cmd]
@@ -183,21 +193,60 @@ class Supervisor:
             cmd += ["--out", str(self.run_dir)]
         return cmd + self.extra_args.get(m.spec.name, [])
 
-    def _start(self, m: Managed) -> None:
+    def _spawn(self, m: Managed) -> subprocess.Popen:
         env = {**os.environ, **m.spec.env}
         stdout = None
         if self.run_dir is not None:
             stdout = open(self.run_dir / f"{m.spec.name}.log", "ab")  # noqa: SIM115
-        m.proc = subprocess.Popen(
-            self._command(m), env=env, stdout=stdout, stderr=subprocess.STDOUT if stdout else None
+        proc = subprocess.Popen(
+            self._command(m),
+            env=env,
+            stdout=stdout,
+            stderr=subprocess.STDOUT if stdout else None,
+            stdin=subprocess.PIPE if m.spec.standby else None,
         )
         if stdout is not None:
             stdout.close()
+        return proc
+
+    def _start(self, m: Managed) -> None:
+        spare, m.spare = m.spare, None
+        warm = spare is not None and spare.poll() is None
+        proc = spare if warm and spare is not None else self._spawn(m)
+        if m.spec.standby and proc.stdin is not None:
+            try:  # a spare that died meanwhile shows as an exit, and is restarted as one
+                proc.stdin.write(b"go\n")
+                proc.stdin.close()
+            except OSError as exc:
+                log.warning("%s: could not start its spare (%s)", m.spec.name, exc)
+        m.proc = proc
+        m.started_warm = warm
         threading.Thread(target=self._reap, args=(m.proc,), daemon=True).start()
         m.state = State.RUNNING
         m.exit_code = None
         m.started_at = time.monotonic()
-        log.info("%s: started (pid %d)", m.spec.name, m.proc.pid)
+        log.info("%s: %s (pid %d)", m.spec.name, "warm spare on" if warm else "started", proc.pid)
+
+    def _keep_spare(self, m: Managed) -> None:
+        """A new warm spare for a healthy standby process that has none (or a dead one)."""
+        if not m.spec.standby or self.stop_event.is_set() or m.state != State.HEALTHY:
+            return
+        if m.spare is None or m.spare.poll() is not None:
+            m.spare = self._spawn(m)
+            log.info("%s: spare waiting (pid %d)", m.spec.name, m.spare.pid)
+
+    def _stop_spare(self, m: Managed) -> None:
+        spare, m.spare = m.spare, None
+        if spare is None:
+            return
+        with contextlib.suppress(OSError):
+            if spare.stdin is not None:
+                spare.stdin.close()  # end of input: the spare exits without a session
+        try:
+            spare.wait(2.0)
+        except subprocess.TimeoutExpired:
+            spare.kill()
+            spare.wait()
 
     def _reap(self, proc: subprocess.Popen) -> None:
         """Wake the supervision loop the moment ``proc`` exits (a kill -9 restarts at once)."""
@@ -264,7 +313,7 @@ class Supervisor:
         for m in self.procs:
             rss = _rss(m.proc)
             m.peak_rss_bytes = max(m.peak_rss_bytes, rss)
-            total += rss
+            total += rss + _rss(m.spare)
         r = _rss(self.router)
         self.router_peak_rss_bytes = max(self.router_peak_rss_bytes, r)
         self.peak_total_rss_bytes = max(self.peak_total_rss_bytes, total + r)
@@ -287,6 +336,7 @@ class Supervisor:
                         m.last_start_latency_s = now - m.started_at
                         log.info("%s: healthy (%.2f s)", m.spec.name, m.last_start_latency_s)
                     m.state = State.HEALTHY
+                    self._keep_spare(m)
             if m.state == State.BACKOFF and m.restart_at is not None and now >= m.restart_at:
                 m.restart_times.append(now)
                 m.restarts += 1
@@ -349,6 +399,7 @@ class Supervisor:
         self.stop_event.set()
         self._wake.set()
         for m in reversed(self.procs):
+            self._stop_spare(m)
             if m.proc is None:
                 continue
             with contextlib.suppress(ProcessLookupError):

@@ -246,7 +246,10 @@ class StackRun:
             self.wait_sim_time(2.0, 60.0)
         g.t_start_s = self.sim_time_ns / 1e9
         if not r.accepted:
+            # nothing was driven for a refused goal: its window is empty, so the next goals'
+            # collisions and curb contacts are not counted against it too
             g.outcome, g.reason = "refused", r.reason
+            g.t_end_s = g.t_start_s
             return g
         g.accepted, g.label = True, r.label
         g.target_xy_m = (float(r.position.x), float(r.position.y))

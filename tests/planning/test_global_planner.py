@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planning.global_planner import GlobalPlanner, PlannerConfig, Replanner, cell_of
+from planning.global_planner import (
+    GlobalPlanner,
+    PlannerConfig,
+    Replanner,
+    cell_of,
+    fill_blind_zone,
+)
 from planning.traversability import signed_distance
 
 RES = 0.1
@@ -180,3 +186,40 @@ def test_reachable_toward_a_goal_beyond_the_map():
     wp2 = p.reachable_toward(cost, sd, RES, np.zeros(2), start, np.array([12.0, 0.5]))
     i = cell_of(wp2, RES, np.zeros(2))
     assert sd[i[1], i[0]] >= 0.45 and abs(wp2[0] - 12.0) < 0.2 and wp2[1] < 1.6
+
+
+def test_blind_zone_continues_a_curb_line_but_not_regions_or_specks():
+    # 16 x 12 m grid at 0.1 m; walkway cost 0.1; a 0.2 m curb strip at y = -0.8 (road below);
+    # a lawn (a region, 3 m deep) above y = 3; a noise speck at (2, 1.5); the robot at (0, 0)
+    # has never seen the ground within 3.5 m of it
+    res = 0.1
+    origin = np.array([-8.0, -6.0])
+    cost = np.full((120, 160), 0.1)
+    cx = origin[0] + (np.arange(160) + 0.5) * res
+    cy = origin[1] + (np.arange(120) + 0.5) * res
+    curb = (cy >= -0.9) & (cy < -0.7)
+    cost[curb, :] = 1.0
+    cost[cy >= 3.0, :] = 1.0
+    cost[int((1.5 - origin[1]) / res), int((2.0 - origin[0]) / res)] = 1.0
+    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
+    cost[blind] = np.nan
+    new, filled = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3)
+    assert np.array_equal(filled, blind)
+    assert np.all(np.isfinite(new[blind]))
+    # the curb is continued through the blind disc, where the robot never saw it
+    ix = np.nonzero(np.abs(cx) < 3.0)[0]
+    assert np.all(new[np.ix_(curb, ix)] >= 1.0)
+    # the robot's walkway stays ground, and nothing but the curb's line became lethal
+    walk = blind & (cy[:, None] > -0.5) & (cy[:, None] < 2.9)
+    assert np.all(new[walk] == pytest.approx(0.3))
+    # cells the mapper did observe are left as they were
+    np.testing.assert_array_equal(new[~blind], cost[~blind])
+    # a path from the robot cannot cross the curb to the road any more
+    planner = GlobalPlanner(PlannerConfig())
+    sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
+    res_plan = planner.plan(new, sd, res, origin, np.zeros(2), np.array([2.0, -3.0]))
+    assert not res_plan.ok
+    # without the continuation the same query finds a path over the curb
+    flat = np.where(blind, 0.3, cost)
+    sd_flat = signed_distance(flat >= 1.0, res, 5.0, 1.0)
+    assert planner.plan(flat, sd_flat, res, origin, np.zeros(2), np.array([2.0, -3.0])).ok

@@ -15,6 +15,7 @@ from planning.goals import (
     Intent,
     parse_command,
     parse_target,
+    standoff_distance,
     standoff_pose,
     surroundings_mapped,
 )
@@ -330,3 +331,71 @@ def test_object_beyond_the_map_is_accepted_with_an_unchecked_pose(resolver):
     assert surroundings_mapped(near, grid, GoalConfig())
     _, out2 = resolver.handle("go to the door", [near], np.array([1.0, 3.0, 0.0]), grid)
     assert isinstance(out2, GoalAccepted) and out2.pose_checked
+
+
+def test_standoff_pose_moves_closer_once_the_ground_near_the_object_is_mapped():
+    # a lamp post on the verge beyond the curb (y > 4.0); far from the robot the map is sparse:
+    # only the band's far edge is known at first, so the first pose lies 2+ m from the post
+    untrav = np.zeros((60, 200), dtype=bool)
+    untrav[:5, :] = True  # road side
+    untrav[40:, :] = True  # verge beyond the curb at y = 4.0
+    post = make_object(1, "lamp post", 12.0, 4.3, size=0.2)
+    full = make_grid(untrav)
+    sparse = make_grid(untrav)
+    cx, cy = full.cell_centers()
+    near = np.hypot(cx[None, :] - 12.0, cy[:, None] - 4.3) < 2.2
+    sparse.cost = np.where(near, np.nan, sparse.cost).astype(np.float32)
+    cfg = GoalConfig()
+    robot = np.array([2.0, 2.0])
+    far_pose = standoff_pose(post, robot, sparse, cfg)
+    near_pose = standoff_pose(post, robot, full, cfg)
+    assert far_pose is not None and near_pose is not None
+    d_far = standoff_distance(post, far_pose[:2])
+    d_near = standoff_distance(post, near_pose[:2])
+    assert d_far >= 2.0
+    assert cfg.standoff_m <= d_near < cfg.standoff_m + cfg.standoff_step_m + 1e-9
+    # the planner swaps to the fresh pose by this test: nearer by more than closer_pose_m
+    assert d_near < d_far - cfg.closer_pose_m
+    # the distance is to the footprint box: zero inside it, the gap outside it
+    assert standoff_distance(post, np.array([12.05, 4.3])) == 0.0
+    assert standoff_distance(post, np.array([12.0, 3.2])) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_glimpsed_objects_are_refused_until_confirmed(resolver):
+    # a door fused from one detection is as often a mislabelled region as a door: refused
+    # (the caller asks again), never a guess; a confirmed door wins over a nearer glimpse
+    glimpse = make_object(1, "door", 1.0, 0.5)
+    glimpse.n_observations = 1
+    _, out = resolver.handle("go to the door", [glimpse], ROBOT)
+    assert isinstance(out, GoalRefused) and "only glimpsed" in out.reason
+    real = make_object(2, "door", 6.0, 3.0)
+    _, out = resolver.handle("go to the door", [glimpse, real], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    glimpse.n_observations = GoalConfig().min_observations
+    _, out = resolver.handle("go to the door", [glimpse, real], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1  # confirmed and nearest
+
+
+def test_reresolve_switches_only_when_the_map_changed_its_mind(resolver):
+    phrase = parse_command("go to the door").target
+    origin = np.array([0.0, 0.0])
+    a = make_object(1, "door", 5.0, 2.0)
+    b = make_object(2, "door", 5.4, 2.2)
+    # the current object is still among the best matches: kept (no flip-flopping)
+    assert resolver.reresolve(phrase, [a, b], origin, origin, 1) is None
+    # merged away or dropped: the best remaining match takes over
+    new = resolver.reresolve(phrase, [b], origin, origin, 1)
+    assert isinstance(new, GoalAccepted) and new.object.id == 2
+    # relabelled: another kind now, so the door is the other one
+    a_window = make_object(1, "window", 5.0, 2.0)
+    new = resolver.reresolve(phrase, [a_window, b], origin, origin, 1)
+    assert new is not None and new.object.id == 2
+    # nothing matches on this map (lost from view): the goal keeps its object
+    assert resolver.reresolve(phrase, [a_window], origin, origin, 1) is None
+    # ordinals count from where the command was given, not from where the robot is now
+    second = parse_command("go to the second door").target
+    c = make_object(3, "door", 12.0, 2.0)
+    robot_now = np.array([11.0, 1.0])
+    assert resolver.reresolve(second, [a, c], origin, robot_now, 3) is None
+    new = resolver.reresolve(second, [a, c], origin, robot_now, 1)
+    assert new is not None and new.object.id == 3

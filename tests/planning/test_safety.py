@@ -195,3 +195,23 @@ def test_stale_odom_stops_within_two_ticks_of_the_last_sample():
     assert out.state != SafetyState.STOP
     mon.step(inputs(31, odom_age_s=float("inf")))  # lost again: a second episode
     assert mon.stale_odom_episodes == 2
+
+
+def test_late_odom_stops_at_once_whatever_its_age(caplog):
+    """The planner's gate found no /odom for this tick: stop now, though the pose is young."""
+    cfg = SafetyConfig()
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    young = 0.05  # one tick: well inside odom_timeout_s
+    assert young < cfg.odom_timeout_s
+    out = mon.step(inputs(20, odom_age_s=young, pose=np.array([0.8, 0.0, 0.0])))
+    assert out.state != SafetyState.STOP and out.command[0] > 0.0
+    with caplog.at_level("WARNING", logger="planning.safety"):
+        out = mon.step(inputs(21, odom_age_s=young, pose=np.array([0.8, 0.0, 0.0]), odom_late=True))
+    assert out.state == SafetyState.STOP
+    np.testing.assert_array_equal(out.command, [0.0, 0.0])
+    assert any("late" in r for r in out.reasons)
+    assert mon.stale_odom_episodes == 1
+    assert "stale odom (0.050 s, late: none for this tick) at 1.050 s" in caplog.text
+    out = mon.step(inputs(22, odom_age_s=0.0, pose=np.array([0.8, 0.0, 0.0])))
+    assert out.state != SafetyState.STOP

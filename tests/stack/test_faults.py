@@ -169,8 +169,13 @@ def test_standstill_and_false_stops_definitions(tmp_path) -> None:
         "x WARNING planning.safety: stale odom (0.150 s > 0.100 s) at 1.500 s: stopping\n"
         "x WARNING planning.safety: stale odom (0.150 s > 0.100 s) at 3.500 s: stopping\n"
         "x WARNING planning.safety: stale odom (0.200 s > 0.100 s) at 4.200 s: stopping\n"
+        "x WARNING planning.safety: stale odom (0.050 s, late: none for this tick) at 1.050 s: "
+        "stopping\n"
+        "x WARNING planning.safety: stale odom (0.050 s, late: none for this tick) at 5.050 s: "
+        "stopping\n"
     )
-    assert faults.false_stops(log, 1.0, 2.0, 2.0) == 2  # 0.7 and 4.2; the inf one is startup
+    # 0.7, 4.2 and the late one at 5.05; the inf one is startup, the late one at 1.05 the fault
+    assert faults.false_stops(log, 1.0, 2.0, 2.0) == 3
 
 
 def test_partition_run_puts_its_target_in_the_namespace() -> None:

@@ -1,0 +1,79 @@
+"""Warm spares: a restarted process is handed to an already-imported one."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from stack.launch import State, Supervisor, load_stack
+from tests.conftest import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+PEERS = "tests.integration.peers"
+
+
+def _standby(*args: str, stdin: bytes) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "stack.standby", *args],
+        input=stdin,
+        capture_output=True,
+        timeout=60,
+        cwd=REPO,
+    )
+
+
+def test_standby_runs_main_only_after_go() -> None:
+    ran = _standby(PEERS, "crasher", stdin=b"go\n")
+    assert ran.returncode == 3  # the crasher's own exit code: its main() ran
+    idle = _standby(PEERS, "crasher", stdin=b"")  # the supervisor went away
+    assert idle.returncode == 0
+    other = _standby(PEERS, "crasher", stdin=b"quit\n")
+    assert other.returncode == 0
+    bad = _standby("stack.paths", stdin=b"go\n")  # a module without main()
+    assert bad.returncode == 2 and b"no main()" in bad.stderr
+
+
+def _poll_until(sup: Supervisor, pred, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        sup.poll()
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.integration
+def test_restart_is_handed_to_the_warm_spare(tmp_path: Path) -> None:
+    f = tmp_path / "stack.yaml"
+    f.write_text(
+        f"router:\n  endpoint: tcp/127.0.0.1:{free_port()}\nstatus_period_s: 0.4\nprocesses:\n"
+        f"  - {{name: sleeper, module: {PEERS}, args: [sleeper], restart: always,\n"
+        "      restart_delay_s: 0.0, standby: true}\n"
+    )
+    sup = Supervisor(load_stack(f))
+    try:
+        sup.start()
+        (m,) = sup.procs
+        assert sup._command(m)[1:4] == ["-m", "stack.standby", PEERS]
+        assert _poll_until(sup, lambda: m.state == State.HEALTHY, 60), sup.table()
+        assert not m.started_warm  # the first start has no spare to take
+        assert m.spare is not None and m.spare.poll() is None  # one waits now
+        spare_pid, pid = m.spare.pid, m.proc.pid
+        time.sleep(3.0)  # let the spare finish its imports
+        os.kill(pid, signal.SIGKILL)
+        assert _poll_until(sup, lambda: m.restarts == 1 and m.state == State.HEALTHY, 60)
+        assert m.started_warm and m.proc.pid == spare_pid
+        assert m.last_start_latency_s is not None
+        assert _poll_until(sup, lambda: m.spare is not None, 10)  # and the next spare
+        new_spare = m.spare
+    finally:
+        sup.stop()
+    assert m.state == State.STOPPED and m.exit_code == 0
+    assert new_spare.poll() == 0 and m.spare is None  # the spare left without a session
