@@ -53,6 +53,12 @@ class SlamConfig(Section):
     max_accel_mps2: float = Field(160.0, gt=0)
     max_gyro_radps: float = Field(35.0, gt=0)
     max_correction_m: float = Field(1.0, gt=0, description="ICP vs IMU disagreement: degraded")
+    icp_slip_m: float = Field(
+        0.2,
+        gt=0,
+        description="ICP this far from the IMU prediction: its factor is tied to the previous "
+        "keyframe and becomes the reference of later ones (max 0.07 m on the campus loop)",
+    )
     imu_buffer_s: float = Field(5.0, gt=0)
     lidar_only_sigma_m: float = Field(0.02, gt=0, description="per-scan growth in lidar only")
     lidar_only_sigma_rad: float = Field(0.005, gt=0)
@@ -148,6 +154,10 @@ class SlamPipeline:
         self._last_imu_t: float | None = None
         self._last_scan_t: float | None = None
         self._last_icp_pose = np.eye(4)
+        # ICP pose (odometry frame) of the graph's keyframes still referable (origin, current
+        # epoch): the ICP factor of a new keyframe is its pose relative to the origin
+        self._icp_at: dict[int, np.ndarray] = {}
+        self._icp_ref = 0  # the keyframe ICP factors refer to: the origin, unless ICP slipped
         self.pose = np.eye(4)
         self.pose_t_s = 0.0
         self.velocity = np.zeros(3)
@@ -474,7 +484,29 @@ class SlamPipeline:
         self._last_icp_pose = reg.pose
         self._last_scan_t = t_end
 
-        if fused and self.graph.add_keyframe(t_end, imu, rel, reg.information):
+        g = self.graph
+        ref = self._icp_ref
+        if ref != g.origin and ref < g.epoch_start:
+            ref = g.epoch_start  # the reference left the graph with its epoch
+        anchor = self._icp_at.get(ref) if fused else None
+        # an ICP jump away from the IMU prediction (a young local map slipping): this scan is
+        # tied to the previous keyframe only (the Huber kernel weighs it against the IMU), and
+        # later scans refer to it, so the slip does not stay in every later factor
+        slip = corr > self.cfg.icp_slip_m
+        if slip:
+            anchor = None
+        rel_ref = rel if anchor is None else np.linalg.inv(anchor) @ reg.pose
+        if fused and g.add_keyframe(
+            t_end, imu, rel_ref, reg.information, None if anchor is None else ref
+        ):
+            if slip:
+                self._icp_ref = g.k
+                self.counts["icp_slips"] += 1
+            keep = {g.origin, self._icp_ref}
+            self._icp_at = {
+                k: v for k, v in self._icp_at.items() if k in keep or k >= g.epoch_start
+            }
+            self._icp_at[g.k] = reg.pose
             self.mode = "lidar_inertial"
             self.pose = self.graph.pose_matrix()
             self.velocity = np.asarray(self.graph.state.velocity())
@@ -512,6 +544,8 @@ class SlamPipeline:
         gb = self._gyro_bias if self.graph.k < 0 else np.asarray(self.graph.bias.gyroscope())
         ab = np.zeros(3) if self.graph.k < 0 else np.asarray(self.graph.bias.accelerometer())
         self.graph.initialize(t, self.pose, self.velocity, gb, ab, vsig)
+        self._icp_at = {self.graph.k: self._last_icp_pose.copy()}
+        self._icp_ref = self.graph.k
         self._cov_lidar = np.eye(6) * 1e-6
         if first:
             self.mode = "lidar_inertial"

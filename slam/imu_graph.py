@@ -4,9 +4,13 @@ States per LiDAR keyframe k: pose X(k), velocity V(k), IMU bias B(k). Factors: a
 first state (attitude aligned to gravity from a static IMU window, or the pose handed in on a
 re-initialisation), a CombinedImuFactor between consecutive keyframes from preintegrated IMU,
 and a BetweenFactorPose3 from the ICP relative pose whose noise model is the registration's
-information matrix. ISAM2 solves it incrementally; every ``window_keyframes`` keyframes the
-graph is re-anchored (as LIO-SAM does): a new ISAM2 starts at the latest keyframe with priors on
-its pose, velocity and bias taken from their marginal covariances, so the problem stays bounded.
+information matrix. The pipeline takes that relative pose from the graph's origin keyframe (its
+first one), not from the previous keyframe: scan-to-map ICP measures every scan against one
+local map, so the pose since the origin carries the error of one registration, where a chain
+of scan-to-scan factors sums one error per keyframe (see ``add_keyframe``). ISAM2 solves it
+incrementally; every ``window_keyframes`` keyframes the graph is re-anchored (as LIO-SAM does):
+a new ISAM2 starts at the latest keyframe with a prior on its pose, velocity and bias from their
+joint marginal (and on the origin's pose from its marginal), so the problem stays bounded.
 Why not gtsam's IncrementalFixedLagSmoother: its marginalisation raised
 IndeterminantLinearSystem at the first marginalised velocity (measured: five graph restarts in
 three minutes of the aggressive-turns scenario, each one a LiDAR-only scan and a loose velocity).
@@ -121,6 +125,7 @@ class ImuGraph:
         self.covariance = np.eye(6) * 1e-6
         self._smoother: gtsam.ISAM2 | None = None
         self._epoch_start = 0
+        self._origin = 0
 
     def set_body_p_sensor(self, T_base_imu: np.ndarray) -> None:
         """Place the IMU in base_link (4x4, base_link <- imu); applies to new preintegrations."""
@@ -189,6 +194,7 @@ class ImuGraph:
         P = gtsam.Pose3(np.asarray(pose, dtype=float))
         self.state = gtsam.NavState(P.rotation(), P.translation(), np.asarray(velocity, float))
         self.k = 0
+        self._origin = 0
         self.t_s = float(t_s)
         vs = c.prior_velocity_sigma_mps if velocity_sigma_mps is None else velocity_sigma_mps
         rp, yw, ps = c.prior_roll_pitch_sigma_rad, c.prior_yaw_sigma_rad, c.prior_position_sigma_m
@@ -217,9 +223,11 @@ class ImuGraph:
         return values
 
     def _anchor(self, pose_noise, velocity_noise, bias_noise) -> None:
-        """A new ISAM2 holding only independent priors on the current state (keyframe ``k``)."""
+        """A new ISAM2 holding only independent priors on the current state (keyframe ``k``),
+        which becomes the origin keyframe."""
         self._new_isam()
         k = self.k
+        self._origin = k
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.PriorFactorPose3(X(k), self.state.pose(), pose_noise))
         graph.add(gtsam.PriorFactorVector(V(k), self.state.velocity(), velocity_noise))
@@ -232,12 +240,17 @@ class ImuGraph:
         The prior is the joint marginal information of pose, velocity and bias (a linear
         factor at the current estimate), so their correlations survive the restart: with
         independent per-variable priors the vertical drift of the fused pose doubled at each
-        re-anchoring (measured on the synthetic fusion test). ISAM2 factorises by QR: with
-        Cholesky these long IMU chains (condition number ~1e10, bias random walk against the
-        unobserved absolute pose) raised IndeterminantLinearSystem in updates and marginals.
-        Should the marginal still fail, the priors of a re-initialisation are used.
+        re-anchoring (measured on the synthetic fusion test). The origin keyframe's pose comes
+        along with a prior from its own marginal, so the ICP factors of the next epoch still
+        refer to it (gtsam's Python API builds Hessian factors of at most three variables, so
+        its correlation with keyframe k is dropped; the origin is held by its initial prior to
+        millimetres and hundredths of a degree, and only its roll and pitch are refined).
+        ISAM2 factorises by QR: with Cholesky these long IMU chains (condition number ~1e10,
+        bias random walk against the unobserved absolute pose) raised
+        IndeterminantLinearSystem in updates and marginals. Should a marginal still fail, the
+        priors of a re-initialisation are used and keyframe k becomes the origin.
         """
-        c, k = self.cfg, self.k
+        c, k, o = self.cfg, self.k, self._origin
         keys = [X(k), V(k), B(k)]
         try:
             jm = self._smoother.jointMarginalInformation(gtsam.KeyVector(keys))
@@ -246,8 +259,8 @@ class ImuGraph:
             L = 0.5 * (L + L.T)
             np.linalg.cholesky(L)  # positive definite, or LinAlgError
             dims = (6, 3, 6)
-            o = np.cumsum((0, *dims))
-            G = [[L[o[i] : o[i + 1], o[j] : o[j + 1]] for j in range(3)] for i in range(3)]
+            off = np.cumsum((0, *dims))
+            G = [[L[off[i] : off[i + 1], off[j] : off[j + 1]] for j in range(3)] for i in range(3)]
             z = [np.zeros((d, 1)) for d in dims]
             hf = gtsam.HessianFactor(
                 keys[0], keys[1], keys[2],
@@ -256,9 +269,18 @@ class ImuGraph:
                 G[2][2], z[2], 0.0,
             )  # fmt: skip
             values = self._state_values()
-            self._new_isam()
             graph = gtsam.NonlinearFactorGraph()
             graph.add(gtsam.LinearContainerFactor(hf, values))
+            if o != k:
+                origin = self._smoother.calculateEstimate().atPose3(X(o))
+                cov = np.asarray(self._smoother.marginalCovariance(X(o)), dtype=float)
+                cov = 0.5 * (cov + cov.T)
+                np.linalg.cholesky(cov)
+                values.insert(X(o), origin)
+                graph.add(
+                    gtsam.PriorFactorPose3(X(o), origin, gtsam.noiseModel.Gaussian.Covariance(cov))
+                )
+            self._new_isam()
             self._smoother.update(graph, values)
             return
         except (RuntimeError, np.linalg.LinAlgError) as exc:
@@ -282,20 +304,48 @@ class ImuGraph:
         except RuntimeError:
             self.covariance = np.eye(6) * 1e-2
 
+    @property
+    def epoch_start(self) -> int:
+        """The first keyframe of the current ISAM2 epoch."""
+        return self._epoch_start
+
+    @property
+    def origin(self) -> int:
+        """The origin keyframe: the first of this graph, kept across epochs (a reference for
+        ICP factors); it moves to the latest keyframe only when a re-anchoring falls back to
+        default priors."""
+        return self._origin
+
     def add_keyframe(
         self,
         t_s: float,
         samples: list[ImuSample],
         relative_pose: np.ndarray | None,
         information: np.ndarray | None,
+        reference_k: int | None = None,
     ) -> bool:
         """Add keyframe k+1 at ``t_s`` with IMU since the last keyframe and an ICP relative pose.
+
+        ``relative_pose`` is the pose of the new keyframe relative to keyframe ``reference_k``
+        (default: the previous keyframe, k); the reference may be any keyframe of the current
+        epoch (``epoch_start`` .. k) or the ``origin``. Scan-to-map ICP measures each scan
+        against the same local map, so its pose relative to the origin carries no more error
+        than one registration: chained scan to scan, the graph sums one error per keyframe, and
+        with the IMU's much tighter relative rotations the fused heading drifted like dead
+        reckoning (measured: 1.9 deg of yaw over the 370 m campus loop, where the ICP alone
+        kept 0.1 deg).
 
         Returns False (and leaves the graph inactive) when the IMU does not cover the interval
         or the optimisation fails; the caller then re-initialises from its own pose.
         """
         if not self.active or t_s <= self.t_s:
             return False
+        ref = self.k if reference_k is None else int(reference_k)
+        if not (self._epoch_start <= ref <= self.k or ref == self._origin):
+            raise ValueError(
+                f"reference keyframe {ref} is neither the origin {self._origin} nor in the "
+                f"epoch {self._epoch_start}..{self.k}"
+            )
         if t_s - self.t_s > self.cfg.max_keyframe_interval_s or not self.coverage_ok(
             samples, self.t_s, t_s
         ):
@@ -315,7 +365,7 @@ class ImuGraph:
             )
             graph.add(
                 gtsam.BetweenFactorPose3(
-                    X(i), X(j), gtsam.Pose3(np.asarray(relative_pose, dtype=float)), noise
+                    X(ref), X(j), gtsam.Pose3(np.asarray(relative_pose, dtype=float)), noise
                 )
             )
         values = gtsam.Values()

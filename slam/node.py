@@ -46,6 +46,7 @@ from scipy.spatial.transform import Rotation
 
 from slam.core import NS, ImuRateOutput, SlamConfig, SlamPipeline
 from slam.io import save_map, save_tum
+from slam.resume import FILE_NAME, ResumeConfig, apply_state, load_state, save_state, snapshot
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section
@@ -77,6 +78,8 @@ class SlamNodeConfig(Section):
         description="a frame waits at most this long (wall time) for the IMU samples that "
         "cover its end stamp; then it is processed anyway (counted frames_imu_hold_timeout)",
     )
+    # the state a restarted slam resumes from (slam/resume.py), in the --out folder
+    resume: ResumeConfig = ResumeConfig()
 
 
 def request_path(pid_file: str | Path) -> Path:
@@ -129,6 +132,9 @@ class SlamNode(Node):
         self._last_imu_ns: int | None = None
         self.T_base_lidar: np.ndarray | None = None if cfg.wait_tf_static else np.eye(4)
         self.T_base_imu: np.ndarray | None = None if cfg.wait_tf_static else np.eye(4)
+        self._state_path = out / FILE_NAME if out is not None and cfg.resume.enabled else None
+        self._state_saved_s = 0.0
+        self._resume_state()
         self.counts = {
             "frames_received": 0,
             "frames_processed": 0,
@@ -294,9 +300,11 @@ class SlamNode(Node):
             self._output = out
             velocity = self.pipeline.velocity.copy()
             map_pts = self.pipeline.global_map() if self._map_due else None
+            state = self._state_due()
         self.scan_ms.append((time.perf_counter() - t0) * 1e3)
         del self.scan_ms[:-200]
         self.counts["frames_processed"] += 1
+        self._save_state(state)
         with self.lock:
             if self._output is None or res.status != "ok":
                 self._publish_odom(res.stamp_ns, res.pose, res.covariance, velocity)
@@ -305,6 +313,46 @@ class SlamNode(Node):
                 self._map_due = False
                 self._publish_map_points(map_pts, res.stamp_ns)
             self._refresh_status(res.status)
+
+    # -- the state across restarts (slam/resume.py) -------------------------------------------
+    def _resume_state(self) -> None:
+        """Start at the state a previous slam of this run saved, when it is recent."""
+        self.resumed = False
+        if self._state_path is None:
+            return
+        state, why = load_state(self._state_path, time.time(), self.cfg.resume.max_age_s)
+        if state is None:
+            self.log.info("starting a new map frame: %s", why)
+            return
+        apply_state(self.pipeline, state, time.time(), self.cfg.resume)
+        if state.T_base_lidar is not None and self.T_base_lidar is None:
+            self.T_base_lidar = np.array(state.T_base_lidar)  # from the same /tf_static
+        if state.T_base_imu is not None and self.T_base_imu is None:
+            self.T_base_imu = np.array(state.T_base_imu)
+        self.resumed = True
+        self.log.warning(
+            "resumed the map frame from %s (saved %.1f s ago, pose %s at %.3f s)",
+            self._state_path,
+            time.time() - state.saved_wall_s,
+            np.round(state.pose_matrix()[:3, 3], 3).tolist(),
+            state.stamp_ns / NS,
+        )
+
+    def _state_due(self) -> Any:
+        """A snapshot when a save is due (caller holds the pipeline lock), else None."""
+        now = time.time()
+        if self._state_path is None or now - self._state_saved_s < self.cfg.resume.save_period_s:
+            return None
+        return snapshot(self.pipeline, now, self.T_base_lidar, self.T_base_imu)
+
+    def _save_state(self, state: Any) -> None:
+        if state is None or self._state_path is None:
+            return
+        try:
+            save_state(self._state_path, state)
+            self._state_saved_s = state.saved_wall_s
+        except OSError as exc:
+            self.log.warning("could not save the slam state to %s: %s", self._state_path, exc)
 
     # -- outputs -----------------------------------------------------------------------------
     def _publish_odom(

@@ -1,7 +1,7 @@
 description: "The 2x2 campus with 30 pedestrians; the robot follows the 340+ m outer loop."
 world: campus
 seed: 7
-duration_s: 300
+duration_s: 420
 crowd: {count: 30}
 route: {preset: outer_loop, speed_mps: 1.2}
 # Goals: objects in view from the start on the first walkway, among the crowd, then back to

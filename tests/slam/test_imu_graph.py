@@ -110,3 +110,43 @@ def test_icp_outlier_is_down_weighted_against_the_imu() -> None:
         moved[name] = abs(g.pose_matrix()[0, 3])
     # measured 0.11 m with the kernel against 0.38 m for a Gaussian factor
     assert moved["huber"] < 0.5 * moved["gaussian"], moved
+
+
+def _yaw_error_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.degrees(abs(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).as_rotvec()[2])))
+
+
+def test_icp_poses_from_the_origin_keep_the_heading_across_epochs() -> None:
+    """Scan-to-map ICP poses, each with its own independent error (as registrations against one
+    local map have), given relative to the graph's origin: the fused heading stays as good as
+    one registration through many epochs and turns, where the same poses chained scan to scan
+    sum one error per keyframe (the case of the simulated campus loop: 1.9 deg of yaw drift
+    with scan-to-scan factors, 0.1 deg for the ICP alone).
+    """
+    traj = sy.unicycle(lambda t: 1.0 + 0 * t, lambda t: 1.2 * np.sin(0.8 * t), 21.0)
+    imu = _samples(traj)
+    rng = np.random.default_rng(3)
+    info = np.diag([(1 / np.radians(0.15)) ** 2] * 3 + [1 / 0.03**2] * 3)
+    icp = []
+    for k in range(200):
+        E = np.eye(4)
+        E[:3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(0.15), 3)).as_matrix()
+        E[:3, 3] = rng.normal(0, 0.03, 3)
+        icp.append(traj.pose(k * 0.1)[0] @ E)
+    errors = {}
+    for name in ("origin", "chained"):
+        g = ImuGraph(ImuGraphConfig(window_keyframes=20))
+        g.initialize(0.0, icp[0], np.array([1.0, 0.0, 0.0]))
+        for k in range(1, 200):
+            if name == "origin":
+                ref = g.origin
+                rel = np.linalg.inv(icp[0]) @ icp[k]
+            else:
+                ref = None
+                rel = np.linalg.inv(icp[k - 1]) @ icp[k]
+            assert g.add_keyframe(k * 0.1, imu, rel, info, reference_k=ref), (name, k)
+        assert g.origin == 0  # kept through nine re-anchorings
+        errors[name] = _yaw_error_deg(g.pose_matrix(), traj.pose(19.9)[0])
+    # measured: 0.18 deg from the origin, 0.73 deg chained
+    assert errors["origin"] < 0.3, errors
+    assert errors["origin"] < 0.5 * errors["chained"], errors

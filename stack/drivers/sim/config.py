@@ -274,6 +274,11 @@ class RouteConfig(Section):
     yield_distance_m: float = Field(2.5, gt=0)
     stop_distance_m: float = Field(1.0, gt=0)
     yield_half_width_m: float = Field(0.7, gt=0)
+    # ... and slows to crossing_speed_mps on road crossings (their curb ramps and the road
+    # between), from crossing_margin_m before them: the casters take the ramp lip and the body
+    # pitches up the ramp without its underside touching the road.
+    crossing_speed_mps: float = Field(0.5, gt=0)
+    crossing_margin_m: float = Field(1.0, ge=0)
 
     @model_validator(mode="after")
     def _waypoints(self) -> RouteConfig:

@@ -61,6 +61,8 @@ __all__ = [
     "Simulator",
     "StaticTransform",
     "Tick",
+    "crossing_boxes",
+    "crossing_speed",
     "quat_to_mat",
 ]
 
@@ -149,6 +151,39 @@ def yield_scale(xy: np.ndarray, yaw: float, peds_xy: np.ndarray, route: RouteCon
     nearest = float(ahead[lane].min())
     span = route.yield_distance_m - route.stop_distance_m
     return float(np.clip((nearest - route.stop_distance_m) / span, 0.0, 1.0))
+
+
+def crossing_boxes(world: World) -> np.ndarray:
+    """Footprints (K, 4: x0, y0, x1, y1) of the world's road crossings, ramps included."""
+    boxes = [
+        (*inst.lo[:2], *inst.hi[:2])
+        for inst in world.instances_of("crossing")
+        if np.all(np.isfinite(inst.lo)) and np.all(np.isfinite(inst.hi))
+    ]
+    return np.array(boxes, float).reshape(-1, 4)
+
+
+def crossing_speed(
+    xy: np.ndarray, yaw: float, boxes: np.ndarray, speed_mps: float, route: RouteConfig
+) -> float:
+    """Speed cap of the scripted driver at pose (xy, yaw): ``route.crossing_speed_mps`` when the
+    robot, or the point ``crossing_margin_m`` ahead of it, is on a crossing, else ``speed_mps``.
+    """
+    if not len(boxes) or speed_mps <= route.crossing_speed_mps:
+        return speed_mps
+    ahead = np.asarray(xy, float) + route.crossing_margin_m * np.array(
+        [math.cos(yaw), math.sin(yaw)]
+    )
+    for p in (np.asarray(xy, float), ahead):
+        inside = (
+            (p[0] >= boxes[:, 0])
+            & (p[0] <= boxes[:, 2])
+            & (p[1] >= boxes[:, 1])
+            & (p[1] <= boxes[:, 3])
+        )
+        if inside.any():
+            return route.crossing_speed_mps
+    return speed_mps
 
 
 class PathFollower:
@@ -254,6 +289,7 @@ class Simulator:
             if len(self.route) >= 2
             else None
         )
+        self._crossings = crossing_boxes(self.world)
         rc = self.robot_cfg
         self.controller = DiffDriveController(rc.limits, rc.base)
         self._imu_site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "imu")
@@ -438,6 +474,9 @@ class Simulator:
         p, R, _, _ = self._base_state()
         yaw = math.atan2(R[1, 0], R[0, 0])
         cmd = self.follower.command(p[:2], yaw)
+        cap = crossing_speed(p[:2], yaw, self._crossings, cmd.linear_mps, self.scenario.route)
+        if cap < cmd.linear_mps:
+            cmd = Command(cap, cmd.angular_radps * cap / cmd.linear_mps)
         if not self.crowd.n or cmd.linear_mps <= 0.0:
             return cmd
         scale = yield_scale(p[:2], yaw, self.crowd.pos, self.scenario.route)
