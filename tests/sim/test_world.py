@@ -95,9 +95,9 @@ def test_scenario_typos_are_rejected(tmp_path: Path):
 
 
 def test_goal_targets_resolve_to_ground_truth_instances():
-    sim = Simulator(scenario("campus_crowd", crowd=CrowdConfig(count=0)), robot(lidar=False))
+    sim = Simulator(scenario("demo_red_door", crowd=CrowdConfig(count=0)), robot(lidar=False))
     by_text = {g.text: g for g in sim.goals}
-    door = by_text["go to the red door"]
+    door = by_text["go to the red door"]  # given by class and colour, not by instance
     assert door.class_name == "door" and door.color == "red"
     assert sim.world.instances[door.instance_id].class_name == "door"
     pink = GoalConfig(text="x", target=TargetConfig(**{"class": "door", "color": "pink"}))

@@ -71,8 +71,8 @@ def robot_body_xml(cfg: RobotConfig, xyz: tuple[float, float, float], yaw: float
     # reach it, and the body must pitch nose-up about the wheels (with 5 mm of travel the robot
     # high-centred on its two casters at the foot of every ramp, wheels off the ground). The
     # front one moves +-5 mm only: hard braking cannot pitch the nose down onto it, nor can its
-    # spring push the nose up on a ramp. Both are preloaded by 2 cm of spring (springref) so they
-    # share the load at rest and damp pitching under acceleration.
+    # spring push the nose up on a ramp. No spring preload: a preloaded caster lifts weight off
+    # the driven wheels, which then slip (the robot held 0.44 m/s on a 0.5 m/s command).
     for name, x, lo_m, hi_m in (
         ("f", b.caster_offset_m, -0.005, 0.005),
         ("b", -b.caster_offset_m, -0.05, 0.05),
@@ -80,8 +80,7 @@ def robot_body_xml(cfg: RobotConfig, xyz: tuple[float, float, float], yaw: float
         parts += [
             f'<body name="caster_{name}" pos="{x:.5g} 0 {b.caster_radius_m:.5g}">',
             f'<joint name="caster_{name}" type="slide" axis="0 0 1" limited="true" '
-            f'range="{lo_m:g} {hi_m:g}" stiffness="{b.caster_stiffness_npm:.5g}" damping="150" '
-            'springref="-0.02"/>',
+            f'range="{lo_m:g} {hi_m:g}" stiffness="{b.caster_stiffness_npm:.5g}" damping="150"/>',
             f'<geom name="robot_caster_{name}" type="sphere" size="{b.caster_radius_m:.5g}" '
             f'mass="0.3" condim="1" rgba="0.2 0.2 0.2 1" {con}/>',
             "</body>",
