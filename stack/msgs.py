@@ -609,46 +609,31 @@ def _has_native_layout(fields: Any, step: int, big_endian: bool) -> bool:
 
 
 def from_pointcloud2(msg: Any) -> np.ndarray:
-    """A structured view (no copy when the layout is ours) of a PointCloud2's points.
+    """The points of a PointCloud2 in the stack's layout, ``POINT_DTYPE``: a view when the
+    cloud's layout is ours, else a converted copy.
 
     Clouds with other field layouts (e.g. from a ROS driver) are converted: missing
-    ``intensity`` or ``t`` become 0. Raises ``ValueError`` on inconsistent sizes.
+    ``intensity`` or ``t`` become 0 (``time`` stands in for a missing ``t``). Raises
+    ``ValueError`` on inconsistent sizes, a missing coordinate or a big-endian cloud.
     """
-    n = int(msg.width) * int(msg.height)
-    step = int(msg.point_step)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    if n * step != data.size:
-        raise ValueError(f"PointCloud2 data has {data.size} bytes, expected {n}x{step}")
-    if _has_native_layout(msg.fields, step, msg.is_bigendian):
-        return data.view(POINT_DTYPE)
-    fields = {f.name: f for f in msg.fields}
+    src = pointcloud2_view(msg)
+    if src.dtype == POINT_DTYPE:
+        return src
+    names = src.dtype.names
     for name in ("x", "y", "z"):
-        if name not in fields:
+        if name not in names:
             raise ValueError(f"PointCloud2 has no '{name}' field")
-    if msg.is_bigendian:
-        raise ValueError("big-endian PointCloud2 is not supported")
-    layout = [(f.name, int(f.offset), _NP_OF_POINTFIELD.get(int(f.datatype))) for f in msg.fields]
-    if step == POINT_DTYPE.itemsize and all(
-        fields.get(n) is not None
-        and int(fields[n].offset) == POINT_DTYPE.fields[n][1]
-        and int(fields[n].datatype) == _FLOAT32
+    fields = src.dtype.fields
+    if src.dtype.itemsize == POINT_DTYPE.itemsize and all(
+        n in fields and fields[n][0] == np.float32 and fields[n][1] == POINT_DTYPE.fields[n][1]
         for n in POINT_DTYPE.names
-    ):
-        return data.view(POINT_DTYPE)
-    src_dtype = np.dtype(
-        {
-            "names": [n for n, _, t in layout if t],
-            "formats": ["<" + t for _, _, t in layout if t],
-            "offsets": [o for _, o, t in layout if t],
-            "itemsize": step,
-        }
-    )
-    src = data.view(src_dtype)
-    out = np.zeros(n, POINT_DTYPE)
+    ):  # our fields, listed in another order or with extras over them
+        return np.asarray(msg.data, dtype=np.uint8).view(POINT_DTYPE)
+    out = np.zeros(len(src), POINT_DTYPE)
     for name in POINT_DTYPE.names:
-        if name in src_dtype.names:
+        if name in names:
             out[name] = src[name]
-    if "t" not in src_dtype.names and "time" in src_dtype.names:
+    if "t" not in names and "time" in names:
         out["t"] = src["time"]
     return out
 

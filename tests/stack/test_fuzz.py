@@ -283,6 +283,9 @@ def test_from_pointcloud2_fuzz(
     with contextlib.suppress(ValueError):
         out = msgs.from_pointcloud2(msg)
         assert out.dtype == msgs.POINT_DTYPE and len(out) == width * height
+    with contextlib.suppress(ValueError):
+        view = msgs.pointcloud2_view(msg)
+        assert len(view) == width * height and view.dtype.itemsize == point_step
 
 
 @OTHER
