@@ -550,6 +550,11 @@ class GoalResolver:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order."""
         c = self.cfg
+
+        def refuse(reason: str, ranked: np.ndarray) -> tuple[list, np.ndarray, GoalRefused, int]:
+            # a refusal, with the nearest misses (by ``ranked``) as candidates
+            return [], score, GoalRefused(reason, self._candidates(objects, ranked, colours)), 0
+
         if not objects:
             return [], np.zeros(0), GoalRefused("the object map is empty"), 0
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
@@ -558,42 +563,27 @@ class GoalResolver:
         eff = score.copy()
         ok = score >= c.match_threshold
         if not np.any(ok):
-            return (
-                [],
+            return refuse(
+                f"nothing known matches '{noun}' (best {float(np.max(score)):.2f} < "
+                f"{c.match_threshold:.2f})",
                 score,
-                GoalRefused(
-                    f"nothing known matches '{noun}' (best {float(np.max(score)):.2f} < "
-                    f"{c.match_threshold:.2f})",
-                    self._candidates(objects, score, colours),
-                ),
-                0,
             )
         if not np.any(ok & right_kind):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
-            return (
-                [],
+            return refuse(
+                f"nothing known matches '{noun}': the closest, {objects[best].label} "
+                f"({score[best]:.2f}), is another kind",
                 score,
-                GoalRefused(
-                    f"nothing known matches '{noun}': the closest, {objects[best].label} "
-                    f"({score[best]:.2f}), is another kind",
-                    self._candidates(objects, score, colours),
-                ),
-                0,
             )
         ok &= right_kind
         n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
         confirmed = n_obs >= c.min_observations
         if not np.any(ok & confirmed):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
-            return (
-                [],
-                score,
-                GoalRefused(
-                    f"'{noun}' only glimpsed so far: {objects[best].label} #{objects[best].id} "
-                    f"seen {n_obs[best]} times (< {c.min_observations})",
-                    self._candidates(objects, np.where(ok, score, -np.inf), colours),
-                ),
-                0,
+            return refuse(
+                f"'{noun}' only glimpsed so far: {objects[best].label} #{objects[best].id} "
+                f"seen {n_obs[best]} times (< {c.min_observations})",
+                np.where(ok, score, -np.inf),
             )
         ok &= confirmed
         if phrase.colours:
@@ -605,15 +595,7 @@ class GoalResolver:
                     ok[i] = False
             if not np.any(ok):
                 masked = np.where(score >= c.match_threshold, score, -np.inf)
-                return (
-                    [],
-                    score,
-                    GoalRefused(
-                        f"no {'/'.join(phrase.colours)} {noun} known",
-                        self._candidates(objects, masked, colours),
-                    ),
-                    0,
-                )
+                return refuse(f"no {'/'.join(phrase.colours)} {noun} known", masked)
         idx = np.nonzero(ok)[0]
         pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
         if phrase.relation and phrase.anchor is not None:
@@ -626,15 +608,9 @@ class GoalResolver:
             )
             keep, rank = self._relation(phrase.relation, pos, anchors, robot_xy, idx, a_idx)
             if not np.any(keep):
-                return (
-                    [],
-                    score,
-                    GoalRefused(
-                        f"no {noun} {phrase.relation.replace('_', ' ')} the "
-                        f"{phrase.anchor.describe()}",
-                        self._candidates(objects, np.where(ok, score, -np.inf), colours),
-                    ),
-                    0,
+                return refuse(
+                    f"no {noun} {phrase.relation.replace('_', ' ')} the {phrase.anchor.describe()}",
+                    np.where(ok, score, -np.inf),
                 )
             idx, pos, rank = idx[keep], pos[keep], rank[keep]
         else:

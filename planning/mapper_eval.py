@@ -26,6 +26,7 @@ from pydantic import Field
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
+from perception.vocabulary import OBJECT_KINDS
 from planning.mapper_node import MapperConfig, free_space_from_semantic
 from planning.objects import Detection2D, label_embedding
 from planning.traversability import GridLayers
@@ -523,17 +524,9 @@ def street_semantics(
 
 
 # ---------------------------------------------------------------------------- simulator
-# Classes that perception would detect as objects (ground, structure, people and sky are not).
-SIM_OBJECT_CLASSES = (
-    "door",
-    "parking barrier",
-    "safety barrier",
-    "bollard",
-    "sign",
-    "bench",
-    "tree",
-    "lamp post",
-)
+# Classes that perception would detect as objects: the default vocabulary's kinds less structure
+# (buildings, windows) and people, which the map does not hold as objects.
+SIM_OBJECT_CLASSES = tuple(k for k in OBJECT_KINDS if k not in ("building", "window", "person"))
 
 
 class SimEvalConfig(Section):
