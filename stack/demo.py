@@ -24,22 +24,27 @@ from datetime import datetime
 from pathlib import Path
 
 from stack.drivers.sim.config import load_scenario
-from stack.launch import load_stack
+from stack.launch import load_stack, with_router_port
 from stack.node import setup_logging
 from stack.paths import CONFIG_DIR, REPO_ROOT
-from stack.runner import RunResult, StackRun, as_dict, score_run, totals
+from stack.runner import GroundTruthTarget, RunResult, StackRun, as_dict, score_run, totals
 
 log = logging.getLogger("curbside.demo")
 DEMO_SCENARIO = "demo_red_door"
 
 
-def _gt_targets(scenario: str, texts: list[str]) -> list[tuple[float, float] | None]:
-    """Ground-truth target positions of the scenario's goals (None for goals given by hand)."""
+def _gt_targets(scenario: str, texts: list[str]) -> list[GroundTruthTarget | None]:
+    """Ground-truth targets of the scenario's goals (None for goals given by hand)."""
     from stack.drivers.sim.simulator import Simulator
 
     sim = Simulator.from_name(scenario)
     try:
-        by_text = {g.text: (float(g.position_m[0]), float(g.position_m[1])) for g in sim.goals}
+        by_text = {
+            g.text: GroundTruthTarget(
+                (float(g.position_m[0]), float(g.position_m[1])), g.footprint_m
+            )
+            for g in sim.goals
+        }
     finally:
         sim.close()
     return [by_text.get(t) for t in texts]
@@ -54,9 +59,12 @@ def run_scenario(
     sc = load_scenario(scenario)
     texts = goals or [g.text for g in sc.goals]
     gt = _gt_targets(scenario, texts)
+    stack = load_stack(args.stack)
+    if args.port is not None:
+        stack = with_router_port(stack, args.port)
     run = StackRun(
         scenario,
-        load_stack(args.stack),
+        stack,
         run_dir=run_dir,
         realtime=args.realtime,
         record=not args.no_record,
@@ -141,6 +149,13 @@ def plot_trajectories(results: list[RunResult], path: Path) -> None:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stack", type=Path, default=None, help="process table (config/stack.yaml)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="the router's port on 127.0.0.1 (0: a free one); the demo defaults to the stack's, "
+        "the benchmark to a free one, so that runs side by side do not share a bus",
+    )
     p.add_argument("--realtime", action="store_true", help="real-time simulation (not lockstep)")
     p.add_argument("--no-record", action="store_true", help="do not run the recorder")
     p.add_argument("--camera-rate", type=float, default=None, metavar="HZ")
@@ -211,6 +226,8 @@ def bench_nav_main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="output folder (runs/nav-<stamp>)")
     _common(p)
     args = p.parse_args(argv)
+    if args.port is None:
+        args.port = 0
     setup_logging("bench-nav", "INFO")
     _exit_on_sigterm()
     files = sorted(args.scenarios.glob("*.yaml")) if args.scenarios.is_dir() else [args.scenarios]

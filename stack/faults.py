@@ -333,14 +333,6 @@ def _flood(endpoint: str, stop: threading.Event, factor: int) -> None:
                 pub.publish(item.message)
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _target(kind: str, args: argparse.Namespace, rng: random.Random) -> str:
     if kind in ("kill", "stall"):
         return args.target or rng.choice(TARGETS)
@@ -351,10 +343,10 @@ def _target(kind: str, args: argparse.Namespace, rng: random.Random) -> str:
 
 def _stack_for(kind: str, target: str, args: argparse.Namespace, part: NetnsPartition | None):
     """The stack config of one run: a router port of its own, the fault's process changes."""
-    from stack.launch import load_stack
+    from stack.launch import free_tcp_port, load_stack
 
     cfg = load_stack(args.stack)
-    port = _free_port()
+    port = free_tcp_port()
     router = cfg.router.model_copy(update={"endpoint": f"tcp/127.0.0.1:{port}"})
     if part is not None:
         router = router.model_copy(update={"listen_extra": [f"tcp/{part.host_ip}:{port}"]})

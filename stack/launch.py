@@ -90,6 +90,23 @@ class StackConfig(Section):
         raise ConfigError(f"no process '{name}' in the stack (known: {known})")
 
 
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now, for a router of a run's own."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def with_router_port(cfg: StackConfig, port: int) -> StackConfig:
+    """The same process table with its router on 127.0.0.1:``port`` (0: a free port)."""
+    port = port or free_tcp_port()
+    scheme = cfg.router.endpoint.split("/", 1)[0]
+    router = cfg.router.model_copy(update={"endpoint": f"{scheme}/127.0.0.1:{port}"})
+    return cfg.model_copy(update={"router": router})
+
+
 def load_stack(path: str | Path | None = None) -> StackConfig:
     return load_section(StackConfig, path or DEFAULT_STACK)
 

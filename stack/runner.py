@@ -32,8 +32,11 @@ from stack.paths import REPO_ROOT
 
 log = logging.getLogger("curbside.run")
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
-#: how far from the ground-truth target object the robot may stop and still have reached it
-TARGET_TOLERANCE_M = 2.5
+#: How far from the ground-truth target's footprint the robot may stop and still have reached it.
+#: The planner stops within ``GoalsConfig.max_standoff_m`` (2.5 m) of the footprint *it*
+#: estimated from detections; 0.5 m more allows for that estimate's error. The wrong object of
+#: the same kind is metres further.
+TARGET_TOLERANCE_M = 3.0
 #: wall seconds without a new /clock after which the simulation counts as ended
 CLOCK_STOPPED_S = 60.0
 TERMINAL = {
@@ -64,7 +67,24 @@ class GoalResult:
     obstacle_contacts: int = 0
     succeeded: bool = False
     gt_target_xy_m: tuple[float, float] | None = None
+    gt_target_footprint_m: tuple[float, float, float, float] | None = None
+    #: distance from where the robot ended to the ground-truth target's footprint
     gt_target_error_m: float = math.nan
+
+
+@dataclass(frozen=True)
+class GroundTruthTarget:
+    """Where a scenario goal's target really is: its centre and footprint in the world frame."""
+
+    xy_m: tuple[float, float]
+    footprint_m: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max
+
+
+def distance_to_box(xy: np.ndarray, box: tuple[float, float, float, float]) -> float:
+    """Distance from a point to an axis-aligned box (0 inside it)."""
+    dx = max(box[0] - xy[0], 0.0, xy[0] - box[2])
+    dy = max(box[1] - xy[1], 0.0, xy[1] - box[3])
+    return float(math.hypot(dx, dy))
 
 
 @dataclass
@@ -131,10 +151,10 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
         if g.straight_line_m > 0.5:  # a goal reached where it started has no meaningful ratio
             g.path_over_shortest = g.path_length_m / g.straight_line_m
 
-    if len(track) and g.gt_target_xy_m is not None:
+    if len(track) and g.gt_target_footprint_m is not None:
         # where the robot was when the goal ended (a goal can end at once when already there)
         end = track[int(np.argmin(np.abs(track[:, 0] - t_end))), 1:3]
-        g.gt_target_error_m = float(np.hypot(*(np.array(g.gt_target_xy_m) - end)))
+        g.gt_target_error_m = distance_to_box(end, g.gt_target_footprint_m)
     in_goal = [e for e in events if g.t_start_s <= e["t_s"] <= t_end]
     g.collisions = sum(e["kind"] == "pedestrian_collision" for e in in_goal)
     g.curb_violations = sum(e["kind"] == "curb_contact" for e in in_goal)
@@ -142,7 +162,7 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
     if g.outcome == "succeeded":
         g.time_to_goal_s = t_end - g.t_start_s
     # reaching the wrong object is not a success: the end must be near the ground-truth target
-    right_place = g.gt_target_xy_m is None or g.gt_target_error_m <= TARGET_TOLERANCE_M
+    right_place = g.gt_target_footprint_m is None or g.gt_target_error_m <= TARGET_TOLERANCE_M
     g.succeeded = (
         g.outcome == "succeeded" and right_place and g.collisions == 0 and g.curb_violations == 0
     )
@@ -284,12 +304,13 @@ class StackRun:
         return res
 
 
-def score_run(res: RunResult, gt_targets: list[tuple[float, float] | None]) -> RunResult:
+def score_run(res: RunResult, gt_targets: list[GroundTruthTarget | None]) -> RunResult:
     """Score every goal from the files the simulator left in the run folder."""
     run_dir = Path(res.run_dir)
     track, events = read_track(run_dir), _events(run_dir)
     for g, gt in zip(res.goals, gt_targets, strict=False):
-        g.gt_target_xy_m = gt
+        if gt is not None:
+            g.gt_target_xy_m, g.gt_target_footprint_m = gt.xy_m, gt.footprint_m
         score_goal(g, track, events)
     return res
 

@@ -107,6 +107,8 @@ class ResolvedGoal:
     class_name: str
     color: str
     position_m: np.ndarray
+    #: the instance's axis-aligned footprint in the world: (x_min, y_min, x_max, y_max)
+    footprint_m: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -421,7 +423,10 @@ class Simulator:
                 raise ConfigError(f"{src}: world has no {t.color or ''} {t.class_name}".strip())
             near = np.asarray(t.near_xy_m if t.near_xy_m is not None else self.start_xy, float)
             inst = min(cands, key=lambda i: float(np.linalg.norm(i.position_m[:2] - near)))
-        return ResolvedGoal(goal.text, inst.id, inst.class_name, inst.color, inst.position_m)
+        box = (float(inst.lo[0]), float(inst.lo[1]), float(inst.hi[0]), float(inst.hi[1]))
+        return ResolvedGoal(
+            goal.text, inst.id, inst.class_name, inst.color, inst.position_m, footprint_m=box
+        )
 
     def _settle(self, seconds: float) -> None:
         for _ in range(round(seconds * 1e9 / self.dt_ns)):

@@ -1,0 +1,52 @@
+"""Scoring a navigation goal from the simulator's ground-truth track and event log."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stack.runner import TARGET_TOLERANCE_M, GoalResult, distance_to_box, score_goal
+
+
+def _track(end_xy: tuple[float, float]) -> np.ndarray:
+    """A straight drive from the origin to end_xy over 10 s: t, x, y, yaw, v, curb, ped."""
+    t = np.linspace(0.0, 10.0, 101)
+    xy = np.outer(t / 10.0, end_xy)
+    return np.column_stack(
+        [t, xy, np.zeros_like(t), np.ones_like(t), np.full_like(t, 1.5), np.full_like(t, 3.0)]
+    )
+
+
+def test_distance_to_box_is_zero_inside_and_euclidean_outside() -> None:
+    box = (0.0, 0.0, 2.0, 1.0)
+    assert distance_to_box(np.array([1.0, 0.5]), box) == 0.0
+    assert distance_to_box(np.array([3.0, 0.5]), box) == pytest.approx(1.0)
+    assert distance_to_box(np.array([5.0, 5.0]), box) == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize(
+    ("end_x", "ok"),
+    [(8.0, True), (10.0 - 1.0 - TARGET_TOLERANCE_M + 0.1, True), (4.0, False)],
+)
+def test_success_is_measured_to_the_target_footprint(end_x: float, ok: bool) -> None:
+    # a 2 m wide bench centred at x=10: stopping 2.5 m from its near edge is 3.5 m from its
+    # centre, and still at the bench
+    g = GoalResult(
+        "go to the bench", accepted=True, outcome="succeeded", t_start_s=0.0, t_end_s=10.0
+    )
+    g.gt_target_xy_m, g.gt_target_footprint_m = (10.0, 0.0), (9.0, -0.3, 11.0, 0.3)
+    score_goal(g, _track((end_x, 0.0)), [])
+    assert g.gt_target_error_m == pytest.approx(9.0 - end_x)
+    assert g.succeeded is ok
+
+
+def test_a_curb_contact_or_collision_in_the_goal_window_fails_it() -> None:
+    g = GoalResult(
+        "go to the bench", accepted=True, outcome="succeeded", t_start_s=0.0, t_end_s=10.0
+    )
+    g.gt_target_xy_m, g.gt_target_footprint_m = (10.0, 0.0), (9.0, -0.3, 11.0, 0.3)
+    events = [{"t_s": 4.0, "kind": "curb_contact"}, {"t_s": 12.0, "kind": "pedestrian_collision"}]
+    score_goal(g, _track((8.0, 0.0)), events)
+    assert g.curb_violations == 1 and g.collisions == 0  # the collision is after the window
+    assert not g.succeeded
+    assert g.path_length_m == pytest.approx(8.0)
