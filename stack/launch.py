@@ -34,6 +34,7 @@ from pydantic import Field, model_validator
 from stack import msgs
 from stack.bus import Bus, BusConfig, graph
 from stack.config import ConfigError, Section, load_section
+from stack.node import SUPERVISOR_PID_ENV
 from stack.paths import CONFIG_DIR
 
 log = logging.getLogger("launch")
@@ -211,7 +212,7 @@ class Supervisor:
         return cmd + self.extra_args.get(m.spec.name, [])
 
     def _spawn(self, m: Managed) -> subprocess.Popen:
-        env = {**os.environ, **m.spec.env}
+        env = {**os.environ, **m.spec.env, SUPERVISOR_PID_ENV: str(os.getpid())}
         stdout = None
         if self.run_dir is not None:
             stdout = open(self.run_dir / f"{m.spec.name}.log", "ab")  # noqa: SIM115
@@ -283,7 +284,8 @@ class Supervisor:
             raise ConfigError("router.listen_extra is not supported with the secure profile")
         for ep in self.cfg.router.listen_extra:
             args += ["--listen", ep]
-        self.router = subprocess.Popen([sys.executable, "-m", "stack.router", *args])
+        env = {**os.environ, SUPERVISOR_PID_ENV: str(os.getpid())}
+        self.router = subprocess.Popen([sys.executable, "-m", "stack.router", *args], env=env)
         if not wait_for_port(self.endpoint, 10.0):
             raise RuntimeError(f"router did not come up on {self.endpoint}")
         log.info("router up on %s (pid %d)", self.endpoint, self.router.pid)

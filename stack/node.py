@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import os
 import signal
 import statistics
 import threading
@@ -297,8 +298,10 @@ class Node:
             self.clock._cond.notify_all()
 
     def _install_signals(self) -> None:
+        """SIGINT and SIGTERM shut down; so does the loss of the supervisor that started us."""
         if threading.current_thread() is not threading.main_thread():
             return
+        watch_supervisor(self.stop_event, self.shutdown)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.shutdown())
 
@@ -336,6 +339,36 @@ def setup_logging(name: str, level: str = "INFO") -> None:
         format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
         force=True,
     )
+
+
+#: set by the supervisor (stack.launch) to its pid in every process it starts
+SUPERVISOR_PID_ENV = "CURBSIDE_SUPERVISOR_PID"
+
+
+def watch_supervisor(
+    stop_event: threading.Event, on_lost: Callable[[], None], period_s: float = 1.0
+) -> None:
+    """Call ``on_lost`` once if the supervisor that started this process is gone.
+
+    A supervisor killed with -9 cannot stop its processes: they are reparented, and left running
+    they would hold the run's router port and run folder and cross-talk with the next stack.
+    Checked every ``period_s`` from a daemon thread until ``stop_event`` is set; only in a
+    process the supervisor started (``CURBSIDE_SUPERVISOR_PID`` in its environment).
+    """
+    want = os.environ.get(SUPERVISOR_PID_ENV, "")
+    if not want.isdigit():
+        return
+
+    def watch() -> None:
+        while not stop_event.wait(period_s):
+            if os.getppid() != int(want):
+                logging.getLogger("curbside.node").error(
+                    "supervisor (pid %s) is gone: shutting down", want
+                )
+                on_lost()
+                return
+
+    threading.Thread(target=watch, name="supervisor-watch", daemon=True).start()
 
 
 def node_main(

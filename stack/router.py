@@ -16,7 +16,7 @@ import zenoh
 
 from stack.bus import BusConfig, zenoh_config
 from stack.config import ConfigError
-from stack.node import setup_logging
+from stack.node import setup_logging, watch_supervisor
 from stack.paths import CONFIG_DIR
 
 log = logging.getLogger("router")
@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    watch_supervisor(stop, stop.set)
     if json.loads(conf.get_json("access_control/enabled") or "false"):
         from stack.security import watch_zenoh_log
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -102,3 +103,45 @@ def test_restart_policy_give_up_and_status(tmp_path: Path) -> None:
     finally:
         sup.stop()
     assert sleeper.state == State.STOPPED and sleeper.exit_code == 0
+
+
+def test_processes_stop_when_their_supervisor_is_killed(tmp_path: Path) -> None:
+    """A supervisor killed with -9 cannot stop its processes: they notice and stop themselves."""
+    f, _ = _stack(tmp_path, f"  - {{name: sleeper, module: {PEERS}, args: [sleeper]}}\n")
+    script = (
+        "import sys, time\n"
+        "from stack.launch import State, Supervisor, load_stack\n"
+        f"sup = Supervisor(load_stack({str(f)!r}))\n"
+        "sup.start()\n"
+        "while sup.procs[0].state != State.HEALTHY:\n"
+        "    sup.poll(); time.sleep(0.1)\n"
+        "print(sup.procs[0].proc.pid, sup.router.pid, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    sup = subprocess.Popen(
+        [sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        line = sup.stdout.readline()
+        assert line, "the supervisor did not report its process"
+        pid, router_pid = (int(v) for v in line.split())
+    finally:
+        sup.kill()
+        sup.wait()
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline and (_alive(pid) or _alive(router_pid)):
+        time.sleep(0.2)
+    alive = {"process": _alive(pid), "router": _alive(router_pid)}
+    for p in (pid, router_pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p, signal.SIGKILL)
+    assert not any(alive.values()), f"outlived their supervisor: {alive}"
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, exited but not yet reaped by init, counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

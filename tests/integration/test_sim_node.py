@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 import threading
@@ -102,3 +103,57 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
     assert o[-1, 4] == pytest.approx(0.5, abs=0.02)
     assert float(diag["cmd refused_nonfinite"]) >= 7 and float(diag["cmd refused_huge"]) >= 7
     assert diag["lockstep_timeouts"] == "0"
+
+
+def test_lockstep_camera_frames_wait_for_perception(router_endpoint: str) -> None:
+    """In lockstep a slow perception slows the world down instead of falling behind it."""
+    delay_s = 0.6
+    frames: list[tuple[int, float]] = []  # (stamp, wall time received)
+    answers: list[tuple[int, float]] = []  # (stamp, wall time answered)
+    diag: dict[str, str] = {}
+    with Bus("fake_stack", BusConfig(connect=[router_endpoint])) as bus:
+        cmd = bus.publisher("/cmd_vel")
+        free = bus.publisher("/perception/free_space")
+        zero = {"twist": {"linear": {"x": 0.0}}}
+
+        def on_clock(item) -> None:
+            t = msgs.stamp_to_ns(item.message.clock)
+            stamp = {"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}}}
+            cmd.publish(msgs.from_dict("geometry_msgs/msg/TwistStamped", {**stamp, **zero}))
+
+        def answer(stamp: int) -> None:
+            time.sleep(delay_s)  # a slow perception
+            answers.append((stamp, time.monotonic()))
+            free.publish(msgs.to_image(np.ones((12, 16), np.float32), stamp, "camera", "32FC1"))
+
+        def on_image(item) -> None:
+            stamp = msgs.stamp_to_ns(item.message.header.stamp)
+            frames.append((stamp, time.monotonic()))
+            threading.Thread(target=answer, args=(stamp,), daemon=True).start()
+
+        def on_diag(item) -> None:
+            for s in item.message.status:
+                if s.name == "sim":
+                    diag.update({kv.key: kv.value for kv in s.values})
+
+        bus.subscriber("/clock", on_clock)
+        bus.subscriber("/camera/image_raw", on_image)
+        bus.subscriber("/diagnostics", on_diag)
+        time.sleep(0.3)
+        args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
+        args += ["--duration", "3", "--connect", router_endpoint]
+        proc = subprocess.run(
+            [sys.executable, "-m", "stack.cli", "run", "sim", *args],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+        time.sleep(delay_s + 0.3)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert len(frames) >= 5, frames
+    answered = dict(answers)
+    for (prev, _), (_, got) in itertools.pairwise(frames):
+        # each frame went out only after the one before it had been answered
+        assert got >= answered[prev], (prev, got, answered[prev])
+    assert int(diag["perception waits"]) >= 1 and diag["perception timeouts"] == "0", diag

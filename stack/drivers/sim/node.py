@@ -13,8 +13,10 @@ Produces ``/lidar/points`` (Mid-360-like, per-point times, 10 Hz),
 Clock modes (DESIGN §4):
 - ``realtime``: one 50 ms tick per 50 ms of wall time (a demo; the stack must keep up);
 - ``lockstep``: each tick waits for the planner's ``/cmd_vel`` for that tick (or, with
-  ``--lockstep-on slam``, for slam to finish each LiDAR frame), so a run is the same on a fast
-  or a slow machine;
+  ``--lockstep-on slam``, for slam to finish each LiDAR frame), and each camera frame waits until
+  perception has answered the one before it (``/perception/free_space``; only while a perception
+  process publishes it), so a run is the same on a fast or a slow machine: a loaded machine
+  slows the simulation down instead of leaving perception behind in sim time;
 - ``fast``: as fast as possible (dataset export, evaluation without a planner).
 
 ``--drive route`` follows the scenario's scripted route with the simulator's own path follower,
@@ -59,6 +61,8 @@ class SimNodeConfig(Section):
     clock: Literal["realtime", "lockstep", "fast"] = "realtime"
     lockstep_on: Literal["cmd_vel", "slam"] = "cmd_vel"
     lockstep_timeout_s: float = Field(5.0, gt=0)  # then step anyway (the robot times out)
+    # in lockstep, publish a camera frame only once perception answered the previous one
+    lockstep_perception: bool = True
     drive: Literal["cmd_vel", "route"] = "cmd_vel"
     # with --drive route: stand still this long first (slam aligns to gravity on a static start)
     route_hold_s: float = Field(2.0, ge=0)
@@ -124,6 +128,14 @@ class SimNode(Node):
         self.cmd_source = PublisherWatch(self.bus, "/cmd_vel", self._on_cmd_source)
         if cfg.clock == "lockstep" and cfg.lockstep_on == "slam":
             self.subscribe("/slam/cloud_registered", self._on_slam_frame, max_age_s=5.0)
+        self._camera_sent_ns = -1  # stamp of the last camera frame published
+        self._perceived_ns = -1  # newest camera stamp perception has answered
+        self.perception_waits = 0
+        self.perception_timeouts = 0
+        self.perception: PublisherWatch | None = None
+        if cfg.clock == "lockstep" and cfg.lockstep_perception:
+            self.perception = PublisherWatch(self.bus, "/perception/free_space")
+            self.subscribe("/perception/free_space", self._on_perceived, max_age_s=math.inf)
         names = [
             "/clock",
             "/lidar/points",
@@ -178,6 +190,41 @@ class SimNode(Node):
         with self._cmd_cond:
             self._slam_frames += 1
             self._cmd_cond.notify_all()
+
+    def _on_perceived(self, m: Any) -> None:
+        with self._cmd_cond:
+            self._perceived_ns = max(self._perceived_ns, msgs.stamp_to_ns(m.header.stamp))
+            self._cmd_cond.notify_all()
+
+    def _wait_for_perception(self) -> None:
+        """Before the next camera frame: wait until perception answered the last one (bounded).
+
+        Only while a perception process publishes: without one (a SLAM evaluation, a killed
+        perception between its restarts) the world does not wait for it.
+        """
+        if self.perception is None or self._camera_sent_ns < 0 or not self.perception.alive:
+            return
+        with self._cmd_cond:
+            if self._perceived_ns >= self._camera_sent_ns:
+                return
+            self.perception_waits += 1
+            ok = self._cmd_cond.wait_for(
+                lambda: (
+                    self._perceived_ns >= self._camera_sent_ns
+                    or self.stop_event.is_set()
+                    or not self.perception.alive
+                ),
+                timeout=self.cfg.lockstep_timeout_s,
+            )
+        if not ok:
+            self.perception_timeouts += 1
+            if self.perception_timeouts == 1:
+                self.log.warning(
+                    "perception did not answer the camera frame of %.2f s within %.1f s; "
+                    "stepping on",
+                    self._camera_sent_ns / 1e9,
+                    self.cfg.lockstep_timeout_s,
+                )
 
     def _take_command(self, tick_start_ns: int) -> Command | None:
         """The command for the tick starting at ``tick_start_ns`` (lockstep waits for it)."""
@@ -335,7 +382,12 @@ class SimNode(Node):
             cmd = self._take_command(t_start)
             with self.lock:
                 tick = self.sim.step(cmd)
+            if tick.camera:
+                self._wait_for_perception()
+            with self.lock:
                 self.publish_tick(tick)
+                if tick.camera:
+                    self._camera_sent_ns = tick.camera[-1].stamp_ns
                 self._ground_truth_metrics(tick)
             if cfg.clock == "lockstep" and cfg.lockstep_on == "slam" and tick.lidar:
                 self._wait_for_slam()
@@ -392,6 +444,8 @@ class SimNode(Node):
                 "real_time_factor": f"{self.rtf:.2f}",
                 "lidar_frames": self.lidar_frames,
                 "lockstep_timeouts": self.lockstep_timeouts,
+                "perception waits": self.perception_waits,
+                "perception timeouts": self.perception_timeouts,
                 "cmd received": st.received,
                 "cmd clamped": st.clamped,
                 "cmd refused_nonfinite": st.refused_nonfinite,
@@ -419,6 +473,9 @@ class SimNode(Node):
             "sim_time_s": self.sim.time_ns / 1e9,
             "real_time_factor": self.rtf,
             "lidar_frames": self.lidar_frames,
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "perception_waits": self.perception_waits,
+            "perception_timeouts": self.perception_timeouts,
             "path_length_m": self.path_length_m,
             "min_curb_clearance_m": self.min_curb_clearance_m,
             "min_pedestrian_distance_m": self.min_pedestrian_distance_m,
