@@ -1,13 +1,15 @@
 """Benchmark of the slam pipeline: frames per second and IMU-rate output latency.
 
 Frames: the real KITTI 00 frames 0 and 1 (~124k points, alternated, identity-guess registration
-on a growing map) and synthetic Mid-360-like frames (~20k points per 10 Hz frame, 360 x -7..52
-deg, non-repetitive, with motion distortion and a 200 Hz IMU), each single-threaded and with
-all cores (kiss-icp's ``max_num_threads``). Latency: the time of ``add_imu`` + ``latest_pose``
-per IMU sample while the graph runs, p50/p99, and of the node's /odom path (the propagator
-``SlamPipeline.output_seed`` hands the IMU handler after each scan). Prints a table;
-``--json``: its figures as the last line.
-"""
+on a growing map), synthetic Mid-360-like frames (~20k points per 10 Hz frame, 360 x -7..52
+deg, non-repetitive, with motion distortion and a 200 Hz IMU) and the simulator's Mid-360 frames
+on the campus_crowd route, each single-threaded and with all cores (kiss-icp's
+``max_num_threads``). Frames are generated (and the simulator stepped) once, then every
+configuration registers the same frames: the current defaults, and as the baseline of the same
+run the previous default (KISS-ICP's point-to-point step also from the IMU guess). Latency: the
+time of ``add_imu`` + ``latest_pose`` per IMU sample while the graph runs, p50/p99, and of the
+node's /odom path (the propagator ``SlamPipeline.output_seed`` hands the IMU handler after each
+scan). Prints a table; ``--json``: its figures as the last line."""
 
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ from slam.odometry import OdometryConfig  # noqa: E402
 from stack.paths import data_root  # noqa: E402
 
 
-def _mid360(threads: int, frames: int, points: int) -> tuple[float, np.ndarray]:
+def _synthetic_frames(frames: int, points: int) -> tuple:
+    """Synthetic Mid-360 frames and their 200 Hz IMU, generated once for every configuration."""
     traj = sy.unicycle(
         lambda t: np.where(t < 1.5, 0.0, 1.5),
         lambda t: np.where(t < 2.0, 0.0, 1.0 * np.sin(t)),
@@ -43,10 +46,18 @@ def _mid360(threads: int, frames: int, points: int) -> tuple[float, np.ndarray]:
     ti, acc, gyr = sy.imu_samples(traj)
     scans = [
         sy.scan_at(traj, boxes, k * 0.1, points, frame_index=k)
-        for k in tqdm(range(frames), desc=f"mid360 frames ({threads} thr)", file=sys.stderr)
+        for k in tqdm(range(frames), desc="synthetic Mid-360 frames", file=sys.stderr)
     ]
+    return ti, acc, gyr, scans
+
+
+def _mid360(data: tuple, threads: int, odometry: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """add_scan wall times, IMU-rate output latencies and CPU times per fused frame (s)."""
+    ti, acc, gyr, scans = data
     cfg = SlamConfig(
-        odometry=OdometryConfig(voxel_size_m=0.5, max_range_m=40.0, max_num_threads=threads)
+        odometry=OdometryConfig(
+            voxel_size_m=0.5, max_range_m=40.0, max_num_threads=threads, **odometry
+        )
     )
     p = SlamPipeline(cfg)
     j, durations, lat, cpu = 0, [], [], []
@@ -64,12 +75,15 @@ def _mid360(threads: int, frames: int, points: int) -> tuple[float, np.ndarray]:
         if r.status == "ok" and r.mode == "lidar_inertial":
             durations.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
-    return float(np.median(durations)), np.array(lat), float(np.median(cpu))
+    return np.array(durations), np.array(lat), np.array(cpu)
 
 
-def _sim_mid360(threads: int, frames: int, hold_s: float = 1.2) -> tuple[float, np.ndarray]:
-    """Median add_scan time on the simulator's Mid-360 frames (campus_crowd route), and the
-    IMU-rate output latency (add_imu + latest_pose) while the graph runs."""
+def _sim_frames(frames: int, hold_s: float = 1.2) -> tuple[dict, list]:
+    """The simulator's Mid-360 frames and IMU on the campus_crowd route, stepped once.
+
+    Enough ticks for ``frames`` fused frames (the graph starts after its static IMU window);
+    returns the extrinsics (base_link <- lidar, imu) and the ticks' (IMU, LiDAR frames).
+    """
     from scipy.spatial.transform import Rotation
 
     from stack.drivers.sim.simulator import Simulator
@@ -81,17 +95,33 @@ def _sim_mid360(threads: int, frames: int, hold_s: float = 1.2) -> tuple[float, 
         M[:3, :3] = Rotation.from_quat(np.r_[t.quat_wxyz[1:], t.quat_wxyz[0]]).as_matrix()
         M[:3, 3] = t.xyz_m
         T[t.child] = M
-    cfg = SlamConfig(odometry=OdometryConfig(max_num_threads=threads))
+    ticks, n_frames = [], 0
+    need = frames + int(np.ceil(hold_s * 10)) + 10
+    bar = tqdm(total=need, desc="simulator Mid-360 frames", file=sys.stderr)
+    while n_frames < need and sim.time_ns < 120e9:
+        tick = sim.step(sim.route_command() if sim.time_ns > hold_s * 1e9 else None)
+        lidar = [(int(f.stamp_ns), np.asarray(f.xyz, float), f.time_offset_s) for f in tick.lidar]
+        ticks.append((tick.imu, lidar))
+        n_frames += len(lidar)
+        bar.update(len(lidar))
+    bar.close()
+    sim.close()
+    return T, ticks
+
+
+def _sim_mid360(data: tuple, threads: int, frames: int, odometry: dict) -> tuple:
+    """add_scan wall times on the simulator's fused frames, the IMU-rate output latency
+    (add_imu + latest_pose) while the graph runs, the node's /odom path latency, CPU times."""
+    T, ticks = data
+    cfg = SlamConfig(odometry=OdometryConfig(max_num_threads=threads, **odometry))
     p = SlamPipeline(cfg)
     p.set_extrinsics(T.get("lidar", np.eye(4)), T.get("imu", np.eye(4)))
-    durations, lat, node_lat, cpu, done = [], [], [], [], 0
+    durations, lat, node_lat, cpu = [], [], [], []
     out = None
     gap = cfg.imu.max_imu_gap_s
-    bar = tqdm(total=frames, desc=f"sim Mid-360 frames ({threads} thr)", file=sys.stderr)
-    while done < frames and sim.time_ns < 120e9:
-        tick = sim.step(sim.route_command() if sim.time_ns > hold_s * 1e9 else None)
-        for k in range(len(tick.imu.stamp_ns)):
-            st, acc, gyr = int(tick.imu.stamp_ns[k]), tick.imu.accel_mps2[k], tick.imu.gyro_radps[k]
+    for imu, lidar in ticks:
+        for k in range(len(imu.stamp_ns)):
+            st, acc, gyr = int(imu.stamp_ns[k]), imu.accel_mps2[k], imu.gyro_radps[k]
             if out is not None:  # the slam node's /odom path: the propagator it seeds per scan
                 t0 = time.perf_counter()
                 if out.add_imu(st * 1e-9, acc, gyr, gap):
@@ -102,21 +132,17 @@ def _sim_mid360(threads: int, frames: int, hold_s: float = 1.2) -> tuple[float, 
             p.latest_pose()
             if p.graph.active:
                 lat.append(time.perf_counter() - t0)
-        for f in tick.lidar:
+        for stamp, xyz, tt in lidar:
             t0, c0 = time.perf_counter(), time.process_time()
-            r = p.add_scan(int(f.stamp_ns), np.asarray(f.xyz, float), f.time_offset_s)
-            if r.status == "ok" and r.mode == "lidar_inertial":
+            r = p.add_scan(stamp, xyz, tt)
+            if r.status == "ok" and r.mode == "lidar_inertial" and len(durations) < frames:
                 durations.append(time.perf_counter() - t0)
                 cpu.append(time.process_time() - c0)
-                done += 1
-                bar.update()
             out = p.output_seed()
-    bar.close()
-    sim.close()
-    return float(np.median(durations)), np.array(lat), np.array(node_lat), float(np.median(cpu))
+    return np.array(durations), np.array(lat), np.array(node_lat), np.array(cpu)
 
 
-def _kitti(threads: int, frames: int) -> float | None:
+def _kitti(threads: int, frames: int) -> np.ndarray | None:
     path = data_root() / "lidar" / "kitti00_frames_0_1.npz"
     if not path.exists():
         return None
@@ -131,7 +157,12 @@ def _kitti(threads: int, frames: int) -> float | None:
         t0 = time.perf_counter()
         p.add_scan(int(k * 1e8), scans[k % 2], None)
         durations.append(time.perf_counter() - t0)
-    return float(np.median(durations[1:]))
+    return np.array(durations[1:])
+
+
+# The previous default, measured in the same run as the comparison baseline: KISS-ICP's
+# point-to-point step also from the IMU guess, before the point-to-plane refinement.
+BASELINE = {"predicted_point_to_point": True}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,39 +178,79 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {"cores": cores, "mid360_points": args.points}
     rows = []
     lat_all = None
+    synthetic = _synthetic_frames(args.frames, args.points)
+    sim = _sim_frames(args.sim_frames)
     for threads, label in ((1, "1"), (0, f"all ({cores})")):
-        med, lat, cpu = _mid360(threads, args.frames, args.points)
         key = "1thread" if threads == 1 else "allcores"
-        out[f"mid360_fps_{key}"] = 1.0 / med
-        out[f"mid360_frame_ms_p50_{key}"] = med * 1e3
-        out[f"mid360_cpu_ms_p50_{key}"] = cpu * 1e3
-        rows.append(("Mid-360 synthetic (LiDAR+IMU)", label, med * 1e3, 1.0 / med, cpu * 1e3))
-        if threads == 1:
-            lat_all = lat
-        sm, slat, nlat, scpu = _sim_mid360(threads, args.sim_frames)
-        out[f"sim_mid360_fps_{key}"] = 1.0 / sm
-        out[f"sim_mid360_frame_ms_p50_{key}"] = sm * 1e3
-        out[f"sim_mid360_cpu_ms_p50_{key}"] = scpu * 1e3
-        rows.append(("Mid-360 simulator campus_crowd", label, sm * 1e3, 1.0 / sm, scpu * 1e3))
-        if threads == 1:
-            out["sim_imu_output_latency_ms_p50"] = _pct_ms(slat, 50)
-            out["sim_imu_output_latency_ms_p99"] = _pct_ms(slat, 99)
-            out["node_imu_output_latency_ms_p50"] = _pct_ms(nlat, 50)
-            out["node_imu_output_latency_ms_p99"] = _pct_ms(nlat, 99)
+        for name, prefix, run in (
+            ("Mid-360 synthetic", "mid360", lambda o, t=threads: _mid360(synthetic, t, o)),
+            (
+                "Mid-360 sim campus_crowd",
+                "sim_mid360",
+                lambda o, t=threads: _sim_mid360(sim, t, args.sim_frames, o),
+            ),
+        ):
+            base = run(BASELINE)
+            res = run({})
+            for tag, r in (("_baseline", base), ("", res)):
+                dur, cpu = r[0], r[-1]
+                out[f"{prefix}{tag}_fps_{key}"] = 1.0 / float(np.median(dur))
+                out[f"{prefix}{tag}_frame_ms_p50_{key}"] = _pct_ms(dur, 50)
+                out[f"{prefix}{tag}_frame_ms_p99_{key}"] = _pct_ms(dur, 99)
+                out[f"{prefix}{tag}_cpu_ms_p50_{key}"] = _pct_ms(cpu, 50)
+                rows.append(
+                    (
+                        f"{name}{' (baseline)' if tag else ''}",
+                        label,
+                        _pct_ms(dur, 50),
+                        _pct_ms(dur, 99),
+                        1e3 / _pct_ms(dur, 50),
+                        _pct_ms(cpu, 50),
+                    )
+                )
+            out[f"{prefix}_speedup_vs_baseline_{key}"] = float(
+                np.median(base[0]) / np.median(res[0])
+            )
+            out[f"{prefix}_cpu_ratio_vs_baseline_{key}"] = float(
+                np.median(res[-1]) / np.median(base[-1])
+            )
+            if threads == 1 and prefix == "mid360":
+                lat_all = res[1]
+            if threads == 1 and prefix == "sim_mid360":
+                out["sim_imu_output_latency_ms_p50"] = _pct_ms(res[1], 50)
+                out["sim_imu_output_latency_ms_p99"] = _pct_ms(res[1], 99)
+                out["node_imu_output_latency_ms_p50"] = _pct_ms(res[2], 50)
+                out["node_imu_output_latency_ms_p99"] = _pct_ms(res[2], 99)
         km = _kitti(threads, args.kitti_frames)
         if km is not None:
-            out[f"kitti_fps_{key}"] = 1.0 / km
-            out[f"kitti_frame_ms_p50_{key}"] = km * 1e3
-            rows.append(("KITTI 00 (LiDAR only)", label, km * 1e3, 1.0 / km, float("nan")))
+            out[f"kitti_fps_{key}"] = 1.0 / float(np.median(km))
+            out[f"kitti_frame_ms_p50_{key}"] = _pct_ms(km, 50)
+            out[f"kitti_frame_ms_p99_{key}"] = _pct_ms(km, 99)
+            rows.append(
+                (
+                    "KITTI 00 (LiDAR only)",
+                    label,
+                    _pct_ms(km, 50),
+                    _pct_ms(km, 99),
+                    1e3 / _pct_ms(km, 50),
+                    float("nan"),
+                )
+            )
     out["imu_output_latency_ms_p50"] = _pct_ms(lat_all, 50)
     out["imu_output_latency_ms_p99"] = _pct_ms(lat_all, 99)
     out["mid360_target_fps"] = 30.0
-    out["mid360_fps_ratio_to_target_1thread"] = out["mid360_fps_1thread"] / 30.0
     # CPU time per frame (all the process's threads) is what a loaded machine does not
     # inflate; wall time and fps are what the robot sees
-    print(f"{'frames':<32}{'threads':<10}{'ms/frame p50':>14}{'fps':>8}{'cpu ms p50':>12}")
-    for name, thr, ms, fps, cpu_ms in rows:
-        print(f"{name:<32}{thr:<10}{ms:>14.1f}{fps:>8.1f}{cpu_ms:>12.1f}")
+    print(f"{'frames':<36}{'threads':<10}{'ms p50':>8}{'ms p99':>8}{'fps':>7}{'cpu ms p50':>12}")
+    for name, thr, ms, p99, fps, cpu_ms in rows:
+        print(f"{name:<36}{thr:<10}{ms:>8.1f}{p99:>8.1f}{fps:>7.1f}{cpu_ms:>12.1f}")
+    for prefix, name in (("mid360", "synthetic"), ("sim_mid360", "simulator")):
+        print(
+            f"{name} Mid-360 vs baseline: wall speed-up "
+            f"{out[f'{prefix}_speedup_vs_baseline_1thread']:.2f}x (1 thread), "
+            f"{out[f'{prefix}_speedup_vs_baseline_allcores']:.2f}x (all cores); CPU ratio "
+            f"{out[f'{prefix}_cpu_ratio_vs_baseline_1thread']:.2f}"
+        )
     print(
         f"IMU-rate output latency: p50 {out['imu_output_latency_ms_p50']:.3f} ms, "
         f"p99 {out['imu_output_latency_ms_p99']:.3f} ms (target < 2 ms)"
@@ -193,15 +264,19 @@ def main(argv: list[str] | None = None) -> int:
         f"{out['node_imu_output_latency_ms_p50']:.3f} ms, "
         f"p99 {out['node_imu_output_latency_ms_p99']:.3f} ms"
     )
-    print(f"Mid-360 target 30 fps; 1-thread ratio {out['mid360_fps_ratio_to_target_1thread']:.2f}")
+    print("Mid-360 target: 30 fps")
     if args.json:
         print(json.dumps(out))
     return 0
 
 
-def _pct_ms(latencies_s: list[float], q: float) -> float:
-    """A percentile in ms; NaN when the IMU graph never started (too few frames)."""
-    return float(np.percentile(latencies_s, q) * 1e3) if len(latencies_s) else float("nan")
+def _pct_ms(latencies_s: np.ndarray | None, q: float) -> float:
+    """A percentile in ms; NaN when there is none (the IMU graph never started)."""
+    return (
+        float(np.percentile(latencies_s, q) * 1e3)
+        if latencies_s is not None and len(latencies_s)
+        else float("nan")
+    )
 
 
 if __name__ == "__main__":

@@ -305,7 +305,10 @@ class SlamPipeline:
             "reasons": list(self.reasons),
             "imu_active": bool(self.graph.active),
             "imu_samples_buffered": len(self._imu),
-            "counts": dict(self.counts),
+            "counts": {
+                **self.counts,
+                "icp_point_to_point_fallbacks": self.odometry.point_to_point_fallbacks,
+            },
             "registration": dict(self._last_reg),
             "keyframes": len(self.map.poses),
         }

@@ -157,18 +157,26 @@ def run_lockstep(
     duration_s: float | None = None,
     out: Path | None = None,
     timeout_s: float = 3600.0,
+    lockstep_wait_s: float = 120.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run router, sim (route, lockstep on slam) and slam as processes; collect both odometries.
 
     Returns (est stamps, est poses, gt stamps, gt poses). The sim waits for slam's
-    ``/slam/cloud_registered`` after every LiDAR frame, so the result does not depend on the
-    machine's speed.
+    ``/slam/cloud_registered`` after every LiDAR frame, and slam for the IMU samples covering
+    each frame, each up to ``lockstep_wait_s`` of wall time, so the result does not depend on
+    the machine's speed. With the defaults of a live run (the sim steps on after 5 s, a frame
+    waits 0.1 s for its IMU) a machine at load 40 made the sim step on and slam drop frames
+    and lose its IMU chain: aggressive_turns dropped 248 of 1199 frames and gave ATE 1.39 m,
+    where the same code gave 0.020 m with these waits.
     """
     import os
     import signal
     import socket
     import subprocess
+    import tempfile
     import time
+
+    import yaml
 
     from stack import msgs
     from stack.bus import Bus, BusConfig
@@ -192,10 +200,21 @@ def run_lockstep(
 
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+    params_dir = tempfile.TemporaryDirectory(prefix="slam_eval_")
+    params = Path(params_dir.name) / "lockstep.yaml"
+    params.write_text(
+        yaml.safe_dump(
+            {
+                "sim": {"lockstep_timeout_s": lockstep_wait_s},
+                "slam": {"imu_hold_max_s": lockstep_wait_s, "imu_hold_total_s": lockstep_wait_s},
+            }
+        )
+    )
     try:
         start(["stack.router", "--listen", endpoint], "router")
         time.sleep(1.0)
         slam_args = ["slam.node", "--connect", endpoint, "--pid-file", str(logs / "slam.pid")]
+        slam_args += ["--params", str(params)]
         if out is not None:
             slam_args += ["--out", str(out / "slam")]
         if not use_imu:
@@ -210,6 +229,7 @@ def run_lockstep(
             sim_args = [
                 "stack.drivers.sim.node", "--connect", endpoint, "--scenario", scenario,
                 "--drive", "route", "--clock", "lockstep", "--lockstep-on", "slam", "--no-camera",
+                "--params", str(params),
             ]  # fmt: skip
             if duration_s is not None:
                 sim_args += ["--duration", str(duration_s)]
@@ -225,6 +245,7 @@ def run_lockstep(
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+        params_dir.cleanup()
     if not est or not gt:
         raise RuntimeError(f"no {'/odom' if not est else 'ground truth'} received")
     return (*odometry_arrays(est), *odometry_arrays(gt))

@@ -25,6 +25,7 @@ Times are float seconds here (the pipeline converts its integer nanoseconds).
 from __future__ import annotations
 
 import logging
+from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
 
 import gtsam
@@ -75,6 +76,10 @@ class ImuSample:
     t_s: float
     accel: np.ndarray  # (3,) m/s^2 specific force, IMU frame
     gyro: np.ndarray  # (3,) rad/s, IMU frame
+
+
+def _sample_time(s: ImuSample) -> float:
+    return s.t_s
 
 
 def gravity_aligned_rotation(mean_accel: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
@@ -135,8 +140,10 @@ class ImuGraph:
     def coverage_ok(self, samples: list[ImuSample], t0: float, t1: float) -> bool:
         """True when ``samples`` (sorted) cover [t0, t1] with no gap above ``max_imu_gap_s``."""
         gap = self.cfg.max_imu_gap_s
-        ts = [s.t_s for s in samples if t0 - gap <= s.t_s <= t1 + gap]
-        if not ts or ts[0] > t0 + gap or ts[-1] < t1 - gap:
+        lo = bisect_left(samples, t0 - gap, key=_sample_time)  # the window only, not 5 s
+        hi = bisect_right(samples, t1 + gap, lo=lo, key=_sample_time)
+        ts = np.fromiter((s.t_s for s in samples[lo:hi]), float, hi - lo)
+        if not len(ts) or ts[0] > t0 + gap or ts[-1] < t1 - gap:
             return False
         return bool(np.all(np.diff(ts) <= gap)) if len(ts) > 1 else (t1 - t0) <= gap
 
@@ -149,11 +156,9 @@ class ImuGraph:
     ) -> None:
         """Integrate ``samples`` over [t0, t1]; a sample holds over the interval it ends."""
         prev_t = t0
-        last = None
-        for s in samples:
-            if s.t_s <= t0:
-                last = s
-                continue
+        first = bisect_right(samples, t0, key=_sample_time)  # sorted: skip what precedes t0
+        last = samples[first - 1] if first > 0 else None
+        for s in samples[first:]:
             end = min(s.t_s, t1)
             if end > prev_t:
                 pim.integrateMeasurement(s.accel, s.gyro, end - prev_t)

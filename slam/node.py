@@ -11,10 +11,12 @@ and ``/slam/map`` at ``map_rate_hz`` (the voxelised global map).
 
 A frame can arrive before the IMU samples covering its time span (separate topics, separate
 transport queues); processed at once, its IMU prediction and deskew would extrapolate the last
-sample. So the worker holds it until an IMU sample at or after its end stamp has arrived, for at
-most ``imu_hold_max_s``, then processes it anyway (``frames_held_for_imu``,
-``frames_imu_hold_timeout``). No hold when the IMU is off, has never been seen, or is stale (a
-dropped IMU must not delay every frame).
+sample. So the worker holds it until an IMU sample at or after its end stamp has arrived: for
+``imu_hold_max_s`` after the latest sample came, longer while samples keep coming (late IMU on
+a loaded machine) up to ``imu_hold_total_s`` in all, then processes it anyway
+(``frames_held_for_imu``, ``frames_imu_hold_timeout``). No hold when the IMU is off, has never
+been seen, or is stale (a dropped IMU must not delay every frame). The counters are logged at
+exit.
 
 Each LiDAR frame is registered in a worker thread; a newer frame replaces one still waiting
 (latest wins, counted as ``frames_dropped``), so the IMU handler stays a few microseconds of
@@ -75,8 +77,16 @@ class SlamNodeConfig(Section):
     imu_hold_max_s: float = Field(
         0.1,
         ge=0,
-        description="a frame waits at most this long (wall time) for the IMU samples that "
-        "cover its end stamp; then it is processed anyway (counted frames_imu_hold_timeout)",
+        description="a frame waits this long (wall time) after the latest IMU sample came for "
+        "the samples that cover its end stamp; then it is processed anyway (counted "
+        "frames_imu_hold_timeout)",
+    )
+    imu_hold_total_s: float = Field(
+        1.0,
+        ge=0,
+        description="while IMU samples keep coming (late, not stopped: a loaded machine) a "
+        "frame waits on for them, at most this long in all; a stalled IMU still releases it "
+        "after imu_hold_max_s",
     )
     # the state a restarted slam resumes from (slam/resume.py), in the --out folder
     resume: ResumeConfig = ResumeConfig()
@@ -257,10 +267,16 @@ class SlamNode(Node):
         if self.imu_covers(end_ns) is not False:
             return
         self.counts["frames_held_for_imu"] += 1
-        deadline = time.monotonic() + self.cfg.imu_hold_max_s
+        start = time.monotonic()
+        deadline = start + self.cfg.imu_hold_max_s
+        seen = self._last_imu_ns
         with self._imu_cond:
             while self.imu_covers(end_ns) is False and not self.stop_event.is_set():
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                if self._last_imu_ns != seen:  # still arriving, only late: wait on for it
+                    seen = self._last_imu_ns
+                    deadline = min(now + self.cfg.imu_hold_max_s, start + self.cfg.imu_hold_total_s)
+                left = deadline - now
                 if left <= 0:
                     self.counts["frames_imu_hold_timeout"] += 1
                     return
@@ -485,6 +501,9 @@ class SlamNode(Node):
         with self._frame_cond:
             self._frame_cond.notify_all()
         self._worker.join(timeout=5.0)
+        self.log.info(
+            "counts at exit: %s, core %s", self.counts, self.pipeline.diagnostics()["counts"]
+        )
         if self.cfg.save_on_exit and self.out is not None:
             try:
                 self.save()

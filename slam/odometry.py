@@ -67,7 +67,12 @@ class OdometryConfig(Section):
     fixed_threshold_m: float | None = Field(None, gt=0)
     min_keypoints: int = Field(50, ge=3, description="fewer keypoints: registration refused")
     registration_sigma_m: float = Field(
-        0.1, gt=0, description="point-to-plane residual sigma for the information matrix"
+        0.02,
+        gt=0,
+        description="point-to-plane residual sigma for the information matrix: the LiDAR's "
+        "range noise (Mid-360: 2 cm). At 0.1 m the ICP factor claimed ~5 cm per registration "
+        "where scan-to-map ICP is good to millimetres, and the IMU graph let height and roll "
+        "drift (aggressive_turns: 2.2 cm RMS in z, LiDAR alone 1.0 cm)",
     )
     information_effective_points: float = Field(
         20.0, gt=0, description="independent points the Hessian is normalised to"
@@ -77,9 +82,19 @@ class OdometryConfig(Section):
     )
     normal_neighbours: int = Field(8, ge=4)
     predicted_point_to_point: bool = Field(
-        True,
+        False,
         description="run KISS-ICP's point-to-point step also when the guess is predicted (IMU); "
-        "False: only the coarse and fine point-to-plane steps, from the prediction",
+        "False: only the coarse and fine point-to-plane steps, from the prediction, unless they "
+        "jump (predicted_point_to_point_gate_m). From an IMU guess the point-to-point step "
+        "took 60 % of a frame's CPU (synthetic Mid-360 frames: 55 ms CPU with it, 22 ms "
+        "without)",
+    )
+    predicted_point_to_point_gate_m: float = Field(
+        0.1,
+        gt=0,
+        description="without predicted_point_to_point: when point-to-plane moves the estimate "
+        "this far from the prediction, the point-to-point step runs after all (the sparse "
+        "synthetic S-turns of the tests: 0.42 m of drift without it, 0.09 m with it)",
     )
     predicted_min_threshold_m: float = Field(
         0.25,
@@ -221,6 +236,7 @@ class LidarOdometry:
             convergence_criterion=c.convergence_criterion,
             max_num_threads=c.max_num_threads,
         )
+        self.point_to_point_fallbacks = 0  # predicted registrations that needed it
         self._map = VoxelHashMap(c.voxel_size_m, c.max_range_m, c.max_points_per_voxel)
         self._planes = PlaneMap(c.plane_voxel_size_m, c.max_range_m)
         self._coarse = (
@@ -298,6 +314,47 @@ class LidarOdometry:
             return np.eye(4)
         return se3_scale(self.last_delta, min(dt_s / self.last_dt_s, 5.0))
 
+    def _point_to_point(self, source: np.ndarray, start: np.ndarray, sigma: float) -> np.ndarray:
+        """KISS-ICP's point-to-point registration to its voxel map, from ``start``."""
+        return np.asarray(
+            self._registration._align_points_to_map(
+                points=kiss_icp_pybind._Vector3dVector(source),
+                voxel_map=self._map._internal_map,
+                initial_guess=start,
+                max_correspondance_distance=3.0 * sigma,
+                kernel=sigma,
+            )
+        )
+
+    def _point_to_plane(
+        self, source: np.ndarray, start: np.ndarray, sigma: float
+    ) -> tuple[np.ndarray, tuple[np.ndarray, int] | None]:
+        """Coarse then fine point-to-plane refinement from ``start``; (pose, (H, used) or None)."""
+        c = self.cfg
+        pose = start
+        if self._coarse is not None:
+            pose_c, _, used_c = align_point_to_plane(
+                source,
+                self._coarse,
+                pose,
+                kernel_m=3.0 * c.plane_kernel_m,
+                max_distance_m=max(1.0, 3.0 * sigma),
+                max_iterations=c.plane_max_iterations,
+            )
+            if used_c >= c.min_keypoints:
+                pose = pose_c
+        pose_pl, H, used = align_point_to_plane(
+            source,
+            self._planes,
+            pose,
+            kernel_m=c.plane_kernel_m,
+            max_distance_m=max(c.plane_max_distance_m, 3.0 * sigma),
+            max_iterations=c.plane_max_iterations,
+        )
+        if used >= c.min_keypoints:
+            return pose_pl, (H, used)
+        return pose, None
+
     def register(
         self,
         points: np.ndarray,
@@ -368,44 +425,26 @@ class LidarOdometry:
             )
         mode = self.cfg.registration
         plane_info = None
-        if not self.has_map:
-            new_pose = guess
-        else:
-            new_pose = guess
-            skip_p2p = predicted and mode == "both" and not self.cfg.predicted_point_to_point
-            if mode in ("point_to_point", "both") and not skip_p2p:
-                new_pose = np.asarray(
-                    self._registration._align_points_to_map(
-                        points=kiss_icp_pybind._Vector3dVector(source),
-                        voxel_map=self._map._internal_map,
-                        initial_guess=guess,
-                        max_correspondance_distance=3.0 * sigma,
-                        kernel=sigma,
-                    )
-                )
-            if mode in ("point_to_plane", "both"):
-                if self._coarse is not None:
-                    pose_c, _, used_c = align_point_to_plane(
-                        source,
-                        self._coarse,
-                        new_pose,
-                        kernel_m=3.0 * self.cfg.plane_kernel_m,
-                        max_distance_m=max(1.0, 3.0 * sigma),
-                        max_iterations=self.cfg.plane_max_iterations,
-                    )
-                    if used_c >= self.cfg.min_keypoints:
-                        new_pose = pose_c
-                pose_pl, H, used = align_point_to_plane(
-                    source,
-                    self._planes,
-                    new_pose,
-                    kernel_m=self.cfg.plane_kernel_m,
-                    max_distance_m=max(self.cfg.plane_max_distance_m, 3.0 * sigma),
-                    max_iterations=self.cfg.plane_max_iterations,
-                )
-                if used >= self.cfg.min_keypoints:
-                    new_pose = pose_pl
-                    plane_info = (H, used)
+        new_pose = guess
+        if self.has_map:
+            run_p2p = mode != "point_to_plane" and not (
+                predicted and mode == "both" and not self.cfg.predicted_point_to_point
+            )
+            if run_p2p:
+                new_pose = self._point_to_point(source, guess, sigma)
+            if mode != "point_to_point":
+                new_pose, plane_info = self._point_to_plane(source, new_pose, sigma)
+                jump = float(np.linalg.norm((np.linalg.inv(guess) @ new_pose)[:3, 3]))
+                if (
+                    mode == "both"
+                    and not run_p2p
+                    and jump > self.cfg.predicted_point_to_point_gate_m
+                ):
+                    # the planes pulled far from the prediction (a young or sparse map): the
+                    # point-to-point step decides, as it does without a prediction
+                    self.point_to_point_fallbacks += 1
+                    new_pose = self._point_to_point(source, guess, sigma)
+                    new_pose, plane_info = self._point_to_plane(source, new_pose, sigma)
         new_pose = orthonormalize(new_pose)
         correction = np.linalg.inv(guess) @ new_pose
         if self._threshold is not None and self.has_map:

@@ -219,3 +219,43 @@ def test_node_holds_a_frame_until_its_imu_arrives(router_endpoint: str, tmp_path
     assert d["counts"].get("imu_extrapolated_scans", 0) <= c["frames_imu_hold_timeout"], d
     assert d["mode"] == "lidar_inertial", d
     assert _max_step(odoms) < MAX_STEP_M
+
+
+class _HoldState:
+    """Just what ``SlamNode._hold_for_imu`` reads: IMU arrival state and its condition."""
+
+    def __init__(self, cfg: SlamNodeConfig) -> None:
+        self.cfg = cfg
+        self._last_imu_ns: int | None = 0
+        self._imu_cond = threading.Condition()
+        self.stop_event = threading.Event()
+        self.counts = {"frames_held_for_imu": 0, "frames_imu_hold_timeout": 0}
+
+    imu_covers = SlamNode.imu_covers
+
+    def arrive(self, stamp_ns: int) -> None:
+        with self._imu_cond:
+            self._last_imu_ns = stamp_ns
+            self._imu_cond.notify_all()
+
+
+def test_a_frame_waits_for_late_imu_that_still_comes_not_for_a_stalled_one() -> None:
+    """Late IMU that keeps coming (a loaded machine) is waited for beyond ``imu_hold_max_s``;
+    a stalled IMU releases the frame after ``imu_hold_max_s``."""
+    cfg = SlamNodeConfig(imu_hold_max_s=0.5, imu_hold_total_s=30.0)
+    st = _HoldState(cfg)
+    end_ns = 400_000_000  # the frame ends 0.4 s after the last sample so far
+
+    def trickle() -> None:  # 5 ms of IMU per 10 ms of wall time or more: 0.8 s at least
+        for k in range(1, 81):
+            time.sleep(0.01)
+            st.arrive(k * 5_000_000)
+
+    feeder = threading.Thread(target=trickle)
+    feeder.start()
+    SlamNode._hold_for_imu(st, 0, np.array([0.0, 0.4]))
+    feeder.join()
+    assert st.counts == {"frames_held_for_imu": 1, "frames_imu_hold_timeout": 0}
+    assert st._last_imu_ns >= end_ns
+    SlamNode._hold_for_imu(st, end_ns, np.array([0.0, 0.1]))  # no sample comes any more
+    assert st.counts == {"frames_held_for_imu": 2, "frames_imu_hold_timeout": 1}

@@ -181,3 +181,29 @@ def test_predicted_threshold_follows_the_prediction_corrections() -> None:
     assert odo.cfg.predicted_min_threshold_m <= thresholds[-1] < 0.6, thresholds
     # the constant-velocity model's threshold was left alone
     assert odo._threshold._compute_threshold() == pytest.approx(odo.cfg.initial_threshold_m)
+
+
+def test_predicted_registration_runs_point_to_point_only_when_planes_jump() -> None:
+    """From an IMU guess only point-to-plane runs; a guess the planes pull far from (over
+    ``predicted_point_to_point_gate_m``) runs KISS-ICP's point-to-point step after all."""
+    traj = sy.unicycle(lambda t: 1.0 + 0 * t, lambda t: 0.3 + 0 * t, 3.0)
+    boxes = sy.campus_boxes(0)
+    odo = LidarOdometry(OdometryConfig(max_num_threads=1))
+    rng = np.random.default_rng(1)
+    for k in range(10):
+        pts, tt = sy.scan_at(traj, boxes, k * 0.1, 8000, frame_index=k)
+        T = traj.pose(k * 0.1 + tt.max())[0]
+        noisy = T.copy()
+        noisy[:3, 3] += rng.normal(0, 0.01, 3)  # a prediction good to ~1 cm
+        rel = np.linalg.inv(traj.pose(k * 0.1)[0]) @ T
+        res = odo.register(pts, tt, 0.1, initial_guess=noisy, scan_motion=rel, predicted=True)
+        assert res.ok and np.linalg.norm(res.pose[:3, 3] - T[:3, 3]) < 0.05  # measured 1.5 cm
+    assert odo.point_to_point_fallbacks == 0
+    pts, tt = sy.scan_at(traj, boxes, 1.0, 8000, frame_index=10)
+    T = traj.pose(1.0 + tt.max())[0]
+    bad = T.copy()
+    bad[:3, 3] += (0.4, -0.3, 0.0)  # a prediction 0.5 m off
+    rel = np.linalg.inv(traj.pose(1.0)[0]) @ T
+    res = odo.register(pts, tt, 0.1, initial_guess=bad, scan_motion=rel, predicted=True)
+    assert odo.point_to_point_fallbacks == 1
+    assert np.linalg.norm(res.pose[:3, 3] - T[:3, 3]) < 0.1
