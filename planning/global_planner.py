@@ -37,6 +37,7 @@ from skimage.graph import MCP_Geometric
 from stack.config import Section
 
 __all__ = [
+    "Approach",
     "GlobalPlanner",
     "PlanResult",
     "PlannerConfig",
@@ -44,7 +45,9 @@ __all__ = [
     "Replanner",
     "cell_centre",
     "cell_of",
+    "escape_cell",
     "fill_blind_zone",
+    "mark_unknown_steps",
 ]
 
 log = logging.getLogger(__name__)
@@ -83,6 +86,21 @@ class PlanResult:
 
 
 @dataclass
+class Approach:
+    """Where to head for a goal on the current layers (``GlobalPlanner.approach``).
+
+    ``direct``: the goal itself is passable and reachable, plan to it. Otherwise
+    ``target_xy`` is the reachable point nearest the goal, or None when no reachable point is
+    nearer the goal than where the robot already is (the robot should hold, not wander);
+    ``reason`` says why the goal itself cannot be planned to.
+    """
+
+    direct: bool
+    target_xy: np.ndarray | None
+    reason: str = ""
+
+
+@dataclass
 class ReplanDecision:
     """Whether to plan again, and why (``goal``, ``blocked``, ``map_changed``, ``off_path``)."""
 
@@ -100,6 +118,82 @@ def cell_centre(ixy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -
     return (np.asarray(ixy, dtype=np.float64) + 0.5) * resolution_m + origin_xy_m
 
 
+#: A start escape avoids passable specks smaller than this (cells): a robot standing inside
+#: the margin beside a noisy patch would otherwise escape into a two-cell island and find
+#: every goal "not reachable".
+MIN_ESCAPE_COMPONENT_CELLS = 6
+
+
+def escape_cell(free: np.ndarray, s: np.ndarray, radius_cells: int) -> np.ndarray | None:
+    """The passable cell (ix, iy) nearest ``s`` within ``radius_cells``, or None.
+
+    Cells of passable components of at least ``MIN_ESCAPE_COMPONENT_CELLS`` cells (counted
+    inside the search window) win over specks; a speck is taken only when nothing else is
+    near. The global planner's start escape and ``planning.goals.standoff_pose`` both use
+    it, so a pose the goal logic calls reachable is one the planner reaches.
+    """
+    ny, nx = free.shape
+    r = int(radius_cells)
+    x0, x1 = max(0, s[0] - r), min(nx, s[0] + r + 1)
+    y0, y1 = max(0, s[1] - r), min(ny, s[1] + r + 1)
+    win = free[y0:y1, x0:x1]
+    if not win.any():
+        return None
+    lab, n = ndimage.label(win, structure=np.ones((3, 3), dtype=bool))
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    iy, ix = np.nonzero(win)
+    d2 = (ix + x0 - s[0]) ** 2 + (iy + y0 - s[1]) ** 2
+    ok = d2 <= r * r
+    if not ok.any():
+        return None
+    big = ok & (sizes[lab[iy, ix]] >= MIN_ESCAPE_COMPONENT_CELLS)
+    pick = big if big.any() else ok
+    k = int(np.flatnonzero(pick)[np.argmin(d2[pick])])
+    return np.array([ix[k] + x0, iy[k] + y0])
+
+
+def mark_unknown_steps(
+    cost: np.ndarray,
+    elevation_m: np.ndarray,
+    resolution_m: float,
+    min_step_m: float = 0.07,
+    radius_m: float = 0.3,
+    lethal_cost: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unknown cells between observed ground at different heights become untraversable.
+
+    A curb seen from the sidewalk hides the foot of its face (a LiDAR shadow): the map shows a
+    strip of unknown cells between the sidewalk and the road, and a planner that plans through
+    unknown cells would drive off the curb there. An unknown cell whose neighbourhood
+    (``radius_m``) holds known traversable cells whose elevations differ by at least
+    ``min_step_m`` lies across such a step and is marked lethal; unknown cells on level ground
+    (beyond the map, or unseen patches of one surface) stay unknown.
+
+    Returns the new cost layer and the mask of cells marked.
+    """
+    cost = np.asarray(cost)
+    unknown = ~np.isfinite(cost)
+    if not unknown.any():
+        return cost, np.zeros(cost.shape, dtype=bool)
+    elev = np.asarray(elevation_m, dtype=np.float64)
+    ground = np.isfinite(cost) & (cost < lethal_cost) & np.isfinite(elev)
+    r = max(1, round(radius_m / resolution_m))
+    size = 2 * r + 1
+    hi = ndimage.maximum_filter(
+        np.where(ground, elev, -np.inf), size=size, mode="constant", cval=-np.inf
+    )
+    lo = ndimage.minimum_filter(
+        np.where(ground, elev, np.inf), size=size, mode="constant", cval=np.inf
+    )
+    with np.errstate(invalid="ignore"):
+        mark = unknown & np.isfinite(hi) & np.isfinite(lo) & (hi - lo >= min_step_m)
+    if not mark.any():
+        return cost, mark
+    out = cost.copy()
+    out[mark] = lethal_cost
+    return out, mark
+
+
 def fill_blind_zone(
     cost: np.ndarray,
     resolution_m: float,
@@ -111,19 +205,26 @@ def fill_blind_zone(
     min_structure_m: float = 1.0,
     max_thickness_m: float = 0.45,
     keep_free_m: float = 0.4,
+    curb_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unobserved cells near the robot become ground, with observed curb lines continued.
 
     The LiDAR cannot see the ground within a few metres of the robot, so the unobserved
     cells there are taken as the ground the robot stands on (traversable at ``fill_cost``).
     But a robot that starts beside a curb never observes the stretch of curb next to it:
-    plain ground there lets a path run straight over the curb. So every thin, straight
+    plain ground there lets a path run straight over the curb. So a thin, straight
     untraversable structure seen around the blind disc (a curb strip or a wall: a connected
     lethal region at least ``min_structure_m`` long and at most ``max_thickness_m`` thick by
-    its principal axes) whose line crosses the disc is continued through it, one cell wide on
-    each side of the line. Regions (a lawn, a building) and isolated specks (LiDAR noise,
-    pedestrians' traces) are not extended. Cells within ``keep_free_m`` of the robot stay
-    traversable: the robot stands on them.
+    its principal axes) is continued through the disc where it is seen on both sides of the
+    robot along its line (one structure, or two collinear ones the disc cut apart), between
+    the ends seen, about a cell either side of the line. A structure that ends beside the
+    robot (the walls of a passage that opens onto the sidewalk) is not continued: extended,
+    it would wall the robot in. A curb (a structure whose cells are mostly in ``curb_mask``,
+    the mapper's curb layer) is the exception: sidewalks run on along their curbs, and a curb
+    seen only ahead of a robot that starts beside it is continued through the whole disc.
+    Regions (a lawn, a building) and isolated specks (LiDAR noise, pedestrians' traces) are
+    not extended. Cells within ``keep_free_m`` of the robot stay traversable: the robot
+    stands on them.
 
     Returns the new cost layer and the mask of cells that were filled.
     """
@@ -147,7 +248,10 @@ def fill_blind_zone(
     if not lethal.any():
         return out, fill
     labels, _ = ndimage.label(lethal, structure=np.ones((3, 3), dtype=bool))
-    wall = np.zeros_like(fill)
+    # the thin straight structures: (centre, direction u, normal, thickness, along-line extent
+    # [s0, s1] measured from the robot's projection onto the line)
+    lines: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, float, float]] = []
+    curbs: list[bool] = []
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
         if sl is None:
             continue
@@ -157,18 +261,53 @@ def fill_blind_zone(
         pts = np.stack([cx[ix + sl[1].start], cy[iy + sl[0].start]], axis=1)
         mean = pts.mean(axis=0)
         _, evecs = np.linalg.eigh(np.cov((pts - mean).T) + 1e-12 * np.eye(2))
-        u = evecs[:, 1]  # principal direction
+        u, nrm = evecs[:, 1], evecs[:, 0]  # principal direction and its normal
         along = (pts - mean) @ u
-        across = (pts - mean) @ evecs[:, 0]
+        across = (pts - mean) @ nrm
         length = float(along.max() - along.min()) + resolution_m
         thick = float(across.max() - across.min()) + resolution_m
-        if length < min_structure_m or thick > max_thickness_m:
+        is_curb = False
+        if curb_mask is not None:
+            is_curb = float(np.mean(curb_mask[iy + sl[0].start, ix + sl[1].start])) >= 0.5
+        # a curb seen in patches merges with the flagged cells beside it into a wider band:
+        # still a curb while it is at least twice as long (within reach) as it is wide
+        wide_curb = is_curb and thick <= 2.0 * max_thickness_m and length >= 2.0 * thick
+        if length < min_structure_m or (thick > max_thickness_m and not wide_curb):
             continue
-        # the structure's line through the blind disc, one cell either side of it
-        d_line = np.abs(
-            (cx[None, :] - mean[0]) * evecs[0, 0] + (cy[:, None] - mean[1]) * evecs[1, 0]
-        )
-        wall |= fill & (d_line <= max(0.5 * thick, resolution_m))
+        base = float((rxy - mean) @ u)
+        lines.append((mean, u, nrm, thick, float(along.min()) - base, float(along.max()) - base))
+        curbs.append(is_curb)
+    # A structure is continued only across the gap the blind disc cut into it: where it is
+    # seen on both sides of the robot along its line (itself, or a collinear structure on the
+    # other side), and only between the ends seen. A wall that ends beside the robot (a
+    # corridor's mouth onto a sidewalk) is not extended across the sidewalk.
+    wall = np.zeros_like(fill)
+    cos_max = math.cos(math.radians(15.0))
+    for a, (mean, u, nrm, thick, s0, s1) in enumerate(lines):
+        half = max(0.5 * thick, resolution_m)
+        gaps = []
+        if curbs[a] or (s0 < -keep_free_m and s1 > keep_free_m):
+            # a curb, or one structure seen on both sides: the whole disc's part of its line
+            gaps.append((-math.inf, math.inf))
+        for b, (mean_b, u_b, _, thick_b, s0_b, s1_b) in enumerate(lines):
+            if b == a or abs(float(u @ u_b)) < cos_max:
+                continue
+            if abs(float((mean_b - mean) @ nrm)) > half + max(0.5 * thick_b, resolution_m):
+                continue  # parallel but not on this line
+            # its extent along this line (collinear: the same measure, or its reverse)
+            b0, b1 = (s0_b, s1_b) if float(u @ u_b) > 0 else (-s1_b, -s0_b)
+            if s1 < 0.0 < b0:
+                gaps.append((s1, b0))
+            elif b1 < 0.0 < s0:
+                gaps.append((b1, s0))
+        if not gaps:
+            continue
+        base = float((rxy - mean) @ u)
+        s_cell = (cx[None, :] - mean[0]) * u[0] + (cy[:, None] - mean[1]) * u[1] - base
+        d_line = np.abs((cx[None, :] - mean[0]) * nrm[0] + (cy[:, None] - mean[1]) * nrm[1])
+        on_line = fill & (d_line <= half)
+        for g0, g1 in gaps:
+            wall |= on_line & (s_cell >= g0 - resolution_m) & (s_cell <= g1 + resolution_m)
     wall &= r2 > keep_free_m**2
     out[wall] = 1.0
     return out, fill
@@ -289,21 +428,62 @@ class GlobalPlanner:
         k = int(np.argmin(np.linalg.norm(centres - np.asarray(goal_xy, dtype=np.float64), axis=1)))
         return centres[k]
 
-    def _escape(self, free: np.ndarray, s: np.ndarray, res: float) -> np.ndarray | None:
-        """The nearest passable cell to ``s`` within ``max_start_escape_m``."""
-        r = math.ceil(self.cfg.max_start_escape_m / res)
+    def approach(
+        self,
+        cost: np.ndarray,
+        signed_distance_m: np.ndarray,
+        resolution_m: float,
+        origin_xy_m: np.ndarray,
+        start_xy: np.ndarray,
+        goal_xy: np.ndarray,
+        min_progress_m: float = 0.5,
+    ) -> Approach:
+        """Whether to plan to ``goal_xy``, to the reachable point nearest it, or to hold.
+
+        A goal the map shows blocked (inside the curb margin, on an untraversable cell) or cut
+        off from the robot's passable component is approached through the nearest cell of
+        that component; when that cell is within ``min_progress_m`` of the robot, nothing
+        on this map brings it nearer: ``target_xy`` is None and the caller holds (a robot
+        that plans to an unreachable goal only fails; one that holds lets the map, or the
+        pedestrians in front of the goal, change).
+        """
+        origin = np.asarray(origin_xy_m, dtype=np.float64)
+        goal = np.asarray(goal_xy, dtype=np.float64)[:2]
+        start = np.asarray(start_xy, dtype=np.float64)[:2]
+        free = self.passable(np.asarray(cost, dtype=np.float64), signed_distance_m)
         ny, nx = free.shape
-        x0, x1 = max(0, s[0] - r), min(nx, s[0] + r + 1)
-        y0, y1 = max(0, s[1] - r), min(ny, s[1] + r + 1)
-        win = free[y0:y1, x0:x1]
-        iy, ix = np.nonzero(win)
-        if len(ix) == 0:
-            return None
-        d2 = (ix + x0 - s[0]) ** 2 + (iy + y0 - s[1]) ** 2
-        k = int(np.argmin(d2))
-        if d2[k] > r * r:
-            return None
-        return np.array([ix[k] + x0, iy[k] + y0])
+        s = cell_of(start, resolution_m, origin)
+        g = cell_of(goal, resolution_m, origin)
+        if not (0 <= s[0] < nx and 0 <= s[1] < ny):
+            return Approach(False, None, "start outside the map")
+        if not free[s[1], s[0]]:
+            esc = self._escape(free, s, resolution_m)
+            if esc is None:
+                return Approach(False, None, "start blocked, no free cell near")
+            s = esc
+        labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+        comp = labels == labels[s[1], s[0]]
+        g_in = 0 <= g[0] < nx and 0 <= g[1] < ny
+        if g_in and comp[g[1], g[0]]:
+            return Approach(True, goal.copy(), "")
+        if not g_in:
+            reason = "goal outside the map"
+        elif free[g[1], g[0]]:
+            reason = "goal not reachable from start"
+        else:
+            reason = "goal inside the curb margin or blocked"
+        iy, ix = np.nonzero(comp)
+        centres = cell_centre(np.stack([ix, iy], axis=1), resolution_m, origin)
+        d_goal = np.linalg.norm(centres - goal, axis=1)
+        k = int(np.argmin(d_goal))
+        here = float(np.linalg.norm(start - goal))
+        if float(np.linalg.norm(centres[k] - start)) < min_progress_m or d_goal[k] >= here:
+            return Approach(False, None, reason)
+        return Approach(False, centres[k], reason)
+
+    def _escape(self, free: np.ndarray, s: np.ndarray, res: float) -> np.ndarray | None:
+        """The nearest passable cell to ``s`` within ``max_start_escape_m`` (``escape_cell``)."""
+        return escape_cell(free, s, math.ceil(self.cfg.max_start_escape_m / res))
 
     def _dijkstra(
         self, free: np.ndarray, mult: np.ndarray, s: np.ndarray, g: np.ndarray

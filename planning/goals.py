@@ -18,6 +18,18 @@ Known kinds: an object labelled with one of the perception's kinds (``GoalConfig
 matches only if no other kind fits the phrase clearly better, so "parking barrier" never
 resolves to a safety barrier although MiniLM puts the two at 0.63.
 
+Colours: an object's colour is the colour word of its label ("red door": the perception named
+it), which rules out every other colour; for a label without one it is guessed from the region
+embedding, which only lowers a mismatch's score (``region_colour_penalty``): that guess is
+unreliable for kinds the perception has no colour words for.
+
+Ordinals ("the second door", "the nearest bench", "the last sign") count the confirmed objects
+of the kind (and colour, and relation) that the object map holds, by distance from where the
+robot is when the command is given, nearest first; instances within ``ordinal_separation_m``
+of a nearer counted one are the same object seen twice and count once. "The second door"
+said in front of a door is thus the next door beyond it. A map with fewer such objects than
+the ordinal asks for refuses the goal ("only 1 door known") instead of picking another.
+
 ``standoff_pose`` turns the chosen object into a reachable pose in front of it (the side facing
 the robot), between ``standoff_m`` and ``max_standoff_m`` from its footprint box, on traversable
 ground, at least the curb margin from any untraversable cell, and in the same free component as
@@ -42,6 +54,7 @@ from pydantic import Field
 from scipy import ndimage
 
 from perception.vocabulary import OBJECT_KINDS
+from planning.global_planner import escape_cell
 from stack.config import Section
 
 __all__ = [
@@ -82,7 +95,16 @@ class GoalConfig(Section):
     region_threshold: float = Field(0.6, ge=-1, le=1)
     ambiguity_margin: float = Field(0.05, ge=0)
     unknown_colour_penalty: float = Field(0.05, ge=0)
+    #: A colour read from an object's label ("red door": the perception named it) rules out
+    #: other colours; one only guessed from the region embedding (labels without a colour
+    #: word) is weak evidence and lowers the match by this much instead: the embedding of a
+    #: grey lamp post in the campus scores "grey lamp post" lowest of all colours (0.075, with
+    #: "brown lamp post" 0.134), so ruling it out refused "go back to the grey lamp post".
+    region_colour_penalty: float = Field(0.1, ge=0)
     colour_margin: float = Field(0.02, ge=0)
+    #: Ordinals count objects of the kind nearest first; instances nearer each other than this
+    #: count as one object (a door fused twice is not "the first and the second door").
+    ordinal_separation_m: float = Field(1.5, ge=0)
     near_distance_m: float = Field(3.0, gt=0)
     default_wait_s: float = Field(10.0, gt=0)
     max_wait_s: float = Field(3600.0, gt=0)
@@ -93,6 +115,17 @@ class GoalConfig(Section):
     curb_margin_m: float = Field(0.45, ge=0)
     lethal_cost: float = Field(1.0, gt=0, le=1)
     allow_unknown: bool = False
+    #: Whether a candidate pose counts as reachable through unknown cells (with the curb margin
+    #: where their signed distance is known), as the global planner plans through them; the
+    #: pose cell itself must still be known and traversable unless ``allow_unknown``.
+    connect_through_unknown: bool = True
+    #: Candidates this much beyond the curb margin win over those just at it: a pose on the
+    #: margin's edge turns "blocked" at the next noisy map update and has to move again.
+    pose_clearance_m: float = Field(0.15, ge=0)
+    #: Given the robot's ground height, candidates on ground within this of it win over those
+    #: on another level: a road beside the sidewalk is traversable and roomier, but a pose
+    #: there is reached only over the curb.
+    level_step_m: float = Field(0.07, gt=0)
     #: Below this fraction of known cells in the standoff band an object's surroundings count
     #: as not mapped yet (a goal is then accepted with an unchecked pose and made later).
     min_mapped_fraction: float = Field(0.6, ge=0, le=1)
@@ -106,6 +139,11 @@ class GoalConfig(Section):
     #: matched only when no confirmed object matches, and then refused ("seen only n times")
     #: so that the caller asks again once the object map has seen more; never a guess.
     min_observations: int = Field(3, ge=1)
+    #: Among the confirmed objects that match, one fused from fewer than this fraction of the
+    #: detections of the best-seen one is a flicker and is not counted: in a dense corridor
+    #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
+    #: the real door is seen 40 times; they must neither be "the door" nor "the second door".
+    evidence_ratio: float = Field(0.15, ge=0, le=1)
 
 
 class ObjectLike(Protocol):
@@ -471,6 +509,16 @@ def _label_colour(label: str) -> tuple[str | None, str]:
     return colour, " ".join(rest) or label
 
 
+def _distinct_nearest_first(pos: np.ndarray, dist: np.ndarray, separation_m: float) -> list[int]:
+    """Indices into ``pos`` (K, 2) nearest first (by ``dist``), one per distinct object: a
+    position within ``separation_m`` of a nearer kept one is the same object seen twice."""
+    kept: list[int] = []
+    for j in np.argsort(dist, kind="stable"):
+        if all(float(np.linalg.norm(pos[j] - pos[k])) >= separation_m for k in kept):
+            kept.append(int(j))
+    return kept
+
+
 class GoalResolver:
     """Matches target phrases against an object map with a text encoder."""
 
@@ -586,13 +634,18 @@ class GoalResolver:
                 np.where(ok, score, -np.inf),
             )
         ok &= confirmed
+        ok &= n_obs >= c.evidence_ratio * float(np.max(np.where(ok, n_obs, 0)))
         if phrase.colours:
             want = set(phrase.colours)
             for i in np.nonzero(ok)[0]:
                 if colours[i] is None:
                     eff[i] -= c.unknown_colour_penalty
-                elif colours[i] not in want:
-                    ok[i] = False
+                elif colours[i] in want:
+                    continue
+                elif _label_colour(str(objects[i].label))[0] is not None:
+                    ok[i] = False  # the perception named another colour
+                else:
+                    eff[i] -= c.region_colour_penalty  # only the embedding hints another one
             if not np.any(ok):
                 masked = np.where(score >= c.match_threshold, score, -np.inf)
                 return refuse(f"no {'/'.join(phrase.colours)} {noun} known", masked)
@@ -617,8 +670,8 @@ class GoalResolver:
             rank = None
         dist = np.linalg.norm(pos - robot_xy, axis=1)
         if phrase.ordinal is not None:
-            # qualifiers count over every object of the kind, nearest first
-            order = np.argsort(dist)
+            # qualifiers count the distinct objects of the kind, nearest first
+            order = _distinct_nearest_first(pos, dist, c.ordinal_separation_m)
             k = phrase.ordinal
             if k == -1:
                 return [int(idx[order[-1]])], score, None, 1
@@ -854,17 +907,26 @@ def surroundings_mapped(obj: ObjectLike, grid: Any, cfg: GoalConfig) -> bool:
 
 
 def standoff_pose(
-    obj: ObjectLike, robot_xy: np.ndarray, grid: Any | None, cfg: GoalConfig
+    obj: ObjectLike,
+    robot_xy: np.ndarray,
+    grid: Any | None,
+    cfg: GoalConfig,
+    ground_z_m: float | None = None,
 ) -> np.ndarray | None:
     """A pose (x, y, yaw facing the object) in front of an object, or None if none is reachable.
 
     Candidates are the grid cells whose distance to the object's footprint (its extent as a box
     in the map frame) lies between ``standoff_m`` and ``max_standoff_m``; measuring to the box
     and not to its circumscribed circle lets the robot stop in front of a wide, flat object (a
-    door in a corridor wall) instead of a door's width away from it. Closer bands
-    (``standoff_step_m`` wide) win, then the bearing closest to the robot's side (10-degree
-    bins), then the lowest cost. A candidate must be a known traversable cell with signed
-    distance >= ``curb_margin_m`` that is connected to the robot's cell through such cells.
+    door in a corridor wall) instead of a door's width away from it. A candidate must be a
+    known traversable cell with signed distance >= ``curb_margin_m`` that the global planner
+    can reach from the robot's cell (through such cells, and through unknown ones where
+    ``connect_through_unknown``, as the planner plans through them). Candidates at least
+    ``pose_clearance_m`` beyond the margin win (a pose on the margin's edge is blocked again
+    by the next noisy map update), after those on the robot's level when ``ground_z_m`` (the
+    height of the ground the robot stands on) is given; then closer bands
+    (``standoff_step_m`` wide), then the bearing closest to the robot's side (10-degree
+    bins), then the lowest cost.
     """
     p = np.asarray(obj.position_m, dtype=np.float64)[:2]
     half = _half_extent(obj)
@@ -883,17 +945,20 @@ def standoff_pose(
     known = np.isfinite(cost)
     free = np.where(known, cost < cfg.lethal_cost, cfg.allow_unknown)
     free &= np.where(np.isfinite(sd), sd >= cfg.curb_margin_m, cfg.allow_unknown)
-    labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+    # reachability on the global planner's graph: unknown cells connect where it plans through
+    link = cfg.allow_unknown or cfg.connect_through_unknown
+    graph = np.where(known, cost < cfg.lethal_cost, link)
+    graph &= np.where(np.isfinite(sd), sd >= cfg.curb_margin_m, link)
+    labels, _ = ndimage.label(graph, structure=np.ones((3, 3), dtype=bool))
     rc = np.floor((np.asarray(robot_xy)[:2] - org) / res).astype(int)
     robot_label = 0
     if 0 <= rc[0] < nx and 0 <= rc[1] < ny:
         robot_label = labels[rc[1], rc[0]]
         if robot_label == 0:
-            # the robot may stand inside the margin: take the nearest free component
-            r = math.ceil(1.0 / res)
-            win = labels[max(0, rc[1] - r) : rc[1] + r + 1, max(0, rc[0] - r) : rc[0] + r + 1]
-            vals = win[win > 0]
-            robot_label = int(np.bincount(vals).argmax()) if vals.size else 0
+            # the robot may stand inside the margin: the component of the cell the global
+            # planner's start escape takes it to
+            esc = escape_cell(graph, rc, math.ceil(1.0 / res))
+            robot_label = 0 if esc is None else int(labels[esc[1], esc[0]])
     # the grid cells of the band around the object that can hold a candidate
     ix, iy, q, d, _ = _band_cells(obj, cost.shape, res, org, cfg)
     good = free[iy, ix]
@@ -903,9 +968,17 @@ def standoff_pose(
         return None
     q, d = q[good], d[good]
     c = np.nan_to_num(cost[iy[good], ix[good]], nan=1.0)
+    sd_c = np.nan_to_num(sd[iy[good], ix[good]], nan=0.0)
+    clear = sd_c >= cfg.curb_margin_m + cfg.pose_clearance_m
+    level = np.ones(len(c), dtype=bool)
+    elev = getattr(grid, "elevation_m", None)
+    if ground_z_m is not None and elev is not None and math.isfinite(ground_z_m):
+        z = np.asarray(elev, dtype=np.float64)[iy[good], ix[good]]
+        level = ~np.isfinite(z) | (np.abs(z - ground_z_m) <= cfg.level_step_m)
     bearing = np.arctan2(q[:, 1] - p[1], q[:, 0] - p[0])
     dev = np.abs(np.angle(np.exp(1j * (bearing - base))))
     band = np.floor((d - cfg.standoff_m) / cfg.standoff_step_m)
-    # nearest band first, then bearing (in 10-degree bins), then cost, then exact distance
-    k = int(np.lexsort((d, c, np.round(dev / math.radians(10.0)), band))[0])
+    # on the robot's level first, clear of the margin's edge next, then the nearest band, then
+    # bearing (in 10-degree bins), then cost, then exact distance
+    k = int(np.lexsort((d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~level))[0])
     return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])])

@@ -9,6 +9,15 @@ Hungarian assignment whose cost mixes 3-D distance, embedding cosine similarity 
 agreement. Matched instances average position (weighted), extent and embedding over views;
 an observation count and the last-seen stamp are kept. Instances that end up describing the
 same object (close and similar) are merged.
+
+The map holds places, and places stay put. A pedestrian the perception mislabels ("door",
+"sign": in a dense corridor crowd it does so for several people a frame) is lifted onto its
+own points, or, once the mapper has marked them dynamic, onto the wall behind it, and either
+way its detections move with it. Each instance keeps a least-squares fit of its detections'
+positions over their stamps; one whose fitted speed exceeds ``max_static_speed_mps`` over at
+least ``min_motion_window_s`` is moving: it leaves ``ObjectMap.instances`` (what the mapper
+publishes, what a goal can name) for ``ObjectMap.moving``, where it follows its latest
+detection so that the same walker keeps being absorbed instead of respawning as a new object.
 """
 
 from __future__ import annotations
@@ -41,6 +50,11 @@ class ObjectFusionConfig(Section):
     """Lifting, association and merging thresholds."""
 
     min_points: int = Field(3, ge=1)
+    #: A detection whose supporting points span less than this in height (10-90 percentile) is
+    #: a patch of ground, not an object: on the street a 3.4 m wide, 7 cm high stretch of road
+    #: 27 m away read as "bench" became the only bench of the map. Every object kind stands
+    #: up from the ground (a bench seen only at its seat still spans 0.25 m).
+    min_height_m: float = Field(0.15, ge=0)
     depth_band_m: float = Field(1.0, gt=0)
     min_score: float = Field(0.2, ge=0, le=1)
     gate_distance_m: float = Field(1.5, gt=0)
@@ -50,7 +64,23 @@ class ObjectFusionConfig(Section):
     label_mismatch_cost: float = Field(0.5, ge=0)
     merge_distance_m: float = Field(0.8, gt=0)
     merge_similarity: float = Field(0.8, ge=-1, le=1)
+    #: An instance whose centre lies this close (in xy, with overlapping heights) to a better
+    #: seen instance labelled with one of ``transient_labels`` is that passer-by seen under
+    #: another label, whatever the embeddings: merged into it. A pedestrian standing in front
+    #: of the robot is "person" on most frames and "sign" or "door" on some; without this the
+    #: few "sign" frames made a confirmed sign of it. Two places at one spot (a lamp post whose
+    #: base reads as a bollard) are not merged: both labels stay nameable.
+    same_place_m: float = Field(0.5, ge=0)
+    transient_labels: tuple[str, ...] = ("person",)
     max_extent_m: float = Field(10.0, gt=0)
+    #: Fitted speed of an instance's detections above which it is a moving thing, not a place
+    #: (pedestrians walk at 0.7-1.4 m/s; a static object's lifted position drifts by well
+    #: under 0.1 m/s as the robot sees other sides of it).
+    max_static_speed_mps: float = Field(0.35, gt=0)
+    #: The speed is judged only once an instance's detections span at least this long.
+    min_motion_window_s: float = Field(1.0, gt=0)
+    #: Moving instances not seen for this long are forgotten.
+    moving_forget_s: float = Field(5.0, gt=0)
 
 
 @dataclass
@@ -68,6 +98,22 @@ class ObjectInstance:
     label_scores: dict[str, float] = field(default_factory=dict, repr=False)
     _emb_sum: np.ndarray | None = field(default=None, repr=False)
     _weight: float = field(default=0.0, repr=False)
+    #: sums of the detections' (t, x, y) for the motion fit: n, St, Stt, Sp (2,), Stp (2,)
+    _motion: np.ndarray = field(default_factory=lambda: np.zeros(7), repr=False)
+    first_seen_ns: int = field(default=0, repr=False)
+
+    def speed_mps(self) -> float:
+        """Least-squares speed of the detections' xy over their stamps (0 if too few)."""
+        n, st, stt = self._motion[:3]
+        var_t = stt - st * st / n if n >= 2 else 0.0
+        if var_t <= 1e-12:
+            return 0.0
+        slope = (self._motion[5:7] - st * self._motion[3:5] / n) / var_t
+        return float(np.hypot(slope[0], slope[1]))
+
+    def _observe(self, xy: np.ndarray, stamp_ns: int) -> None:
+        t = (stamp_ns - self.first_seen_ns) * 1e-9
+        self._motion += np.array([1.0, t, t * t, xy[0], xy[1], t * xy[0], t * xy[1]])
 
 
 @dataclass(frozen=True)
@@ -153,11 +199,24 @@ def lift_detections(
             continue
         pos = np.median(pts, axis=0)
         ext = np.percentile(pts, 90, axis=0) - np.percentile(pts, 10, axis=0)
+        if ext[2] < cfg.min_height_m:
+            log.debug("detection %s: flat (%.2f m high), ground", det.label, float(ext[2]))
+            continue
         ext = np.clip(ext, 0.05, cfg.max_extent_m)
         out.append(
             Detection3D(det.label, float(det.score), _unit(det.embedding), pos, ext, len(pts))
         )
     return out
+
+
+def _shift_motion(m: np.ndarray, dt_ns: int) -> np.ndarray:
+    """Motion-fit sums (see ``ObjectInstance._motion``) with their time origin moved back by
+    ``dt_ns`` (t -> t + dt), so that two instances' sums can be added."""
+    d = dt_ns * 1e-9
+    n, st, stt, sx, sy, stx, sty = m
+    return np.array(
+        [n, st + n * d, stt + 2 * d * st + n * d * d, sx, sy, stx + d * sx, sty + d * sy]
+    )
 
 
 class ObjectMap:
@@ -166,6 +225,8 @@ class ObjectMap:
     def __init__(self, cfg: ObjectFusionConfig | None = None) -> None:
         self.cfg = cfg or ObjectFusionConfig()
         self.instances: list[ObjectInstance] = []
+        #: instances whose detections move (see the module docstring): not published
+        self.moving: list[ObjectInstance] = []
         self._next_id = 1
 
     def _cost(self, det: Detection3D, inst: ObjectInstance) -> float:
@@ -181,41 +242,72 @@ class ObjectMap:
         return cost
 
     def update(self, detections: list[Detection3D], stamp_ns: int) -> list[ObjectInstance]:
-        """Associate, fuse, spawn and merge; returns the current instances."""
-        nd, ni = len(detections), len(self.instances)
+        """Associate, fuse, spawn, set moving instances apart and merge; returns the current
+        (static) instances."""
+        pool = self.instances + self.moving
+        nd, ni = len(detections), len(pool)
         matched: set[int] = set()
         if nd and ni:
-            cost = np.array([[self._cost(d, o) for o in self.instances] for d in detections])
+            cost = np.array([[self._cost(d, o) for o in pool] for d in detections])
             big = np.where(np.isfinite(cost), cost, 1e6)
             rows, cols = linear_sum_assignment(big)
+            n_static = len(self.instances)
             for i, j in zip(rows, cols, strict=True):
                 if big[i, j] >= 1e6:
                     continue
-                self._fuse(self.instances[j], detections[i], stamp_ns)
+                self._fuse(pool[j], detections[i], stamp_ns)
+                if j >= n_static:  # a moving thing is where it was last seen
+                    pool[j].position_m = detections[i].position_m.astype(np.float64).copy()
                 matched.add(i)
         for i, d in enumerate(detections):
             if i not in matched:
                 self._spawn(d, stamp_ns)
+        self._set_moving_apart(stamp_ns)
         self.merge_duplicates()
         return self.instances
 
+    def _is_moving(self, o: ObjectInstance) -> bool:
+        c = self.cfg
+        window_s = (o.last_seen_ns - o.first_seen_ns) * 1e-9
+        return window_s >= c.min_motion_window_s and o.speed_mps() > c.max_static_speed_mps
+
+    def _set_moving_apart(self, stamp_ns: int) -> None:
+        """Move instances whose detections move to ``moving``, and back those whose fitted
+        speed fell under half the limit (a static object whose lifted position once jumped, as
+        when a passer-by hid part of it); forget moving ones not seen for a while."""
+        still, moving = [], []
+        for o in self.instances:
+            if self._is_moving(o):
+                log.debug("object #%d %s moves at %.2f m/s", o.id, o.label, o.speed_mps())
+                moving.append(o)
+            else:
+                still.append(o)
+        horizon = int(self.cfg.moving_forget_s * 1e9)
+        for o in self.moving:
+            if o.speed_mps() < 0.5 * self.cfg.max_static_speed_mps:
+                still.append(o)
+            elif stamp_ns - o.last_seen_ns <= horizon:
+                moving.append(o)
+        self.instances, self.moving = still, moving
+
     def _spawn(self, d: Detection3D, stamp_ns: int) -> None:
         w = d.score * np.sqrt(d.n_points)
-        self.instances.append(
-            ObjectInstance(
-                id=self._next_id,
-                label=d.label,
-                score=d.score,
-                position_m=d.position_m.astype(np.float64).copy(),
-                extent_m=d.extent_m.astype(np.float64).copy(),
-                embedding=d.embedding.copy(),
-                n_observations=1,
-                last_seen_ns=stamp_ns,
-                label_scores={d.label: d.score},
-                _emb_sum=d.embedding.astype(np.float64) * d.score,
-                _weight=float(w),
-            )
+        inst = ObjectInstance(
+            id=self._next_id,
+            label=d.label,
+            score=d.score,
+            position_m=d.position_m.astype(np.float64).copy(),
+            extent_m=d.extent_m.astype(np.float64).copy(),
+            embedding=d.embedding.copy(),
+            n_observations=1,
+            last_seen_ns=stamp_ns,
+            label_scores={d.label: d.score},
+            _emb_sum=d.embedding.astype(np.float64) * d.score,
+            _weight=float(w),
+            first_seen_ns=stamp_ns,
         )
+        inst._observe(np.asarray(d.position_m, dtype=np.float64)[:2], stamp_ns)
+        self.instances.append(inst)
         self._next_id += 1
 
     @staticmethod
@@ -230,6 +322,7 @@ class ObjectMap:
         o.score = (o.score * o.n_observations + d.score) / (o.n_observations + 1)
         o.n_observations += 1
         o.last_seen_ns = max(o.last_seen_ns, stamp_ns)
+        o._observe(np.asarray(d.position_m, dtype=np.float64)[:2], stamp_ns)
         o.label_scores[d.label] = o.label_scores.get(d.label, 0.0) + d.score
         o.label = max(o.label_scores.items(), key=lambda kv: kv[1])[0]
 
@@ -249,6 +342,13 @@ class ObjectMap:
                 c.merge_distance_m, 0.25 * (ext[:, None, :2] + ext[None, :, :2]).max(2)
             )
             cand = (d <= reach) & (s >= c.merge_similarity)
+            d_xy = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=2)
+            lo, hi = pos[:, 2] - 0.5 * ext[:, 2], pos[:, 2] + 0.5 * ext[:, 2]
+            z_overlap = (lo[:, None] <= hi[None, :]) & (lo[None, :] <= hi[:, None])
+            transient = np.array([o.label in c.transient_labels for o in self.instances])
+            n_obs = np.array([o.n_observations for o in self.instances])
+            absorbs = transient[:, None] & (n_obs[:, None] >= n_obs[None, :])
+            cand |= (d_xy <= c.same_place_m) & z_overlap & (absorbs | absorbs.T)
             np.fill_diagonal(cand, False)
             if not cand.any():
                 break
@@ -267,6 +367,11 @@ class ObjectMap:
             a.score = (a.score * a.n_observations + b.score * b.n_observations) / n
             a.n_observations = n
             a.last_seen_ns = max(a.last_seen_ns, b.last_seen_ns)
+            t0 = min(a.first_seen_ns, b.first_seen_ns)
+            a._motion = _shift_motion(a._motion, a.first_seen_ns - t0) + _shift_motion(
+                b._motion, b.first_seen_ns - t0
+            )
+            a.first_seen_ns = t0
             for k, v in b.label_scores.items():
                 a.label_scores[k] = a.label_scores.get(k, 0.0) + v
             a.label = max(a.label_scores.items(), key=lambda kv: kv[1])[0]

@@ -26,7 +26,13 @@ import numpy as np
 from pydantic import Field
 
 from planning.encoder_loader import BackgroundEncoder, EncoderNotReadyError
-from planning.global_planner import GlobalPlanner, PlannerConfig, Replanner, fill_blind_zone
+from planning.global_planner import (
+    GlobalPlanner,
+    PlannerConfig,
+    Replanner,
+    fill_blind_zone,
+    mark_unknown_steps,
+)
 from planning.goal_state import SavedGoal, load_goal, save_goal
 from planning.goals import (
     GoalAccepted,
@@ -61,12 +67,20 @@ class PlannerNodeConfig(Section):
     rate_hz: float = Field(20.0, gt=0)
     goal_tolerance_m: float = Field(0.35, gt=0)
     no_path_timeout_s: float = Field(10.0, gt=0)
+    # A goal whose standoff band the map shows blocked or cut off (a pedestrian standing in
+    # front of the door, a noisy patch of map) is approached as far as the map allows; there
+    # the robot holds while the pose is chosen again at each refresh, and the goal fails only
+    # after this long with no reachable pose (a standing crowd can take a minute to clear).
+    blocked_goal_timeout_s: float = Field(30.0, gt=0)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
     blind_zone_m: float = Field(3.5, ge=0)
     blind_zone_cost: float = Field(0.3, ge=0, lt=1)
+    # Unknown cells between observed ground this much apart in height (a curb's LiDAR shadow
+    # between sidewalk and road) are untraversable for planning; 0 disables it.
+    unknown_step_m: float = Field(0.07, ge=0)
     # how often the goal pose is checked against the refined object and the current map
     goal_refresh_s: float = Field(1.0, gt=0)
     # a restarted planner resumes the active goal it saved (at the status rate) in its run
@@ -97,6 +111,10 @@ class ActiveGoal:
     last_refresh_ns: int = 0
     pose_checked: bool = True  # False: made before the ground in front of the object was mapped
     waypoint: np.ndarray | None = None  # where to head while the pose is beyond the map
+    holding: bool = False  # no reachable point is nearer the pose than the robot: hold
+    hold_since_ns: int = 0  # when the robot began to hold (0: not holding)
+    blocked_reason: str = ""  # why the pose itself cannot be planned to (empty: it can)
+    last_approach_ns: int = 0  # when the approach (goal, nearest point or hold) was chosen
     phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
     origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
 
@@ -106,19 +124,35 @@ def _yaw(q: np.ndarray) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def assume_blind_zone(grid: Any, xy: np.ndarray, radius_m: float, cost: float) -> Any:
+def assume_blind_zone(
+    grid: Any, xy: np.ndarray, radius_m: float, cost: float, unknown_step_m: float = 0.0
+) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
     Ground becomes traversable at ``cost``; a blind cell next to an observed curb or wall
-    continues it (``planning.global_planner.fill_blind_zone``), and the signed distance is
-    made again so that the global planner and the MPC keep the margin from it too.
+    continues it (``planning.global_planner.fill_blind_zone``, curbs from the grid's curb
+    layer), and the signed distance is made again so that the global planner and the MPC
+    keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
+    untraversable where they lie between observed ground at heights that differ by that much
+    (``mark_unknown_steps``: a curb's LiDAR shadow), anywhere on the grid.
     """
+    base = np.asarray(grid.cost)
+    steps = np.zeros(base.shape, dtype=bool)
+    if unknown_step_m > 0:
+        base, steps = mark_unknown_steps(base, grid.elevation_m, grid.resolution_m, unknown_step_m)
+    curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
     new_cost, fill = fill_blind_zone(
-        grid.cost, grid.resolution_m, grid.origin_xy_m, np.asarray(xy)[:2], radius_m, cost
+        base,
+        grid.resolution_m,
+        grid.origin_xy_m,
+        np.asarray(xy)[:2],
+        radius_m,
+        cost,
+        curb_mask=curb | steps,
     )
-    if not fill.any():
+    if not fill.any() and not steps.any():
         return grid
-    if np.any(fill & (new_cost >= 1.0)):
+    if steps.any() or np.any(fill & (new_cost >= 1.0)):
         untrav = np.isfinite(new_cost) & (new_cost >= 1.0)
         sd = signed_distance(
             untrav, grid.resolution_m, BLIND_ZONE_SD_CLIP_M, BLIND_ZONE_SD_INSIDE_CLIP_M
@@ -182,6 +216,7 @@ class PlannerNode(Node):
         self._control_timer = self.every(cfg.rate_hz, self.control, name="control")
         self.every(cfg.status_rate_hz, self.publish_status, name="status")
         self.pose: np.ndarray | None = None
+        self.ground_z_m: float | None = None  # base_link height: the ground it stands on
         self.velocity = np.zeros(2)
         self.state_path = state_path
         self._resume()
@@ -193,6 +228,7 @@ class PlannerNode(Node):
         if not np.all(np.isfinite(pose)):
             raise ValueError("non-finite pose")
         self.pose = pose
+        self.ground_z_m = float(od.position[2]) if math.isfinite(od.position[2]) else None
         self.odom_stamp_ns = int(od.stamp_ns)
         self.odom_gate.note(self.odom_stamp_ns)
         self.velocity = np.array([od.linear[0], od.angular[2]])
@@ -203,7 +239,11 @@ class PlannerNode(Node):
         grid = grid_from_msg(m)
         if self.pose is not None and self.cfg.blind_zone_m > 0:
             grid = assume_blind_zone(
-                grid, self.pose[:2], self.cfg.blind_zone_m, self.cfg.blind_zone_cost
+                grid,
+                self.pose[:2],
+                self.cfg.blind_zone_m,
+                self.cfg.blind_zone_cost,
+                self.cfg.unknown_step_m,
             )
         self.grid = grid
 
@@ -436,15 +476,30 @@ class PlannerNode(Node):
                 self._end_goal(GoalStatus.FAILED, "timed out")
                 return
             self._refresh_goal_pose(goal, grid, pose, now)
-            plan, decision = self.replanner.update(
-                grid.cost,
-                grid.signed_distance_m,
-                grid.resolution_m,
-                grid.origin_xy_m,
-                pose[:2],
-                self._nav_target(goal, grid, pose, now),
-            )
-            if plan.ok:
+            target = self._nav_target(goal, grid, pose, now)
+            if target is None:  # nothing on this map is nearer the pose: hold, let it change
+                goal.last_path_ns = now
+                self.status["plan"] = f"holding: {goal.blocked_reason}"
+                if (now - goal.hold_since_ns) / 1e9 > self.cfg.blocked_goal_timeout_s:
+                    self._publish_command(0.0, 0.0)
+                    self._end_goal(
+                        GoalStatus.FAILED,
+                        f"no reachable pose in front of the {goal.label}: {goal.blocked_reason}",
+                    )
+                    return
+                plan = None
+            else:
+                plan, decision = self.replanner.update(
+                    grid.cost,
+                    grid.signed_distance_m,
+                    grid.resolution_m,
+                    grid.origin_xy_m,
+                    pose[:2],
+                    target,
+                )
+            if plan is None:
+                self.replanner.reset()
+            elif plan.ok:
                 goal.last_path_ns = now
                 if decision.replan:
                     yaw = np.zeros(len(plan.path_xy))
@@ -469,6 +524,8 @@ class PlannerNode(Node):
                 self.local_pub.publish(msgs.to_path(now, "map", st[:, :3]))
             else:
                 self.status["plan"] = plan.reason
+                if plan.reason == "goal not reachable from start":
+                    goal.blocked_reason = plan.reason  # approach it next tick (_nav_target)
                 if goal.last_path_ns == 0:
                     goal.last_path_ns = now
                 if (now - goal.last_path_ns) / 1e9 > self.cfg.no_path_timeout_s:
@@ -505,25 +562,29 @@ class PlannerNode(Node):
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
 
-    def _nav_target(self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int) -> np.ndarray:
-        """Where the global planner plans to: the goal, or the reachable point nearest to it.
+    def _nav_target(
+        self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int
+    ) -> np.ndarray | None:
+        """Where the global planner plans to: the goal, the reachable point nearest it, or None.
 
-        A goal beyond the local map (a provisional pose, or a far one) or one the map now shows
-        blocked is approached through the point of the robot's free component nearest to it,
-        chosen again at each goal refresh or when the robot comes within 1.5 m of it.
+        A goal beyond the local map (a provisional pose, or a far one), one the map now shows
+        blocked, or one cut off from the robot's passable component is approached through the
+        point of that component nearest to it (``GlobalPlanner.approach``), chosen again at
+        each goal refresh or when the robot comes within 1.5 m of it. None when no point is
+        nearer the goal than the robot already is: the robot holds there (the caller times
+        the hold) while ``_refresh_goal_pose`` looks for another pose in the band.
         """
         gp = self.replanner.planner
-        cell = np.floor((goal.pose[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
-        ny, nx = grid.cost.shape
-        inside = 0 <= cell[0] < nx and 0 <= cell[1] < ny
-        if inside and bool(
-            gp.passable(grid.cost[cell[1], cell[0]], grid.signed_distance_m[cell[1], cell[0]])
-        ):
-            goal.waypoint = None
+        refresh = goal.last_refresh_ns == now or (
+            (now - goal.last_approach_ns) / 1e9 >= self.cfg.goal_refresh_s
+        )
+        if not refresh and not goal.blocked_reason and self._passable_at(grid, goal.pose[:2]):
             return goal.pose[:2]
         wp = goal.waypoint
-        if wp is None or goal.last_refresh_ns == now or np.hypot(*(wp - pose[:2])) < 1.5:
-            wp = gp.reachable_toward(
+        near = wp is not None and float(np.hypot(*(wp - pose[:2]))) < 1.5
+        if refresh or near or (wp is None and not goal.holding):
+            goal.last_approach_ns = now
+            ap = gp.approach(
                 grid.cost,
                 grid.signed_distance_m,
                 grid.resolution_m,
@@ -531,10 +592,51 @@ class PlannerNode(Node):
                 pose[:2],
                 goal.pose[:2],
             )
-            if wp is not None and float(np.hypot(*(wp - pose[:2]))) < 0.5:
-                wp = None  # nowhere closer to go on this map: plan to the goal and let it fail
-            goal.waypoint = wp
-        return goal.pose[:2] if wp is None else wp
+            if ap.direct:
+                goal.waypoint, goal.holding, goal.hold_since_ns = None, False, 0
+                goal.blocked_reason = ""
+                return goal.pose[:2]
+            goal.blocked_reason = ap.reason
+            if goal.holding:
+                # a hold ends only when the pose itself (or a new one) is reachable: a robot
+                # that wanders to each new "nearest point" of a noisy map drives into the
+                # parts of it that are wrong (a blind start area beside a curb)
+                return None
+            goal.waypoint = ap.target_xy
+            if ap.target_xy is None:
+                goal.hold_since_ns = now
+                self.log.info(
+                    "goal %d: holding at %s, nothing nearer the pose %s on this map (%s)",
+                    goal.goal_id,
+                    np.round(pose[:2], 2).tolist(),
+                    np.round(goal.pose[:2], 2).tolist(),
+                    ap.reason,
+                )
+            goal.holding = ap.target_xy is None
+            if not goal.holding:
+                goal.hold_since_ns = 0
+        return None if goal.holding else goal.waypoint
+
+    def _level_of(self, grid: Any, xy: np.ndarray, ground_z_m: float) -> bool:
+        """Whether the ground under ``xy`` is on the robot's level (unknown height: yes)."""
+        cell = np.floor((np.asarray(xy)[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
+        ny, nx = grid.cost.shape
+        if not (0 <= cell[0] < nx and 0 <= cell[1] < ny):
+            return True
+        z = float(grid.elevation_m[cell[1], cell[0]])
+        return not math.isfinite(z) or abs(z - ground_z_m) <= self.cfg.goals.level_step_m
+
+    def _passable_at(self, grid: Any, xy: np.ndarray) -> bool:
+        """Whether the cell under ``xy`` is one the global planner may use (False off the map)."""
+        cell = np.floor((np.asarray(xy)[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
+        ny, nx = grid.cost.shape
+        if not (0 <= cell[0] < nx and 0 <= cell[1] < ny):
+            return False
+        return bool(
+            self.replanner.planner.passable(
+                grid.cost[cell[1], cell[0]], grid.signed_distance_m[cell[1], cell[0]]
+            )
+        )
 
     def _refresh_goal_pose(self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int) -> None:
         """Move the standoff pose when the target's estimate moved, the pose became blocked, or
@@ -554,21 +656,23 @@ class PlannerNode(Node):
             return
         xy = np.asarray(obj.position_m, float)[:2]
         moved = goal.object_xy is None or float(np.hypot(*(xy - goal.object_xy))) > 0.3
-        cell = np.floor((goal.pose[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
-        ny, nx = grid.cost.shape
-        blocked = not (0 <= cell[0] < nx and 0 <= cell[1] < ny) or not bool(
-            self.replanner.planner.passable(
-                grid.cost[cell[1], cell[0]], grid.signed_distance_m[cell[1], cell[0]]
-            )
+        # blocked: on a cell the planner may not use, or cut off from the robot (last approach)
+        blocked = not self._passable_at(grid, goal.pose[:2]) or goal.blocked_reason == (
+            "goal not reachable from start"
         )
-        new = standoff_pose(obj, pose[:2], grid, self.cfg.goals)
+        gz = getattr(self, "ground_z_m", None)
+        new = standoff_pose(obj, pose[:2], grid, self.cfg.goals, ground_z_m=gz)
+        # a pose on another level than the robot (the road below the curb) is replaced by one
+        # on its own level as soon as there is one
+        level = new is not None and gz is not None and self._level_of(grid, new, gz)
+        off_level = level and not self._level_of(grid, goal.pose, gz)
         closer = (
             new is not None
             and goal.pose_checked
             and standoff_distance(obj, new[:2])
             < standoff_distance(obj, goal.pose[:2]) - self.cfg.goals.closer_pose_m
         )
-        if not (moved or blocked or closer or not goal.pose_checked):
+        if not (moved or blocked or closer or off_level or not goal.pose_checked):
             return
         if new is None:
             if not goal.pose_checked and float(np.hypot(*(xy - goal.object_xy))) > 0.3:
@@ -581,10 +685,19 @@ class PlannerNode(Node):
             self.log.info("goal %d: pose checked on the map", goal.goal_id)
         goal.pose_checked = True
         goal.object_xy = xy.copy()
-        if blocked or closer or float(np.hypot(*(new[:2] - goal.pose[:2]))) > 0.2:
-            why = "blocked" if blocked else "closer" if closer else "target moved"
+        if blocked or closer or off_level or float(np.hypot(*(new[:2] - goal.pose[:2]))) > 0.2:
+            why = (
+                "blocked"
+                if blocked
+                else "closer"
+                if closer
+                else "another level"
+                if off_level
+                else "target moved"
+            )
             self.log.info("goal %d: new pose %s (%s)", goal.goal_id, np.round(new, 2).tolist(), why)
             goal.pose = new
+            goal.waypoint, goal.blocked_reason = None, ""
 
     def _rematch_goal(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> None:
         """Switch the goal to a better object when the object map has changed its mind.

@@ -295,6 +295,12 @@ class SafetyMonitor:
         cmd = np.array([float(raw[0]), float(raw[1])])
         state = SafetyState.OK
         replan = False
+        # held back by this layer (something ahead within the stop margin) is not stuck: a
+        # robot waiting behind a pedestrian must not back up and give the goal up
+        held = False
+        if len(both):
+            near = (both > 0.0) & (both <= c.stop_margin_m)
+            held = bool(np.any(near & (pts[:, 0] >= c.footprint_offset_x_m)))
         # recovery in progress: back up while the space behind is clear
         if self._backup_until_ns is not None:
             if inp.stamp_ns < self._backup_until_ns:
@@ -306,7 +312,7 @@ class SafetyMonitor:
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
-        elif self._stuck(inp, float(cmd[0])):
+        elif self._stuck(inp, 0.0 if (held and cmd[0] > 0) else float(cmd[0])):
             self._history.clear()
             if self.recoveries >= c.max_recoveries:
                 out = self._emit_stop(["stuck: recoveries exhausted"], min_obs, min_ped)

@@ -33,20 +33,26 @@ log = logging.getLogger("curbside.demo")
 DEMO_SCENARIO = "demo_red_door"
 
 
-def _gt_targets(scenario: str, texts: list[str]) -> list[GroundTruthTarget | None]:
-    """Ground-truth targets of the scenario's goals (None for goals given by hand)."""
+def _gt_targets(scenario: str, texts: list[str] | None) -> list[GroundTruthTarget | None]:
+    """Ground-truth targets of the goals: the scenario's own, in order (``texts`` None), or
+    those of goals given by hand whose text is one of the scenario's (None for the others).
+
+    The scenario's goals are taken by position, not looked up by text, so that a scenario may
+    give the same words twice ("go to the door" at two places) and each keeps its own target.
+    """
     from stack.drivers.sim.simulator import Simulator
 
     sim = Simulator.from_name(scenario)
     try:
-        by_text = {
-            g.text: GroundTruthTarget(
-                (float(g.position_m[0]), float(g.position_m[1])), g.footprint_m
-            )
+        targets = [
+            GroundTruthTarget((float(g.position_m[0]), float(g.position_m[1])), g.footprint_m)
             for g in sim.goals
-        }
+        ]
+        by_text = {g.text: t for g, t in zip(sim.goals, targets, strict=True)}
     finally:
         sim.close()
+    if texts is None:
+        return targets
     return [by_text.get(t) for t in texts]
 
 
@@ -58,7 +64,7 @@ def run_scenario(
 ) -> RunResult:
     sc = load_scenario(scenario)
     texts = goals or [g.text for g in sc.goals]
-    gt = _gt_targets(scenario, texts)
+    gt = _gt_targets(scenario, goals or None)
     stack = load_stack(args.stack)
     if args.port is not None:
         stack = with_router_port(stack, args.port)

@@ -4,9 +4,15 @@ seed: 10
 duration_s: 150
 crowd: {count: 40, area: corridor, speed_mps: [0.7, 1.2]}
 route: {preset: corridor, speed_mps: 0.6}
-# The first door is 2.6 m ahead; the second one 7 m further, through the crowd.
+# The first door (orange, on the left wall) is 2.2 m from the start, already inside the
+# planner's 0.8-2.5 m standoff band: "go to the door" ends at once, with the robot still at
+# the start. "The second door" is the second door by distance from where the robot is when it
+# is said (planning/goals.py): the brown door 9.5 m ahead on the right wall, 7 m beyond the
+# first. It is in view, through the crowd, but the perception reads it as a sign (0.67-0.70);
+# what the object map holds as a second door is a phantom on a corridor wall (passers-by and
+# wall patches read as doors), so this goal fails until the perception sees the brown door.
 goals:
   - text: go to the door
-    target: {instance_id: 3}  # orange door 2.6 m ahead
+    target: {instance_id: 3}  # orange door 2.2 m from the start
   - text: now go to the second door
     target: {instance_id: 5}  # brown door 9.5 m ahead

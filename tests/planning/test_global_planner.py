@@ -188,15 +188,24 @@ def test_reachable_toward_a_goal_beyond_the_map():
     assert sd[i[1], i[0]] >= 0.45 and abs(wp2[0] - 12.0) < 0.2 and wp2[1] < 1.6
 
 
-def test_blind_zone_continues_a_curb_line_but_not_regions_or_specks():
-    # 16 x 12 m grid at 0.1 m; walkway cost 0.1; a 0.2 m curb strip at y = -0.8 (road below);
-    # a lawn (a region, 3 m deep) above y = 3; a noise speck at (2, 1.5); the robot at (0, 0)
-    # has never seen the ground within 3.5 m of it
+def sidewalk_grid() -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A 16 x 12 m grid at 0.1 m around the robot at (0, 0), all walkway (cost 0.1).
+
+    Returns (resolution, origin, cost, cell centres' x, cell centres' y).
+    """
     res = 0.1
     origin = np.array([-8.0, -6.0])
     cost = np.full((120, 160), 0.1)
     cx = origin[0] + (np.arange(160) + 0.5) * res
     cy = origin[1] + (np.arange(120) + 0.5) * res
+    return res, origin, cost, cx, cy
+
+
+def test_blind_zone_continues_a_curb_line_but_not_regions_or_specks():
+    # 16 x 12 m grid at 0.1 m; walkway cost 0.1; a 0.2 m curb strip at y = -0.8 (road below);
+    # a lawn (a region, 3 m deep) above y = 3; a noise speck at (2, 1.5); the robot at (0, 0)
+    # has never seen the ground within 3.5 m of it
+    res, origin, cost, cx, cy = sidewalk_grid()
     curb = (cy >= -0.9) & (cy < -0.7)
     cost[curb, :] = 1.0
     cost[cy >= 3.0, :] = 1.0
@@ -223,3 +232,28 @@ def test_blind_zone_continues_a_curb_line_but_not_regions_or_specks():
     flat = np.where(blind, 0.3, cost)
     sd_flat = signed_distance(flat >= 1.0, res, 5.0, 1.0)
     assert planner.plan(flat, sd_flat, res, origin, np.zeros(2), np.array([2.0, -3.0])).ok
+
+
+def test_blind_zone_does_not_extend_walls_that_end_beside_the_robot():
+    # a sidewalk along x (curb at y = -0.8); a 1.5 m passage opens onto it from the north,
+    # its walls (x = -0.8 and x = +0.8) ending at y = 1.1, right beside the robot at (0, 0)
+    res, origin, cost, cx, cy = sidewalk_grid()
+    curb = (cy >= -0.9) & (cy < -0.7)
+    cost[curb, :] = 1.0
+    north = cy >= 1.1
+    for wx in (-0.8, 0.8):
+        col = np.abs(cx - wx) < 0.1
+        cost[np.ix_(north, col)] = 1.0
+    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
+    cost[blind] = np.nan
+    new, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3)
+    # the curb still runs through the disc; the walls are not continued across the sidewalk
+    ix = np.nonzero(np.abs(cx) < 3.0)[0]
+    assert np.all(new[np.ix_(curb, ix)] >= 1.0)
+    side = blind & (cy[:, None] > -0.5) & (cy[:, None] < 1.0)
+    assert np.all(new[side] < 1.0)
+    # the robot can drive along the sidewalk past the passage
+    planner = GlobalPlanner(PlannerConfig())
+    sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
+    assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([-5.0, 0.0])).ok
+    assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([5.0, 0.0])).ok

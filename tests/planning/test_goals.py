@@ -230,9 +230,17 @@ def test_region_embedding_matches(resolver, encoder):
 
 
 # ----------------------------------------------------------------------------- goal pose
-def make_grid(untrav: np.ndarray, res: float = 0.1, origin=(0.0, 0.0)) -> GridLayers:
+def make_grid(
+    untrav: np.ndarray,
+    res: float = 0.1,
+    origin=(0.0, 0.0),
+    unknown: np.ndarray | None = None,
+) -> GridLayers:
+    """A flat grid: walkway cost 0.1, ``untrav`` cells lethal, ``unknown`` cells never seen."""
     z = np.zeros(untrav.shape, dtype=np.float32)
     cost = np.where(untrav, 1.0, 0.1).astype(np.float32)
+    if unknown is not None:
+        cost = np.where(unknown, np.nan, cost).astype(np.float32)
     return GridLayers(
         resolution_m=res,
         origin_xy_m=np.asarray(origin, dtype=np.float64),
@@ -399,3 +407,55 @@ def test_reresolve_switches_only_when_the_map_changed_its_mind(resolver):
     assert resolver.reresolve(second, [a, c], origin, robot_now, 3) is None
     new = resolver.reresolve(second, [a, c], origin, robot_now, 1)
     assert new is not None and new.object.id == 3
+
+
+def test_colour_guessed_from_the_embedding_ranks_but_does_not_rule_out(resolver, encoder):
+    # labels without a colour word: the colour is only guessed from the region embedding, too
+    # weak to refuse on (a grey lamp post's embedding can rank grey last), but it still ranks
+    brown = make_object(1, "lamp post", 4.0, 0.0)
+    brown.embedding[:] = encoder.encode(["brown lamp post"])[0]
+    grey = make_object(2, "lamp post", 9.0, 0.0)
+    grey.embedding[:] = encoder.encode(["grey lamp post"])[0]
+    assert resolver._region_colour(brown.embedding / np.linalg.norm(brown.embedding), "lamp post")
+    _, out = resolver.handle("go back to the grey lamp post", [brown], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    _, both = resolver.handle("go back to the grey lamp post", [brown, grey], ROBOT)
+    assert isinstance(both, GoalAccepted) and both.object.id == 2  # farther, but grey
+    # a colour the perception named in the label still rules the others out
+    _, out = resolver.handle("go to the grey door", [make_object(3, "red door", 4.0, 0.0)], ROBOT)
+    assert isinstance(out, GoalRefused) and "grey" in out.reason
+
+
+def test_ordinals_count_distinct_objects(resolver):
+    # door #1 fused twice (two instances 0.8 m apart) is one door: the second door is #3
+    d1a, d1b = make_object(1, "door", 2.5, 0.9), make_object(2, "door", 3.3, 0.9)
+    d2 = make_object(3, "door", 9.5, -0.9)
+    _, out = resolver.handle("now go to the second door", [d1a, d1b, d2], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    _, out = resolver.handle("go to the last door", [d1a, d1b, d2], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # said in front of door #1, "the second door" is the next one beyond it
+    at_door = np.array([2.6, -0.4, 1.57])
+    _, out = resolver.handle("go to the second door", [d1a, d1b, d2], at_door)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # a map that holds only one door refuses the second one rather than picking another
+    _, out = resolver.handle("now go to the second door", [d1a, d1b], ROBOT)
+    assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
+
+
+def test_flickers_beside_a_well_seen_object_do_not_count(resolver):
+    # passers-by mislabelled "door" on a few frames, next to the robot, beside the real door
+    # seen ten times as often: neither "the door" nor "the second door"
+    door = make_object(1, "door", 2.3, 0.8)
+    door.n_observations = 43
+    flicker = make_object(2, "door", 0.7, 0.2)
+    flicker.n_observations = 4
+    _, out = resolver.handle("go to the door", [flicker, door], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    _, out = resolver.handle("now go to the second door", [flicker, door], ROBOT)
+    assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
+    # a second door seen a fair share as often counts
+    far = make_object(3, "door", 9.5, -0.9)
+    far.n_observations = 12
+    _, out = resolver.handle("now go to the second door", [flicker, door, far], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3

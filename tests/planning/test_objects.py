@@ -42,6 +42,32 @@ def test_lift_ignores_background_that_bleeds_into_the_mask() -> None:
     assert d3.n_points <= 400
 
 
+def test_a_flat_patch_of_ground_is_not_an_object() -> None:
+    # a 3.4 m wide strip of road 7 cm high, read as "bench", and a real 0.9 m bench beside it
+    rng = np.random.default_rng(5)
+    road = np.c_[
+        rng.uniform(9.8, 10.2, 300), rng.uniform(-2, 1.4, 300), rng.uniform(-1, -0.93, 300)
+    ]
+    bench = np.c_[
+        rng.uniform(5.8, 6.2, 300), rng.uniform(1.6, 3.4, 300), rng.uniform(-1.0, -0.1, 300)
+    ]
+    pts = np.vstack([road, bench])
+    proj = project_points(pts, K, T_CAM, 640, 480, ProjectionConfig(occlusion_check=False))
+    rows, cols = proj.pixels
+    emb = _unit(rng.normal(size=16))
+    masks = []
+    for sel in (slice(0, 300), slice(300, 600)):
+        m = np.zeros((480, 640), bool)
+        v = np.flatnonzero(proj.valid)
+        keep = (v >= sel.start) & (v < sel.stop)
+        m[rows[keep], cols[keep]] = True
+        masks.append(m)
+    dets = [Detection2D(masks[0], "bench", 0.9, emb), Detection2D(masks[1], "bench", 0.9, emb)]
+    (d3,) = lift_detections(dets, pts, proj)
+    np.testing.assert_allclose(d3.position_m, [6.0, 2.5, -0.55], atol=0.1)
+    assert d3.extent_m[2] > 0.5
+
+
 def _det(pos, emb, label="bench", score=0.8):
     return Detection3D(label, score, _unit(emb), np.asarray(pos, float), np.full(3, 0.5), 50)
 
@@ -99,3 +125,82 @@ def test_label_follows_the_score_weighted_vote() -> None:
     (o,) = omap.instances
     assert o.label == "bench" and o.n_observations == 4
     assert o.score == pytest.approx((0.3 + 3 * 0.7) / 4)
+
+
+def test_moving_detections_leave_the_map_of_places() -> None:
+    # a walker the perception calls "sign", 1 m/s along the corridor at 2 Hz, next to a real
+    # sign on the wall: the walker leaves the published instances once its detections have
+    # moved for a second, keeps absorbing its own detections (no respawn), the sign stays
+    rng = np.random.default_rng(3)
+    e = _unit(rng.normal(size=16))
+    omap = ObjectMap()
+    for k in range(12):
+        t_ns = k * 500_000_000
+        walker = _det([1.5 + 0.5 * k, 0.0, 0.9], _unit(e + 0.02 * rng.normal(size=16)), "sign")
+        wall = _det([7.0 + rng.normal(0, 0.05), -0.87, 1.6], e, "sign")
+        omap.update([walker, wall], t_ns)
+        if k == 0:
+            walker_id = next(o.id for o in omap.instances if o.position_m[1] > -0.5)
+    assert [o.label for o in omap.instances] == ["sign"]
+    (sign,) = omap.instances
+    np.testing.assert_allclose(sign.position_m[:2], [7.0, -0.87], atol=0.05)
+    assert sign.n_observations == 12 and sign.speed_mps() < 0.05
+    (walker,) = omap.moving
+    assert walker.id == walker_id and walker.n_observations == 12
+    assert walker.speed_mps() == pytest.approx(1.0, abs=0.01)
+    np.testing.assert_allclose(walker.position_m[:2], [7.0, 0.0], atol=1e-6)  # where last seen
+    # gone from view for longer than moving_forget_s: forgotten
+    omap.update([], 12 * 500_000_000 + int(6e9))
+    assert omap.moving == [] and len(omap.instances) == 1
+
+
+def test_a_static_object_whose_position_jumped_once_comes_back() -> None:
+    e = _unit(np.ones(8))
+    omap = ObjectMap(ObjectFusionConfig(min_motion_window_s=0.5))
+    # a door's lifted position jumps 0.6 m within half a second (a passer-by hid half of it)
+    omap.update([_det([5.0, 2.0, 1.0], e, "door")], 0)
+    omap.update([_det([5.6, 2.0, 1.0], e, "door")], 500_000_000)
+    assert omap.instances == [] and len(omap.moving) == 1
+    for k in range(2, 12):  # then it holds still: the fitted speed falls, the door is back
+        omap.update([_det([5.6, 2.0, 1.0], e, "door")], k * 500_000_000)
+    (door,) = omap.instances
+    assert door.label == "door" and door.n_observations == 12 and omap.moving == []
+
+
+def test_merged_instances_keep_one_motion_fit() -> None:
+    # two spawns of one static bench, seen from far-apart places seconds apart, merge into one
+    # instance that stays static (the fits are added on a common time origin)
+    e = _unit(np.ones(8))
+    omap = ObjectMap(ObjectFusionConfig(gate_distance_m=0.5))
+    for k in range(4):
+        omap.update([_det([0.0, 0.0, 0.0], e)], k * 500_000_000)
+    for k in range(4):
+        omap.update([_det([0.9, 0.0, 0.0], e)], int(8e9) + k * 500_000_000)
+    assert len(omap.instances) == 2
+    omap.update([_det([0.45, 0, 0], e), _det([0.5, 0, 0], e)], int(11e9))
+    (o,) = omap.instances
+    assert o.n_observations == 10 and o.first_seen_ns == 0
+    assert o.speed_mps() < ObjectFusionConfig().max_static_speed_mps
+
+
+def test_one_place_under_two_labels_is_one_object_by_vote() -> None:
+    # a pedestrian standing in front of the robot: "person" on most frames, "sign" on a few,
+    # with embeddings too different to associate; the same place, so one object, by the vote
+    rng = np.random.default_rng(4)
+    e_person, e_sign = _unit(rng.normal(size=16)), _unit(rng.normal(size=16))
+    omap = ObjectMap()
+    for k in range(8):
+        dets = [_det([1.3, 0.0, 0.9], e_person, "person", 0.9)]
+        if k % 3 == 0:
+            dets.append(_det([1.4, -0.2, 1.0], e_sign, "sign", 0.6))
+        omap.update(dets, k * 100)
+        assert len(omap.instances) == 1
+    (o,) = omap.instances
+    assert o.label == "person" and o.n_observations == 11
+    # a lamp post whose base reads as a bollard: two places at one spot, both stay nameable
+    omap2 = ObjectMap()
+    for k in range(3):
+        omap2.update(
+            [_det([0, 0, 2.0], e_person, "lamp post"), _det([0.1, 0, 1.8], e_sign, "bollard")], k
+        )
+    assert sorted(o.label for o in omap2.instances) == ["bollard", "lamp post"]

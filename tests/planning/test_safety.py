@@ -215,3 +215,18 @@ def test_late_odom_stops_at_once_whatever_its_age(caplog):
     assert "stale odom (0.050 s, late: none for this tick) at 1.050 s" in caplog.text
     out = mon.step(inputs(22, odom_age_s=0.0, pose=np.array([0.8, 0.0, 0.0])))
     assert out.state != SafetyState.STOP
+
+
+def test_waiting_behind_a_pedestrian_is_not_stuck():
+    # the planner keeps commanding forward; a pedestrian stands just ahead within the stop
+    # margin for longer than the stuck time: the layer holds the robot, it does not back up
+    cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
+    mon = SafetyMonitor(cfg)
+    ped = np.array([[0.5 * cfg.footprint_length_m + 0.5 * cfg.stop_margin_m, 0.0]])
+    outs = [mon.step(inputs(k, cmd=(0.5, 0.0), pedestrians_xy=ped)) for k in range(80)]
+    assert all(o.state not in (SafetyState.RECOVERING, SafetyState.FAILED) for o in outs)
+    assert all(o.command[0] == 0.0 for o in outs)
+    assert mon.recoveries == 0
+    # once the pedestrian has gone and the robot still does not move, it is stuck again
+    later = [mon.step(inputs(80 + k, cmd=(0.5, 0.0))).state for k in range(40)]
+    assert SafetyState.RECOVERING in later

@@ -50,3 +50,18 @@ def test_a_curb_contact_or_collision_in_the_goal_window_fails_it() -> None:
     assert g.curb_violations == 1 and g.collisions == 0  # the collision is after the window
     assert not g.succeeded
     assert g.path_length_m == pytest.approx(8.0)
+
+
+@pytest.mark.parametrize(("target_x", "ok"), [(2.0, True), (9.5, False)])
+def test_a_goal_that_ends_at_once_is_scored_where_the_robot_stands(
+    target_x: float, ok: bool
+) -> None:
+    # "go to the door" said 2 m from a door ends at once and has reached it; "the second
+    # door" ending at once 9.5 m from the second door has not, whatever the planner says
+    g = GoalResult("go to the door", accepted=True, outcome="succeeded", t_start_s=0.0)
+    g.t_end_s = 0.0
+    g.gt_target_footprint_m = (target_x - 0.5, 0.83, target_x + 0.5, 0.91)
+    score_goal(g, _track((8.0, 0.0)), [])
+    assert g.gt_target_error_m == pytest.approx(np.hypot(target_x - 0.5, 0.83))
+    assert g.succeeded is ok
+    assert g.time_to_goal_s == 0.0 and np.isnan(g.path_over_shortest)

@@ -1,0 +1,276 @@
+"""Standoff poses that stay reachable, and the planner's approach to a blocked goal.
+
+Pure cores on small synthetic grids: ``standoff_pose`` (clearance preference, reachability
+through unknown cells, a blocked pose moved), ``GlobalPlanner.approach`` (plan to the goal,
+to the nearest reachable point, or hold), and the planner node's hold-then-fail logic on
+those cores.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from planning.global_planner import (
+    GlobalPlanner,
+    PlannerConfig,
+    Replanner,
+    escape_cell,
+    fill_blind_zone,
+    mark_unknown_steps,
+)
+from planning.goals import GoalConfig, standoff_distance, standoff_pose
+from planning.objects import ObjectInstance
+from planning.planner_node import ActiveGoal, PlannerNode, PlannerNodeConfig
+from planning.traversability import GridLayers, signed_distance
+from tests.planning.test_global_planner import sidewalk_grid
+from tests.planning.test_goals import make_grid
+
+RES = 0.1
+
+
+def make_object(x: float, y: float, size: float = 0.4, label: str = "door") -> ObjectInstance:
+    return ObjectInstance(
+        id=1,
+        label=label,
+        score=1.0,
+        position_m=np.array([x, y, 1.0]),
+        extent_m=np.array([size, size, 2.0]),
+        embedding=np.zeros(384, np.float32),
+        n_observations=10,
+        last_seen_ns=0,
+    )
+
+
+def cell_sd(grid: GridLayers, xy: np.ndarray) -> float:
+    ix, iy = (np.floor(np.asarray(xy)[:2] / RES)).astype(int)
+    return float(grid.signed_distance_m[iy, ix])
+
+
+def test_standoff_prefers_a_pose_clear_of_the_margin_edge():
+    # a 1.3 m walkway (y in [1.0, 2.3]) towards a door at its end: cells with sd >= 0.45
+    # exist only in a 0.4 m strip, and one side of the walkway sits right on the margin
+    untrav = np.ones((40, 100), dtype=bool)
+    untrav[10:23, :80] = False
+    grid = make_grid(untrav)
+    cfg = GoalConfig()
+    door = make_object(8.3, 1.65)
+    pose = standoff_pose(door, np.array([1.0, 1.65]), grid, cfg)
+    assert pose is not None
+    assert cell_sd(grid, pose) >= cfg.curb_margin_m + cfg.pose_clearance_m - 1e-6
+    assert cfg.standoff_m <= standoff_distance(door, pose[:2]) <= cfg.max_standoff_m
+    # without the preference the nearest band wins even on the margin's edge
+    edge = standoff_pose(
+        door, np.array([1.0, 1.65]), grid, cfg.model_copy(update={"pose_clearance_m": 0.0})
+    )
+    assert edge is not None
+    assert cell_sd(grid, edge) >= cfg.curb_margin_m
+
+
+def test_standoff_reachable_through_unknown_cells_as_the_planner_plans():
+    # open ground; a 1 m band of unknown cells between the robot and the object's side
+    untrav = np.zeros((60, 120), dtype=bool)
+    untrav[:, :2] = untrav[:, -2:] = True
+    unknown = np.zeros_like(untrav)
+    unknown[:, 40:50] = True
+    grid = make_grid(untrav, unknown=unknown)
+    obj = make_object(9.0, 3.0)
+    robot = np.array([1.0, 3.0])
+    cfg = GoalConfig()
+    pose = standoff_pose(obj, robot, grid, cfg)
+    assert pose is not None
+    # the global planner does reach it
+    gp = GlobalPlanner(PlannerConfig())
+    res = gp.plan(grid.cost, grid.signed_distance_m, RES, grid.origin_xy_m, robot, pose[:2])
+    assert res.ok, res.reason
+    # the pose itself is a known cell; with unknown cells not linking, it is cut off
+    ix, iy = (np.floor(pose[:2] / RES)).astype(int)
+    assert np.isfinite(grid.cost[iy, ix])
+    strict = cfg.model_copy(update={"connect_through_unknown": False})
+    far_side = standoff_pose(obj, robot, grid, strict)
+    assert far_side is None or far_side[0] < 4.0  # only a pose on the robot's side of the gap
+
+
+def test_blocked_pose_is_moved_while_the_band_has_another_reachable_pose():
+    untrav = np.zeros((60, 120), dtype=bool)
+    untrav[:5, :] = untrav[55:, :] = True
+    obj = make_object(6.0, 3.0)
+    robot = np.array([1.0, 3.0])
+    cfg = GoalConfig()
+    grid = make_grid(untrav)
+    first = standoff_pose(obj, robot, grid, cfg)
+    assert first is not None
+    # a crowd (lethal blob) now stands on the first pose and all around it
+    blocked = untrav.copy()
+    cx, cy = np.floor(first[:2] / RES).astype(int)
+    blocked[cy - 6 : cy + 7, cx - 6 : cx + 7] = True
+    grid2 = make_grid(blocked)
+    second = standoff_pose(obj, robot, grid2, cfg)
+    assert second is not None
+    assert np.hypot(*(second[:2] - first[:2])) > 0.5
+    assert cell_sd(grid2, second) >= cfg.curb_margin_m
+    gp = GlobalPlanner(PlannerConfig())
+    res = gp.plan(grid2.cost, grid2.signed_distance_m, RES, grid2.origin_xy_m, robot, second[:2])
+    assert res.ok, res.reason
+    # the object walled in on every side: no pose, and the caller is told so (None)
+    walled = untrav.copy()
+    walled[10:50, 35:85] = True
+    walled[14:46, 39:81] = False
+    assert standoff_pose(obj, robot, make_grid(walled), cfg) is None
+
+
+def test_approach_plans_direct_heads_nearest_or_holds():
+    untrav = np.zeros((40, 120), dtype=bool)
+    untrav[:, 70:74] = True  # a wall across the walkway at x = 7.0 .. 7.4
+    grid = make_grid(untrav)
+    gp = GlobalPlanner(PlannerConfig())
+    args = (grid.cost, grid.signed_distance_m, RES, grid.origin_xy_m)
+    direct = gp.approach(*args, np.array([1.0, 2.0]), np.array([5.0, 2.0]))
+    assert direct.direct and np.allclose(direct.target_xy, [5.0, 2.0])
+    # beyond the wall: cut off; the nearest reachable point lies in front of the wall
+    cut = gp.approach(*args, np.array([1.0, 2.0]), np.array([9.0, 2.0]))
+    assert not cut.direct and cut.reason == "goal not reachable from start"
+    assert cut.target_xy is not None
+    assert 6.3 <= cut.target_xy[0] <= 6.6 and abs(cut.target_xy[1] - 2.0) < 0.2
+    # inside the wall's margin: blocked, same nearest point
+    blk = gp.approach(*args, np.array([1.0, 2.0]), np.array([7.2, 2.0]))
+    assert not blk.direct and blk.reason == "goal inside the curb margin or blocked"
+    # the robot already at that point: nothing nearer, hold
+    hold = gp.approach(*args, cut.target_xy, np.array([9.0, 2.0]))
+    assert not hold.direct and hold.target_xy is None
+
+
+class _Log:
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def info(self, msg: str, *args: object) -> None:
+        self.lines.append(msg % args)
+
+
+def _node(cfg: PlannerNodeConfig) -> PlannerNode:
+    """The planner node's goal logic without a bus: only the attributes it uses."""
+    node = PlannerNode.__new__(PlannerNode)
+    node.cfg = cfg
+    node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
+    node.log = _Log()  # type: ignore[assignment]
+    node.objects = []
+    return node
+
+
+def test_node_holds_at_the_nearest_point_then_resumes_when_the_pose_clears():
+    logging.getLogger("planning").setLevel(logging.WARNING)
+    cfg = PlannerNodeConfig()
+    node = _node(cfg)
+    untrav = np.zeros((40, 120), dtype=bool)
+    untrav[:, 70:74] = True
+    grid = make_grid(untrav)
+    goal = ActiveGoal(1, "go to the door", "door", np.array([9.0, 2.0, 0.0]), 0)
+    robot = np.array([1.0, 2.0, 0.0])
+    t = 1_000_000_000
+    # between refreshes a passable pose is planned to directly; the plan's failure
+    # ("goal not reachable from start") makes the next tick approach it
+    goal.last_approach_ns = t
+    assert np.allclose(node._nav_target(goal, grid, robot, t), goal.pose[:2])
+    goal.blocked_reason = "goal not reachable from start"
+    wp = node._nav_target(goal, grid, robot, t)
+    assert wp is not None and 6.3 <= wp[0] <= 6.6 and not goal.holding
+    assert goal.blocked_reason == "goal not reachable from start"
+    # at the nearest point: hold, and say why
+    at = np.r_[wp, 0.0]
+    goal.last_refresh_ns = 2 * t
+    assert node._nav_target(goal, grid, at, 2 * t) is None
+    assert goal.holding and goal.hold_since_ns == 2 * t
+    assert any("holding" in line for line in node.log.lines)
+    # the wall opens (the crowd walked on): the next refresh plans to the pose again
+    grid_open = make_grid(np.zeros_like(untrav))
+    goal.last_refresh_ns = 3 * t
+    target = node._nav_target(goal, grid_open, at, 3 * t)
+    assert target is not None and np.allclose(target, goal.pose[:2])
+    assert not goal.holding and goal.hold_since_ns == 0 and goal.blocked_reason == ""
+
+
+def test_start_escape_skips_specks_and_standoff_agrees_with_the_planner():
+    # the robot stands inside the margin at the end of a walkway strip; a two-cell passable
+    # speck lies nearer to it than the strip: the escape must take the strip
+    free = np.zeros((21, 41), dtype=bool)
+    free[10, 0:15] = True  # the strip, ending 5 cells west of the robot
+    free[9:11, 14] = True
+    free[11, 22] = free[12, 23] = True  # a speck 2-3 cells away
+    s = np.array([20, 10])
+    esc = escape_cell(free, s, 10)
+    assert esc is not None and esc[0] == 14
+    # only the speck near: it is taken rather than nothing
+    only = np.zeros_like(free)
+    only[11, 22] = True
+    assert np.array_equal(escape_cell(only, s, 10), [22, 11])
+    assert escape_cell(np.zeros_like(free), s, 10) is None
+
+
+def test_unknown_cells_across_a_step_become_untraversable():
+    # sidewalk (z = 0.12) above y = 2.0, road (z = 0) below y = 1.6; the curb's face between
+    # them is a LiDAR shadow (unknown); an unseen patch on the level sidewalk stays unknown
+    cost = np.full((40, 60), 0.1)
+    elev = np.zeros((40, 60))
+    elev[20:, :] = 0.12
+    cost[16:20, :] = np.nan
+    cost[30:33, 10:13] = np.nan
+    elev[np.isnan(cost)] = np.nan
+    out, mark = mark_unknown_steps(cost, elev, RES, 0.07, 0.3)
+    # the shadow is closed along its whole length (its middle rows see both levels)
+    assert mark[16:20, :].any(axis=0).all() and np.all(out[mark] == 1.0)
+    assert not mark[np.isfinite(cost)].any()  # observed cells are left as they were
+    assert not mark[30:33, 10:13].any() and np.isnan(out[30:33, 10:13]).all()
+    # the planner no longer plans from the sidewalk over the curb to the road
+    untrav = np.isfinite(out) & (out >= 1.0)
+    sd = signed_distance(untrav, RES, 5.0)
+    gp = GlobalPlanner(PlannerConfig())
+    res = gp.plan(out, sd, RES, np.zeros(2), np.array([3.0, 3.0]), np.array([3.0, 0.5]))
+    assert not res.ok
+    flat = gp.plan(
+        cost,
+        signed_distance(cost >= 1.0, RES, 5.0),
+        RES,
+        np.zeros(2),
+        np.array([3.0, 3.0]),
+        np.array([3.0, 0.5]),
+    )
+    assert flat.ok  # without the marking the same query crosses the shadow
+
+
+def test_standoff_prefers_the_robots_level_over_the_road():
+    # the robot on a sidewalk (z = 0.12, y >= 3.2); a post on the road below it (z = 0, its
+    # curb not mapped): the nearest band around the post lies on the road, off the robot's
+    # level; given the robot's ground height, the pose is on the sidewalk
+    grid = make_grid(np.zeros((60, 120), dtype=bool))
+    elev = np.zeros(grid.cost.shape, np.float32)
+    elev[32:, :] = 0.12
+    grid.elevation_m = elev
+    post = make_object(6.0, 2.0, size=0.2, label="lamp post")
+    robot = np.array([1.0, 4.0])
+    cfg = GoalConfig()
+    anywhere = standoff_pose(post, robot, grid, cfg)
+    assert anywhere is not None and anywhere[1] < 3.2
+    on_level = standoff_pose(post, robot, grid, cfg, ground_z_m=0.12)
+    assert on_level is not None and on_level[1] >= 3.2
+    assert standoff_distance(post, on_level[:2]) <= cfg.max_standoff_m
+
+
+def test_blind_zone_continues_a_curb_seen_only_ahead():
+    # a curb strip at y = -0.8 seen only ahead of the robot (x > 3.6): flagged as curb it is
+    # continued through the disc; an unflagged wall seen the same way is not
+    res, origin, cost, cx, cy = sidewalk_grid()
+    strip = (cy >= -0.9) & (cy < -0.7)
+    ahead = cx > 3.6
+    cost[np.ix_(strip, ahead)] = 1.0
+    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
+    cost[blind] = np.nan
+    cost[np.ix_(np.ones(120, bool), cx < -3.6)] = np.nan  # nothing seen behind the robot
+    curb = np.zeros(cost.shape, dtype=bool)
+    curb[np.ix_(strip, ahead)] = True
+    flagged, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3, curb_mask=curb)
+    plain, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3)
+    near = np.abs(cx) < 3.0
+    assert np.all(flagged[np.ix_(strip, near)] >= 1.0)
+    assert np.all(plain[np.ix_(strip, near)] < 1.0)
