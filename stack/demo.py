@@ -20,6 +20,8 @@ import logging
 import math
 import signal
 import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
@@ -31,6 +33,7 @@ from stack.runner import GroundTruthTarget, RunResult, StackRun, as_dict, score_
 
 log = logging.getLogger("curbside.demo")
 DEMO_SCENARIO = "demo_red_door"
+_SIM_BUILD = threading.Lock()
 
 
 def _gt_targets(scenario: str, texts: list[str] | None) -> list[GroundTruthTarget | None]:
@@ -42,15 +45,16 @@ def _gt_targets(scenario: str, texts: list[str] | None) -> list[GroundTruthTarge
     """
     from stack.drivers.sim.simulator import Simulator
 
-    sim = Simulator.from_name(scenario)
-    try:
-        targets = [
-            GroundTruthTarget((float(g.position_m[0]), float(g.position_m[1])), g.footprint_m)
-            for g in sim.goals
-        ]
-        by_text = {g.text: t for g, t in zip(sim.goals, targets, strict=True)}
-    finally:
-        sim.close()
+    with _SIM_BUILD:  # one in-process simulator at a time (MuJoCo's renderer context)
+        sim = Simulator.from_name(scenario)
+        try:
+            targets = [
+                GroundTruthTarget((float(g.position_m[0]), float(g.position_m[1])), g.footprint_m)
+                for g in sim.goals
+            ]
+            by_text = {g.text: t for g, t in zip(sim.goals, targets, strict=True)}
+        finally:
+            sim.close()
     if texts is None:
         return targets
     return [by_text.get(t) for t in texts]
@@ -230,8 +234,17 @@ def bench_nav_main(argv: list[str] | None = None) -> int:
         help="a scenario file or a folder of them",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (runs/nav-<stamp>)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="scenarios run side by side, each stack on a router port of its own (lockstep "
+        "runs give the same figures; on a machine with spare cores the bench ends sooner)",
+    )
     _common(p)
     args = p.parse_args(argv)
+    if args.jobs < 1:
+        p.error(f"--jobs must be at least 1, got {args.jobs}")
     if args.port is None:
         args.port = 0
     setup_logging("bench-nav", "INFO")
@@ -243,10 +256,13 @@ def bench_nav_main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or REPO_ROOT / "runs" / f"nav-{datetime.now():%Y%m%d-%H%M%S}"
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for i, f in enumerate(files):
+
+    def one(i: int, f: Path) -> RunResult:
         print(f"[{i + 1}/{len(files)}] {f.stem}", file=sys.stderr, flush=True)
-        results.append(run_scenario(str(f), None, args, out / f.stem))
+        return run_scenario(str(f), None, args, out / f.stem)
+
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        results = list(pool.map(one, range(len(files)), files))
     print_goals(results)
     t = totals(results)
     print(
