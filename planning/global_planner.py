@@ -313,6 +313,17 @@ def fill_blind_zone(
     return out, fill
 
 
+def _nearest_cell(
+    comp: np.ndarray, xy: np.ndarray, resolution_m: float, origin: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """The centre of the cell of ``comp`` nearest ``xy``, and its distance to ``xy``."""
+    iy, ix = np.nonzero(comp)
+    centres = cell_centre(np.stack([ix, iy], axis=1), resolution_m, origin)
+    d = np.linalg.norm(centres - np.asarray(xy, dtype=np.float64)[:2], axis=1)
+    k = int(np.argmin(d))
+    return centres[k], float(d[k])
+
+
 class GlobalPlanner:
     """A* on a cost grid with a hard clearance; pure (arrays in, path out)."""
 
@@ -407,26 +418,17 @@ class GlobalPlanner:
         the map now shows blocked, is approached as far as the map allows). None when the start
         has no passable cell near it.
         """
-        origin = np.asarray(origin_xy_m, dtype=np.float64)
-        free = self.passable(np.asarray(cost, dtype=np.float64), signed_distance_m)
-        ny, nx = free.shape
-        s = cell_of(start_xy, resolution_m, origin)
-        if not (0 <= s[0] < nx and 0 <= s[1] < ny):
+        reach = self._reach(cost, signed_distance_m, resolution_m, origin_xy_m, start_xy)
+        if isinstance(reach, str):
             return None
-        if not free[s[1], s[0]]:
-            esc = self._escape(free, s, resolution_m)
-            if esc is None:
-                return None
-            s = esc
-        labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
-        comp = labels == labels[s[1], s[0]]
+        free, comp = reach
+        origin = np.asarray(origin_xy_m, dtype=np.float64)
+        ny, nx = free.shape
         g = cell_of(goal_xy, resolution_m, origin)
         if 0 <= g[0] < nx and 0 <= g[1] < ny and comp[g[1], g[0]]:
             return np.asarray(goal_xy, dtype=np.float64).copy()
-        iy, ix = np.nonzero(comp)
-        centres = cell_centre(np.stack([ix, iy], axis=1), resolution_m, origin)
-        k = int(np.argmin(np.linalg.norm(centres - np.asarray(goal_xy, dtype=np.float64), axis=1)))
-        return centres[k]
+        centre, _ = _nearest_cell(comp, goal_xy, resolution_m, origin)
+        return centre
 
     def approach(
         self,
@@ -447,22 +449,15 @@ class GlobalPlanner:
         that plans to an unreachable goal only fails; one that holds lets the map, or the
         pedestrians in front of the goal, change).
         """
-        origin = np.asarray(origin_xy_m, dtype=np.float64)
         goal = np.asarray(goal_xy, dtype=np.float64)[:2]
         start = np.asarray(start_xy, dtype=np.float64)[:2]
-        free = self.passable(np.asarray(cost, dtype=np.float64), signed_distance_m)
+        reach = self._reach(cost, signed_distance_m, resolution_m, origin_xy_m, start)
+        if isinstance(reach, str):
+            return Approach(False, None, reach)
+        free, comp = reach
+        origin = np.asarray(origin_xy_m, dtype=np.float64)
         ny, nx = free.shape
-        s = cell_of(start, resolution_m, origin)
         g = cell_of(goal, resolution_m, origin)
-        if not (0 <= s[0] < nx and 0 <= s[1] < ny):
-            return Approach(False, None, "start outside the map")
-        if not free[s[1], s[0]]:
-            esc = self._escape(free, s, resolution_m)
-            if esc is None:
-                return Approach(False, None, "start blocked, no free cell near")
-            s = esc
-        labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
-        comp = labels == labels[s[1], s[0]]
         g_in = 0 <= g[0] < nx and 0 <= g[1] < ny
         if g_in and comp[g[1], g[0]]:
             return Approach(True, goal.copy(), "")
@@ -472,14 +467,37 @@ class GlobalPlanner:
             reason = "goal not reachable from start"
         else:
             reason = "goal inside the curb margin or blocked"
-        iy, ix = np.nonzero(comp)
-        centres = cell_centre(np.stack([ix, iy], axis=1), resolution_m, origin)
-        d_goal = np.linalg.norm(centres - goal, axis=1)
-        k = int(np.argmin(d_goal))
+        centre, d_goal = _nearest_cell(comp, goal, resolution_m, origin)
         here = float(np.linalg.norm(start - goal))
-        if float(np.linalg.norm(centres[k] - start)) < min_progress_m or d_goal[k] >= here:
+        if float(np.linalg.norm(centre - start)) < min_progress_m or d_goal >= here:
             return Approach(False, None, reason)
-        return Approach(False, centres[k], reason)
+        return Approach(False, centre, reason)
+
+    def _reach(
+        self,
+        cost: np.ndarray,
+        signed_distance_m: np.ndarray,
+        resolution_m: float,
+        origin_xy_m: np.ndarray,
+        start_xy: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray] | str:
+        """(passable cells, the start's passable component), or why the start has none.
+
+        A start inside the clearance is connected through ``_escape`` first.
+        """
+        origin = np.asarray(origin_xy_m, dtype=np.float64)
+        free = self.passable(np.asarray(cost, dtype=np.float64), signed_distance_m)
+        ny, nx = free.shape
+        s = cell_of(start_xy, resolution_m, origin)
+        if not (0 <= s[0] < nx and 0 <= s[1] < ny):
+            return "start outside the map"
+        if not free[s[1], s[0]]:
+            esc = self._escape(free, s, resolution_m)
+            if esc is None:
+                return "start blocked, no free cell near"
+            s = esc
+        labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+        return free, labels == labels[s[1], s[0]]
 
     def _escape(self, free: np.ndarray, s: np.ndarray, res: float) -> np.ndarray | None:
         """The nearest passable cell to ``s`` within ``max_start_escape_m`` (``escape_cell``)."""
