@@ -638,6 +638,28 @@ def from_pointcloud2(msg: Any) -> np.ndarray:
     return out
 
 
+#: numpy dtypes of the foreign cloud layouts seen, by (point_step, (name, offset, type, count)...):
+#: building one costs more than the rest of a view, and a stream repeats its layout.
+_VIEW_DTYPES: dict[tuple, np.dtype] = {}
+
+
+def _view_dtype(key: tuple) -> np.dtype:
+    step, *fields = key
+    layout = [(name, off, _NP_OF_POINTFIELD.get(dt), c) for name, off, dt, c in fields]
+    layout = [(name, off, t, c) for name, off, t, c in layout if t]
+    try:
+        return np.dtype(
+            {
+                "names": [name for name, *_ in layout],
+                "formats": [("<" + t) if c == 1 else (f"<{t}", (c,)) for _, _, t, c in layout],
+                "offsets": [off for _, off, _, _ in layout],
+                "itemsize": step,
+            }
+        )
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"PointCloud2 fields do not form a point layout: {exc}") from None
+
+
 def pointcloud2_view(msg: Any) -> np.ndarray:
     """The points of a PointCloud2 as a structured view in the message's own layout (no copy).
 
@@ -655,22 +677,13 @@ def pointcloud2_view(msg: Any) -> np.ndarray:
         return data.view(POINT_DTYPE)
     if msg.is_bigendian:
         raise ValueError("big-endian PointCloud2 is not supported")
-    layout = [
-        (f.name, int(f.offset), _NP_OF_POINTFIELD.get(int(f.datatype)), int(f.count))
-        for f in msg.fields
-    ]
-    layout = [(name, off, t, c) for name, off, t, c in layout if t]
-    try:
-        dtype = np.dtype(
-            {
-                "names": [name for name, *_ in layout],
-                "formats": [("<" + t) if c == 1 else (f"<{t}", (c,)) for _, _, t, c in layout],
-                "offsets": [off for _, off, _, _ in layout],
-                "itemsize": step,
-            }
-        )
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"PointCloud2 fields do not form a point layout: {exc}") from None
+    key = (step, *((f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields))
+    dtype = _VIEW_DTYPES.get(key)
+    if dtype is None:
+        dtype = _view_dtype(key)
+        if len(_VIEW_DTYPES) >= 64:  # a stream keeps one layout; bound it against odd senders
+            _VIEW_DTYPES.clear()
+        _VIEW_DTYPES[key] = dtype
     return data.view(dtype) if n else np.zeros(0, dtype)
 
 
