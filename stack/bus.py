@@ -28,6 +28,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import secrets
 import struct
 import threading
@@ -393,7 +394,6 @@ class Subscriber:
         self.type_hash = msgs.ros_type_hash(spec.type)
         self.key = data_key(bus.domain_id, spec.name, spec.type, self.type_hash)
         self._dds_type = dds_type_name(spec.type)
-        self._key_expr = zenoh.KeyExpr(self.key)
         self._decode = msgs.decoder(spec.type)
         self.counters = Counters()
         self._bad = _BadInput(self.counters, f"{bus.node_name} {spec.name}")
@@ -403,20 +403,26 @@ class Subscriber:
         self._queue: collections.deque[Received] = collections.deque()
         self._cond = threading.Condition()
         self.last_receive_ns: int | None = None
-        # The wildcard on type and hash lets samples of another type on this topic be seen and
-        # counted as such rather than silently missed.
-        pattern = f"{bus.domain_id}/{spec.name.strip('/')}/*/*"
-        self._sub = bus.session.declare_subscriber(pattern, self._on_sample)
+        # Exactly our key, as rmw_zenoh subscribes: samples of another type never match it, and
+        # the hot path needs no key check. Publishers of another type on this topic are found
+        # by their liveliness tokens instead: while one is alive its key is subscribed too, and
+        # its samples are counted as wrong-type rather than missed silently.
+        self._sub = bus.session.declare_subscriber(self.key, self._on_sample)
+        self._foreign = _ForeignPublishers(bus, spec, self._dds_type, self.type_hash)
+        self._foreign.on_sample = self._on_foreign
         self.token_key = bus.entity_token(entity_id, "MS", spec)
         self._token = bus.session.liveliness().declare_token(self.token_key)
+
+    @property
+    def foreign_publishers(self) -> int:
+        """Live publishers of another type (or type hash) on this topic."""
+        return self._foreign.alive
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # The hot path, run on Zenoh's thread for every sample: one key comparison, one
         # attachment read, one decode, the delivery inline. It runs with cold caches (a sample
         # every 10-100 ms), where each Python call and lookup costs microseconds.
         try:
-            if sample.key_expr != self._key_expr and not self._is_ours(str(sample.key_expr)):
-                return
             self.counters.received += 1
             att = sample.attachment
             raw_att = att.to_bytes() if att is not None else None
@@ -443,16 +449,14 @@ class Subscriber:
         except Exception as exc:  # never let a callback kill Zenoh's thread
             self._bad("unexpected", f"{type(exc).__name__}: {exc}")
 
-    def _is_ours(self, key: str) -> bool:
-        """For a sample on another key of this topic's wildcard: count a wrong type."""
-        type_part, hash_part = key.rsplit("/", 2)[-2:]
-        if "::dds_::" not in type_part:
-            return False  # another topic whose name merely extends ours
-        if type_part == self._dds_type and hash_part == self.type_hash:
-            return True
-        self.counters.received += 1
-        self._bad("wrong-type", f"got {type_part}/{hash_part}")
-        return False
+    def _on_foreign(self, sample: zenoh.Sample) -> None:
+        """A sample of a publisher of another type on this topic: counted, never decoded."""
+        try:
+            self.counters.received += 1
+            type_part, hash_part = str(sample.key_expr).rsplit("/", 2)[-2:]
+            self._bad("wrong-type", f"got {type_part}/{hash_part}, expected {self._dds_type}")
+        except Exception as exc:
+            self._bad("unexpected", f"{type(exc).__name__}: {exc}")
 
     def _bad_attachment(self, raw: bytes | None) -> None:
         try:
@@ -498,7 +502,97 @@ class Subscriber:
 
     def close(self) -> None:
         self._token.undeclare()
+        self._foreign.close()
         self._sub.undeclare()
+
+
+_TOKEN_TYPE = re.compile(r"[A-Za-z0-9_]+::[A-Za-z0-9_]+::dds_::[A-Za-z0-9_]+_")
+_TOKEN_HASH = re.compile(r"[A-Za-z0-9_]+")
+
+
+class _ForeignPublishers:
+    """Publishers of another type on one topic, from their liveliness tokens; their keys are
+    subscribed while they live, so a subscriber can count their samples (``on_sample``).
+
+    A token names the type and type hash its publisher puts under; anything in those parts
+    that is not a plain type name or hash (a wildcard, say) is ignored, never subscribed.
+    """
+
+    def __init__(self, bus: Bus, spec: msgs.TopicSpec, dds_type: str, type_hash: str) -> None:
+        self._session = bus.session
+        self._what = f"{bus.node_name} {spec.name}"
+        self._prefix = f"{bus.domain_id}/{spec.name.strip('/')}"
+        self._ours = (dds_type, type_hash)
+        self.on_sample: Callable[[zenoh.Sample], None] = lambda sample: None
+        self._lock = threading.Lock()
+        self._subs: dict[str, tuple[Any, set[str]]] = {}  # data key -> (subscriber, tokens)
+        self._closed = False
+        key = f"{ADMIN_SPACE}/{bus.domain_id}/*/*/*/MP/*/*/*/{_mangle(spec.name)}/**"
+        self._watch = self._session.liveliness().declare_subscriber(
+            key, self._on_token, history=True
+        )
+
+    @property
+    def alive(self) -> int:
+        with self._lock:
+            return sum(len(tokens) for _, tokens in self._subs.values())
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        try:
+            token = str(sample.key_expr)
+            parts = token.split("/")
+            if len(parts) < 13:
+                return
+            type_part, hash_part = parts[10], parts[11]
+            if (type_part, hash_part) == self._ours:
+                return
+            if not (_TOKEN_TYPE.fullmatch(type_part) and _TOKEN_HASH.fullmatch(hash_part)):
+                log.warning(
+                    "%s: ignoring a publisher token with an odd type: %s", self._what, token
+                )
+                return
+            key = f"{self._prefix}/{type_part}/{hash_part}"
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._add(key, token, type_part)
+            else:
+                self._remove(key, token)
+        except Exception as exc:  # never let a token kill Zenoh's thread
+            log.warning("%s: bad publisher token (%s: %s)", self._what, type(exc).__name__, exc)
+
+    def _add(self, key: str, token: str, type_part: str) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            if key not in self._subs:
+                log.warning(
+                    "%s: a publisher of %s appeared on this topic; its samples are counted as "
+                    "wrong-type, never delivered",
+                    self._what,
+                    type_part,
+                )
+                sub = self._session.declare_subscriber(key, lambda s: self.on_sample(s))
+                self._subs[key] = (sub, set())
+            self._subs[key][1].add(token)
+
+    def _remove(self, key: str, token: str) -> None:
+        with self._lock:
+            entry = self._subs.get(key)
+            if entry is None:
+                return
+            entry[1].discard(token)
+            if not entry[1]:
+                del self._subs[key]
+                with contextlib.suppress(Exception):
+                    entry[0].undeclare()
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            subs = [sub for sub, _ in self._subs.values()]
+            self._subs.clear()
+        for sub in [self._watch, *subs]:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
 
 
 class ServiceError(RuntimeError):

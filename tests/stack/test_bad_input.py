@@ -33,9 +33,12 @@ def test_garbage_missing_attachment_wrong_type(bus_pair: tuple[Bus, Bus]) -> Non
     s.put(pub.key, b"\x00\x01\x00\x00" + b"\xff" * 7, attachment=att)  # garbage
     s.put(pub.key, raw)  # no attachment
     s.put(pub.key, raw, attachment=b"short")  # malformed attachment
+    # A publisher of another type on the same topic (its own key, with its liveliness token):
+    # the subscriber learns of it from the graph and counts its samples, decoding none.
     odom = msgs.to_odometry(0, "map", "base_link", np.zeros(3), np.array([0, 0, 0, 1.0]))
-    wrong_key = pub.key.replace("sensor_msgs::msg::dds_::Imu_", "nav_msgs::msg::dds_::Odometry_")
-    s.put(wrong_key, bytes(msgs.encode(odom, "nav_msgs/msg/Odometry")), attachment=att)
+    wrong = a.publisher(msgs.TopicSpec("/imu/data", "nav_msgs/msg/Odometry"))
+    assert _wait(lambda: sub.foreign_publishers == 1)
+    wrong.publish(odom)
     pub.publish(good)
     assert _wait(lambda: sub.counters.received >= 6)
     got = sub.recv(timeout_s=2.0)
@@ -98,3 +101,22 @@ def test_service_error_reply_and_bad_request(bus_pair: tuple[Bus, Bus]) -> None:
     assert replies and replies[0].ok is None  # no attachment -> refused, server lives on
     assert cl.call(cl.request(text="bench")).label == "bench"
     assert srv.counters.malformed == {"handler-error": 1, "no-attachment": 1}
+
+
+def test_foreign_publisher_is_tracked_by_its_token(bus_pair: tuple[Bus, Bus]) -> None:
+    a, b = bus_pair
+    sub = b.subscriber("/odom", depth=10)
+    own = a.publisher("/odom")  # the subscriber's own type: not foreign
+    wrong = a.publisher(msgs.TopicSpec("/odom", "sensor_msgs/msg/Imu"))
+    assert _wait(lambda: sub.foreign_publishers == 1)
+    wrong.publish(msgs.to_imu(1, "imu", np.zeros(3), np.zeros(3)))
+    assert _wait(lambda: sub.counters.malformed.get("wrong-type") == 1)
+    wrong.close()  # its token goes, and with it the subscription on its key
+    assert _wait(lambda: sub.foreign_publishers == 0)
+    # a put under a foreign key without a publisher token never reaches the subscriber, as in
+    # rmw_zenoh: nothing subscribes that key any more
+    a.session.put(wrong.key, b"\x00\x01\x00\x00", attachment=b"x" * 33)
+    own.publish(msgs.to_odometry(5, "map", "base_link", np.zeros(3), np.array([0, 0, 0, 1.0])))
+    got = sub.recv(timeout_s=2.0)
+    assert got is not None and got.message.header.stamp.nanosec == 5
+    assert sub.counters.malformed == {"wrong-type": 1}, sub.counters.malformed

@@ -3,8 +3,9 @@
 Targets, with hypothesis:
 
 - every registry topic's subscriber decode path (``Subscriber._on_sample`` of a real
-  subscriber on a real bus, fed sample objects with zenoh.Sample's interface): random bytes,
-  truncated and bit-flipped valid payloads, wrong and missing attachments, foreign types. Bad
+  subscriber on a real bus, fed sample objects with zenoh.Sample's interface, and
+  ``_on_foreign`` for samples under another type's key): random bytes, truncated and
+  bit-flipped valid payloads, wrong and missing attachments, foreign types. Bad
   input must be counted by kind and skipped; nothing may reach the "unexpected" safety net;
 - the node-level converters on any message that decodes (``from_pointcloud2``, ``from_image``,
   ``from_grid_map``, ``from_occupancy_grid``, ``from_odometry``, ``from_imu``, ``from_path``,
@@ -230,7 +231,10 @@ def test_subscriber_decode_path(fuzz_bus: Bus, name: str) -> None:
     def run(key: str, payload: bytes, att: bytes | None) -> None:
         c = sub.counters
         before = (c.received, c.malformed_total, c.dropped, len(sub._queue))
-        sub._on_sample(FakeSample(key, _ZBytes(payload), None if att is None else _ZBytes(att)))
+        sample = FakeSample(key, _ZBytes(payload), None if att is None else _ZBytes(att))
+        # the subscriber's own key goes to its decode path, another type's key (subscribed while
+        # a publisher of that type lives) to its wrong-type counter
+        (sub._on_sample if key == sub.key else sub._on_foreign)(sample)
         assert "unexpected" not in c.malformed, c.malformed
         received = c.received - before[0]
         bad = c.malformed_total - before[1]
