@@ -7,7 +7,9 @@
    pattern) are ray-cast first; then each is integrated and the fused local layers are computed,
    against the 20 ms p50 target. Wall time and thread CPU time (on a shared, loaded machine wall
    time includes waiting for a core). Baselines in the same run, the stages interleaved: the
-   update alone, geometry-only, and the update with the reference (previous-speed) layers.
+   update alone, geometry-only, the update with the reference (previous-speed) layers, and the
+   fused path with free-space ray clearing on (off by default; every update gets the sensor
+   origin, as in the mapper process).
 2. Memory: scans fed along a straight drive of ``--drive-m`` metres; the global map's bytes.
 3. Quality: geometry / semantics / fused curb recall, precision and traversable IoU on the
    synthetic street with noisy semantics (lowered-curb crossing labelled curb, a missed curb
@@ -43,6 +45,7 @@ from planning.mapper_eval import (  # noqa: E402
     street_semantics,
 )
 from planning.traversability import (  # noqa: E402
+    TraversabilityConfig,
     TraversabilityMapper,
     compute_layers_reference,
 )
@@ -65,7 +68,7 @@ def _frames(street: SyntheticStreet, n: int, n_returns: int, step_m: float, x0: 
         scan = street.scan(sensor, n_points=int(n_returns * 3.2), frame=f, max_range_m=40.0)
         pts, cls = scan.points[:n_returns], scan.classes[:n_returns]
         p, c = street_semantics(pts, cls, np.array([x, ROBOT_Y]), 0.0, street, seed=f)
-        out.append((x, pts, p, c))
+        out.append((x, pts, p, c, sensor))
     return out
 
 
@@ -81,18 +84,30 @@ def _reference_layers(mapper: TraversabilityMapper) -> None:
 
 
 def _time(
-    frames, street, semantics: bool, layers: bool, repeats: int = 1, reference: bool = False
+    frames,
+    street,
+    semantics: bool,
+    layers: bool,
+    repeats: int = 1,
+    reference: bool = False,
+    rays: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Wall and thread-CPU milliseconds per scan (the first scans allocate the window)."""
+    """Wall and thread-CPU milliseconds per scan (the first scans allocate the window).
+
+    Every update gets the sensor origin, as in the mapper process; ``rays`` turns free-space
+    ray clearing on (``ray_clear_range_m`` 6 m; off by default).
+    """
     ts, cpu = [], []
+    cfg = TraversabilityConfig(ray_clear_range_m=6.0) if rays else TraversabilityConfig()
     for _ in range(repeats):
-        mapper = TraversabilityMapper()
-        for x, pts, p, c in frames:
+        mapper = TraversabilityMapper(cfg)
+        for x, pts, p, c, sensor in frames:
+            o = sensor
             t0, c0 = time.perf_counter(), time.thread_time()
             if semantics:
-                mapper.update(pts, _pose(x, street), free_prob=p, curb_label=c)
+                mapper.update(pts, _pose(x, street), free_prob=p, curb_label=c, sensor_xyz_m=o)
             else:
-                mapper.update(pts, _pose(x, street))
+                mapper.update(pts, _pose(x, street), sensor_xyz_m=o)
             if layers and reference:
                 _reference_layers(mapper)
             elif layers:
@@ -141,7 +156,8 @@ def _quality(frames_n: int) -> dict:
             missed_curb_x_m=(18.0, 22.0),
             seed=f,
         )
-        mapper.update(scan.points, _pose(x, street), free_prob=p, curb_label=c)
+        sensor = np.array([x, ROBOT_Y, 0.57])
+        mapper.update(scan.points, _pose(x, street), free_prob=p, curb_label=c, sensor_xyz_m=sensor)
     layers = {m: mapper.local_layers(m) for m in ("geometry", "semantics", "fused")}
     ref = layers["fused"]
     gt = street.class_grid(ref.origin_xy_m, ref.shape, ref.resolution_m)
@@ -282,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         ("update, geometry + semantics", dict(semantics=True, layers=False)),
         ("baseline: update + reference layers", dict(semantics=True, layers=True, reference=True)),
         ("update + fused local layers", dict(semantics=True, layers=True)),
+        ("  the same with ray clearing (6 m)", dict(semantics=True, layers=True, rays=True)),
     ]
     # Interleave the stages (round-robin over repeats) so machine load hits them alike.
     walls: dict[str, list] = {n: [] for n, _ in stages}
@@ -328,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
         "update_ms_p99": float(np.percentile(new[1], 99)),
         "update_cpu_ms_p50": float(np.percentile(new[2], 50)),
         "update_cpu_ms_p99": float(np.percentile(new[2], 99)),
+        "update_ray_clearing_ms_p50": float(np.percentile(rows[4][1], 50)),
+        "update_ray_clearing_cpu_ms_p50": float(np.percentile(rows[4][2], 50)),
         "speedup_vs_baseline": float(np.percentile(base[1], 50) / np.percentile(new[1], 50)),
         "cpu_speedup_vs_baseline": float(np.percentile(base[2], 50) / np.percentile(new[2], 50)),
         "target_ms_p50": TARGET_MS,

@@ -126,6 +126,10 @@ class GoalConfig(Section):
     #: on another level: a road beside the sidewalk is traversable and roomier, but a pose
     #: there is reached only over the curb.
     level_step_m: float = Field(0.07, gt=0)
+    #: Candidates on cells the camera has seen as free space (free-space log-odds > 0) win over
+    #: those known only from geometry or seen non-free, after the level rule: a flat cell the
+    #: camera has not looked at yet is as often grass as walkway.
+    prefer_seen_free: bool = True
     #: Below this fraction of known cells in the standoff band an object's surroundings count
     #: as not mapped yet (a goal is then accepted with an unchecked pose and made later).
     min_mapped_fraction: float = Field(0.6, ge=0, le=1)
@@ -924,7 +928,8 @@ def standoff_pose(
     ``connect_through_unknown``, as the planner plans through them). Candidates at least
     ``pose_clearance_m`` beyond the margin win (a pose on the margin's edge is blocked again
     by the next noisy map update), after those on the robot's level when ``ground_z_m`` (the
-    height of the ground the robot stands on) is given; then closer bands
+    height of the ground the robot stands on) is given and those the camera has seen as free
+    space (``prefer_seen_free``; the grid's ``free_space_logodds``); then closer bands
     (``standoff_step_m`` wide), then the bearing closest to the robot's side (10-degree
     bins), then the lowest cost.
     """
@@ -975,10 +980,18 @@ def standoff_pose(
     if ground_z_m is not None and elev is not None and math.isfinite(ground_z_m):
         z = np.asarray(elev, dtype=np.float64)[iy[good], ix[good]]
         level = ~np.isfinite(z) | (np.abs(z - ground_z_m) <= cfg.level_step_m)
+    # ground the camera has seen as free space: a cell known only to the LiDAR may be grass or
+    # a bed the camera has not looked at yet (it turns lethal once seen, and the pose with it)
+    seen_free = np.zeros(len(c), dtype=bool)
+    fr = getattr(grid, "free_space_logodds", None)
+    if cfg.prefer_seen_free and fr is not None:
+        fv = np.asarray(fr, dtype=np.float64)[iy[good], ix[good]]
+        seen_free = np.isfinite(fv) & (fv > 0.0)
     bearing = np.arctan2(q[:, 1] - p[1], q[:, 0] - p[0])
     dev = np.abs(np.angle(np.exp(1j * (bearing - base))))
     band = np.floor((d - cfg.standoff_m) / cfg.standoff_step_m)
-    # on the robot's level first, clear of the margin's edge next, then the nearest band, then
-    # bearing (in 10-degree bins), then cost, then exact distance
-    k = int(np.lexsort((d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~level))[0])
+    # on the robot's level first, seen free next, clear of the margin's edge next, then the
+    # nearest band, then bearing (in 10-degree bins), then cost, then exact distance
+    keys = (d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~seen_free, ~level)
+    k = int(np.lexsort(keys)[0])
     return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])])

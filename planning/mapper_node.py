@@ -100,6 +100,9 @@ class MapperConfig(Section):
     clear_track_margin_m: float = Field(0.1, ge=0)
     detection_max_age_s: float = Field(0.3, gt=0)
     deskew_step_s: float = Field(0.0025, gt=0)
+    # The LiDAR's position in base_link (the ray-clearing origin, see
+    # TraversabilityConfig.ray_clear_range_m) until /tf_static gives base_link -> lidar.
+    lidar_xyz_in_base_m: tuple[float, float, float] = (0.12, 0.0, 0.48)
     track_agents: bool = True
     traversability: TraversabilityConfig = TraversabilityConfig()
     projection: ProjectionConfig = ProjectionConfig()
@@ -213,6 +216,8 @@ class MapperPipeline:
         self.tracker = AgentTracker(c.agents)
         self.objects = ObjectMap(c.objects)
         self.camera: CameraModel | None = None
+        # base_link -> lidar (4x4) from /tf_static; None: ``lidar_xyz_in_base_m``
+        self.T_base_lidar: np.ndarray | None = None
         self._free: _Frame | None = None
         self._dets: _Frame | None = None
         self.last_agents: list[Agent] = []
@@ -327,7 +332,14 @@ class MapperPipeline:
                 free = sem.free_prob
                 curb = None if f.curb is None else sem.label > 0
                 labelled = int(np.isfinite(free).sum())
-        r = self.grid.update(pts, T, free_prob=free, curb_label=curb, dynamic_mask=dyn)
+        r = self.grid.update(
+            pts,
+            T,
+            free_prob=free,
+            curb_label=curb,
+            dynamic_mask=dyn,
+            sensor_xyz_m=self.sensor_origin(T),
+        )
         self.last_dynamic_mask = np.zeros(finite.shape, bool)
         if dyn is not None:
             self.last_dynamic_mask[finite] = dyn
@@ -349,6 +361,15 @@ class MapperPipeline:
                 lifted = len(det3)
             self._dets = None  # each camera frame's detections are fused once
         return ScanReport(r, labelled, len(self.last_agents), lifted, (clock() - t0) * 1e3)
+
+    def sensor_origin(self, T_map_base: np.ndarray) -> np.ndarray:
+        """The LiDAR origin (3,) in the map frame for a base pose (4x4)."""
+        if self.T_base_lidar is not None:
+            p = np.asarray(self.T_base_lidar, np.float64)[:3, 3]
+        else:
+            p = np.asarray(self.cfg.lidar_xyz_in_base_m, np.float64)
+        T = np.asarray(T_map_base, np.float64)
+        return T[:3, :3] @ p + T[:3, 3]
 
     def _surface_under(
         self, pts: np.ndarray, tracks: np.ndarray
@@ -480,6 +501,7 @@ class MapperNode(Node):
                 self.T_base_cam = pose_matrix(t, q)
             elif child == "lidar":
                 self.T_base_lidar = pose_matrix(t, q)
+                self.pipeline.T_base_lidar = self.T_base_lidar
         self._update_camera()
 
     def _on_camera_info(self, m: Any) -> None:
@@ -599,6 +621,8 @@ class MapperNode(Node):
         self.status["objects"] = len(self.pipeline.objects.instances)
         self.status["agents"] = len(self.pipeline.last_agents)
         self.status["global_map_bytes"] = self.pipeline.grid.memory_bytes()
+        self.status["cells_cleared_tracks"] = self.pipeline.cells_cleared
+        self.status["cells_cleared_rays"] = self.pipeline.grid.cells_ray_cleared
         if self._update_ms:
             self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
         if self._layers_ms:

@@ -15,8 +15,13 @@ dynamic layer), to a tile store (the persistent global map) and the window is re
 
 Moving things must not stay in the static statistics: a cell whose recent top surface falls
 well below its long-run mean restarts from the current scan (what raised it has gone), and the
-pipeline forgets the cells along the path of a tracked, moving agent (``clear_static``). Points
-higher than the robot could touch (``max_height_above_robot_m``) are not mapped.
+pipeline forgets the cells along the path of a tracked, moving agent (``clear_static``). Near
+the robot neither helps where no ground return lands (the lowest beam of a Mid-360 meets the
+ground only about 4 m away), so a walker who stood beside a waiting robot, untracked, would stay
+an obstacle: with the sensor origin, the beams of each scan clear the cells they pass through
+well below the cell's top surface (free space seen through where the walker was), unless the
+scan also hit something within a cell of them (``ray_clear_range_m``). Points higher than the
+robot could touch (``max_height_above_robot_m``) are not mapped.
 
 From the statistics the derived layers of ``GridLayers`` are computed for a local square around
 the robot (or for the whole global map): elevation, step height, slope, roughness, curbs from
@@ -103,6 +108,24 @@ class TraversabilityConfig(Section):
     # Restart a cell's height statistics when its recent top surface falls this far below its
     # mean (the obstacle that was there moved away). None disables it.
     stale_surface_drop_m: float | None = Field(0.25, gt=0)
+    # Free-space ray clearing: a LiDAR beam that passes through a cell well below the cell's
+    # top surface (``ray_clear_margin_m``) is evidence that what raised the cell is gone (a
+    # walker who stood there), where the top rises ``ray_clear_min_height_m`` above the
+    # robot's ground. The first ``ray_clear_range_m`` of at most ``ray_clear_max_rays`` beams
+    # (an even stride over the scan) are traced in steps of one cell; a cell crossed by at
+    # least ``ray_clear_min_passes`` of them and with no return above the robot's ground within
+    # one cell in this scan loses its height statistics (unknown to geometry until ground
+    # returns fill it) and its non-free camera evidence (the walker's pixels are not free
+    # space; free evidence stays). A post or wall is hit by the scan that passes it, so it
+    # stays. Needs the sensor origin (``update``'s ``sensor_xyz_m``). None: off, the default:
+    # at 6 m it cleared a waiting robot's walker leftovers in the nav runs, but on the held-out
+    # narrow_sidewalks ground truth (bench/mapper.py --sim) it lowered fused curb precision
+    # from 0.54 to 0.35 and traversable IoU from 0.878 to 0.863 (4 m: 0.44 and 0.871).
+    ray_clear_range_m: float | None = Field(None, gt=0)
+    ray_clear_max_rays: int = Field(3000, ge=1)
+    ray_clear_margin_m: float = Field(0.15, ge=0)
+    ray_clear_min_height_m: float = Field(0.2, ge=0)
+    ray_clear_min_passes: int = Field(2, ge=1)
     # Curbs from geometry.
     curb_min_step_m: float = Field(0.05, gt=0)
     curb_max_step_m: float = Field(0.25, gt=0)
@@ -875,6 +898,7 @@ class TraversabilityMapper:
         self.frames_integrated = 0
         self.frames_frozen = 0
         self.frames_geometry_only = 0
+        self.cells_ray_cleared = 0
 
     # ------------------------------------------------------------------ window management
     @property
@@ -929,6 +953,7 @@ class TraversabilityMapper:
         curb_label: np.ndarray | None = None,
         dynamic_mask: np.ndarray | None = None,
         odometry_stale: bool = False,
+        sensor_xyz_m: np.ndarray | None = None,
     ) -> UpdateResult:
         """Integrate one registered scan.
 
@@ -937,7 +962,9 @@ class TraversabilityMapper:
         it, or ``None`` without a camera (geometry only). ``curb_label`` (N,) bool/float: the
         point is labelled curb (only meaningful where ``free_prob`` is finite). ``dynamic_mask``
         (N,) bool: the point belongs to a tracked agent and goes only to the dynamic layer.
-        ``odometry_stale``: freeze, integrate nothing.
+        ``odometry_stale``: freeze, integrate nothing. ``sensor_xyz_m`` (3,): the LiDAR origin
+        in the map frame at the scan stamp; with it, beams clear the cells they pass through
+        (``ray_clear_range_m``) before the scan is integrated.
         """
         c = self.cfg
         geometry_only = free_prob is None
@@ -968,6 +995,10 @@ class TraversabilityMapper:
         kd = keep & dyn
         if kd.any():
             win[_DYN, np.unique(key[kd])] = 1.0
+        if sensor_xyz_m is not None and c.ray_clear_range_m is not None:
+            self.cells_ray_cleared += self._clear_along_rays(
+                win, pts, np.asarray(sensor_xyz_m, np.float64).reshape(3), float(T[2, 3]), keep
+            )
         ks = keep & ~dyn
         k = key[ks]
         z = pts[ks, 2]
@@ -980,6 +1011,74 @@ class TraversabilityMapper:
         self.frames_integrated += 1
         self.frames_geometry_only += int(geometry_only)
         return UpdateResult(True, False, geometry_only, int(k.size), int(kd.sum()), moved)
+
+    def _clear_along_rays(
+        self,
+        win: np.ndarray,
+        pts: np.ndarray,
+        origin: np.ndarray,
+        ground_z: float,
+        keep: np.ndarray,
+    ) -> int:
+        """Forget the height statistics of cells the beams of this scan passed through.
+
+        See ``TraversabilityConfig.ray_clear_range_m``. ``pts`` (N, 3) map-frame returns,
+        ``origin`` the sensor, ``ground_z`` the robot's base height (its ground), ``keep`` the
+        returns inside the window and the height band. Returns the number of cells cleared.
+        """
+        c = self.cfg
+        res = c.resolution_m
+        n = self._n
+        o = self.window_origin_xy_m
+        rel = pts - origin
+        rng = np.linalg.norm(rel, axis=1)
+        ok = np.isfinite(rng) & (rng > 2.0 * res)
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return 0
+        if idx.size > c.ray_clear_max_rays:
+            idx = idx[:: int(np.ceil(idx.size / c.ray_clear_max_rays))]
+        f32 = np.float32
+        u = (rel[idx] / rng[idx, None]).astype(f32)
+        # Trace up to one cell short of the return (the return's own cell is not passed).
+        reach = np.minimum(rng[idx] - res, c.ray_clear_range_m).astype(f32)
+        t = (np.arange(1, int(np.ceil(c.ray_clear_range_m / res)) + 1) * res).astype(f32)
+        valid = t[None, :] <= reach[:, None]
+        inv = f32(1.0 / res)
+        gx = (origin[0] - o[0]) * inv + (u[:, 0] * inv)[:, None] * t[None, :]
+        gx = np.floor(gx).astype(np.int32)
+        gy = (origin[1] - o[1]) * inv + (u[:, 1] * inv)[:, None] * t[None, :]
+        gy = np.floor(gy).astype(np.int32)
+        valid &= (gx >= 0) & (gx < n) & (gy >= 0) & (gy < n)
+        kk = (gy * n + gx)[valid]
+        if kk.size == 0:
+            return 0
+        zr = (f32(origin[2]) + u[:, 2:3] * t[None, :])[valid]
+        top = win[_TOP].take(kk)
+        passed = (win[_W].take(kk) > 0) & (top > f32(ground_z + c.ray_clear_min_height_m))
+        passed &= zr < top - f32(c.ray_clear_margin_m)
+        if not passed.any():
+            return 0
+        cnt = np.bincount(kk[passed], minlength=n * n)
+        clear = cnt >= c.ray_clear_min_passes
+        if not clear.any():
+            return 0
+        # Cells within one cell of a return above the robot's ground in this scan stay.
+        hit = keep & (pts[:, 2] > ground_z + 0.5 * c.ray_clear_min_height_m)
+        if hit.any():
+            hx = np.floor((pts[hit, 0] - o[0]) / res).astype(np.int64)
+            hy = np.floor((pts[hit, 1] - o[1]) / res).astype(np.int64)
+            near = np.zeros((n, n), bool)
+            near[hy, hx] = True
+            clear &= ~_square_morph(near, 1, True).reshape(-1)
+        cells = np.flatnonzero(clear)
+        if cells.size == 0:
+            return 0
+        win[np.ix_([_W, _MEAN, _VAR, _TOP], cells)] = 0.0
+        # The camera labelled what stood there (a walker is not free space) and its points
+        # carried that into the cell: forget the non-free evidence, keep free evidence.
+        win[_FREE, cells] = np.maximum(win[_FREE, cells], 0.0)
+        return int(cells.size)
 
     def _integrate_geometry(self, win: np.ndarray, k: np.ndarray, z: np.ndarray) -> None:
         c = self.cfg
