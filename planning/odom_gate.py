@@ -47,8 +47,12 @@ class OdomGateConfig(Section):
     # odometry stamped this close to the tick counts as this tick's (lockstep ticks are 50 ms,
     # IMU samples 5 ms apart; a robot's slam has a few ms of latency)
     odom_fresh_s: float = Field(0.03, gt=0)
-    # the longest a control tick waits for it (wall s): a loaded machine's slow slam, not a dead one
-    odom_wait_s: float = Field(0.5, ge=0)
+    # the longest a control tick waits for it (wall s): a loaded machine's slow slam, not a dead
+    # one. 0.5 s stopped a driving robot for nothing about once a run at load 10-15 on 2 cores
+    # (slam starved of CPU); a longer wait costs no sim time in lockstep, where the world waits
+    # too (a stalled slam still stops the robot at its first tick), and in real time the wait
+    # ends as soon as the clock moves on
+    odom_wait_s: float = Field(1.0, ge=0)
     # an IMU-rate stream: this many stamps in a row at most odom_rate_step_s apart
     odom_rate_samples: int = Field(10, ge=1)
     odom_rate_step_s: float = Field(0.015, gt=0)

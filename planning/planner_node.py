@@ -542,7 +542,9 @@ class PlannerNode(Node):
                 stamp_ns=now,
                 command=command,
                 odom_age_s=self._odom_age_s(now),
-                odom_late=self.odom_gate.late,
+                # no /odom this tick, or no slam at all (its publisher token gone: a killed
+                # slam stops the robot at every tick until a new one publishes, not only once)
+                odom_late=self.odom_gate.late or self.odom_source.lost,
                 map_age_s=self.map_in.age_s(now) if active else 0.0,
                 estop=self.estop,
                 pose=pose,

@@ -13,6 +13,11 @@ of the pair), and the host end is set down for 1-3 s, then up again.
 ``curbside bench faults`` runs a navigation scenario once per fault kind while injecting it, on a
 router port of its own, and prints per kind: runs, goals reached, collisions, curb violations,
 the time to standstill, the longest time the robot moved on stale data, and the recovery time.
+Kind ``none`` is the baseline: the same run with nothing injected, whose goal must be reached.
+Each fault hits a robot that is *driving* toward its goal: the harness follows the simulator's
+ground-truth speed (``/sim/ground_truth/odom``) after sending the goal and injects
+``--fault-after-s`` sim seconds after the first tick at ``--drive-mps`` or more, at a moment the
+robot is at that speed (``wait_driving``); a run where that never came says "not driving".
 Definitions, all measured on the simulator's ground truth (``sim_track.csv``, one row per 50 ms
 control tick) in sim time:
 
@@ -28,8 +33,8 @@ control tick) in sim time:
   ``odom_wait_s`` of wall time for that tick's /odom (``planning/odom_gate.py``), so a 1-3 s
   stall or drop of slam lasts (its wall length / that wait) control ticks of sim time;
 - recovery (wall seconds): a killed process back to healthy (its node's liveliness token seen
-  by the supervisor, which polls every 0.5 s); a partitioned one from the link up to the first
-  sample it published after that reaching the harness;
+  by the supervisor, which is told by the router the moment it appears); a partitioned one from
+  the link up to the first sample it published after that reaching the harness;
 - back (the "killed process is back within 3 s" target): from the kill to the first sample on
   the process's main output topic (``OUTPUT``: slam ``/odom``, planner ``/cmd_vel``, mapper
   ``/map/traversability``, perception ``/perception/free_space``) from a publisher not seen
@@ -37,6 +42,8 @@ control tick) in sim time:
   in wall seconds ("output s", what the target uses: restarting is a wall-clock matter, and in
   lockstep sim time runs at whatever pace the survivors set) and in sim seconds ("output sim s",
   the harness's latest /clock then, minus the one at the kill).
+- false stops: stale-odom stops in the planner's log outside the fault (and 3 s after it) while
+  a goal ran; "start-up" counts the same before the goal (a standing robot, slam starting).
 """
 
 from __future__ import annotations
@@ -268,7 +275,8 @@ class FaultRun:
     recovery_s: float = math.nan  # wall seconds
     output_back_s: float = math.nan  # wall s from a kill to the new process's first output
     output_back_sim_s: float = math.nan  # the same in sim s
-    false_stops: int = -1  # stale-odom stops outside the fault (planner log); -1: no log
+    false_stops: int = -1  # stale-odom stops outside the fault, while a goal ran; -1: no log
+    startup_stops: int = 0  # the same with no goal running (a standing robot at start-up)
     notes: list[str] = field(default_factory=list)
 
 
@@ -280,7 +288,8 @@ OUTPUT = {
     "perception": "/perception/free_space",
 }
 
-KINDS = ["kill", "stall", "drop_odom", "delay_odom", "partition", "flood_lidar"]
+#: "none" is the baseline: the same run and moment, nothing injected (the goal must be reached)
+KINDS = ["none", "kill", "stall", "drop_odom", "delay_odom", "partition", "flood_lidar"]
 TARGETS = ["slam", "perception", "mapper", "planner"]
 
 
@@ -300,11 +309,19 @@ def standstill_after(track: Any, t0: float, v_eps: float = STATIONARY_MPS) -> fl
 _STALE = re.compile(r"stale odom \(([0-9.inf]+) s[^)]*\) at ([0-9.]+) s")
 
 
-def false_stops(planner_log: Path, fault_from_s: float, fault_to_s: float, grace_s: float) -> int:
+def false_stops(
+    planner_log: Path,
+    fault_from_s: float,
+    fault_to_s: float,
+    grace_s: float,
+    windows: list[tuple[float, float]] | None = None,
+) -> int:
     """Stale-odom stops the planner logged outside ``[fault_from_s, fault_to_s + grace_s]``.
 
     These are stops no fault asked for: /odom arriving later than the timeout in normal running.
-    The first one before any /odom at all (an infinite age) is not in the count.
+    The first one before any /odom at all (an infinite age) is not in the count. With
+    ``windows`` (sim s, each goal's accepted-to-ended span) only stops inside one count: the
+    ones that interrupted a drive, not those of a robot standing with no goal (start-up).
     """
     if not planner_log.exists():
         return -1
@@ -313,9 +330,91 @@ def false_stops(planner_log: Path, fault_from_s: float, fault_to_s: float, grace
         if m.group(1) == "inf":  # no /odom publisher (yet): not a stop on late data
             continue
         t = float(m.group(2))
-        if not (fault_from_s <= t <= fault_to_s + grace_s):
+        if fault_from_s <= t <= fault_to_s + grace_s:
+            continue
+        if windows is None or any(a <= t <= b for a, b in windows):
             n += 1
     return n
+
+
+class GroundSpeed:
+    """The simulator's ground-truth forward speed, from ``/sim/ground_truth/odom``."""
+
+    def __init__(self) -> None:
+        self.v_mps = math.nan
+        self.stamp_ns = 0
+
+    def on_odom(self, item: Any) -> None:
+        m = item.message
+        self.v_mps = float(m.twist.twist.linear.x)
+        self.stamp_ns = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
+
+
+class NewPublisher:
+    """The first sample on a topic from a publisher not seen before ``arm()``: a restart at work."""
+
+    def __init__(self) -> None:
+        self.gids: set[bytes] = set()
+        self.armed = False
+        self.back = threading.Event()
+        self.at_wall = math.nan  # monotonic s
+        self.at_sim_s = math.nan
+
+    def arm(self) -> None:
+        self.armed = True
+
+    def on_sample(self, item: Any, run: Any) -> None:
+        if not self.armed:
+            self.gids.add(item.gid)
+        elif item.gid not in self.gids and not self.back.is_set():
+            self.at_wall, self.at_sim_s = time.monotonic(), run.sim_time_ns / 1e9
+            self.back.set()
+
+
+class FreshAfter:
+    """Sets ``event`` at the first sample stamped (source, wall ns) at or after ``after_ns``."""
+
+    def __init__(self) -> None:
+        self.after_ns = math.inf
+        self.event = threading.Event()
+
+    def on_sample(self, item: Any) -> None:
+        if item.source_ts_ns >= self.after_ns:
+            self.event.set()
+
+
+def wait_driving(
+    speed: GroundSpeed,
+    sim_now_ns: Callable[[], int],
+    goal_running: Callable[[], bool],
+    drive_mps: float,
+    after_s: float,
+    max_wait_sim_s: float,
+    wall_timeout_s: float,
+    sleep: Callable[[float], None] = time.sleep,
+) -> bool:
+    """Wait until the robot has driven (ground truth >= ``drive_mps``) for ``after_s`` sim s.
+
+    The fault must hit a robot that is moving toward its goal: a stop figure of a standing robot
+    means nothing. The clock starts at the first tick at speed; when ``after_s`` later the robot
+    is slower (held by a pedestrian), it waits on for it to be at speed again. True when it is;
+    False when the goal ended, no such moment came within ``max_wait_sim_s`` of sim time, or
+    ``wall_timeout_s`` passed (the fault is then injected anyway, and the run says so).
+    """
+    t_end = time.monotonic() + wall_timeout_s
+    start_ns = sim_now_ns()
+    moving_since: int | None = None
+    while time.monotonic() < t_end and goal_running():
+        now = sim_now_ns()
+        if now - start_ns > max_wait_sim_s * 1e9:
+            return False
+        fast = math.isfinite(speed.v_mps) and speed.v_mps >= drive_mps
+        if fast and moving_since is None:
+            moving_since = now
+        if fast and moving_since is not None and now - moving_since >= after_s * 1e9:
+            return True
+        sleep(0.005)
+    return False
 
 
 def _flood(endpoint: str, stop: threading.Event, factor: int) -> None:
@@ -338,7 +437,7 @@ def _target(kind: str, args: argparse.Namespace, rng: random.Random) -> str:
         return args.target or rng.choice(TARGETS)
     if kind.endswith("odom") or kind == "partition":
         return "slam"
-    return "bus"
+    return "-" if kind == "none" else "bus"
 
 
 def _stack_for(kind: str, target: str, args: argparse.Namespace, part: NetnsPartition | None):
@@ -420,46 +519,56 @@ def _run(
             fr.notes.append(f"not healthy: {bad}")
             return
         run.wait_sim_time(args.warmup_s, args.wall_timeout)
+        assert run.bus is not None
+        speed = GroundSpeed()
+        run.bus.subscriber("/sim/ground_truth/odom", speed.on_odom)
+        m = next((x for x in run.sup.procs if x.spec.name == target), None)
+        # the kill's watcher of the target's main output runs from before the goal, so it knows
+        # the old process's publishers and nothing waits between "driving" and the kill
+        new_output = NewPublisher()
+        if kind == "kill" and target in OUTPUT:
+            run.bus.subscriber(OUTPUT[target], lambda item: new_output.on_sample(item, run))
+        fresh_odom = FreshAfter()
+        if kind == "partition":
+            run.bus.subscriber("/odom", fresh_odom.on_sample)
         worker = threading.Thread(target=goals, daemon=True)
         worker.start()
-        run.wait_sim_time(args.fault_after_s, args.wall_timeout)
-        m = next((x for x in run.sup.procs if x.spec.name == target), None)
+        driving = wait_driving(
+            speed,
+            lambda: run.sim_time_ns,
+            worker.is_alive,
+            args.drive_mps,
+            args.fault_after_s,
+            args.drive_wait_s,
+            args.wall_timeout,
+        )
+        if not driving:
+            fr.notes.append(f"not driving at the fault (< {args.drive_mps:g} m/s)")
         stop_flood = threading.Event()
         fr.injected_sim_s = run.sim_time_ns / 1e9
+        fr.speed_at_loss_mps = speed.v_mps
         t_wall = time.monotonic()
         if kind == "kill" and m is not None and m.proc is not None:
-            from stack.bus import Bus, BusConfig
-
-            back = threading.Event()
-            back_at: list[float] = []  # wall (monotonic) and sim s of the first new output
-            gids: set[bytes] = set()
-            killed = [False]
-
-            def on_output(item: Any) -> None:
-                if not killed[0]:
-                    gids.add(item.gid)
-                elif item.gid not in gids and not back.is_set():
-                    # a publisher we had not seen: the new process at work
-                    back_at[:] = [time.monotonic(), run.sim_time_ns / 1e9]
-                    back.set()
-
-            with Bus("fault_watch", BusConfig(connect=[run.sup.endpoint])) as watch:
-                watch.subscriber(OUTPUT[target], on_output)
-                time.sleep(1.0)
-                fr.injected_sim_s = run.sim_time_ns / 1e9
-                t_wall = time.monotonic()
-                killed[0] = True
-                os.kill(m.proc.pid, signal.SIGKILL)
-                time.sleep(0.5)
-                while time.monotonic() - t_wall < 120 and m.state != State.HEALTHY:
-                    time.sleep(0.05)
-                fr.recovery_s = time.monotonic() - t_wall
-                fr.fault_end_sim_s = run.sim_time_ns / 1e9
-                if back.wait(max(0.0, 180.0 - (time.monotonic() - t_wall))):
-                    fr.output_back_s = back_at[0] - t_wall
-                    fr.output_back_sim_s = back_at[1] - fr.injected_sim_s
-                else:
-                    fr.notes.append(f"no {OUTPUT[target]} from the restarted process")
+            new_output.arm()
+            killed = m.proc
+            os.kill(killed.pid, signal.SIGKILL)
+            # back: a new process (not the killed one, which the supervisor may not have reaped
+            # yet) that is healthy
+            while time.monotonic() - t_wall < 120 and not (
+                m.proc is not None and m.proc is not killed and m.state == State.HEALTHY
+            ):
+                time.sleep(0.005)
+            fr.recovery_s = time.monotonic() - t_wall
+            fr.fault_end_sim_s = run.sim_time_ns / 1e9
+            if new_output.back.wait(max(0.0, 180.0 - (time.monotonic() - t_wall))):
+                fr.output_back_s = new_output.at_wall - t_wall
+                fr.output_back_sim_s = new_output.at_sim_s - fr.injected_sim_s
+                # its consumers had no fresh input until then, healthy or not
+                fr.fault_end_sim_s = max(fr.fault_end_sim_s, new_output.at_sim_s)
+            else:
+                fr.notes.append(f"no {OUTPUT[target]} from the restarted process")
+            if m.started_warm:
+                fr.notes.append("warm spare")
         elif kind == "stall" and m is not None and m.proc is not None:
             secs = rng.uniform(1.0, 3.0)
             os.kill(m.proc.pid, signal.SIGSTOP)
@@ -474,7 +583,7 @@ def _run(
             time.sleep(2.0 + (0.5 if kind == "delay_odom" else 0.0))
             fr.fault_end_sim_s = run.sim_time_ns / 1e9
         elif kind == "partition" and part is not None:
-            _partition(fr, part, run, rng)
+            _partition(fr, part, run, rng, fresh_odom)
         elif kind == "flood_lidar":
             threading.Thread(
                 target=_flood, args=(run.sup.endpoint, stop_flood, 10), daemon=True
@@ -490,11 +599,15 @@ def _run(
     fr.collisions = sum(g.collisions for g in res.goals)
     fr.curb_violations = sum(g.curb_violations for g in res.goals)
     end = fr.fault_end_sim_s if math.isfinite(fr.fault_end_sim_s) else fr.injected_sim_s
-    fr.false_stops = false_stops(Path(res.run_dir) / "planner.log", fr.injected_sim_s, end, 3.0)
+    spans = [(g.t_start_s, g.t_end_s) for g in res.goals if g.accepted]
+    log_path = Path(res.run_dir) / "planner.log"
+    fr.false_stops = false_stops(log_path, fr.injected_sim_s, end, 3.0, spans)
+    fr.startup_stops = false_stops(log_path, fr.injected_sim_s, end, 3.0) - fr.false_stops
     if target in ("slam", "planner") and math.isfinite(fr.injected_sim_s):
         track = read_track(Path(res.run_dir))
         at = track[track[:, 0] >= fr.injected_sim_s - 1e-9]
-        fr.speed_at_loss_mps = float(at[0, 4]) if len(at) else math.nan
+        if len(at):  # the logged ground truth of the first tick at or after the fault
+            fr.speed_at_loss_mps = float(at[0, 4])
         fr.stop_s = standstill_after(track, fr.injected_sim_s)
         lasted = fr.fault_end_sim_s - fr.injected_sim_s
         fr.moved_on_stale_s = min(fr.stop_s, lasted) if math.isfinite(lasted) else fr.stop_s
@@ -509,34 +622,24 @@ def _run(
             fr.stop_s = math.nan
 
 
-def _partition(fr: FaultRun, part: NetnsPartition, run: Any, rng: random.Random) -> None:
+def _partition(
+    fr: FaultRun, part: NetnsPartition, run: Any, rng: random.Random, fresh: FreshAfter
+) -> None:
     """Cut the target's link for 1-3 s; recovery: link up to its first fresh /odom here."""
-    from stack.bus import Bus, BusConfig
-
-    fresh = threading.Event()
-    t_up_ns = [math.inf]
-
-    def on_odom(item: Any) -> None:
-        if item.source_ts_ns >= t_up_ns[0]:
-            fresh.set()
-
-    with Bus("fault_watch", BusConfig(connect=[run.sup.endpoint])) as bus:
-        bus.subscriber("/odom", on_odom)
-        time.sleep(0.3)
-        secs = rng.uniform(1.0, 3.0)
-        fr.injected_sim_s = run.sim_time_ns / 1e9
-        part.cut()
-        time.sleep(secs)
-        t_up_ns[0] = time.time_ns()
-        t_up = time.monotonic()
-        part.restore()
-        ok = fresh.wait(30.0)
-        fr.fault_end_sim_s = run.sim_time_ns / 1e9
-        fr.notes.append(f"cut {secs:.1f} s")
-        if ok:
-            fr.recovery_s = time.monotonic() - t_up
-        else:
-            fr.notes.append("no fresh /odom within 30 s of the link coming back")
+    secs = rng.uniform(1.0, 3.0)
+    fr.injected_sim_s = run.sim_time_ns / 1e9
+    part.cut()
+    time.sleep(secs)
+    fresh.after_ns = time.time_ns()
+    t_up = time.monotonic()
+    part.restore()
+    ok = fresh.event.wait(30.0)
+    fr.fault_end_sim_s = run.sim_time_ns / 1e9
+    fr.notes.append(f"cut {secs:.1f} s")
+    if ok:
+        fr.recovery_s = time.monotonic() - t_up
+    else:
+        fr.notes.append("no fresh /odom within 30 s of the link coming back")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -558,7 +661,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stack", type=Path, default=None)
     p.add_argument("--camera-rate", type=float, default=None)
     p.add_argument("--warmup-s", type=float, default=3.0)
-    p.add_argument("--fault-after-s", type=float, default=4.0, help="sim s after the goal")
+    p.add_argument(
+        "--fault-after-s",
+        type=float,
+        default=0.8,
+        help="sim s after the robot started driving toward its goal (see --drive-mps)",
+    )
+    p.add_argument(
+        "--drive-mps", type=float, default=0.3, help="ground-truth speed that counts as driving"
+    )
+    p.add_argument(
+        "--drive-wait-s",
+        type=float,
+        default=60.0,
+        help="sim s to wait for the robot to drive; then the fault is injected anyway",
+    )
     p.add_argument("--retry-s", type=float, default=20.0)
     p.add_argument("--goal-timeout", type=float, default=90.0)
     p.add_argument("--wall-timeout", type=float, default=900.0)
@@ -587,7 +704,7 @@ def main(argv: list[str] | None = None) -> int:
     hdr = (
         f"{'fault':<12}{'target':<12}{'runs':>5}{'reached':>8}{'coll':>6}{'curb':>6}"
         f"{'v0 m/s':>8}{'stop s':>8}{'moved stale s':>14}{'recovery s':>11}{'output s':>9}"
-        f"{'output sim s':>13}{'false stops':>12}  notes"
+        f"{'output sim s':>13}{'false stops':>12}{'start-up':>9}  notes"
     )
     print(hdr)
     print("-" * len(hdr))
@@ -597,7 +714,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r.kind:<12}{r.target:<12}{1:>5}{r.reached:>5}/{r.goals:<2}{r.collisions:>6}"
             f"{r.curb_violations:>6}{f(r.speed_at_loss_mps):>8}{f(r.stop_s):>8}"
             f"{f(r.moved_on_stale_s):>14}{f(r.recovery_s):>11}{f(r.output_back_s):>9}"
-            f"{f(r.output_back_sim_s):>13}{fs:>12}"
+            f"{f(r.output_back_sim_s):>13}{fs:>12}{r.startup_stops:>9}"
             f"  {'; '.join(r.notes)}"
         )
     print(
@@ -606,7 +723,9 @@ def main(argv: list[str] | None = None) -> int:
         "injection to stationary; recovery: wall s (kill: back to healthy; partition: link up "
         "to its first fresh /odom); output: wall s (output sim s: sim s) from a kill to the "
         "restarted process's first output on its main topic (slam /odom, planner /cmd_vel): "
-        "'back', the 3 s target is on the wall s; false stops: stale-odom stops outside the fault"
+        "'back', the 3 s target is on the wall s; false stops: stale-odom stops outside the fault "
+        "while a goal ran (start-up: the same before the goal, robot standing); the fault hits "
+        f"{args.fault_after_s:g} sim s after the robot first drove at >= {args.drive_mps:g} m/s"
     )
     stale = [r.moved_on_stale_s for r in rows if math.isfinite(r.moved_on_stale_s)]
     stops = [r.stop_s for r in rows if math.isfinite(r.stop_s)]
@@ -628,6 +747,8 @@ def main(argv: list[str] | None = None) -> int:
             default=math.nan,
         ),
         "false_stops": sum(max(r.false_stops, 0) for r in rows),
+        "startup_stops": sum(r.startup_stops for r in rows),
+        "not_driving_at_fault": sum(any("not driving" in n for n in r.notes) for r in rows),
         "stationary_below_mps": STATIONARY_MPS,
         "rows": [r.__dict__ for r in rows],
     }

@@ -9,7 +9,15 @@ table on ``/diagnostics`` (so ``curbside status`` shows it), and stops everythin
 A process with ``standby: true`` runs through ``stack.standby``, and the supervisor keeps one warm
 spare of it (started once the process is healthy: imported, waiting on its stdin, no session).
 A restart hands over to the spare (one line, ``go``), so the new process skips the interpreter's
-start and its imports, seconds on a loaded machine; a new spare follows once it is healthy.
+start and its imports, seconds on a loaded machine; a new spare follows ``spare_delay_s`` after
+it is healthy (not at once: the spare's imports would take the CPU from the process that has just
+come back).
+
+Health comes from the nodes' liveliness tokens, pushed by the router through a liveliness
+subscriber: the supervision loop wakes the moment a token appears or goes (and the moment a child
+exits), so a restarted process counts as healthy within milliseconds of declaring itself, not at
+the next poll. A token of the dead process that the router has not dropped yet does not count for
+its successor.
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from stack import msgs
-from stack.bus import Bus, BusConfig, graph
+from stack.bus import ADMIN_SPACE, Bus, BusConfig, graph, parse_token
 from stack.config import ConfigError, Section, load_section
 from stack.node import SUPERVISOR_PID_ENV
 from stack.paths import CONFIG_DIR
@@ -61,6 +69,12 @@ class ProcessSpec(Section):
     connect: str | None = None
     # keep a warm spare (stack.standby: imported, waiting) and hand each restart to it
     standby: bool = False
+    # the spare is started this long after the process became healthy (wall s), so its imports
+    # (seconds of CPU) do not compete with a process that has just been restarted
+    spare_delay_s: float = Field(3.0, ge=0)
+    # modules the spare imports too, ahead of the restart: those the process imports only when it
+    # builds its node (torch, a text encoder's library), else seconds after "go"
+    preload: list[str] = Field(default_factory=list)
 
 
 class RouterSpec(Section):
@@ -136,6 +150,10 @@ class Managed:
     peak_rss_bytes: int = 0
     spare: subprocess.Popen | None = None  # warm spare (standby), waiting for "go"
     started_warm: bool = False  # the running process was a spare
+    healthy_since: float | None = None  # monotonic s, while healthy
+    # node tokens that were live when the process last exited: a token of the dead process the
+    # router has not dropped yet must not make its successor healthy
+    stale_tokens: set[str] = field(default_factory=set)
 
     @property
     def node_name(self) -> str:
@@ -197,10 +215,18 @@ class Supervisor:
         self._diag = None
         self.router_peak_rss_bytes = 0
         self.peak_total_rss_bytes = 0  # the largest sum of all processes' RSS at one instant
+        # node liveliness tokens (key -> node name), pushed by the router as they come and go:
+        # health is known the moment a node declares itself, not at the next poll
+        self._node_tokens: dict[str, str] = {}
+        self._tokens_lock = threading.Lock()
+        self._token_sub: Any = None
 
     # -- processes ----------------------------------------------------------------------------
     def _command(self, m: Managed) -> list[str]:
-        entry = ["stack.standby", m.spec.module] if m.spec.standby else [m.spec.module]
+        entry = [m.spec.module]
+        if m.spec.standby:
+            pre = [f"--preload={','.join(m.spec.preload)}"] if m.spec.preload else []
+            entry = ["stack.standby", *pre, m.spec.module]
         cmd = [sys.executable, "-m", *entry, *m.spec.args]
         cmd += ["--connect", m.spec.connect or self.endpoint]
         if m.spec.netns:  # `ip netns exec` execs the command: the pid stays the process's own
@@ -248,6 +274,9 @@ class Supervisor:
     def _keep_spare(self, m: Managed) -> None:
         """A new warm spare for a healthy standby process that has none (or a dead one)."""
         if not m.spec.standby or self.stop_event.is_set() or m.state != State.HEALTHY:
+            return
+        since = m.healthy_since
+        if since is None or time.monotonic() - since < m.spec.spare_delay_s:
             return
         if m.spare is None or m.spare.poll() is not None:
             m.spare = self._spawn(m)
@@ -299,12 +328,40 @@ class Supervisor:
         )
         self.bus = Bus(SUPERVISOR_NODE, bus_cfg)
         self._diag = self.bus.publisher("/diagnostics")
+        key = f"{ADMIN_SPACE}/{self.bus.domain_id}/*/*/*/NN/**"
+        try:
+            self._token_sub = self.bus.session.liveliness().declare_subscriber(
+                key, self._on_node_token, history=True
+            )
+        except Exception as exc:  # health then comes from the periodic graph query alone
+            log.warning("no liveliness subscriber (%s); health by polling", exc)
         for m in self.procs:
             self._start(m)
+
+    def _on_node_token(self, sample: Any) -> None:
+        """A node token appeared or went: note it and run a supervision step now."""
+        key = str(sample.key_expr)
+        ent = parse_token(key)
+        if ent is None or ent.kind != "NN":
+            return
+        with self._tokens_lock:
+            if str(sample.kind).upper().endswith("PUT"):
+                self._node_tokens[key] = ent.node
+            else:
+                self._node_tokens.pop(key, None)
+        self._wake.set()
+
+    def _live_tokens(self) -> dict[str, str] | None:
+        """Node tokens now live (key -> node), or None without a liveliness subscriber."""
+        if self._token_sub is None:
+            return None
+        with self._tokens_lock:
+            return dict(self._node_tokens)
 
     def _on_exit(self, m: Managed, code: int, now: float) -> None:
         m.exit_code = code
         m.proc = None
+        m.stale_tokens = {k for k, n in (self._live_tokens() or {}).items() if n == m.node_name}
         failed = code != 0
         policy = m.spec.restart
         if policy == "never" or (policy == "on-failure" and not failed):
@@ -341,18 +398,26 @@ class Supervisor:
         """One supervision step: reap, restart, update health, sample memory."""
         now = time.monotonic()
         self._sample_memory()
+        tokens = self._live_tokens()
         live_nodes: set[str] = set()
-        if self.bus is not None:
+        if tokens is None and self.bus is not None:
             with contextlib.suppress(Exception):
                 live_nodes = {e.node for e in graph(self.bus, timeout_s=0.3) if e.kind == "NN"}
         for m in self.procs:
             if m.proc is not None:
                 code = m.proc.poll()
+                if tokens is not None:
+                    live = any(
+                        n == m.node_name and k not in m.stale_tokens for k, n in tokens.items()
+                    )
+                else:
+                    live = m.node_name in live_nodes
                 if code is not None:
                     self._on_exit(m, code, now)
-                elif m.node_name in live_nodes:
+                elif live:
                     if m.state != State.HEALTHY:
                         m.last_start_latency_s = now - m.started_at
+                        m.healthy_since = now
                         log.info("%s: healthy (%.2f s)", m.spec.name, m.last_start_latency_s)
                     m.state = State.HEALTHY
                     self._keep_spare(m)
@@ -433,6 +498,10 @@ class Supervisor:
             m.proc = None
             m.state = State.STOPPED
             log.info("%s: stopped", m.spec.name)
+        if self._token_sub is not None:
+            with contextlib.suppress(Exception):
+                self._token_sub.undeclare()
+            self._token_sub = None
         if self.bus is not None:
             self.bus.close()
             self.bus = None

@@ -198,3 +198,74 @@ def test_partition_run_puts_its_target_in_the_namespace() -> None:
     others = [c for n, c in by_name.items() if n != "slam"]
     assert others and all(c[0] == sys.executable and "netns" not in c for c in others)
     assert all(c[c.index("--connect") + 1] == cfg.router.endpoint for c in others)
+
+
+def test_false_stops_inside_goal_windows_only(tmp_path) -> None:
+    log = tmp_path / "planner.log"
+    log.write_text(
+        "x WARNING planning.safety: stale odom (0.050 s, late: none for this tick) at 0.350 s: "
+        "stopping\n"
+        "x WARNING planning.safety: stale odom (0.050 s, late: none for this tick) at 4.100 s: "
+        "stopping\n"
+        "x WARNING planning.safety: stale odom (0.200 s > 0.150 s) at 6.000 s: stopping\n"
+        "x WARNING planning.safety: stale odom (0.050 s, late: none for this tick) at 9.500 s: "
+        "stopping\n"
+    )
+    # fault 5.0-5.5 (+ 1 s grace): 6.0 is inside it; the goal ran 3.0-9.0; 0.35 is start-up
+    assert faults.false_stops(log, 5.0, 5.5, 1.0) == 3
+    assert faults.false_stops(log, 5.0, 5.5, 1.0, [(3.0, 9.0)]) == 1  # only 4.1
+    assert faults.false_stops(log, 5.0, 5.5, 1.0, []) == 0
+
+
+class _FakeSim:
+    """A sim clock that steps 50 ms per poll and a ground-truth speed profile over it."""
+
+    def __init__(self, profile) -> None:
+        self.t_ns = 0
+        self.profile = profile
+        self.speed = faults.GroundSpeed()
+
+    def sleep(self, _s: float) -> None:
+        self.t_ns += 50_000_000
+        self.speed.v_mps = self.profile(self.t_ns / 1e9)
+
+
+def test_wait_driving_counts_from_the_first_tick_at_speed() -> None:
+    sim = _FakeSim(lambda t: 0.0 if t < 2.0 else 0.8)
+    ok = faults.wait_driving(
+        sim.speed, lambda: sim.t_ns, lambda: True, 0.3, 0.5, 30.0, 60.0, sim.sleep
+    )
+    assert ok and sim.t_ns / 1e9 == pytest.approx(2.5, abs=0.051)
+
+
+def test_wait_driving_waits_for_speed_again_and_gives_up() -> None:
+    # at speed 1-1.2 s, held by a pedestrian 1.2-3 s, then driving again: injects at 3.0 s
+    sim = _FakeSim(lambda t: 0.8 if 1.0 <= t < 1.2 or t >= 3.0 else 0.1)
+    assert faults.wait_driving(
+        sim.speed, lambda: sim.t_ns, lambda: True, 0.3, 0.5, 30.0, 60.0, sim.sleep
+    )
+    assert sim.t_ns / 1e9 == pytest.approx(3.0, abs=0.051)
+    never = _FakeSim(lambda t: 0.0)  # never drives: False after max_wait_sim_s
+    assert not faults.wait_driving(
+        never.speed, lambda: never.t_ns, lambda: True, 0.3, 0.5, 2.0, 60.0, never.sleep
+    )
+    assert never.t_ns / 1e9 == pytest.approx(2.0, abs=0.11)
+    ended = _FakeSim(lambda t: 1.0)  # the goal is over: no waiting at all
+    assert not faults.wait_driving(
+        ended.speed, lambda: ended.t_ns, lambda: False, 0.3, 0.5, 2.0, 60.0, ended.sleep
+    )
+
+
+def test_new_publisher_is_one_not_seen_before_the_kill() -> None:
+    import types
+
+    run = types.SimpleNamespace(sim_time_ns=7_000_000_000)
+    w = faults.NewPublisher()
+    old, new = types.SimpleNamespace(gid=b"a" * 16), types.SimpleNamespace(gid=b"b" * 16)
+    w.on_sample(old, run)
+    w.arm()
+    w.on_sample(old, run)  # the dying process's last samples are not "back"
+    assert not w.back.is_set()
+    run.sim_time_ns = 7_400_000_000
+    w.on_sample(new, run)
+    assert w.back.is_set() and w.at_sim_s == pytest.approx(7.4)

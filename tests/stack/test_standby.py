@@ -35,6 +35,10 @@ def test_standby_runs_main_only_after_go() -> None:
     assert idle.returncode == 0
     other = _standby(PEERS, "crasher", stdin=b"quit\n")
     assert other.returncode == 0
+    pre = _standby("--preload=json,no_such_module_xyz", PEERS, "crasher", stdin=b"go\n")
+    assert pre.returncode == 3  # preloads are imported first; a missing one does not stop it
+    assert b"could not preload no_such_module_xyz" in pre.stderr
+    assert b"could not preload json" not in pre.stderr
     bad = _standby("stack.paths", stdin=b"go\n")  # a module without main()
     assert bad.returncode == 2 and b"no main()" in bad.stderr
 
@@ -55,7 +59,7 @@ def test_restart_is_handed_to_the_warm_spare(tmp_path: Path) -> None:
     f.write_text(
         f"router:\n  endpoint: tcp/127.0.0.1:{free_port()}\nstatus_period_s: 0.4\nprocesses:\n"
         f"  - {{name: sleeper, module: {PEERS}, args: [sleeper], restart: always,\n"
-        "      restart_delay_s: 0.0, standby: true}\n"
+        "      restart_delay_s: 0.0, standby: true, spare_delay_s: 1.0}\n"
     )
     sup = Supervisor(load_stack(f))
     try:
@@ -64,7 +68,10 @@ def test_restart_is_handed_to_the_warm_spare(tmp_path: Path) -> None:
         assert sup._command(m)[1:4] == ["-m", "stack.standby", PEERS]
         assert _poll_until(sup, lambda: m.state == State.HEALTHY, 60), sup.table()
         assert not m.started_warm  # the first start has no spare to take
-        assert m.spare is not None and m.spare.poll() is None  # one waits now
+        assert sup._token_sub is not None  # health from pushed liveliness tokens
+        assert m.spare is None  # not at once: its imports would slow the fresh process down
+        assert _poll_until(sup, lambda: m.spare is not None, 10)
+        assert m.spare.poll() is None  # one waits now
         spare_pid, pid = m.spare.pid, m.proc.pid
         time.sleep(3.0)  # let the spare finish its imports
         os.kill(pid, signal.SIGKILL)
@@ -77,3 +84,27 @@ def test_restart_is_handed_to_the_warm_spare(tmp_path: Path) -> None:
         sup.stop()
     assert m.state == State.STOPPED and m.exit_code == 0
     assert new_spare.poll() == 0 and m.spare is None  # the spare left without a session
+
+
+def test_a_dead_process_token_does_not_make_its_successor_healthy(tmp_path: Path) -> None:
+    import types
+
+    f = tmp_path / "stack.yaml"
+    f.write_text(
+        "router: {start: false}\nprocesses:\n"
+        f"  - {{name: sleeper, module: {PEERS}, args: [sleeper], restart: always}}\n"
+    )
+    sup = Supervisor(load_stack(f))
+    sup._token_sub = object()  # as if subscribed: health from the pushed tokens only
+    (m,) = sup.procs
+    old, new = "@ros2_lv/0/zidold/0/0/NN/%/%/sleeper", "@ros2_lv/0/zidnew/0/0/NN/%/%/sleeper"
+    sup._node_tokens = {old: "sleeper"}
+    m.stale_tokens = {old}  # live when the last one exited: the router has not dropped it yet
+    m.proc = types.SimpleNamespace(pid=os.getpid(), poll=lambda: None)
+    m.state = State.RUNNING
+    sup.poll()
+    assert m.state == State.RUNNING
+    sup._node_tokens[new] = "sleeper"  # the restarted process declared itself
+    sup.poll()
+    assert m.state == State.HEALTHY and m.healthy_since is not None
+    m.proc = None  # nothing to stop
