@@ -10,7 +10,13 @@ For each dataset (CamVid val; held-out simulator worlds when an export is given 
   vocabulary (``perception.node.DEFAULT_VOCABULARY``, door colours included) and its filters
   (score >= 0.3, not a ground/stuff label), the fraction of ground-truth object instances that
   get a published object of the right class covering at least half of them, per class, and for
-  doors whose colour is in the vocabulary, the fraction labelled with the right colour.
+  doors whose colour is in the vocabulary, the fraction labelled with the right colour;
+- the demo frame check (``--demo``): the first camera frame of ``demo_red_door`` (campus seed 7,
+  never trained on), whether a published door / red door object covers the red door;
+- the navigation targets (``--targets``): the first camera frame of each named scenario (crowd
+  left out), what the published objects over each goal's target instance are labelled.
+Several ``--model`` options measure each model on the same frames in one run and end with a
+side-by-side summary.
 Latency: the whole teacher (proposals + network + merging) per 640x480 frame on this CPU, and its
 parts. Prints a table; with --json the last line is a JSON object of the figures.
 """
@@ -180,6 +186,149 @@ def _print_objects(r: dict, base: dict) -> None:
     )
 
 
+# Rendered in a child process: the simulator's headless GL stack and the text encoder's imports
+# do not share one process safely in every order.
+_RENDER = """
+import sys
+import numpy as np
+import stack.drivers.sim
+from stack.drivers.sim.config import load_robot, load_scenario
+from stack.drivers.sim.simulator import Simulator
+
+out = {}
+for name in sys.argv[2:]:
+    sc = load_scenario(name)
+    sc = sc.model_copy(update={"crowd": sc.crowd.model_copy(update={"count": 0})})
+    rc = load_robot(None)
+    rc = rc.model_copy(update={
+        "lidar": rc.lidar.model_copy(update={"enabled": False}),
+        "camera": rc.camera.model_copy(update={"enabled": True, "ground_truth": True}),
+    })
+    sim = Simulator(sc, rc)
+    frame = sim.step(None).camera[0]
+    out[name + "/rgb"] = frame.rgb
+    out[name + "/semantic"] = frame.semantic
+    out[name + "/instance"] = frame.instance
+    out[name + "/goals"] = np.array(
+        [[g.target.instance_id or -1] for g in sc.goals], np.int64).reshape(-1)
+    out[name + "/goal_texts"] = np.array([g.text for g in sc.goals] or [""])
+    out[name + "/classes"] = np.array(
+        [sim.world.instances[g.target.instance_id].class_name if g.target.instance_id else ""
+         for g in sc.goals] or [""])
+    sim.close()
+np.savez(sys.argv[1], **out)
+"""
+
+
+def render_first_frames(scenarios: list[str], tmp: Path) -> dict[str, dict]:
+    """First camera frame (with ground truth) of each scenario, its crowd left out."""
+    import subprocess
+
+    path = tmp / "frames.npz"
+    proc = subprocess.run(
+        [sys.executable, "-c", _RENDER, str(path), *scenarios],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=_HERE.parent,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"rendering {scenarios} failed: {proc.stderr[-2000:]}")
+    blob = np.load(path)
+    return {
+        n: {k.split("/", 1)[1]: blob[k] for k in blob.files if k.split("/", 1)[0] == n}
+        for n in scenarios
+    }
+
+
+def _published(model: Teacher, rgb: np.ndarray, vocab: list[str], emb: np.ndarray):
+    """The objects the perception process would publish for this frame, and the scale."""
+    from perception.node import NOT_OBJECTS, PerceptionNodeConfig
+
+    cfg = PerceptionNodeConfig()
+    objects, scale = segment_objects(model, rgb, vocab, emb)
+    out = []
+    for o in objects:
+        x0, y0, x1, y1 = o.bbox_xyxy
+        area = (x1 - x0) * (y1 - y0) / scale**2
+        if (
+            o.label not in NOT_OBJECTS
+            and o.score >= cfg.min_object_score
+            and area >= cfg.min_object_area_px
+        ):
+            out.append(o)
+    return out, objects, scale
+
+
+def _at_work_size(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    return np.asarray(Image.fromarray(mask.astype(np.uint8)).resize((w, h), Image.NEAREST)) > 0
+
+
+def bench_demo(model: Teacher, frame: dict) -> dict:
+    """Demo frame check: the published door / red door object over the demo's red door."""
+    from perception.node import DEFAULT_VOCABULARY
+    from stack.drivers.sim.classes import class_id
+
+    vocab = list(DEFAULT_VOCABULARY)
+    emb = embed_vocabulary(load_text_encoder(), vocab)
+    pub, objects, _ = _published(model, frame["rgb"], vocab, emb)
+    gt = _at_work_size(frame["semantic"] == class_id("door"), objects[0].mask.shape)
+    doors = [o for o in pub if o.label in ("door", "red door")]
+    res = {"door_found": bool(doors), "label": "", "score": 0.0, "cover": 0.0, "precision": 0.0}
+    if doors:
+        best = max(doors, key=lambda o: (o.mask & gt).sum())
+        inter = float((best.mask & gt).sum())
+        res.update(
+            label=best.label,
+            score=float(best.score),
+            cover=inter / max(float(gt.sum()), 1.0),
+            precision=inter / max(float(best.mask.sum()), 1.0),
+        )
+    res["passed"] = bool(doors) and res["cover"] >= 0.6 and res["precision"] >= 0.6
+    return res
+
+
+def bench_targets(model: Teacher, frames: dict[str, dict]) -> list[dict]:
+    """Per goal of each scenario: the published objects over the target, best cover first."""
+    from perception.node import DEFAULT_VOCABULARY
+
+    vocab = list(DEFAULT_VOCABULARY)
+    emb = embed_vocabulary(load_text_encoder(), vocab)
+    names = {c.name for c in open_dataset_classes()}
+    rows = []
+    for scen, fr in frames.items():
+        pub, objects, _ = _published(model, fr["rgb"], vocab, emb)
+        for tid, text, cls in zip(fr["goals"], fr["goal_texts"], fr["classes"], strict=True):
+            if tid < 0:
+                continue
+            m = _at_work_size(fr["instance"] == tid, objects[0].mask.shape)
+            hits = sorted(
+                ((float((o.mask & m).sum()) / max(float(m.sum()), 1.0), o) for o in pub),
+                key=lambda t: -t[0],
+            )
+            hits = [(c, o) for c, o in hits if c > 0.05][:3]
+            right = [(c, o) for c, o in hits if _label_class(o.label, names) == str(cls)]
+            rows.append(
+                {
+                    "scenario": scen,
+                    "goal": str(text),
+                    "target_class": str(cls),
+                    "target_px": int(m.sum()),
+                    "labels": [f"{o.label} {o.score:.2f} ({c:.0%})" for c, o in hits],
+                    "right_class_cover": max((c for c, _ in right), default=0.0),
+                }
+            )
+    return rows
+
+
+def open_dataset_classes():
+    """The simulator's class table (names of every object class)."""
+    from stack.drivers.sim.classes import CLASSES
+
+    return CLASSES
+
+
 def _miou(cm: np.ndarray, ids: list[int]) -> tuple[float, dict[int, float]]:
     iou = iou_from_confusion(cm)
     per = {i: float(iou[i]) for i in ids}
@@ -317,24 +466,16 @@ def _print_dataset(label: str, r: dict) -> None:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--model", default="teacher", help="name in data/models/ or a path")
-    p.add_argument("--camvid", type=Path, default=None, help="CamVid val folder")
-    p.add_argument("--sim", type=Path, action="append", default=[], help="held-out sim export")
-    p.add_argument("--frames", type=int, default=0, help="frames per dataset (0 = all)")
-    p.add_argument("--latency-frames", type=int, default=21)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--json", action="store_true")
-    args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    model, meta = load_teacher(args.model)
+def bench_model(args: argparse.Namespace, name: str, frames: dict) -> dict:
+    """Every figure of one model; prints its tables."""
+    model, meta = load_teacher(name)
     torch.manual_seed(0)
     baseline = Teacher(model.cfg).eval()
     trained = [w for ws in meta.get("train_words", []) for w in ws]
-    results: dict = {"model": str(args.model), "train_time_s": meta.get("train_time_s")}
+    results: dict = {"model": str(name), "train_time_s": meta.get("train_time_s")}
     camvid = args.camvid or data_root() / "camvid" / "val"
-    print(f"teacher: {args.model}  trained on {meta.get('data')}  ({meta.get('train_time_s')} s)")
+    print(f"\n######## teacher: {name}  trained on {meta.get('data')}")
+    print(f"({meta.get('train_time_s')} s, {meta.get('steps')} steps)")
     if camvid.exists():
         ds = open_dataset(camvid)
         results["camvid_val"] = bench_dataset(
@@ -360,6 +501,22 @@ def main(argv: list[str] | None = None) -> int:
         _print_objects(obj, obj_base)
     if not args.sim:
         print("\nno held-out simulator export given (--sim DIR): sim rows not measured")
+    if "demo_red_door" in frames:
+        d = results["demo"] = bench_demo(model, frames["demo_red_door"])
+        print(
+            f"\ndemo frame (demo_red_door): door found {d['door_found']}, label {d['label']!r} "
+            f"score {d['score']:.2f}, covers {d['cover']:.0%} of the door at "
+            f"{d['precision']:.0%} precision -> {'PASS' if d['passed'] else 'FAIL'}"
+        )
+    targets = {k: v for k, v in frames.items() if k in args.targets}
+    if targets:
+        rows = results["targets"] = bench_targets(model, targets)
+        print("\nnavigation targets, first camera frame (no crowd): published objects over each")
+        for r in rows:
+            print(
+                f"  {r['scenario']:<20}{r['goal']!r:<30}{r['target_class']:<16}"
+                f"{r['target_px']:>5} px  {'; '.join(r['labels']) or '-'}"
+            )
     if "latency" in results:
         lat = results["latency"]
         print(
@@ -372,8 +529,97 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'  proposals (felzenszwalb) p50 [ms]':<36}{lat['proposals_ms_p50']:>8.1f}")
         print(f"{'  network p50 [ms]':<36}{lat['network_ms_p50']:>8.1f}")
         print(f"{'  merging p50 [ms]':<36}{lat['merge_ms_p50']:>8.1f}")
+    return results
+
+
+def _summary(all_results: list[dict]) -> None:
+    """Side-by-side figures of several models measured in this run."""
+    names = [r["model"] for r in all_results]
+    width = max(12, *(len(n) + 2 for n in names))
+    print("\n######## summary (same code, same frames, this run)")
+    print(f"{'figure':<52}" + "".join(f"{n:>{width}}" for n in names))
+
+    def row(label: str, get) -> None:
+        vals = []
+        for r in all_results:
+            try:
+                v = get(r)
+            except (KeyError, TypeError):
+                v = float("nan")
+            vals.append(v)
+        print(f"{label:<52}" + "".join(f"{v:>{width}.3f}" for v in vals))
+
+    row("CamVid val mIoU trained words", lambda r: r["camvid_val"]["miou_raw"])
+    row("CamVid val mIoU zero-shot words", lambda r: r["camvid_val"]["miou_zero_shot"])
+    row("CamVid val free-space IoU", lambda r: r["camvid_val"]["free_space_iou"])
+    sims = [k for k in all_results[0] if k.startswith("sim_")]
+    for k in sims:
+        w = k[4:]
+        row(f"{w}: mIoU trained words", lambda r, k=k: r[k]["miou_raw"])
+        row(f"{w}: free-space IoU", lambda r, k=k: r[k]["free_space_iou"])
+        row(f"{w}: object recall all", lambda r, k=k: r[k]["objects"]["object_recall"])
+        row(
+            f"{w}: object recall class mean",
+            lambda r, k=k: r[k]["objects"]["object_recall_class_mean"],
+        )
+        for c in all_results[0][k]["objects"]["recall_per_class"]:
+            row(
+                f"{w}:   recall {c}",
+                lambda r, k=k, c=c: r[k]["objects"]["recall_per_class"][c],
+            )
+        row(f"{w}: door colour correct", lambda r, k=k: r[k]["objects"]["door_color_accuracy"])
+    if "demo" in all_results[0]:
+        row("demo frame: door cover", lambda r: r["demo"]["cover"])
+        row("demo frame: door precision", lambda r: r["demo"]["precision"])
+        row("demo frame: passed (1/0)", lambda r: float(r["demo"]["passed"]))
+    if "targets" in all_results[0]:
+        for i, t in enumerate(all_results[0]["targets"]):
+            row(
+                f"target {t['scenario']}: {t['target_class']} cover",
+                lambda r, i=i: r["targets"][i]["right_class_cover"],
+            )
+    if "latency" in all_results[0]:
+        row("latency p50 [ms]", lambda r: r["latency"]["teacher_frame_ms_p50"])
+        row("latency p99 [ms]", lambda r: r["latency"]["teacher_frame_ms_p99"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        help="name in data/models/ or a path (repeatable; default: teacher)",
+    )
+    p.add_argument("--camvid", type=Path, default=None, help="CamVid val folder")
+    p.add_argument("--sim", type=Path, action="append", default=[], help="held-out sim export")
+    p.add_argument("--frames", type=int, default=0, help="frames per dataset (0 = all)")
+    p.add_argument("--latency-frames", type=int, default=21)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--demo", action="store_true", help="check the demo frame's red door")
+    p.add_argument(
+        "--targets",
+        nargs="*",
+        default=[],
+        help="scenarios whose goal targets are checked on their first camera frame",
+    )
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    models = args.model or ["teacher"]
+    scen = (["demo_red_door"] if args.demo else []) + list(args.targets)
+    frames: dict = {}
+    if scen:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            frames = render_first_frames(list(dict.fromkeys(scen)), Path(tmp))
+    all_results = [bench_model(args, m, frames) for m in models]
+    if len(all_results) > 1:
+        _summary(all_results)
     if args.json:
-        print(json.dumps(results))
+        out = all_results[0] if len(all_results) == 1 else {"models": all_results}
+        print(json.dumps(out))
     return 0
 
 
