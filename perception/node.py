@@ -34,8 +34,8 @@ from perception.text import (
 from perception.vocabulary import DEFAULT_VOCABULARY, NOT_OBJECTS
 from stack import msgs
 from stack.bus import BusConfig
-from stack.config import Section
-from stack.node import WARN, Node, node_main
+from stack.config import Section, load_section
+from stack.node import WARN, Node, base_parser, node_main
 from stack.paths import MODELS_DIR
 
 ObjectDetection = msgs.msg_class("curbside_msgs/msg/ObjectDetection")
@@ -55,35 +55,67 @@ class PerceptionNodeConfig(Section):
     torch_threads: int = Field(1, ge=1)
 
 
+#: models built ahead by ``warm_up`` in a warm spare (stack.standby), keyed by the config's JSON:
+#: the constructor takes them from here instead of loading them after the takeover
+_WARM: dict[str, dict[str, Any]] = {}
+#: the blank frame ``warm_up`` runs the models on (rows, columns): the robot's camera size
+WARM_FRAME_HW = (480, 640)
+
+
+def _load_models(cfg: PerceptionNodeConfig) -> dict[str, Any]:
+    """The text encoder, the teacher, the embedded vocabulary and the ONNX student of ``cfg``."""
+    import torch
+
+    from perception.vlm import load_teacher
+
+    encoder = load_text_encoder(cfg.text_encoder)
+    teacher, _meta = load_teacher(cfg.teacher)
+    vocabulary = list(dict.fromkeys(cfg.vocabulary))
+    student, missing = None, False
+    if cfg.student_onnx:
+        path = Path(cfg.student_onnx)
+        if path.exists():
+            from perception.export import OnnxRunnerConfig, OnnxStudent
+
+            student = OnnxStudent(
+                OnnxRunnerConfig(
+                    model_path=str(path),
+                    intra_op_threads=cfg.onnx_threads,
+                    work_width_px=cfg.student_work_width_px,
+                )
+            )
+        else:
+            missing = True
+    return {
+        "encoder": encoder,
+        "teacher": teacher,
+        "vocab_emb": embed_vocabulary(encoder, vocabulary),
+        "free_emb": torch.from_numpy(embed_vocabulary(encoder, FREE_SPACE_PROMPTS)),
+        "student": student,
+        "student_missing": missing,
+    }
+
+
 class PerceptionNode(Node):
     def __init__(self, cfg: PerceptionNodeConfig, bus_cfg: BusConfig, use_sim_time: bool) -> None:
         super().__init__("perception", bus_cfg, use_sim_time)
         import torch
 
-        from perception.vlm import load_teacher
-
         torch.set_num_threads(cfg.torch_threads)
         self.cfg = cfg
-        self.encoder = load_text_encoder(cfg.text_encoder)
-        self.teacher, _meta = load_teacher(cfg.teacher)
+        warm = _WARM.pop(cfg.model_dump_json(), None)  # built ahead by warm_up, in a spare
+        self.models_warm = warm is not None
+        models = warm if warm is not None else _load_models(cfg)
+        self.encoder = models["encoder"]
+        self.teacher = models["teacher"]
         self.vocabulary = list(dict.fromkeys(cfg.vocabulary))
-        self.vocab_emb = embed_vocabulary(self.encoder, self.vocabulary)
-        self.free_emb = torch.from_numpy(embed_vocabulary(self.encoder, FREE_SPACE_PROMPTS))
-        self.student = None
-        if cfg.student_onnx:
-            path = Path(cfg.student_onnx)
-            if path.exists():
-                from perception.export import OnnxRunnerConfig, OnnxStudent
-
-                self.student = OnnxStudent(
-                    OnnxRunnerConfig(
-                        model_path=str(path),
-                        intra_op_threads=cfg.onnx_threads,
-                        work_width_px=cfg.student_work_width_px,
-                    )
-                )
-            else:
-                self.log.warning("student %s not found: free space comes from the teacher", path)
+        self.vocab_emb = models["vocab_emb"]
+        self.free_emb = models["free_emb"]
+        self.student = models["student"]
+        if models["student_missing"]:
+            self.log.warning(
+                "student %s not found: free space comes from the teacher", cfg.student_onnx
+            )
         self.free_pub = self.publisher("/perception/free_space")
         self.obj_pub = self.publisher("/perception/objects")
         self.image_in = self.subscribe("/camera/image_raw", self._on_image, max_age_s=1.0)
@@ -210,6 +242,41 @@ class PerceptionNode(Node):
             self.status["frames_skipped"] = self.skipped
             self.status["student"] = "onnx" if self.student is not None else "teacher"
             self.level = WARN if self.student is None else 0
+
+
+def warm_up(argv: list[str] | None = None) -> None:
+    """Load the models this process's arguments name and run them once on a blank frame.
+
+    The hook a warm spare calls after its imports (``stack.standby``), with the process's own
+    arguments: the text encoder, the teacher and the ONNX student go into ``_WARM``, which the
+    constructor takes after the takeover, and one inference of each on a blank camera-sized frame
+    makes the lazy initialisation (onnxruntime's first run, torch's kernels) happen now. Without
+    it a restarted perception spent seconds (tens on a loaded machine) on all of that before its
+    first /perception/free_space.
+    """
+    import torch
+
+    from perception.merge import segment_objects
+    from perception.vlm import free_space_probability
+
+    p = base_parser("perception", __doc__)
+    add_arguments(p)
+    args, _unknown = p.parse_known_args(argv)
+    cfg = load_section(PerceptionNodeConfig, args.params, key="perception")
+    if args.teacher_only:
+        cfg = cfg.model_copy(update={"student_onnx": None})
+    torch.set_num_threads(cfg.torch_threads)
+    models = _load_models(cfg)
+    blank = np.zeros((*WARM_FRAME_HW, 3), np.uint8)
+    with torch.no_grad():
+        if models["student"] is not None:
+            models["student"].run(blank)
+        else:
+            x = torch.from_numpy(blank).permute(2, 0, 1)[None].float()
+            free_space_probability(models["teacher"], x, models["free_emb"], FREE_SPACE_INDICES)
+        vocabulary = list(dict.fromkeys(cfg.vocabulary))
+        segment_objects(models["teacher"], blank, vocabulary, models["vocab_emb"])
+    _WARM[cfg.model_dump_json()] = models
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -11,16 +11,48 @@ spare per process with ``standby: true`` and hands a restart to it (see ``stack.
 "killed and back" costs the node's own start (its bus session, its constructor), not the
 interpreter's imports. A waiting spare has no bus session and no liveliness token: nobody sees
 it.
+
+Imports are not all a node spends before its first output: a model loaded in its constructor,
+an inference session built on its first frame. A module may define ``warm_up(argv)`` (``WARM_UP``,
+found by name): the spare calls it with ``ARGS`` after the imports and before it waits, so the
+module can load what its config names into a cache its constructor then takes from, and run one
+inference so that lazy initialisation happens now, not after the takeover. A failing warm-up is
+logged and leaves the spare as it was without one (the node then loads everything itself, and
+reports its own errors); a ``go`` that comes during the warm-up is read when it is done.
 """
 
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
+import time
 
-__all__ = ["GO", "main"]
+__all__ = ["GO", "WARM_UP", "main", "warm_up"]
 
 GO = "go"
+WARM_UP = "warm_up"  # the optional module-level hook a spare calls after its imports
+
+log = logging.getLogger(__name__)
+
+
+def warm_up(mod: object, args: list[str]) -> float | None:
+    """Call ``mod.warm_up(args)`` when the module defines it; the seconds it took, or None.
+
+    None also when the hook raised: a spare must never die of its warm-up (the node, when
+    started, does the same work and reports the error where it belongs).
+    """
+    hook = getattr(mod, WARM_UP, None)
+    if not callable(hook):
+        return None
+    t0 = time.perf_counter()
+    try:
+        hook(list(args))
+    except Exception:  # any failure: the node's constructor will load what it needs itself
+        name = getattr(mod, "__name__", mod)
+        log.exception("%s.%s failed; the node will load its models itself", name, WARM_UP)
+        return None
+    return time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,6 +77,13 @@ def main(argv: list[str] | None = None) -> int:
             importlib.import_module(name)
         except ImportError as exc:
             print(f"stack.standby: could not preload {name}: {exc}", file=sys.stderr)
+    if callable(getattr(mod, WARM_UP, None)):  # its messages go to the process's log
+        logging.basicConfig(
+            level=logging.INFO, format="%(asctime)s standby %(levelname)s %(name)s: %(message)s"
+        )
+    took = warm_up(mod, args)
+    if took is not None:
+        log.info("%s warmed up in %.2f s", module, took)
     line = sys.stdin.readline()
     if line.strip() != GO:
         return 0

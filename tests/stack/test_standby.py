@@ -108,3 +108,86 @@ def test_a_dead_process_token_does_not_make_its_successor_healthy(tmp_path: Path
     sup.poll()
     assert m.state == State.HEALTHY and m.healthy_since is not None
     m.proc = None  # nothing to stop
+
+
+_HOOKED = """
+import sys
+
+WARMED = []
+
+
+def warm_up(argv):
+    if "--fail" in argv:
+        raise RuntimeError("no model here")
+    WARMED.append(list(argv))
+
+
+def main(argv=None):
+    # 7: the hook ran once, before main, with main's own arguments; 5: it did not
+    return 7 if WARMED == [list(argv)] else 5
+"""
+
+
+def test_spare_runs_the_modules_warm_up_before_go(tmp_path: Path) -> None:
+    (tmp_path / "hooked_peer.py").write_text(_HOOKED)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+    def spare(*args: str, stdin: bytes) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "stack.standby", "hooked_peer", *args]
+        return subprocess.run(cmd, input=stdin, capture_output=True, timeout=60, cwd=REPO, env=env)
+
+    ran = spare("--use-sim-time", "-x", stdin=b"go\n")
+    assert ran.returncode == 7, ran.stderr.decode()
+    assert b"hooked_peer warmed up in" in ran.stderr
+    failed = spare("--fail", stdin=b"go\n")  # a failing warm-up: logged, the spare still works
+    assert failed.returncode == 5
+    assert b"warm_up failed" in failed.stderr and b"no model here" in failed.stderr
+    idle = spare(stdin=b"")  # warmed up, then the supervisor went away: no main
+    assert idle.returncode == 0
+
+
+def test_warm_up_helper() -> None:
+    import types
+
+    from stack.standby import warm_up
+
+    calls: list[list[str]] = []
+    mod = types.ModuleType("m")
+    assert warm_up(mod, ["a"]) is None  # no hook: nothing to do
+    mod.warm_up = calls.append  # type: ignore[attr-defined]
+    took = warm_up(mod, ["a", "b"])
+    assert took is not None and took >= 0.0 and calls == [["a", "b"]]
+    mod.warm_up = lambda argv: 1 / 0  # type: ignore[attr-defined]
+    assert warm_up(mod, []) is None  # raised: reported as "no warm-up", never raised further
+    mod.warm_up = "not callable"  # type: ignore[attr-defined]
+    assert warm_up(mod, []) is None
+
+
+@pytest.mark.integration
+def test_perception_takes_the_models_of_its_warm_up(router_endpoint: str) -> None:
+    """perception.node.warm_up loads what the config names; the node then loads nothing."""
+    import numpy as np
+
+    from perception import node as pn
+    from stack.bus import BusConfig
+
+    pn._WARM.clear()
+    pn.warm_up(["--use-sim-time", "--connect", router_endpoint])
+    cfg = pn.PerceptionNodeConfig()
+    (key,) = pn._WARM
+    assert key == cfg.model_dump_json()
+    cached = pn._WARM[key]
+    if cfg.student_onnx and not cached["student_missing"]:
+        assert cached["student"] is not None  # its first inference already ran
+    assert cached["vocab_emb"].shape == (len(dict.fromkeys(cfg.vocabulary)), 384)
+    assert pn.PerceptionNodeConfig(objects_rate_hz=9.0).model_dump_json() not in pn._WARM
+    node = pn.PerceptionNode(cfg, BusConfig(connect=[router_endpoint]), use_sim_time=False)
+    try:
+        assert node.models_warm and not pn._WARM  # taken, once
+        assert node.teacher is cached["teacher"] and node.encoder is cached["encoder"]
+        assert node.student is cached["student"]
+        free = node.free_space(np.full((*pn.WARM_FRAME_HW, 3), 128, np.uint8))
+        assert free.shape == pn.WARM_FRAME_HW and np.isfinite(free).all()
+    finally:
+        node.shutdown()
+        node.close()
