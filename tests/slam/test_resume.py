@@ -181,3 +181,159 @@ def test_node_starts_fresh_from_an_old_state(router_endpoint, tmp_path, drive) -
         assert node._state_due() is None  # nothing to save before the pipeline has a pose
     finally:
         node.close()
+
+
+# -- killed while driving: the resumed slam must find its pose again on the saved map --------
+# drive at 1 m/s from 2 s on, turning from 3 s; the state and map are saved at 3.5 s, slam is
+# killed and its successor's first scan comes 0.6 s after the save: the robot drove 0.6 m
+_DRIVE_KNOTS = ([0, 1.5, 2.0, 9.0], [0, 0, 1.0, 1.0])
+DRIVE_S = 6.5
+SAVE_SCAN, RESUME_SCAN = 35, 41
+
+
+class _DriveFeed(_Feed):
+    def __init__(self) -> None:
+        self.traj = sy.unicycle(
+            lambda t: np.interp(t, *_DRIVE_KNOTS), lambda t: np.where(t > 3.0, 0.2, 0.0), DRIVE_S
+        )
+        self.boxes = sy.campus_boxes(0)
+        self.ti, self.acc, self.gyr = sy.imu_samples(self.traj)
+
+
+@pytest.fixture(scope="module")
+def moving() -> dict:
+    f = _DriveFeed()
+    a = SlamPipeline(_cfg())
+    before = [f.scan(a, k) for k in range(SAVE_SCAN + 1)]
+    cfg = resume.ResumeConfig()
+    state = resume.snapshot(a, now_wall_s=100.0, T_base_lidar=np.eye(4), T_base_imu=np.eye(4))
+    saved = resume.map_snapshot(a, 100.0, cfg)
+    assert state is not None and saved is not None
+    ok = [(r, g) for r, g in before if r.status == "ok"]
+    out = {"state": state, "saved": saved, "E0": ok[0][0].pose, "G0": ok[0][1], "a": a}
+    end = int(DRIVE_S * 10) - 1
+    for name, m in (("reloc", saved), ("trust", None)):
+        p = SlamPipeline(_cfg())
+        resume.apply_state(p, state, now_wall_s=100.6, cfg=cfg, saved_map=m)
+        out[name] = [f.scan(p, k) for k in range(RESUME_SCAN, end)]
+        out[f"p_{name}"] = p
+    return out
+
+
+def test_saved_map_round_trips(tmp_path, moving) -> None:
+    saved = moving["saved"]
+    assert saved.n_keyframes >= 2 and len(saved.poses) == saved.n_keyframes + 1  # + latest scan
+    path = tmp_path / resume.MAP_FILE_NAME
+    resume.save_keyframes(path, saved, voxel_m=0.2)
+    got, why = resume.load_keyframes(path)
+    assert why == "" and got is not None and got.n_keyframes == saved.n_keyframes
+    assert all(np.allclose(x, y) for x, y in zip(got.poses, saved.poses, strict=True))
+    assert len(got.points()) > 1000
+    # the map points stay where they were, to the float32 and voxel rounding
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(saved.points()).query(got.points())
+    assert np.percentile(d, 99) < 0.2
+    path.write_bytes(b"not a zip")
+    bad, why = resume.load_keyframes(path)
+    assert bad is None and "unreadable" in why
+    none, why = resume.load_keyframes(tmp_path / "absent.npz")
+    assert none is None and "no saved map" in why
+
+
+def _planar_error(est: np.ndarray, gt: np.ndarray, E0: np.ndarray, G0: np.ndarray):
+    """(x-y error m, yaw error deg) in the frame the first pipeline established."""
+    D = np.linalg.inv(np.linalg.inv(E0) @ est) @ (np.linalg.inv(G0) @ gt)
+    return float(np.hypot(D[0, 3], D[1, 3])), float(abs(np.degrees(np.arctan2(D[1, 0], D[0, 0]))))
+
+
+def test_resumed_while_driving_relocalises_on_the_saved_map(moving) -> None:
+    E0, G0 = moving["E0"], moving["G0"]
+    # on trust (the previous behaviour): the saved pose is 0.6 m behind, and stays behind
+    trust = [_frame_error(r.pose, g, E0, G0)[0] for r, g in moving["trust"] if r.status == "ok"]
+    assert min(trust[:20]) > 0.3, trust[:20]
+    # re-localised: no pose before it is found, then within centimetres from the first one
+    res = moving["reloc"]
+    first = next(i for i, (r, _) in enumerate(res) if r.status == "ok")
+    assert all(r.status == "relocalising" for r, _ in res[:first])
+    assert first <= 2, first
+    p = moving["p_reloc"]
+    assert p.counts["relocalised"] == 1 and p.counts["relocalisation_failed"] == 0
+    assert 0.45 < p.relocalisation["offset_m"] < 0.8  # it did find the 0.6 m
+    errs = [_planar_error(r.pose, g, E0, G0) for r, g in res[first : first + 20]]
+    assert errs[0][0] < 0.05 and errs[0][1] < 1.0, errs[0]
+    # the next 2 s: x, y within centimetres, yaw within a degree (a young map on these sparse
+    # synthetic scans lets pitch wander up to ~2.5 deg and z ~6 cm meanwhile: not asserted)
+    assert max(e[0] for e in errs) < 0.08 and max(e[1] for e in errs) < 1.0, errs
+    assert p.mode == "lidar_inertial"
+    # the same map frame: the saved keyframes are back in the global map
+    assert len(p.map.poses) >= moving["saved"].n_keyframes
+
+
+def test_no_state_saved_while_relocalising(moving) -> None:
+    p = SlamPipeline(_cfg())
+    resume.apply_state(p, moving["state"], 100.6, resume.ResumeConfig(), moving["saved"])
+    assert p.relocalising and p.mode == "relocalising"
+    assert resume.snapshot(p, 101.0) is None
+    assert resume.map_snapshot(p, 101.0, resume.ResumeConfig()) is None
+
+
+def test_relocalisation_gives_up_without_a_match(moving) -> None:
+    """A map that does not match (another place) is never accepted; after the limit the
+    pipeline goes on from its best candidate, degraded, instead of holding /odom forever."""
+    saved = moving["saved"]
+    far = np.eye(4)
+    far[:3, 3] = (0.0, 200.0, 0.0)  # the same clouds, somewhere else
+    wrong = resume.SavedMap([far @ T for T in saved.poses], saved.clouds, 100.0, 1)
+    cfg = resume.ResumeConfig(relocalise_max_scans=3)
+    p = SlamPipeline(_cfg())
+    resume.apply_state(p, moving["state"], 100.6, cfg, wrong)
+    f = _DriveFeed()
+    got = [f.scan(p, k)[0].status for k in range(RESUME_SCAN, RESUME_SCAN + 4)]
+    assert got[:2] == ["relocalising", "relocalising"] and got[2] == "ok", got
+    assert p.counts["relocalisation_failed"] == 1 and not p.relocalising
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def publish(self, m) -> None:
+        self.sent.append(m)
+
+    def publish_loan(self, loan) -> None:
+        self.sent.append(loan)
+
+
+def test_node_holds_odom_until_relocalised(router_endpoint, tmp_path, moving) -> None:
+    import time
+
+    from slam.node import SlamNode, SlamNodeConfig
+    from stack.bus import BusConfig
+
+    st = moving["state"]
+    run = tmp_path / "run"
+    resume.save_state(
+        run / resume.FILE_NAME, resume.SlamState(**{**st.__dict__, "saved_wall_s": time.time()})
+    )
+    resume.save_keyframes(run / resume.MAP_FILE_NAME, moving["saved"], voxel_m=0.2)
+    # a search that never accepts, for as long as this test looks
+    rc = resume.ResumeConfig(relocalise_min_inlier_fraction=1.0, relocalise_max_scans=100)
+    cfg = SlamNodeConfig(
+        pid_file=str(tmp_path / "slam.pid"), save_on_exit=False, resume=rc, pipeline=_cfg()
+    )
+    node = SlamNode(cfg, BusConfig(connect=[router_endpoint]), out=run)
+    try:
+        assert node.resumed and node.pipeline.relocalising
+        rec = {k: _Recorder() for k in node.pubs}
+        node.pubs = rec
+        f = _DriveFeed()
+        for k in (RESUME_SCAN, RESUME_SCAN + 1):
+            pts, tt = sy.scan_at(f.traj, f.boxes, k * 0.1, 3000, frame_index=k)
+            node._process((round(k * 0.1 * 1e9), pts, tt))
+        assert not rec["/odom"].sent and not rec["/tf"].sent  # no pose before it is found
+        assert len(rec["/slam/cloud_registered"].sent) == 2  # the lockstep still gets its two
+        assert "relocalising" in node.message
+        assert node._state_due() is None  # the old pose is not saved again as if it were new
+    finally:
+        node.close()
