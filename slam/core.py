@@ -7,8 +7,6 @@ base_link), the registered scan of each result as ``/slam/cloud_registered`` and
 bad data: malformed input is counted in ``diagnostics()`` and skipped.
 
 Modes: ``initializing`` (collecting the first IMU window for the gravity-aligned start),
-``relocalising`` (a resumed pipeline finding its pose again on the saved map, see
-``slam.resume``: its scans are held back with that status and give no pose),
 ``lidar_inertial`` (the IMU graph drives the ICP guess and deskew and gives the pose), and
 ``lidar_only`` (no IMU, or the IMU broke: KISS-ICP's constant-velocity model, reported as
 degraded). Every switch starts from the current pose, so the pose stays continuous; the graph
@@ -174,23 +172,6 @@ class SlamPipeline:
         self._out_pim = None
         self._out_t = 0.0
         self._out_cov = np.eye(6) * 1e-6
-        # resuming (slam.resume): the search on the saved map, its outcome, the saved biases
-        self._reloc = None
-        self.relocalisation: dict = {}
-        self._seeded = False  # the next registered scan is the first after re-localisation
-        self._accel_bias = np.zeros(3)
-        self._velocity_unknown = False  # resumed from an old state: a wide velocity prior
-        self.last_scan: tuple[np.ndarray, np.ndarray] | None = None  # (pose, deskewed body pts)
-
-    @property
-    def relocalising(self) -> bool:
-        """True while a resumed pipeline holds its scans back until it finds its pose again."""
-        return self._reloc is not None
-
-    def start_relocalisation(self, relocaliser: object) -> None:
-        """Hold the next scans back until ``relocaliser.search`` accepts one (``slam.resume``)."""
-        self._reloc = relocaliser
-        self.mode = "relocalising"
 
     def set_extrinsics(self, T_base_lidar: np.ndarray, T_base_imu: np.ndarray | None) -> None:
         """Mounting of the LiDAR and the IMU in base_link (e.g. from /tf_static), 4x4 each."""
@@ -329,7 +310,6 @@ class SlamPipeline:
                 "icp_point_to_point_fallbacks": self.odometry.point_to_point_fallbacks,
             },
             "registration": dict(self._last_reg),
-            "relocalisation": dict(self.relocalisation),
             "keyframes": len(self.map.poses),
         }
 
@@ -419,47 +399,7 @@ class SlamPipeline:
                 return self._result(t_end_ns, "initializing", np.zeros((0, 3)))
 
         body = transform_points(self._T_base_lidar, pts)
-        if self._reloc is not None:
-            held = self._relocalise(t_end, body)
-            if held is not None:
-                return held
         return self._register(t_start, t_end, body, tt)
-
-    def _relocalise(self, t_end: float, body: np.ndarray) -> ScanResult | None:
-        """Search this scan on the saved map; None: found (the scan registers from there)."""
-        rl = self._reloc
-        source = self.odometry.keypoints(body)
-        res = rl.search(source, t_end)
-        give_up = not res.accepted and rl.scans >= rl.cfg.relocalise_max_scans
-        self.relocalisation = {
-            "accepted": res.accepted,
-            "scans": rl.scans,
-            "inlier_fraction": round(res.inlier_fraction, 3),
-            "wall_points": res.wall_points,
-            "offset_m": round(res.offset_m, 3),
-            "candidates": res.candidates,
-            **res.details,
-        }
-        if not (res.accepted or give_up):
-            self.counts["relocalising_scans"] += 1
-            self.reasons.append("relocalising")
-            return self._result(round(t_end * NS), "relocalising", np.zeros((0, 3)))
-        found = res  # on giving up too: the best candidate of this scan, at this time
-        if res.accepted:
-            self.counts["relocalised"] += 1
-            log.info("re-localised on the saved map: %s", self.relocalisation)
-        else:
-            self.counts["relocalisation_failed"] += 1
-            self.reasons.append("relocalisation failed")
-            log.warning("no match on the saved map, going on from its best: %s", res)
-        pose = found.pose
-        self.pose = pose.copy()
-        self._last_icp_pose = pose.copy()
-        self.odometry.last_pose = pose.copy()
-        self._reloc = None
-        self._seeded = True
-        self.mode = "lidar_only"
-        return None
 
     def _time_reset(self) -> None:
         self._imu.clear()
@@ -523,12 +463,7 @@ class SlamPipeline:
                 )
                 motion = np.linalg.inv(X_start) @ X_end
         reg = self.odometry.register(
-            body,
-            tt,
-            dt,
-            initial_guess=guess,
-            scan_motion=motion,
-            predicted=fused,
+            body, tt, dt, initial_guess=guess, scan_motion=motion, predicted=fused
         )
         if not reg.ok:
             self.counts["registrations_failed"] += 1
@@ -582,7 +517,7 @@ class SlamPipeline:
             if fused:
                 self.counts["graph_failures"] += 1
                 self.reasons.append("IMU graph failed")
-            if not first or self._seeded:  # re-localised: the registration refines the pose
+            if not first:
                 self.pose = self.pose @ rel
                 if dt > 0:
                     self.velocity = self.pose[:3, :3] @ (rel[:3, 3] / dt)
@@ -594,10 +529,8 @@ class SlamPipeline:
                 self._reinit_graph(t_end, imu, first)
             elif self.cfg.use_imu:
                 self.reasons.append("no IMU")
-        self._seeded = False
         self.pose_t_s = t_end
         self._seed_output()
-        self.last_scan = (self.pose.copy(), reg.deskewed)
         registered = transform_points(self.pose, reg.deskewed)
         self.map.maybe_add(self.pose, reg.deskewed)
         self._stamps.append(round(t_end * NS))
@@ -610,11 +543,9 @@ class SlamPipeline:
             return
         if not first and self.graph.k >= 0:
             self.counts["graph_restarts"] += 1
-        wide = not first or self._velocity_unknown
-        vsig = self.cfg.imu.reinit_velocity_sigma_mps if wide else None
-        self._velocity_unknown = False
+        vsig = None if first else self.cfg.imu.reinit_velocity_sigma_mps
         gb = self._gyro_bias if self.graph.k < 0 else np.asarray(self.graph.bias.gyroscope())
-        ab = self._accel_bias if self.graph.k < 0 else np.asarray(self.graph.bias.accelerometer())
+        ab = np.zeros(3) if self.graph.k < 0 else np.asarray(self.graph.bias.accelerometer())
         self.graph.initialize(t, self.pose, self.velocity, gb, ab, vsig)
         self._icp_at = {self.graph.k: self._last_icp_pose.copy()}
         self._icp_ref = self.graph.k

@@ -38,30 +38,6 @@ class GlobalMap:
         self.poses: list[np.ndarray] = []
         self.clouds: list[np.ndarray] = []
         self._cache: np.ndarray | None = None
-        self.added = 0  # keyframes added so far (restored ones included): a change counter
-
-    def restore(self, poses: list[np.ndarray], clouds: list[np.ndarray]) -> None:
-        """Put back keyframes a previous process saved (map-frame poses, body-frame clouds)."""
-        for T, c in zip(poses, clouds, strict=True):
-            self.poses.append(np.array(T, dtype=float))
-            self.clouds.append(np.asarray(c, dtype=float).reshape(-1, 3))
-            self.added += 1
-        del self.poses[: -self.cfg.max_keyframes], self.clouds[: -self.cfg.max_keyframes]
-        self._cache = None
-
-    def recent(
-        self, pose: np.ndarray, max_keyframes: int, radius_m: float
-    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """The newest ``max_keyframes`` keyframes within ``radius_m`` of ``pose`` (oldest first)."""
-        p = np.asarray(pose, float)[:3, 3]
-        out_p, out_c = [], []
-        for T, c in zip(reversed(self.poses), reversed(self.clouds), strict=True):
-            if len(out_p) >= max_keyframes:
-                break
-            if np.linalg.norm(T[:3, 3] - p) <= radius_m:
-                out_p.append(T)
-                out_c.append(c)
-        return out_p[::-1], out_c[::-1]
 
     def maybe_add(self, pose: np.ndarray, body_points: np.ndarray) -> bool:
         """Add a keyframe when the pose moved enough since the last one; True if added."""
@@ -77,7 +53,6 @@ class GlobalMap:
         cloud = voxel_down_sample(np.ascontiguousarray(body_points, float), self.cfg.voxel_size_m)
         self.poses.append(np.array(pose, dtype=float))
         self.clouds.append(cloud)
-        self.added += 1
         if len(self.poses) > self.cfg.max_keyframes:
             self.poses.pop(0)
             self.clouds.pop(0)

@@ -24,13 +24,6 @@ preintegration and ``/odom`` stays low-latency. Bad input (empty or NaN scans, I
 jumps, out-of-order stamps, no IMU at all) is handled by the pipeline core, never raises, and
 shows in ``/diagnostics`` (mode, degraded, reasons, counters) and in the ``/odom`` covariance.
 
-Restarts (``slam.resume``): a few times per second the worker saves the state
-(``slam_state.json``) and the map near the robot (``slam_map.npz``) into ``--out``; a restarted
-slam resumes from them, re-localises its first scans on the saved map and publishes no
-``/odom`` (nor ``/tf``) until it has (``/slam/cloud_registered`` goes on, empty: the lockstep
-waits for it; ``/diagnostics`` says ``relocalising``), so the planner stops on stale odometry
-instead of driving on an out-of-date pose.
-
 Saving: on shutdown and on SIGUSR1 the node writes ``map.ply``, ``map.pcd`` and
 ``trajectory.tum`` into its ``--out`` folder (or the folder a ``curbside slam save`` request
 names, see ``slam.cli``). It records its pid in ``pid_file`` for that command.
@@ -55,18 +48,7 @@ from scipy.spatial.transform import Rotation
 
 from slam.core import NS, ImuRateOutput, SlamConfig, SlamPipeline
 from slam.io import save_map, save_tum
-from slam.resume import (
-    FILE_NAME,
-    MAP_FILE_NAME,
-    ResumeConfig,
-    apply_state,
-    load_keyframes,
-    load_state,
-    map_snapshot,
-    save_keyframes,
-    save_state,
-    snapshot,
-)
+from slam.resume import FILE_NAME, ResumeConfig, apply_state, load_state, save_state, snapshot
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section
@@ -162,7 +144,6 @@ class SlamNode(Node):
         self.T_base_imu: np.ndarray | None = None if cfg.wait_tf_static else np.eye(4)
         self._state_path = out / FILE_NAME if out is not None and cfg.resume.enabled else None
         self._state_saved_s = 0.0
-        self._map_saved_s = 0.0
         self._resume_state()
         self.counts = {
             "frames_received": 0,
@@ -336,16 +317,12 @@ class SlamNode(Node):
             velocity = self.pipeline.velocity.copy()
             map_pts = self.pipeline.global_map() if self._map_due else None
             state = self._state_due()
-            saved_map = self._map_snapshot_due()
         self.scan_ms.append((time.perf_counter() - t0) * 1e3)
         del self.scan_ms[:-200]
         self.counts["frames_processed"] += 1
-        self._save_state(state, saved_map)
+        self._save_state(state)
         with self.lock:
-            # re-localising (a resumed slam, slam/resume.py): its pose is the old saved one,
-            # out of date by however far the robot moved; no /odom until it is found again
-            relocalising = res.status == "relocalising"
-            if (self._output is None or res.status != "ok") and not relocalising:
+            if self._output is None or res.status != "ok":
                 self._publish_odom(res.stamp_ns, res.pose, res.covariance, velocity)
             self._publish_cloud(res.stamp_ns, res.registered)
             if map_pts is not None:
@@ -363,26 +340,18 @@ class SlamNode(Node):
         if state is None:
             self.log.info("starting a new map frame: %s", why)
             return
-        saved_map, why_map = None, "re-localisation is off"
-        if self.cfg.resume.relocalise and self.cfg.resume.save_map_keyframes > 0:
-            saved_map, why_map = load_keyframes(self._state_path.with_name(MAP_FILE_NAME))
-        if saved_map is None:
-            self.log.warning("resuming on trust, without re-localisation: %s", why_map)
-        apply_state(self.pipeline, state, time.time(), self.cfg.resume, saved_map)
+        apply_state(self.pipeline, state, time.time(), self.cfg.resume)
         if state.T_base_lidar is not None and self.T_base_lidar is None:
             self.T_base_lidar = np.array(state.T_base_lidar)  # from the same /tf_static
         if state.T_base_imu is not None and self.T_base_imu is None:
             self.T_base_imu = np.array(state.T_base_imu)
         self.resumed = True
         self.log.warning(
-            "resumed the map frame from %s (saved %.1f s ago, pose %s at %.3f s)%s",
+            "resumed the map frame from %s (saved %.1f s ago, pose %s at %.3f s)",
             self._state_path,
             time.time() - state.saved_wall_s,
             np.round(state.pose_matrix()[:3, 3], 3).tolist(),
             state.stamp_ns / NS,
-            ""
-            if saved_map is None
-            else f"; re-localising on {len(saved_map.poses)} saved clouds before any /odom",
         )
 
     def _state_due(self) -> Any:
@@ -392,26 +361,8 @@ class SlamNode(Node):
             return None
         return snapshot(self.pipeline, now, self.T_base_lidar, self.T_base_imu)
 
-    def _map_snapshot_due(self) -> Any:
-        """The keyframes to save with the state when due (caller holds the pipeline lock)."""
-        now = time.time()
-        r = self.cfg.resume
-        if self._state_path is None or now - self._map_saved_s < r.save_map_period_s:
-            return None
-        return map_snapshot(self.pipeline, now, r)
-
-    def _save_state(self, state: Any, saved_map: Any = None) -> None:
-        """Write the map (first: a state must not point past it) and the state, when given."""
-        if self._state_path is None:
-            return
-        if saved_map is not None:
-            path = self._state_path.with_name(MAP_FILE_NAME)
-            try:
-                save_keyframes(path, saved_map, self.cfg.resume.save_map_voxel_m)
-                self._map_saved_s = saved_map.saved_wall_s
-            except OSError as exc:
-                self.log.warning("could not save the slam map to %s: %s", path, exc)
-        if state is None:
+    def _save_state(self, state: Any) -> None:
+        if state is None or self._state_path is None:
             return
         try:
             save_state(self._state_path, state)
@@ -495,12 +446,8 @@ class SlamNode(Node):
         waiting = self.T_base_lidar is None
         self.level = WARN if (d["degraded"] or waiting) else OK
         reasons = ", ".join(d["reasons"])
-        if d["relocalisation"]:
-            self.status["relocalisation"] = json.dumps(d["relocalisation"])
         if waiting:
             self.message = "waiting for /tf_static"
-        elif d["mode"] == "relocalising":
-            self.message = "relocalising on the saved map (no /odom)"
         elif d["degraded"]:
             self.message = f"{d['mode']} (degraded{': ' + reasons if reasons else ''})"
         else:

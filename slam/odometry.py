@@ -299,40 +299,6 @@ class LidarOdometry:
             return self._planes.points()
         return self._map.point_cloud()
 
-    def seed_map(self, points_map: np.ndarray, origin: np.ndarray) -> None:
-        """Add (N, 3) points of an earlier map (odometry frame) to KISS-ICP's local voxel map.
-
-        A resumed slam (``slam.resume``) registers its first scans against the map the previous
-        process saved, so that its pose is found again in the same frame instead of being taken
-        on trust from a state that is already out of date. Only the point map is seeded: the
-        saved clouds are voxelised (one point per 0.2 m), too sparse for the plane maps, whose
-        planes from them pulled a 3 cm pose 30 cm off; those start with the next scan.
-        """
-        pts = np.ascontiguousarray(np.asarray(points_map, dtype=np.float64).reshape(-1, 3))
-        if len(pts):
-            self._map.add_points(pts)
-            self._map.remove_far_away_points(np.asarray(origin, dtype=float)[:3])
-
-    def refine(self, keypoints: np.ndarray, pose: np.ndarray, threshold_m: float) -> np.ndarray:
-        """Point-to-point ICP of body ``keypoints`` on the local map from ``pose``, tight."""
-        if self._map.empty():
-            return orthonormalize(pose)
-        return orthonormalize(self._point_to_point(keypoints, orthonormalize(pose), threshold_m))
-
-    def keypoints(self, points: np.ndarray) -> np.ndarray:
-        """The range-filtered, downsampled points registration would use (no deskew)."""
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        pts = np.ascontiguousarray(pts[np.all(np.isfinite(pts), axis=1)])
-        frame = np.asarray(
-            self._preprocessor._preprocess(
-                kiss_icp_pybind._Vector3dVector(pts), np.zeros(0), np.eye(4)
-            )
-        ).reshape(-1, 3)
-        if not len(frame):
-            return frame
-        vs = self.cfg.voxel_size_m
-        return voxel_down_sample(voxel_down_sample(frame, vs * 0.5), vs * 1.5)
-
     def _information(self, H: np.ndarray, used: int) -> tuple[np.ndarray, float]:
         """The registration's normal equations, scaled like ``point_to_plane_information``."""
         c = self.cfg
