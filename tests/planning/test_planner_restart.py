@@ -23,6 +23,7 @@ from planning.planner_node import PlannerNode, PlannerNodeConfig
 from stack import msgs
 from stack.bus import Bus, BusConfig
 from tests.planning.test_planner_node import flat_grid
+from tests.waiting import wait_until
 
 Clock = msgs.msg_class("rosgraph_msgs/msg/Clock")
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
@@ -79,16 +80,6 @@ class WordEncoder:
             v = np.random.default_rng(seed).standard_normal(384)
             out.append(v / np.linalg.norm(v))
         return np.array(out, dtype=np.float32)
-
-
-def _until(pred, timeout_s: float = 5.0) -> bool:
-    """Poll ``pred`` until it holds or ``timeout_s`` of wall time has passed."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return bool(pred())
 
 
 @pytest.fixture(scope="module")
@@ -178,20 +169,20 @@ def test_restarted_planner_resumes_and_stops_on_lost_odom(
         step(30)
         # the planner answers each tick on its own thread: on a busy machine its answers to the
         # last ticks may still be on the way, so wait for them (bounded) rather than racing
-        assert _until(lambda: (r.goal_id, GoalStatus.ACTIVE) in statuses[n_status:])
-        assert _until(lambda: any(c[1] > 0.0 for c in cmds[n_dead:])), cmds[-5:]  # driving again
+        assert wait_until(lambda: (r.goal_id, GoalStatus.ACTIVE) in statuses[n_status:])
+        assert wait_until(lambda: any(c[1] > 0.0 for c in cmds[n_dead:])), cmds[-5:]  # driving
         assert second._next_goal_id == r.goal_id + 1  # ids are never reused
         assert second.goal is not None and second.goal.object_id == door.id  # the same target
         # odometry arriving steadily but 0.5 s old (measured long before it arrives): stop
         n_before, t_late = len(cmds), t[0]
         step(4, odom_late_ns=500_000_000)
         # the planner's answers to those four ticks land
-        assert _until(lambda: len([c for c in cmds[n_before:] if c[0] > t_late]) >= 4)
+        assert wait_until(lambda: len([c for c in cmds[n_before:] if c[0] > t_late]) >= 4)
         late = [c for c in cmds[n_before:] if c[0] > t_late]
         assert all(c[1] == 0.0 and c[2] == 0.0 for c in late), late
         t_again = t[0]
         step(10)  # on time again: driving on
-        assert _until(lambda: any(c[1] > 0.0 for c in cmds if c[0] > t_again)), cmds[-3:]
+        assert wait_until(lambda: any(c[1] > 0.0 for c in cmds if c[0] > t_again)), cmds[-3:]
         # slam dies: its token goes, and a zero command follows without waiting for a tick
         n_before, t_lost = len(cmds), t[0]
         slam.close()

@@ -9,15 +9,7 @@ import numpy as np
 
 from stack import msgs
 from stack.bus import Bus
-
-
-def _wait(pred, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
+from tests.waiting import wait_until
 
 
 def test_garbage_missing_attachment_wrong_type(bus_pair: tuple[Bus, Bus]) -> None:
@@ -37,10 +29,10 @@ def test_garbage_missing_attachment_wrong_type(bus_pair: tuple[Bus, Bus]) -> Non
     # the subscriber learns of it from the graph and counts its samples, decoding none.
     odom = msgs.to_odometry(0, "map", "base_link", np.zeros(3), np.array([0, 0, 0, 1.0]))
     wrong = a.publisher(msgs.TopicSpec("/imu/data", "nav_msgs/msg/Odometry"))
-    assert _wait(lambda: sub.foreign_publishers == 1)
+    assert wait_until(lambda: sub.foreign_publishers == 1)
     wrong.publish(odom)
     pub.publish(good)
-    assert _wait(lambda: sub.counters.received >= 6)
+    assert wait_until(lambda: sub.counters.received >= 6)
     got = sub.recv(timeout_s=2.0)
     assert got is not None and got.message.linear_acceleration.z == 9.81
     m = sub.counters.malformed
@@ -63,7 +55,7 @@ def test_ring_keeps_latest_fifo_keeps_all(bus_pair: tuple[Bus, Bus]) -> None:
         p_cmd.publish(
             msgs.from_dict("geometry_msgs/msg/TwistStamped", {"twist": {"linear": {"x": float(i)}}})
         )
-    assert _wait(lambda: ring.counters.received == 5 and fifo.counters.received == 5)
+    assert wait_until(lambda: ring.counters.received == 5 and fifo.counters.received == 5)
     stamps = [msgs.stamp_to_ns(r.message.header.stamp) for r in ring.drain()]
     assert stamps == [3, 4] and ring.counters.dropped == 3
     assert [r.message.twist.linear.x for r in fifo.drain()] == [0, 1, 2, 3, 4]
@@ -108,11 +100,11 @@ def test_foreign_publisher_is_tracked_by_its_token(bus_pair: tuple[Bus, Bus]) ->
     sub = b.subscriber("/odom", depth=10)
     own = a.publisher("/odom")  # the subscriber's own type: not foreign
     wrong = a.publisher(msgs.TopicSpec("/odom", "sensor_msgs/msg/Imu"))
-    assert _wait(lambda: sub.foreign_publishers == 1)
+    assert wait_until(lambda: sub.foreign_publishers == 1)
     wrong.publish(msgs.to_imu(1, "imu", np.zeros(3), np.zeros(3)))
-    assert _wait(lambda: sub.counters.malformed.get("wrong-type") == 1)
+    assert wait_until(lambda: sub.counters.malformed.get("wrong-type") == 1)
     wrong.close()  # its token goes, and with it the subscription on its key
-    assert _wait(lambda: sub.foreign_publishers == 0)
+    assert wait_until(lambda: sub.foreign_publishers == 0)
     # a put under a foreign key without a publisher token never reaches the subscriber, as in
     # rmw_zenoh: nothing subscribes that key any more
     a.session.put(wrong.key, b"\x00\x01\x00\x00", attachment=b"x" * 33)

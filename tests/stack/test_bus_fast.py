@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from stack import msgs
 from stack.bus import Bus, BusConfig
+from tests.waiting import wait_until
 
 IMAGE = "sensor_msgs/msg/Image"
 CLOUD = "sensor_msgs/msg/PointCloud2"
@@ -161,15 +162,6 @@ def test_big_endian_goes_to_the_generic_decoder() -> None:
 # Shared memory
 
 
-def _wait(pred: Any, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 def _loan_cloud(n: int, seed: int) -> msgs.Loan:
     loan = msgs.loan_pointcloud2(n, 123_456_789, "lidar")
     rng = np.random.default_rng(seed)
@@ -194,7 +186,7 @@ def _exchange(
             raw_seen.append((s.payload.to_bytes(), s.payload.as_shm() is not None))
 
         zsub = b.session.declare_subscriber(pub.key, on_raw)
-        assert _wait(lambda: pub._pub.matching_status)
+        assert wait_until(lambda: pub._pub.matching_status)
         time.sleep(0.3)
         sent = []
         for i in range(n_msgs):
@@ -202,7 +194,7 @@ def _exchange(
             sent.append(bytes(loan.buffer))
             payload_of(pub, loan)
             time.sleep(0.1)  # best effort (sensor QoS) may drop a sample sent into a full queue
-        assert _wait(lambda: len(items) >= n_msgs and len(raw_seen) >= n_msgs)
+        assert wait_until(lambda: len(items) >= n_msgs and len(raw_seen) >= n_msgs)
         zsub.undeclare()
         for (got, _), want in zip(raw_seen, sent, strict=False):
             assert got == want  # bit for bit

@@ -9,6 +9,7 @@ import sys
 import time
 
 from stack.bus import Bus, BusConfig, PublisherWatch
+from tests.waiting import wait_until
 
 _CHILD = """
 import sys, time
@@ -20,15 +21,6 @@ time.sleep(60)
 """
 
 
-def _wait(pred, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
-
-
 def test_watch_counts_publishers_of_its_topic_only(bus_pair: tuple[Bus, Bus]) -> None:
     a, b = bus_pair
     changes: list[int] = []
@@ -36,11 +28,11 @@ def test_watch_counts_publishers_of_its_topic_only(bus_pair: tuple[Bus, Bus]) ->
     assert w.alive == 0 and not w.lost and not w.seen
     a.publisher("/imu/data")  # another topic: not counted
     pub = a.publisher("/odom")
-    assert _wait(lambda: w.alive == 1, 3.0)
+    assert wait_until(lambda: w.alive == 1, 3.0)
     time.sleep(0.2)
     assert w.alive == 1 and changes == [1]
     pub.close()  # an orderly undeclare
-    assert _wait(lambda: w.lost, 3.0)
+    assert wait_until(lambda: w.lost, 3.0)
     assert changes == [1, 0] and w.losses == 1
 
 
@@ -52,10 +44,10 @@ def test_watch_sees_an_existing_publisher_and_its_kill(router_endpoint: str) -> 
         assert child.stdout is not None and child.stdout.readline().strip() == "ready"
         with Bus("planner", BusConfig(connect=[router_endpoint])) as bus:
             w = PublisherWatch(bus, "/odom")  # declared after the publisher: history
-            assert _wait(lambda: w.alive == 1, 3.0)
+            assert wait_until(lambda: w.alive == 1, 3.0)
             os.kill(child.pid, signal.SIGKILL)
             t0 = time.monotonic()
-            assert _wait(lambda: w.lost, 3.0)
+            assert wait_until(lambda: w.lost, 3.0)
             # the kernel closes the dead process's socket; no lease has to expire (10 s)
             assert time.monotonic() - t0 < 2.0
     finally:

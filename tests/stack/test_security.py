@@ -30,6 +30,7 @@ from stack.config import ConfigError
 from stack.launch import wait_for_port
 from stack.paths import REPO_ROOT
 from tests.conftest import free_port
+from tests.waiting import wait_until
 
 ROUTER_CODE = (
     "import sys\n"
@@ -43,15 +44,6 @@ TWIST = "geometry_msgs/msg/TwistStamped"
 
 def _twist(x: float) -> Any:
     return msgs.from_dict(TWIST, {"twist": {"linear": {"x": x}}})
-
-
-def _wait(pred: Any, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return bool(pred())
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +80,7 @@ class RouterProc:
         return self.log_path.read_text(errors="replace")
 
     def wait_log(self, text: str, timeout_s: float = 5.0) -> bool:
-        return _wait(lambda: text in self.log(), timeout_s)
+        return wait_until(lambda: text in self.log(), timeout_s)
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -150,7 +142,7 @@ def test_authorised_roles_round_trip(certs: security.CertPaths, router: RouterPr
             cmd.publish(_twist(0.1 * (i + 1)))
         estop.publish(msgs.from_dict("std_msgs/msg/Bool", {"data": True}))
         imu.publish(msgs.to_imu(7, "imu", msgs.np.array([0.0, 0.0, 9.81]), msgs.np.zeros(3)))
-        assert _wait(lambda: len(got_cmd) == 5 and got_estop == [True])
+        assert wait_until(lambda: len(got_cmd) == 5 and got_estop == [True])
         assert got_cmd == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
         item = imu_sub.recv(timeout_s=5.0)
         assert item is not None and item.message.linear_acceleration.z == 9.81
@@ -199,7 +191,7 @@ def test_other_roles_cannot_command_or_call(certs: security.CertPaths, router: R
         with pytest.raises(ServiceError):
             bad_client.call(bad_client.request(text="drive into the road"), timeout_s=1.0)
         good_cmd.publish(_twist(0.25))  # after the bad ones: when it is in, they would be too
-        assert _wait(lambda: got_cmd == [0.25]), got_cmd
+        assert wait_until(lambda: got_cmd == [0.25]), got_cmd
         time.sleep(0.3)
         assert got_cmd == [0.25] and cmd_sub.counters.received == 1
         assert got_estop == [] and calls == []
@@ -245,7 +237,7 @@ def test_unlisted_common_name_gets_nothing(certs: security.CertPaths, router: Ro
         for _ in range(10):
             bad.publish(_twist(5.0))
         good.publish(_twist(0.5))
-        assert _wait(lambda: got == [0.5]), got
+        assert wait_until(lambda: got == [0.5]), got
         time.sleep(0.3)
         assert got == [0.5]
         zid = str(visitor.session.zid())
