@@ -52,6 +52,7 @@ from perception.evaluate import (  # noqa: E402
 from perception.merge import merge_regions, segment_objects  # noqa: E402
 from perception.text import embed_vocabulary, load_text_encoder  # noqa: E402
 from perception.vlm import Teacher, load_teacher  # noqa: E402
+from stack.drivers.sim.first_frames import first_frames  # noqa: E402
 from stack.paths import data_root  # noqa: E402
 
 
@@ -184,61 +185,6 @@ def _print_objects(r: dict, base: dict) -> None:
         f"{r['door_color_accuracy']:>8.3f}  ({r['door_color_instances']} doors; untrained "
         f"{base['door_color_accuracy']:.3f})"
     )
-
-
-# Rendered in a child process: the simulator's headless GL stack and the text encoder's imports
-# do not share one process safely in every order.
-_RENDER = """
-import sys
-import numpy as np
-import stack.drivers.sim
-from stack.drivers.sim.config import load_robot, load_scenario
-from stack.drivers.sim.simulator import Simulator
-
-out = {}
-for name in sys.argv[2:]:
-    sc = load_scenario(name)
-    sc = sc.model_copy(update={"crowd": sc.crowd.model_copy(update={"count": 0})})
-    rc = load_robot(None)
-    rc = rc.model_copy(update={
-        "lidar": rc.lidar.model_copy(update={"enabled": False}),
-        "camera": rc.camera.model_copy(update={"enabled": True, "ground_truth": True}),
-    })
-    sim = Simulator(sc, rc)
-    frame = sim.step(None).camera[0]
-    out[name + "/rgb"] = frame.rgb
-    out[name + "/semantic"] = frame.semantic
-    out[name + "/instance"] = frame.instance
-    out[name + "/goals"] = np.array(
-        [[g.target.instance_id or -1] for g in sc.goals], np.int64).reshape(-1)
-    out[name + "/goal_texts"] = np.array([g.text for g in sc.goals] or [""])
-    out[name + "/classes"] = np.array(
-        [sim.world.instances[g.target.instance_id].class_name if g.target.instance_id else ""
-         for g in sc.goals] or [""])
-    sim.close()
-np.savez(sys.argv[1], **out)
-"""
-
-
-def render_first_frames(scenarios: list[str], tmp: Path) -> dict[str, dict]:
-    """First camera frame (with ground truth) of each scenario, its crowd left out."""
-    import subprocess
-
-    path = tmp / "frames.npz"
-    proc = subprocess.run(
-        [sys.executable, "-c", _RENDER, str(path), *scenarios],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=_HERE.parent,
-    )
-    if proc.returncode != 0:
-        raise RuntimeError(f"rendering {scenarios} failed: {proc.stderr[-2000:]}")
-    blob = np.load(path)
-    return {
-        n: {k.split("/", 1)[1]: blob[k] for k in blob.files if k.split("/", 1)[0] == n}
-        for n in scenarios
-    }
 
 
 def _published(model: Teacher, rgb: np.ndarray, vocab: list[str], emb: np.ndarray):
@@ -613,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            frames = render_first_frames(list(dict.fromkeys(scen)), Path(tmp))
+            frames = first_frames(list(dict.fromkeys(scen)), Path(tmp))
     all_results = [bench_model(args, m, frames) for m in models]
     if len(all_results) > 1:
         _summary(all_results)

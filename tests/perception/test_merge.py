@@ -140,38 +140,10 @@ def test_segment_objects_runs_the_teacher_and_merges() -> None:
     assert p.shape == (1, 48, 64) and float(p.min()) >= 0 and float(p.max()) <= 1
 
 
-# Rendered in a child process: the headless GL stack of the simulator and the text encoder's
-# imports do not share one process safely in every order.
-_RENDER_DEMO = """
-import sys
-import numpy as np
-import stack.drivers.sim
-from stack.drivers.sim.classes import class_id
-from stack.drivers.sim.config import load_robot, load_scenario
-from stack.drivers.sim.simulator import Simulator
-
-sc = load_scenario("demo_red_door")
-sc = sc.model_copy(update={"crowd": sc.crowd.model_copy(update={"count": 0})})
-rc = load_robot(None)
-rc = rc.model_copy(update={
-    "lidar": rc.lidar.model_copy(update={"enabled": False}),
-    "camera": rc.camera.model_copy(update={"enabled": True, "ground_truth": True}),
-})
-sim = Simulator(sc, rc)
-frame = sim.step(None).camera[0]
-sim.close()
-np.savez(sys.argv[1], rgb=frame.rgb, door=frame.semantic == class_id("door"))
-"""
-
-
 def test_shipped_teacher_finds_the_demo_red_door(tmp_path) -> None:
     """Regression: on the demo's first camera frame (5 m south of the red door, campus seed 7,
     a world layout never trained on) the shipped teacher with the perception node's default
     vocabulary yields a published 'door'/'red door' object over the door."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     import torch
     from PIL import Image
 
@@ -179,19 +151,12 @@ def test_shipped_teacher_finds_the_demo_red_door(tmp_path) -> None:
     from perception.node import DEFAULT_VOCABULARY, NOT_OBJECTS
     from perception.text import embed_vocabulary, load_text_encoder
     from perception.vlm import load_teacher
+    from stack.drivers.sim.classes import class_id
+    from stack.drivers.sim.first_frames import first_frames
 
     torch.set_num_threads(1)
-    out = tmp_path / "demo.npz"
-    proc = subprocess.run(
-        [sys.executable, "-c", _RENDER_DEMO, str(out)],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=Path(__file__).resolve().parents[2],
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    blob = np.load(out)
-    rgb, door = blob["rgb"], blob["door"]
+    frame = first_frames(["demo_red_door"], tmp_path, timeout_s=240)["demo_red_door"]
+    rgb, door = frame["rgb"], frame["semantic"] == class_id("door")
     assert door.mean() > 0.05  # the red door is in view
     model, _ = load_teacher("teacher")
     emb = embed_vocabulary(load_text_encoder(), DEFAULT_VOCABULARY)
