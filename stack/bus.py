@@ -184,6 +184,11 @@ def liveliness_token(
     return "/".join(parts)
 
 
+def publisher_tokens_key(domain_id: int, topic: str) -> str:
+    """The liveliness key expression matching every publisher token (``MP``) of ``topic``."""
+    return f"{ADMIN_SPACE}/{domain_id}/*/*/*/MP/*/*/*/{_mangle(topic)}/**"
+
+
 def attachment(seq: int, source_ts_ns: int, gid: bytes) -> bytes:
     return ATTACHMENT.pack(seq, source_ts_ns, 16, gid)
 
@@ -527,7 +532,7 @@ class _ForeignPublishers:
         self._lock = threading.Lock()
         self._subs: dict[str, tuple[Any, set[str]]] = {}  # data key -> (subscriber, tokens)
         self._closed = False
-        key = f"{ADMIN_SPACE}/{bus.domain_id}/*/*/*/MP/*/*/*/{_mangle(spec.name)}/**"
+        key = publisher_tokens_key(bus.domain_id, spec.name)
         self._watch = self._session.liveliness().declare_subscriber(
             key, self._on_token, history=True
         )
@@ -835,7 +840,7 @@ class PublisherWatch:
         self._on_change = on_change
         self.seen = False
         self.losses = 0
-        key = f"{ADMIN_SPACE}/{bus.domain_id}/*/*/*/MP/*/*/*/{_mangle(topic)}/**"
+        key = publisher_tokens_key(bus.domain_id, topic)
         self._sub = bus.session.liveliness().declare_subscriber(key, self._on_token, history=True)
         bus._add(self)
 
