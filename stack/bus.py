@@ -22,6 +22,7 @@ than reading them through a socket; without it, or for a remote peer, the same b
 
 from __future__ import annotations
 
+import atexit
 import collections
 import contextlib
 import itertools
@@ -33,6 +34,7 @@ import secrets
 import struct
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -712,6 +714,8 @@ class Bus:
             self.domain_id, self.zid, self.node_id, self.node_id, "NN", self.namespace, node_name
         )
         self._node_token = self.session.liveliness().declare_token(self.node_token_key)
+        self._closed = False
+        _OPEN_BUSES.add(self)
 
     def entity_token(self, entity_id: int, kind: str, spec: msgs.TopicSpec) -> str:
         return liveliness_token(
@@ -750,6 +754,11 @@ class Bus:
         return self._add(Client(self, _spec(spec), next(self._ids)))
 
     def close(self) -> None:
+        """Undeclare everything and close the session; a second call does nothing."""
+        if self._closed:
+            return
+        self._closed = True
+        _OPEN_BUSES.discard(self)
         for entity in reversed(self._entities):
             with contextlib.suppress(Exception):
                 entity.close()
@@ -763,6 +772,27 @@ class Bus:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# Sessions still open when the interpreter exits. zenoh-python runs each Python callback on a
+# thread of its own that is not a daemon, and that thread ends only when its subscriber is
+# undeclared: a session left open (an uncaught error anywhere in a process, a failed test)
+# would hang the interpreter's exit for good, waiting on those threads. So open sessions are
+# closed at exit, before the interpreter joins its threads (``threading._register_atexit``
+# runs there; ``atexit`` would run after the join, too late).
+_OPEN_BUSES: weakref.WeakSet[Bus] = weakref.WeakSet()
+
+
+def _close_open_buses() -> None:
+    for bus in list(_OPEN_BUSES):
+        try:
+            bus.close()
+        except Exception as exc:  # exiting anyway: say so, and close the rest
+            log.warning("closing bus %s at exit: %s: %s", bus.node_name, type(exc).__name__, exc)
+
+
+_register_at_exit = getattr(threading, "_register_atexit", atexit.register)
+_register_at_exit(_close_open_buses)
 
 
 def _shm_enabled(conf: zenoh.Config) -> bool:

@@ -89,7 +89,7 @@ def encoder() -> WordEncoder:
 
 @pytest.mark.integration
 def test_restarted_planner_resumes_and_stops_on_lost_odom(
-    router_endpoint: str, encoder, tmp_path: Path
+    router_endpoint: str, encoder, tmp_path: Path, request: pytest.FixtureRequest
 ) -> None:
     cfg = BusConfig(connect=[router_endpoint])
     state = tmp_path / "planner_state.json"
@@ -148,6 +148,8 @@ def test_restarted_planner_resumes_and_stops_on_lost_odom(
             node = PlannerNode(PlannerNodeConfig(), cfg, True, encoder=encoder, state_path=state)
             th = threading.Thread(target=node.spin, daemon=True)
             th.start()
+            request.addfinalizer(node.close)  # closed even when an assertion fails
+            request.addfinalizer(node.shutdown)
             return node, th
 
         first, th = start()
@@ -176,9 +178,12 @@ def test_restarted_planner_resumes_and_stops_on_lost_odom(
         # odometry arriving steadily but 0.5 s old (measured long before it arrives): stop
         n_before, t_late = len(cmds), t[0]
         step(4, odom_late_ns=500_000_000)
-        # the planner's answers to those four ticks land
-        assert wait_until(lambda: len([c for c in cmds[n_before:] if c[0] > t_late]) >= 4)
-        late = [c for c in cmds[n_before:] if c[0] > t_late]
+        # odometry and clock come from two sessions, so the first late tick may be answered
+        # before its odometry arrives (with the fresh one before it): judge the three after it,
+        # each answered at least one late odometry message later
+        t_judged = t_late + 50_000_000
+        assert wait_until(lambda: len([c for c in cmds[n_before:] if c[0] > t_judged]) >= 3)
+        late = [c for c in cmds[n_before:] if c[0] > t_judged]
         assert all(c[1] == 0.0 and c[2] == 0.0 for c in late), late
         t_again = t[0]
         step(10)  # on time again: driving on

@@ -85,3 +85,27 @@ def test_sigterm_shuts_down_within_2s(router_endpoint: str) -> None:
     p.send_signal(signal.SIGTERM)
     # The launcher escalates to SIGKILL after 2 s; a node must be gone by then, cleanly.
     assert p.wait(2.0) == 0
+
+
+_LEFT_OPEN = """
+import sys
+from stack.bus import Bus, BusConfig
+bus = Bus("left_open", BusConfig(connect=[sys.argv[1]]))
+bus.subscriber("/imu/data", lambda item: None)  # zenoh runs it on a thread of its own
+bus.client("/goal/text")
+raise RuntimeError("an uncaught error with the session still open")
+"""
+
+
+def test_a_process_that_dies_with_its_bus_open_still_exits(router_endpoint: str) -> None:
+    # zenoh-python's callback threads are not daemons: a session left open would hang the
+    # interpreter's exit (and a test run after one failed test) until something killed it
+    proc = subprocess.run(
+        [sys.executable, "-c", _LEFT_OPEN, router_endpoint],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert "an uncaught error with the session still open" in proc.stderr
