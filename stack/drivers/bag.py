@@ -5,6 +5,15 @@ drivers would, paced by the recorded timestamps at a rate factor, and ``/clock``
 ``/clock`` when the file has one (a simulator run), otherwise one made from the recorded
 timestamps. That is how the whole stack runs on recorded real data with ``--use-sim-time``.
 
+With ``--wait-for-slam`` a LiDAR frame goes out only once slam has answered the one before it
+(slam publishes one ``/slam/cloud_registered`` per frame, empty when it skipped it), and the
+end of the file waits for the last; each wait is at most ``wait_for_slam_timeout_s``, and the
+pace of the rest shifts by it. Waiting before the next frame rather than after this one lets
+the IMU samples recorded in between, which slam waits for to cover a frame's end, go out
+first. Slam keeps only the newest frame (latest wins), so on a machine slower than the
+recording a paced replay loses frames; this one loses none, as the simulator's
+``--lockstep-on slam`` does. Frames not answered in time are counted and logged.
+
 Reading is rosbags' ``AnyReader``. ROS 2 payloads whose types match ours go out byte for byte;
 ROS 1 messages are converted to CDR (``ros1_to_cdr``, or a field migration where the ROS 1 and
 ROS 2 definitions differ, as rosbags' converter does). Topics outside the registry, or of
@@ -18,6 +27,7 @@ import argparse
 import contextlib
 import io
 import logging
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -48,6 +58,8 @@ class ReplayConfig(Section):
     clock_rate_hz: float = Field(100.0, gt=0)  # /clock when the file has none
     start_delay_s: float = Field(0.5, ge=0)  # lets subscribers' routes settle first
     max_sleep_s: float = Field(1.0, gt=0)  # a long silence in the file is played at most this long
+    wait_for_slam: bool = False  # each /lidar/points frame waits for slam's registration of it
+    wait_for_slam_timeout_s: float = Field(10.0, gt=0)  # then the replay goes on without it
 
 
 @dataclass
@@ -148,6 +160,35 @@ class Replayer(Node):
         self.clock_published = 0
         self._pubs: dict[str, Publisher] = {}
         self._clock_pub: Publisher | None = None
+        self.slam_timeouts = 0  # frames slam did not answer within wait_for_slam_timeout_s
+        self._frames_sent = 0  # /lidar/points frames published
+        self._frames_answered = 0  # /slam/cloud_registered messages received
+        self._answered_cond = threading.Condition()
+        if cfg.wait_for_slam:
+            self.subscribe("/slam/cloud_registered", self._on_registered)
+
+    def _on_registered(self, _m: Any) -> None:
+        with self._answered_cond:
+            self._frames_answered += 1
+            self._answered_cond.notify_all()
+
+    def _wait_for_slam(self) -> None:
+        """Wait until slam answered every frame sent so far (or the timeout)."""
+        with self._answered_cond:
+            answered = self._answered_cond.wait_for(
+                lambda: self._frames_answered >= self._frames_sent or self.stop_event.is_set(),
+                timeout=self.cfg.wait_for_slam_timeout_s,
+            )
+            if not answered:  # go on, and do not wait for this frame again
+                self._frames_answered = self._frames_sent
+        if not answered:
+            self.slam_timeouts += 1
+            self.log.warning(
+                "slam did not answer LiDAR frame %d within %.1f s; going on (%d so far)",
+                self._frames_sent,
+                self.cfg.wait_for_slam_timeout_s,
+                self.slam_timeouts,
+            )
 
     def _count_bad(self, topic: str, exc: Exception) -> None:
         n = self.bad[topic] = self.bad.get(topic, 0) + 1
@@ -223,6 +264,12 @@ class Replayer(Node):
                         shift = target - time.monotonic() - self.cfg.max_sleep_s
                         wall0 -= shift
                         target -= shift
+                    if self.cfg.wait_for_slam and topic == "/lidar/points":
+                        self._wait_for_slam()  # for the frame before this one
+                        late = time.monotonic() - target
+                        if late > 0:  # the wait made us late: the rest keeps its spacing
+                            wall0 += late
+                            target += late
                     self._wait_until(target, last_bag, t_ns, last_wall)
                     last_bag, last_wall = t_ns, target
                     stream = plan.streams[topic]
@@ -236,6 +283,10 @@ class Replayer(Node):
                     self._pubs[topic].publish_raw(_as_bytes(payload), source_ts_ns=t_ns)
                     self.published[topic] = self.published.get(topic, 0) + 1
                     bar.update(1)
+                    if topic == "/lidar/points":
+                        self._frames_sent += 1
+                if self.cfg.wait_for_slam and not self.stop_event.is_set():
+                    self._wait_for_slam()  # the last frame
             finally:
                 bar.close()
         return plan
@@ -245,18 +296,23 @@ class Replayer(Node):
         while not self.stop_event.is_set():
             plan = self.play_once()
             self.log.info(
-                "played %d of %d messages from %s (%d undecodable, %d /clock)",
+                "played %d of %d messages from %s (%d undecodable, %d /clock%s)",
                 sum(self.published.values()),
                 plan.message_count,
                 self.path,
                 sum(self.bad.values()),
                 self.clock_published,
+                f", {self.slam_timeouts} frames slam did not answer in time"
+                if self.cfg.wait_for_slam
+                else "",
             )
             if not self.cfg.loop:
                 break
             self._last_clock_ns = -1  # a new pass starts the clock over
         self.status["replay published_count"] = sum(self.published.values())
         self.status["replay undecodable_count"] = sum(self.bad.values())
+        if self.cfg.wait_for_slam:
+            self.status["replay slam_timeouts_count"] = self.slam_timeouts
         self.publish_diagnostics()
         time.sleep(0.2)  # let the last samples leave before the session closes
 
@@ -278,6 +334,12 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topics", nargs="+", default=None, help="play only these topics")
     p.add_argument("--loop", action="store_true", default=None)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--wait-for-slam",
+        action="store_true",
+        default=None,
+        help="each LiDAR frame waits until slam has registered it (no frame lost on a slow host)",
+    )
 
 
 def _build(cfg: Section, args: argparse.Namespace, bus_cfg: BusConfig) -> Replayer:
@@ -286,7 +348,12 @@ def _build(cfg: Section, args: argparse.Namespace, bus_cfg: BusConfig) -> Replay
         raise ConfigError(f"{args.file}: no such file or directory")
     updates = {
         k: v
-        for k, v in {"rate": args.rate, "topics": args.topics, "loop": args.loop}.items()
+        for k, v in {
+            "rate": args.rate,
+            "topics": args.topics,
+            "loop": args.loop,
+            "wait_for_slam": args.wait_for_slam,
+        }.items()
         if v is not None
     }
     if updates:
@@ -297,7 +364,8 @@ def _build(cfg: Section, args: argparse.Namespace, bus_cfg: BusConfig) -> Replay
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m stack.drivers.bag FILE [--rate R] [--topics T ...] [--loop] [bus flags]``."""
+    """``python -m stack.drivers.bag FILE [--rate R] [--topics T ...] [--loop] [--wait-for-slam]
+    [bus flags]``."""
     try:
         return node_main(NODE_NAME, ReplayConfig, _build, argv, __doc__, _add_arguments)
     except ConfigError as exc:

@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 SCENARIO = "campus_crowd"  # the campus loop at 1.2 m/s among 30 pedestrians
 DURATION_S = 6.0  # the first 2 s the robot stands still (gravity alignment), then 4 m of route
-REPLAY_RATE = 0.25  # a quarter of the recorded pace: slam, alone, has 4x the time per frame
+REPLAY_RATE = 0.5  # half the recorded pace; each LiDAR frame also waits for slam (--wait-for-slam)
 REQUIRED_TOPICS = ("/lidar/points", "/imu/data", "/tf_static", "/clock")
 # What the tolerances absorb: which IMU samples of a scan's own window are already in the
 # pipeline when its registration starts (a race between slam's IMU handler and its worker).
@@ -214,6 +214,7 @@ def test_mcap_of_a_sim_run_replays_into_slam_with_the_same_trajectory(tmp_path: 
             "--rate",
             str(REPLAY_RATE),
             "--no-progress",
+            "--wait-for-slam",  # slam keeps only the newest frame: a busy host would drop some
             "--connect",
             sup.endpoint,
         ]
@@ -222,6 +223,7 @@ def test_mcap_of_a_sim_run_replays_into_slam_with_the_same_trajectory(tmp_path: 
         assert code == 0, bag_log[-3000:]
         n = sum(counts[t] for t in counts if t in msgs.TOPICS)
         assert f"played {n} of {n} messages" in bag_log, (n, bag_log[-3000:])
+        assert "0 frames slam did not answer in time" in bag_log, bag_log[-3000:]
         time.sleep(1.0)  # the last frame's registration
     finally:
         sup.stop()
