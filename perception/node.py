@@ -98,14 +98,22 @@ def _load_models(cfg: PerceptionNodeConfig) -> dict[str, Any]:
 
 class PerceptionNode(Node):
     def __init__(self, cfg: PerceptionNodeConfig, bus_cfg: BusConfig, use_sim_time: bool) -> None:
+        self._t_start = time.monotonic()  # for the start-up timeline in the log
         super().__init__("perception", bus_cfg, use_sim_time)
         import torch
 
         torch.set_num_threads(cfg.torch_threads)
         self.cfg = cfg
+        t_bus = time.monotonic()
         warm = _WARM.pop(cfg.model_dump_json(), None)  # built ahead by warm_up, in a spare
         self.models_warm = warm is not None
         models = warm if warm is not None else _load_models(cfg)
+        self.log.debug(
+            "bus session %.2f s, models %s %.2f s",
+            t_bus - self._t_start,
+            "warm" if self.models_warm else "loaded",
+            time.monotonic() - t_bus,
+        )
         self.encoder = models["encoder"]
         self.teacher = models["teacher"]
         self.vocabulary = list(dict.fromkeys(cfg.vocabulary))
@@ -116,16 +124,20 @@ class PerceptionNode(Node):
             self.log.warning(
                 "student %s not found: free space comes from the teacher", cfg.student_onnx
             )
-        self.free_pub = self.publisher("/perception/free_space")
-        self.obj_pub = self.publisher("/perception/objects")
-        self.image_in = self.subscribe("/camera/image_raw", self._on_image, max_age_s=1.0)
-        self.subscribe("/camera/camera_info", None, max_age_s=2.0)
         self._frame: tuple[int, str, np.ndarray] | None = None
         self._cond = threading.Condition()
         self._last_objects_ns = -(10**18)
+        self._first_frame_s: float | None = None  # wall s from the start to the first frame
         self.skipped = 0
         self.free_ms: list[float] = []
         self.objects_ms: list[float] = []
+        # the camera first: in lockstep the simulator holds each frame for the answer of a
+        # /perception/free_space publisher it knows, so that publisher must see every frame sent
+        # after it is known (the frames before it the simulator does not wait for)
+        self.image_in = self.subscribe("/camera/image_raw", self._on_image, max_age_s=1.0)
+        self.subscribe("/camera/camera_info", None, max_age_s=2.0)
+        self.free_pub = self.publisher("/perception/free_space")
+        self.obj_pub = self.publisher("/perception/objects")
         self._worker = threading.Thread(target=self._work, name="perception", daemon=True)
         self._worker.start()
 
@@ -148,6 +160,9 @@ class PerceptionNode(Node):
         elif m.encoding != "rgb8":
             raise ValueError(f"unsupported camera encoding {m.encoding}")
         with self._cond:
+            if self._first_frame_s is None:
+                self._first_frame_s = time.monotonic() - self._t_start
+                self.log.debug("first camera frame %.2f s after the start", self._first_frame_s)
             if self._frame is not None:
                 self.skipped += 1
             self._frame = (msgs.stamp_to_ns(m.header.stamp), m.header.frame_id, img.copy())
@@ -223,6 +238,15 @@ class PerceptionNode(Node):
         free = self.free_space(img)
         self.free_pub.publish(msgs.to_image(free, stamp, frame_id, "32FC1"))
         self.free_ms.append((time.perf_counter() - t0) * 1e3)
+        if len(self.free_ms) == 1:  # the start-up timeline: how long until this node was at work
+            self.log.info(
+                "first free space %.2f s after the start (first frame at %.2f s, %.0f ms; "
+                "models %s)",
+                time.monotonic() - self._t_start,
+                self._first_frame_s or 0.0,
+                self.free_ms[0],
+                "from the warm-up" if self.models_warm else "loaded",
+            )
         if (stamp - self._last_objects_ns) / 1e9 >= 1.0 / self.cfg.objects_rate_hz:
             t1 = time.perf_counter()
             dets = self.detect(img)

@@ -135,11 +135,11 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"  {n}")
     if table:
         print("\nprocesses (supervisor):")
-        print(f"  {'name':<14}{'state':<12}{'pid':>8}{'restarts':>10}{'exit':>6}")
+        print(f"  {'name':<14}{'state':<12}{'pid':>8}{'restarts':>10}{'exit':>6}  spare")
         for name, v in table:
             print(
                 f"  {name:<14}{v.get('state', '?'):<12}{v.get('pid') or '-':>8}"
-                f"{v.get('restarts', '0'):>10}{v.get('exit_code') or '-':>6}"
+                f"{v.get('restarts', '0'):>10}{v.get('exit_code') or '-':>6}  {v.get('spare', '-')}"
             )
     print(f"\ntopics ({len(pubs)}):")
     for t in sorted(pubs):

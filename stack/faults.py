@@ -35,6 +35,9 @@ control tick) in sim time:
 - recovery (wall seconds): a killed process back to healthy (its node's liveliness token seen
   by the supervisor, which is told by the router the moment it appears); a partitioned one from
   the link up to the first sample it published after that reaching the harness;
+- a kill waits until every warm spare reported ready (``--spare-timeout``; a run without says
+  "spares not ready"), then for its moment of driving again: a spare that is still importing is
+  no warm spare, and a kill then would measure its imports, not the restart;
 - back (the "killed process is back within 3 s" target): from the kill to the first sample on
   the process's main output topic (``OUTPUT``: slam ``/odom``, planner ``/cmd_vel``, mapper
   ``/map/traversability``, perception ``/perception/free_space``) from a publisher not seen
@@ -533,15 +536,26 @@ def _run(
             run.bus.subscriber("/odom", fresh_odom.on_sample)
         worker = threading.Thread(target=goals, daemon=True)
         worker.start()
-        driving = wait_driving(
-            speed,
-            lambda: run.sim_time_ns,
-            worker.is_alive,
-            args.drive_mps,
-            args.fault_after_s,
-            args.drive_wait_s,
-            args.wall_timeout,
-        )
+
+        def drive() -> bool:
+            return wait_driving(
+                speed,
+                lambda: run.sim_time_ns,
+                worker.is_alive,
+                args.drive_mps,
+                args.fault_after_s,
+                args.drive_wait_s,
+                args.wall_timeout,
+            )
+
+        driving = drive()
+        if kind == "kill" and run.sup.spares_not_ready():
+            # the goal goes out when it always did (the scenario's agents move on in sim time),
+            # and the kill waits for the spares while the robot drives, then for its moment again
+            cold = run.wait_spares_ready(args.spare_timeout)
+            if cold:
+                fr.notes.append(f"spares not ready: {', '.join(cold)}")
+            driving = drive()
         if not driving:
             fr.notes.append(f"not driving at the fault (< {args.drive_mps:g} m/s)")
         stop_flood = threading.Event()
@@ -680,6 +694,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--goal-timeout", type=float, default=90.0)
     p.add_argument("--wall-timeout", type=float, default=900.0)
     p.add_argument("--startup-timeout", type=float, default=180.0)
+    p.add_argument(
+        "--spare-timeout",
+        type=float,
+        default=180.0,
+        help="wall s a kill run waits for the warm spares to report ready",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     setup_logging("bench-faults", "INFO")

@@ -11,7 +11,9 @@ spare of it (started once the process is healthy: imported, waiting on its stdin
 A restart hands over to the spare (one line, ``go``), so the new process skips the interpreter's
 start and its imports, seconds on a loaded machine; a new spare follows ``spare_delay_s`` after
 it is healthy (not at once: the spare's imports would take the CPU from the process that has just
-come back).
+come back). A spare reports when its imports and warm-up are done (one line on a pipe, see
+``stack.standby``): until then it is "warming", not "ready" (``spare`` in ``/diagnostics``, shown
+by ``curbside status``; ``spares_not_ready()``), and a restart handed to it waits for the rest.
 
 Health comes from the nodes' liveliness tokens, pushed by the router through a liveliness
 subscriber: the supervision loop wakes the moment a token appears or goes (and the moment a child
@@ -44,11 +46,13 @@ from stack.bus import ADMIN_SPACE, Bus, BusConfig, graph, parse_token
 from stack.config import ConfigError, Section, load_section
 from stack.node import SUPERVISOR_PID_ENV
 from stack.paths import CONFIG_DIR
+from stack.standby import READY
 
 log = logging.getLogger("launch")
 
 DEFAULT_STACK = CONFIG_DIR / "stack.yaml"
 SUPERVISOR_NODE = "launcher"
+SPARE_READY = READY  # what a spare reports (stack.standby), and its state then
 
 
 class ProcessSpec(Section):
@@ -149,6 +153,7 @@ class Managed:
     last_start_latency_s: float | None = None  # start -> healthy
     peak_rss_bytes: int = 0
     spare: subprocess.Popen | None = None  # warm spare (standby), waiting for "go"
+    spare_ready: threading.Event = field(default_factory=threading.Event)  # the spare reported
     started_warm: bool = False  # the running process was a spare
     healthy_since: float | None = None  # monotonic s, while healthy
     # node tokens that were live when the process last exited: a token of the dead process the
@@ -158,6 +163,15 @@ class Managed:
     @property
     def node_name(self) -> str:
         return self.spec.node_name or self.spec.name
+
+    @property
+    def spare_state(self) -> str:
+        """``ready`` (imported and warmed up), ``warming``, ``none``; ``-`` without standby."""
+        if not self.spec.standby:
+            return "-"
+        if self.spare is None or self.spare.poll() is not None:
+            return "none"
+        return SPARE_READY if self.spare_ready.is_set() else "warming"
 
 
 def _endpoint_port(endpoint: str) -> tuple[str, int]:
@@ -222,10 +236,12 @@ class Supervisor:
         self._token_sub: Any = None
 
     # -- processes ----------------------------------------------------------------------------
-    def _command(self, m: Managed) -> list[str]:
+    def _command(self, m: Managed, ready_fd: int | None = None) -> list[str]:
         entry = [m.spec.module]
         if m.spec.standby:
             pre = [f"--preload={','.join(m.spec.preload)}"] if m.spec.preload else []
+            if ready_fd is not None:
+                pre.append(f"--ready-fd={ready_fd}")
             entry = ["stack.standby", *pre, m.spec.module]
         cmd = [sys.executable, "-m", *entry, *m.spec.args]
         cmd += ["--connect", m.spec.connect or self.endpoint]
@@ -237,24 +253,53 @@ class Supervisor:
             cmd += ["--out", str(self.run_dir)]
         return cmd + self.extra_args.get(m.spec.name, [])
 
-    def _spawn(self, m: Managed) -> subprocess.Popen:
+    def _spawn(self, m: Managed, ready: threading.Event | None = None) -> subprocess.Popen:
+        """Start ``m``'s command; with ``ready`` a spare, which sets it once it reports ready."""
         env = {**os.environ, **m.spec.env, SUPERVISOR_PID_ENV: str(os.getpid())}
         stdout = None
         if self.run_dir is not None:
             stdout = open(self.run_dir / f"{m.spec.name}.log", "ab")  # noqa: SIM115
-        proc = subprocess.Popen(
-            self._command(m),
-            env=env,
-            stdout=stdout,
-            stderr=subprocess.STDOUT if stdout else None,
-            stdin=subprocess.PIPE if m.spec.standby else None,
-        )
-        if stdout is not None:
-            stdout.close()
+        r_fd, w_fd = os.pipe() if ready is not None else (None, None)
+        try:
+            proc = subprocess.Popen(
+                self._command(m, w_fd),
+                env=env,
+                stdout=stdout,
+                stderr=subprocess.STDOUT if stdout else None,
+                stdin=subprocess.PIPE if m.spec.standby else None,
+                pass_fds=() if w_fd is None else (w_fd,),
+            )
+        except BaseException:
+            for fd in (r_fd, w_fd):
+                if fd is not None:
+                    os.close(fd)
+            raise
+        finally:
+            if stdout is not None:
+                stdout.close()
+        if w_fd is not None and r_fd is not None and ready is not None:
+            os.close(w_fd)  # the spare holds the only write end: its exit is our end of file
+            threading.Thread(
+                target=self._watch_ready, args=(m, proc, r_fd, ready), daemon=True
+            ).start()
         return proc
+
+    def _watch_ready(
+        self, m: Managed, proc: subprocess.Popen, r_fd: int, ready: threading.Event
+    ) -> None:
+        """Set ``ready`` when the spare ``proc`` writes its ready line (end of file: it died)."""
+        with os.fdopen(r_fd, "rb") as f:
+            line = f.readline()
+        if line.strip() == READY.encode():
+            ready.set()
+            log.info("%s: spare ready (pid %d)", m.spec.name, proc.pid)
+            self._wake.set()
 
     def _start(self, m: Managed) -> None:
         spare, m.spare = m.spare, None
+        if spare is not None and spare.poll() is None and not m.spare_ready.is_set():
+            log.warning("%s: its spare is still warming up; the restart waits for it", m.spec.name)
+        m.spare_ready = threading.Event()  # of the next spare
         warm = spare is not None and spare.poll() is None
         proc = spare if warm and spare is not None else self._spawn(m)
         if m.spec.standby and proc.stdin is not None:
@@ -279,8 +324,14 @@ class Supervisor:
         if since is None or time.monotonic() - since < m.spec.spare_delay_s:
             return
         if m.spare is None or m.spare.poll() is not None:
-            m.spare = self._spawn(m)
-            log.info("%s: spare waiting (pid %d)", m.spec.name, m.spare.pid)
+            m.spare_ready = threading.Event()
+            m.spare = self._spawn(m, m.spare_ready)
+            log.info("%s: spare started (pid %d)", m.spec.name, m.spare.pid)
+
+    def spares_not_ready(self) -> list[str]:
+        """Standby processes whose warm spare is not there or not ready yet (a restart now would
+        wait for the spare's imports and warm-up)."""
+        return [m.spec.name for m in self.procs if m.spare_state not in ("-", SPARE_READY)]
 
     def _stop_spare(self, m: Managed) -> None:
         spare, m.spare = m.spare, None
@@ -443,6 +494,7 @@ class Supervisor:
                 "restarts": str(m.restarts),
                 "exit_code": "" if m.exit_code is None else str(m.exit_code),
                 "module": m.spec.module,
+                "spare": m.spare_state,
             }
             status.append(
                 D(

@@ -234,6 +234,17 @@ class StackRun:
             time.sleep(0.5)
         return [m.spec.name for m in self.sup.procs if m.state != State.HEALTHY]
 
+    def wait_spares_ready(self, timeout_s: float) -> list[str]:
+        """Wait until every standby process has a warm spare that reported ready (imports and
+        warm-up done); returns the names of those that have not."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            bad = self.sup.spares_not_ready()
+            if not bad:
+                return []
+            time.sleep(0.2)
+        return self.sup.spares_not_ready()
+
     def wait_sim_time(self, seconds: float, wall_timeout_s: float) -> bool:
         target = self.sim_time_ns + int(seconds * 1e9)
         deadline = time.monotonic() + wall_timeout_s

@@ -157,3 +157,70 @@ def test_lockstep_camera_frames_wait_for_perception(router_endpoint: str) -> Non
         # each frame went out only after the one before it had been answered
         assert got >= answered[prev], (prev, got, answered[prev])
     assert int(diag["perception waits"]) >= 1 and diag["perception timeouts"] == "0", diag
+
+
+def test_lockstep_does_not_wait_for_frames_sent_before_perception_appeared(
+    router_endpoint: str,
+) -> None:
+    """A perception that starts (or is restarted) mid-run never got the frame sent last: the
+    world must not stand for ``lockstep_timeout_s`` waiting for its answer to it."""
+    frames: list[int] = []
+    answered: list[int] = []
+    diag: dict[str, str] = {}
+    first, starting, up = threading.Event(), threading.Event(), threading.Event()
+    with Bus("fake_stack", BusConfig(connect=[router_endpoint])) as bus:
+        cmd = bus.publisher("/cmd_vel")
+        zero = {"twist": {"linear": {"x": 0.0}}}
+        free: list = []  # the perception publisher, declared after the first frame
+
+        def on_clock(item) -> None:
+            t = msgs.stamp_to_ns(item.message.clock)
+            stamp = {"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}}}
+            cmd.publish(msgs.from_dict("geometry_msgs/msg/TwistStamped", {**stamp, **zero}))
+
+        def on_image(item) -> None:
+            stamp = msgs.stamp_to_ns(item.message.header.stamp)
+            frames.append(stamp)
+            first.set()
+            # a perception at work answers every frame it receives (from its publisher's start)
+            if starting.is_set() and up.wait(10.0):
+                free[0].publish(
+                    msgs.to_image(np.ones((12, 16), np.float32), stamp, "camera", "32FC1")
+                )
+                answered.append(stamp)
+
+        def on_diag(item) -> None:
+            for s in item.message.status:
+                if s.name == "sim":
+                    diag.update({kv.key: kv.value for kv in s.values})
+
+        bus.subscriber("/clock", on_clock)
+        bus.subscriber("/camera/image_raw", on_image)
+        bus.subscriber("/diagnostics", on_diag)
+        time.sleep(0.3)
+        args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
+        args += ["--duration", "3", "--connect", router_endpoint]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "stack.cli", "run", "sim", *args],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert first.wait(180), "no camera frame"
+            # perception comes up now: camera subscribed first (it has been), then its publisher
+            starting.set()
+            free.append(bus.publisher("/perception/free_space"))
+            up.set()
+            _out, err = proc.communicate(timeout=240)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        time.sleep(0.3)
+    assert proc.returncode == 0, err[-2000:]
+    assert len(frames) >= 5 and answered, (frames, answered)
+    assert frames[0] not in answered  # sent before the publisher existed: never answered
+    # ... and not waited for (the world stood lockstep_timeout_s for it, then stepped on)
+    assert diag["perception timeouts"] == "0", diag

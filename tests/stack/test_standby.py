@@ -70,10 +70,13 @@ def test_restart_is_handed_to_the_warm_spare(tmp_path: Path) -> None:
         assert not m.started_warm  # the first start has no spare to take
         assert sup._token_sub is not None  # health from pushed liveliness tokens
         assert m.spare is None  # not at once: its imports would slow the fresh process down
+        assert m.spare_state == "none" and sup.spares_not_ready() == ["sleeper"]
         assert _poll_until(sup, lambda: m.spare is not None, 10)
         assert m.spare.poll() is None  # one waits now
         spare_pid, pid = m.spare.pid, m.proc.pid
-        time.sleep(3.0)  # let the spare finish its imports
+        # it reports ready once its imports are done; the supervisor shows that and waits on it
+        assert _poll_until(sup, lambda: m.spare_state == "ready", 60), m.spare_state
+        assert sup.spares_not_ready() == []
         os.kill(pid, signal.SIGKILL)
         assert _poll_until(sup, lambda: m.restarts == 1 and m.state == State.HEALTHY, 60)
         assert m.started_warm and m.proc.pid == spare_pid
@@ -144,6 +147,55 @@ def test_spare_runs_the_modules_warm_up_before_go(tmp_path: Path) -> None:
     assert b"warm_up failed" in failed.stderr and b"no model here" in failed.stderr
     idle = spare(stdin=b"")  # warmed up, then the supervisor went away: no main
     assert idle.returncode == 0
+
+
+def test_spare_reports_ready_after_its_imports_and_warm_up(tmp_path: Path) -> None:
+    (tmp_path / "hooked_peer.py").write_text(_HOOKED)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+    def spare(*flags: str, stdin: bytes) -> tuple[subprocess.CompletedProcess, bytes]:
+        r, w = os.pipe()
+        try:
+            cmd = [sys.executable, "-m", "stack.standby", *flags, f"--ready-fd={w}", "hooked_peer"]
+            ran = subprocess.run(
+                [*cmd, "-x"],
+                input=stdin,
+                capture_output=True,
+                timeout=60,
+                cwd=REPO,
+                env=env,
+                pass_fds=(w,),
+            )
+        finally:
+            os.close(w)
+        with os.fdopen(r, "rb") as f:
+            return ran, f.read()
+
+    ran, said = spare(stdin=b"go\n")
+    assert ran.returncode == 7, ran.stderr.decode()  # the hook ran, then main
+    assert said == b"ready\n"  # once, after the warm-up ("warmed up" is logged before it)
+    idle, said = spare("--preload=json", stdin=b"")
+    assert idle.returncode == 0 and said == b"ready\n"
+    bad = subprocess.run(
+        [sys.executable, "-m", "stack.standby", "--ready-fd=x", "hooked_peer"],
+        input=b"",
+        capture_output=True,
+        timeout=60,
+        cwd=REPO,
+        env=env,
+    )
+    assert bad.returncode == 2 and b"--ready-fd" in bad.stderr
+
+
+def test_report_ready_to_a_closed_reader_is_no_error() -> None:
+    from stack.standby import report_ready
+
+    r, w = os.pipe()
+    os.close(r)
+    report_ready(w)  # EPIPE: the supervisor is gone; the spare goes on (and w is closed)
+    with pytest.raises(OSError):
+        os.close(w)
+    report_ready(None)  # no --ready-fd: nothing to do
 
 
 def test_warm_up_helper() -> None:

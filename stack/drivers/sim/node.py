@@ -15,8 +15,10 @@ Clock modes (DESIGN §4):
 - ``lockstep``: each tick waits for the planner's ``/cmd_vel`` for that tick (or, with
   ``--lockstep-on slam``, for slam to finish each LiDAR frame), and each camera frame waits until
   perception has answered the one before it (``/perception/free_space``; only while a perception
-  process publishes it), so a run is the same on a fast or a slow machine: a loaded machine
-  slows the simulation down instead of leaving perception behind in sim time;
+  process publishes it, and never for a frame sent before the newest perception publisher
+  appeared: a perception that has just been restarted never received it), so a run is the same
+  on a fast or a slow machine: a loaded machine slows the simulation down instead of leaving
+  perception behind in sim time;
 - ``fast``: as fast as possible (dataset export, evaluation without a planner).
 
 ``--drive route`` follows the scenario's scripted route with the simulator's own path follower,
@@ -133,8 +135,11 @@ class SimNode(Node):
         self.perception_waits = 0
         self.perception_timeouts = 0
         self.perception: PublisherWatch | None = None
+        self._perception_publishers = 0
         if cfg.clock == "lockstep" and cfg.lockstep_perception:
-            self.perception = PublisherWatch(self.bus, "/perception/free_space")
+            self.perception = PublisherWatch(
+                self.bus, "/perception/free_space", self._on_perception_source
+            )
             self.subscribe("/perception/free_space", self._on_perceived, max_age_s=math.inf)
         names = [
             "/clock",
@@ -196,6 +201,22 @@ class SimNode(Node):
             self._perceived_ns = max(self._perceived_ns, msgs.stamp_to_ns(m.header.stamp))
             self._cmd_cond.notify_all()
 
+    def _on_perception_source(self, alive: int) -> None:
+        """A perception publisher came or went. A new one (restarted after a kill) never received
+        the frames sent before it appeared, and waiting for its answer to one would hold the
+        world for the whole ``lockstep_timeout_s``: those count as answered. (perception
+        subscribes to the camera before it declares its publisher, so every frame sent after
+        the publisher is known here reaches it.)"""
+        with self._cmd_cond:
+            if alive > self._perception_publishers and self._camera_sent_ns >= 0:
+                self._perceived_ns = max(self._perceived_ns, self._camera_sent_ns)
+                self.log.info(
+                    "perception publisher up: frames up to %.2f s are not waited for",
+                    self._camera_sent_ns / 1e9,
+                )
+            self._perception_publishers = alive
+            self._cmd_cond.notify_all()
+
     def _wait_for_perception(self) -> None:
         """Before the next camera frame: wait until perception answered the last one (bounded).
 
@@ -218,6 +239,11 @@ class SimNode(Node):
             )
         if not ok:
             self.perception_timeouts += 1
+            self.log.debug(
+                "perception timeout %d on the frame of %.2f s",
+                self.perception_timeouts,
+                self._camera_sent_ns / 1e9,
+            )
             if self.perception_timeouts == 1:
                 self.log.warning(
                     "perception did not answer the camera frame of %.2f s within %.1f s; "
@@ -385,9 +411,10 @@ class SimNode(Node):
             if tick.camera:
                 self._wait_for_perception()
             with self.lock:
+                if tick.camera:  # before it goes out: a perception publisher that appears from
+                    with self._cmd_cond:  # now on subscribed before, and can answer it
+                        self._camera_sent_ns = tick.camera[-1].stamp_ns
                 self.publish_tick(tick)
-                if tick.camera:
-                    self._camera_sent_ns = tick.camera[-1].stamp_ns
                 self._ground_truth_metrics(tick)
             if cfg.clock == "lockstep" and cfg.lockstep_on == "slam" and tick.lidar:
                 self._wait_for_slam()
