@@ -7,6 +7,7 @@ base:
   height_m: 0.3
   ground_clearance_m: 0.06
   mass_kg: 25.0
+  com_height_m: 0.17        # batteries low in the chassis (box centre: 0.21 m)
   wheel_radius_m: 0.1
   wheel_separation_m: 0.38
 limits:
@@ -17,7 +18,7 @@ limits:
   max_decel_mps2: 2.0
   max_yaw_accel_radps2: 3.0
   # emergency braking (zero command, timeout, lost command source): 0.51 g, within the motors'
-  # 8.6 m/s^2, the tyres' ~8 m/s^2 and the 11 m/s^2 that would tip the robot forward
+  # 6.8 m/s^2, the tyres' ~8 m/s^2 and the 14 m/s^2 that would tip the robot forward
   estop_decel_mps2: 5.0
   estop_yaw_decel_radps2: 10.0
   cmd_timeout_s: 0.2

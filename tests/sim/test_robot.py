@@ -1,20 +1,115 @@
-"""Command limits, bad commands, command timeout, contact events."""
+"""Command limits, bad commands, command timeout, emergency stops, contact events."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Literal
 
+import mujoco
 import numpy as np
 import pytest
 
-from stack.drivers.sim.config import BaseConfig, CrowdConfig, LimitsConfig, StartConfig
+from stack.drivers.sim.config import (
+    BaseConfig,
+    CrowdConfig,
+    LimitsConfig,
+    RobotConfig,
+    RouteConfig,
+    SimConfig,
+    StartConfig,
+)
 from stack.drivers.sim.robot import DiffDriveController
-from stack.drivers.sim.simulator import Simulator
+from stack.drivers.sim.simulator import Simulator, quat_to_mat
+from stack.faults import STATIONARY_MPS
 from tests.sim.conftest import robot, scenario
 
 
 def _plaza_sim() -> Simulator:
     return Simulator(scenario("aggressive_turns", crowd=CrowdConfig(count=0)), robot(lidar=False))
+
+
+@dataclass(frozen=True)
+class BrakeRun:
+    """One emergency stop on flat paving, sampled every physics step (sim time only)."""
+
+    cruise_mps: float  # mean ground-truth forward speed over the last 0.5 s before the stop
+    speed_at_stop_mps: float
+    stop_s: float  # from the stop to below STATIONARY_MPS for good (base_link, as /odom)
+    first_below_s: float  # from the stop to the first sample below it (what bench faults uses)
+    com_stop_s: float  # the same as stop_s for the chassis' centre of mass
+    peak_pitch_deg: float  # largest |pitch| during the stop
+    wheel_airborne_s: float  # time during the stop in which a driven wheel had no ground contact
+    events: int  # contact events (curb, obstacle) during the whole run: must be 0
+
+
+def brake_run(
+    v_mps: float,
+    w_radps: float = 0.0,
+    how: Literal["zero", "lost"] = "zero",
+    robot_cfg: RobotConfig | None = None,
+    watch_s: float = 1.0,
+) -> BrakeRun:
+    """Cruise at (v, w) in the middle of the empty plaza, then stop: a zero command every step
+    (``"zero"``, what the planner's safety layer sends) or the command source's liveliness lost
+    (``"lost"``, no command after it); watch ``watch_s`` of sim time after the stop."""
+    sc = scenario(
+        "aggressive_turns",
+        crowd=CrowdConfig(count=0),
+        route=RouteConfig(),
+        start=StartConfig(xy_m=(22.0, 25.0), yaw_rad=0.0),
+        sim=SimConfig(physics_dt_s=0.005, control_dt_s=0.005),
+    )
+    sim = Simulator(sc, robot_cfg if robot_cfg is not None else robot(lidar=False))
+    m, d = sim.model, sim.data
+    lim = sim.robot_cfg.limits
+    dt_s = sim.dt_ns / 1e9
+    wheels = sim._geom_ids("robot_wheel_l", "robot_wheel_r")
+    base = sim._base_body
+    vel6 = np.zeros(6)
+
+    def sample() -> tuple[float, float, float, bool]:
+        """(base_link forward speed, centre-of-mass forward speed, pitch, both wheels down)."""
+        od = sim.odom()
+        R = quat_to_mat(od.quat_wxyz)
+        heading = np.array([R[0, 0], R[1, 0], 0.0])
+        heading /= np.linalg.norm(heading)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, base, vel6, 0)
+        touching = {g for c in d.contact[: d.ncon] for g in (c.geom1, c.geom2)} & wheels
+        pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+        return float(od.linear_mps[0]), float(vel6[3:] @ heading), pitch, touching == wheels
+
+    cruise_n = round((v_mps / lim.max_accel_mps2 + 1.5) / dt_s)
+    speeds = []
+    for _ in range(cruise_n):
+        sim.step((v_mps, w_radps))
+        speeds.append(sample()[0])
+    cruise = float(np.mean(speeds[-round(0.5 / dt_s) :]))
+    if how == "lost":
+        sim.controller.source_lost()
+    rows = []
+    for _ in range(round(watch_s / dt_s)):
+        sim.step((0.0, 0.0) if how == "zero" else None)
+        rows.append(sample())
+    a = np.array(rows)
+    t = dt_s * np.arange(1, len(a) + 1)
+
+    def settled(v: np.ndarray) -> float:
+        fast = np.flatnonzero(np.abs(v) >= STATIONARY_MPS)
+        return 0.0 if len(fast) == 0 else float(t[fast[-1]]) + dt_s
+
+    slow = np.flatnonzero(np.abs(a[:, 0]) < STATIONARY_MPS)
+    sim.close()
+    return BrakeRun(
+        cruise_mps=cruise,
+        speed_at_stop_mps=speeds[-1],
+        stop_s=settled(a[:, 0]),
+        first_below_s=float(t[slow[0]]) if len(slow) else math.inf,
+        com_stop_s=settled(a[:, 1]),
+        peak_pitch_deg=math.degrees(float(np.max(np.abs(a[:, 2])))),
+        wheel_airborne_s=dt_s * int(np.sum(a[:, 3] == 0.0)),
+        events=len(sim.events.log),
+    )
 
 
 def test_controller_refuses_and_clamps():
@@ -134,3 +229,19 @@ def test_curb_is_hit_and_logged():
     assert sim.events.counts["curb_contact"] >= 1
     ev = next(e for e in sim.events.log if e.kind == "curb_contact")
     assert ev.class_name == "curb" and abs(ev.xy_m[1]) < 0.3 and ev.stamp_ns > 0
+
+
+@pytest.mark.parametrize("v_mps", [0.5, 0.8, 1.0, 1.2])
+def test_emergency_stop_from_cruise_speeds(v_mps):
+    # the faults target is "stationary within 0.3 s of the loss", one 50 ms control tick of it
+    # for the planner to notice: from its cruise speeds (up to 1.2 m/s) the robot must be below
+    # STATIONARY_MPS within the emergency ramp plus 50 ms of actuation lag, in sim time, and
+    # stay there (no roll-back: the wheels must not still be braking when the ramp ends)
+    lim = robot(lidar=False).limits
+    r = brake_run(v_mps, 0.0, "lost")
+    assert r.events == 0 and r.cruise_mps > 0.97 * v_mps
+    assert r.stop_s <= v_mps / lim.estop_decel_mps2 + 0.05
+    assert r.stop_s < 0.3 - 0.05
+    assert r.com_stop_s <= r.stop_s + 0.05  # the chassis does not rock on after base_link stops
+    assert r.peak_pitch_deg < 2.0  # the chassis decelerates instead of pitching onto its nose
+    assert r.wheel_airborne_s <= 0.05

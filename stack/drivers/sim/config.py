@@ -62,6 +62,7 @@ class BaseConfig(Section):
     height_m: float = Field(0.3, gt=0)
     ground_clearance_m: float = Field(0.06, ge=0)
     mass_kg: float = Field(25.0, gt=0)
+    com_height_m: float = Field(0.17, gt=0)  # chassis centre of mass above the ground
     wheel_radius_m: float = Field(0.1, gt=0)
     wheel_width_m: float = Field(0.05, gt=0)
     wheel_separation_m: float = Field(0.38, gt=0)
@@ -72,6 +73,21 @@ class BaseConfig(Section):
     caster_stiffness_npm: float = Field(1500.0, gt=0)
     motor_kv_nms_per_rad: float = Field(6.0, gt=0)
     motor_torque_max_nm: float = Field(12.0, gt=0)
+    # the motors' rotor inertia seen at the wheel (rotor x gear ratio^2: ~3e-5 kg m^2 x 30^2).
+    # Without it a wheel (0.006 kg m^2) is so light that the velocity servo's damping, which
+    # MuJoCo integrates implicitly after the contact solve, dominated its dynamics: the tyres
+    # slid under emergency braking, the wheels hopped and the robot rolled back after a stop.
+    motor_armature_kgm2: float = Field(0.03, ge=0)
+
+    @model_validator(mode="after")
+    def _com_in_chassis(self) -> BaseConfig:
+        top_m = self.ground_clearance_m + self.height_m
+        if not self.ground_clearance_m <= self.com_height_m <= top_m:
+            raise ValueError(
+                f"com_height_m ({self.com_height_m}) must be within the chassis box "
+                f"({self.ground_clearance_m} .. {top_m} m above the ground)"
+            )
+        return self
 
 
 class LimitsConfig(Section):
@@ -85,9 +101,10 @@ class LimitsConfig(Section):
     max_yaw_accel_radps2: float = Field(3.0, gt=0)
     # Emergency braking: used when the command is zero, when commands time out, and when the
     # command source's liveliness is lost. 5 m/s^2 (0.51 g) is below what the drive can do: the
-    # motors' 2 x 12 N m on 0.1 m wheels give 240 N on the 28 kg robot (8.6 m/s^2), tyre
-    # friction 1.2 on the drive wheels' share of the weight about 8 m/s^2, and tipping forward
-    # needs g x 0.24 m caster offset / 0.21 m centre of mass height (11 m/s^2).
+    # motors' 2 x 12 N m on 0.1 m wheels give 240 N on the 28 kg robot plus the ~7 kg its wheels'
+    # and rotors' inertia are worth (6.8 m/s^2), tyre friction 1.2 on the drive wheels' share of
+    # the weight (less what braking shifts onto the front caster) about 8 m/s^2, and tipping
+    # forward needs g x 0.24 m caster offset / 0.17 m centre of mass height (14 m/s^2).
     estop_decel_mps2: float = Field(5.0, gt=0)
     estop_yaw_decel_radps2: float = Field(10.0, gt=0)
     cmd_timeout_s: float = Field(0.2, gt=0)

@@ -1,8 +1,9 @@
 """The differential-drive robot: its MJCF and its velocity controller.
 
 The base is a box chassis on two driven wheels (velocity-servo motors with a torque limit) and
-two frictionless casters; the wheels really touch the ground, so a curb higher than the wheel can
-climb stops the robot. base_link is on the ground plane midway between the wheel contacts.
+two frictionless casters (the front one rigid, the back one sprung); the wheels really touch the
+ground, so a curb higher than the wheel can climb stops the robot. base_link is on the ground
+plane midway between the wheel contacts.
 
 ``DiffDriveController`` turns ``/cmd_vel`` commands into wheel speeds: non-finite or absurd
 commands (beyond ``refuse_above_factor`` x the limit) are refused, out-of-limit ones clamped,
@@ -32,6 +33,7 @@ __all__ = [
     "robot_body_xml",
 ]
 
+CASTER_MASS_KG = 0.3  # the sprung back caster's own body
 ROBOT_GROUP = 3  # geom group of the robot: hidden from the camera and the LiDAR
 # camera_link (x forward, y left, z up) -> camera_optical (z forward, x right, y down)
 _LINK_TO_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -51,12 +53,18 @@ def robot_body_xml(cfg: RobotConfig, xyz: tuple[float, float, float], yaw: float
     r, ws = b.wheel_radius_m, b.wheel_separation_m / 2
     cam_R = optical_rotation(cfg.camera) @ np.diag([1.0, -1.0, -1.0])  # MuJoCo camera: -z view
     lid, imu = cfg.lidar.extrinsics, cfg.imu.extrinsics
+    sq = np.array([b.length_m, b.width_m, b.height_m]) ** 2
+    box_inertia = b.mass_kg / 12 * np.array([sq[1] + sq[2], sq[0] + sq[2], sq[0] + sq[1]])
     parts = [
         f'<body name="base_link" pos="{_f(xyz)}" quat="{_f(quat)}">',
         '<freejoint name="base"/>',
+        # the chassis' mass (front caster included) with its centre of mass at com_height_m:
+        # batteries and motors sit low, so it is below the middle of the box
+        f'<inertial pos="0 0 {b.com_height_m:.5g}" mass="{b.mass_kg:.5g}" '
+        f'diaginertia="{_f(box_inertia)}"/>',
         f'<geom name="robot_chassis" type="box" pos="0 0 {z_chassis:.5g}" '
         f'size="{b.length_m / 2:.5g} {b.width_m / 2:.5g} {b.height_m / 2:.5g}" '
-        f'mass="{b.mass_kg:.5g}" rgba="0.9 0.9 0.95 1" {con}/>',
+        f'rgba="0.9 0.9 0.95 1" {con}/>',
         f'<site name="imu" pos="{_f(imu.xyz_m)}" '
         f'quat="{_f(mat_to_quat(rpy_to_mat(imu.rpy_rad)))}"/>',
         f'<site name="lidar" pos="{_f(lid.xyz_m)}" '
@@ -65,30 +73,32 @@ def robot_body_xml(cfg: RobotConfig, xyz: tuple[float, float, float], yaw: float
         f'quat="{_f(mat_to_quat(cam_R))}" '
         f'fovy="{cfg.camera.fov_y_deg:.6g}"/>',
     ]
-    # casters on sprung slide joints (suspension), so the driven wheels keep ground contact over
-    # ramps and crowned surfaces instead of the chassis balancing on its casters. The back caster
-    # retracts up to 5 cm: climbing a curb ramp the front caster rises ~4 cm before the wheels
-    # reach it, and the body must pitch nose-up about the wheels (with 5 mm of travel the robot
-    # high-centred on its two casters at the foot of every ramp, wheels off the ground). The
-    # front one moves +-5 mm only: hard braking cannot pitch the nose down onto it, nor can its
-    # spring push the nose up on a ramp. No spring preload: a preloaded caster lifts weight off
-    # the driven wheels, which then slip (the robot held 0.44 m/s on a 0.5 m/s command).
-    for name, x, lo_m, hi_m in (
-        ("f", b.caster_offset_m, -0.005, 0.005),
-        ("b", -b.caster_offset_m, -0.05, 0.05),
-    ):
-        parts += [
-            f'<body name="caster_{name}" pos="{x:.5g} 0 {b.caster_radius_m:.5g}">',
-            f'<joint name="caster_{name}" type="slide" axis="0 0 1" limited="true" '
-            f'range="{lo_m:g} {hi_m:g}" stiffness="{b.caster_stiffness_npm:.5g}" damping="150"/>',
-            f'<geom name="robot_caster_{name}" type="sphere" size="{b.caster_radius_m:.5g}" '
-            f'mass="0.3" condim="1" rgba="0.2 0.2 0.2 1" {con}/>',
-            "</body>",
-        ]
+    # Casters: frictionless (priority 1 makes the caster's condim 1 win over the paving's 3; with
+    # equal priority MuJoCo takes the larger condim and the casters skidded, which under hard
+    # braking loaded the nose further and lifted the driven wheels). The front caster is rigid:
+    # on a light caster body the joint limit of a sprung front caster was soft (it went 10 mm past
+    # its 5 mm range at 5 m/s^2), so the chassis swung 4-5 deg nose-down and rocked for 0.5 s
+    # after each emergency stop. The back caster is on a sprung slide joint that retracts up to
+    # 5 cm: climbing a curb ramp the front caster rises ~4 cm before the wheels reach it, and the
+    # body must pitch nose-up about the wheels (with 5 mm of travel the robot high-centred on its
+    # two casters at the foot of every ramp, wheels off the ground). No spring preload: a
+    # preloaded caster lifts weight off the driven wheels, which then slip.
+    caster = f'type="sphere" size="{b.caster_radius_m:.5g}" condim="1" priority="1" '
+    look = f'rgba="0.2 0.2 0.2 1" {con}'
+    parts += [
+        f'<geom name="robot_caster_f" {caster}pos="{b.caster_offset_m:.5g} 0 '
+        f'{b.caster_radius_m:.5g}" {look}/>',
+        f'<body name="caster_b" pos="{-b.caster_offset_m:.5g} 0 {b.caster_radius_m:.5g}">',
+        f'<joint name="caster_b" type="slide" axis="0 0 1" limited="true" '
+        f'range="-0.05 0.05" stiffness="{b.caster_stiffness_npm:.5g}" damping="150"/>',
+        f'<geom name="robot_caster_b" {caster}mass="{CASTER_MASS_KG:g}" {look}/>',
+        "</body>",
+    ]
     for side, y in (("l", ws), ("r", -ws)):
         parts += [
             f'<body name="wheel_{side}" pos="0 {y:.5g} {r:.5g}">',
-            f'<joint name="wheel_{side}" type="hinge" axis="0 1 0" damping="0.01"/>',
+            f'<joint name="wheel_{side}" type="hinge" axis="0 1 0" damping="0.01" '
+            f'armature="{b.motor_armature_kgm2:.5g}"/>',
             # a sphere collides analytically (stable, multi-geom safe) where a cylinder would
             # go through the generic convex collider and chatter on box edges
             f'<geom name="robot_wheel_{side}" type="sphere" size="{r:.5g}" '
@@ -138,6 +148,8 @@ class DiffDriveController:
         self._last_ns: int | None = None
         self._timed_out = True
         self.braking = False  # emergency braking towards standstill
+        self.a_ref = self.alpha_ref = 0.0  # the reference's accelerations in the last update
+        self._feedforward = _feedforward(base)
 
     def source_lost(self) -> None:
         """The command publisher is gone (its liveliness token was dropped): brake now."""
@@ -181,20 +193,26 @@ class DiffDriveController:
             self.v_cmd = self.w_cmd = 0.0
             self.braking = True
         decel = lim.estop_decel_mps2 if self.braking else lim.max_decel_mps2
-        self.v_ref = _ramp(self.v_ref, self.v_cmd, lim.max_accel_mps2, decel, dt_s)
+        v_ref = _ramp(self.v_ref, self.v_cmd, lim.max_accel_mps2, decel, dt_s)
         a = lim.max_yaw_accel_radps2
         yaw_decel = lim.estop_yaw_decel_radps2 if self.braking else a
-        self.w_ref = _ramp(self.w_ref, self.w_cmd, a, yaw_decel, dt_s)
+        w_ref = _ramp(self.w_ref, self.w_cmd, a, yaw_decel, dt_s)
+        self.a_ref, self.alpha_ref = (v_ref - self.v_ref) / dt_s, (w_ref - self.w_ref) / dt_s
+        self.v_ref, self.w_ref = v_ref, w_ref
         return self.v_ref, self.w_ref
 
     def wheel_speeds(self) -> tuple[float, float]:
-        """Left and right wheel angular speeds (rad/s) for the current reference."""
+        """Left and right wheel speed commands (rad/s) to the velocity servos: the reference plus
+        the acceleration feed-forward (see ``_feedforward``)."""
         b = self.base
         half = b.wheel_separation_m / 2
+        ff_v, ff_w = self._feedforward
         return (
-            (self.v_ref - self.w_ref * half) / b.wheel_radius_m,
-            (self.v_ref + self.w_ref * half) / b.wheel_radius_m,
-        )
+            (self.v_ref - self.w_ref * half) / b.wheel_radius_m + ff_v * self.a_ref
+            - ff_w * self.alpha_ref,
+            (self.v_ref + self.w_ref * half) / b.wheel_radius_m + ff_v * self.a_ref
+            + ff_w * self.alpha_ref,
+        )  # fmt: skip
 
 
 def _ramp(cur: float, target: float, accel: float, decel: float, dt: float) -> float:
@@ -202,3 +220,26 @@ def _ramp(cur: float, target: float, accel: float, decel: float, dt: float) -> f
     speeding_up = abs(target) > abs(cur) and target * cur >= 0
     step = (accel if speeding_up else decel) * dt
     return cur + min(max(target - cur, -step), step)
+
+
+def _feedforward(b: BaseConfig) -> tuple[float, float]:
+    """Acceleration feed-forward gains (rad/s of speed command per m/s^2, per rad/s^2).
+
+    A velocity servo alone (torque kv x speed error) needs a speed error to make torque: on an
+    emergency ramp at 5 m/s^2 the wheels trailed the reference by ~0.17 m/s, and the robot
+    stopped ~35 ms after it did. Like a real drive's velocity loop, the command leads the
+    reference by the torque the ramp needs divided by kv: each wheel accelerates its own and its
+    rotor's inertia plus half the robot (linear) or its share of the robot's yaw inertia (yaw).
+    """
+    r, half, kv = b.wheel_radius_m, b.wheel_separation_m / 2, b.motor_kv_nms_per_rad
+    j_wheel = 0.4 * b.wheel_mass_kg * r**2 + b.motor_armature_kgm2  # sphere wheels + rotors
+    mass = b.mass_kg + 2 * b.wheel_mass_kg + CASTER_MASS_KG
+    yaw_inertia = (
+        b.mass_kg / 12 * (b.length_m**2 + b.width_m**2)
+        + 2 * b.wheel_mass_kg * half**2
+        + CASTER_MASS_KG * b.caster_offset_m**2
+    )
+    # wheel torque = force at the contact x r + own inertia x angular acceleration
+    per_mps2 = (mass / 2 * r + j_wheel / r) / kv
+    per_radps2 = (yaw_inertia / (2 * half) * r + j_wheel * half / r) / kv
+    return per_mps2, per_radps2
