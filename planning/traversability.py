@@ -117,11 +117,14 @@ class TraversabilityConfig(Section):
     # one cell in this scan loses its height statistics (unknown to geometry until ground
     # returns fill it) and its non-free camera evidence (the walker's pixels are not free
     # space; free evidence stays). A post or wall is hit by the scan that passes it, so it
-    # stays. Needs the sensor origin (``update``'s ``sensor_xyz_m``). None: off, the default:
-    # at 6 m it cleared a waiting robot's walker leftovers in the nav runs, but on the held-out
-    # narrow_sidewalks ground truth (bench/mapper.py --sim) it lowered fused curb precision
-    # from 0.54 to 0.35 and traversable IoU from 0.878 to 0.863 (4 m: 0.44 and 0.871).
-    ray_clear_range_m: float | None = Field(None, gt=0)
+    # stays. Needs the sensor origin (``update``'s ``sensor_xyz_m``). None: off. 4 m, the
+    # default, covers the ring round the robot where the lowest beam of a Mid-360 never meets
+    # the ground (about 3.9 m), so nothing else clears it: without it walkers who passed a
+    # waiting robot walled it in (the demo's red door was missed in 4 of 8 runs, "goal not
+    # reachable from start"; with it reached in 2 of 2). Its price, on the held-out
+    # narrow_sidewalks ground truth (bench/mapper.py --sim): fused curb recall 0.953 -> 0.972,
+    # precision 0.542 -> 0.435, traversable IoU 0.878 -> 0.871 (6 m: precision 0.35, IoU 0.863).
+    ray_clear_range_m: float | None = Field(4.0, gt=0)
     ray_clear_max_rays: int = Field(3000, ge=1)
     ray_clear_margin_m: float = Field(0.15, ge=0)
     ray_clear_min_height_m: float = Field(0.2, ge=0)

@@ -14,7 +14,7 @@ ROBOT_Y = 1.8
 # zone (a -7 degree lowest beam from 0.45 m reaches the ground only 3.7 m away), so no ground
 # return ever lands in its cells and the stale-surface restart cannot forget it.
 WALKER = np.array([[8.0, 2.6, 0.3, 1.7]])
-ON = TraversabilityConfig(ray_clear_range_m=6.0)  # off by default
+ON = TraversabilityConfig(ray_clear_range_m=6.0)  # beyond the default 4 m
 
 
 def _pose(x: float, y: float, z: float) -> np.ndarray:
@@ -140,7 +140,7 @@ def test_a_post_hit_by_the_scan_is_never_cleared() -> None:
 
 def test_ray_clearing_off_and_the_pipeline_sensor_origin() -> None:
     street = SyntheticStreet(seed=4)
-    off = _run(street, rays=True, cfg=TraversabilityConfig())  # the default: off
+    off = _run(street, rays=True, cfg=TraversabilityConfig(ray_clear_range_m=None))
     assert off.cells_ray_cleared == 0
     pipe = MapperPipeline(MapperConfig())
     T = _pose(1.0, 2.0, 0.1)
