@@ -121,9 +121,11 @@ class TraversabilityConfig(Section):
     # default, covers the ring round the robot where the lowest beam of a Mid-360 never meets
     # the ground (about 3.9 m), so nothing else clears it: without it walkers who passed a
     # waiting robot walled it in (the demo's red door was missed in 4 of 8 runs, "goal not
-    # reachable from start"; with it reached in 2 of 2). Its price, on the held-out
-    # narrow_sidewalks ground truth (bench/mapper.py --sim): fused curb recall 0.953 -> 0.972,
-    # precision 0.542 -> 0.435, traversable IoU 0.878 -> 0.871 (6 m: precision 0.35, IoU 0.863).
+    # reachable from start"; with it reached in 2 of 2). Its price, on the held-out ground
+    # truth (bench/mapper.py --sim), fused curb recall / precision / traversable IoU without ->
+    # with: narrow_sidewalks 0.917 / 0.630 / 0.881 -> 0.945 / 0.393 / 0.871, campus_crowd
+    # 0.800 / 0.856 / 0.908 -> 0.958 / 0.407 / 0.900, street_light_crowd unchanged. Ranges of
+    # 2.5-6 m, 4 passes or a 0.4 m minimum height gave the same precision.
     ray_clear_range_m: float | None = Field(4.0, gt=0)
     ray_clear_max_rays: int = Field(3000, ge=1)
     ray_clear_margin_m: float = Field(0.15, ge=0)
