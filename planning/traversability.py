@@ -124,8 +124,9 @@ class TraversabilityConfig(Section):
     # reachable from start"; with it reached in 2 of 2). Its price, on the held-out ground
     # truth (bench/mapper.py --sim), fused curb recall / precision / traversable IoU without ->
     # with: narrow_sidewalks 0.917 / 0.630 / 0.881 -> 0.945 / 0.393 / 0.871, campus_crowd
-    # 0.800 / 0.856 / 0.908 -> 0.958 / 0.407 / 0.900, street_light_crowd unchanged. Ranges of
-    # 2.5-6 m, 4 passes or a 0.4 m minimum height gave the same precision.
+    # 0.800 / 0.856 / 0.908 -> 0.958 / 0.407 / 0.900, street_light_crowd unchanged. With the
+    # previous robot model, ranges of 2.5 and 3 m, 4 passes or a 0.4 m minimum height gave
+    # narrow_sidewalks precisions of 0.41-0.45 against 0.435 for the defaults.
     ray_clear_range_m: float | None = Field(4.0, gt=0)
     ray_clear_max_rays: int = Field(3000, ge=1)
     ray_clear_margin_m: float = Field(0.15, ge=0)
