@@ -20,6 +20,7 @@ import pytest
 from stack import msgs
 from stack.bus import Bus, BusConfig
 from stack.drivers.sim.config import load_robot
+from tests.integration.sim_helpers import watch_sim_diagnostics
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -27,10 +28,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 def test_lockstep_sim_brakes_when_the_planner_is_lost(router_endpoint: str) -> None:
     odom: list[tuple[float, float]] = []
-    diag: dict[str, str] = {}
     last_cmd_s = [0.0]
     stop_at_s = 3.0
     with Bus("fake_planner", BusConfig(connect=[router_endpoint])) as bus:
+        diag = watch_sim_diagnostics(bus)
         cmd = bus.publisher("/cmd_vel")
         gone = threading.Event()
 
@@ -56,14 +57,8 @@ def test_lockstep_sim_brakes_when_the_planner_is_lost(router_endpoint: str) -> N
             od = msgs.from_odometry(item.message)
             odom.append((od.stamp_ns / 1e9, float(od.linear[0])))
 
-        def on_diag(item) -> None:
-            for s in item.message.status:
-                if s.name == "sim":
-                    diag.update({kv.key: kv.value for kv in s.values})
-
         bus.subscriber("/clock", on_clock)
         bus.subscriber("/sim/ground_truth/odom", on_odom)
-        bus.subscriber("/diagnostics", on_diag)
         time.sleep(0.3)
         proc = subprocess.Popen(
             [sys.executable, "-m", "stack.cli", "run", "sim", "--scenario", "empty_street",

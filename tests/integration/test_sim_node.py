@@ -15,6 +15,7 @@ import pytest
 from stack import msgs
 from stack.bus import Bus, BusConfig
 from stack.drivers.sim.config import load_robot
+from tests.integration.sim_helpers import watch_sim_diagnostics, zero_command_on_clock
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -23,9 +24,9 @@ REPO = Path(__file__).resolve().parents[2]
 def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str) -> None:
     counts = {"/lidar/points": 0, "/imu/data": 0, "/camera/image_raw": 0}
     odom: list[np.ndarray] = []
-    diag: dict[str, str] = {}
     lock = threading.Lock()
     with Bus("fake_planner", BusConfig(connect=[router_endpoint])) as bus:
+        diag = watch_sim_diagnostics(bus)
         cmd = bus.publisher("/cmd_vel")
         ticks = [0]
 
@@ -55,16 +56,10 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
             od = msgs.from_odometry(item.message)
             odom.append(np.r_[od.stamp_ns / 1e9, od.position, od.linear])
 
-        def on_diag(item) -> None:
-            for s in item.message.status:
-                if s.name == "sim":
-                    diag.update({kv.key: kv.value for kv in s.values})
-
         bus.subscriber("/clock", on_clock)
         for t in counts:
             bus.subscriber(t, counter(t))
         bus.subscriber("/sim/ground_truth/odom", on_odom)
-        bus.subscriber("/diagnostics", on_diag)
         time.sleep(0.3)
         proc = subprocess.run(
             [
@@ -110,16 +105,10 @@ def test_lockstep_camera_frames_wait_for_perception(router_endpoint: str) -> Non
     delay_s = 0.6
     frames: list[tuple[int, float]] = []  # (stamp, wall time received)
     answers: list[tuple[int, float]] = []  # (stamp, wall time answered)
-    diag: dict[str, str] = {}
     with Bus("fake_stack", BusConfig(connect=[router_endpoint])) as bus:
+        diag = watch_sim_diagnostics(bus)
         cmd = bus.publisher("/cmd_vel")
         free = bus.publisher("/perception/free_space")
-        zero = {"twist": {"linear": {"x": 0.0}}}
-
-        def on_clock(item) -> None:
-            t = msgs.stamp_to_ns(item.message.clock)
-            stamp = {"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}}}
-            cmd.publish(msgs.from_dict("geometry_msgs/msg/TwistStamped", {**stamp, **zero}))
 
         def answer(stamp: int) -> None:
             time.sleep(delay_s)  # a slow perception
@@ -131,14 +120,8 @@ def test_lockstep_camera_frames_wait_for_perception(router_endpoint: str) -> Non
             frames.append((stamp, time.monotonic()))
             threading.Thread(target=answer, args=(stamp,), daemon=True).start()
 
-        def on_diag(item) -> None:
-            for s in item.message.status:
-                if s.name == "sim":
-                    diag.update({kv.key: kv.value for kv in s.values})
-
-        bus.subscriber("/clock", on_clock)
+        bus.subscriber("/clock", zero_command_on_clock(cmd))
         bus.subscriber("/camera/image_raw", on_image)
-        bus.subscriber("/diagnostics", on_diag)
         time.sleep(0.3)
         args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
         args += ["--duration", "3", "--connect", router_endpoint]
@@ -166,17 +149,11 @@ def test_lockstep_does_not_wait_for_frames_sent_before_perception_appeared(
     world must not stand for ``lockstep_timeout_s`` waiting for its answer to it."""
     frames: list[int] = []
     answered: list[int] = []
-    diag: dict[str, str] = {}
     first, starting, up = threading.Event(), threading.Event(), threading.Event()
     with Bus("fake_stack", BusConfig(connect=[router_endpoint])) as bus:
+        diag = watch_sim_diagnostics(bus)
         cmd = bus.publisher("/cmd_vel")
-        zero = {"twist": {"linear": {"x": 0.0}}}
         free: list = []  # the perception publisher, declared after the first frame
-
-        def on_clock(item) -> None:
-            t = msgs.stamp_to_ns(item.message.clock)
-            stamp = {"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}}}
-            cmd.publish(msgs.from_dict("geometry_msgs/msg/TwistStamped", {**stamp, **zero}))
 
         def on_image(item) -> None:
             stamp = msgs.stamp_to_ns(item.message.header.stamp)
@@ -189,14 +166,8 @@ def test_lockstep_does_not_wait_for_frames_sent_before_perception_appeared(
                 )
                 answered.append(stamp)
 
-        def on_diag(item) -> None:
-            for s in item.message.status:
-                if s.name == "sim":
-                    diag.update({kv.key: kv.value for kv in s.values})
-
-        bus.subscriber("/clock", on_clock)
+        bus.subscriber("/clock", zero_command_on_clock(cmd))
         bus.subscriber("/camera/image_raw", on_image)
-        bus.subscriber("/diagnostics", on_diag)
         time.sleep(0.3)
         args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
         args += ["--duration", "3", "--connect", router_endpoint]
