@@ -52,7 +52,6 @@ log = logging.getLogger("launch")
 
 DEFAULT_STACK = CONFIG_DIR / "stack.yaml"
 SUPERVISOR_NODE = "launcher"
-SPARE_READY = READY  # what a spare reports (stack.standby), and its state then
 
 
 class ProcessSpec(Section):
@@ -171,7 +170,7 @@ class Managed:
             return "-"
         if self.spare is None or self.spare.poll() is not None:
             return "none"
-        return SPARE_READY if self.spare_ready.is_set() else "warming"
+        return READY if self.spare_ready.is_set() else "warming"
 
 
 def _endpoint_port(endpoint: str) -> tuple[str, int]:
@@ -277,7 +276,8 @@ class Supervisor:
         finally:
             if stdout is not None:
                 stdout.close()
-        if w_fd is not None and r_fd is not None and ready is not None:
+        if ready is not None:
+            assert r_fd is not None and w_fd is not None
             os.close(w_fd)  # the spare holds the only write end: its exit is our end of file
             threading.Thread(
                 target=self._watch_ready, args=(m, proc, r_fd, ready), daemon=True
@@ -299,7 +299,6 @@ class Supervisor:
         spare, m.spare = m.spare, None
         if spare is not None and spare.poll() is None and not m.spare_ready.is_set():
             log.warning("%s: its spare is still warming up; the restart waits for it", m.spec.name)
-        m.spare_ready = threading.Event()  # of the next spare
         warm = spare is not None and spare.poll() is None
         proc = spare if warm and spare is not None else self._spawn(m)
         if m.spec.standby and proc.stdin is not None:
@@ -331,7 +330,7 @@ class Supervisor:
     def spares_not_ready(self) -> list[str]:
         """Standby processes whose warm spare is not there or not ready yet (a restart now would
         wait for the spare's imports and warm-up)."""
-        return [m.spec.name for m in self.procs if m.spare_state not in ("-", SPARE_READY)]
+        return [m.spec.name for m in self.procs if m.spare_state not in ("-", READY)]
 
     def _stop_spare(self, m: Managed) -> None:
         spare, m.spare = m.spare, None

@@ -1,12 +1,21 @@
-"""What the lockstep-simulator integration tests share: the sim's diagnostics, a zero command."""
+"""What the lockstep-simulator integration tests share: the sim's diagnostics, a zero command,
+the command line of a short lockstep run with the camera."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from typing import Any
 
 from stack import msgs
 from stack.bus import Bus, Publisher
+
+
+def lockstep_camera_sim(endpoint: str, duration_s: float = 3.0) -> list[str]:
+    """The command of a lockstep sim process on empty_street with a 2 Hz camera."""
+    args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
+    args += ["--duration", f"{duration_s:g}", "--connect", endpoint]
+    return [sys.executable, "-m", "stack.cli", "run", "sim", *args]
 
 
 def watch_sim_diagnostics(bus: Bus) -> dict[str, str]:

@@ -15,7 +15,11 @@ import pytest
 from stack import msgs
 from stack.bus import Bus, BusConfig
 from stack.drivers.sim.config import load_robot
-from tests.integration.sim_helpers import watch_sim_diagnostics, zero_command_on_clock
+from tests.integration.sim_helpers import (
+    lockstep_camera_sim,
+    watch_sim_diagnostics,
+    zero_command_on_clock,
+)
 
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
@@ -123,10 +127,8 @@ def test_lockstep_camera_frames_wait_for_perception(router_endpoint: str) -> Non
         bus.subscriber("/clock", zero_command_on_clock(cmd))
         bus.subscriber("/camera/image_raw", on_image)
         time.sleep(0.3)
-        args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
-        args += ["--duration", "3", "--connect", router_endpoint]
         proc = subprocess.run(
-            [sys.executable, "-m", "stack.cli", "run", "sim", *args],
+            lockstep_camera_sim(router_endpoint),
             cwd=REPO,
             capture_output=True,
             text=True,
@@ -169,10 +171,8 @@ def test_lockstep_does_not_wait_for_frames_sent_before_perception_appeared(
         bus.subscriber("/clock", zero_command_on_clock(cmd))
         bus.subscriber("/camera/image_raw", on_image)
         time.sleep(0.3)
-        args = ["--scenario", "empty_street", "--clock", "lockstep", "--camera-rate", "2"]
-        args += ["--duration", "3", "--connect", router_endpoint]
         proc = subprocess.Popen(
-            [sys.executable, "-m", "stack.cli", "run", "sim", *args],
+            lockstep_camera_sim(router_endpoint),
             cwd=REPO,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

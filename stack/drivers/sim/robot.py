@@ -205,14 +205,10 @@ class DiffDriveController:
         """Left and right wheel speed commands (rad/s) to the velocity servos: the reference plus
         the acceleration feed-forward (see ``_feedforward``)."""
         b = self.base
-        half = b.wheel_separation_m / 2
         ff_v, ff_w = self._feedforward
-        return (
-            (self.v_ref - self.w_ref * half) / b.wheel_radius_m + ff_v * self.a_ref
-            - ff_w * self.alpha_ref,
-            (self.v_ref + self.w_ref * half) / b.wheel_radius_m + ff_v * self.a_ref
-            + ff_w * self.alpha_ref,
-        )  # fmt: skip
+        linear = self.v_ref / b.wheel_radius_m + ff_v * self.a_ref
+        turn = self.w_ref * b.wheel_separation_m / 2 / b.wheel_radius_m + ff_w * self.alpha_ref
+        return linear - turn, linear + turn
 
 
 def _ramp(cur: float, target: float, accel: float, decel: float, dt: float) -> float:
