@@ -36,6 +36,7 @@ __all__ = [
 MSG_DIR = Path(__file__).parent / "msg"
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 _EMPTY_U8 = np.zeros(0, np.uint8)
+_U8 = _EMPTY_U8.dtype
 
 
 def _parse_srv(text: str, name: str) -> dict[str, Any]:
@@ -353,7 +354,8 @@ class _BlobDecoder:
     ``frame_id`` to the data length (encoding, sizes, point fields) repeats byte for byte. When
     it does, the parsed values are reused after one ``bytes.startswith`` check, and a message
     costs a stamp read, a ``numpy.frombuffer`` view and the message objects. PointField objects
-    of a repeated layout are shared between messages (treat them as read-only).
+    of a repeated layout are shared between messages (treat them as read-only):
+    ``pointcloud2_view`` then finds the layout's dtype by their identity.
     """
 
     def __init__(self, typename: str) -> None:
@@ -641,6 +643,9 @@ def from_pointcloud2(msg: Any) -> np.ndarray:
 #: numpy dtypes of the foreign cloud layouts seen, by (point_step, (name, offset, type, count)...):
 #: building one costs more than the rest of a view, and a stream repeats its layout.
 _VIEW_DTYPES: dict[tuple, np.dtype] = {}
+#: the last (ids of the PointFields, point_step, is_bigendian, dtype, the PointFields) that
+#: ``pointcloud2_view`` resolved
+_LAST_VIEW: tuple[tuple, Any, Any, np.dtype, tuple] = ((), -1, None, POINT_DTYPE, ())
 
 
 def _view_dtype(key: tuple) -> np.dtype:
@@ -668,23 +673,40 @@ def pointcloud2_view(msg: Any) -> np.ndarray:
     Fields of a datatype numpy has no type for are left out. Raises ``ValueError`` on
     inconsistent sizes, overlapping fields or a big-endian cloud.
     """
-    n = int(msg.width) * int(msg.height)
-    step = int(msg.point_step)
-    data = np.asarray(msg.data, dtype=np.uint8)
+    global _LAST_VIEW
+    n = msg.width * msg.height
+    step = msg.point_step
+    data = msg.data
+    if type(data) is not np.ndarray or data.dtype is not _U8:
+        data = np.asarray(data, dtype=np.uint8)
     if n * step != data.size:
         raise ValueError(f"PointCloud2 data has {data.size} bytes, expected {n}x{step}")
-    if _has_native_layout(msg.fields, step, msg.is_bigendian):
-        return data.view(POINT_DTYPE)
-    if msg.is_bigendian:
+    fields = msg.fields
+    ids = tuple(map(id, fields))
+    last_ids, last_step, last_big, dtype, _held = _LAST_VIEW
+    if ids != last_ids or step != last_step or msg.is_bigendian != last_big:
+        dtype = _view_dtype_of(fields, int(step), bool(msg.is_bigendian))
+        # A subscriber's decoder shares the PointField objects between the messages of a
+        # repeated layout: the next message of the stream is then found by their identities
+        # (held here, so that no other object can take an id over).
+        _LAST_VIEW = (ids, step, msg.is_bigendian, dtype, tuple(fields))
+    return data.view(dtype) if n else np.zeros(0, dtype)
+
+
+def _view_dtype_of(fields: Any, step: int, big_endian: bool) -> np.dtype:
+    """The numpy dtype of a cloud's points (``POINT_DTYPE`` for our layout)."""
+    if _has_native_layout(fields, step, big_endian):
+        return POINT_DTYPE
+    if big_endian:
         raise ValueError("big-endian PointCloud2 is not supported")
-    key = (step, *((f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields))
+    key = (step, *((f.name, int(f.offset), int(f.datatype), int(f.count)) for f in fields))
     dtype = _VIEW_DTYPES.get(key)
     if dtype is None:
         dtype = _view_dtype(key)
         if len(_VIEW_DTYPES) >= 64:  # a stream keeps one layout; bound it against odd senders
             _VIEW_DTYPES.clear()
         _VIEW_DTYPES[key] = dtype
-    return data.view(dtype) if n else np.zeros(0, dtype)
+    return dtype
 
 
 # ---------------------------------------------------------------------------------------------
@@ -732,13 +754,15 @@ def from_image(msg: Any) -> np.ndarray:
     if spec is None:
         raise ValueError(f"unsupported image encoding '{msg.encoding}'")
     dtype, channels = spec
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    h, w, step = msg.height, msg.width, msg.step
     row_bytes = w * channels * dtype.itemsize
-    data = np.asarray(msg.data, dtype=np.uint8)
+    data = msg.data
+    if type(data) is not np.ndarray or data.dtype is not _U8:
+        data = np.asarray(data, dtype=np.uint8)
     if step < row_bytes or data.size != h * step:
         raise ValueError(f"image data has {data.size} bytes, expected {h} rows of {step}")
     if step == row_bytes:
-        arr = data.view(dtype)
+        arr = data if dtype is _U8 else data.view(dtype)  # a subscriber's common case: 1 call
     else:
         arr = np.ascontiguousarray(data.reshape(h, step)[:, :row_bytes]).view(dtype)
     return arr.reshape((h, w, channels) if channels > 1 else (h, w))

@@ -117,6 +117,27 @@ def test_cloud_with_foreign_layout_decodes_like_generic() -> None:
     assert _same(fast(raw), msgs.decode(raw, CLOUD))
 
 
+def test_pointcloud2_view_follows_each_message_layout() -> None:
+    """The view's dtype is cached by the PointFields' identities: alternating streams of two
+    layouts, and a PointField replaced in a message's list, each get their own dtype."""
+    native = np.zeros(4, msgs.POINT_DTYPE)
+    native["x"] = np.arange(4)
+    kitti = np.zeros(4, msgs.XYZI_DTYPE)
+    kitti["intensity"] = 7
+    raws = [bytes(msgs.encode(msgs.to_pointcloud2(p, 1, "l"), CLOUD)) for p in (native, kitti)]
+    decoders = [msgs.decoder(CLOUD), msgs.decoder(CLOUD)]
+    for _ in range(3):
+        a, b = (dec(raw) for dec, raw in zip(decoders, raws, strict=True))
+        assert msgs.pointcloud2_view(a).dtype == msgs.POINT_DTYPE
+        assert list(msgs.pointcloud2_view(a)["x"]) == [0, 1, 2, 3]
+        assert msgs.pointcloud2_view(b).dtype.names == msgs.XYZI_DTYPE.names
+        assert list(msgs.pointcloud2_view(b)["intensity"]) == [7] * 4
+    a = decoders[0](raws[0])
+    msgs.pointcloud2_view(a)
+    a.fields[4] = msgs.PointField(name="time", offset=16, datatype=7, count=1)
+    assert msgs.pointcloud2_view(a).dtype.names == ("x", "y", "z", "intensity", "time")
+
+
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(
     which=st.sampled_from([IMAGE, CLOUD]),
