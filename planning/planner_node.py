@@ -49,13 +49,7 @@ from planning.goals import (
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import MpcConfig, MpcController
 from planning.odom_gate import OdomGate, OdomGateConfig
-from planning.safety import (
-    SafetyConfig,
-    SafetyInputs,
-    SafetyMonitor,
-    SafetyState,
-    footprint_distance,
-)
+from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
 from planning.traversability import TraversabilityConfig, signed_distance
 from stack import msgs
 from stack.bus import BusConfig, PublisherWatch
@@ -130,56 +124,8 @@ def _yaw(q: np.ndarray) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-@dataclass(frozen=True)
-class Body:
-    """The robot's footprint in base_link (``planning.safety``'s) grown by ``margin_m``."""
-
-    length_m: float
-    width_m: float
-    offset_x_m: float = 0.0
-    margin_m: float = 0.0
-
-    @classmethod
-    def of(cls, cfg: SafetyConfig) -> Body:
-        """The footprint the safety layer checks, with its stop margin."""
-        return cls(
-            cfg.footprint_length_m,
-            cfg.footprint_width_m,
-            cfg.footprint_offset_x_m,
-            cfg.stop_margin_m,
-        )
-
-    def cells(self, grid: Any, pose: np.ndarray) -> np.ndarray:
-        """The mask of grid cells within the body at ``pose`` (x, y, yaw): the cells whose
-        centre lies within the grown footprint plus half a cell."""
-        res = float(grid.resolution_m)
-        org = np.asarray(grid.origin_xy_m, dtype=np.float64)
-        ny, nx = np.shape(grid.cost)
-        reach = math.hypot(abs(self.offset_x_m) + 0.5 * self.length_m, 0.5 * self.width_m)
-        reach += self.margin_m + res
-        lo = np.floor((pose[:2] - reach - org) / res).astype(int)
-        hi = np.ceil((pose[:2] + reach - org) / res).astype(int)
-        x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], nx), min(hi[1], ny)
-        mask = np.zeros((ny, nx), dtype=bool)
-        if x0 >= x1 or y0 >= y1:
-            return mask
-        wx = org[0] + (np.arange(x0, x1) + 0.5) * res - pose[0]
-        wy = org[1] + (np.arange(y0, y1) + 0.5) * res - pose[1]
-        gx, gy = np.meshgrid(wx, wy)
-        cs, sn = math.cos(pose[2]), math.sin(pose[2])
-        pts = np.stack([cs * gx + sn * gy, -sn * gx + cs * gy], axis=-1).reshape(-1, 2)
-        d = footprint_distance(pts, self.length_m, self.width_m, self.offset_x_m)
-        mask[y0:y1, x0:x1] = (d <= self.margin_m + 0.5 * res).reshape(gx.shape)
-        return mask
-
-
 def assume_blind_zone(
-    grid: Any,
-    xy: np.ndarray,
-    radius_m: float,
-    cost: float,
-    unknown_step_m: float = 0.0,
-    body: Body | None = None,
+    grid: Any, xy: np.ndarray, radius_m: float, cost: float, unknown_step_m: float = 0.0
 ) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
@@ -189,12 +135,6 @@ def assume_blind_zone(
     keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
     untraversable where they lie between observed ground at heights that differ by that much
     (``mark_unknown_steps``: a curb's LiDAR shadow), anywhere on the grid.
-
-    With ``body`` (and ``xy`` a pose: x, y, yaw), no cell the robot stands on, or that lies
-    within the body's margin, is made untraversable by these guesses: the robot's own
-    position proves the ground there. A guessed curb or wall through the footprint would stop
-    the safety layer for good ("obstacle inside footprint"), and one in the margin would
-    forbid every move towards it and every turn.
     """
     base = np.asarray(grid.cost)
     steps = np.zeros(base.shape, dtype=bool)
@@ -210,13 +150,6 @@ def assume_blind_zone(
         cost,
         curb_mask=curb | steps,
     )
-    if body is not None and (steps.any() or fill.any()):
-        guessed = (steps | fill) & body.cells(grid, np.asarray(xy, dtype=np.float64))
-        guessed &= np.isfinite(new_cost) & (new_cost >= 1.0)
-        if guessed.any():
-            new_cost = np.array(new_cost, copy=True)
-            new_cost[guessed] = cost
-            steps = steps & ~guessed
     if not fill.any() and not steps.any():
         return grid
     if steps.any() or np.any(fill & (new_cost >= 1.0)):
@@ -255,7 +188,6 @@ class PlannerNode(Node):
         self.replanner = Replanner(GlobalPlanner(cfg.global_planner))
         self.mpc = MpcController(cfg.mpc)
         self.safety = SafetyMonitor(cfg.safety)
-        self.body = Body.of(cfg.safety)  # cells no blind-zone guess may block
         self.odom_gate = OdomGate(cfg.odom_gate)  # each tick waits (bounded) for its /odom
         self.goal: ActiveGoal | None = None
         self._next_goal_id = 1
@@ -308,11 +240,10 @@ class PlannerNode(Node):
         if self.pose is not None and self.cfg.blind_zone_m > 0:
             grid = assume_blind_zone(
                 grid,
-                self.pose,
+                self.pose[:2],
                 self.cfg.blind_zone_m,
                 self.cfg.blind_zone_cost,
                 self.cfg.unknown_step_m,
-                self.body,
             )
         self.grid = grid
 

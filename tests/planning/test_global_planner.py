@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -14,9 +12,7 @@ from planning.global_planner import (
     cell_of,
     fill_blind_zone,
 )
-from planning.planner_node import Body, assume_blind_zone
-from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyOutput, SafetyState
-from planning.traversability import GridLayers, signed_distance
+from planning.traversability import signed_distance
 
 RES = 0.1
 
@@ -261,66 +257,3 @@ def test_blind_zone_does_not_extend_walls_that_end_beside_the_robot():
     sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
     assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([-5.0, 0.0])).ok
     assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([5.0, 0.0])).ok
-
-
-def test_blind_zone_guesses_never_block_the_robots_own_footprint():
-    # a wall seen beyond the blind disc on both sides, on the line y = 0.25: continued through
-    # the disc, it would run under the robot's footprint (0.7 x 0.55 m, at the origin)
-    res, origin, cost, cx, cy = sidewalk_grid()
-    line = np.abs(cy - 0.25) < 0.05
-    cost[line, :] = 1.0
-    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
-    cost[blind] = np.nan
-    z = np.zeros_like(cost)
-    grid = GridLayers(
-        resolution_m=res,
-        origin_xy_m=origin,
-        elevation_m=z,
-        step_height_m=z,
-        slope_rad=z,
-        roughness_m=z,
-        free_space_logodds=z,
-        observations=z,
-        dynamic=z,
-        curb=z,
-        cost=cost,
-        signed_distance_m=z + 3.0,
-    )
-    pose = np.array([0.0, 0.0, 0.0])
-    safety = SafetyConfig()
-
-    def verdict(g: GridLayers, v: float) -> SafetyOutput:
-        inp = SafetyInputs(
-            stamp_ns=0,
-            command=np.array([v, 0.0]),
-            odom_age_s=0.0,
-            odom_late=False,
-            map_age_s=0.0,
-            estop=False,
-            pose=pose,
-            velocity=np.zeros(2),
-            grid_cost=g.cost,
-            grid_resolution_m=res,
-            grid_origin_xy_m=origin,
-        )
-        return SafetyMonitor(safety).step(inp)
-
-    guessed = assume_blind_zone(grid, pose, 3.5, 0.3)
-    assert "obstacle inside footprint" in verdict(guessed, 0.5).reasons  # stuck for good
-    body = Body.of(safety)
-    cleared = assume_blind_zone(grid, pose, 3.5, 0.3, body=body)
-    out = verdict(cleared, 0.5)
-    assert out.state == SafetyState.OK and out.command[0] > 0, out.reasons
-    under = body.cells(grid, pose)
-    assert np.all(cleared.cost[under] < 1.0)
-    # the same guess still stands beyond the body, and observed cells are untouched
-    ix = np.nonzero((np.abs(cx) > 1.0) & (np.abs(cx) < 3.0))[0]
-    assert np.all(cleared.cost[np.ix_(line, ix)] >= 1.0)
-    np.testing.assert_array_equal(cleared.cost[~blind], cost[~blind])
-    # the body's cells: the footprint and its margin, turned with the pose
-    turned = body.cells(grid, np.array([0.0, 0.0, math.pi / 2]))
-    xs, ys = cx[np.nonzero(turned.any(axis=0))[0]], cy[np.nonzero(turned.any(axis=1))[0]]
-    half_w, half_l = 0.5 * safety.footprint_width_m, 0.5 * safety.footprint_length_m
-    reach = safety.stop_margin_m + 0.5 * res
-    assert xs.max() <= half_w + reach + 1e-9 and ys.max() <= half_l + reach + 1e-9
-    assert xs.max() > half_w and ys.max() > half_l
