@@ -68,6 +68,7 @@ __all__ = [
     "Intent",
     "ObjectLike",
     "TargetPhrase",
+    "arrived_in_front",
     "parse_command",
     "parse_target",
     "standoff_distance",
@@ -894,6 +895,20 @@ def standoff_distance(obj: ObjectLike, xy: np.ndarray) -> float:
     """
     p = np.asarray(obj.position_m, dtype=np.float64)[:2]
     return float(_box_distance(np.asarray(xy, dtype=np.float64)[:2], p, _half_extent(obj)))
+
+
+def arrived_in_front(
+    obj: ObjectLike, xy: np.ndarray, pose_xy: np.ndarray, near_m: float, cfg: GoalConfig
+) -> bool:
+    """Whether a robot at ``xy`` has arrived in front of ``obj``: within ``near_m`` of its
+    standoff pose ``pose_xy`` (the same side of the object) and inside the standoff band
+    (``standoff_m`` to ``max_standoff_m`` from the object's footprint), where any pose would
+    do. The last decimetres to the chosen pose can be out of reach: the MPC keeps its margins
+    to whatever stands beside the pose."""
+    xy = np.asarray(xy, dtype=np.float64)[:2]
+    if float(np.hypot(*(xy - np.asarray(pose_xy, dtype=np.float64)[:2]))) > near_m:
+        return False
+    return cfg.standoff_m <= standoff_distance(obj, xy) <= cfg.max_standoff_m
 
 
 def surroundings_mapped(obj: ObjectLike, grid: Any, cfg: GoalConfig) -> bool:

@@ -42,6 +42,7 @@ from planning.goals import (
     GoalResolver,
     Intent,
     TargetPhrase,
+    arrived_in_front,
     parse_command,
     standoff_distance,
     standoff_pose,
@@ -66,6 +67,10 @@ TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 class PlannerNodeConfig(Section):
     rate_hz: float = Field(20.0, gt=0)
     goal_tolerance_m: float = Field(0.35, gt=0)
+    # An object goal is also reached within this distance of its (checked) standoff pose when
+    # the robot is inside the object's standoff band (``goals.arrived_in_front``): a robot held
+    # 0.37 m from its pose, 0.9 m in front of a lamp post, waited out the goal's time otherwise.
+    arrive_near_pose_m: float = Field(0.7, ge=0)
     no_path_timeout_s: float = Field(10.0, gt=0)
     # A goal whose standoff band the map shows blocked or cut off (a pedestrian standing in
     # front of the door, a noisy patch of map) is approached as far as the map allows; there
@@ -465,8 +470,13 @@ class PlannerNode(Node):
             assert goal is not None and pose is not None and grid is not None
             dist = float(np.hypot(*(goal.pose[:2] - pose[:2])))
             reached = dist <= self.cfg.goal_tolerance_m
-            if reached and goal.object_id is not None and not goal.pose_checked:
+            if goal.object_id is not None and not goal.pose_checked:
                 reached = False  # a provisional pose is never the goal: wait for the real one
+            elif not reached and goal.object_id is not None:
+                obj = next((o for o in self.objects if int(o.id) == goal.object_id), None)
+                reached = obj is not None and arrived_in_front(
+                    obj, pose[:2], goal.pose[:2], self.cfg.arrive_near_pose_m, self.cfg.goals
+                )
             if reached:
                 self._publish_command(0.0, 0.0)
                 self._end_goal(GoalStatus.SUCCEEDED, f"reached the {goal.label}")

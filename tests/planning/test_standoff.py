@@ -20,7 +20,7 @@ from planning.global_planner import (
     fill_blind_zone,
     mark_unknown_steps,
 )
-from planning.goals import GoalConfig, standoff_distance, standoff_pose
+from planning.goals import GoalConfig, arrived_in_front, standoff_distance, standoff_pose
 from planning.objects import ObjectInstance
 from planning.planner_node import ActiveGoal, PlannerNode, PlannerNodeConfig
 from planning.traversability import GridLayers, signed_distance
@@ -274,3 +274,21 @@ def test_blind_zone_continues_a_curb_seen_only_ahead():
     near = np.abs(cx) < 3.0
     assert np.all(flagged[np.ix_(strip, near)] >= 1.0)
     assert np.all(plain[np.ix_(strip, near)] < 1.0)
+
+
+def test_arrived_in_front_inside_the_band_near_the_pose():
+    # a lamp post (0.2 x 0.7 m) at (10.9, 2.1); the chosen pose 0.9 m north-west of it
+    post = make_object(10.9, 2.1)
+    post.extent_m = np.array([0.2, 0.7, 4.5])
+    cfg = GoalConfig()
+    pose = np.array([9.95, 2.75])
+    # held 0.37 m short of the pose, 0.88 m from the footprint: arrived
+    assert arrived_in_front(post, np.array([10.16, 3.05]), pose, 0.7, cfg)
+    assert abs(standoff_distance(post, np.array([10.16, 3.05])) - 0.88) < 0.01
+    # as near the pose, but inside the band's inner edge (0.8 m): not yet in front
+    assert not arrived_in_front(post, np.array([10.5, 2.9]), pose, 0.7, cfg)
+    # in the band, but on another side of the post than the pose
+    assert not arrived_in_front(post, np.array([11.9, 2.1]), pose, 0.7, cfg)
+    # beyond the band
+    far = np.array([9.95, 2.75]) + np.array([-2.5, 0.0])
+    assert not arrived_in_front(post, far, far, 0.7, cfg)
