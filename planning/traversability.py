@@ -139,13 +139,6 @@ class TraversabilityConfig(Section):
     geometry_confidence_points: float = Field(10.0, gt=0)
     shadow_cells: int = Field(6, ge=0)
     rough_confidence_m: float = Field(0.05, gt=0)
-    # A curb is a step between two surfaces: its step is measured between cells whose points
-    # lie within this roughness (the standard deviation of their heights). A cell that mixes
-    # the ground with something on it (the legs of a walker who passed, ~0.2 m) is no surface:
-    # beside clean ground its mean, a few cm up, read as a curb, and a sidewalk crossed by a
-    # crowd filled with such specks. A curb face cell of a 0.25 m curb stays below 0.125 m.
-    # None measures steps between all observed cells.
-    curb_surface_max_roughness_m: float | None = Field(0.13, gt=0)
     geometry_logodds: float = Field(4.0, gt=0)
     # Curbs and free space from semantics.
     free_gain: float = Field(0.5, gt=0)
@@ -520,13 +513,6 @@ def compute_layers_reference(
     with np.errstate(invalid="ignore"):
         s = np.where(geo, step5, 0.0)
         s3 = np.where(geo, step3, 0.0)
-        if cfg.curb_surface_max_roughness_m is not None:
-            # the curb step: between surface cells only (see the config)
-            surf = geo & (np.where(geo, rough, np.inf) <= cfg.curb_surface_max_roughness_m)
-            sh3 = _max3_ref(np.where(surf, e0, -inf))
-            sl3 = _min3_ref(np.where(surf, e0, inf))
-            s3 = np.where(surf, np.maximum(sh3 - e0, e0 - sl3), 0.0)
-            s = np.where(surf, np.maximum(_max3_ref(sh3) - e0, e0 - _min3_ref(sl3)), 0.0)
         in_band = s3 >= 0.5 * cmin
         r = cfg.shadow_cells
         if r > 2:
@@ -685,16 +671,8 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
 
     cmin, cmax = f32(cfg.curb_min_step_m), f32(cfg.curb_max_step_m)
     half = f32(0.5) * cmin
-    s, s3c = s5, s3
-    if cfg.curb_surface_max_roughness_m is not None:
-        # the curb step: between surface cells only (see the config)
-        with np.errstate(invalid="ignore"):
-            surf = geo & (rough0 <= f32(cfg.curb_surface_max_roughness_m))
-            sh3 = _max3(np.where(surf, mean, -inf))
-            sl3 = _min3(np.where(surf, mean, inf))
-            s3c = np.where(surf, np.maximum(sh3 - e0, e0 - sl3), f32(0.0))
-            s = np.where(surf, np.maximum(_max3(sh3) - e0, e0 - _min3(sl3)), f32(0.0))
-    in_band = s3c >= half
+    s = s5
+    in_band = s3 >= half
     r = cfg.shadow_cells
     with np.errstate(invalid="ignore"):
         if r > 2:

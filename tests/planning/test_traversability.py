@@ -482,39 +482,3 @@ def test_a_free_space_only_source_does_not_raise_the_curb_threshold() -> None:
     labelled[6] = -1.0  # _CURB: every cell seen, none labelled curb
     for fused in _both_implementations(labelled, "fused"):
         assert not fused.curb.any()
-
-
-def test_a_walkers_leftovers_are_no_curb_but_a_real_curb_stays() -> None:
-    """Cells that mix the ground with a walker's legs (mean a few cm up, 0.2 m spread) beside
-    clean ground are no step between surfaces; a 12 cm curb between two clean surfaces, its
-    face cells 4 cm rough, stays a curb. Without the surface rule the leftovers read as curbs
-    (the specks that blocked a crowded sidewalk)."""
-    from planning.traversability import _VAR, compute_layers_reference
-
-    n = 40
-    rows = np.arange(n)[:, None] * np.ones((1, n))
-    mean = np.where(rows >= 30, -0.12, 0.0)  # the road below a 12 cm curb at row 30
-    weight = np.full((n, n), 10.0)
-    free = np.full((n, n), 1.5)
-    var = np.full((n, n), 0.002**2)
-    var[29:31] = 0.04**2  # the curb face: points on top and at its foot
-    legs = [(8, 6), (8, 7), (12, 20), (13, 20), (18, 30)]
-    for r, c in legs:
-        mean[r, c], var[r, c] = 0.07, 0.2**2
-    acc = _hand_accumulator(mean, weight, free)
-    acc[_VAR] = var
-    ground = (rows < 26) & (rows > 2)
-    ground[:, :3] = ground[:, -3:] = False
-    for rule in (TraversabilityConfig(), TraversabilityConfig(curb_surface_max_roughness_m=None)):
-        for mode in ("geometry", "fused"):
-            for layers in (
-                f(acc, np.zeros(2), rule, mode) for f in (compute_layers, compute_layers_reference)
-            ):
-                assert layers.curb[29:31, 3:-3].any(axis=0).all(), (mode, rule)
-                specks = int(np.count_nonzero(layers.curb & ground))
-                if rule.curb_surface_max_roughness_m is None:
-                    assert specks > 0, mode
-                else:
-                    assert specks == 0, mode
-                    if mode == "fused":  # the camera sees free ground: no obstacle either
-                        assert layers.traversable()[ground].all()
