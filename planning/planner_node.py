@@ -473,7 +473,7 @@ class PlannerNode(Node):
             if goal.object_id is not None and not goal.pose_checked:
                 reached = False  # a provisional pose is never the goal: wait for the real one
             elif not reached and goal.object_id is not None:
-                obj = next((o for o in self.objects if int(o.id) == goal.object_id), None)
+                obj = self._goal_object(goal)
                 reached = obj is not None and arrived_in_front(
                     obj, pose[:2], goal.pose[:2], self.cfg.arrive_near_pose_m, self.cfg.goals
                 )
@@ -638,6 +638,12 @@ class PlannerNode(Node):
         z = float(grid.elevation_m[cell[1], cell[0]])
         return not math.isfinite(z) or abs(z - ground_z_m) <= self.cfg.goals.level_step_m
 
+    def _goal_object(self, goal: ActiveGoal) -> Any | None:
+        """The object map's current instance of the goal's object, if it still holds it."""
+        if goal.object_id is None:
+            return None
+        return next((o for o in self.objects if int(o.id) == goal.object_id), None)
+
     def _passable_at(self, grid: Any, xy: np.ndarray) -> bool:
         """Whether the cell under ``xy`` is one the global planner may use (False off the map)."""
         cell = np.floor((np.asarray(xy)[:2] - grid.origin_xy_m) / grid.resolution_m).astype(int)
@@ -663,7 +669,7 @@ class PlannerNode(Node):
             return
         goal.last_refresh_ns = now
         self._rematch_goal(goal, grid, pose)
-        obj = next((o for o in self.objects if int(o.id) == goal.object_id), None)
+        obj = self._goal_object(goal)
         if obj is None:
             return
         xy = np.asarray(obj.position_m, float)[:2]
