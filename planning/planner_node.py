@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import math
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,6 +64,8 @@ GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
 BLIND_ZONE_SD_CLIP_M = TraversabilityConfig().max_distance_m
 BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
+#: control conditions that change faster than this are logged at debug level (``_tell``)
+TELL_MIN_INTERVAL_S = 1.0
 
 
 class PlannerNodeConfig(Section):
@@ -203,6 +207,8 @@ class PlannerNode(Node):
         self.objects: list = []
         self.agents = None
         self.last_command = np.zeros(2)
+        # the last state of each control condition (plan, mpc, safety) and when it began
+        self._told: dict[str, tuple[str, int]] = {}
         self.odom = self.subscribe("/odom", self._on_odom, max_age_s=cfg.safety.odom_timeout_s)
         # slam's /odom publisher token: a dead slam stops the robot now, not when /odom is stale
         self.odom_source = PublisherWatch(self.bus, "/odom", self._on_odom_source)
@@ -405,6 +411,7 @@ class PlannerNode(Node):
         self.replanner.reset()
         self.mpc.reset()
         self.safety.reset()  # a new goal starts with its own stuck-recovery budget
+        self._told.clear()  # each goal's log says how its control began
         self.paused_until_ns = 0
         self._save_goal()
         pos = obj.position_m if obj is not None else np.r_[outcome.pose[:2], 0.0]
@@ -438,6 +445,26 @@ class PlannerNode(Node):
         self.replanner.reset()
 
     # -- control --------------------------------------------------------------------------
+    def _tell(self, what: str, state: str) -> None:
+        """Log ``what``'s ``state`` when it changes (not at every tick): why a robot holds.
+
+        A change within ``TELL_MIN_INTERVAL_S`` of the previous one of the same ``what`` (a
+        condition flapping tick to tick) goes to the debug log, so the log stays readable.
+        """
+        last = self._told.get(what)
+        if last is not None and last[0] == state:
+            return
+        now = self.now_ns()
+        quick = last is not None and (now - last[1]) / 1e9 < TELL_MIN_INTERVAL_S
+        self._told[what] = (state, now)
+        self.log.log(
+            logging.DEBUG if quick else logging.INFO,
+            "%s: %s at %.2f s",
+            what,
+            state or "ok",
+            now / 1e9,
+        )
+
     def _publish_command(self, v: float, w: float) -> None:
         self.last_command = np.array([v, w])
         self.cmd_pub.publish(twist(self.now_ns(), v, w))
@@ -490,6 +517,7 @@ class PlannerNode(Node):
             if target is None:  # nothing on this map is nearer the pose: hold, let it change
                 goal.last_path_ns = now
                 self.status["plan"] = f"holding: {goal.blocked_reason}"
+                self._tell("plan", self.status["plan"])
                 if (now - goal.hold_since_ns) / 1e9 > self.cfg.blocked_goal_timeout_s:
                     self._publish_command(0.0, 0.0)
                     self._end_goal(
@@ -510,6 +538,7 @@ class PlannerNode(Node):
             if plan is None:
                 self.replanner.reset()
             elif plan.ok:
+                self._tell("plan", "")
                 goal.last_path_ns = now
                 if decision.replan:
                     yaw = np.zeros(len(plan.path_xy))
@@ -527,6 +556,7 @@ class PlannerNode(Node):
                     radii,
                 )
                 command = res.command
+                self._tell("mpc", "" if res.ok else f"braking ({res.status})")
                 self.status["mpc solve_ms"] = f"{(time.perf_counter() - t_solve) * 1e3:.2f}"
                 self.status["mpc status"] = res.status
                 self.status["mpc min_curb_distance_m"] = f"{res.min_curb_distance_m:.3f}"
@@ -534,6 +564,7 @@ class PlannerNode(Node):
                 self.local_pub.publish(msgs.to_path(now, "map", st[:, :3]))
             else:
                 self.status["plan"] = plan.reason
+                self._tell("plan", plan.reason)
                 if plan.reason == "goal not reachable from start":
                     goal.blocked_reason = plan.reason  # approach it next tick (_nav_target)
                 if goal.last_path_ns == 0:
@@ -568,6 +599,9 @@ class PlannerNode(Node):
         self.status["safety"] = out.state.value if hasattr(out.state, "value") else out.state
         self.level = WARN if out.state in (SafetyState.STOP, SafetyState.FAILED) else 0
         self.message = ", ".join(out.reasons)
+        if active:  # numbers stripped: a pedestrian's distance changing is not news
+            held = re.sub(r"[-+]?\d+(\.\d+)?", "#", self.message)
+            self._tell("safety", f"{out.state.value} ({held})" if out.reasons else "")
         if out.replan:
             self.replanner.reset()
         if out.state == SafetyState.FAILED and self.goal is not None:
