@@ -192,12 +192,12 @@ class TraversabilityConfig(Section):
     # free (log-odds above this), the drop is a step between two walkable surfaces and counts
     # as step evidence. None disables it.
     fused_shadow_free_logodds: float | None = 0.0
-    # Fused curbs are steps between two level surfaces: within the 5x5 window of a step cell,
-    # at least this many observed cells lie near each of the two levels (within half the
-    # minimum curb step of the window's highest and lowest). A cell mixing the ground with a
-    # walker's legs reads 0.06-0.12 m above the flat ground around it, a curb-sized step with
-    # one or two cells on its upper level; in a crowd such specks closed a 1.5 m sidewalk. A
-    # curb has rows of cells on both sides. Shadow steps (the lower side unobserved) and
+    # Fused curbs are steps up to a level surface: within the 5x5 window of a step cell, at
+    # least this many observed cells lie near the window's highest level (within half the
+    # minimum curb step). A cell mixing the ground with a walker's legs reads 0.06-0.12 m
+    # above the flat ground around it, a curb-sized step with one or two cells on its upper
+    # level; in a crowd such specks closed a 1.5 m sidewalk. A curb tops a sidewalk seen in
+    # rows (its lower side may be in the LiDAR's shadow). Shadow steps and
     # geometry-only curbs (and fused ones without camera input) are not affected. 0 disables it.
     fused_curb_min_level_cells: int = Field(4, ge=0, le=12)
     max_distance_m: float = Field(5.0, gt=0)
@@ -546,7 +546,7 @@ def compute_layers_reference(
         conf = np.where(g > 0, conf_pos, conf_neg)
         lg = np.where(geo, cfg.geometry_logodds * g * conf, 0.0)
         stepped = geo & (g > 0) & ~shadow if r > 2 else geo & (g > 0)
-        speck = _thin_level(e0, geo, hi5, lo5, stepped, 0.5 * cmin, cfg.fused_curb_min_level_cells)
+        speck = _thin_level(e0, geo, hi5, stepped, 0.5 * cmin, cfg.fused_curb_min_level_cells)
         flat = (hi5 - e0 < 0.5 * cmin) & (e0 - lo5 < 0.5 * cmin)
         edge = geo & (nb >= 0.45) & (nb < 1.0 - 1e-6) & flat
 
@@ -716,7 +716,6 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
             e0,
             geo,
             hi5,
-            lo5,
             geo & (g > 0) & ~shadowed,
             float(half),
             cfg.fused_curb_min_level_cells,
@@ -747,14 +746,15 @@ def _thin_level(
     e0: np.ndarray,
     geo: np.ndarray,
     hi5: np.ndarray,
-    lo5: np.ndarray,
     cand: np.ndarray,
     half_m: float,
     min_cells: int,
 ) -> np.ndarray:
     """Candidate step cells whose 5x5 window has fewer than ``min_cells`` observed cells near
-    its highest or near its lowest level (within ``half_m``): a speck, not a curb's two sides.
+    its highest level (within ``half_m``): a raised speck, not the top of a curb.
 
+    Only the upper level is asked to be extended: a curb seen from its upper side may show
+    little of the lower ground (its LiDAR shadow), but the sidewalk it tops is seen in rows.
     Counted only at the candidates (a few per cent of a window), edges replicated.
     """
     out = np.zeros(cand.shape, bool)
@@ -763,17 +763,14 @@ def _thin_level(
     iy, ix = np.nonzero(cand)
     ny, nx = e0.shape
     top = hi5[iy, ix] - np.float32(half_m)
-    bottom = lo5[iy, ix] + np.float32(half_m)
     n_hi = np.zeros(len(iy), np.int32)
-    n_lo = np.zeros(len(iy), np.int32)
     for dy in range(-2, 3):
         y = np.clip(iy + dy, 0, ny - 1)
         for dx in range(-2, 3):
             x = np.clip(ix + dx, 0, nx - 1)
             seen, v = geo[y, x], e0[y, x]
             n_hi += seen & (v >= top)
-            n_lo += seen & (v <= bottom)
-    out[iy, ix] = np.minimum(n_hi, n_lo) < min_cells
+    out[iy, ix] = n_hi < min_cells
     return out
 
 

@@ -484,11 +484,11 @@ def test_a_free_space_only_source_does_not_raise_the_curb_threshold() -> None:
         assert not fused.curb.any()
 
 
-def test_fused_curbs_need_two_level_sides_not_a_speck() -> None:
+def test_fused_curbs_top_a_level_surface_a_speck_does_not() -> None:
     """A cell mixing the ground with a walker's legs reads 0.1 m above the flat ground around
-    it: a curb-sized step with one cell on its upper level. The fused rule takes a curb for a
-    step between two level surfaces, so the speck is no curb there, while a real curb (rows of
-    cells on both sides) still is; geometry alone reports both."""
+    it: a curb-sized step with one or two cells on its upper level. The fused rule takes a curb
+    for a step up to a surface seen in rows, so the speck is no curb there, while a real curb
+    still is; geometry alone reports both."""
     n = 30
     rows = np.arange(n)[:, None] * np.ones((1, n))
     mean = np.where(rows >= 20, 0.15, 0.0)  # a 15 cm curb along row 20
