@@ -192,14 +192,6 @@ class TraversabilityConfig(Section):
     # free (log-odds above this), the drop is a step between two walkable surfaces and counts
     # as step evidence. None disables it.
     fused_shadow_free_logodds: float | None = 0.0
-    # Fused curbs are steps up to a level surface: within the 5x5 window of a step cell, at
-    # least this many observed cells lie near the window's highest level (within half the
-    # minimum curb step). A cell mixing the ground with a walker's legs reads 0.06-0.12 m
-    # above the flat ground around it, a curb-sized step with one or two cells on its upper
-    # level; in a crowd such specks closed a 1.5 m sidewalk. A curb tops a sidewalk seen in
-    # rows (its lower side may be in the LiDAR's shadow). Shadow steps and
-    # geometry-only curbs (and fused ones without camera input) are not affected. 0 disables it.
-    fused_curb_min_level_cells: int = Field(4, ge=0, le=12)
     max_distance_m: float = Field(5.0, gt=0)
     inside_distance_clip_m: float = Field(1.0, gt=0)
     curb_mode: CurbMode = "fused"
@@ -545,8 +537,6 @@ def compute_layers_reference(
         conf_neg = np.clip(3.0 * w / cfg.geometry_confidence_points, 0.5, 1.0)
         conf = np.where(g > 0, conf_pos, conf_neg)
         lg = np.where(geo, cfg.geometry_logodds * g * conf, 0.0)
-        stepped = geo & (g > 0) & ~shadow if r > 2 else geo & (g > 0)
-        speck = _thin_level(e0, geo, hi5, stepped, 0.5 * cmin, cfg.fused_curb_min_level_cells)
         flat = (hi5 - e0 < 0.5 * cmin) & (e0 - lo5 < 0.5 * cmin)
         edge = geo & (nb >= 0.45) & (nb < 1.0 - 1e-6) & flat
 
@@ -563,20 +553,18 @@ def compute_layers_reference(
     curb_sem = sem & (ls > cfg.curb_prior_logodds)
     veto = np.minimum(0.0, acc[_FREE].astype(np.float64) + cfg.nonfree_logodds)
     lv = np.where(sem & (acc[_CURB] == 0.0), cfg.semantic_curb_veto_gain * veto, 0.0)
-    # specks are dropped where the camera took part: without it, fused is geometry
-    lg_fused = np.where(speck & (lg > 0), 0.0, lg) if sem.any() else lg
     if sem.any():
         shadow = _semantic_shadow_logodds_reference(
             acc, sem, edge, cfg.geometry_logodds * conf_pos, cfg
         )
-        lg_fused = np.maximum(lg_fused, shadow)
+        lg = np.maximum(lg, shadow)
     labelled = sem & (acc[_CURB] != 0.0)
     p_fs = cfg.curb_prior_free_space_logodds
     thr = np.where(sem, p_fs - 1e-4 if p_fs > 0 else 0.0, 0.0)
     thr = np.where(
         labelled, cfg.curb_prior_logodds - 1e-4 if cfg.curb_prior_logodds > 0 else 0, thr
     )
-    curb_fused = (geo | sem) & (lg_fused + ls + lv > thr)
+    curb_fused = (geo | sem) & (lg + ls + lv > thr)
     curb = {"geometry": curb_geo, "semantics": curb_sem, "fused": curb_fused}[mode]
 
     # Cost.
@@ -686,7 +674,6 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
     s = s5
     in_band = s3 >= half
     r = cfg.shadow_cells
-    shadowed = np.zeros(geo.shape, bool)
     with np.errstate(invalid="ignore"):
         if r > 2:
             # gap: uniform_filter(1 - nb) > 0.3  <=>  (81 - box3(cnt)) / 81 > 0.3
@@ -700,7 +687,6 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
                 shadow = (drop >= cmin) & (drop <= cmax) & (s < cmin)
                 s = np.where(shadow, drop, s)
                 in_band = in_band | shadow
-                shadowed = shadow
         rmin = _min3(np.where(geo, rough, inf))
         rc = f32(cfg.rough_confidence_m)
         conf_r = np.clip((rc - rmin) * (f32(2.0) / rc), f32(0.25), f32(1.0))
@@ -712,14 +698,6 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         conf_neg = np.clip(f32(3.0) * w / gc, f32(0.5), f32(1.0))
         conf = np.where(g > 0, conf_pos, conf_neg)
         lg = np.where(geo, f32(cfg.geometry_logodds) * g * conf, f32(0.0))
-        speck = _thin_level(
-            e0,
-            geo,
-            hi5,
-            geo & (g > 0) & ~shadowed,
-            float(half),
-            cfg.fused_curb_min_level_cells,
-        )
         # The upper side of a possible curb shadow (for the fused rule): flat, dense, and
         # next to an unobserved cell.
         edge = geo & (cnt >= f32(0.45 * 9.0)) & (cnt < f32(9.0)) & (up5 < half) & (down5 < half)
@@ -731,8 +709,6 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         "slope_rad": slope,
         "curb_geometry": curb_geo,
         "lg": lg.astype(f32),
-        # the fused rule's step log-odds: positive evidence of specks dropped (``_thin_level``)
-        "lg_fused": np.where(speck & (lg > 0), f32(0.0), lg).astype(f32),
         "shadow_edge": edge,
         "lg_pos_scale": (f32(cfg.geometry_logodds) * conf_pos).astype(f32),
         # Zero where unknown, for the cost (no NaN handling there).
@@ -740,38 +716,6 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         "slope_0": slope0,
         "roughness_0": rough0,
     }
-
-
-def _thin_level(
-    e0: np.ndarray,
-    geo: np.ndarray,
-    hi5: np.ndarray,
-    cand: np.ndarray,
-    half_m: float,
-    min_cells: int,
-) -> np.ndarray:
-    """Candidate step cells whose 5x5 window has fewer than ``min_cells`` observed cells near
-    its highest level (within ``half_m``): a raised speck, not the top of a curb.
-
-    Only the upper level is asked to be extended: a curb seen from its upper side may show
-    little of the lower ground (its LiDAR shadow), but the sidewalk it tops is seen in rows.
-    Counted only at the candidates (a few per cent of a window), edges replicated.
-    """
-    out = np.zeros(cand.shape, bool)
-    if min_cells <= 0 or not cand.any():
-        return out
-    iy, ix = np.nonzero(cand)
-    ny, nx = e0.shape
-    top = hi5[iy, ix] - np.float32(half_m)
-    n_hi = np.zeros(len(iy), np.int32)
-    for dy in range(-2, 3):
-        y = np.clip(iy + dy, 0, ny - 1)
-        for dx in range(-2, 3):
-            x = np.clip(ix + dx, 0, nx - 1)
-            seen, v = geo[y, x], e0[y, x]
-            n_hi += seen & (v >= top)
-    out[iy, ix] = n_hi < min_cells
-    return out
 
 
 def compute_layers(
@@ -812,7 +756,7 @@ def compute_layers(
         curb_sem = sem & (ls > cfg.curb_prior_logodds)
         veto = np.minimum(f32(0.0), fr + f32(cfg.nonfree_logodds))
         lv = np.where(sem & (cl == 0.0), f32(cfg.semantic_curb_veto_gain) * veto, f32(0.0))
-        lg = geo_l["lg_fused"]
+        lg = geo_l["lg"]
         edge, scale = geo_l["shadow_edge"], geo_l["lg_pos_scale"]
         shadow = _semantic_shadow_logodds(acc, sem, edge, scale, cfg)
         if shadow is not None:

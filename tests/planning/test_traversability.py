@@ -482,28 +482,3 @@ def test_a_free_space_only_source_does_not_raise_the_curb_threshold() -> None:
     labelled[6] = -1.0  # _CURB: every cell seen, none labelled curb
     for fused in _both_implementations(labelled, "fused"):
         assert not fused.curb.any()
-
-
-def test_fused_curbs_top_a_level_surface_a_speck_does_not() -> None:
-    """A cell mixing the ground with a walker's legs reads 0.1 m above the flat ground around
-    it: a curb-sized step with one or two cells on its upper level. The fused rule takes a curb
-    for a step up to a surface seen in rows, so the speck is no curb there, while a real curb
-    still is; geometry alone reports both."""
-    n = 30
-    rows = np.arange(n)[:, None] * np.ones((1, n))
-    mean = np.where(rows >= 20, 0.15, 0.0)  # a 15 cm curb along row 20
-    clean = _hand_accumulator(mean, np.full((n, n), 8.0), np.full((n, n), 1.5))
-    mean[8, 8] = 0.1  # a walker's legs mixed into the ground
-    mean[9, 13:15] = 0.1  # two such cells side by side
-    acc = _hand_accumulator(mean, np.full((n, n), 8.0), np.full((n, n), 1.5))
-    geometry = compute_layers(acc, np.zeros(2), TraversabilityConfig(), "geometry")
-    assert geometry.curb[6:11, 6:11].any() and geometry.curb[7:12, 11:17].any()
-    for fused, ref in zip(
-        _both_implementations(acc, "fused"), _both_implementations(clean, "fused"), strict=True
-    ):
-        assert not fused.curb[4:14, 4:18].any()
-        assert fused.curb[18:22, 2:-2].any(axis=0).all()
-        assert np.array_equal(fused.curb[16:, :], ref.curb[16:, :])
-        assert fused.traversable()[4:14, 4:18].all()
-    off = TraversabilityConfig(fused_curb_min_level_cells=0)
-    assert compute_layers(acc, np.zeros(2), off, "fused").curb[6:11, 6:11].any()
