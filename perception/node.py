@@ -35,7 +35,7 @@ from perception.vocabulary import DEFAULT_VOCABULARY, NOT_OBJECTS
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section, load_section
-from stack.node import WARN, Node, base_parser, node_main
+from stack.node import WARN, Node, base_parser, exit_process, node_main
 from stack.paths import MODELS_DIR
 
 ObjectDetection = msgs.msg_class("curbside_msgs/msg/ObjectDetection")
@@ -322,4 +322,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -72,7 +72,7 @@ from planning.traversability import (
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section
-from stack.node import OK, WARN, Node, node_main
+from stack.node import OK, WARN, Node, exit_process, node_main
 
 __all__ = [
     "MapperConfig",
@@ -660,4 +660,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

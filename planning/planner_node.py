@@ -57,7 +57,7 @@ from planning.traversability import TraversabilityConfig, signed_distance
 from stack import msgs
 from stack.bus import BusConfig, PublisherWatch
 from stack.config import Section
-from stack.node import WARN, Node, node_main
+from stack.node import WARN, Node, exit_process, node_main
 
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
 #: the mapper's signed-distance clipping, for a signed distance made again after a blind fill
@@ -829,4 +829,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -52,7 +52,7 @@ from slam.resume import FILE_NAME, ResumeConfig, apply_state, load_state, save_s
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section
-from stack.node import OK, WARN, Node, node_main
+from stack.node import OK, WARN, Node, exit_process, node_main
 
 __all__ = ["SlamNode", "SlamNodeConfig", "main", "request_path", "save_outputs"]
 
@@ -541,4 +541,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

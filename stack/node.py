@@ -16,23 +16,26 @@ locking of its own. A handler that raises is counted as bad input and skipped; t
 from __future__ import annotations
 
 import argparse
+import atexit
 import collections
+import contextlib
 import logging
 import os
 import signal
 import statistics
+import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from stack import msgs
 from stack.bus import Bus, BusConfig, Received, Subscriber, add_bus_arguments, bus_config_from_args
 from stack.config import ConfigError, Section, dump_yaml, load_section, parse_section
 
-__all__ = ["Input", "Node", "Timer", "node_main"]
+__all__ = ["Input", "Node", "Timer", "exit_process", "node_main"]
 
 log = logging.getLogger(__name__)
 
@@ -411,3 +414,23 @@ def node_main(
     finally:
         node.close()
     return 0
+
+
+def exit_process(code: int | None) -> NoReturn:
+    """End a process whose ``main`` has returned: exit handlers run, logs and stdio are flushed,
+    and the process exits at once with ``code``, without the interpreter's teardown.
+
+    That teardown (freeing every module of a process that imported torch, torchvision and
+    sentence-transformers) takes 1.5-2 s of CPU after the node has already closed its session
+    and saved its files; under a supervisor's 2 s stop timeout it ended in SIGKILL. For the
+    ``__main__`` of a process only: ``main`` itself returns, so that it can be called in-process.
+    Threads still running are not joined (a node joins its own workers in ``on_close``).
+    """
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):  # closed or gone: nothing to lose
+                stream.flush()
+        os._exit(int(code or 0))

@@ -40,7 +40,7 @@ from stack import msgs
 from stack.blueprint import blueprint
 from stack.bus import BusConfig, Received, dds_type_name
 from stack.config import Section
-from stack.node import Input, Node, node_main
+from stack.node import Input, Node, exit_process, node_main
 from stack.paths import REPO_ROOT
 
 __all__ = [
@@ -951,4 +951,4 @@ def view_main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -122,4 +122,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from stack.node import exit_process  # the node's modules are imported by now
+
+    exit_process(main())

@@ -39,7 +39,7 @@ from pydantic import Field
 from stack import msgs
 from stack.bus import BusConfig, Publisher
 from stack.config import ConfigError, Section
-from stack.node import Node, node_main
+from stack.node import Node, exit_process, node_main
 
 __all__ = ["BagPlan", "ReplayConfig", "Replayer", "main", "open_plan"]
 
@@ -374,4 +374,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -109,3 +109,33 @@ def test_a_process_that_dies_with_its_bus_open_still_exits(router_endpoint: str)
     )
     assert proc.returncode == 1, proc.stderr
     assert "an uncaught error with the session still open" in proc.stderr
+
+
+_EXIT_PROCESS = """
+import atexit, logging, sys, threading
+from pathlib import Path
+from stack.node import exit_process
+out = Path(sys.argv[1])
+logging.basicConfig(filename=out / "node.log", level=logging.INFO)
+atexit.register(lambda: (out / "atexit").write_text("ran"))
+threading.Thread(target=threading.Event().wait, daemon=False).start()  # never ends
+logging.getLogger("n").info("closed cleanly")
+print("last words", end="")  # no newline, no flush
+exit_process(3)
+"""
+
+
+def test_exit_process_keeps_exit_handlers_logs_and_output(tmp_path: Path) -> None:
+    # a node's __main__ leaves without the interpreter's teardown (seconds once torch is
+    # imported): what the teardown would have done for it must still happen
+    proc = subprocess.run(
+        [sys.executable, "-c", _EXIT_PROCESS, str(tmp_path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout == "last words"
+    assert (tmp_path / "atexit").read_text() == "ran"
+    assert "closed cleanly" in (tmp_path / "node.log").read_text()

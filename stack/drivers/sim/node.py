@@ -49,7 +49,7 @@ from stack.drivers.sim.metrics import (
     min_pedestrian_distance,
 )
 from stack.drivers.sim.simulator import Command, Simulator, Tick
-from stack.node import ERROR, WARN, Node, node_main
+from stack.node import ERROR, WARN, Node, exit_process, node_main
 
 Clock = msgs.msg_class("rosgraph_msgs/msg/Clock")
 CameraInfo = msgs.msg_class("sensor_msgs/msg/CameraInfo")
@@ -562,4 +562,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())
