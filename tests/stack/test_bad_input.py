@@ -101,14 +101,21 @@ def test_foreign_publisher_is_tracked_by_its_token(bus_pair: tuple[Bus, Bus]) ->
     own = a.publisher("/odom")  # the subscriber's own type: not foreign
     wrong = a.publisher(msgs.TopicSpec("/odom", "sensor_msgs/msg/Imu"))
     assert wait_until(lambda: sub.foreign_publishers == 1)
-    wrong.publish(msgs.to_imu(1, "imu", np.zeros(3), np.zeros(3)))
-    assert wait_until(lambda: sub.counters.malformed.get("wrong-type") == 1)
+
+    def counted() -> bool:
+        # the subscription on the foreign key reaches the publisher's session through the
+        # router a moment after the token reached ours: a put before then goes nowhere
+        wrong.publish(msgs.to_imu(1, "imu", np.zeros(3), np.zeros(3)))
+        return sub.counters.malformed.get("wrong-type", 0) >= 1
+
+    assert wait_until(counted, poll_s=0.05)
     wrong.close()  # its token goes, and with it the subscription on its key
     assert wait_until(lambda: sub.foreign_publishers == 0)
+    n_wrong = sub.counters.malformed["wrong-type"]  # the subscription is gone: no more come
     # a put under a foreign key without a publisher token never reaches the subscriber, as in
     # rmw_zenoh: nothing subscribes that key any more
     a.session.put(wrong.key, b"\x00\x01\x00\x00", attachment=b"x" * 33)
     own.publish(msgs.to_odometry(5, "map", "base_link", np.zeros(3), np.array([0, 0, 0, 1.0])))
     got = sub.recv(timeout_s=2.0)
     assert got is not None and got.message.header.stamp.nanosec == 5
-    assert sub.counters.malformed == {"wrong-type": 1}, sub.counters.malformed
+    assert sub.counters.malformed == {"wrong-type": n_wrong}, sub.counters.malformed
