@@ -55,6 +55,9 @@ class ObjectFusionConfig(Section):
     #: 27 m away read as "bench" became the only bench of the map. Every object kind stands
     #: up from the ground (a bench seen only at its seat still spans 0.25 m).
     min_height_m: float = Field(0.15, ge=0)
+    #: Flat groups (the ground a mask bleeds onto in front of its object) passed over, nearest
+    #: first, before the object's own points; 0: a flat nearest group drops the detection.
+    max_flat_groups: int = Field(2, ge=0)
     depth_band_m: float = Field(1.0, gt=0)
     min_score: float = Field(0.2, ge=0, le=1)
     gate_distance_m: float = Field(1.5, gt=0)
@@ -184,9 +187,33 @@ def lift_detections(
         if np.count_nonzero(inside) < cfg.min_points:
             log.debug("detection %s: %d points", det.label, int(np.count_nonzero(inside)))
             continue
-        d = depth[inside]
-        # Foreground: the nearest group of k points within one depth band (masks bleed onto
-        # the background behind the object, which may hold more points than the object).
+        pts = _foreground(depth[inside], points_map[valid[inside]], cfg)
+        if pts is None:
+            log.debug("detection %s: only flat ground in its mask", det.label)
+            continue
+        pos = np.median(pts, axis=0)
+        ext = np.percentile(pts, 90, axis=0) - np.percentile(pts, 10, axis=0)
+        ext = np.clip(ext, 0.05, cfg.max_extent_m)
+        out.append(
+            Detection3D(det.label, float(det.score), _unit(det.embedding), pos, ext, len(pts))
+        )
+    return out
+
+
+def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.ndarray | None:
+    """The points of a mask that belong to its object: the nearest group that stands up.
+
+    ``d`` (N,) are the depths of the mask's points ``pts`` (N, 3). The foreground is the
+    nearest group of k points within one depth band: masks bleed onto the background behind
+    the object, which may hold more points than the object. A mask also bleeds onto the ground
+    in front of the object's foot, and a group whose points span less than ``min_height_m``
+    (10-90 percentile) is that ground, not the object: it is set aside, with the points at its
+    height behind it, and the next group is tried, up to ``max_flat_groups`` times. None when
+    no group stands up (a patch of road read as a bench) or too few points are left.
+    """
+    for _ in range(cfg.max_flat_groups + 1):
+        if d.size < cfg.min_points:
+            return None
         ds = np.sort(d)
         k = max(cfg.min_points, int(0.1 * ds.size))
         win = ds[k - 1 :] - ds[: ds.size - k + 1]
@@ -194,19 +221,17 @@ def lift_detections(
         start = int(np.argmax(dense)) if dense.any() else int(np.argmin(win))
         mode = float(np.median(ds[start : start + k]))
         keep = np.abs(d - mode) <= cfg.depth_band_m
-        pts = points_map[valid[inside][keep]]
-        if pts.shape[0] < cfg.min_points:
-            continue
-        pos = np.median(pts, axis=0)
-        ext = np.percentile(pts, 90, axis=0) - np.percentile(pts, 10, axis=0)
-        if ext[2] < cfg.min_height_m:
-            log.debug("detection %s: flat (%.2f m high), ground", det.label, float(ext[2]))
-            continue
-        ext = np.clip(ext, 0.05, cfg.max_extent_m)
-        out.append(
-            Detection3D(det.label, float(det.score), _unit(det.embedding), pos, ext, len(pts))
-        )
-    return out
+        group = pts[keep]
+        if group.shape[0] < cfg.min_points:
+            return None
+        z = group[:, 2]
+        if float(np.percentile(z, 90) - np.percentile(z, 10)) >= cfg.min_height_m:
+            return group
+        # set aside that ground: the flat group and whatever lies at its height behind it
+        # (a walkway seen over several depth bands)
+        flat = keep | ((d > mode) & (np.abs(pts[:, 2] - float(np.median(z))) < cfg.min_height_m))
+        d, pts = d[~flat], pts[~flat]
+    return None
 
 
 def _shift_motion(m: np.ndarray, dt_ns: int) -> np.ndarray:

@@ -68,6 +68,25 @@ def test_a_flat_patch_of_ground_is_not_an_object() -> None:
     assert d3.extent_m[2] > 0.5
 
 
+def test_lift_passes_over_the_ground_a_mask_bleeds_onto_in_front_of_its_object() -> None:
+    # a door 2 m high at x = 8 and, inside the bottom of its mask, many points of the flat
+    # ground between 4 and 7 m in front of it: the nearest group is ground, not the door
+    rng = np.random.default_rng(7)
+    door = np.c_[np.full(400, 8.0), rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.45, 1.55, 400)]
+    ground = np.c_[rng.uniform(4.0, 7.0, 900), rng.uniform(-0.5, 0.5, 900), np.full(900, -0.45)]
+    pts = np.vstack([ground, door])
+    proj = project_points(pts, K, T_CAM, 640, 480, ProjectionConfig(occlusion_check=False))
+    rows, cols = proj.pixels
+    mask = np.zeros((480, 640), bool)
+    mask[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1] = True  # all of it
+    det = Detection2D(mask, "door", 0.9, _unit(rng.normal(size=16)))
+    (d3,) = lift_detections([det], pts, proj)
+    np.testing.assert_allclose(d3.position_m[:2], [8.0, 0.0], atol=0.15)
+    assert d3.extent_m[2] > 1.2
+    # without passing over flat groups the detection is dropped as ground
+    assert lift_detections([det], pts, proj, ObjectFusionConfig(max_flat_groups=0)) == []
+
+
 def _det(pos, emb, label="bench", score=0.8):
     return Detection3D(label, score, _unit(emb), np.asarray(pos, float), np.full(3, 0.5), 50)
 
