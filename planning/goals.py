@@ -73,6 +73,7 @@ __all__ = [
     "parse_target",
     "standoff_distance",
     "standoff_pose",
+    "standoff_search",
     "surroundings_mapped",
 ]
 
@@ -763,7 +764,7 @@ class GoalResolver:
         last = ""
         for i in idx:
             obj = objects[i]
-            pose = standoff_pose(obj, robot_xy, grid, self.cfg)
+            pose, why = standoff_search(obj, robot_xy, grid, self.cfg)
             if pose is None and grid is not None and not surroundings_mapped(obj, grid, self.cfg):
                 # the object is known but the ground in front of it is not mapped yet (beyond
                 # the local map, or unseen): head for it; the pose is made once it is mapped
@@ -771,7 +772,7 @@ class GoalResolver:
                 assert pose is not None
                 return GoalAccepted(obj, pose, float(score[i]), False, phrase.describe())
             if pose is None:
-                last = f"no reachable pose in front of {obj.label} #{obj.id}"
+                last = f"no reachable pose in front of {obj.label} #{obj.id}: {why}"
                 continue
             return GoalAccepted(obj, pose, float(score[i]), grid is not None, phrase.describe())
         _, colours, _ = self._scores(phrase.noun or "object", objects)
@@ -932,7 +933,19 @@ def standoff_pose(
     cfg: GoalConfig,
     ground_z_m: float | None = None,
 ) -> np.ndarray | None:
-    """A pose (x, y, yaw facing the object) in front of an object, or None if none is reachable.
+    """A pose (x, y, yaw facing the object) in front of an object, or None if none is reachable
+    (``standoff_search`` says why)."""
+    return standoff_search(obj, robot_xy, grid, cfg, ground_z_m)[0]
+
+
+def standoff_search(
+    obj: ObjectLike,
+    robot_xy: np.ndarray,
+    grid: Any | None,
+    cfg: GoalConfig,
+    ground_z_m: float | None = None,
+) -> tuple[np.ndarray | None, str]:
+    """``standoff_pose`` and, when it finds none, why: how the band's cells failed.
 
     Candidates are the grid cells whose distance to the object's footprint (its extent as a box
     in the map frame) lies between ``standoff_m`` and ``max_standoff_m``; measuring to the box
@@ -959,7 +972,7 @@ def standoff_pose(
         d = _box_distance(p[None] + t[:, None] * u[None], p, half)
         r = float(t[int(np.argmax(d >= cfg.standoff_m - 1e-6))])
         q = p + r * u
-        return np.array([q[0], q[1], math.atan2(p[1] - q[1], p[0] - q[0])])
+        return np.array([q[0], q[1], math.atan2(p[1] - q[1], p[0] - q[0])]), ""
     cost, sd, res, org = _grid_fields(grid)
     ny, nx = cost.shape
     known = np.isfinite(cost)
@@ -982,10 +995,13 @@ def standoff_pose(
     # the grid cells of the band around the object that can hold a candidate
     ix, iy, q, d, _ = _band_cells(obj, cost.shape, res, org, cfg)
     good = free[iy, ix]
+    if not np.any(good):
+        return None, _no_free_cell(cost[iy, ix], sd[iy, ix], cfg)
     if robot_label:
         good &= labels[iy, ix] == robot_label
     if not np.any(good):
-        return None
+        n_free = int(np.count_nonzero(free[iy, ix]))
+        return None, f"none of its {n_free} free standoff cells connects to the robot"
     q, d = q[good], d[good]
     c = np.nan_to_num(cost[iy[good], ix[good]], nan=1.0)
     sd_c = np.nan_to_num(sd[iy[good], ix[good]], nan=0.0)
@@ -1009,4 +1025,24 @@ def standoff_pose(
     # nearest band, then bearing (in 10-degree bins), then cost, then exact distance
     keys = (d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~seen_free, ~level)
     k = int(np.lexsort(keys)[0])
-    return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])])
+    return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])]), ""
+
+
+def _no_free_cell(cost: np.ndarray, sd: np.ndarray, cfg: GoalConfig) -> str:
+    """Why no cell of a standoff band (its ``cost`` and signed distance ``sd``) can hold a pose."""
+    if cost.size == 0:
+        return "its standoff band lies outside the map"
+    known = np.isfinite(cost)
+    lethal = known & (cost >= cfg.lethal_cost)
+    with np.errstate(invalid="ignore"):
+        margin = known & ~lethal & ~(sd >= cfg.curb_margin_m)  # a NaN distance counts too
+    parts = [
+        f"{int(np.count_nonzero(m))} {what}"
+        for m, what in (
+            (lethal, "untraversable"),
+            (margin, f"within the {cfg.curb_margin_m:.2f} m curb margin"),
+            (~known, "unknown"),
+        )
+        if np.any(m)
+    ]
+    return f"none of its {cost.size} standoff cells is free ({', '.join(parts)})"

@@ -17,6 +17,7 @@ from planning.goals import (
     parse_target,
     standoff_distance,
     standoff_pose,
+    standoff_search,
     surroundings_mapped,
 )
 from planning.traversability import GridLayers, signed_distance
@@ -284,6 +285,22 @@ def test_standoff_pose_unreachable_region_refused(resolver):
     assert standoff_pose(obj, np.array([1.0, 3.0]), grid, GoalConfig()) is None
     _, out = resolver.handle("go to the bench", [obj], np.array([1.0, 3.0, 0.0]), grid)
     assert isinstance(out, GoalRefused) and "reachable" in out.reason
+
+
+def test_a_refused_standoff_says_how_its_band_failed(resolver):
+    # walled off: the band has free cells, but none the robot can reach
+    untrav = np.zeros((60, 120), dtype=bool)
+    untrav[:, 60:64] = True
+    obj = make_object(1, "bench", 9.0, 3.0)
+    pose, why = standoff_search(obj, np.array([1.0, 3.0]), make_grid(untrav), GoalConfig())
+    assert pose is None and "free standoff cells connects to the robot" in why
+    # a bench in a flower bed: every cell of its band is untraversable or within the margin
+    bed = np.zeros((60, 120), dtype=bool)
+    bed[:, 55:120] = True
+    pose, why = standoff_search(obj, np.array([1.0, 3.0]), make_grid(bed), GoalConfig())
+    assert pose is None and why.startswith("none of its") and "untraversable" in why
+    _, out = resolver.handle("go to the bench", [obj], np.array([1.0, 3.0, 0.0]), make_grid(bed))
+    assert isinstance(out, GoalRefused) and why in out.reason
 
 
 def test_other_kind_is_not_a_match(resolver):
