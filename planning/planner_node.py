@@ -48,6 +48,7 @@ from planning.goals import (
     parse_command,
     standoff_distance,
     standoff_pose,
+    standoff_search,
 )
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import MpcConfig, MpcController
@@ -123,6 +124,7 @@ class ActiveGoal:
     holding: bool = False  # no reachable point is nearer the pose than the robot: hold
     hold_since_ns: int = 0  # when the robot began to hold (0: not holding)
     blocked_reason: str = ""  # why the pose itself cannot be planned to (empty: it can)
+    no_pose_why: str = ""  # why the last search found no pose in the band (empty: it found one)
     last_approach_ns: int = 0  # when the approach (goal, nearest point or hold) was chosen
     phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
     origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
@@ -522,7 +524,8 @@ class PlannerNode(Node):
                     self._publish_command(0.0, 0.0)
                     self._end_goal(
                         GoalStatus.FAILED,
-                        f"no reachable pose in front of the {goal.label}: {goal.blocked_reason}",
+                        f"no reachable pose in front of the {goal.label}: {goal.blocked_reason}"
+                        + (f" ({goal.no_pose_why})" if goal.no_pose_why else ""),
                     )
                     return
                 plan = None
@@ -713,7 +716,7 @@ class PlannerNode(Node):
             "goal not reachable from start"
         )
         gz = getattr(self, "ground_z_m", None)
-        new = standoff_pose(obj, pose[:2], grid, self.cfg.goals, ground_z_m=gz)
+        new, goal.no_pose_why = standoff_search(obj, pose[:2], grid, self.cfg.goals, gz)
         # a pose on another level than the robot (the road below the curb) is replaced by one
         # on its own level as soon as there is one
         level = new is not None and gz is not None and self._level_of(grid, new, gz)
