@@ -994,13 +994,12 @@ def standoff_search(
             robot_label = 0 if esc is None else int(labels[esc[1], esc[0]])
     # the grid cells of the band around the object that can hold a candidate
     ix, iy, q, d, _ = _band_cells(obj, cost.shape, res, org, cfg)
-    good = free[iy, ix]
-    if not np.any(good):
+    band_free = free[iy, ix]
+    if not np.any(band_free):
         return None, _no_free_cell(cost[iy, ix], sd[iy, ix], cfg)
-    if robot_label:
-        good &= labels[iy, ix] == robot_label
+    good = band_free & (labels[iy, ix] == robot_label) if robot_label else band_free
     if not np.any(good):
-        n_free = int(np.count_nonzero(free[iy, ix]))
+        n_free = int(np.count_nonzero(band_free))
         return None, f"none of its {n_free} free standoff cells connects to the robot"
     q, d = q[good], d[good]
     c = np.nan_to_num(cost[iy[good], ix[good]], nan=1.0)
