@@ -761,7 +761,7 @@ class GoalResolver:
         idx, score, refused = self.match(phrase, objects, robot_xy)
         if refused is not None:
             return refused
-        last = ""
+        tried: list[str] = []
         for i in idx:
             obj = objects[i]
             pose, why = standoff_search(obj, robot_xy, grid, self.cfg)
@@ -772,11 +772,13 @@ class GoalResolver:
                 assert pose is not None
                 return GoalAccepted(obj, pose, float(score[i]), False, phrase.describe())
             if pose is None:
-                last = f"no reachable pose in front of {obj.label} #{obj.id}: {why}"
+                tried.append(f"{obj.label} #{obj.id}: {why}")
                 continue
             return GoalAccepted(obj, pose, float(score[i]), grid is not None, phrase.describe())
         _, colours, _ = self._scores(phrase.noun or "object", objects)
-        return GoalRefused(last, self._candidates(objects, score, colours))
+        # every match tried, best first: the first is the one the user most likely meant
+        reason = "no reachable pose in front of " + "; nor in front of ".join(tried)
+        return GoalRefused(reason, self._candidates(objects, score, colours))
 
     def reresolve(
         self,

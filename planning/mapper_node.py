@@ -61,6 +61,7 @@ from planning.projection import (
     ProjectionConfig,
     deskew_points,
     invert_se3,
+    label_ground,
     label_points,
 )
 from planning.traversability import (
@@ -104,6 +105,16 @@ class MapperConfig(Section):
     # TraversabilityConfig.ray_clear_range_m) until /tf_static gives base_link -> lidar.
     lidar_xyz_in_base_m: tuple[float, float, float] = (0.12, 0.0, 0.48)
     track_agents: bool = True
+    # The camera's view of the ground the LiDAR cannot see: cells within this distance of the
+    # robot that hold no return take the free space (and curb) of the ground-plane point at
+    # their centre (``planning.projection.label_ground``), so the planner's blind-zone fill
+    # meets the curb or lawn the camera saw there instead of assuming ground. None: off, the
+    # default, for the shipped student: 15 s of demo_red_door at 320x240, of the cells only
+    # this view labelled, sidewalk / grass made untraversable: student 480 of 570 / 342 of
+    # 342, ground-truth semantics 0 of 570 / 338 of 342. In a full navigation run with it on
+    # (student) the robot drove over curbs it had called free (5 curb violations, against 0
+    # without). Turn it on with a free-space source that is right near the robot.
+    ground_view_range_m: float | None = Field(None, gt=0)
     traversability: TraversabilityConfig = TraversabilityConfig()
     projection: ProjectionConfig = ProjectionConfig()
     poses: PoseBufferConfig = PoseBufferConfig()
@@ -180,6 +191,7 @@ class ScanReport:
     agents: int
     detections_lifted: int
     update_ms: float
+    ground_cells_labelled: int = 0
 
 
 @dataclass
@@ -318,7 +330,7 @@ class MapperPipeline:
                 dyn[cl.point_index] = True
             self._clear_track_paths()
 
-        free = curb = None
+        free = curb = sem = T_cam = None
         labelled = 0
         f = self._free
         if (
@@ -340,6 +352,15 @@ class MapperPipeline:
             dynamic_mask=dyn,
             sensor_xyz_m=self.sensor_origin(T),
         )
+        ground = 0
+        if sem is not None and T_cam is not None and f is not None and c.ground_view_range_m:
+            keys, xy = self.grid.unobserved_cells(c.ground_view_range_m)
+            if keys.size:
+                gxyz = np.column_stack([xy, np.full(len(xy), T_cam[2, 3])])
+                gfree, gcurb = label_ground(
+                    gxyz, sem.projection, self.camera, T_cam, f.free_prob, f.curb, c.projection
+                )
+                ground = self.grid.integrate_ground_view(keys, gfree, gcurb)
         self.last_dynamic_mask = np.zeros(finite.shape, bool)
         if dyn is not None:
             self.last_dynamic_mask[finite] = dyn
@@ -360,7 +381,8 @@ class MapperPipeline:
                 self.objects.update(det3, d.stamp_ns)
                 lifted = len(det3)
             self._dets = None  # each camera frame's detections are fused once
-        return ScanReport(r, labelled, len(self.last_agents), lifted, (clock() - t0) * 1e3)
+        ms = (clock() - t0) * 1e3
+        return ScanReport(r, labelled, len(self.last_agents), lifted, ms, ground)
 
     def sensor_origin(self, T_map_base: np.ndarray) -> np.ndarray:
         """The LiDAR origin (3,) in the map frame for a base pose (4x4)."""

@@ -31,6 +31,7 @@ __all__ = [
     "decompose_projection",
     "deskew_points",
     "invert_se3",
+    "label_ground",
     "label_points",
     "overlay_depth",
     "project_points",
@@ -220,6 +221,62 @@ def label_points(
     if instance_image is not None:
         inst = _sample_scaled(proj, instance_image, camera, 0).astype(np.int32)
     return PointSemantics(free_prob=free, label=label, instance=inst, projection=proj)
+
+
+def label_ground(
+    ground_xyz_map: np.ndarray,
+    points: Projection,
+    camera: CameraModel,
+    T_map_base: np.ndarray,
+    free_prob_image: np.ndarray,
+    curb_image: np.ndarray | None = None,
+    cfg: ProjectionConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """What the camera says about ground points no LiDAR return landed on.
+
+    The camera sees the ground from about 0.8 m ahead of the robot, the LiDAR only from about
+    3.9 m: the cells in between carry no points, so ``label_points`` cannot label them. Here
+    ``ground_xyz_map`` (M, 3) are such cells' centres on the robot's ground plane, projected
+    into the camera at ``T_map_base`` and sampled in the images, like points.
+
+    A ground point is hidden (NaN) where something nearer stands in front of it: a LiDAR
+    return of this scan (``points``, ``label_points``' projection of the scan) in its column
+    of ``occlusion_block_px`` blocks, in its block or above it, nearer than it by more than the
+    occlusion tolerance. An object standing on the ground covers the image from its foot up,
+    and the LiDAR sees it only above its lowest beam, so the test looks up the column: the
+    pixels of a walker's legs, below the beam, would otherwise be taken for ground behind him.
+    The neighbouring columns count too (the edges of a post). Returns the free-space
+    probability per ground point (NaN where not seen) and, with ``curb_image``, whether it is
+    labelled curb (False where not seen).
+    """
+    cfg = cfg or ProjectionConfig()
+    gp = np.asarray(ground_xyz_map, dtype=np.float64).reshape(-1, 3)
+    T_cam_map = camera.T_cam_base @ invert_se3(np.asarray(T_map_base, dtype=np.float64))
+    no_zbuf = cfg.model_copy(update={"occlusion_check": False})
+    g = project_points(gp, camera.K, T_cam_map, camera.width, camera.height, no_zbuf)
+    vis = g.valid.copy()
+    b = cfg.occlusion_block_px
+    rows, cols = camera.height // b + 1, camera.width // b + 1
+    if np.any(points.valid) and np.any(vis):
+        uv, d = points.uv[points.valid], points.depth_m[points.valid]
+        zmin = np.full((rows, cols), np.inf)
+        np.minimum.at(zmin, ((uv[:, 1] // b).astype(np.intp), (uv[:, 0] // b).astype(np.intp)), d)
+        zmin = np.minimum.accumulate(zmin, axis=0)  # the nearest return in or above each block
+        side = zmin.copy()
+        side[:, 1:] = np.minimum(side[:, 1:], zmin[:, :-1])
+        side[:, :-1] = np.minimum(side[:, :-1], zmin[:, 1:])
+        k = np.flatnonzero(vis)
+        r = (g.uv[k, 1] // b).astype(np.intp)
+        c = (g.uv[k, 0] // b).astype(np.intp)
+        dg = g.depth_m[k]
+        hidden = dg > side[r, c] + cfg.occlusion_tolerance_m + cfg.occlusion_relative_tolerance * dg
+        vis[k[hidden]] = False
+    seen = Projection(uv=g.uv, depth_m=g.depth_m, valid=vis)
+    free = _sample_scaled(seen, free_prob_image, camera, np.nan).astype(np.float32)
+    curb = None
+    if curb_image is not None:
+        curb = _sample_scaled(seen, curb_image, camera, 0) > 0
+    return free, curb
 
 
 def _sample_scaled(

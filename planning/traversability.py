@@ -153,6 +153,9 @@ class TraversabilityConfig(Section):
     # (0: the geometric threshold; such a source argues only through the veto below).
     curb_prior_logodds: float = Field(1.2, ge=0)
     curb_prior_free_space_logodds: float = Field(0.0, ge=0)
+    # Camera evidence for cells no LiDAR return landed on (the ground round the robot that the
+    # LiDAR cannot see: ``integrate_ground_view``), as a fraction of a point's.
+    ground_view_weight: float = Field(1.0, ge=0, le=1)
     strip_cells: int = Field(2, ge=1)
     strip_logodds: float = Field(1.5, ge=0)
     # Dynamic layer.
@@ -1124,27 +1127,81 @@ class TraversabilityMapper:
                 win[_TOP, sc] = top[stale]
 
     def _integrate_semantics(
-        self, win: np.ndarray, k: np.ndarray, fp: np.ndarray, cl: np.ndarray | None
-    ) -> None:
+        self,
+        win: np.ndarray,
+        k: np.ndarray,
+        fp: np.ndarray,
+        cl: np.ndarray | None,
+        weight: float = 1.0,
+    ) -> int:
         c = self.cfg
         seen = np.isfinite(fp)
         if not seen.any():
-            return
+            return 0
         k = k[seen]
         p = np.clip(fp[seen], 0.02, 0.98)
         cells, inv, cnt = np.unique(k, return_inverse=True, return_counts=True)
         lo = np.bincount(inv, weights=np.log(p / (1 - p))) / cnt
         win[_FREE, cells] = np.clip(
-            win[_FREE, cells] + c.free_gain * lo, -c.free_logodds_max, c.free_logodds_max
+            win[_FREE, cells] + weight * c.free_gain * lo, -c.free_logodds_max, c.free_logodds_max
         )
         if cl is not None:
             f = np.bincount(inv, weights=np.clip(cl[seen], 0, 1)) / cnt
             win[_CURB, cells] = np.clip(
-                win[_CURB, cells] + c.curb_gain * (2 * f - 1),
+                win[_CURB, cells] + weight * c.curb_gain * (2 * f - 1),
                 -c.curb_logodds_max,
                 c.curb_logodds_max,
             )
         win[_NSEM, cells] += 1.0
+        return int(cells.size)
+
+    # ------------------------------------------------------------------ the camera's ground
+    def unobserved_cells(self, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Cells within ``radius_m`` of the robot that hold no LiDAR return.
+
+        Returns their window keys and their centres (K, 2), for ``integrate_ground_view``.
+        Around the robot these are the ground its LiDAR cannot see (within about 3.9 m of a
+        Mid-360 at 0.48 m) and has not seen from an earlier pose.
+        """
+        if self._tile0 is None:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        res = self.cfg.resolution_m
+        o = self.window_origin_xy_m
+        n = self._n
+        c = np.floor((self._robot_xy - o) / res).astype(np.int64)
+        r = int(np.ceil(radius_m / res))
+        ix = np.arange(max(c[0] - r, 0), min(c[0] + r + 1, n))
+        iy = np.arange(max(c[1] - r, 0), min(c[1] + r + 1, n))
+        gx, gy = np.meshgrid(ix, iy)
+        xy = np.stack([o[0] + (gx + 0.5) * res, o[1] + (gy + 0.5) * res], axis=-1).reshape(-1, 2)
+        keys = (gy * n + gx).reshape(-1)
+        near = np.sum((xy - self._robot_xy) ** 2, axis=1) <= radius_m**2
+        near &= self._win.reshape(_NCH, -1)[_W, keys] == 0
+        return keys[near], xy[near]
+
+    def integrate_ground_view(
+        self, keys: np.ndarray, free_prob: np.ndarray, curb_label: np.ndarray | None = None
+    ) -> int:
+        """Camera evidence for cells no LiDAR return landed on (``unobserved_cells``).
+
+        ``free_prob`` (K,) per cell, NaN where the camera did not see it
+        (``planning.projection.label_ground``); ``curb_label`` (K,) bool. Integrated like
+        points' labels, at ``ground_view_weight``, into cells that still hold no point
+        statistics: such a cell is known to the fused and semantic layers (free ground, or
+        curb and not-free, so lethal) and unknown to geometry until returns land on it.
+        Returns the number of cells that took evidence.
+        """
+        k = np.asarray(keys, dtype=np.int64).reshape(-1)
+        fp = np.asarray(free_prob, dtype=np.float64).reshape(-1)
+        if k.size == 0 or self._tile0 is None:
+            return 0
+        win = self._win.reshape(_NCH, -1)
+        ok = win[_W, k] == 0
+        cl = None if curb_label is None else np.asarray(curb_label, np.float64).reshape(-1)[ok]
+        n = self._integrate_semantics(win, k[ok], fp[ok], cl, self.cfg.ground_view_weight)
+        if n:
+            self._cache.clear()
+        return n
 
     def clear_static(self, xy_m: np.ndarray, radius_m: float) -> int:
         """Replace the point statistics within ``radius_m`` of each (x, y) by the ground.

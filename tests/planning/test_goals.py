@@ -301,6 +301,13 @@ def test_a_refused_standoff_says_how_its_band_failed(resolver):
     assert pose is None and why.startswith("none of its") and "untraversable" in why
     _, out = resolver.handle("go to the bench", [obj], np.array([1.0, 3.0, 0.0]), make_grid(bed))
     assert isinstance(out, GoalRefused) and why in out.reason
+    # two benches, both refused: the answer names each, the nearest (tried first) first
+    far = make_object(2, "bench", 11.0, 3.0)
+    _, out = resolver.handle(
+        "go to the bench", [far, obj], np.array([1.0, 3.0, 0.0]), make_grid(bed)
+    )
+    assert isinstance(out, GoalRefused)
+    assert out.reason.index("bench #1: none of its") < out.reason.index("nor in front of bench #2")
 
 
 def test_other_kind_is_not_a_match(resolver):

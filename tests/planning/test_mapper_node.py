@@ -350,3 +350,97 @@ def test_cheap_surface_prefilter_gives_the_same_moving_points() -> None:
         total += int(full.sum())
         pipe.process_scan(stamp, scan.points)
     assert total > 100  # the walker was there to be found
+
+
+def _ground_view_scene(
+    range_m: float | None,
+) -> tuple[object, object]:
+    """A robot at the origin facing +x on flat ground; a 0.15 m wide strip the camera calls
+    not free (a curb's top) across its path 2 m ahead; a post (radius 0.1 m) at (1.5, 0.8).
+    The LiDAR returns come from the post above its lowest beam and from the ground beyond
+    4 m, as a Mid-360 at 0.48 m sees them; the camera (as on the robot: 0.42 m up, 0.15 rad
+    down) sees the ground from 0.8 m."""
+    from scipy.spatial.transform import Rotation
+
+    from planning.mapper_node import MapperPipeline
+    from planning.projection import CameraModel, invert_se3
+
+    w, h = 160, 120
+    f = h / 2 / math.tan(math.radians(30))
+    K = np.array([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1.0]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = Rotation.from_euler("y", 0.15).as_matrix() @ np.array(
+        [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    )
+    T_base_cam[:3, 3] = [0.28, 0.0, 0.42]
+    # The free-space image, ray-cast: ground free except the strip, the post not free.
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = (
+        np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1) @ T_base_cam[:3, :3].T
+    )
+    o = T_base_cam[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = np.where(rays[..., 2] < 0, -o[2] / rays[..., 2], np.inf)
+    gx = o[0] + t_ground * rays[..., 0]
+    free = ((gx < 1.95) | (gx > 2.1)).astype(np.float32)
+    post = np.array([1.5, 0.8])
+    dxy = rays[..., :2]
+    t_post = np.sum((post - o[:2]) * dxy, -1) / np.sum(dxy * dxy, -1)
+    miss = np.linalg.norm(o[:2] + t_post[..., None] * dxy - post, axis=-1)
+    hits_post = (miss < 0.1) & (t_post > 0) & (t_post < t_ground)
+    hits_post &= o[2] + t_post * rays[..., 2] < 1.5
+    free[hits_post] = 0.0
+    free[~np.isfinite(t_ground) & ~hits_post] = 0.0  # sky
+    # The scan: the post from 0.36 m up, the ground 4-8 m out.
+    a = np.linspace(0, 2 * math.pi, 24, endpoint=False)
+    zs = np.arange(0.36, 1.3, 0.05)
+    ring = np.column_stack([post[0] + 0.1 * np.cos(a), post[1] + 0.1 * np.sin(a)])
+    pts_post = np.column_stack([np.repeat(ring, zs.size, 0), np.tile(zs, a.size)])
+    gr, ga = np.meshgrid(np.arange(4.0, 8.0, 0.1), np.linspace(-1.0, 1.0, 60))
+    pts_ground = np.column_stack([(gr * np.cos(ga)).ravel(), (gr * np.sin(ga)).ravel()])
+    pts_ground = np.column_stack([pts_ground, np.zeros(len(pts_ground))])
+    scan = np.vstack([pts_post, pts_ground])
+
+    pipe = MapperPipeline(MapperConfig(ground_view_range_m=range_m))
+    pipe.set_camera(CameraModel(K, w, h, invert_se3(T_base_cam)))
+    for k in range(1, 6):
+        stamp = k * 100_000_000
+        pipe.add_pose(stamp, np.eye(4))
+        pipe.add_free_space(stamp, free)
+        report = pipe.process_scan(stamp, scan)
+    return pipe, report
+
+
+def test_the_camera_labels_the_ground_the_lidar_cannot_see() -> None:
+    pipe, report = _ground_view_scene(4.0)
+    assert report.ground_cells_labelled > 100
+    lay = pipe.layers("fused")
+
+    def cost(x: float, y: float) -> float:
+        iy, ix = lay.cell_of(np.array([[x, y]]))
+        return float(lay.cost[iy[0], ix[0]])
+
+    # Free ground between the robot and the strip, and past it, is known and traversable.
+    for x in (1.0, 1.5, 2.5, 3.5):
+        assert cost(x, 0.0) < 1.0, x
+    # The strip the camera saw (a curb the LiDAR never hit) is untraversable.
+    assert cost(2.0, 0.0) >= 1.0
+    assert np.isnan(lay.elevation_m[lay.cell_of(np.array([[2.0, 0.0]]))][0])  # no geometry
+    # Behind the post, where its lower part (below the LiDAR's beam) hides the ground, the
+    # camera's not-free pixels are not taken for ground: those cells stay unknown.
+    behind = post_shadow = 0
+    for r in np.arange(2.1, 3.8, 0.1):
+        x, y = 0.28 + r * 1.22 / 1.56, r * 0.8 / 1.56  # the camera-to-post ray, beyond it
+        post_shadow += 1
+        behind += int(np.isnan(cost(x, y)))
+    assert behind >= post_shadow - 2, (behind, post_shadow)
+    # Beside the robot, out of the camera's view, nothing was labelled.
+    assert np.isnan(cost(0.0, 2.0))
+
+
+def test_without_the_ground_view_the_blind_ground_stays_unknown() -> None:
+    pipe, report = _ground_view_scene(None)
+    assert report.ground_cells_labelled == 0
+    lay = pipe.layers("fused")
+    iy, ix = lay.cell_of(np.array([[1.0, 0.0], [2.0, 0.0]]))
+    assert np.all(np.isnan(lay.cost[iy, ix]))
