@@ -71,12 +71,6 @@ class PlannerConfig(Section):
     replan_cost_change: float = Field(0.3, gt=0)
     replan_lookahead_m: float = Field(15.0, gt=0)
     goal_tolerance_m: float = Field(0.2, ge=0)
-    # A goal the robot cannot reach is approached through a point this much clear of the
-    # curb margin where its component has one: the nearest point of the component is on the
-    # margin's edge, facing the goal, and for a goal across a road that is the curb it must
-    # not cross (the robot drove at it at 0.95 m/s, overshot into the margin and over a curb
-    # it had never seen).
-    approach_clearance_m: float = Field(0.25, ge=0)
     search: Literal["dijkstra", "astar"] = "dijkstra"
 
 
@@ -506,8 +500,7 @@ class GlobalPlanner:
 
         A goal the map shows blocked (inside the curb margin, on an untraversable cell) or cut
         off from the robot's passable component is approached through the nearest cell of
-        that component that is ``approach_clearance_m`` clear of the margin (any cell of it
-        when none is); when that cell is within ``min_progress_m`` of the robot, nothing
+        that component; when that cell is within ``min_progress_m`` of the robot, nothing
         on this map brings it nearer: ``target_xy`` is None and the caller holds (a robot
         that plans to an unreachable goal only fails; one that holds lets the map, or the
         pedestrians in front of the goal, change).
@@ -530,11 +523,7 @@ class GlobalPlanner:
             reason = "goal not reachable from start"
         else:
             reason = "goal inside the curb margin or blocked"
-        sd = np.asarray(signed_distance_m, dtype=np.float64)
-        clear = comp & (
-            np.nan_to_num(sd, nan=0.0) >= self.cfg.curb_margin_m + self.cfg.approach_clearance_m
-        )
-        centre, d_goal = _nearest_cell(clear if clear.any() else comp, goal, resolution_m, origin)
+        centre, d_goal = _nearest_cell(comp, goal, resolution_m, origin)
         here = float(np.linalg.norm(start - goal))
         if float(np.linalg.norm(centre - start)) < min_progress_m or d_goal >= here:
             return Approach(False, None, reason)

@@ -13,9 +13,7 @@ Priority, highest first:
 2. an obstacle inside the footprint plus ``stop_margin_m``: no translation towards it and no
    rotation (at once, not acceleration limited);
 3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
-   ``backup_time_s`` if the space behind is clear, then asks for a replan. Held by 2. for a
-   map obstacle (a wall, a curb, a walker's trace) counts as stuck; held for a pedestrian
-   ahead is waiting, not stuck;
+   ``backup_time_s`` if the space behind is clear, then asks for a replan;
 4. pedestrians within ``slow_distance_m``: the speed is capped, linearly down to
    ``slow_speed_mps``;
 5. always: the command is clamped to the speed and yaw-rate limits and, except for emergency
@@ -297,14 +295,12 @@ class SafetyMonitor:
         cmd = np.array([float(raw[0]), float(raw[1])])
         state = SafetyState.OK
         replan = False
-        # held back by a pedestrian ahead within the stop margin is not stuck: a robot waiting
-        # behind one must not back up and give the goal up; he walks on. Held by the map (a
-        # wall, a curb or a walker's trace ahead within the margin) is stuck: forward motion
-        # and rotation are both refused there, so only backing up and replanning get out.
+        # held back by this layer (something ahead within the stop margin) is not stuck: a
+        # robot waiting behind a pedestrian must not back up and give the goal up
         held = False
-        if len(d_ped):
-            near = (d_ped > 0.0) & (d_ped <= c.stop_margin_m)
-            held = bool(np.any(near & (peds[:, 0] >= c.footprint_offset_x_m)))
+        if len(both):
+            near = (both > 0.0) & (both <= c.stop_margin_m)
+            held = bool(np.any(near & (pts[:, 0] >= c.footprint_offset_x_m)))
         # recovery in progress: back up while the space behind is clear
         if self._backup_until_ns is not None:
             if inp.stamp_ns < self._backup_until_ns:

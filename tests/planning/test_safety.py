@@ -230,22 +230,3 @@ def test_waiting_behind_a_pedestrian_is_not_stuck():
     # once the pedestrian has gone and the robot still does not move, it is stuck again
     later = [mon.step(inputs(80 + k, cmd=(0.5, 0.0))).state for k in range(40)]
     assert SafetyState.RECOVERING in later
-
-
-def test_held_by_a_map_obstacle_ahead_backs_up_and_replans():
-    # a wall cell (or a walker's trace) ahead within the stop margin: forward motion and
-    # rotation are both refused there, so the robot would wait for ever; it is stuck, backs up
-    # and asks for a replan (a pedestrian there is waited for instead, test above)
-    cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
-    mon = SafetyMonitor(cfg)
-    wall = np.array([[0.5 * cfg.footprint_length_m + 0.5 * cfg.stop_margin_m, 0.0]])
-    outs = [mon.step(inputs(k, cmd=(0.5, 0.3), obstacles_xy=wall)) for k in range(40)]
-    held = outs[:5]
-    assert all(o.command[0] == 0.0 and o.command[1] == 0.0 for o in held)
-    assert "obstacle ahead within margin" in held[0].reasons
-    states = [o.state for o in outs]
-    assert SafetyState.RECOVERING in states
-    first = states.index(SafetyState.RECOVERING)
-    assert first * TICK_NS * 1e-9 == pytest.approx(0.5, abs=0.1)
-    assert outs[first].command[0] < 0.0  # backing away from the wall: nothing behind
-    assert any(o.replan for o in outs[first:])

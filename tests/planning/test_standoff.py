@@ -128,20 +128,11 @@ def test_approach_plans_direct_heads_nearest_or_holds():
     args = (grid.cost, grid.signed_distance_m, RES, grid.origin_xy_m)
     direct = gp.approach(*args, np.array([1.0, 2.0]), np.array([5.0, 2.0]))
     assert direct.direct and np.allclose(direct.target_xy, [5.0, 2.0])
-    # beyond the wall: cut off; the nearest reachable point lies in front of the wall, clear
-    # of its margin by approach_clearance_m (the margin's edge is at x = 6.55)
+    # beyond the wall: cut off; the nearest reachable point lies in front of the wall
     cut = gp.approach(*args, np.array([1.0, 2.0]), np.array([9.0, 2.0]))
     assert not cut.direct and cut.reason == "goal not reachable from start"
     assert cut.target_xy is not None
-    assert 6.1 <= cut.target_xy[0] <= 6.35 and abs(cut.target_xy[1] - 2.0) < 0.2
-    iy, ix = grid.cell_of(cut.target_xy)
-    cfg = PlannerConfig()
-    assert grid.signed_distance_m[iy[0], ix[0]] >= cfg.curb_margin_m + cfg.approach_clearance_m
-    # with no clearance asked for, the margin's edge itself
-    edge = GlobalPlanner(PlannerConfig(approach_clearance_m=0.0)).approach(
-        *args, np.array([1.0, 2.0]), np.array([9.0, 2.0])
-    )
-    assert edge.target_xy is not None and 6.4 <= edge.target_xy[0] <= 6.6
+    assert 6.3 <= cut.target_xy[0] <= 6.6 and abs(cut.target_xy[1] - 2.0) < 0.2
     # inside the wall's margin: blocked, same nearest point
     blk = gp.approach(*args, np.array([1.0, 2.0]), np.array([7.2, 2.0]))
     assert not blk.direct and blk.reason == "goal inside the curb margin or blocked"
@@ -184,7 +175,7 @@ def test_node_holds_at_the_nearest_point_then_resumes_when_the_pose_clears():
     assert np.allclose(node._nav_target(goal, grid, robot, t), goal.pose[:2])
     goal.blocked_reason = "goal not reachable from start"
     wp = node._nav_target(goal, grid, robot, t)
-    assert wp is not None and 6.1 <= wp[0] <= 6.35 and not goal.holding
+    assert wp is not None and 6.3 <= wp[0] <= 6.6 and not goal.holding
     assert goal.blocked_reason == "goal not reachable from start"
     # at the nearest point: hold, and say why
     at = np.r_[wp, 0.0]
