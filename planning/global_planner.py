@@ -194,61 +194,6 @@ def mark_unknown_steps(
     return out, mark
 
 
-@dataclass
-class _Line:
-    """A straight structure's cells and the line fitted to them (``fill_blind_zone``).
-
-    ``u`` the principal direction, ``n`` its normal; along-line positions ``s0 .. s1`` are
-    measured from the robot's projection onto the line (``base`` is that projection from
-    ``mean``), ``offset`` is the robot's signed distance from the line along ``n``. ``half``
-    is half the band it is drawn as: half the thickness most of it has (the 10th to 90th
-    percentile across it), at least a cell.
-    """
-
-    pts: np.ndarray
-    mean: np.ndarray
-    u: np.ndarray
-    n: np.ndarray
-    base: float
-    s0: float
-    s1: float
-    offset: float
-    half: float
-    extent_across: float
-    curb: bool = False
-
-    @staticmethod
-    def fit(pts: np.ndarray, robot_xy: np.ndarray, resolution_m: float) -> _Line:
-        mean = pts.mean(axis=0)
-        _, evecs = np.linalg.eigh(np.cov((pts - mean).T) + 1e-12 * np.eye(2))
-        u, n = evecs[:, 1], evecs[:, 0]
-        along = (pts - mean) @ u
-        across = (pts - mean) @ n
-        base = float((robot_xy - mean) @ u)
-        core = float(np.percentile(across, 90) - np.percentile(across, 10)) + resolution_m
-        return _Line(
-            pts=pts,
-            mean=mean,
-            u=u,
-            n=n,
-            base=base,
-            s0=float(along.min()) - base,
-            s1=float(along.max()) - base,
-            offset=float((robot_xy - mean) @ n),
-            half=max(0.5 * core, resolution_m),
-            extent_across=float(across.max() - across.min()) + resolution_m,
-        )
-
-    def extent_along(self, other: _Line) -> tuple[float, float]:
-        """This structure's extent [s0, s1] measured along ``other``'s line and origin."""
-        s = (self.pts - other.mean) @ other.u - other.base
-        return float(s.min()), float(s.max())
-
-    def offset_along(self, other: _Line) -> float:
-        """The robot's offset from this line, signed along ``other``'s normal."""
-        return self.offset if float(self.n @ other.n) >= 0 else -self.offset
-
-
 def fill_blind_zone(
     cost: np.ndarray,
     resolution_m: float,
@@ -261,7 +206,6 @@ def fill_blind_zone(
     max_thickness_m: float = 0.45,
     keep_free_m: float = 0.4,
     curb_mask: np.ndarray | None = None,
-    fit_reach_m: float = 4.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unobserved cells near the robot become ground, with observed curb lines continued.
 
@@ -280,10 +224,7 @@ def fill_blind_zone(
     seen only ahead of a robot that starts beside it is continued through the whole disc.
     Regions (a lawn, a building) and isolated specks (LiDAR noise, pedestrians' traces) are
     not extended. Cells within ``keep_free_m`` of the robot stay traversable: the robot
-    stands on them. The structures are taken within ``fit_reach_m`` of the disc's rim: a
-    line's direction is only as good as the stretch it is fitted on, and a curb continued
-    across the disc from a 1 m fragment 6 degrees off (the first metre the LiDAR sees of it)
-    runs 0.5 m sideways by the robot, through the sidewalk it stands on.
+    stands on them.
 
     Returns the new cost layer and the mask of cells that were filled.
     """
@@ -301,14 +242,16 @@ def fill_blind_zone(
         return cost, fill
     out = cost.copy()
     out[fill] = fill_cost
-    # lethal structures near the disc (within fit_reach_m of its rim)
-    reach = radius_m + fit_reach_m
+    # lethal structures near the disc (within 2 m of its rim)
+    reach = radius_m + 2.0
     lethal = ~unknown & (cost >= lethal_cost) & (r2 <= reach**2)
     if not lethal.any():
         return out, fill
     labels, _ = ndimage.label(lethal, structure=np.ones((3, 3), dtype=bool))
-    # the thin straight structures: their cells, and the line fitted to them
-    lines: list[_Line] = []
+    # the thin straight structures: (centre, direction u, normal, thickness, along-line extent
+    # [s0, s1] measured from the robot's projection onto the line)
+    lines: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, float, float]] = []
+    curbs: list[bool] = []
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
         if sl is None:
             continue
@@ -316,54 +259,55 @@ def fill_blind_zone(
         if len(iy) * resolution_m < min_structure_m:  # fewer cells than a line that long
             continue
         pts = np.stack([cx[ix + sl[1].start], cy[iy + sl[0].start]], axis=1)
-        line = _Line.fit(pts, rxy, resolution_m)
+        mean = pts.mean(axis=0)
+        _, evecs = np.linalg.eigh(np.cov((pts - mean).T) + 1e-12 * np.eye(2))
+        u, nrm = evecs[:, 1], evecs[:, 0]  # principal direction and its normal
+        along = (pts - mean) @ u
+        across = (pts - mean) @ nrm
+        length = float(along.max() - along.min()) + resolution_m
+        thick = float(across.max() - across.min()) + resolution_m
         is_curb = False
         if curb_mask is not None:
             is_curb = float(np.mean(curb_mask[iy + sl[0].start, ix + sl[1].start])) >= 0.5
         # a curb seen in patches merges with the flagged cells beside it into a wider band:
         # still a curb while it is at least twice as long (within reach) as it is wide
-        thick, length = line.extent_across, line.s1 - line.s0 + resolution_m
         wide_curb = is_curb and thick <= 2.0 * max_thickness_m and length >= 2.0 * thick
         if length < min_structure_m or (thick > max_thickness_m and not wide_curb):
             continue
-        line.curb = is_curb
-        lines.append(line)
+        base = float((rxy - mean) @ u)
+        lines.append((mean, u, nrm, thick, float(along.min()) - base, float(along.max()) - base))
+        curbs.append(is_curb)
     # A structure is continued only across the gap the blind disc cut into it: where it is
     # seen on both sides of the robot along its line (itself, or a collinear structure on the
     # other side), and only between the ends seen. A wall that ends beside the robot (a
-    # corridor's mouth onto a sidewalk) is not extended across the sidewalk. Two collinear
-    # structures are joined along the line fitted to both (the gap is bridged, not reached
-    # from either side: a small error in a direction fitted on a few metres, carried across
-    # the disc, puts the line beside the robot instead of on the curb).
+    # corridor's mouth onto a sidewalk) is not extended across the sidewalk.
     wall = np.zeros_like(fill)
     cos_max = math.cos(math.radians(15.0))
-    dx_c, dy_c = cx[None, :], cy[:, None]
-
-    def draw(line: _Line, g0: float, g1: float) -> None:
-        s_cell = (dx_c - rxy[0]) * line.u[0] + (dy_c - rxy[1]) * line.u[1] - line.base
-        d_line = np.abs((dx_c - line.mean[0]) * line.n[0] + (dy_c - line.mean[1]) * line.n[1])
-        on = fill & (d_line <= line.half)
-        wall[:] |= on & (s_cell >= g0 - resolution_m) & (s_cell <= g1 + resolution_m)
-
-    for a, la in enumerate(lines):
-        bridged = False
-        for b, lb in enumerate(lines):
-            if b == a or abs(float(la.u @ lb.u)) < cos_max:
-                continue
-            # collinear: both pass the robot at the same offset (within their half-widths)
-            if abs(la.offset - lb.offset_along(la)) > la.half + lb.half + resolution_m:
-                continue
-            b0, b1 = lb.extent_along(la)
-            if not (la.s1 < 0.0 < b0 or b1 < 0.0 < la.s0):
-                continue  # not on the other side of the robot
-            both = _Line.fit(np.vstack([la.pts, lb.pts]), rxy, resolution_m)
-            a0, a1 = la.extent_along(both)
-            c0, c1 = lb.extent_along(both)
-            draw(both, min(a1, c1), max(a0, c0))
-            bridged = True
-        if not bridged and (la.curb or (la.s0 < -keep_free_m and la.s1 > keep_free_m)):
+    for a, (mean, u, nrm, thick, s0, s1) in enumerate(lines):
+        half = max(0.5 * thick, resolution_m)
+        gaps = []
+        if curbs[a] or (s0 < -keep_free_m and s1 > keep_free_m):
             # a curb, or one structure seen on both sides: the whole disc's part of its line
-            draw(la, -math.inf, math.inf)
+            gaps.append((-math.inf, math.inf))
+        for b, (mean_b, u_b, _, thick_b, s0_b, s1_b) in enumerate(lines):
+            if b == a or abs(float(u @ u_b)) < cos_max:
+                continue
+            if abs(float((mean_b - mean) @ nrm)) > half + max(0.5 * thick_b, resolution_m):
+                continue  # parallel but not on this line
+            # its extent along this line (collinear: the same measure, or its reverse)
+            b0, b1 = (s0_b, s1_b) if float(u @ u_b) > 0 else (-s1_b, -s0_b)
+            if s1 < 0.0 < b0:
+                gaps.append((s1, b0))
+            elif b1 < 0.0 < s0:
+                gaps.append((b1, s0))
+        if not gaps:
+            continue
+        base = float((rxy - mean) @ u)
+        s_cell = (cx[None, :] - mean[0]) * u[0] + (cy[:, None] - mean[1]) * u[1] - base
+        d_line = np.abs((cx[None, :] - mean[0]) * nrm[0] + (cy[:, None] - mean[1]) * nrm[1])
+        on_line = fill & (d_line <= half)
+        for g0, g1 in gaps:
+            wall |= on_line & (s_cell >= g0 - resolution_m) & (s_cell <= g1 + resolution_m)
     wall &= r2 > keep_free_m**2
     out[wall] = 1.0
     return out, fill

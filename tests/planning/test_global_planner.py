@@ -257,34 +257,3 @@ def test_blind_zone_does_not_extend_walls_that_end_beside_the_robot():
     sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
     assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([-5.0, 0.0])).ok
     assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([5.0, 0.0])).ok
-
-
-def test_blind_zone_bridges_two_ragged_curb_fragments_along_the_curb() -> None:
-    # the curb (y = -0.9 .. -0.7) seen only beyond the disc, ahead and behind, each fragment
-    # ragged at its near end (flagged 0.25 m wider towards the sidewalk there, as the first
-    # metre of a curb the LiDAR sees is): each fragment alone fits a line a few degrees off,
-    # which carried across the disc ran 0.3 m from the robot; joined, they give the curb
-    res, origin, cost, cx, cy = sidewalk_grid()
-    strip = (cy >= -0.9) & (cy < -0.7)
-    seen = np.abs(cx) > 3.6
-    cost[np.ix_(strip, seen)] = 1.0
-    for k, x in enumerate(cx):
-        if 3.6 < abs(x) < 4.4:
-            top = -0.7 + 0.25 * (4.4 - abs(x)) / 0.8
-            cost[(cy >= -0.7) & (cy < top), k] = 1.0
-    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
-    cost[blind] = np.nan
-    curb = np.isfinite(cost) & (cost >= 1.0)
-    new, fill = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3, curb_mask=curb)
-    wall = fill & (new >= 1.0)
-    near = np.abs(cx) < 3.0
-    # the curb is continued across the disc, and on the curb
-    assert np.all(wall[np.ix_(strip, near)])
-    iy, _ = np.nonzero(wall[:, near])
-    assert cy[iy].min() >= -1.0 and cy[iy].max() <= -0.5
-    # so the robot keeps its margin and can drive along the sidewalk
-    sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
-    assert sd[60, 80] >= PlannerConfig().curb_margin_m
-    planner = GlobalPlanner(PlannerConfig())
-    assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([5.0, 0.0])).ok
-    assert not planner.plan(new, sd, res, origin, np.zeros(2), np.array([0.0, -3.0])).ok
