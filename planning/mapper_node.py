@@ -58,6 +58,7 @@ from planning.projection import (
     CameraModel,
     PoseBuffer,
     PoseBufferConfig,
+    Projection,
     ProjectionConfig,
     deskew_points,
     invert_se3,
@@ -330,7 +331,8 @@ class MapperPipeline:
                 dyn[cl.point_index] = True
             self._clear_track_paths()
 
-        free = curb = sem = T_cam = None
+        free = curb = None
+        view = None  # the camera frame the scan was labelled from: (frame, pose, projection)
         labelled = 0
         f = self._free
         if (
@@ -344,6 +346,7 @@ class MapperPipeline:
                 free = sem.free_prob
                 curb = None if f.curb is None else sem.label > 0
                 labelled = int(np.isfinite(free).sum())
+                view = (f, T_cam, sem.projection)
         r = self.grid.update(
             pts,
             T,
@@ -353,14 +356,8 @@ class MapperPipeline:
             sensor_xyz_m=self.sensor_origin(T),
         )
         ground = 0
-        if sem is not None and T_cam is not None and f is not None and c.ground_view_range_m:
-            keys, xy = self.grid.unobserved_cells(c.ground_view_range_m)
-            if keys.size:
-                gxyz = np.column_stack([xy, np.full(len(xy), T_cam[2, 3])])
-                gfree, gcurb = label_ground(
-                    gxyz, sem.projection, self.camera, T_cam, f.free_prob, f.curb, c.projection
-                )
-                ground = self.grid.integrate_ground_view(keys, gfree, gcurb)
+        if view is not None and c.ground_view_range_m:
+            ground = self._ground_view(*view, c.ground_view_range_m)
         self.last_dynamic_mask = np.zeros(finite.shape, bool)
         if dyn is not None:
             self.last_dynamic_mask[finite] = dyn
@@ -383,6 +380,19 @@ class MapperPipeline:
             self._dets = None  # each camera frame's detections are fused once
         ms = (clock() - t0) * 1e3
         return ScanReport(r, labelled, len(self.last_agents), lifted, ms, ground)
+
+    def _ground_view(self, f: _Frame, T_cam: np.ndarray, scan: Projection, range_m: float) -> int:
+        """Label the cells within ``range_m`` that hold no return from camera frame ``f`` (at
+        pose ``T_cam``; ``scan`` is the scan's projection into it, for occlusion)."""
+        assert self.camera is not None and f.free_prob is not None
+        keys, xy = self.grid.unobserved_cells(range_m)
+        if keys.size == 0:
+            return 0
+        gxyz = np.column_stack([xy, np.full(len(xy), T_cam[2, 3])])
+        gfree, gcurb = label_ground(
+            gxyz, scan, self.camera, T_cam, f.free_prob, f.curb, self.cfg.projection
+        )
+        return self.grid.integrate_ground_view(keys, gfree, gcurb)
 
     def sensor_origin(self, T_map_base: np.ndarray) -> np.ndarray:
         """The LiDAR origin (3,) in the map frame for a base pose (4x4)."""

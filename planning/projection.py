@@ -165,6 +165,21 @@ def project_points(
     return Projection(uv=uv, depth_m=depth, valid=valid)
 
 
+def _block_cells(uv: np.ndarray, block_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of the ``block_px`` square pixel block of each (u, v)."""
+    return (uv[:, 1] // block_px).astype(np.intp), (uv[:, 0] // block_px).astype(np.intp)
+
+
+def _block_min_depth(
+    uv: np.ndarray, depth: np.ndarray, width: int, height: int, block_px: int
+) -> np.ndarray:
+    """The nearest depth in each pixel block of the image (rows, cols); inf where none."""
+    shape = (height // block_px + 1, width // block_px + 1)
+    zmin = np.full(shape[0] * shape[1], np.inf)
+    np.minimum.at(zmin, np.ravel_multi_index(_block_cells(uv, block_px), shape), depth)
+    return zmin.reshape(shape)
+
+
 def _visible(
     uv: np.ndarray, depth: np.ndarray, inside: np.ndarray, width: int, cfg: ProjectionConfig
 ) -> np.ndarray:
@@ -256,20 +271,17 @@ def label_ground(
     g = project_points(gp, camera.K, T_cam_map, camera.width, camera.height, no_zbuf)
     vis = g.valid.copy()
     b = cfg.occlusion_block_px
-    rows, cols = camera.height // b + 1, camera.width // b + 1
     if np.any(points.valid) and np.any(vis):
-        uv, d = points.uv[points.valid], points.depth_m[points.valid]
-        zmin = np.full((rows, cols), np.inf)
-        np.minimum.at(zmin, ((uv[:, 1] // b).astype(np.intp), (uv[:, 0] // b).astype(np.intp)), d)
+        v = points.valid
+        zmin = _block_min_depth(points.uv[v], points.depth_m[v], camera.width, camera.height, b)
         zmin = np.minimum.accumulate(zmin, axis=0)  # the nearest return in or above each block
         side = zmin.copy()
         side[:, 1:] = np.minimum(side[:, 1:], zmin[:, :-1])
         side[:, :-1] = np.minimum(side[:, :-1], zmin[:, 1:])
         k = np.flatnonzero(vis)
-        r = (g.uv[k, 1] // b).astype(np.intp)
-        c = (g.uv[k, 0] // b).astype(np.intp)
         dg = g.depth_m[k]
-        hidden = dg > side[r, c] + cfg.occlusion_tolerance_m + cfg.occlusion_relative_tolerance * dg
+        near = side[_block_cells(g.uv[k], b)]
+        hidden = dg > near + cfg.occlusion_tolerance_m + cfg.occlusion_relative_tolerance * dg
         vis[k[hidden]] = False
     seen = Projection(uv=g.uv, depth_m=g.depth_m, valid=vis)
     free = _sample_scaled(seen, free_prob_image, camera, np.nan).astype(np.float32)
