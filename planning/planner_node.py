@@ -206,6 +206,7 @@ class PlannerNode(Node):
         self.estop = False
         self.start_pose: np.ndarray | None = None
         self.grid = None
+        self.grid_view: tuple[Any, np.ndarray] | None = None  # (grid, its unobserved cells)
         self.objects: list = []
         self.agents = None
         self.last_command = np.zeros(2)
@@ -250,6 +251,7 @@ class PlannerNode(Node):
 
     def _on_grid(self, m: Any) -> None:
         grid = grid_from_msg(m)
+        unseen = ~np.isfinite(np.asarray(grid.cost))  # before the blind zone is filled in
         if self.pose is not None and self.cfg.blind_zone_m > 0:
             grid = assume_blind_zone(
                 grid,
@@ -258,6 +260,7 @@ class PlannerNode(Node):
                 self.cfg.blind_zone_cost,
                 self.cfg.unknown_step_m,
             )
+        self.grid_view = (grid, unseen)  # one reference: the control tick reads both at once
         self.grid = grid
 
     def _on_objects(self, m: Any) -> None:
@@ -488,7 +491,8 @@ class PlannerNode(Node):
         now = self.now_ns()
         command = np.zeros(2)
         goal = self.goal
-        pose, grid = self.pose, self.grid
+        pose, view = self.pose, self.grid_view
+        grid, unseen = view if view is not None else (None, None)
         active = (
             goal is not None
             and pose is not None
@@ -595,6 +599,7 @@ class PlannerNode(Node):
                 velocity=self.velocity,
                 pedestrians_xy=peds_bl,
                 grid_cost=grid.cost if (grid is not None and active) else None,
+                grid_unseen=unseen if active else None,
                 grid_resolution_m=grid.resolution_m if grid is not None else 0.1,
                 grid_origin_xy_m=grid.origin_xy_m if grid is not None else None,
             )

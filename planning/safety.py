@@ -13,7 +13,9 @@ Priority, highest first:
 2. an obstacle inside the footprint plus ``stop_margin_m``: no translation towards it and no
    rotation (at once, not acceleration limited);
 3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
-   ``backup_time_s`` if the space behind is clear, then asks for a replan;
+   ``backup_time_s`` if the space behind is clear, then asks for a replan; never backwards
+   onto ground no sensor has seen (``unseen_behind_m``): the LiDAR does not see the ground
+   behind the robot, and what the planner assumes there (``blind_zone_m``) may hide a curb;
 4. pedestrians within ``slow_distance_m``: the speed is capped, linearly down to
    ``slow_speed_mps``;
 5. always: the command is clamped to the speed and yaw-rate limits and, except for emergency
@@ -76,6 +78,12 @@ class SafetyConfig(Section):
     backup_speed_mps: float = Field(-0.2, lt=0)
     backup_time_s: float = Field(1.5, gt=0)
     max_recoveries: int = Field(3, ge=0)
+    # No reversing (the MPC's, or a recovery's) while a cell this far behind the footprint, and
+    # within its width plus the stop margin, was never observed (``SafetyInputs.grid_unseen``).
+    # At the start the ground behind the robot is unseen (the LiDAR meets the ground 3.9 m
+    # out); with the LiDAR pitched down to see the walk ahead (which made slam slide along the
+    # featureless corridor) the MPC backed 0.6 m onto a curb there (narrow_sidewalks). 0: off.
+    unseen_behind_m: float = Field(0.4, ge=0)
 
 
 class SafetyState(enum.StrEnum):
@@ -109,6 +117,9 @@ class SafetyInputs:
     obstacles_xy: np.ndarray | None = None  # (K, 2) base_link
     pedestrians_xy: np.ndarray | None = None  # (P, 2) base_link
     grid_cost: np.ndarray | None = None
+    # cells of ``grid_cost``'s grid that hold no observation (the planner fills some of them
+    # in as assumed ground): None when not known
+    grid_unseen: np.ndarray | None = None
     grid_resolution_m: float = 0.1
     grid_origin_xy_m: np.ndarray | None = None
 
@@ -190,24 +201,51 @@ class SafetyMonitor:
     # ------------------------------------------------------------------------------ checks
     def _grid_obstacles(self, inp: SafetyInputs) -> np.ndarray:
         """Lethal grid cells near the robot, as base_link points."""
+        if inp.grid_cost is None:
+            return np.zeros((0, 2))
+        lethal_cost = self.cfg.lethal_cost
+        return self._grid_cells(
+            inp, inp.grid_cost, lambda w: np.isfinite(w) & (w >= lethal_cost), 0.0
+        )
+
+    def _unseen_behind(self, inp: SafetyInputs) -> bool:
+        """Whether a never-observed cell lies in the band behind the footprint."""
         c = self.cfg
-        if inp.grid_cost is None or inp.pose is None or inp.grid_origin_xy_m is None:
+        if c.unseen_behind_m <= 0 or inp.grid_unseen is None or inp.grid_cost is None:
+            return False
+        if np.shape(inp.grid_unseen) != np.shape(inp.grid_cost):
+            return True  # not this grid's: what is behind is not known
+        pts = self._grid_cells(inp, inp.grid_unseen, lambda w: w, c.unseen_behind_m)
+        if len(pts) == 0:
+            return False
+        rear = c.footprint_offset_x_m - 0.5 * c.footprint_length_m
+        band = (pts[:, 0] < rear) & (pts[:, 0] >= rear - c.unseen_behind_m)
+        band &= np.abs(pts[:, 1]) <= 0.5 * c.footprint_width_m + c.stop_margin_m
+        return bool(np.any(band))
+
+    def _grid_cells(
+        self, inp: SafetyInputs, layer: np.ndarray, select, extra_reach_m: float
+    ) -> np.ndarray:
+        """Cells of ``layer`` (the grid of ``grid_cost``) near the robot where ``select`` of
+        the window is True, as base_link points pulled half a cell towards the robot."""
+        c = self.cfg
+        if inp.pose is None or inp.grid_origin_xy_m is None:
             return np.zeros((0, 2))
         pose = np.asarray(inp.pose, dtype=np.float64)
         if not np.all(np.isfinite(pose)):
             return np.zeros((0, 2))
         res = float(inp.grid_resolution_m)
         reach = math.hypot(c.footprint_length_m, c.footprint_width_m) + c.stop_margin_m + res
+        reach += extra_reach_m
         org = np.asarray(inp.grid_origin_xy_m, dtype=np.float64)
-        ny, nx = inp.grid_cost.shape
+        ny, nx = np.shape(layer)
         lo = np.floor((pose[:2] - reach - org) / res).astype(int)
         hi = np.ceil((pose[:2] + reach - org) / res).astype(int)
         x0, y0 = max(lo[0], 0), max(lo[1], 0)
         x1, y1 = min(hi[0], nx), min(hi[1], ny)
         if x0 >= x1 or y0 >= y1:
             return np.zeros((0, 2))
-        win = inp.grid_cost[y0:y1, x0:x1]
-        iy, ix = np.nonzero(np.isfinite(win) & (win >= c.lethal_cost))
+        iy, ix = np.nonzero(select(np.asarray(layer)[y0:y1, x0:x1]))
         if len(ix) == 0:
             return np.zeros((0, 2))
         wx = org[0] + (ix + x0 + 0.5) * res - pose[0]
@@ -345,6 +383,17 @@ class SafetyMonitor:
             immediate = cmd[0] == 0.0
             if state == SafetyState.OK:
                 state = SafetyState.STOP if cmd[0] == 0.0 else SafetyState.SLOW
+
+        # never backwards onto ground no sensor has seen
+        if cmd[0] < 0 and self._unseen_behind(inp):
+            cmd[0] = 0.0
+            reasons.append("unseen ground behind")
+            immediate = True
+            if state == SafetyState.RECOVERING:
+                self._backup_until_ns = None
+                replan = True
+            elif state == SafetyState.OK:
+                state = SafetyState.STOP if cmd[1] == 0.0 else SafetyState.SLOW
 
         # slow down near pedestrians
         if math.isfinite(min_ped) and min_ped < c.slow_distance_m:

@@ -230,3 +230,45 @@ def test_waiting_behind_a_pedestrian_is_not_stuck():
     # once the pedestrian has gone and the robot still does not move, it is stuck again
     later = [mon.step(inputs(80 + k, cmd=(0.5, 0.0))).state for k in range(40)]
     assert SafetyState.RECOVERING in later
+
+
+def test_it_never_backs_onto_ground_no_sensor_has_seen():
+    """Reversing, the MPC's or a recovery's, stops where the band behind the footprint holds
+    a cell no sensor has observed (the planner assumes ground there; a curb may hide in it)."""
+    cost = np.zeros((40, 40), dtype=np.float32)
+    unseen = np.zeros((40, 40), dtype=bool)
+    unseen[15:25, 14:16] = True  # 0.45-0.6 m behind a robot at (2, 2) facing +x
+    kw = dict(grid_cost=cost, grid_resolution_m=0.1, grid_origin_xy_m=np.zeros(2))
+    pose = np.array([2.0, 2.0, 0.0])
+
+    def reverse(mask):
+        mon = SafetyMonitor()
+        return [
+            mon.step(inputs(k, (-0.2, 0.0), pose=pose, grid_unseen=mask, **kw)) for k in range(5)
+        ]
+
+    blocked = reverse(unseen)
+    assert all(o.command[0] == 0.0 for o in blocked)
+    assert all("unseen ground behind" in o.reasons for o in blocked)
+    assert blocked[-1].state == SafetyState.STOP
+    assert reverse(np.zeros_like(unseen))[-1].command[0] < 0.0  # all seen: it backs up
+    assert reverse(None)[-1].command[0] < 0.0  # nothing known about it: not held
+    # facing the other way the unseen cells are ahead: backing up is fine, and driving
+    # forward onto them too (the LiDAR sees them before the robot gets there)
+    mon = SafetyMonitor()
+    turned = np.array([2.0, 2.0, np.pi])
+    out = [
+        mon.step(inputs(k, (-0.2, 0.0), pose=turned, grid_unseen=unseen, **kw)) for k in range(5)
+    ]
+    assert out[-1].command[0] < 0.0
+    # a grid whose mask does not match is treated as unseen behind
+    mon = SafetyMonitor()
+    out = mon.step(inputs(0, (-0.2, 0.0), pose=pose, grid_unseen=unseen[:10], **kw))
+    assert out.command[0] == 0.0
+    # a stuck robot's recovery does not back onto it either: it asks for a replan instead
+    cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.5)
+    mon = SafetyMonitor(cfg)
+    outs = [mon.step(inputs(k, (0.5, 0.0), pose=pose, grid_unseen=unseen, **kw)) for k in range(30)]
+    assert mon.recoveries >= 1
+    assert all(o.command[0] >= 0.0 for o in outs)
+    assert any(o.replan for o in outs)
