@@ -205,7 +205,6 @@ class PlannerNode(Node):
         self.paused_until_ns = 0
         self.estop = False
         self.start_pose: np.ndarray | None = None
-        self.grid = None
         self.grid_view: tuple[Any, np.ndarray] | None = None  # (grid, its unobserved cells)
         self.objects: list = []
         self.agents = None
@@ -261,7 +260,11 @@ class PlannerNode(Node):
                 self.cfg.unknown_step_m,
             )
         self.grid_view = (grid, unseen)  # one reference: the control tick reads both at once
-        self.grid = grid
+
+    @property
+    def grid(self) -> Any:
+        """The traversability grid as planned on (blind zone filled in), or None."""
+        return None if self.grid_view is None else self.grid_view[0]
 
     def _on_objects(self, m: Any) -> None:
         self.objects = objects_from_msg(m)

@@ -28,6 +28,7 @@ import enum
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -224,7 +225,11 @@ class SafetyMonitor:
         return bool(np.any(band))
 
     def _grid_cells(
-        self, inp: SafetyInputs, layer: np.ndarray, select, extra_reach_m: float
+        self,
+        inp: SafetyInputs,
+        layer: np.ndarray,
+        select: Callable[[np.ndarray], np.ndarray],
+        extra_reach_m: float,
     ) -> np.ndarray:
         """Cells of ``layer`` (the grid of ``grid_cost``) near the robot where ``select`` of
         the window is True, as base_link points pulled half a cell towards the robot."""
