@@ -13,12 +13,14 @@ Priority, highest first:
 2. an obstacle inside the footprint plus ``stop_margin_m``: no translation towards it and no
    rotation (at once, not acceleration limited);
 3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
-   ``backup_time_s`` if the space behind is clear, then asks for a replan; never backwards
-   onto ground no sensor has seen (``unseen_behind_m``): the LiDAR does not see the ground
-   behind the robot, and what the planner assumes there (``blind_zone_m``) may hide a curb;
-4. pedestrians within ``slow_distance_m``: the speed is capped, linearly down to
+   ``backup_time_s`` if the space behind is clear, then asks for a replan;
+4. ground no sensor has seen within ``unseen_behind_m`` behind the footprint: no reversing,
+   the MPC's or a recovery's (at once; a recovery asks for a replan instead). The LiDAR does
+   not see the ground behind the robot, and what the planner assumes there (its
+   ``blind_zone_m`` fill) may hide a curb;
+5. pedestrians within ``slow_distance_m``: the speed is capped, linearly down to
    ``slow_speed_mps``;
-5. always: the command is clamped to the speed and yaw-rate limits and, except for emergency
+6. always: the command is clamped to the speed and yaw-rate limits and, except for emergency
    stops, to the acceleration limits from the previous command; NaN never leaves this module.
 """
 

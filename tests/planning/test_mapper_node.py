@@ -17,6 +17,8 @@ from planning.mapper_node import (
     MapperConfig,
     MapperNode,
     MapperNodeConfig,
+    MapperPipeline,
+    ScanReport,
     detections_from_msg,
     free_space_from_semantic,
 )
@@ -352,9 +354,7 @@ def test_cheap_surface_prefilter_gives_the_same_moving_points() -> None:
     assert total > 100  # the walker was there to be found
 
 
-def _ground_view_scene(
-    range_m: float | None,
-) -> tuple[object, object]:
+def _ground_view_scene(range_m: float | None) -> tuple[MapperPipeline, ScanReport]:
     """A robot at the origin facing +x on flat ground; a 0.15 m wide strip the camera calls
     not free (a curb's top) across its path 2 m ahead; a post (radius 0.1 m) at (1.5, 0.8).
     The LiDAR returns come from the post above its lowest beam and from the ground beyond
@@ -362,7 +362,6 @@ def _ground_view_scene(
     down) sees the ground from 0.8 m."""
     from scipy.spatial.transform import Rotation
 
-    from planning.mapper_node import MapperPipeline
     from planning.projection import CameraModel, invert_se3
 
     w, h = 160, 120
