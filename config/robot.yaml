@@ -43,4 +43,6 @@ camera:
   height_px: 480
   fov_y_deg: 60.0
   ground_truth: true
+  # stereo depth registered to the rgb image (RealSense D455-like): /camera/depth/image_raw
+  depth: {enabled: true, min_range_m: 0.4, max_range_m: 6.0, noise_std_at_1m_m: 0.002}
   extrinsics: {xyz_m: [0.28, 0.0, 0.42], rpy_rad: [0.0, 0.15, 0.0]}

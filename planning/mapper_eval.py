@@ -393,9 +393,28 @@ class SyntheticStreet:
         az, el = mid360_directions(n_points, frame)
         d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
         o = np.asarray(sensor_xyz, dtype=np.float64)
-        t_best = np.full(n_points, np.inf)
-        cls = np.zeros(n_points, dtype=np.int64)
-        aid = np.full(n_points, -1, dtype=np.int64)
+        t_best, cls, aid = self._cast(o, d, max_range_m, agents)
+        ok = np.isfinite(t_best) & (t_best <= max_range_m)
+        p = o + d[ok] * t_best[ok, None]
+        cls = cls[ok]
+        aid = aid[ok]
+        ground = cls == 0
+        cls[ground] = self.classes_at(p[ground, 0], p[ground, 1])
+        # Lamp-post bases hit as ground keep the ground class; grass gets extra height noise.
+        noise = self._rng.normal(0.0, self.noise_m, p.shape)
+        grass = cls == 5
+        noise[grass, 2] += self._rng.normal(0.0, self.grass_noise_m, int(grass.sum()))
+        return StreetScan(points=p + noise, classes=cls, agent_ids=aid)
+
+    def _cast(
+        self, o: np.ndarray, d: np.ndarray, max_range_m: float, agents: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ray parameters of the first hits of unit rays ``d`` (N, 3) from ``o`` (inf: none),
+        with the class of what they hit (0: ground, classified by the caller) and agent ids."""
+        n_rays = d.shape[0]
+        t_best = np.full(n_rays, np.inf)
+        cls = np.zeros(n_rays, dtype=np.int64)
+        aid = np.full(n_rays, -1, dtype=np.int64)
 
         # Ground: bracket the first sign change of (ray z - ground z) along the ray, bisect.
         down = d[:, 2] < 0.05
@@ -426,17 +445,36 @@ class SyntheticStreet:
             t_best = np.where(hit, tc, t_best)
             cls[hit] = c
             aid[hit] = j
-        ok = np.isfinite(t_best) & (t_best <= max_range_m)
-        p = o + d[ok] * t_best[ok, None]
-        cls = cls[ok]
-        aid = aid[ok]
-        ground = cls == 0
-        cls[ground] = self.classes_at(p[ground, 0], p[ground, 1])
-        # Lamp-post bases hit as ground keep the ground class; grass gets extra height noise.
-        noise = self._rng.normal(0.0, self.noise_m, p.shape)
-        grass = cls == 5
-        noise[grass, 2] += self._rng.normal(0.0, self.grass_noise_m, int(grass.sum()))
-        return StreetScan(points=p + noise, classes=cls, agent_ids=aid)
+        return t_best, cls, aid
+
+    def depth_image(
+        self,
+        T_map_cam: np.ndarray,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        max_range_m: float = 20.0,
+        noise_std_at_1m_m: float = 0.0,
+        agents: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """A depth image (float32 (height, width), metres along the optical axis, NaN where
+        nothing is hit) from a pinhole camera at ``T_map_cam`` (camera_optical: z forward, x
+        right, y down; integer pixel coordinates are centres, as in ``K``). Noise: Gaussian,
+        ``noise_std_at_1m_m`` * z^2, as a stereo camera's."""
+        K = np.asarray(K, np.float64).reshape(3, 3)
+        v, u = np.mgrid[0:height, 0:width]
+        rays = np.stack(
+            [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], axis=-1
+        ).reshape(-1, 3)
+        T = np.asarray(T_map_cam, np.float64)
+        norm = np.linalg.norm(rays, axis=1)
+        d = (rays / norm[:, None]) @ T[:3, :3].T
+        t, _, _ = self._cast(T[:3, 3], d, max_range_m, agents)
+        z = t / norm  # the ray through a pixel at unit depth has length ``norm``
+        z = np.where(np.isfinite(z) & (t <= max_range_m), z, np.nan)
+        if noise_std_at_1m_m > 0:
+            z = z + self._rng.normal(0.0, 1.0, z.shape) * noise_std_at_1m_m * z * z
+        return z.reshape(height, width).astype(np.float32)
 
     def _ground_hits(self, o: np.ndarray, d: np.ndarray, max_range_m: float) -> np.ndarray:
         n = d.shape[0]

@@ -4,7 +4,10 @@ Consumes ``/odom`` (a pose buffer for time alignment), ``/slam/cloud_registered`
 points), ``/perception/free_space`` (mono8 0..255 or 32FC1 probability image, camera_optical
 frame, stamped with its camera frame), ``/perception/objects`` (per detection: label, score,
 bbox, mono8 mask cropped to the bbox, embedding), ``/camera/camera_info`` and ``/tf_static``
-(base_link -> camera_optical, base_link -> lidar). Produces, at ``rate_hz`` (10 Hz),
+(base_link -> camera_optical, base_link -> lidar), and ``/camera/depth/image_raw`` when there is
+one (the camera's registered depth, 32FC1 m or 16UC1 mm: the ground near the robot that the
+LiDAR's lowest beam passes over, points of the grid like LiDAR returns). Produces, at
+``rate_hz`` (10 Hz),
 ``/map/traversability`` (GridMap with every layer), ``/map/costmap`` (OccupancyGrid),
 ``/map/objects`` and ``/map/agents`` (velocities and a 3 s constant-velocity prediction).
 
@@ -35,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, PositiveInt
 from scipy.spatial.transform import Rotation
 
 from planning.agents import (
@@ -116,6 +119,22 @@ class MapperConfig(Section):
     # (student) the robot drove over curbs it had called free (5 curb violations, against 0
     # without). Turn it on with a free-space source that is right near the robot.
     ground_view_range_m: float | None = Field(None, gt=0)
+    # The camera's registered depth (``/camera/depth/image_raw``): the ground the LiDAR cannot
+    # see. The pixels on a grid of ``depth_stride_px`` (rows, columns) within
+    # ``depth_max_range_m`` (along the optical axis) are points of the grid, and beams clear
+    # the cells they cross from the camera.
+    # Frames wait (at most ``depth_queue`` of them) until odometry covers their stamp. None:
+    # depth is not used. Rows are denser than columns: the ground recedes along them (at
+    # 640x480, 60 deg, 0.42 m up, every second row lands 7 cm apart on the ground 2.5 m out,
+    # 18 cm at 4 m; 38k points a frame).
+    depth_max_range_m: float | None = Field(4.0, gt=0)
+    depth_stride_px: tuple[PositiveInt, PositiveInt] = (2, 4)
+    # Label depth points with the free space as LiDAR returns are. Off by default, for the
+    # shipped student: near the robot it calls most of the sidewalk not free (see
+    # ``ground_view_range_m``), and with it on the demo's walk to the red door was mapped
+    # untraversable from 0.5 m ahead (the goal timed out). Off, depth cells get geometry only.
+    depth_free_space: bool = False
+    depth_queue: int = Field(4, ge=1)
     traversability: TraversabilityConfig = TraversabilityConfig()
     projection: ProjectionConfig = ProjectionConfig()
     poses: PoseBufferConfig = PoseBufferConfig()
@@ -240,6 +259,10 @@ class MapperPipeline:
         # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
         self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
+        self._depth: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        self._rays: tuple[tuple, np.ndarray, np.ndarray] | None = None  # (key, rows, cols)
+        self.depth_frames = 0
+        self.depth_dropped = 0
 
     # -- inputs ---------------------------------------------------------------------------
     def add_pose(self, stamp_ns: int, T_map_base: np.ndarray) -> bool:
@@ -264,6 +287,120 @@ class MapperPipeline:
 
     def free_space_stamp_ns(self) -> int | None:
         return None if self._free is None else self._free.stamp_ns
+
+    def add_depth(self, stamp_ns: int, depth_m: np.ndarray) -> None:
+        """Queue a depth image (H, W) registered to the camera: metres along the optical axis,
+        NaN, 0 or inf where there is none. ``integrate_depth`` maps it once odometry covers
+        its stamp; past ``depth_queue`` waiting frames the oldest is dropped (counted)."""
+        d = np.asarray(depth_m)
+        if d.ndim != 2:
+            raise ValueError(f"depth image must be 2-D, got shape {d.shape}")
+        if self.cfg.depth_max_range_m is None:
+            return
+        self._depth.append((int(stamp_ns), d))
+        while len(self._depth) > self.cfg.depth_queue:
+            self._depth.popleft()
+            self.depth_dropped += 1
+
+    def integrate_depth(
+        self, odometry_stale: bool = False, clock: Any = time.perf_counter
+    ) -> list[ScanReport]:
+        """Map the queued depth frames whose stamp the odometry covers, oldest first.
+
+        A frame waits while its stamp is newer than the newest pose; one the pose buffer has
+        no pose for (older than its span), that comes while ``odometry_stale``, or whose size
+        is not the camera's is dropped (counted in ``depth_dropped``), as is every frame while
+        there is no camera model.
+        """
+        out: list[ScanReport] = []
+        while self._depth:
+            stamp, depth = self._depth[0]
+            if self.camera is None or odometry_stale:
+                self._depth.popleft()
+                self.depth_dropped += 1
+                continue
+            if len(self.poses) == 0 or stamp > self.poses.latest_stamp_ns:
+                break  # odometry has not caught up with this frame yet
+            self._depth.popleft()
+            T = self.poses.interpolate(stamp)
+            if T is None or self.poses.is_stale(stamp):
+                self.depth_dropped += 1
+                continue
+            try:
+                out.append(self._integrate_depth(stamp, depth, T, clock))
+            except ValueError as e:  # not registered to this camera: skip it, keep the rest
+                self.depth_dropped += 1
+                log.warning("depth frame at %.3f s dropped: %s", stamp / 1e9, e)
+        return out
+
+    def depth_points(self, depth_m: np.ndarray, T_map_base: np.ndarray) -> np.ndarray:
+        """Map-frame points (N, 3) of the strided depth pixels within ``depth_max_range_m``."""
+        assert self.camera is not None and self.cfg.depth_max_range_m is not None
+        cam = self.camera
+        d = np.asarray(depth_m)
+        if d.shape != (cam.height, cam.width):
+            raise ValueError(
+                f"depth image {d.shape[1]}x{d.shape[0]} does not match the camera's "
+                f"{cam.width}x{cam.height}"
+            )
+        sr, sc = self.cfg.depth_stride_px
+        key = (d.shape, sr, sc, cam.K.tobytes())
+        if self._rays is None or self._rays[0] != key:
+            v, u = np.mgrid[sr // 2 : d.shape[0] : sr, sc // 2 : d.shape[1] : sc]
+            K = cam.K
+            # the ray through each sampled pixel's centre (integer pixel coordinates are
+            # centres, as in CameraInfo's K), scaled to unit depth (z = 1)
+            rx = (u - K[0, 2]) / K[0, 0]
+            ry = (v - K[1, 2]) / K[1, 1]
+            self._rays = (key, (v, u), np.stack([rx, ry], axis=-1))
+        _, (v, u), ray = self._rays
+        z = d[v, u].astype(np.float64)
+        if d.dtype == np.uint16:  # 16UC1: millimetres, 0 = none (REP-118)
+            z = np.where(z > 0, z * 1e-3, np.nan)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(z) & (z > 0) & (z <= self.cfg.depth_max_range_m)
+        zc = z[ok]
+        p_cam = np.column_stack([ray[ok] * zc[:, None], zc])
+        T_map_cam = np.asarray(T_map_base, np.float64) @ invert_se3(cam.T_cam_base)
+        return p_cam @ T_map_cam[:3, :3].T + T_map_cam[:3, 3]
+
+    def _integrate_depth(
+        self, stamp_ns: int, depth_m: np.ndarray, T: np.ndarray, clock: Any
+    ) -> ScanReport:
+        t0 = clock()
+        c = self.cfg
+        pts = self.depth_points(depth_m, T)
+        # Points within a track's capture radius, above the ground the robot stands on, are
+        # the walker's: the dynamic layer only, as in a LiDAR scan.
+        dyn = np.zeros(len(pts), bool)
+        tracks = self.tracker.predicted_positions(stamp_ns)
+        if len(tracks) and len(pts):
+            d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
+            near = (d2 <= c.agents.track_capture_radius_m**2).any(axis=1)
+            dyn = near & (pts[:, 2] > T[2, 3] + c.agents.min_height_above_surface_m)
+        free = curb = None
+        labelled = 0
+        f = self._free
+        if (
+            c.depth_free_space
+            and f is not None
+            and abs(stamp_ns - f.stamp_ns) <= c.semantic_max_age_s * 1e9
+        ):
+            T_cam = self.poses.interpolate(f.stamp_ns)
+            if T_cam is not None:
+                assert self.camera is not None
+                sem = label_points(pts, self.camera, T_cam, f.free_prob, f.curb, cfg=c.projection)
+                free = sem.free_prob
+                curb = None if f.curb is None else sem.label > 0
+                labelled = int(np.isfinite(free).sum())
+        assert self.camera is not None
+        origin = (T @ invert_se3(self.camera.T_cam_base))[:3, 3]
+        r = self.grid.update(
+            pts, T, free_prob=free, curb_label=curb, dynamic_mask=dyn, sensor_xyz_m=origin
+        )
+        self.depth_frames += 1
+        self.last_stamp_ns = max(self.last_stamp_ns, stamp_ns)
+        return ScanReport(r, labelled, len(self.last_agents), 0, (clock() - t0) * 1e3)
 
     # -- the scan -------------------------------------------------------------------------
     def register(
@@ -496,6 +633,7 @@ class MapperNode(Node):
         self._frozen = False
         self._update_ms: collections.deque[float] = collections.deque(maxlen=100)
         self._layers_ms: collections.deque[float] = collections.deque(maxlen=100)
+        self._depth_ms: collections.deque[float] = collections.deque(maxlen=100)
         self.scans = 0
         self.scans_frozen = 0
         odom_topic = "/sim/ground_truth/odom" if ground_truth else "/odom"
@@ -513,6 +651,11 @@ class MapperNode(Node):
         self.subscribe("/perception/objects", self._on_objects, max_age_s=cfg.camera_timeout_s)
         self.subscribe("/camera/camera_info", self._on_camera_info, max_age_s=float("inf"))
         self.subscribe("/tf_static", self._on_tf_static, max_age_s=float("inf"))
+        self.depth_in = None
+        if cfg.mapper.depth_max_range_m is not None:
+            self.depth_in = self.subscribe(
+                "/camera/depth/image_raw", self._on_depth, max_age_s=cfg.camera_timeout_s
+            )
         self.grid_pub = self.publisher("/map/traversability")
         self.cost_pub = self.publisher("/map/costmap") if cfg.publish_costmap else None
         self.objects_pub = self.publisher("/map/objects")
@@ -576,6 +719,19 @@ class MapperNode(Node):
         free, curb = free_space_from_semantic(img, FREE_SPACE_IDS, CURB_ID)
         self.pipeline.add_free_space(msgs.stamp_to_ns(m.header.stamp), free, curb)
 
+    def _on_depth(self, m: Any) -> None:
+        img = msgs.from_image(m)
+        if img.ndim != 2 or m.encoding not in ("32FC1", "16UC1"):
+            raise ValueError(f"depth image must be 32FC1 (m) or 16UC1 (mm), got {m.encoding}")
+        cam = self.pipeline.camera
+        if cam is not None and img.shape != (cam.height, cam.width):
+            raise ValueError(
+                f"depth image {img.shape[1]}x{img.shape[0]} is not registered to the "
+                f"{cam.width}x{cam.height} camera"
+            )
+        # the message buffer is reused by the bus: keep a copy until it is integrated
+        self.pipeline.add_depth(msgs.stamp_to_ns(m.header.stamp), np.array(img))
+
     def _on_objects(self, m: Any) -> None:
         if self._info is None:
             return
@@ -610,6 +766,15 @@ class MapperNode(Node):
         if report.update.integrated:
             self._dirty = True
             self._update_ms.append(report.update_ms)
+        self._integrate_depth()
+
+    def _integrate_depth(self) -> None:
+        """The depth frames odometry now covers (none while it is stale)."""
+        stale = not self.odom.alive(self.now_ns())
+        for report in self.pipeline.integrate_depth(odometry_stale=stale):
+            if report.update.integrated:
+                self._dirty = True
+                self._depth_ms.append(report.update_ms)
 
     # -- outputs --------------------------------------------------------------------------
     def geometry_only(self) -> bool:
@@ -618,6 +783,7 @@ class MapperNode(Node):
 
     def publish_maps(self) -> None:
         """Compute the layers (when new scans arrived) and publish every map output."""
+        self._integrate_depth()
         stamp = self.pipeline.last_stamp_ns or self.now_ns()
         if self.pipeline.grid.frames_integrated == 0:
             self._update_status()
@@ -659,6 +825,11 @@ class MapperNode(Node):
             self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
         if self._layers_ms:
             self.status["layers_ms_p50"] = f"{statistics.median(self._layers_ms):.2f}"
+        if self.depth_in is not None:
+            self.status["depth_frames"] = self.pipeline.depth_frames
+            self.status["depth_frames_dropped"] = self.pipeline.depth_dropped
+            if self._depth_ms:
+                self.status["depth_update_ms_p50"] = f"{statistics.median(self._depth_ms):.2f}"
         problems = []
         if frozen:
             problems.append("odometry stale: map frozen")

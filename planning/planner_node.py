@@ -88,6 +88,12 @@ class PlannerNodeConfig(Section):
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
     blind_zone_m: float = Field(3.5, ge=0)
     blind_zone_cost: float = Field(0.3, ge=0, lt=1)
+    # Within this radius the blind-zone guess draws no curb or wall line (the robot stands
+    # there, and must be free to turn in place, where its camera then sees what is there).
+    # None: the safety footprint's swept radius plus its stop margin and one cell (0.65 m):
+    # a line guessed closer (a curb seen 4 m away, continued at an angle a few degrees off)
+    # stopped the robot as "obstacle inside footprint" once it had turned.
+    blind_zone_keep_free_m: float | None = Field(None, ge=0)
     # Unknown cells between observed ground this much apart in height (a curb's LiDAR shadow
     # between sidewalk and road) are untraversable for planning; 0 disables it.
     unknown_step_m: float = Field(0.07, ge=0)
@@ -135,8 +141,25 @@ def _yaw(q: np.ndarray) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def blind_zone_keep_free_m(cfg: PlannerNodeConfig, resolution_m: float) -> float:
+    """How near the robot a blind-zone guess may draw a line (``blind_zone_keep_free_m``): by
+    default the radius the safety footprint sweeps turning in place about base_link, plus the
+    stop margin and one cell, so a guess never stops the robot turning."""
+    if cfg.blind_zone_keep_free_m is not None:
+        return cfg.blind_zone_keep_free_m
+    s = cfg.safety
+    half_length = 0.5 * s.footprint_length_m + abs(s.footprint_offset_x_m)
+    swept = math.hypot(half_length, 0.5 * s.footprint_width_m)
+    return swept + s.stop_margin_m + float(resolution_m)
+
+
 def assume_blind_zone(
-    grid: Any, xy: np.ndarray, radius_m: float, cost: float, unknown_step_m: float = 0.0
+    grid: Any,
+    xy: np.ndarray,
+    radius_m: float,
+    cost: float,
+    unknown_step_m: float = 0.0,
+    keep_free_m: float = 0.4,
 ) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
@@ -145,7 +168,8 @@ def assume_blind_zone(
     layer), and the signed distance is made again so that the global planner and the MPC
     keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
     untraversable where they lie between observed ground at heights that differ by that much
-    (``mark_unknown_steps``: a curb's LiDAR shadow), anywhere on the grid.
+    (``mark_unknown_steps``: a curb's LiDAR shadow), anywhere on the grid. No continued line
+    comes within ``keep_free_m`` of ``xy``.
     """
     base = np.asarray(grid.cost)
     steps = np.zeros(base.shape, dtype=bool)
@@ -159,6 +183,7 @@ def assume_blind_zone(
         np.asarray(xy)[:2],
         radius_m,
         cost,
+        keep_free_m=keep_free_m,
         curb_mask=curb | steps,
     )
     if not fill.any() and not steps.any():
@@ -252,12 +277,14 @@ class PlannerNode(Node):
         grid = grid_from_msg(m)
         unseen = ~np.isfinite(np.asarray(grid.cost))  # before the blind zone is filled in
         if self.pose is not None and self.cfg.blind_zone_m > 0:
+            keep = blind_zone_keep_free_m(self.cfg, grid.resolution_m)
             grid = assume_blind_zone(
                 grid,
                 self.pose[:2],
                 self.cfg.blind_zone_m,
                 self.cfg.blind_zone_cost,
                 self.cfg.unknown_step_m,
+                keep,
             )
         self.grid_view = (grid, unseen)  # one reference: the control tick reads both at once
 

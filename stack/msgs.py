@@ -455,6 +455,8 @@ _REGISTRY: list[TopicSpec] = [
     _T("/imu/data", "sensor_msgs/msg/Imu", 200.0, IMU_QOS),
     _T("/camera/image_raw", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
     _T("/camera/camera_info", "sensor_msgs/msg/CameraInfo", 10.0, SENSOR_QOS),
+    # stereo depth registered to /camera/image_raw (its camera_info and frame), 32FC1 metres
+    _T("/camera/depth/image_raw", "sensor_msgs/msg/Image", 10.0, SENSOR_QOS),
     _T("/tf_static", "tf2_msgs/msg/TFMessage", None, LATCHED_QOS),
     _T("/tf", "tf2_msgs/msg/TFMessage", None, STATE_QOS),
     _T("/clock", "rosgraph_msgs/msg/Clock", None, SENSOR_QOS),

@@ -164,6 +164,7 @@ class RerunLogger:
             "/imu/data": self._imu,
             "/camera/image_raw": self._image,
             "/camera/camera_info": self._camera_info,
+            "/camera/depth/image_raw": self._depth,
             "/tf_static": self._tf_static,
             "/tf": self._tf,
             "/clock": lambda m: None,  # the sim_time timeline already carries it
@@ -335,6 +336,13 @@ class RerunLogger:
     def _gt_semantic(self, m: Any) -> None:
         if self.cfg.log_ground_truth_images:
             self.rec.log(f"{CAMERA}/gt_semantic", rr.SegmentationImage(msgs.from_image(m)))
+
+    def _depth(self, m: Any) -> None:
+        arr = msgs.from_image(m)
+        if arr.ndim != 2 or arr.dtype not in (np.float32, np.uint16):
+            raise ValueError(f"depth image must be 32FC1 or 16UC1, got {m.encoding}")
+        meter = 1.0 if arr.dtype == np.float32 else 1000.0
+        self.rec.log(f"{CAMERA}/depth", rr.DepthImage(arr, meter=meter))
 
     def _gt_depth(self, m: Any) -> None:
         if not self.cfg.log_ground_truth_images:

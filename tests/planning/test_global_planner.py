@@ -257,3 +257,51 @@ def test_blind_zone_does_not_extend_walls_that_end_beside_the_robot():
     sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
     assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([-5.0, 0.0])).ok
     assert planner.plan(new, sd, res, origin, np.zeros(2), np.array([5.0, 0.0])).ok
+
+
+def test_a_blind_zone_guess_leaves_the_robot_room_to_turn():
+    # a curb strip 0.5-0.7 m to the right of the robot at (0, 0), seen only beyond its blind
+    # disc: the guess continues it, but not within the footprint's turning circle plus margin
+    from planning.planner_node import PlannerNodeConfig, blind_zone_keep_free_m
+    from planning.safety import SafetyInputs, SafetyMonitor
+
+    res, origin, cost, cx, cy = sidewalk_grid()
+    curb = (cy >= -0.7) & (cy < -0.5)
+    cost[curb, :] = 1.0
+    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
+    cost[blind] = np.nan
+    cfg = PlannerNodeConfig()
+    keep = blind_zone_keep_free_m(cfg, res)
+    assert keep == pytest.approx(np.hypot(0.35, 0.275) + 0.1 + 0.1)
+    r = np.hypot(cx[None, :], cy[:, None])
+
+    def turn(grid: np.ndarray) -> SafetyMonitor:
+        mon = SafetyMonitor(cfg.safety)
+        for k in range(3):  # turning in place, half-way round towards the curb
+            out = mon.step(
+                SafetyInputs(
+                    stamp_ns=k * 50_000_000,
+                    command=np.array([0.0, 0.5]),
+                    odom_age_s=0.02,
+                    map_age_s=0.1,
+                    pose=np.array([0.0, 0.0, -0.8]),
+                    grid_cost=grid,
+                    grid_resolution_m=res,
+                    grid_origin_xy_m=origin,
+                )
+            )
+        return out
+
+    near, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3)  # the old 0.4 m
+    assert np.any((near >= 1.0) & (r < keep))
+    assert turn(near).command[1] == 0.0
+    new, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3, keep_free_m=keep)
+    assert not np.any((new >= 1.0) & (r <= keep))
+    ix = np.nonzero(np.abs(cx) > 1.0)[0]
+    assert np.all(new[np.ix_(curb & (np.abs(cy) < 3.0), ix)] >= 1.0)  # still a curb beyond
+    out = turn(new)
+    assert out.command[1] > 0.0, out.reasons
+    # and a path still cannot slip through the gap left beside the robot onto the road
+    planner = GlobalPlanner(PlannerConfig())
+    sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
+    assert not planner.plan(new, sd, res, origin, np.zeros(2), np.array([0.5, -3.0])).ok

@@ -443,3 +443,142 @@ def test_without_the_ground_view_the_blind_ground_stays_unknown() -> None:
     lay = pipe.layers("fused")
     iy, ix = lay.cell_of(np.array([[1.0, 0.0], [2.0, 0.0]]))
     assert np.all(np.isnan(lay.cost[iy, ix]))
+
+
+def _depth_camera() -> tuple[np.ndarray, np.ndarray]:
+    """(K, T_base_cam) of the robot's camera at 320x240: 0.42 m up, 0.15 rad down."""
+    from scipy.spatial.transform import Rotation
+
+    f = 120 / math.tan(math.radians(30))
+    K = np.array([[f, 0, 159.5], [0, f, 119.5], [0, 0, 1.0]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = Rotation.from_euler("y", 0.15).as_matrix() @ np.array(
+        [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    )
+    T_base_cam[:3, 3] = [0.28, 0.0, 0.42]
+    return K, T_base_cam
+
+
+def _street_beside_a_curb(depth: bool) -> MapperPipeline:
+    """The robot on the sidewalk 1 m from the 12 cm curb, facing along it; LiDAR scans (a
+    Mid-360 at 0.48 m meets the ground from about 4 m) and, with ``depth``, the camera's depth
+    (noisy as a stereo camera's; sampled at half the default density, at half the resolution)
+    of the same five frames; geometry only."""
+    from planning.projection import CameraModel, invert_se3
+
+    street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
+    K, T_base_cam = _depth_camera()
+    pose = np.eye(4)
+    pose[:3, 3] = [2.0, 1.0, street.curb_height_m]
+    pipe = MapperPipeline(MapperConfig(depth_stride_px=(1, 2)))
+    pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
+    for k in range(1, 6):
+        stamp = k * 100_000_000
+        pipe.add_pose(stamp, pose)
+        if depth:
+            img = street.depth_image(pose @ T_base_cam, K, 320, 240, noise_std_at_1m_m=0.002)
+            pipe.add_depth(stamp, img)
+            assert [r.update.integrated for r in pipe.integrate_depth()] == [True]
+        scan = street.scan(pose[:3, 3] + [0.12, 0.0, 0.48], frame=k, max_range_m=10.0)
+        pipe.process_scan(stamp, scan.points)
+    return pipe
+
+
+def test_depth_maps_the_curb_beside_the_robot_that_the_lidar_cannot_see() -> None:
+    from planning.planner_node import PlannerNodeConfig, assume_blind_zone
+
+    lay = _street_beside_a_curb(depth=True).layers("geometry")
+    xs = np.arange(3.5, 5.0, 0.1)  # 1.5-3 m ahead, inside the LiDAR's blind ring
+
+    def cells(y: float) -> tuple[np.ndarray, np.ndarray]:
+        return lay.cell_of(np.column_stack([xs, np.full(xs.size, y)]))
+
+    walk = lay.cost[cells(0.9)]  # the sidewalk the robot drives on
+    assert np.isfinite(walk).all() and (walk < 1.0).all(), walk
+    # the sidewalk's edge and the road beyond the curb's shadow, at their true heights
+    np.testing.assert_allclose(lay.elevation_m[cells(0.15)], 0.12, atol=0.02)
+    road = lay.elevation_m[cells(-0.45)][5:]  # nearer, out of the camera's view
+    assert np.isfinite(road).all()
+    np.testing.assert_allclose(road, 0.0, atol=0.02)
+    # so what the planner plans on has the curb there (the step across the shadow), and the
+    # sidewalk passable beside it, where the blind-zone guess had nothing to go on
+    c = PlannerNodeConfig()
+    seen = assume_blind_zone(lay, np.array([2.0, 1.0]), c.blind_zone_m, c.blind_zone_cost, 0.07)
+    across = np.stack([seen.cost[cells(y)] for y in (-0.15, -0.05, 0.05)])
+    assert (np.nan_to_num(across, nan=0.0) >= 1.0).any(axis=0).all(), across
+    assert (seen.cost[cells(0.9)] < 1.0).all()
+
+
+def test_without_depth_the_ground_beside_the_robot_stays_unknown() -> None:
+    lay = _street_beside_a_curb(depth=False).layers("geometry")
+    xs = np.arange(3.5, 5.0, 0.1)
+    for y in (0.9, 0.05):
+        assert np.isnan(lay.cost[lay.cell_of(np.column_stack([xs, np.full(xs.size, y)]))]).all()
+
+
+def test_depth_frames_wait_for_odometry_and_bad_ones_are_refused() -> None:
+    from planning.projection import CameraModel, invert_se3
+
+    street = SyntheticStreet(seed=5)
+    K, T_base_cam = _depth_camera()
+    pipe = MapperPipeline(MapperConfig(depth_queue=2))
+    img = street.depth_image(T_base_cam, K, 320, 240)
+    pipe.add_depth(100_000_000, img)
+    assert pipe.integrate_depth() == [] and pipe.depth_dropped == 1  # no camera model yet
+    pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
+    pipe.add_pose(100_000_000, np.eye(4))
+    pipe.add_depth(200_000_000, img)
+    assert pipe.integrate_depth() == []  # newer than the newest pose: it waits
+    pipe.add_pose(200_000_000, np.eye(4))
+    assert len(pipe.integrate_depth()) == 1 and pipe.depth_frames == 1
+    for k in range(3, 6):  # a full queue drops its oldest frame
+        pipe.add_depth(k * 100_000_000, img)
+    assert pipe.depth_dropped == 2
+    with pytest.raises(ValueError, match="2-D"):
+        pipe.add_depth(1, np.zeros((4, 4, 3), np.float32))
+    pipe.add_pose(600_000_000, np.eye(4))
+    assert len(pipe.integrate_depth()) == 2
+    pipe.add_depth(700_000_000, np.zeros((60, 80), np.float32))  # not the camera's size
+    pipe.add_depth(800_000_000, img)
+    pipe.add_pose(800_000_000, np.eye(4))
+    assert len(pipe.integrate_depth()) == 1 and pipe.depth_dropped == 3
+    off = MapperPipeline(MapperConfig(depth_max_range_m=None))
+    off.add_depth(1, img)
+    assert off.integrate_depth() == [] and off.depth_dropped == 0
+
+
+def test_depth_points_on_a_tracked_walker_stay_out_of_the_static_map() -> None:
+    """A walker comes towards the robot along the sidewalk; the LiDAR tracks it, and its body
+    in the depth images goes to the dynamic layer only: the static map stays ground."""
+    from planning.projection import CameraModel, invert_se3
+
+    street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
+    K, T_base_cam = _depth_camera()
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    pipe = MapperPipeline(MapperConfig())
+    pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
+    sensor = np.array([ROBOT[0] + 0.12, ROBOT[1], ROBOT[2] + 0.48])
+    on_body = 0
+    walker = None
+    for f in range(22):
+        stamp = (f + 1) * 100_000_000
+        if f >= 6:  # it steps out 5 m ahead and comes on at 1.2 m/s
+            walker = np.array([[ROBOT[0] + 5.0 - 0.12 * (f - 6), ROBOT[1] + 0.3, 0.25, 1.1]])
+        pipe.add_pose(stamp, pose)
+        scan = street.scan(sensor, frame=f, max_range_m=10.0, agents=walker)
+        pipe.process_scan(stamp, scan.points)
+        if f < 12:
+            continue
+        img = street.depth_image(pose @ T_base_cam, K, 320, 240, agents=walker)
+        pts = pipe.depth_points(img, pose)
+        on_body += int((np.hypot(*(pts[:, :2] - walker[0, :2]).T) < 0.3).sum())
+        pipe.add_depth(stamp, img)
+        pipe.integrate_depth()
+    assert pipe.last_agents, "the walker is tracked"
+    assert walker is not None and pipe.depth_frames == 10 and on_body > 500
+    lay = pipe.grid.local_layers("geometry")
+    iy, ix = lay.cell_of(walker[:, :2])
+    assert lay.dynamic[iy[0], ix[0]] > 0.5
+    z = lay.elevation_m[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
+    assert np.nanmax(z) < 0.3, z

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 
+from stack.drivers.sim.camera import stereo_depth
 from stack.drivers.sim.classes import class_id
-from stack.drivers.sim.config import CrowdConfig, LidarConfig, SimConfig, StartConfig
+from stack.drivers.sim.config import CrowdConfig, DepthConfig, LidarConfig, SimConfig, StartConfig
 from stack.drivers.sim.lidar import Lidar
 from stack.drivers.sim.simulator import Simulator, quat_to_mat
 from stack.drivers.sim.world import rpy_to_mat
@@ -147,6 +149,50 @@ def test_camera_ground_truth():
     assert np.nanmax(np.where(ground[-1], f.depth_m[-1], np.nan)) < 2.0
     K = sim.camera_info().K
     assert K[2] == 79.5 and K[5] == 59.5 and abs(K[0] - 60 / np.tan(np.radians(30))) < 1e-9
+
+
+def test_camera_depth_sensor_sees_the_ground_at_its_true_depth():
+    sc = scenario("empty_street", crowd=CrowdConfig(count=0))
+    rb = robot(lidar=False, camera=True)
+    sim = Simulator(sc, rb)
+    f = sim.step(None).camera[0]
+    sim.close()
+    d, truth = f.depth_sensor_m, f.depth_m
+    assert d.shape == truth.shape and d.dtype == np.float32
+    cam = rb.camera
+    # the bottom row's centre looks at the flat sidewalk: z-depth h cos(a) / sin(pitch + a)
+    h_px = cam.height_px
+    fy = (h_px / 2) / np.tan(np.radians(cam.fov_y_deg / 2))
+    a = np.arctan((h_px - 1 - (h_px / 2 - 0.5)) / fy)
+    pitch, height = cam.extrinsics.rpy_rad[1], cam.extrinsics.xyz_m[2]
+    expected = height * np.cos(a) / np.sin(pitch + a)
+    centre = d[-1, cam.width_px // 2 - 1 : cam.width_px // 2 + 1]
+    np.testing.assert_allclose(centre, expected, rtol=0.01)
+    # sky and beyond the range: no depth; in range: the truth within the noise
+    sky = f.semantic == class_id("sky")
+    assert sky.any() and np.isnan(d[sky]).all()
+    inside = np.isfinite(truth) & (truth >= cam.depth.min_range_m) & (truth <= 5.0)
+    assert inside.mean() > 0.2 and np.isfinite(d[inside]).all()
+    err = np.abs(d[inside] - truth[inside]) / truth[inside] ** 2
+    assert 0 < np.median(err) < 2 * cam.depth.noise_std_at_1m_m
+    far = np.isfinite(truth) & (truth > cam.depth.max_range_m)
+    assert far.any() and np.isnan(d[far]).all()
+
+
+def test_stereo_depth_noise_grows_with_the_square_of_the_depth():
+    cfg = DepthConfig(min_range_m=0.5, max_range_m=6.0, noise_std_at_1m_m=0.002)
+    rng = np.random.default_rng(1)
+    for z in (1.0, 2.0, 4.0):
+        out = stereo_depth(np.full((200, 200), z, np.float32), cfg, rng)
+        assert abs(float(np.mean(out)) - z) < 0.002 * z * z * 0.05
+        np.testing.assert_allclose(np.std(out), 0.002 * z * z, rtol=0.05)
+    img = np.array([[0.3, 1.0, 7.0, np.inf]], np.float32)
+    out = stereo_depth(img, cfg, rng)
+    assert np.isnan(out[0, [0, 2, 3]]).all() and np.isfinite(out[0, 1])
+    exact = stereo_depth(img, cfg.model_copy(update={"noise_std_at_1m_m": 0.0}), rng)
+    assert exact[0, 1] == 1.0
+    with pytest.raises(ValueError, match="min_range_m"):
+        DepthConfig(min_range_m=3.0, max_range_m=2.0)
 
 
 def test_tf_static_and_sim_config_checks():

@@ -365,6 +365,7 @@ def test_rules_cover_the_registry_and_restrict_commands() -> None:
         "/imu/data",
         "/camera/image_raw",
         "/camera/camera_info",
+        "/camera/depth/image_raw",
         "/tf_static",
         "/clock",
     }

@@ -5,7 +5,8 @@ CPU-only machine; ``stack.drivers.sim`` defaults it to osmesa when unset). The c
 the robot at the camera_link extrinsics of ``config/robot.yaml``; images are in camera_optical
 (z forward, x right, y down). Semantic and instance images come from MuJoCo's segmentation
 render through the world's per-geom side table; sky pixels get class ``sky``, depth ``+inf``
-(REP-118).
+(REP-118). The depth sensor (``CameraConfig.depth``) is the same depth render with a stereo
+camera's range limits and noise: NaN where it has no depth.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import mujoco
 import numpy as np
 
 from stack.drivers.sim.classes import SKY_ID
-from stack.drivers.sim.config import CameraConfig
+from stack.drivers.sim.config import CameraConfig, DepthConfig
 
-__all__ = ["Camera", "CameraFrame", "CameraInfo", "camera_info"]
+__all__ = ["Camera", "CameraFrame", "CameraInfo", "camera_info", "stereo_depth"]
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,24 @@ class CameraFrame:
     semantic: np.ndarray | None = None  # uint8 (H, W) class id
     instance: np.ndarray | None = None  # uint16 (H, W) instance id, 0 none
     depth_m: np.ndarray | None = None  # float32 (H, W), +inf where nothing was hit
+    # float32 (H, W): the depth sensor's image (noisy, NaN where it has none), None when off
+    depth_sensor_m: np.ndarray | None = None
     frame_id: str = "camera_optical"
+
+
+def stereo_depth(depth_m: np.ndarray, cfg: DepthConfig, rng: np.random.Generator) -> np.ndarray:
+    """The depth sensor's image (float32, NaN: none) from a true depth image (m, inf: sky):
+    Gaussian error of standard deviation ``noise_std_at_1m_m`` * z^2, then the range limits
+    (judged on the true depth, as a stereo matcher's disparity search range is)."""
+    z = np.asarray(depth_m, np.float32)
+    out = z.copy()
+    ok = np.isfinite(z)
+    if cfg.noise_std_at_1m_m > 0:
+        noise = rng.standard_normal(z.shape, dtype=np.float32)
+        out[ok] += noise[ok] * np.float32(cfg.noise_std_at_1m_m) * z[ok] * z[ok]
+    with np.errstate(invalid="ignore"):
+        out[~ok | (z < cfg.min_range_m) | (z > cfg.max_range_m)] = np.nan
+    return out
 
 
 def camera_info(cfg: CameraConfig) -> CameraInfo:
@@ -70,8 +88,10 @@ class Camera:
         model: mujoco.MjModel,
         geom_class: np.ndarray,
         geom_instance: np.ndarray,
+        rng: np.random.Generator | None = None,
     ) -> None:
         self.cfg = cfg
+        self.rng = rng or np.random.default_rng(0)
         self.info = camera_info(cfg)
         self.renderer = mujoco.Renderer(model, cfg.height_px, cfg.width_px)
         self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "rgb")
@@ -86,21 +106,28 @@ class Camera:
         r.update_scene(data, camera=self.cam_id)
         rgb = r.render().copy()
         frame = CameraFrame(stamp_ns, rgb)
-        if not self.cfg.ground_truth:
+        is_geom = None
+        if self.cfg.ground_truth:
+            r.enable_segmentation_rendering()
+            seg = r.render()
+            r.disable_segmentation_rendering()
+            ids = seg[..., 0]
+            is_geom = (
+                (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0) & (ids < self.ngeom)
+            )
+            lut = np.where(is_geom, ids, -1)
+            frame.semantic = self._cls[lut]
+            frame.instance = self._inst[lut]
+        if not (self.cfg.ground_truth or self.cfg.depth.enabled):
             return frame
-        r.enable_segmentation_rendering()
-        seg = r.render()
-        r.disable_segmentation_rendering()
-        ids = seg[..., 0]
-        is_geom = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0) & (ids < self.ngeom)
-        lut = np.where(is_geom, ids, -1)
-        frame.semantic = self._cls[lut]
-        frame.instance = self._inst[lut]
         r.enable_depth_rendering()
         depth = r.render().astype(np.float32)
         r.disable_depth_rendering()
-        depth[~is_geom] = np.inf
-        frame.depth_m = depth
+        if is_geom is not None:
+            depth[~is_geom] = np.inf
+            frame.depth_m = depth
+        if self.cfg.depth.enabled:
+            frame.depth_sensor_m = stereo_depth(depth, self.cfg.depth, self.rng)
         return frame
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ __all__ = [
     "BaseConfig",
     "CameraConfig",
     "CrowdConfig",
+    "DepthConfig",
     "Extrinsics",
     "GoalConfig",
     "ImuConfig",
@@ -147,6 +148,25 @@ class ImuConfig(Section):
     extrinsics: Extrinsics = Extrinsics(xyz_m=(0.05, -0.03, 0.25))
 
 
+class DepthConfig(Section):
+    """The camera's stereo depth, registered to the rgb image (the same intrinsics, frame and
+    stamp), as an Intel RealSense D455's aligned depth stream: metres along the optical axis
+    (32FC1), NaN where there is no depth (nearer than ``min_range_m``, beyond ``max_range_m``,
+    sky). Its error is Gaussian with a standard deviation that grows with the square of the
+    depth, as a stereo camera's does: ``noise_std_at_1m_m`` * z^2 (2 mm at 1 m, 1.8 cm at 3 m
+    by default; the D455 datasheet gives under 2 % at 4 m)."""
+
+    enabled: bool = True
+    min_range_m: float = Field(0.4, gt=0)
+    max_range_m: float = Field(6.0, gt=0)
+    noise_std_at_1m_m: float = Field(0.002, ge=0)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> DepthConfig:
+        _check_range((self.min_range_m, self.max_range_m), "min_range_m/max_range_m")
+        return self
+
+
 class CameraConfig(Section):
     """Pinhole RGB camera (square pixels, centred principal point); extrinsics of camera_link
     (x forward), from which camera_optical (z forward, x right, y down) is derived."""
@@ -157,6 +177,7 @@ class CameraConfig(Section):
     height_px: int = Field(480, gt=0)
     fov_y_deg: float = Field(60.0, gt=1, lt=179)
     ground_truth: bool = True
+    depth: DepthConfig = DepthConfig()
     extrinsics: Extrinsics = Extrinsics(xyz_m=(0.28, 0.0, 0.42), rpy_rad=(0.0, 0.15, 0.0))
 
 

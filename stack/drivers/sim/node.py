@@ -6,6 +6,7 @@ one goes (the planner died), the robot brakes at once at its emergency decelerat
 lockstep the world steps on at its own pace instead of waiting for a command that cannot come.
 Produces ``/lidar/points`` (Mid-360-like, per-point times, 10 Hz),
 ``/imu/data`` (200 Hz), ``/camera/image_raw`` and ``/camera/camera_info`` (10 Hz by default),
+``/camera/depth/image_raw`` (the camera's registered stereo depth, 32FC1 metres, NaN: none),
 ``/tf_static`` (re-sent at 1 Hz: the bus has no latching), ``/clock``, and the ground truth
 ``/sim/ground_truth/odom``, ``/sim/ground_truth/semantic``, ``/sim/ground_truth/depth``,
 ``/sim/agents`` and ``/sim/events``.
@@ -147,6 +148,7 @@ class SimNode(Node):
             "/imu/data",
             "/camera/image_raw",
             "/camera/camera_info",
+            "/camera/depth/image_raw",
             "/tf_static",
             "/sim/ground_truth/odom",
             "/sim/ground_truth/semantic",
@@ -335,6 +337,10 @@ class SimNode(Node):
                 p["/sim/ground_truth/semantic"].publish(
                     msgs.to_image(c.semantic, c.stamp_ns, c.frame_id, "mono8")
                 )
+            if c.depth_sensor_m is not None:
+                loan = msgs.loan_image(h, w, c.stamp_ns, c.frame_id, "32FC1")
+                loan.array[:] = c.depth_sensor_m
+                p["/camera/depth/image_raw"].publish_loan(loan)
             if c.depth_m is not None:
                 p["/sim/ground_truth/depth"].publish(
                     msgs.to_image(c.depth_m, c.stamp_ns, c.frame_id, "32FC1")

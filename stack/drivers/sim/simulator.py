@@ -261,8 +261,9 @@ class Simulator:
                 f"scenario {scenario.name}: control tick {self.control_ns} ns must be a multiple "
                 f"of the physics step {self.dt_ns} ns, and the IMU period must equal it"
             )
-        seeds = np.random.SeedSequence([scenario.seed, 0xC0B5]).spawn(4)
-        self._rng_lidar, self._rng_imu, self._rng_crowd, self._rng_misc = (
+        # spawn order is fixed: a new stream goes last, so the others keep their draws
+        seeds = np.random.SeedSequence([scenario.seed, 0xC0B5]).spawn(5)
+        self._rng_lidar, self._rng_imu, self._rng_crowd, self._rng_misc, self._rng_depth = (
             np.random.default_rng(s) for s in seeds
         )
         self.world: World = build_world(self.world_cfg, scenario.seed)
@@ -316,7 +317,9 @@ class Simulator:
         self.camera_period_ns = round(1e9 / rc.camera.rate_hz)
         self.camera: Camera | None = None
         if rc.camera.enabled:
-            self.camera = Camera(rc.camera, self.model, self.geom_class, self.geom_instance)
+            self.camera = Camera(
+                rc.camera, self.model, self.geom_class, self.geom_instance, self._rng_depth
+            )
         self.events = EventMonitor(
             self._geom_ids("robot_chassis"),
             self._geom_ids("robot_wheel_l", "robot_wheel_r", "robot_caster_f", "robot_caster_b"),
