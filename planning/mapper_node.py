@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 from pydantic import Field, PositiveInt
+from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from planning.agents import (
@@ -134,6 +135,16 @@ class MapperConfig(Section):
     # ``ground_view_range_m``), and with it on the demo's walk to the red door was mapped
     # untraversable from 0.5 m ahead (the goal timed out). Off, depth cells get geometry only.
     depth_free_space: bool = False
+    # Depth maps the ground and what stands low on it (curbs, kerbstones, steps); the LiDAR,
+    # which tells walkers from the static scene, maps what stands taller. So depth points
+    # higher than ``depth_max_height_m`` above the ground the robot stands on are left out,
+    # and so are those within ``depth_tall_clearance_m`` of a return of the last LiDAR scan
+    # that high (a walker's legs under the torso the LiDAR sees, a post's foot). With every
+    # point in, a walker who passed close to the robot before the tracker had him stayed in
+    # the map as an obstacle (his legs, a "curb" mid-sidewalk), and the demo's robot stood
+    # behind it until its goal timed out.
+    depth_max_height_m: float = Field(0.3, gt=0)
+    depth_tall_clearance_m: float = Field(0.3, ge=0)
     depth_queue: int = Field(4, ge=1)
     traversability: TraversabilityConfig = TraversabilityConfig()
     projection: ProjectionConfig = ProjectionConfig()
@@ -235,9 +246,11 @@ class MapperPipeline:
     """The mapper on arrays: poses, camera data and scans in; layers, objects, agents out.
 
     Call ``add_pose`` for every odometry sample, ``set_camera`` once the intrinsics and
-    extrinsics are known, ``add_free_space`` / ``add_detections`` per camera frame, and
-    ``process_scan`` per registered scan. Nothing here reads a clock: staleness is judged from
-    the stamps (``odometry_stale`` lets the caller add its own, e.g. the node's input age).
+    extrinsics are known, ``add_free_space`` / ``add_detections`` / ``add_depth`` per camera
+    frame, ``process_scan`` per registered scan, and ``integrate_depth`` when odometry has
+    moved on (it maps the depth frames the poses now cover). Nothing here reads a clock:
+    staleness is judged from the stamps (``odometry_stale`` lets the caller add its own, e.g.
+    the node's input age).
     """
 
     def __init__(self, cfg: MapperConfig | None = None) -> None:
@@ -260,6 +273,8 @@ class MapperPipeline:
         self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
         self._depth: collections.deque[tuple[int, np.ndarray]] = collections.deque()
+        # cells near the last scan's returns above depth_max_height_m: (origin xy, mask)
+        self._tall: tuple[np.ndarray, np.ndarray] | None = None
         self._rays: tuple[tuple, np.ndarray, np.ndarray] | None = None  # (key, rows, cols)
         self.depth_frames = 0
         self.depth_dropped = 0
@@ -370,14 +385,25 @@ class MapperPipeline:
         t0 = clock()
         c = self.cfg
         pts = self.depth_points(depth_m, T)
-        # Points within a track's capture radius, above the ground the robot stands on, are
-        # the walker's: the dynamic layer only, as in a LiDAR scan.
+        pts = pts[pts[:, 2] <= T[2, 3] + c.depth_max_height_m]
+        if self._tall is not None and len(pts):
+            org, tall = self._tall
+            res = c.traversability.resolution_m
+            ix = np.floor((pts[:, 0] - org[0]) / res).astype(np.int64)
+            iy = np.floor((pts[:, 1] - org[1]) / res).astype(np.int64)
+            n = tall.shape[0]
+            inside = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+            under = np.zeros(len(pts), bool)
+            under[inside] = tall[iy[inside], ix[inside]]
+            pts = pts[~under]
+        # Points within a track's capture radius (tentative tracks too), above the ground the
+        # robot stands on, are the walker's feet: the dynamic layer only.
         dyn = np.zeros(len(pts), bool)
-        tracks = self.tracker.predicted_positions(stamp_ns)
+        tracks = self.tracker.predicted_positions(stamp_ns, confirmed_only=False)
         if len(tracks) and len(pts):
             d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
             near = (d2 <= c.agents.track_capture_radius_m**2).any(axis=1)
-            dyn = near & (pts[:, 2] > T[2, 3] + c.agents.min_height_above_surface_m)
+            dyn = near & (pts[:, 2] > T[2, 3] + c.traversability.curb_min_step_m)
         free = curb = None
         labelled = 0
         f = self._free
@@ -492,6 +518,8 @@ class MapperPipeline:
             dynamic_mask=dyn,
             sensor_xyz_m=self.sensor_origin(T),
         )
+        if c.depth_max_range_m is not None:
+            self._tall = self._tall_mask(pts, T)
         ground = 0
         if view is not None and c.ground_view_range_m:
             ground = self._ground_view(*view, c.ground_view_range_m)
@@ -530,6 +558,28 @@ class MapperPipeline:
             gxyz, scan, self.camera, T_cam, f.free_prob, f.curb, self.cfg.projection
         )
         return self.grid.integrate_ground_view(keys, gfree, gcurb)
+
+    def _tall_mask(self, pts: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cells round the robot within ``depth_tall_clearance_m`` of a scan return higher
+        than ``depth_max_height_m`` above its ground (and under the grid's height band):
+        (the raster's corner xy, mask [iy, ix]) covering the depth range."""
+        c = self.cfg
+        res = c.traversability.resolution_m
+        assert c.depth_max_range_m is not None
+        half = c.depth_max_range_m + 1.0
+        n = int(np.ceil(2 * half / res))
+        org = np.floor((T[:2, 3] - half) / res) * res
+        mask = np.zeros((n, n), bool)
+        dz = pts[:, 2] - T[2, 3]
+        hi = (dz > c.depth_max_height_m) & (dz <= c.traversability.max_height_above_robot_m)
+        ix = np.floor((pts[hi, 0] - org[0]) / res).astype(np.int64)
+        iy = np.floor((pts[hi, 1] - org[1]) / res).astype(np.int64)
+        ok = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+        mask[iy[ok], ix[ok]] = True
+        r = int(np.ceil(c.depth_tall_clearance_m / res))
+        if r > 0 and mask.any():
+            mask = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
+        return org, mask
 
     def sensor_origin(self, T_map_base: np.ndarray) -> np.ndarray:
         """The LiDAR origin (3,) in the map frame for a base pose (4x4)."""

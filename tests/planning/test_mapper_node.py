@@ -548,8 +548,9 @@ def test_depth_frames_wait_for_odometry_and_bad_ones_are_refused() -> None:
 
 
 def test_depth_points_on_a_tracked_walker_stay_out_of_the_static_map() -> None:
-    """A walker comes towards the robot along the sidewalk; the LiDAR tracks it, and its body
-    in the depth images goes to the dynamic layer only: the static map stays ground."""
+    """A walker comes towards the robot along the sidewalk; the LiDAR tracks it. Its legs in
+    the depth images (depth maps the lowest 0.3 m) stay out of the static map: they stand
+    under the torso the LiDAR sees, and next to its track; the ground under it stays ground."""
     from planning.projection import CameraModel, invert_se3
 
     street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
@@ -572,13 +573,14 @@ def test_depth_points_on_a_tracked_walker_stay_out_of_the_static_map() -> None:
             continue
         img = street.depth_image(pose @ T_base_cam, K, 320, 240, agents=walker)
         pts = pipe.depth_points(img, pose)
-        on_body += int((np.hypot(*(pts[:, :2] - walker[0, :2]).T) < 0.3).sum())
+        low = (pts[:, 2] > ROBOT[2] + 0.05) & (pts[:, 2] <= ROBOT[2] + 0.3)  # its legs
+        on_body += int((low & (np.hypot(*(pts[:, :2] - walker[0, :2]).T) < 0.3)).sum())
         pipe.add_depth(stamp, img)
         pipe.integrate_depth()
     assert pipe.last_agents, "the walker is tracked"
-    assert walker is not None and pipe.depth_frames == 10 and on_body > 500
+    assert walker is not None and pipe.depth_frames == 10 and on_body > 200
     lay = pipe.grid.local_layers("geometry")
     iy, ix = lay.cell_of(walker[:, :2])
     assert lay.dynamic[iy[0], ix[0]] > 0.5
-    z = lay.elevation_m[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
-    assert np.nanmax(z) < 0.3, z
+    z = lay.elevation_m[iy[0] - 1 : iy[0] + 2, ix[0] - 1 : ix[0] + 2]
+    assert np.nanmax(z) < 0.2, z
