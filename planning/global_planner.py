@@ -159,6 +159,7 @@ def mark_unknown_steps(
     min_step_m: float = 0.07,
     radius_m: float = 0.3,
     lethal_cost: float = 1.0,
+    stone_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unknown cells between observed ground at different heights become untraversable.
 
@@ -167,7 +168,12 @@ def mark_unknown_steps(
     unknown cells would drive off the curb there. An unknown cell whose neighbourhood
     (``radius_m``) holds known traversable cells whose elevations differ by at least
     ``min_step_m`` lies across such a step and is marked lethal; unknown cells on level ground
-    (beyond the map, or unseen patches of one surface) stay unknown.
+    (beyond the map, or unseen patches of one surface) stay unknown. Such a shadow begins at
+    the curb's outer face: the kerbstone's top, on the upper side, is level with the sidewalk
+    and looks like it to geometry. So with ``stone_m`` > 0 the observed ground within
+    ``stone_m`` of a marked cell on the upper side (at least ``min_step_m`` above the lowest
+    ground near it) is marked too, and the margin counts from the stone's inner edge, as it
+    does where the camera labels the stone.
 
     Returns the new cost layer and the mask of cells marked.
     """
@@ -189,6 +195,16 @@ def mark_unknown_steps(
         mark = unknown & np.isfinite(hi) & np.isfinite(lo) & (hi - lo >= min_step_m)
     if not mark.any():
         return cost, mark
+    k = math.ceil(stone_m / resolution_m - 1e-9) if stone_m > 0 else 0
+    if k > 0:
+        # ground within the stone's width of the shadow, on its upper side: higher than the
+        # lower side as the marked cells saw it (their neighbourhood's lowest ground)
+        by_shadow = ndimage.binary_dilation(unknown, structure=np.ones((2 * k + 1,) * 2, bool))
+        low = ndimage.minimum_filter(
+            np.where(mark, lo, np.inf), size=2 * (r + k) + 1, mode="constant", cval=np.inf
+        )
+        with np.errstate(invalid="ignore"):
+            mark |= ground & by_shadow & np.isfinite(low) & (elev - low >= min_step_m)
     out = cost.copy()
     out[mark] = lethal_cost
     return out, mark

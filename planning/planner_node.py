@@ -97,6 +97,10 @@ class PlannerNodeConfig(Section):
     # Unknown cells between observed ground this much apart in height (a curb's LiDAR shadow
     # between sidewalk and road) are untraversable for planning; 0 disables it.
     unknown_step_m: float = Field(0.07, ge=0)
+    # ... and the kerbstone's top beside such a shadow, this wide (``mark_unknown_steps``): the
+    # geometry of depth sees the step at the curb's outer face; counted from there the margin
+    # left the robot 0.07 m, once 0.00 m, from a campus_crowd kerbstone (15 cm wide).
+    curb_stone_m: float = Field(0.15, ge=0)
     # how often the goal pose is checked against the refined object and the current map
     goal_refresh_s: float = Field(1.0, gt=0)
     # a restarted planner resumes the active goal it saved (at the status rate) in its run
@@ -160,6 +164,7 @@ def assume_blind_zone(
     cost: float,
     unknown_step_m: float = 0.0,
     keep_free_m: float = 0.4,
+    stone_m: float = 0.0,
 ) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
@@ -168,13 +173,15 @@ def assume_blind_zone(
     layer), and the signed distance is made again so that the global planner and the MPC
     keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
     untraversable where they lie between observed ground at heights that differ by that much
-    (``mark_unknown_steps``: a curb's LiDAR shadow), anywhere on the grid. No continued line
-    comes within ``keep_free_m`` of ``xy``.
+    (``mark_unknown_steps``: a curb's LiDAR shadow, and ``stone_m`` of kerbstone beside it),
+    anywhere on the grid. No continued line comes within ``keep_free_m`` of ``xy``.
     """
     base = np.asarray(grid.cost)
     steps = np.zeros(base.shape, dtype=bool)
     if unknown_step_m > 0:
-        base, steps = mark_unknown_steps(base, grid.elevation_m, grid.resolution_m, unknown_step_m)
+        base, steps = mark_unknown_steps(
+            base, grid.elevation_m, grid.resolution_m, unknown_step_m, stone_m=stone_m
+        )
     curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
     new_cost, fill = fill_blind_zone(
         base,
@@ -285,6 +292,7 @@ class PlannerNode(Node):
                 self.cfg.blind_zone_cost,
                 self.cfg.unknown_step_m,
                 keep,
+                self.cfg.curb_stone_m,
             )
         self.grid_view = (grid, unseen)  # one reference: the control tick reads both at once
 

@@ -237,6 +237,12 @@ def test_unknown_cells_across_a_step_become_untraversable():
         np.array([3.0, 0.5]),
     )
     assert flat.ok  # without the marking the same query crosses the shadow
+    # the kerbstone: the sidewalk's edge beside the shadow, 0.15 m of it, is marked too (the
+    # step the shadow stands for is the stone's outer face), and nothing on the road side
+    stone, smark = mark_unknown_steps(cost, elev, RES, 0.07, 0.3, stone_m=0.15)
+    assert (smark & ~mark)[20:22, :].all() and not (smark & ~mark)[22:, :].any()
+    assert not (smark & ~mark)[:16, :].any() and np.all(stone[smark] == 1.0)
+    assert not smark[30:33, 10:13].any()
 
 
 def test_standoff_prefers_the_robots_level_over_the_road():
