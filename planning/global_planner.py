@@ -195,7 +195,7 @@ def mark_unknown_steps(
         mark = unknown & np.isfinite(hi) & np.isfinite(lo) & (hi - lo >= min_step_m)
     if not mark.any():
         return cost, mark
-    k = math.ceil(stone_m / resolution_m - 1e-9) if stone_m > 0 else 0
+    k = max(0, math.ceil(stone_m / resolution_m - 1e-9))
     if k > 0:
         # ground within the stone's width of the shadow, on its upper side: higher than the
         # lower side as the marked cells saw it (their neighbourhood's lowest ground)

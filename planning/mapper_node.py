@@ -213,6 +213,31 @@ def detections_from_msg(message: Any, width: int, height: int) -> list[Detection
     return out
 
 
+def _near_tracks(pts: np.ndarray, tracks: np.ndarray, radius_m: float) -> np.ndarray:
+    """(N,) whether each point lies within ``radius_m`` (in xy) of one of the tracks (M, 2)."""
+    if len(tracks) == 0 or len(pts) == 0:
+        return np.zeros(len(pts), bool)
+    d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
+    return (d2 <= radius_m**2).any(axis=1)
+
+
+def _raster_cells(
+    org: np.ndarray, res: float, n: int, pts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(iy, ix, inside) of points on an n x n raster of ``res`` cells cornered at ``org``."""
+    ix = np.floor((pts[:, 0] - org[0]) / res).astype(np.int64)
+    iy = np.floor((pts[:, 1] - org[1]) / res).astype(np.int64)
+    return iy, ix, (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+
+
+def _raster_lookup(mask: np.ndarray, org: np.ndarray, res: float, pts: np.ndarray) -> np.ndarray:
+    """(N,) ``mask`` at each point's cell (False off the raster)."""
+    iy, ix, inside = _raster_cells(org, res, mask.shape[0], pts)
+    out = np.zeros(len(pts), bool)
+    out[inside] = mask[iy[inside], ix[inside]]
+    return out
+
+
 @dataclass(frozen=True)
 class ScanReport:
     """What one scan did: the grid update, points labelled by the camera, agents, objects."""
@@ -350,6 +375,11 @@ class MapperPipeline:
 
     def depth_points(self, depth_m: np.ndarray, T_map_base: np.ndarray) -> np.ndarray:
         """Map-frame points (N, 3) of the strided depth pixels within ``depth_max_range_m``."""
+        assert self.camera is not None
+        T_map_cam = np.asarray(T_map_base, np.float64) @ invert_se3(self.camera.T_cam_base)
+        return self._depth_points(depth_m, T_map_cam)
+
+    def _depth_points(self, depth_m: np.ndarray, T_map_cam: np.ndarray) -> np.ndarray:
         assert self.camera is not None and self.cfg.depth_max_range_m is not None
         cam = self.camera
         d = np.asarray(depth_m)
@@ -376,7 +406,6 @@ class MapperPipeline:
             ok = np.isfinite(z) & (z > 0) & (z <= self.cfg.depth_max_range_m)
         zc = z[ok]
         p_cam = np.column_stack([ray[ok] * zc[:, None], zc])
-        T_map_cam = np.asarray(T_map_base, np.float64) @ invert_se3(cam.T_cam_base)
         return p_cam @ T_map_cam[:3, :3].T + T_map_cam[:3, 3]
 
     def _integrate_depth(
@@ -384,45 +413,29 @@ class MapperPipeline:
     ) -> ScanReport:
         t0 = clock()
         c = self.cfg
-        pts = self.depth_points(depth_m, T)
+        assert self.camera is not None
+        T_map_cam = T @ invert_se3(self.camera.T_cam_base)
+        pts = self._depth_points(depth_m, T_map_cam)
         pts = pts[pts[:, 2] <= T[2, 3] + c.depth_max_height_m]
-        if self._tall is not None and len(pts):
+        if self._tall is not None:
             org, tall = self._tall
-            res = c.traversability.resolution_m
-            ix = np.floor((pts[:, 0] - org[0]) / res).astype(np.int64)
-            iy = np.floor((pts[:, 1] - org[1]) / res).astype(np.int64)
-            n = tall.shape[0]
-            inside = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
-            under = np.zeros(len(pts), bool)
-            under[inside] = tall[iy[inside], ix[inside]]
-            pts = pts[~under]
+            pts = pts[~_raster_lookup(tall, org, c.traversability.resolution_m, pts)]
         # Points within a track's capture radius (tentative tracks too), above the ground the
         # robot stands on, are the walker's feet: the dynamic layer only.
-        dyn = np.zeros(len(pts), bool)
         tracks = self.tracker.predicted_positions(stamp_ns, confirmed_only=False)
-        if len(tracks) and len(pts):
-            d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
-            near = (d2 <= c.agents.track_capture_radius_m**2).any(axis=1)
-            dyn = near & (pts[:, 2] > T[2, 3] + c.traversability.curb_min_step_m)
+        near = _near_tracks(pts, tracks, c.agents.track_capture_radius_m)
+        dyn = near & (pts[:, 2] > T[2, 3] + c.traversability.curb_min_step_m)
         free = curb = None
         labelled = 0
-        f = self._free
-        if (
-            c.depth_free_space
-            and f is not None
-            and abs(stamp_ns - f.stamp_ns) <= c.semantic_max_age_s * 1e9
-        ):
-            T_cam = self.poses.interpolate(f.stamp_ns)
-            if T_cam is not None:
-                assert self.camera is not None
-                sem = label_points(pts, self.camera, T_cam, f.free_prob, f.curb, cfg=c.projection)
-                free = sem.free_prob
-                curb = None if f.curb is None else sem.label > 0
-                labelled = int(np.isfinite(free).sum())
-        assert self.camera is not None
-        origin = (T @ invert_se3(self.camera.T_cam_base))[:3, 3]
+        if c.depth_free_space:
+            free, curb, labelled, _ = self._free_space_labels(pts, stamp_ns)
         r = self.grid.update(
-            pts, T, free_prob=free, curb_label=curb, dynamic_mask=dyn, sensor_xyz_m=origin
+            pts,
+            T,
+            free_prob=free,
+            curb_label=curb,
+            dynamic_mask=dyn,
+            sensor_xyz_m=T_map_cam[:3, 3],
         )
         self.depth_frames += 1
         self.last_stamp_ns = max(self.last_stamp_ns, stamp_ns)
@@ -494,22 +507,8 @@ class MapperPipeline:
                 dyn[cl.point_index] = True
             self._clear_track_paths()
 
-        free = curb = None
-        view = None  # the camera frame the scan was labelled from: (frame, pose, projection)
-        labelled = 0
-        f = self._free
-        if (
-            self.camera is not None
-            and f is not None
-            and abs(int(stamp_ns) - f.stamp_ns) <= c.semantic_max_age_s * 1e9
-        ):
-            T_cam = self.poses.interpolate(f.stamp_ns)
-            if T_cam is not None:
-                sem = label_points(pts, self.camera, T_cam, f.free_prob, f.curb, cfg=c.projection)
-                free = sem.free_prob
-                curb = None if f.curb is None else sem.label > 0
-                labelled = int(np.isfinite(free).sum())
-                view = (f, T_cam, sem.projection)
+        # view: the camera frame the scan was labelled from (frame, pose, projection)
+        free, curb, labelled, view = self._free_space_labels(pts, int(stamp_ns))
         r = self.grid.update(
             pts,
             T,
@@ -546,6 +545,28 @@ class MapperPipeline:
         ms = (clock() - t0) * 1e3
         return ScanReport(r, labelled, len(self.last_agents), lifted, ms, ground)
 
+    def _free_space_labels(
+        self, pts: np.ndarray, stamp_ns: int
+    ) -> tuple[np.ndarray | None, np.ndarray | None, int, tuple | None]:
+        """(free probability, curb label, points labelled, (frame, pose, projection)) of map
+        points from the newest free-space frame within ``semantic_max_age_s`` of ``stamp_ns``;
+        Nones and 0 without one (or without a camera model or its pose)."""
+        c = self.cfg
+        f = self._free
+        if (
+            self.camera is None
+            or f is None
+            or abs(stamp_ns - f.stamp_ns) > c.semantic_max_age_s * 1e9
+        ):
+            return None, None, 0, None
+        T_cam = self.poses.interpolate(f.stamp_ns)
+        if T_cam is None:
+            return None, None, 0, None
+        sem = label_points(pts, self.camera, T_cam, f.free_prob, f.curb, cfg=c.projection)
+        curb = None if f.curb is None else sem.label > 0
+        labelled = int(np.isfinite(sem.free_prob).sum())
+        return sem.free_prob, curb, labelled, (f, T_cam, sem.projection)
+
     def _ground_view(self, f: _Frame, T_cam: np.ndarray, scan: Projection, range_m: float) -> int:
         """Label the cells within ``range_m`` that hold no return from camera frame ``f`` (at
         pose ``T_cam``; ``scan`` is the scan's projection into it, for occlusion)."""
@@ -572,9 +593,7 @@ class MapperPipeline:
         mask = np.zeros((n, n), bool)
         dz = pts[:, 2] - T[2, 3]
         hi = (dz > c.depth_max_height_m) & (dz <= c.traversability.max_height_above_robot_m)
-        ix = np.floor((pts[hi, 0] - org[0]) / res).astype(np.int64)
-        iy = np.floor((pts[hi, 1] - org[1]) / res).astype(np.int64)
-        ok = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+        iy, ix, ok = _raster_cells(org, res, n, pts[hi])
         mask[iy[ok], ix[ok]] = True
         r = int(np.ceil(c.depth_tall_clearance_m / res))
         if r > 0 and mask.any():
@@ -606,9 +625,7 @@ class MapperPipeline:
         top, mean, std, obs = self.grid.static_surface(pts[:, :2], pool_cells=0)
         with np.errstate(invalid="ignore"):
             rises = pts[:, 2] >= top + lo
-            if len(tracks):
-                d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
-                rises |= (d2 <= a.track_capture_radius_m**2).any(axis=1)
+            rises |= _near_tracks(pts, tracks, a.track_capture_radius_m)
             cand = ~np.isfinite(top) | (rises & (std < 0.5 * lo))
         if cand.any():
             pooled = self.grid.static_surface(pts[cand, :2])
@@ -816,7 +833,6 @@ class MapperNode(Node):
         if report.update.integrated:
             self._dirty = True
             self._update_ms.append(report.update_ms)
-        self._integrate_depth()
 
     def _integrate_depth(self) -> None:
         """The depth frames odometry now covers (none while it is stale)."""
