@@ -222,6 +222,8 @@ def fill_blind_zone(
     max_thickness_m: float = 0.45,
     keep_free_m: float = 0.4,
     curb_mask: np.ndarray | None = None,
+    elevation_m: np.ndarray | None = None,
+    min_curb_step_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unobserved cells near the robot become ground, with observed curb lines continued.
 
@@ -238,9 +240,12 @@ def fill_blind_zone(
     it would wall the robot in. A curb (a structure whose cells are mostly in ``curb_mask``,
     the mapper's curb layer) is the exception: sidewalks run on along their curbs, and a curb
     seen only ahead of a robot that starts beside it is continued through the whole disc.
-    Regions (a lawn, a building) and isolated specks (LiDAR noise, pedestrians' traces) are
-    not extended. Cells within ``keep_free_m`` of the robot stay traversable: the robot
-    stands on them.
+    A curb parts two ground levels: with ``elevation_m`` and ``min_curb_step_m`` > 0, a
+    flagged structure with observed ground on both sides whose levels differ by less than
+    that is no curb (the trail a walker's feet leave along a sidewalk, flagged where it was
+    mapped as steps) and is continued only as any other structure is. Regions (a lawn, a
+    building) and isolated specks (LiDAR noise, pedestrians' traces) are not extended. Cells
+    within ``keep_free_m`` of the robot stay traversable: the robot stands on them.
 
     Returns the new cost layer and the mask of cells that were filled.
     """
@@ -285,6 +290,19 @@ def fill_blind_zone(
         is_curb = False
         if curb_mask is not None:
             is_curb = float(np.mean(curb_mask[iy + sl[0].start, ix + sl[1].start])) >= 0.5
+        if is_curb and elevation_m is not None and min_curb_step_m > 0:
+            is_curb = _parts_levels(
+                elevation_m,
+                ~unknown & (cost < lethal_cost),
+                cx,
+                cy,
+                mean,
+                u,
+                nrm,
+                (float(along.min()), float(along.max())),
+                0.5 * thick,
+                min_curb_step_m,
+            )
         # a curb seen in patches merges with the flagged cells beside it into a wider band:
         # still a curb while it is at least twice as long (within reach) as it is wide
         wide_curb = is_curb and thick <= 2.0 * max_thickness_m and length >= 2.0 * thick
@@ -327,6 +345,39 @@ def fill_blind_zone(
     wall &= r2 > keep_free_m**2
     out[wall] = 1.0
     return out, fill
+
+
+def _parts_levels(
+    elevation_m: np.ndarray,
+    ground: np.ndarray,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    mean: np.ndarray,
+    u: np.ndarray,
+    nrm: np.ndarray,
+    extent: tuple[float, float],
+    half_thick_m: float,
+    min_step_m: float,
+    side_m: float = 0.6,
+    min_cells: int = 5,
+) -> bool:
+    """Whether the ground beside a line structure lies at two levels ``min_step_m`` apart.
+
+    The observed ground cells (``ground``, finite ``elevation_m``) within ``side_m`` of the
+    structure's either face, along its extent, are compared by their median heights. Too few
+    cells on a side (a face never seen, a wall's far side) cannot tell: True.
+    """
+    dx, dy = cx[None, :] - mean[0], cy[:, None] - mean[1]
+    s = dx * u[0] + dy * u[1]
+    n = dx * nrm[0] + dy * nrm[1]
+    near = ground & np.isfinite(elevation_m) & (s >= extent[0] - side_m) & (s <= extent[1] + side_m)
+    out = np.abs(n) - half_thick_m
+    near &= (out > 0.0) & (out <= side_m)
+    pos, neg = near & (n > 0), near & (n < 0)
+    if np.count_nonzero(pos) < min_cells or np.count_nonzero(neg) < min_cells:
+        return True
+    step = abs(float(np.median(elevation_m[pos])) - float(np.median(elevation_m[neg])))
+    return step >= min_step_m
 
 
 def _nearest_cell(

@@ -145,6 +145,11 @@ class GoalConfig(Section):
     #: matched only when no confirmed object matches, and then refused ("seen only n times")
     #: so that the caller asks again once the object map has seen more; never a guess.
     min_observations: int = Field(3, ge=1)
+    #: The least width (the larger of its two horizontal extents, m) an object of a kind can
+    #: have. A door a hand wide is something else misread: on campus_crowd's lawn a 0.17 m
+    #: post seen 220 times as "green door", 4 m from the robot, was taken for "the door"
+    #: over the real one (0.86 m wide) 17 m away. Kinds are label words without colour.
+    min_width_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.45})
     #: Among the confirmed objects that match, one fused from fewer than this fraction of the
     #: detections of the best-seen one is a flicker and is not counted: in a dense corridor
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
@@ -515,6 +520,12 @@ def _label_colour(label: str) -> tuple[str | None, str]:
     return colour, " ".join(rest) or label
 
 
+def _width_m(obj: ObjectLike) -> float:
+    """An object's width: the larger of its horizontal extents (inf when it has none)."""
+    ext = np.asarray(getattr(obj, "extent_m", np.full(3, np.inf)), dtype=np.float64).reshape(-1)
+    return float(np.max(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else np.inf
+
+
 def _distinct_nearest_first(pos: np.ndarray, dist: np.ndarray, separation_m: float) -> list[int]:
     """Indices into ``pos`` (K, 2) nearest first (by ``dist``), one per distinct object: a
     position within ``separation_m`` of a nearer kept one is the same object seen twice."""
@@ -630,6 +641,18 @@ class GoalResolver:
                 score,
             )
         ok &= right_kind
+        width = np.array([_width_m(o) for o in objects])
+        least = np.array([c.min_width_m.get(_label_colour(str(o.label))[1], 0.0) for o in objects])
+        narrow = width < least
+        if not np.any(ok & ~narrow):
+            best = int(np.argmax(np.where(ok, score, -np.inf)))
+            return refuse(
+                f"nothing known matches '{noun}': the closest, {objects[best].label} "
+                f"#{objects[best].id}, is {width[best]:.2f} m wide, too narrow for one "
+                f"(< {least[best]:.2f} m)",
+                np.where(ok, score, -np.inf),
+            )
+        ok &= ~narrow
         n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
         confirmed = n_obs >= c.min_observations
         if not np.any(ok & confirmed):

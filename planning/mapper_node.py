@@ -145,6 +145,12 @@ class MapperConfig(Section):
     # behind it until its goal timed out.
     depth_max_height_m: float = Field(0.3, gt=0)
     depth_tall_clearance_m: float = Field(0.3, ge=0)
+    # A cell raised at most ``depth_max_height_m`` where a depth frame now sees only flat
+    # ground is cleared (``TraversabilityMap.clear_seen_ground``): a walker's feet, mapped
+    # before the tracker had him, otherwise stayed as 0.1-0.25 m "curbs" mid-sidewalk (the
+    # LiDAR beams that clear cells pass higher than that), and cut campus_crowd's 1.3 m walk
+    # below the margins.
+    depth_clear_seen_ground: bool = True
     depth_queue: int = Field(4, ge=1)
     traversability: TraversabilityConfig = TraversabilityConfig()
     projection: ProjectionConfig = ProjectionConfig()
@@ -416,6 +422,8 @@ class MapperPipeline:
         assert self.camera is not None
         T_map_cam = T @ invert_se3(self.camera.T_cam_base)
         pts = self._depth_points(depth_m, T_map_cam)
+        if c.depth_clear_seen_ground:
+            self.grid.clear_seen_ground(pts, float(T[2, 3]), c.depth_max_height_m)
         pts = pts[pts[:, 2] <= T[2, 3] + c.depth_max_height_m]
         if self._tall is not None:
             org, tall = self._tall
@@ -887,6 +895,7 @@ class MapperNode(Node):
         self.status["global_map_bytes"] = self.pipeline.grid.memory_bytes()
         self.status["cells_cleared_tracks"] = self.pipeline.cells_cleared
         self.status["cells_cleared_rays"] = self.pipeline.grid.cells_ray_cleared
+        self.status["cells_cleared_seen_ground"] = self.pipeline.grid.cells_ground_cleared
         if self._update_ms:
             self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
         if self._layers_ms:

@@ -908,6 +908,7 @@ class TraversabilityMapper:
         self.frames_frozen = 0
         self.frames_geometry_only = 0
         self.cells_ray_cleared = 0
+        self.cells_ground_cleared = 0  # by clear_seen_ground
 
     # ------------------------------------------------------------------ window management
     @property
@@ -1202,6 +1203,59 @@ class TraversabilityMapper:
         if n:
             self._cache.clear()
         return n
+
+    def clear_seen_ground(
+        self,
+        points_map: np.ndarray,
+        ground_z_m: float,
+        max_top_m: float,
+        min_hits: int = 3,
+        flat_m: float = 0.04,
+        drop_m: float = 0.08,
+    ) -> int:
+        """Forget low raised cells where a view from above now sees only flat ground.
+
+        For a depth camera's frame (``points_map`` (N, 3), all its points, unfiltered): a cell
+        with at least ``min_hits`` points that span at most ``flat_m`` in height, whose stored
+        surface (top or mean) stands more than ``drop_m`` above the highest of them and at most
+        ``max_top_m`` above ``ground_z_m``, held something that is gone: a walker's feet, 0.1-0.25
+        m of "step" the LiDAR beams, which pass higher, never clear. The cell loses its height
+        statistics (the frame's points then fill it) and its non-free camera evidence, as a
+        ray-cleared cell does. Taller things (a bench seat the camera sees under) are left to
+        the LiDAR. Returns the number of cells cleared.
+        """
+        if self._tile0 is None:
+            return 0
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if pts.shape[0] < min_hits:
+            return 0
+        res, n = self.cfg.resolution_m, self._n
+        o = self.window_origin_xy_m
+        ix = np.floor((pts[:, 0] - o[0]) / res).astype(np.int64)
+        iy = np.floor((pts[:, 1] - o[1]) / res).astype(np.int64)
+        ok = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+        if np.count_nonzero(ok) < min_hits:
+            return 0
+        cells, inv, cnt = np.unique(iy[ok] * n + ix[ok], return_inverse=True, return_counts=True)
+        z = pts[ok, 2]
+        lo = np.full(cells.size, np.inf)
+        hi = np.full(cells.size, -np.inf)
+        np.minimum.at(lo, inv, z)
+        np.maximum.at(hi, inv, z)
+        win = self._win.reshape(_NCH, -1)
+        surface = np.maximum(win[_TOP, cells], win[_MEAN, cells]).astype(np.float64)
+        stale = (cnt >= min_hits) & (hi - lo <= flat_m) & (win[_W, cells] > 0)
+        stale &= (surface > hi + drop_m) & (surface <= ground_z_m + max_top_m)
+        gone = cells[stale]
+        if gone.size == 0:
+            return 0
+        win[np.ix_([_W, _MEAN, _VAR, _TOP], gone)] = 0.0
+        win[_FREE, gone] = np.maximum(win[_FREE, gone], 0.0)
+        self._cache.clear()
+        self._geometry_cache = None
+        self.cells_ground_cleared += int(gone.size)
+        return int(gone.size)
 
     def clear_static(self, xy_m: np.ndarray, radius_m: float) -> int:
         """Replace the point statistics within ``radius_m`` of each (x, y) by the ground.

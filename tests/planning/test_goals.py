@@ -408,6 +408,24 @@ def test_glimpsed_objects_are_refused_until_confirmed(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 1  # confirmed and nearest
 
 
+def test_a_door_a_hand_wide_is_not_a_door(resolver):
+    # campus_crowd: a 0.17 m post on the lawn, seen 220 times as "green door" 4 m away, was
+    # taken for "the door" over the real one (0.86 m wide) 17 m away
+    post = make_object(1, "green door", 3.1, 3.9, size=0.17)
+    post.n_observations = 220
+    _, out = resolver.handle("take me to the door", [post], ROBOT)
+    assert isinstance(out, GoalRefused) and "too narrow" in out.reason
+    assert "green door #1" in out.reason and "0.17 m wide" in out.reason
+    real = make_object(2, "door", 17.1, 4.7)
+    real.extent_m = np.array([0.86, 0.05, 1.4])
+    _, out = resolver.handle("take me to the door", [post, real], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # other kinds are not held to a door's width: a lamp post is thin
+    lamp = make_object(3, "lamp post", 9.7, 1.2, size=0.1)
+    _, out = resolver.handle("go to the lamp post", [post, real, lamp], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+
+
 def test_reresolve_switches_only_when_the_map_changed_its_mind(resolver):
     phrase = parse_command("go to the door").target
     origin = np.array([0.0, 0.0])

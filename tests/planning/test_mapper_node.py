@@ -584,3 +584,35 @@ def test_depth_points_on_a_tracked_walker_stay_out_of_the_static_map() -> None:
     assert lay.dynamic[iy[0], ix[0]] > 0.5
     z = lay.elevation_m[iy[0] - 1 : iy[0] + 2, ix[0] - 1 : ix[0] + 2]
     assert np.nanmax(z) < 0.2, z
+
+
+@pytest.mark.parametrize("clear", [True, False])
+def test_feet_left_on_the_walk_are_cleared_once_the_camera_sees_the_ground(clear: bool) -> None:
+    """A walker the tracker never had stood 2 m ahead: depth mapped its feet (the lowest
+    0.3 m) as a raised patch mid-sidewalk. Once it has gone, the depth frames see flat ground
+    there, and the patch is ground again; without the rule it stays a step."""
+    from planning.projection import CameraModel, invert_se3
+
+    street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
+    K, T_base_cam = _depth_camera()
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    pipe = MapperPipeline(MapperConfig(depth_clear_seen_ground=clear))
+    pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
+    # 0.3 m wide, standing 0.2 m above the walk, no torso: nothing the LiDAR sees or tracks
+    feet = np.array([[ROBOT[0] + 2.0, ROBOT[1] + 0.2, 0.15, ROBOT[2] + 0.2]])
+    for f in range(12):
+        stamp = (f + 1) * 100_000_000
+        pipe.add_pose(stamp, pose)
+        scan = street.scan(ROBOT + np.array([0.12, 0.0, 0.48]), frame=f, max_range_m=10.0)
+        pipe.process_scan(stamp, scan.points)
+        img = street.depth_image(pose @ T_base_cam, K, 320, 240, agents=feet if f < 4 else None)
+        pipe.add_depth(stamp, img)
+        pipe.integrate_depth()
+        lay = pipe.grid.local_layers("geometry")
+        iy, ix = lay.cell_of(feet[:, :2])
+        patch = lay.cost[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
+        if f == 3:
+            assert np.nanmax(patch) >= 1.0, "the feet were mapped as a step"
+    assert (np.nan_to_num(patch, nan=1.0) < 1.0).all() == clear, patch
+    assert (pipe.grid.cells_ground_cleared > 0) == clear

@@ -282,6 +282,40 @@ def test_blind_zone_continues_a_curb_seen_only_ahead():
     assert np.all(plain[np.ix_(strip, near)] < 1.0)
 
 
+def test_a_flagged_trail_on_level_ground_is_no_curb_to_continue():
+    # campus_crowd: walkers' feet along the sidewalk left a thin line of flagged "step" cells
+    # 4-6 m ahead, on level ground; continued as a curb through the blind disc it ran 0.2 m
+    # behind the robot, which then stood inside its margin with no way out. A curb parts two
+    # ground levels: the same line with the road 0.12 m lower on one side is continued.
+    res, origin, cost, cx, cy = sidewalk_grid()
+    line = (cx >= -0.1) & (cx < 0.1)
+    ahead = (cy > 3.6) & (cy < 5.8)
+    cost[np.ix_(ahead, line)] = 1.0
+    flags = np.zeros(cost.shape, dtype=bool)
+    flags[np.ix_(ahead, line)] = True
+    blind = np.hypot(cx[None, :], cy[:, None]) <= 3.5
+    cost[blind] = np.nan
+    level = np.where(np.isfinite(cost), 0.0, np.nan)
+    stepped = np.where(np.isfinite(cost) & (cx[None, :] < -0.1), -0.12, level)
+    beside = np.abs(cy) < 3.0
+    for elevation, continued in ((level, False), (stepped, True)):
+        out, _ = fill_blind_zone(
+            cost,
+            res,
+            origin,
+            np.zeros(2),
+            3.5,
+            0.3,
+            curb_mask=flags,
+            elevation_m=elevation,
+            min_curb_step_m=0.07,
+        )
+        assert np.all(out[np.ix_(beside & (np.abs(cy) > 0.7), line)] >= 1.0) == continued
+    # no elevation given: flagged cells are a curb, as before
+    out, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3, curb_mask=flags)
+    assert np.all(out[np.ix_(beside & (np.abs(cy) > 0.7), line)] >= 1.0)
+
+
 def test_arrived_in_front_inside_the_band_near_the_pose():
     # a lamp post (0.2 x 0.7 m) at (10.9, 2.1); the chosen pose 0.9 m north-west of it
     post = make_object(10.9, 2.1)
