@@ -4,6 +4,7 @@ space the node flags geometry only; with stale odometry it freezes the map and s
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -151,6 +152,26 @@ def feed_for(feeder: Feeder, seconds: float, rate_hz: float = 20.0) -> None:
         time.sleep(1.0 / rate_hz)
 
 
+@contextlib.contextmanager
+def ticking(feeder: Feeder, rate_hz: float = 20.0) -> Iterator[None]:
+    """The feeder keeps publishing (in a thread) while the body waits for an output: inputs
+    that stopped while a test waited for the 1 Hz diagnostics would be stale by then."""
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.is_set():
+            feeder.tick()
+            stop.wait(1.0 / rate_hz)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+
+
 def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     node, feeder = running
     feed_for(feeder, 1.5)
@@ -178,7 +199,8 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     assert np.isfinite(grid.free_space_logodds).sum() > 50
     assert np.nanmax(grid.free_space_logodds) > 0
     assert node.pipeline.camera is not None
-    vals = diag_values(feeder, lambda v: int(v["scans"]) > 3)
+    with ticking(feeder):  # the camera's free space must stay fresh until the report
+        vals = diag_values(feeder, lambda v: int(v["scans"]) > 3)
     assert vals["geometry_only"] == "False" and vals["frozen"] == "False", vals
     ag = feeder.agents.recv(timeout_s=1.0)
     assert ag is not None
