@@ -269,6 +269,11 @@ def fill_blind_zone(
     if not lethal.any():
         return out, fill
     labels, _ = ndimage.label(lethal, structure=np.ones((3, 3), dtype=bool))
+    # the observed ground beside a flagged line tells a curb (two levels) from a trail
+    use_levels = elevation_m is not None and min_curb_step_m > 0
+    ground = None
+    if use_levels:
+        ground = ~unknown & (cost < lethal_cost) & np.isfinite(np.asarray(elevation_m))
     # the thin straight structures: (centre, direction u, normal, thickness, along-line extent
     # [s0, s1] measured from the robot's projection onto the line)
     lines: list[tuple[np.ndarray, np.ndarray, np.ndarray, float, float, float]] = []
@@ -290,10 +295,10 @@ def fill_blind_zone(
         is_curb = False
         if curb_mask is not None:
             is_curb = float(np.mean(curb_mask[iy + sl[0].start, ix + sl[1].start])) >= 0.5
-        if is_curb and elevation_m is not None and min_curb_step_m > 0:
+        if is_curb and ground is not None:
             is_curb = _parts_levels(
                 elevation_m,
-                ~unknown & (cost < lethal_cost),
+                ground,
                 cx,
                 cy,
                 mean,
@@ -363,14 +368,14 @@ def _parts_levels(
 ) -> bool:
     """Whether the ground beside a line structure lies at two levels ``min_step_m`` apart.
 
-    The observed ground cells (``ground``, finite ``elevation_m``) within ``side_m`` of the
-    structure's either face, along its extent, are compared by their median heights. Too few
-    cells on a side (a face never seen, a wall's far side) cannot tell: True.
+    The observed ground cells (``ground``: known, traversable, with a finite elevation) within
+    ``side_m`` of the structure's either face, along its extent, are compared by their median
+    heights. Too few cells on a side (a face never seen, a wall's far side) cannot tell: True.
     """
     dx, dy = cx[None, :] - mean[0], cy[:, None] - mean[1]
     s = dx * u[0] + dy * u[1]
     n = dx * nrm[0] + dy * nrm[1]
-    near = ground & np.isfinite(elevation_m) & (s >= extent[0] - side_m) & (s <= extent[1] + side_m)
+    near = ground & (s >= extent[0] - side_m) & (s <= extent[1] + side_m)
     out = np.abs(n) - half_thick_m
     near &= (out > 0.0) & (out <= side_m)
     pos, neg = near & (n > 0), near & (n < 0)

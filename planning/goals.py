@@ -522,7 +522,7 @@ def _label_colour(label: str) -> tuple[str | None, str]:
 
 def _width_m(obj: ObjectLike) -> float:
     """An object's width: the larger of its horizontal extents (inf when it has none)."""
-    ext = np.asarray(getattr(obj, "extent_m", np.full(3, np.inf)), dtype=np.float64).reshape(-1)
+    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
     return float(np.max(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else np.inf
 
 

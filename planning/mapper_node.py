@@ -406,8 +406,6 @@ class MapperPipeline:
             self._rays = (key, (v, u), np.stack([rx, ry], axis=-1))
         _, (v, u), ray = self._rays
         z = d[v, u].astype(np.float64)
-        if d.dtype == np.uint16:  # 16UC1: millimetres, 0 = none (REP-118)
-            z = np.where(z > 0, z * 1e-3, np.nan)
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(z) & (z > 0) & (z <= self.cfg.depth_max_range_m)
         zc = z[ok]
@@ -795,17 +793,14 @@ class MapperNode(Node):
         self.pipeline.add_free_space(msgs.stamp_to_ns(m.header.stamp), free, curb)
 
     def _on_depth(self, m: Any) -> None:
-        img = msgs.from_image(m)
-        if img.ndim != 2 or m.encoding not in ("32FC1", "16UC1"):
-            raise ValueError(f"depth image must be 32FC1 (m) or 16UC1 (mm), got {m.encoding}")
+        img = msgs.from_depth_image(m)  # a copy in metres: the bus reuses the message buffer
         cam = self.pipeline.camera
         if cam is not None and img.shape != (cam.height, cam.width):
             raise ValueError(
                 f"depth image {img.shape[1]}x{img.shape[0]} is not registered to the "
                 f"{cam.width}x{cam.height} camera"
             )
-        # the message buffer is reused by the bus: keep a copy until it is integrated
-        self.pipeline.add_depth(msgs.stamp_to_ns(m.header.stamp), np.array(img))
+        self.pipeline.add_depth(msgs.stamp_to_ns(m.header.stamp), img)
 
     def _on_objects(self, m: Any) -> None:
         if self._info is None:

@@ -192,7 +192,7 @@ def assume_blind_zone(
         cost,
         keep_free_m=keep_free_m,
         curb_mask=curb | steps,
-        elevation_m=np.asarray(grid.elevation_m, dtype=np.float64),
+        elevation_m=grid.elevation_m,
         min_curb_step_m=unknown_step_m,
     )
     if not fill.any() and not steps.any():

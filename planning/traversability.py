@@ -854,6 +854,14 @@ class StoredTile:
         return int(self.values.nbytes + (0 if self.index is None else self.index.nbytes) + 8)
 
 
+def _forget_raised(win: np.ndarray, cells: np.ndarray) -> None:
+    """Forget what raised ``cells`` (flat window indices): their height statistics go (the
+    next returns fill them), and so does the non-free camera evidence its points carried (a
+    walker is not free space); free evidence stays."""
+    win[np.ix_([_W, _MEAN, _VAR, _TOP], cells)] = 0.0
+    win[_FREE, cells] = np.maximum(win[_FREE, cells], 0.0)
+
+
 def pack_tile(block: np.ndarray, sparse_below: float = 0.5) -> StoredTile:
     """Compress accumulator planes (9, T, T) of one tile (see ``StoredTile``)."""
     flat = block.reshape(_NCH, -1)
@@ -955,6 +963,19 @@ class TraversabilityMapper:
                     self._store[(self._tile0[0] + i, self._tile0[1] + j)] = pack_tile(block)
 
     # ------------------------------------------------------------------ update
+    def _window_keys(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each map-frame point's flat cell index in the window, and whether it is inside."""
+        res, n = self.cfg.resolution_m, self._n
+        o = self.window_origin_xy_m
+        ix = np.floor((pts[:, 0] - o[0]) / res).astype(np.int64)
+        iy = np.floor((pts[:, 1] - o[1]) / res).astype(np.int64)
+        return iy * n + ix, (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+
+    def _geometry_changed(self) -> None:
+        """Drop the layers computed from the window's statistics (they are made again)."""
+        self._cache.clear()
+        self._geometry_cache = None
+
     def update(
         self,
         points_map: np.ndarray,
@@ -985,20 +1006,15 @@ class TraversabilityMapper:
         xy_r = T[:2, 3]
         self._robot_xy = xy_r.copy()
         moved = self._recentre(xy_r)
-        self._cache.clear()
-        self._geometry_cache = None
+        self._geometry_changed()
 
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
-        o = self.window_origin_xy_m
-        n = self._n
-        ix = np.floor((pts[:, 0] - o[0]) / c.resolution_m).astype(np.int64)
-        iy = np.floor((pts[:, 1] - o[1]) / c.resolution_m).astype(np.int64)
+        key, keep = self._window_keys(pts)
         dz = pts[:, 2] - T[2, 3]
         d2 = (pts[:, 0] - xy_r[0]) ** 2 + (pts[:, 1] - xy_r[1]) ** 2
-        keep = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n) & (d2 <= c.max_range_m**2)
+        keep &= d2 <= c.max_range_m**2
         keep &= (dz <= c.max_height_above_robot_m) & (dz >= -c.min_height_below_robot_m)
         dyn = np.zeros(pts.shape[0], bool) if dynamic_mask is None else np.asarray(dynamic_mask)
-        key = iy * n + ix
         win = self._win.reshape(_NCH, -1)
         win[_DYN] *= c.dynamic_decay
 
@@ -1084,10 +1100,7 @@ class TraversabilityMapper:
         cells = np.flatnonzero(clear)
         if cells.size == 0:
             return 0
-        win[np.ix_([_W, _MEAN, _VAR, _TOP], cells)] = 0.0
-        # The camera labelled what stood there (a walker is not free space) and its points
-        # carried that into the cell: forget the non-free evidence, keep free evidence.
-        win[_FREE, cells] = np.maximum(win[_FREE, cells], 0.0)
+        _forget_raised(win, cells)
         return int(cells.size)
 
     def _integrate_geometry(self, win: np.ndarray, k: np.ndarray, z: np.ndarray) -> None:
@@ -1230,14 +1243,10 @@ class TraversabilityMapper:
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if pts.shape[0] < min_hits:
             return 0
-        res, n = self.cfg.resolution_m, self._n
-        o = self.window_origin_xy_m
-        ix = np.floor((pts[:, 0] - o[0]) / res).astype(np.int64)
-        iy = np.floor((pts[:, 1] - o[1]) / res).astype(np.int64)
-        ok = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+        key, ok = self._window_keys(pts)
         if np.count_nonzero(ok) < min_hits:
             return 0
-        cells, inv, cnt = np.unique(iy[ok] * n + ix[ok], return_inverse=True, return_counts=True)
+        cells, inv, cnt = np.unique(key[ok], return_inverse=True, return_counts=True)
         z = pts[ok, 2]
         lo = np.full(cells.size, np.inf)
         hi = np.full(cells.size, -np.inf)
@@ -1250,10 +1259,8 @@ class TraversabilityMapper:
         gone = cells[stale]
         if gone.size == 0:
             return 0
-        win[np.ix_([_W, _MEAN, _VAR, _TOP], gone)] = 0.0
-        win[_FREE, gone] = np.maximum(win[_FREE, gone], 0.0)
-        self._cache.clear()
-        self._geometry_cache = None
+        _forget_raised(win, gone)
+        self._geometry_changed()
         self.cells_ground_cleared += int(gone.size)
         return int(gone.size)
 
@@ -1301,8 +1308,7 @@ class TraversabilityMapper:
                 win[np.ix_([_W, _MEAN, _VAR, _TOP], k_in)] = 0.0
             changed += int(k_in.size)
         if changed:
-            self._cache.clear()
-            self._geometry_cache = None
+            self._geometry_changed()
         return changed
 
     # ------------------------------------------------------------------ queries

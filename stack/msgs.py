@@ -770,6 +770,17 @@ def from_image(msg: Any) -> np.ndarray:
     return arr.reshape((h, w, channels) if channels > 1 else (h, w))
 
 
+def from_depth_image(msg: Any) -> np.ndarray:
+    """A depth Image as float32 metres (a new array), NaN where there is no depth (REP-118:
+    32FC1 metres with NaN or inf, or 16UC1 millimetres with 0); ``ValueError`` otherwise."""
+    arr = from_image(msg)
+    if arr.ndim != 2 or msg.encoding not in ("32FC1", "16UC1"):
+        raise ValueError(f"depth image must be 32FC1 (m) or 16UC1 (mm), got {msg.encoding}")
+    if arr.dtype == np.uint16:
+        return np.where(arr > 0, arr.astype(np.float32) * np.float32(1e-3), np.float32(np.nan))
+    return arr.astype(np.float32, copy=True)
+
+
 # ---------------------------------------------------------------------------------------------
 # Imu, Odometry, Path, TF
 

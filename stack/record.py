@@ -338,11 +338,7 @@ class RerunLogger:
             self.rec.log(f"{CAMERA}/gt_semantic", rr.SegmentationImage(msgs.from_image(m)))
 
     def _depth(self, m: Any) -> None:
-        arr = msgs.from_image(m)
-        if arr.ndim != 2 or arr.dtype not in (np.float32, np.uint16):
-            raise ValueError(f"depth image must be 32FC1 or 16UC1, got {m.encoding}")
-        meter = 1.0 if arr.dtype == np.float32 else 1000.0
-        self.rec.log(f"{CAMERA}/depth", rr.DepthImage(arr, meter=meter))
+        self.rec.log(f"{CAMERA}/depth", rr.DepthImage(msgs.from_depth_image(m), meter=1.0))
 
     def _gt_depth(self, m: Any) -> None:
         if not self.cfg.log_ground_truth_images:
