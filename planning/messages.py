@@ -27,7 +27,10 @@ GRID_LAYERS = [
     "curb",
     "cost",
     "signed_distance_m",
+    "nonfree_ground",
 ]
+#: Layers whose unknown value is 0 rather than NaN.
+_ZERO_DEFAULT = ("observations", "dynamic", "curb", "nonfree_ground")
 
 SemanticObject = msgs.msg_class("curbside_msgs/msg/SemanticObject")
 SemanticObjectArray = msgs.msg_class("curbside_msgs/msg/SemanticObjectArray")
@@ -36,20 +39,26 @@ TrackedAgentArray = msgs.msg_class("curbside_msgs/msg/TrackedAgentArray")
 
 
 def grid_to_msg(grid: GridLayers, stamp_ns: int, frame_id: str = "map") -> Any:
-    layers = {name: np.asarray(getattr(grid, name), np.float32) for name in GRID_LAYERS}
+    layers = {}
+    for name in GRID_LAYERS:
+        value = getattr(grid, name)
+        if value is None:  # an optional layer the producer did not make
+            value = np.zeros(grid.shape, np.float32)
+        layers[name] = np.asarray(value, np.float32)
     return msgs.to_grid_map(layers, grid.resolution_m, grid.origin_xy_m, stamp_ns, frame_id)
 
 
 def grid_from_msg(message: Any) -> GridLayers:
-    """A GridLayers from a GridMap; missing layers become NaN (counts: 0)."""
+    """A GridLayers from a GridMap; missing layers become NaN (counts and masks: 0)."""
     layers, res, origin = msgs.from_grid_map(message)
     if not layers:
         raise ValueError("GridMap has no layers")
     shape = next(iter(layers.values())).shape
     kwargs = {}
     for name in GRID_LAYERS:
-        default = 0.0 if name in ("observations", "dynamic", "curb") else np.nan
+        default = 0.0 if name in _ZERO_DEFAULT else np.nan
         kwargs[name] = np.asarray(layers.get(name, np.full(shape, default, np.float32)))
+    kwargs["nonfree_ground"] = np.nan_to_num(kwargs["nonfree_ground"], nan=0.0) >= 0.5
     return GridLayers(resolution_m=res, origin_xy_m=origin, **kwargs)
 
 

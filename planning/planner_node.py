@@ -22,10 +22,10 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from planning.encoder_loader import BackgroundEncoder, EncoderNotReadyError
 from planning.global_planner import (
@@ -54,7 +54,7 @@ from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import MpcConfig, MpcController
 from planning.odom_gate import OdomGate, OdomGateConfig
 from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
-from planning.traversability import TraversabilityConfig, signed_distance
+from planning.traversability import TraversabilityConfig, clearance_distance
 from stack import msgs
 from stack.bus import BusConfig, PublisherWatch
 from stack.config import Section
@@ -101,6 +101,13 @@ class PlannerNodeConfig(Section):
     # geometry of depth sees the step at the curb's outer face; counted from there the margin
     # left the robot 0.07 m, once 0.00 m, from a campus_crowd kerbstone (15 cm wide).
     curb_stone_m: float = Field(0.15, ge=0)
+    # Clearance of the robot's centre from flat ground the camera calls non-free (a lawn's
+    # edge: ``GridLayers.nonfree_ground``), where the global planner's ``curb_margin_m`` holds
+    # for curbs and obstacles. Half the robot's width (0.275 m) and a little: a wheel may
+    # brush the grass, never a curb. With the curb margin from lawns, campus walkways 1.2 m
+    # wide between ragged lawn edges left no cell for the robot's centre. The safety layer
+    # does not stop for such cells (the MPC and the planner keep this clearance).
+    nonfree_ground_margin_m: float = Field(0.32, ge=0)
     # how often the goal pose is checked against the refined object and the current map
     goal_refresh_s: float = Field(1.0, gt=0)
     # a restarted planner resumes the active goal it saved (at the status rate) in its run
@@ -114,6 +121,30 @@ class PlannerNodeConfig(Section):
     mpc: MpcConfig = MpcConfig()
     safety: SafetyConfig = SafetyConfig()
     odom_gate: OdomGateConfig = OdomGateConfig()
+
+    @model_validator(mode="after")
+    def _ground_margin_within_curb_margin(self) -> PlannerNodeConfig:
+        curb = self.global_planner.curb_margin_m
+        if self.nonfree_ground_margin_m > curb:
+            raise ValueError(
+                f"nonfree_ground_margin_m = {self.nonfree_ground_margin_m} is more than "
+                f"global_planner.curb_margin_m = {curb}: the clearance from lawns is the "
+                "smaller one"
+            )
+        return self
+
+    @property
+    def nonfree_ground_relief_m(self) -> float:
+        """How much farther flat non-free ground counts in the planner's signed distance."""
+        return self.global_planner.curb_margin_m - self.nonfree_ground_margin_m
+
+
+class GridView(NamedTuple):
+    """The grid as the planner uses it, with what the control tick needs beside it."""
+
+    grid: Any  # blind zone filled, signed distance with the lawn relief
+    unseen: np.ndarray  # cells no sensor had observed, before the blind zone was filled
+    safety_cost: np.ndarray  # the cost the safety layer checks (``safety_cost``)
 
 
 @dataclass
@@ -165,6 +196,7 @@ def assume_blind_zone(
     unknown_step_m: float = 0.0,
     keep_free_m: float = 0.4,
     stone_m: float = 0.0,
+    ground_relief_m: float = 0.0,
 ) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
@@ -174,7 +206,9 @@ def assume_blind_zone(
     keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
     untraversable where they lie between observed ground at heights that differ by that much
     (``mark_unknown_steps``: a curb's LiDAR shadow, and ``stone_m`` of kerbstone beside it),
-    anywhere on the grid. No continued line comes within ``keep_free_m`` of ``xy``.
+    anywhere on the grid. No continued line comes within ``keep_free_m`` of ``xy``. The signed
+    distance, whenever it is made again, counts flat non-free ground ``ground_relief_m`` farther
+    (``with_ground_relief``).
     """
     base = np.asarray(grid.cost)
     steps = np.zeros(base.shape, dtype=bool)
@@ -196,14 +230,44 @@ def assume_blind_zone(
         min_curb_step_m=unknown_step_m,
     )
     if not fill.any() and not steps.any():
-        return grid
+        return with_ground_relief(grid, ground_relief_m)
     if steps.any() or np.any(fill & (new_cost >= 1.0)):
-        untrav = np.isfinite(new_cost) & (new_cost >= 1.0)
-        sd = signed_distance(
-            untrav, grid.resolution_m, BLIND_ZONE_SD_CLIP_M, BLIND_ZONE_SD_INSIDE_CLIP_M
-        )
-        return dataclasses.replace(grid, cost=new_cost, signed_distance_m=sd)
-    return dataclasses.replace(grid, cost=new_cost)
+        return with_ground_relief(dataclasses.replace(grid, cost=new_cost), ground_relief_m, True)
+    return with_ground_relief(dataclasses.replace(grid, cost=new_cost), ground_relief_m)
+
+
+def with_ground_relief(grid: Any, relief_m: float, cost_changed: bool = False) -> Any:
+    """``grid`` with its signed distance made from its cost, flat non-free ground
+    (``grid.nonfree_ground``) counted ``relief_m`` farther (``clearance_distance``).
+
+    Unchanged when there is nothing to relieve and its cost is the one the signed distance was
+    made from (``cost_changed`` False).
+    """
+    soft = grid.nonfree_ground
+    relieve = relief_m > 0 and soft is not None and bool(np.any(soft))
+    if not relieve and not cost_changed:
+        return grid
+    cost = np.asarray(grid.cost)
+    untrav = np.isfinite(cost) & (cost >= 1.0)
+    sd = clearance_distance(
+        untrav,
+        soft if relieve else np.zeros(untrav.shape, bool),
+        grid.resolution_m,
+        relief_m,
+        BLIND_ZONE_SD_CLIP_M,
+        BLIND_ZONE_SD_INSIDE_CLIP_M,
+    )
+    return dataclasses.replace(grid, signed_distance_m=sd)
+
+
+def safety_cost(grid: Any) -> np.ndarray:
+    """The cost the safety layer checks the footprint against: flat non-free ground (a lawn)
+    is no obstacle to stop for, every other untraversable cell is."""
+    cost = np.asarray(grid.cost)
+    soft = grid.nonfree_ground
+    if soft is None or not np.any(soft):
+        return cost
+    return np.where(soft, np.minimum(cost, np.float32(0.99)), cost)
 
 
 def twist(stamp_ns: int, v: float, w: float) -> Any:
@@ -239,7 +303,7 @@ class PlannerNode(Node):
         self.paused_until_ns = 0
         self.estop = False
         self.start_pose: np.ndarray | None = None
-        self.grid_view: tuple[Any, np.ndarray] | None = None  # (grid, its unobserved cells)
+        self.grid_view: GridView | None = None
         self.objects: list = []
         self.agents = None
         self.last_command = np.zeros(2)
@@ -285,6 +349,7 @@ class PlannerNode(Node):
     def _on_grid(self, m: Any) -> None:
         grid = grid_from_msg(m)
         unseen = ~np.isfinite(np.asarray(grid.cost))  # before the blind zone is filled in
+        relief = self.cfg.nonfree_ground_relief_m
         if self.pose is not None and self.cfg.blind_zone_m > 0:
             keep = blind_zone_keep_free_m(self.cfg, grid.resolution_m)
             grid = assume_blind_zone(
@@ -295,8 +360,12 @@ class PlannerNode(Node):
                 self.cfg.unknown_step_m,
                 keep,
                 self.cfg.curb_stone_m,
+                relief,
             )
-        self.grid_view = (grid, unseen)  # one reference: the control tick reads both at once
+        else:
+            grid = with_ground_relief(grid, relief)
+        # one reference: the control tick reads all three at once
+        self.grid_view = GridView(grid, unseen, safety_cost(grid))
 
     @property
     def grid(self) -> Any:
@@ -532,7 +601,7 @@ class PlannerNode(Node):
         command = np.zeros(2)
         goal = self.goal
         pose, view = self.pose, self.grid_view
-        grid, unseen = view if view is not None else (None, None)
+        grid, unseen, grid_safety_cost = view if view is not None else (None, None, None)
         active = (
             goal is not None
             and pose is not None
@@ -638,7 +707,7 @@ class PlannerNode(Node):
                 pose=pose,
                 velocity=self.velocity,
                 pedestrians_xy=peds_bl,
-                grid_cost=grid.cost if (grid is not None and active) else None,
+                grid_cost=grid_safety_cost if (grid is not None and active) else None,
                 grid_unseen=unseen if active else None,
                 grid_resolution_m=grid.resolution_m if grid is not None else 0.1,
                 grid_origin_xy_m=grid.origin_xy_m if grid is not None else None,

@@ -72,6 +72,7 @@ __all__ = [
     "TraversabilityConfig",
     "TraversabilityMapper",
     "UpdateResult",
+    "clearance_distance",
     "compute_layers",
     "compute_layers_reference",
     "geometry_layers",
@@ -208,6 +209,12 @@ class GridLayers:
     covers ``origin + res * [ix, iy] .. origin + res * [ix + 1, iy + 1]``. Unknown cells hold
     NaN (float layers) or 0 (counts). ``curb`` and ``cost`` follow ``mode``; the geometric and
     semantic curb layers are kept beside them for evaluation and display.
+
+    ``nonfree_ground`` marks the untraversable cells that are so only by the camera's word: flat
+    ground the LiDAR sees (no step, slope or roughness to stop a wheel, no curb) that the
+    semantics call non-free (lawn, flower beds). The planner keeps a smaller clearance from
+    them than from curbs and obstacles, and the safety layer does not stop for them. ``None``
+    (or all False) counts every untraversable cell as a hard one.
     """
 
     resolution_m: float
@@ -225,6 +232,7 @@ class GridLayers:
     curb_geometry: np.ndarray | None = None
     curb_semantics: np.ndarray | None = None
     mode: CurbMode = "fused"
+    nonfree_ground: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -293,6 +301,31 @@ def signed_distance(
         out[occ] = -d_in[occ]
     elif occ.all():
         out[:] = -clip_m
+    return np.clip(out, -clip_m, clip_m).astype(np.float32)
+
+
+def clearance_distance(
+    untraversable: np.ndarray,
+    relieved: np.ndarray,
+    resolution_m: float,
+    relief_m: float,
+    clip_m: float,
+    inside_clip_m: float | None = None,
+) -> np.ndarray:
+    """``signed_distance`` in which the ``relieved`` untraversable cells lie ``relief_m`` farther.
+
+    A clearance of ``margin`` kept in this field keeps ``margin`` from every untraversable cell
+    and only ``margin - relief_m`` from the relieved ones (flat ground the camera calls
+    non-free, ``GridLayers.nonfree_ground``). Inside any untraversable cell it stays negative.
+    """
+    occ = np.asarray(untraversable, dtype=bool)
+    rel = np.asarray(relieved, dtype=bool) & occ
+    if relief_m <= 0 or not rel.any():
+        return signed_distance(occ, resolution_m, clip_m, inside_clip_m)
+    sd_hard = signed_distance(occ & ~rel, resolution_m, clip_m, inside_clip_m)
+    sd_rel = signed_distance(rel, resolution_m, clip_m, inside_clip_m)
+    out = np.minimum(sd_hard, sd_rel + np.float32(relief_m))
+    out[rel] = np.minimum(sd_hard[rel], sd_rel[rel])
     return np.clip(out, -clip_m, clip_m).astype(np.float32)
 
 
@@ -572,6 +605,7 @@ def compute_layers_reference(
 
     # Cost.
     dyn = acc[_DYN].astype(np.float32)
+    ground_nonfree = np.zeros(w.shape, dtype=bool)
     with np.errstate(invalid="ignore"):
         soft = np.zeros(w.shape, dtype=np.float32)
         lethal = curb.copy()
@@ -607,7 +641,9 @@ def compute_layers_reference(
                 a = cfg.fused_free_smoothing
                 mixed = (1.0 - a) * fl + a * smooth
                 region = sem & (mixed < -cfg.fused_nonfree_logodds) & (acc[_FREE] < 0)
-                lethal |= region | (nonfree & ~geo)
+                hard = lethal | (nonfree & ~geo)
+                ground_nonfree = region & geo & ~hard
+                lethal = hard | region
         soft += cfg.dynamic_weight * dyn
         known = geo if mode == "geometry" else (sem if mode == "semantics" else geo | sem)
         cost = np.where(lethal, 1.0, np.minimum(soft, 0.99))
@@ -633,6 +669,7 @@ def compute_layers_reference(
         curb_geometry=curb_geo,
         curb_semantics=curb_sem,
         mode=mode,
+        nonfree_ground=ground_nonfree & known,
     )
 
 
@@ -776,6 +813,7 @@ def compute_layers(
     cmax = f32(cfg.curb_max_step_m)
     soft = np.zeros(fr.shape, f32)
     lethal = curb.copy()
+    ground_nonfree = np.zeros(fr.shape, bool)
     with np.errstate(invalid="ignore"):
         if mode != "semantics":
             st, sl, ro = geo_l["step3_0"], geo_l["slope_0"], geo_l["roughness_0"]
@@ -803,7 +841,9 @@ def compute_layers(
                 a = f32(cfg.fused_free_smoothing)
                 mixed = (f32(1.0) - a) * fl + a * smooth
                 region = sem & (mixed < -cfg.fused_nonfree_logodds) & (fr < 0)
-                lethal |= region | (nonfree & ~geo)
+                lethal |= nonfree & ~geo
+                ground_nonfree = region & geo & ~lethal
+                lethal |= region
     soft += f32(cfg.dynamic_weight) * dyn
     known = geo if mode == "geometry" else (sem if mode == "semantics" else geo | sem)
     cost = np.where(lethal, f32(1.0), np.minimum(soft, f32(0.99)))
@@ -828,6 +868,7 @@ def compute_layers(
         curb_geometry=curb_geo,
         curb_semantics=curb_sem,
         mode=mode,
+        nonfree_ground=ground_nonfree & known,
     )
 
 

@@ -172,6 +172,10 @@ def ticking(feeder: Feeder, rate_hz: float = 20.0) -> Iterator[None]:
         thread.join(timeout=2.0)
 
 
+def _camera_cells(item) -> int:
+    return int(np.isfinite(grid_from_msg(item.message).free_space_logodds).sum())
+
+
 def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     node, feeder = running
     feed_for(feeder, 1.5)
@@ -180,9 +184,9 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     for _ in range(40):
         feeder.tick()
         item = feeder.grid.recv(timeout_s=0.2)
-        # A map computed after all four distinct scans went in (on a loaded machine the first
-        # maps may predate them).
-        if item is not None and ready:
+        # A map computed after all four distinct scans and some camera frames went in (on a
+        # loaded machine the first maps may predate them).
+        if item is not None and ready and _camera_cells(item) > 50:
             break
         ready = node.pipeline.grid.frames_integrated > 4
     assert item is not None, "no /map/traversability"

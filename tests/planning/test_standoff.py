@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import pytest
 
 from planning.global_planner import (
     GlobalPlanner,
@@ -332,3 +333,62 @@ def test_arrived_in_front_inside_the_band_near_the_pose():
     # beyond the band
     far = np.array([9.95, 2.75]) + np.array([-2.5, 0.0])
     assert not arrived_in_front(post, far, far, 0.7, cfg)
+
+
+def test_a_walk_between_lawns_keeps_the_lawn_margin_and_the_safety_layer_drives_on() -> None:
+    """Flat ground the camera calls non-free (``nonfree_ground``: lawn) keeps the robot's centre
+    ``nonfree_ground_margin_m`` (0.32 m) away, walls and curbs the full 0.45 m. A 0.8 m walk
+    between lawns has no path with the full margin and one with the lawn's; beside the lawn the
+    safety layer drives on, where beside a wall in the same place it stops."""
+    import dataclasses
+
+    from planning.planner_node import safety_cost, with_ground_relief
+    from planning.safety import SafetyInputs, SafetyMonitor
+
+    n = 60
+    lawn = np.zeros((n, n), bool)
+    lawn[:, :20] = True
+    lawn[:, 28:] = True  # walk: x 2.0..2.8 m
+    grid = dataclasses.replace(
+        make_grid(lawn), curb=np.zeros((n, n), np.float32), nonfree_ground=lawn
+    )
+    cfg = PlannerNodeConfig()
+    assert cfg.nonfree_ground_relief_m == pytest.approx(0.13)
+    view = with_ground_relief(grid, cfg.nonfree_ground_relief_m)
+    gp = GlobalPlanner(cfg.global_planner)
+    args = (RES, np.zeros(2), np.array([2.4, 0.5]), np.array([2.4, 5.5]))
+    assert not gp.plan(grid.cost, grid.signed_distance_m, *args).ok
+    path = gp.plan(view.cost, view.signed_distance_m, *args)
+    assert path.ok
+    assert np.all(np.abs(path.path_xy[:, 0] - 2.4) <= 0.1)
+    # a wall where the left lawn was: no path again
+    walled = dataclasses.replace(grid, nonfree_ground=lawn & (np.arange(n)[None, :] >= 28))
+    walled = with_ground_relief(walled, cfg.nonfree_ground_relief_m)
+    assert not gp.plan(walled.cost, walled.signed_distance_m, *args).ok
+    # the robot's centre 0.30 m from the left edge, its side 2.5 cm from it, driving along
+    assert np.all(safety_cost(view)[:, :20] < 1.0) and np.all(safety_cost(view)[:, 28:] < 1.0)
+    assert np.all(safety_cost(walled)[:, :20] >= 1.0)
+    for cost, moves in ((safety_cost(view), True), (safety_cost(walled), False)):
+        mon = SafetyMonitor(cfg.safety)
+        out = None
+        for k in range(30):
+            out = mon.step(
+                SafetyInputs(
+                    stamp_ns=k * 50_000_000,
+                    command=np.array([0.5, 0.0]),
+                    odom_age_s=0.02,
+                    map_age_s=0.1,
+                    pose=np.array([2.30, 1.0 + 0.025 * k, np.pi / 2]),
+                    grid_cost=cost,
+                    grid_resolution_m=RES,
+                    grid_origin_xy_m=np.zeros(2),
+                )
+            )
+        assert (out.command[0] > 0.0) == moves, out.reasons
+
+
+def test_a_lawn_margin_above_the_curb_margin_is_refused() -> None:
+    from stack.config import ConfigError, parse_section
+
+    with pytest.raises(ConfigError, match="nonfree_ground_margin_m"):
+        parse_section(PlannerNodeConfig, {"nonfree_ground_margin_m": 0.6}, "planner.yaml")

@@ -250,7 +250,7 @@ def test_fast_layers_match_the_reference(noisy) -> None:
                 err_msg=f"{mode} {name}",
             )
         # float32 rounding may flip a cell sitting exactly on a threshold, nothing more.
-        for name in ("cost", "curb"):
+        for name in ("cost", "curb", "nonfree_ground"):
             x = np.nan_to_num(getattr(a, name).astype(float), nan=-9.0)
             y = np.nan_to_num(getattr(b, name).astype(float), nan=-9.0)
             assert np.mean(np.abs(x - y) > 1e-4) < 1e-4, (mode, name)
@@ -482,3 +482,60 @@ def test_a_free_space_only_source_does_not_raise_the_curb_threshold() -> None:
     labelled[6] = -1.0  # _CURB: every cell seen, none labelled curb
     for fused in _both_implementations(labelled, "fused"):
         assert not fused.curb.any()
+
+
+def test_flat_ground_the_camera_calls_non_free_is_apart_from_curbs_and_obstacles() -> None:
+    """A lawn the LiDAR sees flat is marked ``nonfree_ground``: untraversable by the camera's
+    word alone. A post on it, the curb it ends at, lawn only the camera saw and the sidewalk
+    are not; in geometry or semantics mode nothing is."""
+    n = 40
+    rows = np.arange(n)[:, None] * np.ones((1, n))
+    cols = np.ones((n, 1)) * np.arange(n)[None, :]
+    mean = np.where(rows >= 34, -0.15, 0.0)  # road 15 cm below, beyond a curb at row 34
+    weight = np.full((n, n), 8.0)
+    free = np.where((cols >= 20) & (rows < 34), -2.0, 1.5)  # lawn right of the sidewalk
+    mean[10:12, 30:32] = 0.5  # a post on the lawn
+    acc = _hand_accumulator(mean, weight, free)
+    from planning.traversability import _NSEM, _W
+
+    acc[_W, 2:5, 25:28] = 0.0  # lawn the camera saw and the LiDAR did not
+    acc[_NSEM, 2:5, 25:28] = 3.0
+    for fused in _both_implementations(acc, "fused"):
+        soft = fused.nonfree_ground
+        assert not fused.traversable()[14:30, 22:38].any()
+        assert soft[14:30, 22:38].all()  # open lawn
+        assert not soft[10:12, 30:32].any()  # the post
+        assert not soft[2:5, 25:28].any()  # seen by the camera only
+        assert not soft[:, :18].any()  # sidewalk, curb, road
+        assert not (soft & (fused.curb >= 0.5)).any()
+        assert not soft[33:, :].any()  # the curb row and the road
+    for mode in ("geometry", "semantics"):
+        assert not compute_layers(
+            acc, np.zeros(2), TraversabilityConfig(), mode
+        ).nonfree_ground.any()
+
+
+def test_clearance_distance_keeps_less_room_from_relieved_cells() -> None:
+    """On a 0.8 m walk between lawns, 0.45 m of clearance from everything leaves no cell for the
+    robot's centre; with the lawn relieved by 0.13 m it keeps 0.32 m from the lawns and still
+    0.45 m from the wall across the walk's end."""
+    from planning.traversability import clearance_distance
+
+    res = 0.1
+    lawn = np.zeros((10, 30), bool)
+    lawn[:, :10] = True
+    lawn[:, 18:] = True  # walk: columns 10..17 (0.8 m)
+    wall = np.zeros_like(lawn)
+    wall[0, 10:18] = True  # and a wall across its far end
+    untrav = lawn | wall
+    plain = clearance_distance(untrav, np.zeros_like(lawn), res, 0.13, 5.0)
+    np.testing.assert_array_equal(plain, signed_distance(untrav, res, 5.0))
+    sd = clearance_distance(untrav, lawn, res, 0.13, 5.0)
+    walk = ~untrav
+    assert not (plain[5:, 10:18] >= 0.45).any()  # no room for the robot's centre
+    assert np.all((sd[5:, 10:18] >= 0.45).sum(axis=1) == 2)  # 0.35 m from each lawn
+    assert not (sd[:5, 10:18] >= 0.45).any()  # but not within 0.45 m of the wall
+    assert np.all(sd[1, 12:16] == pytest.approx(0.05))  # the wall keeps its full weight
+    assert np.all(sd[untrav] < 0) and np.all(sd[walk] > 0)
+    assert np.all(sd[walk] >= plain[walk] - 1e-6)
+    assert np.all(sd[walk] <= plain[walk] + 0.13 + 1e-6)
