@@ -5,7 +5,8 @@ Consumes ``/camera/image_raw`` (rgb8 or bgr8) and ``/camera/camera_info``. Produ
 the trimmed student run with onnxruntime; the teacher's own free-space prompts when no student
 is configured) and ``/perception/objects`` (instances with a bounding box, a mask, the label of
 the best-matching query, a score and the region embedding in the text encoder's space, from the
-teacher and merging, at ``objects_rate_hz``).
+teacher and merging, at ``objects_rate_hz``). A door's colour in its label is the one its pixels
+show (``perception.colour``, ``colour_from_pixels``).
 
 The vocabulary is configurable and free-text queries can be added at run time on
 ``--query TEXT``; every object keeps its embedding, so the planner can match any later phrase.
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
+from perception.colour import mask_colour, recolour_label
 from perception.text import (
     FREE_SPACE_INDICES,
     FREE_SPACE_PROMPTS,
@@ -51,6 +53,10 @@ class PerceptionNodeConfig(Section):
     vocabulary: list[str] = Field(default_factory=lambda: list(DEFAULT_VOCABULARY))
     min_object_score: float = Field(0.3, ge=0, le=1)
     min_object_area_px: int = Field(150, ge=1)
+    # Name an object's colour from its pixels (``perception.colour``) where the vocabulary
+    # names its kind in colours: the teacher often calls a blue door "door", or a door the
+    # colour of the wall beside it.
+    colour_from_pixels: bool = True
     text_encoder: TextEncoderConfig = TextEncoderConfig()
     torch_threads: int = Field(1, ge=1)
 
@@ -218,10 +224,14 @@ class PerceptionNode(Node):
             ys = np.minimum((np.arange(y0, y1) * scale).astype(int), o.mask.shape[0] - 1)
             xs = np.minimum((np.arange(x0, x1) * scale).astype(int), o.mask.shape[1] - 1)
             crop = (o.mask[np.ix_(ys, xs)] * 255).astype(np.uint8)
+            label = o.label
+            if self.cfg.colour_from_pixels:
+                colour, _ = mask_colour(img[y0:y1, x0:x1], crop > 127)
+                label = recolour_label(label, colour, self.vocabulary)
             out.append(
                 ObjectDetection(
                     id=int(o.id),
-                    label=o.label,
+                    label=label,
                     score=float(o.score),
                     x_min=x0,
                     y_min=y0,
