@@ -82,6 +82,14 @@ class PlannerNodeConfig(Section):
     # the robot holds while the pose is chosen again at each refresh, and the goal fails only
     # after this long with no reachable pose (a standing crowd can take a minute to clear).
     blocked_goal_timeout_s: float = Field(30.0, gt=0)
+    # While it holds, the robot turns in place to look: to face the pose, then sweeping this far
+    # to either side of it once every ``hold_look_period_s``, at most ``hold_look_yaw_rate_radps``
+    # (0 deg: it holds still). What blocks it is often what a walker's feet left on the ground
+    # (``MapperConfig.depth_clear_seen_ground``): the depth camera clears those only where it
+    # looks, and a robot that held facing elsewhere saw them for its whole 30 s.
+    hold_look_sweep_deg: float = Field(40.0, ge=0, le=180)
+    hold_look_period_s: float = Field(8.0, gt=0)
+    hold_look_yaw_rate_radps: float = Field(0.5, gt=0)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
@@ -169,6 +177,25 @@ class ActiveGoal:
     last_approach_ns: int = 0  # when the approach (goal, nearest point or hold) was chosen
     phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
     origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
+
+
+def look_yaw_rate(
+    yaw: float,
+    bearing: float,
+    held_s: float,
+    sweep_rad: float,
+    period_s: float,
+    max_rate_radps: float,
+    gain: float = 1.5,
+) -> float:
+    """The in-place yaw rate of a holding robot: towards ``bearing`` (the pose it waits for),
+    swept ``sweep_rad`` to either side of it, one sweep every ``period_s``. Within 3 degrees of
+    the look direction it keeps still."""
+    look = bearing + sweep_rad * math.sin(2.0 * math.pi * max(held_s, 0.0) / period_s)
+    err = math.remainder(look - yaw, 2.0 * math.pi)
+    if abs(err) < math.radians(3.0):
+        return 0.0
+    return float(np.clip(gain * err, -max_rate_radps, max_rate_radps))
 
 
 def _yaw(q: np.ndarray) -> float:
@@ -642,6 +669,8 @@ class PlannerNode(Node):
                     )
                     return
                 plan = None
+                if self.cfg.hold_look_sweep_deg > 0:
+                    command = np.array([0.0, self._look_rate(goal, pose, now)])
             else:
                 plan, decision = self.replanner.update(
                     grid.cost,
@@ -724,6 +753,20 @@ class PlannerNode(Node):
         if out.state == SafetyState.FAILED and self.goal is not None:
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
+
+    def _look_rate(self, goal: ActiveGoal, pose: np.ndarray, now: int) -> float:
+        """In-place yaw rate while holding (``hold_look_sweep_deg``)."""
+        c = self.cfg
+        d = goal.pose[:2] - pose[:2]
+        bearing = math.atan2(float(d[1]), float(d[0])) if np.hypot(*d) > 0.05 else pose[2]
+        return look_yaw_rate(
+            float(pose[2]),
+            bearing,
+            (now - goal.hold_since_ns) / 1e9,
+            math.radians(c.hold_look_sweep_deg),
+            c.hold_look_period_s,
+            c.hold_look_yaw_rate_radps,
+        )
 
     def _nav_target(
         self, goal: ActiveGoal, grid: Any, pose: np.ndarray, now: int

@@ -184,6 +184,11 @@ def test_node_holds_at_the_nearest_point_then_resumes_when_the_pose_clears():
     assert node._nav_target(goal, grid, at, 2 * t) is None
     assert goal.holding and goal.hold_since_ns == 2 * t
     assert any("holding" in line for line in node.log.lines)
+    # holding, it turns to look: here the pose lies straight ahead, so first not at all, then
+    # the sweep turns it left (a quarter period on, the look direction is 40 deg left)
+    assert node._look_rate(goal, at, 2 * t) == 0.0
+    quarter = 2 * t + int(cfg.hold_look_period_s / 4 * 1e9)
+    assert node._look_rate(goal, at, quarter) == pytest.approx(cfg.hold_look_yaw_rate_radps)
     # the wall opens (the crowd walked on): the next refresh plans to the pose again
     grid_open = make_grid(np.zeros_like(untrav))
     goal.last_refresh_ns = 3 * t
@@ -392,3 +397,25 @@ def test_a_lawn_margin_above_the_curb_margin_is_refused() -> None:
 
     with pytest.raises(ConfigError, match="nonfree_ground_margin_m"):
         parse_section(PlannerNodeConfig, {"nonfree_ground_margin_m": 0.6}, "planner.yaml")
+
+
+def test_a_holding_robot_turns_to_face_the_pose_and_sweeps_about_it() -> None:
+    """The look rate turns the robot toward the bearing of the pose it waits for (the short
+    way round), bounded, still within 3 degrees, and sweeps to both sides over a period."""
+    from planning.planner_node import look_yaw_rate
+
+    sweep, period, w = np.radians(40.0), 8.0, 0.5
+    # facing away: the short way round, at the bound
+    assert look_yaw_rate(0.0, np.radians(170.0), 0.0, sweep, period, w) == pytest.approx(w)
+    assert look_yaw_rate(0.0, np.radians(-170.0), 0.0, sweep, period, w) == pytest.approx(-w)
+    assert look_yaw_rate(np.pi - 0.1, -np.pi + 0.1, 0.0, sweep, period, w) == pytest.approx(
+        0.3, abs=1e-9
+    )  # across +-pi: 0.2 rad to the left, times the gain
+    assert look_yaw_rate(0.3, 0.3 + np.radians(2.0), 0.0, sweep, period, w) == 0.0
+    # simulated in place, the yaw follows the look direction through a whole sweep
+    yaw, dt, seen = 0.0, 0.05, []
+    for k in range(int(2 * period / dt)):
+        yaw += dt * look_yaw_rate(yaw, 0.0, k * dt, sweep, period, w)
+        seen.append(yaw)
+    assert max(seen) > np.radians(30.0) and min(seen) < -np.radians(30.0)
+    assert all(abs(y) <= sweep + 1e-6 for y in seen)
