@@ -31,6 +31,7 @@ from stack.config import Section
 __all__ = [
     "MergeConfig",
     "MergedObject",
+    "ground_free_probability",
     "group_scores",
     "match_text",
     "merge_regions",
@@ -195,17 +196,46 @@ def segment_objects(
     vocab_emb: np.ndarray,
     cfg: MergeConfig | None = None,
     labels: np.ndarray | None = None,
+    prediction: Any = None,
 ) -> tuple[list[MergedObject], float]:
     """Teacher + merging for one (H, W, 3) uint8 image: the objects of ``/perception/objects``.
 
     ``model`` is a ``perception.vlm.Teacher``; ``vocab_emb`` (C, Dt) the text-encoder rows of
     ``vocabulary`` (``perception.text.embed_vocabulary``). Masks are at the teacher's working
     resolution; the returned float is that resolution's scale relative to the input (multiply
-    pixel coordinates by 1 / scale to get input pixels).
+    pixel coordinates by 1 / scale to get input pixels). ``prediction``: the teacher's
+    ``predict_regions`` of this image when the caller already has it.
     """
-    pred = model.predict_regions(image, vocab_emb, labels)
+    pred = prediction if prediction is not None else model.predict_regions(image, vocab_emb, labels)
     objects, _ = merge_regions(pred.labels, pred.logits, pred.embeddings, vocabulary, cfg)
     return objects, pred.scale
+
+
+def ground_free_probability(
+    logits: np.ndarray,
+    vocabulary: Sequence[str],
+    free_words: Sequence[str],
+    ground_words: Sequence[str],
+) -> np.ndarray:
+    """P(free) of each region the teacher calls ground, NaN for the others: (R,).
+
+    ``logits`` (R, C) region-query logits over ``vocabulary``. A region whose best query is
+    one of ``ground_words`` (sidewalk, road, curb, grass) gets the softmax mass of
+    ``free_words`` (sidewalk, road) among the ground words; regions of objects, buildings and
+    sky get NaN (the teacher says nothing about the ground there).
+    """
+    index = {w: i for i, w in enumerate(vocabulary)}
+    ground = [index[w] for w in ground_words if w in index]
+    free = [index[w] for w in free_words if w in index]
+    out = np.full(logits.shape[0], np.nan, np.float32)
+    if not ground or not free or logits.shape[0] == 0:
+        return out
+    prob = softmax(logits.astype(np.float64), axis=1)
+    is_ground = np.isin(prob.argmax(1), ground)
+    mass = prob[:, ground].sum(1)
+    p = prob[:, free].sum(1) / np.maximum(mass, 1e-12)
+    out[is_ground] = p[is_ground].astype(np.float32)
+    return out
 
 
 def match_text(embeddings: np.ndarray, text_emb: np.ndarray) -> np.ndarray:

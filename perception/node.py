@@ -33,7 +33,7 @@ from perception.text import (
     embed_vocabulary,
     load_text_encoder,
 )
-from perception.vocabulary import DEFAULT_VOCABULARY, NOT_OBJECTS
+from perception.vocabulary import DEFAULT_VOCABULARY, GROUND_WORDS, NOT_OBJECTS
 from stack import msgs
 from stack.bus import BusConfig
 from stack.config import Section, load_section
@@ -57,8 +57,29 @@ class PerceptionNodeConfig(Section):
     # names its kind in colours: the teacher often calls a blue door "door", or a door the
     # colour of the wall beside it.
     colour_from_pixels: bool = True
+    # On the frames the teacher runs on (for objects), the regions it calls ground (sidewalk,
+    # road, curb, grass) give the free space of their pixels, blended with the student's at
+    # this weight (0: the student alone). The student, trained on campus_loop, read
+    # campus_crowd's light grey walkway to a door as 0.2-0.6 free, the teacher's regions as
+    # sidewalk; the mapper then made the walkway a lawn.
+    teacher_ground_weight: float = Field(0.5, ge=0, le=1)
     text_encoder: TextEncoderConfig = TextEncoderConfig()
     torch_threads: int = Field(1, ge=1)
+
+
+#: ground words whose regions the teacher calls free (``teacher_ground_weight``)
+TEACHER_FREE_WORDS: tuple[str, ...] = ("sidewalk", "road")
+
+
+def blend_ground(free: np.ndarray, ground: np.ndarray, weight: float) -> np.ndarray:
+    """The student's free space ``free`` (H, W) with the teacher's ``ground`` (H, W, NaN where
+    the teacher saw no ground) blended in at ``weight``."""
+    if ground.shape != free.shape:
+        raise ValueError(f"teacher ground {ground.shape} does not match free space {free.shape}")
+    seen = np.isfinite(ground)
+    out = free.astype(np.float32, copy=True)
+    out[seen] = (1.0 - weight) * out[seen] + weight * ground[seen]
+    return out
 
 
 #: models built ahead by ``warm_up`` in a warm spare (stack.standby), keyed by the config's JSON:
@@ -135,6 +156,7 @@ class PerceptionNode(Node):
         self._last_objects_ns = -(10**18)
         self._first_frame_s: float | None = None  # wall s from the start to the first frame
         self.skipped = 0
+        self.ground_frames = 0  # frames whose free space the teacher's ground corrected
         self.free_ms: list[float] = []
         self.objects_ms: list[float] = []
         # the camera first: in lockstep the simulator holds each frame for the answer of a
@@ -199,14 +221,27 @@ class PerceptionNode(Node):
             p = free_space_probability(self.teacher, x, self.free_emb, FREE_SPACE_INDICES)
         return p[0].numpy().astype(np.float32)
 
-    def detect(self, img: np.ndarray) -> list[Any]:
+    def detect(self, img: np.ndarray) -> tuple[list[Any], np.ndarray | None]:
+        """The objects of one frame, and the free-space probability of the pixels the teacher
+        calls ground ((H, W), NaN elsewhere; None with ``teacher_ground_weight`` 0)."""
         import torch
 
-        from perception.merge import segment_objects
+        from perception.merge import ground_free_probability, segment_objects
 
         with torch.no_grad():
-            objects, scale = segment_objects(self.teacher, img, self.vocabulary, self.vocab_emb)
+            pred = self.teacher.predict_regions(img, self.vocab_emb)
+        objects, scale = segment_objects(
+            self.teacher, img, self.vocabulary, self.vocab_emb, prediction=pred
+        )
         h, w = img.shape[:2]
+        ground = None
+        if self.cfg.teacher_ground_weight > 0:
+            per_region = ground_free_probability(
+                pred.logits, self.vocabulary, TEACHER_FREE_WORDS, GROUND_WORDS
+            )
+            ys = np.minimum((np.arange(h) * scale).astype(int), pred.labels.shape[0] - 1)
+            xs = np.minimum((np.arange(w) * scale).astype(int), pred.labels.shape[1] - 1)
+            ground = per_region[pred.labels[np.ix_(ys, xs)]]
         out = []
         for o in objects:
             if o.label in NOT_OBJECTS or o.score < self.cfg.min_object_score:
@@ -241,13 +276,22 @@ class PerceptionNode(Node):
                     embedding=np.asarray(o.embedding, np.float32),
                 )
             )
-        return out
+        return out, ground
 
     def process(self, stamp: int, frame_id: str, img: np.ndarray) -> None:
         t0 = time.perf_counter()
         free = self.free_space(img)
-        self.free_pub.publish(msgs.to_image(free, stamp, frame_id, "32FC1"))
         self.free_ms.append((time.perf_counter() - t0) * 1e3)
+        dets = None
+        if (stamp - self._last_objects_ns) / 1e9 >= 1.0 / self.cfg.objects_rate_hz:
+            # the teacher first, so that its ground corrects this frame's free space
+            t1 = time.perf_counter()
+            dets, ground = self.detect(img)
+            self.objects_ms.append((time.perf_counter() - t1) * 1e3)
+            if ground is not None:
+                free = blend_ground(free, ground, self.cfg.teacher_ground_weight)
+                self.ground_frames += 1
+        self.free_pub.publish(msgs.to_image(free, stamp, frame_id, "32FC1"))
         if len(self.free_ms) == 1:  # the start-up timeline: how long until this node was at work
             self.log.info(
                 "first free space %.2f s after the start (first frame at %.2f s, %.0f ms; "
@@ -257,9 +301,7 @@ class PerceptionNode(Node):
                 self.free_ms[0],
                 "from the warm-up" if self.models_warm else "loaded",
             )
-        if (stamp - self._last_objects_ns) / 1e9 >= 1.0 / self.cfg.objects_rate_hz:
-            t1 = time.perf_counter()
-            dets = self.detect(img)
+        if dets is not None:
             self.obj_pub.publish(
                 ObjectDetectionArray(
                     header=msgs.header(stamp, frame_id),
@@ -268,12 +310,12 @@ class PerceptionNode(Node):
                 )
             )
             self._last_objects_ns = stamp
-            self.objects_ms.append((time.perf_counter() - t1) * 1e3)
         with self.lock:
             self.status["free_space_ms_p50"] = f"{np.median(self.free_ms[-50:]):.1f}"
             if self.objects_ms:
                 self.status["objects_ms_p50"] = f"{np.median(self.objects_ms[-20:]):.1f}"
             self.status["frames_skipped"] = self.skipped
+            self.status["free_space_teacher_ground_frames"] = self.ground_frames
             self.status["student"] = "onnx" if self.student is not None else "teacher"
             self.level = WARN if self.student is None else 0
 

@@ -140,7 +140,84 @@ def test_segment_objects_runs_the_teacher_and_merges() -> None:
     assert p.shape == (1, 48, 64) and float(p.min()) >= 0 and float(p.max()) <= 1
 
 
-def test_shipped_teacher_finds_the_demo_red_door(tmp_path) -> None:
+def test_ground_free_probability_speaks_for_ground_regions_only() -> None:
+    from perception.merge import ground_free_probability
+    from perception.node import blend_ground
+
+    vocab = ["door", "sidewalk", "road", "curb", "grass", "sky"]
+    logits = np.log(
+        np.array(
+            [
+                [0.05, 0.7, 0.1, 0.05, 0.05, 0.05],  # sidewalk
+                [0.05, 0.1, 0.05, 0.05, 0.7, 0.05],  # grass
+                [0.8, 0.1, 0.0, 0.0, 0.0, 0.1],  # a door: no word on the ground
+                [0.05, 0.2, 0.05, 0.6, 0.05, 0.05],  # curb
+            ]
+        )
+        + 1e-9
+    )
+    p = ground_free_probability(
+        logits, vocab, ("sidewalk", "road"), ("sidewalk", "road", "curb", "grass")
+    )
+    assert p[0] == pytest.approx(0.8 / 0.9, abs=1e-6)
+    assert p[1] == pytest.approx(0.15 / 0.9, abs=1e-6)
+    assert np.isnan(p[2])
+    assert p[3] == pytest.approx(0.25 / 0.9, abs=1e-6)
+    assert np.isnan(ground_free_probability(logits, vocab, ("pavement",), ("grass",))).all()
+    free = np.full((2, 2), 0.2, np.float32)
+    ground = np.array([[1.0, np.nan], [0.0, np.nan]], np.float32)
+    out = blend_ground(free, ground, 0.5)
+    np.testing.assert_allclose(out, [[0.6, 0.2], [0.1, 0.2]], atol=1e-6)
+    assert free[0, 0] == pytest.approx(0.2)  # the student's map is not changed in place
+    with pytest.raises(ValueError, match="does not match"):
+        blend_ground(free, ground[:1], 0.5)
+
+
+@pytest.fixture(scope="module")
+def demo_first_frame(tmp_path_factory) -> dict:
+    from stack.drivers.sim.first_frames import first_frames
+
+    out = tmp_path_factory.mktemp("demo_frame")
+    return first_frames(["demo_red_door"], out, timeout_s=240)["demo_red_door"]
+
+
+def test_the_teachers_ground_corrects_the_students_free_space_on_the_demo(
+    demo_first_frame,
+) -> None:
+    """Regression: on the demo's first frame the trimmed student reads much of the walk to the
+    red door as not free; blended with the ground the shipped teacher names on the same frame
+    (the perception node's ``teacher_ground_weight``), the free space matches the simulator's
+    ground truth better."""
+    import torch
+
+    from perception.distill import free_space_iou
+    from perception.merge import ground_free_probability
+    from perception.node import TEACHER_FREE_WORDS, PerceptionNodeConfig, _load_models, blend_ground
+    from perception.vocabulary import GROUND_WORDS
+    from stack.drivers.sim.classes import FREE_SPACE_IDS, SKY_ID
+
+    torch.set_num_threads(1)
+    cfg = PerceptionNodeConfig()
+    models = _load_models(cfg)
+    rgb, sem = demo_first_frame["rgb"], demo_first_frame["semantic"]
+    free_gt = np.isin(sem, list(FREE_SPACE_IDS))[None]
+    valid = (sem != SKY_ID)[None]
+    student = models["student"].run(rgb)[0]
+    with torch.no_grad():
+        pred = models["teacher"].predict_regions(rgb, models["vocab_emb"])
+    per_region = ground_free_probability(
+        pred.logits, list(cfg.vocabulary), TEACHER_FREE_WORDS, GROUND_WORDS
+    )
+    h, w = rgb.shape[:2]
+    ys = np.minimum((np.arange(h) * pred.scale).astype(int), pred.labels.shape[0] - 1)
+    xs = np.minimum((np.arange(w) * pred.scale).astype(int), pred.labels.shape[1] - 1)
+    blended = blend_ground(student, per_region[pred.labels[np.ix_(ys, xs)]], 0.5)
+    iou_student = free_space_iou(student[None] > 0.5, free_gt, valid)
+    iou_blended = free_space_iou(blended[None] > 0.5, free_gt, valid)
+    assert iou_blended > iou_student + 0.05, (iou_student, iou_blended)
+
+
+def test_shipped_teacher_finds_the_demo_red_door(demo_first_frame) -> None:
     """Regression: on the demo's first camera frame (5 m south of the red door, campus seed 7,
     a world layout never trained on) the shipped teacher with the perception node's default
     vocabulary yields a published 'door'/'red door' object over the door."""
@@ -152,10 +229,9 @@ def test_shipped_teacher_finds_the_demo_red_door(tmp_path) -> None:
     from perception.text import embed_vocabulary, load_text_encoder
     from perception.vlm import load_teacher
     from stack.drivers.sim.classes import class_id
-    from stack.drivers.sim.first_frames import first_frames
 
     torch.set_num_threads(1)
-    frame = first_frames(["demo_red_door"], tmp_path, timeout_s=240)["demo_red_door"]
+    frame = demo_first_frame
     rgb, door = frame["rgb"], frame["semantic"] == class_id("door")
     assert door.mean() > 0.05  # the red door is in view
     model, _ = load_teacher("teacher")
