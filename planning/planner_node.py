@@ -331,6 +331,7 @@ class PlannerNode(Node):
         self.estop = False
         self.start_pose: np.ndarray | None = None
         self.grid_view: GridView | None = None
+        self.mpc_blocked_since_ns: int | None = None  # since when every MPC solution is rejected
         self.objects: list = []
         self.agents = None
         self.last_command = np.zeros(2)
@@ -576,6 +577,7 @@ class PlannerNode(Node):
         )
 
     def _end_goal(self, status: int, reason: str) -> None:
+        self.mpc_blocked_since_ns = None
         if self.goal is None:
             return
         self.goal.status, self.goal.reason = status, reason
@@ -680,6 +682,8 @@ class PlannerNode(Node):
                     pose[:2],
                     target,
                 )
+            if plan is None or not plan.ok:
+                self.mpc_blocked_since_ns = None  # holding, or no path: timed apart
             if plan is None:
                 self.replanner.reset()
             elif plan.ok:
@@ -701,6 +705,10 @@ class PlannerNode(Node):
                     radii,
                 )
                 command = res.command
+                if res.ok:
+                    self.mpc_blocked_since_ns = None
+                elif self.mpc_blocked_since_ns is None:
+                    self.mpc_blocked_since_ns = now
                 self._tell("mpc", "" if res.ok else f"braking ({res.status})")
                 self.status["mpc solve_ms"] = f"{(time.perf_counter() - t_solve) * 1e3:.2f}"
                 self.status["mpc status"] = res.status
@@ -740,8 +748,15 @@ class PlannerNode(Node):
                 grid_unseen=unseen if active else None,
                 grid_resolution_m=grid.resolution_m if grid is not None else 0.1,
                 grid_origin_xy_m=grid.origin_xy_m if grid is not None else None,
+                motion_blocked_s=(
+                    (now - self.mpc_blocked_since_ns) / 1e9
+                    if active and self.mpc_blocked_since_ns is not None
+                    else 0.0
+                ),
             )
         )
+        if out.state == SafetyState.RECOVERING or out.replan:
+            self.mpc_blocked_since_ns = None  # backing up: the next wedge is timed anew
         self.status["safety"] = out.state.value if hasattr(out.state, "value") else out.state
         self.level = WARN if out.state in (SafetyState.STOP, SafetyState.FAILED) else 0
         self.message = ", ".join(out.reasons)

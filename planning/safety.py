@@ -125,6 +125,11 @@ class SafetyInputs:
     grid_unseen: np.ndarray | None = None
     grid_resolution_m: float = 0.1
     grid_origin_xy_m: np.ndarray | None = None
+    # how long the controller has found no motion it may take towards an active goal (the MPC
+    # braking because every solution breaks the clearance): from ``stuck_time_s`` on this is
+    # stuck too, and the robot backs up and replans (a robot wedged inside the margin of a
+    # cell ahead brakes at 0 m/s, which the command-based test never sees)
+    motion_blocked_s: float = 0.0
 
 
 @dataclass
@@ -357,7 +362,10 @@ class SafetyMonitor:
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
-        elif self._stuck(inp, 0.0 if (held and cmd[0] > 0) else float(cmd[0])):
+        elif (
+            self._stuck(inp, 0.0 if (held and cmd[0] > 0) else float(cmd[0]))
+            or inp.motion_blocked_s >= c.stuck_time_s
+        ):
             self._history.clear()
             if self.recoveries >= c.max_recoveries:
                 out = self._emit_stop(["stuck: recoveries exhausted"], min_obs, min_ped)

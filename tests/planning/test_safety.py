@@ -123,6 +123,28 @@ def test_stuck_backs_up_then_replans():
     assert mon.recoveries >= 1
 
 
+def test_a_controller_blocked_at_standstill_backs_up_too():
+    """The MPC braking on the clearance commands 0 m/s, which the command-based stuck test
+    never sees: blocked that long, the robot backs up and replans all the same; blocked for
+    less, it waits."""
+    cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5)
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    out = mon.step(
+        inputs(20, cmd=(0.0, 0.0), pose=np.array([0.76, 0.0, 0.0]), motion_blocked_s=0.9)
+    )
+    assert out.state == SafetyState.OK and mon.recoveries == 0  # braking from 0.8 m/s
+    out = mon.step(
+        inputs(21, cmd=(0.0, 0.0), pose=np.array([0.76, 0.0, 0.0]), motion_blocked_s=1.0)
+    )
+    assert out.state == SafetyState.RECOVERING and out.command[0] < 0.0
+    assert mon.recoveries == 1
+    later = [
+        mon.step(inputs(k, cmd=(0.0, 0.0), pose=np.array([0.76, 0.0, 0.0]))) for k in range(22, 40)
+    ]
+    assert any(o.replan for o in later)
+
+
 def test_recoveries_exhausted_fail():
     cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
     mon = SafetyMonitor(cfg)
