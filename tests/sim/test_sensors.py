@@ -203,3 +203,16 @@ def test_tf_static_and_sim_config_checks():
     q = np.array(tfs["camera_optical"].quat_wxyz)
     z_opt = quat_to_mat(q)[:, 2]
     assert z_opt[0] > 0.95 and z_opt[2] < 0  # optical axis forward, tilted down
+
+
+def test_start_views_turn_the_robot_on_the_spot(tmp_path) -> None:
+    """The demo's red door is ahead of its start: in view at heading 0, out of view turned
+    round (180 deg), and the two frames see the same ground from the same place."""
+    from stack.drivers.sim.classes import class_id
+    from stack.drivers.sim.first_frames import start_views
+
+    v = start_views(["demo_red_door"], tmp_path, [0.0, 180.0])["demo_red_door"]
+    assert v["rgb"].shape[0] == 2 and v["semantic"].shape == v["rgb"].shape[:3]
+    door = v["semantic"] == class_id("door")
+    assert door[0].mean() > 0.05 and door[1].mean() < 0.001
+    assert not np.array_equal(v["rgb"][0], v["rgb"][1])
