@@ -75,6 +75,10 @@ class SafetyConfig(Section):
     near_distance_m: float = Field(0.8, gt=0)
     slow_speed_mps: float = Field(0.3, ge=0)
     stuck_time_s: float = Field(3.0, gt=0)
+    # Held back by something ahead within the stop margin (a walker in the way) is waiting, not
+    # stuck, for this long; after it the robot counts as stuck (backs up, replans), which also
+    # gives a walker who wants to pass through where the robot stands the room to.
+    held_timeout_s: float = Field(10.0, gt=0)
     stuck_distance_m: float = Field(0.1, gt=0)
     stuck_yaw_rad: float = Field(0.2, gt=0)
     stuck_min_command_mps: float = Field(0.1, gt=0)
@@ -195,6 +199,7 @@ class SafetyMonitor:
         self._prev_ns: int | None = None
         self._history: deque[tuple[int, float, float, float, float]] = deque()
         self._backup_until_ns: int | None = None
+        self._held_since_ns: int | None = None  # since when something ahead holds it back
         self.recoveries = 0
         self._odom_stale = False
         self._stale_max_age_s = 0.0
@@ -204,6 +209,7 @@ class SafetyMonitor:
         """Forget history and recovery (new goal)."""
         self._history.clear()
         self._backup_until_ns = None
+        self._held_since_ns = None
         self.recoveries = 0
 
     # ------------------------------------------------------------------------------ checks
@@ -351,6 +357,12 @@ class SafetyMonitor:
         if len(both):
             near = (both > 0.0) & (both <= c.stop_margin_m)
             held = bool(np.any(near & (pts[:, 0] >= c.footprint_offset_x_m)))
+        if not held:
+            self._held_since_ns = None
+        elif self._held_since_ns is None:
+            self._held_since_ns = inp.stamp_ns
+        elif (inp.stamp_ns - self._held_since_ns) / 1e9 >= c.held_timeout_s:
+            held = False  # waited long enough: what holds it back does not move
         # recovery in progress: back up while the space behind is clear
         if self._backup_until_ns is not None:
             if inp.stamp_ns < self._backup_until_ns:

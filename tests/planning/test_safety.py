@@ -145,6 +145,19 @@ def test_a_controller_blocked_at_standstill_backs_up_too():
     assert any(o.replan for o in later)
 
 
+def test_held_behind_a_walker_waits_then_counts_as_stuck():
+    """A walker standing 5 cm ahead of the footprint holds the robot back: it waits (no
+    recovery) for ``held_timeout_s``, then backs up as when stuck."""
+    cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5, held_timeout_s=2.0)
+    mon = SafetyMonitor(cfg)
+    walker = np.array([[cfg.footprint_length_m / 2 + 0.05, 0.0]])
+    states = [mon.step(inputs(k, cmd=(0.5, 0.0), pedestrians_xy=walker)).state for k in range(120)]
+    first = states.index(SafetyState.RECOVERING)
+    # held for 2 s, then commanded on and not moving for the 1 s stuck window
+    assert first * TICK_NS * 1e-9 == pytest.approx(3.0, abs=0.15)
+    assert SafetyState.STOP in states[:first]
+
+
 def test_recoveries_exhausted_fail():
     cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
     mon = SafetyMonitor(cfg)
