@@ -59,10 +59,14 @@ class PerceptionNodeConfig(Section):
     colour_from_pixels: bool = True
     # On the frames the teacher runs on (for objects), the regions it calls ground (sidewalk,
     # road, curb, grass) give the free space of their pixels, blended with the student's at
-    # this weight (0: the student alone). The student, trained on campus_loop, read
-    # campus_crowd's light grey walkway to a door as 0.2-0.6 free, the teacher's regions as
-    # sidewalk; the mapper then made the walkway a lawn.
-    teacher_ground_weight: float = Field(0.5, ge=0, le=1)
+    # this weight (0: the student alone, the default). The student, trained on campus_loop,
+    # read campus_crowd's light grey walkway to a door as 0.2-0.6 free, the teacher's regions
+    # as sidewalk, and the mapper made the walkway a lawn. bench/free_space_ground.py: at 0.5
+    # free-space IoU rises from 0.799 to 0.879 on 36 views of six scenarios' starts but falls
+    # from 0.873 to 0.843 on CamVid val (real streets, where the student is the better one),
+    # and with it the demo's robot chose a pose nearer the door and stood wedged on the way
+    # (a timeout, where at 0 it arrives in 5.2 s). Off until the student is trained on more.
+    teacher_ground_weight: float = Field(0.0, ge=0, le=1)
     text_encoder: TextEncoderConfig = TextEncoderConfig()
     torch_threads: int = Field(1, ge=1)
 
