@@ -27,11 +27,13 @@ def _door_mask(size: int = 40, spill: int = 0) -> np.ndarray:
     return m
 
 
-@pytest.mark.parametrize("name", ["red", "blue", "green", "yellow", "white", "brown", "orange"])
-@pytest.mark.parametrize("shade", [0.75, 1.0])
+# shaded, white reads grey and orange brown (names the vocabulary has no door in): not listed
+_LIT = [(n, 1.0) for n in ("red", "blue", "green", "yellow", "white", "brown", "orange")]
+_SHADED = [(n, 0.75) for n in ("red", "blue", "green", "yellow", "brown")]
+
+
+@pytest.mark.parametrize(("name", "shade"), _LIT + _SHADED)
 def test_a_door_of_each_colour_is_named_from_its_pixels_in_light_and_shade(name, shade) -> None:
-    if name in ("white", "orange") and shade < 1.0:
-        pytest.skip("shaded white reads grey and shaded orange brown: no name is wrong then")
     # a mask that spills two pixels onto the wall still reads the door's colour
     colour, share = mask_colour(_patch(PALETTE[name], shade), _door_mask(spill=2))
     assert colour == name and share > 0.6
