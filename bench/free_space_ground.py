@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from perception.distill import free_space_iou, load_camvid
-    from perception.merge import ground_free_probability
+    from perception.merge import ground_free_image
     from perception.node import TEACHER_FREE_WORDS, PerceptionNodeConfig, _load_models, blend_ground
     from perception.vocabulary import GROUND_WORDS
     from stack.drivers.sim.classes import FREE_SPACE_IDS, SKY_ID
@@ -80,11 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     def ground_of(img: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             pred = models["teacher"].predict_regions(img, models["vocab_emb"])
-        per_region = ground_free_probability(pred.logits, vocab, TEACHER_FREE_WORDS, GROUND_WORDS)
-        h, w = img.shape[:2]
-        ys = np.minimum((np.arange(h) * pred.scale).astype(int), pred.labels.shape[0] - 1)
-        xs = np.minimum((np.arange(w) * pred.scale).astype(int), pred.labels.shape[1] - 1)
-        return per_region[pred.labels[np.ix_(ys, xs)]]
+        return ground_free_image(pred, vocab, img.shape[:2], TEACHER_FREE_WORDS, GROUND_WORDS)
 
     def evaluate(images: np.ndarray, free: np.ndarray, valid: np.ndarray) -> dict[str, float]:
         maps: dict[str, list[np.ndarray]] = {"student": []}

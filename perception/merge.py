@@ -31,6 +31,7 @@ from stack.config import Section
 __all__ = [
     "MergeConfig",
     "MergedObject",
+    "ground_free_image",
     "ground_free_probability",
     "group_scores",
     "match_text",
@@ -236,6 +237,23 @@ def ground_free_probability(
     p = prob[:, free].sum(1) / np.maximum(mass, 1e-12)
     out[is_ground] = p[is_ground].astype(np.float32)
     return out
+
+
+def ground_free_image(
+    prediction: Any,
+    vocabulary: Sequence[str],
+    shape_hw: tuple[int, int],
+    free_words: Sequence[str],
+    ground_words: Sequence[str],
+) -> np.ndarray:
+    """``ground_free_probability`` of a teacher ``prediction`` (``predict_regions``) painted on
+    the input image's pixels (``shape_hw``, nearest region): (H, W), NaN off the ground."""
+    per_region = ground_free_probability(prediction.logits, vocabulary, free_words, ground_words)
+    h, w = shape_hw
+    lab = prediction.labels
+    ys = np.minimum((np.arange(h) * prediction.scale).astype(int), lab.shape[0] - 1)
+    xs = np.minimum((np.arange(w) * prediction.scale).astype(int), lab.shape[1] - 1)
+    return per_region[lab[np.ix_(ys, xs)]]
 
 
 def match_text(embeddings: np.ndarray, text_emb: np.ndarray) -> np.ndarray:

@@ -230,7 +230,7 @@ class PerceptionNode(Node):
         calls ground ((H, W), NaN elsewhere; None with ``teacher_ground_weight`` 0)."""
         import torch
 
-        from perception.merge import ground_free_probability, segment_objects
+        from perception.merge import ground_free_image, segment_objects
 
         with torch.no_grad():
             pred = self.teacher.predict_regions(img, self.vocab_emb)
@@ -240,12 +240,9 @@ class PerceptionNode(Node):
         h, w = img.shape[:2]
         ground = None
         if self.cfg.teacher_ground_weight > 0:
-            per_region = ground_free_probability(
-                pred.logits, self.vocabulary, TEACHER_FREE_WORDS, GROUND_WORDS
+            ground = ground_free_image(
+                pred, self.vocabulary, (h, w), TEACHER_FREE_WORDS, GROUND_WORDS
             )
-            ys = np.minimum((np.arange(h) * scale).astype(int), pred.labels.shape[0] - 1)
-            xs = np.minimum((np.arange(w) * scale).astype(int), pred.labels.shape[1] - 1)
-            ground = per_region[pred.labels[np.ix_(ys, xs)]]
         out = []
         for o in objects:
             if o.label in NOT_OBJECTS or o.score < self.cfg.min_object_score:

@@ -191,7 +191,7 @@ def test_the_teachers_ground_corrects_the_students_free_space_on_the_demo(
     import torch
 
     from perception.distill import free_space_iou
-    from perception.merge import ground_free_probability
+    from perception.merge import ground_free_image
     from perception.node import TEACHER_FREE_WORDS, PerceptionNodeConfig, _load_models, blend_ground
     from perception.vocabulary import GROUND_WORDS
     from stack.drivers.sim.classes import FREE_SPACE_IDS, SKY_ID
@@ -205,13 +205,10 @@ def test_the_teachers_ground_corrects_the_students_free_space_on_the_demo(
     student = models["student"].run(rgb)[0]
     with torch.no_grad():
         pred = models["teacher"].predict_regions(rgb, models["vocab_emb"])
-    per_region = ground_free_probability(
-        pred.logits, list(cfg.vocabulary), TEACHER_FREE_WORDS, GROUND_WORDS
+    ground = ground_free_image(
+        pred, list(cfg.vocabulary), rgb.shape[:2], TEACHER_FREE_WORDS, GROUND_WORDS
     )
-    h, w = rgb.shape[:2]
-    ys = np.minimum((np.arange(h) * pred.scale).astype(int), pred.labels.shape[0] - 1)
-    xs = np.minimum((np.arange(w) * pred.scale).astype(int), pred.labels.shape[1] - 1)
-    blended = blend_ground(student, per_region[pred.labels[np.ix_(ys, xs)]], 0.5)
+    blended = blend_ground(student, ground, 0.5)
     iou_student = free_space_iou(student[None] > 0.5, free_gt, valid)
     iou_blended = free_space_iou(blended[None] > 0.5, free_gt, valid)
     assert iou_blended > iou_student + 0.05, (iou_student, iou_blended)
