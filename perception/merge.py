@@ -197,17 +197,15 @@ def segment_objects(
     vocab_emb: np.ndarray,
     cfg: MergeConfig | None = None,
     labels: np.ndarray | None = None,
-    prediction: Any = None,
 ) -> tuple[list[MergedObject], float]:
     """Teacher + merging for one (H, W, 3) uint8 image: the objects of ``/perception/objects``.
 
     ``model`` is a ``perception.vlm.Teacher``; ``vocab_emb`` (C, Dt) the text-encoder rows of
     ``vocabulary`` (``perception.text.embed_vocabulary``). Masks are at the teacher's working
     resolution; the returned float is that resolution's scale relative to the input (multiply
-    pixel coordinates by 1 / scale to get input pixels). ``prediction``: the teacher's
-    ``predict_regions`` of this image when the caller already has it.
+    pixel coordinates by 1 / scale to get input pixels).
     """
-    pred = prediction if prediction is not None else model.predict_regions(image, vocab_emb, labels)
+    pred = model.predict_regions(image, vocab_emb, labels)
     objects, _ = merge_regions(pred.labels, pred.logits, pred.embeddings, vocabulary, cfg)
     return objects, pred.scale
 

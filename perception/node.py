@@ -230,13 +230,13 @@ class PerceptionNode(Node):
         calls ground ((H, W), NaN elsewhere; None with ``teacher_ground_weight`` 0)."""
         import torch
 
-        from perception.merge import ground_free_image, segment_objects
+        from perception.merge import ground_free_image, merge_regions
 
         with torch.no_grad():
             pred = self.teacher.predict_regions(img, self.vocab_emb)
-        objects, scale = segment_objects(
-            self.teacher, img, self.vocabulary, self.vocab_emb, prediction=pred
-        )
+        # segment_objects' merge, on the prediction the ground below is painted from too
+        objects, _ = merge_regions(pred.labels, pred.logits, pred.embeddings, self.vocabulary)
+        scale = pred.scale
         h, w = img.shape[:2]
         ground = None
         if self.cfg.teacher_ground_weight > 0:

@@ -348,7 +348,8 @@ def test_a_walk_between_lawns_keeps_the_lawn_margin_and_the_safety_layer_drives_
     import dataclasses
 
     from planning.planner_node import safety_cost, with_ground_relief
-    from planning.safety import SafetyInputs, SafetyMonitor
+    from planning.safety import SafetyMonitor
+    from tests.planning.test_safety import inputs as safety_inputs
 
     n = 60
     lawn = np.zeros((n, n), bool)
@@ -378,11 +379,9 @@ def test_a_walk_between_lawns_keeps_the_lawn_margin_and_the_safety_layer_drives_
         out = None
         for k in range(30):
             out = mon.step(
-                SafetyInputs(
-                    stamp_ns=k * 50_000_000,
-                    command=np.array([0.5, 0.0]),
-                    odom_age_s=0.02,
-                    map_age_s=0.1,
+                safety_inputs(
+                    k,
+                    cmd=(0.5, 0.0),
                     pose=np.array([2.30, 1.0 + 0.025 * k, np.pi / 2]),
                     grid_cost=cost,
                     grid_resolution_m=RES,
