@@ -21,7 +21,12 @@ resolves to a safety barrier although MiniLM puts the two at 0.63.
 Colours: an object's colour is the colour word of its label ("red door": the perception named
 it), which rules out every other colour; for a label without one it is guessed from the region
 embedding, which only lowers a mismatch's score (``region_colour_penalty``): that guess is
-unreliable for kinds the perception has no colour words for.
+unreliable for kinds the perception has no colour words for. An object whose label names the
+wanted colour beats every object whose colour is only guessed or unknown.
+
+"Go back to the X" / "return to the X": among the matches, those the robot has driven past
+(within ``revisit_radius_m`` of its trail) win; with none there, the phrase is matched as "go
+to the X".
 
 Ordinals ("the second door", "the nearest bench", "the last sign") count the confirmed objects
 of the kind (and colour, and relation) that the object map holds, by distance from where the
@@ -155,6 +160,11 @@ class GoalConfig(Section):
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
     #: the real door is seen 40 times; they must neither be "the door" nor "the second door".
     evidence_ratio: float = Field(0.15, ge=0, le=1)
+    #: "Go back to the lamp post": matches within this of the robot's trail (where it has
+    #: driven) win over the others; with none near it, the phrase is matched as "go to".
+    #: campus_crowd's robot, sent back to the grey lamp post it had reached, was sent to
+    #: another one 18 m beyond it whose embedding looked greyer.
+    revisit_radius_m: float = Field(3.0, gt=0)
 
 
 class ObjectLike(Protocol):
@@ -188,6 +198,9 @@ class TargetPhrase:
     anchor: TargetPhrase | None = None
     ordinal: int | None = None  # 1-based, counted from the nearest; -1 = farthest
     text: str = ""
+    #: "go back to the bench", "return to the bench": a place the robot has been. Among the
+    #: matches, those near the robot's own trail win (see ``GoalConfig.revisit_radius_m``).
+    revisit: bool = False
 
     def describe(self) -> str:
         """Canonical text of the phrase, for messages."""
@@ -243,6 +256,9 @@ class GoalRefused:
 
     reason: str
     candidates: list[Candidate] = field(default_factory=list)
+    #: The phrase names a kind the perception can see, and the object map holds none (or not
+    #: enough) that fit: looking round may find it, where asking again as it is would not.
+    unseen_kind: bool = False
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -361,13 +377,14 @@ _REL_MAP = dict(_RELATIONS)
 _POLITE = r"(?:(?:please|ok|okay|hey|robot|now)[\s,]+)*(?:(?:can|could|would|will) you\s+)?"
 _POLITE += r"(?:please\s+)?(?:i (?:want|would like|need) (?:you )?to\s+)?"
 _GO_VERB = (
-    r"(?:go|head|drive|move|navigate|walk|roll|get|proceed|travel|continue|take me|"
+    r"(?:go|head|drive|move|navigate|walk|roll|get|proceed|travel|continue|return|take me|"
     r"bring me|lead me|guide me|take us|bring us|show me the way|get me)"
 )
 _GO_RE = re.compile(
     rf"^{_POLITE}{_GO_VERB}(?:\s+(?:over|on|back|right|straight|up|down|across))*"
     r"\s+(?:to|towards|toward|into|up to|over to|in front of|next to)\s+(?P<t>.+)$"
 )
+_REVISIT_RE = re.compile(r"\b(?:back|return)\b")
 _FIND_RE = re.compile(rf"^{_POLITE}(?:find|approach|visit|reach|locate)\s+(?P<t>.+)$")
 _WHERE_RE = re.compile(r"^(?:where is|where's)\s+(?P<t>.+)$")
 _STOP_RE = re.compile(rf"^{_POLITE}(?:stop|halt|freeze|brake|stay|stand still)(?:\s.*)?$")
@@ -491,10 +508,12 @@ def parse_command(text: str, cfg: GoalConfig | None = None) -> GoalCommand | Goa
         return GoalCommand(Intent.STOP, text)
     if _RETURN_RE.match(t):
         return GoalCommand(Intent.RETURN, text)
+    revisit = False
     for rx in (_GO_RE, _FIND_RE, _WHERE_RE):
         m = rx.match(t)
         if m:
             phrase = m.group("t")
+            revisit = rx is _GO_RE and bool(_REVISIT_RE.search(t[: m.start("t")]))
             break
     else:
         phrase = t
@@ -504,6 +523,7 @@ def parse_command(text: str, cfg: GoalConfig | None = None) -> GoalCommand | Goa
     target = parse_target(phrase)
     if target is None:
         return GoalRefused(f"no target named in '{text}'")
+    target.revisit = revisit
     return GoalCommand(Intent.GO_TO, text, target=target)
 
 
@@ -577,6 +597,15 @@ class GoalResolver:
                 colours[i] = self._region_colour(e, labels[i][1])
         return score, colours, right_kind
 
+    def names_a_kind(self, noun: str) -> bool:
+        """Whether a noun matches one of the kinds the perception names
+        (``GoalConfig.vocabulary``): "door", "entrance", "white door"; not "moon"."""
+        kinds = list(self.cfg.vocabulary)
+        if not kinds:
+            return False
+        emb = self.encoder.encode([noun, *kinds])
+        return bool(np.max(emb[1:] @ emb[0]) >= self.cfg.match_threshold)
+
     def _region_colour(self, e: np.ndarray, label: str) -> str | None:
         """The colour whose "<colour> <label>" phrase best matches a region embedding."""
         phr = self.encoder.encode([f"{c} {label}" for c in BASE_COLOURS] + [label])
@@ -603,14 +632,25 @@ class GoalResolver:
         ]
 
     def match(
-        self, phrase: TargetPhrase, objects: Sequence[ObjectLike], robot_xy: np.ndarray
+        self,
+        phrase: TargetPhrase,
+        objects: Sequence[ObjectLike],
+        robot_xy: np.ndarray,
+        trail_xy: np.ndarray | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None]:
-        """Indices of the objects a phrase denotes, best first, with scores; or a refusal."""
-        idx, score, refused, _ = self._match(phrase, objects, robot_xy)
+        """Indices of the objects a phrase denotes, best first, with scores; or a refusal.
+
+        ``trail_xy`` (M, 2): where the robot has driven, for "go back to" phrases.
+        """
+        idx, score, refused, _ = self._match(phrase, objects, robot_xy, trail_xy)
         return idx, score, refused
 
     def _match(
-        self, phrase: TargetPhrase, objects: Sequence[ObjectLike], robot_xy: np.ndarray
+        self,
+        phrase: TargetPhrase,
+        objects: Sequence[ObjectLike],
+        robot_xy: np.ndarray,
+        trail_xy: np.ndarray | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order."""
@@ -618,12 +658,13 @@ class GoalResolver:
 
         def refuse(reason: str, ranked: np.ndarray) -> tuple[list, np.ndarray, GoalRefused, int]:
             # a refusal, with the nearest misses (by ``ranked``) as candidates
-            return [], score, GoalRefused(reason, self._candidates(objects, ranked, colours)), 0
+            cands = self._candidates(objects, ranked, colours)
+            return [], score, GoalRefused(reason, cands, self.names_a_kind(noun)), 0
 
-        if not objects:
-            return [], np.zeros(0), GoalRefused("the object map is empty"), 0
-        robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
         noun = phrase.noun or "object"
+        if not objects:
+            return [], np.zeros(0), GoalRefused("the object map is empty", [], True), 0
+        robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
         score, colours, right_kind = self._scores(noun, objects)
         eff = score.copy()
         ok = score >= c.match_threshold
@@ -678,6 +719,20 @@ class GoalResolver:
             if not np.any(ok):
                 masked = np.where(score >= c.match_threshold, score, -np.inf)
                 return refuse(f"no {'/'.join(phrase.colours)} {noun} known", masked)
+            # an object the perception named in the wanted colour beats those whose colour
+            # is only guessed or unknown, however near they are
+            named = np.array([_label_colour(str(o.label))[0] in want for o in objects])
+            if np.any(ok & named):
+                ok &= named
+        if phrase.revisit and trail_xy is not None and len(trail_xy):
+            trail = np.asarray(trail_xy, dtype=np.float64).reshape(-1, 2)
+            been = np.zeros(len(objects), dtype=bool)
+            for i in np.nonzero(ok)[0]:
+                p = np.asarray(objects[i].position_m, dtype=np.float64)[:2]
+                gap = float(np.min(np.linalg.norm(trail - p, axis=1)))
+                been[i] = gap <= c.revisit_radius_m + 0.5 * _width_m(objects[i])
+            if np.any(been):
+                ok &= been
         idx = np.nonzero(ok)[0]
         pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
         if phrase.relation and phrase.anchor is not None:
@@ -705,15 +760,9 @@ class GoalResolver:
             if k == -1:
                 return [int(idx[order[-1]])], score, None, 1
             if k > len(order):
-                what = phrase.describe()
-                return (
-                    [],
-                    score,
-                    GoalRefused(
-                        f"asked for '{what}' but only {len(order)} {noun} known",
-                        self._candidates(objects, np.where(ok, score, -np.inf), colours),
-                    ),
-                    0,
+                return refuse(
+                    f"asked for '{phrase.describe()}' but only {len(order)} {noun} known",
+                    np.where(ok, score, -np.inf),
                 )
             return [int(idx[order[k - 1]])], score, None, 1
         e = eff[idx]
@@ -773,15 +822,17 @@ class GoalResolver:
         objects: Sequence[ObjectLike],
         robot_pose: np.ndarray,
         grid: Any | None = None,
+        trail_xy: np.ndarray | None = None,
     ) -> GoalAccepted | GoalRefused:
         """Resolve a target phrase to an object and a standoff pose.
 
         ``robot_pose`` is (x, y[, yaw]) in the map frame; ``grid`` a
         ``planning.traversability.GridLayers`` (or None: the pose is the unchecked nominal
         standoff point). Tries the matching objects best first until one has a reachable pose.
+        ``trail_xy``: where the robot has driven (``match``).
         """
         robot_xy = np.asarray(robot_pose, dtype=np.float64)[:2]
-        idx, score, refused = self.match(phrase, objects, robot_xy)
+        idx, score, refused = self.match(phrase, objects, robot_xy, trail_xy)
         if refused is not None:
             return refused
         tried: list[str] = []
@@ -811,6 +862,7 @@ class GoalResolver:
         robot_xy: np.ndarray,
         current_id: int | None,
         grid: Any | None = None,
+        trail_xy: np.ndarray | None = None,
     ) -> GoalAccepted | None:
         """A better object for a goal under way, or None to keep the current one.
 
@@ -823,7 +875,7 @@ class GoalResolver:
         best match with a reachable (or not yet mapped) standoff pose replaces it. A phrase
         that matches nothing on the current map keeps the goal: the map only lost sight of it.
         """
-        idx, score, refused, n_best = self._match(phrase, objects, origin_xy)
+        idx, score, refused, n_best = self._match(phrase, objects, origin_xy, trail_xy)
         if refused is not None or not idx:
             return None
         if current_id is not None and any(int(objects[i].id) == current_id for i in idx[:n_best]):
@@ -846,17 +898,19 @@ class GoalResolver:
         robot_pose: np.ndarray,
         grid: Any | None = None,
         start_pose: np.ndarray | None = None,
+        trail_xy: np.ndarray | None = None,
     ) -> tuple[GoalCommand | None, GoalAccepted | GoalRefused | None]:
         """Parse and, for go to / come back, resolve a command.
 
         Returns ``(command, outcome)``: outcome is the accepted goal or the refusal for go-to
         and return; None for stop, cancel and wait (the node acts on the intent itself).
+        ``trail_xy`` (M, 2): where the robot has driven, for "go back to the ..." commands.
         """
         cmd = parse_command(text, self.cfg)
         if isinstance(cmd, GoalRefused):
             return None, cmd
         if cmd.intent == Intent.GO_TO and cmd.target is not None:
-            return cmd, self.resolve(cmd.target, objects, robot_pose, grid)
+            return cmd, self.resolve(cmd.target, objects, robot_pose, grid, trail_xy)
         if cmd.intent == Intent.RETURN:
             if start_pose is None:
                 return cmd, GoalRefused("no start pose recorded")

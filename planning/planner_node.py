@@ -67,6 +67,10 @@ BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 #: control conditions that change faster than this are logged at debug level (``_tell``)
 TELL_MIN_INTERVAL_S = 1.0
+#: The robot's trail, for "go back to the ...": a point each time it has moved this far, at
+#: most TRAIL_MAX_POINTS (the oldest half is thinned out when full).
+TRAIL_STEP_M = 0.5
+TRAIL_MAX_POINTS = 20000
 
 
 class PlannerNodeConfig(Section):
@@ -90,6 +94,12 @@ class PlannerNodeConfig(Section):
     hold_look_sweep_deg: float = Field(40.0, ge=0, le=180)
     hold_look_period_s: float = Field(8.0, gt=0)
     hold_look_yaw_rate_radps: float = Field(0.5, gt=0)
+    # A go-to refused because the object map holds nothing of a kind the perception can see
+    # ("go to the white door" with no white door mapped yet) turns the robot in place this
+    # many full turns at ``hold_look_yaw_rate_radps`` (when no goal is under way), so that
+    # the camera sees round it and the same command can succeed when given again. The
+    # refusal says so. 0: it stays still. A stop, cancel or new goal ends the turn.
+    refused_look_turns: float = Field(1.0, ge=0, le=3)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
@@ -328,6 +338,7 @@ class PlannerNode(Node):
         self.goal: ActiveGoal | None = None
         self._next_goal_id = 1
         self.paused_until_ns = 0
+        self.look_until_ns = 0  # turning in place after a refusal until then
         self.estop = False
         self.start_pose: np.ndarray | None = None
         self.grid_view: GridView | None = None
@@ -355,6 +366,8 @@ class PlannerNode(Node):
         self._control_timer = self.every(cfg.rate_hz, self.control, name="control")
         self.every(cfg.status_rate_hz, self.publish_status, name="status")
         self.pose: np.ndarray | None = None
+        # where the robot has driven, a point every TRAIL_STEP_M ("go back to the bench")
+        self.trail: list[tuple[float, float]] = []
         self.ground_z_m: float | None = None  # base_link height: the ground it stands on
         self.velocity = np.zeros(2)
         self.state_path = state_path
@@ -373,6 +386,11 @@ class PlannerNode(Node):
         self.velocity = np.array([od.linear[0], od.angular[2]])
         if self.start_pose is None:
             self.start_pose = pose.copy()
+        last = self.trail[-1] if self.trail else None
+        if last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= TRAIL_STEP_M:
+            if len(self.trail) >= TRAIL_MAX_POINTS:
+                del self.trail[: TRAIL_MAX_POINTS // 2 : 2]  # thin the oldest half
+            self.trail.append((float(pose[0]), float(pose[1])))
 
     def _on_grid(self, m: Any) -> None:
         grid = grid_from_msg(m)
@@ -513,7 +531,12 @@ class PlannerNode(Node):
         if self.pose is None:
             return self._response(False, "no localisation yet (no /odom); try again shortly")
         cmd, outcome = self.resolver.handle(
-            text, self.objects, self.pose, self.grid, start_pose=self.start_pose
+            text,
+            self.objects,
+            self.pose,
+            self.grid,
+            start_pose=self.start_pose,
+            trail_xy=np.array(self.trail[:], dtype=np.float64).reshape(-1, 2),
         )
         if isinstance(outcome, GoalRefused):
             cands = [f"{c.label} ({c.score:.2f})" for c in outcome.candidates]
@@ -526,8 +549,12 @@ class PlannerNode(Node):
                     for o in self.objects
                 ],
             )
-            return self._response(False, outcome.reason, candidates=cands)
+            reason = outcome.reason
+            if outcome.unseen_kind and self._look_round():
+                reason += "; looking round"
+            return self._response(False, reason, candidates=cands)
         assert cmd is not None
+        self.look_until_ns = 0  # any accepted command ends a look round
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
             had = self.goal is not None
             self._end_goal(GoalStatus.CANCELLED, f"{cmd.intent.value} requested")
@@ -575,6 +602,19 @@ class PlannerNode(Node):
             position=pos,
             score=outcome.score,
         )
+
+    def _look_round(self) -> bool:
+        """Start turning in place to look (``refused_look_turns``); whether it is turning."""
+        c = self.cfg
+        now = self.now_ns()
+        if self.goal is not None or c.refused_look_turns <= 0:
+            return False
+        if now < self.look_until_ns:
+            return True  # already turning: a command repeated does not extend it
+        turn_s = c.refused_look_turns * 2.0 * math.pi / c.hold_look_yaw_rate_radps
+        self.look_until_ns = now + int(turn_s * 1e9)
+        self.log.info("nothing of the kind asked for is mapped: turning for %.1f s", turn_s)
+        return True
 
     def _end_goal(self, status: int, reason: str) -> None:
         self.mpc_blocked_since_ns = None
@@ -637,6 +677,9 @@ class PlannerNode(Node):
             and grid is not None
             and now >= self.paused_until_ns
         )
+        looking = not active and goal is None and pose is not None and now < self.look_until_ns
+        if looking:
+            command = np.array([0.0, self.cfg.hold_look_yaw_rate_radps])
         if active:
             assert goal is not None and pose is not None and grid is not None
             dist = float(np.hypot(*(goal.pose[:2] - pose[:2])))
@@ -739,13 +782,13 @@ class PlannerNode(Node):
                 # no /odom this tick, or no slam at all (its publisher token gone: a killed
                 # slam stops the robot at every tick until a new one publishes, not only once)
                 odom_late=self.odom_gate.late or self.odom_source.lost,
-                map_age_s=self.map_in.age_s(now) if active else 0.0,
+                map_age_s=self.map_in.age_s(now) if (active or looking) else 0.0,
                 estop=self.estop,
                 pose=pose,
                 velocity=self.velocity,
                 pedestrians_xy=peds_bl,
-                grid_cost=grid_safety_cost if (grid is not None and active) else None,
-                grid_unseen=unseen if active else None,
+                grid_cost=grid_safety_cost if (grid is not None and (active or looking)) else None,
+                grid_unseen=unseen if (active or looking) else None,
                 grid_resolution_m=grid.resolution_m if grid is not None else 0.1,
                 grid_origin_xy_m=grid.origin_xy_m if grid is not None else None,
                 motion_blocked_s=(
@@ -939,8 +982,9 @@ class PlannerNode(Node):
             goal.phrase = cmd.target
         origin = goal.origin_xy if goal.origin_xy is not None else pose[:2]
         try:
+            trail = np.array(self.trail[:], dtype=np.float64).reshape(-1, 2)
             new = self.resolver.reresolve(
-                goal.phrase, self.objects, origin, pose[:2], goal.object_id, grid
+                goal.phrase, self.objects, origin, pose[:2], goal.object_id, grid, trail
             )
         except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
             return

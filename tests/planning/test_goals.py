@@ -126,6 +126,24 @@ def test_target_phrase_parts():
     assert parse_target("the") is None
 
 
+@pytest.mark.parametrize(
+    ("text", "revisit"),
+    [
+        ("go back to the bench", True),
+        ("head back to the grey lamp post", True),
+        ("return to the bench", True),
+        ("go to the bench", False),
+        ("find the bench", False),
+        ("the bench", False),
+    ],
+)
+def test_going_back_to_a_place_is_a_revisit(text, revisit):
+    cmd = parse_command(text)
+    assert cmd.intent == Intent.GO_TO
+    assert cmd.target.noun in ("bench", "grey lamp post", "lamp post")
+    assert cmd.target.revisit is revisit
+
+
 def test_empty_command_refused():
     assert isinstance(parse_command("   "), GoalRefused)
 
@@ -169,6 +187,21 @@ def test_colour_that_is_not_there_is_refused(resolver, campus):
     assert isinstance(out, GoalRefused)
     assert "green" in out.reason
     assert {c.label for c in out.candidates} >= {"red door", "blue door"}
+
+
+def test_a_refusal_says_whether_a_kind_the_perception_sees_is_missing(resolver, campus):
+    # worth looking round for: a door of another colour, a third bench, anything on an
+    # empty map; not the moon, which no look will find
+    for text, objs in [
+        ("go to the green door", campus),
+        ("go to the third bench", campus),
+        ("take me to the entrance", []),
+    ]:
+        _, out = resolver.handle(text, objs, ROBOT)
+        assert isinstance(out, GoalRefused) and out.unseen_kind, (text, out.reason)
+    for text in ["go to the moon", "asdf qwer"]:
+        _, out = resolver.handle(text, campus, ROBOT)
+        assert isinstance(out, GoalRefused) and not out.unseen_kind, text
 
 
 def test_relation_next_to(resolver, campus):
@@ -466,6 +499,47 @@ def test_colour_guessed_from_the_embedding_ranks_but_does_not_rule_out(resolver,
     # a colour the perception named in the label still rules the others out
     _, out = resolver.handle("go to the grey door", [make_object(3, "red door", 4.0, 0.0)], ROBOT)
     assert isinstance(out, GoalRefused) and "grey" in out.reason
+
+
+def test_a_colour_the_perception_named_beats_a_nearer_unnamed_one(resolver, encoder):
+    # high_curbs_goal: "go to the blue door" went to a plain "door" 9 m away, not to the door
+    # the perception had named blue 18 m away (the unknown colour cost less than the
+    # ambiguity margin, and the distance then decided)
+    plain = make_object(1, "door", 3.0, 0.0)
+    blue = make_object(2, "blue door", 18.0, 4.0)
+    _, out = resolver.handle("go to the blue door", [plain, blue], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # with no door named blue, the unnamed one is still a candidate
+    _, out = resolver.handle("go to the blue door", [plain], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    # a door whose embedding only suggests blue does not count as named
+    hinted = make_object(3, "door", 2.0, 0.0)
+    hinted.embedding[:] = encoder.encode(["blue door"])[0]
+    _, out = resolver.handle("go to the blue door", [hinted, blue], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+
+
+def test_going_back_prefers_the_match_on_the_robots_trail(resolver, encoder):
+    # campus_crowd: sent back to the grey lamp post it had reached, the robot was sent to
+    # another lamp post far beyond the door, whose embedding looked greyer
+    visited = make_object(1, "lamp post", 9.7, 1.2)
+    visited.embedding[:] = encoder.encode(["brown lamp post"])[0]
+    beyond = make_object(2, "lamp post", 27.6, 1.2)
+    beyond.embedding[:] = encoder.encode(["grey lamp post"])[0]
+    robot = np.array([18.0, 1.5, 0.0])
+    trail = np.array([[x, 0.3] for x in np.arange(0.0, 18.0, 0.5)])
+    objs = [visited, beyond]
+    _, out = resolver.handle("go back to the grey lamp post", objs, robot, trail_xy=trail)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    # "go to" the grey lamp post is not a revisit: the greyer one wins
+    _, out = resolver.handle("go to the grey lamp post", objs, robot, trail_xy=trail)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # without a trail, or with none of the matches near it, "back" is matched as "go to"
+    _, out = resolver.handle("go back to the grey lamp post", objs, robot)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    far_trail = np.array([[0.0, -20.0], [5.0, -20.0]])
+    _, out = resolver.handle("go back to the grey lamp post", objs, robot, trail_xy=far_trail)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
 
 
 def test_ordinals_count_distinct_objects(resolver):

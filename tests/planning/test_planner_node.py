@@ -116,6 +116,14 @@ def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> No
             timeout=60,
         )
         assert out.returncode == 1 and out.stdout.startswith("refused:"), out
+        assert "looking round" not in moon.reason  # no kind the perception sees: no search
+        # a kind the perception sees but the map does not hold: refused, and it turns in place
+        bench = client.call(client.request(text="go to the bench"), timeout_s=10)
+        assert not bench.accepted and bench.reason.endswith("; looking round"), bench.reason
+        n_before = len(cmds)
+        step(10)
+        turning = [c for c in cmds[n_before:] if c[1] == 0.0 and c[2] > 0.4]
+        assert turning, cmds[-5:]
         r = client.call(client.request(text="head over to the crimson door"), timeout_s=10)
         assert r.accepted, r.reason
         assert r.label == "door" and r.position.x == pytest.approx(6.0)
