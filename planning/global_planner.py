@@ -47,6 +47,7 @@ __all__ = [
     "cell_of",
     "escape_cell",
     "fill_blind_zone",
+    "level_support",
     "mark_unknown_steps",
 ]
 
@@ -152,6 +153,23 @@ def escape_cell(free: np.ndarray, s: np.ndarray, radius_cells: int) -> np.ndarra
     return np.array([ix[k] + x0, iy[k] + y0])
 
 
+def level_support(
+    elevation_m: np.ndarray, ground: np.ndarray, resolution_m: float, radius_m: float, tol_m: float
+) -> np.ndarray:
+    """For each ``ground`` cell, how many ground cells within ``radius_m`` (a square window,
+    itself included) lie within ``tol_m`` of its elevation; 0 elsewhere."""
+    elev = np.where(ground, np.asarray(elevation_m, dtype=np.float64), np.nan)
+    r = max(0, round(radius_m / resolution_m))
+    ny, nx = elev.shape
+    padded = np.pad(elev, r, constant_values=np.nan)
+    count = np.zeros(elev.shape, dtype=np.int32)
+    with np.errstate(invalid="ignore"):
+        for dy in range(2 * r + 1):
+            for dx in range(2 * r + 1):
+                count += np.abs(padded[dy : dy + ny, dx : dx + nx] - elev) <= tol_m
+    return np.where(ground, count, 0)
+
+
 def mark_unknown_steps(
     cost: np.ndarray,
     elevation_m: np.ndarray,
@@ -160,6 +178,8 @@ def mark_unknown_steps(
     radius_m: float = 0.3,
     lethal_cost: float = 1.0,
     stone_m: float = 0.0,
+    min_level_cells: int = 0,
+    level_radius_m: float = 0.2,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unknown cells between observed ground at different heights become untraversable.
 
@@ -175,6 +195,12 @@ def mark_unknown_steps(
     ground near it) is marked too, and the margin counts from the stone's inner edge, as it
     does where the camera labels the stone.
 
+    A level is a surface: with ``min_level_cells`` > 0, only ground cells with at least that
+    many ground cells (themselves included) within ``level_radius_m`` at their height (within
+    half of ``min_step_m``) count. A walker's foot mapped as a patch of "ground" 0.1 m up,
+    among the unknown cells a crowd leaves around the robot, otherwise made the unknown cells
+    between it and the sidewalk a curb's shadow: a wall of steps across the sidewalk.
+
     Returns the new cost layer and the mask of cells marked.
     """
     cost = np.asarray(cost)
@@ -183,6 +209,10 @@ def mark_unknown_steps(
         return cost, np.zeros(cost.shape, dtype=bool)
     elev = np.asarray(elevation_m, dtype=np.float64)
     ground = np.isfinite(cost) & (cost < lethal_cost) & np.isfinite(elev)
+    if min_level_cells > 1:
+        ground &= level_support(elev, ground, resolution_m, level_radius_m, min_step_m / 2) >= (
+            min_level_cells
+        )
     r = max(1, round(radius_m / resolution_m))
     size = 2 * r + 1
     hi = ndimage.maximum_filter(

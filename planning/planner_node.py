@@ -119,6 +119,9 @@ class PlannerNodeConfig(Section):
     # geometry of depth sees the step at the curb's outer face; counted from there the margin
     # left the robot 0.07 m, once 0.00 m, from a campus_crowd kerbstone (15 cm wide).
     curb_stone_m: float = Field(0.15, ge=0)
+    # ... where each level is a surface: ground cells with at least this many at their height
+    # within 0.2 m (a 5x5 window); a walker's foot mapped 0.1 m up is no sidewalk. 0: off.
+    unknown_step_min_level_cells: int = Field(6, ge=0, le=25)
     # Clearance of the robot's centre from flat ground the camera calls non-free (a lawn's
     # edge: ``GridLayers.nonfree_ground``), where the global planner's ``curb_margin_m`` holds
     # for curbs and obstacles. Half the robot's width (0.275 m) and a little: a wheel may
@@ -234,6 +237,7 @@ def assume_blind_zone(
     keep_free_m: float = 0.4,
     stone_m: float = 0.0,
     ground_relief_m: float = 0.0,
+    min_level_cells: int = 0,
 ) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
@@ -242,16 +246,21 @@ def assume_blind_zone(
     layer), and the signed distance is made again so that the global planner and the MPC
     keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
     untraversable where they lie between observed ground at heights that differ by that much
-    (``mark_unknown_steps``: a curb's LiDAR shadow, and ``stone_m`` of kerbstone beside it),
-    anywhere on the grid. No continued line comes within ``keep_free_m`` of ``xy``. The signed
-    distance, whenever it is made again, counts flat non-free ground ``ground_relief_m`` farther
-    (``with_ground_relief``).
+    (``mark_unknown_steps``: a curb's LiDAR shadow, and ``stone_m`` of kerbstone beside it;
+    levels of at least ``min_level_cells``), anywhere on the grid. No continued line comes
+    within ``keep_free_m`` of ``xy``. The signed distance, whenever it is made again, counts
+    flat non-free ground ``ground_relief_m`` farther (``with_ground_relief``).
     """
     base = np.asarray(grid.cost)
     steps = np.zeros(base.shape, dtype=bool)
     if unknown_step_m > 0:
         base, steps = mark_unknown_steps(
-            base, grid.elevation_m, grid.resolution_m, unknown_step_m, stone_m=stone_m
+            base,
+            grid.elevation_m,
+            grid.resolution_m,
+            unknown_step_m,
+            stone_m=stone_m,
+            min_level_cells=min_level_cells,
         )
     curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
     new_cost, fill = fill_blind_zone(
@@ -407,6 +416,7 @@ class PlannerNode(Node):
                 keep,
                 self.cfg.curb_stone_m,
                 relief,
+                self.cfg.unknown_step_min_level_cells,
             )
         else:
             grid = with_ground_relief(grid, relief)

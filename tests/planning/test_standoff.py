@@ -251,6 +251,26 @@ def test_unknown_cells_across_a_step_become_untraversable():
     assert not smark[30:33, 10:13].any()
 
 
+def test_a_walkers_foot_is_no_level_for_a_curb_shadow():
+    # a level sidewalk (z = 0) with unknown cells round a foot mapped as ground 0.11 m up
+    # (2 x 2 cells): without the level rule the unknown cells between them are a curb's
+    # shadow; with it the foot is no surface, and the real curb shadow is still closed
+    cost = np.full((40, 60), 0.1)
+    elev = np.zeros((40, 60))
+    elev[:10, :] = -0.12  # the road below y = 1.0
+    cost[10:13, :] = np.nan  # the curb's shadow
+    cost[22:30, 20:30] = np.nan  # unseen sidewalk round the foot
+    cost[25:27, 24:26] = 0.1
+    elev[25:27, 24:26] = 0.11
+    elev[np.isnan(cost)] = np.nan
+    _, loose = mark_unknown_steps(cost, elev, RES, 0.07, 0.3)
+    assert loose[22:30, 20:30].any()
+    _, level = mark_unknown_steps(cost, elev, RES, 0.07, 0.3, min_level_cells=6)
+    assert not level[22:30, 20:30].any()
+    assert level[10:13, :].any(axis=0).all()
+    assert np.array_equal(level[10:13, :], loose[10:13, :])
+
+
 def test_standoff_prefers_the_robots_level_over_the_road():
     # the robot on a sidewalk (z = 0.12, y >= 3.2); a post on the road below it (z = 0, its
     # curb not mapped): the nearest band around the post lies on the road, off the robot's
