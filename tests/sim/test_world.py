@@ -174,3 +174,17 @@ def test_export_writes_the_documented_layout(tmp_path: Path):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["frames"] == 2 and meta["scenario"] == "empty_street"
     assert main(["--scenario", "nope", "--frames", "1", "--out", str(out)]) == 2
+    # --turn-every: after every 2 frames it stops and turns round in place, frames kept
+    turn = tmp_path / "turn"
+    args = ["--scenario", "empty_street", "--frames", "6", "--every", "5", "--turn-every", "2"]
+    assert main([*args, "--out", str(turn), "--robot", str(rob)]) == 0
+    poses = np.array(
+        [json.loads(x)["pose"] for x in (turn / "captions.jsonl").read_text().splitlines()]
+    )
+    assert poses.shape == (6, 3)
+    step = np.abs(np.angle(np.exp(1j * np.diff(poses[:, 2]))))
+    moved = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
+    # frames 3-6 are taken while turning: 0.5 s apart at 0.6 rad/s, on the spot
+    assert np.all(step[2:] > 0.15) and np.all(moved[2:] < 0.05), (step, moved)
+    assert json.loads((turn / "meta.json").read_text())["turn_every"] == 2
+    assert main([*args[:6], "--turn-every", "-1", "--out", str(turn)]) == 2

@@ -116,6 +116,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", required=True, type=Path, help="output folder")
     ap.add_argument("--every", type=int, default=1, help="keep every k-th camera frame")
     ap.add_argument("--robot", type=Path, default=None, help="robot YAML (config/robot.yaml)")
+    ap.add_argument(
+        "--turn-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="after every N frames written, stop and turn in place once round (frames are "
+        "kept while it turns): views across the route (walkways, doors, lawns), not only "
+        "along it; 0: never",
+    )
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
@@ -129,6 +138,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.frames <= 0 or args.every <= 0:
         print("error: --frames and --every must be positive", file=sys.stderr)
+        return 2
+    if args.turn_every < 0:
+        print("error: --turn-every must be 0 or positive", file=sys.stderr)
         return 2
     rc = rc.model_copy(
         update={
@@ -159,12 +171,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     colors.update({int(k): c for k, c in zip(sim.crowd.ids, sim.crowd.colors, strict=True)})
     rng = np.random.default_rng(sc.seed)
     written, seen = 0, 0
+    turn_rate_radps = 0.6
+    turn_left_s = 0.0  # of the turn in place under way
+    next_turn = args.turn_every
     bar = tqdm(total=args.frames, desc=f"export {sc.name}", unit="frame", file=sys.stderr)
     with (out / "captions.jsonl").open("w") as cap:
         while written < args.frames:
-            cmd = sim.route_command() if sim.follower is not None else (0.4, 0.15)
-            if sim.follower is not None and sim.route_done:
-                cmd = (0.0, 0.6)
+            if args.turn_every and written >= next_turn and turn_left_s <= 0.0:
+                turn_left_s = 2.0 * np.pi / turn_rate_radps
+                next_turn = written + args.turn_every
+            if turn_left_s > 0.0:
+                cmd = (0.0, turn_rate_radps)
+                turn_left_s -= sim.control_ns * 1e-9
+            elif sim.follower is not None:
+                cmd = sim.route_command() if not sim.route_done else (0.0, 0.6)
+            else:
+                cmd = (0.4, 0.15)
             for frame in sim.step(cmd).camera:
                 seen += 1
                 if (seen - 1) % args.every or written >= args.frames:
@@ -175,9 +197,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _save_png(out / "instance" / f"{name}.png", frame.instance)
                 np.save(out / "depth" / f"{name}.npy", frame.depth_m)
                 captions, objects = caption_frame(frame, colors, rng)
-                cap.write(
-                    json.dumps({"frame": name, "captions": captions, "objects": objects}) + "\n"
-                )
+                p, q = sim.pose()  # at the end of the tick that rendered the frame
+                yaw = 2.0 * float(np.arctan2(q[3], q[0]))
+                pose = [round(float(p[0]), 3), round(float(p[1]), 3), round(yaw, 4)]
+                line = {"frame": name, "captions": captions, "objects": objects, "pose": pose}
+                cap.write(json.dumps(line) + "\n")
                 written += 1
                 bar.update(1)
     bar.close()
@@ -186,6 +210,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "world": sc.world,
         "seed": sc.seed,
         "frames": written,
+        "every": args.every,
+        "turn_every": args.turn_every,
         "created_by": "stack.drivers.sim.export",
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
