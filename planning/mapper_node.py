@@ -110,6 +110,15 @@ class MapperConfig(Section):
     # TraversabilityConfig.ray_clear_range_m) until /tf_static gives base_link -> lidar.
     lidar_xyz_in_base_m: tuple[float, float, float] = (0.12, 0.0, 0.48)
     track_agents: bool = True
+    # The robot stands on the cells under its footprint (a rectangle this long and wide,
+    # centred on base_link, as the safety layer's): after each scan their geometry is the
+    # ground round them (``TraversabilityMapper.clear_static``), as costmaps clear their
+    # footprint. A walker's legs mapped beside the robot before the tracker had him, where
+    # neither the LiDAR (its beams pass above them there) nor the camera (facing elsewhere)
+    # sees again, otherwise stayed under the robot as an "obstacle inside the footprint" that
+    # held campus_crowd's robot for its goal's whole time. None: off.
+    footprint_clear_length_m: float | None = Field(0.7, gt=0)
+    footprint_clear_width_m: float = Field(0.55, gt=0)
     # The camera's view of the ground the LiDAR cannot see: cells within this distance of the
     # robot that hold no return take the free space (and curb) of the ground-plane point at
     # their centre (``planning.projection.label_ground``), so the planner's blind-zone fill
@@ -300,6 +309,7 @@ class MapperPipeline:
         self.last_dynamic_mask: np.ndarray | None = None
         self._paths: dict[int, _TrackPath] = {}
         self.cells_cleared = 0
+        self.footprint_cleared = 0  # cells under the robot's footprint made ground
         # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
         self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
@@ -523,6 +533,10 @@ class MapperPipeline:
             dynamic_mask=dyn,
             sensor_xyz_m=self.sensor_origin(T),
         )
+        if c.footprint_clear_length_m is not None:
+            self.footprint_cleared += self.grid.clear_static(
+                *self.footprint_disks(T), raised_only_m=0.05
+            )
         if c.depth_max_range_m is not None:
             self._tall = self._tall_mask(pts, T)
         ground = 0
@@ -605,6 +619,19 @@ class MapperPipeline:
         if r > 0 and mask.any():
             mask = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
         return org, mask
+
+    def footprint_disks(self, T_map_base: np.ndarray) -> tuple[np.ndarray, float]:
+        """Centres (K, 2) and radius of disks inside the footprint at a base pose (4x4):
+        half the width across, spaced along the heading from end to end."""
+        c = self.cfg
+        length = float(c.footprint_clear_length_m or 0.0)
+        r = 0.5 * min(length, c.footprint_clear_width_m)
+        reach = 0.5 * length - r
+        n = 1 + int(np.ceil(2.0 * reach / (0.5 * r))) if reach > 1e-9 else 1
+        along = np.linspace(-reach, reach, n)
+        T = np.asarray(T_map_base, np.float64)
+        heading = T[:2, 0] / max(float(np.linalg.norm(T[:2, 0])), 1e-9)
+        return T[:2, 3] + along[:, None] * heading, r
 
     def sensor_origin(self, T_map_base: np.ndarray) -> np.ndarray:
         """The LiDAR origin (3,) in the map frame for a base pose (4x4)."""
@@ -889,6 +916,7 @@ class MapperNode(Node):
         self.status["agents"] = len(self.pipeline.last_agents)
         self.status["global_map_bytes"] = self.pipeline.grid.memory_bytes()
         self.status["cells_cleared_tracks"] = self.pipeline.cells_cleared
+        self.status["cells_cleared_footprint"] = self.pipeline.footprint_cleared
         self.status["cells_cleared_rays"] = self.pipeline.grid.cells_ray_cleared
         self.status["cells_cleared_seen_ground"] = self.pipeline.grid.cells_ground_cleared
         if self._update_ms:

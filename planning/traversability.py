@@ -1305,7 +1305,9 @@ class TraversabilityMapper:
         self.cells_ground_cleared += int(gone.size)
         return int(gone.size)
 
-    def clear_static(self, xy_m: np.ndarray, radius_m: float) -> int:
+    def clear_static(
+        self, xy_m: np.ndarray, radius_m: float, raised_only_m: float | None = None
+    ) -> int:
         """Replace the point statistics within ``radius_m`` of each (x, y) by the ground.
 
         For cells a moving agent passed through before it was tracked: its points went into
@@ -1313,7 +1315,10 @@ class TraversabilityMapper:
         mean height of the smooth, observed cells in a 0.3 m ring outside it) at the weight of
         a single point, so the next real returns overwrite it and the agent detector still
         sees known free ground there; a disk with no such ring becomes unknown to geometry.
-        Semantics, counts and the dynamic layer stay. Returns the number of cells changed;
+        Semantics, counts and the dynamic layer stay. With ``raised_only_m``, only the cells
+        whose highest point is more than that above the ring's ground change (and none of a
+        disk without such a ring): a clearing repeated at every scan (the robot's footprint)
+        then leaves the ground it has already made alone. Returns the number of cells changed;
         points outside the window are ignored.
         """
         xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
@@ -1339,6 +1344,13 @@ class TraversabilityMapper:
                 continue
             k_ring = (jy * n + jx)[ring & ok]
             smooth = (win[_W, k_ring] > 0) & (win[_VAR, k_ring] < 0.05**2)
+            if raised_only_m is not None:
+                if np.count_nonzero(smooth) < 3:
+                    continue
+                z = float(np.median(win[_MEAN, k_ring[smooth]]))
+                k_in = k_in[win[_TOP, k_in] > z + raised_only_m]
+                if k_in.size == 0:
+                    continue
             if np.count_nonzero(smooth) >= 3:
                 z = float(np.median(win[_MEAN, k_ring[smooth]]))
                 win[_W, k_in] = 1.0

@@ -642,3 +642,48 @@ def test_feet_left_on_the_walk_are_cleared_once_the_camera_sees_the_ground(clear
             assert np.nanmax(patch) >= 1.0, "the feet were mapped as a step"
     assert (np.nan_to_num(patch, nan=1.0) < 1.0).all() == clear, patch
     assert (pipe.grid.cells_ground_cleared > 0) == clear
+
+
+@pytest.mark.parametrize("clear", [True, False])
+def test_the_ground_under_the_robot_is_free_once_it_stands_there(clear: bool) -> None:
+    """Depth mapped a walker's feet 2 m ahead as a raised patch; the camera never sees the
+    spot again. The robot drives there: the cells under its footprint are ground once it
+    stands on them (nothing can be where the robot is); without the rule the patch stays,
+    an obstacle inside the footprint."""
+    from planning.projection import CameraModel, invert_se3
+
+    street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
+    K, T_base_cam = _depth_camera()
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    cfg = MapperConfig(footprint_clear_length_m=0.7 if clear else None)
+    pipe = MapperPipeline(cfg)
+    pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
+    feet = np.array([[ROBOT[0] + 2.0, ROBOT[1], 0.15, ROBOT[2] + 0.2]])
+    stamp = 0
+    for f in range(4):
+        stamp = (f + 1) * 100_000_000
+        pipe.add_pose(stamp, pose)
+        scan = street.scan(ROBOT + np.array([0.12, 0.0, 0.48]), frame=f, max_range_m=10.0)
+        pipe.process_scan(stamp, scan.points)
+        pipe.add_depth(stamp, street.depth_image(pose @ T_base_cam, K, 320, 240, agents=feet))
+        pipe.integrate_depth()
+    lay = pipe.grid.local_layers("geometry")
+    iy, ix = lay.cell_of(feet[:, :2])
+    assert np.nanmax(lay.cost[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]) >= 1.0, "no feet"
+    # the robot drives on (LiDAR only, its camera sees nothing of the spot) and stops on it
+    for k in range(1, 11):
+        stamp += 100_000_000
+        at = ROBOT + np.array([0.2 * k, 0.0, 0.0])
+        p = np.eye(4)
+        p[:3, 3] = at
+        pipe.add_pose(stamp, p)
+        scan = street.scan(at + np.array([0.12, 0.0, 0.48]), frame=4 + k, max_range_m=10.0)
+        pipe.process_scan(stamp, scan.points)
+    lay = pipe.grid.local_layers("geometry")
+    iy, ix = lay.cell_of(feet[:, :2])  # the local window moved with the robot
+    under = lay.cost[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
+    assert (np.nan_to_num(under, nan=0.0) < 1.0).all() == clear, under
+    if clear:  # the ground round it is as it was: no hole, no step
+        z = lay.elevation_m[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
+        assert np.all(np.abs(z[np.isfinite(z)] - ROBOT[2]) < 0.05), z
