@@ -165,6 +165,12 @@ class GoalConfig(Section):
     #: campus_crowd's robot, sent back to the grey lamp post it had reached, was sent to
     #: another one 18 m beyond it whose embedding looked greyer.
     revisit_radius_m: float = Field(3.0, gt=0)
+    #: Among equally good matches the nearest wins, with the distance to one straight behind
+    #: the robot counted this many times (to one abeam, halfway: the factor grows linearly in
+    #: 1 - cos(bearing)): "the tree" is the one ahead, in the robot's view, rather than one as
+    #: near behind it. With the robot's heading unknown, or for ordinals ("the nearest
+    #: bench", "the second door"), the plain distance counts. 1: off.
+    behind_distance_factor: float = Field(2.0, ge=1)
 
 
 class ObjectLike(Protocol):
@@ -637,12 +643,14 @@ class GoalResolver:
         objects: Sequence[ObjectLike],
         robot_xy: np.ndarray,
         trail_xy: np.ndarray | None = None,
+        heading_rad: float | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None]:
         """Indices of the objects a phrase denotes, best first, with scores; or a refusal.
 
-        ``trail_xy`` (M, 2): where the robot has driven, for "go back to" phrases.
+        ``trail_xy`` (M, 2): where the robot has driven, for "go back to" phrases;
+        ``heading_rad``: the robot's heading, for ``behind_distance_factor``.
         """
-        idx, score, refused, _ = self._match(phrase, objects, robot_xy, trail_xy)
+        idx, score, refused, _ = self._match(phrase, objects, robot_xy, trail_xy, heading_rad)
         return idx, score, refused
 
     def _match(
@@ -651,9 +659,11 @@ class GoalResolver:
         objects: Sequence[ObjectLike],
         robot_xy: np.ndarray,
         trail_xy: np.ndarray | None = None,
+        heading_rad: float | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
-        margin of the best; 1 for an ordinal): those the distance alone put in order."""
+        margin of the best; 1 for an ordinal): those the distance alone put in order
+        (weighted by the bearing from ``heading_rad``, ``behind_distance_factor``)."""
         c = self.cfg
 
         def refuse(reason: str, ranked: np.ndarray) -> tuple[list, np.ndarray, GoalRefused, int]:
@@ -769,6 +779,11 @@ class GoalResolver:
         best = float(np.max(e))
         pool = e >= best - c.ambiguity_margin
         key = rank if rank is not None else dist
+        if rank is None and heading_rad is not None and c.behind_distance_factor > 1.0:
+            fwd = np.array([math.cos(heading_rad), math.sin(heading_rad)])
+            rel = pos - robot_xy
+            cos_b = (rel @ fwd) / np.maximum(dist, 1e-9)
+            key = dist * (1.0 + 0.5 * (c.behind_distance_factor - 1.0) * (1.0 - cos_b))
         order = np.lexsort((key, ~pool))
         return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
 
@@ -831,8 +846,10 @@ class GoalResolver:
         standoff point). Tries the matching objects best first until one has a reachable pose.
         ``trail_xy``: where the robot has driven (``match``).
         """
-        robot_xy = np.asarray(robot_pose, dtype=np.float64)[:2]
-        idx, score, refused = self.match(phrase, objects, robot_xy, trail_xy)
+        pose = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
+        robot_xy = pose[:2]
+        heading = float(pose[2]) if pose.size > 2 and np.isfinite(pose[2]) else None
+        idx, score, refused = self.match(phrase, objects, robot_xy, trail_xy, heading)
         if refused is not None:
             return refused
         tried: list[str] = []

@@ -542,6 +542,27 @@ def test_going_back_prefers_the_match_on_the_robots_trail(resolver, encoder):
     assert isinstance(out, GoalAccepted) and out.object.id == 2
 
 
+def test_the_tree_ahead_wins_over_one_as_near_behind(resolver):
+    # narrow_sidewalks: once the robot had looked round, "go to the tree" took a tree abeam
+    # 12.5 m off over the one 14.7 m ahead that the user was looking at
+    ahead = make_object(1, "tree", 14.4, 2.7)
+    abeam = make_object(2, "tree", 2.6, 12.3)
+    facing_x = np.array([0.0, 0.5, 0.0])
+    _, out = resolver.handle("go to the tree", [ahead, abeam], facing_x)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    # facing the other one, it wins; without a heading the plain distance decides
+    _, out = resolver.handle("go to the tree", [ahead, abeam], np.array([0.0, 0.5, 1.4]))
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    _, out = resolver.handle("go to the tree", [ahead, abeam], np.array([0.0, 0.5]))
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # much nearer behind still beats far ahead; "the nearest" is the plain distance
+    behind = make_object(3, "tree", -3.0, 0.5)
+    _, out = resolver.handle("go to the tree", [ahead, behind], facing_x)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    _, out = resolver.handle("go to the nearest tree", [ahead, abeam], facing_x)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+
+
 def test_ordinals_count_distinct_objects(resolver):
     # door #1 fused twice (two instances 0.8 m apart) is one door: the second door is #3
     d1a, d1b = make_object(1, "door", 2.5, 0.9), make_object(2, "door", 3.3, 0.9)

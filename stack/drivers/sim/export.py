@@ -198,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 np.save(out / "depth" / f"{name}.npy", frame.depth_m)
                 captions, objects = caption_frame(frame, colors, rng)
                 p, q = sim.pose()  # at the end of the tick that rendered the frame
-                yaw = 2.0 * float(np.arctan2(q[3], q[0]))
+                yaw = float(np.angle(np.exp(2j * np.arctan2(q[3], q[0]))))  # in (-pi, pi]
                 pose = [round(float(p[0]), 3), round(float(p[1]), 3), round(yaw, 4)]
                 line = {"frame": name, "captions": captions, "objects": objects, "pose": pose}
                 cap.write(json.dumps(line) + "\n")
