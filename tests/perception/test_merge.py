@@ -184,10 +184,11 @@ def demo_first_frame(tmp_path_factory) -> dict:
 def test_the_teachers_ground_corrects_the_students_free_space_on_the_demo(
     demo_first_frame,
 ) -> None:
-    """Regression: on the demo's first frame the trimmed student reads much of the walk to the
-    red door as not free; blended with the ground the shipped teacher names on the same frame
-    (the perception node's ``teacher_ground_weight``), the free space matches the simulator's
-    ground truth better."""
+    """Regression: on the demo's first frame, blended with the ground the shipped teacher
+    names on the same frame (the perception node's ``teacher_ground_weight``), a student that
+    reads much of the walk to the red door as not free (the one shipped before the campus
+    fine-tune did: IoU 0.44 here) matches the simulator's ground truth far better; the shipped
+    student, which reads the walk right, keeps its IoU."""
     import torch
 
     from perception.distill import free_space_iou
@@ -208,10 +209,16 @@ def test_the_teachers_ground_corrects_the_students_free_space_on_the_demo(
     ground = ground_free_image(
         pred, list(cfg.vocabulary), rgb.shape[:2], TEACHER_FREE_WORDS, GROUND_WORDS
     )
-    blended = blend_ground(student, ground, 0.5)
-    iou_student = free_space_iou(student[None] > 0.5, free_gt, valid)
-    iou_blended = free_space_iou(blended[None] > 0.5, free_gt, valid)
-    assert iou_blended > iou_student + 0.05, (iou_student, iou_blended)
+    def iou(free: np.ndarray) -> float:
+        return free_space_iou(free[None] > 0.5, free_gt, valid)
+
+    iou_student = iou(student)
+    iou_blended = iou(blend_ground(student, ground, 0.5))
+    assert iou_student > 0.9 and iou_blended >= iou_student - 0.02, (iou_student, iou_blended)
+    doubtful = student * 0.45  # the walk read as not quite free: nothing passes 0.5
+    iou_doubtful = iou(doubtful)
+    iou_corrected = iou(blend_ground(doubtful, ground, 0.5))
+    assert iou_corrected > iou_doubtful + 0.5, (iou_doubtful, iou_corrected)
 
 
 def test_shipped_teacher_finds_the_demo_red_door(demo_first_frame) -> None:
