@@ -209,6 +209,7 @@ def test_the_teachers_ground_corrects_the_students_free_space_on_the_demo(
     ground = ground_free_image(
         pred, list(cfg.vocabulary), rgb.shape[:2], TEACHER_FREE_WORDS, GROUND_WORDS
     )
+
     def iou(free: np.ndarray) -> float:
         return free_space_iou(free[None] > 0.5, free_gt, valid)
 
