@@ -572,9 +572,10 @@ class GoalResolver:
     # ---------------------------------------------------------------------------- scores
     def _scores(
         self, noun: str, objects: Sequence[ObjectLike]
-    ) -> tuple[np.ndarray, list[str | None], np.ndarray]:
-        """Match score of each object for a noun, each object's colour (or None), and whether
-        the object is of the kind the noun names best (see ``GoalConfig.vocabulary``)."""
+    ) -> tuple[np.ndarray, list[str | None], np.ndarray, bool]:
+        """Match score of each object for a noun, each object's colour (or None), whether
+        the object is of the kind the noun names best (see ``GoalConfig.vocabulary``), and
+        whether the noun names one of those kinds at all ("door", "entrance"; not "moon")."""
         labels = [_label_colour(o.label) for o in objects]
         kinds = list(self.cfg.vocabulary)
         texts = [noun] + [lab for _, lab in labels] + kinds
@@ -601,16 +602,7 @@ class GoalResolver:
                 score[i] = max(score[i], region)
             if colours[i] is None:
                 colours[i] = self._region_colour(e, labels[i][1])
-        return score, colours, right_kind
-
-    def names_a_kind(self, noun: str) -> bool:
-        """Whether a noun matches one of the kinds the perception names
-        (``GoalConfig.vocabulary``): "door", "entrance", "white door"; not "moon"."""
-        kinds = list(self.cfg.vocabulary)
-        if not kinds:
-            return False
-        emb = self.encoder.encode([noun, *kinds])
-        return bool(np.max(emb[1:] @ emb[0]) >= self.cfg.match_threshold)
+        return score, colours, right_kind, best_kind >= self.cfg.match_threshold
 
     def _region_colour(self, e: np.ndarray, label: str) -> str | None:
         """The colour whose "<colour> <label>" phrase best matches a region embedding."""
@@ -669,13 +661,13 @@ class GoalResolver:
         def refuse(reason: str, ranked: np.ndarray) -> tuple[list, np.ndarray, GoalRefused, int]:
             # a refusal, with the nearest misses (by ``ranked``) as candidates
             cands = self._candidates(objects, ranked, colours)
-            return [], score, GoalRefused(reason, cands, self.names_a_kind(noun)), 0
+            return [], score, GoalRefused(reason, cands, names_kind), 0
 
         noun = phrase.noun or "object"
         if not objects:
             return [], np.zeros(0), GoalRefused("the object map is empty", [], True), 0
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
-        score, colours, right_kind = self._scores(noun, objects)
+        score, colours, right_kind, names_kind = self._scores(noun, objects)
         eff = score.copy()
         ok = score >= c.match_threshold
         if not np.any(ok):
@@ -866,7 +858,7 @@ class GoalResolver:
                 tried.append(f"{obj.label} #{obj.id}: {why}")
                 continue
             return GoalAccepted(obj, pose, float(score[i]), grid is not None, phrase.describe())
-        _, colours, _ = self._scores(phrase.noun or "object", objects)
+        _, colours, _, _ = self._scores(phrase.noun or "object", objects)
         # every match tried, best first: the first is the one the user most likely meant
         reason = "no reachable pose in front of " + "; nor in front of ".join(tried)
         return GoalRefused(reason, self._candidates(objects, score, colours))

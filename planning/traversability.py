@@ -1344,15 +1344,14 @@ class TraversabilityMapper:
                 continue
             k_ring = (jy * n + jx)[ring & ok]
             smooth = (win[_W, k_ring] > 0) & (win[_VAR, k_ring] < 0.05**2)
+            z = float(np.median(win[_MEAN, k_ring[smooth]])) if smooth.sum() >= 3 else None
             if raised_only_m is not None:
-                if np.count_nonzero(smooth) < 3:
+                if z is None:
                     continue
-                z = float(np.median(win[_MEAN, k_ring[smooth]]))
                 k_in = k_in[win[_TOP, k_in] > z + raised_only_m]
                 if k_in.size == 0:
                     continue
-            if np.count_nonzero(smooth) >= 3:
-                z = float(np.median(win[_MEAN, k_ring[smooth]]))
+            if z is not None:
                 win[_W, k_in] = 1.0
                 win[_MEAN, k_in] = z
                 win[_TOP, k_in] = z
