@@ -7,11 +7,12 @@ ages, never from a clock, so a recording replays to the same commands.
 
 Priority, highest first:
 
-1. e-stop, stale ``/odom`` or map, a non-finite input, or an obstacle inside the footprint:
-   command zero at once (the drive brakes; this is the one case that is not acceleration
-   limited, so an e-stop acts within one control tick);
-2. an obstacle inside the footprint plus ``stop_margin_m``: no translation towards it and no
-   rotation (at once, not acceleration limited);
+1. e-stop, stale ``/odom`` or map, a non-finite input, or a live obstacle point or a
+   pedestrian inside the footprint: command zero at once (the drive brakes; this is the one
+   case that is not acceleration limited, so an e-stop acts within one control tick);
+2. an obstacle inside the footprint plus ``stop_margin_m``, or a lethal map cell under the
+   footprint (the robot stands on it: old traces, not a thing it could drive into): no
+   translation towards it and no rotation (at once, not acceleration limited);
 3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
    ``backup_time_s`` if the space behind is clear, then asks for a replan;
 4. ground no sensor has seen within ``unseen_behind_m`` behind the footprint: no reversing,
@@ -65,6 +66,11 @@ class SafetyConfig(Section):
     footprint_width_m: float = Field(0.55, gt=0)
     footprint_offset_x_m: float = 0.0
     stop_margin_m: float = Field(0.1, ge=0)
+    # A turn on the spot sweeps the footprint's circumscribed circle: an obstacle in the margin
+    # band but farther than that circle's radius plus this from the centre cannot be hit by
+    # it, and does not stop the rotation (beside a front corner, turning away is what frees
+    # the robot; forbidding it left the robot facing a walker's traces for good).
+    rotation_clearance_m: float = Field(0.05, ge=0)
     lethal_cost: float = Field(1.0, gt=0, le=1)
     max_speed_mps: float = Field(1.2, gt=0)
     min_speed_mps: float = Field(-0.3, le=0)
@@ -195,6 +201,11 @@ class SafetyMonitor:
 
     def __init__(self, cfg: SafetyConfig | None = None) -> None:
         self.cfg = cfg or SafetyConfig()
+        c = self.cfg
+        # the footprint's farthest corner from the centre (what a turn on the spot sweeps)
+        self._swept_radius_m = math.hypot(
+            abs(c.footprint_offset_x_m) + 0.5 * c.footprint_length_m, 0.5 * c.footprint_width_m
+        )
         self._prev = np.zeros(2)
         self._prev_ns: int | None = None
         self._history: deque[tuple[int, float, float, float, float]] = deque()
@@ -334,7 +345,9 @@ class SafetyMonitor:
         self._odom_stale = stale_odom
         if not (math.isfinite(inp.map_age_s) and 0.0 <= inp.map_age_s <= c.map_timeout_s):
             reasons.append(f"stale map ({inp.map_age_s:.3f} s)")
-        obstacles = np.vstack([_finite_points(inp.obstacles_xy), self._grid_obstacles(inp)])
+        live = _finite_points(inp.obstacles_xy)
+        cells = self._grid_obstacles(inp)
+        obstacles = np.vstack([live, cells])
         peds = _finite_points(inp.pedestrians_xy)
         fp = (c.footprint_length_m, c.footprint_width_m, c.footprint_offset_x_m)
         d_obs = footprint_distance(obstacles, *fp) if len(obstacles) else np.zeros(0)
@@ -343,10 +356,20 @@ class SafetyMonitor:
         min_ped = float(np.min(d_ped)) if len(d_ped) else math.inf
         both = np.concatenate([d_obs, d_ped])
         pts = np.vstack([obstacles, peds])
-        if len(both) and np.min(both) <= 0.0:
+        # A map cell inside the footprint is under the robot: what it stands on, or what was
+        # mapped there and is not (a walker's traces beside the robot, which the LiDAR cannot
+        # see again from so close). It holds the robot like a cell in the margin band (no
+        # motion towards it, no rotation), so the robot can still back away from it and the
+        # held timeout makes that a recovery; a stop for it, as for a live point or a walker
+        # inside the footprint, held the robot for good.
+        mapped = np.zeros(len(both), bool)
+        mapped[len(live) : len(d_obs)] = True
+        inside = both <= 0.0
+        if np.any(inside & ~mapped):
             reasons.append("obstacle inside footprint")
         if reasons:
             return self._emit_stop(reasons, min_obs, min_ped)
+        under = inside & mapped
 
         cmd = np.array([float(raw[0]), float(raw[1])])
         state = SafetyState.OK
@@ -355,7 +378,7 @@ class SafetyMonitor:
         # robot waiting behind a pedestrian must not back up and give the goal up
         held = False
         if len(both):
-            near = (both > 0.0) & (both <= c.stop_margin_m)
+            near = ((both > 0.0) | under) & (both <= c.stop_margin_m)
             held = bool(np.any(near & (pts[:, 0] >= c.footprint_offset_x_m)))
         if not held:
             self._held_since_ns = None
@@ -391,8 +414,10 @@ class SafetyMonitor:
             reasons.append(f"stuck: recovery {self.recoveries}")
 
         # obstacles in the margin band: nothing towards them, no rotation
-        band = (both > 0.0) & (both <= c.stop_margin_m) if len(both) else np.zeros(0, bool)
-        immediate = False
+        band = ((both > 0.0) | under) & (both <= c.stop_margin_m)
+        immediate = no_turn = False
+        if np.any(under):
+            reasons.append("map cells under footprint")
         if np.any(band):
             ahead = pts[band, 0] >= c.footprint_offset_x_m
             if cmd[0] > 0 and np.any(ahead):
@@ -404,8 +429,11 @@ class SafetyMonitor:
                 if state == SafetyState.RECOVERING:
                     self._backup_until_ns = None
                     replan = True
-            if cmd[1] != 0.0:
+            if cmd[1] != 0.0 and np.any(
+                np.linalg.norm(pts[band], axis=1) <= self._swept_radius_m + c.rotation_clearance_m
+            ):
                 cmd[1] = 0.0
+                no_turn = True
                 reasons.append("no rotation near obstacle")
             immediate = cmd[0] == 0.0
             if state == SafetyState.OK:
@@ -433,8 +461,13 @@ class SafetyMonitor:
                 if state == SafetyState.OK:
                     state = SafetyState.SLOW
 
-        # a stop for an obstacle in the margin acts at once, like the emergency stops
-        out_cmd = clamp_command(cmd, c, None if immediate else self._prev, dt)
+        # a stop for an obstacle in the margin acts at once, like the emergency stops; what it
+        # leaves (a turn away from it) keeps the acceleration limits
+        out_cmd = clamp_command(cmd, c, self._prev, dt)
+        if immediate:
+            out_cmd[0] = 0.0
+        if no_turn:
+            out_cmd[1] = 0.0
         self._prev = out_cmd
         return SafetyOutput(out_cmd, state, reasons, replan, min_obs, min_ped)
 

@@ -77,17 +77,62 @@ def test_obstacle_ahead_within_margin_blocks_forward_only():
     assert out.command[0] > 0.0
 
 
-def test_grid_obstacle_in_footprint_stops():
+def test_a_turn_on_the_spot_is_held_only_by_what_it_could_sweep():
+    """An obstacle in the margin band beside a front corner, but outside the circle the
+    footprint sweeps turning on the spot, stops the robot driving on, not turning away; one
+    beside the robot's flank, inside that circle, stops the turn too. The turn left over keeps
+    the acceleration limit."""
+    cfg = SafetyConfig()
+    corner = np.array([[cfg.footprint_length_m / 2 + 0.05, -cfg.footprint_width_m / 2 - 0.065]])
+    assert np.linalg.norm(corner) > 0.5  # the swept radius is 0.445 m
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    outs = [mon.step(inputs(20 + k, cmd=(0.4, 0.8), obstacles_xy=corner)) for k in range(10)]
+    assert all(o.command[0] == 0.0 for o in outs)
+    assert all("obstacle ahead within margin" in o.reasons for o in outs)
+    assert not any("no rotation near obstacle" in o.reasons for o in outs)
+    assert outs[-1].command[1] == pytest.approx(0.8)
+    steps = np.diff([0.2] + [o.command[1] for o in outs])  # the warm-up turned at 0.2 rad/s
+    assert np.all(np.abs(steps) <= cfg.max_yaw_accel_radps2 * TICK_NS * 1e-9 + 1e-9)
+    flank = np.array([[-0.05, -cfg.footprint_width_m / 2 - 0.05]])
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    out = mon.step(inputs(20, cmd=(0.4, 0.8), obstacles_xy=flank))
+    assert out.command[1] == 0.0 and "no rotation near obstacle" in out.reasons
+    assert out.command[0] > 0.0  # beside the rear half: driving on is not towards it
+
+
+def test_grid_obstacle_in_footprint_holds_the_robot_but_lets_it_back_away():
+    """A lethal map cell under the footprint (the robot stands on it: a walker's traces
+    beside it that the LiDAR cannot see again) stops motion towards it and any rotation, at
+    once; backing away from it is allowed, and held that long the robot counts as stuck and
+    backs up. A pedestrian or a live point inside the footprint stops it outright."""
     cost = np.zeros((40, 40), dtype=np.float32)
     cost[19:21, 22] = 1.0  # lethal cells 0.25 m ahead of a robot at (2, 2)
-    mon = SafetyMonitor()
+    cfg = SafetyConfig(held_timeout_s=1.0, stuck_time_s=1.0)
+    mon = SafetyMonitor(cfg)
     warm(mon)
     kw = dict(grid_cost=cost, grid_resolution_m=0.1, grid_origin_xy_m=np.zeros(2))
-    out = mon.step(inputs(20, pose=np.array([2.0, 2.0, 0.0]), **kw))
+    at = np.array([2.0, 2.0, 0.0])
+    out = mon.step(inputs(20, pose=at, **kw))
     assert out.state == SafetyState.STOP and np.all(out.command == 0.0)
+    assert "map cells under footprint" in out.reasons
+    assert "obstacle ahead within margin" in out.reasons
+    assert "no rotation near obstacle" in out.reasons
+    out = mon.step(inputs(21, cmd=(-0.2, 0.3), pose=at, **kw))
+    assert out.command[0] < 0.0 and out.command[1] == 0.0
+    # commanded on towards them and never moving, it gives up waiting and backs up
+    later = [mon.step(inputs(22 + k, cmd=(0.5, 0.0), pose=at, **kw)) for k in range(60)]
+    first = next(i for i, o in enumerate(later) if o.state == SafetyState.RECOVERING)
+    assert 15 <= first <= 45 and later[first].command[0] < 0.0
     # facing away from them (rotated), the cells are behind, outside footprint + margin
-    out = mon.step(inputs(21, pose=np.array([1.5, 2.0, 0.0]), **kw))
+    out = mon.step(inputs(90, pose=np.array([1.5, 2.0, 0.0]), **kw))
     assert out.command[0] > 0.0
+    # a walker inside the footprint is no map cell: a stop at once
+    mon = SafetyMonitor()
+    warm(mon)
+    out = mon.step(inputs(20, pose=at, pedestrians_xy=np.array([[0.2, 0.0]])))
+    assert out.state == SafetyState.STOP and "obstacle inside footprint" in out.reasons
 
 
 def test_slow_near_pedestrians():
