@@ -164,7 +164,8 @@ def _common(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="the router's port on 127.0.0.1 (0: a free one); the demo defaults to the stack's, "
-        "the benchmark to a free one, so that runs side by side do not share a bus",
+        "the benchmark to a free one, so that runs side by side do not share a bus (with "
+        "--jobs above 1 a given port is the first of consecutive ones, one per scenario)",
     )
     p.add_argument("--realtime", action="store_true", help="real-time simulation (not lockstep)")
     p.add_argument("--no-record", action="store_true", help="do not run the recorder")
@@ -259,7 +260,11 @@ def bench_nav_main(argv: list[str] | None = None) -> int:
 
     def one(i: int, f: Path) -> RunResult:
         print(f"[{i + 1}/{len(files)}] {f.stem}", file=sys.stderr, flush=True)
-        return run_scenario(str(f), None, args, out / f.stem)
+        # runs side by side never share a bus: a given port is the first of one per scenario
+        run_args = args
+        if args.jobs > 1 and args.port:
+            run_args = argparse.Namespace(**{**vars(args), "port": args.port + i})
+        return run_scenario(str(f), None, run_args, out / f.stem)
 
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         results = list(pool.map(one, range(len(files)), files))
