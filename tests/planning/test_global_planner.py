@@ -275,8 +275,8 @@ def test_a_blind_zone_guess_leaves_the_robot_room_to_turn():
     assert keep == pytest.approx(np.hypot(0.35, 0.275) + 0.1 + 0.1)
     r = np.hypot(cx[None, :], cy[:, None])
 
-    def turn(grid: np.ndarray) -> SafetyMonitor:
-        mon = SafetyMonitor(cfg.safety)
+    def turn(grid: np.ndarray, safety=cfg.safety) -> SafetyMonitor:
+        mon = SafetyMonitor(safety)
         for k in range(3):  # turning in place, half-way round towards the curb
             out = mon.step(
                 SafetyInputs(
@@ -294,13 +294,16 @@ def test_a_blind_zone_guess_leaves_the_robot_room_to_turn():
 
     near, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3)  # the old 0.4 m
     assert np.any((near >= 1.0) & (r < keep))
-    assert turn(near).command[1] == 0.0
+    # a monitor that keeps the whole stop margin round the circle a turn sweeps is held by it
+    strict = cfg.safety.model_copy(update={"rotation_clearance_m": cfg.safety.stop_margin_m})
+    assert turn(near, strict).command[1] == 0.0
     new, _ = fill_blind_zone(cost, res, origin, np.zeros(2), 3.5, 0.3, keep_free_m=keep)
     assert not np.any((new >= 1.0) & (r <= keep))
     ix = np.nonzero(np.abs(cx) > 1.0)[0]
     assert np.all(new[np.ix_(curb & (np.abs(cy) < 3.0), ix)] >= 1.0)  # still a curb beyond
-    out = turn(new)
-    assert out.command[1] > 0.0, out.reasons
+    for safety in (cfg.safety, strict):
+        out = turn(new, safety)
+        assert out.command[1] > 0.0, out.reasons
     # and a path still cannot slip through the gap left beside the robot onto the road
     planner = GlobalPlanner(PlannerConfig())
     sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
