@@ -137,6 +137,13 @@ class TraversabilityConfig(Section):
     curb_min_step_m: float = Field(0.05, gt=0)
     curb_max_step_m: float = Field(0.25, gt=0)
     curb_step_softness_m: float = Field(0.03, gt=0)
+    # A curb is a step between surfaces: a neighbour whose points spread more than this (a
+    # cell holding a walker's leg returns among ground ones, 0.17-0.4 m in campus runs) is no
+    # surface, and neither gives its smooth neighbours a curb step nor is a curb itself (its
+    # roughness makes it an obstacle). A curb's riser spreads at most half the curb's height
+    # (0.125 m for the tallest); a step taller than ``curb_max_step_m`` to such a cell still
+    # makes an obstacle of its neighbours. None: every known neighbour counts.
+    curb_neighbour_max_roughness_m: float | None = Field(0.15, gt=0)
     geometry_confidence_points: float = Field(10.0, gt=0)
     shadow_cells: int = Field(6, ge=0)
     rough_confidence_m: float = Field(0.05, gt=0)
@@ -549,6 +556,13 @@ def compute_layers_reference(
     with np.errstate(invalid="ignore"):
         s = np.where(geo, step5, 0.0)
         s3 = np.where(geo, step3, 0.0)
+        if cfg.curb_neighbour_max_roughness_m is not None:
+            surf = geo & (np.where(geo, rough, 0.0) <= cfg.curb_neighbour_max_roughness_m)
+            sh3 = _max3_ref(np.where(surf, e0, -inf))
+            sl3 = _min3_ref(np.where(surf, e0, inf))
+            sh5, sl5 = _max3_ref(sh3), _min3_ref(sl3)
+            s3 = np.where(surf, np.maximum(np.maximum(sh3 - e0, e0 - sl3), 0.0), 0.0)
+            s = np.where(surf, np.maximum(np.maximum(sh5 - e0, e0 - sl5), 0.0), 0.0)
         in_band = s3 >= 0.5 * cmin
         r = cfg.shadow_cells
         if r > 2:
@@ -712,7 +726,18 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
     cmin, cmax = f32(cfg.curb_min_step_m), f32(cfg.curb_max_step_m)
     half = f32(0.5) * cmin
     s = s5
-    in_band = s3 >= half
+    c3 = s3
+    if cfg.curb_neighbour_max_roughness_m is not None:
+        # the curb step counts surface neighbours only (see the config)
+        surf = geo & (rough0 <= f32(cfg.curb_neighbour_max_roughness_m))
+        sh3 = _max3(np.where(surf, mean, -inf))
+        sl3 = _min3(np.where(surf, mean, inf))
+        sh5, sl5 = _max3(sh3), _min3(sl3)
+        with np.errstate(invalid="ignore"):
+            zero = f32(0.0)
+            c3 = np.where(surf, np.maximum(np.maximum(sh3 - e0, e0 - sl3), zero), zero)
+            s = np.where(surf, np.maximum(np.maximum(sh5 - e0, e0 - sl5), zero), zero)
+    in_band = c3 >= half
     r = cfg.shadow_cells
     with np.errstate(invalid="ignore"):
         if r > 2:

@@ -539,3 +539,52 @@ def test_clearance_distance_keeps_less_room_from_relieved_cells() -> None:
     assert np.all(sd[untrav] < 0) and np.all(sd[walk] > 0)
     assert np.all(sd[walk] >= plain[walk] - 1e-6)
     assert np.all(sd[walk] <= plain[walk] + 0.13 + 1e-6)
+
+
+def _cell_layers(column: np.ndarray, cfg: TraversabilityConfig) -> tuple[GridLayers, tuple]:
+    """Flat ground 0.02 m apart round the origin, and ``column`` (M, 3) returns added at
+    (1.05, 0.05): the layers and that cell's (iy, ix)."""
+    g = np.arange(-1.5, 2.5, 0.02)
+    gx, gy = np.meshgrid(g, g)
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    mapper = TraversabilityMapper(cfg)
+    for _ in range(3):
+        mapper.update(np.vstack([ground, column]), _pose(0.0, 0.0, 0.0))
+    lay = mapper.local_layers("geometry")
+    ix, iy = (np.floor((np.array([1.05, 0.05]) - lay.origin_xy_m) / lay.resolution_m)).astype(int)
+    return lay, (iy, ix)
+
+
+def test_a_walkers_leg_among_ground_returns_makes_no_curb_ring() -> None:
+    """A cell holding a few returns of a walker's leg among ground ones (mean 0.08 m up, spread
+    0.2 m, as in a campus run) is an obstacle by its roughness, but no surface: its smooth
+    neighbours take no curb step from it. Counting every known neighbour (the option off)
+    rings it with curb cells. A post (returns up its whole height) still makes an obstacle of
+    its neighbours."""
+    rng = np.random.default_rng(0)
+    leg = np.column_stack(
+        [1.0 + rng.uniform(0.02, 0.08, 4), rng.uniform(0.02, 0.08, 4), np.full(4, 0.6)]
+    )
+    on = TraversabilityConfig()
+    off = TraversabilityConfig(curb_neighbour_max_roughness_m=None)
+    for cfg, ring_expected in ((on, False), (off, True)):
+        lay, (iy, ix) = _cell_layers(leg, cfg)
+        assert 0.06 < lay.elevation_m[iy, ix] < 0.12
+        assert lay.roughness_m[iy, ix] > 0.15
+        assert lay.cost[iy, ix] >= 1.0  # rough: an obstacle either way
+        ring = lay.curb[iy - 1 : iy + 2, ix - 1 : ix + 2].copy()
+        ring[1, 1] = False
+        assert bool(ring.any()) is ring_expected
+        if not ring_expected:
+            nb = lay.cost[iy - 2 : iy + 3, ix - 2 : ix + 3].copy()
+            nb[2, 2] = 0.0
+            assert np.all(nb < 1.0)
+    post = np.column_stack(
+        [
+            1.0 + rng.uniform(0.02, 0.08, 200),
+            rng.uniform(0.02, 0.08, 200),
+            rng.uniform(0.0, 1.2, 200),
+        ]
+    )
+    lay, (iy, ix) = _cell_layers(post, on)
+    assert lay.cost[iy, ix + 1] >= 1.0 and lay.cost[iy, ix - 1] >= 1.0
