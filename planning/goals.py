@@ -721,11 +721,8 @@ class GoalResolver:
             if not np.any(ok):
                 masked = np.where(score >= c.match_threshold, score, -np.inf)
                 return refuse(f"no {'/'.join(phrase.colours)} {noun} known", masked)
-            # an object the perception named in the wanted colour beats those whose colour
-            # is only guessed or unknown, however near they are
-            named = np.array([_label_colour(str(o.label))[0] in want for o in objects])
-            if np.any(ok & named):
-                ok &= named
+        # "back to": the matches the robot has been to win first (before the colour's
+        # naming below: the lamp post it stood at, whose colour was not named, is the place)
         if phrase.revisit and trail_xy is not None and len(trail_xy):
             trail = np.asarray(trail_xy, dtype=np.float64).reshape(-1, 2)
             been = np.zeros(len(objects), dtype=bool)
@@ -735,6 +732,13 @@ class GoalResolver:
                 been[i] = gap <= c.revisit_radius_m + 0.5 * _width_m(objects[i])
             if np.any(been):
                 ok &= been
+        if phrase.colours:
+            # an object the perception named in the wanted colour beats those whose colour
+            # is only guessed or unknown, however near they are
+            want = set(phrase.colours)
+            named = np.array([_label_colour(str(o.label))[0] in want for o in objects])
+            if np.any(ok & named):
+                ok &= named
         idx = np.nonzero(ok)[0]
         pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
         if phrase.relation and phrase.anchor is not None:

@@ -540,6 +540,16 @@ def test_going_back_prefers_the_match_on_the_robots_trail(resolver, encoder):
     far_trail = np.array([[0.0, -20.0], [5.0, -20.0]])
     _, out = resolver.handle("go back to the grey lamp post", objs, robot, trail_xy=far_trail)
     assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # the one far away named "grey lamp post" by the perception: the place the robot has been
+    # to still wins a "back to" (a later campus_crowd run was sent 13 m behind the start)
+    named = make_object(2, "grey lamp post", 27.6, 1.2)
+    named.embedding[:] = encoder.encode(["grey lamp post"])[0]
+    _, out = resolver.handle(
+        "go back to the grey lamp post", [visited, named], robot, trail_xy=trail
+    )
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    _, out = resolver.handle("go to the grey lamp post", [visited, named], robot, trail_xy=trail)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
 
 
 def test_the_tree_ahead_wins_over_one_as_near_behind(resolver):
