@@ -10,8 +10,8 @@ Priority, highest first:
 1. e-stop, stale ``/odom`` or map, a non-finite input, or a live obstacle point or a
    pedestrian inside the footprint: command zero at once (the drive brakes; this is the one
    case that is not acceleration limited, so an e-stop acts within one control tick);
-2. an obstacle inside the footprint plus ``stop_margin_m``, or a lethal map cell under the
-   footprint (the robot stands on it: old traces, not a thing it could drive into): no
+2. an obstacle inside the footprint plus ``stop_margin_m``, or a lethal map cell on the
+   footprint's edge (one wholly under the robot, old traces it stands on, holds nothing): no
    translation towards it and no rotation (at once, not acceleration limited);
 3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
    ``backup_time_s`` if the space behind is clear, then asks for a replan;
@@ -358,10 +358,12 @@ class SafetyMonitor:
         pts = np.vstack([obstacles, peds])
         # A map cell inside the footprint is under the robot: what it stands on, or what was
         # mapped there and is not (a walker's traces beside the robot, which the LiDAR cannot
-        # see again from so close). It holds the robot like a cell in the margin band (no
-        # motion towards it, no rotation), so the robot can still back away from it and the
-        # held timeout makes that a recovery; a stop for it, as for a live point or a walker
-        # inside the footprint, held the robot for good.
+        # see again from so close). One wholly inside cannot be driven or turned into, and
+        # holds nothing; one on the footprint's edge (it may be a thing the robot touches)
+        # holds the robot like a cell in the margin band (no motion towards it, no rotation),
+        # so the robot can still back away from it and the held timeout makes that a
+        # recovery. A stop for either, as for a live point or a walker inside the footprint,
+        # held the robot for good.
         mapped = np.zeros(len(both), bool)
         mapped[len(live) : len(d_obs)] = True
         inside = both <= 0.0
@@ -370,6 +372,14 @@ class SafetyMonitor:
         if reasons:
             return self._emit_stop(reasons, min_obs, min_ped)
         under = inside & mapped
+        if np.any(under):
+            reasons.append("map cells under footprint")
+            depth = np.minimum(
+                0.5 * c.footprint_length_m - np.abs(pts[:, 0] - c.footprint_offset_x_m),
+                0.5 * c.footprint_width_m - np.abs(pts[:, 1]),
+            )
+            under &= depth < float(inp.grid_resolution_m)  # on the edge: it holds
+            both = np.where(inside & mapped & ~under, np.inf, both)  # wholly inside: ignored
 
         cmd = np.array([float(raw[0]), float(raw[1])])
         state = SafetyState.OK
@@ -416,8 +426,6 @@ class SafetyMonitor:
         # obstacles in the margin band: nothing towards them, no rotation
         band = ((both > 0.0) | under) & (both <= c.stop_margin_m)
         immediate = no_turn = False
-        if np.any(under):
-            reasons.append("map cells under footprint")
         if np.any(band):
             ahead = pts[band, 0] >= c.footprint_offset_x_m
             if cmd[0] > 0 and np.any(ahead):

@@ -103,12 +103,13 @@ def test_a_turn_on_the_spot_is_held_only_by_what_it_could_sweep():
 
 
 def test_grid_obstacle_in_footprint_holds_the_robot_but_lets_it_back_away():
-    """A lethal map cell under the footprint (the robot stands on it: a walker's traces
-    beside it that the LiDAR cannot see again) stops motion towards it and any rotation, at
-    once; backing away from it is allowed, and held that long the robot counts as stuck and
-    backs up. A pedestrian or a live point inside the footprint stops it outright."""
+    """A lethal map cell on the footprint's edge (it may be a thing the robot touches, or a
+    walker's traces beside it that the LiDAR cannot see again) stops motion towards it and
+    any rotation, at once; backing away from it is allowed, and held that long the robot
+    counts as stuck and backs up. One wholly under the robot holds nothing. A pedestrian or
+    a live point inside the footprint stops it outright."""
     cost = np.zeros((40, 40), dtype=np.float32)
-    cost[19:21, 22] = 1.0  # lethal cells 0.25 m ahead of a robot at (2, 2)
+    cost[19:21, 23] = 1.0  # lethal cells 0.35 m ahead of a robot at (2, 2): its front edge
     cfg = SafetyConfig(held_timeout_s=1.0, stuck_time_s=1.0)
     mon = SafetyMonitor(cfg)
     warm(mon)
@@ -128,6 +129,15 @@ def test_grid_obstacle_in_footprint_holds_the_robot_but_lets_it_back_away():
     # facing away from them (rotated), the cells are behind, outside footprint + margin
     out = mon.step(inputs(90, pose=np.array([1.5, 2.0, 0.0]), **kw))
     assert out.command[0] > 0.0
+    # cells wholly under the robot (0.15 m ahead of its centre) hold nothing
+    deep = np.zeros_like(cost)
+    deep[19:21, 21] = 1.0
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    kw["grid_cost"] = deep
+    out = mon.step(inputs(20, pose=at, **kw))
+    assert out.state == SafetyState.OK and out.command[0] > 0.0 and out.command[1] != 0.0
+    assert "map cells under footprint" in out.reasons
     # a walker inside the footprint is no map cell: a stop at once
     mon = SafetyMonitor()
     warm(mon)
