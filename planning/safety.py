@@ -386,7 +386,7 @@ class SafetyMonitor:
         replan = False
         # held back by this layer (something ahead within the stop margin) is not stuck: a
         # robot waiting behind a pedestrian must not back up and give the goal up
-        held = False
+        held = waited = False
         if len(both):
             near = ((both > 0.0) | under) & (both <= c.stop_margin_m)
             held = bool(np.any(near & (pts[:, 0] >= c.footprint_offset_x_m)))
@@ -396,6 +396,9 @@ class SafetyMonitor:
             self._held_since_ns = inp.stamp_ns
         elif (inp.stamp_ns - self._held_since_ns) / 1e9 >= c.held_timeout_s:
             held = False  # waited long enough: what holds it back does not move
+            # asked on all the same, the robot is stuck however slowly it is asked (the MPC
+            # creeping at 0.05 m/s beside a walker's traces never met the command test)
+            waited = cmd[0] > 0.0
         # recovery in progress: back up while the space behind is clear
         if self._backup_until_ns is not None:
             if inp.stamp_ns < self._backup_until_ns:
@@ -410,8 +413,10 @@ class SafetyMonitor:
         elif (
             self._stuck(inp, 0.0 if (held and cmd[0] > 0) else float(cmd[0]))
             or inp.motion_blocked_s >= c.stuck_time_s
+            or waited
         ):
             self._history.clear()
+            self._held_since_ns = None  # a hold after the back-up is timed anew
             if self.recoveries >= c.max_recoveries:
                 out = self._emit_stop(["stuck: recoveries exhausted"], min_obs, min_ped)
                 out.state = SafetyState.FAILED

@@ -126,8 +126,10 @@ def test_grid_obstacle_in_footprint_holds_the_robot_but_lets_it_back_away():
     later = [mon.step(inputs(22 + k, cmd=(0.5, 0.0), pose=at, **kw)) for k in range(60)]
     first = next(i for i, o in enumerate(later) if o.state == SafetyState.RECOVERING)
     assert 15 <= first <= 45 and later[first].command[0] < 0.0
-    # facing away from them (rotated), the cells are behind, outside footprint + margin
-    out = mon.step(inputs(90, pose=np.array([1.5, 2.0, 0.0]), **kw))
+    # half a metre back, the cells are outside footprint + margin
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    out = mon.step(inputs(20, pose=np.array([1.5, 2.0, 0.0]), **kw))
     assert out.command[0] > 0.0
     # cells wholly under the robot (0.15 m ahead of its centre) hold nothing
     deep = np.zeros_like(cost)
@@ -202,15 +204,26 @@ def test_a_controller_blocked_at_standstill_backs_up_too():
 
 def test_held_behind_a_walker_waits_then_counts_as_stuck():
     """A walker standing 5 cm ahead of the footprint holds the robot back: it waits (no
-    recovery) for ``held_timeout_s``, then backs up as when stuck."""
+    recovery) for ``held_timeout_s``, then backs up as when stuck, however slowly the
+    controller asks it on (one creeping at 0.05 m/s, under the stuck test's command floor,
+    had waited 35 s beside a walker's traces)."""
     cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5, held_timeout_s=2.0)
-    mon = SafetyMonitor(cfg)
     walker = np.array([[cfg.footprint_length_m / 2 + 0.05, 0.0]])
-    states = [mon.step(inputs(k, cmd=(0.5, 0.0), pedestrians_xy=walker)).state for k in range(120)]
-    first = states.index(SafetyState.RECOVERING)
-    # held for 2 s, then commanded on and not moving for the 1 s stuck window
-    assert first * TICK_NS * 1e-9 == pytest.approx(3.0, abs=0.15)
-    assert SafetyState.STOP in states[:first]
+    for v in (0.5, 0.05):
+        mon = SafetyMonitor(cfg)
+        states = [
+            mon.step(inputs(k, cmd=(v, 0.0), pedestrians_xy=walker)).state for k in range(120)
+        ]
+        first = states.index(SafetyState.RECOVERING)
+        assert first * TICK_NS * 1e-9 == pytest.approx(2.0, abs=0.15)
+        assert SafetyState.STOP in states[:first]
+        # the next hold after the back-up is timed anew: no second recovery at once
+        again = [i for i, x in enumerate(states) if x == SafetyState.RECOVERING and i > first + 12]
+        assert not again or (again[0] - first) * TICK_NS * 1e-9 >= 2.0
+    # not asked on (the controller holds the robot itself), it waits
+    mon = SafetyMonitor(cfg)
+    states = [mon.step(inputs(k, cmd=(0.0, 0.0), pedestrians_xy=walker)).state for k in range(80)]
+    assert SafetyState.RECOVERING not in states
 
 
 def test_recoveries_exhausted_fail():
