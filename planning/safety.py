@@ -396,8 +396,9 @@ class SafetyMonitor:
             self._held_since_ns = inp.stamp_ns
         elif (inp.stamp_ns - self._held_since_ns) / 1e9 >= c.held_timeout_s:
             held = False  # waited long enough: what holds it back does not move
-            # asked on all the same, the robot is stuck however slowly it is asked (the MPC
-            # creeping at 0.05 m/s beside a walker's traces never met the command test)
+            # asked on all the same, it is stuck however slowly it is asked: the command test
+            # wants stuck_min_command_mps throughout its window, and the demo's robot, held
+            # 35 s beside a walker's traces, never met it
             waited = cmd[0] > 0.0
         # recovery in progress: back up while the space behind is clear
         if self._backup_until_ns is not None:

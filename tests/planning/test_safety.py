@@ -205,8 +205,8 @@ def test_a_controller_blocked_at_standstill_backs_up_too():
 def test_held_behind_a_walker_waits_then_counts_as_stuck():
     """A walker standing 5 cm ahead of the footprint holds the robot back: it waits (no
     recovery) for ``held_timeout_s``, then backs up as when stuck, however slowly the
-    controller asks it on (one creeping at 0.05 m/s, under the stuck test's command floor,
-    had waited 35 s beside a walker's traces)."""
+    controller asks it on (0.05 m/s is under the stuck test's command floor; the demo's
+    robot, held 35 s beside a walker's traces, never recovered)."""
     cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5, held_timeout_s=2.0)
     walker = np.array([[cfg.footprint_length_m / 2 + 0.05, 0.0]])
     for v in (0.5, 0.05):
