@@ -541,7 +541,7 @@ def test_going_back_prefers_the_match_on_the_robots_trail(resolver, encoder):
     _, out = resolver.handle("go back to the grey lamp post", objs, robot, trail_xy=far_trail)
     assert isinstance(out, GoalAccepted) and out.object.id == 2
     # the one far away named "grey lamp post" by the perception: the place the robot has been
-    # to still wins a "back to" (a later campus_crowd run was sent 13 m behind the start)
+    # to still wins a "back to" (a campus_crowd run was sent to one 7 m from the one reached)
     named = make_object(2, "grey lamp post", 27.6, 1.2)
     named.embedding[:] = encoder.encode(["grey lamp post"])[0]
     _, out = resolver.handle(
