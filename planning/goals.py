@@ -735,7 +735,6 @@ class GoalResolver:
         if phrase.colours:
             # an object the perception named in the wanted colour beats those whose colour
             # is only guessed or unknown, however near they are
-            want = set(phrase.colours)
             named = np.array([_label_colour(str(o.label))[0] in want for o in objects])
             if np.any(ok & named):
                 ok &= named
