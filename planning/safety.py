@@ -346,8 +346,7 @@ class SafetyMonitor:
         if not (math.isfinite(inp.map_age_s) and 0.0 <= inp.map_age_s <= c.map_timeout_s):
             reasons.append(f"stale map ({inp.map_age_s:.3f} s)")
         live = _finite_points(inp.obstacles_xy)
-        cells = self._grid_obstacles(inp)
-        obstacles = np.vstack([live, cells])
+        obstacles = np.vstack([live, self._grid_obstacles(inp)])
         peds = _finite_points(inp.pedestrians_xy)
         fp = (c.footprint_length_m, c.footprint_width_m, c.footprint_offset_x_m)
         d_obs = footprint_distance(obstacles, *fp) if len(obstacles) else np.zeros(0)
@@ -378,18 +377,19 @@ class SafetyMonitor:
                 0.5 * c.footprint_length_m - np.abs(pts[:, 0] - c.footprint_offset_x_m),
                 0.5 * c.footprint_width_m - np.abs(pts[:, 1]),
             )
-            under &= depth < float(inp.grid_resolution_m)  # on the edge: it holds
-            both = np.where(inside & mapped & ~under, np.inf, both)  # wholly inside: ignored
+            # wholly inside (at least a cell in): ignored; on the edge it stays, at distance 0
+            both = np.where(under & (depth >= float(inp.grid_resolution_m)), np.inf, both)
+        # what holds the robot: the margin band, and map cells on the footprint's edge
+        band = both <= c.stop_margin_m
+        ahead_all = pts[:, 0] >= c.footprint_offset_x_m
 
         cmd = np.array([float(raw[0]), float(raw[1])])
         state = SafetyState.OK
         replan = False
         # held back by this layer (something ahead within the stop margin) is not stuck: a
         # robot waiting behind a pedestrian must not back up and give the goal up
-        held = waited = False
-        if len(both):
-            near = ((both > 0.0) | under) & (both <= c.stop_margin_m)
-            held = bool(np.any(near & (pts[:, 0] >= c.footprint_offset_x_m)))
+        waited = False
+        held = bool(np.any(band & ahead_all))
         if not held:
             self._held_since_ns = None
         elif self._held_since_ns is None:
@@ -430,10 +430,9 @@ class SafetyMonitor:
             reasons.append(f"stuck: recovery {self.recoveries}")
 
         # obstacles in the margin band: nothing towards them, no rotation
-        band = ((both > 0.0) | under) & (both <= c.stop_margin_m)
         immediate = no_turn = False
         if np.any(band):
-            ahead = pts[band, 0] >= c.footprint_offset_x_m
+            ahead = ahead_all[band]
             if cmd[0] > 0 and np.any(ahead):
                 cmd[0] = 0.0
                 reasons.append("obstacle ahead within margin")
