@@ -265,6 +265,9 @@ class GoalRefused:
     #: The phrase names a kind the perception can see, and the object map holds none (or not
     #: enough) that fit: looking round may find it, where asking again as it is would not.
     unseen_kind: bool = False
+    #: Objects that fit are known, and none has a reachable pose in front of it on the grid
+    #: given: another grid (``planner_node.crossing_nonfree_ground``) may have one.
+    no_pose: bool = False
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -864,7 +867,7 @@ class GoalResolver:
         _, colours, _, _ = self._scores(phrase.noun or "object", objects)
         # every match tried, best first: the first is the one the user most likely meant
         reason = "no reachable pose in front of " + "; nor in front of ".join(tried)
-        return GoalRefused(reason, self._candidates(objects, score, colours))
+        return GoalRefused(reason, self._candidates(objects, score, colours), no_pose=True)
 
     def reresolve(
         self,

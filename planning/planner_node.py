@@ -129,6 +129,17 @@ class PlannerNodeConfig(Section):
     # wide between ragged lawn edges left no cell for the robot's centre. The safety layer
     # does not stop for such cells (the MPC and the planner keep this clearance).
     nonfree_ground_margin_m: float = Field(0.32, ge=0)
+    # The last resort of a goal the walkways do not reach: crossing that flat non-free ground.
+    # When a goal finds no reachable pose in front of its object, or its robot would hold with
+    # no point nearer the pose, the goal plans (and its MPC keeps its margins) on the grid with
+    # those cells passable at this cost (``crossing_nonfree_ground``; the global planner's
+    # ``cost_weight`` makes a metre of it count as 1 + cost_weight * cost metres of walkway),
+    # and does so until it ends. Curbs and obstacles stay lethal. The camera's word alone made
+    # those cells untraversable, and it is wrong on narrow paths seen from the side: on
+    # high_curbs_goal's 1.1 m path across the lawn to the blue door the trimmed student gave
+    # 0.12 of the path's pixels more than 0.5 free where the teacher gave 1.00, and the robot
+    # held on the sidewalk until the goal failed. None: never (such goals fail as before).
+    nonfree_ground_fallback_cost: float | None = Field(0.95, gt=0, lt=1)
     # how often the goal pose is checked against the refined object and the current map
     goal_refresh_s: float = Field(1.0, gt=0)
     # a restarted planner resumes the active goal it saved (at the status rate) in its run
@@ -190,6 +201,8 @@ class ActiveGoal:
     last_approach_ns: int = 0  # when the approach (goal, nearest point or hold) was chosen
     phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
     origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
+    # planned over flat non-free ground as a last resort (``nonfree_ground_fallback_cost``)
+    over_nonfree_ground: bool = False
 
 
 def look_yaw_rate(
@@ -306,6 +319,22 @@ def with_ground_relief(grid: Any, relief_m: float, cost_changed: bool = False) -
     return dataclasses.replace(grid, signed_distance_m=sd)
 
 
+def crossing_nonfree_ground(grid: Any, cost: float) -> Any:
+    """``grid`` with its flat non-free ground (``grid.nonfree_ground``) passable at ``cost``.
+
+    Those cells leave the untraversable set, and the signed distance is made again from what
+    is left (curbs, obstacles and other lethal cells): the global planner may cross them at
+    that cost and the MPC keeps its margin from the rest only. Unchanged without such cells.
+    """
+    soft = grid.nonfree_ground
+    if soft is None or not np.any(soft):
+        return grid
+    c = np.asarray(grid.cost)
+    crossed = np.where(soft, np.asarray(cost, c.dtype), c)
+    g = dataclasses.replace(grid, cost=crossed, nonfree_ground=np.zeros_like(soft))
+    return with_ground_relief(g, 0.0, cost_changed=True)
+
+
 def safety_cost(grid: Any) -> np.ndarray:
     """The cost the safety layer checks the footprint against: flat non-free ground (a lawn)
     is no obstacle to stop for, every other untraversable cell is."""
@@ -351,6 +380,7 @@ class PlannerNode(Node):
         self.estop = False
         self.start_pose: np.ndarray | None = None
         self.grid_view: GridView | None = None
+        self._crossing: tuple[Any, Any] | None = None  # (grid, it with non-free ground passable)
         self.mpc_blocked_since_ns: int | None = None  # since when every MPC solution is rejected
         self.objects: list = []
         self.agents = None
@@ -427,6 +457,47 @@ class PlannerNode(Node):
     def grid(self) -> Any:
         """The traversability grid as planned on (blind zone filled in), or None."""
         return None if self.grid_view is None else self.grid_view[0]
+
+    def _crossing_grid(self, grid: Any) -> Any | None:
+        """``grid`` with its flat non-free ground passable (``crossing_nonfree_ground``), made
+        once per grid; None when the fallback is off or the grid holds no such ground."""
+        cost = self.cfg.nonfree_ground_fallback_cost
+        if cost is None or grid is None or not np.any(getattr(grid, "nonfree_ground", None)):
+            return None
+        cached = getattr(self, "_crossing", None)
+        if cached is None or cached[0] is not grid:
+            cached = (grid, crossing_nonfree_ground(grid, cost))
+            self._crossing = cached
+        return cached[1]
+
+    def _goal_grid(self, goal: ActiveGoal | None, grid: Any) -> Any:
+        """The grid a goal plans on: ``grid``, or it with non-free ground passable once the
+        goal has fallen back to crossing it."""
+        if goal is not None and goal.over_nonfree_ground:
+            crossing = self._crossing_grid(grid)
+            if crossing is not None:
+                return crossing
+        return grid
+
+    def _fall_back_to_crossing(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> bool:
+        """Let a goal that would hold (nothing on the walkways nearer its pose) cross flat
+        non-free ground from now on; True when it now may (the next tick plans on that grid)."""
+        if goal.over_nonfree_ground or self._crossing_grid(grid) is None:
+            return False
+        goal.over_nonfree_ground = True
+        # choose the pose and the approach again at once, on the new grid
+        goal.holding, goal.hold_since_ns, goal.waypoint = False, 0, None
+        goal.last_refresh_ns = goal.last_approach_ns = 0
+        self.log.info(
+            "goal %d: no way on ground the camera calls free from %s to the pose %s (%s): "
+            "crossing flat ground it calls non-free, at cost %.2f",
+            goal.goal_id,
+            np.round(pose[:2], 2).tolist(),
+            np.round(goal.pose[:2], 2).tolist(),
+            goal.blocked_reason or goal.no_pose_why or "blocked",
+            self.cfg.nonfree_ground_fallback_cost,
+        )
+        return True
 
     def _on_objects(self, m: Any) -> None:
         self.objects = objects_from_msg(m)
@@ -540,14 +611,25 @@ class PlannerNode(Node):
     def _handle_text(self, text: str) -> Any:
         if self.pose is None:
             return self._response(False, "no localisation yet (no /odom); try again shortly")
+        trail = np.array(self.trail[:], dtype=np.float64).reshape(-1, 2)
         cmd, outcome = self.resolver.handle(
-            text,
-            self.objects,
-            self.pose,
-            self.grid,
-            start_pose=self.start_pose,
-            trail_xy=np.array(self.trail[:], dtype=np.float64).reshape(-1, 2),
+            text, self.objects, self.pose, self.grid, start_pose=self.start_pose, trail_xy=trail
         )
+        crossing = False
+        if isinstance(outcome, GoalRefused) and outcome.no_pose:
+            # no pose the walkways reach: one across flat non-free ground, as a last resort
+            grid = self._crossing_grid(self.grid)
+            if grid is not None:
+                cmd2, again = self.resolver.handle(
+                    text, self.objects, self.pose, grid, start_pose=self.start_pose, trail_xy=trail
+                )
+                if isinstance(again, GoalAccepted):
+                    self.log.info(
+                        "%r: %s; crossing flat ground the camera calls non-free",
+                        text,
+                        outcome.reason,
+                    )
+                    cmd, outcome, crossing = cmd2, again, True
         if isinstance(outcome, GoalRefused):
             cands = [f"{c.label} ({c.score:.2f})" for c in outcome.candidates]
             self.log.info("refused %r: %s (candidates: %s)", text, outcome.reason, cands)
@@ -581,6 +663,7 @@ class PlannerNode(Node):
         gid = self._next_goal_id
         self._next_goal_id += 1
         self.goal = ActiveGoal(gid, text, label, np.asarray(outcome.pose, float), self.now_ns())
+        self.goal.over_nonfree_ground = crossing
         if obj is not None:
             self.goal.object_id = int(obj.id)
             self.goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
@@ -605,7 +688,8 @@ class PlannerNode(Node):
         self.publish_status()
         return self._response(
             True,
-            outcome.description or f"going to the {label}",
+            (outcome.description or f"going to the {label}")
+            + ("; across flat ground the camera calls non-free" if crossing else ""),
             cmd.intent.value,
             goal_id=gid,
             label=label,
@@ -692,6 +776,7 @@ class PlannerNode(Node):
             command = np.array([0.0, self.cfg.hold_look_yaw_rate_radps])
         if active:
             assert goal is not None and pose is not None and grid is not None
+            grid = self._goal_grid(goal, grid)
             dist = float(np.hypot(*(goal.pose[:2] - pose[:2])))
             reached = dist <= self.cfg.goal_tolerance_m
             if goal.object_id is not None and not goal.pose_checked:
@@ -711,6 +796,10 @@ class PlannerNode(Node):
                 return
             self._refresh_goal_pose(goal, grid, pose, now)
             target = self._nav_target(goal, grid, pose, now)
+            if target is None and self._fall_back_to_crossing(goal, grid, pose):
+                grid = self._goal_grid(goal, grid)
+                self._refresh_goal_pose(goal, grid, pose, now)
+                target = self._nav_target(goal, grid, pose, now)
             if target is None:  # nothing on this map is nearer the pose: hold, let it change
                 goal.last_path_ns = now
                 self.status["plan"] = f"holding: {goal.blocked_reason}"

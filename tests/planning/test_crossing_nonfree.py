@@ -1,0 +1,129 @@
+"""The last resort of a goal the walkways do not reach: crossing flat non-free ground.
+
+Synthetic 8 x 8 m grids: a walkway (x < 1.5 m), a lawn the camera calls non-free (1.5 <= x < 4.5 m,
+``nonfree_ground``), a wall beyond it. ``crossing_nonfree_ground`` makes the lawn passable and
+keeps the wall lethal; the resolver refuses a door across the lawn on the plain grid and takes
+it on the crossing one; the planner node's goal falls back to crossing once it would hold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from planning.global_planner import GlobalPlanner
+from planning.goals import GoalAccepted, GoalConfig, GoalRefused, GoalResolver, standoff_search
+from planning.planner_node import (
+    ActiveGoal,
+    PlannerNodeConfig,
+    crossing_nonfree_ground,
+    with_ground_relief,
+)
+from tests.planning.test_goals import make_grid, make_object
+from tests.planning.test_standoff import _node
+
+RES = 0.1
+
+
+@pytest.fixture(scope="module")
+def resolver():
+    import torch
+
+    torch.set_num_threads(1)
+    from perception.text import MiniLMEncoder
+
+    try:
+        return GoalResolver(MiniLMEncoder(), GoalConfig())
+    except (FileNotFoundError, ImportError, OSError) as exc:
+        pytest.skip(f"all-MiniLM-L6-v2 not available: {exc}")
+
+
+def lawn_grid(cfg: PlannerNodeConfig):
+    """80 x 80 cells: walkway x < 1.5 m, lawn 1.5-4.5 m, wall beyond; as the planner sees it."""
+    lawn = np.zeros((80, 80), bool)
+    lawn[:, 15:45] = True
+    wall = np.zeros_like(lawn)
+    wall[:, 45:] = True
+    grid = dataclasses.replace(
+        make_grid(lawn | wall), curb=np.zeros(lawn.shape, np.float32), nonfree_ground=lawn
+    )
+    return with_ground_relief(grid, cfg.nonfree_ground_relief_m), lawn, wall
+
+
+def test_crossing_makes_the_lawn_passable_and_keeps_the_wall_lethal() -> None:
+    cfg = PlannerNodeConfig()
+    grid, lawn, wall = lawn_grid(cfg)
+    cross = crossing_nonfree_ground(grid, 0.95)
+    assert np.all(cross.cost[lawn] == pytest.approx(0.95)) and np.all(cross.cost[wall] >= 1.0)
+    assert not cross.nonfree_ground.any() and grid.nonfree_ground.any()  # the input is kept
+    assert np.all(cross.cost[~(lawn | wall)] == grid.cost[~(lawn | wall)])
+    # the signed distance counts from the wall only: 3 m of clearance mid-lawn, none at the wall
+    assert cross.signed_distance_m[40, 15] == pytest.approx(3.0, abs=0.11)
+    assert cross.signed_distance_m[40, 44] == pytest.approx(0.05, abs=0.06)
+    assert grid.signed_distance_m[40, 30] < 0  # on the plain grid the lawn is untraversable
+    gp = GlobalPlanner(cfg.global_planner)
+    args = (RES, np.zeros(2), np.array([0.7, 4.0]), np.array([3.5, 4.0]))
+    assert not gp.plan(grid.cost, grid.signed_distance_m, *args).ok
+    path = gp.plan(cross.cost, cross.signed_distance_m, *args)
+    assert path.ok and np.all(path.path_xy[:, 0] <= 4.5 - cfg.global_planner.curb_margin_m)
+    # a grid without non-free ground is returned as it is
+    plain = make_grid(wall)
+    assert crossing_nonfree_ground(plain, 0.95) is plain
+
+
+def test_a_door_across_the_lawn_has_a_pose_only_on_the_crossing_grid(resolver) -> None:
+    cfg = PlannerNodeConfig()
+    grid, _, _ = lawn_grid(cfg)
+    door = make_object(1, "door", 4.6, 4.0)  # on the wall's face
+    robot = np.array([0.7, 4.0, 0.0])
+    refused = resolver.resolve(_door_phrase(), [door], robot, grid)
+    assert isinstance(refused, GoalRefused) and refused.no_pose
+    assert "no reachable pose in front of door #1" in refused.reason
+    accepted = resolver.resolve(_door_phrase(), [door], robot, crossing_nonfree_ground(grid, 0.95))
+    assert isinstance(accepted, GoalAccepted) and accepted.pose_checked
+    assert 1.5 <= accepted.pose[0] <= 4.5 - cfg.global_planner.curb_margin_m  # on the lawn
+    # a refusal for want of a match is no "no pose" refusal
+    other = resolver.resolve(_door_phrase("bench"), [door], robot, grid)
+    assert isinstance(other, GoalRefused) and not other.no_pose
+
+
+def _door_phrase(noun: str = "door"):
+    from planning.goals import parse_command
+
+    cmd = parse_command(f"go to the {noun}", GoalConfig())
+    return cmd.target
+
+
+def test_a_holding_goal_falls_back_to_crossing_and_plans_over_the_lawn() -> None:
+    cfg = PlannerNodeConfig()
+    grid, _, _ = lawn_grid(cfg)
+    node = _node(cfg)
+    t = 1_000_000_000
+    goal = ActiveGoal(1, "go to the door", "door", np.array([3.5, 4.0, 0.0]), 0)
+    at_edge = np.array([1.15, 4.0, 0.0])  # the walkway's point nearest the pose
+    goal.last_refresh_ns = t
+    assert node._nav_target(goal, grid, at_edge, t) is None and goal.holding
+    assert node._fall_back_to_crossing(goal, grid, at_edge)
+    assert goal.over_nonfree_ground and not goal.holding and goal.hold_since_ns == 0
+    assert any("crossing flat ground" in line for line in node.log.lines)
+    cross = node._goal_grid(goal, grid)
+    assert cross is not grid and node._goal_grid(goal, grid) is cross  # made once per grid
+    target = node._nav_target(goal, cross, at_edge, 2 * t)
+    assert target is not None and np.allclose(target, goal.pose[:2])
+    assert not node._fall_back_to_crossing(goal, grid, at_edge)  # once per goal
+    # the pose the crossing grid gives is one a standoff search there accepts too
+    pose, why = standoff_search(make_object(1, "door", 4.6, 4.0), at_edge[:2], cross, cfg.goals)
+    assert pose is not None, why
+
+
+def test_without_the_fallback_a_holding_goal_keeps_holding() -> None:
+    cfg = PlannerNodeConfig(nonfree_ground_fallback_cost=None)
+    grid, _, _ = lawn_grid(cfg)
+    node = _node(cfg)
+    goal = ActiveGoal(1, "go to the door", "door", np.array([3.5, 4.0, 0.0]), 0)
+    goal.last_refresh_ns = 1
+    assert node._nav_target(goal, grid, np.array([1.15, 4.0, 0.0]), 1) is None
+    assert not node._fall_back_to_crossing(goal, grid, np.array([1.15, 4.0, 0.0]))
+    assert not goal.over_nonfree_ground and node._goal_grid(goal, grid) is grid
