@@ -13,7 +13,7 @@ This measures, in one run, what that does to free-space IoU against ground truth
 
 Rows: data set; columns: IoU of the student alone and blended at each ``--weights``.
 
-    .venv/bin/python bench/free_space_ground.py [--camvid-limit 40] [--json]
+    .venv/bin/python bench/free_space_ground.py [--camvid-limit 40] [--student ONNX] [--json]
 """
 
 from __future__ import annotations
@@ -48,11 +48,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", nargs="+", type=float, default=[0.5, 0.7, 1.0])
     p.add_argument("--camvid-limit", type=int, default=40, help="CamVid val frames (0: none)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--student",
+        type=Path,
+        default=None,
+        help="student ONNX graph (default: the perception node's, data/models/student_trimmed)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     if any(not 0.0 <= w <= 1.0 for w in args.weights):
         p.error(f"--weights must lie in [0, 1], got {args.weights}")
+    if args.student is not None and not args.student.is_file():
+        p.error(f"--student {args.student}: no such file")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
     from stack.drivers.sim.first_frames import start_views
@@ -72,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     cfg = PerceptionNodeConfig(onnx_threads=args.threads)
+    if args.student is not None:
+        cfg = cfg.model_copy(update={"student_onnx": str(args.student)})
     models = _load_models(cfg)
     if models["student"] is None:
         raise SystemExit(f"no student at {cfg.student_onnx}")
@@ -117,7 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     head = f"{'data':28s}{'frames':>7s}{'student':>9s}" + "".join(
         f"{'blend ' + c:>12s}" for c in cols[1:]
     )
-    print("Free-space IoU: the trimmed student alone, and blended with the teacher's ground")
+    print(
+        f"Free-space IoU: the student ({Path(cfg.student_onnx or '').name}) alone, and blended "
+        "with the teacher's ground"
+    )
     print(
         f"(teacher_ground_weight); {len(args.headings)} headings per scenario start; load "
         + "/".join(f"{v:.2f}" for v in os.getloadavg())
