@@ -51,15 +51,17 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from stack.config import Section
 
 __all__ = [
+    "TURNING",
     "MpcConfig",
     "MpcController",
     "MpcResult",
     "bilinear_sample",
+    "path_bearing_error",
     "pedestrian_violation",
     "reference_from_path",
 ]
@@ -69,6 +71,8 @@ log = logging.getLogger(__name__)
 NX = 5  # px, py, yaw, v, omega
 NU = 2  # linear acceleration, angular acceleration
 FAR_M = 1.0e3  # where unused pedestrian slots are parked
+#: ``MpcResult.status`` of a tick that turns the robot on the spot towards its path
+TURNING = "turning to the path"
 
 
 class MpcConfig(Section):
@@ -120,6 +124,27 @@ class MpcConfig(Section):
     mu_init: float = Field(1e-2, gt=0)
     bound_push: float = Field(1e-4, gt=0)
     constraint_tol_m: float = Field(0.02, gt=0)
+    # Turn on the spot first when the path leaves the robot more than this far to its side or
+    # behind (the bearing of the path point ``turn_lookahead_m`` ahead of the robot's projection
+    # onto it), until it is within ``turn_until_deg``; not for the last ``turn_min_path_m`` of a
+    # path. A 2 s horizon sees reversing at ``min_speed_mps`` make progress and a half turn make
+    # none: on high_curbs_goal, its path to the door behind it, the robot drove 14 m backwards
+    # at 0.2 m/s and its goal timed out. None: never.
+    turn_in_place_above_deg: float | None = Field(100.0, gt=0, le=180)
+    turn_until_deg: float = Field(20.0, gt=0, le=180)
+    turn_lookahead_m: float = Field(1.0, gt=0)
+    turn_min_path_m: float = Field(1.0, ge=0)
+    turn_gain: float = Field(2.0, gt=0)
+
+    @model_validator(mode="after")
+    def _turn_hysteresis(self) -> MpcConfig:
+        above = self.turn_in_place_above_deg
+        if above is not None and self.turn_until_deg > above:
+            raise ValueError(
+                f"turn_until_deg = {self.turn_until_deg} is more than turn_in_place_above_deg "
+                f"= {above}: a turn would stop before it starts"
+            )
+        return self
 
 
 @dataclass
@@ -188,6 +213,44 @@ def bilinear_sample(
     return val, np.stack([dgx, dgy], axis=1)
 
 
+def _project_onto_path(
+    path_xy: np.ndarray, position_xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The polyline (M >= 2, 2), its cumulative arc length, and the arc length of the point
+    of it nearest ``position_xy``."""
+    path = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+    if len(path) == 1:
+        path = np.vstack([path, path])
+    seg = np.diff(path, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    d = position_xy - path[:-1]
+    t = np.clip(np.einsum("ij,ij->i", d, seg) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
+    proj = path[:-1] + t[:, None] * seg
+    i = int(np.argmin(np.linalg.norm(proj - position_xy, axis=1)))
+    return path, cum, float(cum[i] + t[i] * seg_len[i])
+
+
+def path_bearing_error(
+    path_xy: np.ndarray, pose: np.ndarray, lookahead_m: float
+) -> tuple[float, float]:
+    """How far the path turns away from the robot's heading, and how much of it is left.
+
+    Returns ``(error_rad, remaining_m)``: the angle (-pi, pi], left positive, from the heading
+    ``pose[2]`` to the path point ``lookahead_m`` beyond the robot's projection onto the path
+    (its end if nearer), and the path's length from that projection to its end.
+    """
+    pose = np.asarray(pose, dtype=np.float64).reshape(3)
+    path, cum, s0 = _project_onto_path(path_xy, pose[:2])
+    s = min(s0 + lookahead_m, float(cum[-1]))
+    q = np.array([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
+    d = q - pose[:2]
+    if float(np.hypot(*d)) < 1e-6:
+        return 0.0, float(cum[-1]) - s0
+    err = math.remainder(math.atan2(float(d[1]), float(d[0])) - float(pose[2]), 2.0 * math.pi)
+    return err, float(cum[-1]) - s0
+
+
 def reference_from_path(
     path_xy: np.ndarray,
     position_xy: np.ndarray,
@@ -201,18 +264,9 @@ def reference_from_path(
     The spacing follows ``speed_mps``, slowed so that the reference can stop at the path's end
     with ``decel_mps2``. Returns ``(ref_xy (steps,2), ref_yaw (steps,), reaches_end)``.
     """
-    path = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
-    if len(path) == 1:
-        path = np.vstack([path, path])
+    path, cum, s0 = _project_onto_path(path_xy, position_xy)
     seg = np.diff(path, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     total = cum[-1]
-    d = position_xy - path[:-1]
-    t = np.clip(np.einsum("ij,ij->i", d, seg) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
-    proj = path[:-1] + t[:, None] * seg
-    i = int(np.argmin(np.linalg.norm(proj - position_xy, axis=1)))
-    s0 = cum[i] + t[i] * seg_len[i]
     s = np.empty(steps)
     pos = float(s0)
     total = float(total)
@@ -255,6 +309,7 @@ class MpcController:
         self._warm: np.ndarray | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+        self._turning = False  # turning on the spot to the path (``turn_in_place_above_deg``)
         self._build()
 
     # ----------------------------------------------------------------------------- building
@@ -458,6 +513,53 @@ class MpcController:
         self._warm = None
         self._lam_x = None
         self._lam_g = None
+        self._turning = False
+
+    def _turn_first(
+        self, pose: np.ndarray, v0: float, w0: float, path_xy: np.ndarray
+    ) -> MpcResult | None:
+        """The command that turns the robot on the spot towards a path that leaves it to the
+        side or behind (``turn_in_place_above_deg``), or None when the MPC should drive.
+
+        Translation brakes at ``brake_decel_mps2``; the yaw rate goes towards
+        ``turn_gain`` times the bearing error within the rate and acceleration limits. The
+        states are that command held over the horizon. The warm start is dropped: the MPC
+        starts afresh once the robot faces its path.
+        """
+        c = self.cfg
+        if c.turn_in_place_above_deg is None:
+            return None
+        err, left = path_bearing_error(path_xy, pose, c.turn_lookahead_m)
+        limit = c.turn_until_deg if self._turning else c.turn_in_place_above_deg
+        if left <= c.turn_min_path_m or abs(err) <= math.radians(limit):
+            self._turning = False
+            return None
+        self._turning = True
+        self._warm = self._lam_x = self._lam_g = None
+        dt = c.dt_s
+        want = float(np.clip(c.turn_gain * err, -c.max_yaw_rate_radps, c.max_yaw_rate_radps))
+        st = np.zeros((self.N + 1, NX))
+        st[0] = [pose[0], pose[1], pose[2], v0, w0]
+        for k in range(self.N):
+            px, py, yaw, v, w = st[k]
+            v_next = float(np.sign(v) * max(abs(v) - c.brake_decel_mps2 * dt, 0.0))
+            dw = c.max_yaw_accel_radps2 * dt
+            w_next = float(np.clip(want, w - dw, w + dw))
+            st[k + 1] = [
+                px + dt * v_next * math.cos(yaw),
+                py + dt * v_next * math.sin(yaw),
+                yaw + dt * w_next,
+                v_next,
+                w_next,
+            ]
+        controls = np.diff(st[:, 3:], axis=0) / dt
+        return MpcResult(
+            ok=True,
+            command=st[1, 3:].copy(),
+            states=st,
+            controls=controls,
+            status=TURNING,
+        )
 
     def _initial_guess(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         N = self.N
@@ -535,6 +637,9 @@ class MpcController:
         v0 = float(np.clip(velocity[0], c.min_speed_mps, c.max_speed_mps))
         w0 = float(np.clip(velocity[1], -c.max_yaw_rate_radps, c.max_yaw_rate_radps))
         x0 = np.array([pose[0], pose[1], pose[2], v0, w0])
+        turn = self._turn_first(pose, v0, w0, path_xy)
+        if turn is not None:
+            return turn
         ref_xy, ref_yaw, at_end = reference_from_path(
             path_xy, pose[:2], N, c.dt_s, c.reference_speed_mps, 0.5 * c.max_accel_mps2
         )

@@ -51,7 +51,7 @@ from planning.goals import (
     standoff_search,
 )
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
-from planning.mpc import MpcConfig, MpcController
+from planning.mpc import TURNING, MpcConfig, MpcController
 from planning.odom_gate import OdomGate, OdomGateConfig
 from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
 from planning.traversability import TraversabilityConfig, clearance_distance
@@ -851,7 +851,14 @@ class PlannerNode(Node):
                     self.mpc_blocked_since_ns = None
                 elif self.mpc_blocked_since_ns is None:
                     self.mpc_blocked_since_ns = now
-                self._tell("mpc", "" if res.ok else f"braking ({res.status})")
+                self._tell(
+                    "mpc",
+                    res.status
+                    if res.status == TURNING
+                    else ""
+                    if res.ok
+                    else f"braking ({res.status})",
+                )
                 self.status["mpc solve_ms"] = f"{(time.perf_counter() - t_solve) * 1e3:.2f}"
                 self.status["mpc status"] = res.status
                 self.status["mpc min_curb_distance_m"] = f"{res.min_curb_distance_m:.3f}"

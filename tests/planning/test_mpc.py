@@ -289,3 +289,53 @@ def test_unconverged_iterate_is_rolled_out_through_the_model():
     assert np.all(np.abs(out.controls[:, 0]) <= cfg.max_accel_mps2 + 1e-4)
     assert np.all(out.states[:, 3] <= cfg.max_speed_mps + 1e-4)
     assert out.min_curb_distance_m >= cfg.curb_margin_m - cfg.constraint_tol_m
+
+
+def test_a_path_behind_the_robot_is_turned_to_on_the_spot_then_driven_forwards():
+    """A 2 s horizon sees reversing make progress and a half turn none: without the turn-first
+    rule the robot backs along a path behind it at ``min_speed_mps``. With it, it turns on the
+    spot (translation braked, yaw rate within its limits) until it faces the path, then drives
+    it forwards; the last ``turn_min_path_m`` of a path is left to the MPC."""
+    from planning.mpc import TURNING, path_bearing_error
+
+    sd = corridor()
+    path = np.column_stack([np.linspace(0.0, 12.0, 121), np.zeros(121)])
+    start = np.array([0.0, 0.0, np.pi])  # facing away from the whole path
+    err, left = path_bearing_error(path, start, 1.0)
+    assert abs(err) == pytest.approx(np.pi) and left == pytest.approx(12.0)
+    cfg = MpcConfig()
+    pose, log = run(MpcController(cfg), sd, path, start.copy(), 60)
+    statuses = [r.status for _, r in log]
+    assert statuses[0] == TURNING
+    first_drive = statuses.index(next(s for s in statuses if s != TURNING))
+    turning = [r for _, r in log[:first_drive]]
+    assert all(abs(r.command[0]) < 1e-9 for r in turning)
+    assert all(abs(r.command[1]) <= cfg.max_yaw_rate_radps + 1e-9 for r in turning)
+    assert np.all(np.abs(np.diff([0.0] + [r.command[1] for r in turning])) <= 0.3 + 1e-9)
+    facing = log[first_drive][0]
+    assert abs(np.remainder(facing[2] + np.pi, 2 * np.pi) - np.pi) <= np.radians(20.0) + 0.05
+    # then forwards along the path, never backwards
+    assert all(r.command[0] >= -1e-6 for _, r in log[first_drive:])
+    assert TURNING not in statuses[first_drive:]
+    assert pose[0] > 2.0 and abs(pose[1]) < 0.5
+    # without the rule the MPC backs along it instead
+    _, log_off = run(MpcController(MpcConfig(turn_in_place_above_deg=None)), sd, path, start, 30)
+    assert min(r.command[0] for _, r in log_off) < -0.1
+
+
+def test_the_last_metre_of_a_path_is_not_turned_to():
+    from planning.mpc import TURNING
+
+    sd = corridor()
+    path = np.array([[0.0, 0.0], [0.6, 0.0]])  # the goal 0.6 m behind the robot
+    r = MpcController(MpcConfig()).solve(
+        np.array([0.0, 0.0, np.pi]), np.zeros(2), path, sd, RES, ORIGIN
+    )
+    assert r.status != TURNING
+
+
+def test_a_turn_that_would_stop_before_it_starts_is_refused():
+    from stack.config import ConfigError, parse_section
+
+    with pytest.raises(ConfigError, match="turn_until_deg"):
+        parse_section(MpcConfig, {"turn_until_deg": 120.0}, "planner.yaml")
