@@ -310,6 +310,9 @@ class MpcController:
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self._turning = False  # turning on the spot to the path (``turn_in_place_above_deg``)
+        #: False: never turn on the spot first (the caller found such turns held: the safety
+        #: layer forbids turning beside an obstacle); the MPC solves every tick.
+        self.turn_allowed = True
         self._build()
 
     # ----------------------------------------------------------------------------- building
@@ -527,7 +530,8 @@ class MpcController:
         starts afresh once the robot faces its path.
         """
         c = self.cfg
-        if c.turn_in_place_above_deg is None:
+        if c.turn_in_place_above_deg is None or not self.turn_allowed:
+            self._turning = False
             return None
         err, left = path_bearing_error(path_xy, pose, c.turn_lookahead_m)
         limit = c.turn_until_deg if self._turning else c.turn_in_place_above_deg

@@ -92,6 +92,11 @@ class PlannerNodeConfig(Section):
     # (``MapperConfig.depth_clear_seen_ground``): the depth camera clears those only where it
     # looks, and a robot that held facing elsewhere saw them for its whole 30 s.
     hold_look_sweep_deg: float = Field(40.0, ge=0, le=180)
+    # A turn on the spot to the path (``MpcConfig.turn_in_place_above_deg``) that the safety
+    # layer holds this long (no rotation beside an obstacle: a robot that has just reached a
+    # lamp post, its next goal behind it) ends: until the goal ends or the robot recovers, the
+    # MPC drives the path as it solves it (backing along it where it must).
+    turn_held_timeout_s: float = Field(2.0, gt=0)
     hold_look_period_s: float = Field(8.0, gt=0)
     hold_look_yaw_rate_radps: float = Field(0.5, gt=0)
     # A go-to refused because the object map holds nothing of a kind the perception can see
@@ -377,6 +382,7 @@ class PlannerNode(Node):
         self._next_goal_id = 1
         self.paused_until_ns = 0
         self.look_until_ns = 0  # turning in place after a refusal until then
+        self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
         self.start_pose: np.ndarray | None = None
         self.grid_view: GridView | None = None
@@ -712,6 +718,8 @@ class PlannerNode(Node):
 
     def _end_goal(self, status: int, reason: str) -> None:
         self.mpc_blocked_since_ns = None
+        self.turn_held_since_ns = None
+        self.mpc.turn_allowed = True
         if self.goal is None:
             return
         self.goal.status, self.goal.reason = status, reason
@@ -762,6 +770,7 @@ class PlannerNode(Node):
     def control(self) -> None:
         now = self.now_ns()
         command = np.zeros(2)
+        turning = False  # this tick's command is the MPC's turn on the spot to the path
         goal = self.goal
         pose, view = self.pose, self.grid_view
         grid, unseen, grid_safety_cost = view if view is not None else (None, None, None)
@@ -847,6 +856,7 @@ class PlannerNode(Node):
                     radii,
                 )
                 command = res.command
+                turning = res.status == TURNING
                 if res.ok:
                     self.mpc_blocked_since_ns = None
                 elif self.mpc_blocked_since_ns is None:
@@ -906,6 +916,8 @@ class PlannerNode(Node):
         )
         if out.state == SafetyState.RECOVERING or out.replan:
             self.mpc_blocked_since_ns = None  # backing up: the next wedge is timed anew
+            self.mpc.turn_allowed = True  # and, having moved, it may turn again
+        self._watch_turn(turning, command, out.command, now)
         self.status["safety"] = out.state.value if hasattr(out.state, "value") else out.state
         self.level = WARN if out.state in (SafetyState.STOP, SafetyState.FAILED) else 0
         self.message = ", ".join(out.reasons)
@@ -917,6 +929,25 @@ class PlannerNode(Node):
         if out.state == SafetyState.FAILED and self.goal is not None:
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
+
+    def _watch_turn(self, turning: bool, wanted: np.ndarray, sent: np.ndarray, now: int) -> None:
+        """End the MPC's turns on the spot for this goal once the safety layer has held one
+        for ``turn_held_timeout_s`` (``MpcController.turn_allowed``)."""
+        held = turning and abs(float(wanted[1])) > 1e-3 and abs(float(sent[1])) < 1e-3
+        if not held:
+            self.turn_held_since_ns = None
+            return
+        if self.turn_held_since_ns is None:
+            self.turn_held_since_ns = now
+        elif (now - self.turn_held_since_ns) / 1e9 >= self.cfg.turn_held_timeout_s:
+            self.turn_held_since_ns = None
+            self.mpc.turn_allowed = False
+            self.mpc.reset()
+            self.log.info(
+                "turn on the spot to the path held by the safety layer for %.1f s: the MPC "
+                "drives the path as it solves it",
+                self.cfg.turn_held_timeout_s,
+            )
 
     def _look_rate(self, goal: ActiveGoal, pose: np.ndarray, now: int) -> float:
         """In-place yaw rate while holding (``hold_look_sweep_deg``)."""

@@ -339,3 +339,37 @@ def test_a_turn_that_would_stop_before_it_starts_is_refused():
 
     with pytest.raises(ConfigError, match="turn_until_deg"):
         parse_section(MpcConfig, {"turn_until_deg": 120.0}, "planner.yaml")
+
+
+def test_a_turn_the_safety_layer_holds_gives_way_to_the_mpc():
+    """Beside an obstacle the safety layer forbids turning on the spot (a robot at the lamp
+    post it was sent to, its next goal behind it). Held ``turn_held_timeout_s``, the planner
+    node ends the MPC's turns on the spot for the goal: the MPC then solves the tick (backing
+    along the path where it must) instead of standing still turning nowhere."""
+    from planning.mpc import TURNING
+    from planning.planner_node import PlannerNodeConfig
+    from tests.planning.test_standoff import _node
+
+    cfg = PlannerNodeConfig()
+    node = _node(cfg)
+    node.mpc = MpcController(cfg.mpc)
+    node.turn_held_since_ns = None
+    sd = corridor()
+    path = np.column_stack([np.linspace(0.0, 12.0, 121), np.zeros(121)])
+    pose = np.array([0.0, 0.0, np.pi])
+    tick = int(cfg.mpc.dt_s * 1e9)
+    held_ticks = 0
+    for k in range(40):
+        r = node.mpc.solve(pose, np.zeros(2), path, sd, RES, ORIGIN)
+        if r.status != TURNING:
+            break
+        held_ticks += 1
+        node._watch_turn(True, r.command, np.zeros(2), k * tick)  # the safety layer: no turn
+    assert not node.mpc.turn_allowed and r.status != TURNING
+    assert held_ticks == pytest.approx(cfg.turn_held_timeout_s / cfg.mpc.dt_s + 1, abs=1)
+    assert any("held by the safety layer" in line for line in node.log.lines)
+    # a turn the safety layer lets through is never counted as held
+    node.mpc.turn_allowed = True
+    for k in range(40):
+        node._watch_turn(True, np.array([0.0, 0.5]), np.array([0.0, 0.3]), k * tick)
+    assert node.mpc.turn_allowed and node.turn_held_since_ns is None
