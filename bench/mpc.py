@@ -157,7 +157,9 @@ def reachable_count(cfg: MpcConfig, pose: np.ndarray, v0: float, pred: np.ndarra
 
 
 def run_case(horizon: int, n_peds: int, args: argparse.Namespace) -> dict:
-    base = {"horizon_steps": horizon, "max_pedestrians": n_peds}
+    # every tick is a solve: the turn on the spot to a path behind the robot (which skips the
+    # NLP) is off, so that no tick's time is a turn's
+    base = {"horizon_steps": horizon, "max_pedestrians": n_peds, "turn_in_place_above_deg": None}
     solvers = {
         "tuned": MpcConfig(**base, solver=args.solver),
         "ipopt_defaults": MpcConfig(
