@@ -92,13 +92,13 @@ class PlannerNodeConfig(Section):
     # (``MapperConfig.depth_clear_seen_ground``): the depth camera clears those only where it
     # looks, and a robot that held facing elsewhere saw them for its whole 30 s.
     hold_look_sweep_deg: float = Field(40.0, ge=0, le=180)
+    hold_look_period_s: float = Field(8.0, gt=0)
+    hold_look_yaw_rate_radps: float = Field(0.5, gt=0)
     # A turn on the spot to the path (``MpcConfig.turn_in_place_above_deg``) that the safety
     # layer holds this long (no rotation beside an obstacle: a robot that has just reached a
     # lamp post, its next goal behind it) ends: until the goal ends or the robot recovers, the
     # MPC drives the path as it solves it (backing along it where it must).
     turn_held_timeout_s: float = Field(2.0, gt=0)
-    hold_look_period_s: float = Field(8.0, gt=0)
-    hold_look_yaw_rate_radps: float = Field(0.5, gt=0)
     # A go-to refused because the object map holds nothing of a kind the perception can see
     # ("go to the white door" with no white door mapped yet) turns the robot in place this
     # many full turns at ``hold_look_yaw_rate_radps`` (when no goal is under way), so that
@@ -861,14 +861,8 @@ class PlannerNode(Node):
                     self.mpc_blocked_since_ns = None
                 elif self.mpc_blocked_since_ns is None:
                     self.mpc_blocked_since_ns = now
-                self._tell(
-                    "mpc",
-                    res.status
-                    if res.status == TURNING
-                    else ""
-                    if res.ok
-                    else f"braking ({res.status})",
-                )
+                told = "" if res.ok else f"braking ({res.status})"
+                self._tell("mpc", res.status if turning else told)
                 self.status["mpc solve_ms"] = f"{(time.perf_counter() - t_solve) * 1e3:.2f}"
                 self.status["mpc status"] = res.status
                 self.status["mpc min_curb_distance_m"] = f"{res.min_curb_distance_m:.3f}"
