@@ -623,19 +623,20 @@ class PlannerNode(Node):
         )
         crossing = False
         if isinstance(outcome, GoalRefused) and outcome.no_pose:
-            # no pose the walkways reach: one across flat non-free ground, as a last resort
+            # no pose the walkways reach (only a go-to's match is refused so): one across flat
+            # non-free ground, as a last resort
+            assert cmd is not None and cmd.target is not None
             grid = self._crossing_grid(self.grid)
-            if grid is not None:
-                cmd2, again = self.resolver.handle(
-                    text, self.objects, self.pose, grid, start_pose=self.start_pose, trail_xy=trail
+            again = (
+                None
+                if grid is None
+                else self.resolver.resolve(cmd.target, self.objects, self.pose, grid, trail)
+            )
+            if isinstance(again, GoalAccepted):
+                self.log.info(
+                    "%r: %s; crossing flat ground the camera calls non-free", text, outcome.reason
                 )
-                if isinstance(again, GoalAccepted):
-                    self.log.info(
-                        "%r: %s; crossing flat ground the camera calls non-free",
-                        text,
-                        outcome.reason,
-                    )
-                    cmd, outcome, crossing = cmd2, again, True
+                outcome, crossing = again, True
         if isinstance(outcome, GoalRefused):
             cands = [f"{c.label} ({c.score:.2f})" for c in outcome.candidates]
             self.log.info("refused %r: %s (candidates: %s)", text, outcome.reason, cands)

@@ -127,3 +127,39 @@ def test_without_the_fallback_a_holding_goal_keeps_holding() -> None:
     assert node._nav_target(goal, grid, np.array([1.15, 4.0, 0.0]), 1) is None
     assert not node._fall_back_to_crossing(goal, grid, np.array([1.15, 4.0, 0.0]))
     assert not goal.over_nonfree_ground and node._goal_grid(goal, grid) is grid
+
+
+def test_the_node_answers_a_door_across_the_lawn_with_a_goal_that_crosses_it(resolver) -> None:
+    """``/goal/text`` for the door beyond the lawn: accepted, saying it crosses, with the goal
+    on the crossing grid; with the fallback off the same text is refused for want of a pose."""
+    from planning.global_planner import Replanner
+    from planning.mpc import MpcController
+    from planning.planner_node import GridView, PlannerNode
+    from planning.safety import SafetyMonitor
+
+    for cost in (0.95, None):
+        cfg = PlannerNodeConfig(nonfree_ground_fallback_cost=cost)
+        grid, _, _ = lawn_grid(cfg)
+        node = PlannerNode.__new__(PlannerNode)  # the goal logic without a bus
+        node.cfg, node.resolver = cfg, resolver
+        node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
+        node.mpc, node.safety = MpcController(cfg.mpc), SafetyMonitor(cfg.safety)
+        node.log = _node(cfg).log
+        node.objects = [make_object(1, "door", 4.6, 4.0)]
+        node.pose, node.start_pose, node.trail = np.array([0.7, 4.0, 0.0]), None, []
+        node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
+        node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
+        node.look_until_ns = node.paused_until_ns = 0
+        node.now_ns = lambda: 0  # type: ignore[method-assign]
+        node.publish_status = lambda: None  # type: ignore[method-assign]
+        node._look_round = lambda: False  # type: ignore[method-assign]
+        res = node._handle_text("go to the door")
+        if cost is None:
+            assert not res.accepted and "no reachable pose in front of door #1" in res.reason
+            assert node.goal is None
+        else:
+            assert res.accepted and res.reason.endswith(
+                "across flat ground the camera calls non-free"
+            )
+            assert node.goal is not None and node.goal.over_nonfree_ground
+            assert 1.5 <= node.goal.pose[0] <= 4.5
