@@ -213,6 +213,11 @@ def bilinear_sample(
     return val, np.stack([dgx, dgy], axis=1)
 
 
+def _step_toward(value: float, target: float, step: float) -> float:
+    """``value`` moved towards ``target`` by at most ``step``."""
+    return float(min(max(target, value - step), value + step))
+
+
 def _project_onto_path(
     path_xy: np.ndarray, position_xy: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -538,17 +543,16 @@ class MpcController:
         if left <= c.turn_min_path_m or abs(err) <= math.radians(limit):
             self._turning = False
             return None
+        self.reset()
         self._turning = True
-        self._warm = self._lam_x = self._lam_g = None
         dt = c.dt_s
         want = float(np.clip(c.turn_gain * err, -c.max_yaw_rate_radps, c.max_yaw_rate_radps))
+        dv, dw = c.brake_decel_mps2 * dt, c.max_yaw_accel_radps2 * dt
         st = np.zeros((self.N + 1, NX))
         st[0] = [pose[0], pose[1], pose[2], v0, w0]
         for k in range(self.N):
             px, py, yaw, v, w = st[k]
-            v_next = float(np.sign(v) * max(abs(v) - c.brake_decel_mps2 * dt, 0.0))
-            dw = c.max_yaw_accel_radps2 * dt
-            w_next = float(np.clip(want, w - dw, w + dw))
+            v_next, w_next = _step_toward(v, 0.0, dv), _step_toward(w, want, dw)
             st[k + 1] = [
                 px + dt * v_next * math.cos(yaw),
                 py + dt * v_next * math.sin(yaw),
@@ -956,10 +960,8 @@ class MpcController:
         log.debug("MPC fallback to braking: %s", why)
         v = float(velocity[0]) if np.isfinite(velocity[0]) else 0.0
         w = float(velocity[1]) if np.isfinite(velocity[1]) else 0.0
-        step_v = c.brake_decel_mps2 * c.dt_s
-        step_w = c.max_yaw_accel_radps2 * c.dt_s
-        v_cmd = float(np.sign(v) * max(abs(v) - step_v, 0.0))
-        w_cmd = float(np.sign(w) * max(abs(w) - step_w, 0.0))
+        v_cmd = _step_toward(v, 0.0, c.brake_decel_mps2 * c.dt_s)
+        w_cmd = _step_toward(w, 0.0, c.max_yaw_accel_radps2 * c.dt_s)
         v_cmd = float(np.clip(v_cmd, c.min_speed_mps, c.max_speed_mps))
         w_cmd = float(np.clip(w_cmd, -c.max_yaw_rate_radps, c.max_yaw_rate_radps))
         st = np.zeros((self.N + 1, NX))

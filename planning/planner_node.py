@@ -468,13 +468,12 @@ class PlannerNode(Node):
         """``grid`` with its flat non-free ground passable (``crossing_nonfree_ground``), made
         once per grid; None when the fallback is off or the grid holds no such ground."""
         cost = self.cfg.nonfree_ground_fallback_cost
-        if cost is None or grid is None or not np.any(getattr(grid, "nonfree_ground", None)):
+        if cost is None or grid is None:
             return None
-        cached = getattr(self, "_crossing", None)
-        if cached is None or cached[0] is not grid:
-            cached = (grid, crossing_nonfree_ground(grid, cost))
-            self._crossing = cached
-        return cached[1]
+        if self._crossing is None or self._crossing[0] is not grid:
+            self._crossing = (grid, crossing_nonfree_ground(grid, cost))
+        crossing = self._crossing[1]
+        return None if crossing is grid else crossing
 
     def _goal_grid(self, goal: ActiveGoal | None, grid: Any) -> Any:
         """The grid a goal plans on: ``grid``, or it with non-free ground passable once the

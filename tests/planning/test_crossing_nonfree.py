@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from planning.global_planner import GlobalPlanner
-from planning.goals import GoalAccepted, GoalConfig, GoalRefused, GoalResolver, standoff_search
+from planning.goals import GoalAccepted, GoalConfig, GoalRefused, standoff_search
 from planning.planner_node import (
     ActiveGoal,
     PlannerNodeConfig,
@@ -25,19 +25,6 @@ from tests.planning.test_goals import make_grid, make_object
 from tests.planning.test_standoff import _node
 
 RES = 0.1
-
-
-@pytest.fixture(scope="module")
-def resolver():
-    import torch
-
-    torch.set_num_threads(1)
-    from perception.text import MiniLMEncoder
-
-    try:
-        return GoalResolver(MiniLMEncoder(), GoalConfig())
-    except (FileNotFoundError, ImportError, OSError) as exc:
-        pytest.skip(f"all-MiniLM-L6-v2 not available: {exc}")
 
 
 def lawn_grid(cfg: PlannerNodeConfig):
@@ -144,7 +131,7 @@ def test_the_node_answers_a_door_across_the_lawn_with_a_goal_that_crosses_it(res
         node.cfg, node.resolver = cfg, resolver
         node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
         node.mpc, node.safety = MpcController(cfg.mpc), SafetyMonitor(cfg.safety)
-        node.log = _node(cfg).log
+        node.log, node._crossing = _node(cfg).log, None
         node.objects = [make_object(1, "door", 4.6, 4.0)]
         node.pose, node.start_pose, node.trail = np.array([0.7, 4.0, 0.0]), None, []
         node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)

@@ -11,7 +11,6 @@ from planning.goals import (
     GoalAccepted,
     GoalConfig,
     GoalRefused,
-    GoalResolver,
     Intent,
     parse_command,
     parse_target,
@@ -42,24 +41,6 @@ def make_object(i: int, label: str, x: float, y: float, size: float = 0.6, dim: 
     if ObjectInstance is not None:
         return ObjectInstance(**fields)
     return types.SimpleNamespace(**fields)
-
-
-@pytest.fixture(scope="module")
-def encoder():
-    import torch
-
-    torch.set_num_threads(1)
-    from perception.text import MiniLMEncoder
-
-    try:
-        return MiniLMEncoder()
-    except (FileNotFoundError, ImportError, OSError) as exc:
-        pytest.skip(f"all-MiniLM-L6-v2 not available: {exc}")
-
-
-@pytest.fixture(scope="module")
-def resolver(encoder):
-    return GoalResolver(encoder, GoalConfig())
 
 
 @pytest.fixture()

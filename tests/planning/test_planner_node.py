@@ -45,13 +45,6 @@ def flat_grid(size_m: float = 20.0, res: float = 0.1) -> GridLayers:
     )
 
 
-@pytest.fixture(scope="module")
-def encoder():
-    from perception.text import MiniLMEncoder
-
-    return MiniLMEncoder()
-
-
 def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> None:
     cfg = BusConfig(connect=[router_endpoint])
     node = PlannerNode(PlannerNodeConfig(), cfg, use_sim_time=True, encoder=encoder)

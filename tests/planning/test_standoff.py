@@ -157,6 +157,7 @@ def _node(cfg: PlannerNodeConfig) -> PlannerNode:
     node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
     node.log = _Log()  # type: ignore[assignment]
     node.objects = []
+    node._crossing = None
     return node
 
 
