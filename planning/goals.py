@@ -24,9 +24,9 @@ embedding, which only lowers a mismatch's score (``region_colour_penalty``): tha
 unreliable for kinds the perception has no colour words for. An object whose label names the
 wanted colour beats every object whose colour is only guessed or unknown.
 
-"Go back to the X" / "return to the X": among the matches, those the robot has driven past
-(within ``revisit_radius_m`` of its trail) win; with none there, the phrase is matched as "go
-to the X".
+"Go back to the X" / "return to the X": among the matches, those an earlier goal reached (within
+``revisit_radius_m`` of where its object was) win; with none, those the robot has driven past
+(as near its trail); with none there either, the phrase is matched as "go to the X".
 
 Ordinals ("the second door", "the nearest bench", "the last sign") count the confirmed objects
 of the kind (and colour, and relation) that the object map holds, by distance from where the
@@ -160,10 +160,12 @@ class GoalConfig(Section):
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
     #: the real door is seen 40 times; they must neither be "the door" nor "the second door".
     evidence_ratio: float = Field(0.15, ge=0, le=1)
-    #: "Go back to the lamp post": matches within this of the robot's trail (where it has
-    #: driven) win over the others; with none near it, the phrase is matched as "go to".
-    #: campus_crowd's robot, sent back to the grey lamp post it had reached, was sent to
-    #: another one 18 m beyond it whose embedding looked greyer.
+    #: "Go back to the lamp post": matches within this of an object an earlier goal reached
+    #: win over the others; with none, those within this of the robot's trail (where it has
+    #: driven); with none near it either, the phrase is matched as "go to". campus_crowd's
+    #: robot, sent back to the grey lamp post it had reached, was sent to another one 18 m
+    #: beyond it whose embedding looked greyer; and, by the trail alone, to a "lamp post"
+    #: fused from a few frames beside the path it took on to the door.
     revisit_radius_m: float = Field(3.0, gt=0)
     #: Among equally good matches the nearest wins, with the distance to one straight behind
     #: the robot counted this many times (to one abeam, halfway: the factor grows linearly in
@@ -205,7 +207,8 @@ class TargetPhrase:
     ordinal: int | None = None  # 1-based, counted from the nearest; -1 = farthest
     text: str = ""
     #: "go back to the bench", "return to the bench": a place the robot has been. Among the
-    #: matches, those near the robot's own trail win (see ``GoalConfig.revisit_radius_m``).
+    #: matches, those an earlier goal reached, else those near the robot's own trail, win
+    #: (see ``GoalConfig.revisit_radius_m``).
     revisit: bool = False
 
     def describe(self) -> str:
@@ -639,13 +642,17 @@ class GoalResolver:
         robot_xy: np.ndarray,
         trail_xy: np.ndarray | None = None,
         heading_rad: float | None = None,
+        visited_xy: np.ndarray | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None]:
         """Indices of the objects a phrase denotes, best first, with scores; or a refusal.
 
-        ``trail_xy`` (M, 2): where the robot has driven, for "go back to" phrases;
-        ``heading_rad``: the robot's heading, for ``behind_distance_factor``.
+        ``trail_xy`` (M, 2): where the robot has driven, and ``visited_xy`` (K, 2): where the
+        objects earlier goals reached were, for "go back to" phrases; ``heading_rad``: the
+        robot's heading, for ``behind_distance_factor``.
         """
-        idx, score, refused, _ = self._match(phrase, objects, robot_xy, trail_xy, heading_rad)
+        idx, score, refused, _ = self._match(
+            phrase, objects, robot_xy, trail_xy, heading_rad, visited_xy
+        )
         return idx, score, refused
 
     def _match(
@@ -655,6 +662,7 @@ class GoalResolver:
         robot_xy: np.ndarray,
         trail_xy: np.ndarray | None = None,
         heading_rad: float | None = None,
+        visited_xy: np.ndarray | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order
@@ -724,17 +732,15 @@ class GoalResolver:
             if not np.any(ok):
                 masked = np.where(score >= c.match_threshold, score, -np.inf)
                 return refuse(f"no {'/'.join(phrase.colours)} {noun} known", masked)
-        # "back to": the matches the robot has been to win first (before the colour's
-        # naming below: the lamp post it stood at, whose colour was not named, is the place)
-        if phrase.revisit and trail_xy is not None and len(trail_xy):
-            trail = np.asarray(trail_xy, dtype=np.float64).reshape(-1, 2)
-            been = np.zeros(len(objects), dtype=bool)
-            for i in np.nonzero(ok)[0]:
-                p = np.asarray(objects[i].position_m, dtype=np.float64)[:2]
-                gap = float(np.min(np.linalg.norm(trail - p, axis=1)))
-                been[i] = gap <= c.revisit_radius_m + 0.5 * _width_m(objects[i])
-            if np.any(been):
-                ok &= been
+        # "back to": the matches a goal went to, else those the robot drove past, win first
+        # (before the colour's naming below: the lamp post it stood at, whose colour was not
+        # named, is the place)
+        if phrase.revisit:
+            for places in (visited_xy, trail_xy):
+                been = self._near_places(objects, ok, places)
+                if np.any(been):
+                    ok &= been
+                    break
         if phrase.colours:
             # an object the perception named in the wanted colour beats those whose colour
             # is only guessed or unknown, however near they are
@@ -784,6 +790,21 @@ class GoalResolver:
             key = dist * (1.0 + 0.5 * (c.behind_distance_factor - 1.0) * (1.0 - cos_b))
         order = np.lexsort((key, ~pool))
         return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
+
+    def _near_places(
+        self, objects: Sequence[ObjectLike], ok: np.ndarray, places_xy: np.ndarray | None
+    ) -> np.ndarray:
+        """Which of the ``ok`` objects lie within ``revisit_radius_m`` (plus half their width)
+        of one of ``places_xy`` (M, 2); none for no places."""
+        been = np.zeros(len(objects), dtype=bool)
+        if places_xy is None or not len(places_xy):
+            return been
+        places = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
+        for i in np.nonzero(ok)[0]:
+            p = np.asarray(objects[i].position_m, dtype=np.float64)[:2]
+            gap = float(np.min(np.linalg.norm(places - p, axis=1)))
+            been[i] = gap <= self.cfg.revisit_radius_m + 0.5 * _width_m(objects[i])
+        return been
 
     def _relation(
         self,
@@ -836,18 +857,19 @@ class GoalResolver:
         robot_pose: np.ndarray,
         grid: Any | None = None,
         trail_xy: np.ndarray | None = None,
+        visited_xy: np.ndarray | None = None,
     ) -> GoalAccepted | GoalRefused:
         """Resolve a target phrase to an object and a standoff pose.
 
         ``robot_pose`` is (x, y[, yaw]) in the map frame; ``grid`` a
         ``planning.traversability.GridLayers`` (or None: the pose is the unchecked nominal
         standoff point). Tries the matching objects best first until one has a reachable pose.
-        ``trail_xy``: where the robot has driven (``match``).
+        ``trail_xy``, ``visited_xy``: where the robot has driven and been to (``match``).
         """
         pose = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
         robot_xy = pose[:2]
         heading = float(pose[2]) if pose.size > 2 and np.isfinite(pose[2]) else None
-        idx, score, refused = self.match(phrase, objects, robot_xy, trail_xy, heading)
+        idx, score, refused = self.match(phrase, objects, robot_xy, trail_xy, heading, visited_xy)
         if refused is not None:
             return refused
         tried: list[str] = []
@@ -878,6 +900,7 @@ class GoalResolver:
         current_id: int | None,
         grid: Any | None = None,
         trail_xy: np.ndarray | None = None,
+        visited_xy: np.ndarray | None = None,
     ) -> GoalAccepted | None:
         """A better object for a goal under way, or None to keep the current one.
 
@@ -890,7 +913,9 @@ class GoalResolver:
         best match with a reachable (or not yet mapped) standoff pose replaces it. A phrase
         that matches nothing on the current map keeps the goal: the map only lost sight of it.
         """
-        idx, score, refused, n_best = self._match(phrase, objects, origin_xy, trail_xy)
+        idx, score, refused, n_best = self._match(
+            phrase, objects, origin_xy, trail_xy, visited_xy=visited_xy
+        )
         if refused is not None or not idx:
             return None
         if current_id is not None and any(int(objects[i].id) == current_id for i in idx[:n_best]):
@@ -914,18 +939,20 @@ class GoalResolver:
         grid: Any | None = None,
         start_pose: np.ndarray | None = None,
         trail_xy: np.ndarray | None = None,
+        visited_xy: np.ndarray | None = None,
     ) -> tuple[GoalCommand | None, GoalAccepted | GoalRefused | None]:
         """Parse and, for go to / come back, resolve a command.
 
         Returns ``(command, outcome)``: outcome is the accepted goal or the refusal for go-to
         and return; None for stop, cancel and wait (the node acts on the intent itself).
-        ``trail_xy`` (M, 2): where the robot has driven, for "go back to the ..." commands.
+        ``trail_xy`` (M, 2): where the robot has driven, and ``visited_xy`` (K, 2): where the
+        objects of the goals it reached were, for "go back to the ..." commands.
         """
         cmd = parse_command(text, self.cfg)
         if isinstance(cmd, GoalRefused):
             return None, cmd
         if cmd.intent == Intent.GO_TO and cmd.target is not None:
-            return cmd, self.resolve(cmd.target, objects, robot_pose, grid, trail_xy)
+            return cmd, self.resolve(cmd.target, objects, robot_pose, grid, trail_xy, visited_xy)
         if cmd.intent == Intent.RETURN:
             if start_pose is None:
                 return cmd, GoalRefused("no start pose recorded")

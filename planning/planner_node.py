@@ -71,6 +71,8 @@ TELL_MIN_INTERVAL_S = 1.0
 #: most TRAIL_MAX_POINTS (the oldest half is thinned out when full).
 TRAIL_STEP_M = 0.5
 TRAIL_MAX_POINTS = 20000
+#: the reached goals' objects kept for "go back to the ..." (the oldest go first)
+VISITED_MAX = 256
 
 
 class PlannerNodeConfig(Section):
@@ -413,6 +415,8 @@ class PlannerNode(Node):
         self.pose: np.ndarray | None = None
         # where the robot has driven, a point every TRAIL_STEP_M ("go back to the bench")
         self.trail: list[tuple[float, float]] = []
+        # where the objects of the goals it reached were ("go back to the lamp post")
+        self.visited: list[tuple[float, float]] = []
         self.ground_z_m: float | None = None  # base_link height: the ground it stands on
         self.velocity = np.zeros(2)
         self.state_path = state_path
@@ -616,9 +620,15 @@ class PlannerNode(Node):
     def _handle_text(self, text: str) -> Any:
         if self.pose is None:
             return self._response(False, "no localisation yet (no /odom); try again shortly")
-        trail = np.array(self.trail[:], dtype=np.float64).reshape(-1, 2)
+        trail, visited = self._whereabouts()
         cmd, outcome = self.resolver.handle(
-            text, self.objects, self.pose, self.grid, start_pose=self.start_pose, trail_xy=trail
+            text,
+            self.objects,
+            self.pose,
+            self.grid,
+            start_pose=self.start_pose,
+            trail_xy=trail,
+            visited_xy=visited,
         )
         crossing = False
         if isinstance(outcome, GoalRefused) and outcome.no_pose:
@@ -629,7 +639,9 @@ class PlannerNode(Node):
             again = (
                 None
                 if grid is None
-                else self.resolver.resolve(cmd.target, self.objects, self.pose, grid, trail)
+                else self.resolver.resolve(
+                    cmd.target, self.objects, self.pose, grid, trail, visited
+                )
             )
             if isinstance(again, GoalAccepted):
                 self.log.info(
@@ -716,6 +728,23 @@ class PlannerNode(Node):
         self.log.info("nothing of the kind asked for is mapped: turning for %.1f s", turn_s)
         return True
 
+    def _whereabouts(self) -> tuple[np.ndarray, np.ndarray]:
+        """The trail and the reached objects' places, (M, 2) and (K, 2), for the resolver."""
+        trail = np.array(self.trail[:], dtype=np.float64).reshape(-1, 2)
+        return trail, np.array(self.visited[:], dtype=np.float64).reshape(-1, 2)
+
+    def _note_visited(self, goal: ActiveGoal) -> None:
+        """Remember where a reached goal's object is (as mapped now), for "go back to"."""
+        if goal.object_id is None:
+            return  # the start pose: "come back" has its own intent
+        obj = self._goal_object(goal)
+        xy = obj.position_m[:2] if obj is not None else goal.object_xy
+        if xy is None:
+            return
+        if len(self.visited) >= VISITED_MAX:
+            del self.visited[0]
+        self.visited.append((float(xy[0]), float(xy[1])))
+
     def _end_goal(self, status: int, reason: str) -> None:
         self.mpc_blocked_since_ns = None
         self.turn_held_since_ns = None
@@ -797,6 +826,7 @@ class PlannerNode(Node):
                 )
             if reached:
                 self._publish_command(0.0, 0.0)
+                self._note_visited(goal)
                 self._end_goal(GoalStatus.SUCCEEDED, f"reached the {goal.label}")
                 return
             if (now - goal.started_ns) / 1e9 > self.cfg.goal_timeout_s:
@@ -1113,9 +1143,9 @@ class PlannerNode(Node):
             goal.phrase = cmd.target
         origin = goal.origin_xy if goal.origin_xy is not None else pose[:2]
         try:
-            trail = np.array(self.trail[:], dtype=np.float64).reshape(-1, 2)
+            trail, visited = self._whereabouts()
             new = self.resolver.reresolve(
-                goal.phrase, self.objects, origin, pose[:2], goal.object_id, grid, trail
+                goal.phrase, self.objects, origin, pose[:2], goal.object_id, grid, trail, visited
             )
         except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
             return

@@ -134,6 +134,7 @@ def test_the_node_answers_a_door_across_the_lawn_with_a_goal_that_crosses_it(res
         node.log, node._crossing = _node(cfg).log, None
         node.objects = [make_object(1, "door", 4.6, 4.0)]
         node.pose, node.start_pose, node.trail = np.array([0.7, 4.0, 0.0]), None, []
+        node.visited = []
         node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
         node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
         node.look_until_ns = node.paused_until_ns = 0

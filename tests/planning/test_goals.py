@@ -533,6 +533,33 @@ def test_going_back_prefers_the_match_on_the_robots_trail(resolver, encoder):
     assert isinstance(out, GoalAccepted) and out.object.id == 2
 
 
+def test_going_back_prefers_the_object_a_goal_reached_over_one_beside_the_trail(resolver):
+    # campus_crowd: the robot reached the lamp post at (9.7, 1.2), went on to the door at
+    # (18, 5.5) and, sent back to the grey lamp post, was sent to a "grey lamp post" fused from
+    # a few frames beside the path to the door (18, 0.6), nearer it and on its trail too
+    reached = make_object(1, "lamp post", 9.7, 1.2)
+    beside = make_object(2, "grey lamp post", 18.0, 0.6)
+    robot = np.array([18.0, 4.5, 1.57])
+    trail = np.array([[x, 0.8] for x in np.arange(0.0, 18.5, 0.5)] + [[18.0, 2.0], [18.0, 4.0]])
+    objs = [reached, beside]
+    _, out = resolver.handle("go back to the grey lamp post", objs, robot, trail_xy=trail)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2  # by the trail alone
+    visited = np.array([[9.7, 1.2], [18.1, 5.6]])
+    _, out = resolver.handle(
+        "go back to the grey lamp post", objs, robot, trail_xy=trail, visited_xy=visited
+    )
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    # a visited place that holds no match leaves the trail rule; "go to" ignores both
+    _, out = resolver.handle(
+        "go back to the grey lamp post", objs, robot, trail_xy=trail, visited_xy=visited[1:]
+    )
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    _, out = resolver.handle(
+        "go to the grey lamp post", objs, robot, trail_xy=trail, visited_xy=visited
+    )
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+
+
 def test_the_tree_ahead_wins_over_one_as_near_behind(resolver):
     # narrow_sidewalks: once the robot had looked round, "go to the tree" took a tree abeam
     # 12.5 m off over the one 14.7 m ahead that the user was looking at

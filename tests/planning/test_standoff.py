@@ -158,6 +158,7 @@ def _node(cfg: PlannerNodeConfig) -> PlannerNode:
     node.log = _Log()  # type: ignore[assignment]
     node.objects = []
     node._crossing = None
+    node.trail, node.visited = [], []
     return node
 
 
@@ -439,3 +440,19 @@ def test_a_holding_robot_turns_to_face_the_pose_and_sweeps_about_it() -> None:
         seen.append(yaw)
     assert max(seen) > np.radians(30.0) and min(seen) < -np.radians(30.0)
     assert all(abs(y) <= sweep + 1e-6 for y in seen)
+
+
+def test_node_remembers_where_the_objects_of_reached_goals_are():
+    node = _node(PlannerNodeConfig())
+    post = make_object(9.7, 1.2, label="lamp post")
+    node.objects = [post]
+    goal = ActiveGoal(1, "go to the lamp post", "lamp post", np.array([8.5, 1.2, 0.0]), 0)
+    goal.object_id, goal.object_xy = post.id, np.array([9.5, 1.0])
+    node._note_visited(goal)  # where the map has the object now, not where it was at first
+    goal.object_id = post.id + 1  # an object the map no longer holds: where it was last
+    node._note_visited(goal)
+    start = ActiveGoal(2, "come back", "start", np.zeros(3), 0)
+    node._note_visited(start)  # the start is no object to go back to
+    trail, visited = node._whereabouts()
+    assert trail.shape == (0, 2)
+    np.testing.assert_allclose(visited, [[9.7, 1.2], [9.5, 1.0]])
