@@ -173,6 +173,12 @@ class GoalConfig(Section):
     #: near behind it. With the robot's heading unknown, or for ordinals ("the nearest
     #: bench", "the second door"), the plain distance counts. 1: off.
     behind_distance_factor: float = Field(2.0, ge=1)
+    #: A goal under way switches to an equally good match this much nearer (from where the
+    #: command was given) than its current object: one the object map had not confirmed when
+    #: the goal was made. campus_crowd's "take me to the door" went to a window read as a door
+    #: 17 m off, made first, past the real door 9 m off, confirmed (82 detections) on the way.
+    #: Nearer by less, the current object stays (no flip-flopping between near-equal ones).
+    nearer_match_m: float = Field(2.0, ge=0)
 
 
 class ObjectLike(Protocol):
@@ -782,14 +788,36 @@ class GoalResolver:
         e = eff[idx]
         best = float(np.max(e))
         pool = e >= best - c.ambiguity_margin
-        key = rank if rank is not None else dist
-        if rank is None and heading_rad is not None and c.behind_distance_factor > 1.0:
-            fwd = np.array([math.cos(heading_rad), math.sin(heading_rad)])
-            rel = pos - robot_xy
-            cos_b = (rel @ fwd) / np.maximum(dist, 1e-9)
-            key = dist * (1.0 + 0.5 * (c.behind_distance_factor - 1.0) * (1.0 - cos_b))
+        key = rank if rank is not None else self._distance_key(pos, robot_xy, heading_rad)
         order = np.lexsort((key, ~pool))
         return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
+
+    def _distance_key(
+        self, pos: np.ndarray, robot_xy: np.ndarray, heading_rad: float | None
+    ) -> np.ndarray:
+        """How near each of ``pos`` (K, 2) is for ranking equally good matches: the distance,
+        weighted up towards the back by ``behind_distance_factor`` given a heading."""
+        rel = np.asarray(pos, dtype=np.float64).reshape(-1, 2) - np.asarray(robot_xy)[:2]
+        dist = np.linalg.norm(rel, axis=1)
+        f = self.cfg.behind_distance_factor
+        if heading_rad is None or f <= 1.0:
+            return dist
+        fwd = np.array([math.cos(heading_rad), math.sin(heading_rad)])
+        cos_b = (rel @ fwd) / np.maximum(dist, 1e-9)
+        return dist * (1.0 + 0.5 * (f - 1.0) * (1.0 - cos_b))
+
+    def _nearer(
+        self,
+        objects: Sequence[ObjectLike],
+        i: int,
+        j: int,
+        origin_xy: np.ndarray,
+        heading_rad: float | None,
+    ) -> bool:
+        """Whether object ``i`` ranks ``nearer_match_m`` nearer ``origin_xy`` than ``j``."""
+        pos = np.array([np.asarray(objects[k].position_m, np.float64)[:2] for k in (i, j)])
+        key = self._distance_key(pos, origin_xy, heading_rad)
+        return bool(key[0] + self.cfg.nearer_match_m < key[1])
 
     def _near_places(
         self, objects: Sequence[ObjectLike], ok: np.ndarray, places_xy: np.ndarray | None
@@ -901,27 +929,39 @@ class GoalResolver:
         grid: Any | None = None,
         trail_xy: np.ndarray | None = None,
         visited_xy: np.ndarray | None = None,
+        heading_rad: float | None = None,
     ) -> GoalAccepted | None:
         """A better object for a goal under way, or None to keep the current one.
 
         The object map a goal was resolved on was made from a few frames far away: the object
         picked then may be merged into another one, dropped, relabelled, or outscored by one
         seen better on the way. The phrase is matched again (distances and ordinals still
-        counted from ``origin_xy``, where the command was given, so "the second door" does not
-        change meaning as the robot drives); while the current object is among the equally
+        counted from ``origin_xy``, where the command was given, and weighted by the heading
+        ``heading_rad`` it had then, so "the second door" does not change meaning as the robot
+        drives); while the current object is among the equally
         good best matches it stays (no flip-flopping between near-equal objects), else the
-        best match with a reachable (or not yet mapped) standoff pose replaces it. A phrase
-        that matches nothing on the current map keeps the goal: the map only lost sight of it.
+        best match with a reachable (or not yet mapped) standoff pose replaces it; so does
+        one ``nearer_match_m`` nearer ``origin_xy`` than the current one (for phrases ranked
+        by distance). A phrase that matches nothing on the current map keeps the goal: the
+        map only lost sight of it.
         """
         idx, score, refused, n_best = self._match(
-            phrase, objects, origin_xy, trail_xy, visited_xy=visited_xy
+            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy
         )
         if refused is not None or not idx:
             return None
-        if current_id is not None and any(int(objects[i].id) == current_id for i in idx[:n_best]):
+        best = idx[:n_best]
+        cur = [i for i in best if int(objects[i].id) == current_id]
+        if cur and (
+            cur[0] == best[0]
+            or phrase.relation
+            or not self._nearer(objects, best[0], cur[0], origin_xy, heading_rad)
+        ):
             return None
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
-        for i in idx[:n_best]:
+        for i in best:
+            if i in cur:
+                continue
             obj = objects[i]
             pose = standoff_pose(obj, robot_xy, grid, self.cfg)
             checked = grid is not None

@@ -208,6 +208,7 @@ class ActiveGoal:
     last_approach_ns: int = 0  # when the approach (goal, nearest point or hold) was chosen
     phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
     origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
+    origin_yaw: float | None = None  # the heading then ("the tree" ahead of it, not behind)
     # planned over flat non-free ground as a last resort (``nonfree_ground_fallback_cost``)
     over_nonfree_ground: bool = False
 
@@ -688,6 +689,7 @@ class PlannerNode(Node):
             self.goal.pose_checked = bool(outcome.pose_checked)
             self.goal.phrase = cmd.target
             self.goal.origin_xy = self.pose[:2].copy()
+            self.goal.origin_yaw = float(self.pose[2])
         self.replanner.reset()
         self.mpc.reset()
         self.safety.reset()  # a new goal starts with its own stuck-recovery budget
@@ -1145,7 +1147,15 @@ class PlannerNode(Node):
         try:
             trail, visited = self._whereabouts()
             new = self.resolver.reresolve(
-                goal.phrase, self.objects, origin, pose[:2], goal.object_id, grid, trail, visited
+                goal.phrase,
+                self.objects,
+                origin,
+                pose[:2],
+                goal.object_id,
+                grid,
+                trail,
+                visited,
+                goal.origin_yaw,
             )
         except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
             return
