@@ -104,6 +104,15 @@ class MapperConfig(Section):
     # in scans where it was missed) are forgotten within its radius plus the margin. None: off.
     clear_track_motion_m: float | None = Field(1.0, gt=0)
     clear_track_margin_m: float = Field(0.1, ge=0)
+    # A walker the tracker lost and found again is one path: a new track that starts within
+    # reach (``bridge_track_speed_mps`` x the gap, plus both radii) of where a track was lost
+    # at most ``bridge_track_gap_s`` before takes that track's path over, with the straight
+    # line between the two as cells it went through. On demo_red_door a walker turned back at
+    # the door, was lost for 2.5 s while passing 0.5 m beside the robot, and was found again
+    # 3 m on: the cells it stood in meanwhile stayed obstacles inside the curb margin, and the
+    # robot stood beside them until its recoveries ran out. None: off.
+    bridge_track_gap_s: float | None = Field(3.0, gt=0)
+    bridge_track_speed_mps: float = Field(2.0, gt=0)
     detection_max_age_s: float = Field(0.3, gt=0)
     deskew_step_s: float = Field(0.0025, gt=0)
     # The LiDAR's position in base_link (the ray-clearing origin, see
@@ -272,6 +281,9 @@ class _TrackPath:
     first: np.ndarray
     pending: list[np.ndarray] = field(default_factory=list)
     moving: bool = False
+    last: np.ndarray | None = None  # where the track was last seen, and when
+    last_ns: int = 0
+    radius_m: float = 0.0
 
 
 @dataclass
@@ -308,6 +320,7 @@ class MapperPipeline:
         self.last_agents: list[Agent] = []
         self.last_dynamic_mask: np.ndarray | None = None
         self._paths: dict[int, _TrackPath] = {}
+        self._lost: list[_TrackPath] = []  # paths of tracks lost lately (``bridge_track_gap_s``)
         self.cells_cleared = 0
         self.footprint_cleared = 0  # cells under the robot's footprint made ground
         # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
@@ -521,7 +534,7 @@ class MapperPipeline:
             dyn = np.zeros(pts.shape[0], bool)
             for cl in clusters:
                 dyn[cl.point_index] = True
-            self._clear_track_paths()
+            self._clear_track_paths(int(stamp_ns))
 
         # view: the camera frame the scan was labelled from (frame, pose, projection)
         free, curb, labelled, view = self._free_space_labels(pts, int(stamp_ns))
@@ -666,7 +679,7 @@ class MapperPipeline:
                 dst[cand] = src
         return top, mean, std, obs
 
-    def _clear_track_paths(self) -> None:
+    def _clear_track_paths(self, stamp_ns: int) -> None:
         """Forget the static statistics along the paths of tracks that move (see config)."""
         c = self.cfg
         if c.clear_track_motion_m is None:
@@ -674,8 +687,11 @@ class MapperPipeline:
         alive = set()
         for a in self.tracker.agents(confirmed_only=False):
             alive.add(a.id)
-            path = self._paths.setdefault(a.id, _TrackPath(a.position_m.copy()))
+            path = self._paths.get(a.id)
+            if path is None:
+                path = self._paths[a.id] = self._found_again(a, stamp_ns)
             path.pending.append(a.position_m.copy())
+            path.last, path.last_ns, path.radius_m = a.position_m.copy(), stamp_ns, a.radius_m
             path.moving |= bool(np.linalg.norm(a.position_m - path.first) >= c.clear_track_motion_m)
             if not (a.confirmed and path.moving):
                 continue
@@ -685,7 +701,32 @@ class MapperPipeline:
             self.last_cleared.append((todo, radius))
             path.pending = []
         for k in [k for k in self._paths if k not in alive]:
-            del self._paths[k]
+            self._lost.append(self._paths.pop(k))
+        gap = c.bridge_track_gap_s
+        self._lost = [
+            p for p in self._lost if gap is not None and (stamp_ns - p.last_ns) / 1e9 <= gap
+        ]
+
+    def _found_again(self, a: Agent, stamp_ns: int) -> _TrackPath:
+        """The path for a new track: a lost track's (``bridge_track_gap_s``) that it is within
+        reach of, nearest first, extended by the line between the two; else a new one."""
+        c = self.cfg
+        best, best_d = None, np.inf
+        for p in self._lost:
+            assert p.last is not None
+            dt = (stamp_ns - p.last_ns) / 1e9
+            d = float(np.linalg.norm(a.position_m - p.last))
+            if d <= c.bridge_track_speed_mps * dt + p.radius_m + a.radius_m and d < best_d:
+                best, best_d = p, d
+        if best is None:
+            return _TrackPath(a.position_m.copy())
+        self._lost.remove(best)
+        assert best.last is not None
+        step = max(0.5 * a.radius_m, 0.05)
+        n = int(np.ceil(best_d / step))
+        for t in np.linspace(0.0, 1.0, n + 1)[1:-1]:
+            best.pending.append(best.last + t * (a.position_m - best.last))
+        return best
 
     # -- outputs --------------------------------------------------------------------------
     def layers(self, mode: str | None = None) -> GridLayers:

@@ -687,3 +687,65 @@ def test_the_ground_under_the_robot_is_free_once_it_stands_there(clear: bool) ->
     if clear:  # the ground round it is as it was: no hole, no step
         z = lay.elevation_m[iy[0] - 2 : iy[0] + 3, ix[0] - 2 : ix[0] + 3]
         assert np.all(np.abs(z[np.isfinite(z)] - ROBOT[2]) < 0.05), z
+
+
+def test_a_walker_lost_and_found_again_clears_the_line_between() -> None:
+    # demo_red_door: a walker lost for 2.5 s beside the robot and found again 3 m on left
+    # the cells it stood in meanwhile as obstacles; the found track takes the lost one's path
+    from planning.agents import Agent
+    from planning.mapper_node import MapperPipeline
+
+    def agent(i: int, x: float, stamp: int) -> Agent:
+        return Agent(
+            i,
+            np.array([x, 0.0]),
+            np.zeros(2),
+            0.2,
+            np.eye(4),
+            np.zeros((0, 2)),
+            np.zeros(0),
+            stamp,
+            True,
+        )
+
+    class Tracks:
+        def __init__(self) -> None:
+            self.now: list[Agent] = []
+
+        def agents(self, confirmed_only: bool = True) -> list[Agent]:
+            return self.now
+
+    for cfg, bridged in ((MapperConfig(), True), (MapperConfig(bridge_track_gap_s=None), False)):
+        pipe = MapperPipeline(cfg)
+        pipe.tracker = Tracks()  # type: ignore[assignment]
+        cleared: list[np.ndarray] = []
+
+        def clear(xy: np.ndarray, radius_m: float, into: list = cleared) -> int:
+            into.append(np.asarray(xy))
+            return 1
+
+        pipe.grid.clear_static = clear  # type: ignore[method-assign]
+        for t_s, x in ((1.0, 3.7), (1.5, 2.5), (2.0, None), (4.5, 0.7), (5.0, 0.4)):
+            stamp = int(t_s * 1e9)
+            pipe.tracker.now = [] if x is None else [agent(1 if t_s < 2 else 2, x, stamp)]
+            pipe._clear_track_paths(stamp)
+        # the first track moved 1.2 m and was cleared; the second, 0.3 m, only if bridged
+        xs = np.concatenate([c[:, 0] for c in cleared])
+        assert np.any(np.isclose(xs, 2.5))
+        between = xs[(xs > 0.75) & (xs < 2.45)]
+        if bridged:
+            assert between.size >= 10 and np.all(np.diff(np.sort(between)) <= 0.11)
+            assert np.any(np.isclose(xs, 0.4))
+        else:
+            assert between.size == 0 and not np.any(np.isclose(xs, 0.4))
+    # out of reach (farther than 2 m/s x the gap plus both radii), or lost too long ago: new
+    pipe = MapperPipeline(MapperConfig())
+    pipe.tracker = Tracks()  # type: ignore[assignment]
+    for t_s, x, i in ((1.0, 0.0, 1), (1.5, 1.5, 1), (2.0, None, 0), (2.5, 9.0, 2)):
+        pipe.tracker.now = [] if x is None else [agent(i, x, int(t_s * 1e9))]
+        pipe._clear_track_paths(int(t_s * 1e9))
+    assert not pipe._paths[2].moving and len(pipe._lost) == 1
+    pipe.tracker.now = []
+    for t_s, n_lost in ((4.4, 2), (4.6, 1), (5.6, 0)):  # lost at 1.5 s and at 2.5 s
+        pipe._clear_track_paths(int(t_s * 1e9))
+        assert len(pipe._lost) == n_lost
