@@ -737,11 +737,14 @@ class MpcController:
         dyn_ok = self._dynamics_ok(x0, states, controls)
         if not dyn_ok and np.max(np.abs(states[0] - x0)) <= 1e-5:
             # an iterate stopped short of convergence (iteration limit) keeps the dynamics
-            # only approximately: its controls, within their bounds, are rolled out through
-            # the model, and that exact trajectory is what is verified and followed
+            # only approximately: its controls, kept within their bounds and the speed and
+            # yaw-rate limits, are rolled out through the model, and that exact trajectory is
+            # what is verified and followed
+            controls = self._saturate(x0, controls)
             states = self._rollout(x0, controls)
             result_w = result_w.copy()
             result_w[self._ix_state] = states
+            result_w[self._ix_ctrl] = controls
             sd_roll, _ = bilinear_sample(
                 sd_grid[0], sd_grid[1], origin, states[1:, :2], fill=c.unknown_signed_distance_m
             )
@@ -925,6 +928,24 @@ class MpcController:
         for k in range(self.N):
             st[k + 1] = self._model(st[k : k + 1], controls[k : k + 1])[0]
         return st
+
+    def _saturate(self, x0: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """``controls`` (N, 2) clipped to their bounds and, step by step from ``x0``, to what
+        keeps the speed and yaw rate within theirs: an unconverged iterate's controls can
+        carry the rolled-out speed past its limit, a plan no tick may follow."""
+        c = self.cfg
+        dt = c.dt_s
+        lo_u = np.array([-c.max_accel_mps2, -c.max_yaw_accel_radps2])
+        lo_x = np.array([c.min_speed_mps, -c.max_yaw_rate_radps])
+        hi_x = np.array([c.max_speed_mps, c.max_yaw_rate_radps])
+        out = np.clip(np.asarray(controls, dtype=np.float64), lo_u, -lo_u)
+        vw = np.clip(np.asarray(x0, dtype=np.float64)[3:5], lo_x, hi_x)
+        for k in range(len(out)):
+            out[k] = np.clip(
+                out[k], np.maximum(lo_u, (lo_x - vw) / dt), np.minimum(-lo_u, (hi_x - vw) / dt)
+            )
+            vw = vw + dt * out[k]
+        return out
 
     def _dynamics_ok(self, x0: np.ndarray, states: np.ndarray, controls: np.ndarray) -> bool:
         nxt = self._model(states[:-1], controls)

@@ -373,3 +373,26 @@ def test_a_turn_the_safety_layer_holds_gives_way_to_the_mpc():
     for k in range(40):
         node._watch_turn(True, np.array([0.0, 0.5]), np.array([0.0, 0.3]), k * tick)
     assert node.mpc.turn_allowed and node.turn_held_since_ns is None
+
+
+def test_rolled_out_controls_keep_the_speed_and_yaw_rate_limits():
+    # campus_dense: iterates stopped at the iteration limit accelerated on at the speed
+    # limit; rolled out, they broke the bounds and every such tick braked instead
+    cfg = MpcConfig()
+    mpc = MpcController(cfg)
+    x0 = np.array([0.0, 0.0, 0.0, cfg.max_speed_mps - 0.05, cfg.max_yaw_rate_radps - 0.1])
+    push = np.tile([cfg.max_accel_mps2 * 2, cfg.max_yaw_accel_radps2], (mpc.N, 1))
+    assert np.max(mpc._rollout(x0, push)[:, 3]) > cfg.max_speed_mps + 0.1  # unsaturated
+    u = mpc._saturate(x0, push)
+    st = mpc._rollout(x0, u)
+    assert np.all(st[:, 3] <= cfg.max_speed_mps + 1e-12)
+    assert np.all(np.abs(st[:, 4]) <= cfg.max_yaw_rate_radps + 1e-12)
+    assert np.all(np.abs(u[:, 0]) <= cfg.max_accel_mps2)
+    assert u[0, 0] == pytest.approx(0.05 / cfg.dt_s) and u[-1, 0] == pytest.approx(0.0)
+    # braking to the reverse limit and back: within the limits nothing changes
+    x1 = np.array([0.0, 0.0, 0.0, 0.3, 0.0])
+    calm = np.tile([-0.5, 0.2], (mpc.N, 1))
+    calm[mpc.N // 2 :] = [0.5, -0.2]
+    np.testing.assert_array_equal(mpc._saturate(x1, calm), calm)
+    down = mpc._rollout(x1, mpc._saturate(x1, np.tile([-cfg.max_accel_mps2, 0.0], (mpc.N, 1))))
+    assert np.min(down[:, 3]) >= cfg.min_speed_mps - 1e-12
