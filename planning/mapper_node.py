@@ -274,7 +274,7 @@ class ScanReport:
     ground_cells_labelled: int = 0
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity (``list.remove``): its fields are arrays
 class _TrackPath:
     """Where a track was first seen, its positions not cleared yet, whether it has moved."""
 

@@ -725,9 +725,12 @@ def test_a_walker_lost_and_found_again_clears_the_line_between() -> None:
             return 1
 
         pipe.grid.clear_static = clear  # type: ignore[method-assign]
-        for t_s, x in ((1.0, 3.7), (1.5, 2.5), (2.0, None), (4.5, 0.7), (5.0, 0.4)):
+        steps = ((1.0, 3.7), (1.5, 2.5), (2.0, None), (4.5, 0.7), (5.0, 0.4))
+        for t_s, x in steps:
             stamp = int(t_s * 1e9)
-            pipe.tracker.now = [] if x is None else [agent(1 if t_s < 2 else 2, x, stamp)]
+            now = [] if x is None else [agent(1 if t_s < 2 else 2, x, stamp)]
+            # another walker, 20 m off, lost before the first: it is not the one found
+            pipe.tracker.now = now + ([agent(7, 20.0, stamp)] if t_s < 1.5 else [])
             pipe._clear_track_paths(stamp)
         # the first track moved 1.2 m and was cleared; the second, 0.3 m, only if bridged
         xs = np.concatenate([c[:, 0] for c in cleared])
