@@ -263,6 +263,8 @@ class GoalAccepted:
     score: float
     pose_checked: bool = True
     description: str = ""
+    #: ids of every object the phrase matched on that map (for ``reresolve``'s ``known_ids``)
+    match_ids: frozenset[int] = frozenset()
 
 
 @dataclass
@@ -901,6 +903,7 @@ class GoalResolver:
         if refused is not None:
             return refused
         tried: list[str] = []
+        ids = frozenset(int(objects[i].id) for i in idx)
         for i in idx:
             obj = objects[i]
             pose, why = standoff_search(obj, robot_xy, grid, self.cfg)
@@ -909,11 +912,12 @@ class GoalResolver:
                 # the local map, or unseen): head for it; the pose is made once it is mapped
                 pose = standoff_pose(obj, robot_xy, None, self.cfg)
                 assert pose is not None
-                return GoalAccepted(obj, pose, float(score[i]), False, phrase.describe())
+                return GoalAccepted(obj, pose, float(score[i]), False, phrase.describe(), ids)
             if pose is None:
                 tried.append(f"{obj.label} #{obj.id}: {why}")
                 continue
-            return GoalAccepted(obj, pose, float(score[i]), grid is not None, phrase.describe())
+            checked = grid is not None
+            return GoalAccepted(obj, pose, float(score[i]), checked, phrase.describe(), ids)
         _, colours, _, _ = self._scores(phrase.noun or "object", objects)
         # every match tried, best first: the first is the one the user most likely meant
         reason = "no reachable pose in front of " + "; nor in front of ".join(tried)
@@ -930,6 +934,7 @@ class GoalResolver:
         trail_xy: np.ndarray | None = None,
         visited_xy: np.ndarray | None = None,
         heading_rad: float | None = None,
+        known_ids: frozenset[int] | None = None,
     ) -> GoalAccepted | None:
         """A better object for a goal under way, or None to keep the current one.
 
@@ -942,7 +947,10 @@ class GoalResolver:
         good best matches it stays (no flip-flopping between near-equal objects), else the
         best match with a reachable (or not yet mapped) standoff pose replaces it; so does
         one ``nearer_match_m`` nearer ``origin_xy`` than the current one (for phrases ranked
-        by distance). A phrase that matches nothing on the current map keeps the goal: the
+        by distance) that is not among ``known_ids``, the matches of the maps the goal was
+        resolved on (None: none is new). The caller adds each answer's ``match_ids`` to them:
+        a match that comes and goes from the best few then cannot pull the goal back and
+        forth. A phrase that matches nothing on the current map keeps the goal: the
         map only lost sight of it.
         """
         idx, score, refused, n_best = self._match(
@@ -955,9 +963,12 @@ class GoalResolver:
         if cur and (
             cur[0] == best[0]
             or phrase.relation
+            or known_ids is None
+            or int(objects[best[0]].id) in known_ids
             or not self._nearer(objects, best[0], cur[0], origin_xy, heading_rad)
         ):
             return None
+        ids = frozenset(int(objects[i].id) for i in idx)
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
         for i in best:
             if i in cur:
@@ -968,7 +979,7 @@ class GoalResolver:
             if pose is None and grid is not None and not surroundings_mapped(obj, grid, self.cfg):
                 pose, checked = standoff_pose(obj, robot_xy, None, self.cfg), False
             if pose is not None:
-                return GoalAccepted(obj, pose, float(score[i]), checked, phrase.describe())
+                return GoalAccepted(obj, pose, float(score[i]), checked, phrase.describe(), ids)
         return None
 
     def handle(

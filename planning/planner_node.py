@@ -209,6 +209,8 @@ class ActiveGoal:
     phrase: TargetPhrase | None = None  # the parsed target, to match again on newer maps
     origin_xy: np.ndarray | None = None  # where the command was given (ordinals count from it)
     origin_yaw: float | None = None  # the heading then ("the tree" ahead of it, not behind)
+    # ids of the objects the phrase has matched so far (``GoalResolver.reresolve``)
+    known_ids: frozenset[int] = frozenset()
     # planned over flat non-free ground as a last resort (``nonfree_ground_fallback_cost``)
     over_nonfree_ground: bool = False
 
@@ -690,6 +692,7 @@ class PlannerNode(Node):
             self.goal.phrase = cmd.target
             self.goal.origin_xy = self.pose[:2].copy()
             self.goal.origin_yaw = float(self.pose[2])
+            self.goal.known_ids = outcome.match_ids
         self.replanner.reset()
         self.mpc.reset()
         self.safety.reset()  # a new goal starts with its own stuck-recovery budget
@@ -1156,6 +1159,7 @@ class PlannerNode(Node):
                 trail,
                 visited,
                 goal.origin_yaw,
+                goal.known_ids if goal.origin_xy is not None else None,
             )
         except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
             return
@@ -1171,6 +1175,7 @@ class PlannerNode(Node):
             goal.object_id,
             np.round(new.pose, 2).tolist(),
         )
+        goal.known_ids |= new.match_ids
         goal.object_id = int(obj.id)
         goal.label = str(obj.label)
         goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()

@@ -467,23 +467,33 @@ def test_reresolve_switches_only_when_the_map_changed_its_mind(resolver):
 
 def test_reresolve_switches_to_a_match_confirmed_later_much_nearer(resolver):
     # campus_crowd: "take me to the door" was made on a window read as a door 17 m off; the
-    # real door, 9 m off, was confirmed on the way there
+    # real door, 9 m off, was confirmed (matched) only on the way there
     phrase = parse_command("take me to the door").target
     origin = np.array([8.85, 0.55])
     far = make_object(12, "door", 25.4, 4.7)
     near = make_object(4, "blue door", 16.9, 4.7)
-    new = resolver.reresolve(phrase, [far, near], origin, np.array([11.8, 0.4]), 12)
-    assert isinstance(new, GoalAccepted) and new.object.id == 4
-    # once there, the nearer one stays (and a current best match is always kept)
-    assert resolver.reresolve(phrase, [far, near], origin, origin, 4) is None
+    robot = np.array([11.8, 0.4])
+    made = resolver.resolve(phrase, [far], np.r_[origin, 0.3])
+    assert isinstance(made, GoalAccepted) and made.match_ids == {12}
+    known = made.match_ids
+    new = resolver.reresolve(phrase, [far, near], origin, robot, 12, known_ids=known)
+    assert isinstance(new, GoalAccepted) and new.object.id == 4 and new.match_ids == {4, 12}
+    # a match the goal was made with, or any when the goal's matches are not known: kept
+    assert resolver.reresolve(phrase, [far, near], origin, robot, 12, known_ids={4, 12}) is None
+    assert resolver.reresolve(phrase, [far, near], origin, robot, 12) is None
+    # once there, the nearer one stays (a current best match is always kept)
+    assert resolver.reresolve(phrase, [far, near], origin, origin, 4, known_ids=known) is None
     # nearer by less than nearer_match_m: no flip-flopping
     closer = make_object(5, "door", 24.0, 4.7)
-    assert resolver.reresolve(phrase, [far, closer], origin, origin, 12) is None
+    assert resolver.reresolve(phrase, [far, closer], origin, origin, 12, known_ids=known) is None
     # ranked as at the command: one behind the heading it had then is not nearer
     behind = make_object(6, "door", 2.0, 0.55)
     ahead = make_object(7, "door", 19.0, 0.55)
-    assert resolver.reresolve(phrase, [ahead, behind], origin, origin, 7, heading_rad=0.0) is None
-    new = resolver.reresolve(phrase, [ahead, behind], origin, origin, 7)
+    objs, k7 = [ahead, behind], frozenset({7})
+    assert (
+        resolver.reresolve(phrase, objs, origin, origin, 7, heading_rad=0.0, known_ids=k7) is None
+    )
+    new = resolver.reresolve(phrase, objs, origin, origin, 7, known_ids=k7)
     assert new is not None and new.object.id == 6
 
 

@@ -456,3 +456,30 @@ def test_node_remembers_where_the_objects_of_reached_goals_are():
     trail, visited = node._whereabouts()
     assert trail.shape == (0, 2)
     np.testing.assert_allclose(visited, [[9.7, 1.2], [9.5, 1.0]])
+
+
+def test_node_switches_to_a_later_nearer_match_once_and_does_not_flip_back(resolver):
+    # narrow_sidewalks: two trees about as near swapped places among the best matches as
+    # their scores flickered; each swap by the nearer rule moved the goal across the map
+    from planning.goals import parse_command
+
+    cfg = PlannerNodeConfig()
+    node = _node(cfg)
+    node.resolver = resolver
+    far, near = make_object(20.0, 2.0, label="tree"), make_object(9.0, 2.0, label="tree")
+    near.id = 2
+    goal = ActiveGoal(1, "go to the tree", "tree", np.array([19.0, 2.0, 0.0]), 0)
+    goal.object_id, goal.object_xy = 1, far.position_m[:2].copy()
+    goal.phrase = parse_command("go to the tree").target
+    goal.origin_xy, goal.origin_yaw, goal.known_ids = np.zeros(2), 0.0, frozenset({1})
+    node.objects = [far, near]
+    node._save_goal = lambda: None  # type: ignore[method-assign]
+    robot = np.array([1.0, 2.0, 0.0])
+    node._rematch_goal(goal, None, robot)  # the tree 11 m nearer, matched only now
+    assert goal.object_id == 2 and goal.known_ids == {1, 2}
+    node.objects = [far]  # the nearer one drops out: the far one again, by the old rule
+    node._rematch_goal(goal, None, robot)
+    assert goal.object_id == 1
+    node.objects = [far, near]  # back among the matches, but known: no switch back
+    node._rematch_goal(goal, None, robot)
+    assert goal.object_id == 1
