@@ -177,7 +177,8 @@ class GoalConfig(Section):
     #: command was given) than its current object: one the object map had not confirmed when
     #: the goal was made. campus_crowd's "take me to the door" went to a window read as a door
     #: 17 m off, made first, past the real door 9 m off, confirmed (82 detections) on the way.
-    #: Nearer by less, the current object stays (no flip-flopping between near-equal ones).
+    #: Nearer by less, or fused from fewer detections than the current object (a walker
+    #: read as a lamp post a few times, beside the path), the current object stays.
     nearer_match_m: float = Field(2.0, ge=0)
 
 
@@ -558,6 +559,11 @@ def _label_colour(label: str) -> tuple[str | None, str]:
         else:
             rest.append(w)
     return colour, " ".join(rest) or label
+
+
+def _observations(obj: ObjectLike) -> int:
+    """How many detections an object was fused from (0 when it does not say)."""
+    return int(getattr(obj, "n_observations", 0))
 
 
 def _width_m(obj: ObjectLike) -> float:
@@ -943,15 +949,15 @@ class GoalResolver:
         seen better on the way. The phrase is matched again (distances and ordinals still
         counted from ``origin_xy``, where the command was given, and weighted by the heading
         ``heading_rad`` it had then, so "the second door" does not change meaning as the robot
-        drives); while the current object is among the equally
-        good best matches it stays (no flip-flopping between near-equal objects), else the
-        best match with a reachable (or not yet mapped) standoff pose replaces it; so does
-        one ``nearer_match_m`` nearer ``origin_xy`` than the current one (for phrases ranked
-        by distance) that is not among ``known_ids``, the matches of the maps the goal was
-        resolved on (None: none is new). The caller adds each answer's ``match_ids`` to them:
-        a match that comes and goes from the best few then cannot pull the goal back and
-        forth. A phrase that matches nothing on the current map keeps the goal: the
-        map only lost sight of it.
+        drives). While the current object is among the equally good best matches it stays (no
+        flip-flopping between near-equal objects); else the best match with a reachable (or
+        not yet mapped) standoff pose replaces it. So does one ``nearer_match_m`` nearer
+        ``origin_xy`` than the current one (for phrases ranked by distance), seen at least as
+        often, that is not among ``known_ids``: the matches of the maps the goal was resolved
+        on (None: none is new). The caller adds each answer's ``match_ids`` to them, so that a
+        match that comes and goes from the best few cannot pull the goal back and forth. A
+        phrase that matches nothing on the current map keeps the goal: the map only lost sight
+        of it.
         """
         idx, score, refused, n_best = self._match(
             phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy
@@ -965,6 +971,7 @@ class GoalResolver:
             or phrase.relation
             or known_ids is None
             or int(objects[best[0]].id) in known_ids
+            or _observations(objects[best[0]]) < _observations(objects[cur[0]])
             or not self._nearer(objects, best[0], cur[0], origin_xy, heading_rad)
         ):
             return None

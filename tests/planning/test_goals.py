@@ -478,6 +478,10 @@ def test_reresolve_switches_to_a_match_confirmed_later_much_nearer(resolver):
     known = made.match_ids
     new = resolver.reresolve(phrase, [far, near], origin, robot, 12, known_ids=known)
     assert isinstance(new, GoalAccepted) and new.object.id == 4 and new.match_ids == {4, 12}
+    # seen less often than the current one (a walker read as a door a few times): kept
+    near.n_observations = far.n_observations - 1
+    assert resolver.reresolve(phrase, [far, near], origin, robot, 12, known_ids=known) is None
+    near.n_observations = far.n_observations
     # a match the goal was made with, or any when the goal's matches are not known: kept
     assert resolver.reresolve(phrase, [far, near], origin, robot, 12, known_ids={4, 12}) is None
     assert resolver.reresolve(phrase, [far, near], origin, robot, 12) is None
