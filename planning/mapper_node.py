@@ -110,7 +110,8 @@ class MapperConfig(Section):
     # line between the two as cells it went through. On demo_red_door a walker turned back at
     # the door, was lost for 2.5 s while passing 0.5 m beside the robot, and was found again
     # 3 m on: the cells it stood in meanwhile stayed obstacles inside the curb margin, and the
-    # robot stood beside them until its recoveries ran out. None: off.
+    # robot stood beside them until its recoveries ran out. The found track's positions are
+    # cleared at once, before it is confirmed itself. None: off.
     bridge_track_gap_s: float | None = Field(3.0, gt=0)
     bridge_track_speed_mps: float = Field(2.0, gt=0)
     detection_max_age_s: float = Field(0.3, gt=0)
@@ -281,6 +282,7 @@ class _TrackPath:
     first: np.ndarray
     pending: list[np.ndarray] = field(default_factory=list)
     moving: bool = False
+    confirmed: bool = False  # a track on it was confirmed (its walker is no flicker)
     last: np.ndarray | None = None  # where the track was last seen, and when
     last_ns: int = 0
     radius_m: float = 0.0
@@ -693,7 +695,10 @@ class MapperPipeline:
             path.pending.append(a.position_m.copy())
             path.last, path.last_ns, path.radius_m = a.position_m.copy(), stamp_ns, a.radius_m
             path.moving |= bool(np.linalg.norm(a.position_m - path.first) >= c.clear_track_motion_m)
-            if not (a.confirmed and path.moving):
+            path.confirmed |= bool(a.confirmed)
+            # a track found again on a confirmed walker's path clears before it is confirmed
+            # itself: near the robot it is often lost again first (demo_red_door, campus_crowd)
+            if not (path.confirmed and path.moving):
                 continue
             todo = np.asarray(path.pending)
             radius = a.radius_m + c.clear_track_margin_m

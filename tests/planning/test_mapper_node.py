@@ -695,7 +695,7 @@ def test_a_walker_lost_and_found_again_clears_the_line_between() -> None:
     from planning.agents import Agent
     from planning.mapper_node import MapperPipeline
 
-    def agent(i: int, x: float, stamp: int) -> Agent:
+    def agent(i: int, x: float, stamp: int, confirmed: bool = True) -> Agent:
         return Agent(
             i,
             np.array([x, 0.0]),
@@ -705,7 +705,7 @@ def test_a_walker_lost_and_found_again_clears_the_line_between() -> None:
             np.zeros((0, 2)),
             np.zeros(0),
             stamp,
-            True,
+            confirmed,
         )
 
     class Tracks:
@@ -728,7 +728,8 @@ def test_a_walker_lost_and_found_again_clears_the_line_between() -> None:
         steps = ((1.0, 3.7), (1.5, 2.5), (2.0, None), (4.5, 0.7), (5.0, 0.4))
         for t_s, x in steps:
             stamp = int(t_s * 1e9)
-            now = [] if x is None else [agent(1 if t_s < 2 else 2, x, stamp)]
+            # found again, the walker is not confirmed yet: its path is a confirmed one's
+            now = [] if x is None else [agent(1 if t_s < 2 else 2, x, stamp, t_s < 2)]
             # another walker, 20 m off, lost before the first: it is not the one found
             pipe.tracker.now = now + ([agent(7, 20.0, stamp)] if t_s < 1.5 else [])
             pipe._clear_track_paths(stamp)
