@@ -491,6 +491,29 @@ class PlannerNode(Node):
                 return crossing
         return grid
 
+    def _stranded_on_nonfree_ground(self, grid: Any, xy: np.ndarray) -> bool:
+        """Whether the robot at ``xy`` stands where only the crossing grid lets it move: on
+        flat non-free ground (a cell under its footprint's circle), its own cell impassable on
+        ``grid`` and passable once that ground is (the lawn its last goal crossed)."""
+        crossing = self._crossing_grid(grid)
+        if crossing is None or grid.nonfree_ground is None:
+            return False
+        sc = self.cfg.safety
+        r = 0.5 * math.hypot(sc.footprint_length_m, sc.footprint_width_m)
+        res = grid.resolution_m
+        c = np.floor((np.asarray(xy)[:2] - grid.origin_xy_m) / res).astype(int)
+        k = math.ceil(r / res)
+        ny, nx = grid.nonfree_ground.shape
+        y0, y1, x0, x1 = (
+            max(c[1] - k, 0),
+            min(c[1] + k + 1, ny),
+            max(c[0] - k, 0),
+            min(c[0] + k + 1, nx),
+        )
+        if y0 >= y1 or x0 >= x1 or not np.any(grid.nonfree_ground[y0:y1, x0:x1]):
+            return False
+        return not self._passable_at(grid, xy) and self._passable_at(crossing, xy)
+
     def _fall_back_to_crossing(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> bool:
         """Let a goal that would hold (nothing on the walkways nearer its pose) cross flat
         non-free ground from now on; True when it now may (the next tick plans on that grid)."""
@@ -651,6 +674,20 @@ class PlannerNode(Node):
                     "%r: %s; crossing flat ground the camera calls non-free", text, outcome.reason
                 )
                 outcome, crossing = again, True
+        if (
+            isinstance(outcome, GoalAccepted)
+            and not crossing
+            and self.grid is not None
+            and self._stranded_on_nonfree_ground(self.grid, self.pose)
+        ):
+            # standing on the lawn its last goal crossed, where the walkways' grid lets it
+            # neither move nor plan: this goal starts across that ground too
+            self.log.info(
+                "%r: the robot stands at %s on flat ground the camera calls non-free; crossing it",
+                text,
+                np.round(self.pose[:2], 2).tolist(),
+            )
+            crossing = True
         if isinstance(outcome, GoalRefused):
             cands = [f"{c.label} ({c.score:.2f})" for c in outcome.candidates]
             self.log.info("refused %r: %s (candidates: %s)", text, outcome.reason, cands)

@@ -116,31 +116,37 @@ def test_without_the_fallback_a_holding_goal_keeps_holding() -> None:
     assert not goal.over_nonfree_ground and node._goal_grid(goal, grid) is grid
 
 
-def test_the_node_answers_a_door_across_the_lawn_with_a_goal_that_crosses_it(resolver) -> None:
-    """``/goal/text`` for the door beyond the lawn: accepted, saying it crosses, with the goal
-    on the crossing grid; with the fallback off the same text is refused for want of a pose."""
+def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
+    """The planner node's goal logic without a bus, at ``pose`` among ``objects``."""
     from planning.global_planner import Replanner
     from planning.mpc import MpcController
     from planning.planner_node import GridView, PlannerNode
     from planning.safety import SafetyMonitor
 
+    node = PlannerNode.__new__(PlannerNode)
+    node.cfg, node.resolver = cfg, resolver
+    node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
+    node.mpc, node.safety = MpcController(cfg.mpc), SafetyMonitor(cfg.safety)
+    node.log, node._crossing = _node(cfg).log, None
+    node.objects = objects
+    node.pose, node.start_pose, node.trail, node.visited = np.asarray(pose), None, [], []
+    node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
+    node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
+    node.look_until_ns = node.paused_until_ns = 0
+    node.now_ns = lambda: 0  # type: ignore[method-assign]
+    node.publish_status = lambda: None  # type: ignore[method-assign]
+    node._look_round = lambda: False  # type: ignore[method-assign]
+    return node
+
+
+def test_the_node_answers_a_door_across_the_lawn_with_a_goal_that_crosses_it(resolver) -> None:
+    """``/goal/text`` for the door beyond the lawn: accepted, saying it crosses, with the goal
+    on the crossing grid; with the fallback off the same text is refused for want of a pose."""
     for cost in (0.95, None):
         cfg = PlannerNodeConfig(nonfree_ground_fallback_cost=cost)
         grid, _, _ = lawn_grid(cfg)
-        node = PlannerNode.__new__(PlannerNode)  # the goal logic without a bus
-        node.cfg, node.resolver = cfg, resolver
-        node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
-        node.mpc, node.safety = MpcController(cfg.mpc), SafetyMonitor(cfg.safety)
-        node.log, node._crossing = _node(cfg).log, None
-        node.objects = [make_object(1, "door", 4.6, 4.0)]
-        node.pose, node.start_pose, node.trail = np.array([0.7, 4.0, 0.0]), None, []
-        node.visited = []
-        node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
-        node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
-        node.look_until_ns = node.paused_until_ns = 0
-        node.now_ns = lambda: 0  # type: ignore[method-assign]
-        node.publish_status = lambda: None  # type: ignore[method-assign]
-        node._look_round = lambda: False  # type: ignore[method-assign]
+        door = make_object(1, "door", 4.6, 4.0)
+        node = _text_node(cfg, resolver, grid, [0.7, 4.0, 0.0], [door])
         res = node._handle_text("go to the door")
         if cost is None:
             assert not res.accepted and "no reachable pose in front of door #1" in res.reason
@@ -151,3 +157,28 @@ def test_the_node_answers_a_door_across_the_lawn_with_a_goal_that_crosses_it(res
             )
             assert node.goal is not None and node.goal.over_nonfree_ground
             assert 1.5 <= node.goal.pose[0] <= 4.5
+
+
+def test_a_robot_left_on_the_lawn_starts_its_next_goal_across_it() -> None:
+    # campus_crowd: the robot crossed the lawn to its door; sent back to the lamp post, its
+    # grid let it neither plan nor move from where it stood, and its recoveries ran out
+    cfg = PlannerNodeConfig()
+    grid, _, _ = lawn_grid(cfg)
+    node = _node(cfg)
+    assert node._stranded_on_nonfree_ground(grid, np.array([3.0, 4.0]))
+    assert not node._stranded_on_nonfree_ground(grid, np.array([0.7, 4.0]))  # on the walkway
+    # beside the wall the crossing grid does not free it either: nothing to gain
+    assert not node._stranded_on_nonfree_ground(grid, np.array([4.4, 4.0]))
+    off = _node(PlannerNodeConfig(nonfree_ground_fallback_cost=None))
+    assert not off._stranded_on_nonfree_ground(grid, np.array([3.0, 4.0]))
+
+
+def test_a_goal_given_on_the_lawn_is_accepted_across_it(resolver) -> None:
+    cfg = PlannerNodeConfig()
+    grid, _, _ = lawn_grid(cfg)
+    bench = make_object(1, "bench", 0.5, 6.0)
+    for pose, crossing in (([3.0, 4.0, 3.1], True), ([0.7, 4.0, 0.0], False)):
+        node = _text_node(cfg, resolver, grid, pose, [bench])
+        res = node._handle_text("go to the bench")
+        assert res.accepted, res.reason
+        assert node.goal is not None and node.goal.over_nonfree_ground == crossing
