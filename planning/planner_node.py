@@ -20,6 +20,7 @@ import logging
 import math
 import re
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -71,7 +72,7 @@ TELL_MIN_INTERVAL_S = 1.0
 #: most TRAIL_MAX_POINTS (the oldest half is thinned out when full).
 TRAIL_STEP_M = 0.5
 TRAIL_MAX_POINTS = 20000
-#: the reached goals' objects kept for "go back to the ..." (the oldest go first)
+#: the reached goals' objects kept for "go back to the ..." (the oldest go first when full)
 VISITED_MAX = 256
 
 
@@ -419,7 +420,7 @@ class PlannerNode(Node):
         # where the robot has driven, a point every TRAIL_STEP_M ("go back to the bench")
         self.trail: list[tuple[float, float]] = []
         # where the objects of the goals it reached were ("go back to the lamp post")
-        self.visited: list[tuple[float, float]] = []
+        self.visited: deque[tuple[float, float]] = deque(maxlen=VISITED_MAX)
         self.ground_z_m: float | None = None  # base_link height: the ground it stands on
         self.velocity = np.zeros(2)
         self.state_path = state_path
@@ -773,7 +774,7 @@ class PlannerNode(Node):
     def _whereabouts(self) -> tuple[np.ndarray, np.ndarray]:
         """The trail and the reached objects' places, (M, 2) and (K, 2), for the resolver."""
         trail = np.array(self.trail[:], dtype=np.float64).reshape(-1, 2)
-        return trail, np.array(self.visited[:], dtype=np.float64).reshape(-1, 2)
+        return trail, np.array(list(self.visited), dtype=np.float64).reshape(-1, 2)
 
     def _note_visited(self, goal: ActiveGoal) -> None:
         """Remember where a reached goal's object is (as mapped now), for "go back to"."""
@@ -781,11 +782,8 @@ class PlannerNode(Node):
             return  # the start pose: "come back" has its own intent
         obj = self._goal_object(goal)
         xy = obj.position_m[:2] if obj is not None else goal.object_xy
-        if xy is None:
-            return
-        if len(self.visited) >= VISITED_MAX:
-            del self.visited[0]
-        self.visited.append((float(xy[0]), float(xy[1])))
+        if xy is not None:
+            self.visited.append((float(xy[0]), float(xy[1])))
 
     def _end_goal(self, status: int, reason: str) -> None:
         self.mpc_blocked_since_ns = None
