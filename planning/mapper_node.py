@@ -280,11 +280,11 @@ class _TrackPath:
     """Where a track was first seen, its positions not cleared yet, whether it has moved."""
 
     first: np.ndarray
+    last: np.ndarray  # where the track was last seen, and when
+    last_ns: int
     pending: list[np.ndarray] = field(default_factory=list)
     moving: bool = False
     confirmed: bool = False  # a track on it was confirmed (its walker is no flicker)
-    last: np.ndarray | None = None  # where the track was last seen, and when
-    last_ns: int = 0
     radius_m: float = 0.0
 
 
@@ -718,15 +718,13 @@ class MapperPipeline:
         c = self.cfg
         best, best_d = None, np.inf
         for p in self._lost:
-            assert p.last is not None
             dt = (stamp_ns - p.last_ns) / 1e9
             d = float(np.linalg.norm(a.position_m - p.last))
             if d <= c.bridge_track_speed_mps * dt + p.radius_m + a.radius_m and d < best_d:
                 best, best_d = p, d
         if best is None:
-            return _TrackPath(a.position_m.copy())
+            return _TrackPath(a.position_m.copy(), a.position_m.copy(), stamp_ns)
         self._lost.remove(best)
-        assert best.last is not None
         step = max(0.5 * a.radius_m, 0.05)
         n = int(np.ceil(best_d / step))
         for t in np.linspace(0.0, 1.0, n + 1)[1:-1]:
