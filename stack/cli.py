@@ -303,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
 # Each func takes its own argv (the words after the command) and returns an exit status.
 DELEGATED: dict[tuple[str, str], tuple[str, str]] = {
     ("sim", "export"): ("stack.drivers.sim.export:main", "export a camera dataset from a scenario"),
+    ("sim", "views"): (
+        "stack.drivers.sim.views:main",
+        "write camera views aimed at objects of given classes",
+    ),
     ("go", ""): ("planning.go:main", "send a text goal and follow it"),
     ("demo", ""): ("stack.demo:demo_main", "the whole stack in simulation with a text goal"),
     ("record", ""): ("stack.record:main", "record every topic to Rerun (and raw MCAP)"),

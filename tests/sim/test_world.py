@@ -188,3 +188,64 @@ def test_export_writes_the_documented_layout(tmp_path: Path):
     assert np.all(step[2:] > 0.15) and np.all(moved[2:] < 0.05), (step, moved)
     assert json.loads((turn / "meta.json").read_text())["turn_every"] == 2
     assert main([*args[:6], "--turn-every", "-1", "--out", str(turn)]) == 2
+
+
+def test_view_poses_look_at_the_object_and_edge_on_along_its_long_side():
+    import math
+
+    from stack.drivers.sim.views import ViewConfig, view_pose
+    from stack.drivers.sim.world import Instance
+
+    inst = Instance(1, 0, "red", lo=np.array([0.0, -0.2, 0.0]), hi=np.array([4.0, 0.2, 1.0]))
+    rng = np.random.default_rng(0)
+    cfg = ViewConfig(
+        range_m=(2.0, 6.0), yaw_error_rad=0.0, edge_on_share=1.0, edge_on_spread_rad=0.1
+    )
+    for _ in range(50):
+        x, y, yaw = view_pose(inst, cfg, rng)
+        d = np.array([2.0 - x, -y])
+        # looking at the centre, from along the x axis (the long side), 2-6 m beyond the ends
+        assert abs(math.atan2(d[1], d[0]) - yaw) < 1e-9 or abs(abs(yaw) - math.pi) < 1e-6
+        assert math.atan2(abs(y), abs(x - 2.0)) < 0.45
+        assert 2.0 <= float(np.linalg.norm(d)) - 0.5 * math.hypot(4.0, 0.4) <= 6.0
+    with pytest.raises(ValueError, match="range_m"):
+        ViewConfig(range_m=(3.0, 1.0))
+
+
+def test_views_writes_the_export_layout_with_the_target_in_every_frame(tmp_path: Path):
+    import json
+
+    from PIL import Image
+
+    from stack.drivers.sim.views import main
+
+    rob = tmp_path / "robot.yaml"
+    rob.write_text("camera: {width_px: 160, height_px: 120}\n")
+    out = tmp_path / "v"
+    args = ["--scenario", "empty_street", "--classes", "lamp post", "--per-instance", "1"]
+    assert (
+        main(
+            [
+                *args,
+                "--max-views",
+                "3",
+                "--min-pixels",
+                "60",
+                "--robot",
+                str(rob),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    lines = [json.loads(x) for x in (out / "captions.jsonl").read_text().splitlines()]
+    assert len(lines) == 3
+    for line in lines:
+        ins = np.array(Image.open(out / "instance" / f"{line['frame']}.png"))
+        assert (ins == line["target"]).sum() >= 60
+        assert line["target"] in {o["instance"] for o in line["objects"]}
+        assert any(o["class"] == "lamp post" for o in line["objects"])
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["frames"] == 3 and meta["views_per_class"] == {"lamp post": 3}
+    assert main([*args, "--out", str(out), "--classes", "unicorn"]) == 2
