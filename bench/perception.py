@@ -540,7 +540,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camvid", type=Path, default=None, help="CamVid val folder")
     p.add_argument("--sim", type=Path, action="append", default=[], help="held-out sim export")
     p.add_argument("--frames", type=int, default=0, help="frames per dataset (0 = all)")
-    p.add_argument("--latency-frames", type=int, default=21)
+    p.add_argument(
+        "--latency-frames",
+        type=int,
+        default=21,
+        help="frames timed, the first of them a warm-up that is not counted (at least 2)",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--demo", action="store_true", help="check the demo frame's red door")
     p.add_argument(
@@ -551,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    if args.latency_frames < 2:
+        p.error(f"--latency-frames must be at least 2 (one warm-up), got {args.latency_frames}")
     torch.set_num_threads(args.threads)
     models = args.model or ["teacher"]
     scen = (["demo_red_door"] if args.demo else []) + list(args.targets)
