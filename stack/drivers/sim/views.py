@@ -144,10 +144,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         cids = [class_id(c) for c in args.classes]
         view_cfg = ViewConfig(range_m=tuple(args.range_m), edge_on_share=args.edge_on)
     except (ConfigError, KeyError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
         return 2
     if args.per_instance <= 0 or args.tries <= 0 or args.max_views < 0:
-        print("error: --per-instance and --tries must be positive", file=sys.stderr)
+        print(
+            "error: --per-instance and --tries must be positive, --max-views 0 or positive",
+            file=sys.stderr,
+        )
         return 2
     update = {"crowd": sc.crowd.model_copy(update={"count": 0})}
     if args.seed is not None:
