@@ -10,9 +10,10 @@ off the wire, and slam's result depends only on the data and their stamps, never
 What can still differ is scheduling: slam registers frames in a worker with a latest-wins slot,
 so a frame dropped under load is missing from the trajectory and changes the poses after it;
 and the IMU samples already handed to the pipeline when a frame's registration starts depend
-on thread timing. The first is checked exactly (both runs registered the same frames, every
-recorded frame from the first after IMU initialisation to the last); the second is what the
-position and rotation tolerances below absorb. Registration runs on one thread in both runs,
+on thread timing. The first is checked exactly (each run registered every recorded frame from
+its first after IMU initialisation to the last; the two may start one frame apart, as when
+initialisation ends is such timing too); the second is what the position and rotation
+tolerances below absorb. Registration runs on one thread in both runs,
 a precaution that keeps thread scheduling out of it.
 """
 
@@ -232,15 +233,23 @@ def test_mcap_of_a_sim_run_replays_into_slam_with_the_same_trajectory(tmp_path: 
     # -- the comparison ------------------------------------------------------------------------
     s1, p1 = _trajectory(live / "trajectory.tum")
     s2, p2 = _trajectory(replay / "trajectory.tum")
-    # the same frames were registered in both runs, and none was dropped: slam's trajectory
-    # has one pose per frame it processed, from its first after IMU initialisation to the last
-    assert np.array_equal(s1, s2), (len(s1), len(s2), sorted(set(s1) ^ set(s2))[:10])
-    idx = _frame_indices(frame_ns, s1)
-    assert len(idx) >= len(frame_ns) // 2, (len(idx), len(frame_ns))
-    assert idx[-1] == len(frame_ns) - 1 and np.all(np.diff(idx) == 1), (
-        np.setdiff1d(np.arange(idx[0], len(frame_ns)), idx),
-        _log(live, "slam"),
-    )
+    # none was dropped: slam's trajectory has one pose per frame it processed, from its first
+    # after IMU initialisation to the last, in both runs. Initialisation ends on the frame
+    # whose registration finds enough IMU samples handed over, which is thread timing: the
+    # runs may start one frame apart, and are compared on the frames both registered.
+    for name, stamps in (("live", s1), ("replay", s2)):
+        idx = _frame_indices(frame_ns, stamps)
+        assert len(idx) >= len(frame_ns) // 2, (name, len(idx), len(frame_ns))
+        assert idx[-1] == len(frame_ns) - 1 and np.all(np.diff(idx) == 1), (
+            name,
+            np.setdiff1d(np.arange(idx[0], len(frame_ns)), idx),
+            _log(live if name == "live" else replay, "slam"),
+        )
+    first1, first2 = _frame_indices(frame_ns, s1[:1])[0], _frame_indices(frame_ns, s2[:1])[0]
+    assert abs(int(first1) - int(first2)) <= 1, (first1, first2)
+    common = np.intersect1d(s1, s2)
+    p1, p2 = p1[np.isin(s1, common)], p2[np.isin(s2, common)]
+    s1 = common
     travelled = float(np.sum(np.linalg.norm(np.diff(p1[:, :3, 3], axis=0), axis=1)))
     assert travelled > 3.0, travelled  # the robot did move: the comparison means something
     dpos = np.linalg.norm(p1[:, :3, 3] - p2[:, :3, 3], axis=1)
