@@ -25,11 +25,11 @@ import numpy as np
 
 import stack.drivers.sim  # noqa: F401  (headless GL backend before mujoco loads)
 from stack.config import ConfigError
-from stack.drivers.sim.camera import CameraFrame
+from stack.drivers.sim.camera import CameraFrame, CameraInfo
 from stack.drivers.sim.classes import CLASSES, GROUND_IDS, SKY_ID, class_by_id, class_by_name
 from stack.drivers.sim.config import load_robot, load_scenario
 
-__all__ = ["caption_frame", "main"]
+__all__ = ["caption_frame", "main", "save_frame", "start_layout"]
 
 log = logging.getLogger(__name__)
 _STUFF = GROUND_IDS | {SKY_ID, 0}
@@ -108,6 +108,26 @@ def _save_png(path: Path, arr: np.ndarray) -> None:
     Image.fromarray(np.ascontiguousarray(arr)).save(path)  # uint16 arrays become 16-bit PNGs
 
 
+def start_layout(out: Path, info: CameraInfo) -> None:
+    """The dataset folders and the files every frame shares: the class table, the camera."""
+    for sub in ("images", "semantic", "instance", "depth"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    classes = [
+        {"id": c.id, "name": c.name, "synonyms": list(c.synonyms), "free_space": c.free_space}
+        for c in CLASSES
+    ]
+    (out / "classes.json").write_text(json.dumps(classes, indent=1))
+    (out / "camera_info.json").write_text(json.dumps(info.as_dict()))
+
+
+def save_frame(out: Path, name: str, frame: CameraFrame) -> None:
+    """One frame's rgb, semantic and instance images and depth, under ``name``."""
+    _save_png(out / "images" / f"{name}.png", frame.rgb)
+    _save_png(out / "semantic" / f"{name}.png", frame.semantic)
+    _save_png(out / "instance" / f"{name}.png", frame.instance)
+    np.save(out / "depth" / f"{name}.npy", frame.depth_m)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Export N camera frames of a scenario with ground truth and captions."""
     ap = argparse.ArgumentParser(prog="curbside sim export", description=__doc__.splitlines()[0])
@@ -150,23 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     sim = Simulator(sc, rc)
     out: Path = args.out
-    for sub in ("images", "semantic", "instance", "depth"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    (out / "classes.json").write_text(
-        json.dumps(
-            [
-                {
-                    "id": c.id,
-                    "name": c.name,
-                    "synonyms": list(c.synonyms),
-                    "free_space": c.free_space,
-                }
-                for c in CLASSES
-            ],
-            indent=1,
-        )
-    )
-    (out / "camera_info.json").write_text(json.dumps(sim.camera_info().as_dict()))
+    start_layout(out, sim.camera_info())
     colors = {i.id: i.color for i in sim.world.instances.values()}
     colors.update({int(k): c for k, c in zip(sim.crowd.ids, sim.crowd.colors, strict=True)})
     rng = np.random.default_rng(sc.seed)
@@ -192,10 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if (seen - 1) % args.every or written >= args.frames:
                     continue
                 name = f"{written:06d}"
-                _save_png(out / "images" / f"{name}.png", frame.rgb)
-                _save_png(out / "semantic" / f"{name}.png", frame.semantic)
-                _save_png(out / "instance" / f"{name}.png", frame.instance)
-                np.save(out / "depth" / f"{name}.npy", frame.depth_m)
+                save_frame(out, name, frame)
                 captions, objects = caption_frame(frame, colors, rng)
                 p, q = sim.pose()  # at the end of the tick that rendered the frame
                 yaw = float(np.angle(np.exp(2j * np.arctan2(q[3], q[0]))))  # in (-pi, pi]

@@ -26,7 +26,7 @@ import numpy as np
 
 import stack.drivers.sim  # noqa: F401  (headless GL backend before mujoco loads)
 from stack.config import ConfigError
-from stack.drivers.sim.classes import CLASSES, GROUND_IDS, class_id
+from stack.drivers.sim.classes import GROUND_IDS, class_id
 from stack.drivers.sim.config import load_robot, load_scenario
 from stack.drivers.sim.world import Instance
 
@@ -135,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import mujoco
     from tqdm import tqdm
 
-    from stack.drivers.sim.export import _save_png, caption_frame
+    from stack.drivers.sim.export import caption_frame, save_frame, start_layout
     from stack.drivers.sim.simulator import Simulator
 
     try:
@@ -173,23 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sim.close()
         return 2
     out: Path = args.out
-    for sub in ("images", "semantic", "instance", "depth"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    (out / "classes.json").write_text(
-        json.dumps(
-            [
-                {
-                    "id": c.id,
-                    "name": c.name,
-                    "synonyms": list(c.synonyms),
-                    "free_space": c.free_space,
-                }
-                for c in CLASSES
-            ],
-            indent=1,
-        )
-    )
-    (out / "camera_info.json").write_text(json.dumps(sim.camera_info().as_dict()))
+    start_layout(out, sim.camera_info())
     colors = {i.id: i.color for i in sim.world.instances.values()}
     rng = np.random.default_rng(sc.seed * 7919 + 1)
     wc = sim.world_cfg
@@ -225,10 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if int((frame.instance == inst.id).sum()) < args.min_pixels:
                     continue
                 name = f"{written:06d}"
-                _save_png(out / "images" / f"{name}.png", frame.rgb)
-                _save_png(out / "semantic" / f"{name}.png", frame.semantic)
-                _save_png(out / "instance" / f"{name}.png", frame.instance)
-                np.save(out / "depth" / f"{name}.npy", frame.depth_m)
+                save_frame(out, name, frame)
                 captions, objects = caption_frame(
                     frame, colors, rng, min_pixels=min(300, args.min_pixels)
                 )
