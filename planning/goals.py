@@ -155,6 +155,11 @@ class GoalConfig(Section):
     #: post seen 220 times as "green door", 4 m from the robot, was taken for "the door"
     #: over the real one (0.86 m wide) 17 m away. Kinds are label words without colour.
     min_width_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.45})
+    #: A goal under way keeps its own object down to this share of ``min_width_m``: the
+    #: mapper's extent of a door seen up close and askew shrinks. narrow_sidewalks' white door
+    #: was 0.58 m wide when the goal took it and 0.37 m with the robot 1.6 m from it; the goal
+    #: then left it for a black door 17 m on.
+    held_width_share: float = Field(0.5, ge=0, le=1)
     #: Among the confirmed objects that match, one fused from fewer than this fraction of the
     #: detections of the best-seen one is a flicker and is not counted: in a dense corridor
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
@@ -677,10 +682,12 @@ class GoalResolver:
         trail_xy: np.ndarray | None = None,
         heading_rad: float | None = None,
         visited_xy: np.ndarray | None = None,
+        held_id: int | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order
-        (weighted by the bearing from ``heading_rad``, ``behind_distance_factor``)."""
+        (weighted by the bearing from ``heading_rad``, ``behind_distance_factor``).
+        ``held_id``: the object of a goal under way (``held_width_share``)."""
         c = self.cfg
 
         def refuse(reason: str, ranked: np.ndarray) -> tuple[list, np.ndarray, GoalRefused, int]:
@@ -711,6 +718,8 @@ class GoalResolver:
         ok &= right_kind
         width = np.array([_width_m(o) for o in objects])
         least = np.array([c.min_width_m.get(_label_colour(str(o.label))[1], 0.0) for o in objects])
+        if held_id is not None:
+            least[[int(o.id) == held_id for o in objects]] *= c.held_width_share
         narrow = width < least
         if not np.any(ok & ~narrow):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
@@ -960,7 +969,7 @@ class GoalResolver:
         of it.
         """
         idx, score, refused, n_best = self._match(
-            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy
+            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id
         )
         if refused is not None or not idx:
             return None

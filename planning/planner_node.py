@@ -388,6 +388,7 @@ class PlannerNode(Node):
         self._next_goal_id = 1
         self.paused_until_ns = 0
         self.look_until_ns = 0  # turning in place after a refusal until then
+        self.look_from_yaw: float | None = None  # the heading the robot had when it began
         self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
         self.start_pose: np.ndarray | None = None
@@ -648,10 +649,16 @@ class PlannerNode(Node):
         if self.pose is None:
             return self._response(False, "no localisation yet (no /odom); try again shortly")
         trail, visited = self._whereabouts()
+        pose = self.pose
+        if self.now_ns() < self.look_until_ns and self.look_from_yaw is not None:
+            # a robot turning to look faces nowhere in particular: "the tree" is the one ahead
+            # of where it faced before (narrow_sidewalks' "go to the tree", given mid-turn,
+            # went to a tree to the left of the one ahead)
+            pose = np.array([pose[0], pose[1], self.look_from_yaw])
         cmd, outcome = self.resolver.handle(
             text,
             self.objects,
-            self.pose,
+            pose,
             self.grid,
             start_pose=self.start_pose,
             trail_xy=trail,
@@ -729,7 +736,7 @@ class PlannerNode(Node):
             self.goal.pose_checked = bool(outcome.pose_checked)
             self.goal.phrase = cmd.target
             self.goal.origin_xy = self.pose[:2].copy()
-            self.goal.origin_yaw = float(self.pose[2])
+            self.goal.origin_yaw = float(pose[2])
             self.goal.known_ids = outcome.match_ids
         self.replanner.reset()
         self.mpc.reset()
@@ -768,6 +775,7 @@ class PlannerNode(Node):
             return True  # already turning: a command repeated does not extend it
         turn_s = c.refused_look_turns * 2.0 * math.pi / c.hold_look_yaw_rate_radps
         self.look_until_ns = now + int(turn_s * 1e9)
+        self.look_from_yaw = float(self.pose[2]) if self.pose is not None else None
         self.log.info("nothing of the kind asked for is mapped: turning for %.1f s", turn_s)
         return True
 

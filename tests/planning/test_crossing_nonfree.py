@@ -182,3 +182,22 @@ def test_a_goal_given_on_the_lawn_is_accepted_across_it(resolver) -> None:
         res = node._handle_text("go to the bench")
         assert res.accepted, res.reason
         assert node.goal is not None and node.goal.over_nonfree_ground == crossing
+
+
+def test_a_goal_given_while_the_robot_turns_to_look_counts_ahead_from_where_it_faced(
+    resolver,
+) -> None:
+    # narrow_sidewalks: "go to the tree", given while the robot turned round after a refusal,
+    # went to the tree to the left of the start (14.0 m) over the one ahead (14.7 m)
+    cfg = PlannerNodeConfig()
+    grid = make_grid(np.zeros((80, 80), bool))
+    ahead = make_object(1, "tree", 6.5, 1.5)  # 5.5 m along the heading it had
+    left = make_object(2, "tree", 1.3, 6.3)  # 5.3 m to its left, which it faces mid-turn
+    node = _text_node(cfg, resolver, grid, [1.0, 1.0, np.pi / 2], [ahead, left])
+    assert node._handle_text("go to the tree").accepted
+    assert node.goal is not None and node.goal.object_id == 2  # facing it: the one ahead
+    node = _text_node(cfg, resolver, grid, [1.0, 1.0, np.pi / 2], [ahead, left])
+    node.look_until_ns, node.look_from_yaw = 10**12, 0.0  # turning since it faced +x
+    assert node._handle_text("go to the tree").accepted
+    assert node.goal is not None and node.goal.object_id == 1
+    assert node.goal.origin_yaw == 0.0
