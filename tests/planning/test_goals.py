@@ -440,7 +440,6 @@ def test_a_door_a_hand_wide_is_not_a_door(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 3
 
 
-
 def test_a_goal_keeps_its_door_while_its_width_shrinks_up_close(resolver):
     # narrow_sidewalks: the white door was 0.58 m wide in the object map when the goal took
     # it and 0.37 m with the robot 1.6 m from it; the goal left it for a door 17 m on
@@ -457,6 +456,7 @@ def test_a_goal_keeps_its_door_while_its_width_shrinks_up_close(resolver):
     near.extent_m = np.array([0.2, 0.06, 1.2])
     new = resolver.reresolve(phrase, [near, far], origin, np.array([8.4, 3.6]), 15)
     assert isinstance(new, GoalAccepted) and new.object.id == 41
+
 
 def test_reresolve_switches_only_when_the_map_changed_its_mind(resolver):
     phrase = parse_command("go to the door").target
