@@ -17,7 +17,7 @@ from scipy import ndimage
 
 __all__ = ["COLOUR_NAMES", "mask_colour", "recolour_label", "split_colour"]
 
-#: The names ``mask_colour`` can return (the basic colour terms).
+#: The names ``mask_colour`` can return (the basic colour terms, and teal).
 COLOUR_NAMES: tuple[str, ...] = (
     "red",
     "orange",
@@ -26,6 +26,7 @@ COLOUR_NAMES: tuple[str, ...] = (
     "green",
     "blue",
     "purple",
+    "teal",
     "white",
     "grey",
     "black",
@@ -33,11 +34,15 @@ COLOUR_NAMES: tuple[str, ...] = (
 
 # Hue bins (degrees, upper bounds) of the chromatic names; red wraps round 0.
 # Brick (hue 14) and beige (hue 42) facades are orange and grey, not red and yellow doors.
+# Blue-green (hue 180: the campus's glass doors and windows) is teal, neither green nor blue:
+# read as blue, a teal glass door 7 m off was high_curbs_goal's "blue door", over the blue
+# one (hue 227) 18 m off. Sky blue (hue 197) stays blue.
 _HUE_BINS: tuple[tuple[float, str], ...] = (
     (10.0, "red"),
     (45.0, "orange"),
     (70.0, "yellow"),
-    (170.0, "green"),
+    (160.0, "green"),
+    (195.0, "teal"),
     (260.0, "blue"),
     (335.0, "purple"),
     (360.0, "red"),

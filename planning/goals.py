@@ -301,9 +301,9 @@ COLOURS: dict[str, str] = {
     "navy": "blue",
     "azure": "blue",
     "cobalt": "blue",
-    "teal": "blue",
-    "cyan": "blue",
-    "turquoise": "blue",
+    "teal": "teal",
+    "cyan": "teal",
+    "turquoise": "teal",
     "green": "green",
     "emerald": "green",
     "lime": "green",
@@ -836,6 +836,15 @@ class GoalResolver:
         key = self._distance_key(pos, origin_xy, heading_rad)
         return bool(key[0] + self.cfg.nearer_match_m < key[1])
 
+    @staticmethod
+    def _at_places(obj: ObjectLike, places_xy: np.ndarray | None, radius_m: float) -> bool:
+        """Whether ``obj`` lies within ``radius_m`` of one of ``places_xy`` (M, 2)."""
+        if places_xy is None or not len(places_xy):
+            return False
+        places = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
+        p = np.asarray(obj.position_m, dtype=np.float64)[:2]
+        return bool(np.min(np.linalg.norm(places - p, axis=1)) < radius_m)
+
     def _near_places(
         self, objects: Sequence[ObjectLike], ok: np.ndarray, places_xy: np.ndarray | None
     ) -> np.ndarray:
@@ -950,6 +959,7 @@ class GoalResolver:
         visited_xy: np.ndarray | None = None,
         heading_rad: float | None = None,
         known_ids: frozenset[int] | None = None,
+        left_xy: np.ndarray | None = None,
     ) -> GoalAccepted | None:
         """A better object for a goal under way, or None to keep the current one.
 
@@ -964,7 +974,11 @@ class GoalResolver:
         ``origin_xy`` than the current one (for phrases ranked by distance), seen at least as
         often, that is not among ``known_ids``: the matches of the maps the goal was resolved
         on (None: none is new). The caller adds each answer's ``match_ids`` to them, so that a
-        match that comes and goes from the best few cannot pull the goal back and forth. A
+        match that comes and goes from the best few cannot pull the goal back and forth. Nor
+        is a nearer match within ``ordinal_separation_m`` of ``left_xy`` (K, 2), the places of
+        the objects the goal has left: the mapper makes a dropped object anew under another
+        id (campus_large_tour's lamp post goal left a "lamp post" 2.4 m short of the real one
+        for it, then went back to the same place under a new id and stopped 3 m short). A
         phrase that matches nothing on the current map keeps the goal: the map only lost sight
         of it.
         """
@@ -982,6 +996,7 @@ class GoalResolver:
             or int(objects[best[0]].id) in known_ids
             or _observations(objects[best[0]]) < _observations(objects[cur[0]])
             or not self._nearer(objects, best[0], cur[0], origin_xy, heading_rad)
+            or self._at_places(objects[best[0]], left_xy, self.cfg.ordinal_separation_m)
         ):
             return None
         ids = frozenset(int(objects[i].id) for i in idx)

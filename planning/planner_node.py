@@ -21,7 +21,7 @@ import math
 import re
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -212,6 +212,8 @@ class ActiveGoal:
     origin_yaw: float | None = None  # the heading then ("the tree" ahead of it, not behind)
     # ids of the objects the phrase has matched so far (``GoalResolver.reresolve``)
     known_ids: frozenset[int] = frozenset()
+    # where the objects the goal switched away from were (``GoalResolver.reresolve``)
+    left_xy: list[np.ndarray] = field(default_factory=list)
     # planned over flat non-free ground as a last resort (``nonfree_ground_fallback_cost``)
     over_nonfree_ground: bool = False
 
@@ -1203,6 +1205,7 @@ class PlannerNode(Node):
                 visited,
                 goal.origin_yaw,
                 goal.known_ids if goal.origin_xy is not None else None,
+                np.array(goal.left_xy).reshape(-1, 2),
             )
         except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
             return
@@ -1219,6 +1222,8 @@ class PlannerNode(Node):
             np.round(new.pose, 2).tolist(),
         )
         goal.known_ids |= new.match_ids
+        if goal.object_xy is not None:
+            goal.left_xy.append(goal.object_xy.copy())
         goal.object_id = int(obj.id)
         goal.label = str(obj.label)
         goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()

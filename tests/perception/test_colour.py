@@ -28,8 +28,8 @@ def _door_mask(size: int = 40, spill: int = 0) -> np.ndarray:
 
 
 # shaded, white reads grey and orange brown (names the vocabulary has no door in): not listed
-_LIT = [(n, 1.0) for n in ("red", "blue", "green", "yellow", "white", "brown", "orange")]
-_SHADED = [(n, 0.75) for n in ("red", "blue", "green", "yellow", "brown")]
+_LIT = [(n, 1.0) for n in ("red", "blue", "green", "yellow", "white", "brown", "orange", "teal")]
+_SHADED = [(n, 0.75) for n in ("red", "blue", "green", "yellow", "brown", "teal")]
 
 
 @pytest.mark.parametrize(("name", "shade"), _LIT + _SHADED)
@@ -69,6 +69,8 @@ def test_labels_take_the_measured_colour_where_the_vocabulary_names_it() -> None
     # a colour the vocabulary has no door of: the teacher's colour goes, the kind stays
     assert recolour_label("green door", "brown", vocab) == "door"
     assert recolour_label("door", "brown", vocab) == "door"
+    # a teal glass door the teacher calls blue is a door of no colour the vocabulary has
+    assert recolour_label("blue door", "teal", vocab) == "door"
     # nothing measured, or a kind the vocabulary never names in colours: unchanged
     assert recolour_label("green door", None, vocab) == "green door"
     assert recolour_label("bench", "red", vocab) == "bench"

@@ -170,6 +170,18 @@ def test_colour_that_is_not_there_is_refused(resolver, campus):
     assert {c.label for c in out.candidates} >= {"red door", "blue door"}
 
 
+def test_the_blue_door_is_not_the_teal_one_nearer(resolver):
+    # high_curbs_goal: a teal glass door 7 m off was "the blue door", over the blue one 18 m off
+    teal = make_object(1, "teal door", 5.1, 4.8)
+    blue = make_object(2, "blue door", 17.4, 4.8)
+    _, out = resolver.handle("go to the blue door", [teal, blue], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    for text in ("go to the turquoise door", "go to the cyan door", "go to the teal door"):
+        assert parse_target(text).colours == ("teal",)
+        _, out = resolver.handle(text, [teal, blue], ROBOT)
+        assert isinstance(out, GoalAccepted) and out.object.id == 1, text
+
+
 def test_a_refusal_says_whether_a_kind_the_perception_sees_is_missing(resolver, campus):
     # worth looking round for: a door of another colour, a third bench, anything on an
     # empty map; not the moon, which no look will find
@@ -516,6 +528,11 @@ def test_reresolve_switches_to_a_match_confirmed_later_much_nearer(resolver):
         resolver.reresolve(phrase, objs, origin, origin, 7, heading_rad=0.0, known_ids=k7) is None
     )
     new = resolver.reresolve(phrase, objs, origin, origin, 7, known_ids=k7)
+    assert new is not None and new.object.id == 6
+    # campus_large_tour: not back to where an object the goal left was, under a new id
+    left = np.array([[1.0, 0.5], [2.3, 0.7]])
+    assert resolver.reresolve(phrase, objs, origin, origin, 7, known_ids=k7, left_xy=left) is None
+    new = resolver.reresolve(phrase, objs, origin, origin, 7, known_ids=k7, left_xy=left + 3.0)
     assert new is not None and new.object.id == 6
 
 

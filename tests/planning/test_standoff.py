@@ -483,3 +483,10 @@ def test_node_switches_to_a_later_nearer_match_once_and_does_not_flip_back(resol
     node.objects = [far, near]  # back among the matches, but known: no switch back
     node._rematch_goal(goal, None, robot)
     assert goal.object_id == 1
+    # nor to the same place under a new id (the mapper made the dropped one anew)
+    np.testing.assert_allclose(goal.left_xy, [[20.0, 2.0], [9.0, 2.0]])
+    anew = make_object(9.3, 2.1, label="tree")
+    anew.id = 3
+    node.objects = [far, anew]
+    node._rematch_goal(goal, None, robot)
+    assert goal.object_id == 1
