@@ -153,8 +153,10 @@ class GoalConfig(Section):
     #: The least width (the larger of its two horizontal extents, m) an object of a kind can
     #: have. A door a hand wide is something else misread: on campus_crowd's lawn a 0.17 m
     #: post seen 220 times as "green door", 4 m from the robot, was taken for "the door"
-    #: over the real one (0.86 m wide) 17 m away. Kinds are label words without colour.
-    min_width_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.45})
+    #: over the real one (0.86 m wide) 17 m away. A tree's trunk and crown are mapped 0.4-1.8
+    #: m wide; narrow_sidewalks' lamp posts read as "tree" are 0.1 m wide, and "go to the tree"
+    #: stopped at one 4.4 m short of the tree ahead. Kinds are label words without colour.
+    min_width_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.45, "tree": 0.3})
     #: A goal under way keeps its own object down to this share of ``min_width_m``: the
     #: mapper's extent of a door seen up close and askew shrinks. narrow_sidewalks' white door
     #: was 0.58 m wide when the goal took it and 0.37 m with the robot 1.6 m from it; the goal

@@ -450,6 +450,11 @@ def test_a_door_a_hand_wide_is_not_a_door(resolver):
     lamp = make_object(3, "lamp post", 9.7, 1.2, size=0.1)
     _, out = resolver.handle("go to the lamp post", [post, real, lamp], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # narrow_sidewalks: that lamp post read as a tree is no tree; the one 14 m on is
+    pole_tree = make_object(4, "tree", 9.7, 1.2, size=0.1)
+    tree = make_object(5, "tree", 13.6, 2.7, size=0.6)
+    _, out = resolver.handle("go to the tree", [lamp, pole_tree, tree], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
 
 
 def test_a_goal_keeps_its_door_while_its_width_shrinks_up_close(resolver):
