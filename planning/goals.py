@@ -32,8 +32,11 @@ Ordinals ("the second door", "the nearest bench", "the last sign") count the con
 of the kind (and colour, and relation) that the object map holds, by distance from where the
 robot is when the command is given, nearest first; instances within ``ordinal_separation_m``
 of a nearer counted one are the same object seen twice and count once. "The second door"
-said in front of a door is thus the next door beyond it. A map with fewer such objects than
-the ordinal asks for refuses the goal ("only 1 door known") instead of picking another.
+said in front of a door is thus the next door beyond it. Counting words ("first", "second",
+"next", "last") leave out the objects behind the robot (``ordinal_ahead_deg``), as one counts
+doors along a corridor; superlatives ("nearest", "farthest") count all round. A map with fewer
+such objects than the ordinal asks for refuses the goal ("only 1 door known ahead") instead of
+picking another.
 
 ``standoff_pose`` turns the chosen object into a reachable pose in front of it (the side facing
 the robot), between ``standoff_m`` and ``max_standoff_m`` from its footprint box, on traversable
@@ -112,6 +115,11 @@ class GoalConfig(Section):
     #: Ordinals count objects of the kind nearest first; instances nearer each other than this
     #: count as one object (a door fused twice is not "the first and the second door").
     ordinal_separation_m: float = Field(1.5, ge=0)
+    #: Counting ordinals ("the second door", ``TargetPhrase.ahead``) count the objects within
+    #: this bearing of the robot's heading: a robot that has turned to face the door it
+    #: reached still counts the doors abeam, along the corridor, but not those behind it.
+    #: 180: all round.
+    ordinal_ahead_deg: float = Field(120.0, gt=0, le=180)
     near_distance_m: float = Field(3.0, gt=0)
     default_wait_s: float = Field(10.0, gt=0)
     max_wait_s: float = Field(3600.0, gt=0)
@@ -219,6 +227,12 @@ class TargetPhrase:
     relation: str | None = None  # near, left_of, right_of, in_front_of, behind
     anchor: TargetPhrase | None = None
     ordinal: int | None = None  # 1-based, counted from the nearest; -1 = farthest
+    #: The ordinal leaves out objects behind the robot ("the second door", "the next bench",
+    #: "the last sign": ``GoalConfig.ordinal_ahead_deg``); False for superlatives ("the
+    #: nearest", "the farthest"). In
+    #: corridor_crowd "the second door", counted all round, was the first door 2.4 m ahead:
+    #: a door read on the wall behind the start, 1.7 m off, was the first.
+    ahead: bool = False
     text: str = ""
     #: "go back to the bench", "return to the bench": a place the robot has been. Among the
     #: matches, those an earlier goal reached, else those near the robot's own trail, win
@@ -229,9 +243,9 @@ class TargetPhrase:
         """Canonical text of the phrase, for messages."""
         words = []
         if self.ordinal == 1:
-            words.append("nearest")
+            words.append("first" if self.ahead else "nearest")
         elif self.ordinal == -1:
-            words.append("farthest")
+            words.append("last" if self.ahead else "farthest")
         elif self.ordinal:
             words.append(_ORDINAL_NAMES.get(self.ordinal, f"#{self.ordinal}"))
         words += [*list(self.colours), self.noun]
@@ -475,16 +489,17 @@ def parse_target(text: str) -> TargetPhrase | None:
         head = t
     colours: list[str] = []
     ordinal: int | None = None
+    ahead = False
     words = []
     for w in head.split():
         if w in COLOURS:
             colours.append(COLOURS[w])
         elif w in _ORDINALS and ordinal is None:
-            ordinal = _ORDINALS[w]
+            ordinal, ahead = _ORDINALS[w], True
         elif w in _SUPERLATIVES and ordinal is None:
-            ordinal = _SUPERLATIVES[w]
+            ordinal, ahead = _SUPERLATIVES[w], w == "next"
         elif w == "last" and ordinal is None:
-            ordinal = -1
+            ordinal, ahead = -1, True
         elif w in _STOPWORDS or w in {"coloured", "colored", "color", "colour"}:
             continue
         else:
@@ -501,6 +516,7 @@ def parse_target(text: str) -> TargetPhrase | None:
         relation=relation,
         anchor=anchor,
         ordinal=ordinal,
+        ahead=ahead,
         text=text.strip(),
     )
 
@@ -794,13 +810,24 @@ class GoalResolver:
         dist = np.linalg.norm(pos - robot_xy, axis=1)
         if phrase.ordinal is not None:
             # qualifiers count the distinct objects of the kind, nearest first
+            where = ""
+            if phrase.ahead and heading_rad is not None and c.ordinal_ahead_deg < 180.0:
+                fwd = np.array([math.cos(heading_rad), math.sin(heading_rad)])
+                cos_b = ((pos - robot_xy) @ fwd) / np.maximum(dist, 1e-9)
+                front = cos_b > math.cos(math.radians(c.ordinal_ahead_deg))
+                idx, pos, dist, where = idx[front], pos[front], dist[front], " ahead"
             order = _distinct_nearest_first(pos, dist, c.ordinal_separation_m)
             k = phrase.ordinal
+            if not order:
+                return refuse(
+                    f"asked for '{phrase.describe()}' but no {noun} known{where}",
+                    np.where(ok, score, -np.inf),
+                )
             if k == -1:
                 return [int(idx[order[-1]])], score, None, 1
             if k > len(order):
                 return refuse(
-                    f"asked for '{phrase.describe()}' but only {len(order)} {noun} known",
+                    f"asked for '{phrase.describe()}' but only {len(order)} {noun} known{where}",
                     np.where(ok, score, -np.inf),
                 )
             return [int(idx[order[k - 1]])], score, None, 1

@@ -108,6 +108,11 @@ class PlannerNodeConfig(Section):
     # the camera sees round it and the same command can succeed when given again. The
     # refusal says so. 0: it stays still. A stop, cancel or new goal ends the turn.
     refused_look_turns: float = Field(1.0, ge=0, le=3)
+    # The same command refused again within this long after its turn ended does not turn the
+    # robot again: one turn has shown all round, and a robot turning on and on while a user
+    # repeats the command faces where it was going a fraction of the time (corridor_crowd's
+    # second door, 9.5 m ahead, can only be seen looking along the corridor).
+    refused_look_again_s: float = Field(60.0, ge=0)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
@@ -391,6 +396,7 @@ class PlannerNode(Node):
         self.paused_until_ns = 0
         self.look_until_ns = 0  # turning in place after a refusal until then
         self.look_from_yaw: float | None = None  # the heading the robot had when it began
+        self.look_text: str | None = None  # the command whose refusal began it
         self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
         self.start_pose: np.ndarray | None = None
@@ -710,11 +716,11 @@ class PlannerNode(Node):
                 ],
             )
             reason = outcome.reason
-            if outcome.unseen_kind and self._look_round():
+            if outcome.unseen_kind and self._look_round(text):
                 reason += "; looking round"
             return self._response(False, reason, candidates=cands)
         assert cmd is not None
-        self.look_until_ns = 0  # any accepted command ends a look round
+        self.look_until_ns, self.look_text = 0, None  # any accepted command ends a look round
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
             had = self.goal is not None
             self._end_goal(GoalStatus.CANCELLED, f"{cmd.intent.value} requested")
@@ -767,14 +773,18 @@ class PlannerNode(Node):
             score=outcome.score,
         )
 
-    def _look_round(self) -> bool:
-        """Start turning in place to look (``refused_look_turns``); whether it is turning."""
+    def _look_round(self, text: str) -> bool:
+        """Start turning in place to look (``refused_look_turns``) after ``text`` was refused;
+        whether it is turning."""
         c = self.cfg
         now = self.now_ns()
         if self.goal is not None or c.refused_look_turns <= 0:
             return False
         if now < self.look_until_ns:
             return True  # already turning: a command repeated does not extend it
+        if text == self.look_text and (now - self.look_until_ns) / 1e9 < c.refused_look_again_s:
+            return False  # it has looked round for this command: it stays facing ahead
+        self.look_text = text
         turn_s = c.refused_look_turns * 2.0 * math.pi / c.hold_look_yaw_rate_radps
         self.look_until_ns = now + int(turn_s * 1e9)
         self.look_from_yaw = float(self.pose[2]) if self.pose is not None else None

@@ -201,3 +201,27 @@ def test_a_goal_given_while_the_robot_turns_to_look_counts_ahead_from_where_it_f
     assert node._handle_text("go to the tree").accepted
     assert node.goal is not None and node.goal.object_id == 1
     assert node.goal.origin_yaw == 0.0
+
+
+def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_again(
+    resolver,
+) -> None:
+    cfg = PlannerNodeConfig()
+    node = _text_node(cfg, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.0], [])
+    del node._look_round  # the node's own, not the helper's stand-in
+    node.look_from_yaw = node.look_text = None
+    t = [0]
+    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
+    turn_ns = int(cfg.refused_look_turns * 2 * np.pi / cfg.hold_look_yaw_rate_radps * 1e9)
+    res = node._handle_text("go to the bench")
+    assert not res.accepted and res.reason.endswith("; looking round"), res.reason
+    t[0] = turn_ns // 2
+    assert node._handle_text("go to the bench").reason.endswith("; looking round")
+    assert node.look_until_ns == turn_ns  # repeated mid-turn: not extended
+    t[0] = turn_ns + 10**9  # the turn is over: the same command again does not turn it
+    assert not node._handle_text("go to the bench").reason.endswith("; looking round")
+    assert node.look_until_ns == turn_ns
+    # another command does, and so does the same one once refused_look_again_s has passed
+    assert node._handle_text("go to the lamp post").reason.endswith("; looking round")
+    t[0] = 2 * turn_ns + int((cfg.refused_look_again_s + 1) * 1e9)
+    assert node._handle_text("go to the lamp post").reason.endswith("; looking round")

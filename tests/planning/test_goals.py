@@ -11,6 +11,7 @@ from planning.goals import (
     GoalAccepted,
     GoalConfig,
     GoalRefused,
+    GoalResolver,
     Intent,
     parse_command,
     parse_target,
@@ -672,6 +673,28 @@ def test_ordinals_count_distinct_objects(resolver):
     # a map that holds only one door refuses the second one rather than picking another
     _, out = resolver.handle("now go to the second door", [d1a, d1b], ROBOT)
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
+
+
+def test_counting_ordinals_leave_out_what_is_behind_the_robot(resolver):
+    # corridor_crowd: a door read on the wall behind the start, 1.7 m off, was "the first
+    # door", so "the second door" was the first one 2.4 m ahead
+    behind = make_object(8, "door", -1.7, 0.4)
+    first, second = make_object(1, "door", 2.2, 0.8), make_object(5, "door", 9.5, -0.9)
+    doors = [behind, first, second]
+    assert parse_target("the second door").ahead and parse_target("the next door").ahead
+    assert not parse_target("the nearest door").ahead
+    _, out = resolver.handle("now go to the second door", doors, ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
+    _, out = resolver.handle("go to the first door", doors, ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    _, out = resolver.handle("go to the nearest door", doors, ROBOT)  # all round
+    assert isinstance(out, GoalAccepted) and out.object.id == 8
+    _, out = resolver.handle("now go to the second door", [behind, first], ROBOT)
+    assert isinstance(out, GoalRefused) and "only 1 door known ahead" in out.reason
+    # all round when asked so
+    all_round = GoalResolver(resolver.encoder, GoalConfig(ordinal_ahead_deg=180.0))
+    _, out = all_round.handle("now go to the second door", doors, ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
 
 
 def test_flickers_beside_a_well_seen_object_do_not_count(resolver):
