@@ -117,9 +117,10 @@ class GoalConfig(Section):
     ordinal_separation_m: float = Field(1.5, ge=0)
     #: Counting ordinals ("the second door", ``TargetPhrase.ahead``) count the objects within
     #: this bearing of the robot's heading: a robot that has turned to face the door it
-    #: reached still counts the doors abeam, along the corridor, but not those behind it.
-    #: 180: all round.
-    ordinal_ahead_deg: float = Field(120.0, gt=0, le=180)
+    #: reached still counts the doors abeam, along the corridor (94 deg off), but not those
+    #: behind it (corridor_crowd: a wall patch read as a door 1 m behind-right of the start,
+    #: 114 deg off, was "the first door"). 180: all round.
+    ordinal_ahead_deg: float = Field(100.0, gt=0, le=180)
     near_distance_m: float = Field(3.0, gt=0)
     default_wait_s: float = Field(10.0, gt=0)
     max_wait_s: float = Field(3600.0, gt=0)

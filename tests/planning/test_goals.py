@@ -681,6 +681,11 @@ def test_counting_ordinals_leave_out_what_is_behind_the_robot(resolver):
     behind = make_object(8, "door", -1.7, 0.4)
     first, second = make_object(1, "door", 2.2, 0.8), make_object(5, "door", 9.5, -0.9)
     doors = [behind, first, second]
+    # nor one 1 m behind-right of it (114 deg off the heading)
+    _, out = resolver.handle(
+        "now go to the second door", [make_object(12, "door", -0.4, -0.9), first, second], ROBOT
+    )
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
     assert parse_target("the second door").ahead and parse_target("the next door").ahead
     assert not parse_target("the nearest door").ahead
     _, out = resolver.handle("now go to the second door", doors, ROBOT)

@@ -456,6 +456,11 @@ class Simulator:
     def cmd_stats(self) -> CommandStats:
         return self.controller.stats
 
+    @property
+    def base_body_id(self) -> int:
+        """The MuJoCo body id of base_link (to leave the robot out of rays cast from it)."""
+        return self._base_body
+
     def camera_info(self) -> CameraInfo:
         return camera_info(self.robot_cfg.camera)
 

@@ -75,7 +75,7 @@ def _ray(sim, start: np.ndarray, vec: np.ndarray) -> tuple[float, int]:
     import mujoco
 
     geomid = np.array([-1], np.int32)
-    dist = mujoco.mj_ray(sim.model, sim.data, start, vec, None, 1, sim._base_body, geomid)
+    dist = mujoco.mj_ray(sim.model, sim.data, start, vec, None, 1, sim.base_body_id, geomid)
     return float(dist), int(geomid[0])
 
 
