@@ -230,9 +230,8 @@ class TargetPhrase:
     ordinal: int | None = None  # 1-based, counted from the nearest; -1 = farthest
     #: The ordinal leaves out objects behind the robot ("the second door", "the next bench",
     #: "the last sign": ``GoalConfig.ordinal_ahead_deg``); False for superlatives ("the
-    #: nearest", "the farthest"). In
-    #: corridor_crowd "the second door", counted all round, was the first door 2.4 m ahead:
-    #: a door read on the wall behind the start, 1.7 m off, was the first.
+    #: nearest", "the farthest"). In corridor_crowd "the second door", counted all round, was
+    #: the first door 2.4 m ahead: a door read on the wall behind the start was the first.
     ahead: bool = False
     text: str = ""
     #: "go back to the bench", "return to the bench": a place the robot has been. Among the
