@@ -872,7 +872,7 @@ class GoalResolver:
             return False
         places = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
         p = np.asarray(obj.position_m, dtype=np.float64)[:2]
-        return bool(np.min(np.linalg.norm(places - p, axis=1)) < radius_m)
+        return bool(np.min(np.linalg.norm(places - p, axis=1)) <= radius_m)
 
     def _near_places(
         self, objects: Sequence[ObjectLike], ok: np.ndarray, places_xy: np.ndarray | None
@@ -880,13 +880,9 @@ class GoalResolver:
         """Which of the ``ok`` objects lie within ``revisit_radius_m`` (plus half their width)
         of one of ``places_xy`` (M, 2); none for no places."""
         been = np.zeros(len(objects), dtype=bool)
-        if places_xy is None or not len(places_xy):
-            return been
-        places = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
         for i in np.nonzero(ok)[0]:
-            p = np.asarray(objects[i].position_m, dtype=np.float64)[:2]
-            gap = float(np.min(np.linalg.norm(places - p, axis=1)))
-            been[i] = gap <= self.cfg.revisit_radius_m + 0.5 * _width_m(objects[i])
+            r = self.cfg.revisit_radius_m + 0.5 * _width_m(objects[i])
+            been[i] = self._at_places(objects[i], places_xy, r)
         return been
 
     def _relation(

@@ -681,9 +681,7 @@ class PlannerNode(Node):
             again = (
                 None
                 if grid is None
-                else self.resolver.resolve(
-                    cmd.target, self.objects, self.pose, grid, trail, visited
-                )
+                else self.resolver.resolve(cmd.target, self.objects, pose, grid, trail, visited)
             )
             if isinstance(again, GoalAccepted):
                 self.log.info(

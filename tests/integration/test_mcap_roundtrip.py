@@ -241,8 +241,10 @@ def test_mcap_of_a_sim_run_replays_into_slam_with_the_same_trajectory(tmp_path: 
     # On the 2-core CI host, slam has been seen to register all but one mid-run frame of the
     # replay (answered, "0 frames slam did not answer in time", yet no pose; cause not found):
     # one such frame per run is allowed, and logged, two are not.
+    first = []
     for name, stamps in (("live", s1), ("replay", s2)):
         idx = _frame_indices(frame_ns, stamps)
+        first.append(int(idx[0]))
         missing = np.setdiff1d(np.arange(idx[0], len(frame_ns)), idx)
         assert len(idx) >= len(frame_ns) // 2, (name, len(idx), len(frame_ns))
         assert idx[-1] == len(frame_ns) - 1 and len(missing) <= 1, (
@@ -252,8 +254,7 @@ def test_mcap_of_a_sim_run_replays_into_slam_with_the_same_trajectory(tmp_path: 
         )
         if len(missing):
             log.warning("%s: frame %s has no pose", name, missing.tolist())
-    first1, first2 = _frame_indices(frame_ns, s1[:1])[0], _frame_indices(frame_ns, s2[:1])[0]
-    assert abs(int(first1) - int(first2)) <= 1, (first1, first2)
+    assert abs(first[0] - first[1]) <= 1, first
     common = np.intersect1d(s1, s2)
     p1, p2 = p1[np.isin(s1, common)], p2[np.isin(s2, common)]
     s1 = common
