@@ -547,6 +547,7 @@ class MapperPipeline:
             curb_label=curb,
             dynamic_mask=dyn,
             sensor_xyz_m=self.sensor_origin(T),
+            stamp_s=int(stamp_ns) * 1e-9,
         )
         if c.footprint_clear_length_m is not None:
             self.footprint_cleared += self.grid.clear_static(
@@ -963,6 +964,7 @@ class MapperNode(Node):
         self.status["cells_cleared_footprint"] = self.pipeline.footprint_cleared
         self.status["cells_cleared_rays"] = self.pipeline.grid.cells_ray_cleared
         self.status["cells_cleared_seen_ground"] = self.pipeline.grid.cells_ground_cleared
+        self.status["cells_cleared_gone"] = self.pipeline.grid.cells_gone
         if self._update_ms:
             self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
         if self._layers_ms:

@@ -20,8 +20,10 @@ the robot neither helps where no ground return lands (the lowest beam of a Mid-3
 ground only about 4 m away), so a walker who stood beside a waiting robot, untracked, would stay
 an obstacle: with the sensor origin, the beams of each scan clear the cells they pass through
 well below the cell's top surface (free space seen through where the walker was), unless the
-scan also hit something within a cell of them (``ray_clear_range_m``). Points higher than the
-robot could touch (``max_height_above_robot_m``) are not mapped.
+scan also hit something within a cell of them (``ray_clear_range_m``). At any range, a cell the
+LiDAR sees that has taken no high return for a few seconds forgets what once stood in it
+(``gone_after_s``). Points higher than the robot could touch (``max_height_above_robot_m``) are
+not mapped.
 
 From the statistics the derived layers of ``GridLayers`` are computed for a local square around
 the robot (or for the whole global map): elevation, step height, slope, roughness, curbs from
@@ -56,6 +58,7 @@ and says so (``UpdateResult.geometry_only``); with stale odometry the caller pas
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -86,8 +89,8 @@ log = logging.getLogger(__name__)
 CurbMode = Literal["geometry", "semantics", "fused"]
 
 # Accumulator channels (one float32 plane each).
-_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _DYN, _NSEM = range(9)
-_NCH = 9
+_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _DYN, _NSEM, _TALL = range(10)
+_NCH = 10
 
 
 class TraversabilityConfig(Section):
@@ -133,6 +136,25 @@ class TraversabilityConfig(Section):
     ray_clear_margin_m: float = Field(0.15, ge=0)
     ray_clear_min_height_m: float = Field(0.2, ge=0)
     ray_clear_min_passes: int = Field(2, ge=1)
+    # Obstacles gone from a cell in view: a cell that once took a return more than
+    # ``gone_min_height_m`` above the robot's ground, and that the LiDAR now sees (this scan's
+    # returns land in it) with none that high for ``gone_after_s``, held something that has
+    # moved on, a walker the tracker missed: its height statistics go before the scan is
+    # integrated, so the scan's returns make it again. The camera's evidence stays (the cell is
+    # in view: the camera labels it again, and what it said of a lawn a walker crossed still
+    # holds; clearing it cost 0.04 traversable IoU in campus_crowd). A wall, post or hedge in
+    # view is hit high by the scan that sees its cell, and the height stays above the tallest
+    # curb, so neither is forgotten. Beyond the ray clearing's reach nothing else clears such
+    # cells but the slow restart above: a walker's leg returns mixed into ground ones leave a
+    # rough cell that the next 60 ground returns only slowly smooth. In campus_dense the
+    # crowd's traces on the sidewalk and on the door's walkway held the robot ("goal not
+    # reachable from start"). Its price on the held-out ground truth (bench/mapper.py --sim,
+    # fused curb precision / traversable IoU without -> with): narrow_sidewalks 0.658 / 0.846
+    # -> 0.624 / 0.846, campus_crowd 0.810 / 0.929 -> 0.779 / 0.928 (a cleared cell beside the
+    # trace's rest reads as a curb-sized step), street_light_crowd unchanged. Needs
+    # ``update``'s ``stamp_s``. None: off.
+    gone_after_s: float | None = Field(3.0, gt=0)
+    gone_min_height_m: float = Field(0.4, gt=0)
     # Curbs from geometry.
     curb_min_step_m: float = Field(0.05, gt=0)
     curb_max_step_m: float = Field(0.25, gt=0)
@@ -515,7 +537,7 @@ def compute_layers_reference(
     cfg: TraversabilityConfig,
     mode: CurbMode | None = None,
 ) -> GridLayers:
-    """Derived layers from accumulator planes ``acc`` (9, ny, nx); a pure function.
+    """Derived layers from accumulator planes ``acc`` (10, ny, nx); a pure function.
 
     The straightforward version (float64 temporaries, two exact distance transforms). It is the
     oracle the fast ``compute_layers`` is tested against and the benchmark's baseline.
@@ -688,7 +710,7 @@ def compute_layers_reference(
 
 
 def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.ndarray]:
-    """The geometric layers of accumulator planes ``acc`` (9, ny, nx), all float32.
+    """The geometric layers of accumulator planes ``acc`` (10, ny, nx), all float32.
 
     Elevation, roughness, step over one (``step3``) and two cells (``step5``), slope, the
     geometric curb mask and its fusion log-odds ``lg``. They depend only on the point
@@ -790,7 +812,7 @@ def compute_layers(
     mode: CurbMode | None = None,
     geometry: dict[str, np.ndarray] | None = None,
 ) -> GridLayers:
-    """Derived layers from accumulator planes ``acc`` (9, ny, nx); a pure function.
+    """Derived layers from accumulator planes ``acc`` (10, ny, nx); a pure function.
 
     The same layers as ``compute_layers_reference`` (cost and curbs identical), in float32 with
     fewer passes, and with the inside of untraversable regions measured by a chessboard distance
@@ -899,6 +921,9 @@ def compute_layers(
 
 # Channels kept in the persistent store (the dynamic layer is transient and not stored).
 _STORED = np.array([_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _NSEM])
+# _TALL holds when (s on the mapper's clock, which starts at 1 s) a cell last took a high
+# return; 0: never; this: some time before the cell was stored.
+_TALL_UNKNOWN = -1.0
 _F16_MAX_COUNT = 2048.0  # float16 counts are exact up to here; observation counts saturate
 
 
@@ -924,12 +949,12 @@ def _forget_raised(win: np.ndarray, cells: np.ndarray) -> None:
     """Forget what raised ``cells`` (flat window indices): their height statistics go (the
     next returns fill them), and so does the non-free camera evidence its points carried (a
     walker is not free space); free evidence stays."""
-    win[np.ix_([_W, _MEAN, _VAR, _TOP], cells)] = 0.0
+    win[np.ix_([_W, _MEAN, _VAR, _TOP, _TALL], cells)] = 0.0
     win[_FREE, cells] = np.maximum(win[_FREE, cells], 0.0)
 
 
 def pack_tile(block: np.ndarray, sparse_below: float = 0.5) -> StoredTile:
-    """Compress accumulator planes (9, T, T) of one tile (see ``StoredTile``)."""
+    """Compress accumulator planes (10, T, T) of one tile (see ``StoredTile``)."""
     flat = block.reshape(_NCH, -1)
     observed = (flat[_NFR] > 0) | (flat[_NSEM] > 0)
     geo = flat[_W] > 0
@@ -946,7 +971,7 @@ def pack_tile(block: np.ndarray, sparse_below: float = 0.5) -> StoredTile:
 
 
 def unpack_tile(tile: StoredTile, tile_cells: int) -> np.ndarray:
-    """Accumulator planes (9, T, T) float32 of a stored tile (dynamic layer zero)."""
+    """Accumulator planes (10, T, T) float32 of a stored tile (dynamic layer zero)."""
     n = tile_cells * tile_cells
     out = np.zeros((_NCH, n), dtype=np.float32)
     vals = tile.values.astype(np.float32)
@@ -957,6 +982,9 @@ def unpack_tile(tile: StoredTile, tile_cells: int) -> np.ndarray:
         out[_STORED] = vals
     else:
         out[np.ix_(_STORED, tile.index.astype(np.int64))] = vals
+    # When a stored cell was last hit high is not kept: its clock starts when it is next seen
+    # (``TraversabilityConfig.gone_after_s``).
+    out[_TALL] = np.where(out[_W] > 0, _TALL_UNKNOWN, 0.0)
     return out.reshape(_NCH, tile_cells, tile_cells)
 
 
@@ -983,6 +1011,8 @@ class TraversabilityMapper:
         self.frames_geometry_only = 0
         self.cells_ray_cleared = 0
         self.cells_ground_cleared = 0  # by clear_seen_ground
+        self.cells_gone = 0  # obstacles gone from cells in view (gone_after_s)
+        self._clock_zero_s: float | None = None  # the stamp_s at which the mapper's clock is 1 s
 
     # ------------------------------------------------------------------ window management
     @property
@@ -1051,6 +1081,7 @@ class TraversabilityMapper:
         dynamic_mask: np.ndarray | None = None,
         odometry_stale: bool = False,
         sensor_xyz_m: np.ndarray | None = None,
+        stamp_s: float | None = None,
     ) -> UpdateResult:
         """Integrate one registered scan.
 
@@ -1061,7 +1092,10 @@ class TraversabilityMapper:
         (N,) bool: the point belongs to a tracked agent and goes only to the dynamic layer.
         ``odometry_stale``: freeze, integrate nothing. ``sensor_xyz_m`` (3,): the LiDAR origin
         in the map frame at the scan stamp; with it, beams clear the cells they pass through
-        (``ray_clear_range_m``) before the scan is integrated.
+        (``ray_clear_range_m``) before the scan is integrated. ``stamp_s``: the time (s, any
+        epoch) of a LiDAR scan, whose returns show which cells are in view; with it, cells in
+        view that no return has hit high for ``gone_after_s`` are forgotten first. (Not for a
+        depth camera's points, cut at a height: they would show walls as low.)
         """
         c = self.cfg
         geometry_only = free_prob is None
@@ -1094,6 +1128,9 @@ class TraversabilityMapper:
         ks = keep & ~dyn
         k = key[ks]
         z = pts[ks, 2]
+        timed = stamp_s is not None and math.isfinite(stamp_s)
+        if k.size and timed and c.gone_after_s is not None:
+            self.cells_gone += self._forget_gone(win, k, z, float(T[2, 3]), float(stamp_s))
         if k.size:
             self._integrate_geometry(win, k, z)
             if free_prob is not None:
@@ -1168,6 +1205,32 @@ class TraversabilityMapper:
             return 0
         _forget_raised(win, cells)
         return int(cells.size)
+
+    def _forget_gone(
+        self, win: np.ndarray, k: np.ndarray, z: np.ndarray, ground_z: float, stamp_s: float
+    ) -> int:
+        """Forget the cells this scan's static returns (window keys ``k``, heights ``z``) see
+        with nothing high in them for ``gone_after_s`` since their last high return, and stamp
+        the cells they hit high. Returns the number of cells forgotten."""
+        c = self.cfg
+        assert c.gone_after_s is not None
+        if self._clock_zero_s is None or stamp_s < self._clock_zero_s:
+            self._clock_zero_s = stamp_s - 1.0
+        now = np.float32(stamp_s - self._clock_zero_s)
+        cells, inv = np.unique(k, return_inverse=True)
+        top = np.full(cells.size, -np.inf)
+        np.maximum.at(top, inv, z)
+        high = top > ground_z + c.gone_min_height_m
+        last = win[_TALL, cells]
+        last = np.where(last == _TALL_UNKNOWN, now, last)
+        gone = ~high & (last > 0) & (now - last > np.float32(c.gone_after_s))
+        win[_TALL, cells] = np.where(high, now, last)
+        lost = cells[gone]
+        if lost.size:
+            # The camera's evidence stays: the cell is in view, so the camera labels it again,
+            # and what it said of the ground there (a lawn a walker crossed) still holds.
+            win[np.ix_([_W, _MEAN, _VAR, _TOP, _TALL], lost)] = 0.0
+        return int(lost.size)
 
     def _integrate_geometry(self, win: np.ndarray, k: np.ndarray, z: np.ndarray) -> None:
         c = self.cfg
@@ -1381,8 +1444,9 @@ class TraversabilityMapper:
                 win[_MEAN, k_in] = z
                 win[_TOP, k_in] = z
                 win[_VAR, k_in] = 0.0
+                win[_TALL, k_in] = 0.0
             else:
-                win[np.ix_([_W, _MEAN, _VAR, _TOP], k_in)] = 0.0
+                win[np.ix_([_W, _MEAN, _VAR, _TOP, _TALL], k_in)] = 0.0
             changed += int(k_in.size)
         if changed:
             self._geometry_changed()

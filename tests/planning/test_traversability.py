@@ -263,10 +263,10 @@ def test_fast_layers_match_the_reference(noisy) -> None:
 
 
 def test_stored_tiles_are_compressed_and_round_trip() -> None:
-    from planning.traversability import pack_tile, unpack_tile
+    from planning.traversability import _NCH, _TALL, _TALL_UNKNOWN, pack_tile, unpack_tile
 
     rng = np.random.default_rng(3)
-    block = np.zeros((9, 64, 64), np.float32)
+    block = np.zeros((_NCH, 64, 64), np.float32)
     seen = rng.random((64, 64)) < 0.3
     block[0][seen] = rng.uniform(1, 60, seen.sum())
     block[1][seen] = 42.0 + rng.normal(0, 0.1, seen.sum())  # far above sea level
@@ -283,6 +283,8 @@ def test_stored_tiles_are_compressed_and_round_trip() -> None:
     np.testing.assert_allclose(back[4], block[4], atol=0.5)
     np.testing.assert_allclose(back[5], block[5], atol=5e-3)
     assert not back[7].any()
+    # When a stored cell was last hit high is not kept: its clock starts when it is seen again.
+    assert (back[_TALL][seen] == _TALL_UNKNOWN).all() and not back[_TALL][~seen].any()
     dense = block.copy()
     dense[4] = 3.0
     assert pack_tile(dense).index is None
@@ -377,7 +379,7 @@ def test_a_departed_obstacle_restarts_the_cell_and_clear_static_inpaints() -> No
     assert n > 30
     lay = mapper.local_layers("geometry")
     assert abs(lay.elevation_m[iy_ix][0]) < 0.02
-    win = mapper._win.reshape(9, -1)
+    win = mapper._win.reshape(mapper._win.shape[0], -1)
     assert win[0].max() > 1 and np.count_nonzero(win[0] == 1.0) >= n
     assert mapper.clear_static(np.array([[50.0, 50.0]]), 0.4) == 0
 
