@@ -9,6 +9,7 @@ import pytest
 
 from planning.mapper_eval import SyntheticStreet, evaluate_against_ground_truth
 from planning.traversability import TraversabilityConfig, TraversabilityMapper
+from tests.planning._scenes import ground_wall_post
 
 ROBOT_Y = 1.8
 # A walker 5.5 m ahead of the robot, beyond the ray clearing's reach (4 m): ground returns land
@@ -90,10 +91,7 @@ def test_walls_posts_and_curbs_in_view_stay() -> None:
 
 
 def test_a_post_in_view_stays_and_a_wall_out_of_view_keeps_what_it_holds() -> None:
-    rng = np.random.default_rng(0)
-    ground = np.c_[rng.uniform(-8, 8, (15000, 2)), rng.normal(0, 0.005, 15000)]
-    wall = np.c_[np.full(3000, 7.5), rng.uniform(-6, 6, 3000), rng.uniform(0, 2.0, 3000)]
-    post = np.c_[rng.normal([5.0, -1.0], 0.03, (300, 2)), rng.uniform(0, 1.1, 300)]
+    ground, wall, post = ground_wall_post((5.0, -1.0))
     mapper = TraversabilityMapper()
     origin = np.array([0.12, 0.0, 0.48])
     for f in range(10):

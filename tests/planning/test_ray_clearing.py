@@ -8,6 +8,7 @@ import numpy as np
 from planning.mapper_eval import SyntheticStreet, evaluate_against_ground_truth
 from planning.mapper_node import MapperConfig, MapperPipeline
 from planning.traversability import TraversabilityConfig, TraversabilityMapper
+from tests.planning._scenes import ground_wall_post
 
 ROBOT_Y = 1.8
 # A walker 2 m ahead-left of the robot on the near sidewalk: inside the LiDAR's ground blind
@@ -124,10 +125,7 @@ def test_ray_clearing_keeps_curbs_and_the_static_street() -> None:
 
 
 def test_a_post_hit_by_the_scan_is_never_cleared() -> None:
-    rng = np.random.default_rng(0)
-    ground = np.c_[rng.uniform(-8, 8, (15000, 2)), rng.normal(0, 0.005, 15000)]
-    wall = np.c_[np.full(3000, 7.5), rng.uniform(-6, 6, 3000), rng.uniform(0, 2.0, 3000)]
-    post = np.c_[rng.normal([3.0, -1.0], 0.03, (300, 2)), rng.uniform(0, 1.1, 300)]
+    ground, wall, post = ground_wall_post((3.0, -1.0))
     mapper = TraversabilityMapper(ON)
     origin = np.array([0.12, 0.0, 0.48])
     for _ in range(6):
