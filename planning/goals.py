@@ -866,13 +866,13 @@ class GoalResolver:
         return bool(key[0] + self.cfg.nearer_match_m < key[1])
 
     @staticmethod
-    def _at_places(obj: ObjectLike, places_xy: np.ndarray | None, radius_m: float) -> bool:
-        """Whether ``obj`` lies within ``radius_m`` of one of ``places_xy`` (M, 2)."""
-        if places_xy is None or not len(places_xy):
-            return False
+    def _place_gaps(objects: Sequence[ObjectLike], places_xy: np.ndarray | None) -> np.ndarray:
+        """Distance (m) of each object to the nearest of ``places_xy`` (M, 2); inf for none."""
+        if places_xy is None or not len(places_xy) or not len(objects):
+            return np.full(len(objects), np.inf)
         places = np.asarray(places_xy, dtype=np.float64).reshape(-1, 2)
-        p = np.asarray(obj.position_m, dtype=np.float64)[:2]
-        return bool(np.min(np.linalg.norm(places - p, axis=1)) <= radius_m)
+        pos = np.array([np.asarray(o.position_m, dtype=np.float64)[:2] for o in objects])
+        return np.min(np.linalg.norm(pos[:, None, :] - places[None, :, :], axis=2), axis=1)
 
     def _near_places(
         self, objects: Sequence[ObjectLike], ok: np.ndarray, places_xy: np.ndarray | None
@@ -880,9 +880,10 @@ class GoalResolver:
         """Which of the ``ok`` objects lie within ``revisit_radius_m`` (plus half their width)
         of one of ``places_xy`` (M, 2); none for no places."""
         been = np.zeros(len(objects), dtype=bool)
-        for i in np.nonzero(ok)[0]:
-            r = self.cfg.revisit_radius_m + 0.5 * _width_m(objects[i])
-            been[i] = self._at_places(objects[i], places_xy, r)
+        sel = np.flatnonzero(ok)
+        chosen = [objects[i] for i in sel]
+        reach = self.cfg.revisit_radius_m + 0.5 * np.array([_width_m(o) for o in chosen])
+        been[sel] = self._place_gaps(chosen, places_xy) <= reach
         return been
 
     def _relation(
@@ -1021,7 +1022,7 @@ class GoalResolver:
             or int(objects[best[0]].id) in known_ids
             or _observations(objects[best[0]]) < _observations(objects[cur[0]])
             or not self._nearer(objects, best[0], cur[0], origin_xy, heading_rad)
-            or self._at_places(objects[best[0]], left_xy, self.cfg.ordinal_separation_m)
+            or self._place_gaps([objects[best[0]]], left_xy)[0] <= self.cfg.ordinal_separation_m
         ):
             return None
         ids = frozenset(int(objects[i].id) for i in idx)

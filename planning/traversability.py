@@ -1129,10 +1129,9 @@ class TraversabilityMapper:
         k = key[ks]
         z = pts[ks, 2]
         timed = stamp_s is not None and math.isfinite(stamp_s)
-        if k.size and timed and c.gone_after_s is not None:
-            self.cells_gone += self._forget_gone(win, k, z, float(T[2, 3]), float(stamp_s))
+        gone = (float(T[2, 3]), float(stamp_s)) if timed and c.gone_after_s is not None else None
         if k.size:
-            self._integrate_geometry(win, k, z)
+            self._integrate_geometry(win, k, z, gone)
             if free_prob is not None:
                 fp = np.asarray(free_prob, dtype=np.float64)[ks]
                 cl = None if curb_label is None else np.asarray(curb_label, np.float64)[ks]
@@ -1207,19 +1206,17 @@ class TraversabilityMapper:
         return int(cells.size)
 
     def _forget_gone(
-        self, win: np.ndarray, k: np.ndarray, z: np.ndarray, ground_z: float, stamp_s: float
+        self, win: np.ndarray, cells: np.ndarray, top: np.ndarray, ground_z: float, stamp_s: float
     ) -> int:
-        """Forget the cells this scan's static returns (window keys ``k``, heights ``z``) see
-        with nothing high in them for ``gone_after_s`` since their last high return, and stamp
-        the cells they hit high. Returns the number of cells forgotten."""
+        """Forget the cells this scan's static returns land in (window keys ``cells``, their
+        highest return ``top``) with nothing high in them for ``gone_after_s`` since their last
+        high return, and stamp the cells they hit high. Returns the number of cells
+        forgotten."""
         c = self.cfg
         assert c.gone_after_s is not None
         if self._clock_zero_s is None or stamp_s < self._clock_zero_s:
             self._clock_zero_s = stamp_s - 1.0
         now = np.float32(stamp_s - self._clock_zero_s)
-        cells, inv = np.unique(k, return_inverse=True)
-        top = np.full(cells.size, -np.inf)
-        np.maximum.at(top, inv, z)
         high = top > ground_z + c.gone_min_height_m
         last = win[_TALL, cells]
         last = np.where(last == _TALL_UNKNOWN, now, last)
@@ -1232,14 +1229,25 @@ class TraversabilityMapper:
             win[np.ix_([_W, _MEAN, _VAR, _TOP, _TALL], lost)] = 0.0
         return int(lost.size)
 
-    def _integrate_geometry(self, win: np.ndarray, k: np.ndarray, z: np.ndarray) -> None:
+    def _integrate_geometry(
+        self,
+        win: np.ndarray,
+        k: np.ndarray,
+        z: np.ndarray,
+        gone: tuple[float, float] | None = None,
+    ) -> None:
+        """Add returns (window keys ``k``, heights ``z``) to the height statistics. ``gone``
+        (robot ground z, scan time s): first forget the cells they show empty
+        (``gone_after_s``)."""
         c = self.cfg
         cells, inv, cnt = np.unique(k, return_inverse=True, return_counts=True)
+        top = np.full(cells.size, -np.inf)
+        np.maximum.at(top, inv, z)
+        if gone is not None:
+            self.cells_gone += self._forget_gone(win, cells, top, *gone)
         cnt = cnt.astype(np.float64)
         s = np.bincount(inv, weights=z)
         ss = np.bincount(inv, weights=z * z)
-        top = np.full(cells.size, -np.inf)
-        np.maximum.at(top, inv, z)
         mf = s / cnt
         vf = np.maximum(ss / cnt - mf * mf, 0.0)
         w0 = win[_W, cells].astype(np.float64)
