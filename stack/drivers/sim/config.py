@@ -276,6 +276,14 @@ class CrowdConfig(Section):
     robot_keep_out_m: float = Field(0.85, ge=0)  # pedestrians' own steps stop here
     spawn_clearance_m: float = Field(3.0, ge=0)
     area: Literal["all", "route", "corridor"] = "all"
+    # A pedestrian who has come no nearer to its next walk node than ``turn_back_progress_m``
+    # in ``turn_back_after_s`` turns back to the node it came from, as people do at a way they
+    # cannot get through. The social force model alone can pin one for good: at the mouth of a
+    # passage the walls' ends push back harder than the goal pulls, and one who arrives there
+    # slowly (slowed by a robot waiting beside the mouth) stands still; in campus_dense one
+    # stood 0.85 m from the waiting robot for 30 s, until the goal ran out. None: never.
+    turn_back_after_s: float | None = Field(5.0, gt=0)
+    turn_back_progress_m: float = Field(0.3, gt=0)
 
 
 class TargetConfig(Section):

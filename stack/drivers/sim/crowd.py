@@ -176,6 +176,12 @@ class Crowd:
         self.pos = pos.copy()
         self.vel = vel.copy()
         self.pos_prev = pos.copy()
+        # Progress towards the next node (``turn_back_after_s``): the nearest each pedestrian has
+        # come to it, and the crowd step when it last came ``turn_back_progress_m`` nearer.
+        self._steps = 0
+        self._nearest_m = np.linalg.norm(nodes[self.target] - pos, axis=1)
+        self._progress_step = np.zeros(self.n, int)
+        self.turned_back = 0  # pedestrians who turned back, in all
 
     def step(self, robot_xy: np.ndarray, robot_vel: np.ndarray) -> None:
         """Advance the crowd by one crowd period."""
@@ -199,13 +205,28 @@ class Crowd:
         self.pos = st[: self.n, 0:2].copy()
         self.vel = st[: self.n, 2:4].copy()
         nodes = self.world.walk_nodes
-        arrived = np.linalg.norm(nodes[self.target] - self.pos, axis=1) < 1.0
-        for k in np.nonzero(arrived)[0]:
+        self._steps += 1
+        dist = np.linalg.norm(nodes[self.target] - self.pos, axis=1)
+        nearer = dist < self._nearest_m - self.cfg.turn_back_progress_m
+        self._nearest_m[nearer] = dist[nearer]
+        self._progress_step[nearer] = self._steps
+        for k in np.nonzero(dist < 1.0)[0]:  # arrived: on to a random neighbour
             options = [v for v in self.adj.get(int(self.target[k]), []) if v != self.prev[k]]
             options = options or self.adj.get(int(self.target[k]), [int(self.prev[k])])
-            nxt = options[int(self.rng.integers(len(options)))]
-            self.prev[k], self.target[k] = self.target[k], nxt
-            st[k, 4:6] = nodes[nxt]
+            self._head_for(st, int(k), options[int(self.rng.integers(len(options)))])
+        if self.cfg.turn_back_after_s is not None:
+            wait = round(self.cfg.turn_back_after_s * self.cfg.rate_hz)
+            for k in np.nonzero(self._steps - self._progress_step >= wait)[0]:
+                self.turned_back += 1
+                self._head_for(st, int(k), int(self.prev[k]))
+
+    def _head_for(self, st: np.ndarray, k: int, node: int) -> None:
+        """Send pedestrian ``k`` from its current target on to walk node ``node``."""
+        nodes = self.world.walk_nodes
+        self.prev[k], self.target[k] = self.target[k], node
+        st[k, 4:6] = nodes[node]
+        self._nearest_m[k] = float(np.linalg.norm(nodes[node] - self.pos[k]))
+        self._progress_step[k] = self._steps
 
     def _keep_out_of_robot(self, st: np.ndarray, robot_xy: np.ndarray) -> None:
         """People do not walk into a robot they can see: within ``robot_keep_out_m`` of the
