@@ -166,6 +166,13 @@ class GoalConfig(Section):
     #: m wide; narrow_sidewalks' lamp posts read as "tree" are 0.1 m wide, and "go to the tree"
     #: stopped at one 4.4 m short of the tree ahead. Kinds are label words without colour.
     min_width_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.45, "tree": 0.3})
+    #: The least height (vertical extent, m) an object of a kind can have. The mapper's doors
+    #: on building faces are 0.84-1.96 m tall (the 10-90 percentile of their points); the
+    #: brick walls of campus_dense's passage beside the start, read as "red door" on many
+    #: frames, are 0.43-0.78 m tall. One of them, 1.6 m from the waiting robot and seen 46
+    #: times, outnumbered the real red door's detections and took the goal from it. The goal
+    #: under way keeps its own object down to ``held_width_share`` of this too.
+    min_height_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.8})
     #: A goal under way keeps its own object down to this share of ``min_width_m``: the
     #: mapper's extent of a door seen up close and askew shrinks. narrow_sidewalks' white door
     #: was 0.58 m wide when the goal took it and 0.37 m with the robot 1.6 m from it; the goal
@@ -595,6 +602,12 @@ def _width_m(obj: ObjectLike) -> float:
     return float(np.max(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else np.inf
 
 
+def _height_m(obj: ObjectLike) -> float:
+    """An object's height: its vertical extent (inf when it has none)."""
+    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
+    return float(ext[2]) if ext.size >= 3 and np.isfinite(ext[2]) else np.inf
+
+
 def _distinct_nearest_first(pos: np.ndarray, dist: np.ndarray, separation_m: float) -> list[int]:
     """Indices into ``pos`` (K, 2) nearest first (by ``dist``), one per distinct object: a
     position within ``separation_m`` of a nearer kept one is the same object seen twice."""
@@ -734,20 +747,30 @@ class GoalResolver:
                 score,
             )
         ok &= right_kind
+        kinds = [_label_colour(str(o.label))[1] for o in objects]
         width = np.array([_width_m(o) for o in objects])
-        least = np.array([c.min_width_m.get(_label_colour(str(o.label))[1], 0.0) for o in objects])
+        least = np.array([c.min_width_m.get(k, 0.0) for k in kinds])
+        height = np.array([_height_m(o) for o in objects])
+        lowest = np.array([c.min_height_m.get(k, 0.0) for k in kinds])
         if held_id is not None:
-            least[[int(o.id) == held_id for o in objects]] *= c.held_width_share
+            held = [int(o.id) == held_id for o in objects]
+            least[held] *= c.held_width_share
+            lowest[held] *= c.held_width_share
         narrow = width < least
-        if not np.any(ok & ~narrow):
+        short = height < lowest
+        if not np.any(ok & ~narrow & ~short):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
+            what = (
+                f"{width[best]:.2f} m wide, too narrow for one (< {least[best]:.2f} m)"
+                if narrow[best]
+                else f"{height[best]:.2f} m tall, too short for one (< {lowest[best]:.2f} m)"
+            )
             return refuse(
                 f"nothing known matches '{noun}': the closest, {objects[best].label} "
-                f"#{objects[best].id}, is {width[best]:.2f} m wide, too narrow for one "
-                f"(< {least[best]:.2f} m)",
+                f"#{objects[best].id}, is {what}",
                 np.where(ok, score, -np.inf),
             )
-        ok &= ~narrow
+        ok &= ~narrow & ~short
         n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
         confirmed = n_obs >= c.min_observations
         if not np.any(ok & confirmed):

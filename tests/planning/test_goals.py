@@ -458,6 +458,38 @@ def test_a_door_a_hand_wide_is_not_a_door(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 5
 
 
+def test_a_knee_high_door_is_not_a_door(resolver):
+    # campus_dense: a brick wall end 1.6 m from the waiting robot, seen 46 times as "red
+    # door", 0.47 m tall, outnumbered the real red door (27 detections) and took the goal
+    wall = make_object(25, "red door", 1.19, 1.11)
+    wall.extent_m = np.array([0.19, 0.51, 0.47])
+    wall.n_observations = 46
+    _, out = resolver.handle("go to the red door", [wall], ROBOT)
+    assert isinstance(out, GoalRefused) and "too short" in out.reason
+    assert "red door #25" in out.reason and "0.47 m tall" in out.reason
+    real = make_object(2, "red door", 7.14, 4.74)
+    real.extent_m = np.array([1.03, 0.06, 1.96])
+    real.n_observations = 27
+    _, out = resolver.handle("go to the red door", [wall, real], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # the real door dropped and made anew under another id: the new one takes the goal over
+    again = make_object(50, "red door", 6.31, 4.79)
+    again.extent_m = np.array([1.15, 0.05, 1.8])
+    again.n_observations = 7
+    phrase = parse_command("go to the red door").target
+    new = resolver.reresolve(phrase, [wall, again], ROBOT, np.array([0.3, 0.0]), 2)
+    assert isinstance(new, GoalAccepted) and new.object.id == 50
+    # other kinds are not held to a door's height: a bollard is low
+    bollard = make_object(7, "bollard", 3.0, 1.0)
+    bollard.extent_m = np.array([0.2, 0.2, 0.4])
+    _, out = resolver.handle("go to the bollard", [wall, bollard], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 7
+    # a goal keeps its own door down to the held share of the height
+    wall.n_observations = 3
+    real.extent_m = np.array([1.03, 0.06, 0.5])
+    assert resolver.reresolve(phrase, [wall, real], ROBOT, np.array([0.3, 0.0]), 2) is None
+
+
 def test_a_goal_keeps_its_door_while_its_width_shrinks_up_close(resolver):
     # narrow_sidewalks: the white door was 0.58 m wide in the object map when the goal took
     # it and 0.37 m with the robot 1.6 m from it; the goal left it for a door 17 m on
