@@ -89,8 +89,8 @@ log = logging.getLogger(__name__)
 CurbMode = Literal["geometry", "semantics", "fused"]
 
 # Accumulator channels (one float32 plane each).
-_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _DYN, _NSEM, _TALL = range(10)
-_NCH = 10
+_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _DYN, _NSEM, _TALL, _HIT = range(11)
+_NCH = 11
 
 
 class TraversabilityConfig(Section):
@@ -136,6 +136,18 @@ class TraversabilityConfig(Section):
     ray_clear_margin_m: float = Field(0.15, ge=0)
     ray_clear_min_height_m: float = Field(0.2, ge=0)
     ray_clear_min_passes: int = Field(2, ge=1)
+    # Slow ray clearing, for what the margin above keeps: beams that pass through a cell below
+    # its top by only ``ray_pass_margin_m`` (still where the top's return was) clear it too,
+    # once nothing has been hit more than half ``ray_clear_min_height_m`` above the robot's
+    # ground within one cell of it for ``ray_pass_after_s``. Round a Mid-360 at 0.48 m the
+    # lowest beam passes 0.39 m up at 0.75 m, and a walker who stood there left leg returns at
+    # 0.36-0.5 m, in cells no ground return ever reaches: they made the 5 x 5 cells round
+    # them a step, and walled the robot in at its start in campus_dense and campus_crowd. A
+    # solid obstacle there is hit by the beams that pass below its top, scan after scan; one
+    # the beams pass over (a bollard lower than the lowest beam) is never passed below its top
+    # and stays. Needs ``update``'s ``stamp_s`` (LiDAR scans). None: off.
+    ray_pass_after_s: float | None = Field(3.0, gt=0)
+    ray_pass_margin_m: float = Field(0.02, ge=0)
     # Obstacles gone from a cell in view: a cell that once took a return more than
     # ``gone_min_height_m`` above the robot's ground, and that the LiDAR now sees (this scan's
     # returns land in it) with none that high for ``gone_after_s``, held something that has
@@ -922,7 +934,8 @@ def compute_layers(
 # Channels kept in the persistent store (the dynamic layer is transient and not stored).
 _STORED = np.array([_W, _MEAN, _VAR, _TOP, _NFR, _FREE, _CURB, _NSEM])
 # _TALL holds when (s on the mapper's clock, which starts at 1 s) a cell last took a high
-# return; 0: never; this: some time before the cell was stored.
+# return (``gone_after_s``), _HIT when a return above the robot's ground last landed in it
+# (``ray_pass_after_s``); 0: never; this: some time before the cell was stored.
 _TALL_UNKNOWN = -1.0
 _F16_MAX_COUNT = 2048.0  # float16 counts are exact up to here; observation counts saturate
 
@@ -949,7 +962,7 @@ def _forget_raised(win: np.ndarray, cells: np.ndarray) -> None:
     """Forget what raised ``cells`` (flat window indices): their height statistics go (the
     next returns fill them), and so does the non-free camera evidence its points carried (a
     walker is not free space); free evidence stays."""
-    win[np.ix_([_W, _MEAN, _VAR, _TOP, _TALL], cells)] = 0.0
+    win[np.ix_([_W, _MEAN, _VAR, _TOP, _TALL, _HIT], cells)] = 0.0
     win[_FREE, cells] = np.maximum(win[_FREE, cells], 0.0)
 
 
@@ -985,6 +998,7 @@ def unpack_tile(tile: StoredTile, tile_cells: int) -> np.ndarray:
     # When a stored cell was last hit high is not kept: its clock starts when it is next seen
     # (``TraversabilityConfig.gone_after_s``).
     out[_TALL] = np.where(out[_W] > 0, _TALL_UNKNOWN, 0.0)
+    out[_HIT] = out[_TALL]
     return out.reshape(_NCH, tile_cells, tile_cells)
 
 
@@ -1121,14 +1135,21 @@ class TraversabilityMapper:
         kd = keep & dyn
         if kd.any():
             win[_DYN, np.unique(key[kd])] = 1.0
+        timed = stamp_s is not None and math.isfinite(stamp_s)
         if sensor_xyz_m is not None and c.ray_clear_range_m is not None:
+            now = self._clock(stamp_s) if timed and c.ray_pass_after_s is not None else None
             self.cells_ray_cleared += self._clear_along_rays(
-                win, pts, np.asarray(sensor_xyz_m, np.float64).reshape(3), float(T[2, 3]), keep
+                win,
+                pts,
+                np.asarray(sensor_xyz_m, np.float64).reshape(3),
+                float(T[2, 3]),
+                keep,
+                key,
+                now,
             )
         ks = keep & ~dyn
         k = key[ks]
         z = pts[ks, 2]
-        timed = stamp_s is not None and math.isfinite(stamp_s)
         gone = (float(T[2, 3]), float(stamp_s)) if timed and c.gone_after_s is not None else None
         if k.size:
             self._integrate_geometry(win, k, z, gone)
@@ -1147,17 +1168,24 @@ class TraversabilityMapper:
         origin: np.ndarray,
         ground_z: float,
         keep: np.ndarray,
+        key: np.ndarray,
+        now: np.float32 | None = None,
     ) -> int:
         """Forget the height statistics of cells the beams of this scan passed through.
 
         See ``TraversabilityConfig.ray_clear_range_m``. ``pts`` (N, 3) map-frame returns,
         ``origin`` the sensor, ``ground_z`` the robot's base height (its ground), ``keep`` the
-        returns inside the window and the height band. Returns the number of cells cleared.
+        returns inside the window and the height band, ``key`` their window cells. ``now``
+        (the mapper's clock, s): stamp the cells raised returns land in and clear slowly too
+        (``ray_pass_after_s``). Returns the number of cells cleared.
         """
         c = self.cfg
         res = c.resolution_m
         n = self._n
         o = self.window_origin_xy_m
+        hit = keep & (pts[:, 2] > ground_z + 0.5 * c.ray_clear_min_height_m)
+        if now is not None and hit.any():
+            win[_HIT, key[hit]] = now
         rel = pts - origin
         rng = np.linalg.norm(rel, axis=1)
         ok = np.isfinite(rng) & (rng > 2.0 * res)
@@ -1183,16 +1211,18 @@ class TraversabilityMapper:
             return 0
         zr = (f32(origin[2]) + u[:, 2:3] * t[None, :])[valid]
         top = win[_TOP].take(kk)
-        passed = (win[_W].take(kk) > 0) & (top > f32(ground_z + c.ray_clear_min_height_m))
-        passed &= zr < top - f32(c.ray_clear_margin_m)
-        if not passed.any():
-            return 0
-        cnt = np.bincount(kk[passed], minlength=n * n)
-        clear = cnt >= c.ray_clear_min_passes
+        raised = (win[_W].take(kk) > 0) & (top > f32(ground_z + c.ray_clear_min_height_m))
+        passed = raised & (zr < top - f32(c.ray_clear_margin_m))
+        clear = np.bincount(kk[passed], minlength=n * n) >= c.ray_clear_min_passes
+        if now is not None:
+            grazed = raised & (zr < top - f32(c.ray_pass_margin_m))
+            slow = np.bincount(kk[grazed], minlength=n * n) >= c.ray_clear_min_passes
+            slow = np.flatnonzero(slow & ~clear)
+            if slow.size:
+                clear[slow[self._unhit_for(win, slow, now, c.ray_pass_after_s)]] = True
         if not clear.any():
             return 0
         # Cells within one cell of a return above the robot's ground in this scan stay.
-        hit = keep & (pts[:, 2] > ground_z + 0.5 * c.ray_clear_min_height_m)
         if hit.any():
             hx = np.floor((pts[hit, 0] - o[0]) / res).astype(np.int64)
             hy = np.floor((pts[hit, 1] - o[1]) / res).astype(np.int64)
@@ -1205,6 +1235,32 @@ class TraversabilityMapper:
         _forget_raised(win, cells)
         return int(cells.size)
 
+    def _clock(self, stamp_s: float) -> np.float32:
+        """``stamp_s`` on the mapper's clock (s; its first stamp is 1 s, so 0 means never)."""
+        if self._clock_zero_s is None or stamp_s < self._clock_zero_s:
+            self._clock_zero_s = stamp_s - 1.0
+        return np.float32(stamp_s - self._clock_zero_s)
+
+    def _unhit_for(
+        self, win: np.ndarray, cells: np.ndarray, now: np.float32, after_s: float
+    ) -> np.ndarray:
+        """Which of ``cells`` (flat window indices) no raised return has landed in or next to
+        (within one cell) for ``after_s``. A cell whose last hit is unknown (stored, or made
+        before its hits were stamped) starts its clock now."""
+        n = self._n
+        cy, cx = np.divmod(cells, n)
+        last = np.zeros(cells.size, np.float32)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                k = np.clip(cy + dy, 0, n - 1) * n + np.clip(cx + dx, 0, n - 1)
+                h = win[_HIT, k]
+                unknown = (h == _TALL_UNKNOWN) | ((h == 0) & (win[_W, k] > 0))
+                if unknown.any():
+                    win[_HIT, k[unknown]] = now
+                    h = np.where(unknown, now, h)
+                last = np.maximum(last, h)
+        return now - last > np.float32(after_s)
+
     def _forget_gone(
         self, win: np.ndarray, cells: np.ndarray, top: np.ndarray, ground_z: float, stamp_s: float
     ) -> int:
@@ -1214,9 +1270,7 @@ class TraversabilityMapper:
         forgotten."""
         c = self.cfg
         assert c.gone_after_s is not None
-        if self._clock_zero_s is None or stamp_s < self._clock_zero_s:
-            self._clock_zero_s = stamp_s - 1.0
-        now = np.float32(stamp_s - self._clock_zero_s)
+        now = self._clock(stamp_s)
         high = top > ground_z + c.gone_min_height_m
         last = win[_TALL, cells]
         last = np.where(last == _TALL_UNKNOWN, now, last)

@@ -146,3 +146,65 @@ def test_ray_clearing_off_and_the_pipeline_sensor_origin() -> None:
     np.testing.assert_allclose(pipe.sensor_origin(T), [1.0, 2.12, 0.58])
     pipe.T_base_lidar = _pose(0.2, 0.0, 0.5)
     np.testing.assert_allclose(pipe.sensor_origin(T), [1.0, 2.2, 0.6])
+
+
+# A knee-high thing 0.75 m ahead of the robot, where the lowest beam passes 0.36 m up: it is
+# hit only from there to its top, and no ground return ever lands in its cells.
+SHORT_X = 6.75
+
+
+def _stand_by_short(
+    street: SyntheticStreet, cfg: TraversabilityConfig, present: int, frames: int, timed: bool
+):
+    """The robot stands at x = 6; the short thing stands for ``present`` of ``frames`` scans
+    (10 Hz), then goes. Returns the geometry layers and the mapper."""
+    mapper = TraversabilityMapper(cfg)
+    sensor = np.array([6.0, ROBOT_Y, street.curb_height_m + 0.45])
+    pose = _pose(6.0, ROBOT_Y, street.curb_height_m)
+    thing = np.array([[SHORT_X, ROBOT_Y, 0.2, street.curb_height_m + 0.45]])
+    for f in range(frames):
+        agents = thing if f < present else None
+        scan = street.scan(sensor, n_points=12_000, frame=f, max_range_m=15.0, agents=agents)
+        stamp = 100.0 + 0.1 * f if timed else None
+        mapper.update(scan.points, pose, sensor_xyz_m=sensor, stamp_s=stamp)
+    return mapper.local_layers("geometry"), mapper
+
+
+def _raised(layers, street: SyntheticStreet) -> np.ndarray:
+    """Heights above the sidewalk (NaN: unknown to geometry)."""
+    return layers.elevation_m - street.curb_height_m
+
+
+def test_beams_grazing_a_departed_low_trace_clear_it_slowly() -> None:
+    street = SyntheticStreet(seed=4)
+    cfg = TraversabilityConfig()
+    there, _ = _stand_by_short(street, cfg, 6, 6, timed=True)
+    # Without the slow rule the trace stays: the beams pass it 0.36-0.45 m up, within the
+    # instant rule's margin of its top.
+    off, _ = _stand_by_short(
+        street, cfg.model_copy(update={"ray_pass_after_s": None}), 6, 50, timed=True
+    )
+    xs, ys = there.cell_centers()
+    near = np.hypot(xs[None, :] - SHORT_X, ys[:, None] - ROBOT_Y) <= 0.3
+    with np.errstate(invalid="ignore"):
+        cells = np.nonzero(near & (_raised(there, street) > 0.3) & (_raised(off, street) > 0.3))
+    assert cells[0].size >= 5  # what it raised, and stays without the rule
+
+    def still_there(lay) -> bool:
+        with np.errstate(invalid="ignore"):
+            return bool(np.count_nonzero(_raised(lay, street)[cells] > 0.3) >= 5)
+
+    def gone(lay) -> bool:
+        z = _raised(lay, street)[cells]
+        return bool(np.all(~np.isfinite(z) | (np.abs(z) < 0.05)))
+
+    # With it, once nothing has hit them for ray_pass_after_s (3 s of the 4.4 s since).
+    lay, mapper = _stand_by_short(street, cfg, 6, 50, timed=True)
+    assert cells[0].size <= mapper.cells_ray_cleared <= cells[0].size + 3
+    assert gone(lay)
+    # Too soon (2 s after it went), it still stands.
+    assert still_there(_stand_by_short(street, cfg, 6, 26, timed=True)[0])
+    # A thing that stays is hit scan after scan, and stays.
+    assert still_there(_stand_by_short(street, cfg, 50, 50, timed=True)[0])
+    # Without scan stamps (a depth camera's points) the slow rule does not run.
+    assert still_there(_stand_by_short(street, cfg, 6, 50, timed=False)[0])
