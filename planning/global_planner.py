@@ -73,6 +73,14 @@ class PlannerConfig(Section):
     replan_lookahead_m: float = Field(15.0, gt=0)
     goal_tolerance_m: float = Field(0.2, ge=0)
     search: Literal["dijkstra", "astar"] = "dijkstra"
+    # A path that stays passable is still planned again every ``periodic_replan_s`` (with the
+    # caller's clock), and the new one replaces it when it costs less than
+    # ``switch_cost_ratio`` of what is left of it: ground that cleared after the path was made
+    # (walkers' traces forgotten, a gap in a crowd) is used. Without it campus_crowd's robot,
+    # sent round the west end of a curb through unseen ground while traces blocked the
+    # sidewalk, kept that detour for 35 s after the sidewalk had cleared. None: never.
+    periodic_replan_s: float | None = Field(2.0, gt=0)
+    switch_cost_ratio: float = Field(0.8, gt=0, le=1)
 
 
 @dataclass
@@ -103,7 +111,8 @@ class Approach:
 
 @dataclass
 class ReplanDecision:
-    """Whether to plan again, and why (``goal``, ``blocked``, ``map_changed``, ``off_path``)."""
+    """Whether to plan again, and why (``goal``, ``blocked``, ``map_changed``, ``off_path``,
+    or ``cheaper``: the periodic plan beat the current path)."""
 
     replan: bool
     reason: str = ""
@@ -760,13 +769,16 @@ class Replanner:
         self.path: np.ndarray | None = None
         self.goal: np.ndarray | None = None
         self._costs: np.ndarray | None = None
+        self._planned_s: float | None = None  # when the last plan was made (caller's clock)
         self.replans = 0
+        self.switches = 0  # periodic plans that replaced a passable path
 
     def reset(self) -> None:
         """Drop the current path (goal cancelled or reached)."""
         self.path = None
         self.goal = None
         self._costs = None
+        self._planned_s = None
 
     def check(
         self,
@@ -809,6 +821,23 @@ class Replanner:
                 return ReplanDecision(True, "map_changed")
         return ReplanDecision(False, "")
 
+    def path_cost(
+        self, path_xy: np.ndarray, cost: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray
+    ) -> float:
+        """What driving ``path_xy`` (M, 2) costs on ``cost``: its length, each stretch weighted
+        by the cells' step multipliers (``GlobalPlanner.multipliers``), sampled every half
+        cell; a path leaving the map costs inf."""
+        pts = _resample(np.asarray(path_xy, dtype=np.float64), 0.5 * resolution_m)
+        if len(pts) < 2:
+            return 0.0
+        cells = cell_of(pts, resolution_m, np.asarray(origin_xy_m, dtype=np.float64))
+        ny, nx = cost.shape
+        if np.any((cells < 0) | (cells >= [nx, ny])):
+            return math.inf
+        mult = self.planner.multipliers(cost[cells[:, 1], cells[:, 0]])
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        return float(np.sum(seg * 0.5 * (mult[:-1] + mult[1:])))
+
     def update(
         self,
         cost: np.ndarray,
@@ -817,15 +846,44 @@ class Replanner:
         origin_xy_m: np.ndarray,
         robot_xy: np.ndarray,
         goal_xy: np.ndarray,
+        stamp_s: float | None = None,
     ) -> tuple[PlanResult, ReplanDecision]:
-        """Keep or replace the current path; returns (the path to follow, the decision)."""
+        """Keep or replace the current path; returns (the path to follow, the decision).
+
+        ``stamp_s`` (s, any clock): with it, a path kept for ``periodic_replan_s`` is planned
+        again and replaced when the new one is cheaper by ``switch_cost_ratio``.
+        """
+        c = self.planner.cfg
         decision = self.check(cost, signed_distance_m, resolution_m, origin_xy_m, robot_xy, goal_xy)
+        periodic = False
         if not decision.replan and self.path is not None:
-            return PlanResult(True, self.path, math.nan), decision
+            due = (
+                stamp_s is not None
+                and math.isfinite(stamp_s)
+                and c.periodic_replan_s is not None
+                and (self._planned_s is None or stamp_s - self._planned_s >= c.periodic_replan_s)
+            )
+            if not due:
+                return PlanResult(True, self.path, math.nan), decision
+            periodic = True
         res = self.planner.plan(
             cost, signed_distance_m, resolution_m, origin_xy_m, robot_xy, goal_xy
         )
         self.replans += 1
+        self._planned_s = stamp_s
+        if periodic:
+            kept = PlanResult(True, self.path, math.nan)
+            if not res.ok:
+                return kept, decision
+            args = (cost, resolution_m, origin_xy_m)
+            i = int(np.argmin(np.linalg.norm(self.path - np.asarray(robot_xy)[:2], axis=1)))
+            left = np.vstack([np.asarray(robot_xy, dtype=np.float64)[:2], self.path[i:]])
+            if not self.path_cost(res.path_xy, *args) < c.switch_cost_ratio * self.path_cost(
+                left, *args
+            ):
+                return kept, decision
+            self.switches += 1
+            decision = ReplanDecision(True, "cheaper")
         if res.ok:
             self.path = res.path_xy
             self.goal = np.asarray(goal_xy, dtype=np.float64).copy()

@@ -920,6 +920,7 @@ class PlannerNode(Node):
                     grid.origin_xy_m,
                     pose[:2],
                     target,
+                    stamp_s=now / 1e9,
                 )
             if plan is None or not plan.ok:
                 self.mpc_blocked_since_ns = None  # holding, or no path: timed apart
@@ -929,6 +930,11 @@ class PlannerNode(Node):
                 self._tell("plan", "")
                 goal.last_path_ns = now
                 if decision.replan:
+                    if decision.reason == "cheaper":
+                        self.log.info(
+                            "goal %d: a cheaper path than the one kept (periodic replan)",
+                            goal.goal_id,
+                        )
                     yaw = np.zeros(len(plan.path_xy))
                     self.global_pub.publish(msgs.to_path(now, "map", np.c_[plan.path_xy, yaw]))
                 peds, radii = self._pedestrians()

@@ -166,6 +166,43 @@ def test_replanner_triggers():
     assert dec.replan and dec.reason == "map_changed"
 
 
+def test_periodic_replan_takes_ground_that_cleared():
+    # a 6 m walkway with a wall across its middle but for a gap at its north side: the path
+    # detours through the gap; then the wall goes (traces forgotten) and the straight way opens
+    occ = np.zeros((60, 200), dtype=bool)
+    occ[:2, :] = True
+    occ[58:, :] = True
+    wall = occ.copy()
+    wall[:48, 95:100] = True
+    cost, sd = layers(wall)
+    open_cost, open_sd = layers(occ)
+    rp = Replanner()
+    start, goal = np.array([7.0, 1.0]), np.array([13.0, 1.0])
+    res, dec = rp.update(cost, sd, RES, np.zeros(2), start, goal, stamp_s=10.0)
+    assert res.ok and dec.replan and rp.replans == 1
+    detour = rp.path.copy()
+    assert detour[:, 1].max() > 4.5  # through the gap
+    # the detour is still passable: kept, and not planned again before the period
+    res, dec = rp.update(open_cost, open_sd, RES, np.zeros(2), start, goal, stamp_s=11.0)
+    assert not dec.replan and rp.replans == 1 and res.path_xy is rp.path
+    # without a clock it is never planned again
+    res, dec = rp.update(open_cost, open_sd, RES, np.zeros(2), start, goal)
+    assert not dec.replan and rp.replans == 1
+    # at the period: planned again, and the straight way, far cheaper, replaces it
+    res, dec = rp.update(open_cost, open_sd, RES, np.zeros(2), start, goal, stamp_s=12.0)
+    assert dec.replan and dec.reason == "cheaper" and rp.switches == 1
+    assert res.ok and rp.path[:, 1].max() < 2.0
+    # a plan that is no cheaper than the path it would replace keeps it
+    res, dec = rp.update(open_cost, open_sd, RES, np.zeros(2), start, goal, stamp_s=14.5)
+    assert not dec.replan and rp.replans == 3 and rp.switches == 1
+    # off: never planned again while the path is passable
+    off = Replanner(GlobalPlanner(PlannerConfig(periodic_replan_s=None)))
+    off.update(cost, sd, RES, np.zeros(2), start, goal, stamp_s=10.0)
+    _, dec = off.update(open_cost, open_sd, RES, np.zeros(2), start, goal, stamp_s=30.0)
+    assert not dec.replan and off.replans == 1
+    np.testing.assert_allclose(off.path, detour)
+
+
 def test_reachable_toward_a_goal_beyond_the_map():
     # a 6 m walkway between curbs, 20 m long; the goal lies 10 m beyond the map's east edge
     occ = np.zeros((60, 200), dtype=bool)
