@@ -32,6 +32,7 @@ __all__ = [
     "AgentTrackerConfig",
     "cluster_points",
     "moving_point_mask",
+    "track_capture_mask",
 ]
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,14 @@ class AgentTrackerConfig(Section):
     max_height_above_surface_m: float = Field(2.2, gt=0)
     min_static_observations: int = Field(2, ge=1)
     track_capture_radius_m: float = Field(0.6, gt=0)
+    # A confirmed track's walker is its own points whatever the map holds under them
+    # (``track_capture_mask``): without it the walker's returns over cells its own earlier
+    # returns raised (a crowd round a waiting robot, where the LiDAR sees no ground) were not
+    # "above free ground", so they went on raising them. In campus_crowd with the robot at
+    # its start 75 % of the returns off walkers within 2 m of it, and 63 % of a tracked
+    # walker's own, reached the static map. They only leave the static map: they do not join
+    # the track's cluster, so a wall or post beside a walker keeps its cells.
+    capture_over_static: bool = True
     cluster_cell_m: float = Field(0.15, gt=0)
     min_cluster_points: int = Field(5, ge=1)
     max_cluster_radius_m: float = Field(1.2, gt=0)
@@ -123,6 +132,42 @@ def moving_point_mask(
             near = (d2 <= cfg.track_capture_radius_m**2).any(axis=1)
             new |= near & (hg > lo) & (hg < hi) & (free_ground | ~np.isfinite(surface_top_m))
     return new
+
+
+def track_capture_mask(
+    points: np.ndarray,
+    surface_mean_m: np.ndarray,
+    ground_z_m: float,
+    track_positions_m: np.ndarray | None,
+    cfg: AgentTrackerConfig,
+) -> np.ndarray:
+    """Points of the walkers of confirmed tracks, whatever the static map holds under them.
+
+    Within ``track_capture_radius_m`` of a track (``track_positions_m`` (K, 2)), a point
+    between ``min_`` and ``max_height_above_surface_m`` above the lower of its cell's mean
+    height (``surface_mean_m`` (N,), NaN unknown) and the robot's ground ``ground_z_m`` is the
+    walker's. The cell's mean alone would not do: where the walker's own earlier returns
+    raised it, they are the surface.
+    """
+    out = np.zeros(points.shape[0], bool)
+    if track_positions_m is None or not len(track_positions_m) or not points.shape[0]:
+        return out
+    near = _near_tracks_xy(points[:, :2], np.asarray(track_positions_m)[:, :2], cfg)
+    if not near.any():
+        return out
+    base = np.fmin(surface_mean_m[near], ground_z_m)
+    h = points[near, 2] - base
+    out[near] = (h > cfg.min_height_above_surface_m) & (h < cfg.max_height_above_surface_m)
+    return out
+
+
+def _near_tracks_xy(xy: np.ndarray, tracks_xy: np.ndarray, cfg: AgentTrackerConfig) -> np.ndarray:
+    """Which of ``xy`` (N, 2) lie within ``track_capture_radius_m`` of one of ``tracks_xy``."""
+    r2 = cfg.track_capture_radius_m**2
+    near = np.zeros(xy.shape[0], bool)
+    for t in tracks_xy:  # few tracks: one pass each, no (N, K) array
+        near |= ((xy[:, 0] - t[0]) ** 2 + (xy[:, 1] - t[1]) ** 2) <= r2
+    return near
 
 
 def cluster_points(

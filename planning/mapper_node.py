@@ -48,6 +48,7 @@ from planning.agents import (
     AgentTrackerConfig,
     cluster_points,
     moving_point_mask,
+    track_capture_mask,
 )
 from planning.messages import agents_to_msg, grid_to_msg, objects_to_msg
 from planning.objects import (
@@ -536,6 +537,8 @@ class MapperPipeline:
             dyn = np.zeros(pts.shape[0], bool)
             for cl in clusters:
                 dyn[cl.point_index] = True
+            if c.agents.capture_over_static:
+                dyn |= track_capture_mask(pts, mean, float(T[2, 3]), tracks, c.agents)
             self._clear_track_paths(int(stamp_ns))
 
         # view: the camera frame the scan was labelled from (frame, pose, projection)

@@ -10,6 +10,7 @@ from planning.agents import (
     AgentTrackerConfig,
     cluster_points,
     moving_point_mask,
+    track_capture_mask,
 )
 from planning.mapper_eval import SyntheticStreet, TrackFrame, evaluate_against_ground_truth
 from planning.traversability import TraversabilityMapper
@@ -124,3 +125,36 @@ def test_floating_clusters_are_not_agents() -> None:
     assert len(kept) == 1 and np.linalg.norm(kept[0].position_m) < 0.3
     # Unknown surface (NaN) under a cluster does not drop it.
     assert len(cluster_points(pts, mask, cfg, surface_m=np.full(len(pts), np.nan))) == 2
+
+
+def test_a_tracks_walker_is_captured_over_the_traces_it_left() -> None:
+    """Round a waiting robot the walker's own earlier returns raised the cells (mean 0.8 m):
+    near a confirmed track its points are the walker's, measured from the robot's ground."""
+    rng = np.random.default_rng(2)
+    walker = _walker_points(np.array([0.0, 0.0]), rng)
+    far = np.c_[rng.normal([1.5, 0.0], 0.05, (20, 2)), rng.uniform(0.3, 1.0, 20)]
+    pts = np.vstack([walker, far])
+    polluted = np.full(len(pts), 0.8)
+    cfg = AgentTrackerConfig()
+    track = np.array([[0.05, 0.0]])
+    mask = track_capture_mask(pts, polluted, 0.0, track, cfg)
+    body = pts[:, 2] > cfg.min_height_above_surface_m
+    n = len(walker)
+    assert np.array_equal(mask[:n], body[:n])  # all of the body above its lowest 25 cm
+    assert not mask[n:].any()  # beyond the capture radius
+    # Measured from the cell's own mean, most of the body would be "ground".
+    assert (
+        moving_point_mask(
+            pts, polluted, polluted, np.full(len(pts), 0.3), np.full(len(pts), 10), cfg, track
+        )[:n].mean()
+        < 0.1
+    )
+    # A dip below the robot's ground is the base there; unknown cells take the robot's ground.
+    dip = track_capture_mask(pts, np.full(len(pts), -0.3), 0.0, track, cfg)
+    assert np.array_equal(dip[:n], pts[:n, 2] > -0.3 + cfg.min_height_above_surface_m)
+    unknown = track_capture_mask(pts, np.full(len(pts), np.nan), 0.0, track, cfg)
+    assert np.array_equal(unknown, mask)
+    # No tracks, or no points: nothing.
+    assert not track_capture_mask(pts, polluted, 0.0, np.zeros((0, 2)), cfg).any()
+    assert not track_capture_mask(pts, polluted, 0.0, None, cfg).any()
+    assert track_capture_mask(pts[:0], polluted[:0], 0.0, track, cfg).shape == (0,)

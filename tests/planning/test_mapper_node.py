@@ -357,6 +357,31 @@ def test_pipeline_clears_the_path_of_a_tracked_walker_and_mirrors_its_mask() -> 
         twin.process_scan(len(scans) * 100_000_000, scans[0].points, dynamic_mask=np.ones(3, bool))
 
 
+def test_a_tracked_walkers_returns_stay_out_of_the_static_map() -> None:
+    """Walking away from the robot, the walker's returns land on cells its earlier returns
+    raised; the track captures them (``capture_over_static``) instead of the static map."""
+    MapperPipeline, pose, scans = _walk_scans(26)
+    leaked = {}
+    for capture in (False, True):
+        cfg = MapperConfig()
+        cfg = cfg.model_copy(
+            update={"agents": cfg.agents.model_copy(update={"capture_over_static": capture})}
+        )
+        pipe = MapperPipeline(cfg)
+        total = leaked[capture] = 0
+        for f, scan in enumerate(scans):
+            stamp = (f + 1) * 100_000_000
+            pipe.add_pose(stamp, pose)
+            pipe.process_scan(stamp, scan.points)
+            body = (scan.agent_ids == 0) & (scan.points[:, 2] > ROBOT[2] + 0.3)
+            total += int(body.sum())
+            leaked[capture] += int((body & ~pipe.last_dynamic_mask).sum())
+        assert pipe.last_agents, "the walker is tracked"
+    assert total > 300
+    assert leaked[True] <= 0.1 * total
+    assert leaked[True] <= 0.5 * leaked[False]
+
+
 def test_cheap_surface_prefilter_gives_the_same_moving_points() -> None:
     from planning.agents import moving_point_mask
 
