@@ -45,13 +45,17 @@ class AgentTrackerConfig(Section):
     max_height_above_surface_m: float = Field(2.2, gt=0)
     min_static_observations: int = Field(2, ge=1)
     track_capture_radius_m: float = Field(0.6, gt=0)
-    # A confirmed track's walker is its own points whatever the map holds under them
-    # (``track_capture_mask``): without it the walker's returns over cells its own earlier
-    # returns raised (a crowd round a waiting robot, where the LiDAR sees no ground) were not
-    # "above free ground", so they went on raising them. In campus_crowd with the robot at
-    # its start 75 % of the returns off walkers within 2 m of it, and 63 % of a tracked
-    # walker's own, reached the static map. They only leave the static map: they do not join
-    # the track's cluster, so a wall or post beside a walker keeps its cells.
+    # A track's walker is its own points whatever the map holds under them
+    # (``track_capture_mask``), for tentative tracks too: without it the walker's returns over
+    # cells its own earlier returns raised (a crowd round a waiting robot, where the LiDAR
+    # sees no ground) were not "above free ground", so they went on raising them. In
+    # campus_crowd with the robot at its start 75 % of the returns off walkers within 2 m of
+    # it, and 63 % of a tracked walker's own, reached the static map; and a walker coming
+    # straight at the robot was lost after its first scan, whose edge returns raised the
+    # cells its next ones landed on. Captured points only leave the static map for that scan
+    # (its cells keep what they held): they do not join the track's cluster, so a wall or post
+    # beside a walker keeps its cells, and a tentative track that finds no cluster dies as
+    # before (``max_misses``).
     capture_over_static: bool = True
     cluster_cell_m: float = Field(0.15, gt=0)
     min_cluster_points: int = Field(5, ge=1)
@@ -141,7 +145,7 @@ def track_capture_mask(
     track_positions_m: np.ndarray | None,
     cfg: AgentTrackerConfig,
 ) -> np.ndarray:
-    """Points of the walkers of confirmed tracks, whatever the static map holds under them.
+    """Points of the walkers of tracks, whatever the static map holds under them.
 
     Within ``track_capture_radius_m`` of a track (``track_positions_m`` (K, 2)), a point
     between ``min_`` and ``max_height_above_surface_m`` above the lower of its cell's mean

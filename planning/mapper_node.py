@@ -538,7 +538,8 @@ class MapperPipeline:
             for cl in clusters:
                 dyn[cl.point_index] = True
             if c.agents.capture_over_static:
-                dyn |= track_capture_mask(pts, mean, float(T[2, 3]), tracks, c.agents)
+                every = self.tracker.predicted_positions(int(stamp_ns), confirmed_only=False)
+                dyn |= track_capture_mask(pts, mean, float(T[2, 3]), every, c.agents)
             self._clear_track_paths(int(stamp_ns))
 
         # view: the camera frame the scan was labelled from (frame, pose, projection)

@@ -382,6 +382,42 @@ def test_a_tracked_walkers_returns_stay_out_of_the_static_map() -> None:
     assert leaked[True] <= 0.5 * leaked[False]
 
 
+def test_a_walker_coming_at_the_robot_leaves_no_trace_beside_it() -> None:
+    """A walker comes from 6 m ahead along the sidewalk and passes 0.8 m beside the robot.
+    Its first scan's edge returns raise the cells its next ones land on, before its track is
+    confirmed: the tentative track captures them, and the walker stays tracked all the way."""
+    street = SyntheticStreet(seed=5, grass_bump_m=0.0, grass_noise_m=0.0)
+    sensor = np.array([ROBOT[0], ROBOT[1], 0.57])
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    scans = []
+    for f in range(8 + 75):
+        walker = None if f < 8 else np.array([[14.0 - 0.1 * (f - 8), 1.0, 0.25, 1.6]])
+        scans.append(street.scan(sensor, frame=f, max_range_m=10.0, agents=walker))
+    raised = {}
+    for capture in (False, True):
+        cfg = MapperConfig()
+        cfg = cfg.model_copy(
+            update={"agents": cfg.agents.model_copy(update={"capture_over_static": capture})}
+        )
+        pipe = MapperPipeline(cfg)
+        tracked = 0
+        for f, scan in enumerate(scans):
+            stamp = (f + 1) * 100_000_000
+            pipe.add_pose(stamp, pose)
+            pipe.process_scan(stamp, scan.points)
+            tracked += int(f >= 8 and len(pipe.last_agents) > 0)
+        lay = pipe.grid.local_layers("geometry")
+        xs, ys = lay.cell_centers()
+        near = np.ix_((ys > 0.6) & (ys < 1.4), (xs > 6.0) & (xs < 10.0))
+        with np.errstate(invalid="ignore"):
+            raised[capture] = int(np.count_nonzero(lay.elevation_m[near] - ROBOT[2] > 0.3))
+        if capture:
+            assert tracked >= 70  # of its 75 scans
+    assert raised[False] >= 15  # its trace beside the robot, without the capture
+    assert raised[True] <= 0.25 * raised[False]
+
+
 def test_cheap_surface_prefilter_gives_the_same_moving_points() -> None:
     from planning.agents import moving_point_mask
 
