@@ -215,7 +215,7 @@ class Crowd:
             options = options or self.adj.get(int(self.target[k]), [int(self.prev[k])])
             self._head_for(st, int(k), options[int(self.rng.integers(len(options)))])
         if self.cfg.turn_back_after_s is not None:
-            wait = round(self.cfg.turn_back_after_s * self.cfg.rate_hz)
+            wait = max(1, round(self.cfg.turn_back_after_s * self.cfg.rate_hz))
             for k in np.nonzero(self._steps - self._progress_step >= wait)[0]:
                 self.turned_back += 1
                 self._head_for(st, int(k), int(self.prev[k]))
