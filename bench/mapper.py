@@ -8,8 +8,8 @@
    against the 20 ms p50 target. Wall time and thread CPU time (on a shared, loaded machine wall
    time includes waiting for a core). Baselines in the same run, the stages interleaved: the
    update alone, geometry-only, the update with the reference (previous-speed) layers, and the
-   fused path with free-space ray clearing on (off by default; every update gets the sensor
-   origin, as in the mapper process).
+   fused path with free-space ray clearing stretched from its default 4 m to 6 m (every update
+   gets the sensor origin and a 10 Hz stamp, as in the mapper process).
 2. Memory: scans fed along a straight drive of ``--drive-m`` metres; the global map's bytes.
 3. Quality: geometry / semantics / fused curb recall, precision and traversable IoU on the
    synthetic street with noisy semantics (lowered-curb crossing labelled curb, a missed curb
@@ -94,20 +94,23 @@ def _time(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Wall and thread-CPU milliseconds per scan (the first scans allocate the window).
 
-    Every update gets the sensor origin, as in the mapper process; ``rays`` turns free-space
-    ray clearing on (``ray_clear_range_m`` 6 m; off by default).
+    Every update gets the sensor origin and a 10 Hz scan stamp, as in the mapper process (so
+    ray clearing to the default 4 m, its slow rule and the gone rule all run); ``rays``
+    stretches ray clearing to 6 m.
     """
     ts, cpu = [], []
     cfg = TraversabilityConfig(ray_clear_range_m=6.0) if rays else TraversabilityConfig()
     for _ in range(repeats):
         mapper = TraversabilityMapper(cfg)
-        for x, pts, p, c, sensor in frames:
-            o = sensor
+        for i, (x, pts, p, c, sensor) in enumerate(frames):
+            o, stamp = sensor, 0.1 * i
             t0, c0 = time.perf_counter(), time.thread_time()
             if semantics:
-                mapper.update(pts, _pose(x, street), free_prob=p, curb_label=c, sensor_xyz_m=o)
+                mapper.update(
+                    pts, _pose(x, street), free_prob=p, curb_label=c, sensor_xyz_m=o, stamp_s=stamp
+                )
             else:
-                mapper.update(pts, _pose(x, street), sensor_xyz_m=o)
+                mapper.update(pts, _pose(x, street), sensor_xyz_m=o, stamp_s=stamp)
             if layers and reference:
                 _reference_layers(mapper)
             elif layers:
