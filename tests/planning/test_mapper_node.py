@@ -357,17 +357,21 @@ def test_pipeline_clears_the_path_of_a_tracked_walker_and_mirrors_its_mask() -> 
         twin.process_scan(len(scans) * 100_000_000, scans[0].points, dynamic_mask=np.ones(3, bool))
 
 
+def _capturing(capture: bool) -> MapperConfig:
+    """The default mapper config with ``AgentTrackerConfig.capture_over_static`` set."""
+    cfg = MapperConfig()
+    return cfg.model_copy(
+        update={"agents": cfg.agents.model_copy(update={"capture_over_static": capture})}
+    )
+
+
 def test_a_tracked_walkers_returns_stay_out_of_the_static_map() -> None:
     """Walking away from the robot, the walker's returns land on cells its earlier returns
     raised; the track captures them (``capture_over_static``) instead of the static map."""
     MapperPipeline, pose, scans = _walk_scans(26)
     leaked = {}
     for capture in (False, True):
-        cfg = MapperConfig()
-        cfg = cfg.model_copy(
-            update={"agents": cfg.agents.model_copy(update={"capture_over_static": capture})}
-        )
-        pipe = MapperPipeline(cfg)
+        pipe = MapperPipeline(_capturing(capture))
         total = leaked[capture] = 0
         for f, scan in enumerate(scans):
             stamp = (f + 1) * 100_000_000
@@ -396,11 +400,7 @@ def test_a_walker_coming_at_the_robot_leaves_no_trace_beside_it() -> None:
         scans.append(street.scan(sensor, frame=f, max_range_m=10.0, agents=walker))
     raised = {}
     for capture in (False, True):
-        cfg = MapperConfig()
-        cfg = cfg.model_copy(
-            update={"agents": cfg.agents.model_copy(update={"capture_over_static": capture})}
-        )
-        pipe = MapperPipeline(cfg)
+        pipe = MapperPipeline(_capturing(capture))
         tracked = 0
         for f, scan in enumerate(scans):
             stamp = (f + 1) * 100_000_000
