@@ -32,6 +32,7 @@ __all__ = [
     "AgentTrackerConfig",
     "cluster_points",
     "moving_point_mask",
+    "near_tracks",
     "track_capture_mask",
 ]
 
@@ -132,8 +133,7 @@ def moving_point_mask(
             if np.isnan(base).any():  # unknown cells: the lowest point near the track
                 base = np.where(np.isnan(base), np.nanmin(z) if z.size else 0.0, base)
             hg = z - base
-            d2 = ((points[:, None, :2] - track_positions_m[None, :, :2]) ** 2).sum(axis=2)
-            near = (d2 <= cfg.track_capture_radius_m**2).any(axis=1)
+            near = near_tracks(points, track_positions_m, cfg.track_capture_radius_m)
             new |= near & (hg > lo) & (hg < hi) & (free_ground | ~np.isfinite(surface_top_m))
     return new
 
@@ -156,7 +156,7 @@ def track_capture_mask(
     out = np.zeros(points.shape[0], bool)
     if track_positions_m is None or not len(track_positions_m) or not points.shape[0]:
         return out
-    near = _near_tracks_xy(points[:, :2], np.asarray(track_positions_m)[:, :2], cfg)
+    near = near_tracks(points, np.asarray(track_positions_m), cfg.track_capture_radius_m)
     if not near.any():
         return out
     base = np.fmin(surface_mean_m[near], ground_z_m)
@@ -165,12 +165,13 @@ def track_capture_mask(
     return out
 
 
-def _near_tracks_xy(xy: np.ndarray, tracks_xy: np.ndarray, cfg: AgentTrackerConfig) -> np.ndarray:
-    """Which of ``xy`` (N, 2) lie within ``track_capture_radius_m`` of one of ``tracks_xy``."""
-    r2 = cfg.track_capture_radius_m**2
-    near = np.zeros(xy.shape[0], bool)
-    for t in tracks_xy:  # few tracks: one pass each, no (N, K) array
-        near |= ((xy[:, 0] - t[0]) ** 2 + (xy[:, 1] - t[1]) ** 2) <= r2
+def near_tracks(points: np.ndarray, tracks: np.ndarray, radius_m: float) -> np.ndarray:
+    """(N,) whether each of ``points`` (N, >=2) lies within ``radius_m`` (in xy) of one of
+    ``tracks`` (K, >=2)."""
+    near = np.zeros(len(points), bool)
+    r2 = radius_m**2
+    for t in tracks:  # few tracks: one pass each, no (N, K) array
+        near |= ((points[:, 0] - t[0]) ** 2 + (points[:, 1] - t[1]) ** 2) <= r2
     return near
 
 

@@ -48,6 +48,7 @@ from planning.agents import (
     AgentTrackerConfig,
     cluster_points,
     moving_point_mask,
+    near_tracks,
     track_capture_mask,
 )
 from planning.messages import agents_to_msg, grid_to_msg, objects_to_msg
@@ -237,14 +238,6 @@ def detections_from_msg(message: Any, width: int, height: int) -> list[Detection
             raise ValueError("non-finite embedding")
         out.append(Detection2D(mask, str(d.label), float(d.score), emb))
     return out
-
-
-def _near_tracks(pts: np.ndarray, tracks: np.ndarray, radius_m: float) -> np.ndarray:
-    """(N,) whether each point lies within ``radius_m`` (in xy) of one of the tracks (M, 2)."""
-    if len(tracks) == 0 or len(pts) == 0:
-        return np.zeros(len(pts), bool)
-    d2 = ((pts[:, None, :2] - tracks[None, :, :2]) ** 2).sum(axis=2)
-    return (d2 <= radius_m**2).any(axis=1)
 
 
 def _raster_cells(
@@ -455,7 +448,7 @@ class MapperPipeline:
         # Points within a track's capture radius (tentative tracks too), above the ground the
         # robot stands on, are the walker's feet: the dynamic layer only.
         tracks = self.tracker.predicted_positions(stamp_ns, confirmed_only=False)
-        near = _near_tracks(pts, tracks, c.agents.track_capture_radius_m)
+        near = near_tracks(pts, tracks, c.agents.track_capture_radius_m)
         dyn = near & (pts[:, 2] > T[2, 3] + c.traversability.curb_min_step_m)
         free = curb = None
         labelled = 0
@@ -678,7 +671,7 @@ class MapperPipeline:
         top, mean, std, obs = self.grid.static_surface(pts[:, :2], pool_cells=0)
         with np.errstate(invalid="ignore"):
             rises = pts[:, 2] >= top + lo
-            rises |= _near_tracks(pts, tracks, a.track_capture_radius_m)
+            rises |= near_tracks(pts, tracks, a.track_capture_radius_m)
             cand = ~np.isfinite(top) | (rises & (std < 0.5 * lo))
         if cand.any():
             pooled = self.grid.static_surface(pts[cand, :2])
