@@ -183,6 +183,12 @@ class GoalConfig(Section):
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
     #: the real door is seen 40 times; they must neither be "the door" nor "the second door".
     evidence_ratio: float = Field(0.15, ge=0, le=1)
+    #: ... unless it was detected on at least this share of the frames that had it in view
+    #: (``n_views`` of ``planning.objects``): an object mostly hidden is seen rarely but
+    #: whenever it shows. corridor_crowd's brown door 9.5 m down the wall, behind the crowd
+    #: on most frames, was seen 3 times while the door beside the robot was seen 68 times.
+    #: None: the evidence ratio alone.
+    min_view_share: float | None = Field(0.5, gt=0, le=1)
     #: "Go back to the lamp post": matches within this of an object an earlier goal reached
     #: win over the others; with none, those within this of the robot's trail (where it has
     #: driven); with none near it either, the phrase is matched as "go to". campus_crowd's
@@ -781,7 +787,11 @@ class GoalResolver:
                 np.where(ok, score, -np.inf),
             )
         ok &= confirmed
-        ok &= n_obs >= c.evidence_ratio * float(np.max(np.where(ok, n_obs, 0)))
+        evident = n_obs >= c.evidence_ratio * float(np.max(np.where(ok, n_obs, 0)))
+        if c.min_view_share is not None:
+            views = np.array([int(getattr(o, "n_views", 0)) for o in objects])
+            evident |= (views > 0) & (n_obs >= c.min_view_share * np.maximum(views, n_obs))
+        ok &= evident
         if phrase.colours:
             want = set(phrase.colours)
             for i in np.nonzero(ok)[0]:

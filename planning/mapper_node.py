@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import logging
 import statistics
 import time
@@ -59,6 +60,7 @@ from planning.objects import (
     ObjectMap,
     label_embedding,
     lift_detections,
+    objects_in_view,
 )
 from planning.projection import (
     CameraModel,
@@ -572,7 +574,14 @@ class MapperPipeline:
                 static = pts if dyn is None else pts[~dyn]
                 proj = label_points(static, self.camera, T_det, cfg=c.projection).projection
                 det3 = lift_detections(d.detections, static, proj, c.objects)
-                self.objects.update(det3, d.stamp_ns)
+                view = functools.partial(
+                    objects_in_view,
+                    points_map=pts,
+                    camera=self.camera,
+                    T_map_base=T_det,
+                    cfg=c.objects,
+                )
+                self.objects.update(det3, d.stamp_ns, in_view=view)
                 lifted = len(det3)
             self._dets = None  # each camera frame's detections are fused once
         ms = (clock() - t0) * 1e3

@@ -80,6 +80,7 @@ def objects_to_msg(objects: list[ObjectInstance], stamp_ns: int, frame_id: str =
                 ),
                 embedding=np.asarray(o.embedding, np.float32),
                 n_observations=int(o.n_observations),
+                n_views=int(o.n_views),
                 last_seen=msgs.ns_to_stamp(o.last_seen_ns),
             )
         )
@@ -98,6 +99,7 @@ def objects_from_msg(message: Any) -> list[ObjectInstance]:
             extent_m=np.array([o.extent.x, o.extent.y, o.extent.z]),
             embedding=np.asarray(o.embedding, np.float32).copy(),
             n_observations=int(o.n_observations),
+            n_views=int(o.n_views),
             last_seen_ns=msgs.stamp_to_ns(o.last_seen),
         )
         out.append(ObjectInstance(**{k: v for k, v in fields.items() if k in names}))

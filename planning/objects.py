@@ -10,6 +10,13 @@ agreement. Matched instances average position (weighted), extent and embedding o
 an observation count and the last-seen stamp are kept. Instances that end up describing the
 same object (close and similar) are merged.
 
+An instance also counts its views: the detection frames in which it was detected, or in which
+its box lay in the image, within ``view_range_m``, and the LiDAR returns inside the box showed
+nothing nearer in front of it (``objects_in_view``). Hits over views tell an object that is
+often hidden from a flicker that is often in plain sight: in a corridor crowd a door 9.5 m
+down the wall is behind walkers on most frames and detected on most of the rest, while a patch
+of bare wall read as a door a few times is in view on nearly every frame.
+
 The map holds places, and places stay put. A pedestrian the perception mislabels ("door",
 "sign": in a dense corridor crowd it does so for several people a frame) is lifted onto its
 own points, or, once the mapper has marked them dynamic, onto the wall behind it, and either
@@ -22,15 +29,17 @@ detection so that the same walker keeps being absorbed instead of respawning as 
 
 from __future__ import annotations
 
+import itertools
 import logging
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import Field
 from scipy.optimize import linear_sum_assignment
 
-from planning.projection import Projection
+from planning.projection import CameraModel, Projection, invert_se3
 from stack.config import Section
 
 __all__ = [
@@ -41,6 +50,7 @@ __all__ = [
     "ObjectMap",
     "label_embedding",
     "lift_detections",
+    "objects_in_view",
 ]
 
 log = logging.getLogger(__name__)
@@ -84,6 +94,14 @@ class ObjectFusionConfig(Section):
     min_motion_window_s: float = Field(1.0, gt=0)
     #: Moving instances not seen for this long are forgotten.
     moving_forget_s: float = Field(5.0, gt=0)
+    #: An instance's views are counted out to this range (its box's nearest corner).
+    view_range_m: float = Field(15.0, gt=0)
+    #: The fewest LiDAR returns inside an instance's box (in the image) for a frame to count
+    #: as a view or as hidden; with fewer, the frame says nothing about it.
+    view_min_points: int = Field(3, ge=1)
+    #: A return inside the box this much nearer than the box's nearest corner is in front of
+    #: the object; with more than half of them in front, the object is hidden.
+    view_occluder_margin_m: float = Field(0.5, gt=0)
 
 
 @dataclass
@@ -98,6 +116,9 @@ class ObjectInstance:
     embedding: np.ndarray  # (D,) L2-normalised mean over views
     n_observations: int
     last_seen_ns: int
+    #: detection frames in which it was in view, detected or not (see ``objects_in_view``);
+    #: 0 where unknown
+    n_views: int = 0
     label_scores: dict[str, float] = field(default_factory=dict, repr=False)
     _emb_sum: np.ndarray | None = field(default=None, repr=False)
     _weight: float = field(default=0.0, repr=False)
@@ -234,6 +255,67 @@ def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.n
     return None
 
 
+_BOX_CORNERS = np.array(list(itertools.product((-0.5, 0.5), repeat=3)))
+
+#: (centres (M, 3), extents (M, 3)) -> (M,) bool: which boxes a detection frame had in view
+ViewTest = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def objects_in_view(
+    centres_m: np.ndarray,
+    extents_m: np.ndarray,
+    points_map: np.ndarray,
+    camera: CameraModel,
+    T_map_base: np.ndarray,
+    cfg: ObjectFusionConfig | None = None,
+) -> np.ndarray:
+    """Which of the boxes (map frame) a camera at ``T_map_base`` had in plain view.
+
+    A box is in view when its centre projects into the image, its nearest corner is within
+    ``view_range_m``, and of the LiDAR returns ``points_map`` (the scan, walkers included:
+    they hide what stands behind them) that project inside its image bounding box at least
+    ``view_min_points`` do so and no more than half lie ``view_occluder_margin_m`` or more in
+    front of its nearest corner. A box with too few returns inside is not in view: that
+    frame says nothing about it.
+    """
+    cfg = cfg or ObjectFusionConfig()
+    c = np.asarray(centres_m, np.float64).reshape(-1, 3)
+    out = np.zeros(len(c), bool)
+    pts = np.asarray(points_map, np.float64).reshape(-1, 3)
+    if len(c) == 0 or len(pts) == 0:
+        return out
+    T = camera.T_cam_base @ invert_se3(np.asarray(T_map_base, np.float64))
+    R, t, K = T[:3, :3], T[:3, 3], camera.K
+    corners = c[:, None, :] + _BOX_CORNERS[None] * np.asarray(extents_m, np.float64)[:, None]
+    cc = corners @ R.T + t  # (M, 8, 3) in the camera frame
+    z = cc[..., 2]
+    near = z.min(axis=1)
+    centre = c @ R.T + t
+    cand = (centre[:, 2] > 0.3) & (near > 0.05) & (near <= cfg.view_range_m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cu = K[0, 0] * centre[:, 0] / centre[:, 2] + K[0, 2]
+        cv = K[1, 1] * centre[:, 1] / centre[:, 2] + K[1, 2]
+    cand &= (cu >= 0) & (cu < camera.width) & (cv >= 0) & (cv < camera.height)
+    if not cand.any():
+        return out
+    p = pts @ R.T + t
+    front = p[:, 2] > 0.3
+    p = p[front]
+    u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+    v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    for i in np.flatnonzero(cand):
+        zc = np.maximum(z[i], 0.05)  # corners behind the camera: the image edge bounds them
+        bu = K[0, 0] * cc[i, :, 0] / zc + K[0, 2]
+        bv = K[1, 1] * cc[i, :, 1] / zc + K[1, 2]
+        inside = (u >= bu.min()) & (u <= bu.max()) & (v >= bv.min()) & (v <= bv.max())
+        n = int(np.count_nonzero(inside))
+        if n < cfg.view_min_points:
+            continue
+        ahead = np.count_nonzero(p[inside, 2] < near[i] - cfg.view_occluder_margin_m)
+        out[i] = 2 * ahead <= n
+    return out
+
+
 def _shift_motion(m: np.ndarray, dt_ns: int) -> np.ndarray:
     """Motion-fit sums (see ``ObjectInstance._motion``) with their time origin moved back by
     ``dt_ns`` (t -> t + dt), so that two instances' sums can be added."""
@@ -266,24 +348,44 @@ class ObjectMap:
             cost += c.label_mismatch_cost
         return cost
 
-    def update(self, detections: list[Detection3D], stamp_ns: int) -> list[ObjectInstance]:
+    def update(
+        self, detections: list[Detection3D], stamp_ns: int, in_view: ViewTest | None = None
+    ) -> list[ObjectInstance]:
         """Associate, fuse, spawn, set moving instances apart and merge; returns the current
-        (static) instances."""
+        (static) instances.
+
+        ``in_view`` (``objects_in_view`` for the frame's pose and scan) says which instances
+        the frame had in view: they count a view, as do those it detected. Without it only the
+        detected ones count one.
+        """
         pool = self.instances + self.moving
         nd, ni = len(detections), len(pool)
+        n_static = len(self.instances)
+        seen = np.zeros(n_static, bool)
+        if in_view is not None and n_static:
+            seen = np.asarray(
+                in_view(
+                    np.array([o.position_m for o in self.instances]),
+                    np.array([o.extent_m for o in self.instances]),
+                ),
+                bool,
+            )
         matched: set[int] = set()
         if nd and ni:
             cost = np.array([[self._cost(d, o) for o in pool] for d in detections])
             big = np.where(np.isfinite(cost), cost, 1e6)
             rows, cols = linear_sum_assignment(big)
-            n_static = len(self.instances)
             for i, j in zip(rows, cols, strict=True):
                 if big[i, j] >= 1e6:
                     continue
                 self._fuse(pool[j], detections[i], stamp_ns)
                 if j >= n_static:  # a moving thing is where it was last seen
                     pool[j].position_m = detections[i].position_m.astype(np.float64).copy()
+                else:
+                    seen[j] = True
                 matched.add(i)
+        for o, was_seen in zip(self.instances, seen, strict=True):
+            o.n_views += int(was_seen)
         for i, d in enumerate(detections):
             if i not in matched:
                 self._spawn(d, stamp_ns)
@@ -326,6 +428,7 @@ class ObjectMap:
             embedding=d.embedding.copy(),
             n_observations=1,
             last_seen_ns=stamp_ns,
+            n_views=1,
             label_scores={d.label: d.score},
             _emb_sum=d.embedding.astype(np.float64) * d.score,
             _weight=float(w),
@@ -391,6 +494,8 @@ class ObjectMap:
             n = a.n_observations + b.n_observations
             a.score = (a.score * a.n_observations + b.score * b.n_observations) / n
             a.n_observations = n
+            # both were in view on the same frames, more or less: the views do not add up
+            a.n_views = max(a.n_views, b.n_views, n)
             a.last_seen_ns = max(a.last_seen_ns, b.last_seen_ns)
             t0 = min(a.first_seen_ns, b.first_seen_ns)
             a._motion = _shift_motion(a._motion, a.first_seen_ns - t0) + _shift_motion(

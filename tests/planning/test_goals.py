@@ -750,3 +750,28 @@ def test_flickers_beside_a_well_seen_object_do_not_count(resolver):
     far.n_observations = 12
     _, out = resolver.handle("now go to the second door", [flicker, door, far], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 3
+
+
+def test_a_door_mostly_hidden_counts_when_seen_whenever_in_view(resolver):
+    # corridor_crowd: the brown door down the wall is behind walkers on most frames; seen 3
+    # times in 5 frames that had it in view, while the door beside the robot was seen 60
+    # times. A wall patch read as a door 3 times in 14 views stays a flicker.
+    door = make_object(1, "door", 2.3, 0.8)
+    door.n_observations, door.n_views = 60, 60
+    patch = make_object(2, "door", 5.0, 0.9)
+    patch.n_observations, patch.n_views = 3, 14
+    hidden = make_object(3, "door", 9.5, -0.9)
+    hidden.n_observations, hidden.n_views = 3, 5
+    _, out = resolver.handle("now go to the second door", [door, patch], ROBOT)
+    assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
+    _, out = resolver.handle("now go to the second door", [door, patch, hidden], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # views unknown (0): the evidence ratio alone decides
+    hidden.n_views = 0
+    _, out = resolver.handle("now go to the second door", [door, patch, hidden], ROBOT)
+    assert isinstance(out, GoalRefused)
+    # and with the rule off
+    hidden.n_views = 5
+    off = GoalResolver(resolver.encoder, GoalConfig(min_view_share=None))
+    _, out = off.handle("now go to the second door", [door, patch, hidden], ROBOT)
+    assert isinstance(out, GoalRefused)

@@ -12,8 +12,9 @@ from planning.objects import (
     ObjectFusionConfig,
     ObjectMap,
     lift_detections,
+    objects_in_view,
 )
-from planning.projection import ProjectionConfig, project_points
+from planning.projection import CameraModel, ProjectionConfig, project_points
 
 K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
 T_CAM = np.eye(4)
@@ -223,3 +224,65 @@ def test_one_place_under_two_labels_is_one_object_by_vote() -> None:
             [_det([0, 0, 2.0], e_person, "lamp post"), _det([0.1, 0, 1.8], e_sign, "bollard")], k
         )
     assert sorted(o.label for o in omap2.instances) == ["bollard", "lamp post"]
+
+
+def _slab(rng, x, y0, y1, z0, z1, n):
+    return np.c_[np.full(n, x), rng.uniform(y0, y1, n), rng.uniform(z0, z1, n)]
+
+
+def test_a_box_is_in_view_unless_something_stands_in_front_of_it() -> None:
+    rng = np.random.default_rng(3)
+    cam = CameraModel(K, 640, 480, T_CAM)
+    # a door 8 m ahead, 1 m wide and 2 m tall, facing the camera (at the origin, along +x)
+    door_c, door_e = np.array([[8.0, 0.0, 0.0]]), np.array([[0.1, 1.0, 2.0]])
+    door = _slab(rng, 8.0, -0.5, 0.5, -1, 1, 200)
+    assert objects_in_view(door_c, door_e, door, cam, np.eye(4)).tolist() == [True]
+    # a walker 5 m ahead covers it: most returns in its box are 3 m in front of it
+    walker = _slab(rng, 5.0, -0.3, 0.3, -1, 1, 300)
+    visible = door[np.abs(door[:, 1]) > 0.48]  # the edges the walker leaves in sight
+    assert objects_in_view(
+        door_c, door_e, np.vstack([walker, visible]), cam, np.eye(4)
+    ).tolist() == [False]
+    # the place where a thing stood, seen through (a wall behind it): in view
+    wall = _slab(rng, 12.0, -3, 3, -2, 2, 2000)
+    assert objects_in_view(door_c, door_e, wall, cam, np.eye(4)).tolist() == [True]
+    # no returns in its box, out of the image, behind the camera or too far: not in view
+    others = np.array([[8.0, 30.0, 0.0], [-8.0, 0.0, 0.0], [30.0, 0.0, 0.0]])
+    ext = np.repeat(door_e, 3, axis=0)
+    far_wall = _slab(rng, 30.5, -3, 3, -2, 2, 2000)
+    pts = np.vstack([far_wall, door + np.array([0.0, 30.0, 0.0])])
+    assert not objects_in_view(others, ext, pts, cam, np.eye(4)).any()
+    assert objects_in_view(door_c, door_e, np.zeros((0, 3)), cam, np.eye(4)).tolist() == [False]
+
+
+def test_instances_count_the_frames_that_had_them_in_view() -> None:
+    e = _unit(np.ones(8))
+    omap = ObjectMap()
+    omap.update([_det([5, 0, 0.5], e, "door")], 0)
+    (o,) = omap.instances
+    assert (o.n_observations, o.n_views) == (1, 1)
+    calls = []
+
+    def in_view(centres, extents):
+        calls.append(len(centres))
+        return np.ones(len(centres), bool)
+
+    def hidden(centres, extents):
+        return np.zeros(len(centres), bool)
+
+    for k in range(1, 4):  # in view, not detected (a patch of wall read as a door once)
+        omap.update([], k, in_view=in_view)
+    omap.update([], 4, in_view=hidden)  # behind a walker: says nothing
+    omap.update([_det([5, 0, 0.5], e, "door")], 5, in_view=hidden)  # detected: a view
+    omap.update([_det([5, 0, 0.5], e, "door")], 6)  # detected, no view test
+    assert (o.n_observations, o.n_views) == (3, 6) and calls == [1, 1, 1]
+    # a duplicate merged in brings its observations, not views seen twice
+    other = ObjectMap()
+    for k in range(3):
+        other.update([_det([0, 0, 0], e, "door")], k, in_view=in_view)
+    other.instances.append(o)
+    assert other.merge_duplicates() == 0  # 5 m apart: two doors
+    o.position_m = np.array([0.2, 0.0, 0.0])
+    assert other.merge_duplicates() == 1
+    (m,) = other.instances
+    assert (m.n_observations, m.n_views) == (6, 6)

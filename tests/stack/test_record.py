@@ -111,6 +111,7 @@ def synthetic(stamp: int, i: int) -> dict[str, Any]:
         extent=msgs.Vector3(x=1.0, y=0.2, z=2.0),
         embedding=np.zeros(0, np.float32),
         n_observations=4,
+        n_views=6,
         last_seen=msgs.ns_to_stamp(stamp),
     )
     KV = msgs.msg_class("diagnostic_msgs/msg/KeyValue")
