@@ -311,6 +311,9 @@ class GoalRefused:
     #: The phrase names a kind the perception can see, and the object map holds none (or not
     #: enough) that fit: looking round may find it, where asking again as it is would not.
     unseen_kind: bool = False
+    #: What is missing is counted ahead of the robot ("the second door": too few known
+    #: ahead): a look round would end facing where it faced, but ahead is where to look.
+    ahead_only: bool = False
     #: Objects that fit are known, and none has a reachable pose in front of it on the grid
     #: given: another grid (``planner_node.crossing_nonfree_ground``) may have one.
     no_pose: bool = False
@@ -727,10 +730,12 @@ class GoalResolver:
         ``held_id``: the object of a goal under way (``held_width_share``)."""
         c = self.cfg
 
-        def refuse(reason: str, ranked: np.ndarray) -> tuple[list, np.ndarray, GoalRefused, int]:
+        def refuse(
+            reason: str, ranked: np.ndarray, ahead: bool = False
+        ) -> tuple[list, np.ndarray, GoalRefused, int]:
             # a refusal, with the nearest misses (by ``ranked``) as candidates
             cands = self._candidates(objects, ranked, colours)
-            return [], score, GoalRefused(reason, cands, names_kind), 0
+            return [], score, GoalRefused(reason, cands, names_kind, ahead), 0
 
         noun = phrase.noun or "object"
         if not objects:
@@ -855,6 +860,7 @@ class GoalResolver:
                 return refuse(
                     f"asked for '{phrase.describe()}' but no {noun} known{where}",
                     np.where(ok, score, -np.inf),
+                    bool(where),
                 )
             if k == -1:
                 return [int(idx[order[-1]])], score, None, 1
@@ -862,6 +868,7 @@ class GoalResolver:
                 return refuse(
                     f"asked for '{phrase.describe()}' but only {len(order)} {noun} known{where}",
                     np.where(ok, score, -np.inf),
+                    bool(where),
                 )
             return [int(idx[order[k - 1]])], score, None, 1
         e = eff[idx]

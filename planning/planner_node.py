@@ -68,6 +68,8 @@ BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 #: control conditions that change faster than this are logged at debug level (``_tell``)
 TELL_MIN_INTERVAL_S = 1.0
+# A look's heading is reached within this (a control tick turns 0.025 rad at 0.5 rad/s).
+LOOK_YAW_TOLERANCE_RAD = 0.05
 #: The robot's trail, for "go back to the ...": a point each time it has moved this far, at
 #: most TRAIL_MAX_POINTS (the oldest half is thinned out when full).
 TRAIL_STEP_M = 0.5
@@ -108,6 +110,15 @@ class PlannerNodeConfig(Section):
     # the camera sees round it and the same command can succeed when given again. The
     # refusal says so. 0: it stays still. A stop, cancel or new goal ends the turn.
     refused_look_turns: float = Field(1.0, ge=0, le=3)
+    # A go-to refused for too few such objects known ahead ("the second door" with one door
+    # known ahead) sweeps this far left and right of where the robot faces instead, and ends
+    # facing there: the objects counted are ahead. A full turn, cut short, left
+    # corridor_crowd's robot facing back down the corridor, where no second door lay ahead.
+    # 0: it stays facing ahead.
+    refused_look_ahead_deg: float = Field(60.0, ge=0, le=120)
+    # A look ends when the robot has turned through it (the safety layer slows a turn beside
+    # walkers), or after this many times its time at ``hold_look_yaw_rate_radps``.
+    refused_look_time_factor: float = Field(3.0, ge=1)
     # The same command refused again within this long after its turn ended does not turn the
     # robot again: one turn has shown all round, and a robot turning on and on while a user
     # repeats the command faces where it was going a fraction of the time (corridor_crowd's
@@ -396,6 +407,7 @@ class PlannerNode(Node):
         self.paused_until_ns = 0
         self.look_until_ns = 0  # turning in place after a refusal until then
         self.look_from_yaw: float | None = None  # the heading the robot had when it began
+        self.look_yaws: list[float] = []  # the headings it turns through, in order
         self.look_text: str | None = None  # the command whose refusal began it
         self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
@@ -714,8 +726,8 @@ class PlannerNode(Node):
                 ],
             )
             reason = outcome.reason
-            if outcome.unseen_kind and self._look_round(text):
-                reason += "; looking round"
+            if outcome.unseen_kind and self._look_round(text, outcome.ahead_only):
+                reason += "; looking ahead" if outcome.ahead_only else "; looking round"
             return self._response(False, reason, candidates=cands)
         assert cmd is not None
         self.look_until_ns, self.look_text = 0, None  # any accepted command ends a look round
@@ -771,23 +783,56 @@ class PlannerNode(Node):
             score=outcome.score,
         )
 
-    def _look_round(self, text: str) -> bool:
-        """Start turning in place to look (``refused_look_turns``) after ``text`` was refused;
-        whether it is turning."""
+    def _look_round(self, text: str, ahead: bool = False) -> bool:
+        """Start turning in place to look after ``text`` was refused: ``refused_look_turns``
+        full turns, or with ``ahead`` a sweep of ``refused_look_ahead_deg`` either side and
+        back; whether it is turning."""
         c = self.cfg
         now = self.now_ns()
-        if self.goal is not None or c.refused_look_turns <= 0:
+        sweep = math.radians(c.refused_look_ahead_deg) if ahead else 0.0
+        if self.goal is not None or self.pose is None:
+            return False
+        if (ahead and sweep <= 0) or (not ahead and c.refused_look_turns <= 0):
             return False
         if now < self.look_until_ns:
             return True  # already turning: a command repeated does not extend it
         if text == self.look_text and (now - self.look_until_ns) / 1e9 < c.refused_look_again_s:
             return False  # it has looked round for this command: it stays facing ahead
+        y0 = float(self.pose[2])
+        if ahead:
+            self.look_yaws = [y0 + sweep, y0 - sweep, y0]
+            angle = 4.0 * sweep
+        else:  # in steps of at most a third of a turn, so that each has one way round
+            angle = c.refused_look_turns * 2.0 * math.pi
+            n = max(1, math.ceil(angle / (2.0 * math.pi / 3.0) - 1e-9))
+            self.look_yaws = [y0 + angle * (k + 1) / n for k in range(n)]
+        self.look_yaws = [math.atan2(math.sin(y), math.cos(y)) for y in self.look_yaws]
         self.look_text = text
-        turn_s = c.refused_look_turns * 2.0 * math.pi / c.hold_look_yaw_rate_radps
-        self.look_until_ns = now + int(turn_s * 1e9)
-        self.look_from_yaw = float(self.pose[2]) if self.pose is not None else None
-        self.log.info("nothing of the kind asked for is mapped: turning for %.1f s", turn_s)
+        turn_s = angle / c.hold_look_yaw_rate_radps
+        self.look_until_ns = now + int(c.refused_look_time_factor * turn_s * 1e9)
+        self.look_from_yaw = y0
+        self.log.info(
+            "%s: turning through %.0f deg (%.1f s)",
+            "too few of the kind asked for are known ahead: looking ahead"
+            if ahead
+            else "nothing of the kind asked for is mapped: looking round",
+            math.degrees(angle),
+            turn_s,
+        )
         return True
+
+    def _look_yaw_rate(self, yaw: float, now: int) -> float | None:
+        """The in-place yaw rate of a look under way toward its next heading; None (and the
+        look ended) once the robot has turned through them all."""
+        while self.look_yaws:
+            err = self.look_yaws[0] - yaw
+            err = math.atan2(math.sin(err), math.cos(err))
+            if abs(err) > LOOK_YAW_TOLERANCE_RAD:
+                return math.copysign(self.cfg.hold_look_yaw_rate_radps, err)
+            self.look_yaws.pop(0)
+        self.look_until_ns = now
+        self.log.info("the look is over: facing %.0f deg", math.degrees(yaw))
+        return None
 
     def _whereabouts(self) -> tuple[np.ndarray, np.ndarray]:
         """The trail and the reached objects' places, (M, 2) and (K, 2), for the resolver."""
@@ -869,7 +914,10 @@ class PlannerNode(Node):
         )
         looking = not active and goal is None and pose is not None and now < self.look_until_ns
         if looking:
-            command = np.array([0.0, self.cfg.hold_look_yaw_rate_radps])
+            assert pose is not None
+            rate = self._look_yaw_rate(float(pose[2]), now)
+            looking = rate is not None
+            command = np.array([0.0, rate or 0.0])
         if active:
             assert goal is not None and pose is not None and grid is not None
             grid = self._goal_grid(goal, grid)

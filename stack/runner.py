@@ -39,6 +39,8 @@ GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
 TARGET_TOLERANCE_M = 3.0
 #: wall seconds without a new /clock after which the simulation counts as ended
 CLOCK_STOPPED_S = 60.0
+#: how the planner's refusal ends while the robot turns to look for what was asked
+LOOKING = ("; looking round", "; looking ahead")
 TERMINAL = {
     GoalStatus.SUCCEEDED: "succeeded",
     GoalStatus.FAILED: "failed",
@@ -261,7 +263,13 @@ class StackRun:
         wall_timeout_s: float,
         retry_for_sim_s: float = 20.0,
     ) -> GoalResult:
-        """Send one goal (retrying while the target is not yet in the object map) and follow it."""
+        """Send one goal and follow it.
+
+        A refused goal is asked again every 2 s of sim time for ``retry_for_sim_s`` (the target
+        may not be in the object map yet); while the planner answers that the robot is turning
+        to look for it, the window starts again, so that it closes ``retry_for_sim_s`` after
+        the look.
+        """
         g = GoalResult(text)
         retry_until = self.sim_time_ns + int(retry_for_sim_s * 1e9)
         wall_deadline = time.monotonic() + wall_timeout_s
@@ -271,6 +279,9 @@ class StackRun:
             except ServiceError as exc:
                 g.outcome, g.reason = "error", str(exc)
                 return g
+            if r.reason.endswith(LOOKING):
+                # the robot turns to see round it: the user asks again once it has looked
+                retry_until = max(retry_until, self.sim_time_ns + int(retry_for_sim_s * 1e9))
             if r.accepted or self.sim_time_ns >= retry_until or time.monotonic() > wall_deadline:
                 break
             g.reason = r.reason

@@ -212,7 +212,8 @@ def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_ag
     node.look_from_yaw = node.look_text = None
     t = [0]
     node.now_ns = lambda: t[0]  # type: ignore[method-assign]
-    turn_ns = int(cfg.refused_look_turns * 2 * np.pi / cfg.hold_look_yaw_rate_radps * 1e9)
+    turn_s = cfg.refused_look_turns * 2 * np.pi / cfg.hold_look_yaw_rate_radps
+    turn_ns = int(cfg.refused_look_time_factor * turn_s * 1e9)  # its time limit
     res = node._handle_text("go to the bench")
     assert not res.accepted and res.reason.endswith("; looking round"), res.reason
     t[0] = turn_ns // 2
@@ -225,3 +226,68 @@ def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_ag
     assert node._handle_text("go to the lamp post").reason.endswith("; looking round")
     t[0] = 2 * turn_ns + int((cfg.refused_look_again_s + 1) * 1e9)
     assert node._handle_text("go to the lamp post").reason.endswith("; looking round")
+
+
+def _turn(node, yaw: float, t_ns: int, rate_share: float, dt_s: float = 0.05):
+    """Step the node's look as the robot turns at ``rate_share`` of each command; the
+    headings passed and the time the look ended (None: still turning)."""
+    yaws = [yaw]
+    for _ in range(4000):
+        rate = node._look_yaw_rate(yaw, t_ns)
+        if rate is None:
+            return yaws, t_ns
+        y = yaw + rate * rate_share * dt_s
+        yaw = float(np.arctan2(np.sin(y), np.cos(y)))
+        yaws.append(yaw)
+        t_ns += int(dt_s * 1e9)
+    return yaws, None
+
+
+def test_a_look_round_slowed_by_walkers_turns_all_the_way_round(resolver) -> None:
+    # corridor_crowd: a look round timed at 12.6 s, slowed beside walkers, stopped after 205
+    # deg, facing back down the corridor; it now ends when the robot has turned through it
+    cfg = PlannerNodeConfig()
+    node = _text_node(cfg, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.3], [])
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    res = node._handle_text("go to the bench")
+    assert not res.accepted and res.reason.endswith("; looking round"), res.reason
+    yaws, t_end = _turn(node, 0.3, 0, rate_share=0.5)
+    nominal_ns = 2 * np.pi / cfg.hold_look_yaw_rate_radps * 1e9
+    assert t_end is not None and 1.9 * nominal_ns < t_end < 2.1 * nominal_ns
+    turned = np.sum(np.abs(np.angle(np.exp(1j * np.diff(yaws)))))
+    assert turned == pytest.approx(2 * np.pi, abs=0.1)
+    assert abs(yaws[-1] - 0.3) < 0.06  # facing where it faced
+    assert node.look_until_ns == t_end  # over: the same command again waits its time
+    node.now_ns = lambda: t_end + 10**9  # type: ignore[method-assign]
+    assert not node._handle_text("go to the bench").reason.endswith("; looking round")
+    # a robot that cannot turn at all gives up at the time limit
+    node = _text_node(cfg, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.3], [])
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    node._handle_text("go to the bench")
+    assert node._look_yaw_rate(0.3, 0) > 0
+    limit = node.look_until_ns
+    assert limit == int(cfg.refused_look_time_factor * nominal_ns)
+
+
+def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> None:
+    cfg = PlannerNodeConfig()
+    door = make_object(1, "door", 3.0, 1.8)
+    node = _text_node(cfg, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.0], [door])
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    res = node._handle_text("now go to the second door")
+    assert not res.accepted and res.reason.endswith("; looking ahead"), res.reason
+    yaws, t_end = _turn(node, 0.0, 0, rate_share=1.0)
+    sweep = np.radians(cfg.refused_look_ahead_deg)
+    assert max(yaws) == pytest.approx(sweep, abs=0.06)
+    assert min(yaws) == pytest.approx(-sweep, abs=0.06)
+    assert abs(yaws[-1]) < 0.06 and t_end is not None
+    # off: it stays facing ahead
+    off = PlannerNodeConfig(refused_look_ahead_deg=0.0)
+    node = _text_node(off, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.0], [door])
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    res = node._handle_text("now go to the second door")
+    assert not res.accepted and "looking" not in res.reason, res.reason
