@@ -78,6 +78,13 @@ TRAIL_MAX_POINTS = 20000
 VISITED_MAX = 256
 
 
+def _evidence(obj: Any) -> str:
+    """How well an object was seen, for the log: detections over the views that had it."""
+    views = int(getattr(obj, "n_views", 0))
+    n = int(getattr(obj, "n_observations", 0))
+    return f"seen {n} times" + (f" in {views} views" if views else "")
+
+
 class PlannerNodeConfig(Section):
     rate_hz: float = Field(20.0, gt=0)
     goal_tolerance_m: float = Field(0.35, gt=0)
@@ -722,6 +729,7 @@ class PlannerNode(Node):
                 [
                     f"#{o.id} {o.label} at {np.round(o.position_m[:2], 1).tolist()}"
                     f" ext {np.round(o.extent_m[:2], 1).tolist()} n={o.n_observations}"
+                    f"/{o.n_views}"
                     for o in self.objects
                 ],
             )
@@ -764,12 +772,13 @@ class PlannerNode(Node):
         self._save_goal()
         pos = obj.position_m if obj is not None else np.r_[outcome.pose[:2], 0.0]
         self.log.info(
-            "goal %d %r -> %s at %s (pose %s)",
+            "goal %d %r -> %s at %s (pose %s)%s",
             gid,
             text,
             label,
             np.round(pos[:2], 2).tolist(),
             np.round(outcome.pose, 2).tolist(),
+            f": #{obj.id} {_evidence(obj)}" if obj is not None else "",
         )
         self.publish_status()
         return self._response(
@@ -1275,13 +1284,14 @@ class PlannerNode(Node):
             return
         obj = new.object
         self.log.info(
-            "goal %d: target now %s #%d at %s (was #%s), pose %s",
+            "goal %d: target now %s #%d at %s (was #%s), pose %s, %s",
             goal.goal_id,
             obj.label,
             int(obj.id),
             np.round(np.asarray(obj.position_m)[:2], 2).tolist(),
             goal.object_id,
             np.round(new.pose, 2).tolist(),
+            _evidence(obj),
         )
         goal.known_ids |= new.match_ids
         if goal.object_xy is not None:
