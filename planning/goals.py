@@ -189,6 +189,11 @@ class GoalConfig(Section):
     #: on most frames, was seen 3 times while the door beside the robot was seen 68 times.
     #: None: the evidence ratio alone.
     min_view_share: float | None = Field(0.5, gt=0, le=1)
+    #: An object detected on fewer than this share of the frames that had it in view is a
+    #: flicker however often it was seen (the goal under way keeps its own): a wall sign in
+    #: corridor_crowd, read as "blue door" on 4 of 16 frames while the door beside the robot
+    #: had been seen 20 times, became "the second door". None: off.
+    flicker_view_share: float | None = Field(0.3, ge=0, le=1)
     #: "Go back to the lamp post": matches within this of an object an earlier goal reached
     #: win over the others; with none, those within this of the robot's trail (where it has
     #: driven); with none near it either, the phrase is matched as "go to". campus_crowd's
@@ -793,9 +798,15 @@ class GoalResolver:
             )
         ok &= confirmed
         evident = n_obs >= c.evidence_ratio * float(np.max(np.where(ok, n_obs, 0)))
+        views = np.array([int(getattr(o, "n_views", 0)) for o in objects])
+        views = np.where(views > 0, np.maximum(views, n_obs), 0)  # 0: not known
+        if c.flicker_view_share is not None:
+            flicker = (views > 0) & (n_obs < c.flicker_view_share * views)
+            if held_id is not None:
+                flicker &= np.array([int(o.id) != held_id for o in objects])
+            evident &= ~flicker
         if c.min_view_share is not None:
-            views = np.array([int(getattr(o, "n_views", 0)) for o in objects])
-            evident |= (views > 0) & (n_obs >= c.min_view_share * np.maximum(views, n_obs))
+            evident |= (views > 0) & (n_obs >= c.min_view_share * views)
         ok &= evident
         if phrase.colours:
             want = set(phrase.colours)

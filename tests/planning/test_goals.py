@@ -766,6 +766,14 @@ def test_a_door_mostly_hidden_counts_when_seen_whenever_in_view(resolver):
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
     _, out = resolver.handle("now go to the second door", [door, patch, hidden], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # seen often, but on a fifth of the frames that had it in view: a flicker all the same
+    sign = make_object(4, "door", 5.0, -0.9)
+    sign.n_observations, sign.n_views = 14, 70
+    _, out = resolver.handle("now go to the second door", [door, sign], ROBOT)
+    assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
+    lenient = GoalResolver(resolver.encoder, GoalConfig(flicker_view_share=None))
+    _, out = lenient.handle("now go to the second door", [door, sign], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 4
     # views unknown (0): the evidence ratio alone decides
     hidden.n_views = 0
     _, out = resolver.handle("now go to the second door", [door, patch, hidden], ROBOT)
