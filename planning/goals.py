@@ -183,12 +183,17 @@ class GoalConfig(Section):
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
     #: the real door is seen 40 times; they must neither be "the door" nor "the second door".
     evidence_ratio: float = Field(0.15, ge=0, le=1)
-    #: ... unless it was detected on at least this share of the frames that had it in view
-    #: (``n_views`` of ``planning.objects``): an object mostly hidden is seen rarely but
-    #: whenever it shows. corridor_crowd's brown door 9.5 m down the wall, behind the crowd
-    #: on most frames, was seen 3 times while the door beside the robot was seen 68 times.
-    #: None: the evidence ratio alone.
-    min_view_share: float | None = Field(0.5, gt=0, le=1)
+    #: ... unless its detections over the frames that had it in view (``n_views`` of
+    #: ``planning.objects``) favour a real object over a flicker by these odds: a real one is
+    #: detected on ``view_detect_probability`` of the frames that have it in plain view, a
+    #: flicker on ``view_false_probability``. An object mostly hidden is seen rarely but
+    #: whenever it shows: corridor_crowd's brown door 9.5 m down the wall, behind the crowd on
+    #: most frames, was seen 7 times in 7 views while the door beside the robot was seen 68
+    #: times. With the defaults: 4 detections in 4 views, 5 in 6, 6 in 7, 10 in 15. None: the
+    #: evidence ratio alone.
+    view_admit_odds: float | None = Field(20.0, gt=1)
+    view_detect_probability: float = Field(0.8, gt=0, lt=1)
+    view_false_probability: float = Field(0.3, gt=0, lt=1)
     #: An object detected on fewer than this share of the frames that had it in view is a
     #: flicker however often it was seen (the goal under way keeps its own): a wall sign in
     #: corridor_crowd, read as "blue door" on 4 of 16 frames while the door beside the robot
@@ -805,8 +810,10 @@ class GoalResolver:
             if held_id is not None:
                 flicker &= np.array([int(o.id) != held_id for o in objects])
             evident &= ~flicker
-        if c.min_view_share is not None:
-            evident |= (views > 0) & (n_obs >= c.min_view_share * views)
+        if c.view_admit_odds is not None:
+            pd, pf = c.view_detect_probability, c.view_false_probability
+            log_odds = n_obs * math.log(pd / pf) + (views - n_obs) * math.log((1 - pd) / (1 - pf))
+            evident |= (views > 0) & (log_odds >= math.log(c.view_admit_odds))
         ok &= evident
         if phrase.colours:
             want = set(phrase.colours)

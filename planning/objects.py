@@ -94,8 +94,11 @@ class ObjectFusionConfig(Section):
     min_motion_window_s: float = Field(1.0, gt=0)
     #: Moving instances not seen for this long are forgotten.
     moving_forget_s: float = Field(5.0, gt=0)
-    #: An instance's views are counted out to this range (its box's nearest corner).
+    #: An instance's views are counted out to this range (its box's nearest corner), and
+    #: only while its box covers this much of the image: a thing too small to be detected
+    #: (the perception keeps masks of 150 px and more) is not missed.
     view_range_m: float = Field(15.0, gt=0)
+    view_min_area_px: float = Field(600.0, ge=0)
     #: The fewest LiDAR returns inside an instance's box (in the image) for a frame to count
     #: as a view or as hidden; with fewer, the frame says nothing about it.
     view_min_points: int = Field(3, ge=1)
@@ -272,10 +275,11 @@ def objects_in_view(
     """Which of the boxes (map frame) a camera at ``T_map_base`` had in plain view.
 
     A box is in view when its centre projects into the image, its nearest corner is within
-    ``view_range_m``, and of the LiDAR returns ``points_map`` (the scan, walkers included:
-    they hide what stands behind them) that project inside its image bounding box at least
-    ``view_min_points`` do so and no more than half lie ``view_occluder_margin_m`` or more in
-    front of its nearest corner. A box with too few returns inside is not in view: that
+    ``view_range_m``, its image bounding box covers ``view_min_area_px``, and of the LiDAR
+    returns ``points_map`` (the scan, walkers included: they hide what stands behind them)
+    that project inside that bounding box at least ``view_min_points`` do so and no more than
+    half lie ``view_occluder_margin_m`` or more in front of its nearest corner. A box with
+    too few returns inside is not in view: that
     frame says nothing about it.
     """
     cfg = cfg or ObjectFusionConfig()
@@ -307,7 +311,12 @@ def objects_in_view(
         zc = np.maximum(z[i], 0.05)  # corners behind the camera: the image edge bounds them
         bu = K[0, 0] * cc[i, :, 0] / zc + K[0, 2]
         bv = K[1, 1] * cc[i, :, 1] / zc + K[1, 2]
-        inside = (u >= bu.min()) & (u <= bu.max()) & (v >= bv.min()) & (v <= bv.max())
+        u0, u1, v0, v1 = bu.min(), bu.max(), bv.min(), bv.max()
+        area = max(0.0, min(u1, camera.width) - max(u0, 0.0))
+        area *= max(0.0, min(v1, camera.height) - max(v0, 0.0))
+        if area < cfg.view_min_area_px:
+            continue
+        inside = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)
         n = int(np.count_nonzero(inside))
         if n < cfg.view_min_points:
             continue

@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import pytest
 
-from stack.runner import TARGET_TOLERANCE_M, GoalResult, distance_to_box, score_goal
+from stack.runner import (
+    TARGET_TOLERANCE_M,
+    GoalResult,
+    StackRun,
+    distance_to_box,
+    score_goal,
+)
 
 
 def _track(end_xy: tuple[float, float]) -> np.ndarray:
@@ -65,3 +73,38 @@ def test_a_goal_that_ends_at_once_is_scored_where_the_robot_stands(
     assert g.gt_target_error_m == pytest.approx(np.hypot(target_x - 0.5, 0.83))
     assert g.succeeded is ok
     assert g.time_to_goal_s == 0.0 and np.isnan(g.path_over_shortest)
+
+
+def _refusing_run(answer):
+    """A ``StackRun`` without processes whose planner answers ``answer(sim_s)``."""
+    run = StackRun.__new__(StackRun)
+    run.sim_time_ns, calls = 0, []
+
+    class Client:
+        def request(self, text):
+            return types.SimpleNamespace(text=text)
+
+        def call(self, req, timeout_s):
+            calls.append(run.sim_time_ns / 1e9)
+            return types.SimpleNamespace(accepted=False, reason=answer(run.sim_time_ns / 1e9))
+
+    def wait(seconds, wall_timeout_s):
+        run.sim_time_ns += int(seconds * 1e9)
+        return True
+
+    run.client, run.wait_sim_time = Client(), wait
+    return run, calls
+
+
+def test_a_refused_goal_is_asked_again_until_the_robot_has_looked() -> None:
+    # refused while the robot turns to look for 30 s: asked again for 20 s after that
+    run, calls = _refusing_run(
+        lambda t: "no door known; looking round" if t < 30 else "only 1 door known ahead"
+    )
+    g = run.run_goal("go to the second door", 60.0, 600.0, retry_for_sim_s=20.0)
+    assert g.outcome == "refused" and g.reason == "only 1 door known ahead"
+    assert calls[-1] == pytest.approx(48.0)  # the last look answer at 28 s, and 20 s more
+    # refused without a look: asked again for 20 s only
+    run, calls = _refusing_run(lambda t: "only 1 door known ahead")
+    g = run.run_goal("go to the second door", 60.0, 600.0, retry_for_sim_s=20.0)
+    assert g.outcome == "refused" and calls[-1] == pytest.approx(20.0, abs=0.1)
