@@ -188,10 +188,11 @@ class GoalConfig(Section):
     #: detected on ``view_detect_probability`` of the frames that have it in plain view, a
     #: flicker on ``view_false_probability``. An object mostly hidden is seen rarely but
     #: whenever it shows: corridor_crowd's brown door 9.5 m down the wall, behind the crowd on
-    #: most frames, was seen 7 times in 7 views while the door beside the robot was seen 68
-    #: times. With the defaults: 4 detections in 4 views, 5 in 6, 6 in 7, 10 in 15. None: the
-    #: evidence ratio alone.
-    view_admit_odds: float | None = Field(20.0, gt=1)
+    #: most frames, was seen 16 times in 16 views while the door beside the robot was seen 90
+    #: times; at odds of 20, a patch of the wall read as a door 4 times in 4 views became
+    #: "the second door". With the defaults: 8 detections in 8 views, 9 in 10, 13 in 16.
+    #: None: the evidence ratio alone.
+    view_admit_odds: float | None = Field(1000.0, gt=1)
     view_detect_probability: float = Field(0.8, gt=0, lt=1)
     view_false_probability: float = Field(0.3, gt=0, lt=1)
     #: An object detected on fewer than this share of the frames that had it in view is a
