@@ -307,6 +307,8 @@ def objects_in_view(
     p = p[front]
     u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
     v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    seen = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    p, u, v = p[seen], u[seen], v[seen]
     for i in np.flatnonzero(cand):
         zc = np.maximum(z[i], 0.05)  # corners behind the camera: the image edge bounds them
         bu = K[0, 0] * cc[i, :, 0] / zc + K[0, 2]

@@ -79,29 +79,23 @@ TRAIL_MAX_POINTS = 20000
 VISITED_MAX = 256
 
 
-def look_headings(
-    yaw0: float, angle_rad: float, sweep: bool, step_rad: float, dwell_s: float
-) -> list[tuple[float, float]]:
-    """The headings of a look from ``yaw0``, with how long to hold at each (s).
+def look_headings(yaw0: float, angle_rad: float, sweep: bool) -> list[float]:
+    """The headings a look from ``yaw0`` turns through, in order.
 
     ``sweep``: ``angle_rad`` to the left and to the right of ``yaw0`` and back to it; else
-    ``angle_rad`` round to the left (a full turn ends at ``yaw0``). Steps are at most
-    ``step_rad``; the robot holds ``dwell_s`` at each heading it has not faced yet (none at
-    ``yaw0``, which it faced when it began, nor on the way back).
+    ``angle_rad`` round to the left (a full turn ends at ``yaw0``). Each step is at most a
+    third of a turn, so that each has one way round.
     """
 
-    def steps(a: float, b: float, hold: bool) -> list[tuple[float, float]]:
-        n = max(1, math.ceil(abs(b - a) / step_rad - 1e-9))
-        return [(a + (b - a) * k / n, dwell_s if hold else 0.0) for k in range(1, n + 1)]
+    def steps(a: float, b: float) -> list[float]:
+        n = max(1, math.ceil(abs(b - a) / (2.0 * math.pi / 3.0) - 1e-9))
+        return [a + (b - a) * k / n for k in range(1, n + 1)]
 
     if sweep:
-        out = steps(0.0, angle_rad, True) + steps(angle_rad, 0.0, False)
-        out += steps(0.0, -angle_rad, True) + steps(-angle_rad, 0.0, False)
+        out = steps(0.0, angle_rad) + steps(angle_rad, -angle_rad) + steps(-angle_rad, 0.0)
     else:
-        out = steps(0.0, angle_rad, True)
-        if math.isclose(math.remainder(angle_rad, 2.0 * math.pi), 0.0, abs_tol=1e-6):
-            out[-1] = (out[-1][0], 0.0)  # back where it began
-    return [(math.remainder(yaw0 + y, 2.0 * math.pi), d) for y, d in out]
+        out = steps(0.0, angle_rad)
+    return [math.remainder(yaw0 + y, 2.0 * math.pi) for y in out]
 
 
 def _evidence(obj: Any) -> str:
@@ -150,12 +144,6 @@ class PlannerNodeConfig(Section):
     # A wider sweep there shows the walls close by, where patches read as doors. 0: it stays
     # facing ahead.
     refused_look_ahead_deg: float = Field(30.0, ge=0, le=120)
-    # A look turns in steps of this, and holds still this long at each heading it has not
-    # faced yet: the objects are detected at 2 Hz, and a door passing through the view of a
-    # steady turn was fused from one whole-door detection (narrow_sidewalks' white door,
-    # 1 of 38 frames that had it in view: the others caught only a strip at its edge).
-    refused_look_step_deg: float = Field(30.0, gt=0, le=120)
-    refused_look_dwell_s: float = Field(1.5, ge=0)
     # A look ends when the robot has turned through it (the safety layer slows a turn beside
     # walkers), or after this many times its time at ``hold_look_yaw_rate_radps``.
     refused_look_time_factor: float = Field(3.0, ge=1)
@@ -447,9 +435,7 @@ class PlannerNode(Node):
         self.paused_until_ns = 0
         self.look_until_ns = 0  # turning in place after a refusal until then
         self.look_from_yaw: float | None = None  # the heading the robot had when it began
-        # the headings it turns through, in order, with how long it holds at each
-        self.look_yaws: list[tuple[float, float]] = []
-        self.look_dwell_until_ns: int | None = None  # holding at the first of them till then
+        self.look_yaws: list[float] = []  # the headings it turns through, in order
         self.look_text: str | None = None  # the command whose refusal began it
         self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
@@ -844,17 +830,12 @@ class PlannerNode(Node):
             return False  # it has looked round for this command: it stays facing ahead
         y0 = float(self.pose[2])
         self.look_yaws = look_headings(
-            y0,
-            sweep if ahead else c.refused_look_turns * 2.0 * math.pi,
-            ahead,
-            math.radians(c.refused_look_step_deg),
-            c.refused_look_dwell_s,
+            y0, sweep if ahead else c.refused_look_turns * 2.0 * math.pi, ahead
         )
-        self.look_dwell_until_ns = None
         self.look_text = text
-        yaws = [y0] + [y for y, _ in self.look_yaws]
+        yaws = [y0, *self.look_yaws]
         angle = sum(abs(math.remainder(b - a, 2.0 * math.pi)) for a, b in itertools.pairwise(yaws))
-        turn_s = angle / c.hold_look_yaw_rate_radps + sum(d for _, d in self.look_yaws)
+        turn_s = angle / c.hold_look_yaw_rate_radps
         self.look_until_ns = now + int(c.refused_look_time_factor * turn_s * 1e9)
         self.look_from_yaw = y0
         self.log.info(
@@ -868,18 +849,12 @@ class PlannerNode(Node):
         return True
 
     def _look_yaw_rate(self, yaw: float, now: int) -> float | None:
-        """The in-place yaw rate of a look under way: toward its next heading, or 0 while it
-        holds there; None (and the look ended) once it has been through them all."""
+        """The in-place yaw rate of a look under way toward its next heading; None (and the
+        look ended) once the robot has turned through them all."""
         while self.look_yaws:
-            target, dwell_s = self.look_yaws[0]
-            err = math.remainder(target - yaw, 2.0 * math.pi)
-            if abs(err) > LOOK_YAW_TOLERANCE_RAD and self.look_dwell_until_ns is None:
+            err = math.remainder(self.look_yaws[0] - yaw, 2.0 * math.pi)
+            if abs(err) > LOOK_YAW_TOLERANCE_RAD:
                 return math.copysign(self.cfg.hold_look_yaw_rate_radps, err)
-            if self.look_dwell_until_ns is None and dwell_s > 0:
-                self.look_dwell_until_ns = now + int(dwell_s * 1e9)
-            if self.look_dwell_until_ns is not None and now < self.look_dwell_until_ns:
-                return 0.0
-            self.look_dwell_until_ns = None
             self.look_yaws.pop(0)
         self.look_until_ns = now
         self.log.info("the look is over: facing %.0f deg", math.degrees(yaw))

@@ -229,10 +229,8 @@ def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_ag
 
 
 def _look_s(cfg: PlannerNodeConfig) -> float:
-    """A full look round's time at the look's yaw rate: turning, and holding at each step."""
-    n = int(np.ceil(cfg.refused_look_turns * 360.0 / cfg.refused_look_step_deg - 1e-9))
-    turn = cfg.refused_look_turns * 2 * np.pi / cfg.hold_look_yaw_rate_radps
-    return turn + (n - 1) * cfg.refused_look_dwell_s
+    """A full look round's time at the look's yaw rate."""
+    return cfg.refused_look_turns * 2 * np.pi / cfg.hold_look_yaw_rate_radps
 
 
 def _turn(node, yaw: float, t_ns: int, rate_share: float, dt_s: float = 0.05):
@@ -260,9 +258,7 @@ def test_a_look_round_slowed_by_walkers_turns_all_the_way_round(resolver) -> Non
     res = node._handle_text("go to the bench")
     assert not res.accepted and res.reason.endswith("; looking round"), res.reason
     yaws, t_end = _turn(node, 0.3, 0, rate_share=0.5)
-    turn_s = 2 * np.pi / cfg.hold_look_yaw_rate_radps
-    expect_s = 2 * turn_s + _look_s(cfg) - turn_s  # twice the turning, the same holds
-    assert t_end is not None and t_end / 1e9 == pytest.approx(expect_s, abs=1.0)
+    assert t_end is not None and t_end / 1e9 == pytest.approx(2 * _look_s(cfg), abs=0.5)
     turned = np.sum(np.abs(np.angle(np.exp(1j * np.diff(yaws)))))
     assert turned == pytest.approx(2 * np.pi, abs=0.1)
     assert abs(yaws[-1] - 0.3) < 0.06  # facing where it faced
@@ -300,19 +296,15 @@ def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> Non
     assert not res.accepted and "looking" not in res.reason, res.reason
 
 
-def test_a_look_holds_at_each_heading_it_has_not_faced() -> None:
+def test_a_look_turns_through_its_headings_in_steps_of_one_way_round() -> None:
     from planning.planner_node import look_headings
 
     deg = np.radians
-    sweep = look_headings(0.2, deg(60), True, deg(30), 1.5)
-    expect = [(30, 1.5), (60, 1.5), (30, 0), (0, 0), (-30, 1.5), (-60, 1.5), (-30, 0), (0, 0)]
-    assert [d for _, d in sweep] == [d for _, d in expect]
-    np.testing.assert_allclose([y for y, _ in sweep], [0.2 + deg(a) for a, _ in expect])
-    turn = look_headings(3.0, 2 * np.pi, False, deg(30), 1.5)
-    assert len(turn) == 12 and [d for _, d in turn] == [1.5] * 11 + [0.0]
-    steps = np.angle(np.exp(1j * np.diff([3.0] + [y for y, _ in turn])))
-    np.testing.assert_allclose(steps, deg(30))
-    assert abs(np.angle(np.exp(1j * (turn[-1][0] - 3.0)))) < 1e-9
-    # half a turn ends where nothing was seen yet: it holds there too
-    half = look_headings(0.0, np.pi, False, deg(45), 1.0)
-    assert [d for _, d in half] == [1.0] * 4
+    sweep = look_headings(0.2, deg(30), True)
+    np.testing.assert_allclose(sweep, [0.2 + deg(30), 0.2 - deg(30), 0.2])
+    wide = look_headings(0.0, deg(90), True)  # 180 deg from left to right: two steps
+    np.testing.assert_allclose(wide, deg(np.array([90.0, 0.0, -90.0, 0.0])), atol=1e-12)
+    turn = look_headings(3.0, 2 * np.pi, False)
+    steps = np.angle(np.exp(1j * np.diff([3.0, *turn])))
+    np.testing.assert_allclose(steps, 2 * np.pi / 3)
+    assert abs(np.angle(np.exp(1j * (turn[-1] - 3.0)))) < 1e-9
