@@ -279,8 +279,7 @@ def objects_in_view(
     returns ``points_map`` (the scan, walkers included: they hide what stands behind them)
     that project inside that bounding box at least ``view_min_points`` do so and no more than
     half lie ``view_occluder_margin_m`` or more in front of its nearest corner. A box with
-    too few returns inside is not in view: that
-    frame says nothing about it.
+    too few returns inside is not in view: that frame says nothing about it.
     """
     cfg = cfg or ObjectFusionConfig()
     c = np.asarray(centres_m, np.float64).reshape(-1, 3)
