@@ -458,6 +458,32 @@ def test_a_door_a_hand_wide_is_not_a_door(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 5
 
 
+def test_a_door_a_goal_reached_stays_a_door_seen_up_close(resolver):
+    # corridor_crowd: the first door, reached and seen from 1 m, was mapped 0.6 m tall, so
+    # "the second door" found no confirmed door left but a glimpsed one, and was refused
+    first = make_object(1, "door", 2.5, 0.8)
+    first.extent_m = np.array([0.5, 0.05, 0.6])
+    first.n_observations = 27
+    second = make_object(5, "door", 9.5, -0.9)
+    second.extent_m = np.array([1.6, 0.05, 2.0])
+    second.n_observations = 20
+    here = np.array([1.6, 0.0, 0.3])
+    _, out = resolver.handle("now go to the second door", [first, second], here)
+    assert isinstance(out, GoalRefused)  # the first is not a door
+    _, out = resolver.handle("go to the first door", [first, second], here)
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
+    reached = np.array([[2.55, 0.8]])
+    _, out = resolver.handle("go to the first door", [first, second], here, visited_xy=reached)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    _, out = resolver.handle("now go to the second door", [first, second], here, visited_xy=reached)
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
+    # a knee-high thing far from where a goal ended is still no door
+    _, out = resolver.handle(
+        "go to the first door", [first, second], here, visited_xy=reached + 5.0
+    )
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
+
+
 def test_a_knee_high_door_is_not_a_door(resolver):
     # campus_dense: a brick wall end 1.6 m from the waiting robot, seen 46 times as "red
     # door", 0.47 m tall, outnumbered the real red door (27 detections) and took the goal
