@@ -821,6 +821,14 @@ class GoalResolver:
             pd, pf = c.view_detect_probability, c.view_false_probability
             log_odds = n_obs * math.log(pd / pf) + (views - n_obs) * math.log((1 - pd) / (1 - pf))
             evident |= (views > 0) & (log_odds >= math.log(c.view_admit_odds))
+        if not np.any(ok & evident):
+            best = int(np.argmax(np.where(ok, n_obs, -1)))
+            return refuse(
+                f"'{noun}' seen only as a flicker so far: {objects[best].label} "
+                f"#{objects[best].id} detected on {n_obs[best]} of the {views[best]} frames "
+                "that had it in view",
+                np.where(ok, score, -np.inf),
+            )
         ok &= evident
         if phrase.colours:
             want = set(phrase.colours)

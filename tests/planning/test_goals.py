@@ -802,6 +802,12 @@ def test_a_door_mostly_hidden_counts_when_seen_whenever_in_view(resolver):
     sign.n_observations, sign.n_views = 14, 70
     _, out = resolver.handle("now go to the second door", [door, sign], ROBOT)
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
+    # the only one of its kind a flicker: refused, saying so (not a failure of the resolver)
+    _, out = resolver.handle("go to the door", [sign], ROBOT)
+    assert isinstance(out, GoalRefused) and "flicker" in out.reason, out
+    assert "door #4 detected on 14 of the 70 frames" in out.reason
+    _, out = resolver.handle("now go to the second door", [sign], ROBOT)
+    assert isinstance(out, GoalRefused) and "flicker" in out.reason, out
     lenient = GoalResolver(resolver.encoder, GoalConfig(flicker_view_share=None))
     _, out = lenient.handle("now go to the second door", [door, sign], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 4
