@@ -775,13 +775,10 @@ class GoalResolver:
         height = np.array([_height_m(o) for o in objects])
         lowest = np.array([c.min_height_m.get(k, 0.0) for k in kinds])
         held = np.array([held_id is not None and int(o.id) == held_id for o in objects])
-        if visited_xy is not None and len(visited_xy):
-            # an object a goal reached was last seen up close, where its mapped extent shrinks
-            # (corridor_crowd's first door, reached, was then too short to be "the first door"
-            # of "the second door"): it keeps the allowance of a goal under way
-            xy = np.array([np.asarray(o.position_m, float)[:2] for o in objects])
-            gap = np.linalg.norm(xy[:, None] - np.asarray(visited_xy, float)[None], axis=2)
-            held |= gap.min(axis=1) <= c.ordinal_separation_m
+        # an object a goal reached was last seen up close, where its mapped extent shrinks
+        # (corridor_crowd's first door, reached, was then too short to be "the first door" of
+        # "the second door"): it keeps the allowance of a goal under way
+        held |= self._place_gaps(objects, visited_xy) <= c.ordinal_separation_m
         least[held] *= c.held_width_share
         lowest[held] *= c.held_width_share
         narrow = width < least

@@ -39,7 +39,13 @@ import numpy as np
 from pydantic import Field
 from scipy.optimize import linear_sum_assignment
 
-from planning.projection import CameraModel, Projection, invert_se3
+from planning.projection import (
+    CameraModel,
+    Projection,
+    ProjectionConfig,
+    invert_se3,
+    project_points,
+)
 from stack.config import Section
 
 __all__ = [
@@ -259,6 +265,7 @@ def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.n
 
 
 _BOX_CORNERS = np.array(list(itertools.product((-0.5, 0.5), repeat=3)))
+_NO_ZBUFFER = ProjectionConfig(occlusion_check=False)  # the view test weighs occluders itself
 
 #: (centres (M, 3), extents (M, 3)) -> (M,) bool: which boxes a detection frame had in view
 ViewTest = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -288,40 +295,31 @@ def objects_in_view(
     if len(c) == 0 or len(pts) == 0:
         return out
     T = camera.T_cam_base @ invert_se3(np.asarray(T_map_base, np.float64))
-    R, t, K = T[:3, :3], T[:3, 3], camera.K
+    w, h, K = camera.width, camera.height, camera.K
     corners = c[:, None, :] + _BOX_CORNERS[None] * np.asarray(extents_m, np.float64)[:, None]
-    cc = corners @ R.T + t  # (M, 8, 3) in the camera frame
+    cc = corners @ T[:3, :3].T + T[:3, 3]  # (M, 8, 3) in the camera frame
     z = cc[..., 2]
     near = z.min(axis=1)
-    centre = c @ R.T + t
-    cand = (centre[:, 2] > 0.3) & (near > 0.05) & (near <= cfg.view_range_m)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cu = K[0, 0] * centre[:, 0] / centre[:, 2] + K[0, 2]
-        cv = K[1, 1] * centre[:, 1] / centre[:, 2] + K[1, 2]
-    cand &= (cu >= 0) & (cu < camera.width) & (cv >= 0) & (cv < camera.height)
+    cand = project_points(c, K, T, w, h, _NO_ZBUFFER).valid  # centre in front, in the image
+    cand &= (near > 0.05) & (near <= cfg.view_range_m)
     if not cand.any():
         return out
-    p = pts @ R.T + t
-    front = p[:, 2] > 0.3
-    p = p[front]
-    u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
-    v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
-    seen = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    p, u, v = p[seen], u[seen], v[seen]
+    scan = project_points(pts, K, T, w, h, _NO_ZBUFFER)
+    u, v = scan.uv[scan.valid].T
+    depth = scan.depth_m[scan.valid]
     for i in np.flatnonzero(cand):
         zc = np.maximum(z[i], 0.05)  # corners behind the camera: the image edge bounds them
         bu = K[0, 0] * cc[i, :, 0] / zc + K[0, 2]
         bv = K[1, 1] * cc[i, :, 1] / zc + K[1, 2]
         u0, u1, v0, v1 = bu.min(), bu.max(), bv.min(), bv.max()
-        area = max(0.0, min(u1, camera.width) - max(u0, 0.0))
-        area *= max(0.0, min(v1, camera.height) - max(v0, 0.0))
+        area = max(0.0, min(u1, w) - max(u0, 0.0)) * max(0.0, min(v1, h) - max(v0, 0.0))
         if area < cfg.view_min_area_px:
             continue
         inside = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)
         n = int(np.count_nonzero(inside))
         if n < cfg.view_min_points:
             continue
-        ahead = np.count_nonzero(p[inside, 2] < near[i] - cfg.view_occluder_margin_m)
+        ahead = np.count_nonzero(depth[inside] < near[i] - cfg.view_occluder_margin_m)
         out[i] = 2 * ahead <= n
     return out
 

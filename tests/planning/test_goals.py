@@ -28,16 +28,29 @@ except ImportError:  # pragma: no cover - depends on the mapper's progress
     ObjectInstance = None
 
 
-def make_object(i: int, label: str, x: float, y: float, size: float = 0.6, dim: int = 384):
+def make_object(
+    i: int,
+    label: str,
+    x: float,
+    y: float,
+    size: float = 0.6,
+    dim: int = 384,
+    extent: tuple[float, float, float] | None = None,
+    seen: int = 5,
+    views: int = 0,
+):
+    """An object map entry; ``extent`` (m) overrides ``size`` x ``size`` x 1 m, ``seen`` its
+    detections and ``views`` the frames that had it in view (0: not known)."""
     fields = dict(
         id=i,
         label=label,
         score=0.9,
         position_m=np.array([x, y, 0.5]),
-        extent_m=np.array([size, size, 1.0]),
+        extent_m=np.array(extent if extent is not None else (size, size, 1.0), float),
         embedding=np.zeros(dim, dtype=np.float32),
-        n_observations=5,
+        n_observations=seen,
         last_seen_ns=0,
+        n_views=views,
     )
     if ObjectInstance is not None:
         return ObjectInstance(**fields)
@@ -461,12 +474,8 @@ def test_a_door_a_hand_wide_is_not_a_door(resolver):
 def test_a_door_a_goal_reached_stays_a_door_seen_up_close(resolver):
     # corridor_crowd: the first door, reached and seen from 1 m, was mapped 0.6 m tall, so
     # "the second door" found no confirmed door left but a glimpsed one, and was refused
-    first = make_object(1, "door", 2.5, 0.8)
-    first.extent_m = np.array([0.5, 0.05, 0.6])
-    first.n_observations = 27
-    second = make_object(5, "door", 9.5, -0.9)
-    second.extent_m = np.array([1.6, 0.05, 2.0])
-    second.n_observations = 20
+    first = make_object(1, "door", 2.5, 0.8, extent=(0.5, 0.05, 0.6), seen=27)
+    second = make_object(5, "door", 9.5, -0.9, extent=(1.6, 0.05, 2.0), seen=20)
     here = np.array([1.6, 0.0, 0.3])
     _, out = resolver.handle("now go to the second door", [first, second], here)
     assert isinstance(out, GoalRefused)  # the first is not a door
@@ -487,21 +496,15 @@ def test_a_door_a_goal_reached_stays_a_door_seen_up_close(resolver):
 def test_a_knee_high_door_is_not_a_door(resolver):
     # campus_dense: a brick wall end 1.6 m from the waiting robot, seen 46 times as "red
     # door", 0.47 m tall, outnumbered the real red door (27 detections) and took the goal
-    wall = make_object(25, "red door", 1.19, 1.11)
-    wall.extent_m = np.array([0.19, 0.51, 0.47])
-    wall.n_observations = 46
+    wall = make_object(25, "red door", 1.19, 1.11, extent=(0.19, 0.51, 0.47), seen=46)
     _, out = resolver.handle("go to the red door", [wall], ROBOT)
     assert isinstance(out, GoalRefused) and "too short" in out.reason
     assert "red door #25" in out.reason and "0.47 m tall" in out.reason
-    real = make_object(2, "red door", 7.14, 4.74)
-    real.extent_m = np.array([1.03, 0.06, 1.96])
-    real.n_observations = 27
+    real = make_object(2, "red door", 7.14, 4.74, extent=(1.03, 0.06, 1.96), seen=27)
     _, out = resolver.handle("go to the red door", [wall, real], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 2
     # the real door dropped and made anew under another id: the new one takes the goal over
-    again = make_object(50, "red door", 6.31, 4.79)
-    again.extent_m = np.array([1.15, 0.05, 1.8])
-    again.n_observations = 7
+    again = make_object(50, "red door", 6.31, 4.79, extent=(1.15, 0.05, 1.8), seen=7)
     phrase = parse_command("go to the red door").target
     new = resolver.reresolve(phrase, [wall, again], ROBOT, np.array([0.3, 0.0]), 2)
     assert isinstance(new, GoalAccepted) and new.object.id == 50
@@ -783,12 +786,9 @@ def test_a_door_mostly_hidden_counts_when_seen_whenever_in_view(resolver):
     # times in 8 frames that had it in view, while the door beside the robot was seen 60
     # times. A wall patch read as a door 3 times in 14 views stays a flicker, and so do
     # 4 in 4 and 3 in 6 (too few to tell).
-    door = make_object(1, "door", 2.3, 0.8)
-    door.n_observations, door.n_views = 60, 60
-    patch = make_object(2, "door", 5.0, 0.9)
-    patch.n_observations, patch.n_views = 3, 14
-    hidden = make_object(3, "door", 9.5, -0.9)
-    hidden.n_observations, hidden.n_views = 8, 8
+    door = make_object(1, "door", 2.3, 0.8, seen=60, views=60)
+    patch = make_object(2, "door", 5.0, 0.9, seen=3, views=14)
+    hidden = make_object(3, "door", 9.5, -0.9, seen=8, views=8)
     _, out = resolver.handle("now go to the second door", [door, patch], ROBOT)
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
     for n, views in ((4, 4), (3, 6)):
@@ -798,8 +798,7 @@ def test_a_door_mostly_hidden_counts_when_seen_whenever_in_view(resolver):
     _, out = resolver.handle("now go to the second door", [door, patch, hidden], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 3
     # seen often, but on a fifth of the frames that had it in view: a flicker all the same
-    sign = make_object(4, "door", 5.0, -0.9)
-    sign.n_observations, sign.n_views = 14, 70
+    sign = make_object(4, "door", 5.0, -0.9, seen=14, views=70)
     _, out = resolver.handle("now go to the second door", [door, sign], ROBOT)
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
     # the only one of its kind a flicker: refused, saying so (not a failure of the resolver)
