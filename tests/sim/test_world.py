@@ -249,3 +249,45 @@ def test_views_writes_the_export_layout_with_the_target_in_every_frame(tmp_path:
     meta = json.loads((out / "meta.json").read_text())
     assert meta["frames"] == 3 and meta["views_per_class"] == {"lamp post": 3}
     assert main([*args, "--out", str(out), "--classes", "unicorn"]) == 2
+
+
+def test_views_recolour_paints_and_captions_each_view_and_leaves_the_rest_as_built(tmp_path: Path):
+    import json
+
+    from PIL import Image
+
+    from perception.colour import mask_colour
+    from stack.drivers.sim.config import load_scenario, load_world
+    from stack.drivers.sim.views import RECOLOUR_PALETTES, main
+    from stack.drivers.sim.world import build_world
+
+    rob = tmp_path / "robot.yaml"
+    rob.write_text("camera: {width_px: 320, height_px: 240}\n")
+    out = tmp_path / "v"
+    args = ["--scenario", "campus_loop", "--classes", "door", "--robot", str(rob)]
+    common = ["--per-instance", "3", "--max-views", "8", "--min-pixels", "400"]
+    common += ["--range-m", "2", "6"]
+    assert main([*args, *common, "--recolour", "--out", str(out)]) == 0
+    lines = [json.loads(x) for x in (out / "captions.jsonl").read_text().splitlines()]
+    sc = load_scenario("campus_loop")
+    built = build_world(load_world(sc.world), sc.seed).instances
+    painted = [ln for ln in lines if "recoloured" in ln]
+    assert len(painted) >= 6
+    named, agree = set(), 0
+    for line in painted:
+        colour = line["recoloured"]
+        assert colour in RECOLOUR_PALETTES["door"]
+        named.add(colour)
+        target = next(o for o in line["objects"] if o["instance"] == line["target"])
+        assert target["color"] == colour and colour in target["caption"]
+        # every other object keeps the colour it was built with
+        for o in line["objects"]:
+            if o["instance"] != line["target"]:
+                assert o["color"] == built[o["instance"]].color
+        img = np.array(Image.open(out / "images" / f"{line['frame']}.png").convert("RGB"))
+        ins = np.array(Image.open(out / "instance" / f"{line['frame']}.png"))
+        agree += mask_colour(img, ins == line["target"])[0] == colour
+    assert len(named) >= 3  # the colours vary, not one per door
+    assert agree >= 0.6 * len(painted)  # the pixels carry the colour the caption names
+    assert json.loads((out / "meta.json").read_text())["recolour"] is True
+    assert main([*args, *common, "--recolour", "--classes", "tree", "--out", str(out)]) == 2

@@ -6,7 +6,10 @@ classes the camera is put at random poses around it (``--per-instance``), each a
 distance away (``--range-m``), from a random bearing or, with ``--edge-on``, along the
 object's long side; the camera looks at it with a random yaw error. A pose is kept when it
 stands on open ground (road, sidewalk, crossing, grass), sees the object's centre unoccluded,
-and the object covers at least ``--min-pixels`` of the frame. No physics runs: the robot is
+and the object covers at least ``--min-pixels`` of the frame. With ``--recolour`` each view
+paints its object in a colour drawn from the ones the world generator gives its class (a
+door any of the nine door colours), and captions it in that colour: a world holds one white
+door, and a white door on a brown wall was read as building. No physics runs: the robot is
 placed and the camera renders. The layout is that of ``curbside sim export``, so
 ``curbside perception train-teacher --data DIR`` reads it.
 """
@@ -28,9 +31,28 @@ import stack.drivers.sim  # noqa: F401  (headless GL backend before mujoco loads
 from stack.config import ConfigError
 from stack.drivers.sim.classes import GROUND_IDS, class_id
 from stack.drivers.sim.config import load_robot, load_scenario
-from stack.drivers.sim.world import Instance
+from stack.drivers.sim.world import (
+    BENCH_COLORS,
+    BOLLARD_COLORS,
+    DOOR_COLORS,
+    PALETTE,
+    POLE_COLORS,
+    SIGN_COLORS,
+    Instance,
+)
 
-__all__ = ["ViewConfig", "main", "view_pose"]
+__all__ = ["RECOLOUR_PALETTES", "ViewConfig", "main", "recolour_rgba", "view_pose"]
+
+#: the colours ``--recolour`` may give an object, by class: those the world generator uses
+RECOLOUR_PALETTES: dict[str, tuple[str, ...]] = {
+    "door": tuple(DOOR_COLORS),
+    "bench": tuple(BENCH_COLORS),
+    "sign": tuple(SIGN_COLORS),
+    "bollard": tuple(BOLLARD_COLORS),
+    "lamp post": tuple(POLE_COLORS),
+}
+#: door kinds whose colour is their material (glass is teal), never recoloured
+FIXED_COLOUR_KINDS = ("glass",)
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +91,12 @@ def view_pose(
     y = float(centre[1] + dist * math.sin(bearing))
     yaw = bearing + math.pi + float(rng.uniform(-cfg.yaw_error_rad, cfg.yaw_error_rad))
     return x, y, math.atan2(math.sin(yaw), math.cos(yaw))
+
+
+def recolour_rgba(colour: str, rng: np.random.Generator, jitter: float = 0.06) -> np.ndarray:
+    """An RGBA for a named palette colour, with the world generator's per-use jitter."""
+    rgb = np.clip(np.asarray(PALETTE[colour]) + rng.uniform(-jitter, jitter, 3), 0.0, 1.0)
+    return np.array([*rgb, 1.0], np.float32)
 
 
 def _ray(sim, start: np.ndarray, vec: np.ndarray) -> tuple[float, int]:
@@ -129,6 +157,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--min-pixels", type=int, default=700, help="least object pixels in a view")
     ap.add_argument("--tries", type=int, default=40, help="candidate poses per kept view")
+    ap.add_argument(
+        "--recolour",
+        action="store_true",
+        help="paint each view's object in a random colour of its class (doors, benches, "
+        "signs, bollards, lamp posts)",
+    )
     ap.add_argument("--out", required=True, type=Path, help="output folder")
     ap.add_argument("--robot", type=Path, default=None, help="robot YAML (config/robot.yaml)")
     args = ap.parse_args(argv)
@@ -143,6 +177,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc = load_robot(args.robot)
         cids = [class_id(c) for c in args.classes]
         view_cfg = ViewConfig(range_m=tuple(args.range_m), edge_on_share=args.edge_on)
+        if args.recolour:
+            fixed = [c for c in args.classes if c not in RECOLOUR_PALETTES]
+            if fixed:
+                raise ValueError(
+                    f"--recolour: no colours for {', '.join(fixed)} "
+                    f"(it paints {', '.join(RECOLOUR_PALETTES)})"
+                )
     except (ConfigError, KeyError, ValueError) as exc:
         print(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
         return 2
@@ -199,6 +240,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 eye = np.array([x + c * cam_xyz[0], y + s * cam_xyz[0], z + cam_xyz[2]])
                 if not _sees(sim, eye, inst):
                     continue
+                painted = None
+                if args.recolour and inst.kind not in FIXED_COLOUR_KINDS:
+                    painted = sim.geom_instance == inst.id
+                    original_rgba = sim.model.geom_rgba[painted].copy()
+                    colour = str(rng.choice(RECOLOUR_PALETTES[inst.class_name]))
+                    sim.model.geom_rgba[painted] = recolour_rgba(colour, rng)
+                    colors[inst.id] = colour
                 d = sim.data
                 d.qpos[0:3] = (x, y, z)
                 d.qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
@@ -206,7 +254,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mujoco.mj_forward(sim.model, d)
                 mujoco.mj_camlight(sim.model, d)
                 frame = sim.camera.render(d, sim.time_ns)
+                if painted is not None:  # the next view starts from the world as built
+                    sim.model.geom_rgba[painted] = original_rgba
                 if int((frame.instance == inst.id).sum()) < args.min_pixels:
+                    colors[inst.id] = inst.color
                     continue
                 name = f"{written:06d}"
                 save_frame(out, name, frame)
@@ -220,6 +271,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "pose": [round(x, 3), round(y, 3), round(yaw, 4)],
                     "target": int(inst.id),
                 }
+                if painted is not None:
+                    line["recoloured"] = colors[inst.id]
+                    colors[inst.id] = inst.color
                 cap.write(json.dumps(line) + "\n")
                 written += 1
                 kept += 1
@@ -234,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "views_per_class": per_class,
         "range_m": list(view_cfg.range_m),
         "edge_on_share": view_cfg.edge_on_share,
+        "recolour": bool(args.recolour),
         "created_by": "stack.drivers.sim.views",
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
