@@ -8,7 +8,7 @@ import contextlib
 import math
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -152,6 +152,17 @@ def feed_for(feeder: Feeder, seconds: float, rate_hz: float = 20.0) -> None:
         time.sleep(1.0 / rate_hz)
 
 
+def feed_until(
+    feeder: Feeder, done: Callable[[], bool], at_least_s: float = 1.0, timeout_s: float = 20.0
+) -> None:
+    """Feed for ``at_least_s``, then on until ``done()`` (a loaded machine processes fewer
+    inputs a second); the caller's assertion reports the state when the time runs out."""
+    feed_for(feeder, at_least_s)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not done():
+        feed_for(feeder, 0.1)
+
+
 @contextlib.contextmanager
 def ticking(feeder: Feeder, rate_hz: float = 20.0) -> Iterator[None]:
     """The feeder keeps publishing (in a thread) while the body waits for an output: inputs
@@ -213,11 +224,11 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
 
 def test_geometry_only_without_camera_and_frozen_with_stale_odom(running) -> None:
     node, feeder = running
-    feed_for(feeder, 1.0)
+    feed_until(feeder, lambda: node.pipeline.grid.frames_integrated > 3)
     assert node.pipeline.grid.frames_integrated > 3
     assert node.status.get("geometry_only") is False
     feeder.camera_on = False
-    feed_for(feeder, 1.0)
+    feed_until(feeder, lambda: node.status.get("geometry_only") is True)
     assert node.status["geometry_only"] is True
     vals = diag_values(feeder, lambda v: v["geometry_only"] == "True")
     assert vals["geometry_only"] == "True" and "geometry only" in vals["_message"], vals
@@ -228,7 +239,7 @@ def test_geometry_only_without_camera_and_frozen_with_stale_odom(running) -> Non
         before = node.pipeline.layers().elevation_m.copy()
     feeder.odom_on = False
     feeder.z_offset = 1.0  # what a stale pose would smear into the map
-    feed_for(feeder, 1.0)
+    feed_until(feeder, lambda: node.status.get("frozen") is True)
     assert node.status["frozen"] is True
     assert node.pipeline.grid.frames_frozen > 0
     vals = diag_values(feeder, lambda v: v["frozen"] == "True")
