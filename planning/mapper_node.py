@@ -571,9 +571,10 @@ class MapperPipeline:
         ):
             T_det = self.poses.interpolate(d.stamp_ns)
             if T_det is not None:
-                static = pts if dyn is None else pts[~dyn]
-                proj = label_points(static, self.camera, T_det, cfg=c.projection).projection
-                det3 = lift_detections(d.detections, static, proj, c.objects)
+                # walkers projected too: they hide what stands behind them, and a mask
+                # mostly on them shows a walker (``ObjectFusionConfig.walker_point_share``)
+                proj = label_points(pts, self.camera, T_det, cfg=c.projection).projection
+                det3 = lift_detections(d.detections, pts, proj, c.objects, dynamic=dyn)
                 view = functools.partial(
                     objects_in_view,
                     points_map=pts,

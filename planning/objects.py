@@ -76,6 +76,14 @@ class ObjectFusionConfig(Section):
     max_flat_groups: int = Field(2, ge=0)
     depth_band_m: float = Field(1.0, gt=0)
     min_score: float = Field(0.2, ge=0, le=1)
+    #: A detection whose mask holds at least this share of returns from walkers (the mapper's
+    #: dynamic points) shows a walker, whatever its label: it is dropped. Lifted onto the
+    #: static points alone, a walker read as "green door" became a door on the wall behind
+    #: him (corridor_crowd). Only walkers' returns ``walker_front_margin_m`` nearer than the
+    #: static object behind them count: the tracker also marks the wall beside a walker.
+    #: None: walkers' returns are only left out of the lift.
+    walker_point_share: float | None = Field(0.5, gt=0, le=1)
+    walker_front_margin_m: float = Field(0.3, ge=0)
     gate_distance_m: float = Field(1.5, gt=0)
     min_similarity: float = Field(0.6, ge=-1, le=1)
     distance_weight: float = Field(1.0, ge=0)
@@ -192,10 +200,14 @@ def lift_detections(
     points_map: np.ndarray,
     projection: Projection,
     cfg: ObjectFusionConfig | None = None,
+    dynamic: np.ndarray | None = None,
 ) -> list[Detection3D]:
     """Lift 2-D masks to 3-D with the projected LiDAR points that fall inside each mask.
 
     ``projection`` is that of ``points_map`` into the detection image (same size as the masks).
+    ``dynamic`` (N,) bool marks the points on walkers: they never hold an object up, and a
+    mask mostly on them shows a walker (``walker_point_share``). Project the walkers too, with
+    the occlusion test on, so that what they hide does not count as seen through them.
     Detections with too few supporting points are dropped (and logged at debug level).
     """
     cfg = cfg or ObjectFusionConfig()
@@ -207,6 +219,7 @@ def lift_detections(
         return out
     rows, cols = projection.pixels
     depth = projection.depth_m[valid]
+    on_walker = None if dynamic is None else np.asarray(dynamic, bool)[valid]
     for det in detections:
         if det.score < cfg.min_score:
             continue
@@ -214,6 +227,15 @@ def lift_detections(
         r = np.clip(rows, 0, h - 1)
         c = np.clip(cols, 0, w - 1)
         inside = det.mask[r, c]
+        if on_walker is not None:
+            walker = inside & on_walker
+            inside &= ~on_walker
+            if cfg.walker_point_share is not None and np.any(walker):
+                n_front = _walker_points_in_front(depth, points_map, valid, walker, inside, cfg)
+                n_all = n_front + np.count_nonzero(inside)
+                if n_front >= max(cfg.min_points, cfg.walker_point_share * n_all):
+                    log.debug("detection %s: %d of %d points on walkers", det.label, n_front, n_all)
+                    continue
         if np.count_nonzero(inside) < cfg.min_points:
             log.debug("detection %s: %d points", det.label, int(np.count_nonzero(inside)))
             continue
@@ -230,6 +252,26 @@ def lift_detections(
     return out
 
 
+def _walker_points_in_front(
+    depth: np.ndarray,
+    points_map: np.ndarray,
+    valid: np.ndarray,
+    walker: np.ndarray,
+    static: np.ndarray,
+    cfg: ObjectFusionConfig,
+) -> int:
+    """How many of a mask's points on walkers (``walker``, over the projected points) stand
+    ``walker_front_margin_m`` nearer than the static object the mask would lift to (its
+    foreground, ``_foreground``): a walker the mask shows. Returns near a wall or a door,
+    which the tracker's capture radius marks dynamic too, are not in front of it."""
+    d_static = depth[static]
+    idx = _foreground_index(d_static, points_map[valid[static]], cfg) if d_static.size else None
+    if idx is None:
+        return int(np.count_nonzero(walker))
+    front = float(np.median(d_static[idx])) - cfg.walker_front_margin_m
+    return int(np.count_nonzero(depth[walker] < front))
+
+
 def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.ndarray | None:
     """The points of a mask that belong to its object: the nearest group that stands up.
 
@@ -241,26 +283,33 @@ def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.n
     height behind it, and the next group is tried, up to ``max_flat_groups`` times. None when
     no group stands up (a patch of road read as a bench) or too few points are left.
     """
+    idx = _foreground_index(d, pts, cfg)
+    return None if idx is None else pts[idx]
+
+
+def _foreground_index(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.ndarray | None:
+    """Indices into ``d`` and ``pts`` of ``_foreground``'s points."""
+    left = np.arange(d.size)
     for _ in range(cfg.max_flat_groups + 1):
-        if d.size < cfg.min_points:
+        if left.size < cfg.min_points:
             return None
-        ds = np.sort(d)
+        dl, pl = d[left], pts[left]
+        ds = np.sort(dl)
         k = max(cfg.min_points, int(0.1 * ds.size))
         win = ds[k - 1 :] - ds[: ds.size - k + 1]
         dense = win <= cfg.depth_band_m
         start = int(np.argmax(dense)) if dense.any() else int(np.argmin(win))
         mode = float(np.median(ds[start : start + k]))
-        keep = np.abs(d - mode) <= cfg.depth_band_m
-        group = pts[keep]
-        if group.shape[0] < cfg.min_points:
+        keep = np.abs(dl - mode) <= cfg.depth_band_m
+        if np.count_nonzero(keep) < cfg.min_points:
             return None
-        z = group[:, 2]
+        z = pl[keep, 2]
         if float(np.percentile(z, 90) - np.percentile(z, 10)) >= cfg.min_height_m:
-            return group
+            return left[keep]
         # set aside that ground: the flat group and whatever lies at its height behind it
         # (a walkway seen over several depth bands)
-        flat = keep | ((d > mode) & (np.abs(pts[:, 2] - float(np.median(z))) < cfg.min_height_m))
-        d, pts = d[~flat], pts[~flat]
+        flat = keep | ((dl > mode) & (np.abs(pl[:, 2] - float(np.median(z))) < cfg.min_height_m))
+        left = left[~flat]
     return None
 
 

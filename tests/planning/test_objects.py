@@ -286,3 +286,51 @@ def test_instances_count_the_frames_that_had_them_in_view() -> None:
     assert other.merge_duplicates() == 1
     (m,) = other.instances
     assert (m.n_observations, m.n_views) == (6, 6)
+
+
+def test_a_mask_on_a_walker_is_dropped_and_a_door_beside_him_is_lifted() -> None:
+    # a walker (0.5 m wide, 1.8 m tall) 3 m ahead, in front of a wall at x = 8 with a door
+    # 1 m wide at y = -1.5 on it; the camera is at the origin looking along +x
+    rng = np.random.default_rng(11)
+    walker = np.c_[
+        rng.uniform(2.9, 3.1, 600), rng.uniform(-0.25, 0.25, 600), rng.uniform(-0.5, 1.3, 600)
+    ]
+    wall = np.c_[np.full(4000, 8.0), rng.uniform(-3, 3, 4000), rng.uniform(-0.5, 1.6, 4000)]
+    pts = np.vstack([walker, wall])
+    dynamic = np.r_[np.ones(600, bool), np.zeros(4000, bool)]
+    proj = project_points(pts, K, T_CAM, 640, 480, ProjectionConfig())
+    rows, cols = proj.pixels
+    on_walker = dynamic[proj.valid]
+    walker_mask = np.zeros((480, 640), bool)
+    r0, r1 = rows[on_walker].min(), rows[on_walker].max() + 1
+    c0, c1 = cols[on_walker].min(), cols[on_walker].max() + 1
+    walker_mask[r0 - 5 : r1 + 5, c0 - 8 : c1 + 8] = True  # bleeds onto the wall round him
+    wall_pts = proj.uv[proj.valid][~on_walker]
+    door_px = wall_pts[np.abs(pts[proj.valid][~on_walker][:, 1] + 1.5) < 0.5]
+    door_mask = np.zeros((480, 640), bool)
+    door_mask[
+        int(door_px[:, 1].min()) : int(door_px[:, 1].max()) + 1,
+        int(door_px[:, 0].min()) : int(door_px[:, 0].max()) + 1,
+    ] = True
+    emb = _unit(rng.normal(size=16))
+    dets = [
+        Detection2D(walker_mask, "green door", 0.9, emb),
+        Detection2D(door_mask, "door", 0.8, emb),
+    ]
+    # without the walkers marked, the walker's "door" is lifted onto him
+    lifted = lift_detections(dets, pts, proj)
+    assert len(lifted) == 2 and abs(lifted[0].position_m[0] - 3.0) < 0.2
+    # with them marked it is dropped; the door beside him is lifted where it is
+    (door,) = lift_detections(dets, pts, proj, dynamic=dynamic)
+    assert door.label == "door"
+    np.testing.assert_allclose(door.position_m[:2], [8.0, -1.5], atol=0.15)
+    # walkers only left out of the lift: the walker's "door" lands on the wall behind him
+    keep = ObjectFusionConfig(walker_point_share=None)
+    phantom, _ = lift_detections(dets, pts, proj, keep, dynamic=dynamic)
+    assert abs(phantom.position_m[0] - 8.0) < 0.2 and abs(phantom.position_m[1]) < 0.5
+    # a walker passing along the wall: the tracker marks half of the door's own returns, the
+    # ones round him, dynamic too; they stand at the door, not in front of it: it is kept
+    captured = dynamic.copy()
+    captured[600:][(wall[:, 1] > -1.5) & (wall[:, 1] < -1.0)] = True
+    (door,) = lift_detections(dets[1:], pts, proj, dynamic=captured)
+    assert abs(door.position_m[0] - 8.0) < 0.15 and -2.0 < door.position_m[1] < -1.5
