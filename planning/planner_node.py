@@ -669,6 +669,19 @@ class PlannerNode(Node):
             self.log.warning("e-stop engaged")
 
     # -- the goal service -----------------------------------------------------------------
+    def _log_object_map(self) -> None:
+        """One line with every object a goal could name: id, label, position, extent, and
+        detections over views."""
+        self.log.info(
+            "object map: %s",
+            [
+                f"#{o.id} {o.label} at {np.round(o.position_m[:2], 1).tolist()}"
+                f" ext {np.round(o.extent_m[:2], 1).tolist()} n={o.n_observations}"
+                f"/{o.n_views}"
+                for o in self.objects
+            ],
+        )
+
     def _response(self, accepted: bool, reason: str, intent: str = "", **kw: Any) -> Any:
         pos = kw.pop("position", np.zeros(3))
         return TextGoalResponse(
@@ -745,15 +758,7 @@ class PlannerNode(Node):
         if isinstance(outcome, GoalRefused):
             cands = [f"{c.label} ({c.score:.2f})" for c in outcome.candidates]
             self.log.info("refused %r: %s (candidates: %s)", text, outcome.reason, cands)
-            self.log.info(
-                "object map: %s",
-                [
-                    f"#{o.id} {o.label} at {np.round(o.position_m[:2], 1).tolist()}"
-                    f" ext {np.round(o.extent_m[:2], 1).tolist()} n={o.n_observations}"
-                    f"/{o.n_views}"
-                    for o in self.objects
-                ],
-            )
+            self._log_object_map()
             reason = outcome.reason
             if outcome.unseen_kind and self._look_round(text, outcome.ahead_only):
                 reason += "; looking ahead" if outcome.ahead_only else "; looking round"
@@ -801,6 +806,7 @@ class PlannerNode(Node):
             np.round(outcome.pose, 2).tolist(),
             f": #{obj.id} {_evidence(obj)}" if obj is not None else "",
         )
+        self._log_object_map()  # what the choice was made among
         self.publish_status()
         return self._response(
             True,
