@@ -18,13 +18,14 @@ down the wall is behind walkers on most frames and detected on most of the rest,
 of bare wall read as a door a few times is in view on nearly every frame.
 
 The map holds places, and places stay put. A pedestrian the perception mislabels ("door",
-"sign": in a dense corridor crowd it does so for several people a frame) is lifted onto its
-own points, or, once the mapper has marked them dynamic, onto the wall behind it, and either
-way its detections move with it. Each instance keeps a least-squares fit of its detections'
-positions over their stamps; one whose fitted speed exceeds ``max_static_speed_mps`` over at
-least ``min_motion_window_s`` is moving: it leaves ``ObjectMap.instances`` (what the mapper
-publishes, what a goal can name) for ``ObjectMap.moving``, where it follows its latest
-detection so that the same walker keeps being absorbed instead of respawning as a new object.
+"sign": in a dense corridor crowd it does so for several people a frame) is dropped once the
+mapper has marked his returns dynamic (``walker_point_share``); before that, it is lifted
+onto his own points, and its detections move with him. Each instance keeps a least-squares
+fit of its detections' positions over their stamps; one whose fitted speed exceeds
+``max_static_speed_mps`` over at least ``min_motion_window_s`` is moving: it leaves
+``ObjectMap.instances`` (what the mapper publishes, what a goal can name) for
+``ObjectMap.moving``, where it follows its latest detection so that the same walker keeps
+being absorbed instead of respawning as a new object.
 """
 
 from __future__ import annotations
