@@ -207,6 +207,11 @@ class GoalConfig(Section):
     #: beyond it whose embedding looked greyer; and, by the trail alone, to a "lamp post"
     #: fused from a few frames beside the path it took on to the door.
     revisit_radius_m: float = Field(3.0, gt=0)
+    #: ... and among those near the places goals reached, the match nearest to one of them
+    #: wins, with those within this much of it: campus_crowd's robot, sent back to the grey
+    #: lamp post it had reached, went to a "lamp post" read 1.1 m from the door it had reached
+    #: next (both within ``revisit_radius_m`` of a place it had been to, that one nearer).
+    revisit_tie_m: float = Field(0.5, ge=0)
     #: Among equally good matches the nearest wins, with the distance to one straight behind
     #: the robot counted this many times (to one abeam, halfway: the factor grows linearly in
     #: 1 - cos(bearing)): "the tree" is the one ahead, in the robot's view, rather than one as
@@ -847,6 +852,11 @@ class GoalResolver:
         if phrase.revisit:
             for places in (visited_xy, trail_xy):
                 been = self._near_places(objects, ok, places)
+                if np.any(been) and places is visited_xy:
+                    # the one a goal reached, not another match beside a place the robot
+                    # went to for something else
+                    gap = self._place_gaps(objects, places)
+                    been &= gap <= float(np.min(gap[been])) + c.revisit_tie_m
                 if np.any(been):
                     ok &= been
                     break

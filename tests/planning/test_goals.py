@@ -671,6 +671,23 @@ def test_going_back_prefers_the_match_on_the_robots_trail(resolver, encoder):
     assert isinstance(out, GoalAccepted) and out.object.id == 2
 
 
+def test_going_back_takes_the_match_a_goal_reached_not_one_beside_another_place(resolver):
+    # campus_crowd: the first goal reached the lamp post at (9.7, 1.2), the second the door at
+    # (17.4, 4.7); "go back to the grey lamp post" went to a "lamp post" seen 4 times in 8
+    # views 1.1 m from the door, within the revisit radius of a place the robot had been to
+    reached = make_object(1, "lamp post", 9.7, 1.2, seen=20, views=22)
+    beside = make_object(2, "lamp post", 18.5, 4.7, seen=4, views=8)
+    robot = np.array([18.0, 2.3, 1.4])
+    visited = np.array([[9.7, 1.2], [17.4, 4.7]])
+    objs = [reached, beside]
+    _, out = resolver.handle("go back to the grey lamp post", objs, robot, visited_xy=visited)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    # two matches at places goals reached: the nearer one, as for "go to"
+    visited = np.array([[9.7, 1.2], [18.5, 4.7]])
+    _, out = resolver.handle("go back to the grey lamp post", objs, robot, visited_xy=visited)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+
+
 def test_going_back_prefers_the_object_a_goal_reached_over_one_beside_the_trail(resolver):
     # campus_crowd: the robot reached the lamp post at (9.7, 1.2), went on to the door at
     # (18, 5.5) and, sent back to the grey lamp post, was sent to a "grey lamp post" fused from
