@@ -25,8 +25,9 @@ unreliable for kinds the perception has no colour words for. An object whose lab
 wanted colour beats every object whose colour is only guessed or unknown.
 
 "Go back to the X" / "return to the X": among the matches, those an earlier goal reached (within
-``revisit_radius_m`` of where its object was) win; with none, those the robot has driven past
-(as near its trail); with none there either, the phrase is matched as "go to the X".
+``revisit_radius_m`` of where its object was, the nearest to such a place first) win; with
+none, those the robot has driven past (as near its trail); with none there either, the phrase
+is matched as "go to the X".
 
 Ordinals ("the second door", "the nearest bench", "the last sign") count the confirmed objects
 of the kind (and colour, and relation) that the object map holds, by distance from where the
