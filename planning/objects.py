@@ -228,22 +228,33 @@ def lift_detections(
         r = np.clip(rows, 0, h - 1)
         c = np.clip(cols, 0, w - 1)
         inside = det.mask[r, c]
+        walker = None
         if on_walker is not None:
             walker = inside & on_walker
             inside &= ~on_walker
-            if cfg.walker_point_share is not None and np.any(walker):
-                n_front = _walker_points_in_front(depth, points_map, valid, walker, inside, cfg)
-                n_all = n_front + np.count_nonzero(inside)
-                if n_front >= max(cfg.min_points, cfg.walker_point_share * n_all):
-                    log.debug("detection %s: %d of %d points on walkers", det.label, n_front, n_all)
-                    continue
-        if np.count_nonzero(inside) < cfg.min_points:
-            log.debug("detection %s: %d points", det.label, int(np.count_nonzero(inside)))
+        n_in = int(np.count_nonzero(inside))
+        d_in, p_in = depth[inside], points_map[valid[inside]]
+        fg = _foreground(d_in, p_in, cfg) if n_in >= cfg.min_points else None
+        if walker is not None and cfg.walker_point_share is not None and np.any(walker):
+            # walkers standing in front of what the mask would lift to; with nothing behind
+            # them, every walker return. Returns round a walker at the wall (the tracker's
+            # capture radius marks them too) are not in front of it.
+            if fg is None:
+                n_front = int(np.count_nonzero(walker))
+            else:
+                front = float(np.median(d_in[fg])) - cfg.walker_front_margin_m
+                n_front = int(np.count_nonzero(depth[walker] < front))
+            if n_front >= max(cfg.min_points, cfg.walker_point_share * (n_front + n_in)):
+                n_all = n_front + n_in
+                log.debug("detection %s: %d of %d points on walkers", det.label, n_front, n_all)
+                continue
+        if n_in < cfg.min_points:
+            log.debug("detection %s: %d points", det.label, n_in)
             continue
-        pts = _foreground(depth[inside], points_map[valid[inside]], cfg)
-        if pts is None:
+        if fg is None:
             log.debug("detection %s: only flat ground in its mask", det.label)
             continue
+        pts = p_in[fg]
         pos = np.median(pts, axis=0)
         ext = np.percentile(pts, 90, axis=0) - np.percentile(pts, 10, axis=0)
         ext = np.clip(ext, 0.05, cfg.max_extent_m)
@@ -253,28 +264,8 @@ def lift_detections(
     return out
 
 
-def _walker_points_in_front(
-    depth: np.ndarray,
-    points_map: np.ndarray,
-    valid: np.ndarray,
-    walker: np.ndarray,
-    static: np.ndarray,
-    cfg: ObjectFusionConfig,
-) -> int:
-    """How many of a mask's points on walkers (``walker``, over the projected points) stand
-    ``walker_front_margin_m`` nearer than the static object the mask would lift to (its
-    foreground, ``_foreground``): a walker the mask shows. Returns near a wall or a door,
-    which the tracker's capture radius marks dynamic too, are not in front of it."""
-    d_static = depth[static]
-    idx = _foreground_index(d_static, points_map[valid[static]], cfg) if d_static.size else None
-    if idx is None:
-        return int(np.count_nonzero(walker))
-    front = float(np.median(d_static[idx])) - cfg.walker_front_margin_m
-    return int(np.count_nonzero(depth[walker] < front))
-
-
 def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.ndarray | None:
-    """The points of a mask that belong to its object: the nearest group that stands up.
+    """Which of a mask's points belong to its object (indices): the nearest group that stands up.
 
     ``d`` (N,) are the depths of the mask's points ``pts`` (N, 3). The foreground is the
     nearest group of k points within one depth band: masks bleed onto the background behind
@@ -284,12 +275,6 @@ def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.n
     height behind it, and the next group is tried, up to ``max_flat_groups`` times. None when
     no group stands up (a patch of road read as a bench) or too few points are left.
     """
-    idx = _foreground_index(d, pts, cfg)
-    return None if idx is None else pts[idx]
-
-
-def _foreground_index(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.ndarray | None:
-    """Indices into ``d`` and ``pts`` of ``_foreground``'s points."""
     left = np.arange(d.size)
     for _ in range(cfg.max_flat_groups + 1):
         if left.size < cfg.min_points:
