@@ -35,13 +35,13 @@ from stack.drivers.sim.world import (
     BENCH_COLORS,
     BOLLARD_COLORS,
     DOOR_COLORS,
-    PALETTE,
     POLE_COLORS,
     SIGN_COLORS,
     Instance,
+    palette_rgba,
 )
 
-__all__ = ["RECOLOUR_PALETTES", "ViewConfig", "main", "recolour_rgba", "view_pose"]
+__all__ = ["RECOLOUR_PALETTES", "ViewConfig", "main", "view_pose"]
 
 #: the colours ``--recolour`` may give an object, by class: those the world generator uses
 RECOLOUR_PALETTES: dict[str, tuple[str, ...]] = {
@@ -91,12 +91,6 @@ def view_pose(
     y = float(centre[1] + dist * math.sin(bearing))
     yaw = bearing + math.pi + float(rng.uniform(-cfg.yaw_error_rad, cfg.yaw_error_rad))
     return x, y, math.atan2(math.sin(yaw), math.cos(yaw))
-
-
-def recolour_rgba(colour: str, rng: np.random.Generator, jitter: float = 0.06) -> np.ndarray:
-    """An RGBA for a named palette colour, with the world generator's per-use jitter."""
-    rgb = np.clip(np.asarray(PALETTE[colour]) + rng.uniform(-jitter, jitter, 3), 0.0, 1.0)
-    return np.array([*rgb, 1.0], np.float32)
 
 
 def _ray(sim, start: np.ndarray, vec: np.ndarray) -> tuple[float, int]:
@@ -229,6 +223,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     with (out / "captions.jsonl").open("w") as cap:
         for inst in rng.permutation(np.array(targets, dtype=object)):
             kept = 0
+            recolour = args.recolour and inst.kind not in FIXED_COLOUR_KINDS
+            geoms = sim.geom_instance == inst.id
+            built_rgba = sim.model.geom_rgba[geoms].copy()
             for _ in range(args.per_instance * args.tries):
                 if kept >= args.per_instance or (args.max_views and written >= args.max_views):
                     break
@@ -240,13 +237,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 eye = np.array([x + c * cam_xyz[0], y + s * cam_xyz[0], z + cam_xyz[2]])
                 if not _sees(sim, eye, inst):
                     continue
-                painted = None
-                if args.recolour and inst.kind not in FIXED_COLOUR_KINDS:
-                    painted = sim.geom_instance == inst.id
-                    original_rgba = sim.model.geom_rgba[painted].copy()
+                colour = inst.color
+                if recolour:
                     colour = str(rng.choice(RECOLOUR_PALETTES[inst.class_name]))
-                    sim.model.geom_rgba[painted] = recolour_rgba(colour, rng)
-                    colors[inst.id] = colour
+                    sim.model.geom_rgba[geoms] = palette_rgba(colour, rng)
                 d = sim.data
                 d.qpos[0:3] = (x, y, z)
                 d.qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
@@ -254,15 +248,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mujoco.mj_forward(sim.model, d)
                 mujoco.mj_camlight(sim.model, d)
                 frame = sim.camera.render(d, sim.time_ns)
-                if painted is not None:  # the next view starts from the world as built
-                    sim.model.geom_rgba[painted] = original_rgba
+                if recolour:  # the next view starts from the world as built
+                    sim.model.geom_rgba[geoms] = built_rgba
                 if int((frame.instance == inst.id).sum()) < args.min_pixels:
-                    colors[inst.id] = inst.color
                     continue
                 name = f"{written:06d}"
                 save_frame(out, name, frame)
                 captions, objects = caption_frame(
-                    frame, colors, rng, min_pixels=min(300, args.min_pixels)
+                    frame,
+                    {**colors, inst.id: colour} if recolour else colors,
+                    rng,
+                    min_pixels=min(300, args.min_pixels),
                 )
                 line = {
                     "frame": name,
@@ -271,9 +267,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "pose": [round(x, 3), round(y, 3), round(yaw, 4)],
                     "target": int(inst.id),
                 }
-                if painted is not None:
-                    line["recoloured"] = colors[inst.id]
-                    colors[inst.id] = inst.color
+                if recolour:
+                    line["recoloured"] = colour
                 cap.write(json.dumps(line) + "\n")
                 written += 1
                 kept += 1

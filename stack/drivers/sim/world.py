@@ -32,7 +32,15 @@ import numpy as np
 from stack.drivers.sim.classes import class_by_id, class_id
 from stack.drivers.sim.config import RouteConfig, WorldConfig
 
-__all__ = ["GeomInfo", "Instance", "World", "build_world", "mat_to_quat", "rpy_to_mat"]
+__all__ = [
+    "GeomInfo",
+    "Instance",
+    "World",
+    "build_world",
+    "mat_to_quat",
+    "palette_rgba",
+    "rpy_to_mat",
+]
 
 # Named colours (linear RGB); each use gets a small per-seed jitter.
 PALETTE: dict[str, tuple[float, float, float]] = {
@@ -256,6 +264,12 @@ class World:
         return np.array([[cx + px * hx, cy + py * hy] for px, py in pts])
 
 
+def palette_rgba(name: str, rng: np.random.Generator, jitter: float = 0.06) -> np.ndarray:
+    """RGBA (4,) of a named ``PALETTE`` colour with a uniform per-use jitter of each channel."""
+    rgb = np.clip(np.asarray(PALETTE[name]) + rng.uniform(-jitter, jitter, 3), 0.0, 1.0)
+    return np.array([*rgb, 1.0])
+
+
 def rpy_to_mat(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
     """Rotation matrix of fixed-axis roll, pitch, yaw (R = Rz(yaw) Ry(pitch) Rx(roll))."""
     r, p, y = rpy
@@ -321,9 +335,7 @@ class _Builder:
 
     # --- appearance -------------------------------------------------------------------------
     def rgba(self, name: str, jitter: float = 0.06) -> str:
-        base = np.array(PALETTE[name])
-        rgb = np.clip(base + self.rng.uniform(-jitter, jitter, 3), 0.0, 1.0)
-        return _f([*rgb, 1.0])
+        return _f(palette_rgba(name, self.rng, jitter))
 
     def pick(self, names: list[str]) -> str:
         return names[int(self.rng.integers(len(names)))]
