@@ -780,11 +780,12 @@ class GoalResolver:
         least = np.array([c.min_width_m.get(k, 0.0) for k in kinds])
         height = np.array([_height_m(o) for o in objects])
         lowest = np.array([c.min_height_m.get(k, 0.0) for k in kinds])
-        held = np.array([held_id is not None and int(o.id) == held_id for o in objects])
+        current = np.array([held_id is not None and int(o.id) == held_id for o in objects])
+        visited_gap = self._place_gaps(objects, visited_xy)
         # an object a goal reached was last seen up close, where its mapped extent shrinks
         # (corridor_crowd's first door, reached, was then too short to be "the first door" of
         # "the second door"): it keeps the allowance of a goal under way
-        held |= self._place_gaps(objects, visited_xy) <= c.ordinal_separation_m
+        held = current | (visited_gap <= c.ordinal_separation_m)
         least[held] *= c.held_width_share
         lowest[held] *= c.held_width_share
         narrow = width < least
@@ -817,9 +818,7 @@ class GoalResolver:
         views = np.where(views > 0, np.maximum(views, n_obs), 0)  # 0: not known
         if c.flicker_view_share is not None:
             flicker = (views > 0) & (n_obs < c.flicker_view_share * views)
-            if held_id is not None:
-                flicker &= np.array([int(o.id) != held_id for o in objects])
-            evident &= ~flicker
+            evident &= ~(flicker & ~current)  # the goal under way keeps its own
         if c.view_admit_odds is not None:
             pd, pf = c.view_detect_probability, c.view_false_probability
             log_odds = n_obs * math.log(pd / pf) + (views - n_obs) * math.log((1 - pd) / (1 - pf))
@@ -856,8 +855,7 @@ class GoalResolver:
                 if np.any(been) and places is visited_xy:
                     # the one a goal reached, not another match beside a place the robot
                     # went to for something else
-                    gap = self._place_gaps(objects, places)
-                    been &= gap <= float(np.min(gap[been])) + c.revisit_tie_m
+                    been &= visited_gap <= float(np.min(visited_gap[been])) + c.revisit_tie_m
                 if np.any(been):
                     ok &= been
                     break
