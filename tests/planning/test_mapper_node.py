@@ -214,8 +214,13 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     assert np.isfinite(grid.free_space_logodds).sum() > 50
     assert np.nanmax(grid.free_space_logodds) > 0
     assert node.pipeline.camera is not None
-    with ticking(feeder):  # the camera's free space must stay fresh until the report
-        vals = diag_values(feeder, lambda v: int(v["scans"]) > 3)
+    # the camera's free space must stay fresh until the report; on a loaded machine a gap in
+    # the feed over odom_timeout_s freezes the map for a report or two: a fed mapper must
+    # come back to mapping, with its camera (a mapper stuck frozen raises here)
+    with ticking(feeder):
+        vals = diag_values(
+            feeder, lambda v: int(v["scans"]) > 3 and v["frozen"] == "False", timeout_s=10.0
+        )
     assert vals["geometry_only"] == "False" and vals["frozen"] == "False", vals
     ag = feeder.agents.recv(timeout_s=1.0)
     assert ag is not None
