@@ -1053,11 +1053,12 @@ class PlannerNode(Node):
                     self._publish_command(0.0, 0.0)
                     self._end_goal(GoalStatus.FAILED, f"no path: {plan.reason}")
                     return
-        peds_bl = None
+        peds_bl = peds_r = None
         if self.agents is not None and len(self.agents.ids) and pose is not None:
             c, s = math.cos(pose[2]), math.sin(pose[2])
             d = self.agents.positions_xy - pose[:2]
             peds_bl = np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]
+            peds_r = self.agents.radii_m
         out = self.safety.step(
             SafetyInputs(
                 stamp_ns=now,
@@ -1071,6 +1072,7 @@ class PlannerNode(Node):
                 pose=pose,
                 velocity=self.velocity,
                 pedestrians_xy=peds_bl,
+                pedestrian_radii_m=peds_r,
                 grid_cost=grid_safety_cost if (grid is not None and (active or looking)) else None,
                 grid_unseen=unseen if (active or looking) else None,
                 grid_resolution_m=grid.resolution_m if grid is not None else 0.1,

@@ -8,8 +8,8 @@ ages, never from a clock, so a recording replays to the same commands.
 Priority, highest first:
 
 1. e-stop, stale ``/odom`` or map, a non-finite input, or a live obstacle point or a
-   pedestrian inside the footprint: command zero at once (the drive brakes; this is the one
-   case that is not acceleration limited, so an e-stop acts within one control tick);
+   pedestrian's body inside the footprint: command zero at once (the drive brakes; this is
+   the one case that is not acceleration limited, so an e-stop acts within one control tick);
 2. an obstacle inside the footprint plus ``stop_margin_m``, or a lethal map cell on the
    footprint's edge (one wholly under the robot, old traces it stands on, holds nothing): no
    translation towards it and no rotation (at once, not acceleration limited);
@@ -23,6 +23,9 @@ Priority, highest first:
    ``slow_speed_mps``;
 6. always: the command is clamped to the speed and yaw-rate limits and, except for emergency
    stops, to the acceleration limits from the previous command; NaN never leaves this module.
+
+A pedestrian is a disc, never a point: every distance to one is to its body's edge (the
+tracked centre less its radius), so the stop margin keeps a gap to the body itself.
 """
 
 from __future__ import annotations
@@ -77,8 +80,13 @@ class SafetyConfig(Section):
     max_yaw_rate_radps: float = Field(1.5, gt=0)
     max_accel_mps2: float = Field(1.0, gt=0)
     max_yaw_accel_radps2: float = Field(3.0, gt=0)
-    slow_distance_m: float = Field(1.5, gt=0)
-    near_distance_m: float = Field(0.8, gt=0)
+    # distances from the footprint to a pedestrian's body edge (the centre less its radius)
+    slow_distance_m: float = Field(1.25, gt=0)
+    near_distance_m: float = Field(0.55, gt=0)
+    # A pedestrian's radius where the tracker gives none (or a non-finite one): a person's
+    # half-width. Measured to the centre, a 0.25 m walker's body was 0.15 m inside the margin
+    # before it held the robot, and in campus_dense the front corner touched one at 0.3 m/s.
+    pedestrian_radius_m: float = Field(0.25, ge=0)
     slow_speed_mps: float = Field(0.3, ge=0)
     stuck_time_s: float = Field(3.0, gt=0)
     # Held back by something ahead within the stop margin (a walker in the way) is waiting, not
@@ -128,7 +136,9 @@ class SafetyInputs:
     pose: np.ndarray | None = None  # (x, y, yaw) map frame
     velocity: np.ndarray | None = None  # measured (v, omega)
     obstacles_xy: np.ndarray | None = None  # (K, 2) base_link
-    pedestrians_xy: np.ndarray | None = None  # (P, 2) base_link
+    pedestrians_xy: np.ndarray | None = None  # (P, 2) base_link centres
+    # (P,) their radii (the tracker's); None: ``SafetyConfig.pedestrian_radius_m`` each
+    pedestrian_radii_m: np.ndarray | None = None
     grid_cost: np.ndarray | None = None
     # cells of ``grid_cost``'s grid that hold no observation (the planner fills some of them
     # in as assumed ground): None when not known
@@ -190,6 +200,7 @@ def clamp_command(
 
 
 def _finite_points(p: np.ndarray | None) -> np.ndarray:
+    """(K, 2) rows of ``p`` that are finite (none for None)."""
     if p is None:
         return np.zeros((0, 2))
     arr = np.asarray(p, dtype=np.float64).reshape(-1, 2)
@@ -224,6 +235,28 @@ class SafetyMonitor:
         self.recoveries = 0
 
     # ------------------------------------------------------------------------------ checks
+    def _pedestrians(self, inp: SafetyInputs) -> tuple[np.ndarray, np.ndarray]:
+        """The finite pedestrian centres (P, 2) and their radii (P,): the tracker's where it
+        gives a finite one for each, else ``pedestrian_radius_m``."""
+        default = self.cfg.pedestrian_radius_m
+        if inp.pedestrians_xy is None:
+            return np.zeros((0, 2)), np.zeros(0)
+        p = np.asarray(inp.pedestrians_xy, dtype=np.float64).reshape(-1, 2)
+        r = np.full(len(p), default)
+        if inp.pedestrian_radii_m is not None:
+            given = np.asarray(inp.pedestrian_radii_m, dtype=np.float64).reshape(-1)
+            if len(given) == len(p):
+                r = np.where(np.isfinite(given) & (given >= 0.0), given, default)
+            else:
+                log.warning(
+                    "%d pedestrian radii for %d pedestrians: using %.2f m for each",
+                    len(given),
+                    len(p),
+                    default,
+                )
+        ok = np.all(np.isfinite(p), axis=1)
+        return p[ok], r[ok]
+
     def _grid_obstacles(self, inp: SafetyInputs) -> np.ndarray:
         """Lethal grid cells near the robot, as base_link points."""
         if inp.grid_cost is None:
@@ -347,14 +380,17 @@ class SafetyMonitor:
             reasons.append(f"stale map ({inp.map_age_s:.3f} s)")
         live = _finite_points(inp.obstacles_xy)
         obstacles = np.vstack([live, self._grid_obstacles(inp)])
-        peds = _finite_points(inp.pedestrians_xy)
+        peds, radii = self._pedestrians(inp)
         fp = (c.footprint_length_m, c.footprint_width_m, c.footprint_offset_x_m)
         d_obs = footprint_distance(obstacles, *fp) if len(obstacles) else np.zeros(0)
-        d_ped = footprint_distance(peds, *fp) if len(peds) else np.zeros(0)
+        # to the body's edge: inside the footprint (<= 0) once the body overlaps it
+        d_ped = footprint_distance(peds, *fp) - radii if len(peds) else np.zeros(0)
         min_obs = float(np.min(d_obs)) if len(d_obs) else math.inf
         min_ped = float(np.min(d_ped)) if len(d_ped) else math.inf
         both = np.concatenate([d_obs, d_ped])
         pts = np.vstack([obstacles, peds])
+        # how far each reaches towards base_link: a pedestrian by its radius
+        reach_in = np.concatenate([np.zeros(len(obstacles)), radii])
         # A map cell inside the footprint is under the robot: what it stands on, or what was
         # mapped there and is not (a walker's traces beside the robot, which the LiDAR cannot
         # see again from so close). One wholly inside cannot be driven or turned into, and
@@ -443,7 +479,8 @@ class SafetyMonitor:
                     self._backup_until_ns = None
                     replan = True
             if cmd[1] != 0.0 and np.any(
-                np.linalg.norm(pts[band], axis=1) <= self._swept_radius_m + c.rotation_clearance_m
+                np.linalg.norm(pts[band], axis=1) - reach_in[band]
+                <= self._swept_radius_m + c.rotation_clearance_m
             ):
                 cmd[1] = 0.0
                 no_turn = True

@@ -11,6 +11,7 @@ from planning.safety import (
     SafetyConfig,
     SafetyInputs,
     SafetyMonitor,
+    SafetyOutput,
     SafetyState,
     clamp_command,
     footprint_distance,
@@ -151,7 +152,10 @@ def test_slow_near_pedestrians():
     cfg = SafetyConfig()
     mon = SafetyMonitor(cfg)
     warm(mon)
-    peds = np.array([[cfg.footprint_length_m / 2 + cfg.near_distance_m, 0.0]])
+    # the body's edge (the centre less the default radius) at the near distance
+    peds = np.array(
+        [[cfg.footprint_length_m / 2 + cfg.pedestrian_radius_m + cfg.near_distance_m, 0.0]]
+    )
     for k in range(20, 40):
         out = mon.step(inputs(k, cmd=(1.0, 0.0), pedestrians_xy=peds))
         assert out.state == SafetyState.SLOW
@@ -203,12 +207,12 @@ def test_a_controller_blocked_at_standstill_backs_up_too():
 
 
 def test_held_behind_a_walker_waits_then_counts_as_stuck():
-    """A walker standing 5 cm ahead of the footprint holds the robot back: it waits (no
+    """A walker whose body stands 5 cm ahead of the footprint holds the robot back: it waits (no
     recovery) for ``held_timeout_s``, then backs up as when stuck, however slowly the
     controller asks it on (0.05 m/s is under the stuck test's command floor; the demo's
     robot, held 35 s beside a walker's traces, never recovered)."""
     cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5, held_timeout_s=2.0)
-    walker = np.array([[cfg.footprint_length_m / 2 + 0.05, 0.0]])
+    walker = np.array([[cfg.footprint_length_m / 2 + cfg.pedestrian_radius_m + 0.05, 0.0]])
     for v in (0.5, 0.05):
         mon = SafetyMonitor(cfg)
         states = [
@@ -325,7 +329,9 @@ def test_waiting_behind_a_pedestrian_is_not_stuck():
     # margin for longer than the stuck time: the layer holds the robot, it does not back up
     cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
     mon = SafetyMonitor(cfg)
-    ped = np.array([[0.5 * cfg.footprint_length_m + 0.5 * cfg.stop_margin_m, 0.0]])
+    ped = np.array(
+        [[0.5 * cfg.footprint_length_m + cfg.pedestrian_radius_m + 0.5 * cfg.stop_margin_m, 0.0]]
+    )
     outs = [mon.step(inputs(k, cmd=(0.5, 0.0), pedestrians_xy=ped)) for k in range(80)]
     assert all(o.state not in (SafetyState.RECOVERING, SafetyState.FAILED) for o in outs)
     assert all(o.command[0] == 0.0 for o in outs)
@@ -375,3 +381,37 @@ def test_it_never_backs_onto_ground_no_sensor_has_seen():
     assert mon.recoveries >= 1
     assert all(o.command[0] >= 0.0 for o in outs)
     assert any(o.replan for o in outs)
+
+
+def test_a_pedestrian_is_a_body_not_a_point():
+    """Distances to a walker are to its body's edge: the tracked centre less its radius. A
+    walker whose centre is 0.3 m ahead of the footprint, farther than the stop margin, holds
+    the robot by its 0.25 m body; one whose body overlaps the footprint stops it at once. A
+    missing or non-finite radius is the configured one, and a thin one holds nothing."""
+    cfg = SafetyConfig()
+    front = 0.5 * cfg.footprint_length_m
+    centre = np.array([[front + 0.3, 0.0]])
+
+    def first(**kw) -> SafetyOutput:
+        mon = SafetyMonitor(cfg)
+        warm(mon)
+        return mon.step(inputs(20, pose=np.array([0.8, 0.0, 0.0]), **kw))
+
+    for radii in (None, np.array([0.25]), np.array([np.nan])):
+        out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=radii)
+        assert out.command[0] == 0.0 and "obstacle ahead within margin" in out.reasons
+        assert out.min_pedestrian_distance_m == pytest.approx(0.05)
+    # a turn on the spot would sweep a front corner into its body (its centre is beyond the
+    # swept circle, its edge is not): no rotation
+    out = first(cmd=(0.0, 0.5), pedestrians_xy=centre)
+    assert out.command[1] == 0.0 and "no rotation near obstacle" in out.reasons
+    # a thinner tracked walker at the same centre leaves the margin free
+    out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=np.array([0.1]))
+    assert out.command[0] > 0.0 and "obstacle ahead within margin" not in out.reasons
+    # a body over the footprint's edge (its centre outside it) is an emergency stop
+    out = first(cmd=(0.8, 0.0), pedestrians_xy=np.array([[front + 0.2, 0.0]]))
+    assert out.state == SafetyState.STOP and "obstacle inside footprint" in out.reasons
+    np.testing.assert_array_equal(out.command, [0.0, 0.0])
+    # radii that do not match the walkers are the configured radius for each (and logged)
+    out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=np.array([0.1, 0.1]))
+    assert out.command[0] == 0.0
