@@ -51,6 +51,7 @@ from planning.goals import (
     standoff_distance,
     standoff_pose,
     standoff_search,
+    travel_heading,
 )
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import TURNING, MpcConfig, MpcController
@@ -711,7 +712,12 @@ class PlannerNode(Node):
             return self._response(False, "no localisation yet (no /odom); try again shortly")
         trail, visited = self._whereabouts()
         pose = self.pose
-        if self.now_ns() < self.look_until_ns and self.look_from_yaw is not None:
+        back_m = self.cfg.goals.travel_heading_m
+        came = None if back_m is None else travel_heading(trail, pose[:2], back_m)
+        if came is not None:
+            # "ahead" is the way it came (``GoalConfig.travel_heading_m``)
+            pose = np.array([pose[0], pose[1], came])
+        elif self.now_ns() < self.look_until_ns and self.look_from_yaw is not None:
             # a robot turning to look faces nowhere in particular: "the tree" is the one ahead
             # of where it faced before (narrow_sidewalks' "go to the tree", given mid-turn,
             # went to a tree to the left of the one ahead)
