@@ -40,6 +40,7 @@ import numpy as np
 from pydantic import Field
 from scipy.optimize import linear_sum_assignment
 
+from perception.colour import split_colour
 from planning.projection import (
     CameraModel,
     Projection,
@@ -58,6 +59,7 @@ __all__ = [
     "label_embedding",
     "lift_detections",
     "objects_in_view",
+    "side_continuation",
 ]
 
 log = logging.getLogger(__name__)
@@ -85,6 +87,29 @@ class ObjectFusionConfig(Section):
     #: None: walkers' returns are only left out of the lift.
     walker_point_share: float | None = Field(0.5, gt=0, le=1)
     walker_front_margin_m: float = Field(0.3, ge=0)
+    #: Things that stand apart from what is behind them (``free_standing_labels``): the
+    #: returns just beside their mask, at their height, lie on something else. A mask with
+    #: one of those labels is a patch of a wall, and is dropped, when one upright plane holds
+    #: its points and at least this share of the returns beside it (``side_continuation``):
+    #: the wall beside narrow_walks' white door, read as "tree" from 1-4 m. Doors and windows
+    #: sit in walls and are never tested. None: no test.
+    surface_patch_share: float | None = Field(0.7, gt=0, le=1)
+    #: On the plane: within this of it (the LiDAR's range noise is 2 cm); beside the object:
+    #: within ``surface_reach_m`` of it along the plane.
+    surface_continuation_m: float = Field(0.06, gt=0)
+    surface_reach_m: float = Field(1.0, gt=0)
+    #: The band beside the mask: this share of the mask's width, at least ``side_band_px``.
+    side_band_share: float = Field(0.25, gt=0)
+    side_band_px: int = Field(8, ge=1)
+    free_standing_labels: tuple[str, ...] = (
+        "tree",
+        "lamp post",
+        "bollard",
+        "sign",
+        "bench",
+        "safety barrier",
+        "parking barrier",
+    )
     gate_distance_m: float = Field(1.5, gt=0)
     min_similarity: float = Field(0.6, ge=-1, le=1)
     distance_weight: float = Field(1.0, ge=0)
@@ -255,6 +280,18 @@ def lift_detections(
             log.debug("detection %s: only flat ground in its mask", det.label)
             continue
         pts = p_in[fg]
+        if cfg.surface_patch_share is not None and (
+            split_colour(det.label)[1] in cfg.free_standing_labels
+        ):
+            obj = np.flatnonzero(inside)[fg]
+            n_side, n_on = side_continuation(
+                det.mask, r, c, inside, obj, points_map[valid], on_walker, cfg
+            )
+            if n_side >= 2 * cfg.min_points and n_on >= cfg.surface_patch_share * n_side:
+                log.debug(
+                    "detection %s: %d of %d side returns on its wall", det.label, n_on, n_side
+                )
+                continue
         pos = np.median(pts, axis=0)
         ext = np.percentile(pts, 90, axis=0) - np.percentile(pts, 10, axis=0)
         ext = np.clip(ext, 0.05, cfg.max_extent_m)
@@ -262,6 +299,69 @@ def lift_detections(
             Detection3D(det.label, float(det.score), _unit(det.embedding), pos, ext, len(pts))
         )
     return out
+
+
+def side_continuation(
+    mask: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    inside: np.ndarray,
+    obj: np.ndarray,
+    points: np.ndarray,
+    on_walker: np.ndarray | None,
+    cfg: ObjectFusionConfig,
+) -> tuple[int, int]:
+    """(returns beside a mask, those of them continuing its object's surface).
+
+    ``rows``/``cols`` (N,) are the pixels of the projected ``points`` (N, 3), ``inside`` (N,)
+    whether each falls in ``mask``, and ``obj`` the indices of the mask's foreground. The
+    side bands run left and right of the mask's columns (``side_band_share`` of its width, at
+    least ``side_band_px``), over the rows of its foreground; of the returns there (outside the
+    mask, off walkers) only those at the object's height count (its 25-90 percentile: the
+    ground beside a bench's foot is no side). One upright plane is fitted to the object's
+    points and those returns together (a wall, when the mask is a patch of it). A return
+    continues the object's surface within ``surface_continuation_m`` of that plane and
+    ``surface_reach_m`` of the object along it, and only while 80 % of the object's own
+    points lie on the plane too (a post in front of a wall is off the wall's plane). A
+    slanted plane is no wall: (n, 0).
+    """
+    cols_in = np.flatnonzero(mask.any(axis=0))
+    if not len(obj) or not cols_in.size:
+        return 0, 0
+    object_points = points[obj]
+    x0, x1 = int(cols_in[0]), int(cols_in[-1])
+    pad = max(cfg.side_band_px, round(cfg.side_band_share * (x1 - x0 + 1)))
+    y0, y1 = int(np.min(rows[obj])), int(np.max(rows[obj]))
+    z_lo, z_hi = np.percentile(object_points[:, 2], [25, 90])
+    side = (
+        ~inside
+        & (rows >= y0)
+        & (rows <= y1)
+        & (((cols >= x0 - pad) & (cols < x0)) | ((cols > x1) & (cols <= x1 + pad)))
+        & (points[:, 2] >= z_lo)
+        & (points[:, 2] <= z_hi)
+    )
+    if on_walker is not None:
+        side &= ~on_walker
+    sp = points[side]
+    if len(sp) + len(obj) < 3:
+        return len(sp), 0
+    both = np.vstack([object_points, sp])
+    centre = both.mean(axis=0)
+    normal = np.linalg.svd(both - centre, full_matrices=False)[2][2]
+    if abs(normal[2]) > 0.3:
+        return len(sp), 0
+    tol = cfg.surface_continuation_m
+    on_obj = np.abs((object_points - centre) @ normal) <= tol
+    if np.mean(on_obj) < 0.8:
+        return len(sp), 0
+    # along the wall: the side returns must adjoin the object (a post's points lie on every
+    # plane through it, some of which meet the background far beside it)
+    along = np.array([-normal[1], normal[0], 0.0]) / max(float(np.hypot(*normal[:2])), 1e-9)
+    u_obj, u_side = (object_points - centre) @ along, (sp - centre) @ along
+    gap = np.maximum(np.maximum(u_obj.min() - u_side, u_side - u_obj.max()), 0.0)
+    on_side = (np.abs((sp - centre) @ normal) <= tol) & (gap <= cfg.surface_reach_m)
+    return len(sp), int(np.count_nonzero(on_side))
 
 
 def _foreground(d: np.ndarray, pts: np.ndarray, cfg: ObjectFusionConfig) -> np.ndarray | None:

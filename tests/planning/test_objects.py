@@ -334,3 +334,60 @@ def test_a_mask_on_a_walker_is_dropped_and_a_door_beside_him_is_lifted() -> None
     captured[600:][(wall[:, 1] > -1.5) & (wall[:, 1] < -1.0)] = True
     (door,) = lift_detections(dets[1:], pts, proj, dynamic=captured)
     assert abs(door.position_m[0] - 8.0) < 0.15 and -2.0 < door.position_m[1] < -1.5
+
+
+def _box_mask(proj, sel: np.ndarray, pad_px: int = 0) -> np.ndarray:
+    """A mask over the image box of the projected points ``sel`` (a bool over ``pts``)."""
+    on = sel[proj.valid]
+    uv = proj.uv[proj.valid][on]
+    mask = np.zeros((480, 640), bool)
+    c0, c1 = int(uv[:, 0].min()) - pad_px, int(uv[:, 0].max()) + 1 + pad_px
+    r0, r1 = int(uv[:, 1].min()) - pad_px, int(uv[:, 1].max()) + 1 + pad_px
+    mask[max(r0, 0) : r1, max(c0, 0) : c1] = True
+    return mask
+
+
+def test_a_free_standing_kind_read_on_a_wall_is_dropped() -> None:
+    """A "tree" whose mask lies on a wall, with the wall's returns continuing beside it, is a
+    patch of that wall: dropped. A tree standing 2 m in front of the same wall is lifted (the
+    returns beside it are on the wall behind), and so is a door on the wall (doors sit in
+    walls) and the "tree" on the wall with the test off."""
+    rng = np.random.default_rng(5)
+    wall = np.c_[np.full(6000, 6.0), rng.uniform(-4, 4, 6000), rng.uniform(-0.5, 2.0, 6000)]
+    trunk = np.c_[
+        rng.uniform(3.9, 4.1, 800), rng.uniform(1.6, 2.0, 800), rng.uniform(-0.5, 2.0, 800)
+    ]
+    pts = np.vstack([wall, trunk])
+    is_trunk = np.r_[np.zeros(len(wall), bool), np.ones(len(trunk), bool)]
+    proj = project_points(pts, K, T_CAM, 640, 480, ProjectionConfig())
+    patch = ~is_trunk & (np.abs(pts[:, 1] + 1.0) < 0.4)  # 0.8 m of bare wall at y = -1
+    emb = _unit(rng.normal(size=16))
+    on_wall = Detection2D(_box_mask(proj, patch), "tree", 0.9, emb)
+    standing = Detection2D(_box_mask(proj, is_trunk, pad_px=3), "tree", 0.9, emb)
+    door = Detection2D(_box_mask(proj, patch), "door", 0.9, emb)
+    (tree, lifted_door) = lift_detections([on_wall, standing, door], pts, proj)
+    assert tree.label == "tree" and lifted_door.label == "door"
+    np.testing.assert_allclose(tree.position_m[:2], [4.0, 1.8], atol=0.15)
+    np.testing.assert_allclose(lifted_door.position_m[:2], [6.0, -1.0], atol=0.15)
+    # a colour in the label changes nothing: a "green tree" on the wall is a patch too
+    green = Detection2D(on_wall.mask, "green tree", 0.9, emb)
+    assert lift_detections([green], pts, proj) == []
+    # seen against the sky (nothing beside it), a thing stands apart whatever it is
+    alone = ~is_trunk & (np.abs(pts[:, 1] + 1.0) < 0.4)
+    (kept,) = lift_detections(
+        [on_wall], pts[alone], project_points(pts[alone], K, T_CAM, 640, 480, ProjectionConfig())
+    )
+    assert kept.label == "tree"
+    # a thin post 2 m in front of the wall, its mask wider than it: lifted onto the post
+    pole = np.c_[
+        rng.uniform(3.98, 4.02, 300), rng.uniform(-2.52, -2.48, 300), rng.uniform(-0.5, 2.0, 300)
+    ]
+    with_pole = np.vstack([wall, pole])
+    is_pole = np.r_[np.zeros(len(wall), bool), np.ones(len(pole), bool)]
+    proj_p = project_points(with_pole, K, T_CAM, 640, 480, ProjectionConfig())
+    post = Detection2D(_box_mask(proj_p, is_pole, pad_px=6), "lamp post", 0.9, emb)
+    (lamp,) = lift_detections([post], with_pole, proj_p)
+    np.testing.assert_allclose(lamp.position_m[:2], [4.0, -2.5], atol=0.1)
+    # with the test off, the wall's "tree" is lifted onto the wall
+    off = ObjectFusionConfig(surface_patch_share=None)
+    assert len(lift_detections([on_wall, standing, door], pts, proj, off)) == 3
