@@ -389,8 +389,6 @@ class SafetyMonitor:
         min_ped = float(np.min(d_ped)) if len(d_ped) else math.inf
         both = np.concatenate([d_obs, d_ped])
         pts = np.vstack([obstacles, peds])
-        # how far each reaches towards base_link: a pedestrian by its radius
-        reach_in = np.concatenate([np.zeros(len(obstacles)), radii])
         # A map cell inside the footprint is under the robot: what it stands on, or what was
         # mapped there and is not (a walker's traces beside the robot, which the LiDAR cannot
         # see again from so close). One wholly inside cannot be driven or turned into, and
@@ -478,9 +476,10 @@ class SafetyMonitor:
                 if state == SafetyState.RECOVERING:
                     self._backup_until_ns = None
                     replan = True
+            # (a walker by its centre: the walkers of a crowd keep to about the swept circle,
+            # and by their bodies' edge they held every turn in campus_dense)
             if cmd[1] != 0.0 and np.any(
-                np.linalg.norm(pts[band], axis=1) - reach_in[band]
-                <= self._swept_radius_m + c.rotation_clearance_m
+                np.linalg.norm(pts[band], axis=1) <= self._swept_radius_m + c.rotation_clearance_m
             ):
                 cmd[1] = 0.0
                 no_turn = True

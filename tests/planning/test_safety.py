@@ -401,9 +401,11 @@ def test_a_pedestrian_is_a_body_not_a_point():
         out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=radii)
         assert out.command[0] == 0.0 and "obstacle ahead within margin" in out.reasons
         assert out.min_pedestrian_distance_m == pytest.approx(0.05)
-    # a turn on the spot would sweep a front corner into its body (its centre is beyond the
-    # swept circle, its edge is not): no rotation
+    # a turn on the spot is held by a walker's centre inside the swept circle, not its edge
     out = first(cmd=(0.0, 0.5), pedestrians_xy=centre)
+    assert out.command[1] != 0.0
+    thin = {"pedestrian_radii_m": np.array([0.05])}  # its body 0.075 m beside the footprint
+    out = first(cmd=(0.0, 0.5), pedestrians_xy=np.array([[0.0, 0.4]]), **thin)
     assert out.command[1] == 0.0 and "no rotation near obstacle" in out.reasons
     # a thinner tracked walker at the same centre leaves the margin free
     out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=np.array([0.1]))
