@@ -110,6 +110,9 @@ class ImuRateOutput:
         self._pim = graph.new_pim()
         self._t = graph.t_s
         self._cov = covariance
+        bps = graph.params.getBodyPSensor()
+        self._R_body_sensor = np.eye(3) if bps is None else np.asarray(bps.rotation().matrix())
+        self._omega = np.zeros(3)  # body-frame angular rate of the newest sample (bias removed)
         later = [x for x in samples if x.t_s > self._t0]
         if later:
             graph.integrate(self._pim, later, self._t0, later[-1].t_s)
@@ -121,7 +124,14 @@ class ImuRateOutput:
             return False
         self._pim.integrateMeasurement(accel, gyro, t_s - self._t)
         self._t = t_s
+        bias = np.asarray(self._bias.gyroscope(), dtype=float)
+        self._omega = self._R_body_sensor @ (np.asarray(gyro, dtype=float).reshape(3) - bias)
         return True
+
+    def angular_velocity(self) -> np.ndarray:
+        """The body's (base_link's) angular rate at the newest sample (rad/s): the gyro less
+        its estimated bias, rotated out of the IMU frame; zero before the first sample."""
+        return self._omega.copy()
 
     def pose(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         """(stamp_ns, 4x4 pose, 6x6 ROS covariance, world velocity) at the newest sample."""

@@ -136,6 +136,7 @@ class SlamNode(Node):
         )
         self._map_due = False
         self._output: ImuRateOutput | None = None
+        self._angular = np.zeros(3)  # base_link angular rate for /odom's twist (rad/s)
         self._frame: tuple[int, np.ndarray, np.ndarray] | None = None
         self._frame_cond = threading.Condition()
         self._imu_cond = threading.Condition()
@@ -203,6 +204,7 @@ class SlamNode(Node):
         gap = self.cfg.pipeline.imu.max_imu_gap_s
         finite = bool(np.all(np.isfinite(acc)) and np.all(np.isfinite(gyr)))
         if out is not None and finite and out.add_imu(stamp / NS, acc, gyr, gap):
+            self._angular = out.angular_velocity()
             self._publish_odom(*out.pose())
         self._pending_imu.append((stamp, acc, gyr))
         if finite and (self._last_imu_ns is None or stamp > self._last_imu_ns):
@@ -378,6 +380,9 @@ class SlamNode(Node):
             return
         q = Rotation.from_matrix(pose[:3, :3]).as_quat()
         lin = pose[:3, :3].T @ np.asarray(velocity, float)
+        # the twist's angular part: the newest bias-corrected gyro rate (zero without the IMU
+        # output); the planner's controllers start from it (without it, a turn on the spot
+        # was asked 0.3 rad/s at every tick: one step of yaw acceleration from a standstill)
         c = np.asarray(cov, float)
         if self.pipeline.degraded:
             c = np.maximum(c, np.diag([0.01] * 3 + [0.001] * 3))
@@ -389,6 +394,7 @@ class SlamNode(Node):
                 pose[:3, 3],
                 q,
                 linear=lin,
+                angular=self._angular,
                 pose_covariance=c,
             )
         )

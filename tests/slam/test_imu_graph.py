@@ -150,3 +150,33 @@ def test_icp_poses_from_the_origin_keep_the_heading_across_epochs() -> None:
     # measured: 0.18 deg from the origin, 0.73 deg chained
     assert errors["origin"] < 0.3, errors
     assert errors["origin"] < 0.5 * errors["chained"], errors
+
+
+def test_imu_rate_output_gives_the_body_rate_less_the_gyro_bias() -> None:
+    """The IMU-rate output's angular rate (what /odom's twist carries) is the newest gyro
+    sample less the estimated bias, rotated from the IMU into base_link."""
+    from slam.core import ImuRateOutput
+
+    yaw90 = np.eye(4)
+    yaw90[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    for T_base_imu, want in ((None, [0.0, 0.1, 0.5]), (yaw90, [-0.1, 0.0, 0.5])):
+        g = ImuGraph()
+        if T_base_imu is not None:
+            g.set_body_p_sensor(T_base_imu)
+        g.initialize(0.0, np.eye(4), np.zeros(3), velocity_sigma_mps=0.05)
+        g.bias = _gyro_bias([0.0, 0.0, 0.02])
+        out = ImuRateOutput(g, [], np.eye(6))
+        np.testing.assert_array_equal(out.angular_velocity(), np.zeros(3))
+        f = np.array([0.0, 0.0, 9.80665])
+        for k in range(1, 5):
+            assert out.add_imu(0.005 * k, f, np.array([0.0, 0.1, 0.52]), 0.1)
+        np.testing.assert_allclose(out.angular_velocity(), want, atol=1e-12)
+        # a sample out of order changes nothing
+        assert not out.add_imu(0.001, f, np.zeros(3), 0.1)
+        np.testing.assert_allclose(out.angular_velocity(), want, atol=1e-12)
+
+
+def _gyro_bias(gyro):
+    import gtsam
+
+    return gtsam.imuBias.ConstantBias(np.zeros(3), np.asarray(gyro, float))
