@@ -84,7 +84,6 @@ __all__ = [
     "standoff_pose",
     "standoff_search",
     "surroundings_mapped",
-    "travel_heading",
 ]
 
 log = logging.getLogger(__name__)
@@ -220,11 +219,6 @@ class GoalConfig(Section):
     #: near behind it. With the robot's heading unknown, or for ordinals ("the nearest
     #: bench", "the second door"), the plain distance counts. 1: off.
     behind_distance_factor: float = Field(2.0, ge=1)
-    #: "Ahead" is the way the robot came over its last this many metres of trail, not the way
-    #: it faces: a robot that has reached an object faces it, and a turn to face narrow_walks'
-    #: white door made the tree beyond the building "ahead" of the one 3 m nearer along the
-    #: walk it came by. Until it has driven this far, its heading counts. None: the heading.
-    travel_heading_m: float | None = Field(2.0, gt=0)
     #: A goal under way switches to an equally good match this much nearer (from where the
     #: command was given) than its current object: one the object map had not confirmed when
     #: the goal was made. campus_crowd's "take me to the door" went to a window read as a door
@@ -500,19 +494,6 @@ _RETURN_TARGETS = {
     "the start position",
     "where you came from",
 }
-
-
-def travel_heading(trail_xy: np.ndarray, xy: np.ndarray, back_m: float) -> float | None:
-    """The bearing (rad) from the newest point of ``trail_xy`` (M, 2; oldest first) at least
-    ``back_m`` from ``xy`` to ``xy``: the way the robot came. None when no point of the trail
-    is that far (it has not driven so far yet)."""
-    trail = np.asarray(trail_xy, dtype=np.float64).reshape(-1, 2)
-    here = np.asarray(xy, dtype=np.float64)[:2]
-    far = np.flatnonzero(np.linalg.norm(trail - here, axis=1) >= back_m)
-    if not far.size:
-        return None
-    d = here - trail[far[-1]]
-    return math.atan2(float(d[1]), float(d[0]))
 
 
 def _normalise_text(text: str) -> str:

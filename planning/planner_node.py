@@ -51,7 +51,6 @@ from planning.goals import (
     standoff_distance,
     standoff_pose,
     standoff_search,
-    travel_heading,
 )
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import TURNING, MpcConfig, MpcController
@@ -153,6 +152,12 @@ class PlannerNodeConfig(Section):
     # repeats the command faces where it was going a fraction of the time (corridor_crowd's
     # second door, 9.5 m ahead, can only be seen looking along the corridor).
     refused_look_again_s: float = Field(60.0, ge=0)
+    # A robot still standing within this of where its last goal ended faces that goal's
+    # object, which says nothing of the way on: a go-to given there ranks its matches by
+    # plain distance (``GoalConfig.behind_distance_factor`` counts the heading elsewhere).
+    # After narrow_sidewalks' white door, "go to the tree" took the tree "ahead" of the door,
+    # 10.3 m off beyond the building, over the one 6.6 m off along the walk. None: off.
+    arrived_here_m: float | None = Field(0.5, gt=0)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
@@ -471,6 +476,7 @@ class PlannerNode(Node):
         self.trail: list[tuple[float, float]] = []
         # where the objects of the goals it reached were ("go back to the lamp post")
         self.visited: deque[tuple[float, float]] = deque(maxlen=VISITED_MAX)
+        self.arrived_xy: np.ndarray | None = None  # where the last goal reached ended
         self.ground_z_m: float | None = None  # base_link height: the ground it stands on
         self.velocity = np.zeros(2)
         self.state_path = state_path
@@ -712,11 +718,13 @@ class PlannerNode(Node):
             return self._response(False, "no localisation yet (no /odom); try again shortly")
         trail, visited = self._whereabouts()
         pose = self.pose
-        back_m = self.cfg.goals.travel_heading_m
-        came = None if back_m is None else travel_heading(trail, pose[:2], back_m)
-        if came is not None:
-            # "ahead" is the way it came (``GoalConfig.travel_heading_m``)
-            pose = np.array([pose[0], pose[1], came])
+        here = self.cfg.arrived_here_m
+        if (
+            here is not None
+            and self.arrived_xy is not None
+            and float(np.hypot(*(pose[:2] - self.arrived_xy))) <= here
+        ):
+            pose = pose[:2]  # facing the object it reached: no heading (``arrived_here_m``)
         elif self.now_ns() < self.look_until_ns and self.look_from_yaw is not None:
             # a robot turning to look faces nowhere in particular: "the tree" is the one ahead
             # of where it faced before (narrow_sidewalks' "go to the tree", given mid-turn,
@@ -794,7 +802,7 @@ class PlannerNode(Node):
             self.goal.pose_checked = bool(outcome.pose_checked)
             self.goal.phrase = cmd.target
             self.goal.origin_xy = self.pose[:2].copy()
-            self.goal.origin_yaw = float(pose[2])
+            self.goal.origin_yaw = float(pose[2]) if len(pose) > 2 else None
             self.goal.known_ids = outcome.match_ids
         self.replanner.reset()
         self.mpc.reset()
@@ -971,6 +979,7 @@ class PlannerNode(Node):
             if reached:
                 self._publish_command(0.0, 0.0)
                 self._note_visited(goal)
+                self.arrived_xy = pose[:2].copy()
                 self._end_goal(GoalStatus.SUCCEEDED, f"reached the {goal.label}")
                 return
             if (now - goal.started_ns) / 1e9 > self.cfg.goal_timeout_s:

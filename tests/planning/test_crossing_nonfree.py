@@ -130,6 +130,7 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.log, node._crossing = _node(cfg).log, None
     node.objects = objects
     node.pose, node.start_pose, node.trail, node.visited = np.asarray(pose), None, [], []
+    node.arrived_xy = None
     node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
     node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
     node.look_until_ns = node.paused_until_ns = 0
@@ -203,37 +204,28 @@ def test_a_goal_given_while_the_robot_turns_to_look_counts_ahead_from_where_it_f
     assert node.goal.origin_yaw == 0.0
 
 
-def test_ahead_is_the_way_the_robot_came_not_the_way_it_faces(resolver) -> None:
-    # narrow_sidewalks: after the white door, which the robot had turned to face, "go to the
-    # tree" went to the tree "ahead" of it beyond the building (10 m) over the one 6.8 m off
-    # along the walk it had come by
+def test_where_its_last_goal_ended_the_nearest_match_wins_whatever_it_faces(resolver) -> None:
+    # narrow_sidewalks: at the white door, which the robot faced, "go to the tree" took the
+    # tree "ahead" of the door (10.3 m off) over the one 6.6 m off along the walk
     cfg = PlannerNodeConfig()
     grid = make_grid(np.zeros((80, 80), bool))
-    along = make_object(1, "tree", 6.0, 0.5)  # 4 m on along the way it came (+x), a bit right
-    faced = make_object(2, "tree", 1.5, 4.0)  # 3 m to its left, where it faces
-    came = [(-1.0 + 0.5 * k, 1.0) for k in range(7)]  # drove along +x to (2, 1)
-    node = _text_node(cfg, resolver, grid, [2.0, 1.0, 2.0], [along, faced])
-    node.trail = list(came)
+    beside = make_object(1, "tree", 6.0, 1.0)  # 4 m off, abeam
+    faced = make_object(2, "tree", 2.0, 6.0)  # 5 m off, where it faces
+    at = [2.0, 1.0, np.pi / 2]
+    node = _text_node(cfg, resolver, grid, at, [beside, faced])
     assert node._handle_text("go to the tree").accepted
-    assert node.goal is not None and node.goal.object_id == 1
-    assert node.goal.origin_yaw == pytest.approx(0.0)
-    # not driven that far yet (or off): the way it faces
-    for trail, c in ((came[-3:], cfg), (came, PlannerNodeConfig(goals={"travel_heading_m": None}))):
-        node = _text_node(c, resolver, grid, [2.0, 1.0, 2.0], [along, faced])
-        node.trail = list(trail)
+    assert node.goal is not None and node.goal.object_id == 2  # on its way: the one ahead
+    for arrived, want in (([2.1, 1.2], 1), ([2.0, 2.0], 2)):  # where a goal ended, or 1 m on
+        node = _text_node(cfg, resolver, grid, at, [beside, faced])
+        node.arrived_xy = np.array(arrived)
         assert node._handle_text("go to the tree").accepted
-        assert node.goal is not None and node.goal.object_id == 2
-
-
-def test_travel_heading() -> None:
-    from planning.goals import travel_heading
-
-    trail = np.array([[0.0, 0.0], [0.0, 1.0], [0.0, 2.0], [1.0, 2.0], [2.0, 2.0]])
-    # the newest point 2 m away or more: (0, 2) from (2, 2), the way along +x
-    assert travel_heading(trail, np.array([2.0, 2.0]), 2.0) == pytest.approx(0.0)
-    assert travel_heading(trail, np.array([2.0, 2.0]), 2.5) == pytest.approx(np.pi / 4)
-    assert travel_heading(trail, np.array([2.0, 2.0]), 5.0) is None
-    assert travel_heading(np.zeros((0, 2)), np.array([2.0, 2.0]), 2.0) is None
+        assert node.goal is not None and node.goal.object_id == want
+        assert (node.goal.origin_yaw is None) == (want == 1)
+    off = PlannerNodeConfig(arrived_here_m=None)
+    node = _text_node(off, resolver, grid, at, [beside, faced])
+    node.arrived_xy = np.array([2.0, 1.0])
+    assert node._handle_text("go to the tree").accepted
+    assert node.goal is not None and node.goal.object_id == 2
 
 
 def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_again(
