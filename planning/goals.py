@@ -1085,7 +1085,8 @@ class GoalResolver:
         id (campus_large_tour's lamp post goal left a "lamp post" 2.4 m short of the real one
         for it, then went back to the same place under a new id and stopped 3 m short). A
         phrase that matches nothing on the current map keeps the goal: the map only lost sight
-        of it.
+        of it. An object the perception named in the phrase's colour is left only for another
+        one so named, never for one whose colour is only guessed.
         """
         idx, score, refused, n_best = self._match(
             phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id
@@ -1093,6 +1094,16 @@ class GoalResolver:
         if refused is not None or not idx:
             return None
         best = idx[:n_best]
+        held = next((o for o in objects if int(o.id) == current_id), None)
+        if phrase.colours and held is not None:
+            # an object the perception named in a wanted colour is left only for another one
+            # so named: campus_dense's red door went to a brick wall read as a plain "door"
+            # (its colour guessed from the region) 42 times, which outnumbered it
+            want = set(phrase.colours)
+            if _label_colour(str(held.label))[0] in want:
+                best = [i for i in best if _label_colour(str(objects[i].label))[0] in want]
+                if not best:
+                    return None
         cur = [i for i in best if int(objects[i].id) == current_id]
         if cur and (
             cur[0] == best[0]

@@ -836,3 +836,18 @@ def test_a_door_mostly_hidden_counts_when_seen_whenever_in_view(resolver):
     off = GoalResolver(resolver.encoder, GoalConfig(view_admit_odds=None))
     _, out = off.handle("now go to the second door", [door, patch, hidden], ROBOT)
     assert isinstance(out, GoalRefused)
+
+
+def test_a_goal_named_in_its_colour_is_not_traded_for_a_door_of_guessed_colour(resolver):
+    # campus_dense: "go to the red door" took the red door 8.6 m off (seen 3 times); on the
+    # way a brick wall beside the start, read as a plain "door" on 42 of 42 views, outnumbered
+    # it and took the goal over, and the robot got stuck in the crowd turning back
+    phrase = parse_command("go to the red door").target
+    origin = np.array([0.0, 0.0])
+    red = make_object(12, "red door", 7.09, 4.75, extent=(0.8, 0.1, 1.9), seen=3, views=3)
+    wall = make_object(30, "door", 0.74, 4.8, extent=(0.9, 0.1, 1.9), seen=42, views=42)
+    assert resolver.reresolve(phrase, [red, wall], origin, np.array([3.0, 2.0]), 12) is None
+    # another door named red may take it over (the real one made anew under another id)
+    again = make_object(50, "red door", 6.9, 4.8, extent=(0.9, 0.1, 1.9), seen=42, views=42)
+    new = resolver.reresolve(phrase, [wall, again], origin, np.array([3.0, 2.0]), 12)
+    assert isinstance(new, GoalAccepted) and new.object.id == 50
