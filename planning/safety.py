@@ -10,9 +10,10 @@ Priority, highest first:
 1. e-stop, stale ``/odom`` or map, a non-finite input, or a live obstacle point or a
    pedestrian's body inside the footprint: command zero at once (the drive brakes; this is
    the one case that is not acceleration limited, so an e-stop acts within one control tick);
-2. an obstacle inside the footprint plus ``stop_margin_m``, or a lethal map cell on the
-   footprint's edge (one wholly under the robot, old traces it stands on, holds nothing): no
-   translation towards it and no rotation (at once, not acceleration limited);
+2. an obstacle inside the footprint plus ``stop_margin_m`` (a walker's body: plus
+   ``pedestrian_margin_m``), or a lethal map cell on the footprint's edge (one wholly under
+   the robot, old traces it stands on, holds nothing): no translation towards it and no
+   rotation (at once, not acceleration limited);
 3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
    ``backup_time_s`` if the space behind is clear, then asks for a replan;
 4. ground no sensor has seen within ``unseen_behind_m`` behind the footprint: no reversing,
@@ -87,6 +88,12 @@ class SafetyConfig(Section):
     # half-width. Measured to the centre, a 0.25 m walker's body was 0.15 m inside the margin
     # before it held the robot, and in campus_dense the front corner touched one at 0.3 m/s.
     pedestrian_radius_m: float = Field(0.25, ge=0)
+    # The stop margin to a walker's body. The tracked centre is the centroid of the side the
+    # LiDAR sees, some 0.1 m nearer than the walker's centre, so the body's edge it gives is
+    # that much nearer too. The crowd's walkers keep 0.85 m from the robot's centre; with the
+    # obstacles' 0.1 m, one standing there diagonally held the robot, and each waited for the
+    # other (campus_dense timed out).
+    pedestrian_margin_m: float = Field(0.05, ge=0)
     slow_speed_mps: float = Field(0.3, ge=0)
     stuck_time_s: float = Field(3.0, gt=0)
     # Held back by something ahead within the stop margin (a walker in the way) is waiting, not
@@ -414,7 +421,10 @@ class SafetyMonitor:
             # wholly inside (at least a cell in): ignored; on the edge it stays, at distance 0
             both = np.where(under & (depth >= float(inp.grid_resolution_m)), np.inf, both)
         # what holds the robot: the margin band, and map cells on the footprint's edge
-        band = both <= c.stop_margin_m
+        margin = np.r_[
+            np.full(len(d_obs), c.stop_margin_m), np.full(len(d_ped), c.pedestrian_margin_m)
+        ]
+        band = both <= margin
         ahead_all = pts[:, 0] >= c.footprint_offset_x_m
 
         cmd = np.array([float(raw[0]), float(raw[1])])

@@ -207,12 +207,13 @@ def test_a_controller_blocked_at_standstill_backs_up_too():
 
 
 def test_held_behind_a_walker_waits_then_counts_as_stuck():
-    """A walker whose body stands 5 cm ahead of the footprint holds the robot back: it waits (no
+    """A walker whose body stands just ahead of the footprint holds the robot back: it waits (no
     recovery) for ``held_timeout_s``, then backs up as when stuck, however slowly the
     controller asks it on (0.05 m/s is under the stuck test's command floor; the demo's
     robot, held 35 s beside a walker's traces, never recovered)."""
     cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5, held_timeout_s=2.0)
-    walker = np.array([[cfg.footprint_length_m / 2 + cfg.pedestrian_radius_m + 0.05, 0.0]])
+    edge = cfg.footprint_length_m / 2 + cfg.pedestrian_radius_m
+    walker = np.array([[edge + 0.5 * cfg.pedestrian_margin_m, 0.0]])
     for v in (0.5, 0.05):
         mon = SafetyMonitor(cfg)
         states = [
@@ -330,7 +331,14 @@ def test_waiting_behind_a_pedestrian_is_not_stuck():
     cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, max_recoveries=1)
     mon = SafetyMonitor(cfg)
     ped = np.array(
-        [[0.5 * cfg.footprint_length_m + cfg.pedestrian_radius_m + 0.5 * cfg.stop_margin_m, 0.0]]
+        [
+            [
+                0.5 * cfg.footprint_length_m
+                + cfg.pedestrian_radius_m
+                + 0.5 * cfg.pedestrian_margin_m,
+                0.0,
+            ]
+        ]
     )
     outs = [mon.step(inputs(k, cmd=(0.5, 0.0), pedestrians_xy=ped)) for k in range(80)]
     assert all(o.state not in (SafetyState.RECOVERING, SafetyState.FAILED) for o in outs)
@@ -385,12 +393,13 @@ def test_it_never_backs_onto_ground_no_sensor_has_seen():
 
 def test_a_pedestrian_is_a_body_not_a_point():
     """Distances to a walker are to its body's edge: the tracked centre less its radius. A
-    walker whose centre is 0.3 m ahead of the footprint, farther than the stop margin, holds
-    the robot by its 0.25 m body; one whose body overlaps the footprint stops it at once. A
-    missing or non-finite radius is the configured one, and a thin one holds nothing."""
+    walker whose centre is 0.27 m ahead of the footprint, farther than the obstacles' stop
+    margin, holds the robot by its 0.25 m body (within the walkers' margin); one whose body
+    overlaps the footprint stops it at once. A missing or non-finite radius is the configured
+    one, and a thin one holds nothing."""
     cfg = SafetyConfig()
     front = 0.5 * cfg.footprint_length_m
-    centre = np.array([[front + 0.3, 0.0]])
+    centre = np.array([[front + 0.27, 0.0]])
 
     def first(**kw) -> SafetyOutput:
         mon = SafetyMonitor(cfg)
@@ -400,12 +409,12 @@ def test_a_pedestrian_is_a_body_not_a_point():
     for radii in (None, np.array([0.25]), np.array([np.nan])):
         out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=radii)
         assert out.command[0] == 0.0 and "obstacle ahead within margin" in out.reasons
-        assert out.min_pedestrian_distance_m == pytest.approx(0.05)
+        assert out.min_pedestrian_distance_m == pytest.approx(0.02)
     # a turn on the spot is held by a walker's centre inside the swept circle, not its edge
     out = first(cmd=(0.0, 0.5), pedestrians_xy=centre)
     assert out.command[1] != 0.0
-    thin = {"pedestrian_radii_m": np.array([0.05])}  # its body 0.075 m beside the footprint
-    out = first(cmd=(0.0, 0.5), pedestrians_xy=np.array([[0.0, 0.4]]), **thin)
+    thin = {"pedestrian_radii_m": np.array([0.05])}  # its body 0.035 m beside the footprint
+    out = first(cmd=(0.0, 0.5), pedestrians_xy=np.array([[0.0, 0.36]]), **thin)
     assert out.command[1] == 0.0 and "no rotation near obstacle" in out.reasons
     # a thinner tracked walker at the same centre leaves the margin free
     out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=np.array([0.1]))
