@@ -730,17 +730,22 @@ class PlannerNode(Node):
             # of where it faced before (narrow_sidewalks' "go to the tree", given mid-turn,
             # went to a tree to the left of the one ahead)
             pose = np.array([pose[0], pose[1], self.look_from_yaw])
+        # standing on the lawn its last goal crossed, where the walkways' grid lets it neither
+        # move nor plan, it also looks for poses across that ground: on the walkways' grid
+        # every mapped match was out of reach, and narrow_sidewalks' "go to the tree" went to
+        # one beyond the map, 11 m off, past the one 7 m off
+        stranded = self.grid is not None and self._stranded_on_nonfree_ground(self.grid, self.pose)
         cmd, outcome = self.resolver.handle(
             text,
             self.objects,
             pose,
-            self.grid,
+            self._crossing_grid(self.grid) if stranded else self.grid,
             start_pose=self.start_pose,
             trail_xy=trail,
             visited_xy=visited,
         )
         crossing = False
-        if isinstance(outcome, GoalRefused) and outcome.no_pose:
+        if isinstance(outcome, GoalRefused) and outcome.no_pose and not stranded:
             # no pose the walkways reach (only a go-to's match is refused so): one across flat
             # non-free ground, as a last resort
             assert cmd is not None and cmd.target is not None
@@ -755,14 +760,8 @@ class PlannerNode(Node):
                     "%r: %s; crossing flat ground the camera calls non-free", text, outcome.reason
                 )
                 outcome, crossing = again, True
-        if (
-            isinstance(outcome, GoalAccepted)
-            and not crossing
-            and self.grid is not None
-            and self._stranded_on_nonfree_ground(self.grid, self.pose)
-        ):
-            # standing on the lawn its last goal crossed, where the walkways' grid lets it
-            # neither move nor plan: this goal starts across that ground too
+        if isinstance(outcome, GoalAccepted) and stranded:
+            # this goal starts across that ground too
             self.log.info(
                 "%r: the robot stands at %s on flat ground the camera calls non-free; crossing it",
                 text,

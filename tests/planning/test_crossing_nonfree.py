@@ -185,6 +185,22 @@ def test_a_goal_given_on_the_lawn_is_accepted_across_it(resolver) -> None:
         assert node.goal is not None and node.goal.over_nonfree_ground == crossing
 
 
+def test_a_robot_stranded_on_the_lawn_takes_the_near_match_across_it(resolver) -> None:
+    # narrow_sidewalks: standing on the lawn where the white door's goal ended, "go to the
+    # tree" found no pose the walkways reach for the tree 7 m off, and went to one beyond the
+    # map (11 m off, its ground unmapped, so its pose unchecked)
+    cfg = PlannerNodeConfig()
+    grid, _, _ = lawn_grid(cfg)
+    near = make_object(1, "tree", 4.1, 6.5)  # on the lawn, 2.7 m off, no walkway in reach
+    far = make_object(2, "tree", 3.0, 20.0)  # beyond the map
+    node = _text_node(cfg, resolver, grid, [3.0, 4.0, 0.0], [near, far])
+    assert node._stranded_on_nonfree_ground(grid, np.array([3.0, 4.0]))
+    res = node._handle_text("go to the tree")
+    assert res.accepted, res.reason
+    assert node.goal is not None and node.goal.object_id == 1
+    assert node.goal.over_nonfree_ground
+
+
 def test_a_goal_given_while_the_robot_turns_to_look_counts_ahead_from_where_it_faced(
     resolver,
 ) -> None:
