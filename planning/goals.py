@@ -861,10 +861,17 @@ class GoalResolver:
                     break
         if phrase.colours:
             # an object the perception named in the wanted colour beats those whose colour
-            # is only guessed or unknown, however near they are
+            # is only guessed or unknown, however near they are. The goal under way's own
+            # object counts even where the evidence passed over it: campus_dense's red door
+            # (seen 3 times) went to a brick wall read as a plain "door" 42 times
             named = np.array([_label_colour(str(o.label))[0] in want for o in objects])
-            if np.any(ok & named):
+            if np.any((ok | current) & named):
                 ok &= named
+                if not np.any(ok):
+                    return refuse(
+                        f"no other {'/'.join(phrase.colours)} {noun} known",
+                        np.where(named, score, -np.inf),
+                    )
         idx = np.nonzero(ok)[0]
         pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
         if phrase.relation and phrase.anchor is not None:
@@ -1094,16 +1101,6 @@ class GoalResolver:
         if refused is not None or not idx:
             return None
         best = idx[:n_best]
-        held = next((o for o in objects if int(o.id) == current_id), None)
-        if phrase.colours and held is not None:
-            # an object the perception named in a wanted colour is left only for another one
-            # so named: campus_dense's red door went to a brick wall read as a plain "door"
-            # (its colour guessed from the region) 42 times, which outnumbered it
-            want = set(phrase.colours)
-            if _label_colour(str(held.label))[0] in want:
-                best = [i for i in best if _label_colour(str(objects[i].label))[0] in want]
-                if not best:
-                    return None
         cur = [i for i in best if int(objects[i].id) == current_id]
         if cur and (
             cur[0] == best[0]

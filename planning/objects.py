@@ -245,6 +245,7 @@ def lift_detections(
         return out
     rows, cols = projection.pixels
     depth = projection.depth_m[valid]
+    pts_valid = points_map[valid]  # the projected points, once for every detection
     on_walker = None if dynamic is None else np.asarray(dynamic, bool)[valid]
     for det in detections:
         if det.score < cfg.min_score:
@@ -258,7 +259,7 @@ def lift_detections(
             walker = inside & on_walker
             inside &= ~on_walker
         n_in = int(np.count_nonzero(inside))
-        d_in, p_in = depth[inside], points_map[valid[inside]]
+        d_in, p_in = depth[inside], pts_valid[inside]
         fg = _foreground(d_in, p_in, cfg) if n_in >= cfg.min_points else None
         if walker is not None and cfg.walker_point_share is not None and np.any(walker):
             # walkers standing in front of what the mask would lift to; with nothing behind
@@ -284,9 +285,7 @@ def lift_detections(
             split_colour(det.label)[1] in cfg.free_standing_labels
         ):
             obj = np.flatnonzero(inside)[fg]
-            n_side, n_on = side_continuation(
-                det.mask, r, c, inside, obj, points_map[valid], on_walker, cfg
-            )
+            n_side, n_on = side_continuation(det.mask, r, c, inside, obj, pts_valid, on_walker, cfg)
             if n_side >= 2 * cfg.min_points and n_on >= cfg.surface_patch_share * n_side:
                 log.debug(
                     "detection %s: %d of %d side returns on its wall", det.label, n_on, n_side
