@@ -41,6 +41,11 @@ class SavedGoal:
     object_id: int | None = None  # the object map's id of the target (None: the start)
     object_xy: tuple[float, float] | None = None  # where the target was when the pose was made
     pose_checked: bool = True  # False: a provisional pose, refined as the map grows
+    # a search ahead for an object counted ahead ("the second door"): ``pose`` is where it
+    # ends, and the phrase is counted from ``origin_xy`` facing ``origin_yaw``
+    searching: bool = False
+    origin_xy: tuple[float, float] | None = None
+    origin_yaw: float | None = None
 
 
 def save_goal(path: Path, goal: SavedGoal) -> None:
@@ -79,6 +84,11 @@ def load_goal(path: Path, now_wall_s: float, max_age_s: float) -> SavedGoal | No
         oid, oxy = raw.get("object_id"), raw.get("object_xy")
         if oxy is not None and (not isinstance(oxy, list) or len(oxy) != 2):
             raise ValueError(f"object_xy {oxy!r}")
+        org, oyaw = raw.get("origin_xy"), raw.get("origin_yaw")
+        if org is not None and (not isinstance(org, list) or len(org) != 2):
+            raise ValueError(f"origin_xy {org!r}")
+        if oyaw is not None and not math.isfinite(float(oyaw)):
+            raise ValueError(f"origin_yaw {oyaw!r}")
         goal = SavedGoal(
             goal_id=int(raw["goal_id"]),
             next_goal_id=int(raw["next_goal_id"]),
@@ -92,6 +102,9 @@ def load_goal(path: Path, now_wall_s: float, max_age_s: float) -> SavedGoal | No
             object_id=None if oid is None else int(oid),
             object_xy=None if oxy is None else (float(oxy[0]), float(oxy[1])),
             pose_checked=bool(raw.get("pose_checked", True)),
+            searching=bool(raw.get("searching", False)),
+            origin_xy=None if org is None else (float(org[0]), float(org[1])),
+            origin_yaw=None if oyaw is None else float(oyaw),
         )
     except (KeyError, TypeError, ValueError) as exc:
         log.warning("%s: invalid planner state (%s); starting idle", path, exc)

@@ -1024,6 +1024,7 @@ class GoalResolver:
         grid: Any | None = None,
         trail_xy: np.ndarray | None = None,
         visited_xy: np.ndarray | None = None,
+        count_from: np.ndarray | None = None,
     ) -> GoalAccepted | GoalRefused:
         """Resolve a target phrase to an object and a standoff pose.
 
@@ -1031,11 +1032,15 @@ class GoalResolver:
         ``planning.traversability.GridLayers`` (or None: the pose is the unchecked nominal
         standoff point). Tries the matching objects best first until one has a reachable pose.
         ``trail_xy``, ``visited_xy``: where the robot has driven and been to (``match``).
+        ``count_from`` (x, y[, yaw]): where distances, ordinals and "ahead" are counted from
+        when that is not where the robot is (a search for "the second door" counts from where
+        it was asked); the pose is still made from the robot's side of the object.
         """
         pose = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
         robot_xy = pose[:2]
-        heading = float(pose[2]) if pose.size > 2 and np.isfinite(pose[2]) else None
-        idx, score, refused = self.match(phrase, objects, robot_xy, trail_xy, heading, visited_xy)
+        origin = pose if count_from is None else np.asarray(count_from, np.float64).reshape(-1)
+        heading = float(origin[2]) if origin.size > 2 and np.isfinite(origin[2]) else None
+        idx, score, refused = self.match(phrase, objects, origin[:2], trail_xy, heading, visited_xy)
         if refused is not None:
             return refused
         tried: list[str] = []

@@ -158,6 +158,16 @@ class PlannerNodeConfig(Section):
     # After narrow_sidewalks' white door, "go to the tree" took the tree "ahead" of the door,
     # 10.3 m off beyond the building, over the one 6.6 m off along the walk. None: off.
     arrived_here_m: float | None = Field(0.5, gt=0)
+    # A go-to counted ahead ("the second door", "the next bench") for which the object map
+    # holds too few such objects ahead is taken as a search: the robot drives up to this far
+    # along the heading the command was given in, counting again from where it was asked at
+    # each goal refresh, and heads for the object once it is counted; it fails, with what it
+    # found, when it gets that far (or as far as the map lets it) without. Nothing is guessed:
+    # the goal's object is always one the map holds and the phrase counts. corridor_crowd's
+    # brown door, 9.5 m ahead on the side wall through a crowd of 40, spans a few pixels from
+    # the start and was refused in six of seven runs. None: refuse, and look ahead instead
+    # (``refused_look_ahead_deg``).
+    ordinal_search_m: float | None = Field(12.0, gt=0)
     goal_timeout_s: float = Field(300.0, gt=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
@@ -266,6 +276,10 @@ class ActiveGoal:
     left_xy: list[np.ndarray] = field(default_factory=list)
     # planned over flat non-free ground as a last resort (``nonfree_ground_fallback_cost``)
     over_nonfree_ground: bool = False
+    # searching ahead for an object counted ahead (``ordinal_search_m``): ``pose`` is where
+    # the search ends, ``search_why`` why the phrase is not matched yet
+    searching: bool = False
+    search_why: str = ""
 
 
 def look_yaw_rate(
@@ -645,6 +659,11 @@ class PlannerNode(Node):
             object_id=g.object_id,
             object_xy=None if oxy is None else (float(oxy[0]), float(oxy[1])),
             pose_checked=g.pose_checked,
+            searching=g.searching,
+            origin_xy=None
+            if g.origin_xy is None
+            else (float(g.origin_xy[0]), float(g.origin_xy[1])),
+            origin_yaw=g.origin_yaw,
         )
         try:
             save_goal(self.state_path, saved)
@@ -667,6 +686,11 @@ class PlannerNode(Node):
             self.goal.object_id = saved.object_id
             self.goal.object_xy = None if saved.object_xy is None else np.array(saved.object_xy)
             self.goal.pose_checked = saved.pose_checked
+            if saved.searching and saved.origin_xy is not None:
+                # a search counts from where it was asked (its phrase is parsed again)
+                self.goal.searching = True
+                self.goal.origin_xy = np.array(saved.origin_xy)
+                self.goal.origin_yaw = saved.origin_yaw
             self.log.warning("resumed goal %d %r -> %s", saved.goal_id, saved.text, saved.label)
 
     def _on_estop(self, m: Any) -> None:
@@ -719,12 +743,23 @@ class PlannerNode(Node):
         trail, visited = self._whereabouts()
         pose = self.pose
         here = self.cfg.arrived_here_m
+        parsed = parse_command(text, self.cfg.goals)
+        counted_ahead = (
+            isinstance(parsed, GoalCommand)
+            and parsed.target is not None
+            and parsed.target.ahead
+            and parsed.target.ordinal is not None
+        )
         if (
             here is not None
+            and not counted_ahead
             and self.arrived_xy is not None
             and float(np.hypot(*(pose[:2] - self.arrived_xy))) <= here
         ):
-            pose = pose[:2]  # facing the object it reached: no heading (``arrived_here_m``)
+            # facing the object it reached: no heading (``arrived_here_m``). An ordinal counted
+            # ahead keeps it: counted all round, corridor_crowd's "second door" was the first
+            # door, with a patch of the end wall behind the start read as a door
+            pose = pose[:2]
         elif self.now_ns() < self.look_until_ns and self.look_from_yaw is not None:
             # a robot turning to look faces nowhere in particular: "the tree" is the one ahead
             # of where it faced before (narrow_sidewalks' "go to the tree", given mid-turn,
@@ -773,6 +808,15 @@ class PlannerNode(Node):
             self.log.info("refused %r: %s (candidates: %s)", text, outcome.reason, cands)
             self._log_object_map()
             reason = outcome.reason
+            if (
+                outcome.ahead_only
+                and self.cfg.ordinal_search_m is not None
+                and cmd is not None
+                and cmd.target is not None
+                and (cmd.target.ordinal or 0) >= 1
+                and len(pose) > 2
+            ):
+                return self._start_search(text, cmd.target, outcome, pose, cands)
             if outcome.unseen_kind and self._look_round(text, outcome.ahead_only):
                 reason += "; looking ahead" if outcome.ahead_only else "; looking round"
             return self._response(False, reason, candidates=cands)
@@ -787,27 +831,19 @@ class PlannerNode(Node):
             self.paused_until_ns = self.now_ns() + int(secs * 1e9)
             return self._response(True, f"waiting {secs:g} s", cmd.intent.value)
         assert isinstance(outcome, GoalAccepted)
-        if self.goal is not None:
-            self._end_goal(GoalStatus.CANCELLED, "replaced by a new goal")
         obj = outcome.object
         label = obj.label if obj is not None else "start"
-        gid = self._next_goal_id
-        self._next_goal_id += 1
-        self.goal = ActiveGoal(gid, text, label, np.asarray(outcome.pose, float), self.now_ns())
-        self.goal.over_nonfree_ground = crossing
+        goal = self._new_goal(text, label, np.asarray(outcome.pose, float))
+        gid = goal.goal_id
+        goal.over_nonfree_ground = crossing
         if obj is not None:
-            self.goal.object_id = int(obj.id)
-            self.goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
-            self.goal.pose_checked = bool(outcome.pose_checked)
-            self.goal.phrase = cmd.target
-            self.goal.origin_xy = self.pose[:2].copy()
-            self.goal.origin_yaw = float(pose[2]) if len(pose) > 2 else None
-            self.goal.known_ids = outcome.match_ids
-        self.replanner.reset()
-        self.mpc.reset()
-        self.safety.reset()  # a new goal starts with its own stuck-recovery budget
-        self._told.clear()  # each goal's log says how its control began
-        self.paused_until_ns = 0
+            goal.object_id = int(obj.id)
+            goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
+            goal.pose_checked = bool(outcome.pose_checked)
+            goal.phrase = cmd.target
+            goal.origin_xy = self.pose[:2].copy()
+            goal.origin_yaw = float(pose[2]) if len(pose) > 2 else None
+            goal.known_ids = outcome.match_ids
         self._save_goal()
         pos = obj.position_m if obj is not None else np.r_[outcome.pose[:2], 0.0]
         self.log.info(
@@ -831,6 +867,117 @@ class PlannerNode(Node):
             position=pos,
             score=outcome.score,
         )
+
+    def _new_goal(self, text: str, label: str, pose: np.ndarray) -> ActiveGoal:
+        """Make ``text``'s goal the active one (replacing any under way), with fresh control."""
+        if self.goal is not None:
+            self._end_goal(GoalStatus.CANCELLED, "replaced by a new goal")
+        gid = self._next_goal_id
+        self._next_goal_id += 1
+        self.goal = ActiveGoal(gid, text, label, pose, self.now_ns())
+        self.replanner.reset()
+        self.mpc.reset()
+        self.safety.reset()  # a new goal starts with its own stuck-recovery budget
+        self._told.clear()  # each goal's log says how its control began
+        self.paused_until_ns = 0
+        return self.goal
+
+    def _start_search(
+        self,
+        text: str,
+        phrase: TargetPhrase,
+        refused: GoalRefused,
+        pose: np.ndarray,
+        cands: list[str],
+    ) -> Any:
+        """Take ``text``, refused for too few objects counted ahead, as a search ahead
+        (``ordinal_search_m``): the goal's pose is where the search ends."""
+        assert self.pose is not None
+        yaw = float(pose[2])
+        far = float(self.cfg.ordinal_search_m or 0.0)
+        end = np.r_[self.pose[:2] + far * np.array([math.cos(yaw), math.sin(yaw)]), yaw]
+        goal = self._new_goal(text, phrase.describe(), end)
+        goal.searching, goal.search_why = True, refused.reason
+        goal.phrase, goal.pose_checked = phrase, False
+        goal.origin_xy, goal.origin_yaw = self.pose[:2].copy(), yaw
+        self._save_goal()
+        self.log.info(
+            "goal %d %r: %s; searching up to %g m ahead, to %s (candidates: %s)",
+            goal.goal_id,
+            text,
+            refused.reason,
+            far,
+            np.round(end[:2], 2).tolist(),
+            cands,
+        )
+        self.publish_status()
+        return self._response(
+            True,
+            f"{refused.reason}: searching up to {far:g} m ahead",
+            Intent.GO_TO.value,
+            goal_id=goal.goal_id,
+            label=goal.label,
+            position=np.r_[end[:2], 0.0],
+            candidates=cands,
+        )
+
+    def _search(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> None:
+        """Count the search's phrase again from where it was asked; on a match the goal heads
+        for that object as any go-to does."""
+        phrase = self._goal_phrase(goal)
+        if phrase is None or goal.origin_xy is None:
+            return
+        origin = np.r_[goal.origin_xy, math.nan if goal.origin_yaw is None else goal.origin_yaw]
+        trail, visited = self._whereabouts()
+        try:
+            out = self.resolver.resolve(
+                phrase, self.objects, pose, grid, trail, visited, count_from=origin
+            )
+        except EncoderNotReadyError:  # a resumed search before the encoder loaded: next time
+            return
+        if isinstance(out, GoalRefused):
+            if out.reason != goal.search_why:
+                self.log.info("goal %d: still searching: %s", goal.goal_id, out.reason)
+            goal.search_why = out.reason
+            return
+        obj = out.object
+        self.log.info(
+            "goal %d: found the %s after %.1f m: %s #%d at %s (pose %s), %s",
+            goal.goal_id,
+            goal.label,
+            self._searched_m(goal, pose),
+            obj.label,
+            int(obj.id),
+            np.round(np.asarray(obj.position_m)[:2], 2).tolist(),
+            np.round(out.pose, 2).tolist(),
+            _evidence(obj),
+        )
+        self._log_object_map()
+        goal.searching, goal.search_why = False, ""
+        goal.object_id, goal.label = int(obj.id), str(obj.label)
+        goal.object_xy = np.asarray(obj.position_m, float)[:2].copy()
+        goal.pose, goal.pose_checked = np.asarray(out.pose, float), bool(out.pose_checked)
+        goal.known_ids = out.match_ids
+        goal.waypoint, goal.blocked_reason, goal.holding, goal.hold_since_ns = None, "", False, 0
+        self.replanner.reset()
+        self._save_goal()
+
+    @staticmethod
+    def _searched_m(goal: ActiveGoal, pose: np.ndarray) -> float:
+        """How far ahead of where it was asked a search has taken the robot."""
+        if goal.origin_xy is None or goal.origin_yaw is None:
+            return 0.0
+        fwd = np.array([math.cos(goal.origin_yaw), math.sin(goal.origin_yaw)])
+        return max(0.0, float((pose[:2] - goal.origin_xy) @ fwd))
+
+    def _goal_phrase(self, goal: ActiveGoal) -> TargetPhrase | None:
+        """The goal's parsed target (a resumed goal's text parsed again)."""
+        if goal.phrase is None:
+            cmd = parse_command(goal.text, self.cfg.goals)
+            if not isinstance(cmd, GoalCommand) or cmd.target is None:
+                return None
+            goal.phrase = cmd.target
+        return goal.phrase
 
     def _look_round(self, text: str, ahead: bool = False) -> bool:
         """Start turning in place to look after ``text`` was refused: ``refused_look_turns``
@@ -966,8 +1113,15 @@ class PlannerNode(Node):
         if active:
             assert goal is not None and pose is not None and grid is not None
             grid = self._goal_grid(goal, grid)
+            if goal.searching and (now - goal.last_refresh_ns) / 1e9 >= self.cfg.goal_refresh_s:
+                goal.last_refresh_ns = now
+                self._search(goal, grid, pose)
             dist = float(np.hypot(*(goal.pose[:2] - pose[:2])))
             reached = dist <= self.cfg.goal_tolerance_m
+            if reached and goal.searching:
+                self._publish_command(0.0, 0.0)
+                self._end_goal(GoalStatus.FAILED, self._search_failed(goal, pose))
+                return
             if goal.object_id is not None and not goal.pose_checked:
                 reached = False  # a provisional pose is never the goal: wait for the real one
             elif not reached and goal.object_id is not None:
@@ -983,7 +1137,11 @@ class PlannerNode(Node):
                 return
             if (now - goal.started_ns) / 1e9 > self.cfg.goal_timeout_s:
                 self._publish_command(0.0, 0.0)
-                self._end_goal(GoalStatus.FAILED, "timed out")
+                self._end_goal(
+                    GoalStatus.FAILED,
+                    "timed out"
+                    + (f": {self._search_failed(goal, pose)}" if goal.searching else ""),
+                )
                 return
             self._refresh_goal_pose(goal, grid, pose, now)
             target = self._nav_target(goal, grid, pose, now)
@@ -999,7 +1157,10 @@ class PlannerNode(Node):
                     self._publish_command(0.0, 0.0)
                     self._end_goal(
                         GoalStatus.FAILED,
-                        f"no reachable pose in front of the {goal.label}: {goal.blocked_reason}"
+                        f"no way on ({goal.blocked_reason}): {self._search_failed(goal, pose)}"
+                        if goal.searching
+                        else f"no reachable pose in front of the {goal.label}: "
+                        f"{goal.blocked_reason}"
                         + (f" ({goal.no_pose_why})" if goal.no_pose_why else ""),
                     )
                     return
@@ -1113,6 +1274,10 @@ class PlannerNode(Node):
         if out.state == SafetyState.FAILED and self.goal is not None:
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
+
+    def _search_failed(self, goal: ActiveGoal, pose: np.ndarray) -> str:
+        """Why a search ended without its object: how far it looked, and what it found."""
+        return f"searched {self._searched_m(goal, pose):.1f} m ahead: {goal.search_why}"
 
     def _watch_turn(self, turning: bool, wanted: np.ndarray, sent: np.ndarray, now: int) -> None:
         """End the MPC's turns on the spot for this goal once the safety layer has held one
@@ -1296,16 +1461,14 @@ class PlannerNode(Node):
         The first match was made on a map from a few frames far away; ``reresolve`` keeps the
         current object while it is still among the best matches of the phrase.
         """
-        if goal.phrase is None:  # a resumed goal: parse its text again
-            cmd = parse_command(goal.text, self.cfg.goals)
-            if not isinstance(cmd, GoalCommand) or cmd.target is None:
-                return
-            goal.phrase = cmd.target
+        phrase = self._goal_phrase(goal)  # a resumed goal: its text parsed again
+        if phrase is None:
+            return
         origin = goal.origin_xy if goal.origin_xy is not None else pose[:2]
         try:
             trail, visited = self._whereabouts()
             new = self.resolver.reresolve(
-                goal.phrase,
+                phrase,
                 self.objects,
                 origin,
                 pose[:2],

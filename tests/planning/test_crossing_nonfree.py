@@ -136,7 +136,7 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.look_until_ns = node.paused_until_ns = 0
     node.now_ns = lambda: 0  # type: ignore[method-assign]
     node.publish_status = lambda: None  # type: ignore[method-assign]
-    node._look_round = lambda: False  # type: ignore[method-assign]
+    node._look_round = lambda *_: False  # type: ignore[method-assign]
     return node
 
 
@@ -316,7 +316,8 @@ def test_a_look_round_slowed_by_walkers_turns_all_the_way_round(resolver) -> Non
 
 
 def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> None:
-    cfg = PlannerNodeConfig()
+    # with the search ahead off (``ordinal_search_m``; tests/planning/test_ordinal_search.py)
+    cfg = PlannerNodeConfig(ordinal_search_m=None)
     door = make_object(1, "door", 3.0, 1.8)
     node = _text_node(cfg, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.0], [door])
     del node._look_round
@@ -329,7 +330,7 @@ def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> Non
     assert min(yaws) == pytest.approx(-sweep, abs=0.06)
     assert abs(yaws[-1]) < 0.06 and t_end is not None
     # off: it stays facing ahead
-    off = PlannerNodeConfig(refused_look_ahead_deg=0.0)
+    off = PlannerNodeConfig(refused_look_ahead_deg=0.0, ordinal_search_m=None)
     node = _text_node(off, resolver, make_grid(np.zeros((80, 80), bool)), [1.0, 1.0, 0.0], [door])
     del node._look_round
     node.look_from_yaw = node.look_text = None

@@ -148,3 +148,84 @@ def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> No
     spinner.join(2)
     node.close()
     assert 1 in statuses and 4 in statuses  # ACTIVE, then CANCELLED by "stop"
+
+
+def test_a_second_door_not_yet_mapped_is_searched_for_ahead(router_endpoint: str, encoder) -> None:
+    """Over the bus: "now go to the second door" with one door known ahead drives the robot
+    ahead, takes the door once the object map counts it, and a search that reaches its end
+    without one fails saying what it found (``PlannerNodeConfig.ordinal_search_m``)."""
+    cfg = BusConfig(connect=[router_endpoint])
+    node = PlannerNode(
+        PlannerNodeConfig(ordinal_search_m=4.0), cfg, use_sim_time=True, encoder=encoder
+    )
+    spinner = threading.Thread(target=node.spin, daemon=True)
+    spinner.start()
+    cmds: list[tuple[float, float]] = []
+    statuses: list[tuple[int, int, str, str]] = []
+    with Bus("world", cfg) as w:
+        w.subscriber("/cmd_vel", lambda it: cmds.append((it.message.twist.linear.x, 0.0)))
+        w.subscriber(
+            "/goal/status",
+            lambda it: statuses.append(
+                (it.message.goal_id, it.message.status, it.message.target_label, it.message.reason)
+            ),
+        )
+        clock, odom = w.publisher("/clock"), w.publisher("/odom")
+        grid, objs = w.publisher("/map/traversability"), w.publisher("/map/objects")
+        emb = encoder.encode(["door"])[0]
+
+        def door(i: int, x: float, y: float) -> ObjectInstance:
+            return ObjectInstance(
+                id=i,
+                label="door",
+                score=0.9,
+                position_m=np.array([x, y, 1.0]),
+                extent_m=np.array([1.0, 0.1, 2.0]),
+                embedding=emb,
+                n_observations=5,
+                last_seen_ns=0,
+            )
+
+        doors = [door(1, 2.0, 0.9)]
+        t, at = [10**9], [np.zeros(3)]
+        time.sleep(0.3)
+
+        def step(n: int) -> None:
+            for _ in range(n):
+                t[0] += 50_000_000
+                odom.publish(
+                    msgs.to_odometry(t[0], "map", "base_link", at[0], np.array([0, 0, 0, 1.0]))
+                )
+                clock.publish(Clock(clock=msgs.ns_to_stamp(t[0])))
+                if t[0] % 500_000_000 == 0:
+                    grid.publish(grid_to_msg(flat_grid(), t[0]))
+                    objs.publish(objects_to_msg(doors, t[0]))
+                time.sleep(0.03)
+
+        step(12)
+        client = w.client("/goal/text")
+        r = client.call(client.request(text="now go to the second door"), timeout_s=10)
+        assert r.accepted, r.reason
+        assert r.reason.endswith("only 1 door known ahead: searching up to 4 m ahead")
+        assert r.position.x == pytest.approx(4.0) and r.label == "second door"
+        n0 = len(cmds)
+        step(20)
+        assert any(v > 0.05 for v, _ in cmds[n0:]), cmds[-5:]  # it drives ahead
+        doors.append(door(2, 7.0, -0.9))  # the object map now holds the second door
+        step(40)
+        mine = [s for s in statuses if s[0] == r.goal_id]
+        assert mine and mine[-1][1] == 1 and mine[-1][2] == "door", mine[-3:]
+        assert node.goal is not None and node.goal.object_id == 2 and not node.goal.searching
+        # the third door: the robot is taken to the search's end, and the goal fails there
+        r3 = client.call(client.request(text="go to the third door"), timeout_s=10)
+        assert r3.accepted and r3.reason.endswith("searching up to 4 m ahead"), r3.reason
+        at[0] = np.array([4.0, 0.0, 0.0])
+        step(30)
+        ended = [s for s in statuses if s[0] == r3.goal_id and s[1] == 3]  # FAILED
+        assert ended, [s for s in statuses if s[0] == r3.goal_id][-3:]
+        assert ended[-1][3] == (
+            "searched 4.0 m ahead: asked for 'third door' but only 2 door known ahead"
+        )
+    node.shutdown()
+    spinner.join(2)
+    node.close()

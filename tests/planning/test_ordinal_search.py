@@ -1,0 +1,154 @@
+"""A go-to counted ahead with too few such objects known ahead is a search, never a guess.
+
+"Now go to the second door" with one door known ahead: the planner drives ahead along the
+heading the command was given in (``PlannerNodeConfig.ordinal_search_m``), counts the phrase
+again from where it was asked, and heads for the door once it is counted; at the search's end
+without it, the goal fails saying how far it looked and what it found.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planning.goal_state import load_goal, save_goal
+from planning.planner_node import PlannerNodeConfig
+from tests.planning.test_crossing_nonfree import _text_node
+from tests.planning.test_goals import make_grid, make_object
+
+
+def _corridor_node(cfg: PlannerNodeConfig, resolver, objects, pose=(1.0, 4.0, 0.0)):
+    return _text_node(cfg, resolver, make_grid(np.zeros((80, 160), bool)), list(pose), objects)
+
+
+def test_the_second_door_with_one_known_ahead_starts_a_search_ahead(resolver) -> None:
+    cfg = PlannerNodeConfig()
+    first = make_object(1, "door", 3.0, 4.9)  # 2 m ahead, on the left
+    behind = make_object(2, "door", 0.2, 3.1)  # behind the start: not counted
+    node = _corridor_node(cfg, resolver, [first, behind])
+    res = node._handle_text("now go to the second door")
+    assert res.accepted, res.reason
+    assert res.reason == (
+        "asked for 'second door' but only 1 door known ahead: searching up to 12 m ahead"
+    )
+    goal = node.goal
+    assert goal is not None and goal.searching and goal.object_id is None
+    assert goal.label == "second door" and not goal.pose_checked
+    np.testing.assert_allclose(goal.pose, [13.0, 4.0, 0.0])  # 12 m along the heading
+    assert res.position.x == pytest.approx(13.0) and res.goal_id == goal.goal_id
+    np.testing.assert_allclose(goal.origin_xy, [1.0, 4.0])
+    assert goal.origin_yaw == 0.0
+    # a heading other than +x: the search runs along it
+    node = _corridor_node(cfg, resolver, [first], pose=(4.0, 1.0, math.pi / 2))
+    assert node._handle_text("go to the third door").accepted
+    np.testing.assert_allclose(node.goal.pose[:2], [4.0, 13.0], atol=1e-9)
+
+
+def test_a_search_heads_for_the_door_once_it_is_counted_from_where_it_was_asked(
+    resolver,
+) -> None:
+    cfg = PlannerNodeConfig()
+    first = make_object(1, "door", 3.0, 4.9)
+    node = _corridor_node(cfg, resolver, [first])
+    assert node._handle_text("now go to the second door").accepted
+    goal, grid = node.goal, node.grid_view.grid
+    on_way = np.array([5.0, 4.0, 0.0])  # the robot has driven 4 m
+    node._search(goal, grid, on_way)
+    assert goal.searching  # still one door
+    # a door seen beside the start's back wall is behind where it was asked: not counted
+    node.objects = [first, make_object(3, "door", 0.1, 3.1)]
+    node._search(goal, grid, on_way)
+    assert goal.searching
+    # the brown door 9.5 m on is the second counted from the start, though from where the
+    # robot is now the first door is behind it and the brown one is the first
+    brown = make_object(4, "door", 10.5, 3.1)
+    node.objects = [first, brown]
+    node._search(goal, grid, on_way)
+    assert not goal.searching and goal.object_id == 4 and goal.label == "door"
+    assert goal.pose_checked and abs(goal.pose[0] - 10.5) < 2.6
+    assert any("found the second door after 4.0 m" in line for line in node.log.lines)
+    # the third door, asked where only the first is known, is not the brown door
+    node = _corridor_node(cfg, resolver, [first])
+    assert node._handle_text("go to the third door").accepted
+    node.objects = [first, brown]
+    node._search(node.goal, grid, on_way)
+    assert node.goal.searching
+    assert node.goal.search_why == "asked for 'third door' but only 2 door known ahead"
+    assert node._search_failed(node.goal, on_way) == (
+        "searched 4.0 m ahead: asked for 'third door' but only 2 door known ahead"
+    )
+
+
+def test_what_is_not_counted_ahead_is_refused_as_before(resolver) -> None:
+    cfg = PlannerNodeConfig()
+    first = make_object(1, "door", 3.0, 4.9)
+    node = _corridor_node(cfg, resolver, [first])
+    # a superlative counts all round: the nearest door is the one known
+    assert node._handle_text("go to the nearest door").accepted
+    assert not node.goal.searching and node.goal.object_id == 1
+    for text, why in (
+        ("go to the second moon", "nothing known matches 'moon'"),
+        ("go to the second bench", "nothing known matches 'bench'"),
+        ("go to the last door", None),  # the last known one ahead is the first
+    ):
+        node = _corridor_node(cfg, resolver, [first])
+        res = node._handle_text(text)
+        if why is None:
+            assert res.accepted and not node.goal.searching
+        else:
+            assert not res.accepted and res.reason.startswith(why), res.reason
+            assert node.goal is None
+    # with the search off, the count refuses as before (and the robot looks ahead)
+    off = PlannerNodeConfig(ordinal_search_m=None)
+    node = _corridor_node(off, resolver, [first])
+    res = node._handle_text("now go to the second door")
+    assert not res.accepted and "only 1 door known ahead" in res.reason
+    assert node.goal is None
+
+
+def test_where_its_last_goal_ended_a_count_ahead_keeps_the_heading(resolver) -> None:
+    # corridor_crowd: "go to the door" ended at the start; counted all round, "the second
+    # door" was the first door, with a patch of the end wall behind the start read as a door
+    cfg = PlannerNodeConfig()
+    first = make_object(1, "door", 3.0, 4.9)
+    behind = make_object(2, "door", 0.0, 3.1)
+    node = _corridor_node(cfg, resolver, [first, behind])
+    node.arrived_xy = np.array([1.0, 4.0])
+    res = node._handle_text("now go to the second door")
+    assert res.accepted and node.goal.searching, res.reason  # not door #1
+    # a plain go-to there still ranks by plain distance (``arrived_here_m``)
+    node = _corridor_node(cfg, resolver, [first, behind])
+    node.arrived_xy = np.array([1.0, 4.0])
+    assert node._handle_text("go to the door").accepted
+    assert node.goal.object_id == 2 and node.goal.origin_yaw is None
+
+
+def test_a_search_is_saved_and_resumed_as_a_search(resolver, tmp_path) -> None:
+    cfg = PlannerNodeConfig()
+    node = _corridor_node(cfg, resolver, [make_object(1, "door", 3.0, 4.9)])
+    node.state_path = tmp_path / "planner_state.json"
+    assert node._handle_text("now go to the second door").accepted
+    saved = load_goal(node.state_path, node.state_path.stat().st_mtime, 60.0)
+    assert saved is not None and saved.searching and saved.active
+    assert saved.origin_xy == (1.0, 4.0) and saved.origin_yaw == 0.0
+    # a restarted planner takes it up as a search, its phrase parsed again
+    again = _corridor_node(cfg, resolver, [make_object(1, "door", 3.0, 4.9)])
+    again.state_path = node.state_path
+    again.cfg = PlannerNodeConfig(resume_max_age_s=1e9)
+    again.goal, again.start_pose = None, None
+    again.log.warning = again.log.info  # type: ignore[attr-defined]
+    again._resume()
+    goal = again.goal
+    assert goal is not None and goal.searching and goal.phrase is None
+    again.objects.append(make_object(4, "door", 10.5, 3.1))
+    again._search(goal, again.grid_view.grid, np.array([5.0, 4.0, 0.0]))
+    assert goal.object_id == 4 and goal.phrase is not None and goal.phrase.ordinal == 2
+    # a saved file with a bad origin is refused whole
+    bad = node.state_path.read_text().replace('"origin_yaw": 0.0', '"origin_yaw": NaN')
+    node.state_path.write_text(bad)
+    assert load_goal(node.state_path, node.state_path.stat().st_mtime, 60.0) is None
+    ended = dict(saved.__dict__, searching=False, origin_xy=None, origin_yaw=None)
+    save_goal(node.state_path, type(saved)(**ended))
+    assert not load_goal(node.state_path, node.state_path.stat().st_mtime, 60.0).searching
