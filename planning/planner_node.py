@@ -79,6 +79,50 @@ TRAIL_MAX_POINTS = 20000
 VISITED_MAX = 256
 
 
+#: A search ahead (``PlannerNodeConfig.ordinal_search_m``) goes along the heading within 90 deg
+#: of the robot's with the longest run of passable ground, less this much per radian turned.
+SEARCH_TURN_COST_M_PER_RAD = 2.0
+SEARCH_FAN_RAD = math.pi / 2
+SEARCH_FAN_STEP_RAD = math.radians(5.0)
+
+
+def search_heading(
+    passable: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    xy: np.ndarray,
+    yaw: float,
+    reach_m: float,
+) -> float:
+    """The heading a search ahead from ``xy`` takes: of those within ``SEARCH_FAN_RAD`` of
+    ``yaw``, the one whose straight run of ``passable`` cells ([iy, ix]; off the grid counts as
+    passable, as the planner takes unmapped ground) from ``xy`` is longest, up to ``reach_m``,
+    less ``SEARCH_TURN_COST_M_PER_RAD`` per radian away from ``yaw``.
+
+    A robot whose last goal ended facing a door on a corridor's wall searches along the
+    corridor, not into the wall: corridor_crowd's robot faced 55 deg off the corridor's axis
+    after it turned to look for its first door.
+    """
+    ny, nx = passable.shape
+    n = round(SEARCH_FAN_RAD / SEARCH_FAN_STEP_RAD)
+    offs = np.arange(-n, n + 1) * SEARCH_FAN_STEP_RAD
+    ranges = np.arange(0.0, reach_m + 1e-9, 0.5 * resolution_m)
+    ang = yaw + offs
+    px = xy[0] + np.cos(ang)[:, None] * ranges[None, :]
+    py = xy[1] + np.sin(ang)[:, None] * ranges[None, :]
+    ix = np.floor((px - origin_xy_m[0]) / resolution_m).astype(int)
+    iy = np.floor((py - origin_xy_m[1]) / resolution_m).astype(int)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    free = np.ones(ix.shape, bool)
+    free[inside] = passable[iy[inside], ix[inside]]
+    free[:, 0] = True  # the robot's own cell (it may stand inside a margin)
+    blocked = ~free
+    first = np.where(blocked.any(axis=1), np.argmax(blocked, axis=1), len(ranges))
+    run = np.where(first < len(ranges), ranges[np.minimum(first, len(ranges) - 1)], reach_m)
+    score = run - SEARCH_TURN_COST_M_PER_RAD * np.abs(offs)
+    return float(math.remainder(float(ang[int(np.argmax(score))]), 2.0 * math.pi))
+
+
 def look_headings(yaw0: float, angle_rad: float, sweep: bool) -> list[float]:
     """The headings a look from ``yaw0`` turns through, in order.
 
@@ -160,7 +204,8 @@ class PlannerNodeConfig(Section):
     arrived_here_m: float | None = Field(0.5, gt=0)
     # A go-to counted ahead ("the second door", "the next bench") for which the object map
     # holds too few such objects ahead is taken as a search: the robot drives up to this far
-    # along the heading the command was given in, counting again from where it was asked at
+    # ahead (``search_heading``: along the way within 90 deg of where it faces that is open
+    # longest, so along a corridor, not into its wall), counting again from where it was asked at
     # each goal refresh, and heads for the object once it is counted; it fails, with what it
     # found, when it gets that far (or as far as the map lets it) without. Nothing is guessed:
     # the goal's object is always one the map holds and the phrase counts. corridor_crowd's
@@ -893,9 +938,20 @@ class PlannerNode(Node):
         """Take ``text``, refused for too few objects counted ahead, as a search ahead
         (``ordinal_search_m``): the goal's pose is where the search ends."""
         assert self.pose is not None
-        yaw = float(pose[2])
+        yaw = heading = float(pose[2])
         far = float(self.cfg.ordinal_search_m or 0.0)
-        end = np.r_[self.pose[:2] + far * np.array([math.cos(yaw), math.sin(yaw)]), yaw]
+        view = self.grid_view
+        if view is not None:
+            g = view.grid
+            heading = search_heading(
+                self.replanner.planner.passable(g.cost, g.signed_distance_m),
+                g.resolution_m,
+                np.asarray(g.origin_xy_m, float),
+                self.pose[:2],
+                yaw,
+                far,
+            )
+        end = np.r_[self.pose[:2] + far * np.array([math.cos(heading), math.sin(heading)]), heading]
         goal = self._new_goal(text, phrase.describe(), end)
         goal.searching, goal.search_why = True, refused.reason
         goal.phrase, goal.pose_checked = phrase, False
@@ -964,10 +1020,10 @@ class PlannerNode(Node):
 
     @staticmethod
     def _searched_m(goal: ActiveGoal, pose: np.ndarray) -> float:
-        """How far ahead of where it was asked a search has taken the robot."""
-        if goal.origin_xy is None or goal.origin_yaw is None:
+        """How far along its way (to ``goal.pose``) a search has taken the robot."""
+        if goal.origin_xy is None:
             return 0.0
-        fwd = np.array([math.cos(goal.origin_yaw), math.sin(goal.origin_yaw)])
+        fwd = np.array([math.cos(goal.pose[2]), math.sin(goal.pose[2])])
         return max(0.0, float((pose[:2] - goal.origin_xy) @ fwd))
 
     def _goal_phrase(self, goal: ActiveGoal) -> TargetPhrase | None:

@@ -152,3 +152,31 @@ def test_a_search_is_saved_and_resumed_as_a_search(resolver, tmp_path) -> None:
     ended = dict(saved.__dict__, searching=False, origin_xy=None, origin_yaw=None)
     save_goal(node.state_path, type(saved)(**ended))
     assert not load_goal(node.state_path, node.state_path.stat().st_mtime, 60.0).searching
+
+
+def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> None:
+    # corridor_crowd: the robot faced 55 deg off the corridor's axis (it had turned to look
+    # for its first door); searching along that heading it held at once, facing the wall
+    from planning.planner_node import search_heading
+
+    walls = np.zeros((40, 200), bool)  # 20 x 4 m; a 1.8 m corridor along x at y 1.1-2.9 m
+    walls[:11, :] = walls[29:, :] = True
+    walls[:, :2] = True  # the end wall behind the start
+    cfg = PlannerNodeConfig()
+    first = make_object(1, "door", 3.0, 2.9)
+    node = _text_node(cfg, resolver, make_grid(walls), [1.5, 2.0, np.radians(55)], [first])
+    res = node._handle_text("now go to the second door")
+    assert res.accepted, res.reason
+    assert abs(node.goal.pose[2]) < 1e-9  # along the corridor
+    np.testing.assert_allclose(node.goal.pose[:2], [13.5, 2.0], atol=1e-9)
+    assert node.goal.origin_yaw == pytest.approx(np.radians(55))  # counted as asked
+    # facing 80 deg off, it goes along the corridor too
+    grid = make_grid(walls)
+    passable = node.replanner.planner.passable(grid.cost, grid.signed_distance_m)
+    yaw = search_heading(passable, 0.1, np.zeros(2), np.array([1.5, 2.0]), np.radians(80), 12)
+    assert abs(yaw) < 1e-9
+    # open ground: straight ahead, whatever the reach
+    open_ = np.zeros((40, 200), bool)
+    for heading in (0.0, 1.0, -2.5):
+        got = search_heading(open_, 0.1, np.zeros(2), np.array([10.0, 2.0]), heading, 12.0)
+        assert got == pytest.approx(heading)
