@@ -80,7 +80,7 @@ VISITED_MAX = 256
 
 
 #: A search ahead (``PlannerNodeConfig.ordinal_search_m``) goes along the heading within 90 deg
-#: of the robot's with the longest run of passable ground, less this much per radian turned.
+#: of the robot's that crosses the most mapped passable ground, less this much per radian turned.
 SEARCH_TURN_COST_M_PER_RAD = 2.0
 SEARCH_FAN_RAD = math.pi / 2
 SEARCH_FAN_STEP_RAD = math.radians(5.0)
@@ -95,31 +95,30 @@ def search_heading(
     reach_m: float,
 ) -> float:
     """The heading a search ahead from ``xy`` takes: of those within ``SEARCH_FAN_RAD`` of
-    ``yaw``, the one whose straight run of ``passable`` cells ([iy, ix]; off the grid counts as
-    passable, as the planner takes unmapped ground) from ``xy`` is longest, up to ``reach_m``,
-    less ``SEARCH_TURN_COST_M_PER_RAD`` per radian away from ``yaw``.
+    ``yaw``, the one along which the most ground within ``reach_m`` is ``passable`` ([iy, ix],
+    mapped cells only: pass unknown ground as not passable), less ``SEARCH_TURN_COST_M_PER_RAD``
+    per radian away from ``yaw``.
 
-    A robot whose last goal ended facing a door on a corridor's wall searches along the
-    corridor, not into the wall: corridor_crowd's robot faced 55 deg off the corridor's axis
-    after it turned to look for its first door.
+    The ground is counted past what stands in the way, as walkers move: corridor_crowd's
+    robot stood boxed in by a crowd, where no straight run went farther than another. A robot
+    whose last goal ended facing a door on a corridor's wall thus searches along the corridor,
+    not into the wall: corridor_crowd's robot faced 55 deg off the corridor's axis after it
+    turned to look for its first door, and held there facing the wall until the search failed.
     """
     ny, nx = passable.shape
     n = round(SEARCH_FAN_RAD / SEARCH_FAN_STEP_RAD)
     offs = np.arange(-n, n + 1) * SEARCH_FAN_STEP_RAD
-    ranges = np.arange(0.0, reach_m + 1e-9, 0.5 * resolution_m)
+    step = 0.5 * resolution_m
+    ranges = np.arange(step, reach_m + 1e-9, step)
     ang = yaw + offs
     px = xy[0] + np.cos(ang)[:, None] * ranges[None, :]
     py = xy[1] + np.sin(ang)[:, None] * ranges[None, :]
     ix = np.floor((px - origin_xy_m[0]) / resolution_m).astype(int)
     iy = np.floor((py - origin_xy_m[1]) / resolution_m).astype(int)
     inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    free = np.ones(ix.shape, bool)
+    free = np.zeros(ix.shape, bool)
     free[inside] = passable[iy[inside], ix[inside]]
-    free[:, 0] = True  # the robot's own cell (it may stand inside a margin)
-    blocked = ~free
-    first = np.where(blocked.any(axis=1), np.argmax(blocked, axis=1), len(ranges))
-    run = np.where(first < len(ranges), ranges[np.minimum(first, len(ranges) - 1)], reach_m)
-    score = run - SEARCH_TURN_COST_M_PER_RAD * np.abs(offs)
+    score = step * free.sum(axis=1) - SEARCH_TURN_COST_M_PER_RAD * np.abs(offs)
     return float(math.remainder(float(ang[int(np.argmax(score))]), 2.0 * math.pi))
 
 
@@ -204,10 +203,11 @@ class PlannerNodeConfig(Section):
     arrived_here_m: float | None = Field(0.5, gt=0)
     # A go-to counted ahead ("the second door", "the next bench") for which the object map
     # holds too few such objects ahead is taken as a search: the robot drives up to this far
-    # ahead (``search_heading``: along the way within 90 deg of where it faces that is open
-    # longest, so along a corridor, not into its wall), counting again from where it was asked at
-    # each goal refresh, and heads for the object once it is counted; it fails, with what it
-    # found, when it gets that far (or as far as the map lets it) without. Nothing is guessed:
+    # ahead (``search_heading``: along the way within 90 deg of where it faces that crosses the
+    # most mapped ground it may drive, so along a corridor, not into its wall), counting again
+    # from where it was asked at each goal refresh, and heads for the object once it is
+    # counted; it fails, with what it found, when it gets that far (or as far as the map lets
+    # it) without. Nothing is guessed:
     # the goal's object is always one the map holds and the phrase counts. corridor_crowd's
     # brown door, 9.5 m ahead on the side wall through a crowd of 40, spans a few pixels from
     # the start and was refused in six of seven runs. None: refuse, and look ahead instead
@@ -944,7 +944,8 @@ class PlannerNode(Node):
         if view is not None:
             g = view.grid
             heading = search_heading(
-                self.replanner.planner.passable(g.cost, g.signed_distance_m),
+                self.replanner.planner.passable(g.cost, g.signed_distance_m)
+                & np.isfinite(np.asarray(g.cost)),
                 g.resolution_m,
                 np.asarray(g.origin_xy_m, float),
                 self.pose[:2],

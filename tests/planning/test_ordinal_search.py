@@ -41,7 +41,8 @@ def test_the_second_door_with_one_known_ahead_starts_a_search_ahead(resolver) ->
     np.testing.assert_allclose(goal.origin_xy, [1.0, 4.0])
     assert goal.origin_yaw == 0.0
     # a heading other than +x: the search runs along it
-    node = _corridor_node(cfg, resolver, [first], pose=(4.0, 1.0, math.pi / 2))
+    square = make_grid(np.zeros((300, 300), bool))
+    node = _text_node(cfg, resolver, square, [4.0, 1.0, math.pi / 2], [first])
     assert node._handle_text("go to the third door").accepted
     np.testing.assert_allclose(node.goal.pose[:2], [4.0, 13.0], atol=1e-9)
 
@@ -175,8 +176,16 @@ def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> 
     passable = node.replanner.planner.passable(grid.cost, grid.signed_distance_m)
     yaw = search_heading(passable, 0.1, np.zeros(2), np.array([1.5, 2.0]), np.radians(80), 12)
     assert abs(yaw) < 1e-9
+    # boxed in by walkers standing across the corridor 1 m ahead: still along it
+    boxed = walls.copy()
+    boxed[:, 25:28] = True
+    passable = node.replanner.planner.passable(
+        make_grid(boxed).cost, make_grid(boxed).signed_distance_m
+    )
+    yaw = search_heading(passable, 0.1, np.zeros(2), np.array([1.5, 2.0]), np.radians(55), 12)
+    assert abs(yaw) < 1e-9
     # open ground: straight ahead, whatever the reach
-    open_ = np.zeros((40, 200), bool)
+    open_ = np.ones((300, 300), bool)  # 30 x 30 m, all mapped and passable
     for heading in (0.0, 1.0, -2.5):
-        got = search_heading(open_, 0.1, np.zeros(2), np.array([10.0, 2.0]), heading, 12.0)
+        got = search_heading(open_, 0.1, np.zeros(2), np.array([15.0, 15.0]), heading, 12.0)
         assert got == pytest.approx(heading)
