@@ -81,7 +81,7 @@ VISITED_MAX = 256
 
 #: A search ahead (``PlannerNodeConfig.ordinal_search_m``) goes along the heading within 90 deg
 #: of the robot's that crosses the most mapped passable ground, less this much per radian turned.
-SEARCH_TURN_COST_M_PER_RAD = 2.0
+SEARCH_TURN_COST_M_PER_RAD = 1.0
 SEARCH_FAN_RAD = math.pi / 2
 SEARCH_FAN_STEP_RAD = math.radians(5.0)
 
@@ -944,8 +944,8 @@ class PlannerNode(Node):
         if view is not None:
             g = view.grid
             heading = search_heading(
-                self.replanner.planner.passable(g.cost, g.signed_distance_m)
-                & np.isfinite(np.asarray(g.cost)),
+                # observed cells only: the blind zone's fill runs on past a corridor's wall
+                self.replanner.planner.passable(g.cost, g.signed_distance_m) & ~view.unseen,
                 g.resolution_m,
                 np.asarray(g.origin_xy_m, float),
                 self.pose[:2],
@@ -959,12 +959,15 @@ class PlannerNode(Node):
         goal.origin_xy, goal.origin_yaw = self.pose[:2].copy(), yaw
         self._save_goal()
         self.log.info(
-            "goal %d %r: %s; searching up to %g m ahead, to %s (candidates: %s)",
+            "goal %d %r: %s; searching up to %g m ahead, to %s (%.0f deg, facing %.0f deg) "
+            "(candidates: %s)",
             goal.goal_id,
             text,
             refused.reason,
             far,
             np.round(end[:2], 2).tolist(),
+            math.degrees(heading),
+            math.degrees(yaw),
             cands,
         )
         self.publish_status()

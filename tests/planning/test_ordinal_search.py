@@ -171,6 +171,28 @@ def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> 
     assert abs(node.goal.pose[2]) < 1e-9  # along the corridor
     np.testing.assert_allclose(node.goal.pose[:2], [13.5, 2.0], atol=1e-9)
     assert node.goal.origin_yaw == pytest.approx(np.radians(55))  # counted as asked
+    # the blind zone's fill beyond the wall (passable on the grid, never observed) is not
+    # ground to search: only a thin wall line stands between it and the robot, boxed in
+    from planning.planner_node import GridView
+
+    thin = np.zeros((60, 200), bool)  # the corridor at y 2.1-3.9 m, walls 0.2 m thick
+    thin[19:21, :] = thin[39:41, :] = True
+    thin[:, 22:25] = True  # and walkers standing across it 0.7 m ahead
+    unseen = np.zeros_like(thin)
+    unseen[:19, :] = unseen[41:, :] = True
+    node = _text_node(cfg, resolver, make_grid(thin), [1.5, 3.0, np.radians(55)], [first])
+    node.grid_view = GridView(node.grid_view.grid, unseen, node.grid_view.safety_cost)
+    first_up = make_object(1, "door", 3.0, 3.9)
+    node.objects = [first_up]
+    assert node._handle_text("now go to the second door").accepted
+    assert abs(node.goal.pose[2]) < 1e-9
+    # with the corridor ahead unseen too (the crowd hides it), only the wall's side is left
+    # in the fan, and none of it is observed: the heading asked for stands
+    unseen[:, 25:] = True
+    node = _text_node(cfg, resolver, make_grid(thin), [1.5, 3.0, np.radians(55)], [first_up])
+    node.grid_view = GridView(node.grid_view.grid, unseen, node.grid_view.safety_cost)
+    assert node._handle_text("now go to the second door").accepted
+    assert node.goal.pose[2] == pytest.approx(np.radians(55))
     # facing 80 deg off, it goes along the corridor too
     grid = make_grid(walls)
     passable = node.replanner.planner.passable(grid.cost, grid.signed_distance_m)
