@@ -84,6 +84,10 @@ VISITED_MAX = 256
 SEARCH_TURN_COST_M_PER_RAD = 1.0
 SEARCH_FAN_RAD = math.pi / 2
 SEARCH_FAN_STEP_RAD = math.radians(5.0)
+#: ... and is chosen again on newer maps, when it turns by more than SEARCH_REAIM_RAD, until the
+#: robot has gone SEARCH_REAIM_M along it
+SEARCH_REAIM_M = 1.0
+SEARCH_REAIM_RAD = math.radians(10.0)
 
 
 def search_heading(
@@ -938,21 +942,10 @@ class PlannerNode(Node):
         """Take ``text``, refused for too few objects counted ahead, as a search ahead
         (``ordinal_search_m``): the goal's pose is where the search ends."""
         assert self.pose is not None
-        yaw = heading = float(pose[2])
+        yaw = float(pose[2])
         far = float(self.cfg.ordinal_search_m or 0.0)
-        view = self.grid_view
-        if view is not None:
-            g = view.grid
-            heading = search_heading(
-                # observed cells only: the blind zone's fill runs on past a corridor's wall
-                self.replanner.planner.passable(g.cost, g.signed_distance_m) & ~view.unseen,
-                g.resolution_m,
-                np.asarray(g.origin_xy_m, float),
-                self.pose[:2],
-                yaw,
-                far,
-            )
-        end = np.r_[self.pose[:2] + far * np.array([math.cos(heading), math.sin(heading)]), heading]
+        end = self._search_end(self.pose[:2], yaw)
+        heading = float(end[2])
         goal = self._new_goal(text, phrase.describe(), end)
         goal.searching, goal.search_why = True, refused.reason
         goal.phrase, goal.pose_checked = phrase, False
@@ -981,12 +974,49 @@ class PlannerNode(Node):
             candidates=cands,
         )
 
+    def _search_end(self, xy: np.ndarray, yaw: float) -> np.ndarray:
+        """Where a search from ``xy``, asked facing ``yaw``, ends (x, y, heading): up to
+        ``ordinal_search_m`` along ``search_heading`` on the current grid."""
+        far = float(self.cfg.ordinal_search_m or 0.0)
+        heading = yaw
+        view = self.grid_view
+        if view is not None:
+            g = view.grid
+            heading = search_heading(
+                # observed cells only: the blind zone's fill runs on past a corridor's wall
+                self.replanner.planner.passable(g.cost, g.signed_distance_m) & ~view.unseen,
+                g.resolution_m,
+                np.asarray(g.origin_xy_m, float),
+                np.asarray(xy, float)[:2],
+                yaw,
+                far,
+            )
+        return np.r_[
+            np.asarray(xy, float)[:2] + far * np.array([math.cos(heading), math.sin(heading)]),
+            heading,
+        ]
+
     def _search(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> None:
         """Count the search's phrase again from where it was asked; on a match the goal heads
-        for that object as any go-to does."""
+        for that object as any go-to does. Until the robot has gone ``SEARCH_REAIM_M`` on its
+        way, the way is chosen again on the newer map: the ground ahead of a robot boxed in by
+        a crowd is unseen when it is asked (corridor_crowd), and is mapped as the crowd moves.
+        """
         phrase = self._goal_phrase(goal)
         if phrase is None or goal.origin_xy is None:
             return
+        if goal.origin_yaw is not None and self._searched_m(goal, pose) < SEARCH_REAIM_M:
+            end = self._search_end(goal.origin_xy, goal.origin_yaw)
+            turn = abs(math.remainder(float(end[2] - goal.pose[2]), 2.0 * math.pi))
+            if turn > SEARCH_REAIM_RAD:
+                self.log.info(
+                    "goal %d: searching along %.0f deg now (was %.0f deg), to %s",
+                    goal.goal_id,
+                    math.degrees(end[2]),
+                    math.degrees(goal.pose[2]),
+                    np.round(end[:2], 2).tolist(),
+                )
+                goal.pose, goal.waypoint, goal.blocked_reason = end, None, ""
         origin = np.r_[goal.origin_xy, math.nan if goal.origin_yaw is None else goal.origin_yaw]
         trail, visited = self._whereabouts()
         try:
@@ -1407,10 +1437,11 @@ class PlannerNode(Node):
                 goal.blocked_reason = ""
                 return goal.pose[:2]
             goal.blocked_reason = ap.reason
-            if goal.holding:
+            if goal.holding and not goal.searching:
                 # a hold ends only when the pose itself (or a new one) is reachable: a robot
                 # that wanders to each new "nearest point" of a noisy map drives into the
-                # parts of it that are wrong (a blind start area beside a curb)
+                # parts of it that are wrong (a blind start area beside a curb). A search's
+                # end lies beyond the map: it goes on as soon as the map lets it nearer
                 return None
             goal.waypoint = ap.target_xy
             if ap.target_xy is None:

@@ -211,3 +211,41 @@ def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> 
     for heading in (0.0, 1.0, -2.5):
         got = search_heading(open_, 0.1, np.zeros(2), np.array([15.0, 15.0]), heading, 12.0)
         assert got == pytest.approx(heading)
+
+
+def test_a_search_boxed_in_takes_its_way_from_the_newer_map_and_goes_on(resolver) -> None:
+    # corridor_crowd: walkers mapped as obstacles boxed the robot in, and the corridor ahead
+    # was unseen; the search held facing the wall, and never went on once the crowd moved
+    from planning.planner_node import GridView
+
+    cfg = PlannerNodeConfig()
+    walls = np.zeros((60, 100), bool)  # the corridor at y 2.1-3.9 m, mapped 10 m of it
+    walls[19:21, :] = walls[39:41, :] = True
+    boxed = walls.copy()
+    boxed[:, 19:22] = True  # walkers across it 0.4 m ahead
+    boxed[:, 9:12] = True  # and behind it
+    unseen = np.zeros_like(walls)
+    unseen[:19, :] = unseen[41:, :] = True
+    unseen[:, 22:] = True  # beyond them nothing is seen
+    first = make_object(1, "door", 2.5, 3.9)
+    node = _text_node(cfg, resolver, make_grid(boxed), [1.5, 3.0, np.radians(55)], [first])
+    node.grid_view = GridView(node.grid_view.grid, unseen, node.grid_view.safety_cost)
+    assert node._handle_text("now go to the second door").accepted
+    goal = node.goal
+    assert goal.pose[2] > 0.3  # not along the corridor: little of it is seen
+    here = np.array([1.5, 3.0, np.radians(55)])
+    grid = node.grid_view.grid
+    assert node._nav_target(goal, grid, here, 10**9) is None and goal.holding
+    # the crowd moves on: the corridor is seen, and free
+    open_grid = make_grid(walls)
+    node.grid_view = GridView(open_grid, np.zeros_like(walls), open_grid.cost)
+    node._search(goal, open_grid, here)
+    assert abs(goal.pose[2]) < 1e-9  # along the corridor now
+    assert any("searching along 0 deg now" in line for line in node.log.lines)
+    wp = node._nav_target(goal, open_grid, here, 3 * 10**9)
+    assert wp is not None and not goal.holding and wp[0] > 9.0  # a search's hold ends
+    # once on its way, the way stays
+    on = np.array([4.0, 3.0, 0.0])
+    goal.pose = np.r_[goal.pose[:2], 0.3]
+    node._search(goal, open_grid, on)
+    assert goal.pose[2] == pytest.approx(0.3)
