@@ -84,6 +84,7 @@ __all__ = [
     "standoff_pose",
     "standoff_search",
     "surroundings_mapped",
+    "view_odds_admit",
 ]
 
 log = logging.getLogger(__name__)
@@ -632,6 +633,20 @@ def _height_m(obj: ObjectLike) -> float:
     """An object's height: its vertical extent (inf when it has none)."""
     ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
     return float(ext[2]) if ext.size >= 3 and np.isfinite(ext[2]) else np.inf
+
+
+def view_odds_admit(obj: ObjectLike, cfg: GoalConfig) -> bool:
+    """Whether ``obj``'s detections over the frames that had it in view pass
+    ``cfg.view_admit_odds`` on their own (True when that test is off, or its views are not
+    known: nothing to judge it by)."""
+    n = _observations(obj)
+    views = int(getattr(obj, "n_views", 0))
+    if cfg.view_admit_odds is None or views <= 0:
+        return True
+    views = max(views, n)
+    pd, pf = cfg.view_detect_probability, cfg.view_false_probability
+    log_odds = n * math.log(pd / pf) + (views - n) * math.log((1 - pd) / (1 - pf))
+    return log_odds >= math.log(cfg.view_admit_odds)
 
 
 def _distinct_nearest_first(pos: np.ndarray, dist: np.ndarray, separation_m: float) -> list[int]:

@@ -51,6 +51,7 @@ from planning.goals import (
     standoff_distance,
     standoff_pose,
     standoff_search,
+    view_odds_admit,
 )
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import TURNING, MpcConfig, MpcController
@@ -84,10 +85,38 @@ VISITED_MAX = 256
 SEARCH_TURN_COST_M_PER_RAD = 1.0
 SEARCH_FAN_RAD = math.pi / 2
 SEARCH_FAN_STEP_RAD = math.radians(5.0)
-#: ... and is chosen again on newer maps, when it turns by more than SEARCH_REAIM_RAD, until the
-#: robot has gone SEARCH_REAIM_M along it
+#: ... and is chosen again on newer maps, when another scores SEARCH_REAIM_GAIN_M more than the
+#: one it has, until the robot has gone SEARCH_REAIM_M along it
 SEARCH_REAIM_M = 1.0
-SEARCH_REAIM_RAD = math.radians(10.0)
+SEARCH_REAIM_GAIN_M = 1.0
+
+
+def search_scores(
+    passable: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    xy: np.ndarray,
+    yaw: float,
+    reach_m: float,
+    offsets_rad: np.ndarray,
+) -> np.ndarray:
+    """For each heading ``yaw + offsets_rad``: the ``passable`` ground ([iy, ix], mapped cells
+    only: pass unknown ground as not passable) along it from ``xy`` within ``reach_m``, less
+    ``SEARCH_TURN_COST_M_PER_RAD`` per radian of its offset (m)."""
+    ny, nx = passable.shape
+    offs = np.asarray(offsets_rad, np.float64).reshape(-1)
+    step = 0.5 * resolution_m
+    ranges = np.arange(step, reach_m + 1e-9, step)
+    ang = yaw + offs
+    px = xy[0] + np.cos(ang)[:, None] * ranges[None, :]
+    py = xy[1] + np.sin(ang)[:, None] * ranges[None, :]
+    ix = np.floor((px - origin_xy_m[0]) / resolution_m).astype(int)
+    iy = np.floor((py - origin_xy_m[1]) / resolution_m).astype(int)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    free = np.zeros(ix.shape, bool)
+    free[inside] = passable[iy[inside], ix[inside]]
+    offs_wrapped = np.abs(np.remainder(offs + math.pi, 2.0 * math.pi) - math.pi)
+    return step * free.sum(axis=1) - SEARCH_TURN_COST_M_PER_RAD * offs_wrapped
 
 
 def search_heading(
@@ -99,9 +128,7 @@ def search_heading(
     reach_m: float,
 ) -> float:
     """The heading a search ahead from ``xy`` takes: of those within ``SEARCH_FAN_RAD`` of
-    ``yaw``, the one along which the most ground within ``reach_m`` is ``passable`` ([iy, ix],
-    mapped cells only: pass unknown ground as not passable), less ``SEARCH_TURN_COST_M_PER_RAD``
-    per radian away from ``yaw``.
+    ``yaw``, the one with the best ``search_scores``: the most mapped passable ground.
 
     The ground is counted past what stands in the way, as walkers move: corridor_crowd's
     robot stood boxed in by a crowd, where no straight run went farther than another. A robot
@@ -109,21 +136,10 @@ def search_heading(
     not into the wall: corridor_crowd's robot faced 55 deg off the corridor's axis after it
     turned to look for its first door, and held there facing the wall until the search failed.
     """
-    ny, nx = passable.shape
     n = round(SEARCH_FAN_RAD / SEARCH_FAN_STEP_RAD)
     offs = np.arange(-n, n + 1) * SEARCH_FAN_STEP_RAD
-    step = 0.5 * resolution_m
-    ranges = np.arange(step, reach_m + 1e-9, step)
-    ang = yaw + offs
-    px = xy[0] + np.cos(ang)[:, None] * ranges[None, :]
-    py = xy[1] + np.sin(ang)[:, None] * ranges[None, :]
-    ix = np.floor((px - origin_xy_m[0]) / resolution_m).astype(int)
-    iy = np.floor((py - origin_xy_m[1]) / resolution_m).astype(int)
-    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    free = np.zeros(ix.shape, bool)
-    free[inside] = passable[iy[inside], ix[inside]]
-    score = step * free.sum(axis=1) - SEARCH_TURN_COST_M_PER_RAD * np.abs(offs)
-    return float(math.remainder(float(ang[int(np.argmax(score))]), 2.0 * math.pi))
+    score = search_scores(passable, resolution_m, origin_xy_m, xy, yaw, reach_m, offs)
+    return float(math.remainder(yaw + float(offs[int(np.argmax(score))]), 2.0 * math.pi))
 
 
 def look_headings(yaw0: float, angle_rad: float, sweep: bool) -> list[float]:
@@ -974,23 +990,24 @@ class PlannerNode(Node):
             candidates=cands,
         )
 
+    def _search_ground(self) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """(passable observed cells, resolution, origin) of the current grid for a search's
+        way; observed only: the blind zone's fill runs on past a corridor's wall."""
+        view = self.grid_view
+        if view is None:
+            return None
+        g = view.grid
+        free = self.replanner.planner.passable(g.cost, g.signed_distance_m) & ~view.unseen
+        return free, float(g.resolution_m), np.asarray(g.origin_xy_m, float)
+
     def _search_end(self, xy: np.ndarray, yaw: float) -> np.ndarray:
         """Where a search from ``xy``, asked facing ``yaw``, ends (x, y, heading): up to
         ``ordinal_search_m`` along ``search_heading`` on the current grid."""
         far = float(self.cfg.ordinal_search_m or 0.0)
         heading = yaw
-        view = self.grid_view
-        if view is not None:
-            g = view.grid
-            heading = search_heading(
-                # observed cells only: the blind zone's fill runs on past a corridor's wall
-                self.replanner.planner.passable(g.cost, g.signed_distance_m) & ~view.unseen,
-                g.resolution_m,
-                np.asarray(g.origin_xy_m, float),
-                np.asarray(xy, float)[:2],
-                yaw,
-                far,
-            )
+        ground = self._search_ground()
+        if ground is not None:
+            heading = search_heading(*ground, np.asarray(xy, float)[:2], yaw, far)
         return np.r_[
             np.asarray(xy, float)[:2] + far * np.array([math.cos(heading), math.sin(heading)]),
             heading,
@@ -1005,10 +1022,18 @@ class PlannerNode(Node):
         phrase = self._goal_phrase(goal)
         if phrase is None or goal.origin_xy is None:
             return
-        if goal.origin_yaw is not None and self._searched_m(goal, pose) < SEARCH_REAIM_M:
+        ground = self._search_ground()
+        if (
+            goal.origin_yaw is not None
+            and ground is not None
+            and self._searched_m(goal, pose) < SEARCH_REAIM_M
+        ):
             end = self._search_end(goal.origin_xy, goal.origin_yaw)
-            turn = abs(math.remainder(float(end[2] - goal.pose[2]), 2.0 * math.pi))
-            if turn > SEARCH_REAIM_RAD:
+            offs = np.array([end[2], goal.pose[2]]) - goal.origin_yaw
+            new, old = search_scores(
+                *ground, goal.origin_xy, goal.origin_yaw, float(self.cfg.ordinal_search_m), offs
+            )
+            if new - old > SEARCH_REAIM_GAIN_M:
                 self.log.info(
                     "goal %d: searching along %.0f deg now (was %.0f deg), to %s",
                     goal.goal_id,
@@ -1031,6 +1056,18 @@ class PlannerNode(Node):
             goal.search_why = out.reason
             return
         obj = out.object
+        if not view_odds_admit(obj, self.cfg.goals):
+            # what a search finds is taken only once its views admit it: passers-by and wall
+            # patches read as doors 3 times in 5 views were corridor_crowd's "second door"
+            why = (
+                f"the {goal.label} counted would be {obj.label} #{obj.id}, not certain yet: "
+                f"detected on {int(obj.n_observations)} of the {int(obj.n_views)} "
+                "frames that had it in view"
+            )
+            if why != goal.search_why:
+                self.log.info("goal %d: still searching: %s", goal.goal_id, why)
+            goal.search_why = why
+            return
         self.log.info(
             "goal %d: found the %s after %.1f m: %s #%d at %s (pose %s), %s",
             goal.goal_id,

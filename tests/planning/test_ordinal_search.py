@@ -64,7 +64,16 @@ def test_a_search_heads_for_the_door_once_it_is_counted_from_where_it_was_asked(
     assert goal.searching
     # the brown door 9.5 m on is the second counted from the start, though from where the
     # robot is now the first door is behind it and the brown one is the first
-    brown = make_object(4, "door", 10.5, 3.1)
+    brown = make_object(4, "door", 10.5, 3.1, seen=5, views=5)
+    node.objects = [first, brown]
+    node._search(goal, grid, on_way)
+    # ... taken once its views admit it (``GoalConfig.view_admit_odds``): a passer-by read as
+    # a door 3 times in 5 views was corridor_crowd's "second door"
+    assert goal.searching and goal.search_why == (
+        "the second door counted would be door #4, not certain yet: detected on 5 of the 5 "
+        "frames that had it in view"
+    )
+    brown = make_object(4, "door", 10.5, 3.1, seen=8, views=8)
     node.objects = [first, brown]
     node._search(goal, grid, on_way)
     assert not goal.searching and goal.object_id == 4 and goal.label == "door"
@@ -242,6 +251,12 @@ def test_a_search_boxed_in_takes_its_way_from_the_newer_map_and_goes_on(resolver
     node._search(goal, open_grid, here)
     assert abs(goal.pose[2]) < 1e-9  # along the corridor now
     assert any("searching along 0 deg now" in line for line in node.log.lines)
+    # the crowd closes in again: little to choose between the ways, and the way stays
+    boxed_view = GridView(grid, unseen, grid.cost)
+    node.grid_view = boxed_view
+    node._search(goal, grid, here)
+    assert abs(goal.pose[2]) < 1e-9
+    node.grid_view = GridView(open_grid, np.zeros_like(walls), open_grid.cost)
     wp = node._nav_target(goal, open_grid, here, 3 * 10**9)
     assert wp is not None and not goal.holding and wp[0] > 9.0  # a search's hold ends
     # once on its way, the way stays
