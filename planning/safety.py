@@ -75,6 +75,14 @@ class SafetyConfig(Section):
     # it, and does not stop the rotation (beside a front corner, turning away is what frees
     # the robot; forbidding it left the robot facing a walker's traces for good).
     rotation_clearance_m: float = Field(0.05, ge=0)
+    # A turn on the spot with obstacles (not walkers) inside that circle is still allowed
+    # when, turned this far in the commanded direction (in steps of a third of it), the
+    # footprint comes no nearer any of them than it is, and lets none that is outside the stop
+    # margin into it: the turn away from a curb the robot faces. Forbidding every turn there
+    # wedged the robot for good: campus_crowd's robot, stopped 0.45 m from the curb with its
+    # nose turned 22 deg towards it, could neither turn back, nor back onto unseen ground, nor
+    # go on (all three goals lost, twice in eight full runs). None: no turn at all there.
+    turn_away_check_rad: float | None = Field(0.15, gt=0)
     lethal_cost: float = Field(1.0, gt=0, le=1)
     max_speed_mps: float = Field(1.2, gt=0)
     min_speed_mps: float = Field(-0.3, le=0)
@@ -179,6 +187,25 @@ def footprint_distance(
     dx = np.maximum(np.abs(p[:, 0] - offset_x_m) - 0.5 * length_m, 0.0)
     dy = np.maximum(np.abs(p[:, 1]) - 0.5 * width_m, 0.0)
     return np.hypot(dx, dy)
+
+
+def turn_distances(
+    points_xy: np.ndarray,
+    angle_rad: float,
+    length_m: float,
+    width_m: float,
+    offset_x_m: float = 0.0,
+) -> np.ndarray:
+    """Signed distance (m) of base_link points (K, 2) to the footprint once the robot has
+    turned on the spot by ``angle_rad`` (left positive): ``footprint_distance`` outside it,
+    less the depth to its nearest edge inside it."""
+    p = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    ca, sa = math.cos(angle_rad), math.sin(angle_rad)
+    turned = np.c_[ca * p[:, 0] + sa * p[:, 1], -sa * p[:, 0] + ca * p[:, 1]]
+    depth = np.minimum(
+        0.5 * length_m - np.abs(turned[:, 0] - offset_x_m), 0.5 * width_m - np.abs(turned[:, 1])
+    )
+    return np.where(depth > 0.0, -depth, footprint_distance(turned, length_m, width_m, offset_x_m))
 
 
 def clamp_command(
@@ -347,6 +374,24 @@ class SafetyMonitor:
         return moved < c.stuck_distance_m and turned < c.stuck_yaw_rad
 
     # -------------------------------------------------------------------------------- step
+    def _turn_brings_nothing_nearer(
+        self, pts: np.ndarray, margin_m: np.ndarray, walker: np.ndarray, rate_radps: float
+    ) -> bool:
+        """Whether a turn on the spot at ``rate_radps`` may go on with ``pts`` (K, 2, inside
+        the swept circle; ``margin_m`` each one's stop margin) about: never beside a walker,
+        else ``turn_away_check_rad`` of it brings the footprint no nearer any of them than it
+        is (none on its edge deeper in), nor any into its margin that is not already."""
+        c = self.cfg
+        if c.turn_away_check_rad is None or np.any(walker):
+            return False
+        fp = (c.footprint_length_m, c.footprint_width_m, c.footprint_offset_x_m)
+        floor = np.minimum(turn_distances(pts, 0.0, *fp), margin_m) - 1e-3
+        for k in (1, 2, 3):
+            a = math.copysign(c.turn_away_check_rad * k / 3.0, rate_radps)
+            if np.any(turn_distances(pts, a, *fp) < floor):
+                return False
+        return True
+
     def step(self, inp: SafetyInputs) -> SafetyOutput:
         """One control tick: the command to publish."""
         c = self.cfg
@@ -426,6 +471,7 @@ class SafetyMonitor:
         ]
         band = both <= margin
         ahead_all = pts[:, 0] >= c.footprint_offset_x_m
+        is_ped = np.r_[np.zeros(len(d_obs), bool), np.ones(len(d_ped), bool)]
 
         cmd = np.array([float(raw[0]), float(raw[1])])
         state = SafetyState.OK
@@ -488,8 +534,14 @@ class SafetyMonitor:
                     replan = True
             # (a walker by its centre: the walkers of a crowd keep to about the swept circle,
             # and by their bodies' edge they held every turn in campus_dense)
-            if cmd[1] != 0.0 and np.any(
-                np.linalg.norm(pts[band], axis=1) <= self._swept_radius_m + c.rotation_clearance_m
+            swept = np.linalg.norm(pts, axis=1) <= self._swept_radius_m + c.rotation_clearance_m
+            swept &= np.isfinite(both)  # not the map cells wholly under the robot (ignored)
+            if (
+                cmd[1] != 0.0
+                and np.any(band & swept)
+                and not self._turn_brings_nothing_nearer(
+                    pts[swept], margin[swept], is_ped[swept], float(cmd[1])
+                )
             ):
                 cmd[1] = 0.0
                 no_turn = True

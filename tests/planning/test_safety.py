@@ -103,6 +103,50 @@ def test_a_turn_on_the_spot_is_held_only_by_what_it_could_sweep():
     assert out.command[0] > 0.0  # beside the rear half: driving on is not towards it
 
 
+def test_a_robot_turned_towards_a_curb_may_turn_away_from_it_not_towards_it():
+    """campus_crowd: stopped 0.45 m from the curb with its nose turned 22 deg towards it,
+    the robot could neither turn (its front corner 0.06 m from the curb), nor back onto
+    unseen ground, nor go on, and its recoveries ran out. The turn that brings the footprint
+    nowhere nearer (the nose away from the curb) is allowed; the other way, and any turn
+    with a walker in the swept circle, is not (``SafetyConfig.turn_away_check_rad``)."""
+    yaw = -0.38
+    xs = np.arange(-1.0, 1.0, 0.05)
+    curb_w = np.c_[xs, np.full_like(xs, -0.45)]  # the curb's edge, in the map at y -0.45 m
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    curb = np.c_[c * curb_w[:, 0] + s_ * curb_w[:, 1], -s_ * curb_w[:, 0] + c * curb_w[:, 1]]
+    cfg = SafetyConfig()
+    d = footprint_distance(curb, cfg.footprint_length_m, cfg.footprint_width_m)
+    assert 0.0 < d.min() <= cfg.stop_margin_m  # in the margin band, by the front corner
+
+    def turn(rate: float, config: SafetyConfig = cfg, **kw) -> SafetyOutput:
+        mon = SafetyMonitor(config)
+        warm(mon)
+        return mon.step(inputs(20, cmd=(0.0, rate), obstacles_xy=curb, **kw))
+
+    assert turn(0.5).command[1] > 0.0  # left: the nose away from the curb
+    out = turn(-0.5)
+    assert out.command[1] == 0.0 and "no rotation near obstacle" in out.reasons
+    off = SafetyConfig(turn_away_check_rad=None)
+    assert turn(0.5, off).command[1] == 0.0  # the rule before: no turn at all
+    walker = np.array([[-0.2, 0.4]])  # a walker by the left flank, in the swept circle
+    out = turn(0.5, pedestrians_xy=walker, pedestrian_radii_m=np.array([0.05]))
+    assert out.command[1] == 0.0 and "no rotation near obstacle" in out.reasons
+
+
+def test_a_turn_is_checked_by_how_near_the_turned_footprint_comes():
+    from planning.safety import turn_distances
+
+    cfg = SafetyConfig()
+    fp = (cfg.footprint_length_m, cfg.footprint_width_m)
+    pts = np.array([[0.35, -0.05], [0.0, 0.0], [1.0, 0.0]])
+    d0 = turn_distances(pts, 0.0, *fp)
+    np.testing.assert_allclose(d0, [0.0, -0.275, 0.65], atol=1e-12)
+    # turned left: the point on the front edge's right half goes in, the centre stays, and
+    # the point 1 m ahead comes nearer (to the front's rotated edge)
+    d = turn_distances(pts, 0.1, *fp)
+    assert d[0] < 0.0 and d[1] == pytest.approx(-0.275) and 0.6 < d[2] < 0.65
+
+
 def test_grid_obstacle_in_footprint_holds_the_robot_but_lets_it_back_away():
     """A lethal map cell on the footprint's edge (it may be a thing the robot touches, or a
     walker's traces beside it that the LiDAR cannot see again) stops motion towards it and
