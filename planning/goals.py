@@ -227,6 +227,12 @@ class GoalConfig(Section):
     #: Nearer by less, or fused from fewer detections than the current object (a walker
     #: read as a lamp post a few times, beside the path), the current object stays.
     nearer_match_m: float = Field(2.0, ge=0)
+    #: An object that shares its place (centres this near, in 3-D) with one of another kind
+    #: seen at least as often is that object read another way, and is not matched: the goal
+    #: under way keeps its own. narrow_sidewalks' lamp post was mapped twice, as "lamp post"
+    #: (40 detections) and, at the same point, as "tree" (37), and "go to the tree" went to it
+    #: in three of nine full runs, past the tree 5 m beyond it. None: off.
+    shared_place_m: float | None = Field(0.3, gt=0)
 
 
 class ObjectLike(Protocol):
@@ -819,6 +825,17 @@ class GoalResolver:
             )
         ok &= ~narrow & ~short
         n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
+        if c.shared_place_m is not None:
+            shadow = self._read_as_another_kind(objects, kinds, n_obs) & ~current
+            if np.any(ok) and not np.any(ok & ~shadow):
+                best = int(np.argmax(np.where(ok, score, -np.inf)))
+                return refuse(
+                    f"nothing known matches '{noun}': the closest, {objects[best].label} "
+                    f"#{objects[best].id}, is where {self._shadow_of(objects, kinds, n_obs, best)} "
+                    "is mapped",
+                    np.where(ok, score, -np.inf),
+                )
+            ok &= ~shadow
         confirmed = n_obs >= c.min_observations
         if not np.any(ok & confirmed):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
@@ -938,6 +955,42 @@ class GoalResolver:
         key = rank if rank is not None else self._distance_key(pos, robot_xy, heading_rad)
         order = np.lexsort((key, ~pool))
         return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
+
+    def _shared_places(self, objects: Sequence[ObjectLike], kinds: list[str]) -> np.ndarray:
+        """(K, K) bool: objects of different kinds within ``shared_place_m`` of each other."""
+        pos = np.array([np.asarray(o.position_m, dtype=np.float64)[:3] for o in objects])
+        near = np.linalg.norm(pos[:, None] - pos[None], axis=2) <= float(self.cfg.shared_place_m)
+        k = np.array(kinds, dtype=object)
+        return near & (k[:, None] != k[None, :])
+
+    def _place_rivals(
+        self, objects: Sequence[ObjectLike], kinds: list[str], n_obs: np.ndarray
+    ) -> list[tuple[str, int]]:
+        """Per object: the other kind mapped at its place (``shared_place_m``) with the most
+        detections there (all its objects there together), and that count; ("", 0): none."""
+        shared = self._shared_places(objects, kinds)
+        out: list[tuple[str, int]] = []
+        for i in range(len(objects)):
+            seen: dict[str, int] = {}
+            for j in np.flatnonzero(shared[i]):
+                seen[kinds[j]] = seen.get(kinds[j], 0) + int(n_obs[j])
+            out.append(max(seen.items(), key=lambda kv: kv[1]) if seen else ("", 0))
+        return out
+
+    def _read_as_another_kind(
+        self, objects: Sequence[ObjectLike], kinds: list[str], n_obs: np.ndarray
+    ) -> np.ndarray:
+        """(K,) bool: objects whose place another kind holds, seen there as often or more
+        (two "lamp post"s of 7 and 5 detections where a "tree" of 9 is)."""
+        rivals = self._place_rivals(objects, kinds, n_obs)
+        return np.array([n > 0 and n >= n_obs[i] for i, (_, n) in enumerate(rivals)], bool)
+
+    def _shadow_of(
+        self, objects: Sequence[ObjectLike], kinds: list[str], n_obs: np.ndarray, i: int
+    ) -> str:
+        """The other kind at object ``i``'s place, and how often each was seen there."""
+        kind, n = self._place_rivals(objects, kinds, n_obs)[i]
+        return f"a {kind} ({n} detections against {n_obs[i]})"
 
     def _distance_key(
         self, pos: np.ndarray, robot_xy: np.ndarray, heading_rad: float | None

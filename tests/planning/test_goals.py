@@ -196,6 +196,48 @@ def test_the_blue_door_is_not_the_teal_one_nearer(resolver):
         assert isinstance(out, GoalAccepted) and out.object.id == 1, text
 
 
+def test_a_tree_where_a_lamp_post_is_mapped_is_the_lamp_post(resolver):
+    # narrow_sidewalks: the lamp post was mapped as "lamp post" (40 detections) and, at the
+    # same point, as "tree" (37); "go to the tree" went to it, past the tree 5 m beyond
+    lamp = make_object(1, "lamp post", 9.7, 1.2, size=0.1, seen=40)
+    read_as_tree = make_object(2, "tree", 9.7, 1.2, size=0.3, seen=37)
+    tree = make_object(3, "tree", 14.5, 2.7, size=1.2, seen=20)
+    _, out = resolver.handle("go to the tree", [lamp, read_as_tree, tree], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    _, out = resolver.handle("go to the lamp post", [lamp, read_as_tree, tree], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    # the lamp post's detections count together where it was mapped twice
+    lamps = [
+        make_object(1, "lamp post", 9.7, 1.2, seen=7),
+        make_object(4, "lamp post", 9.75, 1.2, seen=5),
+    ]
+    twice = make_object(2, "tree", 9.7, 1.25, size=0.3, seen=9)
+    _, out = resolver.handle("go to the tree", [*lamps, twice, tree], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # read as a tree more often than as a lamp post, the tree stays; a tree 1 m off is another
+    more = make_object(2, "tree", 9.7, 1.2, size=0.3, seen=45)
+    _, out = resolver.handle("go to the tree", [lamp, more], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    beside = make_object(2, "tree", 9.7, 2.2, size=0.6, seen=10)
+    _, out = resolver.handle("go to the tree", [lamp, beside], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # the only tree: refused, saying why
+    _, out = resolver.handle("go to the tree", [lamp, read_as_tree], ROBOT)
+    assert isinstance(out, GoalRefused)
+    assert out.reason == (
+        "nothing known matches 'tree': the closest, tree #2, is where a lamp post (40 "
+        "detections against 37) is mapped"
+    )
+    # a goal under way keeps its own
+    idx, _, refused, _ = resolver._match(
+        parse_target("the tree"), [lamp, read_as_tree], ROBOT[:2], held_id=2
+    )
+    assert refused is None and idx == [1]
+    off = GoalResolver(resolver.encoder, GoalConfig(shared_place_m=None))
+    _, out = off.handle("go to the tree", [lamp, read_as_tree], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+
+
 def test_a_refusal_says_whether_a_kind_the_perception_sees_is_missing(resolver, campus):
     # worth looking round for: a door of another colour, a third bench, anything on an
     # empty map; not the moon, which no look will find
