@@ -81,7 +81,7 @@ VISITED_MAX = 256
 
 
 #: A search ahead (``PlannerNodeConfig.ordinal_search_m``) goes along the heading within 90 deg
-#: of the robot's that crosses the most mapped passable ground, less this much per radian turned.
+#: of the robot's along which the most of the grid is observed, less this much per radian turned.
 SEARCH_TURN_COST_M_PER_RAD = 1.0
 SEARCH_FAN_RAD = math.pi / 2
 SEARCH_FAN_STEP_RAD = math.radians(5.0)
@@ -92,7 +92,7 @@ SEARCH_REAIM_GAIN_M = 1.0
 
 
 def search_scores(
-    passable: np.ndarray,
+    seen: np.ndarray,
     resolution_m: float,
     origin_xy_m: np.ndarray,
     xy: np.ndarray,
@@ -100,10 +100,10 @@ def search_scores(
     reach_m: float,
     offsets_rad: np.ndarray,
 ) -> np.ndarray:
-    """For each heading ``yaw + offsets_rad``: the ``passable`` ground ([iy, ix], mapped cells
-    only: pass unknown ground as not passable) along it from ``xy`` within ``reach_m``, less
-    ``SEARCH_TURN_COST_M_PER_RAD`` per radian of its offset (m)."""
-    ny, nx = passable.shape
+    """For each heading ``yaw + offsets_rad``: how much of the ``seen`` cells ([iy, ix]) lies
+    along it from ``xy`` within ``reach_m`` (m), less ``SEARCH_TURN_COST_M_PER_RAD`` per
+    radian of its offset. Off the grid counts as not seen."""
+    ny, nx = seen.shape
     offs = np.asarray(offsets_rad, np.float64).reshape(-1)
     step = 0.5 * resolution_m
     ranges = np.arange(step, reach_m + 1e-9, step)
@@ -113,14 +113,14 @@ def search_scores(
     ix = np.floor((px - origin_xy_m[0]) / resolution_m).astype(int)
     iy = np.floor((py - origin_xy_m[1]) / resolution_m).astype(int)
     inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    free = np.zeros(ix.shape, bool)
-    free[inside] = passable[iy[inside], ix[inside]]
+    hit = np.zeros(ix.shape, bool)
+    hit[inside] = seen[iy[inside], ix[inside]]
     offs_wrapped = np.abs(np.remainder(offs + math.pi, 2.0 * math.pi) - math.pi)
-    return step * free.sum(axis=1) - SEARCH_TURN_COST_M_PER_RAD * offs_wrapped
+    return step * hit.sum(axis=1) - SEARCH_TURN_COST_M_PER_RAD * offs_wrapped
 
 
 def search_heading(
-    passable: np.ndarray,
+    seen: np.ndarray,
     resolution_m: float,
     origin_xy_m: np.ndarray,
     xy: np.ndarray,
@@ -128,17 +128,21 @@ def search_heading(
     reach_m: float,
 ) -> float:
     """The heading a search ahead from ``xy`` takes: of those within ``SEARCH_FAN_RAD`` of
-    ``yaw``, the one with the best ``search_scores``: the most mapped passable ground.
+    ``yaw``, the one with the best ``search_scores``: along which the sensors have seen the
+    most of the ground (``seen``: the grid's observed cells, walkers and walls included).
 
-    The ground is counted past what stands in the way, as walkers move: corridor_crowd's
-    robot stood boxed in by a crowd, where no straight run went farther than another. A robot
-    whose last goal ended facing a door on a corridor's wall thus searches along the corridor,
-    not into the wall: corridor_crowd's robot faced 55 deg off the corridor's axis after it
-    turned to look for its first door, and held there facing the wall until the search failed.
+    Along a corridor the LiDAR sees far, past the walkers in it; into its wall it sees the
+    floor up to it and no farther. A robot whose last goal ended facing a door on a
+    corridor's wall thus searches along the corridor: corridor_crowd's robot faced 55 deg off
+    the corridor's axis after it turned to look for its first door, and held there facing
+    the wall until the search failed. Counted as passable ground only, the corridor boxed in
+    by its crowd (walkers mapped as obstacles, the floor behind them unseen) was no better
+    than the way into the wall, and the search kept the heading it was given in two runs.
+    The blind zone's fill, which runs on past a corridor's wall, is not observed.
     """
     n = round(SEARCH_FAN_RAD / SEARCH_FAN_STEP_RAD)
     offs = np.arange(-n, n + 1) * SEARCH_FAN_STEP_RAD
-    score = search_scores(passable, resolution_m, origin_xy_m, xy, yaw, reach_m, offs)
+    score = search_scores(seen, resolution_m, origin_xy_m, xy, yaw, reach_m, offs)
     return float(math.remainder(yaw + float(offs[int(np.argmax(score))]), 2.0 * math.pi))
 
 
@@ -223,8 +227,8 @@ class PlannerNodeConfig(Section):
     arrived_here_m: float | None = Field(0.5, gt=0)
     # A go-to counted ahead ("the second door", "the next bench") for which the object map
     # holds too few such objects ahead is taken as a search: the robot drives up to this far
-    # ahead (``search_heading``: along the way within 90 deg of where it faces that crosses the
-    # most mapped ground it may drive, so along a corridor, not into its wall), counting again
+    # ahead (``search_heading``: along the way within 90 deg of where it faces along which its
+    # sensors have seen the most, so along a corridor, not into its wall), counting again
     # from where it was asked at each goal refresh, and heads for the object once it is
     # counted; it fails, with what it found, when it gets that far (or as far as the map lets
     # it) without. Nothing is guessed:
@@ -991,14 +995,17 @@ class PlannerNode(Node):
         )
 
     def _search_ground(self) -> tuple[np.ndarray, float, np.ndarray] | None:
-        """(passable observed cells, resolution, origin) of the current grid for a search's
-        way; observed only: the blind zone's fill runs on past a corridor's wall."""
+        """(observed cells, resolution, origin) of the current grid for a search's way
+        (``search_heading``)."""
         view = self.grid_view
         if view is None:
             return None
         g = view.grid
-        free = self.replanner.planner.passable(g.cost, g.signed_distance_m) & ~view.unseen
-        return free, float(g.resolution_m), np.asarray(g.origin_xy_m, float)
+        return (
+            ~np.asarray(view.unseen, bool),
+            float(g.resolution_m),
+            np.asarray(g.origin_xy_m, float),
+        )
 
     def _search_end(self, xy: np.ndarray, yaw: float) -> np.ndarray:
         """Where a search from ``xy``, asked facing ``yaw``, ends (x, y, heading): up to
@@ -1029,9 +1036,10 @@ class PlannerNode(Node):
             and self._searched_m(goal, pose) < SEARCH_REAIM_M
         ):
             end = self._search_end(goal.origin_xy, goal.origin_yaw)
-            offs = np.array([end[2], goal.pose[2]]) - goal.origin_yaw
+            # scored from the way it has (the turn to the new one costs): no flip-flop
+            offs = np.array([math.remainder(float(end[2] - goal.pose[2]), 2.0 * math.pi), 0.0])
             new, old = search_scores(
-                *ground, goal.origin_xy, goal.origin_yaw, float(self.cfg.ordinal_search_m), offs
+                *ground, goal.origin_xy, float(goal.pose[2]), float(self.cfg.ordinal_search_m), offs
             )
             if new - old > SEARCH_REAIM_GAIN_M:
                 self.log.info(

@@ -10,9 +10,12 @@ route: {preset: corridor, speed_mps: 0.6}
 # is said, leaving out those behind it (planning/goals.py): the brown door 9.5 m ahead on the
 # right wall, 7 m beyond the first. Without the crowd, the teacher labels 64 % of its pixels
 # door on the first frame (teacher versions 4 and 5, `bench/perception.py --targets`), but
-# through the crowd it does not reach the object map in the goal's 60 s: the goal is refused
-# ("only 1 door known ahead"), or taken to a phantom (a passer-by or a wall patch read as a
-# door) ahead. It fails until the brown door is mapped.
+# through the crowd it is not on the object map when the goal is given: the planner searches
+# ahead for it (`PlannerNodeConfig.ordinal_search_m`) and takes it once the map counts it. The
+# robot stands on the corridor's end node, where the crowd's walkers turn back, and none can
+# pass it (the crowd keeps 0.85 m from the robot's centre, and a walker's centre can be 0.65 m
+# off the corridor's axis at most): the search waits in the jam, and in the runs of
+# 2026-12-16 the door was counted 33-43 s into the goal's 60 s, with the robot still there.
 goals:
   - text: go to the door
     target: {instance_id: 3}  # orange door 2.2 m from the start

@@ -9,6 +9,7 @@ without it, the goal fails saying how far it looked and what it found.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -167,14 +168,17 @@ def test_a_search_is_saved_and_resumed_as_a_search(resolver, tmp_path) -> None:
 def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> None:
     # corridor_crowd: the robot faced 55 deg off the corridor's axis (it had turned to look
     # for its first door); searching along that heading it held at once, facing the wall
-    from planning.planner_node import search_heading
+    from planning.planner_node import GridView, search_heading
 
     walls = np.zeros((40, 200), bool)  # 20 x 4 m; a 1.8 m corridor along x at y 1.1-2.9 m
     walls[:11, :] = walls[29:, :] = True
     walls[:, :2] = True  # the end wall behind the start
+    behind_walls = np.zeros_like(walls)  # the sensors see the walls' faces, nothing past them
+    behind_walls[:10, :] = behind_walls[30:, :] = True
     cfg = PlannerNodeConfig()
     first = make_object(1, "door", 3.0, 2.9)
     node = _text_node(cfg, resolver, make_grid(walls), [1.5, 2.0, np.radians(55)], [first])
+    node.grid_view = GridView(node.grid_view.grid, behind_walls, node.grid_view.safety_cost)
     res = node._handle_text("now go to the second door")
     assert res.accepted, res.reason
     assert abs(node.goal.pose[2]) < 1e-9  # along the corridor
@@ -182,8 +186,6 @@ def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> 
     assert node.goal.origin_yaw == pytest.approx(np.radians(55))  # counted as asked
     # the blind zone's fill beyond the wall (passable on the grid, never observed) is not
     # ground to search: only a thin wall line stands between it and the robot, boxed in
-    from planning.planner_node import GridView
-
     thin = np.zeros((60, 200), bool)  # the corridor at y 2.1-3.9 m, walls 0.2 m thick
     thin[19:21, :] = thin[39:41, :] = True
     thin[:, 22:25] = True  # and walkers standing across it 0.7 m ahead
@@ -194,14 +196,15 @@ def test_a_search_facing_the_corridor_wall_goes_along_the_corridor(resolver) -> 
     first_up = make_object(1, "door", 3.0, 3.9)
     node.objects = [first_up]
     assert node._handle_text("now go to the second door").accepted
-    assert abs(node.goal.pose[2]) < 1e-9
-    # with the corridor ahead unseen too (the crowd hides it), only the wall's side is left
-    # in the fan, and none of it is observed: the heading asked for stands
+    assert abs(node.goal.pose[2]) < np.radians(10)  # along the corridor (a ray along it at 5
+    # deg meets its wall's face within the reach only)
+    # with the corridor ahead unseen too (the crowd hides it), no way is seen farther than
+    # another: the heading stays near the one asked for
     unseen[:, 25:] = True
     node = _text_node(cfg, resolver, make_grid(thin), [1.5, 3.0, np.radians(55)], [first_up])
     node.grid_view = GridView(node.grid_view.grid, unseen, node.grid_view.safety_cost)
     assert node._handle_text("now go to the second door").accepted
-    assert node.goal.pose[2] == pytest.approx(np.radians(55))
+    assert node.goal.pose[2] > np.radians(30)
     # facing 80 deg off, it goes along the corridor too
     grid = make_grid(walls)
     passable = node.replanner.planner.passable(grid.cost, grid.signed_distance_m)
@@ -245,18 +248,21 @@ def test_a_search_boxed_in_takes_its_way_from_the_newer_map_and_goes_on(resolver
     here = np.array([1.5, 3.0, np.radians(55)])
     grid = node.grid_view.grid
     assert node._nav_target(goal, grid, here, 10**9) is None and goal.holding
-    # the crowd moves on: the corridor is seen, and free
+    # the crowd moves on: the corridor is seen (to its walls' faces), and free
     open_grid = make_grid(walls)
-    node.grid_view = GridView(open_grid, np.zeros_like(walls), open_grid.cost)
+    beyond = np.zeros_like(walls)
+    beyond[:19, :] = beyond[41:, :] = True
+    node.grid_view = GridView(open_grid, beyond, open_grid.cost)
     node._search(goal, open_grid, here)
-    assert abs(goal.pose[2]) < 1e-9  # along the corridor now
-    assert any("searching along 0 deg now" in line for line in node.log.lines)
+    along = goal.pose[2]
+    assert abs(along) < np.radians(10)  # along the corridor now
+    assert any(re.search(r"searching along -?\d deg now", line) for line in node.log.lines)
     # the crowd closes in again: little to choose between the ways, and the way stays
     boxed_view = GridView(grid, unseen, grid.cost)
     node.grid_view = boxed_view
     node._search(goal, grid, here)
-    assert abs(goal.pose[2]) < 1e-9
-    node.grid_view = GridView(open_grid, np.zeros_like(walls), open_grid.cost)
+    assert goal.pose[2] == along
+    node.grid_view = GridView(open_grid, beyond, open_grid.cost)
     wp = node._nav_target(goal, open_grid, here, 3 * 10**9)
     assert wp is not None and not goal.holding and wp[0] > 9.0  # a search's hold ends
     # once on its way, the way stays
