@@ -180,6 +180,15 @@ class GoalConfig(Section):
     #: was 0.58 m wide when the goal took it and 0.37 m with the robot 1.6 m from it; the goal
     #: then left it for a black door 17 m on.
     held_width_share: float = Field(0.5, ge=0, le=1)
+    #: The least depth (the smaller of its two horizontal extents, m) an object of a kind can
+    #: have: a tree is no flat patch. Of 1039 "tree" objects in the full runs' object maps of
+    #: 2026-12-15/16, the 19 seen 3 times or more that were 0.3 m wide or more and less than
+    #: 0.2 m deep all lay on building faces, corridor walls (corridor_crowd has no trees) or
+    #: lamp posts; narrow_sidewalks' "go to the tree", given at the white door, went to one
+    #: on the wall beside it (0.4 by 0.1 m, seen 4 times). The extents are along the map's
+    #: axes: a patch on a wall at 45 deg to them is not caught. The goal under way keeps its
+    #: own down to ``held_width_share`` of this too.
+    min_depth_m: dict[str, float] = Field(default_factory=lambda: {"tree": 0.2})
     #: Among the confirmed objects that match, one fused from fewer than this fraction of the
     #: detections of the best-seen one is a flicker and is not counted: in a dense corridor
     #: crowd, passers-by mislabelled "door" on a few frames become doors seen 3-4 times while
@@ -635,6 +644,12 @@ def _width_m(obj: ObjectLike) -> float:
     return float(np.max(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else np.inf
 
 
+def _depth_m(obj: ObjectLike) -> float:
+    """An object's depth: the smaller of its horizontal extents (inf when it has none)."""
+    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
+    return float(np.min(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else np.inf
+
+
 def _height_m(obj: ObjectLike) -> float:
     """An object's height: its vertical extent (inf when it has none)."""
     ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
@@ -809,13 +824,20 @@ class GoalResolver:
         held = current | (visited_gap <= c.ordinal_separation_m)
         least[held] *= c.held_width_share
         lowest[held] *= c.held_width_share
+        depth = np.array([_depth_m(o) for o in objects])
+        shallowest = np.array([c.min_depth_m.get(k, 0.0) for k in kinds])
+        shallowest[held] *= c.held_width_share
         narrow = width < least
         short = height < lowest
+        flat = depth < shallowest
+        short |= flat
         if not np.any(ok & ~narrow & ~short):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
             what = (
                 f"{width[best]:.2f} m wide, too narrow for one (< {least[best]:.2f} m)"
                 if narrow[best]
+                else f"{depth[best]:.2f} m deep, too flat for one (< {shallowest[best]:.2f} m)"
+                if flat[best]
                 else f"{height[best]:.2f} m tall, too short for one (< {lowest[best]:.2f} m)"
             )
             return refuse(

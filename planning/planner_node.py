@@ -1069,7 +1069,8 @@ class PlannerNode(Node):
             # patches read as doors 3 times in 5 views were corridor_crowd's "second door"
             why = (
                 f"the {goal.label} counted would be {obj.label} #{obj.id}, not certain yet: "
-                f"detected on {int(obj.n_observations)} of the {int(obj.n_views)} "
+                f"detected on {int(getattr(obj, 'n_observations', 0))} of the "
+                f"{int(getattr(obj, 'n_views', 0))} "
                 "frames that had it in view"
             )
             if why != goal.search_why:

@@ -238,6 +238,35 @@ def test_a_tree_where_a_lamp_post_is_mapped_is_the_lamp_post(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 2
 
 
+def test_a_flat_tree_on_a_wall_is_no_tree(resolver):
+    # narrow_sidewalks: at the white door, "go to the tree" went to a "tree" on the wall beside
+    # it, 0.4 m wide and 0.1 m deep, over the tree 7 m off along the walk
+    on_wall = make_object(1, "tree", 5.6, 4.7, extent=(0.4, 0.1, 1.0), seen=4)
+    tree = make_object(2, "tree", 13.4, 2.7, extent=(0.6, 1.2, 3.0), seen=22)
+    at_door = np.array([6.0, 3.7])
+    _, out = resolver.handle("go to the tree", [on_wall, tree], at_door)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    _, out = resolver.handle("go to the tree", [on_wall], at_door)
+    assert isinstance(out, GoalRefused)
+    assert out.reason == (
+        "nothing known matches 'tree': the closest, tree #1, is 0.10 m deep, too flat for one "
+        "(< 0.20 m)"
+    )
+    # a tree seen from one side, 0.2 m deep, is a tree; so is a flat door, and the goal under
+    # way keeps its own tree down to half the depth
+    side = make_object(3, "tree", 5.6, 4.0, extent=(0.8, 0.2, 2.0))
+    _, out = resolver.handle("go to the tree", [side], at_door)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    door = make_object(4, "door", 5.6, 4.7, extent=(1.0, 0.05, 2.0))
+    _, out = resolver.handle("go to the door", [door], at_door)
+    assert isinstance(out, GoalAccepted)
+    idx, _, refused, _ = resolver._match(parse_target("the tree"), [on_wall], at_door, held_id=1)
+    assert refused is None and idx == [0]
+    off = GoalResolver(resolver.encoder, GoalConfig(min_depth_m={}))
+    _, out = off.handle("go to the tree", [on_wall, tree], at_door)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+
+
 def test_a_refusal_says_whether_a_kind_the_perception_sees_is_missing(resolver, campus):
     # worth looking round for: a door of another colour, a third bench, anything on an
     # empty map; not the moon, which no look will find
