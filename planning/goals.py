@@ -236,12 +236,23 @@ class GoalConfig(Section):
     #: Nearer by less, or fused from fewer detections than the current object (a walker
     #: read as a lamp post a few times, beside the path), the current object stays.
     nearer_match_m: float = Field(2.0, ge=0)
-    #: An object that shares its place (centres this near, in 3-D) with one of another kind
-    #: seen at least as often is that object read another way, and is not matched: the goal
+    #: A free-standing object (``shared_place_kinds``) that shares its place (centres this
+    #: near across the ground) with others of another such kind, seen
+    #: there as often or more, is that object read another way, and is not matched: the goal
     #: under way keeps its own. narrow_sidewalks' lamp post was mapped twice, as "lamp post"
     #: (40 detections) and, at the same point, as "tree" (37), and "go to the tree" went to it
-    #: in three of nine full runs, past the tree 5 m beyond it. None: off.
+    #: in three of nine full runs, past the tree 5 m beyond it. Doors and windows are not
+    #: tested: a window sits above a door. None: off.
     shared_place_m: float | None = Field(0.3, gt=0)
+    shared_place_kinds: tuple[str, ...] = (
+        "tree",
+        "lamp post",
+        "bollard",
+        "sign",
+        "bench",
+        "safety barrier",
+        "parking barrier",
+    )
 
 
 class ObjectLike(Protocol):
@@ -979,11 +990,15 @@ class GoalResolver:
         return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
 
     def _shared_places(self, objects: Sequence[ObjectLike], kinds: list[str]) -> np.ndarray:
-        """(K, K) bool: objects of different kinds within ``shared_place_m`` of each other."""
-        pos = np.array([np.asarray(o.position_m, dtype=np.float64)[:3] for o in objects])
-        near = np.linalg.norm(pos[:, None] - pos[None], axis=2) <= float(self.cfg.shared_place_m)
+        """(K, K) bool: free-standing objects of different kinds (``shared_place_kinds``)
+        within ``shared_place_m`` of each other across the ground. Their heights are not
+        compared: the "tree" read off a lamp post may be its lamp, 4 m up, or its foot."""
+        c = self.cfg
+        xy = np.array([np.asarray(o.position_m, dtype=np.float64)[:2] for o in objects])
+        near = np.linalg.norm(xy[:, None] - xy[None], axis=2) <= float(c.shared_place_m)
         k = np.array(kinds, dtype=object)
-        return near & (k[:, None] != k[None, :])
+        free = np.array([kind in c.shared_place_kinds for kind in kinds])
+        return near & (k[:, None] != k[None, :]) & free[:, None] & free[None, :]
 
     def _place_rivals(
         self, objects: Sequence[ObjectLike], kinds: list[str], n_obs: np.ndarray

@@ -236,6 +236,17 @@ def test_a_tree_where_a_lamp_post_is_mapped_is_the_lamp_post(resolver):
     off = GoalResolver(resolver.encoder, GoalConfig(shared_place_m=None))
     _, out = off.handle("go to the tree", [lamp, read_as_tree], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # the "tree" read off the lamp at the post's top is the post too (full run 7: a "tree" at
+    # the lamp post's point, 38 detections against 43, was "the tree"); a door and the window
+    # above it are not free-standing, and neither hides the other
+    lamp_top = make_object(2, "tree", 9.7, 1.2, extent=(0.3, 0.3, 0.5), seen=37)
+    lamp_top.position_m[2] = 4.0
+    _, out = resolver.handle("go to the tree", [lamp, lamp_top, tree], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    door = make_object(5, "door", 6.0, 4.7, extent=(1.0, 0.1, 2.0), seen=5)
+    window = make_object(6, "window", 6.0, 4.7, extent=(1.0, 0.1, 1.0), seen=30)
+    _, out = resolver.handle("go to the door", [door, window], ROBOT)
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
 
 
 def test_a_flat_tree_on_a_wall_is_no_tree(resolver):
