@@ -238,7 +238,8 @@ class GoalConfig(Section):
     nearer_match_m: float = Field(2.0, ge=0)
     #: A free-standing object (``shared_place_kinds``) that shares its place (centres this
     #: near across the ground) with others of another such kind, seen
-    #: there as often or more, is that object read another way, and is not matched: the goal
+    #: there more often (and at least twice ``min_observations``), is that object read
+    #: another way, and is not matched: the goal
     #: under way keeps its own. narrow_sidewalks' lamp post was mapped twice, as "lamp post"
     #: (40 detections) and, at the same point, as "tree" (37), and "go to the tree" went to it
     #: in three of nine full runs, past the tree 5 m beyond it. Doors and windows are not
@@ -1017,10 +1018,16 @@ class GoalResolver:
     def _read_as_another_kind(
         self, objects: Sequence[ObjectLike], kinds: list[str], n_obs: np.ndarray
     ) -> np.ndarray:
-        """(K,) bool: objects whose place another kind holds, seen there as often or more
-        (two "lamp post"s of 7 and 5 detections where a "tree" of 9 is)."""
+        """(K,) bool: objects whose place another kind holds, seen there more often, and at
+        least twice ``min_observations`` (two "lamp post"s of 7 and 5 detections where a
+        "tree" of 9 is). A tie hides neither: at campus_crowd's start its lamp post and the
+        "tree" at its point were both seen 3 times, and with both hidden "the lamp post" went
+        to a phantom."""
+        least = 2 * self.cfg.min_observations
         rivals = self._place_rivals(objects, kinds, n_obs)
-        return np.array([n > 0 and n >= n_obs[i] for i, (_, n) in enumerate(rivals)], bool)
+        return np.array(
+            [n >= least and n > n_obs[i] for i, (_, n) in enumerate(rivals)], dtype=bool
+        )
 
     def _shadow_of(
         self, objects: Sequence[ObjectLike], kinds: list[str], n_obs: np.ndarray, i: int

@@ -243,6 +243,16 @@ def test_a_tree_where_a_lamp_post_is_mapped_is_the_lamp_post(resolver):
     lamp_top.position_m[2] = 4.0
     _, out = resolver.handle("go to the tree", [lamp, lamp_top, tree], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 3
+    # a tie, or a few detections more, hides neither (campus_crowd's start: both seen 3
+    # times, and with both hidden "the lamp post" went to a phantom)
+    for n_lamp, n_tree in ((3, 3), (4, 3), (3, 4)):
+        early = [
+            make_object(1, "lamp post", 9.7, 1.2, size=0.1, seen=n_lamp),
+            make_object(2, "tree", 9.7, 1.2, size=0.3, seen=n_tree),
+        ]
+        for text, want in (("go to the lamp post", 1), ("go to the tree", 2)):
+            _, out = resolver.handle(text, early, ROBOT)
+            assert isinstance(out, GoalAccepted) and out.object.id == want, (text, n_lamp)
     door = make_object(5, "door", 6.0, 4.7, extent=(1.0, 0.1, 2.0), seen=5)
     window = make_object(6, "window", 6.0, 4.7, extent=(1.0, 0.1, 1.0), seen=30)
     _, out = resolver.handle("go to the door", [door, window], ROBOT)
