@@ -23,6 +23,18 @@ OBJECT_KINDS: tuple[str, ...] = (
     "person",
 )
 
+#: The kinds that stand apart from what is behind them (not set in a wall, as doors and
+#: windows are): the mapper's wall-patch test and the goal resolver's shared-place test.
+FREE_STANDING_KINDS: tuple[str, ...] = (
+    "tree",
+    "lamp post",
+    "bollard",
+    "sign",
+    "bench",
+    "safety barrier",
+    "parking barrier",
+)
+
 #: Ground surfaces: places rather than objects.
 GROUND_WORDS: tuple[str, ...] = ("road", "sidewalk", "curb", "grass")
 

@@ -62,7 +62,7 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from perception.vocabulary import OBJECT_KINDS
+from perception.vocabulary import FREE_STANDING_KINDS, OBJECT_KINDS
 from planning.global_planner import escape_cell
 from stack.config import Section
 
@@ -245,15 +245,7 @@ class GoalConfig(Section):
     #: in three of nine full runs, past the tree 5 m beyond it. Doors and windows are not
     #: tested: a window sits above a door. None: off.
     shared_place_m: float | None = Field(0.3, gt=0)
-    shared_place_kinds: tuple[str, ...] = (
-        "tree",
-        "lamp post",
-        "bollard",
-        "sign",
-        "bench",
-        "safety barrier",
-        "parking barrier",
-    )
+    shared_place_kinds: tuple[str, ...] = FREE_STANDING_KINDS
 
 
 class ObjectLike(Protocol):

@@ -41,6 +41,7 @@ from pydantic import Field
 from scipy.optimize import linear_sum_assignment
 
 from perception.colour import split_colour
+from perception.vocabulary import FREE_STANDING_KINDS
 from planning.projection import (
     CameraModel,
     Projection,
@@ -101,15 +102,7 @@ class ObjectFusionConfig(Section):
     #: The band beside the mask: this share of the mask's width, at least ``side_band_px``.
     side_band_share: float = Field(0.25, gt=0)
     side_band_px: int = Field(8, ge=1)
-    free_standing_labels: tuple[str, ...] = (
-        "tree",
-        "lamp post",
-        "bollard",
-        "sign",
-        "bench",
-        "safety barrier",
-        "parking barrier",
-    )
+    free_standing_labels: tuple[str, ...] = FREE_STANDING_KINDS
     gate_distance_m: float = Field(1.5, gt=0)
     min_similarity: float = Field(0.6, ge=-1, le=1)
     distance_weight: float = Field(1.0, ge=0)

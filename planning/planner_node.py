@@ -1007,12 +1007,18 @@ class PlannerNode(Node):
             np.asarray(g.origin_xy_m, float),
         )
 
-    def _search_end(self, xy: np.ndarray, yaw: float) -> np.ndarray:
+    def _search_end(
+        self,
+        xy: np.ndarray,
+        yaw: float,
+        ground: tuple[np.ndarray, float, np.ndarray] | None = None,
+    ) -> np.ndarray:
         """Where a search from ``xy``, asked facing ``yaw``, ends (x, y, heading): up to
-        ``ordinal_search_m`` along ``search_heading`` on the current grid."""
+        ``ordinal_search_m`` along ``search_heading`` on ``ground`` (``_search_ground``;
+        None: the current grid's)."""
         far = float(self.cfg.ordinal_search_m or 0.0)
         heading = yaw
-        ground = self._search_ground()
+        ground = ground if ground is not None else self._search_ground()
         if ground is not None:
             heading = search_heading(*ground, np.asarray(xy, float)[:2], yaw, far)
         return np.r_[
@@ -1035,7 +1041,7 @@ class PlannerNode(Node):
             and ground is not None
             and self._searched_m(goal, pose) < SEARCH_REAIM_M
         ):
-            end = self._search_end(goal.origin_xy, goal.origin_yaw)
+            end = self._search_end(goal.origin_xy, goal.origin_yaw, ground)
             # scored from the way it has (the turn to the new one costs): no flip-flop
             offs = np.array([math.remainder(float(end[2] - goal.pose[2]), 2.0 * math.pi), 0.0])
             new, old = search_scores(
