@@ -47,8 +47,10 @@ __all__ = [
     "cell_of",
     "escape_cell",
     "fill_blind_zone",
+    "keep_right",
     "level_support",
     "mark_unknown_steps",
+    "without_walkers",
 ]
 
 log = logging.getLogger(__name__)
@@ -755,6 +757,119 @@ def _resample(pts: np.ndarray, spacing: float) -> np.ndarray:
     n = max(2, math.ceil(cum[-1] / spacing) + 1)
     s = np.linspace(0.0, cum[-1], n)
     return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1)
+
+
+def without_walkers(
+    cost: np.ndarray,
+    signed_distance_m: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    walkers_xy: np.ndarray,
+    clear_m: np.ndarray | float,
+    clearance_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(cost, signed distance) with the ground within ``clear_m`` of each walker passable.
+
+    The cells there are given cost 0 and at least ``clearance_m`` of signed distance: the
+    grid as it would be were the walkers (their bodies, their margin and the traces of their
+    feet) gone. Planning on it says whether what blocks a way is people, who move on, or
+    the map. Pure: new arrays, the inputs untouched.
+    """
+    cost = np.array(cost, dtype=np.float32, copy=True)
+    sd = np.array(signed_distance_m, dtype=np.float32, copy=True)
+    pts = np.asarray(walkers_xy, dtype=np.float64).reshape(-1, 2)
+    radii = np.broadcast_to(np.asarray(clear_m, dtype=np.float64), (len(pts),))
+    if not len(pts):
+        return cost, sd
+    ny, nx = cost.shape
+    res = float(resolution_m)
+    origin = np.asarray(origin_xy_m, dtype=np.float64)
+    for p, r in zip(pts, radii, strict=True):
+        if not (np.all(np.isfinite(p)) and math.isfinite(r) and r > 0):
+            continue
+        lo = np.maximum(cell_of(p - r, res, origin), 0)
+        hi = np.minimum(cell_of(p + r, res, origin) + 1, [nx, ny])
+        if np.any(hi <= lo):
+            continue
+        xs = cell_centre(np.arange(lo[0], hi[0])[None, :], res, origin[:1])
+        ys = cell_centre(np.arange(lo[1], hi[1])[:, None], res, origin[1:])
+        inside = (xs - p[0]) ** 2 + (ys - p[1]) ** 2 <= r * r
+        win = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+        cost[win] = np.where(inside, 0.0, cost[win])
+        sd[win] = np.where(inside, np.fmax(sd[win], clearance_m), sd[win])
+    return cost, sd
+
+
+def keep_right(
+    path_xy: np.ndarray,
+    cost: np.ndarray,
+    signed_distance_m: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    *,
+    offset_m: float,
+    clearance_m: float,
+    below_width_m: float,
+    taper_m: float,
+    lethal_cost: float = 1.0,
+) -> np.ndarray:
+    """``path_xy`` moved up to ``offset_m`` to its right where the passage is narrow.
+
+    Where the free width across the path (from the obstacle on its left to the one on its
+    right, along the path's normal) is less than ``below_width_m``, each point moves right as
+    far as it can while every point between it and the path keeps ``clearance_m`` of signed
+    distance on passable ground; the offsets ramp in and out over a metre (never beyond what
+    a point allows) and taper to none over the path's last ``taper_m``, so the path still ends
+    at its goal. Keeping right in a passage leaves the other side to the people walking the
+    other way, who keep to their own right as they pass (a robot on the axis of a 1.8 m
+    corridor left no walker room to pass it). Pure: arrays in, a new path out.
+    """
+    pts = np.asarray(path_xy, dtype=np.float64)
+    if len(pts) < 2 or offset_m <= 0:
+        return pts.copy()
+    res = float(resolution_m)
+    sd = np.asarray(signed_distance_m)
+    h, w = sd.shape
+    ok = np.where(np.isfinite(cost), cost < lethal_cost, True) & np.where(
+        np.isfinite(sd), sd >= clearance_m, False
+    )
+    tangent = np.gradient(pts, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-9)[:, None]
+    right = np.c_[tangent[:, 1], -tangent[:, 0]]
+    reach = np.arange(1, math.ceil(below_width_m / res) + 1) * res  # (K,)
+
+    def sample(layer: np.ndarray, sign: float, fill: float | bool) -> np.ndarray:
+        probe = pts[:, None, :] + sign * reach[None, :, None] * right[:, None, :]
+        ix, iy = np.moveaxis(cell_of(probe, res, origin_xy_m), -1, 0)
+        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        out = np.full(ix.shape, fill, dtype=layer.dtype)
+        out[inside] = layer[iy[inside], ix[inside]]
+        return out
+
+    def first_obstacle_m(sign: float) -> np.ndarray:
+        hit = sample(np.where(np.isfinite(sd), sd, np.inf), sign, np.inf) <= 0.0
+        return np.where(hit.any(axis=1), reach[np.argmax(hit, axis=1)], np.inf)
+
+    width = first_obstacle_m(1.0) + first_obstacle_m(-1.0)
+    ix0, iy0 = cell_of(pts, res, origin_xy_m).T
+    inside0 = (ix0 >= 0) & (ix0 < w) & (iy0 >= 0) & (iy0 < h)
+    ok0 = np.zeros(len(pts), bool)
+    ok0[inside0] = ok[iy0[inside0], ix0[inside0]]
+    steps = reach <= offset_m + 1e-9
+    run = sample(ok, 1.0, False)[:, steps]
+    free_run = np.cumprod(run, axis=1).sum(axis=1)  # samples clear, counted from the path out
+    allowed = np.where(ok0 & (width < below_width_m), free_run * res, 0.0)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    along = np.concatenate([[0.0], np.cumsum(seg)])
+    spacing = max(float(np.median(seg)), 1e-6)
+    k = max(1, round(1.0 / spacing))
+    size = 2 * (k // 2) + 1  # a minimum then a mean over the same window: never beyond
+    shift = ndimage.uniform_filter1d(  # what a point allows, and without steps
+        ndimage.minimum_filter1d(allowed, size=size, mode="nearest"), size=size, mode="nearest"
+    )
+    if taper_m > 0:
+        shift *= np.clip((along[-1] - along) / taper_m, 0.0, 1.0)
+    return pts + shift[:, None] * right
 
 
 class Replanner:

@@ -61,6 +61,7 @@ from typing import Any, Protocol
 import numpy as np
 from pydantic import Field
 from scipy import ndimage
+from skimage.graph import MCP_Geometric
 
 from perception.vocabulary import FREE_STANDING_KINDS, OBJECT_KINDS
 from planning.global_planner import escape_cell
@@ -229,6 +230,13 @@ class GoalConfig(Section):
     #: near behind it. With the robot's heading unknown, or for ordinals ("the nearest
     #: bench", "the second door"), the plain distance counts. 1: off.
     behind_distance_factor: float = Field(2.0, ge=1)
+    #: Equally good matches are ranked by the way to walk to them on the grid (to within
+    #: ``max_standoff_m`` of their footprint, over ground the global planner may use, unseen
+    #: ground included, then straight on), where the grid holds one; by the straight line
+    #: where it does not. At narrow_sidewalks' white door "the tree" meant the tree 10 m on
+    #: along the walk, but the one behind the building was 0.1 m nearer in a straight line,
+    #: and the robot went round the building to it. False: the straight line always.
+    rank_by_walking: bool = True
     #: A goal under way switches to an equally good match this much nearer (from where the
     #: command was given) than its current object: one the object map had not confirmed when
     #: the goal was made. campus_crowd's "take me to the door" went to a window read as a door
@@ -759,15 +767,17 @@ class GoalResolver:
         trail_xy: np.ndarray | None = None,
         heading_rad: float | None = None,
         visited_xy: np.ndarray | None = None,
+        grid: Any | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None]:
         """Indices of the objects a phrase denotes, best first, with scores; or a refusal.
 
         ``trail_xy`` (M, 2): where the robot has driven, and ``visited_xy`` (K, 2): where the
         objects earlier goals reached were, for "go back to" phrases; ``heading_rad``: the
-        robot's heading, for ``behind_distance_factor``.
+        robot's heading, for ``behind_distance_factor``; ``grid``: the layers the way to
+        equally good matches is measured on (``rank_by_walking``).
         """
         idx, score, refused, _ = self._match(
-            phrase, objects, robot_xy, trail_xy, heading_rad, visited_xy
+            phrase, objects, robot_xy, trail_xy, heading_rad, visited_xy, grid=grid
         )
         return idx, score, refused
 
@@ -780,6 +790,7 @@ class GoalResolver:
         heading_rad: float | None = None,
         visited_xy: np.ndarray | None = None,
         held_id: int | None = None,
+        grid: Any | None = None,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order
@@ -979,6 +990,11 @@ class GoalResolver:
         best = float(np.max(e))
         pool = e >= best - c.ambiguity_margin
         key = rank if rank is not None else self._distance_key(pos, robot_xy, heading_rad)
+        if rank is None and c.rank_by_walking and grid is not None and np.count_nonzero(pool) > 1:
+            reach = np.array([float(np.max(_half_extent(objects[i]))) for i in idx[pool]])
+            walk = walking_distance_m(grid, robot_xy, pos[pool], reach + c.max_standoff_m, c)
+            key = key.copy()
+            key[pool] = self._distance_key(pos[pool], robot_xy, heading_rad, walk)
         order = np.lexsort((key, ~pool))
         return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
 
@@ -1029,12 +1045,19 @@ class GoalResolver:
         return f"a {kind} ({n} detections against {n_obs[i]})"
 
     def _distance_key(
-        self, pos: np.ndarray, robot_xy: np.ndarray, heading_rad: float | None
+        self,
+        pos: np.ndarray,
+        robot_xy: np.ndarray,
+        heading_rad: float | None,
+        walk_m: np.ndarray | None = None,
     ) -> np.ndarray:
-        """How near each of ``pos`` (K, 2) is for ranking equally good matches: the distance,
-        weighted up towards the back by ``behind_distance_factor`` given a heading."""
+        """How near each of ``pos`` (K, 2) is for ranking equally good matches: the distance
+        (the way to walk, ``walk_m``, where it is finite), weighted up towards the back by
+        ``behind_distance_factor`` given a heading."""
         rel = np.asarray(pos, dtype=np.float64).reshape(-1, 2) - np.asarray(robot_xy)[:2]
         dist = np.linalg.norm(rel, axis=1)
+        if walk_m is not None:
+            dist = np.where(np.isfinite(walk_m), np.maximum(walk_m, dist), dist)
         f = self.cfg.behind_distance_factor
         if heading_rad is None or f <= 1.0:
             return dist
@@ -1144,7 +1167,9 @@ class GoalResolver:
         robot_xy = pose[:2]
         origin = pose if count_from is None else np.asarray(count_from, np.float64).reshape(-1)
         heading = float(origin[2]) if origin.size > 2 and np.isfinite(origin[2]) else None
-        idx, score, refused = self.match(phrase, objects, origin[:2], trail_xy, heading, visited_xy)
+        idx, score, refused = self.match(
+            phrase, objects, origin[:2], trail_xy, heading, visited_xy, grid=grid
+        )
         if refused is not None:
             return refused
         tried: list[str] = []
@@ -1205,7 +1230,7 @@ class GoalResolver:
         one so named, never for one whose colour is only guessed.
         """
         idx, score, refused, n_best = self._match(
-            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id
+            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id, grid
         )
         if refused is not None or not idx:
             return None
@@ -1304,6 +1329,60 @@ def _band_cells(
     frac = float(np.count_nonzero(band & inside)) / max(1, int(np.count_nonzero(band)))
     keep = band & inside
     return ix[keep], iy[keep], q[keep], d[keep], frac
+
+
+def walking_distance_m(
+    grid: Any,
+    from_xy: np.ndarray,
+    targets_xy: np.ndarray,
+    reach_m: np.ndarray | float,
+    cfg: GoalConfig,
+) -> np.ndarray:
+    """(K,) metres to walk from ``from_xy`` to within ``reach_m`` of each of ``targets_xy``
+    (K, 2) and on to it in a straight line, over the grid's cells the global planner may use
+    (traversable or unseen, ``curb_margin_m`` from the untraversable); inf where the grid
+    does not connect them (a target off the grid, a start with no such cell within 1 m).
+
+    The cells searched are those within the box round ``from_xy`` and the targets, grown by
+    the reach and 5 m, so the cost follows the targets' spread, not the map's size.
+    """
+    pts = np.asarray(targets_xy, dtype=np.float64).reshape(-1, 2)
+    reach = np.broadcast_to(np.asarray(reach_m, dtype=np.float64), (len(pts),))
+    out = np.full(len(pts), np.inf)
+    if not len(pts):
+        return out
+    res = float(grid.resolution_m)
+    origin = np.asarray(grid.origin_xy_m, dtype=np.float64)
+    ny, nx = grid.cost.shape
+    start = np.asarray(from_xy, dtype=np.float64)[:2]
+    grow = float(np.max(reach)) + 5.0
+    lo_xy = np.minimum(pts.min(axis=0), start) - grow
+    hi_xy = np.maximum(pts.max(axis=0), start) + grow
+    lo = np.clip(np.floor((lo_xy - origin) / res).astype(int), 0, [nx, ny])
+    hi = np.clip(np.ceil((hi_xy - origin) / res).astype(int), 0, [nx, ny])
+    if np.any(hi - lo < 2):
+        return out
+    win = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+    cost = np.asarray(grid.cost, dtype=np.float64)[win]
+    sd = np.asarray(grid.signed_distance_m, dtype=np.float64)[win]
+    free = np.where(np.isfinite(cost), cost < cfg.lethal_cost, True) & np.where(
+        np.isfinite(sd), sd >= cfg.curb_margin_m, True
+    )
+    s = np.floor((start - origin) / res).astype(int) - lo
+    s_cell = escape_cell(free, s, round(1.0 / res))
+    if s_cell is None:
+        return out
+    mcp = MCP_Geometric(np.where(free, 1.0, np.inf))
+    field, _ = mcp.find_costs([(int(s_cell[1]), int(s_cell[0]))])
+    field = np.asarray(field) * res
+    ys, xs = np.mgrid[lo[1] : hi[1], lo[0] : hi[0]]
+    cx, cy = (xs + 0.5) * res + origin[0], (ys + 0.5) * res + origin[1]
+    for k, (p, r) in enumerate(zip(pts, reach, strict=True)):
+        gap = np.hypot(cx - p[0], cy - p[1])
+        near = (gap <= r) & np.isfinite(field)
+        if near.any():
+            out[k] = float(np.min(field[near] + gap[near]))
+    return out
 
 
 def _half_extent(obj: ObjectLike) -> np.ndarray:

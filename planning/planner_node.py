@@ -35,7 +35,9 @@ from planning.global_planner import (
     PlannerConfig,
     Replanner,
     fill_blind_zone,
+    keep_right,
     mark_unknown_steps,
+    without_walkers,
 )
 from planning.goal_state import SavedGoal, load_goal, save_goal
 from planning.goals import (
@@ -238,6 +240,29 @@ class PlannerNodeConfig(Section):
     # (``refused_look_ahead_deg``).
     ordinal_search_m: float | None = Field(12.0, gt=0)
     goal_timeout_s: float = Field(300.0, gt=0)
+    # In a passage narrower than ``keep_right_below_width_m``, with a walker within
+    # ``keep_right_walkers_within_m``, the MPC tracks the path moved up to this far to its
+    # right (``global_planner.keep_right``), keeping ``keep_right_clearance_m`` of signed
+    # distance, and back onto it over the last ``keep_right_taper_m`` before the goal. People
+    # walking the other way pass on the side left to them, keeping to their own right. On the
+    # axis of corridor_crowd's 1.8 m corridor the robot left no walker room to pass it (the
+    # crowd keeps 0.85 m from its centre; a walker's centre can be 0.65 m off the axis at
+    # most): they piled up round it, and the grid mapped them as obstacles all round. None:
+    # the robot tracks the path itself.
+    keep_right_m: float | None = Field(0.5, gt=0)
+    keep_right_below_width_m: float = Field(2.6, gt=0)
+    keep_right_clearance_m: float = Field(0.55, ge=0)
+    keep_right_walkers_within_m: float = Field(6.0, gt=0)
+    keep_right_taper_m: float = Field(1.5, ge=0)
+    # A hold that the tracked walkers cause (with the ground within their radius, the curb
+    # margin and this of each one passable, the robot could get nearer its pose) is waiting
+    # for people: the robot goes on as soon as the map lets it nearer, even on an object goal
+    # (whose hold otherwise lasts until its pose itself is reachable), and the hold's
+    # ``blocked_goal_timeout_s`` starts again at each goal refresh. In corridor_crowd's 1.8 m
+    # corridor any walker between the robot and the second door cut the way, so that hold
+    # never ended, and the goal failed after 30 s with the robot where it was asked. None:
+    # walkers are no different from the rest of the map.
+    walker_clear_m: float | None = Field(0.3, ge=0)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
@@ -1339,7 +1364,7 @@ class PlannerNode(Node):
                 res = self.mpc.solve(
                     pose,
                     self.velocity,
-                    plan.path_xy,
+                    self._reference_path(plan.path_xy, grid, pose),
                     grid.signed_distance_m,
                     grid.resolution_m,
                     grid.origin_xy_m,
@@ -1417,6 +1442,53 @@ class PlannerNode(Node):
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
 
+    def _people_in_the_way(self, grid: Any, pose: np.ndarray, goal_xy: np.ndarray) -> bool:
+        """Whether, with the tracked walkers gone from the grid (``without_walkers``), the
+        robot could get nearer ``goal_xy`` than it is (``walker_clear_m``)."""
+        a, c = self.agents, self.cfg
+        if c.walker_clear_m is None or a is None or not len(a.ids):
+            return False
+        radii = np.where(
+            np.isfinite(a.radii_m) & (a.radii_m > 0), a.radii_m, c.safety.pedestrian_radius_m
+        )
+        margin = c.global_planner.curb_margin_m
+        cost, sd = without_walkers(
+            grid.cost,
+            grid.signed_distance_m,
+            grid.resolution_m,
+            grid.origin_xy_m,
+            a.positions_xy,
+            radii + margin + c.walker_clear_m,
+            margin,
+        )
+        ap = self.replanner.planner.approach(
+            cost, sd, grid.resolution_m, grid.origin_xy_m, pose[:2], goal_xy
+        )
+        return ap.direct or ap.target_xy is not None
+
+    def _reference_path(self, path_xy: np.ndarray, grid: Any, pose: np.ndarray) -> np.ndarray:
+        """The path the MPC tracks: the plan, kept to its right in a narrow passage with a
+        walker near (``keep_right_m``)."""
+        c = self.cfg
+        a = self.agents
+        if c.keep_right_m is None or a is None or not len(a.ids):
+            return path_xy
+        near = np.hypot(*(a.positions_xy - pose[:2]).T) <= c.keep_right_walkers_within_m
+        if not near.any():
+            return path_xy
+        return keep_right(
+            path_xy,
+            grid.cost,
+            grid.signed_distance_m,
+            grid.resolution_m,
+            grid.origin_xy_m,
+            offset_m=c.keep_right_m,
+            clearance_m=max(c.keep_right_clearance_m, c.global_planner.curb_margin_m),
+            below_width_m=c.keep_right_below_width_m,
+            taper_m=c.keep_right_taper_m,
+            lethal_cost=c.global_planner.lethal_cost,
+        )
+
     def _search_failed(self, goal: ActiveGoal, pose: np.ndarray) -> str:
         """Why a search ended without its object: how far it looked, and what it found."""
         return f"searched {self._searched_m(goal, pose):.1f} m ahead: {goal.search_why}"
@@ -1489,22 +1561,27 @@ class PlannerNode(Node):
                 goal.blocked_reason = ""
                 return goal.pose[:2]
             goal.blocked_reason = ap.reason
-            if goal.holding and not goal.searching:
+            people = self._people_in_the_way(grid, pose, goal.pose[:2])
+            if goal.holding and not goal.searching and not people:
                 # a hold ends only when the pose itself (or a new one) is reachable: a robot
                 # that wanders to each new "nearest point" of a noisy map drives into the
                 # parts of it that are wrong (a blind start area beside a curb). A search's
-                # end lies beyond the map: it goes on as soon as the map lets it nearer
+                # end lies beyond the map, and people move on: it goes on as soon as the map
+                # lets it nearer
                 return None
             goal.waypoint = ap.target_xy
             if ap.target_xy is None:
-                goal.hold_since_ns = now
-                self.log.info(
-                    "goal %d: holding at %s, nothing nearer the pose %s on this map (%s)",
-                    goal.goal_id,
-                    np.round(pose[:2], 2).tolist(),
-                    np.round(goal.pose[:2], 2).tolist(),
-                    ap.reason,
-                )
+                if not goal.holding:
+                    self.log.info(
+                        "goal %d: holding at %s, nothing nearer the pose %s on this map (%s)%s",
+                        goal.goal_id,
+                        np.round(pose[:2], 2).tolist(),
+                        np.round(goal.pose[:2], 2).tolist(),
+                        ap.reason,
+                        ": people in the way" if people else "",
+                    )
+                if not goal.holding or people:  # waiting for people is not a blocked goal
+                    goal.hold_since_ns = now
             goal.holding = ap.target_xy is None
             if not goal.holding:
                 goal.hold_since_ns = 0

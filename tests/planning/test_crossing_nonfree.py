@@ -130,7 +130,7 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.log, node._crossing = _node(cfg).log, None
     node.objects = objects
     node.pose, node.start_pose, node.trail, node.visited = np.asarray(pose), None, [], []
-    node.arrived_xy = None
+    node.arrived_xy, node.agents = None, None
     node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
     node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
     node.look_until_ns = node.paused_until_ns = 0

@@ -11,6 +11,8 @@ from planning.global_planner import (
     Replanner,
     cell_of,
     fill_blind_zone,
+    keep_right,
+    without_walkers,
 )
 from planning.traversability import signed_distance
 
@@ -345,3 +347,85 @@ def test_a_blind_zone_guess_leaves_the_robot_room_to_turn():
     planner = GlobalPlanner(PlannerConfig())
     sd = signed_distance(new >= 1.0, res, 5.0, 1.0)
     assert not planner.plan(new, sd, res, origin, np.zeros(2), np.array([0.5, -3.0])).ok
+
+
+def corridor(width_m: float, length_m: float = 20.0) -> np.ndarray:
+    """Walls along x with ``width_m`` of floor between them, centred on y = 3 m."""
+    n_y, n_x = 60, round(length_m / RES)
+    y = (np.arange(n_y) + 0.5) * RES
+    occ = np.zeros((n_y, n_x), dtype=bool)
+    occ[np.abs(y - 3.0) > width_m / 2, :] = True
+    return occ
+
+
+def keep(path: np.ndarray, occ: np.ndarray, **kw) -> np.ndarray:
+    cost, sd = layers(occ)
+    args = dict(offset_m=0.5, clearance_m=0.55, below_width_m=2.6, taper_m=1.5)
+    return keep_right(path, cost, sd, RES, np.zeros(2), **{**args, **kw})
+
+
+def straight(x0: float, x1: float, y: float = 3.0) -> np.ndarray:
+    xs = np.arange(x0, x1 + 1e-9, RES) if x1 > x0 else np.arange(x0, x1 - 1e-9, -RES)
+    return np.c_[xs, np.full(len(xs), y)]
+
+
+def test_keep_right_in_a_narrow_corridor_leaves_the_other_side_free():
+    occ = corridor(1.8)
+    _, sd = layers(occ)
+    path = straight(1.0, 15.0)
+    out = keep(path, occ)
+    mid = out[(path[:, 0] > 3.0) & (path[:, 0] < 12.0)]
+    # heading +x, the right is -y: as far as the 0.55 m clearance allows (0.9 - 0.55 m)
+    assert np.all(mid[:, 1] < 3.0 - 0.25)
+    assert np.all(mid[:, 1] > 3.0 - 0.9 + 0.55 - RES)
+    assert np.min(sd_along(out, sd)) >= 0.55 - 1e-6
+    np.testing.assert_allclose(out[-1], path[-1])  # the goal stays the goal
+    np.testing.assert_allclose(out[:, 0], path[:, 0], atol=1e-9)  # moved across only
+    assert np.max(np.abs(np.diff(out[:, 1]))) < 0.1  # ramped in and out, no step
+    back = keep(path[::-1], occ)  # the other way along, the right is +y
+    assert np.all(back[(path[::-1, 0] > 3.0) & (path[::-1, 0] < 12.0), 1] > 3.0 + 0.25)
+
+
+def test_keep_right_leaves_wide_ground_and_tight_passages_alone():
+    path = straight(1.0, 15.0)
+    np.testing.assert_allclose(keep(path, corridor(4.0)), path)  # room to pass anyway
+    # 1.2 m wide: 0.55 m of clearance leaves the centre a cell of room at most
+    tight = keep(path, corridor(1.2))
+    assert np.max(np.abs(tight[:, 1] - 3.0)) <= RES + 1e-6
+    np.testing.assert_allclose(keep(path, corridor(1.8), offset_m=0.0), path)
+
+
+def test_keep_right_never_moves_a_point_past_an_obstacle():
+    occ = corridor(1.8)
+    occ[22:25, 60:80] = True  # a standing walker's trace on the right side, x 6-8 m
+    _, sd = layers(occ)
+    path = straight(1.0, 15.0)
+    out = keep(path, occ)
+    assert np.all(sd_along(out, sd) >= np.minimum(sd_along(path, sd), 0.55) - 1e-6)
+    beside = out[(path[:, 0] > 6.0) & (path[:, 0] < 8.0)]
+    assert np.all(beside[:, 1] >= 3.0 - 1e-9)  # no room to its right there: on the axis
+
+
+def test_without_walkers_opens_the_ground_they_stand_on_and_nothing_else():
+    occ = corridor(1.8)
+    occ[25:35, 60:65] = True  # a walker's body and feet across the corridor at x 6.0-6.5
+    cost, sd = layers(occ)
+    p = GlobalPlanner(PlannerConfig(curb_margin_m=0.45))
+    start, goal = np.array([1.0, 3.0]), np.array([15.0, 3.0])
+    assert not p.plan(cost, sd, RES, np.zeros(2), start, goal).ok
+    walker = np.array([[6.25, 3.0]])
+    c2, s2 = without_walkers(cost, sd, RES, np.zeros(2), walker, 1.0, 0.45)
+    r = p.plan(c2, s2, RES, np.zeros(2), start, goal)
+    assert r.ok, r.reason
+    assert np.array_equal(cost, layers(occ)[0]) and np.array_equal(sd, layers(occ)[1])
+    near = np.hypot(*(np.argwhere(np.ones_like(occ))[:, ::-1] * RES + RES / 2 - walker[0]).T)
+    far = (near > 1.0).reshape(occ.shape)
+    assert np.array_equal(c2[far], cost[far]) and np.array_equal(s2[far], sd[far])
+    assert np.all(c2[occ & far] == 1.0)  # the walls stay walls
+    # a walker beside the way, not on it, opens nothing that was shut
+    aside = without_walkers(cost, sd, RES, np.zeros(2), np.array([[12.0, 3.0]]), 1.0, 0.45)
+    assert not p.plan(*aside, RES, np.zeros(2), start, goal).ok
+    # no walkers, or unusable ones: the layers as they were
+    for pts, r_m in ((np.zeros((0, 2)), 1.0), (np.array([[np.nan, 3.0]]), 1.0), (walker, 0.0)):
+        c3, s3 = without_walkers(cost, sd, RES, np.zeros(2), pts, r_m, 0.45)
+        assert np.array_equal(c3, cost) and np.array_equal(s3, sd)

@@ -19,6 +19,7 @@ from planning.goals import (
     standoff_pose,
     standoff_search,
     surroundings_mapped,
+    walking_distance_m,
 )
 from planning.traversability import GridLayers, signed_distance
 
@@ -943,3 +944,27 @@ def test_a_goal_named_in_its_colour_is_not_traded_for_a_door_of_guessed_colour(r
     again = make_object(50, "red door", 6.9, 4.8, extent=(0.9, 0.1, 1.9), seen=42, views=42)
     new = resolver.reresolve(phrase, [wall, again], origin, np.array([3.0, 2.0]), 12)
     assert isinstance(new, GoalAccepted) and new.object.id == 50
+
+
+def test_equally_good_matches_rank_by_the_way_to_walk_to_them(encoder, resolver):
+    # narrow_sidewalks' white door: two trees 10 m off; the one behind the building is 0.1 m
+    # nearer in a straight line, the one along the walk far nearer to walk to
+    untrav = np.zeros((200, 200), dtype=bool)
+    untrav[50:120, :90] = True  # the building, x 0-9 m, y 5-12 m
+    grid = make_grid(untrav)
+    along = make_object(1, "tree", 14.4, 3.2, seen=20)
+    behind = make_object(2, "tree", 4.4, 13.4, seen=20)
+    here = np.array([4.4, 3.5])  # no heading: the robot faces the door it reached
+    out = resolver.resolve(parse_target("the tree"), [along, behind], here, grid)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1
+    straight = GoalResolver(encoder, GoalConfig(rank_by_walking=False))
+    out = straight.resolve(parse_target("the tree"), [along, behind], here, grid)
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # the grid measures nothing beyond itself: there the straight line ranks as before
+    far = make_object(3, "tree", 4.4, 23.0, seen=20)
+    nearer = make_object(4, "tree", 24.0, 3.5, seen=20)
+    out = resolver.resolve(parse_target("the tree"), [far, nearer], here, grid)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+    assert np.isinf(walking_distance_m(grid, here, np.array([[24.0, 3.5]]), 0.5, GoalConfig()))
+    walk = walking_distance_m(grid, here, np.array([[14.4, 3.2], [4.4, 13.4]]), 2.8, GoalConfig())
+    assert 6.5 < walk[0] < 10.5 and walk[1] > 13.0  # round the building's east end

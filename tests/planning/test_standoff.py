@@ -156,7 +156,7 @@ def _node(cfg: PlannerNodeConfig) -> PlannerNode:
     node.cfg = cfg
     node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
     node.log = _Log()  # type: ignore[assignment]
-    node.objects = []
+    node.objects, node.agents = [], None
     node._crossing = None
     node.trail, node.visited = [], []
     return node
