@@ -50,6 +50,7 @@ __all__ = [
     "keep_right",
     "level_support",
     "mark_unknown_steps",
+    "room_to_the_right_m",
     "without_walkers",
 ]
 
@@ -800,6 +801,57 @@ def without_walkers(
     return cost, sd
 
 
+def room_to_the_right_m(
+    pts_xy: np.ndarray,
+    right: np.ndarray,
+    cost: np.ndarray,
+    signed_distance_m: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    *,
+    offset_m: float,
+    clearance_m: float,
+    below_width_m: float,
+    lethal_cost: float = 1.0,
+) -> np.ndarray:
+    """(N,) how far (m, at most ``offset_m``, in cells) each point may move along its unit
+    vector ``right`` (N, 2) with every point on the way keeping ``clearance_m`` of signed
+    distance on passable ground (unseen ground counts as passable, an unknown distance does
+    not); 0 where the point itself lacks that clearance or where the free width across it
+    (obstacle to obstacle along ``right``) is ``below_width_m`` or more."""
+    pts = np.asarray(pts_xy, dtype=np.float64).reshape(-1, 2)
+    right = np.asarray(right, dtype=np.float64).reshape(-1, 2)
+    res = float(resolution_m)
+    sd = np.asarray(signed_distance_m)
+    h, w = sd.shape
+    ok = np.where(np.isfinite(cost), cost < lethal_cost, True) & np.where(
+        np.isfinite(sd), sd >= clearance_m, False
+    )
+    reach = np.arange(1, math.ceil(below_width_m / res) + 1) * res  # (K,)
+
+    def sample(layer: np.ndarray, sign: float, fill: float | bool) -> np.ndarray:
+        probe = pts[:, None, :] + sign * reach[None, :, None] * right[:, None, :]
+        ix, iy = np.moveaxis(cell_of(probe, res, origin_xy_m), -1, 0)
+        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        out = np.full(ix.shape, fill, dtype=layer.dtype)
+        out[inside] = layer[iy[inside], ix[inside]]
+        return out
+
+    def first_obstacle_m(sign: float) -> np.ndarray:
+        hit = sample(np.where(np.isfinite(sd), sd, np.inf), sign, np.inf) <= 0.0
+        return np.where(hit.any(axis=1), reach[np.argmax(hit, axis=1)], np.inf)
+
+    width = first_obstacle_m(1.0) + first_obstacle_m(-1.0)
+    ix0, iy0 = cell_of(pts, res, origin_xy_m).T
+    inside0 = (ix0 >= 0) & (ix0 < w) & (iy0 >= 0) & (iy0 < h)
+    ok0 = np.zeros(len(pts), bool)
+    ok0[inside0] = ok[iy0[inside0], ix0[inside0]]
+    steps = reach <= offset_m + 1e-9
+    run = sample(ok, 1.0, False)[:, steps]
+    free_run = np.cumprod(run, axis=1).sum(axis=1)  # samples clear, counted from the path out
+    return np.where(ok0 & (width < below_width_m), free_run * res, 0.0)
+
+
 def keep_right(
     path_xy: np.ndarray,
     cost: np.ndarray,
@@ -827,38 +879,21 @@ def keep_right(
     pts = np.asarray(path_xy, dtype=np.float64)
     if len(pts) < 2 or offset_m <= 0:
         return pts.copy()
-    res = float(resolution_m)
-    sd = np.asarray(signed_distance_m)
-    h, w = sd.shape
-    ok = np.where(np.isfinite(cost), cost < lethal_cost, True) & np.where(
-        np.isfinite(sd), sd >= clearance_m, False
-    )
     tangent = np.gradient(pts, axis=0)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-9)[:, None]
     right = np.c_[tangent[:, 1], -tangent[:, 0]]
-    reach = np.arange(1, math.ceil(below_width_m / res) + 1) * res  # (K,)
-
-    def sample(layer: np.ndarray, sign: float, fill: float | bool) -> np.ndarray:
-        probe = pts[:, None, :] + sign * reach[None, :, None] * right[:, None, :]
-        ix, iy = np.moveaxis(cell_of(probe, res, origin_xy_m), -1, 0)
-        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        out = np.full(ix.shape, fill, dtype=layer.dtype)
-        out[inside] = layer[iy[inside], ix[inside]]
-        return out
-
-    def first_obstacle_m(sign: float) -> np.ndarray:
-        hit = sample(np.where(np.isfinite(sd), sd, np.inf), sign, np.inf) <= 0.0
-        return np.where(hit.any(axis=1), reach[np.argmax(hit, axis=1)], np.inf)
-
-    width = first_obstacle_m(1.0) + first_obstacle_m(-1.0)
-    ix0, iy0 = cell_of(pts, res, origin_xy_m).T
-    inside0 = (ix0 >= 0) & (ix0 < w) & (iy0 >= 0) & (iy0 < h)
-    ok0 = np.zeros(len(pts), bool)
-    ok0[inside0] = ok[iy0[inside0], ix0[inside0]]
-    steps = reach <= offset_m + 1e-9
-    run = sample(ok, 1.0, False)[:, steps]
-    free_run = np.cumprod(run, axis=1).sum(axis=1)  # samples clear, counted from the path out
-    allowed = np.where(ok0 & (width < below_width_m), free_run * res, 0.0)
+    allowed = room_to_the_right_m(
+        pts,
+        right,
+        cost,
+        signed_distance_m,
+        resolution_m,
+        origin_xy_m,
+        offset_m=offset_m,
+        clearance_m=clearance_m,
+        below_width_m=below_width_m,
+        lethal_cost=lethal_cost,
+    )
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     along = np.concatenate([[0.0], np.cumsum(seg)])
     spacing = max(float(np.median(seg)), 1e-6)
