@@ -803,13 +803,14 @@ class PlannerNode(Node):
 
     # -- the goal service -----------------------------------------------------------------
     def _log_object_map(self) -> None:
-        """One line with every object a goal could name: id, label, position, extent, and
-        detections over views."""
+        """One line with every object a goal could name: id, label, position and extent
+        (x, y, z: the tests on a kind's width, depth and height read them), and detections
+        over views."""
         self.log.info(
             "object map: %s",
             [
-                f"#{o.id} {o.label} at {np.round(o.position_m[:2], 1).tolist()}"
-                f" ext {np.round(o.extent_m[:2], 1).tolist()} n={o.n_observations}"
+                f"#{o.id} {o.label} at {np.round(o.position_m[:3], 1).tolist()}"
+                f" ext {np.round(o.extent_m[:3], 1).tolist()} n={o.n_observations}"
                 f"/{o.n_views}"
                 for o in self.objects
             ],
