@@ -261,6 +261,7 @@ class PlannerNodeConfig(Section):
     # held on the corridor's axis, at the end node where the walkers turn back, and a walker
     # stood 0.6 m in front of it for a minute, neither able to pass the other.
     stand_aside_min_m: float = Field(0.15, gt=0)
+    stand_aside_timeout_s: float = Field(5.0, gt=0)
     # A hold that the tracked walkers cause (with the ground within their radius, the curb
     # margin and this of each one passable, the robot could get nearer its pose) is waiting
     # for people: the robot goes on as soon as the map lets it nearer, even on an object goal
@@ -364,7 +365,8 @@ class ActiveGoal:
     pose_checked: bool = True  # False: made before the ground in front of the object was mapped
     waypoint: np.ndarray | None = None  # where to head while the pose is beyond the map
     holding: bool = False  # no reachable point is nearer the pose than the robot: hold
-    standing_aside: bool = False  # it has stood aside for walkers while holding
+    aside_xy: np.ndarray | None = None  # where it stands aside for walkers while holding
+    aside_since_ns: int = 0
     hold_since_ns: int = 0  # when the robot began to hold (0: not holding)
     blocked_reason: str = ""  # why the pose itself cannot be planned to (empty: it can)
     no_pose_why: str = ""  # why the last search found no pose in the band (empty: it found one)
@@ -1327,6 +1329,8 @@ class PlannerNode(Node):
                 target = self._nav_target(goal, grid, pose, now)
             if target is None:
                 target = self._stand_aside(goal, grid, pose)
+            else:
+                goal.aside_xy = None  # on its way again
             if target is None:  # nothing on this map is nearer the pose: hold, let it change
                 goal.last_path_ns = now
                 self.status["plan"] = f"holding: {goal.blocked_reason}"
@@ -1485,8 +1489,20 @@ class PlannerNode(Node):
         return bool(np.any(d <= c.keep_right_walkers_within_m))
 
     def _stand_aside(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> np.ndarray | None:
-        """Where a holding robot stands aside for walkers (``stand_aside_min_m``), or None."""
+        """Where a holding robot stands aside for walkers (``stand_aside_min_m``), or None.
+
+        Once chosen the place stays until the robot is there, it is no longer passable, or
+        ``stand_aside_timeout_s`` has passed: chosen afresh on each map, it came and went
+        with the walkers' traces, and the robot did not move."""
         c = self.cfg
+        now = self.now_ns()
+        if goal.aside_xy is not None:
+            there = float(np.hypot(*(goal.aside_xy - pose[:2]))) < 0.1
+            late = (now - goal.aside_since_ns) / 1e9 > c.stand_aside_timeout_s
+            if there or late or not self._passable_at(grid, goal.aside_xy):
+                goal.aside_xy = None
+                return None
+            return goal.aside_xy
         way = goal.pose[:2] - pose[:2]
         n = float(np.hypot(*way))
         if n < 1.0 or not self._walkers_near(pose):
@@ -1506,15 +1522,14 @@ class PlannerNode(Node):
         )[0]
         if room < c.stand_aside_min_m:
             return None
-        if not goal.standing_aside:
-            self.log.info(
-                "goal %d: standing %.2f m aside to the right for the walkers near, at %s",
-                goal.goal_id,
-                room,
-                np.round(pose[:2] + room * right, 2).tolist(),
-            )
-        goal.standing_aside = True
-        return pose[:2] + room * right
+        goal.aside_xy, goal.aside_since_ns = pose[:2] + room * right, now
+        self.log.info(
+            "goal %d: standing %.2f m aside to the right for the walkers near, at %s",
+            goal.goal_id,
+            room,
+            np.round(goal.aside_xy, 2).tolist(),
+        )
+        return goal.aside_xy
 
     def _reference_path(self, path_xy: np.ndarray, grid: Any, pose: np.ndarray) -> np.ndarray:
         """The path the MPC tracks: the plan, kept to its right in a narrow passage with a
