@@ -230,13 +230,18 @@ class GoalConfig(Section):
     #: near behind it. With the robot's heading unknown, or for ordinals ("the nearest
     #: bench", "the second door"), the plain distance counts. 1: off.
     behind_distance_factor: float = Field(2.0, ge=1)
-    #: Equally good matches are ranked by the way to walk to them on the grid (to within
-    #: ``max_standoff_m`` of their footprint, over ground the global planner may use, unseen
-    #: ground included, then straight on), where the grid holds one; by the straight line
-    #: where it does not. At narrow_sidewalks' white door "the tree" meant the tree 10 m on
-    #: along the walk, but the one behind the building was 0.1 m nearer in a straight line,
-    #: and the robot went round the building to it. False: the straight line always.
+    #: Equally good matches are ranked by the way to them on the grid, counted as the global
+    #: planner counts it: to within ``max_standoff_m`` of their footprint, over ground it may
+    #: use, a metre costing ``1 + walk_cost_weight * cost`` (``walk_unknown_cost`` for unseen
+    #: ground, as for what lies off the grid, counted in a straight line). At
+    #: narrow_sidewalks' white door "the tree" meant the tree 9 m on along the walk, but the
+    #: one behind the building was as near in a straight line, and the robot went to it in
+    #: four full runs. False: the straight line, as before.
     rank_by_walking: bool = True
+    #: the global planner's ``cost_weight`` and ``unknown_cost`` (the planner checks that they
+    #: agree)
+    walk_cost_weight: float = Field(4.0, ge=0)
+    walk_unknown_cost: float = Field(0.6, ge=0, le=1)
     #: A goal under way switches to an equally good match this much nearer (from where the
     #: command was given) than its current object: one the object map had not confirmed when
     #: the goal was made. campus_crowd's "take me to the door" went to a window read as a door
@@ -1056,8 +1061,10 @@ class GoalResolver:
         ``behind_distance_factor`` given a heading."""
         rel = np.asarray(pos, dtype=np.float64).reshape(-1, 2) - np.asarray(robot_xy)[:2]
         dist = np.linalg.norm(rel, axis=1)
-        if walk_m is not None:
-            dist = np.where(np.isfinite(walk_m), np.maximum(walk_m, dist), dist)
+        if walk_m is not None:  # off the grid: a straight line over unseen ground
+            c = self.cfg
+            unseen = dist * (1.0 + c.walk_cost_weight * c.walk_unknown_cost)
+            dist = np.where(np.isfinite(walk_m), np.maximum(walk_m, dist), unseen)
         f = self.cfg.behind_distance_factor
         if heading_rad is None or f <= 1.0:
             return dist
@@ -1338,10 +1345,12 @@ def walking_distance_m(
     reach_m: np.ndarray | float,
     cfg: GoalConfig,
 ) -> np.ndarray:
-    """(K,) metres to walk from ``from_xy`` to within ``reach_m`` of each of ``targets_xy``
-    (K, 2) and on to it in a straight line, over the grid's cells the global planner may use
-    (traversable or unseen, ``curb_margin_m`` from the untraversable); inf where the grid
-    does not connect them (a target off the grid, a start with no such cell within 1 m).
+    """(K,) the way from ``from_xy`` to within ``reach_m`` of each of ``targets_xy`` (K, 2)
+    and on to it in a straight line, over the grid's cells the global planner may use
+    (traversable or unseen, ``curb_margin_m`` from the untraversable), each metre counted
+    ``1 + walk_cost_weight * cost`` (unseen: ``walk_unknown_cost``) as the planner counts
+    it, and the last straight stretch as unseen ground; inf where the grid does not connect
+    them (a target off the grid, a start with no such cell within 1 m).
 
     The cells searched are those within the box round ``from_xy`` and the targets, grown by
     the reach and 5 m, so the cost follows the targets' spread, not the map's size.
@@ -1372,16 +1381,20 @@ def walking_distance_m(
     s_cell = escape_cell(free, s, round(1.0 / res))
     if s_cell is None:
         return out
-    mcp = MCP_Geometric(np.where(free, 1.0, np.inf))
+    per_m = 1.0 + cfg.walk_cost_weight * np.where(
+        np.isfinite(cost), np.clip(cost, 0.0, 1.0), cfg.walk_unknown_cost
+    )
+    mcp = MCP_Geometric(np.where(free, per_m, np.inf))
     field, _ = mcp.find_costs([(int(s_cell[1]), int(s_cell[0]))])
     field = np.asarray(field) * res
+    unseen_m = 1.0 + cfg.walk_cost_weight * cfg.walk_unknown_cost
     ys, xs = np.mgrid[lo[1] : hi[1], lo[0] : hi[0]]
     cx, cy = (xs + 0.5) * res + origin[0], (ys + 0.5) * res + origin[1]
     for k, (p, r) in enumerate(zip(pts, reach, strict=True)):
         gap = np.hypot(cx - p[0], cy - p[1])
         near = (gap <= r) & np.isfinite(field)
         if near.any():
-            out[k] = float(np.min(field[near] + gap[near]))
+            out[k] = float(np.min(field[near] + unseen_m * gap[near]))
     return out
 
 

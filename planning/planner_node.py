@@ -325,6 +325,20 @@ class PlannerNodeConfig(Section):
     odom_gate: OdomGateConfig = OdomGateConfig()
 
     @model_validator(mode="after")
+    def _walking_counted_as_planned(self) -> PlannerNodeConfig:
+        g, p = self.goals, self.global_planner
+        for mine, theirs in (
+            ("walk_cost_weight", "cost_weight"),
+            ("walk_unknown_cost", "unknown_cost"),
+        ):
+            if getattr(g, mine) != getattr(p, theirs):
+                raise ValueError(
+                    f"goals.{mine} = {getattr(g, mine)} differs from global_planner.{theirs} = "
+                    f"{getattr(p, theirs)}: goals are ranked by the way as the planner counts it"
+                )
+        return self
+
+    @model_validator(mode="after")
     def _ground_margin_within_curb_margin(self) -> PlannerNodeConfig:
         curb = self.global_planner.curb_margin_m
         if self.nonfree_ground_margin_m > curb:

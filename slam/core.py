@@ -19,6 +19,7 @@ Covariances are 6x6 in ROS order (x, y, z, roll, pitch, yaw), body frame.
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
@@ -59,6 +60,21 @@ class SlamConfig(Section):
         description="ICP this far from the IMU prediction: its factor is tied to the previous "
         "keyframe and becomes the reference of later ones (max 0.07 m on the campus loop)",
     )
+    # A robot whose drive command (``add_command``: /cmd_vel) has been zero for this long
+    # before a keyframe's interval, and whose IMU is still over it (angular rate within
+    # ``still_gyro_radps`` of the gyro's bias, specific force varying less than
+    # ``still_accel_std_mps2``), stands: that keyframe is tied to the last one by a zero-motion
+    # factor (``still_sigma_m``, ``still_sigma_rad``, and zero velocity) instead of by ICP,
+    # and later ICP factors refer to it. Neither test alone will do: at constant speed on
+    # smooth ground the IMU is as still as at rest, and a zero command may come with the
+    # robot still rolling. Among corridor_crowd's 40 walkers, in a 1.8 m corridor whose walls
+    # say nothing along it, ICP on a standing robot slid 3.6 m in 10 s in one run and 380 m
+    # in two minutes in another. None: never (no commands heard: never either).
+    still_after_s: float | None = Field(0.5, gt=0)
+    still_gyro_radps: float = Field(0.02, gt=0)
+    still_accel_std_mps2: float = Field(0.05, gt=0)
+    still_sigma_m: float = Field(0.005, gt=0)
+    still_sigma_rad: float = Field(0.002, gt=0)
     imu_buffer_s: float = Field(5.0, gt=0)
     lidar_only_sigma_m: float = Field(0.02, gt=0, description="per-scan growth in lidar only")
     lidar_only_sigma_rad: float = Field(0.005, gt=0)
@@ -182,6 +198,8 @@ class SlamPipeline:
         self._out_pim = None
         self._out_t = 0.0
         self._out_cov = np.eye(6) * 1e-6
+        self._moving_cmd_t: float | None = None  # latest non-zero drive command (s)
+        self._cmd_heard = False
 
     def set_extrinsics(self, T_base_lidar: np.ndarray, T_base_imu: np.ndarray | None) -> None:
         """Mounting of the LiDAR and the IMU in base_link (e.g. from /tf_static), 4x4 each."""
@@ -194,6 +212,36 @@ class SlamPipeline:
         if not self.graph.active:
             return None
         return ImuRateOutput(self.graph, self._samples_after(self.graph.t_s), self._covariance())
+
+    # ------------------------------------------------------------------------ commands
+    def add_command(self, stamp_ns: int, v_mps: float, w_radps: float) -> None:
+        """The drive command in force from ``stamp_ns`` (forward speed, yaw rate): a robot
+        commanded to stand for ``still_after_s`` with a still IMU stands (``still_after_s``).
+        A non-finite command counts as motion."""
+        t = int(stamp_ns) / NS
+        moving = not (math.isfinite(v_mps) and math.isfinite(w_radps)) or (
+            abs(v_mps) > 1e-3 or abs(w_radps) > 1e-3
+        )
+        self._cmd_heard = True
+        if moving and (self._moving_cmd_t is None or t > self._moving_cmd_t):
+            self._moving_cmd_t = t
+
+    def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> bool:
+        """Whether the robot stood still over (t0, t1] (``still_after_s``)."""
+        c = self.cfg
+        if c.still_after_s is None or not self._cmd_heard:
+            return False
+        if self._moving_cmd_t is not None and self._moving_cmd_t > t0 - c.still_after_s:
+            return False
+        span = [x for x in imu if t0 < x.t_s <= t1]
+        if len(span) < 2:
+            return False
+        acc = np.array([x.accel for x in span])
+        gyr = np.array([x.gyro for x in span]) - np.asarray(self.graph.bias.gyroscope())
+        return bool(
+            np.all(np.linalg.norm(gyr, axis=1) < c.still_gyro_radps)
+            and np.all(acc.std(axis=0) < c.still_accel_std_mps2)
+        )
 
     # ------------------------------------------------------------------------ IMU
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
@@ -509,12 +557,20 @@ class SlamPipeline:
         if slip:
             anchor = None
         rel_ref = rel if anchor is None else np.linalg.inv(anchor) @ reg.pose
+        still = fused and self._standing(g.t_s, t_end, imu)
+        if still:
+            rel_ref = None  # ICP on a standing robot only measures what walks past it
         if fused and g.add_keyframe(
-            t_end, imu, rel_ref, reg.information, None if anchor is None else ref
+            t_end,
+            imu,
+            rel_ref,
+            reg.information,
+            None if anchor is None else ref,
+            still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad) if still else None,
         ):
-            if slip:
+            if slip or still:
                 self._icp_ref = g.k
-                self.counts["icp_slips"] += 1
+                self.counts["icp_slips" if slip else "still_keyframes"] += 1
             keep = {g.origin, self._icp_ref}
             self._icp_at = {
                 k: v for k, v in self._icp_at.items() if k in keep or k >= g.epoch_start

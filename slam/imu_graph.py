@@ -328,6 +328,7 @@ class ImuGraph:
         relative_pose: np.ndarray | None,
         information: np.ndarray | None,
         reference_k: int | None = None,
+        still: tuple[float, float] | None = None,
     ) -> bool:
         """Add keyframe k+1 at ``t_s`` with IMU since the last keyframe and an ICP relative pose.
 
@@ -339,6 +340,10 @@ class ImuGraph:
         with the IMU's much tighter relative rotations the fused heading drifted like dead
         reckoning (measured: 1.9 deg of yaw over the 370 m campus loop, where the ICP alone
         kept 0.1 deg).
+
+        ``still`` (sigma m, sigma rad): the robot stood over the interval; the new keyframe
+        is tied to the last one by a zero-motion factor with these sigmas, and its velocity
+        to zero (with the position sigma per second).
 
         Returns False (and leaves the graph inactive) when the IMU does not cover the interval
         or the optimisation fails; the caller then re-initialises from its own pose.
@@ -371,6 +376,21 @@ class ImuGraph:
             graph.add(
                 gtsam.BetweenFactorPose3(
                     X(ref), X(j), gtsam.Pose3(np.asarray(relative_pose, dtype=float)), noise
+                )
+            )
+        if still is not None:
+            sigma_m, sigma_rad = still
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    X(i),
+                    X(j),
+                    gtsam.Pose3(),
+                    gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rad] * 3 + [sigma_m] * 3)),
+                )
+            )
+            graph.add(
+                gtsam.PriorFactorVector(
+                    V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma_m)
                 )
             )
         values = gtsam.Values()

@@ -166,6 +166,7 @@ class SlamNode(Node):
         self.subscribe("/tf_static", self._on_tf_static, max_age_s=1e9)
         self.subscribe("/imu/data", self._on_imu)
         self.subscribe("/lidar/points", self._on_points)
+        self.subscribe("/cmd_vel", self._on_cmd)
         self.every(cfg.map_rate_hz, self.publish_map, name="map")
         self.every(10.0, self._check_save, name="save")
         self._worker = threading.Thread(target=self._work, name="slam-worker", daemon=True)
@@ -219,6 +220,12 @@ class SlamNode(Node):
                     self._publish_odom(st, pose, cov, self.pipeline.velocity)
             finally:
                 self._plock.release()
+
+    def _on_cmd(self, m: Any) -> None:
+        """The drive command: whether the robot is meant to stand (``still_after_s``)."""
+        stamp = msgs.stamp_to_ns(m.header.stamp)
+        v, w = float(m.twist.linear.x), float(m.twist.angular.z)
+        self.pipeline.add_command(stamp, v, w)  # two scalars: no need to wait for the worker
 
     def _drain_imu(self) -> None:
         """Hand the buffered IMU samples to the pipeline (caller holds the pipeline lock)."""

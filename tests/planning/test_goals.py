@@ -951,20 +951,30 @@ def test_equally_good_matches_rank_by_the_way_to_walk_to_them(encoder, resolver)
     # nearer in a straight line, the one along the walk far nearer to walk to
     untrav = np.zeros((200, 200), dtype=bool)
     untrav[50:120, :90] = True  # the building, x 0-9 m, y 5-12 m
-    grid = make_grid(untrav)
     along = make_object(1, "tree", 14.4, 3.2, seen=20)
     behind = make_object(2, "tree", 4.4, 13.4, seen=20)
     here = np.array([4.4, 3.5])  # no heading: the robot faces the door it reached
-    out = resolver.resolve(parse_target("the tree"), [along, behind], here, grid)
-    assert isinstance(out, GoalAccepted) and out.object.id == 1
     straight = GoalResolver(encoder, GoalConfig(rank_by_walking=False))
-    out = straight.resolve(parse_target("the tree"), [along, behind], here, grid)
-    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    # the building mapped whole, or only its front with the rest unseen (as from its door)
+    unseen = np.zeros_like(untrav)
+    unseen[51:120, :90] = True
+    front = untrav.copy()
+    front[51:120, :90] = False
+    for grid in (make_grid(untrav), make_grid(front, unknown=unseen)):
+        out = resolver.resolve(parse_target("the tree"), [along, behind], here, grid)
+        assert isinstance(out, GoalAccepted) and out.object.id == 1
+        out = straight.resolve(parse_target("the tree"), [along, behind], here, grid)
+        assert isinstance(out, GoalAccepted) and out.object.id == 2
     # the grid measures nothing beyond itself: there the straight line ranks as before
+    grid = make_grid(untrav)
     far = make_object(3, "tree", 4.4, 23.0, seen=20)
     nearer = make_object(4, "tree", 24.0, 3.5, seen=20)
     out = resolver.resolve(parse_target("the tree"), [far, nearer], here, grid)
     assert isinstance(out, GoalAccepted) and out.object.id == 3
-    assert np.isinf(walking_distance_m(grid, here, np.array([[24.0, 3.5]]), 0.5, GoalConfig()))
-    walk = walking_distance_m(grid, here, np.array([[14.4, 3.2], [4.4, 13.4]]), 2.8, GoalConfig())
-    assert 6.5 < walk[0] < 10.5 and walk[1] > 13.0  # round the building's east end
+    cfg = GoalConfig()
+    assert np.isinf(walking_distance_m(grid, here, np.array([[24.0, 3.5]]), 0.5, cfg))
+    # counted as the planner counts it: walkway (cost 0.1) at 1.4 per metre, the last
+    # straight stretch to the tree as unseen ground
+    walk = walking_distance_m(grid, here, np.array([[14.4, 3.2]]), 2.8, cfg)[0]
+    per_m, unseen_m = 1.0 + 4.0 * 0.1, 1.0 + 4.0 * 0.6
+    assert per_m * 10.0 - 0.5 < walk < per_m * 7.2 + unseen_m * 2.8 + 0.5

@@ -159,3 +159,50 @@ def test_evaluate_cli_json(tmp_path, capsys) -> None:
     assert 0.5 < res["rpe_pct"] < 1.5
     assert res["ate_rmse_m"] > 0.05
     assert main([str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt")]) == 2
+
+
+def _standing_among_walkers(commands: str) -> tuple[list, SlamPipeline]:
+    """A robot standing 8 s in a bare corridor while walkers pass it along the corridor;
+    ``commands``: "none" (none heard), "zero" (told to stand) or "drive" (told to drive)."""
+    from slam import synthetic as sy
+    from slam.odometry import OdometryConfig
+
+    traj = sy.unicycle(lambda t: 0 * t, lambda t: 0 * t, 8.0)
+    walls = sy.corridor_boxes()
+    ti, acc, gyr = sy.imu_samples(traj)
+    p = SlamPipeline(
+        SlamConfig(odometry=OdometryConfig(voxel_size_m=0.5, max_range_m=40.0, max_num_threads=1))
+    )
+    starts = np.array([[2.0, 0.7, 1.0], [4.0, -0.7, 1.0], [7.0, 0.7, -1.0], [9.0, -0.7, -1.0]])
+    results, j = [], 0
+    for k in range(79):
+        ts = k * 0.1
+        x = starts[:, 0] + starts[:, 2] * ts  # walkers' centres along the corridor
+        people = np.stack(
+            [
+                np.c_[x - 0.25, starts[:, 1] - 0.25, np.zeros(4)],
+                np.c_[x + 0.25, starts[:, 1] + 0.25, np.full(4, 1.7)],
+            ],
+            axis=1,
+        )
+        pts, tt = sy.scan_at(traj, np.concatenate([walls, people]), ts, 4000, frame_index=k)
+        t_end = ts + float(tt.max())
+        while j < len(ti) and (j == 0 or ti[j - 1] < t_end):
+            p.add_imu(int(ti[j] * 1e9), acc[j], gyr[j])
+            j += 1
+        if commands != "none":
+            p.add_command(int(ts * 1e9), 0.5 if commands == "drive" else 0.0, 0.0)
+        results.append(p.add_scan(int(ts * 1e9), pts, tt))
+    return results, p
+
+
+def test_a_robot_told_to_stand_with_a_still_imu_stands_whatever_walks_past() -> None:
+    results, p = _standing_among_walkers("zero")
+    ok = [r for r in results if r.status == "ok"]
+    assert p.counts["still_keyframes"] > 50 and p.mode == "lidar_inertial"
+    drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+    assert drift < 0.03, drift
+    # no commands heard, or told to drive: ICP ties every keyframe as before
+    for commands in ("none", "drive"):
+        _, q = _standing_among_walkers(commands)
+        assert q.counts["still_keyframes"] == 0
