@@ -37,7 +37,6 @@ from planning.global_planner import (
     fill_blind_zone,
     keep_right,
     mark_unknown_steps,
-    room_to_the_right_m,
     without_walkers,
 )
 from planning.goal_state import SavedGoal, load_goal, save_goal
@@ -255,13 +254,6 @@ class PlannerNodeConfig(Section):
     keep_right_clearance_m: float = Field(0.55, ge=0)
     keep_right_walkers_within_m: float = Field(6.0, gt=0)
     keep_right_taper_m: float = Field(1.5, ge=0)
-    # ... and a robot that holds there (nothing on the map brings it nearer its goal) first
-    # stands aside, as far to the right of the way to its goal as that allows, when that is
-    # at least this far: the walkers it waits for can then pass it. corridor_crowd's robot
-    # held on the corridor's axis, at the end node where the walkers turn back, and a walker
-    # stood 0.6 m in front of it for a minute, neither able to pass the other.
-    stand_aside_min_m: float = Field(0.15, gt=0)
-    stand_aside_timeout_s: float = Field(5.0, gt=0)
     # A hold that the tracked walkers cause (with the ground within their radius, the curb
     # margin and this of each one passable, the robot could get nearer its pose) is waiting
     # for people: the robot goes on as soon as the map lets it nearer, even on an object goal
@@ -379,8 +371,6 @@ class ActiveGoal:
     pose_checked: bool = True  # False: made before the ground in front of the object was mapped
     waypoint: np.ndarray | None = None  # where to head while the pose is beyond the map
     holding: bool = False  # no reachable point is nearer the pose than the robot: hold
-    aside_xy: np.ndarray | None = None  # where it stands aside for walkers while holding
-    aside_since_ns: int = 0
     hold_since_ns: int = 0  # when the robot began to hold (0: not holding)
     blocked_reason: str = ""  # why the pose itself cannot be planned to (empty: it can)
     no_pose_why: str = ""  # why the last search found no pose in the band (empty: it found one)
@@ -1341,10 +1331,6 @@ class PlannerNode(Node):
                 grid = self._goal_grid(goal, grid)
                 self._refresh_goal_pose(goal, grid, pose, now)
                 target = self._nav_target(goal, grid, pose, now)
-            if target is None:
-                target = self._stand_aside(goal, grid, pose)
-            else:
-                goal.aside_xy = None  # on its way again
             if target is None:  # nothing on this map is nearer the pose: hold, let it change
                 goal.last_path_ns = now
                 self.status["plan"] = f"holding: {goal.blocked_reason}"
@@ -1501,49 +1487,6 @@ class PlannerNode(Node):
             return False
         d = np.hypot(*(a.positions_xy - pose[:2]).T)
         return bool(np.any(d <= c.keep_right_walkers_within_m))
-
-    def _stand_aside(self, goal: ActiveGoal, grid: Any, pose: np.ndarray) -> np.ndarray | None:
-        """Where a holding robot stands aside for walkers (``stand_aside_min_m``), or None.
-
-        Once chosen the place stays until the robot is there, it is no longer passable, or
-        ``stand_aside_timeout_s`` has passed: chosen afresh on each map, it came and went
-        with the walkers' traces, and the robot did not move."""
-        c = self.cfg
-        now = self.now_ns()
-        if goal.aside_xy is not None:
-            there = float(np.hypot(*(goal.aside_xy - pose[:2]))) < 0.1
-            late = (now - goal.aside_since_ns) / 1e9 > c.stand_aside_timeout_s
-            if there or late or not self._passable_at(grid, goal.aside_xy):
-                goal.aside_xy = None
-                return None
-            return goal.aside_xy
-        way = goal.pose[:2] - pose[:2]
-        n = float(np.hypot(*way))
-        if n < 1.0 or not self._walkers_near(pose):
-            return None
-        right = np.array([way[1], -way[0]]) / n
-        room = room_to_the_right_m(
-            pose[None, :2],
-            right[None],
-            grid.cost,
-            grid.signed_distance_m,
-            grid.resolution_m,
-            grid.origin_xy_m,
-            offset_m=float(c.keep_right_m),
-            clearance_m=max(c.keep_right_clearance_m, c.global_planner.curb_margin_m),
-            below_width_m=c.keep_right_below_width_m,
-            lethal_cost=c.global_planner.lethal_cost,
-        )[0]
-        if room < c.stand_aside_min_m:
-            return None
-        goal.aside_xy, goal.aside_since_ns = pose[:2] + room * right, now
-        self.log.info(
-            "goal %d: standing %.2f m aside to the right for the walkers near, at %s",
-            goal.goal_id,
-            room,
-            np.round(goal.aside_xy, 2).tolist(),
-        )
-        return goal.aside_xy
 
     def _reference_path(self, path_xy: np.ndarray, grid: Any, pose: np.ndarray) -> np.ndarray:
         """The path the MPC tracks: the plan, kept to its right in a narrow passage with a

@@ -109,25 +109,3 @@ def test_the_mpc_keeps_right_in_a_narrow_passage_only_with_walkers_near(resolver
     node, _ = door_goal(resolver, off)
     node.agents = walkers((5.0, 3.4))
     assert node._reference_path(path, grid, here) is path
-
-
-def test_a_robot_holding_in_a_narrow_passage_stands_aside_for_walkers(resolver) -> None:
-    cfg = PlannerNodeConfig()
-    node, goal = door_goal(resolver, cfg)
-    here = np.array([1.2, 3.0, 0.0])
-    grid = make_grid(corridor_with((20, 25)))
-    assert node._stand_aside(goal, grid, here) is None  # nobody about: it holds where it is
-    node.agents = walkers((2.2, 3.0))
-    side = node._stand_aside(goal, grid, here)
-    # to the right of its way (+x): as far as 0.55 m from the wall allows
-    assert side is not None and abs(side[0] - 1.2) < 0.05 and 2.6 <= side[1] <= 2.75
-    assert any("standing" in line and "aside to the right" in line for line in node.log.lines)
-    there = np.array([1.2, side[1], 0.0])
-    assert node._stand_aside(goal, grid, there) is None  # aside already: it holds there
-    wide = np.zeros((60, 160), bool)  # open ground: walkers pass anyway
-    wide[:, :3] = True
-    wide[28:32, 20:25] = True
-    assert node._stand_aside(goal, make_grid(wide), here) is None
-    node, goal = door_goal(resolver, PlannerNodeConfig(keep_right_m=None))
-    node.agents = walkers((2.2, 3.0))
-    assert node._stand_aside(goal, grid, here) is None
