@@ -1482,6 +1482,8 @@ class PlannerNode(Node):
         return ap.direct or ap.target_xy is not None
 
     def _walkers_near(self, pose: np.ndarray) -> bool:
+        """Whether a tracked walker is within ``keep_right_walkers_within_m`` (False with
+        ``keep_right_m`` None)."""
         a, c = self.agents, self.cfg
         if c.keep_right_m is None or a is None or not len(a.ids):
             return False

@@ -1,6 +1,7 @@
 """The SLAM pipeline core: LiDAR odometry + IMU graph + global map, robust to bad input.
 
-The slam node feeds it ``add_imu`` (200 Hz) and ``add_scan`` (10 Hz) with numpy arrays and
+The slam node feeds it ``add_imu`` (200 Hz), ``add_scan`` (10 Hz) and ``add_command`` (the
+drive command from /cmd_vel: whether the robot is meant to stand) with numpy arrays and
 integer-nanosecond stamps, publishes ``latest_pose()`` at IMU rate as ``/odom`` (map ->
 base_link), the registered scan of each result as ``/slam/cloud_registered`` and
 ``global_map()`` at 1 Hz as ``/slam/map``. Nothing here reads a clock, opens a file or raises on
@@ -216,8 +217,8 @@ class SlamPipeline:
     # ------------------------------------------------------------------------ commands
     def add_command(self, stamp_ns: int, v_mps: float, w_radps: float) -> None:
         """The drive command in force from ``stamp_ns`` (forward speed, yaw rate): a robot
-        commanded to stand for ``still_after_s`` with a still IMU stands (``still_after_s``).
-        A non-finite command counts as motion."""
+        commanded to stand for ``still_after_s`` with a still IMU stands. A non-finite
+        command counts as motion."""
         t = int(stamp_ns) / NS
         moving = not (math.isfinite(v_mps) and math.isfinite(w_radps)) or (
             abs(v_mps) > 1e-3 or abs(w_radps) > 1e-3

@@ -1,10 +1,11 @@
 """The slam process: LiDAR + IMU in, fused odometry, registered scans and the global map out.
 
 Consumes ``/lidar/points`` (PointCloud2 with per-point times ``t`` in s after the stamp),
-``/imu/data`` and ``/tf_static`` (base_link -> lidar and base_link -> imu; until base_link ->
+``/imu/data``, ``/tf_static`` (base_link -> lidar and base_link -> imu; until base_link ->
 lidar has arrived, frames wait and are counted as ``frames_waiting_tf``; IMU samples wait for
-base_link -> imu). Produces ``/odom`` (map -> base_link at IMU rate when fused, at scan rate in
-LiDAR-only mode; the pose covariance comes from the pipeline and grows when degraded), ``/tf``
+base_link -> imu) and ``/cmd_vel`` (a robot told to stand, with a still IMU, stands:
+``SlamConfig.still_after_s``). Produces ``/odom`` (map -> base_link at IMU rate when fused, at
+scan rate in LiDAR-only mode; the pose covariance comes from the pipeline and grows when degraded), ``/tf``
 (map -> base_link), ``/slam/cloud_registered`` (the deskewed scan in the map frame, one message
 per processed frame, empty when the frame was skipped: the simulator's lockstep waits for it)
 and ``/slam/map`` at ``map_rate_hz`` (the voxelised global map).
