@@ -5,8 +5,8 @@ Consumes ``/lidar/points`` (PointCloud2 with per-point times ``t`` in s after th
 lidar has arrived, frames wait and are counted as ``frames_waiting_tf``; IMU samples wait for
 base_link -> imu) and ``/cmd_vel`` (a robot told to stand, with a still IMU, stands:
 ``SlamConfig.still_after_s``). Produces ``/odom`` (map -> base_link at IMU rate when fused, at
-scan rate in LiDAR-only mode; the pose covariance comes from the pipeline and grows when degraded), ``/tf``
-(map -> base_link), ``/slam/cloud_registered`` (the deskewed scan in the map frame, one message
+scan rate in LiDAR-only mode; the pose covariance comes from the pipeline and grows when
+degraded), ``/tf`` (map -> base_link), ``/slam/cloud_registered`` (the deskewed scan in the map frame, one message
 per processed frame, empty when the frame was skipped: the simulator's lockstep waits for it)
 and ``/slam/map`` at ``map_rate_hz`` (the voxelised global map).
 
