@@ -6,9 +6,10 @@ lidar has arrived, frames wait and are counted as ``frames_waiting_tf``; IMU sam
 base_link -> imu) and ``/cmd_vel`` (a robot told to stand, with a still IMU, stands:
 ``SlamConfig.still_after_s``). Produces ``/odom`` (map -> base_link at IMU rate when fused, at
 scan rate in LiDAR-only mode; the pose covariance comes from the pipeline and grows when
-degraded), ``/tf`` (map -> base_link), ``/slam/cloud_registered`` (the deskewed scan in the map frame, one message
-per processed frame, empty when the frame was skipped: the simulator's lockstep waits for it)
-and ``/slam/map`` at ``map_rate_hz`` (the voxelised global map).
+degraded), ``/tf`` (map -> base_link), ``/slam/cloud_registered`` (the deskewed scan in the
+map frame, one message per processed frame, empty when the frame was skipped: the
+simulator's lockstep waits for it) and ``/slam/map`` at ``map_rate_hz`` (the voxelised global
+map).
 
 A frame can arrive before the IMU samples covering its time span (separate topics, separate
 transport queues); processed at once, its IMU prediction and deskew would extrapolate the last
