@@ -813,12 +813,16 @@ def room_to_the_right_m(
     clearance_m: float,
     below_width_m: float,
     lethal_cost: float = 1.0,
+    step_height_m: np.ndarray | None = None,
+    min_height_m: float = 0.0,
 ) -> np.ndarray:
     """(N,) how far (m, at most ``offset_m``, in cells) each point may move along its unit
     vector ``right`` (N, 2) with every point on the way keeping ``clearance_m`` of signed
     distance on passable ground (unseen ground counts as passable, an unknown distance does
-    not); 0 where the point itself lacks that clearance or where the free width across it
-    (obstacle to obstacle along ``right``) is ``below_width_m`` or more."""
+    not); 0 where the point itself lacks that clearance, where the free width across it
+    (obstacle to obstacle along ``right``) is ``below_width_m`` or more, and, given the
+    grid's ``step_height_m``, where the first obstacle to the right stands less than
+    ``min_height_m`` high (a curb, a lawn's edge, unknown: only a wall is closed in on)."""
     pts = np.asarray(pts_xy, dtype=np.float64).reshape(-1, 2)
     right = np.asarray(right, dtype=np.float64).reshape(-1, 2)
     res = float(resolution_m)
@@ -837,11 +841,17 @@ def room_to_the_right_m(
         out[inside] = layer[iy[inside], ix[inside]]
         return out
 
-    def first_obstacle_m(sign: float) -> np.ndarray:
+    def first_obstacle(sign: float) -> tuple[np.ndarray, np.ndarray]:
         hit = sample(np.where(np.isfinite(sd), sd, np.inf), sign, np.inf) <= 0.0
-        return np.where(hit.any(axis=1), reach[np.argmax(hit, axis=1)], np.inf)
+        first = np.argmax(hit, axis=1)
+        return np.where(hit.any(axis=1), reach[first], np.inf), first
 
-    width = first_obstacle_m(1.0) + first_obstacle_m(-1.0)
+    right_m, right_k = first_obstacle(1.0)
+    width = right_m + first_obstacle(-1.0)[0]
+    walled = np.ones(len(pts), bool)
+    if step_height_m is not None and min_height_m > 0:
+        tall = sample(np.nan_to_num(step_height_m, nan=-np.inf), 1.0, -np.inf)
+        walled = np.isfinite(right_m) & (tall[np.arange(len(pts)), right_k] >= min_height_m)
     ix0, iy0 = cell_of(pts, res, origin_xy_m).T
     inside0 = (ix0 >= 0) & (ix0 < w) & (iy0 >= 0) & (iy0 < h)
     ok0 = np.zeros(len(pts), bool)
@@ -849,7 +859,7 @@ def room_to_the_right_m(
     steps = reach <= offset_m + 1e-9
     run = sample(ok, 1.0, False)[:, steps]
     free_run = np.cumprod(run, axis=1).sum(axis=1)  # samples clear, counted from the path out
-    return np.where(ok0 & (width < below_width_m), free_run * res, 0.0)
+    return np.where(ok0 & walled & (width < below_width_m), free_run * res, 0.0)
 
 
 def keep_right(
@@ -864,8 +874,11 @@ def keep_right(
     below_width_m: float,
     taper_m: float,
     lethal_cost: float = 1.0,
+    step_height_m: np.ndarray | None = None,
+    min_height_m: float = 0.0,
 ) -> np.ndarray:
-    """``path_xy`` moved up to ``offset_m`` to its right where the passage is narrow.
+    """``path_xy`` moved up to ``offset_m`` to its right where the passage is narrow (and,
+    given ``step_height_m``, walled on the right: ``room_to_the_right_m``).
 
     Where the free width across the path (from the obstacle on its left to the one on its
     right, along the path's normal) is less than ``below_width_m``, each point moves right as
@@ -893,6 +906,8 @@ def keep_right(
         clearance_m=clearance_m,
         below_width_m=below_width_m,
         lethal_cost=lethal_cost,
+        step_height_m=step_height_m,
+        min_height_m=min_height_m,
     )
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     along = np.concatenate([[0.0], np.cumsum(seg)])

@@ -254,6 +254,11 @@ class PlannerNodeConfig(Section):
     keep_right_clearance_m: float = Field(0.55, ge=0)
     keep_right_walkers_within_m: float = Field(6.0, gt=0)
     keep_right_taper_m: float = Field(1.5, ge=0)
+    # ... only where what is to the right stands at least this high (a wall, not a curb or a
+    # lawn's edge: the curb's clearance is not given up to make room). In campus_crowd the
+    # robot, kept right beside a curb as it came to the lamp post there, stood 0.17 m from
+    # the curb for 8 s (the least of all runs before: 0.19 m). 0: any obstacle.
+    keep_right_wall_height_m: float = Field(0.3, ge=0)
     # A hold that the tracked walkers cause (with the ground within their radius, the curb
     # margin and this of each one passable, the robot could get nearer its pose) is waiting
     # for people: the robot goes on as soon as the map lets it nearer, even on an object goal
@@ -1507,6 +1512,8 @@ class PlannerNode(Node):
             below_width_m=c.keep_right_below_width_m,
             taper_m=c.keep_right_taper_m,
             lethal_cost=c.global_planner.lethal_cost,
+            step_height_m=grid.step_height_m,
+            min_height_m=c.keep_right_wall_height_m,
         )
 
     def _search_failed(self, goal: ActiveGoal, pose: np.ndarray) -> str:

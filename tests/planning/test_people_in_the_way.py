@@ -94,7 +94,9 @@ def test_waiting_for_walkers_is_no_blocked_goal(resolver) -> None:
 def test_the_mpc_keeps_right_in_a_narrow_passage_only_with_walkers_near(resolver) -> None:
     cfg = PlannerNodeConfig()
     node, _ = door_goal(resolver, cfg)
-    grid = make_grid(corridor_with(None))
+    occ = corridor_with(None)
+    grid = make_grid(occ)
+    grid.step_height_m[occ] = 2.5  # the corridor's walls
     path = np.c_[np.arange(1.2, 12.0, 0.1), np.full(108, 3.0)]
     here = np.array([1.2, 3.0, 0.0])
     assert node._reference_path(path, grid, here) is path  # nobody about
@@ -105,6 +107,11 @@ def test_the_mpc_keeps_right_in_a_narrow_passage_only_with_walkers_near(resolver
     mid = ref[(path[:, 0] > 3.0) & (path[:, 0] < 9.0)]
     assert np.all(mid[:, 1] < 3.0 - 0.25)  # to the right, leaving the left to the walker
     np.testing.assert_allclose(ref[-1], path[-1])
+    # a curb on the right (a 0.15 m step), not a wall: the curb's clearance stays
+    kerb = make_grid(occ)
+    kerb.step_height_m[occ] = 2.5
+    kerb.step_height_m[:21, :] = 0.15
+    np.testing.assert_allclose(node._reference_path(path, kerb, here), path)
     off = PlannerNodeConfig(keep_right_m=None)
     node, _ = door_goal(resolver, off)
     node.agents = walkers((5.0, 3.4))
