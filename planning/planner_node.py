@@ -1588,7 +1588,10 @@ class PlannerNode(Node):
                 goal.blocked_reason = ""
                 return goal.pose[:2]
             goal.blocked_reason = ap.reason
-            people = self._people_in_the_way(grid, pose, goal.pose[:2])
+            # only a hold asks who blocks (this runs each tick near a waypoint)
+            people = (goal.holding or ap.target_xy is None) and self._people_in_the_way(
+                grid, pose, goal.pose[:2]
+            )
             if goal.holding and not goal.searching and not people:
                 # a hold ends only when the pose itself (or a new one) is reachable: a robot
                 # that wanders to each new "nearest point" of a noisy map drives into the
