@@ -826,38 +826,42 @@ def room_to_the_right_m(
     pts = np.asarray(pts_xy, dtype=np.float64).reshape(-1, 2)
     right = np.asarray(right, dtype=np.float64).reshape(-1, 2)
     res = float(resolution_m)
+    cost = np.asarray(cost)
     sd = np.asarray(signed_distance_m)
     h, w = sd.shape
-    ok = np.where(np.isfinite(cost), cost < lethal_cost, True) & np.where(
-        np.isfinite(sd), sd >= clearance_m, False
-    )
     reach = np.arange(1, math.ceil(below_width_m / res) + 1) * res  # (K,)
 
-    def sample(layer: np.ndarray, sign: float, fill: float | bool) -> np.ndarray:
-        probe = pts[:, None, :] + sign * reach[None, :, None] * right[:, None, :]
-        ix, iy = np.moveaxis(cell_of(probe, res, origin_xy_m), -1, 0)
+    # the layers are read at the probes only (this runs at the control rate, on a few
+    # thousand cells of a grid of 10^5)
+    def at(xy: np.ndarray, layer: np.ndarray, fill: float) -> np.ndarray:
+        ix, iy = np.moveaxis(cell_of(xy, res, origin_xy_m), -1, 0)
         inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        out = np.full(ix.shape, fill, dtype=layer.dtype)
-        out[inside] = layer[iy[inside], ix[inside]]
+        out = np.full(ix.shape, fill, dtype=np.result_type(layer.dtype, np.float32))
+        out[inside] = layer[iy[inside], ix[inside]]  # compared in the layer's own precision
         return out
 
-    def first_obstacle(sign: float) -> tuple[np.ndarray, np.ndarray]:
-        hit = sample(np.where(np.isfinite(sd), sd, np.inf), sign, np.inf) <= 0.0
+    def passable(xy: np.ndarray) -> np.ndarray:  # off the grid: no distance, not passable
+        c, d = at(xy, cost, np.nan), at(xy, sd, np.nan)
+        known_ok = np.where(np.isfinite(c), c < lethal_cost, True)
+        return known_ok & np.where(np.isfinite(d), d >= clearance_m, False)
+
+    def first_obstacle(probe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = at(probe, sd, np.inf)
+        hit = np.where(np.isfinite(d), d, np.inf) <= 0.0
         first = np.argmax(hit, axis=1)
         return np.where(hit.any(axis=1), reach[first], np.inf), first
 
-    right_m, right_k = first_obstacle(1.0)
-    width = right_m + first_obstacle(-1.0)[0]
+    to_right = pts[:, None, :] + reach[None, :, None] * right[:, None, :]  # (N, K, 2)
+    to_left = pts[:, None, :] - reach[None, :, None] * right[:, None, :]
+    right_m, right_k = first_obstacle(to_right)
+    width = right_m + first_obstacle(to_left)[0]
     walled = np.ones(len(pts), bool)
     if step_height_m is not None and min_height_m > 0:
-        tall = sample(np.nan_to_num(step_height_m, nan=-np.inf), 1.0, -np.inf)
-        walled = np.isfinite(right_m) & (tall[np.arange(len(pts)), right_k] >= min_height_m)
-    ix0, iy0 = cell_of(pts, res, origin_xy_m).T
-    inside0 = (ix0 >= 0) & (ix0 < w) & (iy0 >= 0) & (iy0 < h)
-    ok0 = np.zeros(len(pts), bool)
-    ok0[inside0] = ok[iy0[inside0], ix0[inside0]]
+        tall = at(to_right[np.arange(len(pts)), right_k], np.asarray(step_height_m), np.nan)
+        walled = np.isfinite(right_m) & (np.nan_to_num(tall, nan=-np.inf) >= min_height_m)
+    ok0 = passable(pts)
     steps = reach <= offset_m + 1e-9
-    run = sample(ok, 1.0, False)[:, steps]
+    run = passable(to_right[:, steps])
     free_run = np.cumprod(run, axis=1).sum(axis=1)  # samples clear, counted from the path out
     return np.where(ok0 & walled & (width < below_width_m), free_run * res, 0.0)
 
