@@ -76,6 +76,21 @@ class SlamConfig(Section):
     still_accel_std_mps2: float = Field(0.05, gt=0)
     still_sigma_m: float = Field(0.005, gt=0)
     still_sigma_rad: float = Field(0.002, gt=0)
+    # Walkers tracked by the mapper (``set_walkers``: /map/agents, map frame) are left out of
+    # the registration and of the local map: the points within a walker's radius plus
+    # ``walker_exclusion_m`` of where it is predicted to be at the scan's end (constant
+    # velocity from the track's stamp, tracks older than ``walker_max_age_s`` ignored). They
+    # stay in the registered scan, where the mapper tracks them. A walker's points move with
+    # it: matched to the local map they pull the scan along with the crowd (corridor_crowd's
+    # 40 walkers outnumber what its walls say along the corridor). None: they are registered
+    # like the rest.
+    walker_exclusion_m: float | None = Field(0.1, ge=0)
+    walker_max_age_s: float = Field(1.0, gt=0)
+    # ... between these heights in base_link (the ground's points and the ceiling's stay: a
+    # hole that moves with a walker through the floor or a wall pulls point-to-point ICP
+    # along a corridor as the walker's own points do). Default: base_link on the ground
+    # (REP 105's base_footprint; the simulator's base_link).
+    walker_z_band_m: tuple[float, float] = (0.1, 2.2)
     imu_buffer_s: float = Field(5.0, gt=0)
     lidar_only_sigma_m: float = Field(0.02, gt=0, description="per-scan growth in lidar only")
     lidar_only_sigma_rad: float = Field(0.005, gt=0)
@@ -201,6 +216,8 @@ class SlamPipeline:
         self._out_cov = np.eye(6) * 1e-6
         self._moving_cmd_t: float | None = None  # latest non-zero drive command (s)
         self._cmd_heard = False
+        # the latest walkers (``set_walkers``): stamp (s), centres (A, 2), velocities, radii
+        self._walkers: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def set_extrinsics(self, T_base_lidar: np.ndarray, T_base_imu: np.ndarray | None) -> None:
         """Mounting of the LiDAR and the IMU in base_link (e.g. from /tf_static), 4x4 each."""
@@ -226,6 +243,42 @@ class SlamPipeline:
         self._cmd_heard = True
         if moving and (self._moving_cmd_t is None or t > self._moving_cmd_t):
             self._moving_cmd_t = t
+
+    def set_walkers(
+        self,
+        stamp_ns: int,
+        positions_xy_m: np.ndarray,
+        velocities_xy_mps: np.ndarray,
+        radii_m: np.ndarray,
+    ) -> None:
+        """The walkers tracked at ``stamp_ns`` (map frame): left out of the registration
+        (``walker_exclusion_m``). Rows with a non-finite centre or velocity are dropped, a
+        non-finite or negative radius counts as 0; shapes that do not agree raise
+        ``ValueError`` and change nothing."""
+        xy = np.asarray(positions_xy_m, dtype=np.float64).reshape(-1, 2)
+        v = np.asarray(velocities_xy_mps, dtype=np.float64).reshape(-1, 2)
+        r = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+        if not len(xy) == len(v) == len(r):
+            raise ValueError(f"walkers: {len(xy)} centres, {len(v)} velocities and {len(r)} radii")
+        ok = np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(v), axis=1)
+        r = np.where(np.isfinite(r) & (r > 0), r, 0.0)
+        self._walkers = (int(stamp_ns) / NS, xy[ok], v[ok], r[ok])
+
+    def _walkers_in_body(self, t: float, pose: np.ndarray) -> np.ndarray | None:
+        """(A, 3) walker circles (x, y, radius) in the frame of ``pose`` (map <- body) at
+        ``t``: predicted from the last ``set_walkers``; None when there are none to use."""
+        c, w = self.cfg, self._walkers
+        if c.walker_exclusion_m is None or w is None or not len(w[1]):
+            return None
+        t0, xy, v, r = w
+        age = t - t0
+        if not (-c.walker_max_age_s <= age <= c.walker_max_age_s):
+            return None
+        at = xy + v * age
+        R, p = pose[:3, :3], pose[:3, 3]
+        d = np.c_[at - p[:2], np.zeros(len(at))]
+        local = d @ R  # R^T d, row-wise
+        return np.c_[local[:, :2], r + c.walker_exclusion_m]
 
     def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> bool:
         """Whether the robot stood still over (t0, t1] (``still_after_s``)."""
@@ -501,7 +554,7 @@ class SlamPipeline:
     ) -> ScanResult:
         imu = list(self._imu)
         dt = t_end - self._last_scan_t if self._last_scan_t is not None else 0.0
-        guess = motion = None
+        guess = motion = X_end = None
         fused = self.graph.active and self.graph.coverage_ok(imu, self.graph.t_s, t_end)
         if self.graph.active and not fused:
             self.graph.active = False
@@ -521,9 +574,21 @@ class SlamPipeline:
                     self.graph.predict(imu, max(t_start, self.graph.t_s)).pose().matrix()
                 )
                 motion = np.linalg.inv(X_start) @ X_end
+        # the pose at the scan's end: the IMU's prediction, or the last pose
+        walkers = self._walkers_in_body(t_end, X_end if fused else self.pose)
         reg = self.odometry.register(
-            body, tt, dt, initial_guess=guess, scan_motion=motion, predicted=fused
+            body,
+            tt,
+            dt,
+            initial_guess=guess,
+            scan_motion=motion,
+            predicted=fused,
+            exclude_circles=walkers,
+            exclude_z_band_m=self.cfg.walker_z_band_m,
         )
+        if reg.excluded:
+            self.counts["walker_points_excluded"] += reg.excluded
+            self.counts["scans_with_walkers_excluded"] += 1
         if not reg.ok:
             self.counts["registrations_failed"] += 1
             self.reasons.append(f"registration refused: {reg.reason}")

@@ -3,13 +3,14 @@
 Consumes ``/lidar/points`` (PointCloud2 with per-point times ``t`` in s after the stamp),
 ``/imu/data``, ``/tf_static`` (base_link -> lidar and base_link -> imu; until base_link ->
 lidar has arrived, frames wait and are counted as ``frames_waiting_tf``; IMU samples wait for
-base_link -> imu) and ``/cmd_vel`` (a robot told to stand, with a still IMU, stands:
-``SlamConfig.still_after_s``). Produces ``/odom`` (map -> base_link at IMU rate when fused, at
-scan rate in LiDAR-only mode; the pose covariance comes from the pipeline and grows when
-degraded), ``/tf`` (map -> base_link), ``/slam/cloud_registered`` (the deskewed scan in the
-map frame, one message per processed frame, empty when the frame was skipped: the
-simulator's lockstep waits for it) and ``/slam/map`` at ``map_rate_hz`` (the voxelised global
-map).
+base_link -> imu), ``/cmd_vel`` (a robot told to stand, with a still IMU, stands:
+``SlamConfig.still_after_s``) and ``/map/agents`` (the mapper's tracked walkers, left out of
+the registration: ``SlamConfig.walker_exclusion_m``). Produces ``/odom`` (map -> base_link at
+IMU rate when fused, at scan rate in LiDAR-only mode; the pose covariance comes from the
+pipeline and grows when degraded), ``/tf`` (map -> base_link), ``/slam/cloud_registered`` (the
+deskewed scan in the map frame, one message per processed frame, empty when the frame was
+skipped: the simulator's lockstep waits for it) and ``/slam/map`` at ``map_rate_hz`` (the
+voxelised global map).
 
 A frame can arrive before the IMU samples covering its time span (separate topics, separate
 transport queues); processed at once, its IMU prediction and deskew would extrapolate the last
@@ -169,6 +170,7 @@ class SlamNode(Node):
         self.subscribe("/imu/data", self._on_imu)
         self.subscribe("/lidar/points", self._on_points)
         self.subscribe("/cmd_vel", self._on_cmd)
+        self.subscribe("/map/agents", self._on_agents)
         self.every(cfg.map_rate_hz, self.publish_map, name="map")
         self.every(10.0, self._check_save, name="save")
         self._worker = threading.Thread(target=self._work, name="slam-worker", daemon=True)
@@ -228,6 +230,21 @@ class SlamNode(Node):
         stamp = msgs.stamp_to_ns(m.header.stamp)
         v, w = float(m.twist.linear.x), float(m.twist.angular.z)
         self.pipeline.add_command(stamp, v, w)  # two scalars: no need to wait for the worker
+
+    def _on_agents(self, m: Any) -> None:
+        """The mapper's tracked walkers (map frame): left out of the registration
+        (``SlamConfig.walker_exclusion_m``). Another frame than the map's is rejected."""
+        frame = str(m.header.frame_id)
+        if frame and frame != self.cfg.map_frame:
+            self.counts["agents_wrong_frame"] = self.counts.get("agents_wrong_frame", 0) + 1
+            raise ValueError(f"/map/agents in frame {frame!r}, not {self.cfg.map_frame!r}")
+        a = m.agents
+        self.pipeline.set_walkers(  # arrays swapped in whole: no need to wait for the worker
+            msgs.stamp_to_ns(m.header.stamp),
+            np.array([[x.position.x, x.position.y] for x in a], np.float64).reshape(-1, 2),
+            np.array([[x.velocity.x, x.velocity.y] for x in a], np.float64).reshape(-1, 2),
+            np.array([x.radius for x in a], np.float64),
+        )
 
     def _drain_imu(self) -> None:
         """Hand the buffered IMU samples to the pipeline (caller holds the pipeline lock)."""

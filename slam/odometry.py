@@ -131,6 +131,7 @@ class RegistrationResult:
     degeneracy: float  # min / max eigenvalue of the translational information, 0..1
     deskewed_with_times: bool
     reason: str = ""
+    excluded: int = 0  # deskewed points left out as moving (``exclude_circles``)
     extra: dict = field(default_factory=dict)
 
 
@@ -169,6 +170,25 @@ def orthonormalize(T: np.ndarray) -> np.ndarray:
         R = U @ Vt
     out[:3, :3] = R
     out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def _outside_circles(
+    points: np.ndarray, circles: np.ndarray | None, z_band_m: tuple[float, float]
+) -> np.ndarray | None:
+    """Mask of ``points`` (N, 3) outside every vertical cylinder of ``circles`` (A, 3: x, y,
+    radius) between the heights ``z_band_m``; None when there is no usable circle."""
+    if circles is None:
+        return None
+    c = np.asarray(circles, dtype=np.float64).reshape(-1, 3)
+    c = c[np.all(np.isfinite(c), axis=1) & (c[:, 2] > 0)]
+    if not len(c) or not len(points):
+        return None
+    out = np.ones(len(points), bool)
+    band = np.flatnonzero((points[:, 2] >= z_band_m[0]) & (points[:, 2] <= z_band_m[1]))
+    xy = points[band, :2]
+    for x, y, r in c:  # a few dozen walkers: one pass each over the band's xy
+        out[band] &= (xy[:, 0] - x) ** 2 + (xy[:, 1] - y) ** 2 > r * r
     return out
 
 
@@ -363,6 +383,8 @@ class LidarOdometry:
         initial_guess: np.ndarray | None = None,
         scan_motion: np.ndarray | None = None,
         predicted: bool = False,
+        exclude_circles: np.ndarray | None = None,
+        exclude_z_band_m: tuple[float, float] = (-np.inf, np.inf),
     ) -> RegistrationResult:
         """Deskew, register and add one scan (body-frame points) to the local map.
 
@@ -372,6 +394,11 @@ class LidarOdometry:
         (default: constant velocity scaled to the scan's time span). ``predicted``: the guess
         comes from a motion sensor (IMU), so the ICP threshold follows that prediction's own
         corrections (``predicted_threshold``) instead of KISS-ICP's constant-velocity model.
+        ``exclude_circles``: (A, 3) rows x, y, radius in the body frame at the scan's end;
+        the deskewed points inside any of these vertical cylinders, between the body-frame
+        heights ``exclude_z_band_m``, are neither registered nor
+        added to the map (moving things), but stay in ``deskewed``. Ignored when it would
+        leave fewer than ``min_keypoints``.
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         times = np.zeros(0) if times_s is None else np.asarray(times_s, dtype=np.float64).ravel()
@@ -401,8 +428,18 @@ class LidarOdometry:
             self._preprocessor._preprocess(kiss_icp_pybind._Vector3dVector(pts), times, motion)
         )
         frame = frame.reshape(-1, 3)
+        static = _outside_circles(frame, exclude_circles, exclude_z_band_m)
+        excluded = 0
+        if static is not None:
+            excluded = int(len(frame) - static.sum())
+            if len(frame) - excluded >= self.cfg.min_keypoints:
+                static = frame[static]
+            else:
+                static, excluded = frame, 0
+        else:
+            static = frame
         vs = self.cfg.voxel_size_m
-        frame_ds = voxel_down_sample(frame, vs * 0.5) if len(frame) else frame
+        frame_ds = voxel_down_sample(static, vs * 0.5) if len(static) else static
         source = voxel_down_sample(frame_ds, vs * 1.5) if len(frame_ds) else frame_ds
         if self.cfg.fixed_threshold_m is not None:
             sigma = self.cfg.fixed_threshold_m
@@ -477,4 +514,5 @@ class LidarOdometry:
             threshold_m=sigma,
             degeneracy=degeneracy,
             deskewed_with_times=bool(times.size),
+            excluded=excluded,
         )

@@ -161,9 +161,13 @@ def test_evaluate_cli_json(tmp_path, capsys) -> None:
     assert main([str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt")]) == 2
 
 
-def _standing_among_walkers(commands: str) -> tuple[list, SlamPipeline]:
+def _standing_among_walkers(
+    commands: str, tracked: bool = False, exclusion_m: float | None = 0.25
+) -> tuple[list, SlamPipeline]:
     """A robot standing 8 s in a bare corridor while walkers pass it along the corridor;
-    ``commands``: "none" (none heard), "zero" (told to stand) or "drive" (told to drive)."""
+    ``commands``: "none" (none heard), "zero" (told to stand) or "drive" (told to drive);
+    ``tracked``: the walkers are given to the pipeline as the mapper tracks them (a scan
+    late, as /map/agents comes after the scan it was made from)."""
     from slam import synthetic as sy
     from slam.odometry import OdometryConfig
 
@@ -171,7 +175,11 @@ def _standing_among_walkers(commands: str) -> tuple[list, SlamPipeline]:
     walls = sy.corridor_boxes()
     ti, acc, gyr = sy.imu_samples(traj)
     p = SlamPipeline(
-        SlamConfig(odometry=OdometryConfig(voxel_size_m=0.5, max_range_m=40.0, max_num_threads=1))
+        SlamConfig(
+            odometry=OdometryConfig(voxel_size_m=0.5, max_range_m=40.0, max_num_threads=1),
+            walker_exclusion_m=exclusion_m,
+            walker_z_band_m=(-0.4, 1.7),  # the LiDAR (base_link here) is 0.5 m up
+        )
     )
     starts = np.array([[2.0, 0.7, 1.0], [4.0, -0.7, 1.0], [7.0, 0.7, -1.0], [9.0, -0.7, -1.0]])
     results, j = [], 0
@@ -192,6 +200,18 @@ def _standing_among_walkers(commands: str) -> tuple[list, SlamPipeline]:
             j += 1
         if commands != "none":
             p.add_command(int(ts * 1e9), 0.5 if commands == "drive" else 0.0, 0.0)
+        if tracked and k:
+            # where the mapper puts them: the previous scan's points on that scan's pose (the
+            # robot stands at the origin, so the pose is all the error there is)
+            before = np.c_[starts[:, 0] + starts[:, 2] * (ts - 0.1), starts[:, 1], np.ones(4)]
+            pose = results[-1].pose
+            seen = before @ pose[:3, :3].T + pose[:3, 3]
+            p.set_walkers(
+                int((ts - 0.1) * 1e9),
+                seen[:, :2],
+                np.c_[starts[:, 2], np.zeros(4)] @ pose[:2, :2].T,
+                np.full(4, 0.35),
+            )
         results.append(p.add_scan(int(ts * 1e9), pts, tt))
     return results, p
 
@@ -206,3 +226,74 @@ def test_a_robot_told_to_stand_with_a_still_imu_stands_whatever_walks_past() -> 
     for commands in ("none", "drive"):
         _, q = _standing_among_walkers(commands)
         assert q.counts["still_keyframes"] == 0
+
+
+def test_tracked_walkers_are_left_out_of_the_registration() -> None:
+    """A standing robot told to drive (no zero-motion factor): ICP on the walkers passing it
+    slides it along the bare corridor; with the walkers the mapper tracks left out, far less."""
+    res, p = _standing_among_walkers("drive")
+    res_t, q = _standing_among_walkers("drive", tracked=True)
+
+    def drift(results) -> float:
+        ok = [r for r in results if r.status == "ok"]
+        return max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+
+    assert q.counts["scans_with_walkers_excluded"] > 50 and "walker_points_excluded" in q.counts
+    assert "walker_points_excluded" not in p.counts
+    # measured 5.3 m without, 0.46 m with
+    assert drift(res_t) < 0.3 * drift(res), (drift(res_t), drift(res))
+    # the walkers' points stay in the registered scan (the mapper tracks them there)
+    assert abs(len(res_t[-1].registered) - len(res[-1].registered)) < 0.05 * len(res[-1].registered)
+    # off: registered like the rest
+    _, off = _standing_among_walkers("drive", tracked=True, exclusion_m=None)
+    assert "walker_points_excluded" not in off.counts
+
+
+def test_walkers_bad_input_is_refused_or_dropped() -> None:
+    p = SlamPipeline()
+    with pytest.raises(ValueError, match="2 centres, 1 velocities"):
+        p.set_walkers(0, np.zeros((2, 2)), np.zeros((1, 2)), np.zeros(2))
+    p.set_walkers(10**9, [[1.0, 0.0], [np.nan, 0.0]], [[0.0, 0.0], [0.0, 0.0]], [np.inf, 0.3])
+    circles = p._walkers_in_body(1.0, np.eye(4))
+    assert circles is not None and len(circles) == 1  # the NaN centre dropped
+    np.testing.assert_allclose(circles[0], [1.0, 0.0, 0.0 + p.cfg.walker_exclusion_m])
+    assert p._walkers_in_body(1.0 + 2 * p.cfg.walker_max_age_s, np.eye(4)) is None  # stale
+
+
+def test_the_node_hands_the_mappers_walkers_to_the_pipeline() -> None:
+    """``/map/agents`` to ``set_walkers``: positions, velocities, radii; another frame than the
+    map's, or a malformed message, is refused and changes nothing."""
+    from planning.messages import agents_to_msg
+    from slam.node import SlamNode, SlamNodeConfig
+
+    node = SlamNode.__new__(SlamNode)
+    node.cfg, node.pipeline, node.counts = SlamNodeConfig(), SlamPipeline(), {}
+    m = agents_to_msg(
+        np.array([4, 7]),
+        np.array([[1.0, 2.0], [3.0, -1.0]]),
+        np.array([[0.5, 0.0], [0.0, -1.0]]),
+        np.array([0.3, 0.25]),
+        np.zeros((2, 0, 2)),
+        0.1,
+        2 * 10**9,
+    )
+    node._on_agents(m)
+    t, xy, v, r = node.pipeline._walkers
+    assert t == 2.0
+    np.testing.assert_allclose(xy, [[1.0, 2.0], [3.0, -1.0]])
+    np.testing.assert_allclose(v, [[0.5, 0.0], [0.0, -1.0]])
+    np.testing.assert_allclose(r, [0.3, 0.25], rtol=1e-6)
+    before = node.pipeline._walkers
+    other = agents_to_msg(
+        np.array([1]),
+        np.zeros((1, 2)),
+        np.zeros((1, 2)),
+        np.ones(1),
+        np.zeros((1, 0, 2)),
+        0.1,
+        3 * 10**9,
+        frame_id="odom",
+    )
+    with pytest.raises(ValueError, match="frame 'odom'"):
+        node._on_agents(other)
+    assert node.pipeline._walkers is before and node.counts["agents_wrong_frame"] == 1
