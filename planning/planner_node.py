@@ -268,16 +268,6 @@ class PlannerNodeConfig(Section):
     # never ended, and the goal failed after 30 s with the robot where it was asked. None:
     # walkers are no different from the rest of the map.
     walker_clear_m: float | None = Field(0.3, ge=0)
-    # ... and, when only the tracked walkers block the way (with them gone the robot could get
-    # nearer), the robot does not stand and wait: the global planner plans on that grid, and
-    # the robot drives on behind the walkers towards its pose, the MPC keeping its clearance
-    # to each predicted walker and the safety layer slowing near them and stopping short of
-    # them (the curb constraints stay the map's own). In corridor_crowd the walkers coming
-    # towards the robot cannot pass it in the 1.8 m corridor; they stop in front of it and,
-    # after a few seconds, turn back: a robot that waits keeps the jam in front of it, one
-    # that follows them gets on (the run of 2026-12-16 on 06dd08a held 4 minutes at the
-    # start and reached neither door). False: such a hold waits where it is.
-    drive_behind_people: bool = True
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
@@ -403,9 +393,6 @@ class ActiveGoal:
     # the search ends, ``search_why`` why the phrase is not matched yet
     searching: bool = False
     search_why: str = ""
-    # only tracked walkers block the way: the planner plans on the grid without them
-    # (``PlannerNodeConfig.drive_behind_people``)
-    behind_people: bool = False
 
 
 def look_yaw_rate(
@@ -719,7 +706,6 @@ class PlannerNode(Node):
         goal.over_nonfree_ground = True
         # choose the pose and the approach again at once, on the new grid
         goal.holding, goal.hold_since_ns, goal.waypoint = False, 0, None
-        goal.behind_people = False
         goal.last_refresh_ns = goal.last_approach_ns = 0
         self.log.info(
             "goal %d: no way on ground the camera calls free from %s to the pose %s (%s): "
@@ -1160,7 +1146,6 @@ class PlannerNode(Node):
         goal.pose, goal.pose_checked = np.asarray(out.pose, float), bool(out.pose_checked)
         goal.known_ids = out.match_ids
         goal.waypoint, goal.blocked_reason, goal.holding, goal.hold_since_ns = None, "", False, 0
-        goal.behind_people = False
         self.replanner.reset()
         self._save_goal()
 
@@ -1370,11 +1355,9 @@ class PlannerNode(Node):
                 if self.cfg.hold_look_sweep_deg > 0:
                     command = np.array([0.0, self._look_rate(goal, pose, now)])
             else:
-                cleared = self._without_walkers(grid) if goal.behind_people else None
-                plan_cost, plan_sd = cleared or (grid.cost, grid.signed_distance_m)
                 plan, decision = self.replanner.update(
-                    plan_cost,
-                    plan_sd,
+                    grid.cost,
+                    grid.signed_distance_m,
                     grid.resolution_m,
                     grid.origin_xy_m,
                     pose[:2],
@@ -1479,18 +1462,17 @@ class PlannerNode(Node):
             self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
 
-    def _without_walkers(self, grid: Any) -> tuple[np.ndarray, np.ndarray] | None:
-        """(cost, signed distance) of ``grid`` with the tracked walkers gone
-        (``without_walkers``, ``walker_clear_m``); None with no walker tracked, or with
-        ``walker_clear_m`` None."""
+    def _people_in_the_way(self, grid: Any, pose: np.ndarray, goal_xy: np.ndarray) -> bool:
+        """Whether, with the tracked walkers gone from the grid (``without_walkers``), the
+        robot could get nearer ``goal_xy`` than it is (``walker_clear_m``)."""
         a, c = self.agents, self.cfg
         if c.walker_clear_m is None or a is None or not len(a.ids):
-            return None
+            return False
         radii = np.where(
             np.isfinite(a.radii_m) & (a.radii_m > 0), a.radii_m, c.safety.pedestrian_radius_m
         )
         margin = c.global_planner.curb_margin_m
-        return without_walkers(
+        cost, sd = without_walkers(
             grid.cost,
             grid.signed_distance_m,
             grid.resolution_m,
@@ -1499,22 +1481,10 @@ class PlannerNode(Node):
             radii + margin + c.walker_clear_m,
             margin,
         )
-
-    def _way_past_people(
-        self, grid: Any, pose: np.ndarray, goal_xy: np.ndarray
-    ) -> np.ndarray | None:
-        """Where the robot would head were the tracked walkers gone: ``goal_xy`` when the way
-        to it would be open, else the point nearest it that would be reachable; None when
-        even then nothing is nearer ``goal_xy`` than the robot (people are not what blocks)."""
-        cleared = self._without_walkers(grid)
-        if cleared is None:
-            return None
         ap = self.replanner.planner.approach(
-            *cleared, grid.resolution_m, grid.origin_xy_m, pose[:2], goal_xy
+            cost, sd, grid.resolution_m, grid.origin_xy_m, pose[:2], goal_xy
         )
-        if ap.direct:
-            return np.asarray(goal_xy, dtype=np.float64)[:2].copy()
-        return ap.target_xy
+        return ap.direct or ap.target_xy is not None
 
     def _walkers_near(self, pose: np.ndarray) -> bool:
         """Whether a tracked walker is within ``keep_right_walkers_within_m`` (False with
@@ -1593,9 +1563,7 @@ class PlannerNode(Node):
         point of that component nearest to it (``GlobalPlanner.approach``), chosen again at
         each goal refresh or when the robot comes within 1.5 m of it. None when no point is
         nearer the goal than the robot already is: the robot holds there (the caller times
-        the hold) while ``_refresh_goal_pose`` looks for another pose in the band. When only
-        the tracked walkers make it so, the point is the one the grid without them gives
-        (``drive_behind_people``), and the caller plans on that grid.
+        the hold) while ``_refresh_goal_pose`` looks for another pose in the band.
         """
         gp = self.replanner.planner
         refresh = goal.last_refresh_ns == now or (
@@ -1617,27 +1585,13 @@ class PlannerNode(Node):
             )
             if ap.direct:
                 goal.waypoint, goal.holding, goal.hold_since_ns = None, False, 0
-                goal.blocked_reason, goal.behind_people = "", False
+                goal.blocked_reason = ""
                 return goal.pose[:2]
             goal.blocked_reason = ap.reason
             # only a hold asks who blocks (this runs each tick near a waypoint)
-            past = None
-            if goal.holding or ap.target_xy is None:
-                past = self._way_past_people(grid, pose, goal.pose[:2])
-            people = past is not None
-            if people and self.cfg.drive_behind_people:
-                if not goal.behind_people:
-                    self.log.info(
-                        "goal %d: people in the way at %s: driving on behind them towards %s (%s)",
-                        goal.goal_id,
-                        np.round(pose[:2], 2).tolist(),
-                        np.round(past, 2).tolist(),
-                        ap.reason,
-                    )
-                goal.behind_people = True
-                goal.waypoint, goal.holding, goal.hold_since_ns = past, False, 0
-                return goal.waypoint
-            goal.behind_people = False
+            people = (goal.holding or ap.target_xy is None) and self._people_in_the_way(
+                grid, pose, goal.pose[:2]
+            )
             if goal.holding and not goal.searching and not people:
                 # a hold ends only when the pose itself (or a new one) is reachable: a robot
                 # that wanders to each new "nearest point" of a noisy map drives into the

@@ -1,5 +1,5 @@
-"""People in the way are not taken for a blocked goal: the robot drives on behind them; in a
-narrow passage with walkers near, it keeps to its right so that they can pass it.
+"""People in the way are waited for, not taken for a blocked goal; in a narrow passage with
+walkers near, the robot keeps to its right so that they can pass it.
 
 corridor_crowd: in the 1.8 m corridor any walker between the robot and the second door cut the
 way on the grid. The door's hold (which lasts until the pose itself is reachable) never ended,
@@ -62,48 +62,15 @@ def test_a_hold_that_walkers_cause_goes_on_as_soon_as_the_map_lets_it(resolver) 
     assert node._nav_target(goal, on, here, 3 * S) is None and goal.holding
     assert goal.hold_since_ns == 1 * S
     # the same block, a walker tracked on it: people in the way, the robot goes on behind
-    # them towards the pose
-    node.agents = walkers((3.2, 3.0))
-    wp = node._nav_target(goal, on, here, 5 * S)
-    assert wp is not None and not goal.holding and goal.behind_people
-    np.testing.assert_allclose(wp, goal.pose[:2])
-    assert goal.hold_since_ns == 0
-    # with driving behind people off, it goes as far as the map lets it, and waits there
-    node, goal = door_goal(resolver, PlannerNodeConfig(drive_behind_people=False))
-    assert node._nav_target(goal, jam, here, 1 * S) is None and goal.holding
     node.agents = walkers((3.2, 3.0))
     wp = node._nav_target(goal, on, here, 5 * S)
     assert wp is not None and not goal.holding and 2.0 < wp[0] < 3.0
+    assert goal.hold_since_ns == 0
 
 
-def test_the_robot_drives_on_behind_walkers_who_block_the_way(resolver) -> None:
+def test_waiting_for_walkers_is_no_blocked_goal(resolver) -> None:
     cfg = PlannerNodeConfig()
     node, goal = door_goal(resolver, cfg)
-    here = np.array([1.2, 3.0, 0.0])
-    jam = make_grid(corridor_with((20, 25)))  # a walker 0.8 m ahead, mapped across the way
-    node.agents = walkers((2.2, 3.0))
-    wp = node._nav_target(goal, jam, here, 1 * S)
-    # with the walker gone the way to the pose is open: the robot heads for the pose itself
-    assert wp is not None and goal.behind_people and not goal.holding
-    np.testing.assert_allclose(wp, goal.pose[:2])
-    assert any("driving on behind them" in line for line in node.log.lines)
-    # ... and the global planner plans on the grid without the walker (the MPC and the
-    # safety layer keep the robot off them): on the map as it is there is no path
-    gp = node.replanner.planner
-    blocked = gp.plan(jam.cost, jam.signed_distance_m, 0.1, jam.origin_xy_m, here[:2], wp)
-    assert not blocked.ok
-    cost, sd = node._without_walkers(jam)
-    through = gp.plan(cost, sd, 0.1, jam.origin_xy_m, here[:2], wp)
-    assert through.ok and np.any(np.abs(through.path_xy[:, 0] - 2.2) < 0.1)
-    np.testing.assert_array_equal(jam.cost, make_grid(corridor_with((20, 25))).cost)
-    # the walker gone and what is left blocking the way (a wall, a stale trace): a hold again
-    node.agents = walkers((9.0, 3.5))
-    assert node._nav_target(goal, jam, here, 3 * S) is None
-    assert goal.holding and not goal.behind_people and goal.hold_since_ns == 3 * S
-
-
-def test_with_driving_behind_off_a_hold_walkers_cause_waits(resolver) -> None:
-    node, goal = door_goal(resolver, PlannerNodeConfig(drive_behind_people=False))
     here = np.array([1.2, 3.0, 0.0])
     jam = make_grid(corridor_with((20, 25)))
     node.agents = walkers((2.2, 3.0))
@@ -117,7 +84,7 @@ def test_with_driving_behind_off_a_hold_walkers_cause_waits(resolver) -> None:
     node.agents = walkers((9.0, 3.5))
     assert node._nav_target(goal, jam, here, 82 * S) is None
     assert goal.hold_since_ns == 80 * S
-    # and with the walkers' clearing off, walkers are map like the rest
+    # and with the option off, walkers are map like the rest
     node, goal = door_goal(resolver, PlannerNodeConfig(walker_clear_m=None))
     node.agents = walkers((2.2, 3.0))
     assert node._nav_target(goal, jam, here, 1 * S) is None
