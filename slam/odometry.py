@@ -396,9 +396,9 @@ class LidarOdometry:
         corrections (``predicted_threshold``) instead of KISS-ICP's constant-velocity model.
         ``exclude_circles``: (A, 3) rows x, y, radius in the body frame at the scan's end;
         the deskewed points inside any of these vertical cylinders, between the body-frame
-        heights ``exclude_z_band_m``, are neither registered nor
-        added to the map (moving things), but stay in ``deskewed``. Ignored when it would
-        leave fewer than ``min_keypoints``.
+        heights ``exclude_z_band_m``, are neither registered nor added to the map (moving
+        things), but stay in ``deskewed``. Ignored when it would leave fewer than
+        ``min_keypoints``.
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         times = np.zeros(0) if times_s is None else np.asarray(times_s, dtype=np.float64).ravel()
@@ -428,16 +428,12 @@ class LidarOdometry:
             self._preprocessor._preprocess(kiss_icp_pybind._Vector3dVector(pts), times, motion)
         )
         frame = frame.reshape(-1, 3)
-        static = _outside_circles(frame, exclude_circles, exclude_z_band_m)
-        excluded = 0
-        if static is not None:
-            excluded = int(len(frame) - static.sum())
-            if len(frame) - excluded >= self.cfg.min_keypoints:
-                static = frame[static]
-            else:
-                static, excluded = frame, 0
+        keep = _outside_circles(frame, exclude_circles, exclude_z_band_m)
+        excluded = 0 if keep is None else int(len(frame) - keep.sum())
+        if excluded and len(frame) - excluded >= self.cfg.min_keypoints:
+            static = frame[keep]
         else:
-            static = frame
+            static, excluded = frame, 0
         vs = self.cfg.voxel_size_m
         frame_ds = voxel_down_sample(static, vs * 0.5) if len(static) else static
         source = voxel_down_sample(frame_ds, vs * 1.5) if len(frame_ds) else frame_ds
