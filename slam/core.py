@@ -86,10 +86,10 @@ class SlamConfig(Section):
     # like the rest.
     walker_exclusion_m: float | None = Field(0.1, ge=0)
     walker_max_age_s: float = Field(1.0, gt=0)
-    # ... between these heights in base_link. The ground's and the ceiling's points stay: a
-    # hole that moved with each walker through the floor pulled the scan along a bare
-    # synthetic corridor as the walkers' own points had (0.55 m against 0.46 m with the
-    # band). Default: base_link on the ground (REP 105's base_footprint; the simulator's).
+    # ... between these heights in base_link. The ground's and the ceiling's points stay: on
+    # a bare synthetic corridor, whole cylinders cut where walkers would have been (none in
+    # the scan) left holes in the floor that moved, and they slid a standing robot 0.55 m
+    # along it. Default: base_link on the ground (REP 105's base_footprint; the simulator's).
     walker_z_band_m: tuple[float, float] = (0.1, 2.2)
     imu_buffer_s: float = Field(5.0, gt=0)
     lidar_only_sigma_m: float = Field(0.02, gt=0, description="per-scan growth in lidar only")
