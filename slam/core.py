@@ -68,7 +68,12 @@ class SlamConfig(Section):
     # factor (``still_sigma_m``, ``still_sigma_rad``, and zero velocity) instead of by ICP,
     # and later ICP factors refer to it. Neither test alone will do: at constant speed on
     # smooth ground the IMU is as still as at rest, and a zero command may come with the
-    # robot still rolling. Among corridor_crowd's 40 walkers, in a 1.8 m corridor whose walls
+    # robot still rolling. A yaw rate alone commanded does not count as driving: the gyro
+    # says whether it turned, and then (told to turn, standing still by the IMU) only the
+    # translation is held and the rotation comes from the IMU and ICP's rotation (in
+    # corridor_crowd the planner, holding, kept commanding about 0.08 rad/s that the robot
+    # did not follow, and 11 of 269 half-second checks of a mostly standing robot found it
+    # standing). Among corridor_crowd's 40 walkers, in a 1.8 m corridor whose walls
     # say nothing along it, ICP on a standing robot slid 3.6 m in 10 s in one run and 380 m
     # in two minutes in another. None: never (no commands heard: never either).
     still_after_s: float | None = Field(0.5, gt=0)
@@ -214,7 +219,8 @@ class SlamPipeline:
         self._out_pim = None
         self._out_t = 0.0
         self._out_cov = np.eye(6) * 1e-6
-        self._moving_cmd_t: float | None = None  # latest non-zero drive command (s)
+        self._driving_cmd_t: float | None = None  # latest non-zero forward speed command (s)
+        self._turning_cmd_t: float | None = None  # latest non-zero yaw rate command (s)
         self._cmd_heard = False
         # the latest walkers (``set_walkers``): stamp (s), centres (A, 2), velocities, radii
         self._walkers: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -234,15 +240,16 @@ class SlamPipeline:
     # ------------------------------------------------------------------------ commands
     def add_command(self, stamp_ns: int, v_mps: float, w_radps: float) -> None:
         """The drive command in force from ``stamp_ns`` (forward speed, yaw rate): a robot
-        commanded to stand for ``still_after_s`` with a still IMU stands. A non-finite
-        command counts as motion."""
+        commanded not to drive for ``still_after_s`` with a still IMU stands. A non-finite
+        command counts as both driving and turning."""
         t = int(stamp_ns) / NS
-        moving = not (math.isfinite(v_mps) and math.isfinite(w_radps)) or (
-            abs(v_mps) > 1e-3 or abs(w_radps) > 1e-3
-        )
+        bad = not (math.isfinite(v_mps) and math.isfinite(w_radps))
         self._cmd_heard = True
-        if moving and (self._moving_cmd_t is None or t > self._moving_cmd_t):
-            self._moving_cmd_t = t
+        latest = lambda old: t if old is None else max(t, old)  # noqa: E731
+        if bad or abs(v_mps) > 1e-3:
+            self._driving_cmd_t = latest(self._driving_cmd_t)
+        if bad or abs(w_radps) > 1e-3:
+            self._turning_cmd_t = latest(self._turning_cmd_t)
 
     def set_walkers(
         self,
@@ -280,22 +287,25 @@ class SlamPipeline:
         local = d @ R  # R^T d, row-wise
         return np.c_[local[:, :2], r + c.walker_exclusion_m]
 
-    def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> bool:
-        """Whether the robot stood still over (t0, t1] (``still_after_s``)."""
+    def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> tuple[bool, bool]:
+        """(whether the robot stood still over (t0, t1] (``still_after_s``), whether a turn
+        was commanded within ``still_after_s`` of it all the same)."""
         c = self.cfg
         if c.still_after_s is None or not self._cmd_heard:
-            return False
-        if self._moving_cmd_t is not None and self._moving_cmd_t > t0 - c.still_after_s:
-            return False
+            return False, False
+        since = t0 - c.still_after_s
+        if self._driving_cmd_t is not None and self._driving_cmd_t > since:
+            return False, False
         span = [x for x in imu if t0 < x.t_s <= t1]
         if len(span) < 2:
-            return False
+            return False, False
         acc = np.array([x.accel for x in span])
         gyr = np.array([x.gyro for x in span]) - np.asarray(self.graph.bias.gyroscope())
-        return bool(
+        still = bool(
             np.all(np.linalg.norm(gyr, axis=1) < c.still_gyro_radps)
             and np.all(acc.std(axis=0) < c.still_accel_std_mps2)
         )
+        return still, still and self._turning_cmd_t is not None and self._turning_cmd_t > since
 
     # ------------------------------------------------------------------------ IMU
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
@@ -623,20 +633,32 @@ class SlamPipeline:
         if slip:
             anchor = None
         rel_ref = rel if anchor is None else np.linalg.inv(anchor) @ reg.pose
-        still = fused and self._standing(g.t_s, t_end, imu)
-        if still:
+        still, turn_asked = self._standing(g.t_s, t_end, imu) if fused else (False, False)
+        info = reg.information
+        if turn_asked:
+            # told to turn, standing by its IMU (a yaw rate its drive does not realise, while
+            # the planner sweeps its view): it stays where it is, and how it turned is the
+            # IMU's and ICP's rotation to say (their translation only measures the walkers)
+            info = info.copy()
+            info[3:, :] = info[:, 3:] = 0.0
+            info[3:, 3:] = self.cfg.odometry.information_floor * np.eye(3)
+        elif still:
             rel_ref = None  # ICP on a standing robot only measures what walks past it
         if fused and g.add_keyframe(
             t_end,
             imu,
             rel_ref,
-            reg.information,
+            info,
             None if anchor is None else ref,
-            still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad) if still else None,
+            still=(self.cfg.still_sigma_m, None if turn_asked else self.cfg.still_sigma_rad)
+            if still
+            else None,
         ):
             if slip or still:
                 self._icp_ref = g.k
                 self.counts["icp_slips" if slip else "still_keyframes"] += 1
+            if turn_asked:
+                self.counts["still_keyframes_turn_commanded"] += 1
             keep = {g.origin, self._icp_ref}
             self._icp_at = {
                 k: v for k, v in self._icp_at.items() if k in keep or k >= g.epoch_start

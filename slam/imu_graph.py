@@ -328,7 +328,7 @@ class ImuGraph:
         relative_pose: np.ndarray | None,
         information: np.ndarray | None,
         reference_k: int | None = None,
-        still: tuple[float, float] | None = None,
+        still: tuple[float, float | None] | None = None,
     ) -> bool:
         """Add keyframe k+1 at ``t_s`` with IMU since the last keyframe and an ICP relative pose.
 
@@ -343,7 +343,8 @@ class ImuGraph:
 
         ``still`` (sigma m, sigma rad): the robot stood over the interval; the new keyframe
         is tied to the last one by a zero-motion factor with these sigmas, and its velocity
-        to zero (with the position sigma per second).
+        to zero (with the position sigma per second). A sigma rad of None holds the position
+        only (the rotation is left to the IMU and ICP).
 
         Returns False (and leaves the graph inactive) when the IMU does not cover the interval
         or the optimisation fails; the caller then re-initialises from its own pose.
@@ -380,6 +381,8 @@ class ImuGraph:
             )
         if still is not None:
             sigma_m, sigma_rad = still
+            if sigma_rad is None:
+                sigma_rad = 1e3  # rad: no hold on the rotation
             graph.add(
                 gtsam.BetweenFactorPose3(
                     X(i),

@@ -162,16 +162,20 @@ def test_evaluate_cli_json(tmp_path, capsys) -> None:
 
 
 def _standing_among_walkers(
-    commands: str, tracked: bool = False, exclusion_m: float | None = 0.25
+    commands: str,
+    tracked: bool = False,
+    exclusion_m: float | None = 0.25,
+    yaw_rate_radps: float = 0.0,
 ) -> tuple[list, SlamPipeline]:
     """A robot standing 8 s in a bare corridor while walkers pass it along the corridor;
-    ``commands``: "none" (none heard), "zero" (told to stand) or "drive" (told to drive);
+    ``commands``: "none" (none heard), "zero" (told to stand), "drive" (told to drive) or
+    "turn" (told to turn at 0.08 rad/s); ``yaw_rate_radps``: it turns on the spot after 2 s;
     ``tracked``: the walkers are given to the pipeline as the mapper tracks them (a scan
     late, as /map/agents comes after the scan it was made from)."""
     from slam import synthetic as sy
     from slam.odometry import OdometryConfig
 
-    traj = sy.unicycle(lambda t: 0 * t, lambda t: 0 * t, 8.0)
+    traj = sy.unicycle(lambda t: 0 * t, lambda t: np.where(t < 2.0, 0.0, yaw_rate_radps), 8.0)
     walls = sy.corridor_boxes()
     ti, acc, gyr = sy.imu_samples(traj)
     p = SlamPipeline(
@@ -199,7 +203,8 @@ def _standing_among_walkers(
             p.add_imu(int(ti[j] * 1e9), acc[j], gyr[j])
             j += 1
         if commands != "none":
-            p.add_command(int(ts * 1e9), 0.5 if commands == "drive" else 0.0, 0.0)
+            v, w = {"drive": (0.5, 0.0), "turn": (0.0, 0.08)}.get(commands, (0.0, 0.0))
+            p.add_command(int(ts * 1e9), v, w)
         if tracked and k:
             # where the mapper puts them: the previous scan's points on that scan's pose (the
             # robot stands at the origin, so the pose is all the error there is)
@@ -226,6 +231,29 @@ def test_a_robot_told_to_stand_with_a_still_imu_stands_whatever_walks_past() -> 
     for commands in ("none", "drive"):
         _, q = _standing_among_walkers(commands)
         assert q.counts["still_keyframes"] == 0
+
+
+def test_a_robot_told_to_turn_that_stands_is_held_in_place_not_in_heading() -> None:
+    """Told to turn (a yaw rate the drive does not realise, as a holding planner's look
+    sweep): the IMU says it stands, so its position is held; its heading is the IMU's and
+    ICP's. Turning on the spot for real, the gyro says so and nothing is held."""
+    from scipy.spatial.transform import Rotation
+
+    results, p = _standing_among_walkers("turn")
+    ok = [r for r in results if r.status == "ok"]
+    assert p.counts["still_keyframes"] > 50
+    assert p.counts["still_keyframes_turn_commanded"] > 50
+    drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+    assert drift < 0.03, drift
+    yaw = Rotation.from_matrix(ok[-1].pose[:3, :3]).as_euler("zyx")[0]
+    assert abs(yaw) < np.radians(0.5), np.degrees(yaw)
+    # turning at 0.3 rad/s from 2 s on: held only before (fused from about 1.1 s), and the
+    # heading follows the turn
+    results, q = _standing_among_walkers("turn", yaw_rate_radps=0.3)
+    assert q.counts["still_keyframes"] <= 10, q.counts
+    last = Rotation.from_matrix(results[-1].pose[:3, :3]).as_euler("zyx")[0]
+    truth = 0.3 * (7.8 + 0.1 - 2.0)
+    assert abs(np.angle(np.exp(1j * (last - truth)))) < np.radians(3.0), (last, truth)
 
 
 def test_tracked_walkers_are_left_out_of_the_registration() -> None:
