@@ -126,6 +126,11 @@ def _rpy_matrix(xyz: tuple[float, float, float], rpy: tuple[float, float, float]
     return T
 
 
+def _later(old: float | None, t: float) -> float:
+    """The later of a time so far (None: none yet) and ``t``."""
+    return t if old is None else max(old, t)
+
+
 def _gtsam_to_ros_cov(cov: np.ndarray) -> np.ndarray:
     """Reorder a (rot, trans) covariance to ROS (trans, rot)."""
     idx = [3, 4, 5, 0, 1, 2]
@@ -245,11 +250,10 @@ class SlamPipeline:
         t = int(stamp_ns) / NS
         bad = not (math.isfinite(v_mps) and math.isfinite(w_radps))
         self._cmd_heard = True
-        latest = lambda old: t if old is None else max(t, old)  # noqa: E731
         if bad or abs(v_mps) > 1e-3:
-            self._driving_cmd_t = latest(self._driving_cmd_t)
+            self._driving_cmd_t = _later(self._driving_cmd_t, t)
         if bad or abs(w_radps) > 1e-3:
-            self._turning_cmd_t = latest(self._turning_cmd_t)
+            self._turning_cmd_t = _later(self._turning_cmd_t, t)
 
     def set_walkers(
         self,
