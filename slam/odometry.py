@@ -397,8 +397,8 @@ class LidarOdometry:
         ``exclude_circles``: (A, 3) rows x, y, radius in the body frame at the scan's end;
         the deskewed points inside any of these vertical cylinders, between the body-frame
         heights ``exclude_z_band_m``, are neither registered nor added to the map (moving
-        things), but stay in ``deskewed``. Ignored when it would leave fewer than
-        ``min_keypoints``.
+        things), but stay in ``deskewed``. Ignored when fewer than ``min_keypoints`` points
+        of the scan would be left.
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         times = np.zeros(0) if times_s is None else np.asarray(times_s, dtype=np.float64).ravel()
