@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,7 @@ __all__ = [
     "moving_point_mask",
     "near_tracks",
     "track_capture_mask",
+    "wall_piece",
 ]
 
 log = logging.getLogger(__name__)
@@ -65,6 +67,20 @@ class AgentTrackerConfig(Section):
     # People stand on the ground: a cluster whose lowest point is higher than this above the
     # static surface (a tree canopy over a lawn seen empty before) is not an agent.
     max_cluster_base_m: float | None = Field(0.8, gt=0)
+    # A cluster as thin as a wall (the standard deviation of its returns across their main
+    # axis at most ``wall_thickness_m`` and ``wall_aspect`` of that along it, over at least
+    # ``wall_min_points`` returns: a vertical plane, where a walker's returns curve round the
+    # body, 0.03-0.08 m across) whose line runs on, within ``wall_reach_m`` beyond either of
+    # its ends, into cells the static map holds as structure (not free ground) is a piece of
+    # that wall, not a walker. A walker who brushes a wall has its track's path cleared
+    # there (``MapperConfig.clear_track_motion_m``), wall cells included; their returns,
+    # over cells now unknown and beside the track, are "moving" and keep the track, and the
+    # cells, so (``moving_point_mask``): in corridor_crowd, tracks stood on both walls beside
+    # the robot for 100 s after the walkers had gone, "people in the way". None: off.
+    wall_thickness_m: float | None = Field(0.025, gt=0)
+    wall_aspect: float = Field(0.2, gt=0, le=1)
+    wall_min_points: int = Field(20, ge=3)
+    wall_reach_m: float = Field(0.5, gt=0)
     accel_noise_mps2: float = Field(1.5, gt=0)
     measurement_noise_m: float = Field(0.1, gt=0)
     initial_speed_std_mps: float = Field(1.5, gt=0)
@@ -220,6 +236,33 @@ def cluster_points(
                 continue
         out.append(AgentCluster(cen, max(r, cfg.min_radius_m), int(counts[k]), idx[members]))
     return out
+
+
+def wall_piece(
+    points_xy: np.ndarray,
+    is_structure: Callable[[np.ndarray], np.ndarray],
+    cfg: AgentTrackerConfig,
+    step_m: float,
+) -> bool:
+    """Whether a cluster's returns (``points_xy``, (K, 2)) are a piece of a wall
+    (``AgentTrackerConfig.wall_thickness_m``): thin across their main axis, with
+    ``is_structure`` ((M, 2) points -> (M,) bool, the static map's structure cells) True at
+    a point on that axis within ``wall_reach_m`` beyond either end (sampled every
+    ``step_m``). Fewer than ``wall_min_points`` returns (a far walker's few, whose spread
+    says little) are no line: False."""
+    if cfg.wall_thickness_m is None or len(points_xy) < max(cfg.wall_min_points, 3):
+        return False
+    xy = np.asarray(points_xy, dtype=np.float64)
+    mean = xy.mean(axis=0)
+    evals, evecs = np.linalg.eigh(np.cov((xy - mean).T))
+    thin, along = np.sqrt(np.maximum(evals, 0.0))
+    if thin > cfg.wall_thickness_m or thin > cfg.wall_aspect * along:
+        return False
+    u = evecs[:, 1]
+    s = (xy - mean) @ u
+    d = np.arange(1, int(np.ceil(cfg.wall_reach_m / step_m)) + 1) * step_m
+    probes = np.concatenate([s.max() + d, s.min() - d])
+    return bool(np.any(is_structure(mean + probes[:, None] * u)))
 
 
 @dataclass

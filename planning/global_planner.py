@@ -192,6 +192,8 @@ def mark_unknown_steps(
     stone_m: float = 0.0,
     min_level_cells: int = 0,
     level_radius_m: float = 0.2,
+    roughness_m: np.ndarray | None = None,
+    max_roughness_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unknown cells between observed ground at different heights become untraversable.
 
@@ -213,6 +215,13 @@ def mark_unknown_steps(
     among the unknown cells a crowd leaves around the robot, otherwise made the unknown cells
     between it and the sidewalk a curb's shadow: a wall of steps across the sidewalk.
 
+    A level is smooth, too: with ``roughness_m`` (the cells' height spread) and
+    ``max_roughness_m``, a cell whose returns spread more than that is no ground (unknown
+    spread counts as smooth). A wall's face, returns from 0.4 to 1.2 m up (a 0.25 m spread),
+    whose obstacle the camera's free view of the floor at its foot had vetoed, otherwise made
+    "ground" 0.75 m up beside the floor: the unknown cells between them, 0.3 m into a corridor
+    and beside the robot, a curb's shadow that held its turns.
+
     Returns the new cost layer and the mask of cells marked.
     """
     cost = np.asarray(cost)
@@ -221,6 +230,9 @@ def mark_unknown_steps(
         return cost, np.zeros(cost.shape, dtype=bool)
     elev = np.asarray(elevation_m, dtype=np.float64)
     ground = np.isfinite(cost) & (cost < lethal_cost) & np.isfinite(elev)
+    if roughness_m is not None and max_roughness_m is not None:
+        with np.errstate(invalid="ignore"):
+            ground &= ~(np.asarray(roughness_m, dtype=np.float64) > max_roughness_m)
     if min_level_cells > 1:
         ground &= level_support(elev, ground, resolution_m, level_radius_m, min_step_m / 2) >= (
             min_level_cells

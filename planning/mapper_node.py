@@ -51,6 +51,7 @@ from planning.agents import (
     moving_point_mask,
     near_tracks,
     track_capture_mask,
+    wall_piece,
 )
 from planning.messages import agents_to_msg, grid_to_msg, objects_to_msg
 from planning.objects import (
@@ -321,6 +322,7 @@ class MapperPipeline:
         self._lost: list[_TrackPath] = []  # paths of tracks lost lately (``bridge_track_gap_s``)
         self.cells_cleared = 0
         self.footprint_cleared = 0  # cells under the robot's footprint made ground
+        self.wall_clusters_dropped = 0  # clusters that were pieces of a wall (agents.wall_piece)
         # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
         self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
@@ -374,7 +376,12 @@ class MapperPipeline:
     ) -> list[ScanReport]:
         """Map the queued depth frames whose stamp the odometry covers, oldest first.
 
-        A frame waits while its stamp is newer than the newest pose; one the pose buffer has
+        A frame waits while its stamp is newer than the newest pose, and until a LiDAR scan
+        has been mapped: depth maps only the lowest ``depth_max_height_m``, and without a
+        scan's tall returns to leave out (``depth_tall_clearance_m``) a wall's foot is mapped
+        as a smooth low surface, over which the scans' returns off the wall are "moving"
+        (``planning.agents.moving_point_mask``): a walker standing in the wall, tracked for
+        good, its own returns keeping the cells out of the static map. One the pose buffer has
         no pose for (older than its span), that comes while ``odometry_stale``, or whose size
         is not the camera's is dropped (counted in ``depth_dropped``), as is every frame while
         there is no camera model.
@@ -388,6 +395,8 @@ class MapperPipeline:
                 continue
             if len(self.poses) == 0 or stamp > self.poses.latest_stamp_ns:
                 break  # odometry has not caught up with this frame yet
+            if self._tall is None:
+                break  # no LiDAR scan mapped yet
             self._depth.popleft()
             T = self.poses.interpolate(stamp)
             if T is None or self.poses.is_stale(stamp):
@@ -528,6 +537,15 @@ class MapperPipeline:
             top, mean, std, obs = self._surface_under(pts, tracks)
             moving = moving_point_mask(pts, top, mean, std, obs, c.agents, tracks)
             clusters = cluster_points(pts, moving, c.agents, surface_m=mean)
+            if c.agents.wall_thickness_m is not None and clusters:
+                res = c.traversability.resolution_m
+                kept = [
+                    cl
+                    for cl in clusters
+                    if not wall_piece(pts[cl.point_index, :2], self._structure_at, c.agents, res)
+                ]
+                self.wall_clusters_dropped += len(clusters) - len(kept)
+                clusters = kept
             self.last_agents = self.tracker.update(clusters, int(stamp_ns))
             dyn = np.zeros(pts.shape[0], bool)
             for cl in clusters:
@@ -664,6 +682,14 @@ class MapperPipeline:
             p = np.asarray(self.cfg.lidar_xyz_in_base_m, np.float64)
         T = np.asarray(T_map_base, np.float64)
         return T[:3, :3] @ p + T[:3, 3]
+
+    def _structure_at(self, xy: np.ndarray) -> np.ndarray:
+        """(M,) whether the static map holds structure at each point: a known cell that is
+        not free ground to ``moving_point_mask`` (its top or its spread too high)."""
+        lo = self.cfg.agents.min_height_above_surface_m
+        top, mean, std, obs = self.grid.static_surface(xy, pool_cells=0)
+        with np.errstate(invalid="ignore"):
+            return (obs > 0) & np.isfinite(top) & ((top - mean >= lo) | (std >= 0.5 * lo))
 
     def _surface_under(
         self, pts: np.ndarray, tracks: np.ndarray
@@ -972,6 +998,7 @@ class MapperNode(Node):
         self.status["cells_cleared_rays"] = self.pipeline.grid.cells_ray_cleared
         self.status["cells_cleared_seen_ground"] = self.pipeline.grid.cells_ground_cleared
         self.status["cells_cleared_gone"] = self.pipeline.grid.cells_gone
+        self.status["wall_clusters_dropped"] = self.pipeline.wall_clusters_dropped
         if self._update_ms:
             self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
         if self._layers_ms:

@@ -289,6 +289,13 @@ class PlannerNodeConfig(Section):
     # ... where each level is a surface: ground cells with at least this many at their height
     # within 0.2 m (a 5x5 window); a walker's foot mapped 0.1 m up is no sidewalk. 0: off.
     unknown_step_min_level_cells: int = Field(6, ge=0, le=25)
+    # ... and smooth: ground cells whose returns spread more than this are no level (the
+    # mapper's ``curb_neighbour_max_roughness_m``: a curb's riser spreads half its height at
+    # most). A corridor wall's face, vetoed as an obstacle by the camera, was "ground" 0.75 m
+    # up: the step guessed between it and the floor lay 0.3 m into the corridor, and in
+    # corridor_crowd held the robot's turns ("no rotation near obstacle") for 100 s of an
+    # empty corridor. None: off.
+    unknown_step_max_roughness_m: float | None = Field(0.15, gt=0)
     # Clearance of the robot's centre from flat ground the camera calls non-free (a lawn's
     # edge: ``GridLayers.nonfree_ground``), where the global planner's ``curb_margin_m`` holds
     # for curbs and obstacles. Half the robot's width (0.275 m) and a little: a wheel may
@@ -441,6 +448,7 @@ def assume_blind_zone(
     stone_m: float = 0.0,
     ground_relief_m: float = 0.0,
     min_level_cells: int = 0,
+    max_level_roughness_m: float | None = None,
 ) -> Any:
     """Unobserved cells within ``radius_m`` of ``xy`` filled from their nearest observed cell.
 
@@ -450,7 +458,8 @@ def assume_blind_zone(
     keep the margin from it too. With ``unknown_step_m`` > 0, unknown cells first become
     untraversable where they lie between observed ground at heights that differ by that much
     (``mark_unknown_steps``: a curb's LiDAR shadow, and ``stone_m`` of kerbstone beside it;
-    levels of at least ``min_level_cells``), anywhere on the grid. No continued line comes
+    levels of at least ``min_level_cells``, none spreading more than
+    ``max_level_roughness_m``), anywhere on the grid. No continued line comes
     within ``keep_free_m`` of ``xy``. The signed distance, whenever it is made again, counts
     flat non-free ground ``ground_relief_m`` farther (``with_ground_relief``).
     """
@@ -464,6 +473,8 @@ def assume_blind_zone(
             unknown_step_m,
             stone_m=stone_m,
             min_level_cells=min_level_cells,
+            roughness_m=grid.roughness_m,
+            max_roughness_m=max_level_roughness_m,
         )
     curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
     new_cost, fill = fill_blind_zone(
@@ -644,6 +655,7 @@ class PlannerNode(Node):
                 self.cfg.curb_stone_m,
                 relief,
                 self.cfg.unknown_step_min_level_cells,
+                self.cfg.unknown_step_max_roughness_m,
             )
         else:
             grid = with_ground_relief(grid, relief)

@@ -11,6 +11,7 @@ from planning.agents import (
     cluster_points,
     moving_point_mask,
     track_capture_mask,
+    wall_piece,
 )
 from planning.mapper_eval import SyntheticStreet, TrackFrame, evaluate_against_ground_truth
 from planning.traversability import TraversabilityMapper
@@ -158,3 +159,26 @@ def test_a_tracks_walker_is_captured_over_the_traces_it_left() -> None:
     assert not track_capture_mask(pts, polluted, 0.0, np.zeros((0, 2)), cfg).any()
     assert not track_capture_mask(pts, polluted, 0.0, None, cfg).any()
     assert track_capture_mask(pts[:0], polluted[:0], 0.0, track, cfg).shape == (0,)
+
+
+def test_a_thin_line_running_on_into_a_wall_is_a_piece_of_it() -> None:
+    """A line of returns 1 cm thick whose axis runs into the static map's structure within
+    half a metre is the wall's; a walker's curved returns beside the same wall, a line that
+    runs into free ground, and a few returns are not."""
+    rng = np.random.default_rng(4)
+    cfg = AgentTrackerConfig()
+    x = rng.uniform(1.0, 1.6, 200)
+    line = np.c_[x, 0.9 + rng.normal(0.0, 0.01, x.size)]
+
+    def wall(xy: np.ndarray) -> np.ndarray:  # the wall y = 0.9 from x = 2.0 on
+        return (np.abs(xy[:, 1] - 0.9) < 0.05) & (xy[:, 0] >= 2.0)
+
+    assert wall_piece(line, wall, cfg, 0.1)
+    assert not wall_piece(line, lambda xy: np.zeros(len(xy), bool), cfg, 0.1)  # free beyond
+    far = line - np.array([1.0, 0.0])  # its end 1.4 m from the wall's: beyond the reach
+    assert not wall_piece(far, wall, cfg, 0.1)
+    body = _walker_points(np.array([1.4, 0.6]), rng)[:, :2]
+    assert not wall_piece(body, wall, cfg, 0.1)
+    assert not wall_piece(line[: cfg.wall_min_points - 1], wall, cfg, 0.1)
+    off = AgentTrackerConfig(wall_thickness_m=None)
+    assert not wall_piece(line, wall, off, 0.1)

@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
+from planning.agents import AgentTrackerConfig
 from planning.mapper_eval import SyntheticStreet
 from planning.mapper_node import (
     MapperConfig,
@@ -578,12 +579,12 @@ def _street_beside_a_curb(depth: bool) -> MapperPipeline:
     for k in range(1, 6):
         stamp = k * 100_000_000
         pipe.add_pose(stamp, pose)
+        scan = street.scan(pose[:3, 3] + [0.12, 0.0, 0.48], frame=k, max_range_m=10.0)
+        pipe.process_scan(stamp, scan.points)
         if depth:
             img = street.depth_image(pose @ T_base_cam, K, 320, 240, noise_std_at_1m_m=0.002)
             pipe.add_depth(stamp, img)
             assert [r.update.integrated for r in pipe.integrate_depth()] == [True]
-        scan = street.scan(pose[:3, 3] + [0.12, 0.0, 0.48], frame=k, max_range_m=10.0)
-        pipe.process_scan(stamp, scan.points)
     return pipe
 
 
@@ -630,6 +631,8 @@ def test_depth_frames_wait_for_odometry_and_bad_ones_are_refused() -> None:
     assert pipe.integrate_depth() == [] and pipe.depth_dropped == 1  # no camera model yet
     pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
     pipe.add_pose(100_000_000, np.eye(4))
+    first = street.scan(np.array([0.12, 0.0, 0.48]), max_range_m=10.0)
+    pipe.process_scan(100_000_000, first.points)  # depth waits for a mapped scan too
     pipe.add_depth(200_000_000, img)
     assert pipe.integrate_depth() == []  # newer than the newest pose: it waits
     pipe.add_pose(200_000_000, np.eye(4))
@@ -830,3 +833,79 @@ def test_a_walker_lost_and_found_again_clears_the_line_between() -> None:
     for t_s, n_lost in ((4.4, 2), (4.6, 1), (5.6, 0)):  # lost at 1.5 s and at 2.5 s
         pipe._clear_track_paths(int(t_s * 1e9))
         assert len(pipe._lost) == n_lost
+
+
+def test_a_wall_the_depth_camera_saw_before_any_scan_is_no_walker() -> None:
+    """The robot starts 1 m from a building's wall, facing along it, and its first depth
+    frame comes before its first LiDAR scan. Depth maps the lowest 0.3 m only: mapped alone,
+    the wall's foot is a smooth low surface, and the scans' returns off the wall above it were
+    "new above free ground", a walker standing in the wall (in corridor_crowd, tracks on both
+    walls beside the robot for the whole run). The frame waits for the first scan."""
+    from planning.projection import CameraModel, invert_se3
+
+    street = SyntheticStreet(
+        seed=5, grass_bump_m=0.0, grass_noise_m=0.0, grass_y0_m=2.7, grass_y1_m=2.75, wall_y_m=2.8
+    )
+    K, T_base_cam = _depth_camera()
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    pipe = MapperPipeline(MapperConfig())
+    pipe.set_camera(CameraModel(K, 320, 240, invert_se3(T_base_cam)))
+    sensor = ROBOT + np.array([0.12, 0.0, 0.48])
+    img = street.depth_image(pose @ T_base_cam, K, 320, 240)
+    pipe.add_pose(100_000_000, pose)
+    pipe.add_depth(100_000_000, img)
+    assert pipe.integrate_depth() == [] and pipe.depth_frames == 0  # no scan yet: it waits
+    tracked = 0
+    for f in range(12):
+        stamp = (f + 1) * 100_000_000
+        pipe.add_pose(stamp, pose)
+        pipe.process_scan(stamp, street.scan(sensor, frame=f, max_range_m=10.0).points)
+        if f:
+            pipe.add_depth(stamp, img)
+        pipe.integrate_depth()
+        tracked += len(pipe.last_agents)
+    assert pipe.depth_frames == 12 and pipe.depth_dropped == 0
+    assert tracked == 0, [a.position_m.round(2).tolist() for a in pipe.last_agents]
+    # the wall's face is an obstacle in the map, not ground
+    lay = pipe.grid.local_layers("geometry")
+    xs = np.arange(ROBOT[0] + 2.0, ROBOT[0] + 4.0, 0.1)
+    face = lay.cost[lay.cell_of(np.column_stack([xs, np.full(xs.size, 2.75)]))]
+    assert (face[np.isfinite(face)] >= 1.0).all() and np.isfinite(face).sum() >= 10, face
+
+
+@pytest.mark.parametrize("drop_walls", [True, False])
+def test_a_walker_who_brushed_a_wall_leaves_no_track_on_it(drop_walls: bool) -> None:
+    """A walker comes along a wall, 0.28 m from it (their body brushing it), past the
+    waiting robot 1 m from that wall, and walks on out of range. The track's path is cleared
+    as it moves, the wall's face with it; over those cells, now unknown and beside the track,
+    the wall's own returns were "moving" and kept tracks standing on the wall for good.
+    Pieces of a wall (``AgentTrackerConfig.wall_thickness_m``) are no walker's: the walker
+    is tracked as before and no track is left once it has gone."""
+    street = SyntheticStreet(
+        seed=5, grass_bump_m=0.0, grass_noise_m=0.0, grass_y0_m=2.7, grass_y1_m=2.75, wall_y_m=2.8
+    )
+    agents = AgentTrackerConfig() if drop_walls else AgentTrackerConfig(wall_thickness_m=None)
+    pipe = MapperPipeline(MapperConfig(depth_max_range_m=None, agents=agents))
+    pose = np.eye(4)
+    pose[:3, 3] = ROBOT
+    sensor = ROBOT + np.array([0.12, 0.0, 0.48])
+    tracked = frames = 0
+    for f in range(140):
+        stamp = (f + 1) * 100_000_000
+        walker = None
+        if 10 <= f < 110:  # from 7 m ahead (where the LiDAR sees the ground) at 1 m/s
+            walker = np.array([[ROBOT[0] + 7.0 - 0.1 * (f - 10), 2.52, 0.25, 1.7]])
+        pipe.add_pose(stamp, pose)
+        scan = street.scan(sensor, frame=f, max_range_m=10.0, agents=walker)
+        pipe.process_scan(stamp, scan.points)
+        if walker is not None and f >= 20:
+            frames += 1
+            tracked += any(
+                a.confirmed and np.hypot(*(a.position_m - walker[0, :2])) < 0.5
+                for a in pipe.last_agents
+            )
+    left = [a.position_m.round(2).tolist() for a in pipe.last_agents if a.confirmed]
+    assert (left == []) == drop_walls, left
+    assert (pipe.wall_clusters_dropped > 0) == drop_walls
+    assert tracked >= 0.9 * frames, (tracked, frames)

@@ -273,6 +273,35 @@ def test_a_walkers_foot_is_no_level_for_a_curb_shadow():
     assert np.array_equal(level[10:13, :], loose[10:13, :])
 
 
+def test_a_wall_face_is_no_level_for_a_curb_shadow():
+    # a corridor floor (z = 0) below y = 2.0 and a wall's face above y = 2.4, whose cells the
+    # camera's free view of the floor kept traversable: their returns, 0.4-1.2 m up, spread
+    # 0.25 m round a 0.75 m mean. The unknown strip between them is no curb's shadow: the
+    # face is no surface. A real curb's shadow (smooth levels) is still closed.
+    cost = np.full((40, 60), 0.1)
+    elev = np.zeros((40, 60))
+    rough = np.full((40, 60), 0.01)
+    cost[20:24, :30] = np.nan  # between the floor and the wall's face
+    elev[24:, :30] = 0.75
+    rough[24:, :30] = 0.25
+    cost[20:24, 30:] = np.nan  # a curb's shadow, its sidewalk 0.12 m up
+    elev[24:, 30:] = 0.12
+    elev[np.isnan(cost)] = np.nan
+    _, loose = mark_unknown_steps(cost, elev, RES, 0.07, 0.3, min_level_cells=6)
+    assert loose[20:24, :26].any(axis=0).all()
+    _, smooth = mark_unknown_steps(
+        cost, elev, RES, 0.07, 0.3, min_level_cells=6, roughness_m=rough, max_roughness_m=0.15
+    )
+    assert not smooth[:, :26].any()
+    assert smooth[20:24, 34:].any(axis=0).all()
+    assert np.array_equal(smooth[:, 34:], loose[:, 34:])
+    # unknown spread (NaN) counts as smooth
+    _, unknown = mark_unknown_steps(
+        cost, elev, RES, 0.07, 0.3, roughness_m=np.full((40, 60), np.nan), max_roughness_m=0.15
+    )
+    assert np.array_equal(unknown, mark_unknown_steps(cost, elev, RES, 0.07, 0.3)[1])
+
+
 def test_standoff_prefers_the_robots_level_over_the_road():
     # the robot on a sidewalk (z = 0.12, y >= 3.2); a post on the road below it (z = 0, its
     # curb not mapped): the nearest band around the post lies on the road, off the robot's
