@@ -257,6 +257,7 @@ class SafetyMonitor:
         self._backup_until_ns: int | None = None
         self._held_since_ns: int | None = None  # since when something ahead holds it back
         self.recoveries = 0
+        self.recoveries_given_back = 0  # back-ups a walker behind stopped (not counted)
         self._odom_stale = False
         self._stale_max_age_s = 0.0
         self.stale_odom_episodes = 0  # times /odom went stale (each logged once)
@@ -532,6 +533,13 @@ class SafetyMonitor:
                 if state == SafetyState.RECOVERING:
                     self._backup_until_ns = None
                     replan = True
+                    if np.any(~ahead & is_ped[band]) and self.recoveries > 0:
+                        # a walker behind stops the back-up: the robot waits among people,
+                        # which is no failed recovery. Counted, corridor_crowd's robot, facing
+                        # a wall with the crowd round it, gave its goal up ("recoveries
+                        # exhausted") 57 s in; the corridor cleared later.
+                        self.recoveries -= 1
+                        self.recoveries_given_back += 1
             # (a walker by its centre: the walkers of a crowd keep to about the swept circle,
             # and by their bodies' edge they held every turn in campus_dense)
             swept = np.linalg.norm(pts, axis=1) <= self._swept_radius_m + c.rotation_clearance_m

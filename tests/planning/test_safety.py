@@ -282,6 +282,43 @@ def test_recoveries_exhausted_fail():
     assert SafetyState.FAILED in states
 
 
+@pytest.mark.parametrize("behind", ["walker", "map cell", "nothing"])
+def test_a_back_up_a_walker_stops_is_no_failed_recovery(behind: str) -> None:
+    """Held by a wall ahead (a lethal map cell in the margin) and asked on, the robot counts
+    as stuck and backs up. A walker just behind it stops the back-up at once: it waits among
+    people, and however often that happens its goal is not given up. A map cell behind it,
+    or a back-up that goes, counts as before, and the recoveries run out."""
+    cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.2, held_timeout_s=1.0, max_recoveries=2)
+    res = 0.1
+    cost = np.zeros((40, 40), np.float32)
+    org = np.array([-2.0, -2.0])
+    ahead = cfg.footprint_length_m / 2 + 0.05  # the wall's cell within the stop margin
+    cost[20, int((ahead - org[0]) / res)] = 1.0
+    back = -(cfg.footprint_length_m / 2 + 0.05)
+    walker = None
+    if behind == "walker":
+        walker = np.array([[back - cfg.pedestrian_radius_m, 0.0]])
+    elif behind == "map cell":
+        cost[20, int((back - org[0]) / res)] = 1.0
+    mon = SafetyMonitor(cfg)
+    states = [
+        mon.step(
+            inputs(
+                k,
+                cmd=(0.3, 0.0),
+                pedestrians_xy=walker,
+                grid_cost=cost,
+                grid_resolution_m=res,
+                grid_origin_xy_m=org,
+            )
+        ).state
+        for k in range(400)
+    ]
+    assert SafetyState.RECOVERING in states
+    assert (SafetyState.FAILED in states) == (behind != "walker"), behind
+    assert (mon.recoveries_given_back > 0) == (behind == "walker")
+
+
 def test_footprint_distance():
     d = footprint_distance(np.array([[0.0, 0.0], [1.0, 0.0], [0.35, 0.5]]), 0.7, 0.5)
     np.testing.assert_allclose(d, [0.0, 0.65, 0.25])
