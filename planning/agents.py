@@ -32,6 +32,7 @@ __all__ = [
     "AgentTracker",
     "AgentTrackerConfig",
     "cluster_points",
+    "free_ground_mask",
     "moving_point_mask",
     "near_tracks",
     "track_capture_mask",
@@ -117,6 +118,19 @@ class Agent:
     confirmed: bool
 
 
+def free_ground_mask(
+    surface_top_m: np.ndarray,
+    surface_mean_m: np.ndarray,
+    surface_std_m: np.ndarray,
+    cfg: AgentTrackerConfig,
+) -> np.ndarray:
+    """Where the static surface is free ground: its top within ``min_height_above_surface_m``
+    of its mean and its spread under half that (no wall, post or bench); unknown (NaN): no."""
+    lo = cfg.min_height_above_surface_m
+    with np.errstate(invalid="ignore"):
+        return ((surface_top_m - surface_mean_m) < lo) & (surface_std_m < 0.5 * lo)
+
+
 def moving_point_mask(
     points: np.ndarray,
     surface_top_m: np.ndarray,
@@ -138,8 +152,7 @@ def moving_point_mask(
     """
     z = points[:, 2]
     with np.errstate(invalid="ignore"):
-        lo = cfg.min_height_above_surface_m
-        free_ground = ((surface_top_m - surface_mean_m) < lo) & (surface_std_m < 0.5 * lo)
+        free_ground = free_ground_mask(surface_top_m, surface_mean_m, surface_std_m, cfg)
         known = (observations >= cfg.min_static_observations) & free_ground
         h = z - surface_top_m
         lo, hi = cfg.min_height_above_surface_m, cfg.max_height_above_surface_m
@@ -250,7 +263,7 @@ def wall_piece(
     a point on that axis within ``wall_reach_m`` beyond either end (sampled every
     ``step_m``). Fewer than ``wall_min_points`` returns (a far walker's few, whose spread
     says little) are no line: False."""
-    if cfg.wall_thickness_m is None or len(points_xy) < max(cfg.wall_min_points, 3):
+    if cfg.wall_thickness_m is None or len(points_xy) < cfg.wall_min_points:
         return False
     xy = np.asarray(points_xy, dtype=np.float64)
     mean = xy.mean(axis=0)

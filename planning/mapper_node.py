@@ -48,6 +48,7 @@ from planning.agents import (
     AgentTracker,
     AgentTrackerConfig,
     cluster_points,
+    free_ground_mask,
     moving_point_mask,
     near_tracks,
     track_capture_mask,
@@ -685,11 +686,10 @@ class MapperPipeline:
 
     def _structure_at(self, xy: np.ndarray) -> np.ndarray:
         """(M,) whether the static map holds structure at each point: a known cell that is
-        not free ground to ``moving_point_mask`` (its top or its spread too high)."""
-        lo = self.cfg.agents.min_height_above_surface_m
+        not free ground (``planning.agents.free_ground_mask``: its top or spread too high)."""
         top, mean, std, obs = self.grid.static_surface(xy, pool_cells=0)
-        with np.errstate(invalid="ignore"):
-            return (obs > 0) & np.isfinite(top) & ((top - mean >= lo) | (std >= 0.5 * lo))
+        known = (obs > 0) & np.isfinite(top)
+        return known & ~free_ground_mask(top, mean, std, self.cfg.agents)
 
     def _surface_under(
         self, pts: np.ndarray, tracks: np.ndarray
