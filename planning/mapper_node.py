@@ -687,9 +687,8 @@ class MapperPipeline:
     def _structure_at(self, xy: np.ndarray) -> np.ndarray:
         """(M,) whether the static map holds structure at each point: a known cell that is
         not free ground (``planning.agents.free_ground_mask``: its top or spread too high)."""
-        top, mean, std, obs = self.grid.static_surface(xy, pool_cells=0)
-        known = (obs > 0) & np.isfinite(top)
-        return known & ~free_ground_mask(top, mean, std, self.cfg.agents)
+        top, mean, std, _ = self.grid.static_surface(xy, pool_cells=0)  # unknown: NaN
+        return np.isfinite(top) & ~free_ground_mask(top, mean, std, self.cfg.agents)
 
     def _surface_under(
         self, pts: np.ndarray, tracks: np.ndarray

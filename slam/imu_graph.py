@@ -39,6 +39,10 @@ __all__ = ["ImuGraph", "ImuGraphConfig", "ImuSample", "gravity_aligned_rotation"
 
 log = logging.getLogger(__name__)
 
+#: The rotation sigma of a zero-motion factor that holds the position only (``add_keyframe``
+#: with ``still=(sigma_m, None)``): so loose it says nothing of the heading.
+FREE_ROTATION_SIGMA_RAD = 1e3
+
 
 class ImuGraphConfig(Section):
     """Noise densities, priors and smoother settings."""
@@ -382,7 +386,7 @@ class ImuGraph:
         if still is not None:
             sigma_m, sigma_rad = still
             if sigma_rad is None:
-                sigma_rad = 1e3  # rad: no hold on the rotation
+                sigma_rad = FREE_ROTATION_SIGMA_RAD
             graph.add(
                 gtsam.BetweenFactorPose3(
                     X(i),
