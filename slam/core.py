@@ -68,17 +68,21 @@ class SlamConfig(Section):
     # factor (``still_sigma_m``, ``still_sigma_rad``, and zero velocity) instead of by ICP,
     # and later ICP factors refer to it. Neither test alone will do: at constant speed on
     # smooth ground the IMU is as still as at rest, and a zero command may come with the
-    # robot still rolling. A yaw rate alone commanded does not count as driving: the gyro
-    # says whether it turned, and then (told to turn, standing still by the IMU) only the
-    # translation is held and the rotation comes from the IMU and ICP's rotation (in
-    # corridor_crowd the planner, holding, kept commanding about 0.08 rad/s that the robot
-    # did not follow, and 11 of 269 half-second checks of a mostly standing robot found it
-    # standing). Among corridor_crowd's 40 walkers, in a 1.8 m corridor whose walls
-    # say nothing along it, ICP on a standing robot slid 3.6 m in 10 s in one run and 380 m
-    # in two minutes in another. None: never (no commands heard: never either).
+    # robot still rolling. A yaw rate alone commanded does not count as driving: a
+    # differential drive turns about base_link, so only the translation is held and the
+    # rotation comes from the IMU and ICP's rotation, whether the gyro says it turned or not
+    # (in corridor_crowd the planner, holding, kept commanding about 0.08 rad/s that the
+    # robot did not follow, and 11 of 269 half-second checks of a mostly standing robot found
+    # it standing). Turning on the spot, the IMU (off the turning axis) feels its centripetal
+    # and tangential acceleration, so its specific force may vary by ``turning_accel_std_mps2``
+    # then. Among corridor_crowd's 40 walkers, in a 1.8 m corridor whose walls say nothing
+    # along it, ICP on a standing robot slid 3.6 m in 10 s in one run and 380 m in two minutes
+    # in another; turning on the spot there, with the translation left to ICP, the pose slid
+    # 1.4 m in 12 s while the robot stood. None: never (no commands heard: never either).
     still_after_s: float | None = Field(0.5, gt=0)
     still_gyro_radps: float = Field(0.02, gt=0)
     still_accel_std_mps2: float = Field(0.05, gt=0)
+    turning_accel_std_mps2: float = Field(0.2, gt=0)
     still_sigma_m: float = Field(0.005, gt=0)
     still_sigma_rad: float = Field(0.002, gt=0)
     # Walkers tracked by the mapper (``set_walkers``: /map/agents, map frame) are left out of
@@ -292,8 +296,9 @@ class SlamPipeline:
         return np.c_[local[:, :2], r + c.walker_exclusion_m]
 
     def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> tuple[bool, bool]:
-        """(whether the robot stood still over (t0, t1] (``still_after_s``), whether a turn
-        was commanded within ``still_after_s`` of it all the same)."""
+        """(whether the robot stood over (t0, t1] (``still_after_s``): not driven, with a
+        still IMU, or told to turn only; whether it was told to turn, and so is held in place
+        but not in heading)."""
         c = self.cfg
         if c.still_after_s is None or not self._cmd_heard:
             return False, False
@@ -303,13 +308,17 @@ class SlamPipeline:
         span = [x for x in imu if t0 < x.t_s <= t1]
         if len(span) < 2:
             return False, False
-        acc = np.array([x.accel for x in span])
+        acc_std = np.array([x.accel for x in span]).std(axis=0)
         gyr = np.array([x.gyro for x in span]) - np.asarray(self.graph.bias.gyroscope())
+        turn_asked = self._turning_cmd_t is not None and self._turning_cmd_t > since
+        if turn_asked:  # turning on the spot, or told to and not: held in place only
+            held = bool(np.all(acc_std < c.turning_accel_std_mps2))
+            return held, held
         still = bool(
             np.all(np.linalg.norm(gyr, axis=1) < c.still_gyro_radps)
-            and np.all(acc.std(axis=0) < c.still_accel_std_mps2)
+            and np.all(acc_std < c.still_accel_std_mps2)
         )
-        return still, still and self._turning_cmd_t is not None and self._turning_cmd_t > since
+        return still, False
 
     # ------------------------------------------------------------------------ IMU
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
@@ -640,7 +649,7 @@ class SlamPipeline:
         still, turn_asked = self._standing(g.t_s, t_end, imu) if fused else (False, False)
         info = reg.information
         if turn_asked:
-            # told to turn, standing by its IMU (a yaw rate its drive does not realise, while
+            # told to turn only (on the spot, or a yaw rate its drive does not realise while
             # the planner sweeps its view): it stays where it is, and how it turned is the
             # IMU's and ICP's rotation to say (their translation only measures the walkers)
             info = info.copy()

@@ -233,10 +233,11 @@ def test_a_robot_told_to_stand_with_a_still_imu_stands_whatever_walks_past() -> 
         assert q.counts["still_keyframes"] == 0
 
 
-def test_a_robot_told_to_turn_that_stands_is_held_in_place_not_in_heading() -> None:
+def test_a_robot_told_to_turn_is_held_in_place_not_in_heading() -> None:
     """Told to turn (a yaw rate the drive does not realise, as a holding planner's look
-    sweep): the IMU says it stands, so its position is held; its heading is the IMU's and
-    ICP's. Turning on the spot for real, the gyro says so and nothing is held."""
+    sweep): its position is held; its heading is the IMU's and ICP's. Turning on the spot
+    for real, its position is held all the same (a differential drive turns about
+    base_link) and its heading follows the gyro."""
     from scipy.spatial.transform import Rotation
 
     results, p = _standing_among_walkers("turn")
@@ -247,13 +248,19 @@ def test_a_robot_told_to_turn_that_stands_is_held_in_place_not_in_heading() -> N
     assert drift < 0.03, drift
     yaw = Rotation.from_matrix(ok[-1].pose[:3, :3]).as_euler("zyx")[0]
     assert abs(yaw) < np.radians(0.5), np.degrees(yaw)
-    # turning at 0.3 rad/s from 2 s on: held only before (fused from about 1.1 s), and the
+    # turning on the spot at 0.3 rad/s from 2 s on: held in place throughout, and the
     # heading follows the turn
     results, q = _standing_among_walkers("turn", yaw_rate_radps=0.3)
-    assert q.counts["still_keyframes"] <= 10, q.counts
+    assert q.counts["still_keyframes_turn_commanded"] > 50, q.counts
+    ok = [r for r in results if r.status == "ok"]
+    drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+    assert drift < 0.03, drift
     last = Rotation.from_matrix(results[-1].pose[:3, :3]).as_euler("zyx")[0]
     truth = 0.3 * (7.8 + 0.1 - 2.0)
     assert abs(np.angle(np.exp(1j * (last - truth)))) < np.radians(3.0), (last, truth)
+    # the same turn with no command heard: nothing is held, ICP and the IMU say it all
+    _, n = _standing_among_walkers("none", yaw_rate_radps=0.3)
+    assert n.counts["still_keyframes"] == 0, n.counts
 
 
 def test_tracked_walkers_are_left_out_of_the_registration() -> None:
