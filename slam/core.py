@@ -650,8 +650,8 @@ class SlamPipeline:
         info = reg.information
         if turn_asked:
             # told to turn only (on the spot, or a yaw rate its drive does not realise while
-            # the planner sweeps its view): it stays where it is, and how it turned is the
-            # IMU's and ICP's rotation to say (their translation only measures the walkers)
+            # the planner sweeps its view): it stays where it is and level, and how far it
+            # turned is the IMU's and ICP's to say (their translation measures the walkers)
             info = info.copy()
             info[3:, :] = info[:, 3:] = 0.0
             info[3:, 3:] = self.cfg.odometry.information_floor * np.eye(3)
@@ -663,9 +663,8 @@ class SlamPipeline:
             rel_ref,
             info,
             None if anchor is None else ref,
-            still=(self.cfg.still_sigma_m, None if turn_asked else self.cfg.still_sigma_rad)
-            if still
-            else None,
+            still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad) if still else None,
+            turning=turn_asked,
         ):
             if slip or still:
                 self._icp_ref = g.k

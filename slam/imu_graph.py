@@ -39,8 +39,8 @@ __all__ = ["ImuGraph", "ImuGraphConfig", "ImuSample", "gravity_aligned_rotation"
 
 log = logging.getLogger(__name__)
 
-#: The rotation sigma of a zero-motion factor that holds the position only (``add_keyframe``
-#: with ``still=(sigma_m, None)``): so loose it says nothing of the heading.
+#: The yaw sigma of a zero-motion factor that leaves the heading free (``add_keyframe`` with
+#: ``turning=True``): so loose it says nothing of it.
 FREE_ROTATION_SIGMA_RAD = 1e3
 
 
@@ -332,7 +332,8 @@ class ImuGraph:
         relative_pose: np.ndarray | None,
         information: np.ndarray | None,
         reference_k: int | None = None,
-        still: tuple[float, float | None] | None = None,
+        still: tuple[float, float] | None = None,
+        turning: bool = False,
     ) -> bool:
         """Add keyframe k+1 at ``t_s`` with IMU since the last keyframe and an ICP relative pose.
 
@@ -347,8 +348,10 @@ class ImuGraph:
 
         ``still`` (sigma m, sigma rad): the robot stood over the interval; the new keyframe
         is tied to the last one by a zero-motion factor with these sigmas, and its velocity
-        to zero (with the position sigma per second). A sigma rad of None holds the position
-        only (the rotation is left to the IMU and ICP).
+        to zero (with the position sigma per second). ``turning``: it turned on the spot, about
+        its own z axis (a differential drive, on level ground or a slope): the relative yaw
+        is left to the IMU and ICP, the roll and pitch are held. Left free too, among
+        corridor_crowd's walkers the pitch slid 4 deg in 20 s of turning.
 
         Returns False (and leaves the graph inactive) when the IMU does not cover the interval
         or the optimisation fails; the caller then re-initialises from its own pose.
@@ -385,14 +388,11 @@ class ImuGraph:
             )
         if still is not None:
             sigma_m, sigma_rad = still
-            if sigma_rad is None:
-                sigma_rad = FREE_ROTATION_SIGMA_RAD
+            yaw_sigma_rad = FREE_ROTATION_SIGMA_RAD if turning else sigma_rad
+            sigmas = np.array([sigma_rad, sigma_rad, yaw_sigma_rad] + [sigma_m] * 3)
             graph.add(
                 gtsam.BetweenFactorPose3(
-                    X(i),
-                    X(j),
-                    gtsam.Pose3(),
-                    gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rad] * 3 + [sigma_m] * 3)),
+                    X(i), X(j), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
                 )
             )
             graph.add(

@@ -255,9 +255,10 @@ def test_a_robot_told_to_turn_is_held_in_place_not_in_heading() -> None:
     ok = [r for r in results if r.status == "ok"]
     drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
     assert drift < 0.03, drift
-    last = Rotation.from_matrix(results[-1].pose[:3, :3]).as_euler("zyx")[0]
+    last, pitch, roll = Rotation.from_matrix(results[-1].pose[:3, :3]).as_euler("zyx")
     truth = 0.3 * (7.8 + 0.1 - 2.0)
     assert abs(np.angle(np.exp(1j * (last - truth)))) < np.radians(3.0), (last, truth)
+    assert max(abs(pitch), abs(roll)) < np.radians(0.3), np.degrees([pitch, roll])
     # the same turn with no command heard: nothing is held, ICP and the IMU say it all
     _, n = _standing_among_walkers("none", yaw_rate_radps=0.3)
     assert n.counts["still_keyframes"] == 0, n.counts
