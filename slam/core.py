@@ -69,8 +69,8 @@ class SlamConfig(Section):
     # and later ICP factors refer to it. Neither test alone will do: at constant speed on
     # smooth ground the IMU is as still as at rest, and a zero command may come with the
     # robot still rolling. A yaw rate alone commanded does not count as driving: a
-    # differential drive turns about base_link, so only the translation is held and the
-    # rotation comes from the IMU and ICP's rotation, whether the gyro says it turned or not
+    # differential drive turns about base_link, so the translation, roll and pitch are held
+    # and the yaw comes from the IMU and ICP's rotation, whether the gyro says it turned or not
     # (in corridor_crowd the planner, holding, kept commanding about 0.08 rad/s that the
     # robot did not follow, and 11 of 269 half-second checks of a mostly standing robot found
     # it standing). Turning on the spot, the IMU (off the turning axis) feels its centripetal

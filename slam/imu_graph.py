@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 #: The yaw sigma of a zero-motion factor that leaves the heading free (``add_keyframe`` with
 #: ``turning=True``): so loose it says nothing of it.
-FREE_ROTATION_SIGMA_RAD = 1e3
+FREE_YAW_SIGMA_RAD = 1e3
 
 
 class ImuGraphConfig(Section):
@@ -388,7 +388,7 @@ class ImuGraph:
             )
         if still is not None:
             sigma_m, sigma_rad = still
-            yaw_sigma_rad = FREE_ROTATION_SIGMA_RAD if turning else sigma_rad
+            yaw_sigma_rad = FREE_YAW_SIGMA_RAD if turning else sigma_rad
             sigmas = np.array([sigma_rad, sigma_rad, yaw_sigma_rad] + [sigma_m] * 3)
             graph.add(
                 gtsam.BetweenFactorPose3(
