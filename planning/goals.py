@@ -131,13 +131,6 @@ class GoalConfig(Section):
     standoff_m: float = Field(0.8, gt=0)
     max_standoff_m: float = Field(2.5, gt=0)
     standoff_step_m: float = Field(0.25, gt=0)
-    #: An object whose footprint is at least this many times as long as it is deep (a door in
-    #: a wall, a sign board) has a front: its standoff candidates are ranked by their bearing
-    #: from the normal of its long side on the robot's side, not from the robot's bearing.
-    #: Seen along a corridor, corridor_crowd's brown door on the side wall 7.5 m ahead got a
-    #: pose at the robot's bearing, 0.8 m short of the door along the wall and in it. None:
-    #: by the robot's bearing for all.
-    front_aspect: float | None = Field(3.0, gt=1)
     curb_margin_m: float = Field(0.45, ge=0)
     lethal_cost: float = Field(1.0, gt=0, le=1)
     allow_unknown: bool = False
@@ -1483,13 +1476,12 @@ def standoff_search(
     height of the ground the robot stands on) is given and those the camera has seen as free
     space (``prefer_seen_free``; the grid's ``free_space_logodds``); then closer bands
     (``standoff_step_m`` wide), then the bearing closest to the robot's side (10-degree
-    bins; for a flat object, closest to its front on the robot's side: ``front_aspect``),
-    then the lowest cost.
+    bins), then the lowest cost.
     """
     p = np.asarray(obj.position_m, dtype=np.float64)[:2]
     half = _half_extent(obj)
     to_robot = np.asarray(robot_xy, dtype=np.float64)[:2] - p
-    base = _front_bearing(half, to_robot, cfg.front_aspect)
+    base = math.atan2(to_robot[1], to_robot[0]) if np.linalg.norm(to_robot) > 1e-6 else 0.0
     if grid is None:
         u = np.array([math.cos(base), math.sin(base)])
         # the first point along the bearing at the standoff distance from the box
@@ -1550,21 +1542,6 @@ def standoff_search(
     keys = (d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~seen_free, ~level)
     k = int(np.lexsort(keys)[0])
     return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])]), ""
-
-
-def _front_bearing(half: np.ndarray, to_robot: np.ndarray, aspect: float | None) -> float:
-    """The bearing (rad, map frame) a standoff pose is preferred at, from an object's centre:
-    the normal of a flat footprint's long side (half extents ``half``, at least ``aspect``
-    times as long as deep) on the side of the robot (``to_robot``, object to robot), else the
-    robot's own bearing."""
-    robot = math.atan2(to_robot[1], to_robot[0]) if np.linalg.norm(to_robot) > 1e-6 else 0.0
-    if aspect is None or not np.all(half > 0):
-        return robot
-    if half[0] >= aspect * half[1]:  # long along x: its front faces +-y
-        return math.copysign(math.pi / 2, to_robot[1]) if to_robot[1] != 0 else robot
-    if half[1] >= aspect * half[0]:  # long along y: its front faces +-x
-        return 0.0 if to_robot[0] > 0 else math.pi if to_robot[0] < 0 else robot
-    return robot
 
 
 def _no_free_cell(cost: np.ndarray, sd: np.ndarray, cfg: GoalConfig) -> str:

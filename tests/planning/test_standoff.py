@@ -519,37 +519,3 @@ def test_node_switches_to_a_later_nearer_match_once_and_does_not_flip_back(resol
     node.objects = [far, anew]
     node._rematch_goal(goal, None, robot)
     assert goal.object_id == 1
-
-
-def test_a_door_in_a_side_wall_is_approached_from_its_front_not_along_the_wall():
-    # a door in the right wall of a 1.8 m corridor along x (walls at y = +-0.9), 7.5 m ahead
-    # of the robot, seen along the corridor: its provisional pose (no map there yet) and its
-    # pose on the mapped corridor both stand in front of it
-    untrav = np.zeros((40, 140), dtype=bool)
-    untrav[:11, :] = untrav[29:, :] = True  # y < -0.9 and y >= 0.9 (origin y = -2)
-    grid = make_grid(untrav, origin=(0.0, -2.0))
-    door = ObjectInstance(
-        id=1,
-        label="door",
-        score=1.0,
-        position_m=np.array([8.8, -0.95, 1.0]),
-        extent_m=np.array([1.8, 0.1, 2.0]),
-        embedding=np.zeros(384, np.float32),
-        n_observations=10,
-        last_seen_ns=0,
-    )
-    robot = np.array([1.3, 0.0])
-    cfg = GoalConfig()
-    for g in (None, grid):
-        pose = standoff_pose(door, robot, g, cfg)
-        assert pose is not None
-        assert 7.9 - 1e-6 <= pose[0] <= 9.7 + 1e-6, pose  # abeam the door
-        assert -0.2 <= pose[1] <= 0.1, pose  # in the corridor
-        assert abs(pose[2] + np.pi / 2) < 0.3, pose  # facing the wall
-    # by the robot's bearing alone, the provisional pose lies short of the door, at the wall
-    along = standoff_pose(door, robot, None, cfg.model_copy(update={"front_aspect": None}))
-    assert along is not None and along[0] < 7.9 and along[1] < -0.5, along
-    # a round object keeps the robot's bearing
-    post = ObjectInstance(**{**door.__dict__, "extent_m": np.array([0.3, 0.3, 2.0])})
-    near = standoff_pose(post, robot, None, cfg)
-    assert near is not None and near[0] < 8.0 and near[1] < -0.5, near
