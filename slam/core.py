@@ -309,11 +309,11 @@ class SlamPipeline:
         if len(span) < 2:
             return False, False
         acc_std = np.array([x.accel for x in span]).std(axis=0)
-        gyr = np.array([x.gyro for x in span]) - np.asarray(self.graph.bias.gyroscope())
-        turn_asked = self._turning_cmd_t is not None and self._turning_cmd_t > since
-        if turn_asked:  # turning on the spot, or told to and not: held in place only
+        if self._turning_cmd_t is not None and self._turning_cmd_t > since:
+            # turning on the spot, or told to and not: held in place, not in heading
             held = bool(np.all(acc_std < c.turning_accel_std_mps2))
             return held, held
+        gyr = np.array([x.gyro for x in span]) - np.asarray(self.graph.bias.gyroscope())
         still = bool(
             np.all(np.linalg.norm(gyr, axis=1) < c.still_gyro_radps)
             and np.all(acc_std < c.still_accel_std_mps2)
