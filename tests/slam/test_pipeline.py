@@ -161,6 +161,12 @@ def test_evaluate_cli_json(tmp_path, capsys) -> None:
     assert main([str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt")]) == 2
 
 
+def _drift_m(results: list) -> float:
+    """How far (m) the pose of any registered scan lies from the first one's."""
+    ok = [r for r in results if r.status == "ok"]
+    return max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+
+
 def _standing_among_walkers(
     commands: str,
     tracked: bool = False,
@@ -223,9 +229,8 @@ def _standing_among_walkers(
 
 def test_a_robot_told_to_stand_with_a_still_imu_stands_whatever_walks_past() -> None:
     results, p = _standing_among_walkers("zero")
-    ok = [r for r in results if r.status == "ok"]
     assert p.counts["still_keyframes"] > 50 and p.mode == "lidar_inertial"
-    drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+    drift = _drift_m(results)
     assert drift < 0.03, drift
     # no commands heard, or told to drive: ICP ties every keyframe as before
     for commands in ("none", "drive"):
@@ -244,7 +249,7 @@ def test_a_robot_told_to_turn_is_held_in_place_not_in_heading() -> None:
     ok = [r for r in results if r.status == "ok"]
     assert p.counts["still_keyframes"] > 50
     assert p.counts["still_keyframes_turn_commanded"] > 50
-    drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+    drift = _drift_m(results)
     assert drift < 0.03, drift
     yaw = Rotation.from_matrix(ok[-1].pose[:3, :3]).as_euler("zyx")[0]
     assert abs(yaw) < np.radians(0.5), np.degrees(yaw)
@@ -252,8 +257,7 @@ def test_a_robot_told_to_turn_is_held_in_place_not_in_heading() -> None:
     # heading follows the turn
     results, q = _standing_among_walkers("turn", yaw_rate_radps=0.3)
     assert q.counts["still_keyframes_turn_commanded"] > 50, q.counts
-    ok = [r for r in results if r.status == "ok"]
-    drift = max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
+    drift = _drift_m(results)
     assert drift < 0.03, drift
     last, pitch, roll = Rotation.from_matrix(results[-1].pose[:3, :3]).as_euler("zyx")
     truth = 0.3 * (7.8 + 0.1 - 2.0)
@@ -270,14 +274,10 @@ def test_tracked_walkers_are_left_out_of_the_registration() -> None:
     res, p = _standing_among_walkers("drive")
     res_t, q = _standing_among_walkers("drive", tracked=True)
 
-    def drift(results) -> float:
-        ok = [r for r in results if r.status == "ok"]
-        return max(float(np.linalg.norm(r.pose[:3, 3] - ok[0].pose[:3, 3])) for r in ok)
-
     assert q.counts["scans_with_walkers_excluded"] > 50 and "walker_points_excluded" in q.counts
     assert "walker_points_excluded" not in p.counts
     # measured 5.3 m without, 0.46 m with
-    assert drift(res_t) < 0.3 * drift(res), (drift(res_t), drift(res))
+    assert _drift_m(res_t) < 0.3 * _drift_m(res), (_drift_m(res_t), _drift_m(res))
     # the walkers' points stay in the registered scan (the mapper tracks them there)
     assert abs(len(res_t[-1].registered) - len(res[-1].registered)) < 0.05 * len(res[-1].registered)
     # off: registered like the rest
