@@ -157,6 +157,13 @@ class GoalConfig(Section):
     #: pose often lies at the band's far edge, and the ground nearer the object is only seen
     #: (and found traversable) on the way.
     closer_pose_m: float = Field(0.25, ge=0)
+    #: A goal given to a robot that already stands in the object's standoff band, on ground
+    #: that would make as good a pose as the best one (same level, seen free, clear of the
+    #: margin's edge, reachable), ends where it is: it has arrived. corridor_crowd's first
+    #: door is 2.0 m from the start; the nearest band's pose, 1.45 m on into the crowd, took
+    #: the robot 59-71 s to reach in three of six runs, and the second door's goal lost that
+    #: time. False: the pose is always chosen from the band (nearest first).
+    stay_in_band: bool = True
     #: An object fused from fewer detections than this is only glimpsed: a single detection is
     #: as often a mislabelled region or a pedestrian as a real object. Glimpsed objects are
     #: matched only when no confirmed object matches, and then refused ("seen only n times")
@@ -1183,7 +1190,7 @@ class GoalResolver:
         ids = frozenset(int(objects[i].id) for i in idx)
         for i in idx:
             obj = objects[i]
-            pose, why = standoff_search(obj, robot_xy, grid, self.cfg)
+            pose, why = standoff_search(obj, robot_xy, grid, self.cfg, stay=self.cfg.stay_in_band)
             if pose is None and grid is not None and not surroundings_mapped(obj, grid, self.cfg):
                 # the object is known but the ground in front of it is not mapped yet (beyond
                 # the local map, or unseen): head for it; the pose is made once it is mapped
@@ -1461,6 +1468,7 @@ def standoff_search(
     grid: Any | None,
     cfg: GoalConfig,
     ground_z_m: float | None = None,
+    stay: bool = False,
 ) -> tuple[np.ndarray | None, str]:
     """``standoff_pose`` and, when it finds none, why: how the band's cells failed.
 
@@ -1476,7 +1484,8 @@ def standoff_search(
     height of the ground the robot stands on) is given and those the camera has seen as free
     space (``prefer_seen_free``; the grid's ``free_space_logodds``); then closer bands
     (``standoff_step_m`` wide), then the bearing closest to the robot's side (10-degree
-    bins), then the lowest cost.
+    bins), then the lowest cost. With ``stay``, a robot whose own cell is a candidate as good
+    as the best by those first three rules stays: the pose is where it is, facing the object.
     """
     p = np.asarray(obj.position_m, dtype=np.float64)[:2]
     half = _half_extent(obj)
@@ -1541,6 +1550,11 @@ def standoff_search(
     # nearest band, then bearing (in 10-degree bins), then cost, then exact distance
     keys = (d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~seen_free, ~level)
     k = int(np.lexsort(keys)[0])
+    if stay:
+        here = np.flatnonzero((ix[good] == rc[0]) & (iy[good] == rc[1]))
+        tier = np.c_[level, seen_free, clear]
+        if here.size and np.all(tier[here[0]] >= tier[k]):
+            q, k = np.asarray(robot_xy, dtype=np.float64)[None, :2], 0
     return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])]), ""
 
 

@@ -481,6 +481,33 @@ def test_standoff_pose_in_front_of_a_door_in_a_narrow_corridor():
     assert cfg.standoff_m <= np.hypot(dx, dy) <= cfg.max_standoff_m
 
 
+def test_a_robot_already_in_front_of_the_door_has_arrived(resolver):
+    # corridor_crowd's first door: the robot at the start is 2.2 m from the door's footprint,
+    # inside the standoff band, on clear ground: "go to the door" is done where it stands
+    untrav = np.zeros((40, 200), dtype=bool)
+    untrav[:11, :] = True
+    untrav[29:, :] = True
+    grid = make_grid(untrav, origin=(0.0, -2.0))
+    door = make_object(1, "door", 4.0, 0.95, size=1.0)
+    door.extent_m = np.array([1.0, 0.2, 2.0])
+    robot = np.array([1.5, 0.0, 0.0])
+    _, out = resolver.handle("go to the door", [door], robot, grid)
+    assert isinstance(out, GoalAccepted) and out.pose_checked
+    assert np.allclose(out.pose[:2], robot[:2])
+    assert out.pose[2] == pytest.approx(np.arctan2(0.95, 2.5))  # facing the door
+    # 0.4 m off the axis the robot stands on the margin's edge (0.5 m from the wall), where
+    # a pose is not as good as those nearer the axis: it goes to one of those
+    beside = np.array([1.5, -0.4, 0.0])
+    _, edge = resolver.handle("go to the door", [door], beside, grid)
+    assert isinstance(edge, GoalAccepted)
+    assert np.hypot(*(edge.pose[:2] - beside[:2])) > 0.3
+    # without the rule the nearest band's pose is taken, 1 m and more from the robot
+    moving = GoalResolver(resolver.encoder, GoalConfig(stay_in_band=False))
+    _, out2 = moving.handle("go to the door", [door], robot, grid)
+    assert isinstance(out2, GoalAccepted)
+    assert np.hypot(*(out2.pose[:2] - robot[:2])) > 1.0
+
+
 def test_object_beyond_the_map_is_accepted_with_an_unchecked_pose(resolver):
     # a 20 x 6 m local map; the door is 25 m ahead, beyond it: known object, ground unmapped
     untrav = np.zeros((60, 200), dtype=bool)
