@@ -118,6 +118,10 @@ class GoalConfig(Section):
     #: Ordinals count objects of the kind nearest first; instances nearer each other than this
     #: count as one object (a door fused twice is not "the first and the second door").
     ordinal_separation_m: float = Field(1.5, ge=0)
+    #: ... and so do instances whose footprints lie nearer each other than this: the mapper
+    #: splits a wide door seen askew. corridor_crowd's orange door (0.8 m wide) had a second
+    #: "door" 1.48 m on along its wall, 0.8 m past its edge, and "the second door" went there.
+    ordinal_footprint_gap_m: float = Field(1.0, ge=0)
     #: Counting ordinals ("the second door", ``TargetPhrase.ahead``) count the objects within
     #: this bearing of the robot's heading: a robot that has turned to face the door it
     #: reached still counts the doors abeam, along the corridor (94 deg off), but not those
@@ -694,12 +698,28 @@ def view_odds_admit(obj: ObjectLike, cfg: GoalConfig) -> bool:
     return log_odds >= math.log(cfg.view_admit_odds)
 
 
-def _distinct_nearest_first(pos: np.ndarray, dist: np.ndarray, separation_m: float) -> list[int]:
+def _distinct_nearest_first(
+    pos: np.ndarray,
+    dist: np.ndarray,
+    separation_m: float,
+    half_m: np.ndarray | None = None,
+    gap_m: float = 0.0,
+) -> list[int]:
     """Indices into ``pos`` (K, 2) nearest first (by ``dist``), one per distinct object: a
-    position within ``separation_m`` of a nearer kept one is the same object seen twice."""
+    position within ``separation_m`` of a nearer kept one, or a footprint (half extents
+    ``half_m`` (K, 2), axis-aligned) within ``gap_m`` of a nearer kept one's, is the same
+    object seen twice."""
+    half = np.zeros_like(pos) if half_m is None else np.asarray(half_m, dtype=np.float64)
     kept: list[int] = []
     for j in np.argsort(dist, kind="stable"):
-        if all(float(np.linalg.norm(pos[j] - pos[k])) >= separation_m for k in kept):
+        same = False
+        for k in kept:
+            gap = np.maximum(np.abs(pos[j] - pos[k]) - half[j] - half[k], 0.0)
+            near = float(np.linalg.norm(pos[j] - pos[k])) < separation_m
+            if near or float(np.hypot(*gap)) < gap_m:
+                same = True
+                break
+        if not same:
             kept.append(int(j))
     return kept
 
@@ -981,7 +1001,10 @@ class GoalResolver:
                 cos_b = ((pos - robot_xy) @ fwd) / np.maximum(dist, 1e-9)
                 front = cos_b > math.cos(math.radians(c.ordinal_ahead_deg))
                 idx, pos, dist, where = idx[front], pos[front], dist[front], " ahead"
-            order = _distinct_nearest_first(pos, dist, c.ordinal_separation_m)
+            half = np.array([_half_extent(objects[i]) for i in idx]).reshape(-1, 2)
+            order = _distinct_nearest_first(
+                pos, dist, c.ordinal_separation_m, half, c.ordinal_footprint_gap_m
+            )
             k = phrase.ordinal
             if not order:
                 return refuse(

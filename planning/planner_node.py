@@ -1604,12 +1604,14 @@ class PlannerNode(Node):
             people = (goal.holding or ap.target_xy is None) and self._people_in_the_way(
                 grid, pose, goal.pose[:2]
             )
-            if goal.holding and not goal.searching and not people:
+            if goal.holding and not goal.searching and goal.pose_checked and not people:
                 # a hold ends only when the pose itself (or a new one) is reachable: a robot
                 # that wanders to each new "nearest point" of a noisy map drives into the
                 # parts of it that are wrong (a blind start area beside a curb). A search's
-                # end lies beyond the map, and people move on: it goes on as soon as the map
-                # lets it nearer
+                # end lies beyond the map, a pose not yet checked on the map is a guess from
+                # the object's bearing (along a wall, often inside the margin: corridor_crowd's
+                # second door), and people move on: it goes on as soon as the map lets it
+                # nearer
                 return None
             goal.waypoint = ap.target_xy
             if ap.target_xy is None:

@@ -199,6 +199,36 @@ def test_node_holds_at_the_nearest_point_then_resumes_when_the_pose_clears():
     assert not goal.holding and goal.hold_since_ns == 0 and goal.blocked_reason == ""
 
 
+def test_a_hold_for_a_pose_not_checked_on_the_map_goes_on_as_the_map_lets_it():
+    # a 1.8 m corridor (walls beyond y = +-0.9); the door's pose is still the guess made from
+    # its bearing, 0.3 m from the wall (inside the curb margin), beyond a patch that blocks
+    # the corridor. Held at the patch, the robot goes on once the patch lies further on: a
+    # checked pose waits to be reachable itself, a guess does not
+    logging.getLogger("planning").setLevel(logging.WARNING)
+    node = _node(PlannerNodeConfig())
+    walls = np.zeros((40, 120), dtype=bool)
+    walls[:11, :] = True
+    walls[29:, :] = True
+    blocked = walls.copy()
+    blocked[:, 28:31] = True  # x 2.8-3.1
+    further = walls.copy()
+    further[:, 58:61] = True  # x 5.8-6.1
+    here = np.array([2.2, 0.0, 0.0])
+    t = 1_000_000_000
+    for checked in (False, True):
+        goal = ActiveGoal(1, "go to the second door", "door", np.array([7.4, -0.6, 0.0]), 0)
+        goal.object_id, goal.pose_checked = 5, checked
+        goal.last_refresh_ns = t
+        grid = make_grid(blocked, origin=(0.0, -2.0))
+        assert node._nav_target(goal, grid, here, t) is None and goal.holding
+        goal.last_refresh_ns = 2 * t
+        wp = node._nav_target(goal, make_grid(further, origin=(0.0, -2.0)), here, 2 * t)
+        if checked:
+            assert wp is None and goal.holding
+        else:
+            assert wp is not None and 5.0 < wp[0] < 5.9 and not goal.holding
+
+
 def test_start_escape_skips_specks_and_standoff_agrees_with_the_planner():
     # the robot stands inside the margin at the end of a walkway strip; a two-cell passable
     # speck lies nearer to it than the strip: the escape must take the strip
