@@ -119,8 +119,9 @@ class GoalConfig(Section):
     #: count as one object (a door fused twice is not "the first and the second door").
     ordinal_separation_m: float = Field(1.5, ge=0)
     #: ... and so do instances whose footprints lie nearer each other than this: the mapper
-    #: splits a wide door seen askew. corridor_crowd's orange door (0.8 m wide) had a second
-    #: "door" 1.48 m on along its wall, 0.8 m past its edge, and "the second door" went there.
+    #: splits a wide door seen askew. corridor_crowd's orange door (0.7 m wide) had a 0.3 m
+    #: "door" 1.48 m on along its wall, its footprint 0.98 m past the door's, and "the second
+    #: door" went there.
     ordinal_footprint_gap_m: float = Field(1.0, ge=0)
     #: Counting ordinals ("the second door", ``TargetPhrase.ahead``) count the objects within
     #: this bearing of the robot's heading: a robot that has turned to face the door it
@@ -712,14 +713,12 @@ def _distinct_nearest_first(
     half = np.zeros_like(pos) if half_m is None else np.asarray(half_m, dtype=np.float64)
     kept: list[int] = []
     for j in np.argsort(dist, kind="stable"):
-        same = False
-        for k in kept:
-            gap = np.maximum(np.abs(pos[j] - pos[k]) - half[j] - half[k], 0.0)
-            near = float(np.linalg.norm(pos[j] - pos[k])) < separation_m
-            if near or float(np.hypot(*gap)) < gap_m:
-                same = True
-                break
-        if not same:
+        d = np.abs(pos[j] - pos[kept])  # (len(kept), 2)
+        gap = np.maximum(d - half[j] - half[kept], 0.0)
+        same = (np.hypot(d[:, 0], d[:, 1]) < separation_m) | (
+            np.hypot(gap[:, 0], gap[:, 1]) < gap_m
+        )
+        if not np.any(same):
             kept.append(int(j))
     return kept
 
