@@ -120,9 +120,9 @@ class GoalConfig(Section):
     ordinal_separation_m: float = Field(1.5, ge=0)
     #: ... and so do instances whose footprints lie nearer each other than this: the mapper
     #: splits a wide door seen askew. corridor_crowd's orange door (0.7 m wide) had a 0.3 m
-    #: "door" 1.48 m on along its wall, its footprint 0.98 m past the door's, and "the second
-    #: door" went there.
-    ordinal_footprint_gap_m: float = Field(1.0, ge=0)
+    #: "door" 1.5 m on along its wall, its footprint about 1.0 m past the door's, and "the
+    #: second door" went there. The doors of a corridor stand metres apart.
+    ordinal_footprint_gap_m: float = Field(1.5, ge=0)
     #: Counting ordinals ("the second door", ``TargetPhrase.ahead``) count the objects within
     #: this bearing of the robot's heading: a robot that has turned to face the door it
     #: reached still counts the doors abeam, along the corridor (94 deg off), but not those

@@ -871,13 +871,13 @@ def test_ordinals_count_distinct_objects(resolver):
     # a map that holds only one door refuses the second one rather than picking another
     _, out = resolver.handle("now go to the second door", [d1a, d1b], ROBOT)
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason
-    # a wide door split 1.48 m apart along its wall (centres beyond ordinal_separation_m,
-    # footprints 0.78 m apart) is still one door; footprints 1.2 m apart are two
-    wide = make_object(1, "door", 2.34, 0.83, extent=(0.8, 0.1, 1.0))
-    split = make_object(2, "door", 3.82, 0.94, extent=(0.6, 0.1, 1.0))
+    # a wide door split 1.8 m apart along its wall (centres beyond ordinal_separation_m,
+    # footprints 1.2 m apart) is still one door; footprints 1.85 m apart are two
+    wide = make_object(1, "door", 2.30, 0.90, extent=(0.7, 0.1, 1.0))
+    split = make_object(2, "door", 4.10, 0.94, extent=(0.5, 0.1, 1.0))
     _, out = resolver.handle("now go to the second door", [wide, split], ROBOT)
     assert isinstance(out, GoalRefused) and "only 1 door" in out.reason, out
-    apart = make_object(2, "door", 4.24, 0.94, extent=(0.6, 0.1, 1.0))
+    apart = make_object(2, "door", 4.80, 0.94, extent=(0.6, 0.1, 1.0))
     _, out = resolver.handle("now go to the second door", [wide, apart], ROBOT)
     assert isinstance(out, GoalAccepted) and out.object.id == 2
 
