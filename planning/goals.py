@@ -1572,12 +1572,13 @@ def standoff_search(
     # nearest band, then bearing (in 10-degree bins), then cost, then exact distance
     keys = (d, c, np.round(dev / math.radians(10.0)), band, ~clear, ~seen_free, ~level)
     k = int(np.lexsort(keys)[0])
+    at = q[k]
     if stay:
         here = np.flatnonzero((ix[good] == rc[0]) & (iy[good] == rc[1]))
         tier = np.c_[level, seen_free, clear]
         if here.size and np.all(tier[here[0]] >= tier[k]):
-            q, k = np.asarray(robot_xy, dtype=np.float64)[None, :2], 0
-    return np.array([q[k, 0], q[k, 1], math.atan2(p[1] - q[k, 1], p[0] - q[k, 0])]), ""
+            at = np.asarray(robot_xy, dtype=np.float64)[:2]
+    return np.array([at[0], at[1], math.atan2(p[1] - at[1], p[0] - at[0])]), ""
 
 
 def _no_free_cell(cost: np.ndarray, sd: np.ndarray, cfg: GoalConfig) -> str:
