@@ -37,6 +37,8 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
         def on_clock(item) -> None:
             t = msgs.stamp_to_ns(item.message.clock)
             ticks[0] += 1
+            if ticks[0] == 1:
+                return  # as if the first /clock were lost: the sim sends it again
             # every 10th command is garbage: NaN speed, then an absurd one
             v = float("nan") if ticks[0] % 10 == 3 else (1e6 if ticks[0] % 10 == 7 else 0.5)
             cmd.publish(
@@ -101,6 +103,8 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
     assert np.max(np.abs(o[:, 4])) <= min(limit, 0.5 * 1.05)
     assert o[-1, 4] == pytest.approx(0.5, abs=0.02)
     assert float(diag["cmd refused_nonfinite"]) >= 7 and float(diag["cmd refused_huge"]) >= 7
+    # a /clock left unanswered is sent again, not waited out
+    assert int(diag["clock resends"]) >= 1
     assert diag["lockstep_timeouts"] == "0"
 
 

@@ -103,7 +103,14 @@ def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list,
                 send_imu()
             for f in tick.lidar:
                 xyz = f.xyz
-                if fed["frames"] == faults.get("nan_frame"):
+                nan_at = faults.get("nan_frame")
+                # the NaN frame, and while the node has not taken one in (a best-effort frame
+                # lost in transport, or dropped for a newer one) the next few frames too
+                if (
+                    nan_at is not None
+                    and nan_at <= fed["frames"] < nan_at + 5
+                    and not node.pipeline.counts.get("points_nonfinite")
+                ):
                     xyz = np.full_like(xyz, np.nan)
                 loan = msgs.loan_pointcloud2(len(xyz), f.stamp_ns + shift, "lidar")
                 a = loan.array

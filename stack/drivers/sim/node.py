@@ -64,6 +64,9 @@ class SimNodeConfig(Section):
     clock: Literal["realtime", "lockstep", "fast"] = "realtime"
     lockstep_on: Literal["cmd_vel", "slam"] = "cmd_vel"
     lockstep_timeout_s: float = Field(5.0, gt=0)  # then step anyway (the robot times out)
+    # while waiting for a tick's command, /clock (best effort) is sent again this often: a lost
+    # sample (the first one, before a late subscriber's route is up) costs this, not a timeout
+    lockstep_clock_resend_s: float = Field(0.5, gt=0)
     # in lockstep, publish a camera frame only once perception answered the previous one
     lockstep_perception: bool = True
     drive: Literal["cmd_vel", "route"] = "cmd_vel"
@@ -175,6 +178,7 @@ class SimNode(Node):
         self.lidar_frames = 0
         self.event_log: list[Any] = []
         self.lockstep_timeouts = 0
+        self.clock_resends = 0
         self.rtf = 0.0
 
     # -- inputs -------------------------------------------------------------------------------
@@ -269,14 +273,7 @@ class SimNode(Node):
                     timeout=self.sim.control_ns / 1e9,
                 )
             elif cfg.clock == "lockstep" and cfg.lockstep_on == "cmd_vel":
-                ok = self._cmd_cond.wait_for(
-                    lambda: (
-                        self._cmd_stamp_ns >= tick_start_ns
-                        or self.stop_event.is_set()
-                        or self._brake_pending
-                    ),
-                    timeout=cfg.lockstep_timeout_s,
-                )
+                ok = self._wait_for_command(tick_start_ns)
                 if not ok:
                     self.lockstep_timeouts += 1
                     if self.lockstep_timeouts == 1:
@@ -291,6 +288,27 @@ class SimNode(Node):
                 self.sim.controller.source_lost()
                 cmd = None  # the dead planner's last word is not obeyed after its loss
             return cmd
+
+    def _wait_for_command(self, tick_start_ns: int) -> bool:
+        """Wait (holding ``_cmd_cond``) for the command of the tick at ``tick_start_ns``, sending
+        its /clock again every ``lockstep_clock_resend_s``: /clock is best effort, and the
+        planner answers only a clock it received. False after ``lockstep_timeout_s``."""
+        cfg = self.cfg
+        deadline = time.monotonic() + cfg.lockstep_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            ok = self._cmd_cond.wait_for(
+                lambda: (
+                    self._cmd_stamp_ns >= tick_start_ns
+                    or self.stop_event.is_set()
+                    or self._brake_pending
+                ),
+                timeout=max(0.0, min(cfg.lockstep_clock_resend_s, left)),
+            )
+            if ok or left <= cfg.lockstep_clock_resend_s:
+                return ok
+            self.clock_resends += 1  # the same stamp again: a clock that has it ignores it
+            self.pubs["/clock"].publish(Clock(clock=msgs.ns_to_stamp(tick_start_ns)))
 
     def _wait_for_slam(self) -> None:
         with self._cmd_cond:
@@ -477,6 +495,7 @@ class SimNode(Node):
                 "real_time_factor": f"{self.rtf:.2f}",
                 "lidar_frames": self.lidar_frames,
                 "lockstep_timeouts": self.lockstep_timeouts,
+                "clock resends": self.clock_resends,
                 "perception waits": self.perception_waits,
                 "perception timeouts": self.perception_timeouts,
                 "cmd received": st.received,
@@ -507,6 +526,7 @@ class SimNode(Node):
             "real_time_factor": self.rtf,
             "lidar_frames": self.lidar_frames,
             "lockstep_timeouts": self.lockstep_timeouts,
+            "clock_resends": self.clock_resends,
             "perception_waits": self.perception_waits,
             "perception_timeouts": self.perception_timeouts,
             "path_length_m": self.path_length_m,
