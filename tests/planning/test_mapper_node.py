@@ -95,11 +95,13 @@ class Feeder:
         self.odom_on = True
         self.camera_on = True
         self.z_offset = 0.0
+        self.last_odom_ns = 0
 
     def tick(self) -> None:
         now = time.time_ns()
         p = self.pub
         if self.odom_on:
+            self.last_odom_ns = now
             p["/odom"].publish(
                 msgs.to_odometry(now, "map", "base_link", ROBOT, np.array([0, 0, 0, 1.0]))
             )
@@ -238,11 +240,8 @@ def test_geometry_only_without_camera_and_frozen_with_stale_odom(running) -> Non
     assert node.status["geometry_only"] is True
     vals = diag_values(feeder, lambda v: v["geometry_only"] == "True")
     assert vals["geometry_only"] == "True" and "geometry only" in vals["_message"], vals
-    n_before = node.pipeline.grid.frames_integrated
     assert node.pipeline.grid.frames_geometry_only > 0
 
-    with node.lock:
-        before = node.pipeline.layers().elevation_m.copy()
     feeder.odom_on = False
     feeder.z_offset = 1.0  # what a stale pose would smear into the map
     feed_until(feeder, lambda: node.status.get("frozen") is True)
@@ -250,12 +249,20 @@ def test_geometry_only_without_camera_and_frozen_with_stale_odom(running) -> Non
     assert node.pipeline.grid.frames_frozen > 0
     vals = diag_values(feeder, lambda v: v["frozen"] == "True")
     assert vals["frozen"] == "True" and "map frozen" in vals["_message"], vals
+    # the scans queued when odometry stopped (more on a loaded machine) came before the frozen
+    # one: from here on nothing is integrated
+    with node.lock:
+        before = node.pipeline.layers().elevation_m.copy()
+        n_frozen = node.pipeline.grid.frames_integrated
+    feed_for(feeder, 1.0)
     with node.lock:
         after = node.pipeline.layers().elevation_m
         integrated = node.pipeline.grid.frames_integrated
-    assert integrated - n_before <= 2  # scans in flight when odometry stopped
-    # Two in-flight scans, 1 m too high, may move a wall cell's mean by a few centimetres.
-    np.testing.assert_allclose(np.nan_to_num(after), np.nan_to_num(before), atol=0.1)
+        newest = node.pipeline.last_stamp_ns
+    assert integrated == n_frozen
+    # nor was any scan stamped after the last pose, beyond the pose buffer's extrapolation
+    assert 0 < newest <= feeder.last_odom_ns + node.pipeline.poses.cfg.max_extrapolation_ns
+    np.testing.assert_array_equal(np.nan_to_num(after), np.nan_to_num(before))
 
 
 def test_malformed_inputs_are_counted_and_skipped(running) -> None:
