@@ -70,6 +70,7 @@ from planning.projection import (
     PoseBufferConfig,
     Projection,
     ProjectionConfig,
+    behind_moving,
     deskew_points,
     invert_se3,
     label_ground,
@@ -324,6 +325,7 @@ class MapperPipeline:
         self.cells_cleared = 0
         self.footprint_cleared = 0  # cells under the robot's footprint made ground
         self.wall_clusters_dropped = 0  # clusters that were pieces of a wall (agents.wall_piece)
+        self.moving_shadow_points = 0  # points left unlabelled behind walkers (behind_moving)
         # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
         self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
@@ -557,7 +559,7 @@ class MapperPipeline:
             self._clear_track_paths(int(stamp_ns))
 
         # view: the camera frame the scan was labelled from (frame, pose, projection)
-        free, curb, labelled, view = self._free_space_labels(pts, int(stamp_ns))
+        free, curb, labelled, view = self._free_space_labels(pts, int(stamp_ns), dyn)
         r = self.grid.update(
             pts,
             T,
@@ -608,11 +610,13 @@ class MapperPipeline:
         return ScanReport(r, labelled, len(self.last_agents), lifted, ms, ground)
 
     def _free_space_labels(
-        self, pts: np.ndarray, stamp_ns: int
+        self, pts: np.ndarray, stamp_ns: int, moving: np.ndarray | None = None
     ) -> tuple[np.ndarray | None, np.ndarray | None, int, tuple | None]:
         """(free probability, curb label, points labelled, (frame, pose, projection)) of map
         points from the newest free-space frame within ``semantic_max_age_s`` of ``stamp_ns``;
-        Nones and 0 without one (or without a camera model or its pose)."""
+        Nones and 0 without one (or without a camera model or its pose). Points a ``moving``
+        (N,) return stands in front of in the image take no label
+        (``planning.projection.behind_moving``): their pixels show the walker."""
         c = self.cfg
         f = self._free
         if (
@@ -625,6 +629,13 @@ class MapperPipeline:
         if T_cam is None:
             return None, None, 0, None
         sem = label_points(pts, self.camera, T_cam, f.free_prob, f.curb, cfg=c.projection)
+        if moving is not None:
+            cam = self.camera
+            shadow = behind_moving(sem.projection, moving, cam.width, cam.height, c.projection)
+            if shadow.any():
+                sem.free_prob[shadow] = np.nan
+                sem.label[shadow] = -1
+                self.moving_shadow_points += int(shadow.sum())
         curb = None if f.curb is None else sem.label > 0
         labelled = int(np.isfinite(sem.free_prob).sum())
         return sem.free_prob, curb, labelled, (f, T_cam, sem.projection)
@@ -998,6 +1009,7 @@ class MapperNode(Node):
         self.status["cells_cleared_seen_ground"] = self.pipeline.grid.cells_ground_cleared
         self.status["cells_cleared_gone"] = self.pipeline.grid.cells_gone
         self.status["wall_clusters_dropped"] = self.pipeline.wall_clusters_dropped
+        self.status["moving_shadow_points"] = self.pipeline.moving_shadow_points
         if self._update_ms:
             self.status["update_ms_p50"] = f"{statistics.median(self._update_ms):.2f}"
         if self._layers_ms:

@@ -52,6 +52,11 @@ class ProjectionConfig(Section):
     occlusion_block_px: int = Field(8, ge=1)
     occlusion_tolerance_m: float = Field(0.5, gt=0)
     occlusion_relative_tolerance: float = Field(0.05, ge=0)
+    # A walker covers the image from his feet up, and the LiDAR sees him only above its lowest
+    # beam: ground returns behind him project onto his legs, well within the block z-buffer's
+    # tolerance of nothing. Points at or behind a moving return's depth less this, in its
+    # column of blocks at or above them (``behind_moving``), take no label ("walker shadow").
+    moving_shadow_tolerance_m: float | None = Field(0.3, ge=0)
 
 
 class PoseBufferConfig(Section):
@@ -195,6 +200,30 @@ def _visible(
     ok = d <= zmin[inv] + cfg.occlusion_tolerance_m + cfg.occlusion_relative_tolerance * d
     out = np.zeros(depth.shape, dtype=bool)
     out[idx[ok]] = True
+    return out
+
+
+def behind_moving(
+    proj: Projection, moving: np.ndarray, width: int, height: int, cfg: ProjectionConfig
+) -> np.ndarray:
+    """(N,) the valid points of ``proj`` that a moving return (``moving`` (N,) bool) stands in
+    front of in the image: not moving themselves, at or beyond its depth less
+    ``moving_shadow_tolerance_m``, in its block of ``occlusion_block_px`` pixels, a block
+    below it, or the blocks beside those (see ``ProjectionConfig.moving_shadow_tolerance_m``).
+    All False when the tolerance is None."""
+    mv = np.asarray(moving, bool) & proj.valid
+    out = np.zeros(proj.valid.shape, dtype=bool)
+    if cfg.moving_shadow_tolerance_m is None or not mv.any():
+        return out
+    b = cfg.occlusion_block_px
+    zmin = _block_min_depth(proj.uv[mv], proj.depth_m[mv], width, height, b)
+    zmin = np.minimum.accumulate(zmin, axis=0)  # the nearest moving return in or above
+    side = zmin.copy()
+    side[:, 1:] = np.minimum(side[:, 1:], zmin[:, :-1])
+    side[:, :-1] = np.minimum(side[:, :-1], zmin[:, 1:])
+    k = np.flatnonzero(proj.valid & ~mv)
+    near = side[_block_cells(proj.uv[k], b)]
+    out[k[proj.depth_m[k] >= near - cfg.moving_shadow_tolerance_m]] = True
     return out
 
 

@@ -11,6 +11,7 @@ from planning.projection import (
     PoseBuffer,
     PoseBufferConfig,
     ProjectionConfig,
+    behind_moving,
     decompose_projection,
     invert_se3,
     label_points,
@@ -54,6 +55,30 @@ def test_occluded_points_are_masked() -> None:
     pts = np.array([[3.0, 0.0, 0.0], [10.0, -0.01, 0.0], [10.0, 2.0, 0.0]])
     p = project_points(pts, K, T, 640, 480, ProjectionConfig())
     assert p.valid.tolist() == [True, False, True]
+
+
+def test_points_behind_a_walker_in_the_image_take_no_label() -> None:
+    """Ground returns behind a walker project onto his legs, below the beams that hit him."""
+    T = _se3(R_CB, [0, 0, 0])  # the camera 0.6 m above the ground (z = -0.6)
+    torso = np.column_stack([np.full(5, 5.0), np.zeros(5), np.linspace(-0.2, 0.6, 5)])
+    others = np.array(
+        [
+            [6.5, 0.0, -0.6],  # ground 1.5 m behind him: on his legs in the image
+            [5.1, 0.05, -0.45],  # his shin, not taken for him by the tracker
+            [3.0, 0.0, -0.6],  # ground in front of him, in his column
+            [6.5, 2.0, -0.6],  # ground behind him, well beside him
+        ]
+    )
+    pts = np.vstack([torso, others])
+    moving = np.r_[np.ones(5, bool), np.zeros(4, bool)]
+    cfg = ProjectionConfig()
+    p = project_points(pts, K, T, 640, 480, cfg)
+    assert p.valid[5:].all()  # the block z-buffer sees nothing in front of any of them
+    shadow = behind_moving(p, moving, 640, 480, cfg)
+    assert shadow.tolist() == [False] * 5 + [True, True, False, False]
+    off = cfg.model_copy(update={"moving_shadow_tolerance_m": None})
+    assert not behind_moving(p, moving, 640, 480, off).any()
+    assert not behind_moving(p, np.zeros(9, bool), 640, 480, cfg).any()
 
 
 def test_label_points_samples_images_at_any_resolution() -> None:
