@@ -177,10 +177,11 @@ def test_restarted_planner_resumes_and_stops_on_lost_odom(
         assert second.goal is not None and second.goal.object_id == door.id  # the same target
         # odometry arriving steadily but 0.5 s old (measured long before it arrives): stop
         n_before, t_late = len(cmds), t[0]
-        step(4, odom_late_ns=500_000_000)
+        step(8, odom_late_ns=500_000_000)
         # odometry and clock come from two sessions, so the first late tick may be answered
-        # before its odometry arrives (with the fresh one before it): judge the three after it,
-        # each answered at least one late odometry message later
+        # before its odometry arrives (with the fresh one before it): judge three after it,
+        # each answered at least one late odometry message later (eight ticks: on a loaded
+        # machine a best-effort /clock sample can be lost, or two come in one control tick)
         t_judged = t_late + 50_000_000
         assert wait_until(lambda: len([c for c in cmds[n_before:] if c[0] > t_judged]) >= 3)
         late = [c for c in cmds[n_before:] if c[0] > t_judged]
