@@ -185,6 +185,20 @@ def _block_min_depth(
     return zmin.reshape(shape)
 
 
+def _column_min_depth(
+    uv: np.ndarray, depth: np.ndarray, width: int, height: int, block_px: int
+) -> np.ndarray:
+    """The nearest depth of the points (``uv``, ``depth``) in or above each pixel block, in
+    its column of blocks or the two beside it (rows, cols); inf where none. An object
+    standing on the ground covers the image from its foot up, below what a LiDAR sees of it."""
+    zmin = _block_min_depth(uv, depth, width, height, block_px)
+    zmin = np.minimum.accumulate(zmin, axis=0)
+    side = zmin.copy()
+    side[:, 1:] = np.minimum(side[:, 1:], zmin[:, :-1])
+    side[:, :-1] = np.minimum(side[:, :-1], zmin[:, 1:])
+    return side
+
+
 def _visible(
     uv: np.ndarray, depth: np.ndarray, inside: np.ndarray, width: int, cfg: ProjectionConfig
 ) -> np.ndarray:
@@ -216,11 +230,7 @@ def behind_moving(
     if cfg.moving_shadow_tolerance_m is None or not mv.any():
         return out
     b = cfg.occlusion_block_px
-    zmin = _block_min_depth(proj.uv[mv], proj.depth_m[mv], width, height, b)
-    zmin = np.minimum.accumulate(zmin, axis=0)  # the nearest moving return in or above
-    side = zmin.copy()
-    side[:, 1:] = np.minimum(side[:, 1:], zmin[:, :-1])
-    side[:, :-1] = np.minimum(side[:, :-1], zmin[:, 1:])
+    side = _column_min_depth(proj.uv[mv], proj.depth_m[mv], width, height, b)
     k = np.flatnonzero(proj.valid & ~mv)
     near = side[_block_cells(proj.uv[k], b)]
     out[k[proj.depth_m[k] >= near - cfg.moving_shadow_tolerance_m]] = True
@@ -302,11 +312,7 @@ def label_ground(
     b = cfg.occlusion_block_px
     if np.any(points.valid) and np.any(vis):
         v = points.valid
-        zmin = _block_min_depth(points.uv[v], points.depth_m[v], camera.width, camera.height, b)
-        zmin = np.minimum.accumulate(zmin, axis=0)  # the nearest return in or above each block
-        side = zmin.copy()
-        side[:, 1:] = np.minimum(side[:, 1:], zmin[:, :-1])
-        side[:, :-1] = np.minimum(side[:, :-1], zmin[:, 1:])
+        side = _column_min_depth(points.uv[v], points.depth_m[v], camera.width, camera.height, b)
         k = np.flatnonzero(vis)
         dg = g.depth_m[k]
         near = side[_block_cells(g.uv[k], b)]
