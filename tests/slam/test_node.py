@@ -78,6 +78,7 @@ def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list,
         time.sleep(0.2)  # the feeder's /odom and cloud subscriptions reach the node too
         shift = 0
         c = node.counts
+        nan_at = faults.get("nan_frame")
         while sim.time_ns < seconds * 1e9:
             tick = sim.step(sim.route_command() if sim.time_ns > HOLD_S * 1e9 else None)
             if faults.get("jump_at_s") and tick.stamp_ns / 1e9 >= faults["jump_at_s"]:
@@ -103,7 +104,6 @@ def _drive(endpoint: str, tmp_path, seconds: float, faults: dict) -> tuple[list,
                 send_imu()
             for f in tick.lidar:
                 xyz = f.xyz
-                nan_at = faults.get("nan_frame")
                 # the NaN frame, and while the node has not taken one in (a best-effort frame
                 # lost in transport, or dropped for a newer one) the next few frames too
                 if (

@@ -308,7 +308,7 @@ class SimNode(Node):
             if ok or left <= cfg.lockstep_clock_resend_s:
                 return ok
             self.clock_resends += 1  # the same stamp again: a clock that has it ignores it
-            self.pubs["/clock"].publish(Clock(clock=msgs.ns_to_stamp(tick_start_ns)))
+            self._publish_clock(tick_start_ns)
 
     def _wait_for_slam(self) -> None:
         with self._cmd_cond:
@@ -326,6 +326,9 @@ class SimNode(Node):
             (t.parent, t.child, np.array(t.xyz_m), _xyzw(t.quat_wxyz)) for t in self.sim.tf_static()
         ]
         self.pubs["/tf_static"].publish(msgs.to_tf(tfs, self.sim.time_ns))
+
+    def _publish_clock(self, stamp_ns: int) -> None:
+        self.pubs["/clock"].publish(Clock(clock=msgs.ns_to_stamp(stamp_ns)))
 
     def publish_tick(self, tick: Tick) -> None:
         p = self.pubs
@@ -413,7 +416,7 @@ class SimNode(Node):
                     count=int(self.sim.events.counts.get(e.kind, 0)),
                 )
             )
-        p["/clock"].publish(Clock(clock=msgs.ns_to_stamp(tick.stamp_ns)))
+        self._publish_clock(tick.stamp_ns)
 
     # -- the loop -----------------------------------------------------------------------------
     def spin(self) -> None:
@@ -423,7 +426,7 @@ class SimNode(Node):
         self.publish_tf_static()
         time.sleep(0.5)  # let subscribers' routes settle before the first samples
         # /clock at the start of the first tick: the planner answers it with that tick's command
-        self.pubs["/clock"].publish(Clock(clock=msgs.ns_to_stamp(self.sim.time_ns)))
+        self._publish_clock(self.sim.time_ns)
         wall0 = time.monotonic()
         sim0 = self.sim.time_ns
         reason = "stopped"
