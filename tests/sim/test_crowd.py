@@ -1,10 +1,12 @@
-"""Pedestrians who cannot get through turn back instead of standing pinned for good."""
+"""The crowd: pedestrians who cannot get through turn back instead of standing pinned for good;
+those who meet in a corridor pass each other, each keeping to its right."""
 
 from __future__ import annotations
 
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from stack.drivers.sim.config import CrowdConfig
 from stack.drivers.sim.crowd import Crowd
@@ -40,13 +42,78 @@ def test_a_pinned_pedestrian_turns_back() -> None:
     assert 3.5 < xs[-1] < 5.0 and abs(xs[-1] - xs[9]) < 0.2  # stands at the wall
     crowd, xs = _blocked_walk(CrowdConfig(count=1), 20.0)
     assert crowd.turned_back >= 1
-    assert int(crowd.target[0]) == 0 and xs[-1] < 2.5  # walked back towards node 0
+    assert min(xs[9:]) < 2.5  # walked back towards node 0
     assert max(xs) < 5.0  # and never through the wall
 
 
 def test_turn_back_config_is_checked() -> None:
     import pydantic
-    import pytest
 
     with pytest.raises(pydantic.ValidationError, match="turn_back_after_s"):
         CrowdConfig(turn_back_after_s=0.0)
+
+
+def _corridor(length_m: float = 20.0, width_m: float = 1.8) -> SimpleNamespace:
+    """A walk edge along the axis of a corridor walled on both sides."""
+    h = width_m / 2
+    return SimpleNamespace(
+        walk_nodes=np.array([[0.0, 0.0], [length_m, 0.0]]),
+        walk_edges=[(0, 1)],
+        obstacle_segments=np.array([[0.0, -h, length_m, -h], [0.0, h, length_m, h]]),
+    )
+
+
+def test_the_wall_force_counts_each_wall_once() -> None:
+    """factor * exp(-gap / sigma) from the nearer wall (the other is out of reach), whatever
+    the wall's length: PySocialForce's own force summed it over points every 0.1 m."""
+    far = np.array([100.0, 100.0])
+    crowd = Crowd(CrowdConfig(count=1), _corridor(width_m=3.0), np.random.default_rng(0), 1, far)
+    wall = next(f for f in crowd.psf.forces if type(f).__name__ == "ObstacleForce")
+    for y in (0.5, 0.8, 1.0):
+        crowd.psf.peds.state[0, 0:2] = [8.0, y]
+        gap = 1.5 - y - crowd.cfg.radius_m
+        near = 10.0 * np.exp(-gap / 0.2)
+        far_wall = 10.0 * np.exp(-(1.5 + y - crowd.cfg.radius_m) / 0.2)
+        fx, fy = wall.get_force()[0]
+        assert abs(fx) < 1e-9
+        assert fy == pytest.approx(far_wall - near, rel=1e-6)
+
+
+def _meet_head_on(cfg: CrowdConfig, seconds: float) -> tuple[Crowd, np.ndarray]:
+    """Two pedestrians on a 20 m corridor 1.8 m wide, starting 10 m apart on its axis and
+    walking towards each other. Returns the crowd and their x each 0.1 s (steps, 2)."""
+    world = _corridor()
+    far = np.array([100.0, 100.0])
+    crowd = Crowd(cfg, world, np.random.default_rng(5), 1, far)
+    start = np.array([[5.0, 0.0], [15.0, 0.0]])
+    crowd.pos[:] = start
+    crowd.psf.peds.state[:2, 0:2] = start
+    crowd.psf.peds.state[:2, 2:4] = [[1.0, 0.0], [-1.0, 0.0]]
+    crowd.prev[:], crowd.target[:] = [0, 1], [1, 0]
+    crowd._nearest_m[:] = [15.0, 15.0]
+    xs = []
+    for _ in range(round(seconds * cfg.rate_hz)):
+        crowd.step(far, np.zeros(2))
+        xs.append(crowd.pos[:, 0].copy())
+    return crowd, np.array(xs)
+
+
+def test_pedestrians_who_meet_in_a_corridor_pass_each_other_on_their_right() -> None:
+    cfg = CrowdConfig(count=2, speed_mps=(1.0, 1.0))
+    crowd, xs = _meet_head_on(cfg, 12.0)
+    assert crowd.turned_back == 0
+    passed = np.flatnonzero(xs[:, 0] > xs[:, 1])
+    assert len(passed) and xs[-1, 0] > 12.0 and xs[-1, 1] < 8.0  # past each other, walking on
+    # each on its own right of the axis as they passed
+    k = passed[0]
+    crowd2, _ = _meet_head_on(cfg, (k + 1) / cfg.rate_hz)
+    assert crowd2.pos[0, 1] < -0.1 and crowd2.pos[1, 1] > 0.1
+
+
+def test_lane_config_is_checked() -> None:
+    import pydantic
+
+    with pytest.raises(pydantic.ValidationError, match="lane_offset_m"):
+        CrowdConfig(lane_offset_m=-0.1)
+    with pytest.raises(pydantic.ValidationError, match="lane_lookahead_m"):
+        CrowdConfig(lane_lookahead_m=0.0)

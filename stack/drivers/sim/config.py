@@ -275,6 +275,12 @@ class CrowdConfig(Section):
     avoid_robot: bool = True
     robot_keep_out_m: float = Field(0.85, ge=0)  # pedestrians' own steps stop here
     spawn_clearance_m: float = Field(3.0, ge=0)
+    # A pedestrian within this of its next walk node has arrived and heads on. So has one
+    # within the robot's keep-out plus a body's radius of it when the robot stands within
+    # this of the node: the robot's keep-out holds everyone farther off than this from it
+    # (corridor_crowd's robot starts at the end of the corridor, where its walkers turn, and
+    # they crowded round it, each until it turned back ``turn_back_after_s`` later).
+    arrive_m: float = Field(1.0, gt=0)
     area: Literal["all", "route", "corridor"] = "all"
     # A pedestrian who has come no nearer to its next walk node than ``turn_back_progress_m``
     # in ``turn_back_after_s`` turns back to the node it came from, as people do at a way they
@@ -284,6 +290,14 @@ class CrowdConfig(Section):
     # stood 0.85 m from the waiting robot for 30 s, until the goal ran out. None: never.
     turn_back_after_s: float | None = Field(5.0, gt=0)
     turn_back_progress_m: float = Field(0.3, gt=0)
+    # People walking a way both directions keep to their right of its middle, so that those
+    # met head-on pass on the left. Each pedestrian heads for the point ``lane_lookahead_m``
+    # ahead on the line ``lane_offset_m`` to the right of its walk edge (then the edge's end on
+    # that line). On the edge's own line, as the social force model alone walks them, two who
+    # meet head-on push straight back at each other: in corridor_crowd's 1.8 m corridor the
+    # 40 walked single file on the axis and turned back 45 times a minute. 0: on the line.
+    lane_offset_m: float = Field(0.3, ge=0)
+    lane_lookahead_m: float = Field(2.0, gt=0)
 
 
 class TargetConfig(Section):

@@ -1,7 +1,8 @@
 """A pedestrian crowd on the social force model (PySocialForce), shown in MuJoCo as mocap bodies.
 
 Pedestrians walk the world's walkway graph (sidewalk rings, crossings, corridors, door
-walkways): each heads for the next graph node and, on arrival, picks a random neighbour. The
+walkways): each heads for the next graph node, keeping to its right of the way's middle
+(``lane_offset_m``), and on arrival picks a random neighbour. The
 social force model (Helbing & Molnar; Moussaid et al.) keeps them apart, away from building walls,
 and away from the robot, which joins the model as an extra agent whose state the simulator
 overwrites each step. Between crowd steps the mocap bodies are interpolated, so the LiDAR and the
@@ -60,36 +61,36 @@ def import_pysocialforce():
     return pysocialforce
 
 
-def _near_obstacle_force(psf, scene):
-    """PySocialForce's obstacle force (same formula and parameters) with a KD-tree, so that each
-    pedestrian only visits the wall samples within the force's threshold instead of all."""
-    from scipy.spatial import cKDTree
+def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
+    """The social force model's wall force, one term per wall: each wall segment within the
+    force's ``threshold`` pushes a pedestrian away from its nearest point with
+    ``factor * exp(-d / sigma)``, ``d`` the gap between the wall and the body (``radius_m``),
+    as in Helbing & Molnar. PySocialForce's own force (same parameters) sums that term over
+    points sampled every 0.1 m along the walls instead, which multiplies it by the samples in
+    reach: 35 m/s^2 at 0.5 m from a wall, twenty times what walking towards a goal can give, so
+    in a 1.8 m corridor its pedestrians were held on the axis and two who met could not pass."""
+    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
+    a, ab = seg[:, 0:2], seg[:, 2:4] - seg[:, 0:2]
+    len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
 
     class ObstacleForce(psf.forces.Force):
         def _get_force(self) -> np.ndarray:
-            sigma = self.config("sigma", 0.2)
-            radius = self.peds.agent_radius
-            threshold = self.config("threshold", 0.2) + radius
             pos = self.peds.pos()
             force = np.zeros((self.peds.size(), 2))
-            if self._points is None:
+            if not len(seg):
                 return force
-            for i, near in enumerate(self._tree.query_ball_point(pos, threshold + radius)):
-                if not near:
-                    continue
-                diff = pos[i] - self._points[near]
-                norm = np.linalg.norm(diff, axis=1)
-                dist = norm - radius
-                ok = (dist < threshold) & (norm > 0)
-                w = np.exp(-dist[ok] / sigma) / norm[ok]
-                force[i] = np.sum(diff[ok] * w[:, None], axis=0)
+            sigma = self.config("sigma", 0.2)
+            threshold = self.config("threshold", 0.2)
+            t = np.clip(np.einsum("nsk,sk->ns", pos[:, None, :] - a, ab) / len2, 0.0, 1.0)
+            diff = pos[:, None, :] - (a + t[..., None] * ab)  # (N, S, 2): wall -> pedestrian
+            norm = np.linalg.norm(diff, axis=2)
+            gap = norm - radius_m
+            w = np.where((gap < threshold) & (norm > 0), np.exp(-gap / sigma), 0.0)
+            force = np.sum(diff / np.maximum(norm, 1e-9)[..., None] * w[..., None], axis=1)
             return force * self.factor
 
     force = ObstacleForce()
     force.init(scene, scene.config)
-    obstacles = scene.get_obstacles()
-    force._points = np.vstack(obstacles) if len(obstacles) else None
-    force._tree = cKDTree(force._points) if force._points is not None else None
     return force
 
 
@@ -161,7 +162,7 @@ class Crowd:
             state = np.zeros((self.n + 1, 7))
             state[: self.n, 0:2] = pos
             state[: self.n, 2:4] = vel
-            state[: self.n, 4:6] = nodes[self.target]
+            state[: self.n, 4:6] = self._lane_goals(pos)
             state[self.n, 0:2] = robot_xy
             state[self.n, 4:6] = robot_xy + 1e-3
             state[:, 6] = 0.5
@@ -170,7 +171,9 @@ class Crowd:
             self.psf = psf.Simulator(state, groups=None, obstacles=obstacles)
             self.psf.peds.step_width = 1.0 / cfg.rate_hz
             self.psf.forces = [
-                _near_obstacle_force(psf, self.psf) if type(f).__name__ == "ObstacleForce" else f
+                _wall_force(psf, self.psf, segs, cfg.radius_m)
+                if type(f).__name__ == "ObstacleForce"
+                else f
                 for f in self.psf.forces
             ]
         self.pos = pos.copy()
@@ -195,6 +198,7 @@ class Crowd:
             st[self.n, 4:6] = robot_xy + robot_vel + 1e-3
         else:
             st[self.n, 0:2] = 1e6
+        st[: self.n, 4:6] = self._lane_goals(st[: self.n, 0:2])
         self.psf.step()
         del peds.ped_states[:-1]
         del peds.group_states[:-1]
@@ -210,7 +214,14 @@ class Crowd:
         nearer = dist < self._nearest_m - self.cfg.turn_back_progress_m
         self._nearest_m[nearer] = dist[nearer]
         self._progress_step[nearer] = self._steps
-        for k in np.nonzero(dist < 1.0)[0]:  # arrived: on to a random neighbour
+        c = self.cfg
+        arrived = dist < c.arrive_m
+        if c.avoid_robot:
+            # a node the robot stands at is reached as near as the robot lets one come
+            robot_at_node = np.linalg.norm(nodes[self.target] - robot_xy, axis=1) < c.arrive_m
+            at_robot = np.linalg.norm(self.pos - robot_xy, axis=1) < c.robot_keep_out_m + c.radius_m
+            arrived |= robot_at_node & at_robot
+        for k in np.nonzero(arrived)[0]:  # arrived: on to a random neighbour
             options = [v for v in self.adj.get(int(self.target[k]), []) if v != self.prev[k]]
             options = options or self.adj.get(int(self.target[k]), [int(self.prev[k])])
             self._head_for(st, int(k), options[int(self.rng.integers(len(options)))])
@@ -220,11 +231,23 @@ class Crowd:
                 self.turned_back += 1
                 self._head_for(st, int(k), int(self.prev[k]))
 
+    def _lane_goals(self, pos: np.ndarray) -> np.ndarray:
+        """Where each pedestrian heads now: ``lane_lookahead_m`` ahead of its position along
+        its edge (``prev`` -> ``target``), ``lane_offset_m`` to the edge's right; the edge's end
+        on that line once nearer than that. (N, 2)."""
+        nodes = self.world.walk_nodes
+        a, b = nodes[self.prev], nodes[self.target]
+        length = np.linalg.norm(b - a, axis=1)
+        u = (b - a) / np.maximum(length, 1e-9)[:, None]
+        right = np.column_stack([u[:, 1], -u[:, 0]])
+        along = np.clip(np.sum((pos - a) * u, axis=1), 0.0, length)
+        ahead = np.minimum(along + self.cfg.lane_lookahead_m, length)
+        return a + ahead[:, None] * u + self.cfg.lane_offset_m * right
+
     def _head_for(self, st: np.ndarray, k: int, node: int) -> None:
         """Send pedestrian ``k`` from its current target on to walk node ``node``."""
         nodes = self.world.walk_nodes
         self.prev[k], self.target[k] = self.target[k], node
-        st[k, 4:6] = nodes[node]
         self._nearest_m[k] = float(np.linalg.norm(nodes[node] - self.pos[k]))
         self._progress_step[k] = self._steps
 
