@@ -117,3 +117,35 @@ def test_lane_config_is_checked() -> None:
         CrowdConfig(lane_offset_m=-0.1)
     with pytest.raises(pydantic.ValidationError, match="lane_lookahead_m"):
         CrowdConfig(lane_lookahead_m=0.0)
+
+
+def test_a_walker_reaches_a_node_the_robot_stands_at_at_its_keep_out() -> None:
+    """The robot stands 0.4 m from the corridor's end node; the walker heading there can come
+    no nearer than the keep-out (0.85 m from the robot) and arrives there, turning for the
+    other end, instead of standing at the robot until it turns back."""
+    cfg = CrowdConfig(count=1, speed_mps=(1.0, 1.0))
+    world = _corridor()
+    robot = np.array([0.4, 0.0])
+    crowd = Crowd(cfg, world, np.random.default_rng(2), 1, robot)
+    crowd.pos[:] = [[5.0, 0.0]]
+    crowd.psf.peds.state[0, 0:2] = [5.0, 0.0]
+    crowd.psf.peds.state[0, 2:4] = [-1.0, 0.0]
+    crowd.prev[:], crowd.target[:] = 1, 0
+    crowd._nearest_m[:] = 5.0
+    for _ in range(round(8.0 * cfg.rate_hz)):
+        crowd.step(robot, np.zeros(2))
+        if int(crowd.target[0]) == 1:
+            break
+    assert int(crowd.target[0]) == 1 and crowd.turned_back == 0
+    assert np.linalg.norm(crowd.pos[0] - robot) >= cfg.robot_keep_out_m - 0.05
+    # with the robot 2 m from the node the walker must reach the node itself: it passes
+    crowd = Crowd(cfg, world, np.random.default_rng(2), 1, np.array([2.0, -0.5]))
+    crowd.pos[:] = [[5.0, 0.0]]
+    crowd.psf.peds.state[0, 0:2] = [5.0, 0.0]
+    crowd.prev[:], crowd.target[:] = 1, 0
+    crowd._nearest_m[:] = 5.0
+    for _ in range(round(8.0 * cfg.rate_hz)):
+        crowd.step(np.array([2.0, -0.5]), np.zeros(2))
+        if int(crowd.target[0]) == 1:
+            break
+    assert int(crowd.target[0]) == 1 and float(crowd.pos[0, 0]) < 1.0
