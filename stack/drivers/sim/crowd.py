@@ -166,12 +166,12 @@ class Crowd:
             state[self.n, 0:2] = robot_xy
             state[self.n, 4:6] = robot_xy + 1e-3
             state[:, 6] = 0.5
-            segs = world.obstacle_segments
-            obstacles = [(s[0], s[2], s[1], s[3]) for s in segs] if len(segs) else None
-            self.psf = psf.Simulator(state, groups=None, obstacles=obstacles)
+            # the walls reach the model only through ``_wall_force``, from their segments:
+            # PySocialForce's own sampled copy of them would go unused
+            self.psf = psf.Simulator(state, groups=None, obstacles=None)
             self.psf.peds.step_width = 1.0 / cfg.rate_hz
             self.psf.forces = [
-                _wall_force(psf, self.psf, segs, cfg.radius_m)
+                _wall_force(psf, self.psf, world.obstacle_segments, cfg.radius_m)
                 if type(f).__name__ == "ObstacleForce"
                 else f
                 for f in self.psf.forces
