@@ -379,6 +379,11 @@ class GoalRefused:
     #: Objects that fit are known, and none has a reachable pose in front of it on the grid
     #: given: another grid (``planner_node.crossing_nonfree_ground``) may have one.
     no_pose: bool = False
+    #: Objects of the kind asked for that the map holds only in part: too narrow, short or
+    #: flat for one, or seen too few times (a door the camera has seen only a strip of, at
+    #: the edge of its image). A closer look (``planner_node``'s glance) may show them
+    #: whole. (K, 3) positions in the map frame, nearest the robot first.
+    glimpsed_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 # ------------------------------------------------------------------------------- parsing
@@ -830,11 +835,17 @@ class GoalResolver:
         c = self.cfg
 
         def refuse(
-            reason: str, ranked: np.ndarray, ahead: bool = False
+            reason: str, ranked: np.ndarray, ahead: bool = False, glimpsed: Any = None
         ) -> tuple[list, np.ndarray, GoalRefused, int]:
-            # a refusal, with the nearest misses (by ``ranked``) as candidates
+            # a refusal, with the nearest misses (by ``ranked``) as candidates, and the
+            # objects only glimpsed (``glimpsed``: a mask), nearest first
             cands = self._candidates(objects, ranked, colours)
-            return [], score, GoalRefused(reason, cands, names_kind, ahead), 0
+            out = GoalRefused(reason, cands, names_kind, ahead)
+            if glimpsed is not None and np.any(glimpsed):
+                pos = np.array([np.asarray(o.position_m, float)[:3] for o in objects])[glimpsed]
+                order = np.argsort(np.hypot(*(pos[:, :2] - robot_xy).T), kind="stable")
+                out.glimpsed_m = pos[order]
+            return [], score, out, 0
 
         noun = phrase.noun or "object"
         if not objects:
@@ -890,7 +901,9 @@ class GoalResolver:
                 f"nothing known matches '{noun}': the closest, {objects[best].label} "
                 f"#{objects[best].id}, is {what}",
                 np.where(ok, score, -np.inf),
+                glimpsed=ok,
             )
+        partial = ok & (narrow | short)  # glimpsed too, where another passes on
         ok &= ~narrow & ~short
         n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
         if c.shared_place_m is not None:
@@ -911,6 +924,7 @@ class GoalResolver:
                 f"'{noun}' only glimpsed so far: {objects[best].label} #{objects[best].id} "
                 f"seen {n_obs[best]} times (< {c.min_observations})",
                 np.where(ok, score, -np.inf),
+                glimpsed=ok | partial,
             )
         ok &= confirmed
         evident = n_obs >= c.evidence_ratio * float(np.max(np.where(ok, n_obs, 0)))

@@ -74,6 +74,8 @@ TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 TELL_MIN_INTERVAL_S = 1.0
 # A look's heading is reached within this (a control tick turns 0.025 rad at 0.5 rad/s).
 LOOK_YAW_TOLERANCE_RAD = 0.05
+#: Glimpsed objects this close together are one place to look at (``_glance``).
+GLANCE_SAME_M = 0.5
 #: The robot's trail, for "go back to the ...": a point each time it has moved this far, at
 #: most TRAIL_MAX_POINTS (the oldest half is thinned out when full).
 TRAIL_STEP_M = 0.5
@@ -221,6 +223,16 @@ class PlannerNodeConfig(Section):
     # repeats the command faces where it was going a fraction of the time (corridor_crowd's
     # second door, 9.5 m ahead, can only be seen looking along the corridor).
     refused_look_again_s: float = Field(60.0, ge=0)
+    # Refused again once it has looked round, for objects of the kind asked for that the map
+    # holds only in part (``GoalRefused.glimpsed_m``: too narrow, or seen too few times), the
+    # robot turns to face the nearest such one within ``glance_range_m`` that it has not yet
+    # faced for this command, and holds that heading ``glance_hold_s`` (detections come at
+    # 2 Hz), at most ``glance_max`` per command. narrow_sidewalks' white double door, 8 m
+    # off at the left edge of the first frame, was mapped as a 0.1 m strip at its edge (seen
+    # twice); the robot, facing ahead after its look round, was refused for 80 s. None: off.
+    glance_range_m: float | None = Field(12.0, gt=0)
+    glance_hold_s: float = Field(3.0, ge=0)
+    glance_max: int = Field(3, ge=1)
     # A robot still standing within this of where its last goal ended faces that goal's
     # object, which says nothing of the way on: a go-to given there ranks its matches by
     # plain distance (``GoalConfig.behind_distance_factor`` counts the heading elsewhere).
@@ -581,6 +593,9 @@ class PlannerNode(Node):
         self.look_from_yaw: float | None = None  # the heading the robot had when it began
         self.look_yaws: list[float] = []  # the headings it turns through, in order
         self.look_text: str | None = None  # the command whose refusal began it
+        self.look_hold_s = 0.0  # a glance holds its heading this long once there
+        self.look_hold_until_ns = 0  # ... until then
+        self.glanced_xy: list[np.ndarray] = []  # what the robot faced for ``look_text``
         self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
         self.start_pose: np.ndarray | None = None
@@ -945,9 +960,14 @@ class PlannerNode(Node):
                 return self._start_search(text, cmd.target, outcome, pose, cands)
             if outcome.unseen_kind and self._look_round(text, outcome.ahead_only):
                 reason += "; looking ahead" if outcome.ahead_only else "; looking round"
+            elif outcome.unseen_kind and not outcome.ahead_only:
+                at = self._glance(text, outcome.glimpsed_m)
+                if at is not None:
+                    reason += f"; looking closer at {np.round(at, 1).tolist()}"
             return self._response(False, reason, candidates=cands)
         assert cmd is not None
         self.look_until_ns, self.look_text = 0, None  # any accepted command ends a look round
+        self.look_hold_s, self.look_hold_until_ns, self.glanced_xy = 0.0, 0, []
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
             had = self.goal is not None
             self._end_goal(GoalStatus.CANCELLED, f"{cmd.intent.value} requested")
@@ -1190,9 +1210,12 @@ class PlannerNode(Node):
         if (ahead and sweep <= 0) or (not ahead and c.refused_look_turns <= 0):
             return False
         if now < self.look_until_ns:
-            return True  # already turning: a command repeated does not extend it
+            # already turning: a command repeated does not extend it (a glance answers for
+            # itself)
+            return not self.glanced_xy
         if text == self.look_text and (now - self.look_until_ns) / 1e9 < c.refused_look_again_s:
             return False  # it has looked round for this command: it stays facing ahead
+        self.look_hold_s, self.look_hold_until_ns, self.glanced_xy = 0.0, 0, []
         y0 = float(self.pose[2])
         self.look_yaws = look_headings(
             y0, sweep if ahead else c.refused_look_turns * 2.0 * math.pi, ahead
@@ -1213,14 +1236,62 @@ class PlannerNode(Node):
         )
         return True
 
+    def _glance(self, text: str, glimpsed_m: np.ndarray) -> np.ndarray | None:
+        """Start turning to face the nearest object of ``glimpsed_m`` (``glance_range_m``)
+        not yet faced for ``text``; its position (x, y), or None: no glance."""
+        c = self.cfg
+        now = self.now_ns()
+        if c.glance_range_m is None or self.goal is not None or self.pose is None:
+            return None
+        if text != self.look_text:
+            return None  # it glances only where it has looked round for this command
+        if now < self.look_until_ns:
+            return self.glanced_xy[-1] if self.glanced_xy else None  # under way
+        if len(self.glanced_xy) >= c.glance_max:
+            return None
+        here = self.pose[:2]
+        for p in np.asarray(glimpsed_m, dtype=np.float64).reshape(-1, 3)[:, :2]:
+            if not np.all(np.isfinite(p)) or float(np.hypot(*(p - here))) > c.glance_range_m:
+                continue
+            if any(float(np.hypot(*(p - q))) < GLANCE_SAME_M for q in self.glanced_xy):
+                continue
+            break
+        else:
+            return None
+        y0 = float(self.pose[2])
+        yaw = math.atan2(p[1] - here[1], p[0] - here[0])
+        self.look_yaws = [yaw]
+        self.look_from_yaw = y0
+        self.glanced_xy.append(p.copy())
+        self.look_hold_s, self.look_hold_until_ns = c.glance_hold_s, 0
+        turn_s = abs(math.remainder(yaw - y0, 2.0 * math.pi)) / c.hold_look_yaw_rate_radps
+        self.look_until_ns = now + int(
+            (c.refused_look_time_factor * turn_s + c.glance_hold_s + 1.0) * 1e9
+        )
+        self.log.info(
+            "%r: refused with what the map holds only in part: turning %.0f deg to look at "
+            "%s, for %.1f s",
+            text,
+            math.degrees(math.remainder(yaw - y0, 2.0 * math.pi)),
+            np.round(p, 2).tolist(),
+            c.glance_hold_s,
+        )
+        return p
+
     def _look_yaw_rate(self, yaw: float, now: int) -> float | None:
-        """The in-place yaw rate of a look under way toward its next heading; None (and the
-        look ended) once the robot has turned through them all."""
+        """The in-place yaw rate of a look under way toward its next heading (0 while a glance
+        holds its heading); None (and the look ended) once the robot has turned through them
+        all."""
         while self.look_yaws:
             err = math.remainder(self.look_yaws[0] - yaw, 2.0 * math.pi)
             if abs(err) > LOOK_YAW_TOLERANCE_RAD:
                 return math.copysign(self.cfg.hold_look_yaw_rate_radps, err)
             self.look_yaws.pop(0)
+        if self.look_hold_s > 0:
+            self.look_hold_until_ns = now + int(self.look_hold_s * 1e9)
+            self.look_hold_s = 0.0
+        if now < self.look_hold_until_ns:
+            return 0.0
         self.look_until_ns = now
         self.log.info("the look is over: facing %.0f deg", math.degrees(yaw))
         return None

@@ -41,6 +41,8 @@ TARGET_TOLERANCE_M = 3.0
 CLOCK_STOPPED_S = 60.0
 #: how the planner's refusal ends while the robot turns to look for what was asked
 LOOKING = ("; looking round", "; looking ahead")
+#: ... and the glance at an object glimpsed (``PlannerNodeConfig.glance_range_m``)
+LOOKING_CLOSER = "; looking closer at ["
 TERMINAL = {
     GoalStatus.SUCCEEDED: "succeeded",
     GoalStatus.FAILED: "failed",
@@ -267,8 +269,8 @@ class StackRun:
 
         A refused goal is asked again every 2 s of sim time for ``retry_for_sim_s`` (the target
         may not be in the object map yet); while the planner answers that the robot is turning
-        to look for it, the window starts again, so that it closes ``retry_for_sim_s`` after
-        the look.
+        to look for it (round, ahead, or closer at what it glimpsed), the window starts again,
+        so that it closes ``retry_for_sim_s`` after the look.
         """
         g = GoalResult(text)
         retry_until = self.sim_time_ns + int(retry_for_sim_s * 1e9)
@@ -279,7 +281,7 @@ class StackRun:
             except ServiceError as exc:
                 g.outcome, g.reason = "error", str(exc)
                 return g
-            if r.reason.endswith(LOOKING):
+            if r.reason.endswith(LOOKING) or LOOKING_CLOSER in r.reason:
                 # the robot turns to see round it: the user asks again once it has looked
                 retry_until = max(retry_until, self.sim_time_ns + int(retry_for_sim_s * 1e9))
             if r.accepted or self.sim_time_ns >= retry_until or time.monotonic() > wall_deadline:

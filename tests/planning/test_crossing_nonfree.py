@@ -134,6 +134,8 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
     node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
     node.look_until_ns = node.paused_until_ns = 0
+    node.look_hold_s, node.look_hold_until_ns, node.glanced_xy = 0.0, 0, []
+    node.look_text = None
     node.now_ns = lambda: 0  # type: ignore[method-assign]
     node.publish_status = lambda: None  # type: ignore[method-assign]
     node._look_round = lambda *_: False  # type: ignore[method-assign]
@@ -313,6 +315,56 @@ def test_a_look_round_slowed_by_walkers_turns_all_the_way_round(resolver) -> Non
     node._handle_text("go to the bench")
     assert node._look_yaw_rate(0.3, 0) > 0
     assert node.look_until_ns == int(cfg.refused_look_time_factor * _look_s(cfg) * 1e9)
+
+
+def test_refused_again_after_its_look_round_the_robot_faces_what_it_glimpsed(resolver) -> None:
+    # narrow_sidewalks: the white double door, 8 m off at the left edge of the first frame, was
+    # mapped as a 0.1 m strip at its edge, seen twice; facing ahead after its look round, the
+    # robot was refused for 80 s
+    cfg = PlannerNodeConfig()
+    strip = make_object(1, "door", 5.9, 4.7, extent=(0.1, 0.05, 1.5), seen=2)  # too narrow
+    once = make_object(2, "door", 8.1, 1.2, seen=1)  # a door seen once
+    far = make_object(3, "door", 20.0, 1.0, seen=1)  # beyond the glance's range
+    post = make_object(4, "lamp post", 3.0, 1.0)
+    here = [1.0, 1.0, 0.0]
+    grid = make_grid(np.zeros((80, 80), bool))
+    refused = resolver.resolve(_door_phrase(), [far, post, once, strip], np.array(here), grid)
+    assert isinstance(refused, GoalRefused) and refused.unseen_kind
+    assert np.allclose(refused.glimpsed_m[:, :2], [[5.9, 4.7], [8.1, 1.2], [20.0, 1.0]])
+    node = _text_node(cfg, resolver, grid, here, [far, post, once, strip])
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    t = [0]
+    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
+    assert node._handle_text("go to the door").reason.endswith("; looking round")
+    _, t_end = _turn(node, 0.0, 0, rate_share=1.0)
+    assert t_end is not None
+    t[0] = t_end + 10**9
+    res = node._handle_text("go to the door")
+    assert not res.accepted and res.reason.endswith("; looking closer at [5.9, 4.7]"), res.reason
+    yaws, t_end = _turn(node, 0.0, t[0], rate_share=1.0)
+    assert yaws[-1] == pytest.approx(np.arctan2(3.7, 4.9), abs=0.06)  # facing the strip
+    turned_s = (len(yaws) - 1) * 0.05
+    held = [y for y in yaws if abs(y - yaws[-1]) < 1e-9]
+    assert (len(held) - 1) * 0.05 == pytest.approx(cfg.glance_hold_s, abs=0.11)  # held there
+    assert t_end is not None and (t_end - t[0]) / 1e9 > turned_s - 0.1
+    assert "looking round" not in node._handle_text("go to the door").reason  # asked mid-glance
+    # the next refusal looks at the next one, then none is left in range
+    t[0] = t_end + 10**9
+    node.pose = np.array([1.0, 1.0, yaws[-1]])
+    assert node._handle_text("go to the door").reason.endswith("; looking closer at [8.1, 1.2]")
+    _, t_end = _turn(node, yaws[-1], t[0], rate_share=1.0)
+    t[0] = t_end + 10**9
+    assert "looking" not in node._handle_text("go to the door").reason
+    # another command looks round first; with the glance off, a refusal after the look is all
+    off = PlannerNodeConfig(glance_range_m=None)
+    node = _text_node(off, resolver, grid, here, [far, post, once, strip])
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
+    assert node._handle_text("go to the door").reason.endswith("; looking round")
+    t[0] = node.look_until_ns + 10**9  # the look's time is up
+    assert "looking" not in node._handle_text("go to the door").reason
 
 
 def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> None:

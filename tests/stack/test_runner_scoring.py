@@ -108,3 +108,17 @@ def test_a_refused_goal_is_asked_again_until_the_robot_has_looked() -> None:
     run, calls = _refusing_run(lambda t: "only 1 door known ahead")
     g = run.run_goal("go to the second door", 60.0, 600.0, retry_for_sim_s=20.0)
     assert g.outcome == "refused" and calls[-1] == pytest.approx(20.0, abs=0.1)
+
+
+def test_a_refused_goal_is_asked_again_while_the_robot_looks_closer() -> None:
+    # a glance at what the map holds only in part counts as a look too
+    run, calls = _refusing_run(
+        lambda t: (
+            "'door' only glimpsed so far: door #11 seen 2 times (< 3); looking closer at [5.9, 4.7]"
+            if t < 10
+            else "'door' only glimpsed so far: door #11 seen 2 times (< 3)"
+        )
+    )
+    g = run.run_goal("go to the white door", 60.0, 600.0, retry_for_sim_s=20.0)
+    assert g.outcome == "refused" and "looking closer" not in g.reason
+    assert calls[-1] == pytest.approx(28.0)  # the last glance answer at 8 s, and 20 s more
