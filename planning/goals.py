@@ -188,6 +188,15 @@ class GoalConfig(Section):
     #: times, outnumbered the real red door's detections and took the goal from it. The goal
     #: under way keeps its own object down to ``held_width_share`` of this too.
     min_height_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.8})
+    #: The highest the lowest part of an object of a kind (its extent's bottom: the 10th
+    #: percentile of its points' heights) may stand above the ground beside it (the lowest
+    #: tenth of the grid's elevations within ``base_ground_radius_m`` of it), m. A door reaches
+    #: the floor: the doors the goals of the full runs took stood 0.15-0.45 m up (the lowest
+    #: LiDAR beam meets a wall 0.9 m off 0.37 m up); corridor_crowd's yellow wall sign, 1.3-1.9
+    #: m up, read as "blue door" on 3 of 3 views, stood 0.8 m up and was taken for "the
+    #: second door". Without a grid, or with no ground mapped round it, it is not tested.
+    max_base_m: dict[str, float] = Field(default_factory=lambda: {"door": 0.6})
+    base_ground_radius_m: float = Field(1.0, gt=0)
     #: A goal under way keeps its own object down to this share of ``min_width_m``: the
     #: mapper's extent of a door seen up close and askew shrinks. narrow_sidewalks' white door
     #: was 0.58 m wide when the goal took it and 0.37 m with the robot 1.6 m from it; the goal
@@ -684,6 +693,34 @@ def _depth_m(obj: ObjectLike) -> float:
     return float(np.min(ext[:2])) if ext.size >= 2 and np.all(np.isfinite(ext[:2])) else np.inf
 
 
+def _base_above_ground_m(obj: ObjectLike, grid: Any | None, radius_m: float) -> float:
+    """How far the bottom of ``obj``'s extent stands above the ground beside it: the lowest
+    tenth of ``grid``'s finite elevations within ``radius_m`` of it (-inf, never too high,
+    without a grid, an extent or mapped ground there)."""
+    elev = getattr(grid, "elevation_m", None)
+    ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
+    pos = np.asarray(obj.position_m, dtype=np.float64).reshape(-1)
+    if elev is None or ext.size < 3 or pos.size < 3 or not np.all(np.isfinite(pos[:3])):
+        return -np.inf
+    res = float(grid.resolution_m)
+    origin = np.asarray(grid.origin_xy_m, dtype=np.float64)
+    k = math.ceil(radius_m / res)
+    ci = np.floor((pos[:2] - origin) / res).astype(int)
+    ny, nx = elev.shape
+    x0, x1 = max(ci[0] - k, 0), min(ci[0] + k + 1, nx)
+    y0, y1 = max(ci[1] - k, 0), min(ci[1] + k + 1, ny)
+    if x1 <= x0 or y1 <= y0:
+        return -np.inf
+    xs = origin[0] + (np.arange(x0, x1) + 0.5) * res
+    ys = origin[1] + (np.arange(y0, y1) + 0.5) * res
+    near = (xs[None, :] - pos[0]) ** 2 + (ys[:, None] - pos[1]) ** 2 <= radius_m**2
+    z = np.asarray(elev[y0:y1, x0:x1], dtype=np.float64)[near]
+    z = z[np.isfinite(z)]
+    if not z.size or not math.isfinite(ext[2]):
+        return -np.inf
+    return float(pos[2] - 0.5 * ext[2] - np.percentile(z, 10))
+
+
 def _height_m(obj: ObjectLike) -> float:
     """An object's height: its vertical extent (inf when it has none)."""
     ext = np.asarray(obj.extent_m, dtype=np.float64).reshape(-1)
@@ -887,7 +924,12 @@ class GoalResolver:
         narrow = width < least
         short = height < lowest
         flat = depth < shallowest
-        short |= flat
+        highest = np.array([c.max_base_m.get(k, np.inf) for k in kinds])
+        base = np.full(len(objects), -np.inf)
+        for i in np.nonzero(ok & np.isfinite(highest) & ~held)[0]:
+            base[i] = _base_above_ground_m(objects[i], grid, c.base_ground_radius_m)
+        floating = base > highest
+        short |= flat | floating
         if not np.any(ok & ~narrow & ~short):
             best = int(np.argmax(np.where(ok, score, -np.inf)))
             what = (
@@ -895,15 +937,18 @@ class GoalResolver:
                 if narrow[best]
                 else f"{depth[best]:.2f} m deep, too flat for one (< {shallowest[best]:.2f} m)"
                 if flat[best]
+                else f"{base[best]:.2f} m above the ground, too high for one "
+                f"(> {highest[best]:.2f} m)"
+                if floating[best]
                 else f"{height[best]:.2f} m tall, too short for one (< {lowest[best]:.2f} m)"
             )
             return refuse(
                 f"nothing known matches '{noun}': the closest, {objects[best].label} "
                 f"#{objects[best].id}, is {what}",
                 np.where(ok, score, -np.inf),
-                glimpsed=ok,
+                glimpsed=ok & ~floating,  # a sign on a wall is no door seen in part
             )
-        partial = ok & (narrow | short)  # glimpsed too, where another passes on
+        partial = ok & (narrow | short) & ~floating  # glimpsed too, where another passes on
         ok &= ~narrow & ~short
         n_obs = np.array([int(getattr(o, "n_observations", c.min_observations)) for o in objects])
         if c.shared_place_m is not None:

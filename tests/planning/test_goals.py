@@ -613,6 +613,33 @@ def test_a_door_a_goal_reached_stays_a_door_seen_up_close(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 5
 
 
+def test_a_door_up_on_a_wall_is_not_a_door(resolver):
+    # corridor_crowd: the yellow sign 1.3-1.9 m up on the corridor's wall, read as "blue door"
+    # on 3 of 3 views (mapped from 0.8 m up), was taken for "the second door"
+    occ = np.zeros((40, 120), bool)
+    occ[31:, :] = True  # a wall along y = 3.1 m; the floor below it is at 0
+    grid = make_grid(occ)
+    grid.elevation_m[occ] = 2.5
+    here = np.array([1.0, 2.0, 0.0])
+    sign = make_object(12, "blue door", 5.0, 3.1, extent=(0.5, 0.1, 1.2), seen=3, views=3)
+    sign.position_m = np.array([5.0, 3.1, 1.4])  # 0.8-2.0 m up
+    _, out = resolver.handle("go to the blue door", [sign], here, grid)
+    assert isinstance(out, GoalRefused), out
+    assert "blue door #12" in out.reason and "0.80 m above the ground" in out.reason
+    assert not len(out.glimpsed_m)  # nothing to look closer at
+    door = make_object(5, "blue door", 9.5, 3.1, extent=(1.6, 0.1, 0.8), seen=5, views=5)
+    door.position_m = np.array([9.5, 3.1, 0.7])  # 0.3-1.1 m up, as the LiDAR maps doors
+    _, out = resolver.handle("go to the blue door", [sign, door], here, grid)
+    assert isinstance(out, GoalAccepted) and out.object.id == 5
+    # without a grid (nothing to measure the ground by), or for another kind, no such test
+    _, out = resolver.handle("go to the blue door", [sign], here)
+    assert isinstance(out, GoalAccepted) and out.object.id == 12
+    lamp = make_object(3, "sign", 5.0, 3.1, extent=(0.5, 0.1, 1.2), seen=3, views=3)
+    lamp.position_m = np.array([5.0, 3.1, 1.4])
+    _, out = resolver.handle("go to the sign", [lamp], here, grid)
+    assert isinstance(out, GoalAccepted) and out.object.id == 3
+
+
 def test_a_knee_high_door_is_not_a_door(resolver):
     # campus_dense: a brick wall end 1.6 m from the waiting robot, seen 46 times as "red
     # door", 0.47 m tall, outnumbered the real red door (27 detections) and took the goal
