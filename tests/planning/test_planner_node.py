@@ -20,6 +20,7 @@ from planning.planner_node import PlannerNode, PlannerNodeConfig
 from planning.traversability import GridLayers
 from stack import msgs
 from stack.bus import Bus, BusConfig
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.integration
 Clock = msgs.msg_class("rosgraph_msgs/msg/Clock")
@@ -96,6 +97,12 @@ def test_goal_commands_estop_and_stale_odom(router_endpoint: str, encoder) -> No
                     grid.publish(grid_to_msg(flat_grid(), t[0]))
                     objs.publish(objects_to_msg([door], t[0]))
                 time.sleep(0.03)
+                # lockstep, as the simulator steps: the next tick waits (bounded: a best-effort
+                # /clock sample can be lost) for the planner's answer to this one. Ticks sent
+                # on regardless outran a planner slowed by a loaded machine, which then
+                # answered only some of them (the stop on lost odometry came 0.4 s of sim time
+                # on, with no command between)
+                wait_until(lambda: any(c[0] >= t[0] for c in cmds[-3:]), timeout_s=1.0)
 
         step(12)
         client = w.client("/goal/text")

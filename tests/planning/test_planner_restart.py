@@ -143,6 +143,10 @@ def test_restarted_planner_resumes_and_stops_on_lost_odom(
                     grid.publish(grid_to_msg(flat_grid(), t[0]))
                     objs.publish(objects_to_msg([door], t[0]))
                 time.sleep(0.03)
+                # lockstep, as the simulator steps: the next tick waits (bounded: a best-effort
+                # /clock sample can be lost) for the planner's answer to this one; ticks sent on
+                # regardless outran a planner slowed by a loaded machine
+                wait_until(lambda: any(c[0] >= t[0] for c in cmds[-3:]), timeout_s=1.0)
 
         def start() -> tuple[PlannerNode, threading.Thread]:
             node = PlannerNode(PlannerNodeConfig(), cfg, True, encoder=encoder, state_path=state)
