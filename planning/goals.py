@@ -64,7 +64,7 @@ from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
 from perception.vocabulary import FREE_STANDING_KINDS, OBJECT_KINDS
-from planning.global_planner import escape_cell
+from planning.global_planner import cell_centre, cell_of, escape_cell
 from stack.config import Section
 
 __all__ = [
@@ -704,15 +704,13 @@ def _base_above_ground_m(obj: ObjectLike, grid: Any | None, radius_m: float) -> 
         return -np.inf
     res = float(grid.resolution_m)
     origin = np.asarray(grid.origin_xy_m, dtype=np.float64)
-    k = math.ceil(radius_m / res)
-    ci = np.floor((pos[:2] - origin) / res).astype(int)
     ny, nx = elev.shape
-    x0, x1 = max(ci[0] - k, 0), min(ci[0] + k + 1, nx)
-    y0, y1 = max(ci[1] - k, 0), min(ci[1] + k + 1, ny)
+    x0, y0 = np.maximum(cell_of(pos[:2] - radius_m, res, origin), 0)
+    x1, y1 = np.minimum(cell_of(pos[:2] + radius_m, res, origin) + 1, [nx, ny])
     if x1 <= x0 or y1 <= y0:
         return -np.inf
-    xs = origin[0] + (np.arange(x0, x1) + 0.5) * res
-    ys = origin[1] + (np.arange(y0, y1) + 0.5) * res
+    xs = cell_centre(np.arange(x0, x1), res, origin[0])
+    ys = cell_centre(np.arange(y0, y1), res, origin[1])
     near = (xs[None, :] - pos[0]) ** 2 + (ys[:, None] - pos[1]) ** 2 <= radius_m**2
     z = np.asarray(elev[y0:y1, x0:x1], dtype=np.float64)[near]
     z = z[np.isfinite(z)]
