@@ -967,7 +967,7 @@ class PlannerNode(Node):
             return self._response(False, reason, candidates=cands)
         assert cmd is not None
         self.look_until_ns, self.look_text = 0, None  # any accepted command ends a look round
-        self.look_hold_s, self.look_hold_until_ns, self.glanced_xy = 0.0, 0, []
+        self._forget_glances()
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
             had = self.goal is not None
             self._end_goal(GoalStatus.CANCELLED, f"{cmd.intent.value} requested")
@@ -1215,7 +1215,7 @@ class PlannerNode(Node):
             return not self.glanced_xy
         if text == self.look_text and (now - self.look_until_ns) / 1e9 < c.refused_look_again_s:
             return False  # it has looked round for this command: it stays facing ahead
-        self.look_hold_s, self.look_hold_until_ns, self.glanced_xy = 0.0, 0, []
+        self._forget_glances()
         y0 = float(self.pose[2])
         self.look_yaws = look_headings(
             y0, sweep if ahead else c.refused_look_turns * 2.0 * math.pi, ahead
@@ -1235,6 +1235,10 @@ class PlannerNode(Node):
             turn_s,
         )
         return True
+
+    def _forget_glances(self) -> None:
+        """No glance under way or made: a new look round, or a command taken, starts afresh."""
+        self.look_hold_s, self.look_hold_until_ns, self.glanced_xy = 0.0, 0, []
 
     def _glance(self, text: str, glimpsed_m: np.ndarray) -> np.ndarray | None:
         """Start turning to face the nearest object of ``glimpsed_m`` (``glance_range_m``)
@@ -1260,11 +1264,12 @@ class PlannerNode(Node):
             return None
         y0 = float(self.pose[2])
         yaw = math.atan2(p[1] - here[1], p[0] - here[0])
+        turn = math.remainder(yaw - y0, 2.0 * math.pi)
         self.look_yaws = [yaw]
         self.look_from_yaw = y0
         self.glanced_xy.append(p.copy())
         self.look_hold_s, self.look_hold_until_ns = c.glance_hold_s, 0
-        turn_s = abs(math.remainder(yaw - y0, 2.0 * math.pi)) / c.hold_look_yaw_rate_radps
+        turn_s = abs(turn) / c.hold_look_yaw_rate_radps
         self.look_until_ns = now + int(
             (c.refused_look_time_factor * turn_s + c.glance_hold_s + 1.0) * 1e9
         )
@@ -1272,7 +1277,7 @@ class PlannerNode(Node):
             "%r: refused with what the map holds only in part: turning %.0f deg to look at "
             "%s, for %.1f s",
             text,
-            math.degrees(math.remainder(yaw - y0, 2.0 * math.pi)),
+            math.degrees(turn),
             np.round(p, 2).tolist(),
             c.glance_hold_s,
         )

@@ -134,7 +134,7 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
     node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
     node.look_until_ns = node.paused_until_ns = 0
-    node.look_hold_s, node.look_hold_until_ns, node.glanced_xy = 0.0, 0, []
+    node._forget_glances()
     node.look_text = None
     node.now_ns = lambda: 0  # type: ignore[method-assign]
     node.publish_status = lambda: None  # type: ignore[method-assign]
