@@ -35,6 +35,7 @@ __all__ = [
     "free_ground_mask",
     "moving_point_mask",
     "near_tracks",
+    "person_shaped_mask",
     "track_capture_mask",
     "wall_piece",
 ]
@@ -68,6 +69,14 @@ class AgentTrackerConfig(Section):
     # People stand on the ground: a cluster whose lowest point is higher than this above the
     # static surface (a tree canopy over a lawn seen empty before) is not an agent.
     max_cluster_base_m: float | None = Field(0.8, gt=0)
+    # The LiDAR sees the side of a walker that faces it: the centroid of those returns lies
+    # nearer the sensor than the body's centre, by 2 r / pi for the half of a body of radius r
+    # (0.16 m for 0.25 m). Given the sensor's position, a cluster's centre is moved this far
+    # away from it. Uncorrected, a walker standing at the crowd's 0.85 m from the robot's
+    # centre was tracked 0.6 m off, so that his body (the track less its radius) touched the
+    # footprint, and the safety layer stopped the robot for good in corridor_crowd's jam.
+    # None: the centroid.
+    seen_side_offset_m: float | None = Field(0.16, ge=0)
     # A cluster as thin as a wall (the standard deviation of its returns across their main
     # axis at most ``wall_thickness_m`` and ``wall_aspect`` of that along it, over at least
     # ``wall_min_points`` returns: a vertical plane, where a walker's returns curve round the
@@ -82,6 +91,30 @@ class AgentTrackerConfig(Section):
     wall_aspect: float = Field(0.2, gt=0, le=1)
     wall_min_points: int = Field(20, ge=3)
     wall_reach_m: float = Field(0.5, gt=0)
+    # A walker over ground the map never saw free is found by its shape: a packed corridor's
+    # floor under its crowd is never seen, and the walkers' own returns raised the cells they
+    # stood on, so that none of them stood "above free ground": in corridor_crowd 1 walker in
+    # 60 was tracked (MOTA 0.005 over 10 s), the rest went into the static map as obstacles,
+    # and the planner saw a blocked corridor where there was a crowd. Among the returns that
+    # are not moving, a connected group (``cluster_cell_m``) whose top stands between
+    # ``person_min_height_m`` and ``person_max_height_m`` above the robot's ground, whose
+    # lowest return is within ``person_max_base_m`` of it, whose returns lie within
+    # ``person_max_radius_m`` (RMS) of their centre, and whose cells hold no return in the
+    # ``person_clear_above_m`` over that height within ``person_clear_radius_m`` (a wall, a
+    # post goes on up, a tree's crown spreads over its trunk; a ceiling, higher, does not
+    # count) is a person, unless its returns lie within ``person_min_radius_m`` (RMS) of
+    # their centre (a pole). Bollards, benches and barriers (to 1.15 m) are lower; lamp
+    # posts, trees, walls and signs taller, wider or thinner. None: off.
+    person_min_height_m: float | None = Field(1.3, gt=0)
+    person_max_height_m: float = Field(2.05, gt=0)
+    person_max_base_m: float = Field(0.5, gt=0)
+    person_max_radius_m: float = Field(0.4, gt=0)
+    person_clear_above_m: float = Field(0.7, gt=0)
+    person_clear_radius_m: float = Field(0.45, ge=0)
+    person_min_radius_m: float = Field(0.14, ge=0)
+    # ... within this of the sensor (beyond it, a wall's corner or end, few returns from far
+    # off, passed: campus_crowd's 2 m perimeter wall 16-23 m away)
+    person_max_range_m: float = Field(10.0, gt=0)
     accel_noise_mps2: float = Field(1.5, gt=0)
     measurement_noise_m: float = Field(0.1, gt=0)
     initial_speed_std_mps: float = Field(1.5, gt=0)
@@ -167,6 +200,115 @@ def moving_point_mask(
     return new
 
 
+def person_shaped_mask(
+    points: np.ndarray,
+    ground_z_m: float,
+    cfg: AgentTrackerConfig,
+    surface_top_m: np.ndarray | None = None,
+    sensor_xy: np.ndarray | None = None,
+    candidates: np.ndarray | None = None,
+) -> np.ndarray:
+    """Points (N,) bool of the person-shaped groups (``AgentTrackerConfig.person_min_height_m``)
+    among the ``points`` (or the ``candidates`` (N,) bool of them), heights measured from
+    ``ground_z_m``: those in and next to a group's cells, whatever their height under its top.
+    With ``surface_top_m`` (N,), the static map's top surface under each point (NaN
+    unknown), a group over cells the map holds taller than a person (a lamp post whose pole
+    this scan hit only low down) is none either; with ``sensor_xy`` (2,), only returns within
+    ``person_max_range_m`` of it count."""
+    out = np.zeros(points.shape[0], bool)
+    if cfg.person_min_height_m is None or not points.shape[0]:
+        return out
+    c = cfg.cluster_cell_m
+    r = max(1, int(np.ceil(cfg.person_clear_radius_m / c)))  # cells round a group looked over
+    top_h = cfg.person_max_height_m
+    # the returns low enough to be a person's or what stands over one, in range (and a few
+    # cells beyond it, for what stands over one at its edge)
+    with np.errstate(invalid="ignore"):
+        keep = points[:, 2] <= float(ground_z_m) + top_h + cfg.person_clear_above_m
+    if candidates is not None:
+        keep &= candidates
+    if sensor_xy is not None:
+        sx, sy = (float(v) for v in np.asarray(sensor_xy, dtype=np.float64)[:2])
+        d2 = (points[:, 0] - sx) ** 2 + (points[:, 1] - sy) ** 2
+        keep &= d2 <= (cfg.person_max_range_m + (r + 1) * c) ** 2
+        sub = np.flatnonzero(keep)
+        in_range = d2[sub] <= cfg.person_max_range_m**2
+    else:
+        sub = np.flatnonzero(keep)
+        in_range = np.ones(sub.size, bool)
+    p = points[sub]
+    h = p[:, 2] - float(ground_z_m)
+    with np.errstate(invalid="ignore"):
+        band = in_range & (h > cfg.min_height_above_surface_m) & (h <= top_h)
+    if np.count_nonzero(band) < cfg.min_cluster_points:
+        return out
+    ij_all = np.floor(p[:, :2] * (1.0 / c)).astype(np.int64)
+    ij = ij_all[band]
+    lo = ij.min(axis=0) - r
+    shape = np.asarray(ij.max(axis=0) - lo + 1 + r)
+    ij -= lo
+    occ = np.zeros(tuple(shape[::-1]), dtype=bool)
+    occ[ij[:, 1], ij[:, 0]] = True
+    lab, n = ndimage.label(occ, structure=np.ones((3, 3), bool))
+    pl = lab[ij[:, 1], ij[:, 0]]
+    counts = np.bincount(pl, minlength=n + 1).astype(np.float64)
+    x, y, z = p[band, 0], p[band, 1], h[band]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mx = np.bincount(pl, weights=x, minlength=n + 1) / counts
+        my = np.bincount(pl, weights=y, minlength=n + 1) / counts
+        vxx = np.bincount(pl, weights=x * x, minlength=n + 1) / counts - mx**2
+        vyy = np.bincount(pl, weights=y * y, minlength=n + 1) / counts - my**2
+        vxy = np.bincount(pl, weights=x * y, minlength=n + 1) / counts - mx * my
+        rms = np.sqrt(np.maximum(vxx + vyy, 0.0))
+        # the spread across the group's main axis: a wall's returns lie on a line
+        thin = np.sqrt(np.maximum(0.5 * (vxx + vyy) - np.hypot(0.5 * (vxx - vyy), vxy), 0.0))
+    top = np.full(n + 1, -np.inf)
+    np.maximum.at(top, pl, z)
+    base = np.full(n + 1, np.inf)
+    np.minimum.at(base, pl, z)
+    ok = (
+        (counts >= cfg.min_cluster_points)
+        & (top >= cfg.person_min_height_m)
+        & (base <= cfg.person_max_base_m)
+        & (rms <= cfg.person_max_radius_m)
+        & (rms >= cfg.person_min_radius_m)
+    )
+    if cfg.wall_thickness_m is not None:
+        ok &= thin > cfg.wall_thickness_m
+    ok[0] = False
+    if surface_top_m is not None and ok.any():
+        st = np.asarray(surface_top_m, dtype=np.float64)[sub[band]] - float(ground_z_m)
+        high = np.full(n + 1, -np.inf)
+        np.maximum.at(high, pl, np.where(np.isfinite(st), st, -np.inf))
+        ok &= high <= top_h + cfg.person_clear_above_m
+    if not ok.any():
+        return out
+    # what goes on up over a group's cells or beside them (``person_clear_above_m``), and
+    # the group's cells and those round them whole, down to the ground: a walker's feet and
+    # edges, left static where no ground had been seen, raised the cells he stood on by a
+    # step too low to be forgotten once he had gone. Both on the groups' bounding box only.
+    cells = np.argwhere(ok[lab])
+    y0, x0 = np.maximum(cells.min(axis=0) - r, 0)
+    y1, x1 = np.minimum(cells.max(axis=0) + r + 1, shape[::-1])
+    box = lab[y0:y1, x0:x1]
+    rel = ij_all - lo - np.array([x0, y0])
+    inside = np.all((rel >= 0) & (rel < np.array([x1 - x0, y1 - y0])), axis=1)
+    with np.errstate(invalid="ignore"):
+        above = inside & (h > top_h) & (h <= top_h + cfg.person_clear_above_m)
+    if above.any():
+        tall = np.zeros(box.shape, bool)
+        tall[rel[above, 1], rel[above, 0]] = True
+        disk = np.hypot(*np.mgrid[-r : r + 1, -r : r + 1]) <= r + 1e-9
+        tall = ndimage.binary_dilation(tall, disk)
+        ok[np.unique(box[tall & (box > 0)])] = False
+        ok[0] = False
+    person = ndimage.binary_dilation(ok[box], np.ones((3, 3), bool))
+    with np.errstate(invalid="ignore"):
+        low = inside & (h <= top_h)
+    out[sub[low]] = person[rel[low, 1], rel[low, 0]]
+    return out
+
+
 def track_capture_mask(
     points: np.ndarray,
     surface_mean_m: np.ndarray,
@@ -209,12 +351,15 @@ def cluster_points(
     mask: np.ndarray,
     cfg: AgentTrackerConfig,
     surface_m: np.ndarray | None = None,
+    sensor_xy: np.ndarray | None = None,
 ) -> list[AgentCluster]:
     """Grid connected-component clustering of the masked points (8-connected cells).
 
     With ``surface_m`` (N,) (the static surface height under each point, NaN unknown), a
     cluster whose lowest point stands more than ``max_cluster_base_m`` above the surface is
-    dropped: it floats (foliage, an awning), it does not walk.
+    dropped: it floats (foliage, an awning), it does not walk. With ``sensor_xy`` (2,), the
+    sensor's position, each centre is moved ``seen_side_offset_m`` away from it (the returns
+    are off the body's near side).
     """
     idx = np.flatnonzero(mask)
     if idx.size < cfg.min_cluster_points:
@@ -241,6 +386,11 @@ def cluster_points(
         cen = np.array([sx[k], sy[k]]) / counts[k]
         members = order[bounds[k - 1] : bounds[k]]
         r = float(np.percentile(np.linalg.norm(xy[members] - cen, axis=1), 90))
+        if sensor_xy is not None and cfg.seen_side_offset_m:
+            away = cen - np.asarray(sensor_xy, dtype=np.float64)[:2]
+            norm = float(np.hypot(*away))
+            if norm > 1e-6:
+                cen = cen + cfg.seen_side_offset_m * away / norm
         if r > cfg.max_cluster_radius_m:
             continue
         if surface_m is not None and cfg.max_cluster_base_m is not None:

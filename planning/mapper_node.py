@@ -51,6 +51,7 @@ from planning.agents import (
     free_ground_mask,
     moving_point_mask,
     near_tracks,
+    person_shaped_mask,
     track_capture_mask,
     wall_piece,
 )
@@ -539,7 +540,9 @@ class MapperPipeline:
             tracks = self.tracker.predicted_positions(int(stamp_ns))
             top, mean, std, obs = self._surface_under(pts, tracks)
             moving = moving_point_mask(pts, top, mean, std, obs, c.agents, tracks)
-            clusters = cluster_points(pts, moving, c.agents, surface_m=mean)
+            sensor_xy = self.sensor_origin(T)[:2]
+            moving |= person_shaped_mask(pts, float(T[2, 3]), c.agents, top, sensor_xy)
+            clusters = cluster_points(pts, moving, c.agents, surface_m=mean, sensor_xy=sensor_xy)
             if c.agents.wall_thickness_m is not None and clusters:
                 res = c.traversability.resolution_m
                 kept = [

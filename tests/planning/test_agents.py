@@ -10,6 +10,7 @@ from planning.agents import (
     AgentTrackerConfig,
     cluster_points,
     moving_point_mask,
+    person_shaped_mask,
     track_capture_mask,
     wall_piece,
 )
@@ -25,6 +26,16 @@ def _walker_points(c: np.ndarray, rng: np.random.Generator, n: int = 80) -> np.n
     a = toward + rng.uniform(-np.pi / 2, np.pi / 2, n)
     xy = c + 0.25 * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.02, (n, 2))
     return np.c_[xy, rng.uniform(0.2, 1.7, n)]
+
+
+def _pole_points(
+    c: np.ndarray, radius: float, top: float, rng: np.random.Generator, n: int = 80
+) -> np.ndarray:
+    """Points on the sensor's half of a vertical cylinder from the ground to ``top``."""
+    toward = np.arctan2(*(SENSOR - c)[::-1])
+    a = toward + rng.uniform(-np.pi / 2, np.pi / 2, n)
+    xy = c + radius * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.01, (n, 2))
+    return np.c_[xy, rng.uniform(0.2, top, n)]
 
 
 def _crossing(steps: int = 60, dt: float = 0.1):
@@ -63,6 +74,23 @@ def test_tracker_keeps_ids_through_a_crossing() -> None:
     v = {g.id: g.velocity_mps for g in final}
     speeds = sorted(np.linalg.norm(x) for x in v.values())
     np.testing.assert_allclose(speeds, [1.2, 1.2], atol=0.2)
+
+
+def test_a_cluster_seen_from_one_side_is_centred_behind_its_returns() -> None:
+    # the returns come off the walker's near side: their centroid lies 2 r / pi nearer the
+    # sensor than his centre (a walker at the crowd's 0.85 m from the robot was tracked 0.6 m
+    # off, his body touching the footprint)
+    rng = np.random.default_rng(3)
+    cfg = AgentTrackerConfig()
+    for centre in (np.array([0.0, 0.0]), np.array([-5.0, -2.0]), np.array([-6.0, -5.0])):
+        pts = _walker_points(centre, rng, n=400)
+        (raw,) = cluster_points(pts, np.ones(len(pts), bool), cfg)
+        (seen,) = cluster_points(pts, np.ones(len(pts), bool), cfg, sensor_xy=SENSOR)
+        assert np.hypot(*(raw.position_m - centre)) > 0.12
+        assert np.hypot(*(seen.position_m - centre)) < 0.04
+    off = AgentTrackerConfig(seen_side_offset_m=None)
+    (plain,) = cluster_points(pts, np.ones(len(pts), bool), off, sensor_xy=SENSOR)
+    np.testing.assert_allclose(plain.position_m, raw.position_m)
 
 
 def test_prediction_is_constant_velocity() -> None:
@@ -182,3 +210,33 @@ def test_a_thin_line_running_on_into_a_wall_is_a_piece_of_it() -> None:
     assert not wall_piece(line[: cfg.wall_min_points - 1], wall, cfg, 0.1)
     off = AgentTrackerConfig(wall_thickness_m=None)
     assert not wall_piece(line, wall, off, 0.1)
+
+
+def test_a_person_is_found_by_shape_where_no_free_ground_was_seen() -> None:
+    # a packed corridor's floor is never seen free: its walkers are found by their shape,
+    # and what only looks like one in part (a bollard, a bin, a pole, a tree trunk under its crown,
+    # a wall, a person beyond range) is not
+    rng = np.random.default_rng(4)
+    cfg = AgentTrackerConfig()
+    person = _walker_points(np.array([-4.0, -4.0]), rng)
+    bollard = _pole_points(np.array([-4.0, -7.0]), 0.1, 1.0, rng)
+    litter_bin = _pole_points(np.array([-2.0, -5.0]), 0.3, 1.0, rng)
+    pole = _pole_points(np.array([-7.0, -4.0]), 0.1, 4.5, rng)
+    trunk = _pole_points(np.array([-3.0, -7.5]), 0.14, 1.7, rng)
+    a = rng.uniform(0, 2 * np.pi, 300)
+    crown = np.c_[-3.0 + 1.2 * np.cos(a), -7.5 + 1.2 * np.sin(a), rng.uniform(1.8, 2.6, 300)]
+    wall = np.c_[rng.uniform(-9.0, -8.2, 120), np.full(120, -2.0), rng.uniform(0.2, 1.9, 120)]
+    far = _walker_points(np.array([6.0, 6.0]), rng)
+    parts = [person, bollard, litter_bin, pole, trunk, crown, wall, far]
+    pts = np.vstack(parts)
+    which = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+    found = person_shaped_mask(pts, 0.0, cfg, sensor_xy=SENSOR)
+    assert found[(which == 0) & (pts[:, 2] > cfg.min_height_above_surface_m)].all()
+    assert not found[which > 0].any()
+    # it looks among the candidates only, and off: nothing
+    assert not person_shaped_mask(pts, 0.0, cfg, sensor_xy=SENSOR, candidates=which != 0).any()
+    off = AgentTrackerConfig(person_min_height_m=None)
+    assert not person_shaped_mask(pts, 0.0, off).any()
+    # a person standing on a map cell the static map holds as tall as a post is none
+    top = np.where(which == 0, 3.5, np.nan)
+    assert not person_shaped_mask(pts, 0.0, cfg, top, SENSOR).any()

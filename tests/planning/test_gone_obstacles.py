@@ -120,22 +120,48 @@ def test_a_stamp_that_is_not_finite_changes_nothing(stamp: float) -> None:
     assert res.integrated and mapper.cells_gone == 0
 
 
-def test_the_mapper_pipeline_forgets_a_walker_who_left() -> None:
-    """The mapper process's pipeline passes each LiDAR scan's stamp on (the depth camera's
-    frames it does not: cut at a height, they would show walls as low)."""
-    from planning.mapper_node import MapperConfig, MapperPipeline
-
+def _stand_and_leave(pipe) -> list[np.ndarray]:
+    """A walker stands in view from the first scan for 15 scans, then is gone for 80; the
+    geometry cost at his cells after scans 5, 14 and 94."""
     street = SyntheticStreet(seed=4)
-    pipe = MapperPipeline(MapperConfig())
     sensor = np.array([6.0, ROBOT_Y, street.curb_height_m + 0.45])
     pose = _pose(6.0, ROBOT_Y, street.curb_height_m)
     pose[:3, 3] = pose[:3, 3] - (pipe.sensor_origin(pose) - sensor)
+    costs = []
     for f in range(95):
         agents = WALKER if f < 15 else None
         scan = street.scan(sensor, n_points=20_000, frame=f, max_range_m=15.0, agents=agents)
         stamp = (f + 1) * 100_000_000
         pipe.add_pose(stamp, pose)
         pipe.process_scan(stamp, scan.points)
+        if f in (5, 14, 94):
+            lay = pipe.grid.local_layers("geometry")
+            costs.append(lay.cost[_walker_cells(lay)])
+    return costs
+
+
+def test_the_mapper_pipeline_forgets_a_walker_who_left() -> None:
+    """The mapper process's pipeline passes each LiDAR scan's stamp on (the depth camera's
+    frames it does not: cut at a height, they would show walls as low). The walker is not
+    found by his shape here (``AgentTrackerConfig.person_min_height_m`` off): what the map
+    forgets is an obstacle that was not known to walk."""
+    from planning.agents import AgentTrackerConfig
+    from planning.mapper_node import MapperConfig, MapperPipeline
+
+    pipe = MapperPipeline(MapperConfig(agents=AgentTrackerConfig(person_min_height_m=None)))
+    during, _, after = _stand_and_leave(pipe)
+    assert np.any(during >= 1.0)  # he was an obstacle while he stood
     assert pipe.grid.cells_gone >= 3
-    lay = pipe.grid.local_layers("geometry")
-    assert not np.any(lay.cost[_walker_cells(lay)] >= 1.0)
+    assert not np.any(after >= 1.0)
+
+
+def test_a_walker_found_by_his_shape_never_enters_the_map() -> None:
+    # standing in view from the first scan, over ground never seen free, he is a person by
+    # his shape: his returns, his feet's included, stay out of the static map, before and
+    # after he goes
+    from planning.mapper_node import MapperConfig, MapperPipeline
+
+    pipe = MapperPipeline(MapperConfig())
+    for cost in _stand_and_leave(pipe):
+        assert not np.any(cost >= 1.0)
+    assert len(pipe.last_agents) == 0  # gone, and his track with him
