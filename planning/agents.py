@@ -95,8 +95,8 @@ class AgentTrackerConfig(Section):
     # floor under its crowd is never seen, and the walkers' own returns raised the cells they
     # stood on, so that none of them stood "above free ground": in corridor_crowd 1 walker in
     # 60 was tracked (MOTA 0.005 over 10 s), the rest went into the static map as obstacles,
-    # and the planner saw a blocked corridor where there was a crowd. Among the returns that
-    # are not moving, a connected group (``cluster_cell_m``) whose top stands between
+    # and the planner saw a blocked corridor where there was a crowd. Among a scan's
+    # returns, a connected group (``cluster_cell_m``) whose top stands between
     # ``person_min_height_m`` and ``person_max_height_m`` above the robot's ground, whose
     # lowest return is within ``person_max_base_m`` of it, whose returns lie within
     # ``person_max_radius_m`` (RMS) of their centre, and whose cells hold no return in the
@@ -200,6 +200,18 @@ def moving_point_mask(
     return new
 
 
+def _cell_components(ij: np.ndarray, pad: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """8-connected components of the occupied cells ``ij`` (K, 2) (x, y cell indices): the
+    label raster [y, x] (0 empty) over their bounding box grown by ``pad`` cells, each
+    cell's label (K,), and the raster's corner cell (2,)."""
+    lo = ij.min(axis=0) - pad
+    rel = ij - lo
+    occ = np.zeros(tuple(rel.max(axis=0) + 1 + pad)[::-1], dtype=bool)
+    occ[rel[:, 1], rel[:, 0]] = True
+    lab, _ = ndimage.label(occ, structure=np.ones((3, 3), bool))
+    return lab, lab[rel[:, 1], rel[:, 0]], lo
+
+
 def person_shaped_mask(
     points: np.ndarray,
     ground_z_m: float,
@@ -243,14 +255,8 @@ def person_shaped_mask(
     if np.count_nonzero(band) < cfg.min_cluster_points:
         return out
     ij_all = np.floor(p[:, :2] * (1.0 / c)).astype(np.int64)
-    ij = ij_all[band]
-    lo = ij.min(axis=0) - r
-    shape = np.asarray(ij.max(axis=0) - lo + 1 + r)
-    ij -= lo
-    occ = np.zeros(tuple(shape[::-1]), dtype=bool)
-    occ[ij[:, 1], ij[:, 0]] = True
-    lab, n = ndimage.label(occ, structure=np.ones((3, 3), bool))
-    pl = lab[ij[:, 1], ij[:, 0]]
+    lab, pl, lo = _cell_components(ij_all[band], pad=r)
+    n = int(lab.max())
     counts = np.bincount(pl, minlength=n + 1).astype(np.float64)
     x, y, z = p[band, 0], p[band, 1], h[band]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -289,7 +295,7 @@ def person_shaped_mask(
     # step too low to be forgotten once he had gone. Both on the groups' bounding box only.
     cells = np.argwhere(ok[lab])
     y0, x0 = np.maximum(cells.min(axis=0) - r, 0)
-    y1, x1 = np.minimum(cells.max(axis=0) + r + 1, shape[::-1])
+    y1, x1 = np.minimum(cells.max(axis=0) + r + 1, lab.shape)
     box = lab[y0:y1, x0:x1]
     rel = ij_all - lo - np.array([x0, y0])
     inside = np.all((rel >= 0) & (rel < np.array([x1 - x0, y1 - y0])), axis=1)
@@ -365,15 +371,9 @@ def cluster_points(
     if idx.size < cfg.min_cluster_points:
         return []
     xy = points[idx, :2]
-    c = cfg.cluster_cell_m
-    ij = np.floor(xy / c).astype(np.int64)
-    lo = ij.min(axis=0)
-    ij -= lo
-    shape = tuple(ij.max(axis=0) + 1)
-    occ = np.zeros(shape[::-1], dtype=bool)
-    occ[ij[:, 1], ij[:, 0]] = True
-    lab, n = ndimage.label(occ, structure=np.ones((3, 3), bool))
-    pl = lab[ij[:, 1], ij[:, 0]]
+    ij = np.floor(xy / cfg.cluster_cell_m).astype(np.int64)
+    lab, pl, _ = _cell_components(ij)
+    n = int(lab.max())
     counts = np.bincount(pl, minlength=n + 1)
     sx = np.bincount(pl, weights=xy[:, 0], minlength=n + 1)
     sy = np.bincount(pl, weights=xy[:, 1], minlength=n + 1)
