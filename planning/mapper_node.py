@@ -107,6 +107,16 @@ class MapperConfig(Section):
     """The per-scan pipeline: how old camera data may be, and the cores' sections."""
 
     semantic_max_age_s: float = Field(0.3, gt=0)  # free space older than this is not projected
+    # Free space is what the ground is: a return higher above the robot's ground than
+    # ``free_label_max_height_m`` plus ``free_label_rise_per_m`` for each metre out (a 10 %
+    # grade) stands on something, and takes no "free" from the camera (a "not free" it keeps).
+    # The student calls a wall it faces from 0.9 m free; that evidence outweighed the wall's
+    # own geometry (``TraversabilityConfig.geometry_obstacle_logodds``): in corridor_crowd a
+    # turn on the spot made 1.2 m of the 3 m wall beside the robot passable, the global path
+    # left the corridor through the gap, and the robot drove its nose into the wall and stood
+    # there until the scenario ended. None: every return takes its label.
+    free_label_max_height_m: float | None = Field(0.25, gt=0)
+    free_label_rise_per_m: float = Field(0.1, ge=0)
     # A confirmed track that has moved this far from where it was first seen is a moving agent:
     # the static statistics of the cells along its path (integrated before it was tracked, or
     # in scans where it was missed) are forgotten within its radius plus the margin. None: off.
@@ -327,6 +337,7 @@ class MapperPipeline:
         self.footprint_cleared = 0  # cells under the robot's footprint made ground
         self.wall_clusters_dropped = 0  # clusters that were pieces of a wall (agents.wall_piece)
         self.moving_shadow_points = 0  # points left unlabelled behind walkers (behind_moving)
+        self.free_labels_dropped = 0  # "free" labels of raised returns (_unlabel_raised_free)
         # (positions (K, 2), radius) cleared in the last scan, for a second grid fed alike.
         self.last_cleared: list[tuple[np.ndarray, float]] = []
         self.last_stamp_ns = 0
@@ -563,6 +574,8 @@ class MapperPipeline:
 
         # view: the camera frame the scan was labelled from (frame, pose, projection)
         free, curb, labelled, view = self._free_space_labels(pts, int(stamp_ns), dyn)
+        if free is not None:
+            labelled -= self._unlabel_raised_free(pts, free, T)
         r = self.grid.update(
             pts,
             T,
@@ -642,6 +655,19 @@ class MapperPipeline:
         curb = None if f.curb is None else sem.label > 0
         labelled = int(np.isfinite(sem.free_prob).sum())
         return sem.free_prob, curb, labelled, (f, T_cam, sem.projection)
+
+    def _unlabel_raised_free(self, pts: np.ndarray, free: np.ndarray, T: np.ndarray) -> int:
+        """Drop (NaN, in place) the "free" labels of returns too high above the robot's ground
+        to be ground (``free_label_max_height_m``); returns how many."""
+        c = self.cfg
+        if c.free_label_max_height_m is None:
+            return 0
+        out = np.hypot(pts[:, 0] - T[0, 3], pts[:, 1] - T[1, 3])
+        limit = T[2, 3] + c.free_label_max_height_m + c.free_label_rise_per_m * out
+        drop = (pts[:, 2] > limit) & (free >= 0.5)
+        free[drop] = np.nan
+        self.free_labels_dropped += int(drop.sum())
+        return int(drop.sum())
 
     def _ground_view(self, f: _Frame, T_cam: np.ndarray, scan: Projection, range_m: float) -> int:
         """Label the cells within ``range_m`` that hold no return from camera frame ``f`` (at

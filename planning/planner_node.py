@@ -284,6 +284,16 @@ class PlannerNodeConfig(Section):
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
     blind_zone_m: float = Field(3.5, ge=0)
+    # The ground the robot has stood on is ground it knows: within half the footprint's width
+    # plus the stop margin (the band that check looks at) of each place it stood (a point
+    # every ``stood_on_step_m`` of its last ``stood_on_points``), cells count as seen for the
+    # safety layer's check of the ground behind (``SafetyConfig.unseen_behind_m``), which the
+    # LiDAR never sees: the robot may back along the way it came. In
+    # corridor_crowd the robot, nose to the wall 0.4 m from where it had stood for 22 s, could
+    # neither turn (the wall in the swept circle) nor back away ("unseen ground behind") for
+    # the last 120 s of the scenario. None: only what the sensors saw.
+    stood_on_step_m: float | None = Field(0.05, gt=0)
+    stood_on_points: int = Field(400, ge=1)
     blind_zone_cost: float = Field(0.3, ge=0, lt=1)
     # Within this radius the blind-zone guess draws no curb or wall line (the robot stands
     # there, and must be free to turn in place, where its camera then sees what is there).
@@ -448,6 +458,45 @@ def blind_zone_keep_free_m(cfg: PlannerNodeConfig, resolution_m: float) -> float
     half_length = 0.5 * s.footprint_length_m + abs(s.footprint_offset_x_m)
     swept = math.hypot(half_length, 0.5 * s.footprint_width_m)
     return swept + s.stop_margin_m + float(resolution_m)
+
+
+def stood_on_mask(
+    shape: tuple[int, int],
+    origin_xy_m: np.ndarray,
+    resolution_m: float,
+    stood_xy_m: np.ndarray,
+    radius_m: float,
+    centre_xy_m: np.ndarray,
+    reach_m: float,
+) -> np.ndarray:
+    """Cells of a grid (``shape`` [iy, ix], corner ``origin_xy_m``) whose centres lie within
+    ``radius_m`` of a place the robot stood (``stood_xy_m`` (K, 2)), looked for within
+    ``reach_m`` of ``centre_xy_m`` only. A footprint at least as long as it is wide, centred on
+    base_link, covers a disc of half its width whatever the heading."""
+    mask = np.zeros(shape, bool)
+    pts = np.asarray(stood_xy_m, np.float64).reshape(-1, 2)
+    centre = np.asarray(centre_xy_m, np.float64)[:2]
+    pts = pts[np.hypot(*(pts - centre).T) <= reach_m + radius_m]
+    if not len(pts):
+        return mask
+    org = np.asarray(origin_xy_m, np.float64)
+    lo = np.floor((centre - reach_m - org) / resolution_m).astype(int)
+    hi = np.ceil((centre + reach_m - org) / resolution_m).astype(int)
+    x0, y0 = max(lo[0], 0), max(lo[1], 0)
+    x1, y1 = min(hi[0] + 1, shape[1]), min(hi[1] + 1, shape[0])
+    if x0 >= x1 or y0 >= y1:
+        return mask
+    xs = org[0] + (np.arange(x0, x1) + 0.5) * resolution_m
+    ys = org[1] + (np.arange(y0, y1) + 0.5) * resolution_m
+    gx, gy = np.meshgrid(xs, ys)
+    cells = np.c_[gx.ravel(), gy.ravel()]
+    near = np.zeros(len(cells), bool)
+    r2 = radius_m * radius_m
+    for chunk in np.array_split(pts, max(1, len(pts) // 64)):
+        d2 = ((cells[:, None, :] - chunk[None, :, :]) ** 2).sum(axis=2)
+        near |= np.any(d2 <= r2, axis=1)
+    mask[y0:y1, x0:x1] = near.reshape(gy.shape)
+    return mask
 
 
 def assume_blind_zone(
@@ -627,6 +676,8 @@ class PlannerNode(Node):
         self.pose: np.ndarray | None = None
         # where the robot has driven, a point every TRAIL_STEP_M ("go back to the bench")
         self.trail: list[tuple[float, float]] = []
+        # where it has stood lately, a point every ``stood_on_step_m`` (ground it knows)
+        self.stood_on: deque[tuple[float, float]] = deque(maxlen=cfg.stood_on_points)
         # where the objects of the goals it reached were ("go back to the lamp post")
         self.visited: deque[tuple[float, float]] = deque(maxlen=VISITED_MAX)
         self.arrived_xy: np.ndarray | None = None  # where the last goal reached ended
@@ -653,10 +704,28 @@ class PlannerNode(Node):
             if len(self.trail) >= TRAIL_MAX_POINTS:
                 del self.trail[: TRAIL_MAX_POINTS // 2 : 2]  # thin the oldest half
             self.trail.append((float(pose[0]), float(pose[1])))
+        step = self.cfg.stood_on_step_m
+        last = self.stood_on[-1] if self.stood_on else None
+        if step is not None and (
+            last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= step
+        ):
+            self.stood_on.append((float(pose[0]), float(pose[1])))
 
     def _on_grid(self, m: Any) -> None:
         grid = grid_from_msg(m)
         unseen = ~np.isfinite(np.asarray(grid.cost))  # before the blind zone is filled in
+        if self.stood_on and self.pose is not None:
+            s = self.cfg.safety
+            reach = math.hypot(s.footprint_length_m, s.footprint_width_m) + s.unseen_behind_m
+            unseen &= ~stood_on_mask(
+                unseen.shape,
+                grid.origin_xy_m,
+                grid.resolution_m,
+                np.asarray(self.stood_on),
+                0.5 * s.footprint_width_m + s.stop_margin_m,
+                self.pose[:2],
+                reach,
+            )
         relief = self.cfg.nonfree_ground_relief_m
         if self.pose is not None and self.cfg.blind_zone_m > 0:
             keep = blind_zone_keep_free_m(self.cfg, grid.resolution_m)

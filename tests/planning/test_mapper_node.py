@@ -556,6 +556,46 @@ def test_without_the_ground_view_the_blind_ground_stays_unknown() -> None:
     assert np.all(np.isnan(lay.cost[iy, ix]))
 
 
+@pytest.mark.parametrize("limit", [0.25, None])
+def test_a_wall_the_camera_calls_free_stays_a_wall(limit: float | None) -> None:
+    """The robot faces a wall 0.9 m ahead whose foot its LiDAR cannot see (returns 0.37-1.6 m
+    up, as a Mid-360 at 0.48 m sees it), and the camera calls the whole view free, as the
+    student does close up. Free is what the ground is: the wall's raised returns take no
+    "free", and the wall stays untraversable. With every return labelled, the camera's
+    evidence outweighs the wall's and the wall's cells are passable."""
+    from scipy.spatial.transform import Rotation
+
+    from planning.projection import CameraModel, invert_se3
+
+    w, h = 160, 120
+    f = h / 2 / math.tan(math.radians(30))
+    K = np.array([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1.0]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = Rotation.from_euler("y", 0.15).as_matrix() @ np.array(
+        [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    )
+    T_base_cam[:3, 3] = [0.28, 0.0, 0.42]
+    rng = np.random.default_rng(3)
+    ys, zs = np.meshgrid(np.arange(-1.0, 1.0, 0.02), np.arange(0.37, 1.6, 0.03))
+    n = ys.size
+    pipe = MapperPipeline(MapperConfig(free_label_max_height_m=limit))
+    pipe.set_camera(CameraModel(K, w, h, invert_se3(T_base_cam)))
+    for k in range(1, 11):
+        stamp = k * 100_000_000
+        pipe.add_pose(stamp, np.eye(4))
+        pipe.add_free_space(stamp, np.ones((h, w), np.float32))
+        wall = np.column_stack([0.92 + rng.normal(0, 0.01, n), ys.ravel(), zs.ravel()])
+        pipe.process_scan(stamp, wall)
+    lay = pipe.layers("fused")
+    iy, ix = lay.cell_of(np.array([[0.92, y] for y in np.arange(-0.3, 0.31, 0.1)]))
+    cost = lay.cost[iy, ix]
+    if limit is None:
+        assert np.all(cost < 1.0), cost
+    else:
+        assert np.all(cost >= 1.0), cost
+        assert pipe.free_labels_dropped > 0
+
+
 def _depth_camera() -> tuple[np.ndarray, np.ndarray]:
     """(K, T_base_cam) of the robot's camera at 320x240: 0.42 m up, 0.15 rad down."""
     from scipy.spatial.transform import Rotation

@@ -472,6 +472,42 @@ def test_it_never_backs_onto_ground_no_sensor_has_seen():
     assert any(o.replan for o in outs)
 
 
+def test_the_ground_it_stood_on_is_ground_it_may_back_onto():
+    """The LiDAR never sees the ground behind the robot, but the robot knows the ground it
+    has stood on (``planning.planner_node.stood_on_mask``, within the footprint's half width
+    plus the stop margin of where it stood): having driven 0.8 m forward over
+    never-seen ground, it may back onto it; turned a quarter left there, the band behind it
+    is ground it never stood on, and it may not."""
+    from planning.planner_node import stood_on_mask
+
+    cost = np.zeros((40, 40), dtype=np.float32)
+    unseen = np.ones((40, 40), dtype=bool)
+    kw = dict(grid_cost=cost, grid_resolution_m=0.1, grid_origin_xy_m=np.zeros(2))
+    stood = np.column_stack([np.arange(1.2, 2.001, 0.05), np.full(17, 2.0)])
+    sc = SafetyConfig()
+    half_width = 0.5 * sc.footprint_width_m + sc.stop_margin_m  # the band the check looks at
+    known = stood_on_mask(unseen.shape, np.zeros(2), 0.1, stood, half_width, stood[-1], 1.5)
+    assert known[20, 14] and known[20, 19] and not known[20, 7] and not known[24, 15]
+
+    def reverse(pose, mask):
+        mon = SafetyMonitor()
+        return [
+            mon.step(inputs(k, (-0.2, 0.0), pose=pose, grid_unseen=mask, **kw)) for k in range(5)
+        ]
+
+    ahead = np.array([2.0, 2.0, 0.0])
+    assert reverse(ahead, unseen)[-1].command[0] == 0.0  # all never seen
+    assert reverse(ahead, unseen & ~known)[-1].command[0] < 0.0
+    left = np.array([2.0, 2.0, np.pi / 2])
+    out = reverse(left, unseen & ~known)[-1]
+    assert out.command[0] == 0.0 and "unseen ground behind" in out.reasons
+    # nothing stood on near the robot: nothing known
+    far = stood_on_mask(
+        unseen.shape, np.zeros(2), 0.1, stood, half_width, np.array([0.3, 0.3]), 0.5
+    )
+    assert not far.any()
+
+
 def test_a_pedestrian_is_a_body_not_a_point():
     """Distances to a walker are to its body's edge: the tracked centre less its radius. A
     walker whose centre is 0.27 m ahead of the footprint, farther than the obstacles' stop
