@@ -284,17 +284,17 @@ class PlannerNodeConfig(Section):
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
     blind_zone_m: float = Field(3.5, ge=0)
-    # The ground the robot has stood on is ground it knows: within half the footprint's width
-    # plus the stop margin (the band that check looks at) of each place it stood (a point
-    # every ``stood_on_step_m`` of its last ``stood_on_points``), cells count as seen for the
-    # safety layer's check of the ground behind (``SafetyConfig.unseen_behind_m``), which the
-    # LiDAR never sees: the robot may back along the way it came. In
-    # corridor_crowd the robot, nose to the wall 0.4 m from where it had stood for 22 s, could
-    # neither turn (the wall in the swept circle) nor back away ("unseen ground behind") for
-    # the last 120 s of the scenario. None: only what the sensors saw.
+    blind_zone_cost: float = Field(0.3, ge=0, lt=1)
+    # The ground the robot has stood on is ground it knows: cells within half the footprint's
+    # width plus the stop margin (the band that check looks at) and a cell of each place it
+    # stood (a point every ``stood_on_step_m`` of its last ``stood_on_points``) count as seen
+    # for the safety layer's check of the ground behind (``SafetyConfig.unseen_behind_m``),
+    # which the LiDAR never sees: the robot may back the way it came. In corridor_crowd the
+    # robot, its nose to the wall 0.4 m from where it had stood for 22 s, could neither turn
+    # (the wall in the swept circle) nor back away ("unseen ground behind") for the last 120 s
+    # of the scenario. None: only what the sensors saw.
     stood_on_step_m: float | None = Field(0.05, gt=0)
     stood_on_points: int = Field(400, ge=1)
-    blind_zone_cost: float = Field(0.3, ge=0, lt=1)
     # Within this radius the blind-zone guess draws no curb or wall line (the robot stands
     # there, and must be free to turn in place, where its camera then sees what is there).
     # None: the safety footprint's swept radius plus its stop margin and one cell (0.65 m):
@@ -722,7 +722,7 @@ class PlannerNode(Node):
                 grid.origin_xy_m,
                 grid.resolution_m,
                 np.asarray(self.stood_on),
-                0.5 * s.footprint_width_m + s.stop_margin_m,
+                0.5 * s.footprint_width_m + s.stop_margin_m + grid.resolution_m,
                 self.pose[:2],
                 reach,
             )

@@ -6,6 +6,7 @@ object map, and watches /cmd_vel and /goal/status.
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import threading
@@ -236,3 +237,36 @@ def test_a_second_door_not_yet_mapped_is_searched_for_ahead(router_endpoint: str
     node.shutdown()
     spinner.join(2)
     node.close()
+
+
+def test_the_ground_it_stood_on_counts_as_seen_behind_it(router_endpoint: str, encoder) -> None:
+    """Where the robot has stood is no longer unseen ground for the safety layer's check of
+    the ground behind it (``PlannerNodeConfig.stood_on_step_m``), on a grid that saw nothing;
+    off, every cell stays unseen."""
+    cfg = BusConfig(connect=[router_endpoint])
+    flat = flat_grid()
+    unseen_grid = dataclasses.replace(flat, cost=np.full_like(flat.cost, np.nan))
+    for step_m in (0.05, None):
+        node = PlannerNode(
+            PlannerNodeConfig(stood_on_step_m=step_m), cfg, use_sim_time=True, encoder=encoder
+        )
+        try:
+            for k, x in enumerate(np.arange(0.0, 1.01, 0.02)):
+                node._on_odom(
+                    msgs.to_odometry(
+                        10**9 + k * 50_000_000,
+                        "map",
+                        "base_link",
+                        np.array([x, 0.0, 0.0]),
+                        np.array([0, 0, 0, 1.0]),
+                    )
+                )
+            node._on_grid(grid_to_msg(unseen_grid, 2 * 10**9))
+            unseen = node.grid_view[1]
+            iy, ix = unseen_grid.cell_of(np.array([[0.5, 0.0], [0.5, 0.3], [0.5, 0.6], [3.0, 0.0]]))
+            if step_m is None:
+                assert unseen[iy, ix].all()
+            else:
+                assert unseen[iy, ix].tolist() == [False, False, True, True]
+        finally:
+            node.close()
