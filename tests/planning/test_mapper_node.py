@@ -471,18 +471,11 @@ def _ground_view_scene(range_m: float | None) -> tuple[MapperPipeline, ScanRepor
     The LiDAR returns come from the post above its lowest beam and from the ground beyond
     4 m, as a Mid-360 at 0.48 m sees them; the camera (as on the robot: 0.42 m up, 0.15 rad
     down) sees the ground from 0.8 m."""
-    from scipy.spatial.transform import Rotation
-
     from planning.projection import CameraModel, invert_se3
 
     w, h = 160, 120
-    f = h / 2 / math.tan(math.radians(30))
-    K = np.array([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1.0]])
-    T_base_cam = np.eye(4)
-    T_base_cam[:3, :3] = Rotation.from_euler("y", 0.15).as_matrix() @ np.array(
-        [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
-    )
-    T_base_cam[:3, 3] = [0.28, 0.0, 0.42]
+    K, T_base_cam = _robot_camera(w, h)
+    f = K[0, 0]
     # The free-space image, ray-cast: ground free except the strip, the post not free.
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = (
@@ -563,18 +556,10 @@ def test_a_wall_the_camera_calls_free_stays_a_wall(limit: float | None) -> None:
     student does close up. Free is what the ground is: the wall's raised returns take no
     "free", and the wall stays untraversable. With every return labelled, the camera's
     evidence outweighs the wall's and the wall's cells are passable."""
-    from scipy.spatial.transform import Rotation
-
     from planning.projection import CameraModel, invert_se3
 
     w, h = 160, 120
-    f = h / 2 / math.tan(math.radians(30))
-    K = np.array([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1.0]])
-    T_base_cam = np.eye(4)
-    T_base_cam[:3, :3] = Rotation.from_euler("y", 0.15).as_matrix() @ np.array(
-        [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
-    )
-    T_base_cam[:3, 3] = [0.28, 0.0, 0.42]
+    K, T_base_cam = _robot_camera(w, h)
     rng = np.random.default_rng(3)
     ys, zs = np.meshgrid(np.arange(-1.0, 1.0, 0.02), np.arange(0.37, 1.6, 0.03))
     n = ys.size
@@ -596,18 +581,24 @@ def test_a_wall_the_camera_calls_free_stays_a_wall(limit: float | None) -> None:
         assert pipe.free_labels_dropped > 0
 
 
-def _depth_camera() -> tuple[np.ndarray, np.ndarray]:
-    """(K, T_base_cam) of the robot's camera at 320x240: 0.42 m up, 0.15 rad down."""
+def _robot_camera(w: int = 320, h: int = 240) -> tuple[np.ndarray, np.ndarray]:
+    """(K, T_base_cam) of the robot's camera at ``w`` x ``h`` (60 deg vertical field of
+    view): 0.28 m ahead of base_link, 0.42 m up, 0.15 rad down."""
     from scipy.spatial.transform import Rotation
 
-    f = 120 / math.tan(math.radians(30))
-    K = np.array([[f, 0, 159.5], [0, f, 119.5], [0, 0, 1.0]])
+    f = h / 2 / math.tan(math.radians(30))
+    K = np.array([[f, 0, w / 2 - 0.5], [0, f, h / 2 - 0.5], [0, 0, 1.0]])
     T_base_cam = np.eye(4)
     T_base_cam[:3, :3] = Rotation.from_euler("y", 0.15).as_matrix() @ np.array(
         [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
     )
     T_base_cam[:3, 3] = [0.28, 0.0, 0.42]
     return K, T_base_cam
+
+
+def _depth_camera() -> tuple[np.ndarray, np.ndarray]:
+    """(K, T_base_cam) of the robot's camera at 320x240: 0.42 m up, 0.15 rad down."""
+    return _robot_camera(320, 240)
 
 
 def _street_beside_a_curb(depth: bool) -> MapperPipeline:
