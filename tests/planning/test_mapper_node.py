@@ -200,7 +200,7 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
         item = feeder.grid.recv(timeout_s=0.2)
         # A map computed after all four distinct scans and some camera frames went in (on a
         # loaded machine the first maps may predate them).
-        if item is not None and ready and _camera_cells(item) > 50:
+        if item is not None and ready and _camera_cells(item) > 10:
             break
         ready = node.pipeline.grid.frames_integrated > 4
     assert item is not None, "no /map/traversability"
@@ -213,8 +213,10 @@ def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     assert np.isfinite(grid.elevation_m[walk]).sum() > 20
     assert np.nanmedian(grid.elevation_m[walk]) == pytest.approx(0.12, abs=0.02)
     assert grid.observations.max() > 0
-    # Free space from the camera reached the grid through the projection.
-    assert np.isfinite(grid.free_space_logodds).sum() > 50
+    # Free space from the camera reached the grid through the projection: on the ground's
+    # cells (the image calls everything free, but a raised return takes no "free",
+    # ``MapperConfig.free_label_max_height_m``: 25-45 cells here, 90 with the walls' too)
+    assert np.isfinite(grid.free_space_logodds).sum() > 10
     assert np.nanmax(grid.free_space_logodds) > 0
     assert node.pipeline.camera is not None
     # the camera's free space must stay fresh until the report; on a loaded machine a gap in
