@@ -666,8 +666,9 @@ class MapperPipeline:
         limit = T[2, 3] + c.free_label_max_height_m + c.free_label_rise_per_m * out
         drop = (pts[:, 2] > limit) & (free >= 0.5)
         free[drop] = np.nan
-        self.free_labels_dropped += int(drop.sum())
-        return int(drop.sum())
+        n = int(np.count_nonzero(drop))
+        self.free_labels_dropped += n
+        return n
 
     def _ground_view(self, f: _Frame, T_cam: np.ndarray, scan: Projection, range_m: float) -> int:
         """Label the cells within ``range_m`` that hold no return from camera frame ``f`` (at

@@ -29,11 +29,14 @@ from typing import Any, NamedTuple
 import numpy as np
 from pydantic import Field, model_validator
 
+from planning.agents import near_tracks
 from planning.encoder_loader import BackgroundEncoder, EncoderNotReadyError
 from planning.global_planner import (
     GlobalPlanner,
     PlannerConfig,
     Replanner,
+    cell_centre,
+    cell_of,
     fill_blind_zone,
     keep_right,
     mark_unknown_steps,
@@ -460,6 +463,14 @@ def blind_zone_keep_free_m(cfg: PlannerNodeConfig, resolution_m: float) -> float
     return swept + s.stop_margin_m + float(resolution_m)
 
 
+def _moved_on(points: Any, pose: np.ndarray, step_m: float) -> bool:
+    """Whether ``pose`` lies ``step_m`` or more from the last of ``points`` (or there is none)."""
+    if not points:
+        return True
+    last = points[-1]
+    return math.hypot(pose[0] - last[0], pose[1] - last[1]) >= step_m
+
+
 def stood_on_mask(
     shape: tuple[int, int],
     origin_xy_m: np.ndarray,
@@ -477,25 +488,14 @@ def stood_on_mask(
     pts = np.asarray(stood_xy_m, np.float64).reshape(-1, 2)
     centre = np.asarray(centre_xy_m, np.float64)[:2]
     pts = pts[np.hypot(*(pts - centre).T) <= reach_m + radius_m]
-    if not len(pts):
-        return mask
     org = np.asarray(origin_xy_m, np.float64)
-    lo = np.floor((centre - reach_m - org) / resolution_m).astype(int)
-    hi = np.ceil((centre + reach_m - org) / resolution_m).astype(int)
-    x0, y0 = max(lo[0], 0), max(lo[1], 0)
-    x1, y1 = min(hi[0] + 1, shape[1]), min(hi[1] + 1, shape[0])
-    if x0 >= x1 or y0 >= y1:
+    lo = np.maximum(cell_of(centre - reach_m, resolution_m, org), 0)
+    hi = np.minimum(cell_of(centre + reach_m, resolution_m, org) + 1, [shape[1], shape[0]])
+    if not len(pts) or np.any(hi <= lo):
         return mask
-    xs = org[0] + (np.arange(x0, x1) + 0.5) * resolution_m
-    ys = org[1] + (np.arange(y0, y1) + 0.5) * resolution_m
-    gx, gy = np.meshgrid(xs, ys)
-    cells = np.c_[gx.ravel(), gy.ravel()]
-    near = np.zeros(len(cells), bool)
-    r2 = radius_m * radius_m
-    for chunk in np.array_split(pts, max(1, len(pts) // 64)):
-        d2 = ((cells[:, None, :] - chunk[None, :, :]) ** 2).sum(axis=2)
-        near |= np.any(d2 <= r2, axis=1)
-    mask[y0:y1, x0:x1] = near.reshape(gy.shape)
+    iy, ix = np.mgrid[lo[1] : hi[1], lo[0] : hi[0]]
+    cells = cell_centre(np.stack([ix.ravel(), iy.ravel()], axis=1), resolution_m, org)
+    mask[lo[1] : hi[1], lo[0] : hi[0]] = near_tracks(cells, pts, radius_m).reshape(ix.shape)
     return mask
 
 
@@ -699,16 +699,12 @@ class PlannerNode(Node):
         self.velocity = np.array([od.linear[0], od.angular[2]])
         if self.start_pose is None:
             self.start_pose = pose.copy()
-        last = self.trail[-1] if self.trail else None
-        if last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= TRAIL_STEP_M:
+        if _moved_on(self.trail, pose, TRAIL_STEP_M):
             if len(self.trail) >= TRAIL_MAX_POINTS:
                 del self.trail[: TRAIL_MAX_POINTS // 2 : 2]  # thin the oldest half
             self.trail.append((float(pose[0]), float(pose[1])))
         step = self.cfg.stood_on_step_m
-        last = self.stood_on[-1] if self.stood_on else None
-        if step is not None and (
-            last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= step
-        ):
+        if step is not None and _moved_on(self.stood_on, pose, step):
             self.stood_on.append((float(pose[0]), float(pose[1])))
 
     def _on_grid(self, m: Any) -> None:
