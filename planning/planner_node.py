@@ -153,6 +153,67 @@ def search_heading(
     return float(math.remainder(yaw + float(offs[int(np.argmax(score))]), 2.0 * math.pi))
 
 
+#: ... and then turned onto the line of the straight structure (a wall, a curb) seen within
+#: SEARCH_SNAP_REACH_M of the robot whose line runs within SEARCH_SNAP_RAD of it, where at
+#: least SEARCH_SNAP_MIN_LINE_M of cells lie on one line
+SEARCH_SNAP_RAD = math.radians(20.0)
+SEARCH_SNAP_STEP_RAD = math.radians(0.5)
+SEARCH_SNAP_REACH_M = 4.0
+SEARCH_SNAP_MIN_LINE_M = 2.0
+
+
+def passage_heading(
+    structure: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    xy: np.ndarray,
+    heading: float,
+    reach_m: float = SEARCH_SNAP_REACH_M,
+    max_turn_rad: float = SEARCH_SNAP_RAD,
+    min_line_m: float = SEARCH_SNAP_MIN_LINE_M,
+) -> float:
+    """``heading`` turned onto the line of the straightest structure beside the way.
+
+    ``structure`` ([iy, ix] bool): the observed untraversable cells. Of the directions within
+    ``max_turn_rad`` of ``heading``, the one along which the most of those cells within
+    ``reach_m`` of ``xy`` line up (in one ``resolution_m`` band across it, a line of cells
+    at least ``min_line_m`` long): a corridor's or a sidewalk's way runs along its walls or
+    its curbs. ``heading`` itself when no such line is seen (open ground, a crowd's blobs).
+
+    A search's way is chosen in steps of 5 deg from the way the robot faces, and its end lies
+    12 m along it: in corridor_crowd's 1.8 m corridor a way 5-10 deg off the axis ended 1-2 m
+    beyond a wall (y 1.0-2.1 m, the walls at 0.9 m), and the path to it left the corridor
+    through the unseen stretch of a wall, or turned the robot to the wall 1 m in.
+    """
+    iy, ix = np.nonzero(np.asarray(structure, bool))
+    if iy.size == 0:
+        return heading
+    res = float(resolution_m)
+    pts = (
+        np.column_stack([origin_xy_m[0] + (ix + 0.5) * res, origin_xy_m[1] + (iy + 0.5) * res])
+        - np.asarray(xy, float)[:2]
+    )
+    pts = pts[np.einsum("ij,ij->i", pts, pts) <= reach_m * reach_m]
+    if len(pts) * res < min_line_m:
+        return heading
+    n = round(max_turn_rad / SEARCH_SNAP_STEP_RAD)
+    offs = np.arange(-n, n + 1) * SEARCH_SNAP_STEP_RAD
+    ang = heading + offs
+    # each cell's offset across each direction, in bands one cell wide
+    across = pts[:, 1:2] * np.cos(ang)[None, :] - pts[:, 0:1] * np.sin(ang)[None, :]
+    band = np.floor(across / res).astype(np.int64)
+    band -= band.min()
+    width = int(band.max()) + 1
+    flat = band + np.arange(len(ang))[None, :] * width
+    counts = np.bincount(flat.ravel(), minlength=len(ang) * width).reshape(len(ang), width)
+    peak = counts.max(axis=1)
+    tied = np.flatnonzero(peak == peak.max())
+    best = int(tied[np.argmin(np.abs(offs[tied]))])  # of equal lines, the least turn
+    if peak[best] * res < min_line_m:
+        return heading
+    return float(math.remainder(float(ang[best]), 2.0 * math.pi))
+
+
 def look_headings(yaw0: float, angle_rad: float, sweep: bool) -> list[float]:
     """The headings a look from ``yaw0`` turns through, in order.
 
@@ -1163,6 +1224,12 @@ class PlannerNode(Node):
         ground = ground if ground is not None else self._search_ground()
         if ground is not None:
             heading = search_heading(*ground, np.asarray(xy, float)[:2], yaw, far)
+            view = self.grid_view
+            if view is not None:
+                cost = np.asarray(view.grid.cost)
+                with np.errstate(invalid="ignore"):
+                    structure = (cost >= self.cfg.global_planner.lethal_cost) & ~view.unseen
+                heading = passage_heading(structure, ground[1], ground[2], xy, heading)
         return np.r_[
             np.asarray(xy, float)[:2] + far * np.array([math.cos(heading), math.sin(heading)]),
             heading,

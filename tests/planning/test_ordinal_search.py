@@ -270,3 +270,36 @@ def test_a_search_boxed_in_takes_its_way_from_the_newer_map_and_goes_on(resolver
     goal.pose = np.r_[goal.pose[:2], 0.3]
     node._search(goal, open_grid, on)
     assert goal.pose[2] == pytest.approx(0.3)
+
+
+def test_a_search_way_a_few_degrees_off_a_corridor_runs_along_its_walls() -> None:
+    # corridor_crowd: the way chosen in 5-degree steps from the robot's heading ran 10 deg off
+    # the corridor's axis; its end, 12 m along it, lay 1.2 m beyond the left wall, and the
+    # robot turned to that wall 1 m in
+    import math
+
+    from planning.planner_node import passage_heading
+
+    res, origin = 0.1, np.array([-10.0, -10.0])
+    xs = origin[0] + (np.arange(200) + 0.5) * res
+    X, Y = np.meshgrid(xs, xs)
+    axis = math.radians(3.0)
+    across = -X * math.sin(axis) + Y * math.cos(axis)
+    walls = np.abs(np.abs(across) - 0.9) < 0.1  # a 1.8 m corridor along 3 deg, 20 m of it
+    here = np.array([0.0, 0.1])
+    for asked in (10.0, -12.0, 0.0):
+        got = passage_heading(walls, res, origin, here, math.radians(asked))
+        assert math.degrees(got) == pytest.approx(3.0, abs=0.3)
+        end = here + 12.0 * np.array([math.cos(got), math.sin(got)])
+        assert abs(-end[0] * math.sin(axis) + end[1] * math.cos(axis)) < 0.9  # inside
+    # a way 45 deg off the walls crosses the corridor: it is left as it is
+    assert passage_heading(walls, res, origin, here, math.radians(45.0)) == math.radians(45.0)
+    # no line of cells (a walker's blob, open ground): the way asked for
+    blob = np.zeros_like(walls)
+    blob[95:105, 110:118] = True
+    assert passage_heading(blob, res, origin, here, 0.2) == 0.2
+    assert passage_heading(np.zeros_like(walls), res, origin, here, -0.4) == -0.4
+    # a wall seen only beyond the reach does not turn it
+    far = np.zeros_like(walls)
+    far[:, 160] = True  # a wall along y at x = 6 m
+    assert passage_heading(far, res, origin, here, math.radians(80.0)) == math.radians(80.0)
