@@ -19,16 +19,19 @@ slacks. Constraints:
   (it is zero whenever the margin can be kept).
 - pedestrians: the distance to every predicted pedestrian at every step is at least
   ``robot_radius_m + radius + pedestrian_margin_m``, soft, with a heavy L1 + quadratic slack
-  penalty so that a crowd can never make the problem infeasible. Only constraints that can
-  matter enter the NLP: a pedestrian whose every predicted position is farther from the robot
-  than the robot can travel by then (speed and acceleration limits) plus the clearance is
-  dropped (exact), and each step carries ``pedestrian_slots`` constraints, given to the
-  pedestrians nearest the warm-start trajectory at that step. After a solve the trajectory is
-  checked against every candidate pedestrian; when one left out of the slots is violated, the
-  slots are re-assigned and the NLP re-solved (as for the curb half-planes). By default one
-  slack per step is shared by that step's pedestrian constraints (an exact L-infinity
-  penalty): with the slots this keeps the stage small (4 controls instead of 13 at 10
-  pedestrians), which is what the structure-exploiting solver's time depends on.
+  penalty so that a crowd can never make the problem infeasible. With
+  ``passive_pedestrian_clearance``, at a step where a pedestrian (as predicted) would be nearer
+  than that to the robot standing still where it is, the bound is that distance: the robot comes
+  no nearer anyone than standing still would leave it, and is never asked to flee. Only
+  constraints that can matter enter the NLP: a pedestrian whose every predicted position is
+  farther from the robot than the robot can travel by then (speed and acceleration limits) plus
+  the clearance is dropped (exact), and each step carries ``pedestrian_slots`` constraints, given
+  to the pedestrians nearest the warm-start trajectory at that step. After a solve the trajectory
+  is checked against every candidate pedestrian; when one left out of the slots is violated, the
+  slots are re-assigned and the NLP re-solved (as for the curb half-planes). By default one slack
+  per step is shared by that step's pedestrian constraints (an exact L-infinity penalty): with the
+  slots this keeps the stage small (4 controls instead of 13 at 10 pedestrians), which is what the
+  structure-exploiting solver's time depends on.
 
 The NLP is built once on SX with ``nlpsol``, with everything that changes per tick in one
 parameter vector; each solve only sets parameters and the warm start (the previous solution
@@ -100,6 +103,16 @@ class MpcConfig(Section):
     max_pedestrians: int = Field(10, ge=0, le=64)
     pedestrian_slots: int = Field(4, ge=0, le=64)
     pedestrian_slack: Literal["shared", "per_slot"] = "shared"
+    # Passive safety for people: where a pedestrian walks (as predicted) nearer the robot
+    # standing still than the clearance, the robot is asked only to come no nearer than
+    # standing still would leave it (the clearance at that step is that distance). Standing
+    # still then always keeps the constraints, and the robot never has to flee a walker who
+    # came close of his own accord. Asked for the whole clearance, the MPC spun the robot on
+    # the spot to back away from walkers passing it at 0.85 m in corridor_crowd's 1.8 m
+    # corridor (0.95 m asked; backing was refused, the ground behind unseen), until it stood
+    # 60 deg across the corridor and none could pass it, for the last 90 s of its goal. False:
+    # the whole clearance at every step.
+    passive_pedestrian_clearance: bool = True
     reference_speed_mps: float = Field(1.0, gt=0)
     w_track: float = Field(4.0, ge=0)
     w_terminal: float = Field(20.0, ge=0)
@@ -288,11 +301,14 @@ def reference_from_path(
 
 
 def pedestrian_violation(traj_xy: np.ndarray, peds_xy: np.ndarray, clear_m: np.ndarray) -> float:
-    """Largest clearance violation (m) of a trajectory (N, 2) to pedestrians (M, N, 2)."""
+    """Largest clearance violation (m) of a trajectory (N, 2) to pedestrians (M, N, 2), whose
+    clearances ``clear_m`` are (M,) or per step (M, N)."""
     if len(peds_xy) == 0:
         return 0.0
     d = np.linalg.norm(peds_xy - traj_xy[None], axis=2)
-    return float(max(0.0, np.max(clear_m[:, None] - d)))
+    need = np.asarray(clear_m, dtype=np.float64)
+    need = need[:, None] if need.ndim == 1 else need
+    return float(max(0.0, np.max(need - d)))
 
 
 def _wrap(a: ca.SX) -> ca.SX:
@@ -829,14 +845,16 @@ class MpcController:
     ) -> tuple[np.ndarray, np.ndarray]:
         """The ``max_pedestrians`` nearest predicted pedestrians that the robot can reach.
 
-        Returns ``(xy (M, N, 2), clearance (M,))`` with the required centre distance
-        ``robot_radius_m + radius + pedestrian_margin_m``; a pedestrian whose every predicted
+        Returns ``(xy (M, N, 2), clearance (M, N))`` with the required centre distance
+        ``robot_radius_m + radius + pedestrian_margin_m`` at each step (with
+        ``passive_pedestrian_clearance``, no more than the distance to the robot standing at
+        ``robot_xy``); a pedestrian whose every predicted
         position lies farther from the robot than it can travel plus that clearance can never
         constrain the trajectory and is dropped.
         """
         c = self.cfg
         N, P = self.N, self.P
-        empty = (np.zeros((0, N, 2)), np.zeros(0))
+        empty = (np.zeros((0, N, 2)), np.zeros((0, N)))
         if peds is None or not P:
             return empty
         arr = np.asarray(peds, dtype=np.float64)
@@ -859,7 +877,11 @@ class MpcController:
         reachable = np.any(d - clear[:, None] <= self._reach_m(v0)[None, :], axis=1)
         arr, clear, d = arr[reachable], clear[reachable], d[reachable]
         keep = np.argsort(np.min(d, axis=1))[:P]
-        return arr[keep], clear[keep]
+        arr, clear, d = arr[keep], clear[keep], d[keep]
+        steps = np.repeat(clear[:, None], N, axis=1)
+        if c.passive_pedestrian_clearance:
+            steps = np.minimum(steps, d)
+        return arr, steps
 
     def _assign_slots(
         self, traj: np.ndarray, peds: np.ndarray, clear: np.ndarray
@@ -876,12 +898,12 @@ class MpcController:
         rad = np.zeros((K, N))
         M = len(peds)
         if K and M:
-            gap = np.linalg.norm(peds - traj[None], axis=2) - clear[:, None]  # (M, N)
+            gap = np.linalg.norm(peds - traj[None], axis=2) - clear  # (M, N)
             n = min(K, M)
             order = np.argsort(gap, axis=0)[:n]  # (n, N)
             cols = np.arange(N)[None, :]
             xy[:n] = peds[order, cols]
-            rad[:n] = clear[order]
+            rad[:n] = clear[order, cols]
         # rows: [x_j, y_j] interleaved per slot, columns: steps
         return xy.transpose(0, 2, 1).reshape(2 * K, N), rad
 
@@ -899,7 +921,7 @@ class MpcController:
         K, N = self.K, self.N
         slots = ped_p.reshape(K, 2, N).transpose(0, 2, 1)
         slotted = np.max(np.maximum(ped_r - np.linalg.norm(slots - traj[None], axis=2), 0), 0)
-        every = np.max(np.maximum(clear[:, None] - np.linalg.norm(peds - traj[None], axis=2), 0), 0)
+        every = np.max(np.maximum(clear - np.linalg.norm(peds - traj[None], axis=2), 0), 0)
         return bool(np.any(every > slotted + self.cfg.constraint_tol_m))
 
     def _model(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -396,3 +396,27 @@ def test_rolled_out_controls_keep_the_speed_and_yaw_rate_limits():
     np.testing.assert_array_equal(mpc._saturate(x1, calm), calm)
     down = mpc._rollout(x1, mpc._saturate(x1, np.tile([-cfg.max_accel_mps2, 0.0], (mpc.N, 1))))
     assert np.min(down[:, 3]) >= cfg.min_speed_mps - 1e-12
+
+
+@pytest.mark.parametrize("passive", [True, False])
+def test_a_walker_inside_the_clearance_is_waited_for_not_fled(passive):
+    # corridor_crowd: walkers stop 0.85 m from the robot's centre, inside the 0.95 m the MPC
+    # keeps; asked for the whole clearance it backed and spun away from them, across the
+    # corridor. Passively safe, it comes no nearer than standing still would leave it, and
+    # with no room to go round (a 1.8 m corridor) it waits where it is.
+    cfg = MpcConfig(max_pedestrians=4, passive_pedestrian_clearance=passive)
+    mpc = MpcController(cfg)
+    sd = corridor(0.9)
+    path = np.stack([np.linspace(0, 12, 121), np.zeros(121)], axis=1)
+    walker = np.array([[0.85, 0.0]])  # waiting on the axis, 0.85 m ahead
+    need = cfg.robot_radius_m + cfg.pedestrian_radius_m + cfg.pedestrian_margin_m
+    assert need > 0.85
+    _, log = run(mpc, sd, path, np.array([0.0, 0.0, 0.0]), 30, lambda k: walker)
+    assert all(r.ok for _, r in log)
+    d = np.array([np.linalg.norm(p[:2] - walker[0]) for p, _ in log])
+    assert np.min(d) >= 0.85 - 0.02  # never nearer, either way
+    if passive:
+        assert np.max(d) < 0.88  # it stays put
+        assert max(abs(r.command[0]) for _, r in log) < 0.08
+    else:
+        assert np.max(d) > need - 0.03  # it backs away to the whole clearance
