@@ -159,7 +159,12 @@ def reachable_count(cfg: MpcConfig, pose: np.ndarray, v0: float, pred: np.ndarra
 def run_case(horizon: int, n_peds: int, args: argparse.Namespace) -> dict:
     # every tick is a solve: the turn on the spot to a path behind the robot (which skips the
     # NLP) is off, so that no tick's time is a turn's
-    base = {"horizon_steps": horizon, "max_pedestrians": n_peds, "turn_in_place_above_deg": None}
+    base = {
+        "horizon_steps": horizon,
+        "max_pedestrians": n_peds,
+        "turn_in_place_above_deg": None,
+        "passive_pedestrian_clearance": not args.full_clearance,
+    }
     solvers = {
         "tuned": MpcConfig(**base, solver=args.solver),
         "ipopt_defaults": MpcConfig(
@@ -317,6 +322,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solver", default="fatrop", choices=["fatrop", "ipopt", "sqp"])
     ap.add_argument("--horizons", type=int, nargs="+", default=[20, 30])
     ap.add_argument("--pedestrians", type=int, nargs="+", default=[0, 10, 30])
+    ap.add_argument(
+        "--full-clearance",
+        action="store_true",
+        help="the whole pedestrian clearance at every step, also from pedestrians who come "
+        "nearer the robot than it on their own (MpcConfig.passive_pedestrian_clearance off)",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     cases = [(h, p) for h in args.horizons for p in args.pedestrians]

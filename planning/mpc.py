@@ -21,8 +21,9 @@ slacks. Constraints:
   ``robot_radius_m + radius + pedestrian_margin_m``, soft, with a heavy L1 + quadratic slack
   penalty so that a crowd can never make the problem infeasible. With
   ``passive_pedestrian_clearance``, at a step where a pedestrian (as predicted) would be nearer
-  than that to the robot standing still where it is, the bound is that distance: the robot comes
-  no nearer anyone than standing still would leave it, and is never asked to flee. Only
+  than that to the robot standing still where it is, the bound is that distance, but never less
+  than touching (``robot_radius_m + radius``): the robot comes no nearer anyone than standing
+  still would leave it, and gives up the margin (not contact) to one who comes nearer. Only
   constraints that can matter enter the NLP: a pedestrian whose every predicted position is
   farther from the robot than the robot can travel by then (speed and acceleration limits) plus
   the clearance is dropped (exact), and each step carries ``pedestrian_slots`` constraints, given
@@ -105,9 +106,10 @@ class MpcConfig(Section):
     pedestrian_slack: Literal["shared", "per_slot"] = "shared"
     # Passive safety for people: where a pedestrian walks (as predicted) nearer the robot
     # standing still than the clearance, the robot is asked only to come no nearer than
-    # standing still would leave it (the clearance at that step is that distance). Standing
-    # still then always keeps the constraints, and the robot never has to flee a walker who
-    # came close of his own accord. Asked for the whole clearance, the MPC spun the robot on
+    # standing still would leave it (the clearance at that step is that distance), and never
+    # nearer than touching (``robot_radius_m`` + the pedestrian's radius: one who would walk
+    # into it is still avoided). The robot no longer has to flee a walker who stops inside its
+    # margin of his own accord. Asked for the whole clearance, the MPC spun the robot on
     # the spot to back away from walkers passing it at 0.85 m in corridor_crowd's 1.8 m
     # corridor (0.95 m asked; backing was refused, the ground behind unseen), until it stood
     # 60 deg across the corridor and none could pass it, for the last 90 s of its goal. False:
@@ -880,7 +882,9 @@ class MpcController:
         arr, clear, d = arr[keep], clear[keep], d[keep]
         steps = np.repeat(clear[:, None], N, axis=1)
         if c.passive_pedestrian_clearance:
-            steps = np.minimum(steps, d)
+            # no more than standing still leaves, and never less than touching
+            contact = (clear - c.pedestrian_margin_m)[:, None]
+            steps = np.minimum(steps, np.maximum(d, contact))
         return arr, steps
 
     def _assign_slots(

@@ -420,3 +420,16 @@ def test_a_walker_inside_the_clearance_is_waited_for_not_fled(passive):
         assert max(abs(r.command[0]) for _, r in log) < 0.08
     else:
         assert np.max(d) > need - 0.03  # it backs away to the whole clearance
+    # one walking at it (0.3 m off its path, 1 m/s) is still gone round, either way
+    sd = corridor(2.0)
+    N = cfg.horizon_steps
+
+    def coming(k):
+        t = (k + np.arange(N)) * cfg.dt_s
+        return np.stack([np.stack([3.0 - 1.0 * t, np.full(N, 0.3)], axis=1)])
+
+    mpc = MpcController(cfg)
+    pose, log = run(mpc, sd, path, np.array([0.0, 0.0, 0.0]), 50, coming)
+    d = [np.linalg.norm(p[:2] - coming(k)[0, 0]) for k, (p, _) in enumerate(log)]
+    assert min(d) >= need - 0.05
+    assert pose[0] > 4.0
