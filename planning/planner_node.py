@@ -156,7 +156,7 @@ def search_heading(
 #: ... and then turned onto the line of the straight structure (a wall, a curb) seen within
 #: SEARCH_SNAP_REACH_M of the robot whose line runs within SEARCH_SNAP_RAD of it, where at
 #: least SEARCH_SNAP_MIN_LINE_M of cells lie on one line
-SEARCH_SNAP_RAD = math.radians(20.0)
+SEARCH_SNAP_RAD = math.radians(45.0)
 SEARCH_SNAP_STEP_RAD = math.radians(0.5)
 SEARCH_SNAP_REACH_M = 4.0
 SEARCH_SNAP_MIN_LINE_M = 2.0
@@ -178,12 +178,16 @@ def passage_heading(
     ``max_turn_rad`` of ``heading``, the one along which the most of those cells within
     ``reach_m`` of ``xy`` line up (in one ``resolution_m`` band across it, a line of cells
     at least ``min_line_m`` long): a corridor's or a sidewalk's way runs along its walls or
-    its curbs. ``heading`` itself when no such line is seen (open ground, a crowd's blobs).
+    its curbs. ``heading`` itself when no such line is seen (open ground, a crowd's blobs),
+    or when the best lies at the edge of that range (the line itself lies beyond it: its
+    cells still line up best the nearer the direction comes to it).
 
     A search's way is chosen in steps of 5 deg from the way the robot faces, and its end lies
     12 m along it: in corridor_crowd's 1.8 m corridor a way 5-10 deg off the axis ended 1-2 m
     beyond a wall (y 1.0-2.1 m, the walls at 0.9 m), and the path to it left the corridor
-    through the unseen stretch of a wall, or turned the robot to the wall 1 m in.
+    through the unseen stretch of a wall, or turned the robot to the wall 1 m in. Turned
+    within 20 deg only, a way 26 deg off was turned to 6 deg (the edge of that range) and
+    re-aimed in steps of a degree as the robot went on, its end 1.4 m beyond the wall again.
     """
     iy, ix = np.nonzero(np.asarray(structure, bool))
     if iy.size == 0:
@@ -209,7 +213,7 @@ def passage_heading(
     peak = counts.max(axis=1)
     tied = np.flatnonzero(peak == peak.max())
     best = int(tied[np.argmin(np.abs(offs[tied]))])  # of equal lines, the least turn
-    if peak[best] * res < min_line_m:
+    if peak[best] * res < min_line_m or peak[0] == peak[best] or peak[-1] == peak[best]:
         return heading
     return float(math.remainder(float(ang[best]), 2.0 * math.pi))
 

@@ -287,13 +287,13 @@ def test_a_search_way_a_few_degrees_off_a_corridor_runs_along_its_walls() -> Non
     across = -X * math.sin(axis) + Y * math.cos(axis)
     walls = np.abs(np.abs(across) - 0.9) < 0.1  # a 1.8 m corridor along 3 deg, 20 m of it
     here = np.array([0.0, 0.1])
-    for asked in (10.0, -12.0, 0.0):
+    for asked in (10.0, -12.0, 0.0, 26.0, -40.0):
         got = passage_heading(walls, res, origin, here, math.radians(asked))
         assert math.degrees(got) == pytest.approx(3.0, abs=0.3)
         end = here + 12.0 * np.array([math.cos(got), math.sin(got)])
         assert abs(-end[0] * math.sin(axis) + end[1] * math.cos(axis)) < 0.9  # inside
-    # a way 45 deg off the walls crosses the corridor: it is left as it is
-    assert passage_heading(walls, res, origin, here, math.radians(45.0)) == math.radians(45.0)
+    # a way 60 deg off the walls crosses the corridor: it is left as it is
+    assert passage_heading(walls, res, origin, here, math.radians(60.0)) == math.radians(60.0)
     # no line of cells (a walker's blob, open ground): the way asked for
     blob = np.zeros_like(walls)
     blob[95:105, 110:118] = True
