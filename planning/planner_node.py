@@ -193,10 +193,8 @@ def passage_heading(
     if iy.size == 0:
         return heading
     res = float(resolution_m)
-    pts = (
-        np.column_stack([origin_xy_m[0] + (ix + 0.5) * res, origin_xy_m[1] + (iy + 0.5) * res])
-        - np.asarray(xy, float)[:2]
-    )
+    pts = cell_centre(np.column_stack([ix, iy]), res, np.asarray(origin_xy_m, float))
+    pts -= np.asarray(xy, float)[:2]
     pts = pts[np.einsum("ij,ij->i", pts, pts) <= reach_m * reach_m]
     if len(pts) * res < min_line_m:
         return heading
