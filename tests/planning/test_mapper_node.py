@@ -190,17 +190,27 @@ def _camera_cells(item) -> int:
     return int(np.isfinite(grid_from_msg(item.message).free_space_logodds).sum())
 
 
+def _walk_cells(item) -> int:
+    """Cells of the street's sidewalk under the robot that hold a height."""
+    grid = grid_from_msg(item.message)
+    xc, yc = grid.cell_centers()
+    walk = np.ix_((yc > 1.0) & (yc < 2.5), (xc > 12.0) & (xc < 15.0))
+    return int(np.isfinite(grid.elevation_m[walk]).sum())
+
+
 def test_grid_arrives_with_every_layer_and_camera_semantics(running) -> None:
     node, feeder = running
     feed_for(feeder, 1.5)
     item = None
     ready = False
-    for _ in range(40):
+    # A map computed after all four distinct scans and some camera frames went in, with the
+    # sidewalk under the robot in it: on a loaded machine the first maps may predate them
+    # (the clean-clone suite once took the 40th map of a fixed count, with no sidewalk yet).
+    end = time.monotonic() + 30.0
+    while time.monotonic() < end:
         feeder.tick()
         item = feeder.grid.recv(timeout_s=0.2)
-        # A map computed after all four distinct scans and some camera frames went in (on a
-        # loaded machine the first maps may predate them).
-        if item is not None and ready and _camera_cells(item) > 10:
+        if item is not None and ready and _camera_cells(item) > 10 and _walk_cells(item) > 20:
             break
         ready = node.pipeline.grid.frames_integrated > 4
     assert item is not None, "no /map/traversability"
