@@ -38,7 +38,8 @@ the semantic source labels curbs (a free-space-only source cannot see curbs: its
 evidence against one, and it argues only through the veto). At a LiDAR shadow (a curb seen
 from its upper side hides the ground below it) the drop to the lower ground counts as step
 evidence when semantics calls both surfaces free, where geometry alone needs a wide, dense gap.
-Cost: a geometric obstacle (a step above the curb band, too steep or rough) carries
+Cost: a geometric obstacle (a rise above the curb band, too steep or rough: the ground at a
+wall's foot is not one, ``wall_foot_is_ground``) carries
 ``geometry_obstacle_logodds`` times its observation confidence; minus the free-space log-odds,
 it must pass ``nonfree_logodds`` (the semantic threshold), so a sparsely hit leftover of a
 passing pedestrian gives way to a clear free view while a well-observed obstacle stays;
@@ -206,6 +207,15 @@ class TraversabilityConfig(Section):
     max_slope_rad: float = Field(0.35, gt=0)
     max_roughness_m: float = Field(0.08, gt=0)
     step_weight: float = Field(0.4, ge=0)
+    # A wall's foot is ground: a cell is an obstacle by its step where it rises more than
+    # ``curb_max_step_m`` above a neighbour (a wall's own cells, the edge above a drop), and
+    # its slope is measured over its own surface (a neighbour that far above or below it, a
+    # wall's face, is left out of the Sobel fit). The step either way and the slope across
+    # the face made the ground cell in front of every wall lethal as well: in corridor_crowd
+    # the planner's 1.8 m corridor was 1.4 m wide (walls' cells at +-0.8 m, lethal from
+    # +-0.7 m), too narrow for the robot to keep right of walkers within the curb margin.
+    # False: the step either way and the slope over every neighbour, as before.
+    wall_foot_is_ground: bool = True
     slope_weight: float = Field(0.2, ge=0)
     roughness_weight: float = Field(0.1, ge=0)
     free_weight: float = Field(0.2, ge=0)
@@ -422,6 +432,25 @@ def _sobel_xy(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gx, gy
 
 
+def _surface_sobel_xy(a: np.ndarray, max_step: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """``_sobel_xy`` with each neighbour more than ``max_step`` above or below the centre cell
+    taken at the centre's value (the slope of the cell's own surface, not across a wall's
+    face beside it); ``max_step`` None: ``_sobel_xy``."""
+    if max_step is None:
+        return _sobel_xy(a)
+    ny, nx = a.shape
+    p = np.pad(a, 1, mode="edge")
+    lim = np.asarray(max_step, a.dtype)
+
+    def nb(dy: int, dx: int) -> np.ndarray:
+        v = p[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx]
+        return np.where(np.abs(v - a) > lim, a, v)
+
+    gx = (nb(-1, 1) - nb(-1, -1)) + 2 * (nb(0, 1) - nb(0, -1)) + (nb(1, 1) - nb(1, -1))
+    gy = (nb(1, -1) - nb(-1, -1)) + 2 * (nb(1, 0) - nb(-1, 0)) + (nb(1, 1) - nb(-1, 1))
+    return gx, gy
+
+
 def _square_morph(mask: np.ndarray, r: int, dilate: bool) -> np.ndarray:
     """Binary dilation / erosion by a (2r+1)^2 square, outside the grid False (scipy's).
 
@@ -573,14 +602,19 @@ def compute_layers_reference(
     lo5 = _min3_ref(lo3)
     step3 = np.where(geo, np.maximum(hi3 - e0, e0 - lo3), nan)
     step5 = np.where(geo, np.maximum(hi5 - e0, e0 - lo5), nan)
+    rise3 = np.where(geo, e0 - lo3, nan) if cfg.wall_foot_is_ground else step3
 
     # Slope: Sobel plane fit over 3x3; unknown neighbours take the mean of their known
     # neighbours (every neighbour of a known cell has at least one).
     nb = ndimage.uniform_filter(geo.astype(np.float32), size=3)
     mean_nb = ndimage.uniform_filter(e0, size=3) / np.maximum(nb, 1e-6)
     fill = np.where(geo, e0, mean_nb)
-    gx = ndimage.sobel(fill, axis=1, mode="nearest") / np.float32(8.0 * res)
-    gy = ndimage.sobel(fill, axis=0, mode="nearest") / np.float32(8.0 * res)
+    if cfg.wall_foot_is_ground:
+        gx, gy = _surface_sobel_xy(fill, cfg.curb_max_step_m)
+        gx, gy = gx / np.float32(8.0 * res), gy / np.float32(8.0 * res)
+    else:
+        gx = ndimage.sobel(fill, axis=1, mode="nearest") / np.float32(8.0 * res)
+        gy = ndimage.sobel(fill, axis=0, mode="nearest") / np.float32(8.0 * res)
     slope = np.where(geo, np.arctan(np.hypot(gx, gy)), nan)
 
     # Geometric curb: a 5-25 cm step over one or two cells, not beside a taller obstacle.
@@ -665,7 +699,7 @@ def compute_layers_reference(
             soft += cfg.slope_weight * np.clip(sl / cfg.max_slope_rad, 0, 1)
             soft += cfg.roughness_weight * np.clip(ro / cfg.max_roughness_m, 0, 1)
             steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
-            obstacle = geo & (st > cmax)
+            obstacle = geo & (np.where(geo, rise3, 0.0) > cmax)
             if mode == "fused" and sem.any():
                 if cfg.free_vetoes_slope_logodds is not None:
                     steep &= ~(sem & (acc[_FREE] > cfg.free_vetoes_slope_logodds))
@@ -750,7 +784,7 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
     cnt = _box3(geo.astype(f32))
     mean_nb = np.divide(_box3(e0), cnt, out=np.zeros_like(e0), where=cnt > 0)
     fill = np.where(geo, e0, mean_nb)
-    gx, gy = _sobel_xy(fill)
+    gx, gy = _surface_sobel_xy(fill, cfg.curb_max_step_m if cfg.wall_foot_is_ground else None)
     k = f32(1.0 / (8.0 * res))
     slope0 = np.arctan(np.hypot(gx, gy) * k)
     slope0[~geo] = 0.0
@@ -812,6 +846,9 @@ def geometry_layers(acc: np.ndarray, cfg: TraversabilityConfig) -> dict[str, np.
         "lg_pos_scale": (f32(cfg.geometry_logodds) * conf_pos).astype(f32),
         # Zero where unknown, for the cost (no NaN handling there).
         "step3_0": s3,
+        "rise3_0": np.where(geo, np.maximum(e0 - lo3, f32(0.0)), f32(0.0))
+        if cfg.wall_foot_is_ground
+        else s3,
         "slope_0": slope0,
         "roughness_0": rough0,
     }
@@ -880,7 +917,7 @@ def compute_layers(
             soft += f32(cfg.slope_weight) * np.clip(sl / f32(cfg.max_slope_rad), 0, 1)
             soft += f32(cfg.roughness_weight) * np.clip(ro / f32(cfg.max_roughness_m), 0, 1)
             steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
-            obstacle = geo & (st > cmax)
+            obstacle = geo & (geo_l["rise3_0"] > cmax)
             if mode == "fused" and any_sem:
                 if cfg.free_vetoes_slope_logodds is not None:
                     steep &= ~(sem & (fr > cfg.free_vetoes_slope_logodds))

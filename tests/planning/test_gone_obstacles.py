@@ -49,8 +49,9 @@ def test_a_departed_walker_beyond_the_ray_clearing_is_forgotten() -> None:
     old = _run(SyntheticStreet(seed=4), stamped=False).local_layers("geometry")
     cells = _walker_cells(old)
     # Without stamps (the rule off) the walker's rim stays an obstacle 8 s after he left: the
-    # ground returns landing there only slowly smooth a cell that mixed leg and ground returns.
-    assert np.count_nonzero(old.cost[cells] >= 1.0) >= 8
+    # ground returns landing there only slowly smooth a cell that mixed leg and ground returns
+    # (7 of its 52 cells; 14 when the ground at an obstacle's foot is an obstacle too).
+    assert np.count_nonzero(old.cost[cells] >= 1.0) >= 5
     mapper = _run(street, stamped=True)
     lay = mapper.local_layers("geometry")
     assert mapper.cells_gone >= 3

@@ -561,8 +561,9 @@ def test_a_walkers_leg_among_ground_returns_makes_no_curb_ring() -> None:
     """A cell holding a few returns of a walker's leg among ground ones (mean 0.08 m up, spread
     0.2 m, as in a campus run) is an obstacle by its roughness, but no surface: its smooth
     neighbours take no curb step from it. Counting every known neighbour (the option off)
-    rings it with curb cells. A post (returns up its whole height) still makes an obstacle of
-    its neighbours."""
+    rings it with curb cells. A post (returns up its whole height) is an obstacle, and so are
+    its neighbours where the ground at a wall's foot counts as an obstacle too (the option
+    ``wall_foot_is_ground`` off)."""
     rng = np.random.default_rng(0)
     leg = np.column_stack(
         [1.0 + rng.uniform(0.02, 0.08, 4), rng.uniform(0.02, 0.08, 4), np.full(4, 0.6)]
@@ -588,5 +589,56 @@ def test_a_walkers_leg_among_ground_returns_makes_no_curb_ring() -> None:
             rng.uniform(0.0, 1.2, 200),
         ]
     )
-    lay, (iy, ix) = _cell_layers(post, on)
+    lay, (iy, ix) = _cell_layers(post, TraversabilityConfig(wall_foot_is_ground=False))
+    assert lay.cost[iy, ix] >= 1.0
     assert lay.cost[iy, ix + 1] >= 1.0 and lay.cost[iy, ix - 1] >= 1.0
+    lay, (iy, ix) = _cell_layers(post, on)
+    assert lay.cost[iy, ix] >= 1.0
+    assert 0.0 < lay.cost[iy, ix + 1] < 1.0 and 0.0 < lay.cost[iy, ix - 1] < 1.0
+
+
+def _wall_and_drop_layers(cfg: TraversabilityConfig, mode: str) -> GridLayers:
+    """Flat ground at 0 m for y < 0.6 with a 2 m wall face on y = 0.6 (returns from 0.4 m
+    up, as a LiDAR 0.9 m away sees one), and for x > 1.2 a plateau 0.4 m up: its edge is a
+    drop to the ground."""
+    g = np.arange(-1.5, 2.5, 0.02)
+    gx, gy = np.meshgrid(g, g)
+    keep = gy < 0.6
+    gx, gy = gx[keep], gy[keep]
+    z = np.where(gx > 1.2, 0.4, 0.0)
+    ground = np.column_stack([gx, gy, z])
+    wx, wz = np.meshgrid(np.arange(-1.5, 1.2, 0.02), np.arange(0.4, 2.0, 0.05))
+    wall = np.column_stack([wx.ravel(), np.full(wx.size, 0.61), wz.ravel()])
+    mapper = TraversabilityMapper(cfg)
+    for _ in range(3):
+        mapper.update(np.vstack([ground, wall]), _pose(0.0, 0.0, 0.0))
+    return mapper.local_layers(mode)
+
+
+@pytest.mark.parametrize("mode", ["geometry", "fused"])
+def test_the_ground_at_a_walls_foot_is_ground_and_a_drops_edge_is_not(mode: str) -> None:
+    """The wall's own cells are obstacles; the ground cell in front of it is ground (its step
+    and slope to the wall's face left out: it carries the step's soft cost only), so the
+    signed distance of a cell centred 0.35 m from the face is 0.35 m, not a cell less.
+    Above a drop of more than a curb the edge stays an obstacle; the lower ground beside the
+    riser is ground as at a wall's foot. With the option off, the cell in front of the wall
+    is an obstacle as before."""
+    cfg = TraversabilityConfig()
+    lay = _wall_and_drop_layers(cfg, mode)
+    res = lay.resolution_m
+
+    def cell(x: float, y: float) -> tuple[int, int]:
+        ix, iy = np.floor((np.array([x, y]) - lay.origin_xy_m) / res).astype(int)
+        return int(iy), int(ix)
+
+    assert lay.cost[cell(0.0, 0.65)] >= 1.0  # the wall's cell
+    foot = cell(0.0, 0.55)
+    assert 0.0 < lay.cost[foot] < 1.0
+    assert lay.slope_rad[foot] < cfg.max_slope_rad
+    assert lay.signed_distance_m[cell(0.0, 0.25)] == pytest.approx(0.35, abs=1e-4)
+    assert lay.cost[cell(1.25, 0.0)] >= 1.0  # the plateau's edge above the drop
+    assert lay.cost[cell(1.15, 0.0)] < 1.0  # the ground below it, at the riser's foot
+    assert lay.cost[cell(1.75, 0.0)] < 1.0  # the plateau itself
+    off = _wall_and_drop_layers(TraversabilityConfig(wall_foot_is_ground=False), mode)
+    assert off.cost[foot] >= 1.0
+    assert off.signed_distance_m[cell(0.0, 0.25)] == pytest.approx(0.25, abs=1e-4)
