@@ -611,10 +611,10 @@ def compute_layers_reference(
     fill = np.where(geo, e0, mean_nb)
     if cfg.wall_foot_is_ground:
         gx, gy = _surface_sobel_xy(fill, cfg.curb_max_step_m)
-        gx, gy = gx / np.float32(8.0 * res), gy / np.float32(8.0 * res)
     else:
-        gx = ndimage.sobel(fill, axis=1, mode="nearest") / np.float32(8.0 * res)
-        gy = ndimage.sobel(fill, axis=0, mode="nearest") / np.float32(8.0 * res)
+        gx = ndimage.sobel(fill, axis=1, mode="nearest")
+        gy = ndimage.sobel(fill, axis=0, mode="nearest")
+    gx, gy = gx / np.float32(8.0 * res), gy / np.float32(8.0 * res)
     slope = np.where(geo, np.arctan(np.hypot(gx, gy)), nan)
 
     # Geometric curb: a 5-25 cm step over one or two cells, not beside a taller obstacle.
@@ -699,7 +699,7 @@ def compute_layers_reference(
             soft += cfg.slope_weight * np.clip(sl / cfg.max_slope_rad, 0, 1)
             soft += cfg.roughness_weight * np.clip(ro / cfg.max_roughness_m, 0, 1)
             steep = geo & ((sl > cfg.max_slope_rad) | (ro > cfg.max_roughness_m))
-            obstacle = geo & (np.where(geo, rise3, 0.0) > cmax)
+            obstacle = geo & (rise3 > cmax)  # NaN (unknown) is no rise
             if mode == "fused" and sem.any():
                 if cfg.free_vetoes_slope_logodds is not None:
                     steep &= ~(sem & (acc[_FREE] > cfg.free_vetoes_slope_logodds))
