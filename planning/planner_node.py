@@ -300,10 +300,16 @@ class PlannerNodeConfig(Section):
     glance_hold_s: float = Field(3.0, ge=0)
     glance_max: int = Field(3, ge=1)
     # A robot still standing within this of where its last goal ended faces that goal's
-    # object, which says nothing of the way on: a go-to given there ranks its matches by
-    # plain distance (``GoalConfig.behind_distance_factor`` counts the heading elsewhere).
-    # After narrow_sidewalks' white door, "go to the tree" took the tree "ahead" of the door,
-    # 10.3 m off beyond the building, over the one 6.6 m off along the walk. None: off.
+    # object, which says nothing of the way on: a go-to given there ranks its matches as
+    # from the heading that goal was given in (``GoalConfig.behind_distance_factor``; the
+    # plain distance when it had none). After narrow_sidewalks' white door, "go to the tree"
+    # took the tree "ahead" of the door, 10.3 m off beyond the building, over the one 6.6 m
+    # off along the walk; by the plain distance, the one beyond the building's side (8.63 m
+    # to its mapped edge) over the one ahead along the walk as the goals were given (8.72 m).
+    # The same holds where the robot turned to look (round, or at an object glimpsed) for a
+    # command it refused, until it leaves the place: the heading it had before the look
+    # counts (narrow_sidewalks' white door was given facing along the walk, and taken once
+    # the robot had turned 38 deg to look at it). None: off.
     arrived_here_m: float | None = Field(0.5, gt=0)
     # A go-to counted ahead ("the second door", "the next bench") for which the object map
     # holds too few such objects ahead is taken as a search: the robot drives up to this far
@@ -703,6 +709,7 @@ class PlannerNode(Node):
         self.paused_until_ns = 0
         self.look_until_ns = 0  # turning in place after a refusal until then
         self.look_from_yaw: float | None = None  # the heading the robot had when it began
+        self.look_from_xy: np.ndarray | None = None  # ... and where it stood
         self.look_yaws: list[float] = []  # the headings it turns through, in order
         self.look_text: str | None = None  # the command whose refusal began it
         self.look_hold_s = 0.0  # a glance holds its heading this long once there
@@ -744,6 +751,7 @@ class PlannerNode(Node):
         # where the objects of the goals it reached were ("go back to the lamp post")
         self.visited: deque[tuple[float, float]] = deque(maxlen=VISITED_MAX)
         self.arrived_xy: np.ndarray | None = None  # where the last goal reached ended
+        self.arrived_yaw: float | None = None  # the heading that goal was given in
         self.ground_z_m: float | None = None  # base_link height: the ground it stands on
         self.velocity = np.zeros(2)
         self.state_path = state_path
@@ -1025,14 +1033,19 @@ class PlannerNode(Node):
             and self.arrived_xy is not None
             and float(np.hypot(*(pose[:2] - self.arrived_xy))) <= here
         ):
-            # facing the object it reached: no heading (``arrived_here_m``). An ordinal counted
-            # ahead keeps it: counted all round, corridor_crowd's "second door" was the first
-            # door, with a patch of the end wall behind the start read as a door
-            pose = pose[:2]
-        elif self.now_ns() < self.look_until_ns and self.look_from_yaw is not None:
-            # a robot turning to look faces nowhere in particular: "the tree" is the one ahead
-            # of where it faced before (narrow_sidewalks' "go to the tree", given mid-turn,
-            # went to a tree to the left of the one ahead)
+            # facing the object it reached: the heading that goal was given in, or none
+            # (``arrived_here_m``). An ordinal counted ahead keeps its own: counted all round,
+            # corridor_crowd's "second door" was the first door, with a patch of the end wall
+            # behind the start read as a door
+            yaw = self.arrived_yaw
+            pose = pose[:2] if yaw is None else np.array([pose[0], pose[1], yaw])
+        elif self.look_from_yaw is not None and (
+            self.now_ns() < self.look_until_ns or self._still_where_it_looked(pose)
+        ):
+            # a robot turning to look faces nowhere in particular, and one that has looked
+            # faces what it looked at: "the tree" is the one ahead of where it faced before
+            # (narrow_sidewalks' "go to the tree", given mid-turn, went to a tree to the left
+            # of the one ahead)
             pose = np.array([pose[0], pose[1], self.look_from_yaw])
         # standing on the lawn its last goal crossed, where the walkways' grid lets it neither
         # move nor plan, it also looks for poses across that ground: on the walkways' grid
@@ -1095,6 +1108,7 @@ class PlannerNode(Node):
             return self._response(False, reason, candidates=cands)
         assert cmd is not None
         self.look_until_ns, self.look_text = 0, None  # any accepted command ends a look round
+        self.look_from_yaw = self.look_from_xy = None
         self._forget_glances()
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
             had = self.goal is not None
@@ -1359,7 +1373,7 @@ class PlannerNode(Node):
         angle = sum(abs(math.remainder(b - a, 2.0 * math.pi)) for a, b in itertools.pairwise(yaws))
         turn_s = angle / c.hold_look_yaw_rate_radps
         self.look_until_ns = now + int(c.refused_look_time_factor * turn_s * 1e9)
-        self.look_from_yaw = y0
+        self.look_from_yaw, self.look_from_xy = y0, self.pose[:2].copy()
         self.log.info(
             "%s: turning through %.0f deg (%.1f s)",
             "too few of the kind asked for are known ahead: looking ahead"
@@ -1369,6 +1383,16 @@ class PlannerNode(Node):
             turn_s,
         )
         return True
+
+    def _still_where_it_looked(self, pose: np.ndarray) -> bool:
+        """Whether the robot stands within ``arrived_here_m`` of where its last look (round,
+        or a glance) for a refused command began."""
+        here, at = self.cfg.arrived_here_m, self.look_from_xy
+        return (
+            here is not None
+            and at is not None
+            and float(np.hypot(*(np.asarray(pose)[:2] - at))) <= here
+        )
 
     def _forget_glances(self) -> None:
         """No glance under way or made: a new look round, or a command taken, starts afresh."""
@@ -1400,7 +1424,8 @@ class PlannerNode(Node):
         yaw = math.atan2(p[1] - here[1], p[0] - here[0])
         turn = math.remainder(yaw - y0, 2.0 * math.pi)
         self.look_yaws = [yaw]
-        self.look_from_yaw = y0
+        if self.look_from_yaw is None or not self._still_where_it_looked(self.pose):
+            self.look_from_yaw, self.look_from_xy = y0, here.copy()
         self.glanced_xy.append(p.copy())
         self.look_hold_s, self.look_hold_until_ns = c.glance_hold_s, 0
         turn_s = abs(turn) / c.hold_look_yaw_rate_radps
@@ -1542,6 +1567,7 @@ class PlannerNode(Node):
                 self._publish_command(0.0, 0.0)
                 self._note_visited(goal)
                 self.arrived_xy = pose[:2].copy()
+                self.arrived_yaw = goal.origin_yaw
                 self._end_goal(GoalStatus.SUCCEEDED, f"reached the {goal.label}")
                 return
             if (now - goal.started_ns) / 1e9 > self.cfg.goal_timeout_s:

@@ -130,7 +130,8 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.log, node._crossing = _node(cfg).log, None
     node.objects = objects
     node.pose, node.start_pose, node.trail, node.visited = np.asarray(pose), None, [], []
-    node.arrived_xy, node.agents = None, None
+    node.arrived_xy, node.arrived_yaw, node.agents = None, None, None
+    node.look_from_yaw = node.look_from_xy = None
     node.grid_view = GridView(grid, np.zeros(grid.cost.shape, bool), grid.cost)
     node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
     node.look_until_ns = node.paused_until_ns = 0
@@ -244,6 +245,43 @@ def test_where_its_last_goal_ended_the_nearest_match_wins_whatever_it_faces(reso
     node.arrived_xy = np.array([2.0, 1.0])
     assert node._handle_text("go to the tree").accepted
     assert node.goal is not None and node.goal.object_id == 2
+
+
+def test_where_its_last_goal_ended_the_heading_that_goal_was_given_in_counts(resolver) -> None:
+    # narrow_sidewalks: at the white door, "go to the tree" took the tree beyond the
+    # building's side, 8.63 m off by the plain distance, over the one ahead along the walk as
+    # the goals were given (8.72 m)
+    cfg = PlannerNodeConfig()
+    grid = make_grid(np.zeros((80, 80), bool))
+    along = make_object(1, "tree", 6.6, 1.0)  # 4.6 m off along the walk (+x)
+    side = make_object(2, "tree", 1.8, 5.3)  # 4.3 m off, to the left of the walk
+    at = [2.0, 1.0, 0.6]  # facing the door it reached
+    node = _text_node(cfg, resolver, grid, at, [along, side])
+    node.arrived_xy = np.array(at[:2])
+    assert node._handle_text("go to the tree").accepted
+    assert node.goal is not None and node.goal.object_id == 2  # no heading known: the nearest
+    node = _text_node(cfg, resolver, grid, at, [along, side])
+    node.arrived_xy, node.arrived_yaw = np.array(at[:2]), 0.0
+    assert node._handle_text("go to the tree").accepted
+    assert node.goal is not None and node.goal.object_id == 1
+    assert node.goal.origin_yaw == 0.0  # the heading this goal is given in, in its turn
+
+
+def test_a_goal_given_after_a_look_counts_from_where_it_faced_before_until_it_moves(
+    resolver,
+) -> None:
+    # narrow_sidewalks: "go to the white door", refused, had the robot look round and then
+    # turn 38 deg to look at the door; taken facing it, "the tree" was then counted from there
+    cfg = PlannerNodeConfig()
+    grid = make_grid(np.zeros((80, 80), bool))
+    ahead = make_object(1, "tree", 6.5, 1.5)  # 5.5 m along the heading it had
+    left = make_object(2, "tree", 1.3, 6.3)  # 5.3 m to its left, which it faced to look
+    for xy, want in (([1.0, 1.0], 1), ([1.0, 2.0], 2)):  # still there, or 1 m on
+        node = _text_node(cfg, resolver, grid, [*xy, np.pi / 2], [ahead, left])
+        node.look_from_yaw, node.look_from_xy = 0.0, np.array([1.0, 1.0])  # the look is over
+        assert node._handle_text("go to the tree").accepted
+        assert node.goal is not None and node.goal.object_id == want
+        assert node.look_from_yaw is None and node.look_from_xy is None  # a goal ends it
 
 
 def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_again(
