@@ -216,6 +216,47 @@ def passage_heading(
     return float(math.remainder(float(ang[best]), 2.0 * math.pi))
 
 
+#: a search's way is turned by up to this, in steps of SEARCH_SNAP_STEP_RAD, to end in the open
+SEARCH_END_TURN_RAD = math.radians(15.0)
+
+
+def heading_ending_in_the_open(
+    from_xy: np.ndarray,
+    heading_rad: float,
+    reach_m: float,
+    signed_distance_m: np.ndarray,
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    clearance_m: float,
+    max_turn_rad: float = SEARCH_END_TURN_RAD,
+) -> float:
+    """``heading_rad``, or the heading nearest it within ``max_turn_rad`` whose end
+    ``reach_m`` on from ``from_xy`` keeps ``clearance_m`` of signed distance (an unknown
+    distance counts: unseen ground, which the global planner may cross) when its own end lies
+    inside that margin on the grid; itself when none does. A way a few degrees off a
+    corridor's axis ends beyond its wall 12 m on: corridor_crowd's search, re-aimed along 5
+    deg, ended at y 0.99 m (the walls at 0.9 m), in the wall's margin, and no path led there
+    for the rest of the goal. Pure."""
+    sd = np.asarray(signed_distance_m)
+    h, w = sd.shape
+    res = float(resolution_m)
+    n = round(max_turn_rad / SEARCH_SNAP_STEP_RAD)
+    k = np.arange(1, n + 1)
+    offs = np.concatenate([[0.0], np.ravel(np.column_stack([k, -k]))]) * SEARCH_SNAP_STEP_RAD
+    ang = heading_rad + offs
+    ends = np.asarray(from_xy, dtype=np.float64)[:2] + reach_m * np.column_stack(
+        [np.cos(ang), np.sin(ang)]
+    )
+    ix, iy = np.moveaxis(cell_of(ends, res, origin_xy_m), -1, 0)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    d = np.full(len(ends), np.nan)
+    d[inside] = sd[iy[inside], ix[inside]]
+    ok = np.flatnonzero(~np.isfinite(d) | (d >= clearance_m))
+    if not ok.size or ok[0] == 0:
+        return float(heading_rad)
+    return float(math.remainder(float(ang[ok[0]]), 2.0 * math.pi))
+
+
 def look_headings(yaw0: float, angle_rad: float, sweep: bool) -> list[float]:
     """The headings a look from ``yaw0`` turns through, in order.
 
@@ -1246,6 +1287,16 @@ class PlannerNode(Node):
                 with np.errstate(invalid="ignore"):
                     structure = (cost >= self.cfg.global_planner.lethal_cost) & ~view.unseen
                 heading = passage_heading(structure, ground[1], ground[2], xy, heading)
+                grid = view.grid
+                heading = heading_ending_in_the_open(
+                    xy,
+                    heading,
+                    far,
+                    grid.signed_distance_m,
+                    grid.resolution_m,
+                    grid.origin_xy_m,
+                    self.cfg.global_planner.curb_margin_m + grid.resolution_m,
+                )
         return np.r_[
             np.asarray(xy, float)[:2] + far * np.array([math.cos(heading), math.sin(heading)]),
             heading,

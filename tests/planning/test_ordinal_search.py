@@ -303,3 +303,26 @@ def test_a_search_way_a_few_degrees_off_a_corridor_runs_along_its_walls() -> Non
     far = np.zeros_like(walls)
     far[:, 160] = True  # a wall along y at x = 6 m
     assert passage_heading(far, res, origin, here, math.radians(80.0)) == math.radians(80.0)
+
+
+def test_a_search_that_would_end_in_a_walls_margin_turns_to_end_in_the_open() -> None:
+    # corridor_crowd: re-aimed along 5 deg, the search ended at y 0.99 m, the walls at 0.9 m
+    from planning.planner_node import heading_ending_in_the_open
+    from planning.traversability import signed_distance
+
+    occ = np.zeros((40, 200), bool)  # y 0-4 m, the corridor's floor y 1.1-2.9 m
+    occ[:11, :] = occ[29:, :] = True
+    sd = signed_distance(occ, 0.1, 5.0)
+    here = np.array([0.5, 1.7])
+    five = np.radians(5.0)
+    new = heading_ending_in_the_open(here, five, 12.0, sd, 0.1, np.zeros(2), 0.55)
+    end_y = here[1] + 12.0 * np.sin(new)
+    assert 0.0 < new < five and 1.1 + 0.55 <= end_y <= 2.9 - 0.55  # the nearest heading
+    assert new >= np.radians(3.0) - 1e-9  # that ends in the open: turned no further
+    # ending in the open already, or on unseen ground: as it was
+    assert heading_ending_in_the_open(here, 0.0, 12.0, sd, 0.1, np.zeros(2), 0.55) == 0.0
+    unseen = sd.copy()
+    unseen[:, 100:] = np.nan
+    assert heading_ending_in_the_open(here, five, 12.0, unseen, 0.1, np.zeros(2), 0.55) == five
+    # nowhere within the turn: as it was
+    assert heading_ending_in_the_open(here, 1.2, 12.0, sd, 0.1, np.zeros(2), 0.55) == 1.2
