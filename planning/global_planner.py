@@ -48,6 +48,7 @@ __all__ = [
     "escape_cell",
     "fill_blind_zone",
     "keep_right",
+    "layer_at",
     "level_support",
     "mark_unknown_steps",
     "room_to_the_right_m",
@@ -124,6 +125,20 @@ class ReplanDecision:
 def cell_of(xy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -> np.ndarray:
     """Integer cell (ix, iy) of world points (..., 2)."""
     return np.floor((np.asarray(xy) - origin_xy_m) / resolution_m).astype(np.int64)
+
+
+def layer_at(
+    xy: np.ndarray, layer: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray, fill: float
+) -> np.ndarray:
+    """A layer's values at world points (..., 2), ``fill`` off the grid, in the layer's own
+    precision (or float32)."""
+    layer = np.asarray(layer)
+    h, w = layer.shape
+    ix, iy = np.moveaxis(cell_of(xy, resolution_m, origin_xy_m), -1, 0)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    out = np.full(ix.shape, fill, dtype=np.result_type(layer.dtype, np.float32))
+    out[inside] = layer[iy[inside], ix[inside]]
+    return out
 
 
 def cell_centre(ixy: np.ndarray, resolution_m: float, origin_xy_m: np.ndarray) -> np.ndarray:
@@ -840,17 +855,12 @@ def room_to_the_right_m(
     res = float(resolution_m)
     cost = np.asarray(cost)
     sd = np.asarray(signed_distance_m)
-    h, w = sd.shape
     reach = np.arange(1, math.ceil(below_width_m / res) + 1) * res  # (K,)
 
     # the layers are read at the probes only (this runs at the control rate, on a few
-    # thousand cells of a grid of 10^5)
+    # thousand cells of a grid of 10^5), compared in the layer's own precision
     def at(xy: np.ndarray, layer: np.ndarray, fill: float) -> np.ndarray:
-        ix, iy = np.moveaxis(cell_of(xy, res, origin_xy_m), -1, 0)
-        inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        out = np.full(ix.shape, fill, dtype=np.result_type(layer.dtype, np.float32))
-        out[inside] = layer[iy[inside], ix[inside]]  # compared in the layer's own precision
-        return out
+        return layer_at(xy, layer, res, origin_xy_m, fill)
 
     def passable(xy: np.ndarray) -> np.ndarray:  # off the grid: no distance, not passable
         c, d = at(xy, cost, np.nan), at(xy, sd, np.nan)

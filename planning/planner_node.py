@@ -39,6 +39,7 @@ from planning.global_planner import (
     cell_of,
     fill_blind_zone,
     keep_right,
+    layer_at,
     mark_unknown_steps,
     without_walkers,
 )
@@ -237,9 +238,6 @@ def heading_ending_in_the_open(
     corridor's axis ends beyond its wall 12 m on: corridor_crowd's search, re-aimed along 5
     deg, ended at y 0.99 m (the walls at 0.9 m), in the wall's margin, and no path led there
     for the rest of the goal. Pure."""
-    sd = np.asarray(signed_distance_m)
-    h, w = sd.shape
-    res = float(resolution_m)
     n = round(max_turn_rad / SEARCH_SNAP_STEP_RAD)
     k = np.arange(1, n + 1)
     offs = np.concatenate([[0.0], np.ravel(np.column_stack([k, -k]))]) * SEARCH_SNAP_STEP_RAD
@@ -247,10 +245,7 @@ def heading_ending_in_the_open(
     ends = np.asarray(from_xy, dtype=np.float64)[:2] + reach_m * np.column_stack(
         [np.cos(ang), np.sin(ang)]
     )
-    ix, iy = np.moveaxis(cell_of(ends, res, origin_xy_m), -1, 0)
-    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-    d = np.full(len(ends), np.nan)
-    d[inside] = sd[iy[inside], ix[inside]]
+    d = layer_at(ends, signed_distance_m, float(resolution_m), origin_xy_m, np.nan)
     ok = np.flatnonzero(~np.isfinite(d) | (d >= clearance_m))
     if not ok.size or ok[0] == 0:
         return float(heading_rad)
@@ -1060,7 +1055,6 @@ class PlannerNode(Node):
             return self._response(False, "no localisation yet (no /odom); try again shortly")
         trail, visited = self._whereabouts()
         pose = self.pose
-        here = self.cfg.arrived_here_m
         parsed = parse_command(text, self.cfg.goals)
         counted_ahead = (
             isinstance(parsed, GoalCommand)
@@ -1068,12 +1062,7 @@ class PlannerNode(Node):
             and parsed.target.ahead
             and parsed.target.ordinal is not None
         )
-        if (
-            here is not None
-            and not counted_ahead
-            and self.arrived_xy is not None
-            and float(np.hypot(*(pose[:2] - self.arrived_xy))) <= here
-        ):
+        if not counted_ahead and self._still_at(pose, self.arrived_xy):
             # facing the object it reached: the heading that goal was given in, or none
             # (``arrived_here_m``). An ordinal counted ahead keeps its own: counted all round,
             # corridor_crowd's "second door" was the first door, with a patch of the end wall
@@ -1081,7 +1070,7 @@ class PlannerNode(Node):
             yaw = self.arrived_yaw
             pose = pose[:2] if yaw is None else np.array([pose[0], pose[1], yaw])
         elif self.look_from_yaw is not None and (
-            self.now_ns() < self.look_until_ns or self._still_where_it_looked(pose)
+            self.now_ns() < self.look_until_ns or self._still_at(pose, self.look_from_xy)
         ):
             # a robot turning to look faces nowhere in particular, and one that has looked
             # faces what it looked at: "the tree" is the one ahead of where it faced before
@@ -1435,10 +1424,10 @@ class PlannerNode(Node):
         )
         return True
 
-    def _still_where_it_looked(self, pose: np.ndarray) -> bool:
-        """Whether the robot stands within ``arrived_here_m`` of where its last look (round,
-        or a glance) for a refused command began."""
-        here, at = self.cfg.arrived_here_m, self.look_from_xy
+    def _still_at(self, pose: np.ndarray, at: np.ndarray | None) -> bool:
+        """Whether the robot at ``pose`` stands within ``arrived_here_m`` of ``at`` (where its
+        last goal ended, or where its last look for a refused command began)."""
+        here = self.cfg.arrived_here_m
         return (
             here is not None
             and at is not None
@@ -1475,7 +1464,7 @@ class PlannerNode(Node):
         yaw = math.atan2(p[1] - here[1], p[0] - here[0])
         turn = math.remainder(yaw - y0, 2.0 * math.pi)
         self.look_yaws = [yaw]
-        if self.look_from_yaw is None or not self._still_where_it_looked(self.pose):
+        if self.look_from_yaw is None or not self._still_at(self.pose, self.look_from_xy):
             self.look_from_yaw, self.look_from_xy = y0, here.copy()
         self.glanced_xy.append(p.copy())
         self.look_hold_s, self.look_hold_until_ns = c.glance_hold_s, 0

@@ -204,7 +204,7 @@ def test_a_robot_stranded_on_the_lawn_takes_the_near_match_across_it(resolver) -
     assert node.goal.over_nonfree_ground
 
 
-def test_a_goal_given_while_the_robot_turns_to_look_counts_ahead_from_where_it_faced(
+def test_a_goal_given_during_or_after_a_look_counts_ahead_from_where_it_faced_before(
     resolver,
 ) -> None:
     # narrow_sidewalks: "go to the tree", given while the robot turned round after a refusal,
@@ -221,6 +221,15 @@ def test_a_goal_given_while_the_robot_turns_to_look_counts_ahead_from_where_it_f
     assert node._handle_text("go to the tree").accepted
     assert node.goal is not None and node.goal.object_id == 1
     assert node.goal.origin_yaw == 0.0
+    # the look over, facing what it looked at ("go to the white door", refused, had the robot
+    # look round, then turn 38 deg to the door; taken facing it, "the tree" was counted from
+    # there): the heading before the look counts while it stands where it looked from
+    for xy, want in (([1.0, 1.0], 1), ([1.0, 2.0], 2)):  # still there, or 1 m on
+        node = _text_node(cfg, resolver, grid, [*xy, np.pi / 2], [ahead, left])
+        node.look_from_yaw, node.look_from_xy = 0.0, np.array([1.0, 1.0])
+        assert node._handle_text("go to the tree").accepted
+        assert node.goal is not None and node.goal.object_id == want
+        assert node.look_from_yaw is None and node.look_from_xy is None  # a goal ends it
 
 
 def test_where_its_last_goal_ended_the_nearest_match_wins_whatever_it_faces(resolver) -> None:
@@ -265,23 +274,6 @@ def test_where_its_last_goal_ended_the_heading_that_goal_was_given_in_counts(res
     assert node._handle_text("go to the tree").accepted
     assert node.goal is not None and node.goal.object_id == 1
     assert node.goal.origin_yaw == 0.0  # the heading this goal is given in, in its turn
-
-
-def test_a_goal_given_after_a_look_counts_from_where_it_faced_before_until_it_moves(
-    resolver,
-) -> None:
-    # narrow_sidewalks: "go to the white door", refused, had the robot look round and then
-    # turn 38 deg to look at the door; taken facing it, "the tree" was then counted from there
-    cfg = PlannerNodeConfig()
-    grid = make_grid(np.zeros((80, 80), bool))
-    ahead = make_object(1, "tree", 6.5, 1.5)  # 5.5 m along the heading it had
-    left = make_object(2, "tree", 1.3, 6.3)  # 5.3 m to its left, which it faced to look
-    for xy, want in (([1.0, 1.0], 1), ([1.0, 2.0], 2)):  # still there, or 1 m on
-        node = _text_node(cfg, resolver, grid, [*xy, np.pi / 2], [ahead, left])
-        node.look_from_yaw, node.look_from_xy = 0.0, np.array([1.0, 1.0])  # the look is over
-        assert node._handle_text("go to the tree").accepted
-        assert node.goal is not None and node.goal.object_id == want
-        assert node.look_from_yaw is None and node.look_from_xy is None  # a goal ends it
 
 
 def test_a_command_refused_again_after_its_look_round_does_not_turn_the_robot_again(
