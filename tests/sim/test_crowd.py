@@ -149,3 +149,21 @@ def test_a_walker_reaches_a_node_the_robot_stands_at_at_its_keep_out() -> None:
         if int(crowd.target[0]) == 1:
             break
     assert int(crowd.target[0]) == 1 and float(crowd.pos[0, 0]) < 1.0
+
+
+def test_the_corridor_crowd_lets_a_robot_through_on_the_right_not_on_the_axis() -> None:
+    """``bench/crowd_lane.py``: the crowd model alone lets a robot that keeps 0.3 m right of
+    corridor_crowd's axis reach the second door's standoff band (7.1 m along) in well under
+    the goal's 120 s; one on the axis, where walkers coming the other way cannot pass it,
+    does not get there in that time."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "crowd_lane.py"
+    spec = importlib.util.spec_from_file_location("crowd_lane", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    made, t = bench.drive("corridor_crowd", -0.3, 0.8, 2, 40.0, 20.0, 0.6, 7.1)
+    assert t is not None and t < 40.0 and made > 7.1
+    made, t = bench.drive("corridor_crowd", 0.0, 0.95, 0, 40.0, 20.0, 0.6, 7.1)
+    assert t is None and made < 7.1
