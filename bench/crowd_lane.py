@@ -53,8 +53,8 @@ def drive(
     """(distance made along the corridor in ``seconds``, time to ``goal_m`` or None)."""
     sc = load_scenario(scenario)
     world = build_world(load_world(sc.world), sc.seed)
-    if not world.corridors:
-        raise SystemExit(f"scenario {scenario}: its world has no corridor")
+    if sc.crowd.area != "corridor" or not world.corridors:
+        raise SystemExit(f"scenario {scenario}: its crowd does not walk a corridor")
     a, b = (np.asarray(p, float) for p in world.corridors[0])
     axis = (b - a) / np.linalg.norm(b - a)
     left = np.array([-axis[1], axis[0]])
