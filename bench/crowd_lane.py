@@ -26,6 +26,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,15 +34,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stack.drivers.sim.config import load_scenario, load_world
 from stack.drivers.sim.crowd import Crowd
-from stack.drivers.sim.world import build_world
+from stack.drivers.sim.world import World, build_world
 
 log = logging.getLogger("bench.crowd_lane")
 
 NEAR_M = 0.6  # never nearer a walker's centre than this (robot 0.35 + walker 0.25: touching)
 
 
+def corridor(scenario: str) -> tuple[Any, World]:
+    """The scenario and its world; SystemExit when its crowd does not walk a corridor."""
+    sc = load_scenario(scenario)
+    world = build_world(load_world(sc.world), sc.seed)
+    if sc.crowd.area != "corridor" or not world.corridors:
+        raise SystemExit(f"scenario {scenario}: its crowd does not walk a corridor")
+    return sc, world
+
+
 def drive(
-    scenario: str,
+    sc: Any,
+    world: World,
     lane_m: float,
     clear_m: float,
     seed: int,
@@ -51,10 +62,6 @@ def drive(
     goal_m: float,
 ) -> tuple[float, float | None]:
     """(distance made along the corridor in ``seconds``, time to ``goal_m`` or None)."""
-    sc = load_scenario(scenario)
-    world = build_world(load_world(sc.world), sc.seed)
-    if sc.crowd.area != "corridor" or not world.corridors:
-        raise SystemExit(f"scenario {scenario}: its crowd does not walk a corridor")
     a, b = (np.asarray(p, float) for p in world.corridors[0])
     axis = (b - a) / np.linalg.norm(b - a)
     left = np.array([-axis[1], axis[0]])
@@ -68,13 +75,13 @@ def drive(
     reached = None
     for k in range(round(seconds / dt)):
         nxt = robot + step
-        d_next = np.linalg.norm(crowd.pos - nxt, axis=1)
-        d_now = np.linalg.norm(crowd.pos - robot, axis=1)
-        clear = not len(d_next) or np.min(d_next) >= clear_m
-        no_nearer = len(d_next) and np.min(d_next) >= min(np.min(d_now), clear_m)
-        velocity = np.zeros(2)
-        if clear or (no_nearer and np.min(d_next) >= NEAR_M):
-            robot, velocity = nxt, step / dt
+        d_next = np.linalg.norm(crowd.pos - nxt, axis=1).min(initial=np.inf)
+        d_now = np.linalg.norm(crowd.pos - robot, axis=1).min(initial=np.inf)
+        # on where the step keeps the clearance, or takes the robot no nearer anyone
+        go = d_next >= clear_m or (d_next >= min(d_now, clear_m) and d_next >= NEAR_M)
+        velocity = step / dt if go else np.zeros(2)
+        if go:
+            robot = nxt
         crowd.step(robot, velocity)
         if reached is None and float(np.dot(robot - start, axis)) >= goal_m:
             reached = (k + 1) * dt
@@ -96,13 +103,15 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.seeds < 1 or args.seconds <= 0 or args.speed <= 0:
         ap.error("--seeds, --seconds and --speed must be positive")
+    sc, world = corridor(args.scenario)
     rows = []
     for lane in args.lanes:
         for clear in args.clear:
             made, times = [], []
             for seed in range(args.seeds):
                 m, t = drive(
-                    args.scenario,
+                    sc,
+                    world,
                     lane,
                     clear,
                     seed,
