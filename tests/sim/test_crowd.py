@@ -170,3 +170,22 @@ def test_the_corridor_crowd_lets_a_robot_through_on_the_right_not_on_the_axis() 
     assert t is None and made < 7.1
     with pytest.raises(SystemExit, match="does not walk a corridor"):
         bench.corridor("campus_crowd")
+
+
+def test_walkers_who_sidestep_the_robot_stay_inside_the_corridor_walls() -> None:
+    """The keep-out's sidestep (one walking straight at the robot steps to his right) never
+    takes a walker through a wall: with the robot standing in corridor_crowd's 1.8 m
+    corridor, 0.13 m right of its axis, every walker stays between the walls (+-0.9 m, less
+    his radius). It pushed 10-12 of the 40 through them within 100 s before."""
+    from stack.drivers.sim.config import load_scenario, load_world
+    from stack.drivers.sim.world import build_world
+
+    sc = load_scenario("corridor_crowd")
+    world = build_world(load_world(sc.world), sc.seed)
+    crowd = Crowd(sc.crowd, world, np.random.default_rng(0), 100, np.array([1.5, 0.0]))
+    robot = np.array([3.5, -0.13])
+    widest = 0.0
+    for k in range(700):
+        crowd.step(robot if k >= 200 else np.array([1.5, 0.0]), np.zeros(2))
+        widest = max(widest, float(np.abs(crowd.pos[:, 1]).max()))
+    assert widest < 0.9 - 0.5 * sc.crowd.radius_m, widest

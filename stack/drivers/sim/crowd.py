@@ -94,6 +94,19 @@ def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
     return force
 
 
+def _wall_distance_m(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """(N,) distance from each point (N, 2) to the nearest wall segment (S, 4); inf without
+    walls."""
+    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if not len(seg) or not len(pts):
+        return np.full(len(pts), np.inf)
+    a, ab = seg[:, 0:2], seg[:, 2:4] - seg[:, 0:2]
+    len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    t = np.clip(np.einsum("nsk,sk->ns", pts[:, None, :] - a, ab) / len2, 0.0, 1.0)
+    return np.min(np.linalg.norm(pts[:, None, :] - (a + t[..., None] * ab), axis=2), axis=1)
+
+
 @dataclass
 class Agents:
     """Ground truth of the pedestrians at one instant."""
@@ -274,8 +287,21 @@ class Crowd:
         step_t = step - np.minimum(np.sum(step * u, axis=1), 0.0)[:, None] * u
         vel_t = vel - np.minimum(np.sum(vel * u, axis=1), 0.0)[:, None] * u
         head_on = np.linalg.norm(vel_t, axis=1) < 0.3 * np.linalg.norm(vel, axis=1)
-        step_t[head_on] += 0.5 * np.linalg.norm(step[head_on], axis=1)[:, None] * right[head_on]
-        vel_t[head_on] += 0.5 * np.linalg.norm(vel[head_on], axis=1)[:, None] * right[head_on]
+        side_t = 0.5 * np.linalg.norm(step, axis=1)[:, None] * right
+        side_v = 0.5 * np.linalg.norm(vel, axis=1)[:, None] * right
+        # the sidestep never takes anyone into a wall: where it would bring a body nearer a
+        # wall than its radius (and nearer than it was), it is left out. Without this check
+        # it pushed a quarter of corridor_crowd's walkers through the corridor's walls
+        segs = self.world.obstacle_segments
+        if np.any(head_on) and len(segs):
+            cand = old[head_on] + step_t[head_on] + side_t[head_on]
+            before = _wall_distance_m(old[head_on], segs)
+            after = _wall_distance_m(cand, segs)
+            blocked = np.zeros(len(idx), bool)
+            blocked[np.flatnonzero(head_on)] = after < np.minimum(before, self.cfg.radius_m)
+            head_on &= ~blocked
+        step_t[head_on] += side_t[head_on]
+        vel_t[head_on] += side_v[head_on]
         new[idx] = old + step_t  # perpendicular to u: never closer than before
         st[idx, 2:4] = vel_t
 
