@@ -61,6 +61,17 @@ def import_pysocialforce():
     return pysocialforce
 
 
+def _from_walls(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """(N, S, 2) from each wall segment's nearest point (segments (S, 4): x0, y0, x1, y1) to
+    each point (N, 2)."""
+    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    a, ab = seg[:, 0:2], seg[:, 2:4] - seg[:, 0:2]
+    len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    t = np.clip(np.einsum("nsk,sk->ns", pts[:, None, :] - a, ab) / len2, 0.0, 1.0)
+    return pts[:, None, :] - (a + t[..., None] * ab)
+
+
 def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
     """The social force model's wall force, one term per wall: each wall segment within the
     force's ``threshold`` pushes a pedestrian away from its nearest point with
@@ -70,8 +81,6 @@ def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
     reach: 35 m/s^2 at 0.5 m from a wall, twenty times what walking towards a goal can give, so
     in a 1.8 m corridor its pedestrians were held on the axis and two who met could not pass."""
     seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
-    a, ab = seg[:, 0:2], seg[:, 2:4] - seg[:, 0:2]
-    len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
 
     class ObstacleForce(psf.forces.Force):
         def _get_force(self) -> np.ndarray:
@@ -81,8 +90,7 @@ def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
                 return force
             sigma = self.config("sigma", 0.2)
             threshold = self.config("threshold", 0.2)
-            t = np.clip(np.einsum("nsk,sk->ns", pos[:, None, :] - a, ab) / len2, 0.0, 1.0)
-            diff = pos[:, None, :] - (a + t[..., None] * ab)  # (N, S, 2): wall -> pedestrian
+            diff = _from_walls(pos, seg)  # (N, S, 2): wall -> pedestrian
             norm = np.linalg.norm(diff, axis=2)
             gap = norm - radius_m
             w = np.where((gap < threshold) & (norm > 0), np.exp(-gap / sigma), 0.0)
@@ -97,14 +105,10 @@ def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
 def _wall_distance_m(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """(N,) distance from each point (N, 2) to the nearest wall segment (S, 4); inf without
     walls."""
-    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    if not len(seg) or not len(pts):
+    if not len(np.asarray(segments).reshape(-1, 4)) or not len(pts):
         return np.full(len(pts), np.inf)
-    a, ab = seg[:, 0:2], seg[:, 2:4] - seg[:, 0:2]
-    len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-    t = np.clip(np.einsum("nsk,sk->ns", pts[:, None, :] - a, ab) / len2, 0.0, 1.0)
-    return np.min(np.linalg.norm(pts[:, None, :] - (a + t[..., None] * ab), axis=2), axis=1)
+    return np.min(np.linalg.norm(_from_walls(pts, segments), axis=2), axis=1)
 
 
 @dataclass
