@@ -26,7 +26,13 @@ def test_yield_scale_only_for_people_ahead_in_the_lane() -> None:
 
 
 def _crowd(pos: np.ndarray) -> SimpleNamespace:
-    return SimpleNamespace(cfg=SimpleNamespace(robot_keep_out_m=0.85), n=len(pos), pos=pos.copy())
+    """The parts of a ``Crowd`` its keep-out reads, in open ground (no walls)."""
+    return SimpleNamespace(
+        cfg=SimpleNamespace(robot_keep_out_m=0.85, radius_m=0.25),
+        world=SimpleNamespace(obstacle_segments=np.zeros((0, 4))),
+        n=len(pos),
+        pos=pos.copy(),
+    )
 
 
 def test_pedestrians_slide_around_the_robot_and_never_get_closer() -> None:
