@@ -26,13 +26,12 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from stack.drivers.sim.config import load_scenario, load_world
+from stack.drivers.sim.config import ScenarioConfig, load_scenario, load_world
 from stack.drivers.sim.crowd import Crowd
 from stack.drivers.sim.world import World, build_world
 
@@ -41,7 +40,7 @@ log = logging.getLogger("bench.crowd_lane")
 NEAR_M = 0.6  # never nearer a walker's centre than this (robot 0.35 + walker 0.25: touching)
 
 
-def corridor(scenario: str) -> tuple[Any, World]:
+def corridor(scenario: str) -> tuple[ScenarioConfig, World]:
     """The scenario and its world; SystemExit when its crowd does not walk a corridor."""
     sc = load_scenario(scenario)
     world = build_world(load_world(sc.world), sc.seed)
@@ -51,7 +50,7 @@ def corridor(scenario: str) -> tuple[Any, World]:
 
 
 def drive(
-    sc: Any,
+    sc: ScenarioConfig,
     world: World,
     lane_m: float,
     clear_m: float,
@@ -79,10 +78,9 @@ def drive(
         d_now = np.linalg.norm(crowd.pos - robot, axis=1).min(initial=np.inf)
         # on where the step keeps the clearance, or takes the robot no nearer anyone
         go = d_next >= clear_m or (d_next >= min(d_now, clear_m) and d_next >= NEAR_M)
-        velocity = step / dt if go else np.zeros(2)
         if go:
             robot = nxt
-        crowd.step(robot, velocity)
+        crowd.step(robot, step / dt if go else np.zeros(2))
         if reached is None and float(np.dot(robot - start, axis)) >= goal_m:
             reached = (k + 1) * dt
     return float(np.dot(robot - start, axis)), reached

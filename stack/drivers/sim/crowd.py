@@ -105,10 +105,7 @@ def _wall_force(psf, scene, segments: np.ndarray, radius_m: float):
 def _wall_distance_m(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """(N,) distance from each point (N, 2) to the nearest wall segment (S, 4); inf without
     walls."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    if not len(np.asarray(segments).reshape(-1, 4)) or not len(pts):
-        return np.full(len(pts), np.inf)
-    return np.min(np.linalg.norm(_from_walls(pts, segments), axis=2), axis=1)
+    return np.linalg.norm(_from_walls(points, segments), axis=2).min(axis=1, initial=np.inf)
 
 
 @dataclass
@@ -296,14 +293,12 @@ class Crowd:
         # the sidestep never takes anyone into a wall: where it would bring a body nearer a
         # wall than its radius (and nearer than it was), it is left out. Without this check
         # it pushed a quarter of corridor_crowd's walkers through the corridor's walls
-        segs = self.world.obstacle_segments
-        if np.any(head_on) and len(segs):
-            cand = old[head_on] + step_t[head_on] + side_t[head_on]
-            before = _wall_distance_m(old[head_on], segs)
-            after = _wall_distance_m(cand, segs)
-            blocked = np.zeros(len(idx), bool)
-            blocked[np.flatnonzero(head_on)] = after < np.minimum(before, self.cfg.radius_m)
-            head_on &= ~blocked
+        k = np.flatnonzero(head_on)
+        if len(k):
+            segs = self.world.obstacle_segments
+            before = _wall_distance_m(old[k], segs)
+            after = _wall_distance_m(old[k] + step_t[k] + side_t[k], segs)
+            head_on[k[after < np.minimum(before, self.cfg.radius_m)]] = False
         step_t[head_on] += side_t[head_on]
         vel_t[head_on] += side_v[head_on]
         new[idx] = old + step_t  # perpendicular to u: never closer than before
