@@ -63,7 +63,11 @@ from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import TURNING, MpcConfig, MpcController
 from planning.odom_gate import OdomGate, OdomGateConfig
 from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
-from planning.traversability import TraversabilityConfig, clearance_distance
+from planning.traversability import (
+    TraversabilityConfig,
+    clearance_distance,
+    standing_obstacles,
+)
 from stack import msgs
 from stack.bus import BusConfig, PublisherWatch
 from stack.config import Section
@@ -367,11 +371,14 @@ class PlannerNodeConfig(Section):
     # walking the other way pass on the side left to them, keeping to their own right. On the
     # axis of corridor_crowd's 1.8 m corridor the robot left no walker room to pass it (the
     # crowd keeps 0.85 m from its centre; a walker's centre can be 0.65 m off the axis at
-    # most): they piled up round it, and the grid mapped them as obstacles all round. None:
-    # the robot tracks the path itself.
-    keep_right_m: float | None = Field(0.5, gt=0)
+    # most): they piled up round it, and the grid mapped them as obstacles all round. The
+    # crowd model alone (``bench/crowd_lane.py``) lets a robot through only some 0.3 m right of
+    # the axis: the offset reaches (1 m) past wherever the global path lies, and the clearance
+    # (0.5 m, of the signed distance with the walls' relief: ``standing_margin_m``) is what
+    # decides how far right the robot goes. None: the robot tracks the path itself.
+    keep_right_m: float | None = Field(1.0, gt=0)
     keep_right_below_width_m: float = Field(2.6, gt=0)
-    keep_right_clearance_m: float = Field(0.55, ge=0)
+    keep_right_clearance_m: float = Field(0.5, ge=0)
     keep_right_walkers_within_m: float = Field(6.0, gt=0)
     keep_right_taper_m: float = Field(1.5, ge=0)
     # ... only where what is to the right stands at least this high (a wall, not a curb or a
@@ -433,6 +440,18 @@ class PlannerNodeConfig(Section):
     # wide between ragged lawn edges left no cell for the robot's centre. The safety layer
     # does not stop for such cells (the MPC and the planner keep this clearance).
     nonfree_ground_margin_m: float = Field(0.32, ge=0)
+    # Clearance of the robot's centre from what stands tall beside the way: untraversable
+    # cells at least ``standing_min_height_m`` above all ground within
+    # ``standing_ground_reach_m`` (a wall, a pole, a trunk, a person seen by the LiDAR:
+    # ``traversability.standing_obstacles``), where the curb margin holds for curbs, drop
+    # edges and what has no height. The robot cannot roll off a wall: its half-width
+    # (0.275 m) and a little keep its side off one, and the safety layer stops before its
+    # footprint touches. With the curb margin from the walls of corridor_crowd's 1.8 m
+    # corridor (their cells lethal from about +-0.75 m), the robot's centre had to stay within
+    # 0.3 m of the axis, in the way of the walkers of both directions. None: the curb margin.
+    standing_margin_m: float | None = Field(0.35, ge=0)
+    standing_min_height_m: float = Field(0.3, gt=0)
+    standing_ground_reach_m: float = Field(0.3, gt=0)
     # The last resort of a goal the walkways do not reach: crossing that flat non-free ground.
     # When a goal finds no reachable pose in front of its object, or its robot would hold with
     # no point nearer the pose, the goal plans (and its MPC keeps its margins) on the grid with
@@ -481,6 +500,12 @@ class PlannerNodeConfig(Section):
                 f"global_planner.curb_margin_m = {curb}: the clearance from lawns is the "
                 "smaller one"
             )
+        if self.standing_margin_m is not None and self.standing_margin_m > curb:
+            raise ValueError(
+                f"standing_margin_m = {self.standing_margin_m} is more than "
+                f"global_planner.curb_margin_m = {curb}: the clearance from walls is the "
+                "smaller one"
+            )
         return self
 
     @property
@@ -488,11 +513,37 @@ class PlannerNodeConfig(Section):
         """How much farther flat non-free ground counts in the planner's signed distance."""
         return self.global_planner.curb_margin_m - self.nonfree_ground_margin_m
 
+    @property
+    def relief(self) -> Relief:
+        """How much farther lawns and standing obstacles count in the planner's signed
+        distance."""
+        curb = self.global_planner.curb_margin_m
+        standing = 0.0 if self.standing_margin_m is None else curb - self.standing_margin_m
+        return Relief(
+            self.nonfree_ground_relief_m,
+            standing,
+            self.standing_min_height_m,
+            self.standing_ground_reach_m,
+        )
+
+
+class Relief(NamedTuple):
+    """How much nearer the planner's signed distance lets the robot's centre come to lawns and
+    to what stands tall than to curbs (``PlannerNodeConfig.relief``); zeros: none."""
+
+    nonfree_ground_m: float = 0.0
+    standing_m: float = 0.0
+    standing_min_height_m: float = 0.3
+    standing_ground_reach_m: float = 0.3
+
+
+NO_RELIEF = Relief()
+
 
 class GridView(NamedTuple):
     """The grid as the planner uses it, with what the control tick needs beside it."""
 
-    grid: Any  # blind zone filled, signed distance with the lawn relief
+    grid: Any  # blind zone filled, signed distance with the lawn and wall relief
     unseen: np.ndarray  # cells no sensor had observed, before the blind zone was filled
     safety_cost: np.ndarray  # the cost the safety layer checks (``safety_cost``)
 
@@ -612,7 +663,7 @@ def assume_blind_zone(
     unknown_step_m: float = 0.0,
     keep_free_m: float = 0.4,
     stone_m: float = 0.0,
-    ground_relief_m: float = 0.0,
+    relief: Relief = NO_RELIEF,
     min_level_cells: int = 0,
     max_level_roughness_m: float | None = None,
 ) -> Any:
@@ -626,8 +677,8 @@ def assume_blind_zone(
     (``mark_unknown_steps``: a curb's LiDAR shadow, and ``stone_m`` of kerbstone beside it;
     levels of at least ``min_level_cells``, none spreading more than
     ``max_level_roughness_m``), anywhere on the grid. No continued line comes
-    within ``keep_free_m`` of ``xy``. The signed distance, whenever it is made again, counts
-    flat non-free ground ``ground_relief_m`` farther (``with_ground_relief``).
+    within ``keep_free_m`` of ``xy``. The signed distance is made again with the lawns and the
+    standing obstacles ``relief`` farther (``with_relief``).
     """
     base = np.asarray(grid.cost)
     steps = np.zeros(base.shape, dtype=bool)
@@ -656,42 +707,62 @@ def assume_blind_zone(
         min_curb_step_m=unknown_step_m,
     )
     if not fill.any() and not steps.any():
-        return with_ground_relief(grid, ground_relief_m)
+        return with_relief(grid, relief)
     if steps.any() or np.any(fill & (new_cost >= 1.0)):
-        return with_ground_relief(dataclasses.replace(grid, cost=new_cost), ground_relief_m, True)
-    return with_ground_relief(dataclasses.replace(grid, cost=new_cost), ground_relief_m)
+        return with_relief(dataclasses.replace(grid, cost=new_cost), relief, True)
+    return with_relief(dataclasses.replace(grid, cost=new_cost), relief)
 
 
-def with_ground_relief(grid: Any, relief_m: float, cost_changed: bool = False) -> Any:
+def with_relief(grid: Any, relief: Relief, cost_changed: bool = False) -> Any:
     """``grid`` with its signed distance made from its cost, flat non-free ground
-    (``grid.nonfree_ground``) counted ``relief_m`` farther (``clearance_distance``).
+    (``grid.nonfree_ground``) counted ``relief.nonfree_ground_m`` farther and what stands tall
+    beside the way (``standing_obstacles``) ``relief.standing_m`` farther
+    (``clearance_distance``).
 
     Unchanged when there is nothing to relieve and its cost is the one the signed distance was
     made from (``cost_changed`` False).
     """
-    soft = grid.nonfree_ground
-    relieve = relief_m > 0 and soft is not None and bool(np.any(soft))
-    if not relieve and not cost_changed:
-        return grid
     cost = np.asarray(grid.cost)
     untrav = np.isfinite(cost) & (cost >= 1.0)
+    reliefs: list[tuple[np.ndarray, float, np.ndarray | None]] = []
+    soft = grid.nonfree_ground
+    if relief.nonfree_ground_m > 0 and soft is not None and np.any(soft):
+        reliefs.append((np.asarray(soft, dtype=bool), relief.nonfree_ground_m, None))
+    if relief.standing_m > 0 and np.any(untrav):
+        curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
+        ground = np.isfinite(cost) & ~untrav
+        standing = standing_obstacles(
+            untrav & ~curb,
+            grid.elevation_m,
+            ground,
+            grid.resolution_m,
+            relief.standing_min_height_m,
+            relief.standing_ground_reach_m,
+        )
+        if standing.any():
+            # on observed ground only: a gap the sensors have not seen in a wall stays as
+            # narrow to the planner as without the relief (corridor_crowd's walls, hidden
+            # behind walkers, opened a way out through the unknown beyond them)
+            reliefs.append((standing, relief.standing_m, np.isfinite(cost)))
+    if not reliefs and not cost_changed:
+        return grid
     sd = clearance_distance(
         untrav,
-        soft if relieve else np.zeros(untrav.shape, bool),
+        reliefs,
         grid.resolution_m,
-        relief_m,
         BLIND_ZONE_SD_CLIP_M,
         BLIND_ZONE_SD_INSIDE_CLIP_M,
     )
     return dataclasses.replace(grid, signed_distance_m=sd)
 
 
-def crossing_nonfree_ground(grid: Any, cost: float) -> Any:
+def crossing_nonfree_ground(grid: Any, cost: float, relief: Relief = NO_RELIEF) -> Any:
     """``grid`` with its flat non-free ground (``grid.nonfree_ground``) passable at ``cost``.
 
     Those cells leave the untraversable set, and the signed distance is made again from what
-    is left (curbs, obstacles and other lethal cells): the global planner may cross them at
-    that cost and the MPC keeps its margin from the rest only. Unchanged without such cells.
+    is left (curbs, obstacles and other lethal cells, the standing ones ``relief.standing_m``
+    farther): the global planner may cross them at that cost and the MPC keeps its margin
+    from the rest only. Unchanged without such cells.
     """
     soft = grid.nonfree_ground
     if soft is None or not np.any(soft):
@@ -699,7 +770,7 @@ def crossing_nonfree_ground(grid: Any, cost: float) -> Any:
     c = np.asarray(grid.cost)
     crossed = np.where(soft, np.asarray(cost, c.dtype), c)
     g = dataclasses.replace(grid, cost=crossed, nonfree_ground=np.zeros_like(soft))
-    return with_ground_relief(g, 0.0, cost_changed=True)
+    return with_relief(g, relief._replace(nonfree_ground_m=0.0), cost_changed=True)
 
 
 def safety_cost(grid: Any) -> np.ndarray:
@@ -829,7 +900,7 @@ class PlannerNode(Node):
                 self.pose[:2],
                 reach,
             )
-        relief = self.cfg.nonfree_ground_relief_m
+        relief = self.cfg.relief
         if self.pose is not None and self.cfg.blind_zone_m > 0:
             keep = blind_zone_keep_free_m(self.cfg, grid.resolution_m)
             grid = assume_blind_zone(
@@ -845,7 +916,7 @@ class PlannerNode(Node):
                 self.cfg.unknown_step_max_roughness_m,
             )
         else:
-            grid = with_ground_relief(grid, relief)
+            grid = with_relief(grid, relief)
         # one reference: the control tick reads all three at once
         self.grid_view = GridView(grid, unseen, safety_cost(grid))
 
@@ -861,7 +932,7 @@ class PlannerNode(Node):
         if cost is None or grid is None:
             return None
         if self._crossing is None or self._crossing[0] is not grid:
-            self._crossing = (grid, crossing_nonfree_ground(grid, cost))
+            self._crossing = (grid, crossing_nonfree_ground(grid, cost, self.cfg.relief))
         crossing = self._crossing[1]
         return None if crossing is grid else crossing
 

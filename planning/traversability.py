@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -82,6 +83,7 @@ __all__ = [
     "geometry_layers",
     "pack_tile",
     "signed_distance",
+    "standing_obstacles",
     "unpack_tile",
 ]
 
@@ -357,27 +359,70 @@ def signed_distance(
 
 def clearance_distance(
     untraversable: np.ndarray,
-    relieved: np.ndarray,
+    reliefs: Sequence[tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray | None]],
     resolution_m: float,
-    relief_m: float,
     clip_m: float,
     inside_clip_m: float | None = None,
 ) -> np.ndarray:
-    """``signed_distance`` in which the ``relieved`` untraversable cells lie ``relief_m`` farther.
+    """``signed_distance`` in which each set of relieved untraversable cells lies its relief
+    farther: ``reliefs`` holds (mask, relief_m[, where]) entries, a cell in several masks
+    counting in the first; with ``where`` (a mask of the grid) the relief counts at those
+    cells only, and elsewhere the set keeps its plain distance.
 
     A clearance of ``margin`` kept in this field keeps ``margin`` from every untraversable cell
     and only ``margin - relief_m`` from the relieved ones (flat ground the camera calls
-    non-free, ``GridLayers.nonfree_ground``). Inside any untraversable cell it stays negative.
+    non-free, ``GridLayers.nonfree_ground``; what stands tall beside the way,
+    ``standing_obstacles``). Inside any untraversable cell it stays negative.
     """
     occ = np.asarray(untraversable, dtype=bool)
-    rel = np.asarray(relieved, dtype=bool) & occ
-    if relief_m <= 0 or not rel.any():
+    left = occ.copy()
+    groups: list[tuple[np.ndarray, float, np.ndarray | None]] = []
+    for entry in reliefs:
+        mask, relief_m = entry[0], entry[1]
+        where = entry[2] if len(entry) > 2 else None
+        rel = np.asarray(mask, dtype=bool) & left
+        if relief_m > 0 and rel.any():
+            groups.append((rel, relief_m, where))
+            left &= ~rel
+    if not groups:
         return signed_distance(occ, resolution_m, clip_m, inside_clip_m)
-    sd_hard = signed_distance(occ & ~rel, resolution_m, clip_m, inside_clip_m)
-    sd_rel = signed_distance(rel, resolution_m, clip_m, inside_clip_m)
-    out = np.minimum(sd_hard, sd_rel + np.float32(relief_m))
-    out[rel] = np.minimum(sd_hard[rel], sd_rel[rel])
+    sd_hard = signed_distance(left, resolution_m, clip_m, inside_clip_m)
+    out = sd_hard.copy()
+    inside = sd_hard.copy()
+    for rel, relief_m, where in groups:
+        sd_rel = signed_distance(rel, resolution_m, clip_m, inside_clip_m)
+        farther = sd_rel + np.float32(relief_m)
+        if where is not None:
+            farther = np.where(np.asarray(where, dtype=bool), farther, sd_rel)
+        out = np.minimum(out, farther)
+        inside = np.minimum(inside, sd_rel)
+    relieved = occ & ~left
+    out[relieved] = inside[relieved]
     return np.clip(out, -clip_m, clip_m).astype(np.float32)
+
+
+def standing_obstacles(
+    untraversable: np.ndarray,
+    elevation_m: np.ndarray,
+    ground: np.ndarray,
+    resolution_m: float,
+    min_height_m: float,
+    reach_m: float,
+) -> np.ndarray:
+    """The untraversable cells that stand ``min_height_m`` or more above every ``ground`` cell
+    within ``reach_m`` (a wall, a pole, a trunk, a person): whoever is beside one is below its
+    top, not on an edge above a drop, so it can be bumped into but not rolled off. A drop's
+    edge is level with the ground behind it, and a curb is lower than ``min_height_m``; cells
+    without a height (seen by the camera alone) are never among them. Pure.
+    """
+    elev = np.asarray(elevation_m, dtype=np.float32)
+    known = np.isfinite(elev)
+    g = np.where(np.asarray(ground, dtype=bool) & known, elev, -np.inf)
+    k = 2 * max(1, math.ceil(reach_m / resolution_m - 1e-9)) + 1
+    top = ndimage.maximum_filter(g, size=k, mode="constant", cval=-np.inf)
+    with np.errstate(invalid="ignore"):
+        tall = elev - top >= min_height_m
+    return np.asarray(untraversable, dtype=bool) & known & tall
 
 
 def _max3_ref(a: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from planning.planner_node import (
     ActiveGoal,
     PlannerNodeConfig,
     crossing_nonfree_ground,
-    with_ground_relief,
+    with_relief,
 )
 from tests.planning.test_goals import make_grid, make_object
 from tests.planning.test_standoff import _node
@@ -36,7 +36,7 @@ def lawn_grid(cfg: PlannerNodeConfig):
     grid = dataclasses.replace(
         make_grid(lawn | wall), curb=np.zeros(lawn.shape, np.float32), nonfree_ground=lawn
     )
-    return with_ground_relief(grid, cfg.nonfree_ground_relief_m), lawn, wall
+    return with_relief(grid, cfg.relief), lawn, wall
 
 
 def test_crossing_makes_the_lawn_passable_and_keeps_the_wall_lethal() -> None:

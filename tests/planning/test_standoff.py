@@ -428,7 +428,7 @@ def test_a_walk_between_lawns_keeps_the_lawn_margin_and_the_safety_layer_drives_
     safety layer drives on, where beside a wall in the same place it stops."""
     import dataclasses
 
-    from planning.planner_node import safety_cost, with_ground_relief
+    from planning.planner_node import safety_cost, with_relief
     from planning.safety import SafetyMonitor
     from tests.planning.test_safety import inputs as safety_inputs
 
@@ -441,7 +441,7 @@ def test_a_walk_between_lawns_keeps_the_lawn_margin_and_the_safety_layer_drives_
     )
     cfg = PlannerNodeConfig()
     assert cfg.nonfree_ground_relief_m == pytest.approx(0.13)
-    view = with_ground_relief(grid, cfg.nonfree_ground_relief_m)
+    view = with_relief(grid, cfg.relief)
     gp = GlobalPlanner(cfg.global_planner)
     args = (RES, np.zeros(2), np.array([2.4, 0.5]), np.array([2.4, 5.5]))
     assert not gp.plan(grid.cost, grid.signed_distance_m, *args).ok
@@ -450,7 +450,7 @@ def test_a_walk_between_lawns_keeps_the_lawn_margin_and_the_safety_layer_drives_
     assert np.all(np.abs(path.path_xy[:, 0] - 2.4) <= 0.1)
     # a wall where the left lawn was: no path again
     walled = dataclasses.replace(grid, nonfree_ground=lawn & (np.arange(n)[None, :] >= 28))
-    walled = with_ground_relief(walled, cfg.nonfree_ground_relief_m)
+    walled = with_relief(walled, cfg.relief)
     assert not gp.plan(walled.cost, walled.signed_distance_m, *args).ok
     # the robot's centre 0.30 m from the left edge, its side 2.5 cm from it, driving along
     assert np.all(safety_cost(view)[:, :20] < 1.0) and np.all(safety_cost(view)[:, 28:] < 1.0)

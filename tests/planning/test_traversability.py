@@ -530,9 +530,9 @@ def test_clearance_distance_keeps_less_room_from_relieved_cells() -> None:
     wall = np.zeros_like(lawn)
     wall[0, 10:18] = True  # and a wall across its far end
     untrav = lawn | wall
-    plain = clearance_distance(untrav, np.zeros_like(lawn), res, 0.13, 5.0)
+    plain = clearance_distance(untrav, [(np.zeros_like(lawn), 0.13)], res, 5.0)
     np.testing.assert_array_equal(plain, signed_distance(untrav, res, 5.0))
-    sd = clearance_distance(untrav, lawn, res, 0.13, 5.0)
+    sd = clearance_distance(untrav, [(lawn, 0.13)], res, 5.0)
     walk = ~untrav
     assert not (plain[5:, 10:18] >= 0.45).any()  # no room for the robot's centre
     assert np.all((sd[5:, 10:18] >= 0.45).sum(axis=1) == 2)  # 0.35 m from each lawn
@@ -642,3 +642,49 @@ def test_the_ground_at_a_walls_foot_is_ground_and_a_drops_edge_is_not(mode: str)
     off = _wall_and_drop_layers(TraversabilityConfig(wall_foot_is_ground=False), mode)
     assert off.cost[foot] >= 1.0
     assert off.signed_distance_m[cell(0.0, 0.25)] == pytest.approx(0.25, abs=1e-4)
+
+
+def test_clearance_distance_relieves_each_set_by_its_own_amount() -> None:
+    """Two relieved sets (a lawn by 0.13 m, a wall by 0.10 m) each count their own relief
+    farther, a cell in both counts the first's, and inside either the distance stays
+    negative."""
+    from planning.traversability import clearance_distance
+
+    res = 0.1
+    lawn = np.zeros((20, 40), bool)
+    lawn[:, :5] = True
+    wall = np.zeros_like(lawn)
+    wall[:, 35:] = True
+    both = lawn | wall
+    sd = clearance_distance(both, [(lawn, 0.13), (wall | lawn, 0.10)], res, 5.0)
+    plain = signed_distance(both, res, 5.0)
+    lawn_only = clearance_distance(both, [(lawn, 0.13)], res, 5.0)
+    # next to the lawn: 0.13 m farther; next to the wall: 0.10 m farther
+    assert sd[10, 5] == pytest.approx(plain[10, 5] + 0.13, abs=1e-6)
+    assert sd[10, 34] == pytest.approx(plain[10, 34] + 0.10, abs=1e-6)
+    assert lawn_only[10, 34] == pytest.approx(plain[10, 34], abs=1e-6)
+    assert np.all(sd[both] < 0) and np.all(sd[~both] > 0)
+
+
+def test_standing_obstacles_are_walls_not_drop_edges_or_curbs() -> None:
+    """A 2 m wall, a 0.15 m curb and the edge of a 0.5 m platform: only the wall's cells stand
+    tall above every ground cell near them (the edge is level with the platform behind it),
+    and a cell of unknown height is never among them."""
+    from planning.traversability import standing_obstacles
+
+    res = 0.1
+    elev = np.zeros((20, 60), np.float32)
+    untrav = np.zeros(elev.shape, bool)
+    elev[:, 10:12] = 2.0  # wall
+    untrav[:, 10:12] = True
+    elev[:, 25] = 0.15  # curb, and the sidewalk beyond it
+    elev[:, 26:40] = 0.15
+    untrav[:, 25] = True
+    elev[:, 45:] = 0.5  # platform; its edge cell is lethal
+    untrav[:, 45] = True
+    elev[3, 30] = np.nan  # a camera-only obstacle on the sidewalk
+    untrav[3, 30] = True
+    ground = ~untrav
+    tall = standing_obstacles(untrav, elev, ground, res, 0.3, 0.3)
+    assert np.all(tall[:, 10:12])
+    assert not tall[:, 12:].any() and not tall[:, :10].any()
