@@ -92,10 +92,12 @@ def test_lockstep_sim_follows_commands_and_refuses_bad_ones(router_endpoint: str
         )
         time.sleep(0.5)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    # 4 s of sim time: LiDAR 10 Hz, IMU 200 Hz, camera at the configured 2 Hz
+    # 4 s of sim time: LiDAR 10 Hz, IMU 200 Hz, camera at the configured 2 Hz. The LiDAR and
+    # the camera are best effort (SENSOR_QOS): on a loaded machine a sample may be dropped
+    # (a fresh-clone run of the whole suite got 7 of the 8 images), the IMU is reliable
     assert counts["/lidar/points"] in range(38, 41), counts
     assert counts["/imu/data"] == 800, counts
-    assert counts["/camera/image_raw"] in range(8, 9), counts
+    assert counts["/camera/image_raw"] in range(7, 9), counts
     o = np.array(odom)
     assert len(o) == 80
     # the robot accelerates to 0.5 m/s (huge commands refused, not obeyed) within its limits
