@@ -655,6 +655,11 @@ def stood_on_mask(
     return mask
 
 
+def curb_mask(grid: Any) -> np.ndarray:
+    """The grid's curb cells (its curb layer at 0.5 or more; unknown: none)."""
+    return np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
+
+
 def assume_blind_zone(
     grid: Any,
     xy: np.ndarray,
@@ -693,7 +698,7 @@ def assume_blind_zone(
             roughness_m=grid.roughness_m,
             max_roughness_m=max_level_roughness_m,
         )
-    curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
+    curb = curb_mask(grid)
     new_cost, fill = fill_blind_zone(
         base,
         grid.resolution_m,
@@ -729,7 +734,7 @@ def with_relief(grid: Any, relief: Relief, cost_changed: bool = False) -> Any:
     if relief.nonfree_ground_m > 0 and soft is not None and np.any(soft):
         reliefs.append((np.asarray(soft, dtype=bool), relief.nonfree_ground_m, None))
     if relief.standing_m > 0 and np.any(untrav):
-        curb = np.nan_to_num(np.asarray(grid.curb, dtype=np.float64), nan=0.0) >= 0.5
+        curb = curb_mask(grid)
         ground = np.isfinite(cost) & ~untrav
         standing = standing_obstacles(
             untrav & ~curb,

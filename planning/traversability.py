@@ -359,15 +359,15 @@ def signed_distance(
 
 def clearance_distance(
     untraversable: np.ndarray,
-    reliefs: Sequence[tuple[np.ndarray, float] | tuple[np.ndarray, float, np.ndarray | None]],
+    reliefs: Sequence[tuple[np.ndarray, float, np.ndarray | None]],
     resolution_m: float,
     clip_m: float,
     inside_clip_m: float | None = None,
 ) -> np.ndarray:
     """``signed_distance`` in which each set of relieved untraversable cells lies its relief
-    farther: ``reliefs`` holds (mask, relief_m[, where]) entries, a cell in several masks
-    counting in the first; with ``where`` (a mask of the grid) the relief counts at those
-    cells only, and elsewhere the set keeps its plain distance.
+    farther: ``reliefs`` holds (mask, relief_m, where) entries, a cell in several masks
+    counting in the first; with ``where`` (a mask of the grid; None: everywhere) the relief
+    counts at those cells only, and elsewhere the set keeps its plain distance.
 
     A clearance of ``margin`` kept in this field keeps ``margin`` from every untraversable cell
     and only ``margin - relief_m`` from the relieved ones (flat ground the camera calls
@@ -377,9 +377,7 @@ def clearance_distance(
     occ = np.asarray(untraversable, dtype=bool)
     left = occ.copy()
     groups: list[tuple[np.ndarray, float, np.ndarray | None]] = []
-    for entry in reliefs:
-        mask, relief_m = entry[0], entry[1]
-        where = entry[2] if len(entry) > 2 else None
+    for mask, relief_m, where in reliefs:
         rel = np.asarray(mask, dtype=bool) & left
         if relief_m > 0 and rel.any():
             groups.append((rel, relief_m, where))

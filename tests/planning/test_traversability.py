@@ -530,9 +530,9 @@ def test_clearance_distance_keeps_less_room_from_relieved_cells() -> None:
     wall = np.zeros_like(lawn)
     wall[0, 10:18] = True  # and a wall across its far end
     untrav = lawn | wall
-    plain = clearance_distance(untrav, [(np.zeros_like(lawn), 0.13)], res, 5.0)
+    plain = clearance_distance(untrav, [(np.zeros_like(lawn), 0.13, None)], res, 5.0)
     np.testing.assert_array_equal(plain, signed_distance(untrav, res, 5.0))
-    sd = clearance_distance(untrav, [(lawn, 0.13)], res, 5.0)
+    sd = clearance_distance(untrav, [(lawn, 0.13, None)], res, 5.0)
     walk = ~untrav
     assert not (plain[5:, 10:18] >= 0.45).any()  # no room for the robot's centre
     assert np.all((sd[5:, 10:18] >= 0.45).sum(axis=1) == 2)  # 0.35 m from each lawn
@@ -656,9 +656,9 @@ def test_clearance_distance_relieves_each_set_by_its_own_amount() -> None:
     wall = np.zeros_like(lawn)
     wall[:, 35:] = True
     both = lawn | wall
-    sd = clearance_distance(both, [(lawn, 0.13), (wall | lawn, 0.10)], res, 5.0)
+    sd = clearance_distance(both, [(lawn, 0.13, None), (wall | lawn, 0.10, None)], res, 5.0)
     plain = signed_distance(both, res, 5.0)
-    lawn_only = clearance_distance(both, [(lawn, 0.13)], res, 5.0)
+    lawn_only = clearance_distance(both, [(lawn, 0.13, None)], res, 5.0)
     # next to the lawn: 0.13 m farther; next to the wall: 0.10 m farther
     assert sd[10, 5] == pytest.approx(plain[10, 5] + 0.13, abs=1e-6)
     assert sd[10, 34] == pytest.approx(plain[10, 34] + 0.10, abs=1e-6)
