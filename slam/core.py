@@ -1,8 +1,8 @@
 """The SLAM pipeline core: LiDAR odometry + IMU graph + global map, robust to bad input.
 
 The slam node feeds it ``add_imu`` (200 Hz), ``add_scan`` (10 Hz) and ``add_command`` (the
-drive command from /cmd_vel: whether the robot is meant to stand) with numpy arrays and
-integer-nanosecond stamps, publishes ``latest_pose()`` at IMU rate as ``/odom`` (map ->
+drive command from /cmd_vel: whether the robot is meant to stand, or only to edge) with numpy
+arrays and integer-nanosecond stamps, publishes ``latest_pose()`` at IMU rate as ``/odom`` (map ->
 base_link), the registered scan of each result as ``/slam/cloud_registered`` and
 ``global_map()`` at 1 Hz as ``/slam/map``. Nothing here reads a clock, opens a file or raises on
 bad data: malformed input is counted in ``diagnostics()`` and skipped.
@@ -23,6 +23,7 @@ import logging
 import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from pydantic import Field
@@ -83,6 +84,19 @@ class SlamConfig(Section):
     still_gyro_radps: float = Field(0.02, gt=0)
     still_accel_std_mps2: float = Field(0.05, gt=0)
     turning_accel_std_mps2: float = Field(0.2, gt=0)
+    # A robot that is only edging (its forward speed command within ``creep_max_speed_mps``
+    # over the same span, not zero), with an IMU as still as a turning one's, is held the same
+    # way, but by the advance its commands give: their speed integrated over the interval,
+    # along its x, with ``still_sigma_m`` plus ``creep_sigma_fraction`` of that advance in x
+    # and y (a differential drive does not move sideways; a turn within the interval bends the
+    # advance a little). In corridor_crowd's jam the planner edged the robot back and forth
+    # at up to 0.24 m/s for a minute (braking, backing off from walkers, turning to look),
+    # over keyframes ICP registered among the walkers round it: the pose slid 0.3 m along the
+    # corridor and 0.22 m towards its right wall while the robot moved 0.25 m and 0.2 m, the
+    # walls it mapped stood 0.2 m into the corridor, and the robot, mapped beside its right
+    # wall, could not keep right to let the walkers pass. None: only a zero command holds.
+    creep_max_speed_mps: float | None = Field(0.25, gt=0)
+    creep_sigma_fraction: float = Field(0.5, ge=0)
     still_sigma_m: float = Field(0.005, gt=0)
     still_sigma_rad: float = Field(0.002, gt=0)
     # Walkers tracked by the mapper (``set_walkers``: /map/agents, map frame) are left out of
@@ -128,6 +142,18 @@ def _rpy_matrix(xyz: tuple[float, float, float], rpy: tuple[float, float, float]
     T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
     T[:3, 3] = xyz
     return T
+
+
+class _Hold(NamedTuple):
+    """How a keyframe is held (``SlamPipeline._standing``)."""
+
+    held: bool  # tied to the last keyframe by the commanded motion, not by ICP's translation
+    turning: bool  # told to turn: the heading is left to the IMU and ICP
+    advance_m: float  # along the robot's x over the interval, from the speed commands
+    speed_mps: float  # the forward speed command in force at the interval's end
+
+
+_NOT_HELD = _Hold(False, False, 0.0, 0.0)
 
 
 def _later(old: float | None, t: float) -> float:
@@ -229,6 +255,8 @@ class SlamPipeline:
         self._out_t = 0.0
         self._out_cov = np.eye(6) * 1e-6
         self._driving_cmd_t: float | None = None  # latest non-zero forward speed command (s)
+        # forward speed commands (stamp s, m/s), the last ``imu_buffer_s`` of them
+        self._speed_cmds: deque[tuple[float, float]] = deque()
         self._turning_cmd_t: float | None = None  # latest non-zero yaw rate command (s)
         self._cmd_heard = False
         # the latest walkers (``set_walkers``): stamp (s), centres (A, 2), velocities, radii
@@ -258,6 +286,29 @@ class SlamPipeline:
             self._driving_cmd_t = _later(self._driving_cmd_t, t)
         if bad or abs(w_radps) > 1e-3:
             self._turning_cmd_t = _later(self._turning_cmd_t, t)
+        cmds = self._speed_cmds
+        if cmds and t < cmds[-1][0]:  # the hold's speeds and advance keep to the stamps' order
+            self.counts["commands_out_of_order"] += 1
+            return
+        cmds.append((t, math.inf if bad else float(v_mps)))
+        while len(cmds) > 2 and cmds[1][0] < t - self.cfg.imu_buffer_s:
+            cmds.popleft()
+
+    def _commanded(self, t0: float, t1: float, since: float) -> tuple[float, float, float]:
+        """From the forward speed commands, each in force until the next: the fastest one
+        (absolute, m/s) in force over (``since``, ``t1``], the advance (m) they give over
+        (``t0``, ``t1``], and the one in force at ``t1``."""
+        cmds = list(self._speed_cmds)
+        fastest = advance = 0.0
+        for k, (t, v) in enumerate(cmds):
+            end = cmds[k + 1][0] if k + 1 < len(cmds) else math.inf
+            if end > since and t < t1:
+                fastest = max(fastest, abs(v))
+            lo, hi = max(t, t0), min(end, t1)
+            if hi > lo:
+                advance += v * (hi - lo)
+        now = next((v for t, v in reversed(cmds) if t <= t1), 0.0)
+        return fastest, advance, now
 
     def set_walkers(
         self,
@@ -295,30 +346,36 @@ class SlamPipeline:
         local = d @ R  # R^T d, row-wise
         return np.c_[local[:, :2], r + c.walker_exclusion_m]
 
-    def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> tuple[bool, bool]:
-        """(whether the robot stood over (t0, t1] (``still_after_s``): not driven, with a
-        still IMU, or told to turn only; whether it was told to turn, and so is held in place
-        but not in heading)."""
+    def _standing(self, t0: float, t1: float, imu: list[ImuSample]) -> _Hold:
+        """Whether the robot stood over (t0, t1] (``still_after_s``): not driven, with a
+        still IMU, told to turn only, or edging (``creep_max_speed_mps``); whether it was
+        told to turn, and so is held in place but not in heading; the advance its commands
+        give over the interval."""
         c = self.cfg
         if c.still_after_s is None or not self._cmd_heard:
-            return False, False
+            return _NOT_HELD
         since = t0 - c.still_after_s
+        advance = speed = 0.0
         if self._driving_cmd_t is not None and self._driving_cmd_t > since:
-            return False, False
+            fastest, advance, speed = self._commanded(t0, t1, since)
+            if c.creep_max_speed_mps is None or not fastest <= c.creep_max_speed_mps:
+                return _NOT_HELD
         span = [x for x in imu if t0 < x.t_s <= t1]
         if len(span) < 2:
-            return False, False
+            return _NOT_HELD
         acc_std = np.array([x.accel for x in span]).std(axis=0)
-        if self._turning_cmd_t is not None and self._turning_cmd_t > since:
-            # turning on the spot, or told to and not: held in place, not in heading
+        turning = self._turning_cmd_t is not None and self._turning_cmd_t > since
+        if turning or advance or speed:
+            # turning on the spot, or told to and not, or edging: held to what the commands
+            # give in place (not in heading, when told to turn)
             held = bool(np.all(acc_std < c.turning_accel_std_mps2))
-            return held, held
+            return _Hold(held, held and turning, advance, speed)
         gyr = np.array([x.gyro for x in span]) - np.asarray(self.graph.bias.gyroscope())
         still = bool(
             np.all(np.linalg.norm(gyr, axis=1) < c.still_gyro_radps)
             and np.all(acc_std < c.still_accel_std_mps2)
         )
-        return still, False
+        return _Hold(still, False, 0.0, 0.0)
 
     # ------------------------------------------------------------------------ IMU
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> None:
@@ -646,7 +703,8 @@ class SlamPipeline:
         if slip:
             anchor = None
         rel_ref = rel if anchor is None else np.linalg.inv(anchor) @ reg.pose
-        still, turn_asked = self._standing(g.t_s, t_end, imu) if fused else (False, False)
+        hold = self._standing(g.t_s, t_end, imu) if fused else _NOT_HELD
+        still, turn_asked = hold.held, hold.turning
         info = reg.information
         if turn_asked:
             # told to turn only (on the spot, or a yaw rate its drive does not realise while
@@ -665,12 +723,18 @@ class SlamPipeline:
             None if anchor is None else ref,
             still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad) if still else None,
             turning=turn_asked,
+            advance_m=hold.advance_m,
+            advance_sigma_m=self.cfg.creep_sigma_fraction * abs(hold.advance_m),
+            speed_mps=hold.speed_mps,
+            speed_sigma_mps=self.cfg.creep_sigma_fraction * abs(hold.speed_mps),
         ):
             if slip or still:
                 self._icp_ref = g.k
                 self.counts["icp_slips" if slip else "still_keyframes"] += 1
             if turn_asked:
                 self.counts["still_keyframes_turn_commanded"] += 1
+            if still and (hold.advance_m or hold.speed_mps):
+                self.counts["still_keyframes_edging"] += 1
             keep = {g.origin, self._icp_ref}
             self._icp_at = {
                 k: v for k, v in self._icp_at.items() if k in keep or k >= g.epoch_start

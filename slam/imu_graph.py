@@ -334,6 +334,10 @@ class ImuGraph:
         reference_k: int | None = None,
         still: tuple[float, float] | None = None,
         turning: bool = False,
+        advance_m: float = 0.0,
+        advance_sigma_m: float = 0.0,
+        speed_mps: float = 0.0,
+        speed_sigma_mps: float = 0.0,
     ) -> bool:
         """Add keyframe k+1 at ``t_s`` with IMU since the last keyframe and an ICP relative pose.
 
@@ -351,7 +355,10 @@ class ImuGraph:
         to zero (with the position sigma per second). ``turning``: it turned on the spot, about
         its own z axis (a differential drive, on level ground or a slope): the relative yaw
         is left to the IMU and ICP, the roll and pitch are held. Left free too, among
-        corridor_crowd's walkers the pitch slid 4 deg in 20 s of turning.
+        corridor_crowd's walkers the pitch slid 4 deg in 20 s of turning. ``advance_m``: with
+        ``still``, the robot edged this far along its x over the interval (its speed
+        commands'), known to ``advance_sigma_m`` more than ``still``'s sigma in x and y; its
+        velocity is then ``speed_mps`` along its x, known to ``speed_sigma_mps`` more.
 
         Returns False (and leaves the graph inactive) when the IMU does not cover the interval
         or the optimisation fails; the caller then re-initialises from its own pose.
@@ -389,16 +396,17 @@ class ImuGraph:
         if still is not None:
             sigma_m, sigma_rad = still
             yaw_sigma_rad = FREE_YAW_SIGMA_RAD if turning else sigma_rad
-            sigmas = np.array([sigma_rad, sigma_rad, yaw_sigma_rad] + [sigma_m] * 3)
+            planar_m = sigma_m + abs(advance_sigma_m)
+            sigmas = np.array([sigma_rad, sigma_rad, yaw_sigma_rad, planar_m, planar_m, sigma_m])
+            step = gtsam.Pose3(gtsam.Rot3(), np.array([float(advance_m), 0.0, 0.0]))
             graph.add(
-                gtsam.BetweenFactorPose3(
-                    X(i), X(j), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
-                )
+                gtsam.BetweenFactorPose3(X(i), X(j), step, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             )
+            # the velocity is the nav frame's: the commanded speed along the predicted heading
+            v_nav = pred.pose().rotation().matrix() @ np.array([float(speed_mps), 0.0, 0.0])
+            v_sigma = sigma_m + abs(speed_sigma_mps)
             graph.add(
-                gtsam.PriorFactorVector(
-                    V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma_m)
-                )
+                gtsam.PriorFactorVector(V(j), v_nav, gtsam.noiseModel.Isotropic.Sigma(3, v_sigma))
             )
         values = gtsam.Values()
         values.insert(X(j), pred.pose())

@@ -3,9 +3,10 @@
 Consumes ``/lidar/points`` (PointCloud2 with per-point times ``t`` in s after the stamp),
 ``/imu/data``, ``/tf_static`` (base_link -> lidar and base_link -> imu; until base_link ->
 lidar has arrived, frames wait and are counted as ``frames_waiting_tf``; IMU samples wait for
-base_link -> imu), ``/cmd_vel`` (a robot told to stand, with a still IMU, stands:
-``SlamConfig.still_after_s``) and ``/map/agents`` (the mapper's tracked walkers, left out of
-the registration: ``SlamConfig.walker_exclusion_m``). Produces ``/odom`` (map -> base_link at
+base_link -> imu), ``/cmd_vel`` (a robot told to stand, with a still IMU, stands, and one told
+only to edge moves as told: ``SlamConfig.still_after_s``, ``creep_max_speed_mps``) and
+``/map/agents`` (the mapper's tracked walkers, left out of the registration:
+``SlamConfig.walker_exclusion_m``). Produces ``/odom`` (map -> base_link at
 IMU rate when fused, at scan rate in LiDAR-only mode; the pose covariance comes from the
 pipeline and grows when degraded), ``/tf`` (map -> base_link), ``/slam/cloud_registered`` (the
 deskewed scan in the map frame, one message per processed frame, empty when the frame was

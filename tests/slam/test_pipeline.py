@@ -172,16 +172,21 @@ def _standing_among_walkers(
     tracked: bool = False,
     exclusion_m: float | None = 0.25,
     yaw_rate_radps: float = 0.0,
+    edge_mps: float = 0.0,
+    **cfg: object,
 ) -> tuple[list, SlamPipeline]:
     """A robot standing 8 s in a bare corridor while walkers pass it along the corridor;
     ``commands``: "none" (none heard), "zero" (told to stand), "drive" (told to drive) or
-    "turn" (told to turn at 0.08 rad/s); ``yaw_rate_radps``: it turns on the spot after 2 s;
+    "turn" (told to turn at 0.08 rad/s), "edge" (told to drive at ``edge_mps``, as it
+    does throughout); ``yaw_rate_radps``: it turns on the spot after 2 s;
     ``tracked``: the walkers are given to the pipeline as the mapper tracks them (a scan
-    late, as /map/agents comes after the scan it was made from)."""
+    late, as /map/agents comes after the scan it was made from); ``cfg``: SlamConfig's."""
     from slam import synthetic as sy
     from slam.odometry import OdometryConfig
 
-    traj = sy.unicycle(lambda t: 0 * t, lambda t: np.where(t < 2.0, 0.0, yaw_rate_radps), 8.0)
+    traj = sy.unicycle(
+        lambda t: 0 * t + edge_mps, lambda t: np.where(t < 2.0, 0.0, yaw_rate_radps), 8.0
+    )
     walls = sy.corridor_boxes()
     ti, acc, gyr = sy.imu_samples(traj)
     p = SlamPipeline(
@@ -189,6 +194,7 @@ def _standing_among_walkers(
             odometry=OdometryConfig(voxel_size_m=0.5, max_range_m=40.0, max_num_threads=1),
             walker_exclusion_m=exclusion_m,
             walker_z_band_m=(-0.4, 1.7),  # the LiDAR (base_link here) is 0.5 m up
+            **cfg,
         )
     )
     starts = np.array([[2.0, 0.7, 1.0], [4.0, -0.7, 1.0], [7.0, 0.7, -1.0], [9.0, -0.7, -1.0]])
@@ -209,7 +215,9 @@ def _standing_among_walkers(
             p.add_imu(int(ti[j] * 1e9), acc[j], gyr[j])
             j += 1
         if commands != "none":
-            v, w = {"drive": (0.5, 0.0), "turn": (0.0, 0.08)}.get(commands, (0.0, 0.0))
+            v, w = {"drive": (0.5, 0.0), "turn": (0.0, 0.08), "edge": (edge_mps, 0.0)}.get(
+                commands, (0.0, 0.0)
+            )
             p.add_command(int(ts * 1e9), v, w)
         if tracked and k:
             # where the mapper puts them: the previous scan's points on that scan's pose (the
@@ -266,6 +274,29 @@ def test_a_robot_told_to_turn_is_held_in_place_not_in_heading() -> None:
     # the same turn with no command heard: nothing is held, ICP and the IMU say it all
     _, n = _standing_among_walkers("none", yaw_rate_radps=0.3)
     assert n.counts["still_keyframes"] == 0, n.counts
+
+
+def _along_error_m(results: list, speed_mps: float) -> float:
+    """The largest error (m) of the registered scans' advance along x from the first one's,
+    against a robot driving at ``speed_mps``."""
+    ok = [r for r in results if r.status == "ok"]
+    x0, t0 = ok[0].pose[0, 3], ok[0].stamp_ns / 1e9
+    return max(abs(r.pose[0, 3] - x0 - speed_mps * (r.stamp_ns / 1e9 - t0)) for r in ok)
+
+
+def test_a_robot_edging_among_walkers_moves_as_its_commands_say() -> None:
+    """Edging along the corridor at 0.1 m/s among the walkers (as a holding planner backs
+    off and nudges): held to the advance its commands give, not to ICP on the walkers, which
+    slides it back along the bare corridor with them."""
+    results, p = _standing_among_walkers("edge", edge_mps=0.1)
+    assert p.counts["still_keyframes_edging"] > 50, p.counts
+    err = _along_error_m(results, 0.1)
+    assert err < 0.03, err
+    # only a zero command held: ICP ties every keyframe
+    results, q = _standing_among_walkers("edge", edge_mps=0.1, creep_max_speed_mps=None)
+    assert q.counts["still_keyframes"] == 0, q.counts
+    err_icp = _along_error_m(results, 0.1)
+    assert err_icp > 10 * err, (err_icp, err)
 
 
 def test_tracked_walkers_are_left_out_of_the_registration() -> None:
