@@ -55,3 +55,8 @@ processes:
     args: [--use-sim-time]
     restart: on-failure
     max_restarts: 3
+    # stopping, it logs what is queued and waits for Rerun to write the file out: a few
+    # minutes among a crowd make a recording of a gigabyte or more, whose last seconds took
+    # longer than the 2 s default (killed, the file ended in a torn message that Rerun
+    # refuses to open; 3 of 9 scenarios of a navigation run)
+    stop_timeout_s: 20.0
