@@ -672,6 +672,14 @@ class SlamPipeline:
         if not reg.ok:
             self.counts["registrations_failed"] += 1
             self.reasons.append(f"registration refused: {reg.reason}")
+            # a robot that stands (or only edges) needs no registration: its keyframe is
+            # the commands' and the IMU's, and the scan is mapped on it (among
+            # corridor_crowd's walkers a quarter of the scans had too few keypoints, and the
+            # pose, propagated on the IMU alone over them, jumped 0.4 m sideways at rest)
+            hold = self._standing(self.graph.t_s, t_end, imu) if fused else _NOT_HELD
+            if hold.held and guess is not None and self._add_held_keyframe(t_end, imu, hold, guess):
+                self.counts["held_keyframes_unregistered"] += 1
+                return self._finish_scan(t_end, reg.deskewed)
             self._hold_or_predict(t_end)
             return self._result(round(t_end * NS), "skipped_registration", np.zeros((0, 3)))
         rel = np.linalg.inv(self._last_icp_pose) @ reg.pose
@@ -759,13 +767,51 @@ class SlamPipeline:
                 self._reinit_graph(t_end, imu, first)
             elif self.cfg.use_imu:
                 self.reasons.append("no IMU")
+        return self._finish_scan(t_end, reg.deskewed)
+
+    def _finish_scan(self, t_end: float, deskewed: np.ndarray) -> ScanResult:
+        """The scan registered at ``self.pose``: output seed, global map, trajectory."""
         self.pose_t_s = t_end
         self._seed_output()
-        registered = transform_points(self.pose, reg.deskewed)
-        self.map.maybe_add(self.pose, reg.deskewed)
+        registered = transform_points(self.pose, deskewed)
+        self.map.maybe_add(self.pose, deskewed)
         self._stamps.append(round(t_end * NS))
         self._poses.append(self.pose.copy())
         return self._result(round(t_end * NS), "ok", registered)
+
+    def _add_held_keyframe(
+        self, t_end: float, imu: list[ImuSample], hold: _Hold, icp_guess: np.ndarray
+    ) -> bool:
+        """A keyframe held by the commands and the IMU alone (``_standing``), for a scan that
+        could not be registered; ``icp_guess``: the IMU's prediction in ICP's frame, which
+        later ICP factors refer to. False (nothing changed) when the graph refuses it."""
+        g = self.graph
+        if not g.add_keyframe(
+            t_end,
+            imu,
+            None,
+            None,
+            None,
+            still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad),
+            turning=hold.turning,
+            advance_m=hold.advance_m,
+            advance_sigma_m=self.cfg.creep_sigma_fraction * abs(hold.advance_m),
+            speed_mps=hold.speed_mps,
+            speed_sigma_mps=self.cfg.creep_sigma_fraction * abs(hold.speed_mps),
+        ):
+            return False
+        self.counts["still_keyframes"] += 1
+        self._icp_ref = g.k
+        self._icp_at = {
+            k: v for k, v in self._icp_at.items() if k == g.origin or k >= g.epoch_start
+        }
+        self._icp_at[g.k] = icp_guess
+        self._last_icp_pose = icp_guess
+        self._last_scan_t = t_end
+        self.mode = "lidar_inertial"
+        self.pose = g.pose_matrix()
+        self.velocity = np.asarray(g.state.velocity())
+        return True
 
     def _reinit_graph(self, t: float, imu: list[ImuSample], first: bool) -> None:
         """(Re)start the IMU graph at this scan, from the current pose: the pose stays put."""

@@ -173,6 +173,7 @@ def _standing_among_walkers(
     exclusion_m: float | None = 0.25,
     yaw_rate_radps: float = 0.0,
     edge_mps: float = 0.0,
+    blind_after_s: float | None = None,
     **cfg: object,
 ) -> tuple[list, SlamPipeline]:
     """A robot standing 8 s in a bare corridor while walkers pass it along the corridor;
@@ -180,7 +181,9 @@ def _standing_among_walkers(
     "turn" (told to turn at 0.08 rad/s), "edge" (told to drive at ``edge_mps``, as it
     does throughout); ``yaw_rate_radps``: it turns on the spot after 2 s;
     ``tracked``: the walkers are given to the pipeline as the mapper tracks them (a scan
-    late, as /map/agents comes after the scan it was made from); ``cfg``: SlamConfig's."""
+    late, as /map/agents comes after the scan it was made from); ``blind_after_s``: from
+    then each scan keeps only its 150 nearest returns, too few keypoints to register;
+    ``cfg``: SlamConfig's."""
     from slam import synthetic as sy
     from slam.odometry import OdometryConfig
 
@@ -231,6 +234,9 @@ def _standing_among_walkers(
                 np.c_[starts[:, 2], np.zeros(4)] @ pose[:2, :2].T,
                 np.full(4, 0.35),
             )
+        if blind_after_s is not None and ts >= blind_after_s:
+            near = np.argsort(np.linalg.norm(pts, axis=1))[:150]
+            pts, tt = pts[near], tt[near]
         results.append(p.add_scan(int(ts * 1e9), pts, tt))
     return results, p
 
@@ -297,6 +303,21 @@ def test_a_robot_edging_among_walkers_moves_as_its_commands_say() -> None:
     assert q.counts["still_keyframes"] == 0, q.counts
     err_icp = _along_error_m(results, 0.1)
     assert err_icp > 10 * err, (err_icp, err)
+
+
+def test_a_standing_robot_whose_scans_cannot_be_registered_is_held_and_mapped() -> None:
+    """Scans too sparse to register (walkers all round the robot): a robot told to stand,
+    with a still IMU, keeps its keyframes and pose from the zero-motion hold, and its scans
+    are still registered on it; told to drive, they are skipped, as before."""
+    results, p = _standing_among_walkers("zero", blind_after_s=2.0)
+    late = [r for r in results if r.stamp_ns >= 2.1e9]
+    assert p.counts["registrations_failed"] >= 50, p.counts
+    assert p.counts["held_keyframes_unregistered"] >= 50, p.counts
+    assert all(r.status == "ok" for r in late)  # none skipped: each one registered, held
+    assert sum(len(r.registered) > 0 for r in late) >= 40
+    assert _drift_m(results) < 0.03
+    _, q = _standing_among_walkers("drive", blind_after_s=2.0)
+    assert q.counts["registrations_failed"] >= 50 and not q.counts["held_keyframes_unregistered"]
 
 
 def test_tracked_walkers_are_left_out_of_the_registration() -> None:
