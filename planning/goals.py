@@ -371,6 +371,9 @@ class GoalAccepted:
     description: str = ""
     #: ids of every object the phrase matched on that map (for ``reresolve``'s ``known_ids``)
     match_ids: frozenset[int] = frozenset()
+    #: the better matches tried first and passed over, each with why ("tree #14: none of its
+    #: ... standoff cells connects to the robot"), best first
+    passed_over: tuple[str, ...] = ()
 
 
 @dataclass
@@ -1275,12 +1278,16 @@ class GoalResolver:
                 # the local map, or unseen): head for it; the pose is made once it is mapped
                 pose = standoff_pose(obj, robot_xy, None, self.cfg)
                 assert pose is not None
-                return GoalAccepted(obj, pose, float(score[i]), False, phrase.describe(), ids)
+                return GoalAccepted(
+                    obj, pose, float(score[i]), False, phrase.describe(), ids, tuple(tried)
+                )
             if pose is None:
                 tried.append(f"{obj.label} #{obj.id}: {why}")
                 continue
             checked = grid is not None
-            return GoalAccepted(obj, pose, float(score[i]), checked, phrase.describe(), ids)
+            return GoalAccepted(
+                obj, pose, float(score[i]), checked, phrase.describe(), ids, tuple(tried)
+            )
         _, colours, _, _ = self._scores(phrase.noun or "object", objects)
         # every match tried, best first: the first is the one the user most likely meant
         reason = "no reachable pose in front of " + "; nor in front of ".join(tried)

@@ -1249,6 +1249,12 @@ class PlannerNode(Node):
             np.round(outcome.pose, 2).tolist(),
             f": #{obj.id} {_evidence(obj)}" if obj is not None else "",
         )
+        if outcome.passed_over:
+            self.log.info(
+                "goal %d: passed over first, no pose to stop at: %s",
+                gid,
+                "; ".join(outcome.passed_over),
+            )
         self._log_object_map()  # what the choice was made among
         self.publish_status()
         return self._response(

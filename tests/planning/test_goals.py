@@ -443,6 +443,23 @@ def test_a_refused_standoff_says_how_its_band_failed(resolver):
     assert out.reason.index("bench #1: none of its") < out.reason.index("nor in front of bench #2")
 
 
+def test_an_accepted_goal_names_the_better_matches_it_passed_over(encoder):
+    # the nearer bench stands inside a closed fence: no pose to stop at; the farther is taken
+    # (ranked by the straight line: by the way to walk the fenced one would come last)
+    resolver = GoalResolver(encoder, GoalConfig(rank_by_walking=False))
+    yy, xx = np.mgrid[0:60, 0:120]
+    r = np.hypot(xx * 0.1 + 0.05 - 3.0, yy * 0.1 + 0.05 - 3.0)
+    fence = (r > 2.75) & (r < 2.95)
+    near, far = make_object(1, "bench", 3.0, 3.0), make_object(2, "bench", 11.0, 4.5)
+    robot = np.array([7.0, 0.5, np.pi])  # facing the near one, 4.7 m off; the far one 5.7 m
+    _, out = resolver.handle("go to the bench", [far, near], robot, make_grid(fence))
+    assert isinstance(out, GoalAccepted) and out.object.id == 2
+    assert len(out.passed_over) == 1 and out.passed_over[0].startswith("bench #1: ")
+    # nothing in the way: nothing passed over
+    _, out = resolver.handle("go to the bench", [far, near], robot)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1 and out.passed_over == ()
+
+
 def test_other_kind_is_not_a_match(resolver):
     # "parking barrier" and "safety barrier" are close in MiniLM (0.63) but different kinds
     objs = [make_object(1, "safety barrier", 5.0, 0.0), make_object(2, "door", 8.0, 3.0)]
