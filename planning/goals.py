@@ -374,6 +374,8 @@ class GoalAccepted:
     #: the better matches tried first and passed over, each with why ("tree #14: none of its
     #: ... standoff cells connects to the robot"), best first
     passed_over: tuple[str, ...] = ()
+    #: the equally good matches as the distance ranked them (``GoalResolver.last_ranking``)
+    ranking: tuple[tuple[int, float], ...] = ()
 
 
 @dataclass
@@ -772,6 +774,10 @@ class GoalResolver:
     def __init__(self, encoder: Any, cfg: GoalConfig | None = None) -> None:
         self.encoder = encoder
         self.cfg = cfg or GoalConfig()
+        #: the last match's equally good matches in the order the distance put them (object
+        #: id, the distance key in m: the way to walk, weighted by the bearing), when it had
+        #: more than one; empty otherwise
+        self.last_ranking: tuple[tuple[int, float], ...] = ()
 
     # ---------------------------------------------------------------------------- scores
     def _scores(
@@ -1071,6 +1077,7 @@ class GoalResolver:
                     np.where(ok, score, -np.inf),
                     bool(where),
                 )
+            self.last_ranking = ()
             if k == -1:
                 return [int(idx[order[-1]])], score, None, 1
             if k > len(order):
@@ -1090,7 +1097,13 @@ class GoalResolver:
             key = key.copy()
             key[pool] = self._distance_key(pos[pool], robot_xy, heading_rad, walk)
         order = np.lexsort((key, ~pool))
-        return [int(i) for i in idx[order]], score, None, int(np.count_nonzero(pool))
+        n_pool = int(np.count_nonzero(pool))
+        self.last_ranking = (
+            tuple((int(objects[idx[k]].id), float(key[k])) for k in order[:n_pool])
+            if n_pool > 1
+            else ()
+        )
+        return [int(i) for i in idx[order]], score, None, n_pool
 
     def _shared_places(self, objects: Sequence[ObjectLike], kinds: list[str]) -> np.ndarray:
         """(K, K) bool: free-standing objects of different kinds (``shared_place_kinds``)
@@ -1268,6 +1281,7 @@ class GoalResolver:
         )
         if refused is not None:
             return refused
+        ranking = self.last_ranking
         tried: list[str] = []
         ids = frozenset(int(objects[i].id) for i in idx)
         for i in idx:
@@ -1279,14 +1293,14 @@ class GoalResolver:
                 pose = standoff_pose(obj, robot_xy, None, self.cfg)
                 assert pose is not None
                 return GoalAccepted(
-                    obj, pose, float(score[i]), False, phrase.describe(), ids, tuple(tried)
+                    obj, pose, float(score[i]), False, phrase.describe(), ids, tuple(tried), ranking
                 )
             if pose is None:
                 tried.append(f"{obj.label} #{obj.id}: {why}")
                 continue
             checked = grid is not None
             return GoalAccepted(
-                obj, pose, float(score[i]), checked, phrase.describe(), ids, tuple(tried)
+                obj, pose, float(score[i]), checked, phrase.describe(), ids, tuple(tried), ranking
             )
         _, colours, _, _ = self._scores(phrase.noun or "object", objects)
         # every match tried, best first: the first is the one the user most likely meant

@@ -1249,6 +1249,14 @@ class PlannerNode(Node):
             np.round(outcome.pose, 2).tolist(),
             f": #{obj.id} {_evidence(obj)}" if obj is not None else "",
         )
+        if outcome.ranking:
+            self.log.info(
+                "goal %d: equally good matches, nearest first by the way there (m, weighted "
+                "by the bearing from %s): %s",
+                gid,
+                "no heading" if len(pose) < 3 else f"{math.degrees(float(pose[2])):.0f} deg",
+                ", ".join(f"#{i} {k:.1f}" for i, k in outcome.ranking),
+            )
         if outcome.passed_over:
             self.log.info(
                 "goal %d: passed over first, no pose to stop at: %s",

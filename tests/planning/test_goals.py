@@ -458,6 +458,14 @@ def test_an_accepted_goal_names_the_better_matches_it_passed_over(encoder):
     # nothing in the way: nothing passed over
     _, out = resolver.handle("go to the bench", [far, near], robot)
     assert isinstance(out, GoalAccepted) and out.object.id == 1 and out.passed_over == ()
+    # ... and how the two, equally good, were ranked: the distance weighted by the bearing
+    # (the far one behind the robot counts 1.85 times its 5.7 m)
+    assert [i for i, _ in out.ranking] == [1, 2]
+    assert out.ranking[0][1] == pytest.approx(4.72 * 1.076, abs=0.02)
+    assert out.ranking[1][1] == pytest.approx(5.66 * 1.854, abs=0.02)
+    # one match: no ranking
+    _, out = resolver.handle("go to the bench", [near], robot)
+    assert isinstance(out, GoalAccepted) and out.ranking == ()
 
 
 def test_other_kind_is_not_a_match(resolver):
