@@ -365,7 +365,7 @@ class SlamPipeline:
             return _NOT_HELD
         acc_std = np.array([x.accel for x in span]).std(axis=0)
         turning = self._turning_cmd_t is not None and self._turning_cmd_t > since
-        if turning or advance or speed:
+        if turning or advance != 0.0 or speed != 0.0:
             # turning on the spot, or told to and not, or edging: held to what the commands
             # give in place (not in heading, when told to turn)
             held = bool(np.all(acc_std < c.turning_accel_std_mps2))
@@ -729,12 +729,7 @@ class SlamPipeline:
             rel_ref,
             info,
             None if anchor is None else ref,
-            still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad) if still else None,
-            turning=turn_asked,
-            advance_m=hold.advance_m,
-            advance_sigma_m=self.cfg.creep_sigma_fraction * abs(hold.advance_m),
-            speed_mps=hold.speed_mps,
-            speed_sigma_mps=self.cfg.creep_sigma_fraction * abs(hold.speed_mps),
+            **(self._hold_factor(hold) if still else {}),
         ):
             if slip or still:
                 self._icp_ref = g.k
@@ -779,6 +774,18 @@ class SlamPipeline:
         self._poses.append(self.pose.copy())
         return self._result(round(t_end * NS), "ok", registered)
 
+    def _hold_factor(self, hold: _Hold) -> dict:
+        """``ImuGraph.add_keyframe``'s arguments for a keyframe held as ``hold`` says."""
+        c = self.cfg
+        return {
+            "still": (c.still_sigma_m, c.still_sigma_rad),
+            "turning": hold.turning,
+            "advance_m": hold.advance_m,
+            "advance_sigma_m": c.creep_sigma_fraction * abs(hold.advance_m),
+            "speed_mps": hold.speed_mps,
+            "speed_sigma_mps": c.creep_sigma_fraction * abs(hold.speed_mps),
+        }
+
     def _add_held_keyframe(
         self, t_end: float, imu: list[ImuSample], hold: _Hold, icp_guess: np.ndarray
     ) -> bool:
@@ -786,19 +793,7 @@ class SlamPipeline:
         could not be registered; ``icp_guess``: the IMU's prediction in ICP's frame, which
         later ICP factors refer to. False (nothing changed) when the graph refuses it."""
         g = self.graph
-        if not g.add_keyframe(
-            t_end,
-            imu,
-            None,
-            None,
-            None,
-            still=(self.cfg.still_sigma_m, self.cfg.still_sigma_rad),
-            turning=hold.turning,
-            advance_m=hold.advance_m,
-            advance_sigma_m=self.cfg.creep_sigma_fraction * abs(hold.advance_m),
-            speed_mps=hold.speed_mps,
-            speed_sigma_mps=self.cfg.creep_sigma_fraction * abs(hold.speed_mps),
-        ):
+        if not g.add_keyframe(t_end, imu, None, None, None, **self._hold_factor(hold)):
             return False
         self.counts["still_keyframes"] += 1
         self._icp_ref = g.k
