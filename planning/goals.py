@@ -360,6 +360,10 @@ class Candidate:
     colour: str | None = None
 
 
+#: equally good matches as ranked: (object id, distance key m), nearest first
+Ranking = tuple[tuple[int, float], ...]
+
+
 @dataclass
 class GoalAccepted:
     """The goal: the matched object (None for "come back to start"), pose (x, y, yaw), score."""
@@ -374,8 +378,10 @@ class GoalAccepted:
     #: the better matches tried first and passed over, each with why ("tree #14: none of its
     #: ... standoff cells connects to the robot"), best first
     passed_over: tuple[str, ...] = ()
-    #: the equally good matches as the distance ranked them (``GoalResolver.last_ranking``)
-    ranking: tuple[tuple[int, float], ...] = ()
+    #: the equally good matches as the distance ranked them, nearest first (object id, the
+    #: distance key in m: the way there, weighted by the bearing); empty for one, or for an
+    #: ordinal
+    ranking: Ranking = ()
 
 
 @dataclass
@@ -774,10 +780,6 @@ class GoalResolver:
     def __init__(self, encoder: Any, cfg: GoalConfig | None = None) -> None:
         self.encoder = encoder
         self.cfg = cfg or GoalConfig()
-        #: the last match's equally good matches in the order the distance put them (object
-        #: id, the distance key in m: the way to walk, weighted by the bearing), when it had
-        #: more than one; empty otherwise
-        self.last_ranking: tuple[tuple[int, float], ...] = ()
 
     # ---------------------------------------------------------------------------- scores
     def _scores(
@@ -856,7 +858,7 @@ class GoalResolver:
         robot's heading, for ``behind_distance_factor``; ``grid``: the layers the way to
         equally good matches is measured on (``rank_by_walking``).
         """
-        idx, score, refused, _ = self._match(
+        idx, score, refused, _, _ = self._match(
             phrase, objects, robot_xy, trail_xy, heading_rad, visited_xy, grid=grid
         )
         return idx, score, refused
@@ -871,16 +873,17 @@ class GoalResolver:
         visited_xy: np.ndarray | None = None,
         held_id: int | None = None,
         grid: Any | None = None,
-    ) -> tuple[list[int], np.ndarray, GoalRefused | None, int]:
+    ) -> tuple[list[int], np.ndarray, GoalRefused | None, int, Ranking]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order
-        (weighted by the bearing from ``heading_rad``, ``behind_distance_factor``).
+        (weighted by the bearing from ``heading_rad``, ``behind_distance_factor``), and,
+        when there are several, how they ranked (``GoalAccepted.ranking``).
         ``held_id``: the object of a goal under way (``held_width_share``)."""
         c = self.cfg
 
         def refuse(
             reason: str, ranked: np.ndarray, ahead: bool = False, glimpsed: Any = None
-        ) -> tuple[list, np.ndarray, GoalRefused, int]:
+        ) -> tuple[list, np.ndarray, GoalRefused, int, Ranking]:
             # a refusal, with the nearest misses (by ``ranked``) as candidates, and the
             # objects only glimpsed (``glimpsed``: a mask), nearest first
             cands = self._candidates(objects, ranked, colours)
@@ -889,11 +892,11 @@ class GoalResolver:
                 pos = np.array([np.asarray(o.position_m, float)[:3] for o in objects])[glimpsed]
                 order = np.argsort(np.hypot(*(pos[:, :2] - robot_xy).T), kind="stable")
                 out.glimpsed_m = pos[order]
-            return [], score, out, 0
+            return [], score, out, 0, ()
 
         noun = phrase.noun or "object"
         if not objects:
-            return [], np.zeros(0), GoalRefused("the object map is empty", [], True), 0
+            return [], np.zeros(0), GoalRefused("the object map is empty", [], True), 0, ()
         robot_xy = np.asarray(robot_xy, dtype=np.float64)[:2]
         score, colours, right_kind, names_kind = self._scores(noun, objects)
         eff = score.copy()
@@ -1044,7 +1047,7 @@ class GoalResolver:
             a_idx, _, refused = self.match(phrase.anchor, objects, robot_xy)
             if refused is not None:
                 refused.reason = f"anchor '{phrase.anchor.describe()}': {refused.reason}"
-                return [], score, refused, 0
+                return [], score, refused, 0, ()
             anchors = np.array(
                 [np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in a_idx]
             )
@@ -1077,16 +1080,15 @@ class GoalResolver:
                     np.where(ok, score, -np.inf),
                     bool(where),
                 )
-            self.last_ranking = ()
             if k == -1:
-                return [int(idx[order[-1]])], score, None, 1
+                return [int(idx[order[-1]])], score, None, 1, ()
             if k > len(order):
                 return refuse(
                     f"asked for '{phrase.describe()}' but only {len(order)} {noun} known{where}",
                     np.where(ok, score, -np.inf),
                     bool(where),
                 )
-            return [int(idx[order[k - 1]])], score, None, 1
+            return [int(idx[order[k - 1]])], score, None, 1, ()
         e = eff[idx]
         best = float(np.max(e))
         pool = e >= best - c.ambiguity_margin
@@ -1098,12 +1100,12 @@ class GoalResolver:
             key[pool] = self._distance_key(pos[pool], robot_xy, heading_rad, walk)
         order = np.lexsort((key, ~pool))
         n_pool = int(np.count_nonzero(pool))
-        self.last_ranking = (
+        ranking = (
             tuple((int(objects[idx[k]].id), float(key[k])) for k in order[:n_pool])
             if n_pool > 1
             else ()
         )
-        return [int(i) for i in idx[order]], score, None, n_pool
+        return [int(i) for i in idx[order]], score, None, n_pool, ranking
 
     def _shared_places(self, objects: Sequence[ObjectLike], kinds: list[str]) -> np.ndarray:
         """(K, K) bool: free-standing objects of different kinds (``shared_place_kinds``)
@@ -1276,12 +1278,11 @@ class GoalResolver:
         robot_xy = pose[:2]
         origin = pose if count_from is None else np.asarray(count_from, np.float64).reshape(-1)
         heading = float(origin[2]) if origin.size > 2 and np.isfinite(origin[2]) else None
-        idx, score, refused = self.match(
+        idx, score, refused, _, ranking = self._match(
             phrase, objects, origin[:2], trail_xy, heading, visited_xy, grid=grid
         )
         if refused is not None:
             return refused
-        ranking = self.last_ranking
         tried: list[str] = []
         ids = frozenset(int(objects[i].id) for i in idx)
         for i in idx:
@@ -1343,7 +1344,7 @@ class GoalResolver:
         of it. An object the perception named in the phrase's colour is left only for another
         one so named, never for one whose colour is only guessed.
         """
-        idx, score, refused, n_best = self._match(
+        idx, score, refused, n_best, _ = self._match(
             phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id, grid
         )
         if refused is not None or not idx:

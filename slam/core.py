@@ -774,7 +774,7 @@ class SlamPipeline:
         self._poses.append(self.pose.copy())
         return self._result(round(t_end * NS), "ok", registered)
 
-    def _hold_factor(self, hold: _Hold) -> dict:
+    def _hold_factor(self, hold: _Hold) -> dict[str, object]:
         """``ImuGraph.add_keyframe``'s arguments for a keyframe held as ``hold`` says."""
         c = self.cfg
         return {

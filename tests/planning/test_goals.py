@@ -230,7 +230,7 @@ def test_a_tree_where_a_lamp_post_is_mapped_is_the_lamp_post(resolver):
         "detections against 37) is mapped"
     )
     # a goal under way keeps its own
-    idx, _, refused, _ = resolver._match(
+    idx, _, refused, _, _ = resolver._match(
         parse_target("the tree"), [lamp, read_as_tree], ROBOT[:2], held_id=2
     )
     assert refused is None and idx == [1]
@@ -282,7 +282,7 @@ def test_a_flat_tree_on_a_wall_is_no_tree(resolver):
     door = make_object(4, "door", 5.6, 4.7, extent=(1.0, 0.05, 2.0))
     _, out = resolver.handle("go to the door", [door], at_door)
     assert isinstance(out, GoalAccepted)
-    idx, _, refused, _ = resolver._match(parse_target("the tree"), [on_wall], at_door, held_id=1)
+    idx, _, refused, *_ = resolver._match(parse_target("the tree"), [on_wall], at_door, held_id=1)
     assert refused is None and idx == [0]
     off = GoalResolver(resolver.encoder, GoalConfig(min_depth_m={}))
     _, out = off.handle("go to the tree", [on_wall, tree], at_door)
