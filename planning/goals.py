@@ -402,7 +402,12 @@ class GoalRefused:
     #: Objects of the kind asked for that the map holds only in part: too narrow, short or
     #: flat for one, or seen too few times (a door the camera has seen only a strip of, at
     #: the edge of its image). A closer look (``planner_node``'s glance) may show them
-    #: whole. (K, 3) positions in the map frame, nearest the robot first.
+    #: whole. (K, 3) positions in the map frame, nearest the robot first, the distance
+    #: weighted by the bearing as equally good matches rank
+    #: (``GoalConfig.behind_distance_factor``): at narrow_sidewalks' start the robot glanced
+    #: at three phantom "door"s, nearest first (one 8 m off to its right across the road,
+    #: one on the walk ahead), and never at the white door 8.6 m off ahead-left, glimpsed
+    #: once, before its glances ran out.
     glimpsed_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
@@ -885,13 +890,14 @@ class GoalResolver:
             reason: str, ranked: np.ndarray, ahead: bool = False, glimpsed: Any = None
         ) -> tuple[list, np.ndarray, GoalRefused, int, Ranking]:
             # a refusal, with the nearest misses (by ``ranked``) as candidates, and the
-            # objects only glimpsed (``glimpsed``: a mask), nearest first
+            # objects only glimpsed (``glimpsed``: a mask), nearest first as equally good
+            # matches rank (weighted by the bearing from ``heading_rad``)
             cands = self._candidates(objects, ranked, colours)
             out = GoalRefused(reason, cands, names_kind, ahead)
             if glimpsed is not None and np.any(glimpsed):
                 pos = np.array([np.asarray(o.position_m, float)[:3] for o in objects])[glimpsed]
-                order = np.argsort(np.hypot(*(pos[:, :2] - robot_xy).T), kind="stable")
-                out.glimpsed_m = pos[order]
+                key = self._distance_key(pos[:, :2], robot_xy, heading_rad)
+                out.glimpsed_m = pos[np.argsort(key, kind="stable")]
             return [], score, out, 0, ()
 
         noun = phrase.noun or "object"

@@ -397,6 +397,36 @@ def test_refused_again_after_its_look_round_the_robot_faces_what_it_glimpsed(res
     assert "looking" not in node._handle_text("go to the door").reason
 
 
+def test_the_robot_glances_first_at_what_it_glimpsed_ahead(resolver) -> None:
+    # narrow_sidewalks' start: glancing nearest first, the robot faced three phantom "door"s
+    # (one 7.9 m off to its right across the road, one on the walk ahead) and its glances ran
+    # out before the white door 8.6 m off ahead-left, seen once, came to be looked at
+    cfg = PlannerNodeConfig()
+    right = make_object(1, "door", 1.6, -6.9, seen=1)  # 7.9 m off, 86 deg to the right
+    walk = make_object(2, "door", 11.4, 1.2, extent=(0.05, 0.2, 0.9), seen=1)  # 10.4 m ahead
+    left = make_object(3, "door", 8.2, 5.7, seen=1)  # 8.6 m off, 33 deg to the left
+    here = [1.0, 1.0, 0.0]
+    grid = make_grid(np.zeros((80, 80), bool))
+    objects = [right, walk, left]
+    refused = resolver.resolve(_door_phrase(), objects, np.array(here), grid)
+    assert isinstance(refused, GoalRefused)
+    assert np.allclose(refused.glimpsed_m[:, :2], [[8.2, 5.7], [11.4, 1.2], [1.6, -6.9]])
+    # with no heading the plain distance orders them
+    plain = resolver.resolve(_door_phrase(), objects, np.array(here[:2]), grid)
+    assert np.allclose(plain.glimpsed_m[:, :2], [[1.6, -6.9], [8.2, 5.7], [11.4, 1.2]])
+    node = _text_node(cfg, resolver, grid, here, objects)
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    t = [0]
+    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
+    assert node._handle_text("go to the door").reason.endswith("; looking round")
+    _, t_end = _turn(node, 0.0, 0, rate_share=1.0)
+    assert t_end is not None
+    t[0] = t_end + 10**9
+    res = node._handle_text("go to the door")
+    assert res.reason.endswith("; looking closer at [8.2, 5.7]"), res.reason
+
+
 def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> None:
     # with the search ahead off (``ordinal_search_m``; tests/planning/test_ordinal_search.py)
     cfg = PlannerNodeConfig(ordinal_search_m=None)
