@@ -1170,16 +1170,20 @@ class GoalResolver:
         (the way to walk, ``walk_m``, where it is finite), weighted up towards the back by
         ``behind_distance_factor`` given a heading."""
         rel = np.asarray(pos, dtype=np.float64).reshape(-1, 2) - np.asarray(robot_xy)[:2]
-        dist = np.linalg.norm(rel, axis=1)
+        straight = np.linalg.norm(rel, axis=1)
+        dist = straight
         if walk_m is not None:  # off the grid: a straight line over unseen ground
             c = self.cfg
-            unseen = dist * (1.0 + c.walk_cost_weight * c.walk_unknown_cost)
-            dist = np.where(np.isfinite(walk_m), np.maximum(walk_m, dist), unseen)
+            unseen = straight * (1.0 + c.walk_cost_weight * c.walk_unknown_cost)
+            dist = np.where(np.isfinite(walk_m), np.maximum(walk_m, straight), unseen)
         f = self.cfg.behind_distance_factor
         if heading_rad is None or f <= 1.0:
             return dist
+        # the bearing is the straight line's, however long the way: divided by the way to
+        # walk, a tree straight ahead with a long way round to it (or none on the grid)
+        # counted as half abeam, and narrow_sidewalks' "go to the tree" took the one abeam
         fwd = np.array([math.cos(heading_rad), math.sin(heading_rad)])
-        cos_b = (rel @ fwd) / np.maximum(dist, 1e-9)
+        cos_b = (rel @ fwd) / np.maximum(straight, 1e-9)
         return dist * (1.0 + 0.5 * (f - 1.0) * (1.0 - cos_b))
 
     def _nearer(

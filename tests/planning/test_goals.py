@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import types
 
 import numpy as np
@@ -906,6 +907,36 @@ def test_the_tree_ahead_wins_over_one_as_near_behind(resolver):
     assert isinstance(out, GoalAccepted) and out.object.id == 3
     _, out = resolver.handle("go to the nearest tree", [ahead, abeam], facing_x)
     assert isinstance(out, GoalAccepted) and out.object.id == 2
+
+
+def test_the_bearing_weight_is_the_straight_lines_however_long_the_way(encoder, resolver):
+    # narrow_sidewalks, after the white door: the tree straight ahead (9.2 m off) had no way
+    # to it on the grid (its ground mapped lethal), so it ranked as a straight line over
+    # unseen ground (31 m); the one abeam-left (8.7 m off) was 20 m to walk. The bearing
+    # weight divided the way by the walk (31 m) instead of the straight line and counted
+    # the tree ahead as 73 deg off: 42 against 32, the one abeam went
+    here = np.array([4.3, 3.7, 0.0])
+    pos = np.array([[13.4, 2.9], [2.5, 12.2]])
+    walk = np.array([np.inf, 20.3])
+    key = resolver._distance_key(pos, here[:2], 0.0, walk)
+    unseen_m = 1.0 + 4.0 * 0.6
+    straight = np.hypot(*(pos - here[:2]).T)
+    cos_b = (pos[:, 0] - here[0]) / straight
+    assert key == pytest.approx([unseen_m * straight[0], 20.3] * (1.0 + 0.5 * (1.0 - cos_b)))
+    assert key[0] < key[1]
+    # a way three times the straight line ahead counts as ahead: no bearing weight
+    assert resolver._distance_key(pos[:1], here[:2], 0.0, np.array([27.6]))[0] == pytest.approx(
+        27.6 * (1.0 + 0.5 * (1.0 - cos_b[0]))
+    )
+    # the same through resolve: the tree ahead off the grid, the one abeam on it behind a
+    # wall to walk round
+    wall = np.zeros((130, 90), dtype=bool)  # x 0-9 m, y 0-13 m
+    wall[60:63, :70] = True  # y 6.0-6.3 m, x 0-7 m
+    grid = dataclasses.replace(make_grid(wall), cost=np.where(wall, 1.0, 0.2).astype(np.float32))
+    ahead = make_object(1, "tree", 13.4, 2.9, seen=20)
+    abeam = make_object(2, "tree", 2.5, 12.2, seen=20)
+    out = resolver.resolve(parse_target("the tree"), [ahead, abeam], here, grid)
+    assert isinstance(out, GoalAccepted) and out.object.id == 1, out.ranking
 
 
 def test_ordinals_count_distinct_objects(resolver):
