@@ -878,12 +878,14 @@ class GoalResolver:
         visited_xy: np.ndarray | None = None,
         held_id: int | None = None,
         grid: Any | None = None,
+        held_named: bool = False,
     ) -> tuple[list[int], np.ndarray, GoalRefused | None, int, Ranking]:
         """``match`` plus how many of the indices are equally good (within the ambiguity
         margin of the best; 1 for an ordinal): those the distance alone put in order
         (weighted by the bearing from ``heading_rad``, ``behind_distance_factor``), and,
         when there are several, how they ranked (``GoalAccepted.ranking``).
-        ``held_id``: the object of a goal under way (``held_width_share``)."""
+        ``held_id``: the object of a goal under way (``held_width_share``); ``held_named``:
+        the perception named it in the phrase's colour when the goal took it."""
         c = self.cfg
 
         def refuse(
@@ -1040,6 +1042,13 @@ class GoalResolver:
             # object counts even where the evidence passed over it: campus_dense's red door
             # (seen 3 times) went to a brick wall read as a plain "door" 42 times
             named = np.array([_label_colour(str(o.label))[0] in want for o in objects])
+            if held_named:
+                # ... and so does the goal's object whose label has lost the colour since (the
+                # label follows the latest detections): narrow_sidewalks' white door, read as a
+                # plain "door" a second after the goal took it, was left for a plain "door"
+                # 19 m on whose colour was only guessed, and the robot went there
+                unnamed = np.array([_label_colour(str(o.label))[0] is None for o in objects])
+                named |= current & unnamed
             if np.any((ok | current) & named):
                 ok &= named
                 if not np.any(ok):
@@ -1331,6 +1340,7 @@ class GoalResolver:
         heading_rad: float | None = None,
         known_ids: frozenset[int] | None = None,
         left_xy: np.ndarray | None = None,
+        current_label: str | None = None,
     ) -> GoalAccepted | None:
         """A better object for a goal under way, or None to keep the current one.
 
@@ -1352,10 +1362,22 @@ class GoalResolver:
         for it, then went back to the same place under a new id and stopped 3 m short). A
         phrase that matches nothing on the current map keeps the goal: the map only lost sight
         of it. An object the perception named in the phrase's colour is left only for another
-        one so named, never for one whose colour is only guessed.
+        one so named, never for one whose colour is only guessed; so is the current one when
+        its label when the goal took it (``current_label``) named the colour, and it now names
+        none.
         """
+        held_named = bool(phrase.colours) and current_label is not None
+        held_named = held_named and _label_colour(current_label)[0] in set(phrase.colours)
         idx, score, refused, n_best, _ = self._match(
-            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id, grid
+            phrase,
+            objects,
+            origin_xy,
+            trail_xy,
+            heading_rad,
+            visited_xy,
+            current_id,
+            grid,
+            held_named,
         )
         if refused is not None or not idx:
             return None

@@ -2109,6 +2109,7 @@ class PlannerNode(Node):
                 goal.origin_yaw,
                 goal.known_ids if goal.origin_xy is not None else None,
                 np.array(goal.left_xy).reshape(-1, 2),
+                goal.label,
             )
         except EncoderNotReadyError:  # a resumed goal before the encoder loaded: next time
             return

@@ -735,6 +735,36 @@ def test_reresolve_switches_only_when_the_map_changed_its_mind(resolver):
     assert new is not None and new.object.id == 3
 
 
+def test_a_goals_object_that_loses_its_colour_is_not_left_for_a_guessed_one(resolver, encoder):
+    # narrow_sidewalks: the white door, taken as "white door", was read as a plain "door" a
+    # second later (its region's embedding, on a brick wall, hinting another colour); the
+    # goal went to a plain "door" 19 m on whose embedding hinted white
+    phrase = parse_command("go to the white door").target
+    origin = np.array([0.0, 0.0])
+    taken = make_object(15, "door", 7.1, 4.7)
+    taken.embedding[:] = encoder.encode(["brown door"])[0]
+    far = make_object(34, "door", 25.9, 4.8)
+    far.embedding[:] = encoder.encode(["white door"])[0]
+    new = resolver.reresolve(phrase, [taken, far], origin, np.array([1.0, 0.5]), 15)
+    assert new is not None and new.object.id == 34  # as before, with the label not known
+    kept = resolver.reresolve(
+        phrase, [taken, far], origin, np.array([1.0, 0.5]), 15, current_label="white door"
+    )
+    assert kept is None
+    # one the perception names white now still takes over; one named another colour is left
+    named = make_object(16, "white door", 6.6, 4.7)
+    new = resolver.reresolve(
+        phrase, [make_object(15, "black door", 7.1, 4.7), named, far], origin, origin, 15,
+        current_label="white door",
+    )  # fmt: skip
+    assert new is not None and new.object.id == 16
+    # taken as a plain "door", it has no colour to keep: as before
+    new = resolver.reresolve(
+        phrase, [taken, far], origin, np.array([1.0, 0.5]), 15, current_label="door"
+    )
+    assert new is not None and new.object.id == 34
+
+
 def test_reresolve_switches_to_a_match_confirmed_later_much_nearer(resolver):
     # campus_crowd: "take me to the door" was made on a window read as a door 17 m off; the
     # real door, 9 m off, was confirmed (matched) only on the way there

@@ -549,3 +549,27 @@ def test_node_switches_to_a_later_nearer_match_once_and_does_not_flip_back(resol
     node.objects = [far, anew]
     node._rematch_goal(goal, None, robot)
     assert goal.object_id == 1
+
+
+def test_node_keeps_a_goals_object_whose_label_lost_the_colour_asked_for(resolver, encoder):
+    # narrow_sidewalks: the goal took the "white door"; read as a plain "door" a second later,
+    # it was left for a plain "door" 19 m on whose colour was only guessed white
+    from planning.goals import parse_command
+
+    node = _node(PlannerNodeConfig())
+    node.resolver = resolver
+    taken, far = make_object(7.1, 4.7, size=1.0), make_object(25.9, 4.8, size=1.0)
+    taken.id, far.id = 15, 34
+    taken.embedding[:] = encoder.encode(["brown door"])[0]
+    far.embedding[:] = encoder.encode(["white door"])[0]
+    goal = ActiveGoal(1, "go to the white door", "white door", np.array([6.2, 4.0, 0.6]), 0)
+    goal.object_id, goal.object_xy = 15, taken.position_m[:2].copy()
+    goal.phrase = parse_command("go to the white door").target
+    goal.origin_xy, goal.origin_yaw, goal.known_ids = np.zeros(2), 0.0, frozenset({15})
+    node.objects = [taken, far]
+    node._save_goal = lambda: None  # type: ignore[method-assign]
+    node._rematch_goal(goal, None, np.array([1.0, 0.5, 0.0]))
+    assert goal.object_id == 15
+    goal.label = "door"  # taken as a plain door: nothing to keep, the guessed white one wins
+    node._rematch_goal(goal, None, np.array([1.0, 0.5, 0.0]))
+    assert goal.object_id == 34
