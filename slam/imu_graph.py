@@ -73,6 +73,15 @@ class ImuGraphConfig(Section):
     max_keyframe_interval_s: float = Field(1.0, gt=0)
     imu_to_base_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     imu_to_base_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # An IMU away from base_link feels the tangential acceleration of its lever arm, alpha x r,
+    # whenever the angular rate changes; gtsam's body_P_sensor takes off only the centripetal
+    # part. So each sample's specific force has alpha x r taken off before preintegration,
+    # alpha the gyro's difference over this many samples either side. Turning on the spot at
+    # narrow_sidewalks' start (0 to 0.5 rad/s in 0.17 s, the IMU 0.058 m off the axis) the
+    # accelerometer read 0.19 m/s^2 of it, which the graph, holding the robot still, took for
+    # tilt: the estimate leaned 0.5 deg off the simulator's, and the mapper put ground 10 m
+    # off 9 cm high. 0: not compensated.
+    tangential_half_window: int = Field(2, ge=0)
 
 
 @dataclass(frozen=True)
@@ -84,6 +93,13 @@ class ImuSample:
 
 def _sample_time(s: ImuSample) -> float:
     return s.t_s
+
+
+def _lever_arm(T_base_imu: np.ndarray) -> np.ndarray | None:
+    """The IMU's offset from base_link in the IMU's own axes (m); None: at base_link."""
+    T = np.asarray(T_base_imu, dtype=float)
+    arm = T[:3, :3].T @ T[:3, 3]
+    return arm if float(np.linalg.norm(arm)) > 1e-9 else None
 
 
 def gravity_aligned_rotation(mean_accel: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
@@ -126,6 +142,7 @@ class ImuGraph:
         if not T.equals(gtsam.Pose3(), 1e-12):
             p.setBodyPSensor(T)
         self.params = p
+        self._arm = _lever_arm(T.matrix())
         self.active = False
         self.k = -1
         self.t_s = 0.0
@@ -139,6 +156,7 @@ class ImuGraph:
     def set_body_p_sensor(self, T_base_imu: np.ndarray) -> None:
         """Place the IMU in base_link (4x4, base_link <- imu); applies to new preintegrations."""
         self.params.setBodyPSensor(gtsam.Pose3(np.asarray(T_base_imu, dtype=float)))
+        self._arm = _lever_arm(T_base_imu)
 
     # ---------------------------------------------------------------- preintegration helpers
     def coverage_ok(self, samples: list[ImuSample], t0: float, t1: float) -> bool:
@@ -161,17 +179,35 @@ class ImuGraph:
         """Integrate ``samples`` over [t0, t1]; a sample holds over the interval it ends."""
         prev_t = t0
         first = bisect_right(samples, t0, key=_sample_time)  # sorted: skip what precedes t0
-        last = samples[first - 1] if first > 0 else None
-        for s in samples[first:]:
+        last = first - 1 if first > 0 else None
+        for i in range(first, len(samples)):
+            s = samples[i]
             end = min(s.t_s, t1)
             if end > prev_t:
-                pim.integrateMeasurement(s.accel, s.gyro, end - prev_t)
+                pim.integrateMeasurement(self.specific_force(samples, i), s.gyro, end - prev_t)
                 prev_t = end
-            last = s
+            last = i
             if s.t_s >= t1:
                 break
         if prev_t < t1 and last is not None:
-            pim.integrateMeasurement(last.accel, last.gyro, t1 - prev_t)
+            s = samples[last]
+            pim.integrateMeasurement(self.specific_force(samples, last), s.gyro, t1 - prev_t)
+
+    def specific_force(self, samples: list[ImuSample], i: int) -> np.ndarray:
+        """Sample ``i``'s specific force less the tangential acceleration of the IMU's lever
+        arm (``ImuGraphConfig.tangential_half_window``), the angular acceleration from the
+        gyro's difference across its neighbours in ``samples``; as measured where the IMU is
+        at base_link, where compensation is off, or where the neighbours leave a gap."""
+        s = samples[i]
+        k = self.cfg.tangential_half_window
+        if self._arm is None or k == 0:
+            return s.accel
+        lo, hi = max(i - k, 0), min(i + k, len(samples) - 1)
+        dt = samples[hi].t_s - samples[lo].t_s
+        if dt <= 0.0 or dt > (hi - lo) * self.cfg.max_imu_gap_s:
+            return s.accel
+        alpha = (np.asarray(samples[hi].gyro) - np.asarray(samples[lo].gyro)) / dt
+        return np.asarray(s.accel) - np.cross(alpha, self._arm)
 
     def new_pim(self) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegration starting from the current bias estimate."""

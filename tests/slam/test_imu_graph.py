@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from slam import synthetic as sy
@@ -180,3 +181,46 @@ def _gyro_bias(gyro):
     import gtsam
 
     return gtsam.imuBias.ConstantBias(np.zeros(3), np.asarray(gyro, float))
+
+
+def _spin_up_samples(arm: np.ndarray, rate_radps: float, ramp_s: float, end_s: float):
+    """A robot turning on the spot about base_link's z (level ground), from rest to
+    ``rate_radps`` over ``ramp_s``: the specific force of an IMU at ``arm`` (base_link, no
+    rotation against it) holds the tangential and the centripetal acceleration of its arm."""
+    out = []
+    for i in range(round(end_s / 0.005) + 1):
+        t = i * 0.005
+        w = rate_radps * min(t / ramp_s, 1.0)
+        alpha = rate_radps / ramp_s if t < ramp_s else 0.0
+        wz, az = np.array([0.0, 0.0, w]), np.array([0.0, 0.0, alpha])
+        f = np.cross(az, arm) + np.cross(wz, np.cross(wz, arm)) + np.array([0.0, 0.0, 9.80665])
+        out.append(ImuSample(t, f, wz))
+    return out
+
+
+def test_the_lever_arms_tangential_acceleration_is_taken_off() -> None:
+    # narrow_sidewalks: turning on the spot from rest to 0.5 rad/s in 0.17 s, the IMU 0.058 m
+    # off the axis read 0.19 m/s^2 of tangential acceleration, which gtsam's body_P_sensor
+    # leaves in: preintegrated, base_link "moved" as the robot stood
+    arm = np.array([0.05, -0.03, 0.25])
+    T = np.eye(4)
+    T[:3, 3] = arm
+    imu = _spin_up_samples(arm, 0.5, 0.17, 0.4)
+    moved = {}
+    for k in (0, 2):
+        g = ImuGraph(ImuGraphConfig(tangential_half_window=k))
+        g.set_body_p_sensor(T)
+        g.initialize(0.0, np.eye(4), np.zeros(3))
+        nav = g.predict(imu, 0.4)
+        moved[k] = (float(np.linalg.norm(nav.velocity())), float(np.linalg.norm(nav.position())))
+        yaw = Rotation.from_matrix(nav.pose().rotation().matrix()).as_euler("zyx")[0]
+        assert yaw == pytest.approx(0.5 * (0.4 - 0.17 / 2), abs=0.01)
+    # uncompensated: 0.028 m/s and 9 mm; compensated: 0.0004 m/s and 0.1 mm (the ramp's ends)
+    assert moved[0][0] > 0.02 and moved[0][1] > 0.006, moved
+    assert moved[2][0] < 0.1 * moved[0][0] and moved[2][1] < 0.1 * moved[0][1], moved
+    # an IMU at base_link, or samples too far apart to difference, are integrated as read
+    g = ImuGraph()
+    assert g.specific_force(imu, 10) is imu[10].accel
+    g.set_body_p_sensor(T)
+    sparse = [imu[0], imu[20], imu[40]]
+    assert g.specific_force(sparse, 1) is sparse[1].accel
