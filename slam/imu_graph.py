@@ -76,11 +76,13 @@ class ImuGraphConfig(Section):
     # An IMU away from base_link feels the tangential acceleration of its lever arm, alpha x r,
     # whenever the angular rate changes; gtsam's body_P_sensor takes off only the centripetal
     # part. So each sample's specific force has alpha x r taken off before preintegration,
-    # alpha the gyro's difference over this many samples either side. Turning on the spot at
-    # narrow_sidewalks' start (0 to 0.5 rad/s in 0.17 s, the IMU 0.058 m off the axis) the
-    # accelerometer read 0.19 m/s^2 of it, which the graph, holding the robot still, took for
-    # tilt: the estimate leaned 0.5 deg off the simulator's, and the mapper put ground 10 m
-    # off 9 cm high. 0: not compensated.
+    # alpha the yaw rate's difference over this many samples either side, about base_link's
+    # z. Turning on the spot at narrow_sidewalks' start (0 to 0.5 rad/s in 0.17 s, the IMU
+    # 0.058 m off the axis) the accelerometer read 0.19 m/s^2 of it, which the graph, holding
+    # the robot still, took for tilt: the estimate leaned 0.5 deg off the simulator's, and the
+    # mapper put ground 10 m off 9 cm high. The roll and pitch rates are left out: a rocking
+    # chassis's are not resolved by a difference at 200 Hz, and with them (the IMU 0.25 m up)
+    # featureless_corridor's ATE went from 1.15 m to 14.2 m. 0: not compensated.
     tangential_half_window: int = Field(2, ge=0)
 
 
@@ -95,11 +97,14 @@ def _sample_time(s: ImuSample) -> float:
     return s.t_s
 
 
-def _lever_arm(T_base_imu: np.ndarray) -> np.ndarray | None:
-    """The IMU's offset from base_link in the IMU's own axes (m); None: at base_link."""
+def _lever_arm(T_base_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The IMU's offset from base_link (m) and base_link's z axis, both in the IMU's own
+    axes; None: the IMU is at base_link."""
     T = np.asarray(T_base_imu, dtype=float)
     arm = T[:3, :3].T @ T[:3, 3]
-    return arm if float(np.linalg.norm(arm)) > 1e-9 else None
+    if float(np.linalg.norm(arm)) <= 1e-9:
+        return None
+    return arm, T[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
 def gravity_aligned_rotation(mean_accel: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
@@ -195,9 +200,10 @@ class ImuGraph:
 
     def specific_force(self, samples: list[ImuSample], i: int) -> np.ndarray:
         """Sample ``i``'s specific force less the tangential acceleration of the IMU's lever
-        arm (``ImuGraphConfig.tangential_half_window``), the angular acceleration from the
-        gyro's difference across its neighbours in ``samples``; as measured where the IMU is
-        at base_link, where compensation is off, or where the neighbours leave a gap."""
+        arm (``ImuGraphConfig.tangential_half_window``), the angular acceleration about
+        base_link's z from the gyro's difference across its neighbours in ``samples``; as
+        measured where the IMU is at base_link, where compensation is off, or where the
+        neighbours leave a gap."""
         s = samples[i]
         k = self.cfg.tangential_half_window
         if self._arm is None or k == 0:
@@ -206,8 +212,9 @@ class ImuGraph:
         dt = samples[hi].t_s - samples[lo].t_s
         if dt <= 0.0 or dt > (hi - lo) * self.cfg.max_imu_gap_s:
             return s.accel
-        alpha = (np.asarray(samples[hi].gyro) - np.asarray(samples[lo].gyro)) / dt
-        return np.asarray(s.accel) - np.cross(alpha, self._arm)
+        arm, up = self._arm
+        rate = float(np.dot(np.asarray(samples[hi].gyro) - np.asarray(samples[lo].gyro), up))
+        return np.asarray(s.accel) - np.cross((rate / dt) * up, arm)
 
     def new_pim(self) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegration starting from the current bias estimate."""

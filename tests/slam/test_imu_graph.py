@@ -224,3 +224,8 @@ def test_the_lever_arms_tangential_acceleration_is_taken_off() -> None:
     g.set_body_p_sensor(T)
     sparse = [imu[0], imu[20], imu[40]]
     assert g.specific_force(sparse, 1) is sparse[1].accel
+    # a change of the roll or pitch rate (a rocking chassis) is not differenced
+    rocking = [
+        ImuSample(i * 0.005, imu[0].accel, np.array([0.1 * i, -0.05 * i, 0.0])) for i in range(5)
+    ]
+    np.testing.assert_allclose(g.specific_force(rocking, 2), imu[0].accel)
