@@ -184,37 +184,41 @@ class ImuGraph:
         """Integrate ``samples`` over [t0, t1]; a sample holds over the interval it ends."""
         prev_t = t0
         first = bisect_right(samples, t0, key=_sample_time)  # sorted: skip what precedes t0
+        stop = min(bisect_left(samples, t1, lo=first, key=_sample_time) + 1, len(samples))
+        begin = max(first - 1, 0)
+        acc = self.specific_forces(samples, begin, stop)
         last = first - 1 if first > 0 else None
-        for i in range(first, len(samples)):
+        for i in range(first, stop):
             s = samples[i]
             end = min(s.t_s, t1)
             if end > prev_t:
-                pim.integrateMeasurement(self.specific_force(samples, i), s.gyro, end - prev_t)
+                pim.integrateMeasurement(acc[i - begin], s.gyro, end - prev_t)
                 prev_t = end
             last = i
-            if s.t_s >= t1:
-                break
         if prev_t < t1 and last is not None:
-            s = samples[last]
-            pim.integrateMeasurement(self.specific_force(samples, last), s.gyro, t1 - prev_t)
+            pim.integrateMeasurement(acc[last - begin], samples[last].gyro, t1 - prev_t)
 
-    def specific_force(self, samples: list[ImuSample], i: int) -> np.ndarray:
-        """Sample ``i``'s specific force less the tangential acceleration of the IMU's lever
-        arm (``ImuGraphConfig.tangential_half_window``), the angular acceleration about
-        base_link's z from the gyro's difference across its neighbours in ``samples``; as
-        measured where the IMU is at base_link, where compensation is off, or where the
-        neighbours leave a gap."""
-        s = samples[i]
+    def specific_forces(self, samples: list[ImuSample], begin: int, stop: int) -> np.ndarray:
+        """(stop - begin, 3): the specific force of ``samples[begin:stop]`` less the tangential
+        acceleration of the IMU's lever arm (``ImuGraphConfig.tangential_half_window``), the
+        angular acceleration about base_link's z from the gyro's difference across each
+        sample's neighbours in ``samples``; as measured where the IMU is at base_link, where
+        compensation is off, or where the neighbours leave a gap."""
+        acc = np.array([samples[i].accel for i in range(begin, stop)], dtype=float).reshape(-1, 3)
         k = self.cfg.tangential_half_window
-        if self._arm is None or k == 0:
-            return s.accel
-        lo, hi = max(i - k, 0), min(i + k, len(samples) - 1)
-        dt = samples[hi].t_s - samples[lo].t_s
-        if dt <= 0.0 or dt > (hi - lo) * self.cfg.max_imu_gap_s:
-            return s.accel
+        if self._arm is None or k == 0 or stop <= begin:
+            return acc
         arm, up = self._arm
-        rate = float(np.dot(np.asarray(samples[hi].gyro) - np.asarray(samples[lo].gyro), up))
-        return np.asarray(s.accel) - np.cross((rate / dt) * up, arm)
+        lo, hi = max(begin - k, 0), min(stop + k, len(samples))
+        t = np.array([samples[i].t_s for i in range(lo, hi)])
+        rate = np.array([samples[i].gyro for i in range(lo, hi)], dtype=float) @ up
+        idx = np.arange(begin, stop)
+        a = np.maximum(idx - k, 0) - lo
+        b = np.minimum(idx + k, len(samples) - 1) - lo
+        dt = t[b] - t[a]
+        ok = (dt > 0.0) & (dt <= (b - a) * self.cfg.max_imu_gap_s)
+        alpha = np.where(ok, (rate[b] - rate[a]) / np.where(ok, dt, 1.0), 0.0)
+        return acc - alpha[:, None] * np.cross(up, arm)[None, :]
 
     def new_pim(self) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegration starting from the current bias estimate."""

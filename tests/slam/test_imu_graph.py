@@ -220,12 +220,16 @@ def test_the_lever_arms_tangential_acceleration_is_taken_off() -> None:
     assert moved[2][0] < 0.1 * moved[0][0] and moved[2][1] < 0.1 * moved[0][1], moved
     # an IMU at base_link, or samples too far apart to difference, are integrated as read
     g = ImuGraph()
-    assert g.specific_force(imu, 10) is imu[10].accel
+    np.testing.assert_array_equal(g.specific_forces(imu, 5, 40), [s.accel for s in imu[5:40]])
     g.set_body_p_sensor(T)
     sparse = [imu[0], imu[20], imu[40]]
-    assert g.specific_force(sparse, 1) is sparse[1].accel
+    np.testing.assert_array_equal(g.specific_forces(sparse, 0, 3), [s.accel for s in sparse])
     # a change of the roll or pitch rate (a rocking chassis) is not differenced
     rocking = [
         ImuSample(i * 0.005, imu[0].accel, np.array([0.1 * i, -0.05 * i, 0.0])) for i in range(5)
     ]
-    np.testing.assert_allclose(g.specific_force(rocking, 2), imu[0].accel)
+    np.testing.assert_allclose(g.specific_forces(rocking, 0, 5), [imu[0].accel] * 5)
+    # the spin-up's samples: each less alpha x r, the ramp's inner ones exactly
+    got = g.specific_forces(imu, 5, 30)
+    want = [s.accel - np.cross([0.0, 0.0, 0.5 / 0.17], arm) for s in imu[5:30]]
+    np.testing.assert_allclose(got[:-3], want[:-3], atol=1e-9)
