@@ -1369,16 +1369,9 @@ class GoalResolver:
         held_named = bool(phrase.colours) and current_label is not None
         held_named = held_named and _label_colour(current_label)[0] in set(phrase.colours)
         idx, score, refused, n_best, _ = self._match(
-            phrase,
-            objects,
-            origin_xy,
-            trail_xy,
-            heading_rad,
-            visited_xy,
-            current_id,
-            grid,
-            held_named,
-        )
+            phrase, objects, origin_xy, trail_xy, heading_rad, visited_xy, current_id, grid,
+            held_named=held_named,
+        )  # fmt: skip
         if refused is not None or not idx:
             return None
         best = idx[:n_best]

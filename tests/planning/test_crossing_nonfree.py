@@ -347,6 +347,20 @@ def test_a_look_round_slowed_by_walkers_turns_all_the_way_round(resolver) -> Non
     assert node.look_until_ns == int(cfg.refused_look_time_factor * _look_s(cfg) * 1e9)
 
 
+def _looked_round(node) -> list[int]:
+    """Refuse "go to the door" on ``node`` facing 0 rad, turn it all the way round, and step
+    its clock 1 s past the look's end: the clock (a one-item list, ns) for the caller."""
+    del node._look_round
+    node.look_from_yaw = node.look_text = None
+    t = [0]
+    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
+    assert node._handle_text("go to the door").reason.endswith("; looking round")
+    _, t_end = _turn(node, 0.0, 0, rate_share=1.0)
+    assert t_end is not None
+    t[0] = t_end + 10**9
+    return t
+
+
 def test_refused_again_after_its_look_round_the_robot_faces_what_it_glimpsed(resolver) -> None:
     # narrow_sidewalks: the white double door, 8 m off at the left edge of the first frame, was
     # mapped as a 0.1 m strip at its edge, seen twice; facing ahead after its look round, the
@@ -362,14 +376,7 @@ def test_refused_again_after_its_look_round_the_robot_faces_what_it_glimpsed(res
     assert isinstance(refused, GoalRefused) and refused.unseen_kind
     assert np.allclose(refused.glimpsed_m[:, :2], [[5.9, 4.7], [8.1, 1.2], [20.0, 1.0]])
     node = _text_node(cfg, resolver, grid, here, [far, post, once, strip])
-    del node._look_round
-    node.look_from_yaw = node.look_text = None
-    t = [0]
-    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
-    assert node._handle_text("go to the door").reason.endswith("; looking round")
-    _, t_end = _turn(node, 0.0, 0, rate_share=1.0)
-    assert t_end is not None
-    t[0] = t_end + 10**9
+    t = _looked_round(node)
     res = node._handle_text("go to the door")
     assert not res.accepted and res.reason.endswith("; looking closer at [5.9, 4.7]"), res.reason
     yaws, t_end = _turn(node, 0.0, t[0], rate_share=1.0)
@@ -415,14 +422,7 @@ def test_the_robot_glances_first_at_what_it_glimpsed_ahead(resolver) -> None:
     plain = resolver.resolve(_door_phrase(), objects, np.array(here[:2]), grid)
     assert np.allclose(plain.glimpsed_m[:, :2], [[1.6, -6.9], [8.2, 5.7], [11.4, 1.2]])
     node = _text_node(cfg, resolver, grid, here, objects)
-    del node._look_round
-    node.look_from_yaw = node.look_text = None
-    t = [0]
-    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
-    assert node._handle_text("go to the door").reason.endswith("; looking round")
-    _, t_end = _turn(node, 0.0, 0, rate_share=1.0)
-    assert t_end is not None
-    t[0] = t_end + 10**9
+    _looked_round(node)
     res = node._handle_text("go to the door")
     assert res.reason.endswith("; looking closer at [8.2, 5.7]"), res.reason
 
