@@ -1138,11 +1138,15 @@ class PlannerNode(Node):
             and parsed.target.ahead
             and parsed.target.ordinal is not None
         )
-        if not counted_ahead and self._still_at(pose, self.arrived_xy):
+        if self._still_at(pose, self.arrived_xy) and (
+            not counted_ahead or self.arrived_yaw is not None
+        ):
             # facing the object it reached: the heading that goal was given in, or none
-            # (``arrived_here_m``). An ordinal counted ahead keeps its own: counted all round,
-            # corridor_crowd's "second door" was the first door, with a patch of the end wall
-            # behind the start read as a door
+            # (``arrived_here_m``). An ordinal counted ahead is counted from that heading,
+            # never all round: so counted, corridor_crowd's "second door" was the first
+            # door, with a patch of the end wall behind the start read as a door; and from
+            # its own heading, facing 116 deg to the left where it had turned to look at a
+            # door for the first goal, it searched for the second into the side wall
             yaw = self.arrived_yaw
             pose = pose[:2] if yaw is None else np.array([pose[0], pose[1], yaw])
         elif self.look_from_yaw is not None and (

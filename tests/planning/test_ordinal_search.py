@@ -129,6 +129,19 @@ def test_where_its_last_goal_ended_a_count_ahead_keeps_the_heading(resolver) -> 
     node.arrived_xy = np.array([1.0, 4.0])
     res = node._handle_text("now go to the second door")
     assert res.accepted and node.goal.searching, res.reason  # not door #1
+    # with the heading that goal was given in known, the count and the search run along it,
+    # not along where the robot faces now: corridor_crowd's robot had turned 116 deg to look
+    # at a door for its first goal, and searched for the second into the side wall
+    node = _corridor_node(cfg, resolver, [first, behind], pose=(1.0, 4.0, 2.02))
+    node.arrived_xy, node.arrived_yaw = np.array([1.0, 4.0]), 0.0
+    res = node._handle_text("now go to the second door")
+    assert res.accepted and node.goal.searching, res.reason
+    assert node.goal.origin_yaw == 0.0 and node.goal.pose[0] > 10.0
+    node = _corridor_node(cfg, resolver, [first, behind], pose=(1.0, 4.0, 2.02))
+    node.arrived_xy = np.array([1.0, 4.0])  # that heading unknown: its own, never all round
+    res = node._handle_text("now go to the second door")
+    assert res.accepted and node.goal.searching, res.reason
+    assert node.goal.origin_yaw == pytest.approx(2.02)
     # a plain go-to there still ranks by plain distance (``arrived_here_m``)
     node = _corridor_node(cfg, resolver, [first, behind])
     node.arrived_xy = np.array([1.0, 4.0])
