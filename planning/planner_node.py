@@ -1143,10 +1143,11 @@ class PlannerNode(Node):
         ):
             # facing the object it reached: the heading that goal was given in, or none
             # (``arrived_here_m``). An ordinal counted ahead is counted from that heading,
-            # never all round: so counted, corridor_crowd's "second door" was the first
-            # door, with a patch of the end wall behind the start read as a door; and from
-            # its own heading, facing 116 deg to the left where it had turned to look at a
-            # door for the first goal, it searched for the second into the side wall
+            # or the robot's own where it is unknown, never all round: counted all round,
+            # corridor_crowd's "second door" was the first door, with a patch of the end
+            # wall behind the start read as a door; counted from its own heading, facing
+            # 116 deg to the left where it had turned to look at a door for the first goal,
+            # it searched for the second into the side wall
             yaw = self.arrived_yaw
             pose = pose[:2] if yaw is None else np.array([pose[0], pose[1], yaw])
         elif self.look_from_yaw is not None and (

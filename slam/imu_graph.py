@@ -98,13 +98,15 @@ def _sample_time(s: ImuSample) -> float:
 
 
 def _lever_arm(T_base_imu: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The IMU's offset from base_link (m) and base_link's z axis, both in the IMU's own
-    axes; None: the IMU is at base_link."""
+    """Base_link's z axis in the IMU's own axes, and the tangential acceleration (m/s^2) the
+    IMU feels there per rad/s^2 of yaw acceleration about it (z x r, r the IMU's offset from
+    base_link); None: the IMU is at base_link."""
     T = np.asarray(T_base_imu, dtype=float)
     arm = T[:3, :3].T @ T[:3, 3]
     if float(np.linalg.norm(arm)) <= 1e-9:
         return None
-    return arm, T[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    up = T[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    return up, np.cross(up, arm)
 
 
 def gravity_aligned_rotation(mean_accel: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
@@ -208,7 +210,7 @@ class ImuGraph:
         k = self.cfg.tangential_half_window
         if self._arm is None or k == 0 or stop <= begin:
             return acc
-        arm, up = self._arm
+        up, tangential = self._arm
         lo, hi = max(begin - k, 0), min(stop + k, len(samples))
         t = np.array([samples[i].t_s for i in range(lo, hi)])
         rate = np.array([samples[i].gyro for i in range(lo, hi)], dtype=float) @ up
@@ -218,7 +220,7 @@ class ImuGraph:
         dt = t[b] - t[a]
         ok = (dt > 0.0) & (dt <= (b - a) * self.cfg.max_imu_gap_s)
         alpha = np.where(ok, (rate[b] - rate[a]) / np.where(ok, dt, 1.0), 0.0)
-        return acc - alpha[:, None] * np.cross(up, arm)[None, :]
+        return acc - alpha[:, None] * tangential[None, :]
 
     def new_pim(self) -> gtsam.PreintegratedCombinedMeasurements:
         """Preintegration starting from the current bias estimate."""
