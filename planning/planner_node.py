@@ -339,6 +339,14 @@ class PlannerNodeConfig(Section):
     glance_range_m: float | None = Field(12.0, gt=0)
     glance_hold_s: float = Field(3.0, ge=0)
     glance_max: int = Field(3, ge=1)
+    # Refused the first time with such an object glimpsed within this of the way the robot
+    # faces (and ``glance_range_m``), the robot holds facing it (a glance, counted in
+    # ``glance_max``) before it looks round: turning away at once left the detections it
+    # had of it at that. high_curbs_goal's safety barrier 7 m ahead was seen twice when
+    # the goal was given; during the look round it left the map, and the robot took a
+    # "safety barrier" read on the perimeter wall 16 m behind it. The camera sees some
+    # 37 deg either side. None: it looks round first.
+    glance_first_deg: float | None = Field(40.0, gt=0, le=180)
     # A robot still standing within this of where its last goal ended faces that goal's
     # object, which says nothing of the way on: a go-to given there ranks its matches as
     # from the heading that goal was given in (``GoalConfig.behind_distance_factor``; the
@@ -827,6 +835,8 @@ class PlannerNode(Node):
         self.look_hold_s = 0.0  # a glance holds its heading this long once there
         self.look_hold_until_ns = 0  # ... until then
         self.glanced_xy: list[np.ndarray] = []  # what the robot faced for ``look_text``
+        self.looking_round = False  # the look under way is a look round (not a glance)
+        self.looked_round_for: str | None = None  # the command it last looked round for
         self.turn_held_since_ns: int | None = None  # the MPC's turn on the spot held since
         self.estop = False
         self.start_pose: np.ndarray | None = None
@@ -1210,7 +1220,12 @@ class PlannerNode(Node):
                 and len(pose) > 2
             ):
                 return self._start_search(text, cmd.target, outcome, pose, cands)
-            if outcome.unseen_kind and self._look_round(text, outcome.ahead_only):
+            first = None
+            if outcome.unseen_kind and not outcome.ahead_only:
+                first = self._glance(text, outcome.glimpsed_m, first=True)
+            if first is not None:
+                reason += f"; looking closer at {np.round(first, 1).tolist()}"
+            elif outcome.unseen_kind and self._look_round(text, outcome.ahead_only):
                 reason += "; looking ahead" if outcome.ahead_only else "; looking round"
             elif outcome.unseen_kind and not outcome.ahead_only:
                 at = self._glance(text, outcome.glimpsed_m)
@@ -1219,6 +1234,7 @@ class PlannerNode(Node):
             return self._response(False, reason, candidates=cands)
         assert cmd is not None
         self.look_until_ns, self.look_text = 0, None  # any accepted command ends a look round
+        self.looking_round, self.looked_round_for = False, None
         self.look_from_yaw = self.look_from_xy = None
         self._forget_glances()
         if cmd.intent in (Intent.STOP, Intent.CANCEL):
@@ -1495,20 +1511,27 @@ class PlannerNode(Node):
         if now < self.look_until_ns:
             # already turning: a command repeated does not extend it (a glance answers for
             # itself)
-            return not self.glanced_xy
-        if text == self.look_text and (now - self.look_until_ns) / 1e9 < c.refused_look_again_s:
+            return self.looking_round
+        recent = (now - self.look_until_ns) / 1e9 < c.refused_look_again_s
+        if text == self.looked_round_for and recent:
             return False  # it has looked round for this command: it stays facing ahead
-        self._forget_glances()
         y0 = float(self.pose[2])
+        if text != self.look_text:
+            self._forget_glances()
+            self.look_from_yaw, self.look_from_xy = y0, self.pose[:2].copy()
+        else:  # after a glance for it: what it faced stays faced, its heading before counts
+            self.look_hold_s, self.look_hold_until_ns = 0.0, 0
+            if self.look_from_yaw is None or not self._still_at(self.pose, self.look_from_xy):
+                self.look_from_yaw, self.look_from_xy = y0, self.pose[:2].copy()
         self.look_yaws = look_headings(
             y0, sweep if ahead else c.refused_look_turns * 2.0 * math.pi, ahead
         )
-        self.look_text = text
+        self.look_text = self.looked_round_for = text
+        self.looking_round = True
         yaws = [y0, *self.look_yaws]
         angle = sum(abs(math.remainder(b - a, 2.0 * math.pi)) for a, b in itertools.pairwise(yaws))
         turn_s = angle / c.hold_look_yaw_rate_radps
         self.look_until_ns = now + int(c.refused_look_time_factor * turn_s * 1e9)
-        self.look_from_yaw, self.look_from_xy = y0, self.pose[:2].copy()
         self.log.info(
             "%s: turning through %.0f deg (%.1f s)",
             "too few of the kind asked for are known ahead: looking ahead"
@@ -1533,29 +1556,45 @@ class PlannerNode(Node):
         """No glance under way or made: a new look round, or a command taken, starts afresh."""
         self.look_hold_s, self.look_hold_until_ns, self.glanced_xy = 0.0, 0, []
 
-    def _glance(self, text: str, glimpsed_m: np.ndarray) -> np.ndarray | None:
-        """Start turning to face the nearest object of ``glimpsed_m`` (``glance_range_m``)
-        not yet faced for ``text``; its position (x, y), or None: no glance."""
+    def _glance(self, text: str, glimpsed_m: np.ndarray, first: bool = False) -> np.ndarray | None:
+        """Start turning to face the first object of ``glimpsed_m`` (the resolver's order:
+        the nearest, weighted by the heading) within ``glance_range_m`` not yet faced for
+        ``text``; its position (x, y), or None: no glance. ``first``: only on a command's
+        first refusal, and only one within ``glance_first_deg`` of the way the robot faces;
+        else only once it has looked round for the command."""
         c = self.cfg
         now = self.now_ns()
         if c.glance_range_m is None or self.goal is not None or self.pose is None:
             return None
-        if text != self.look_text:
+        y0 = float(self.pose[2])
+        if first:
+            if c.glance_first_deg is None or text == self.look_text:
+                return None
+            if now < self.look_until_ns:
+                return None  # another command's look under way: that one goes on
+        elif text != self.look_text:
             return None  # it glances only where it has looked round for this command
-        if now < self.look_until_ns:
-            return self.glanced_xy[-1] if self.glanced_xy else None  # under way
-        if len(self.glanced_xy) >= c.glance_max:
+        elif now < self.look_until_ns:  # under way
+            return self.glanced_xy[-1] if self.glanced_xy and not self.looking_round else None
+        elif len(self.glanced_xy) >= c.glance_max:
             return None
         here = self.pose[:2]
+        faced = [] if first else self.glanced_xy
         for p in np.asarray(glimpsed_m, dtype=np.float64).reshape(-1, 3)[:, :2]:
             if not np.all(np.isfinite(p)) or float(np.hypot(*(p - here))) > c.glance_range_m:
                 continue
-            if any(float(np.hypot(*(p - q))) < GLANCE_SAME_M for q in self.glanced_xy):
+            if any(float(np.hypot(*(p - q))) < GLANCE_SAME_M for q in faced):
+                continue
+            off = math.remainder(math.atan2(p[1] - here[1], p[0] - here[0]) - y0, 2.0 * math.pi)
+            if first and abs(off) > math.radians(float(c.glance_first_deg)):
                 continue
             break
         else:
             return None
-        y0 = float(self.pose[2])
+        if first:
+            self._forget_glances()
+            self.look_text, self.look_from_yaw, self.look_from_xy = text, None, None
+        self.looking_round = False
         yaw = math.atan2(p[1] - here[1], p[0] - here[0])
         turn = math.remainder(yaw - y0, 2.0 * math.pi)
         self.look_yaws = [yaw]

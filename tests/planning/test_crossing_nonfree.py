@@ -136,7 +136,7 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.goal, node._next_goal_id, node.state_path, node._told = None, 1, None, {}
     node.look_until_ns = node.paused_until_ns = 0
     node._forget_glances()
-    node.look_text = None
+    node.look_text, node.looking_round, node.looked_round_for = None, False, None
     node.now_ns = lambda: 0  # type: ignore[method-assign]
     node.publish_status = lambda: None  # type: ignore[method-assign]
     node._look_round = lambda *_: False  # type: ignore[method-assign]
@@ -365,7 +365,7 @@ def test_refused_again_after_its_look_round_the_robot_faces_what_it_glimpsed(res
     # narrow_sidewalks: the white double door, 8 m off at the left edge of the first frame, was
     # mapped as a 0.1 m strip at its edge, seen twice; facing ahead after its look round, the
     # robot was refused for 80 s
-    cfg = PlannerNodeConfig()
+    cfg = PlannerNodeConfig(glance_first_deg=None)  # glancing first: the test below
     strip = make_object(1, "door", 5.9, 4.7, extent=(0.1, 0.05, 1.5), seen=2)  # too narrow
     once = make_object(2, "door", 8.1, 1.2, seen=1)  # a door seen once
     far = make_object(3, "door", 20.0, 1.0, seen=1)  # beyond the glance's range
@@ -408,7 +408,7 @@ def test_the_robot_glances_first_at_what_it_glimpsed_ahead(resolver) -> None:
     # narrow_sidewalks' start: glancing nearest first, the robot faced three phantom "door"s
     # (one 7.9 m off to its right across the road, one on the walk ahead) and its glances ran
     # out before the white door 8.6 m off ahead-left, seen once, came to be looked at
-    cfg = PlannerNodeConfig()
+    cfg = PlannerNodeConfig(glance_first_deg=None)  # the order of glances after a look round
     right = make_object(1, "door", 1.6, -6.9, seen=1)  # 7.9 m off, 86 deg to the right
     walk = make_object(2, "door", 11.4, 1.2, extent=(0.05, 0.2, 0.9), seen=1)  # 10.4 m ahead
     left = make_object(3, "door", 8.2, 5.7, seen=1)  # 8.6 m off, 33 deg to the left
@@ -425,6 +425,46 @@ def test_the_robot_glances_first_at_what_it_glimpsed_ahead(resolver) -> None:
     _looked_round(node)
     res = node._handle_text("go to the door")
     assert res.reason.endswith("; looking closer at [8.2, 5.7]"), res.reason
+
+
+def test_a_first_refusal_holds_facing_what_it_glimpsed_ahead_before_it_looks_round(
+    resolver,
+) -> None:
+    # high_curbs_goal: the safety barrier 7 m ahead was seen twice when the goal was given;
+    # turning away at once to look round, the robot lost it from the map and took a "safety
+    # barrier" read on the wall behind it
+    cfg = PlannerNodeConfig()
+    ahead = make_object(1, "door", 8.0, 0.3, seen=2)  # 7 m off, 6 deg to the left
+    side = make_object(2, "door", 1.0, 7.0, seen=1)  # 6 m off, 90 deg to the left
+    here = [1.0, 1.0, 0.0]
+    grid = make_grid(np.zeros((80, 80), bool))
+    node = _text_node(cfg, resolver, grid, here, [ahead, side])
+    del node._look_round
+    t = [0]
+    node.now_ns = lambda: t[0]  # type: ignore[method-assign]
+    res = node._handle_text("go to the door")
+    assert not res.accepted and res.reason.endswith("; looking closer at [8.0, 0.3]"), res.reason
+    yaws, t_end = _turn(node, 0.0, 0, rate_share=1.0)
+    assert yaws[-1] == pytest.approx(np.arctan2(-0.7, 7.0), abs=0.06)  # faced it ...
+    held = [y for y in yaws if abs(y - yaws[-1]) < 1e-9]
+    assert (len(held) - 1) * 0.05 == pytest.approx(cfg.glance_hold_s, abs=0.11)  # ... and held
+    assert node._still_at(node.pose, node.look_from_xy) and node.look_from_yaw == 0.0
+    # refused again once the glance is over: it looks round, then at the one it has not faced
+    t[0] = t_end + 10**9
+    node.pose = np.array([1.0, 1.0, yaws[-1]])
+    assert node._handle_text("go to the door").reason.endswith("; looking round")
+    assert node._handle_text("go to the door").reason.endswith("; looking round")  # under way
+    _, t_end = _turn(node, yaws[-1], t[0], rate_share=1.0)
+    t[0] = t_end + 10**9
+    assert node._handle_text("go to the door").reason.endswith("; looking closer at [1.0, 7.0]")
+    assert node.look_from_yaw == 0.0  # the heading it was asked in still ranks the matches
+    # nothing glimpsed within the angle, or the glance first off: it looks round first
+    for first_deg, objects in ((40.0, [side]), (None, [ahead, side])):
+        cfg = PlannerNodeConfig(glance_first_deg=first_deg)
+        node = _text_node(cfg, resolver, grid, here, objects)
+        del node._look_round
+        node.now_ns = lambda: 0  # type: ignore[method-assign]
+        assert node._handle_text("go to the door").reason.endswith("; looking round")
 
 
 def test_too_few_known_ahead_sweeps_ahead_and_ends_facing_there(resolver) -> None:
