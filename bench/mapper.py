@@ -1,6 +1,6 @@
 """Mapper benchmark: update time per Mid-360-like scan, global map memory, curb/IoU metrics.
 
-    python bench/mapper.py [--frames 60] [--repeats 2] [--drive-m 300] [--sim]
+    python bench/mapper.py [--frames 60] [--repeats 2] [--drive-m 300] [--sim [--sim-still]]
                            [--overlay out.png] [--json]
 
 1. Timing, one thread: synthetic street scans (~20k returns, 360 x -7..52 deg non-repetitive
@@ -16,8 +16,10 @@
    stretch, 15 % label flips).
 4. ``--sim``: the same scores against simulator ground truth on held-out worlds, with the
    semantics of the shipped trimmed student run on the rendered frames, and as an upper bound
-   the ground-truth semantic images of the same frames; agent tracking and object errors; the
-   per-scan time of the whole pipeline with the layers.
+   the ground-truth semantic images of the same frames; agent tracking (and the recall of the
+   walkers within 1.5 m of the robot) and object errors; the per-scan time of the whole
+   pipeline with the layers. ``--sim-still``: the robot stands at its start instead (a crowd
+   round a waiting robot, whose floor is never seen free).
 5. ``--overlay PATH``: the KITTI object frame's LiDAR points drawn over its image by depth.
 """
 
@@ -220,6 +222,7 @@ def _sim_section(args: argparse.Namespace) -> dict:
             duration_s=args.sim_duration_s,
             camera_rate_hz=args.sim_camera_hz,
             ground_truth_reference=True,
+            robot_still=args.sim_still,
         )
         bar = tqdm(total=round(cfg.duration_s / 0.05), desc=name, file=sys.stderr, leave=False)
         r = run_sim_evaluation(cfg, progress=lambda k, n, b=bar: b.update(1))
@@ -229,7 +232,7 @@ def _sim_section(args: argparse.Namespace) -> dict:
             f"\nSimulator ground truth: {name} (world {run['world']}, {run['sim_s']:.0f} s sim, "
             f"{run['crowd']} pedestrians, camera {cfg.camera_rate_hz:g} Hz "
             f"{cfg.camera_width_px}x{cfg.camera_height_px}; cells every mode observed, "
-            "curb within 1 cell)"
+            f"curb within 1 cell; the robot {'still' if cfg.robot_still else 'on its route'})"
         )
         _grid_rows(
             f"semantics = trimmed student free space ({Path(run['student_onnx']).name}, "
@@ -256,6 +259,14 @@ def _sim_section(args: argparse.Namespace) -> dict:
         out[f"sim_{name}_agent_id_switches"] = a["id_switches"]
         out[f"sim_{name}_agent_false_positives"] = a["false_positives"]
         out[f"sim_{name}_agent_mota"] = a["mota"]
+        near = r["agents_near"]
+        print(
+            f"agents within {cfg.agent_near_m:g} m of the robot: recall {near['recall']:.3f} "
+            f"({near['matches']} of {near['truth_positions']} walker positions matched)"
+        )
+        out[f"sim_{name}_agent_recall_within_{cfg.agent_near_m:g}m".replace(".", "p")] = near[
+            "recall"
+        ]
         print(f"{'object class':16s} {'n_gt':>5s} {'recall':>7s} {'error m':>8s}")
         for label, o in sorted(r["objects"].items()):
             print(
@@ -290,6 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sim-scenarios", default="narrow_sidewalks,street_light_crowd,campus_crowd")
     ap.add_argument("--sim-duration-s", type=float, default=15.0)
     ap.add_argument("--sim-camera-hz", type=float, default=2.0)
+    ap.add_argument(
+        "--sim-still",
+        action="store_true",
+        help="the robot stands at its start (a crowd round a waiting robot) instead of driving",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 

@@ -180,6 +180,8 @@ def _tracking_metrics(
         "false_positives": int(false_pos),
         "mota": float(1.0 - (misses + false_pos + switches) / n_gt) if n_gt else float("nan"),
         "matches": int(err.size),
+        "recall": float(err.size / n_gt) if n_gt else float("nan"),
+        "truth_positions": int(n_gt),
     }
 
 
@@ -577,6 +579,12 @@ class SimEvalConfig(Section):
     camera_height_px: int = Field(120, ge=12)
     min_mask_px: int = Field(12, ge=1)
     agent_range_m: float = Field(8.0, gt=0)
+    # The walkers within this of the robot are also scored on their own (``agents_near``):
+    # those the safety layer stops for when the map holds them as obstacles.
+    agent_near_m: float = Field(1.5, gt=0)
+    # The robot stands at its start instead of driving the route: a crowd round a robot that
+    # waits (corridor_crowd's jam), where the floor under the walkers is never seen free.
+    robot_still: bool = False
     gt_ray_height_m: float = Field(1.0, gt=0)
     crowd_count: int | None = Field(None, ge=0, le=60)
     # Where the per-frame semantics come from. "student": the shipped trimmed student (ONNX,
@@ -692,19 +700,21 @@ def run_sim_evaluation(
 ) -> dict:
     """Run the mapper on simulator ground truth along a scenario's route and score it.
 
-    The simulator core steps in-process along the scenario's scripted route for
-    ``duration_s`` of sim time (the camera at ``camera_rate_hz`` and a low resolution:
-    rendering is the slow part). The mapper pipeline (``planning.mapper_node.MapperPipeline``,
-    the code the mapper process runs) gets the ground-truth poses, each LiDAR frame deskewed
-    with them, the per-frame semantics of ``cfg.semantics`` (by default the trimmed student's
-    free-space probability on the rendered frame, what the perception process publishes) and
-    one detection per visible object instance (its ground-truth mask, labelled by class name).
-    Three grids are scored against ``world_class_grid`` over the cells every mode observed:
-    geometry only, semantics only and fused. With ``ground_truth_reference`` a second pipeline
-    gets the ground-truth semantic images of the same frames; its scores are returned under
-    ``grid_gt_semantics`` (an upper bound: perfect semantics). Agents are scored against the
-    crowd's ground truth within ``agent_range_m`` of the robot; objects against the instances
-    that were detected at least once. ``progress(tick, ticks)`` is called per control tick.
+    The simulator core steps in-process along the scenario's scripted route (or, with
+    ``robot_still``, with the robot standing at its start) for ``duration_s`` of sim time (the
+    camera at ``camera_rate_hz`` and a low resolution: rendering is the slow part). The mapper
+    pipeline (``planning.mapper_node.MapperPipeline``, the code the mapper process runs) gets
+    the ground-truth poses, each LiDAR frame deskewed with them, the per-frame semantics of
+    ``cfg.semantics`` (by default the trimmed student's free-space probability on the rendered
+    frame, what the perception process publishes) and one detection per visible object instance
+    (its ground-truth mask, labelled by class name). Three grids are scored against
+    ``world_class_grid`` over the cells every mode observed: geometry only, semantics only and
+    fused. With ``ground_truth_reference`` a second pipeline gets the ground-truth semantic
+    images of the same frames; its scores are returned under ``grid_gt_semantics`` (an upper
+    bound: perfect semantics). Agents are scored against the crowd's ground truth within
+    ``agent_range_m`` of the robot, and (``agents_near``) within ``agent_near_m``; objects
+    against the instances that were detected at least once. ``progress(tick, ticks)`` is called
+    per control tick.
     """
     cfg = cfg or SimEvalConfig()
     # The student first: its module imports torch, which must come before MuJoCo's OSMesa
@@ -768,6 +778,7 @@ def run_sim_evaluation(
     seen_instances: set[int] = set()
     est_frames: list[TrackFrame] = []
     gt_frames: list[TrackFrame] = []
+    near_frames: list[TrackFrame] = []
     update_ms: list[float] = []
     full_ms: list[float] = []
     full_cpu_ms: list[float] = []
@@ -775,7 +786,7 @@ def run_sim_evaluation(
     free_iou_num = free_iou_den = 0
     ticks = round(cfg.duration_s * 1e9 / sim.control_ns)
     for k in range(ticks):
-        tick = sim.step(sim.route_command())
+        tick = sim.step((0.0, 0.0) if cfg.robot_still else sim.route_command())
         od = tick.odom
         T_od = se3(od.position_m, od.quat_wxyz)
         for p in pipes:
@@ -815,8 +826,11 @@ def run_sim_evaluation(
             total += len(pts)
         if tick.lidar and tick.agents is not None:
             a = tick.agents
-            near = np.linalg.norm(a.xy_m - od.position_m[:2], axis=1) <= cfg.agent_range_m
+            dist = np.linalg.norm(a.xy_m - od.position_m[:2], axis=1)
+            near = dist <= cfg.agent_range_m
             gt_frames.append(TrackFrame(tick.stamp_ns, a.ids[near], a.xy_m[near]))
+            close = dist <= cfg.agent_near_m
+            near_frames.append(TrackFrame(tick.stamp_ns, a.ids[close], a.xy_m[close]))
             ags = pipe.last_agents
             pos = np.array(
                 [x.position_m + x.velocity_mps * (tick.stamp_ns - x.stamp_ns) * 1e-9 for x in ags]
@@ -851,6 +865,11 @@ def run_sim_evaluation(
         gt_objects=gt_objects,
         **ids_kw,
     )
+    # the same tracks against the walkers near the robot only (their misses; the false
+    # positives counted there are tracks farther off)
+    result["agents_near"] = evaluate_against_ground_truth(
+        agent_estimates=est_frames, agent_truth=near_frames
+    )["agents"]
     if ref_pipe is not None:
         ref_layers = {m: ref_pipe.grid.global_layers(m) for m in modes}
         # Score the reference over the same cells as the main run (same grid when it covers

@@ -69,6 +69,7 @@ def test_tracker_keeps_ids_through_a_crossing() -> None:
     assert m["id_switches"] == 0, m
     assert m["position_error_mean_m"] < 0.25, m
     assert m["matches"] >= 2 * (len(t) - cfg.confirm_hits) - 4, m
+    assert m["truth_positions"] == 2 * len(t) and m["recall"] == m["matches"] / (2 * len(t))
     final = tracker.agents()
     assert len(final) == 2
     v = {g.id: g.velocity_mps for g in final}

@@ -72,6 +72,9 @@ def test_agents_and_objects_are_scored(short_run) -> None:
     a = short_run["agents"]
     assert a["matches"] > 0 and a["position_error_mean_m"] < 0.5, a
     assert a["id_switches"] <= 2
+    # those within 1.5 m of the robot are among them, the same tracks scored against them
+    near = short_run["agents_near"]
+    assert near["truth_positions"] <= a["truth_positions"] and near["matches"] <= a["matches"]
     objs = short_run["objects"]
     assert objs, "no object instance was seen"
     errs = [
