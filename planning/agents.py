@@ -110,7 +110,13 @@ class AgentTrackerConfig(Section):
     person_max_base_m: float = Field(0.5, gt=0)
     person_max_radius_m: float = Field(0.4, gt=0)
     person_clear_above_m: float = Field(0.7, gt=0)
-    person_clear_radius_m: float = Field(0.45, ge=0)
+    # ... over the group's cells and this far round them: a wall, a post, a crown stands on
+    # up over its own cells. Looked for within 0.45 m, a corridor's 3 m wall 0.2-0.45 m beside
+    # a walker's body went on up "over" him: with the robot standing in corridor_crowd's jam,
+    # half the walkers' positions within 1.5 m of it went untracked, into the static map,
+    # where the safety layer stops for them (recall 0.49; 0.83 with 0.15 m, ``python
+    # bench/mapper.py --sim --sim-still --sim-scenarios corridor_crowd``).
+    person_clear_radius_m: float = Field(0.15, ge=0)
     person_min_radius_m: float = Field(0.14, ge=0)
     # ... within this of the sensor (beyond it, a wall's corner or end, few returns from far
     # off, passed: campus_crowd's 2 m perimeter wall 16-23 m away)

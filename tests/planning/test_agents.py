@@ -213,6 +213,27 @@ def test_a_thin_line_running_on_into_a_wall_is_a_piece_of_it() -> None:
     assert not wall_piece(line, wall, off, 0.1)
 
 
+def test_a_person_beside_a_tall_wall_is_found_by_shape() -> None:
+    # corridor_crowd: a walker 0.6 m from the corridor's 3 m wall (his body 0.35 m from it);
+    # the wall's returns go on up beside him, not over him
+    rng = np.random.default_rng(7)
+    cfg = AgentTrackerConfig()
+    person = _walker_points(np.array([-4.0, -4.0]), rng)
+    wall = np.c_[
+        np.full(600, -4.6) + rng.normal(0, 0.01, 600),
+        rng.uniform(-6.0, -2.0, 600),
+        rng.uniform(0.05, 2.95, 600),
+    ]
+    pts = np.vstack([person, wall])
+    found = person_shaped_mask(pts, 0.0, cfg, sensor_xy=SENSOR)
+    body = np.arange(len(pts)) < len(person)
+    assert found[body & (pts[:, 2] > cfg.min_height_above_surface_m)].all()
+    assert not found[~body].any()
+    # looked for as far round him as the wall (the former 0.45 m): he is none
+    wide = AgentTrackerConfig(person_clear_radius_m=0.45)
+    assert not person_shaped_mask(pts, 0.0, wide, sensor_xy=SENSOR).any()
+
+
 def test_a_person_is_found_by_shape_where_no_free_ground_was_seen() -> None:
     # a packed corridor's floor is never seen free: its walkers are found by their shape,
     # and what only looks like one in part (a bollard, a bin, a pole, a tree trunk under its crown,
