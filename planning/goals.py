@@ -1009,6 +1009,7 @@ class GoalResolver:
                 np.where(ok, score, -np.inf),
             )
         ok &= evident
+        flipped = None  # the goal's object, named in the colour when taken, now in another
         if phrase.colours:
             want = set(phrase.colours)
             for i in np.nonzero(ok)[0]:
@@ -1018,6 +1019,8 @@ class GoalResolver:
                     continue
                 elif _label_colour(str(objects[i].label))[0] is not None:
                     ok[i] = False  # the perception named another colour
+                    if held_named and current[i]:
+                        flipped = int(i)
                 else:
                     eff[i] -= c.region_colour_penalty  # only the embedding hints another one
             if not np.any(ok):
@@ -1056,6 +1059,13 @@ class GoalResolver:
                         f"no other {'/'.join(phrase.colours)} {noun} known",
                         np.where(named, score, -np.inf),
                     )
+            elif flipped is not None:
+                # ... and, with none other so named, so does one whose label names another
+                # colour now (the label follows the vote of its detections): demo_red_door's
+                # red door, read "red" on its first 12 frames, went "white" and back as the
+                # robot stood before it, and the goal left it for a plain "door" 17 m off
+                ok[:] = False
+                ok[flipped] = True
         idx = np.nonzero(ok)[0]
         pos = np.array([np.asarray(objects[i].position_m, dtype=np.float64)[:2] for i in idx])
         if phrase.relation and phrase.anchor is not None:
@@ -1364,7 +1374,7 @@ class GoalResolver:
         of it. An object the perception named in the phrase's colour is left only for another
         one so named, never for one whose colour is only guessed; so is the current one when
         its label when the goal took it (``current_label``) named the colour, and it now names
-        none.
+        none, or another colour.
         """
         held_named = bool(phrase.colours) and current_label is not None
         held_named = held_named and _label_colour(current_label)[0] in set(phrase.colours)

@@ -758,6 +758,13 @@ def test_a_goals_object_that_loses_its_colour_is_not_left_for_a_guessed_one(reso
         current_label="white door",
     )  # fmt: skip
     assert new is not None and new.object.id == 16
+    # demo_red_door: named another colour now, with no other named white, it is kept, not
+    # left for the plain "door" whose colour is guessed
+    flipped = make_object(15, "black door", 7.1, 4.7)
+    kept = resolver.reresolve(
+        phrase, [flipped, far], origin, np.array([1.0, 0.5]), 15, current_label="white door"
+    )
+    assert kept is None
     # taken as a plain "door", it has no colour to keep: as before
     new = resolver.reresolve(
         phrase, [taken, far], origin, np.array([1.0, 0.5]), 15, current_label="door"
