@@ -1585,8 +1585,9 @@ class PlannerNode(Node):
                 continue
             if any(float(np.hypot(*(p - q))) < GLANCE_SAME_M for q in faced):
                 continue
-            off = math.remainder(math.atan2(p[1] - here[1], p[0] - here[0]) - y0, 2.0 * math.pi)
-            if first and abs(off) > math.radians(float(c.glance_first_deg)):
+            yaw = math.atan2(p[1] - here[1], p[0] - here[0])
+            turn = math.remainder(yaw - y0, 2.0 * math.pi)
+            if first and abs(turn) > math.radians(float(c.glance_first_deg)):
                 continue
             break
         else:
@@ -1595,8 +1596,6 @@ class PlannerNode(Node):
             self._forget_glances()
             self.look_text, self.look_from_yaw, self.look_from_xy = text, None, None
         self.looking_round = False
-        yaw = math.atan2(p[1] - here[1], p[0] - here[0])
-        turn = math.remainder(yaw - y0, 2.0 * math.pi)
         self.look_yaws = [yaw]
         if self.look_from_yaw is None or not self._still_at(self.pose, self.look_from_xy):
             self.look_from_yaw, self.look_from_xy = y0, here.copy()
