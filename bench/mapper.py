@@ -264,9 +264,8 @@ def _sim_section(args: argparse.Namespace) -> dict:
             f"agents within {cfg.agent_near_m:g} m of the robot: recall {near['recall']:.3f} "
             f"({near['matches']} of {near['truth_positions']} walker positions matched)"
         )
-        out[f"sim_{name}_agent_recall_within_{cfg.agent_near_m:g}m".replace(".", "p")] = near[
-            "recall"
-        ]
+        within = f"{cfg.agent_near_m:g}".replace(".", "p")  # 1.5 -> 1p5
+        out[f"sim_{name}_agent_recall_within_{within}m"] = near["recall"]
         print(f"{'object class':16s} {'n_gt':>5s} {'recall':>7s} {'error m':>8s}")
         for label, o in sorted(r["objects"].items()):
             print(

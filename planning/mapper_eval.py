@@ -827,10 +827,9 @@ def run_sim_evaluation(
         if tick.lidar and tick.agents is not None:
             a = tick.agents
             dist = np.linalg.norm(a.xy_m - od.position_m[:2], axis=1)
-            near = dist <= cfg.agent_range_m
-            gt_frames.append(TrackFrame(tick.stamp_ns, a.ids[near], a.xy_m[near]))
-            close = dist <= cfg.agent_near_m
-            near_frames.append(TrackFrame(tick.stamp_ns, a.ids[close], a.xy_m[close]))
+            in_range, near = dist <= cfg.agent_range_m, dist <= cfg.agent_near_m
+            gt_frames.append(TrackFrame(tick.stamp_ns, a.ids[in_range], a.xy_m[in_range]))
+            near_frames.append(TrackFrame(tick.stamp_ns, a.ids[near], a.xy_m[near]))
             ags = pipe.last_agents
             pos = np.array(
                 [x.position_m + x.velocity_mps * (tick.stamp_ns - x.stamp_ns) * 1e-9 for x in ags]

@@ -1518,11 +1518,10 @@ class PlannerNode(Node):
         y0 = float(self.pose[2])
         if text != self.look_text:
             self._forget_glances()
-            self.look_from_yaw, self.look_from_xy = y0, self.pose[:2].copy()
+            self.look_from_yaw = None
         else:  # after a glance for it: what it faced stays faced, its heading before counts
             self.look_hold_s, self.look_hold_until_ns = 0.0, 0
-            if self.look_from_yaw is None or not self._still_at(self.pose, self.look_from_xy):
-                self.look_from_yaw, self.look_from_xy = y0, self.pose[:2].copy()
+        self._keep_look_origin()
         self.look_yaws = look_headings(
             y0, sweep if ahead else c.refused_look_turns * 2.0 * math.pi, ahead
         )
@@ -1551,6 +1550,13 @@ class PlannerNode(Node):
             and at is not None
             and float(np.hypot(*(np.asarray(pose)[:2] - at))) <= here
         )
+
+    def _keep_look_origin(self) -> None:
+        """Where a look starts, the heading and place the robot has count as those it was
+        asked from (``look_from_yaw``), unless a look for the command began here already."""
+        assert self.pose is not None
+        if self.look_from_yaw is None or not self._still_at(self.pose, self.look_from_xy):
+            self.look_from_yaw, self.look_from_xy = float(self.pose[2]), self.pose[:2].copy()
 
     def _forget_glances(self) -> None:
         """No glance under way or made: a new look round, or a command taken, starts afresh."""
@@ -1597,8 +1603,7 @@ class PlannerNode(Node):
             self.look_text, self.look_from_yaw, self.look_from_xy = text, None, None
         self.looking_round = False
         self.look_yaws = [yaw]
-        if self.look_from_yaw is None or not self._still_at(self.pose, self.look_from_xy):
-            self.look_from_yaw, self.look_from_xy = y0, here.copy()
+        self._keep_look_origin()
         self.glanced_xy.append(p.copy())
         self.look_hold_s, self.look_hold_until_ns = c.glance_hold_s, 0
         turn_s = abs(turn) / c.hold_look_yaw_rate_radps
