@@ -34,6 +34,7 @@ from planning.encoder_loader import BackgroundEncoder, EncoderNotReadyError
 from planning.global_planner import (
     GlobalPlanner,
     PlannerConfig,
+    PlanResult,
     Replanner,
     cell_centre,
     cell_of,
@@ -556,6 +557,37 @@ class GridView(NamedTuple):
     safety_cost: np.ndarray  # the cost the safety layer checks (``safety_cost``)
 
 
+STILL_COMMAND = 1e-3  # |v| (m/s) and |omega| (rad/s) at most this: no motion
+
+
+@dataclass
+class StandstillClock:
+    """Since when an active goal's robot has been given no motion it may take.
+
+    Each control tick says whether the robot was sent motion (``moved``) and, when it was
+    not, whether it stood for want of a way (``blocked``: its plan failed, its MPC solution
+    was rejected, or the safety layer held back what it was asked) or otherwise (a solution
+    that stands still, a hold, which has a timeout of its own: the clock stops). Blocked
+    ticks of any mix of reasons run the clock on; the safety layer counts a robot stuck from
+    ``SafetyConfig.wedged_timeout_s`` on (``SafetyInputs.wedged_s``). Pure: time comes in.
+    """
+
+    since_ns: int | None = None
+
+    def tick(self, now_ns: int, *, moved: bool, blocked: bool) -> None:
+        if moved or not blocked:
+            self.since_ns = None
+        elif self.since_ns is None:
+            self.since_ns = now_ns
+
+    def seconds(self, now_ns: int) -> float:
+        """How long it has been blocked at ``now_ns`` (0 when it is not)."""
+        return 0.0 if self.since_ns is None else max(0.0, (now_ns - self.since_ns) / 1e9)
+
+    def reset(self) -> None:
+        self.since_ns = None
+
+
 @dataclass
 class ActiveGoal:
     goal_id: int
@@ -843,6 +875,7 @@ class PlannerNode(Node):
         self.grid_view: GridView | None = None
         self._crossing: tuple[Any, Any] | None = None  # (grid, it with non-free ground passable)
         self.mpc_blocked_since_ns: int | None = None  # since when every MPC solution is rejected
+        self.standstill = StandstillClock()  # since when no motion it may take (any cause)
         self.objects: list = []
         self.agents = None
         self.last_command = np.zeros(2)
@@ -1654,6 +1687,7 @@ class PlannerNode(Node):
 
     def _end_goal(self, status: int, reason: str) -> None:
         self.mpc_blocked_since_ns = None
+        self.standstill.reset()
         self.turn_held_since_ns = None
         self.mpc.turn_allowed = True
         if self.goal is None:
@@ -1707,6 +1741,8 @@ class PlannerNode(Node):
         now = self.now_ns()
         command = np.zeros(2)
         turning = False  # this tick's command is the MPC's turn on the spot to the path
+        plan: PlanResult | None = None
+        mpc_ok = True  # no MPC solution was rejected this tick
         goal = self.goal
         pose, view = self.pose, self.grid_view
         grid, unseen, grid_safety_cost = view if view is not None else (None, None, None)
@@ -1818,6 +1854,7 @@ class PlannerNode(Node):
                     radii,
                 )
                 command = res.command
+                mpc_ok = res.ok
                 turning = res.status == TURNING
                 if res.ok:
                     self.mpc_blocked_since_ns = None
@@ -1870,10 +1907,21 @@ class PlannerNode(Node):
                     if active and self.mpc_blocked_since_ns is not None
                     else 0.0
                 ),
+                wedged_s=self.standstill.seconds(now) if active else 0.0,
             )
+        )
+        moved = bool(np.any(np.abs(out.command) > STILL_COMMAND))
+        held_back = bool(np.any(np.abs(command) > STILL_COMMAND)) and not moved
+        self.standstill.tick(
+            now,
+            moved=moved,
+            # with a plan to follow (a hold is timed apart): the plan failed, its solution was
+            # rejected, or what it asked was held back by the safety layer
+            blocked=active and plan is not None and (not plan.ok or not mpc_ok or held_back),
         )
         if out.state == SafetyState.RECOVERING or out.replan:
             self.mpc_blocked_since_ns = None  # backing up: the next wedge is timed anew
+            self.standstill.reset()
             self.mpc.turn_allowed = True  # and, having moved, it may turn again
         self._watch_turn(turning, command, out.command, now)
         self.status["safety"] = out.state.value if hasattr(out.state, "value") else out.state

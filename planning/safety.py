@@ -14,8 +14,10 @@ Priority, highest first:
    ``pedestrian_margin_m``), or a lethal map cell on the footprint's edge (one wholly under
    the robot, old traces it stands on, holds nothing): no translation towards it and no
    rotation (at once, not acceleration limited);
-3. stuck (commanded to move, but not moving for ``stuck_time_s``): recovery backs up for
-   ``backup_time_s`` if the space behind is clear, then asks for a replan;
+3. stuck (commanded to move, but not moving for ``stuck_time_s``; every solution rejected for
+   as long; held back by this layer for ``held_timeout_s``; or given no motion it may take,
+   for any mix of reasons, for ``wedged_timeout_s``): recovery backs up for ``backup_time_s``
+   if the space behind is clear, then asks for a replan;
 4. ground no sensor has seen within ``unseen_behind_m`` behind the footprint: no reversing,
    the MPC's or a recovery's (at once; a recovery asks for a replan instead). The LiDAR does
    not see the ground behind the robot, and what the planner assumes there (its
@@ -108,6 +110,14 @@ class SafetyConfig(Section):
     # stuck, for this long; after it the robot counts as stuck (backs up, replans), which also
     # gives a walker who wants to pass through where the robot stands the room to.
     held_timeout_s: float = Field(10.0, gt=0)
+    # Given no motion it may take for this long (``SafetyInputs.wedged_s``: its plans failing
+    # and its solutions rejected, or this layer holding back what it was asked, in any mix),
+    # the robot counts as stuck and backs up and replans, as when held. Each of those has a
+    # timer of its own that the others reset: in corridor_crowd the robot stood facing a wall
+    # it had turned to, and in campus_crowd 0.8 m from its start, for 110 s and more without
+    # one recovery, its plan failing ("goal not reachable from start") every few ticks between
+    # rejected solutions, or the MPC asking what this layer would not let it do.
+    wedged_timeout_s: float = Field(10.0, gt=0)
     stuck_distance_m: float = Field(0.1, gt=0)
     stuck_yaw_rad: float = Field(0.2, gt=0)
     stuck_min_command_mps: float = Field(0.1, gt=0)
@@ -165,6 +175,9 @@ class SafetyInputs:
     # stuck too, and the robot backs up and replans (a robot wedged inside the margin of a
     # cell ahead brakes at 0 m/s, which the command-based test never sees)
     motion_blocked_s: float = 0.0
+    # how long an active goal's robot has been given no motion it may take, whatever the
+    # cause (the planner's ``StandstillClock``): from ``wedged_timeout_s`` on, stuck
+    wedged_s: float = 0.0
 
 
 @dataclass
@@ -505,6 +518,7 @@ class SafetyMonitor:
         elif (
             self._stuck(inp, 0.0 if (held and cmd[0] > 0) else float(cmd[0]))
             or inp.motion_blocked_s >= c.stuck_time_s
+            or inp.wedged_s >= c.wedged_timeout_s
             or waited
         ):
             self._history.clear()

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from planning.planner_node import StandstillClock
 from planning.safety import (
     SafetyConfig,
     SafetyInputs,
@@ -248,6 +249,41 @@ def test_a_controller_blocked_at_standstill_backs_up_too():
         mon.step(inputs(k, cmd=(0.0, 0.0), pose=np.array([0.76, 0.0, 0.0]))) for k in range(22, 40)
     ]
     assert any(o.replan for o in later)
+
+
+def test_a_robot_given_no_motion_for_any_mix_of_reasons_backs_up_at_the_wedge_timeout():
+    """``wedged_s`` (the planner's ``StandstillClock``: failed plans, rejected solutions and
+    commands this layer held back, in any mix) makes the robot stuck at ``wedged_timeout_s``,
+    where none of the single-cause timers would ever run out; before it, the robot waits."""
+    cfg = SafetyConfig(stuck_time_s=1.0, backup_time_s=0.5, wedged_timeout_s=4.0)
+    mon = SafetyMonitor(cfg)
+    warm(mon)
+    still = np.array([0.76, 0.0, 0.0])
+    for k, blocked_s in ((20, 0.0), (21, 0.9), (22, 3.9)):  # each single timer under 1 s
+        out = mon.step(
+            inputs(k, cmd=(0.0, 0.0), pose=still, motion_blocked_s=0.5, wedged_s=blocked_s)
+        )
+        assert out.state != SafetyState.RECOVERING and mon.recoveries == 0
+    out = mon.step(inputs(23, cmd=(0.0, 0.0), pose=still, motion_blocked_s=0.5, wedged_s=4.0))
+    assert out.state == SafetyState.RECOVERING and out.command[0] < 0.0
+    assert "stuck: recovery 1" in out.reasons and mon.recoveries == 1
+
+
+def test_the_standstill_clock_runs_through_every_cause_and_stops_on_motion_or_by_choice():
+    """corridor_crowd's robot, facing a wall it had turned to, stood 110 s: its plan failed
+    every few ticks between rejected solutions, and each reset the other's timer. The clock
+    runs on through such a mix, and stops when the robot moves or stands by choice."""
+    clock = StandstillClock()
+    s = 1_000_000_000
+    clock.tick(0, moved=False, blocked=True)  # a failed plan
+    clock.tick(1 * s, moved=False, blocked=True)  # a rejected solution
+    clock.tick(5 * s, moved=False, blocked=True)  # a command the safety layer held back
+    assert clock.seconds(12 * s) == pytest.approx(12.0)
+    clock.tick(13 * s, moved=True, blocked=False)
+    assert clock.seconds(14 * s) == 0.0
+    clock.tick(15 * s, moved=False, blocked=True)
+    clock.tick(16 * s, moved=False, blocked=False)  # the MPC chose to stand (or a hold)
+    assert clock.seconds(20 * s) == 0.0
 
 
 def test_held_behind_a_walker_waits_then_counts_as_stuck():
