@@ -1933,7 +1933,8 @@ class PlannerNode(Node):
         if out.replan:
             self.replanner.reset()
         if out.state == SafetyState.FAILED and self.goal is not None:
-            self._end_goal(GoalStatus.FAILED, "stuck: " + ", ".join(out.reasons))
+            # the reason says it: "stuck: recoveries exhausted" (not "stuck: stuck: ...")
+            self._end_goal(GoalStatus.FAILED, ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
 
     def _people_in_the_way(self, grid: Any, pose: np.ndarray, goal_xy: np.ndarray) -> bool:

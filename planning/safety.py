@@ -17,7 +17,9 @@ Priority, highest first:
 3. stuck (commanded to move, but not moving for ``stuck_time_s``; every solution rejected for
    as long; held back by this layer for ``held_timeout_s``; or given no motion it may take,
    for any mix of reasons, for ``wedged_timeout_s``): recovery backs up for ``backup_time_s``
-   if the space behind is clear, then asks for a replan;
+   if the space behind is clear, or, where the ground behind was never seen, retraces the
+   poses it last moved through (``retrace_max_m``: map cells under its own footprints there
+   hold it not, walkers do), then asks for a replan;
 4. ground no sensor has seen within ``unseen_behind_m`` behind the footprint: no reversing,
    the MPC's or a recovery's (at once; a recovery asks for a replan instead). The LiDAR does
    not see the ground behind the robot, and what the planner assumes there (its
@@ -123,6 +125,18 @@ class SafetyConfig(Section):
     stuck_min_command_mps: float = Field(0.1, gt=0)
     backup_speed_mps: float = Field(-0.2, lt=0)
     backup_time_s: float = Field(1.5, gt=0)
+    # A recovery whose straight back-up the unseen ground behind would refuse retraces instead:
+    # the robot drives back through the poses it last moved through, its own commands
+    # reversed (slowed to the reversing limit), for up to ``retrace_max_s`` of them and
+    # ``retrace_max_m`` of travel. Where it stood a moment ago is ground it knows: map cells
+    # under those poses' footprints (a wall's face mapped a few cm into the corridor, a
+    # walker's traces) do not hold it back; every other cell and every walker do, and one in
+    # the way ends the retrace as they end a back-up. In corridor_crowd the robot, turned to
+    # the wall it had edged up to, could neither go on, nor turn (the wall in the swept
+    # circle), nor back onto the ground beside its start, which no sensor had seen: it stood
+    # there for good. None: back-ups only.
+    retrace_max_s: float | None = Field(4.0, gt=0)
+    retrace_max_m: float = Field(0.5, gt=0)
     max_recoveries: int = Field(3, ge=0)
     # No reversing (the MPC's, or a recovery's) while a cell this far behind the footprint, and
     # within its width plus the stop margin, was never observed (``SafetyInputs.grid_unseen``).
@@ -268,6 +282,14 @@ class SafetyMonitor:
         self._prev_ns: int | None = None
         self._history: deque[tuple[int, float, float, float, float]] = deque()
         self._backup_until_ns: int | None = None
+        # the poses it last moved through on its own, oldest first (a retrace's way back)
+        self._trace: deque[np.ndarray] = deque()
+        # a retrace under way: the poses it goes back through, from where it started (their
+        # footprints are ground it knows), the last one reached, and when it gives up
+        self._retrace: np.ndarray | None = None
+        self._retrace_at = 0
+        self._retrace_until_ns = 0
+        self.retraces = 0
         self._held_since_ns: int | None = None  # since when something ahead holds it back
         self.recoveries = 0
         self.recoveries_given_back = 0  # back-ups a walker behind stopped (not counted)
@@ -276,9 +298,10 @@ class SafetyMonitor:
         self.stale_odom_episodes = 0  # times /odom went stale (each logged once)
 
     def reset(self) -> None:
-        """Forget history and recovery (new goal)."""
+        """Forget history and recovery (new goal); where it last moved is kept."""
         self._history.clear()
         self._backup_until_ns = None
+        self._retrace = None
         self._held_since_ns = None
         self.recoveries = 0
 
@@ -445,7 +468,10 @@ class SafetyMonitor:
         if not (math.isfinite(inp.map_age_s) and 0.0 <= inp.map_age_s <= c.map_timeout_s):
             reasons.append(f"stale map ({inp.map_age_s:.3f} s)")
         live = _finite_points(inp.obstacles_xy)
-        obstacles = np.vstack([live, self._grid_obstacles(inp)])
+        cells = self._grid_obstacles(inp)
+        if self._retrace is not None and len(cells):
+            cells = cells[~self._under_retraced(cells, inp.pose)]
+        obstacles = np.vstack([live, cells])
         peds, radii = self._pedestrians(inp)
         fp = (c.footprint_length_m, c.footprint_width_m, c.footprint_offset_x_m)
         d_obs = footprint_distance(obstacles, *fp) if len(obstacles) else np.zeros(0)
@@ -483,6 +509,10 @@ class SafetyMonitor:
         margin = np.r_[
             np.full(len(d_obs), c.stop_margin_m), np.full(len(d_ped), c.pedestrian_margin_m)
         ]
+        if self._retrace is not None:
+            # the way back lies under its own footprints, which no cell left here touches:
+            # one holds it only where the footprint, off its way by a tracking error, does
+            margin[len(live) : len(d_obs)] = 0.0
         band = both <= margin
         ahead_all = pts[:, 0] >= c.footprint_offset_x_m
         is_ped = np.r_[np.zeros(len(d_obs), bool), np.ones(len(d_ped), bool)]
@@ -505,6 +535,7 @@ class SafetyMonitor:
             # 35 s beside a walker's traces, never met it
             waited = cmd[0] > 0.0
         # recovery in progress: back up while the space behind is clear
+        retracing = False
         if self._backup_until_ns is not None:
             if inp.stamp_ns < self._backup_until_ns:
                 cmd = np.array([c.backup_speed_mps, 0.0])
@@ -515,6 +546,18 @@ class SafetyMonitor:
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
+        elif self._retrace is not None:
+            step = self._retrace_command(inp.pose, inp.stamp_ns)
+            if step is None:
+                self._retrace = None
+                self._history.clear()
+                replan = True
+                reasons.append("recovery: replan")
+            else:
+                cmd = step
+                retracing = True
+                state = SafetyState.RECOVERING
+                reasons.append("recovery: retracing")
         elif (
             self._stuck(inp, 0.0 if (held and cmd[0] > 0) else float(cmd[0]))
             or inp.motion_blocked_s >= c.stuck_time_s
@@ -529,10 +572,16 @@ class SafetyMonitor:
                 return out
             self.recoveries += 1
             self._prev = np.zeros(2)  # not moving: the back-up starts from standstill
-            self._backup_until_ns = inp.stamp_ns + int(c.backup_time_s * 1e9)
-            cmd = np.array([c.backup_speed_mps, 0.0])
             state = SafetyState.RECOVERING
-            reasons.append(f"stuck: recovery {self.recoveries}")
+            if self._unseen_behind(inp) and self._start_retrace(inp.pose, inp.stamp_ns):
+                # from the next tick, with the cells it goes back over known
+                cmd = np.zeros(2)
+                reasons.append(f"stuck: recovery {self.recoveries} (retracing)")
+            else:
+                self._trace.clear()  # the back-up is a way back of its own
+                self._backup_until_ns = inp.stamp_ns + int(c.backup_time_s * 1e9)
+                cmd = np.array([c.backup_speed_mps, 0.0])
+                reasons.append(f"stuck: recovery {self.recoveries}")
 
         # obstacles in the margin band: nothing towards them, no rotation
         immediate = no_turn = False
@@ -541,11 +590,15 @@ class SafetyMonitor:
             if cmd[0] > 0 and np.any(ahead):
                 cmd[0] = 0.0
                 reasons.append("obstacle ahead within margin")
+                if retracing:
+                    self._retrace = None
+                    replan = True
             if cmd[0] < 0 and np.any(~ahead):
                 cmd[0] = 0.0
                 reasons.append("obstacle behind within margin")
                 if state == SafetyState.RECOVERING:
                     self._backup_until_ns = None
+                    self._retrace = None
                     replan = True
                     if np.any(~ahead & is_ped[band]) and self.recoveries > 0:
                         # a walker behind stops the back-up: the robot waits among people,
@@ -568,12 +621,16 @@ class SafetyMonitor:
                 cmd[1] = 0.0
                 no_turn = True
                 reasons.append("no rotation near obstacle")
+                if retracing:  # it cannot go back the way it came
+                    self._retrace = None
+                    replan = True
             immediate = cmd[0] == 0.0
             if state == SafetyState.OK:
                 state = SafetyState.STOP if cmd[0] == 0.0 else SafetyState.SLOW
 
-        # never backwards onto ground no sensor has seen
-        if cmd[0] < 0 and self._unseen_behind(inp):
+        # never backwards onto ground no sensor has seen (a retrace goes back over the ground
+        # it stood on)
+        if cmd[0] < 0 and not retracing and self._unseen_behind(inp):
             cmd[0] = 0.0
             reasons.append("unseen ground behind")
             immediate = True
@@ -602,11 +659,127 @@ class SafetyMonitor:
         if no_turn:
             out_cmd[1] = 0.0
         self._prev = out_cmd
+        self._note_motion(inp.pose, state)
         return SafetyOutput(out_cmd, state, reasons, replan, min_obs, min_ped)
+
+    # ---------------------------------------------------------------------------- retrace
+    def _note_motion(self, pose: np.ndarray | None, state: str) -> None:
+        """Keep the poses it moved through on its own (not recovering), a pose each tick it
+        moved, up to ``retrace_max_s`` of ticks: where it was, not what it was asked."""
+        c = self.cfg
+        if c.retrace_max_s is None or state == SafetyState.RECOVERING or pose is None:
+            return
+        p = np.asarray(pose, dtype=np.float64).reshape(-1)[:3]
+        if p.size < 3 or not np.all(np.isfinite(p)):
+            return
+        if self._trace:
+            last = self._trace[-1]
+            moved = float(np.hypot(*(p[:2] - last[:2])))
+            turned = abs(math.remainder(float(p[2] - last[2]), math.tau))
+            if moved > 0.3:
+                self._trace.clear()  # a jump in the pose: the way back is not known
+            elif moved < 1e-3 and turned < 1e-3:
+                return
+        self._trace.append(p.copy())
+        while len(self._trace) > round(c.retrace_max_s * c.rate_hz):
+            self._trace.popleft()
+
+    def _start_retrace(self, pose: np.ndarray | None, stamp_ns: int) -> bool:
+        """Take the poses it last moved through, newest first and up to ``retrace_max_m`` of
+        travel, as the way back (False: no way back known)."""
+        c = self.cfg
+        if c.retrace_max_s is None or not self._trace or pose is None:
+            return False
+        here = np.asarray(pose, dtype=np.float64).reshape(-1)[:3]
+        if not np.all(np.isfinite(here)):
+            return False
+        poses = [here]
+        travel = 0.0
+        for back in reversed(self._trace):
+            if travel >= c.retrace_max_m:
+                break
+            travel += float(np.hypot(*(back[:2] - poses[-1][:2])))
+            poses.append(back)
+        self._trace.clear()
+        self._retrace = np.array(poses)
+        self._retrace_at = 0
+        self._retrace_until_ns = stamp_ns + int(3.0 * c.retrace_max_s * 1e9)
+        self.retraces += 1
+        return True
+
+    def _retrace_command(self, pose: np.ndarray | None, stamp_ns: int) -> np.ndarray | None:
+        """The command that takes it on back along the retrace (None: back, or given up).
+
+        It steers for the pose some 0.15 m on along the way back (a radian of turn counting
+        as 0.3 m), turning on the spot where that pose is a turn away, at most the reversing
+        speed either way."""
+        c = self.cfg
+        way = self._retrace
+        if way is None or pose is None or stamp_ns > self._retrace_until_ns:
+            return None
+        p = np.asarray(pose, dtype=np.float64).reshape(-1)[:3]
+        if not np.all(np.isfinite(p)):
+            return None
+        cs, sn = math.cos(p[2]), math.sin(p[2])
+
+        def offset(q: np.ndarray) -> tuple[float, float, float]:
+            d = q[:2] - p[:2]
+            turn = math.remainder(float(q[2] - p[2]), math.tau)
+            return cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], turn
+
+        def near(q: np.ndarray) -> bool:
+            dx, dy, turn = offset(q)
+            return math.hypot(dx, dy) < 0.04 and abs(turn) < 0.08
+
+        last = len(way) - 1
+        while self._retrace_at < last and near(way[self._retrace_at + 1]):
+            self._retrace_at += 1
+        if self._retrace_at >= last or near(way[last]):
+            return None
+
+        def turn_only(k: int) -> bool:  # the step from pose k to k + 1 turns on the spot
+            d = way[k + 1] - way[k]
+            return (
+                math.hypot(d[0], d[1]) < 0.01 and abs(math.remainder(float(d[2]), math.tau)) > 0.01
+            )
+
+        # steps of one kind only: a turn on the spot is undone where it was made
+        j, run = self._retrace_at, 0.0
+        kind = turn_only(j)
+        while j < last and run < 0.15 and turn_only(j) == kind:
+            d = way[j + 1] - way[j]
+            run += math.hypot(d[0], d[1]) + 0.3 * abs(math.remainder(float(d[2]), math.tau))
+            j += 1
+        dx, dy, turn = offset(way[j])
+        w = float(np.clip(2.0 * turn, -1.0, 1.0))
+        if math.hypot(dx, dy) < 0.05 and abs(turn) > 0.1:
+            return np.array([0.0, w])  # a turn on the spot, undone
+        speed = -c.min_speed_mps
+        return np.array([float(np.clip(2.0 * dx, -speed, speed)), w])
+
+    def _under_retraced(self, pts: np.ndarray, pose: np.ndarray | None) -> np.ndarray:
+        """Which base_link points (K, 2) lie under the footprint at a pose the retrace goes
+        back through (ground the robot stood on a moment ago)."""
+        c = self.cfg
+        inside = np.zeros(len(pts), bool)
+        if pose is None or self._retrace is None:
+            return inside
+        x, y, yaw = (float(a) for a in np.asarray(pose, dtype=np.float64).reshape(-1)[:3])
+        cs, sn = math.cos(yaw), math.sin(yaw)
+        world = np.c_[x + cs * pts[:, 0] - sn * pts[:, 1], y + sn * pts[:, 0] + cs * pts[:, 1]]
+        for px, py, pyaw in self._retrace:
+            d = world - (px, py)
+            ca, sa = math.cos(pyaw), math.sin(pyaw)
+            lx, ly = ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1]
+            inside |= (np.abs(lx - c.footprint_offset_x_m) <= 0.5 * c.footprint_length_m) & (
+                np.abs(ly) <= 0.5 * c.footprint_width_m
+            )
+        return inside
 
     def _emit_stop(self, reasons: list[str], min_obs: float, min_ped: float) -> SafetyOutput:
         self._prev = np.zeros(2)
         self._history.clear()
         self._backup_until_ns = None
+        self._retrace = None
         log.debug("safety stop: %s", "; ".join(reasons))
         return SafetyOutput(np.zeros(2), SafetyState.STOP, reasons, False, min_obs, min_ped)

@@ -579,3 +579,92 @@ def test_a_pedestrian_is_a_body_not_a_point():
     # radii that do not match the walkers are the configured radius for each (and logged)
     out = first(cmd=(0.8, 0.0), pedestrians_xy=centre, pedestrian_radii_m=np.array([0.1, 0.1]))
     assert out.command[0] == 0.0
+
+
+def _wedged_before_a_wall(walker_behind: bool = False):
+    """A robot that drove 0.6 m along +x, turned on the spot to face +y and edged 0.1 m up to
+    a wall mapped on its footprint's front edge, all ground off its own way unseen: it can
+    neither go on, nor turn (the wall in the swept circle), nor back straight up. Returns the
+    monitor, the step function (integrating each command into the pose) and the pose."""
+    cfg = SafetyConfig(backup_time_s=0.5)
+    mon = SafetyMonitor(cfg)
+    cost = np.zeros((60, 60), dtype=np.float32)
+    cost[34, 12:20] = 1.0  # cells 3.4-3.5 m up, x 1.2-2.0 m: the nose is at 3.45 m
+    grid = dict(
+        grid_cost=cost,
+        grid_unseen=np.ones_like(cost, dtype=bool),
+        grid_resolution_m=0.1,
+        grid_origin_xy_m=np.zeros(2),
+    )
+    k = 0
+    path = [np.array([1.0 + 0.05 * i, 3.0, 0.0]) for i in range(13)]
+    path += [np.array([1.6, 3.0, np.pi / 2 * i / 10]) for i in range(1, 11)]
+    path += [np.array([1.6, 3.0 + 0.025 * i, np.pi / 2]) for i in range(1, 5)]
+    for pose in path:
+        mon.step(inputs(k, (0.3, 0.0), pose=pose, **grid))
+        k += 1
+    pose = path[-1].copy()
+
+    def step(cmd=(0.3, 0.0), **kw):
+        nonlocal k, pose
+        extra = {}
+        if walker_behind:  # a walker standing 0.7 m along its way, in the robot's frame now
+            c, s = np.cos(pose[2]), np.sin(pose[2])
+            w = np.array([0.7, 3.0]) - pose[:2]
+            extra["pedestrians_xy"] = np.array([[c * w[0] + s * w[1], -s * w[0] + c * w[1]]])
+            extra["pedestrian_radii_m"] = np.array([0.25])
+        out = mon.step(inputs(k, cmd, pose=pose.copy(), **grid, **extra, **kw))
+        k += 1
+        v, om = out.command
+        pose = pose + np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), om]) * TICK_NS * 1e-9
+        return out
+
+    return mon, step, lambda: pose
+
+
+def test_a_wedged_robot_retraces_the_way_it_came_over_the_ground_it_stood_on():
+    """corridor_crowd's robot stood for good facing the wall it had turned to: no way on, no
+    turn, and the ground behind never seen. Stuck, it goes back through the poses it moved
+    through (the turn undone, then 0.5 m back along its way), and the wall's cells under its
+    own footprint do not hold it."""
+    mon, step, pose = _wedged_before_a_wall()
+    held = step()
+    assert held.command[0] == 0.0 and "map cells under footprint" in held.reasons
+    first = step(wedged_s=20.0)
+    assert first.state == SafetyState.RECOVERING and "stuck: recovery 1 (retracing)" in (
+        first.reasons
+    )
+    outs = [step() for _ in range(200)]
+    done = next(i for i, o in enumerate(outs) if o.state != SafetyState.RECOVERING)
+    assert all("recovery: retracing" in o.reasons for o in outs[:done])
+    assert outs[done].replan and mon.retraces == 1 and mon.recoveries == 1
+    end = pose()
+    # back past the turn and along its way: the 0.1 m edged, the quarter turn, 0.4 m back
+    assert end[0] == pytest.approx(1.2, abs=0.06) and end[1] == pytest.approx(3.0, abs=0.03)
+    assert end[2] == pytest.approx(0.0, abs=0.08)
+    # a straight back-up (nothing to retrace) is refused there, as before
+    plain = SafetyMonitor(SafetyConfig(backup_time_s=0.5, retrace_max_s=None))
+    grid = dict(
+        grid_cost=np.zeros((60, 60), np.float32),
+        grid_unseen=np.ones((60, 60), bool),
+        grid_resolution_m=0.1,
+        grid_origin_xy_m=np.zeros(2),
+    )
+    here = np.array([1.6, 3.1, np.pi / 2])
+    plain.step(inputs(0, (0.0, 0.0), pose=here, **grid))
+    outs = [plain.step(inputs(k, (0.0, 0.0), pose=here, wedged_s=20.0, **grid)) for k in (1, 2)]
+    assert all(o.command[0] == 0.0 for o in outs) and "unseen ground behind" in outs[1].reasons
+
+
+def test_a_walker_behind_ends_a_retrace_as_it_ends_a_back_up():
+    """A walker standing in the way back (0.7 m along, where it drove past 0.9 m earlier)
+    stops the retrace, and the recovery is given back: the robot waits among people."""
+    mon, step, pose = _wedged_before_a_wall(walker_behind=True)
+    step()
+    step(wedged_s=20.0)
+    outs = [step() for _ in range(200)]
+    assert any("obstacle behind within margin" in o.reasons for o in outs)
+    assert mon.recoveries == 0 and mon.recoveries_given_back == 1
+    # the quarter turn undone, it backed up to the walker's margin and no nearer: its rear
+    # 0.05 m from the body's edge (0.95 m along)
+    assert pose()[2] == pytest.approx(0.0, abs=0.1) and 1.3 <= pose()[0] <= 1.45
