@@ -292,7 +292,10 @@ class SafetyMonitor:
         self.retraces = 0
         self._held_since_ns: int | None = None  # since when something ahead holds it back
         self.recoveries = 0
-        self.recoveries_given_back = 0  # back-ups a walker behind stopped (not counted)
+        # recoveries not counted: a walker behind stopped them, or they could not move it
+        self.recoveries_given_back = 0
+        self._recovery_commanded = False  # the recovery under way has commanded motion
+        self._recovery_open = False  # a recovery is under way (counted, not yet over)
         self._odom_stale = False
         self._stale_max_age_s = 0.0
         self.stale_odom_episodes = 0  # times /odom went stale (each logged once)
@@ -546,6 +549,7 @@ class SafetyMonitor:
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
+                self._recovery_over(unseen=False)
         elif self._retrace is not None:
             step = self._retrace_command(inp.pose, inp.stamp_ns)
             if step is None:
@@ -553,6 +557,7 @@ class SafetyMonitor:
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
+                self._recovery_over(unseen=True)
             else:
                 cmd = step
                 retracing = True
@@ -572,6 +577,7 @@ class SafetyMonitor:
                 return out
             self.recoveries += 1
             self._prev = np.zeros(2)  # not moving: the back-up starts from standstill
+            self._recovery_open, self._recovery_commanded = True, False
             state = SafetyState.RECOVERING
             if self._unseen_behind(inp) and self._start_retrace(inp.pose, inp.stamp_ns):
                 # from the next tick, with the cells it goes back over known
@@ -593,6 +599,7 @@ class SafetyMonitor:
                 if retracing:
                     self._retrace = None
                     replan = True
+                    self._recovery_over(unseen=False)
             if cmd[0] < 0 and np.any(~ahead):
                 cmd[0] = 0.0
                 reasons.append("obstacle behind within margin")
@@ -607,6 +614,8 @@ class SafetyMonitor:
                         # exhausted") 57 s in; the corridor cleared later.
                         self.recoveries -= 1
                         self.recoveries_given_back += 1
+                        self._recovery_open = False
+                    self._recovery_over(unseen=False)
             # (a walker by its centre: the walkers of a crowd keep to about the swept circle,
             # and by their bodies' edge they held every turn in campus_dense)
             swept = np.linalg.norm(pts, axis=1) <= self._swept_radius_m + c.rotation_clearance_m
@@ -624,6 +633,7 @@ class SafetyMonitor:
                 if retracing:  # it cannot go back the way it came
                     self._retrace = None
                     replan = True
+                    self._recovery_over(unseen=False)
             immediate = cmd[0] == 0.0
             if state == SafetyState.OK:
                 state = SafetyState.STOP if cmd[0] == 0.0 else SafetyState.SLOW
@@ -637,6 +647,7 @@ class SafetyMonitor:
             if state == SafetyState.RECOVERING:
                 self._backup_until_ns = None
                 replan = True
+                self._recovery_over(unseen=True)
             elif state == SafetyState.OK:
                 state = SafetyState.STOP if cmd[1] == 0.0 else SafetyState.SLOW
 
@@ -659,8 +670,23 @@ class SafetyMonitor:
         if no_turn:
             out_cmd[1] = 0.0
         self._prev = out_cmd
+        if state == SafetyState.RECOVERING and np.any(np.abs(out_cmd) > 1e-3):
+            self._recovery_commanded = True
         self._note_motion(inp.pose, state)
         return SafetyOutput(out_cmd, state, reasons, replan, min_obs, min_ped)
+
+    def _recovery_over(self, unseen: bool) -> None:
+        """A recovery ends. One the unseen ground behind kept from commanding any motion (its
+        back-up refused at once, a retrace with nowhere to go: ``unseen``) is given back: such
+        a wedge holds until the map changes (the ground seen, a walker's traces cleared) or
+        the goal times out, as it did before the wedge timeout made it a recovery. Counted,
+        campus_dense's robot, beside walkers' traces with unseen ground behind, spent its
+        three in 30 s and failed a goal it had always reached. One that a mapped obstacle
+        refused, or that commanded motion the robot did not make, counts: it is stuck."""
+        if unseen and self._recovery_open and not self._recovery_commanded and self.recoveries:
+            self.recoveries -= 1
+            self.recoveries_given_back += 1
+        self._recovery_open = False
 
     # ---------------------------------------------------------------------------- retrace
     def _note_motion(self, pose: np.ndarray | None, state: str) -> None:

@@ -499,13 +499,16 @@ def test_it_never_backs_onto_ground_no_sensor_has_seen():
     mon = SafetyMonitor()
     out = mon.step(inputs(0, (-0.2, 0.0), pose=pose, grid_unseen=unseen[:10], **kw))
     assert out.command[0] == 0.0
-    # a stuck robot's recovery does not back onto it either: it asks for a replan instead
+    # a stuck robot's recovery does not back onto it either: it asks for a replan instead,
+    # and, having commanded no motion at all (nothing to retrace), is given back: the robot
+    # waits for the map to change, it does not give its goal up
     cfg = SafetyConfig(stuck_time_s=0.5, backup_time_s=0.5)
     mon = SafetyMonitor(cfg)
-    outs = [mon.step(inputs(k, (0.5, 0.0), pose=pose, grid_unseen=unseen, **kw)) for k in range(30)]
-    assert mon.recoveries >= 1
+    outs = [mon.step(inputs(k, (0.5, 0.0), pose=pose, grid_unseen=unseen, **kw)) for k in range(60)]
+    assert mon.recoveries == 0 and mon.recoveries_given_back >= 2
     assert all(o.command[0] >= 0.0 for o in outs)
     assert any(o.replan for o in outs)
+    assert all(o.state != SafetyState.FAILED for o in outs)
 
 
 def test_the_ground_it_stood_on_is_ground_it_may_back_onto():
