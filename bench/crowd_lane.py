@@ -9,7 +9,10 @@ it takes it no nearer anyone and keeps 0.6 m), and stands otherwise. It is what 
 MPC asks of itself with its pedestrian margin (0.35 + 0.3 + 0.3 m) and its passive clearance.
 Each lane and clearance runs for ``--seeds`` crowd seeds; the table gives how many reached
 ``--goal-m`` along the corridor within ``--seconds`` (corridor_crowd: the brown door's 2.5 m
-standoff band begins 7.1 m from the start), the time they took, and the distance made. The
+standoff band begins 7.1 m from the start), the time they took, the distance made, and the
+least distance between the robot's centre and a walker's over the runs (the crowd's walkers
+never step nearer the robot themselves, ``Crowd._keep_out_of_robot``: what comes nearer than
+the clearance, the robot brought there). The
 lanes compare with each other in the same run: the axis, where the stack's robot stood in the
 jam (about 0.1 m right of it), and the right-hand lane the crowd leaves to a robot going its
 way (the crowd keeps 0.85 m from the robot's centre, and a walker's centre stays within 0.65 m
@@ -59,8 +62,9 @@ def drive(
     warm_s: float,
     speed_mps: float,
     goal_m: float,
-) -> tuple[float, float | None]:
-    """(distance made along the corridor in ``seconds``, time to ``goal_m`` or None)."""
+) -> tuple[float, float | None, float]:
+    """(distance made along the corridor in ``seconds``, time to ``goal_m`` or None, the least
+    distance between the robot's centre and a walker's over the run)."""
     a, b = (np.asarray(p, float) for p in world.corridors[0])
     axis = (b - a) / np.linalg.norm(b - a)
     left = np.array([-axis[1], axis[0]])
@@ -72,6 +76,7 @@ def drive(
     robot = start + lane_m * left
     step = speed_mps * dt * axis
     reached = None
+    least = np.inf
     for k in range(round(seconds / dt)):
         nxt = robot + step
         d_next = np.linalg.norm(crowd.pos - nxt, axis=1).min(initial=np.inf)
@@ -81,9 +86,10 @@ def drive(
         if go:
             robot = nxt
         crowd.step(robot, step / dt if go else np.zeros(2))
+        least = min(least, float(np.linalg.norm(crowd.pos - robot, axis=1).min(initial=np.inf)))
         if reached is None and float(np.dot(robot - start, axis)) >= goal_m:
             reached = (k + 1) * dt
-    return float(np.dot(robot - start, axis)), reached
+    return float(np.dot(robot - start, axis)), reached, least
 
 
 def main() -> None:
@@ -105,9 +111,9 @@ def main() -> None:
     rows = []
     for lane in args.lanes:
         for clear in args.clear:
-            made, times = [], []
+            made, times, least = [], [], []
             for seed in range(args.seeds):
-                m, t = drive(
+                m, t, near = drive(
                     sc,
                     world,
                     lane,
@@ -120,6 +126,7 @@ def main() -> None:
                 )
                 made.append(m)
                 times.append(t)
+                least.append(near)
                 log.info(
                     "lane %+.2f m, clear %.2f m, seed %d: %.1f m, %s",
                     lane,
@@ -138,6 +145,7 @@ def main() -> None:
                     "time_to_goal_s_median": round(float(np.median(got)), 2) if got else None,
                     "time_to_goal_s_max": round(max(got), 2) if got else None,
                     "made_m_median": round(float(np.median(made)), 2),
+                    "least_distance_m": round(min(least), 3),
                 }
             )
     print(
@@ -146,14 +154,14 @@ def main() -> None:
     )
     print(
         f"{'lane m':>7} {'clear m':>8} {'reached':>8} {'t p50 s':>8} {'t max s':>8} "
-        f"{'made p50 m':>11}"
+        f"{'made p50 m':>11} {'least m':>8}"
     )
     for r in rows:
         t50 = "-" if r["time_to_goal_s_median"] is None else f"{r['time_to_goal_s_median']:.1f}"
         tmx = "-" if r["time_to_goal_s_max"] is None else f"{r['time_to_goal_s_max']:.1f}"
         print(
             f"{r['lane_m']:>+7.2f} {r['clear_m']:>8.2f} {r['reached']:>4}/{r['runs']:<3} "
-            f"{t50:>8} {tmx:>8} {r['made_m_median']:>11.1f}"
+            f"{t50:>8} {tmx:>8} {r['made_m_median']:>11.1f} {r['least_distance_m']:>8.2f}"
         )
     if args.json:
         print(json.dumps({"scenario": args.scenario, "rows": rows}))

@@ -164,9 +164,11 @@ def test_the_corridor_crowd_lets_a_robot_through_on_the_right_not_on_the_axis() 
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     sc, world = bench.corridor("corridor_crowd")
-    made, t = bench.drive(sc, world, -0.3, 0.8, 2, 40.0, 20.0, 0.6, 7.1)
+    made, t, least = bench.drive(sc, world, -0.3, 0.8, 2, 40.0, 20.0, 0.6, 7.1)
     assert t is not None and t < 40.0 and made > 7.1
-    made, t = bench.drive(sc, world, 0.0, 0.95, 0, 40.0, 20.0, 0.6, 7.1)
+    # nobody came nearer than the clearance the robot kept: walkers step round a robot
+    assert least >= 0.8 - 0.05
+    made, t, _ = bench.drive(sc, world, 0.0, 0.95, 0, 40.0, 20.0, 0.6, 7.1)
     assert t is None and made < 7.1
     with pytest.raises(SystemExit, match="does not walk a corridor"):
         bench.corridor("campus_crowd")
