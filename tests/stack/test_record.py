@@ -361,10 +361,11 @@ def test_recorder_process_rrd_and_mcap(router_endpoint: str, tmp_path: Path) -> 
     _check_entities(ents)
     lidar = ents["/world/robot/lidar/points"]
     # every LiDAR frame that reached the recorder is logged; any loss is counted and reported
-    assert lidar["rows"] == n - int(last["recorder lidar_dropped_count"])
+    first = (lidar["times"]["sim_time"][0] - T0) // 100_000_000  # frames it never saw begin
+    assert 0 <= first <= 2
+    assert lidar["rows"] == n - first - int(last["recorder lidar_dropped_count"])
     assert int(last["recorder lidar_dropped_count"]) == lost("/lidar/points") <= 2
     assert lidar["times"]["sim_time"][1] == T0 + (n - 1) * 100_000_000
-    assert lidar["times"]["sim_time"][0] <= T0 + 2 * 100_000_000
     lo, hi = lidar["times"]["wall_time"]
     assert wall0 <= lo and hi <= wall1 + 2 * 10**9 and hi - lo > 10**9
     assert (out / "recorder.yaml").exists()
@@ -381,5 +382,9 @@ def test_recorder_process_rrd_and_mcap(router_endpoint: str, tmp_path: Path) -> 
         assert kept == sorted(set(kept)), topic  # in order, no duplicates
         if topic == "/diagnostics":  # the recorder's own status shares the topic
             continue
-        assert len(kept) == n - lost(topic), (topic, len(kept), last)
+        # a sample sent before the recorder's subscription reached the publisher is one it
+        # never saw begin: no gap in the sequence counts it (at most the first two; the first
+        # /perception/objects went so once, on a loaded machine)
+        assert kept and kept[0] <= 2, (topic, kept[:3])
+        assert len(kept) == n - kept[0] - lost(topic), (topic, len(kept), last)
         assert len(got[topic]) == len(kept) + extra.get(topic, 0), topic
