@@ -63,7 +63,13 @@ from planning.goals import (
 from planning.messages import agents_from_msg, grid_from_msg, objects_from_msg
 from planning.mpc import TURNING, MpcConfig, MpcController
 from planning.odom_gate import OdomGate, OdomGateConfig
-from planning.safety import SafetyConfig, SafetyInputs, SafetyMonitor, SafetyState
+from planning.safety import (
+    STILL_COMMAND,
+    SafetyConfig,
+    SafetyInputs,
+    SafetyMonitor,
+    SafetyState,
+)
 from planning.traversability import (
     TraversabilityConfig,
     clearance_distance,
@@ -555,9 +561,6 @@ class GridView(NamedTuple):
     grid: Any  # blind zone filled, signed distance with the lawn and wall relief
     unseen: np.ndarray  # cells no sensor had observed, before the blind zone was filled
     safety_cost: np.ndarray  # the cost the safety layer checks (``safety_cost``)
-
-
-STILL_COMMAND = 1e-3  # |v| (m/s) and |omega| (rad/s) at most this: no motion
 
 
 @dataclass

@@ -48,6 +48,7 @@ from pydantic import Field
 from stack.config import Section
 
 __all__ = [
+    "STILL_COMMAND",
     "SafetyConfig",
     "SafetyInputs",
     "SafetyMonitor",
@@ -58,6 +59,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+STILL_COMMAND = 1e-3  # |v| (m/s) and |omega| (rad/s) at most this: no motion
 
 
 class SafetyConfig(Section):
@@ -305,6 +308,7 @@ class SafetyMonitor:
         self._history.clear()
         self._backup_until_ns = None
         self._retrace = None
+        self._recovery_open = self._recovery_commanded = False
         self._held_since_ns = None
         self.recoveries = 0
 
@@ -545,19 +549,18 @@ class SafetyMonitor:
                 state = SafetyState.RECOVERING
                 reasons.append("recovery: backing up")
             else:
-                self._backup_until_ns = None
+                self._end_recovery()
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
-                self._recovery_over(unseen=False)
         elif self._retrace is not None:
             step = self._retrace_command(inp.pose, inp.stamp_ns)
             if step is None:
-                self._retrace = None
+                # a retrace with nowhere to go is given back (``_end_recovery``)
+                self._end_recovery(given_back=not self._recovery_commanded)
                 self._history.clear()
                 replan = True
                 reasons.append("recovery: replan")
-                self._recovery_over(unseen=True)
             else:
                 cmd = step
                 retracing = True
@@ -597,25 +600,18 @@ class SafetyMonitor:
                 cmd[0] = 0.0
                 reasons.append("obstacle ahead within margin")
                 if retracing:
-                    self._retrace = None
+                    self._end_recovery()
                     replan = True
-                    self._recovery_over(unseen=False)
             if cmd[0] < 0 and np.any(~ahead):
                 cmd[0] = 0.0
                 reasons.append("obstacle behind within margin")
                 if state == SafetyState.RECOVERING:
-                    self._backup_until_ns = None
-                    self._retrace = None
+                    # a walker behind stops the back-up: the robot waits among people, which
+                    # is no failed recovery. Counted, corridor_crowd's robot, facing a wall
+                    # with the crowd round it, gave its goal up ("recoveries exhausted") 57 s
+                    # in; the corridor cleared later.
+                    self._end_recovery(given_back=bool(np.any(~ahead & is_ped[band])))
                     replan = True
-                    if np.any(~ahead & is_ped[band]) and self.recoveries > 0:
-                        # a walker behind stops the back-up: the robot waits among people,
-                        # which is no failed recovery. Counted, corridor_crowd's robot, facing
-                        # a wall with the crowd round it, gave its goal up ("recoveries
-                        # exhausted") 57 s in; the corridor cleared later.
-                        self.recoveries -= 1
-                        self.recoveries_given_back += 1
-                        self._recovery_open = False
-                    self._recovery_over(unseen=False)
             # (a walker by its centre: the walkers of a crowd keep to about the swept circle,
             # and by their bodies' edge they held every turn in campus_dense)
             swept = np.linalg.norm(pts, axis=1) <= self._swept_radius_m + c.rotation_clearance_m
@@ -631,9 +627,8 @@ class SafetyMonitor:
                 no_turn = True
                 reasons.append("no rotation near obstacle")
                 if retracing:  # it cannot go back the way it came
-                    self._retrace = None
+                    self._end_recovery()
                     replan = True
-                    self._recovery_over(unseen=False)
             immediate = cmd[0] == 0.0
             if state == SafetyState.OK:
                 state = SafetyState.STOP if cmd[0] == 0.0 else SafetyState.SLOW
@@ -645,9 +640,9 @@ class SafetyMonitor:
             reasons.append("unseen ground behind")
             immediate = True
             if state == SafetyState.RECOVERING:
-                self._backup_until_ns = None
+                # a back-up refused before it moved is given back (``_end_recovery``)
+                self._end_recovery(given_back=not self._recovery_commanded)
                 replan = True
-                self._recovery_over(unseen=True)
             elif state == SafetyState.OK:
                 state = SafetyState.STOP if cmd[1] == 0.0 else SafetyState.SLOW
 
@@ -670,20 +665,24 @@ class SafetyMonitor:
         if no_turn:
             out_cmd[1] = 0.0
         self._prev = out_cmd
-        if state == SafetyState.RECOVERING and np.any(np.abs(out_cmd) > 1e-3):
+        if state == SafetyState.RECOVERING and np.any(np.abs(out_cmd) > STILL_COMMAND):
             self._recovery_commanded = True
         self._note_motion(inp.pose, state)
         return SafetyOutput(out_cmd, state, reasons, replan, min_obs, min_ped)
 
-    def _recovery_over(self, unseen: bool) -> None:
-        """A recovery ends. One the unseen ground behind kept from commanding any motion (its
-        back-up refused at once, a retrace with nowhere to go: ``unseen``) is given back: such
-        a wedge holds until the map changes (the ground seen, a walker's traces cleared) or
-        the goal times out, as it did before the wedge timeout made it a recovery. Counted,
-        campus_dense's robot, beside walkers' traces with unseen ground behind, spent its
-        three in 30 s and failed a goal it had always reached. One that a mapped obstacle
-        refused, or that commanded motion the robot did not make, counts: it is stuck."""
-        if unseen and self._recovery_open and not self._recovery_commanded and self.recoveries:
+    def _end_recovery(self, given_back: bool = False) -> None:
+        """The recovery under way ends: its back-up or retrace stops (the caller asks for a
+        replan). One ``given_back`` is not counted against ``max_recoveries``: a walker behind
+        stopped it, or the unseen ground kept it from commanding any motion (its back-up
+        refused at once, a retrace with nowhere to go): such a wedge holds until the map
+        changes (the ground seen, a walker's traces cleared) or the goal times out, as it did
+        before the wedge timeout made it a recovery. Counted, campus_dense's robot, beside
+        walkers' traces with unseen ground behind, spent its three in 30 s and failed a goal
+        it had always reached. One that a mapped obstacle refused, or that commanded motion
+        the robot did not make, counts: it is stuck."""
+        self._backup_until_ns = None
+        self._retrace = None
+        if given_back and self._recovery_open and self.recoveries:
             self.recoveries -= 1
             self.recoveries_given_back += 1
         self._recovery_open = False
