@@ -21,7 +21,8 @@ import math
 import signal
 import sys
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
 from datetime import datetime
 from pathlib import Path
 
@@ -65,6 +66,7 @@ def run_scenario(
     goals: list[str] | None,
     args: argparse.Namespace,
     run_dir: Path | None = None,
+    abort: threading.Event | None = None,
 ) -> RunResult:
     sc = load_scenario(scenario)
     texts = goals or [g.text for g in sc.goals]
@@ -79,6 +81,7 @@ def run_scenario(
         realtime=args.realtime,
         record=not args.no_record,
         camera_rate_hz=args.camera_rate,
+        abort=abort,
     )
     results = []
     with run:
@@ -226,6 +229,43 @@ def demo_main(argv: list[str] | None = None) -> int:
     return 0 if summary["reached"] else 1
 
 
+def _run_all(
+    one: Callable[[int, Path], RunResult],
+    files: list[Path],
+    jobs: int,
+    abort: threading.Event,
+    out: Path,
+) -> list[RunResult]:
+    """``one`` over the scenario files, ``jobs`` at a time, in file order.
+
+    The runs go in worker threads, and Ctrl-C (or SIGTERM) reaches only this one: on it the
+    runs under way are aborted (each stops its processes within a few seconds), those not
+    started are dropped, the results of the finished ones are kept in ``results.json``, and the
+    interruption goes on up.
+    """
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    futures = [pool.submit(one, i, f) for i, f in enumerate(files)]
+    try:
+        # waits with a timeout, so that the interruption is taken at once even where the
+        # signal does not wake a blocked wait
+        while wait(futures, timeout=0.5).not_done:
+            pass
+        results = [f.result() for f in futures]
+    except BaseException:
+        for f in futures:  # those not started first, so that none starts once aborted
+            f.cancel()
+        abort.set()
+        log.warning("interrupted: stopping the runs under way and dropping those not started")
+        pool.shutdown(wait=True)
+        done = [f.result() for f in futures if f.done() and not f.cancelled() and not f.exception()]
+        if done:
+            (out / "results.json").write_text(json.dumps([as_dict(r) for r in done], indent=1))
+            log.warning("results of the %d finished runs: %s", len(done), out / "results.json")
+        raise
+    pool.shutdown()
+    return results
+
+
 def bench_nav_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="curbside bench nav", description="navigation benchmark")
     p.add_argument(
@@ -258,16 +298,17 @@ def bench_nav_main(argv: list[str] | None = None) -> int:
     out = args.out or REPO_ROOT / "runs" / f"nav-{datetime.now():%Y%m%d-%H%M%S}"
     out.mkdir(parents=True, exist_ok=True)
 
+    abort = threading.Event()
+
     def one(i: int, f: Path) -> RunResult:
         print(f"[{i + 1}/{len(files)}] {f.stem}", file=sys.stderr, flush=True)
         # runs side by side never share a bus: a given port is the first of one per scenario
         run_args = args
         if args.jobs > 1 and args.port:
             run_args = argparse.Namespace(**{**vars(args), "port": args.port + i})
-        return run_scenario(str(f), None, run_args, out / f.stem)
+        return run_scenario(str(f), None, run_args, out / f.stem, abort=abort)
 
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        results = list(pool.map(one, range(len(files)), files))
+    results = _run_all(one, files, args.jobs, abort, out)
     print_goals(results)
     t = totals(results)
     print(

@@ -172,8 +172,18 @@ def score_goal(g: GoalResult, track: np.ndarray, events: list[dict]) -> None:
     )
 
 
+class RunAbortedError(Exception):
+    """The run was told to stop (its ``abort`` event was set) while it waited."""
+
+
 class StackRun:
-    """One supervised run of the stack on a scenario."""
+    """One supervised run of the stack on a scenario.
+
+    Every wait of the run (for health, for sim time, for a goal's outcome) returns within a
+    second of ``abort`` being set, with :class:`RunAbortedError`; leaving the ``with`` block then
+    stops every process the run started. A run driven from a worker thread is stopped this way:
+    Ctrl-C reaches only the main thread.
+    """
 
     def __init__(
         self,
@@ -183,8 +193,10 @@ class StackRun:
         realtime: bool = False,
         record: bool = True,
         camera_rate_hz: float | None = None,
+        abort: threading.Event | None = None,
     ) -> None:
         self.scenario = scenario
+        self.abort = abort if abort is not None else threading.Event()
         self.cfg = stack or load_stack()
         if run_dir is None:
             run_dir = REPO_ROOT / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -226,6 +238,11 @@ class StackRun:
             self.bus.close()
         self.sup.stop()
 
+    def _pause(self, seconds: float) -> None:
+        """Sleep ``seconds``, or raise :class:`RunAbortedError` as soon as the run is aborted."""
+        if self.abort.wait(seconds):
+            raise RunAbortedError(f"{self.scenario}: aborted")
+
     def wait_healthy(self, timeout_s: float) -> list[str]:
         """Wait until every process is healthy; returns the names of those that are not."""
         deadline = time.monotonic() + timeout_s
@@ -235,7 +252,7 @@ class StackRun:
                 return []
             if any(m.state in (State.GAVE_UP, State.EXITED) for m in self.sup.procs):
                 break
-            time.sleep(0.5)
+            self._pause(0.5)
         return [m.spec.name for m in self.sup.procs if m.state != State.HEALTHY]
 
     def wait_spares_ready(self, timeout_s: float) -> list[str]:
@@ -246,7 +263,7 @@ class StackRun:
             bad = self.sup.spares_not_ready()
             if not bad:
                 return []
-            time.sleep(0.2)
+            self._pause(0.2)
         return self.sup.spares_not_ready()
 
     def wait_sim_time(self, seconds: float, wall_timeout_s: float) -> bool:
@@ -255,7 +272,7 @@ class StackRun:
         while time.monotonic() < deadline:
             if self.sim_time_ns >= target:
                 return True
-            time.sleep(0.1)
+            self._pause(0.1)
         return False
 
     def run_goal(
@@ -303,6 +320,7 @@ class StackRun:
                 g.outcome, g.reason = "timeout", "the simulation stopped (scenario duration)"
                 g.t_end_s = self.sim_time_ns / 1e9
                 return g
+            self._pause(0.0)
             item = self.status.recv(timeout_s=1.0)
             if item is None or item.message.goal_id != r.goal_id:
                 continue

@@ -22,7 +22,7 @@ from stack.runner import RunResult
 def test_runs_side_by_side_get_a_router_port_each(tmp_path: Path, monkeypatch, extra, expect):
     ports: dict[str, int] = {}
 
-    def fake_run(scenario, goals, args, run_dir=None):
+    def fake_run(scenario, goals, args, run_dir=None, abort=None):
         ports[Path(scenario).stem] = args.port
         return RunResult(scenario=Path(scenario).stem, run_dir=str(run_dir))
 
