@@ -180,9 +180,10 @@ class StackRun:
     """One supervised run of the stack on a scenario.
 
     Every wait of the run (for health, for sim time, for a goal's outcome) returns within a
-    second of ``abort`` being set, with :class:`RunAbortedError`; leaving the ``with`` block then
-    stops every process the run started. A run driven from a worker thread is stopped this way:
-    Ctrl-C reaches only the main thread.
+    second of ``abort`` being set (a goal's service call in flight, within its own timeout),
+    with :class:`RunAbortedError`; leaving the ``with`` block then stops every process the run
+    started. A run driven from a worker thread is stopped this way: Ctrl-C reaches only the
+    main thread.
     """
 
     def __init__(
