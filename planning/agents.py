@@ -36,7 +36,6 @@ __all__ = [
     "moving_point_mask",
     "near_tracks",
     "person_shaped_mask",
-    "split_by_tracks",
     "track_capture_mask",
     "wall_piece",
 ]
@@ -67,20 +66,6 @@ class AgentTrackerConfig(Section):
     min_cluster_points: int = Field(5, ge=1)
     max_cluster_radius_m: float = Field(1.2, gt=0)
     min_radius_m: float = Field(0.2, gt=0)
-    # A cluster wider than one person (its returns' 90th-percentile distance from their
-    # centroid over ``split_radius_m``; a 0.25 m walker's is 0.28 m) on which the predictions
-    # of two or more confirmed tracks lie (each within ``split_track_reach_m`` of one of its
-    # returns, and ``split_min_separation_m`` from each other: two bodies side by side) is
-    # those walkers come together: its returns go to the nearest of them, one cluster each
-    # (``split_by_tracks``). Merged into one disc round their midpoint, two walkers 0.45 m
-    # apart in corridor_crowd's jam put its edge inside the robot's footprint with both bodies
-    # 0.2 m clear of it, and the safety layer's stop held the robot for a third of its goal.
-    # Splitting every wide group by its shape alone (2-means) also split walls, walkers beside
-    # posts and a walker's own returns: campus_dense's false tracks went 368 -> 671 on the
-    # robot's route (``bench/mapper.py --sim``). None: one cluster per group.
-    split_radius_m: float | None = Field(0.36, gt=0)
-    split_track_reach_m: float = Field(0.35, gt=0)
-    split_min_separation_m: float = Field(0.45, ge=0)
     # People stand on the ground: a cluster whose lowest point is higher than this above the
     # static surface (a tree canopy over a lawn seen empty before) is not an agent.
     max_cluster_base_m: float | None = Field(0.8, gt=0)
@@ -396,80 +381,29 @@ def cluster_points(
     lab, pl, _ = _cell_components(ij)
     n = int(lab.max())
     counts = np.bincount(pl, minlength=n + 1)
+    sx = np.bincount(pl, weights=xy[:, 0], minlength=n + 1)
+    sy = np.bincount(pl, weights=xy[:, 1], minlength=n + 1)
     order = np.argsort(pl, kind="stable")
     bounds = np.cumsum(counts)
     out: list[AgentCluster] = []
     for k in range(1, n + 1):
         if counts[k] < cfg.min_cluster_points:
             continue
+        cen = np.array([sx[k], sy[k]]) / counts[k]
         members = order[bounds[k - 1] : bounds[k]]
-        cl = _cluster_of(points, idx[members], cfg, sensor_xy)
-        if cl.radius_m > cfg.max_cluster_radius_m:
+        r = float(np.percentile(np.linalg.norm(xy[members] - cen, axis=1), 90))
+        if sensor_xy is not None and cfg.seen_side_offset_m:
+            away = cen - np.asarray(sensor_xy, dtype=np.float64)[:2]
+            norm = float(np.hypot(*away))
+            if norm > 1e-6:
+                cen = cen + cfg.seen_side_offset_m * away / norm
+        if r > cfg.max_cluster_radius_m:
             continue
         if surface_m is not None and cfg.max_cluster_base_m is not None:
             h = points[idx[members], 2] - surface_m[idx[members]]
             if np.isfinite(h).any() and np.nanmin(h) > cfg.max_cluster_base_m:
                 continue
-        out.append(cl)
-    return out
-
-
-def _cluster_of(
-    points: np.ndarray,
-    index: np.ndarray,
-    cfg: AgentTrackerConfig,
-    sensor_xy: np.ndarray | None,
-) -> AgentCluster:
-    """The cluster of ``points[index]``: their centroid, moved ``seen_side_offset_m`` away
-    from ``sensor_xy`` (the returns are off the body's near side), and the 90th-percentile
-    distance of the returns from their centroid (at least ``min_radius_m``)."""
-    xy = points[index, :2]
-    cen = xy.mean(axis=0)
-    r = float(np.percentile(np.linalg.norm(xy - cen, axis=1), 90))
-    if sensor_xy is not None and cfg.seen_side_offset_m:
-        away = cen - np.asarray(sensor_xy, dtype=np.float64)[:2]
-        norm = float(np.hypot(*away))
-        if norm > 1e-6:
-            cen = cen + cfg.seen_side_offset_m * away / norm
-    return AgentCluster(cen, max(r, cfg.min_radius_m), len(index), index)
-
-
-def split_by_tracks(
-    clusters: list[AgentCluster],
-    points: np.ndarray,
-    track_xy: np.ndarray,
-    cfg: AgentTrackerConfig,
-    sensor_xy: np.ndarray | None = None,
-) -> list[AgentCluster]:
-    """``clusters`` with each one wider than a person (``split_radius_m``) on which two or
-    more of the tracks' predicted positions ``track_xy`` (T, 2) lie split among them: each
-    return to the nearest, one cluster each, where every part keeps ``min_cluster_points``
-    (else the cluster stays whole). A prediction lies on a cluster within
-    ``split_track_reach_m`` of one of its returns; of predictions nearer each other than
-    ``split_min_separation_m``, the first counts. Pure."""
-    tracks = np.asarray(track_xy, dtype=np.float64).reshape(-1, 2)
-    if cfg.split_radius_m is None or len(tracks) < 2:
-        return clusters
-    out: list[AgentCluster] = []
-    for cl in clusters:
-        if cl.radius_m <= cfg.split_radius_m:
-            out.append(cl)
-            continue
-        xy = points[cl.point_index, :2]
-        reach = np.min(np.linalg.norm(xy[:, None, :] - tracks[None], axis=2), axis=0)
-        seeds: list[np.ndarray] = []
-        for t in tracks[reach <= cfg.split_track_reach_m]:
-            if all(np.hypot(*(t - u)) >= cfg.split_min_separation_m for u in seeds):
-                seeds.append(t)
-        if len(seeds) < 2:
-            out.append(cl)
-            continue
-        nearest = np.argmin(np.linalg.norm(xy[:, None, :] - np.array(seeds)[None], axis=2), axis=1)
-        parts = [np.flatnonzero(nearest == k) for k in range(len(seeds))]
-        if min(len(p) for p in parts) < cfg.min_cluster_points:
-            out.append(cl)
-            continue
-        out += [_cluster_of(points, cl.point_index[p], cfg, sensor_xy) for p in parts]
+        out.append(AgentCluster(cen, max(r, cfg.min_radius_m), int(counts[k]), idx[members]))
     return out
 
 

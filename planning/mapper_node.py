@@ -52,7 +52,6 @@ from planning.agents import (
     moving_point_mask,
     near_tracks,
     person_shaped_mask,
-    split_by_tracks,
     track_capture_mask,
     wall_piece,
 )
@@ -564,7 +563,6 @@ class MapperPipeline:
                 ]
                 self.wall_clusters_dropped += len(clusters) - len(kept)
                 clusters = kept
-            clusters = split_by_tracks(clusters, pts, tracks, c.agents, sensor_xy)
             self.last_agents = self.tracker.update(clusters, int(stamp_ns))
             dyn = np.zeros(pts.shape[0], bool)
             for cl in clusters:

@@ -11,7 +11,6 @@ from planning.agents import (
     cluster_points,
     moving_point_mask,
     person_shaped_mask,
-    split_by_tracks,
     track_capture_mask,
     wall_piece,
 )
@@ -263,41 +262,3 @@ def test_a_person_is_found_by_shape_where_no_free_ground_was_seen() -> None:
     # a person standing on a map cell the static map holds as tall as a post is none
     top = np.where(which == 0, 3.5, np.nan)
     assert not person_shaped_mask(pts, 0.0, cfg, top, SENSOR).any()
-
-
-def test_walkers_who_come_together_stay_two_and_nothing_else_is_split() -> None:
-    # corridor_crowd: two walkers 0.55 m apart went into one disc round their midpoint,
-    # whose edge lay inside the robot's footprint with both bodies 0.2 m clear of it
-    rng = np.random.default_rng(5)
-    cfg = AgentTrackerConfig()
-    a, b = np.array([2.0, 0.3]), np.array([2.1, -0.25])
-    pts = np.vstack([_walker_points(a, rng, n=150), _walker_points(b, rng, n=150)])
-    (merged,) = cluster_points(pts, np.ones(len(pts), bool), cfg, sensor_xy=SENSOR)
-    assert merged.radius_m > cfg.split_radius_m
-    tracks = np.array([a, b]) + 0.03  # their tracks, predicted to this scan
-    two = split_by_tracks([merged], pts, tracks, cfg, SENSOR)
-    assert len(two) == 2
-    for c in two:
-        truth = min((a, b), key=lambda t: np.hypot(*(c.position_m - t)))
-        assert np.hypot(*(c.position_m - truth)) < 0.1
-        assert c.radius_m < 0.33
-    assert sorted(np.concatenate([c.point_index for c in two])) == list(range(len(pts)))
-    # one track on it, or two nearer each other than two bodies side by side: whole
-    assert split_by_tracks([merged], pts, tracks[:1], cfg, SENSOR) == [merged]
-    assert split_by_tracks([merged], pts, np.array([a, a + 0.2]), cfg, SENSOR) == [merged]
-    # tracks elsewhere (farther than the reach from its returns) do not split it
-    assert split_by_tracks([merged], pts, np.array([a, [5.0, 5.0]]), cfg, SENSOR) == [merged]
-    # a walker alone is never split, whatever tracks lie on him (a duplicate track)
-    alone = _walker_points(a, rng, n=200)
-    (one,) = cluster_points(alone, np.ones(len(alone), bool), cfg, sensor_xy=SENSOR)
-    assert split_by_tracks([one], alone, np.array([a, a + np.array([0.0, 0.5])]), cfg, SENSOR) == [
-        one
-    ]
-    # a walker beside a post, with his track only: whole, the post is not made a walker
-    post = _pole_points(a + np.array([0.0, 0.5]), 0.08, 1.2, rng)
-    both = np.vstack([_walker_points(a, rng, n=150), post])
-    (wide,) = cluster_points(both, np.ones(len(both), bool), cfg, sensor_xy=SENSOR)
-    assert split_by_tracks([wide], both, np.array([a, [9.0, 9.0]]), cfg, SENSOR) == [wide]
-    # and with the split off
-    off = AgentTrackerConfig(split_radius_m=None)
-    assert split_by_tracks([merged], pts, tracks, off, SENSOR) == [merged]
