@@ -266,6 +266,22 @@ def _sim_section(args: argparse.Namespace) -> dict:
         )
         within = f"{cfg.agent_near_m:g}".replace(".", "p")  # 1.5 -> 1p5
         out[f"sim_{name}_agent_recall_within_{within}m"] = near["recall"]
+        print(
+            f"{'walkers from the robot':23s} {'truth':>6s} {'matched':>8s} {'error p50 m':>12s} "
+            f"{'radial p50 m':>13s} {'radial p10 m':>13s}  (radial < 0: nearer the robot)"
+        )
+        for b in r["agents_by_range"]:
+            span = f"{b['from_m']:g}-{b['to_m']:g} m"
+            print(
+                f"{span:23s} {b['truth_positions']:6d} {b['matches']:8d} "
+                f"{b['error_m_p50']:12.3f} {b['radial_error_m_p50']:+13.3f} "
+                f"{b['radial_error_m_p10']:+13.3f}"
+            )
+            key = f"sim_{name}_agent_{b['from_m']:g}_{b['to_m']:g}m".replace(".", "p")
+            out[f"{key}_matches"] = b["matches"]
+            out[f"{key}_error_m_p50"] = b["error_m_p50"]
+            out[f"{key}_radial_error_m_p50"] = b["radial_error_m_p50"]
+            out[f"{key}_radial_error_m_p10"] = b["radial_error_m_p10"]
         print(f"{'object class':16s} {'n_gt':>5s} {'recall':>7s} {'error m':>8s}")
         for label, o in sorted(r["objects"].items()):
             print(

@@ -185,6 +185,63 @@ def _tracking_metrics(
     }
 
 
+def range_errors(
+    estimates: Sequence[TrackFrame],
+    truth: Sequence[TrackFrame],
+    robot_xy_m: dict[int, np.ndarray],
+    bins_m: Sequence[tuple[float, float]],
+    match_m: float = 1.0,
+) -> list[dict[str, float]]:
+    """The tracks' position error by the true distance of each walker from the robot.
+
+    Walkers and tracks are matched per stamp as in ``_tracking_metrics`` (Hungarian, within
+    ``match_m``); ``robot_xy_m`` maps each stamp to the robot's true position. For each bin
+    ``(lo, hi)`` of true distance (m, lo inclusive): how many walker positions it holds, how
+    many were matched, the median error, and the radial error (the track's distance from the
+    robot less the walker's: negative is nearer the robot than he is), median and 10th
+    percentile. Nearer than he is, a walker's body comes onto the robot's footprint first:
+    that is what stops the safety layer in a crowd. NaN where a bin has no match. Pure.
+    """
+    est = {f.stamp_ns: f for f in estimates}
+    rows: list[list[tuple[float, float]]] = [[] for _ in bins_m]
+    counts = [0] * len(bins_m)
+    for g in truth:
+        robot = robot_xy_m.get(g.stamp_ns)
+        if robot is None or len(g.ids) == 0:
+            continue
+        true_d = np.linalg.norm(g.positions_m[:, :2] - robot[:2], axis=1)
+        for k, (lo, hi) in enumerate(bins_m):
+            counts[k] += int(np.count_nonzero((true_d >= lo) & (true_d < hi)))
+        e = est.get(g.stamp_ns)
+        if e is None or len(e.ids) == 0:
+            continue
+        d = np.linalg.norm(g.positions_m[:, None, :2] - e.positions_m[None, :, :2], axis=2)
+        r, c = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
+        for gi, ei in zip(r, c, strict=True):
+            if d[gi, ei] > match_m:
+                continue
+            radial = float(np.linalg.norm(e.positions_m[ei, :2] - robot[:2]) - true_d[gi])
+            for k, (lo, hi) in enumerate(bins_m):
+                if lo <= true_d[gi] < hi:
+                    rows[k].append((float(d[gi, ei]), radial))
+    out = []
+    for (lo, hi), n, v in zip(bins_m, counts, rows, strict=True):
+        a = np.asarray(v, dtype=np.float64).reshape(-1, 2)
+        nan = float("nan")
+        out.append(
+            {
+                "from_m": float(lo),
+                "to_m": float(hi),
+                "truth_positions": n,
+                "matches": len(a),
+                "error_m_p50": float(np.median(a[:, 0])) if len(a) else nan,
+                "radial_error_m_p50": float(np.median(a[:, 1])) if len(a) else nan,
+                "radial_error_m_p10": float(np.percentile(a[:, 1], 10)) if len(a) else nan,
+            }
+        )
+    return out
+
+
 def _object_metrics(objects: Sequence, gt_objects: Sequence[GroundTruthObject], match_m: float):
     per: dict[str, list[float]] = {}
     found: dict[str, int] = {}
@@ -579,6 +636,8 @@ class SimEvalConfig(Section):
     camera_height_px: int = Field(120, ge=12)
     min_mask_px: int = Field(12, ge=1)
     agent_range_m: float = Field(8.0, gt=0)
+    # The tracks' error by the walkers' true distance from the robot (``agents_by_range``).
+    agent_range_bins_m: tuple[tuple[float, float], ...] = ((0.0, 1.2), (1.2, 2.5), (2.5, 8.0))
     # The walkers within this of the robot are also scored on their own (``agents_near``):
     # those the safety layer stops for when the map holds them as obstacles.
     agent_near_m: float = Field(1.5, gt=0)
@@ -712,7 +771,8 @@ def run_sim_evaluation(
     fused. With ``ground_truth_reference`` a second pipeline gets the ground-truth semantic
     images of the same frames; its scores are returned under ``grid_gt_semantics`` (an upper
     bound: perfect semantics). Agents are scored against the crowd's ground truth within
-    ``agent_range_m`` of the robot, and (``agents_near``) within ``agent_near_m``; objects
+    ``agent_range_m`` of the robot, and (``agents_near``) within ``agent_near_m``, and their
+    error by distance from the robot (``agents_by_range``: ``range_errors``); objects
     against the instances that were detected at least once. ``progress(tick, ticks)`` is called
     per control tick.
     """
@@ -779,6 +839,7 @@ def run_sim_evaluation(
     est_frames: list[TrackFrame] = []
     gt_frames: list[TrackFrame] = []
     near_frames: list[TrackFrame] = []
+    robot_at: dict[int, np.ndarray] = {}  # the robot's true position at each scored stamp
     update_ms: list[float] = []
     full_ms: list[float] = []
     full_cpu_ms: list[float] = []
@@ -830,6 +891,7 @@ def run_sim_evaluation(
             in_range, near = dist <= cfg.agent_range_m, dist <= cfg.agent_near_m
             gt_frames.append(TrackFrame(tick.stamp_ns, a.ids[in_range], a.xy_m[in_range]))
             near_frames.append(TrackFrame(tick.stamp_ns, a.ids[near], a.xy_m[near]))
+            robot_at[tick.stamp_ns] = np.asarray(od.position_m[:2], dtype=np.float64).copy()
             ags = pipe.last_agents
             pos = np.array(
                 [x.position_m + x.velocity_mps * (tick.stamp_ns - x.stamp_ns) * 1e-9 for x in ags]
@@ -869,6 +931,9 @@ def run_sim_evaluation(
     result["agents_near"] = evaluate_against_ground_truth(
         agent_estimates=est_frames, agent_truth=near_frames
     )["agents"]
+    result["agents_by_range"] = range_errors(
+        est_frames, gt_frames, robot_at, cfg.agent_range_bins_m
+    )
     if ref_pipe is not None:
         ref_layers = {m: ref_pipe.grid.global_layers(m) for m in modes}
         # Score the reference over the same cells as the main run (same grid when it covers

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from planning.agents import (
     AgentCluster,
@@ -14,7 +15,12 @@ from planning.agents import (
     track_capture_mask,
     wall_piece,
 )
-from planning.mapper_eval import SyntheticStreet, TrackFrame, evaluate_against_ground_truth
+from planning.mapper_eval import (
+    SyntheticStreet,
+    TrackFrame,
+    evaluate_against_ground_truth,
+    range_errors,
+)
 from planning.traversability import TraversabilityMapper
 
 SENSOR = np.array([-6.0, -6.0])
@@ -262,3 +268,27 @@ def test_a_person_is_found_by_shape_where_no_free_ground_was_seen() -> None:
     # a person standing on a map cell the static map holds as tall as a post is none
     top = np.where(which == 0, 3.5, np.nan)
     assert not person_shaped_mask(pts, 0.0, cfg, top, SENSOR).any()
+
+
+def test_track_error_by_range_says_how_much_nearer_the_robot_a_walker_is_placed() -> None:
+    # two walkers, 1 m and 4 m from the robot; the near one is tracked 0.2 m nearer the robot
+    # than he is, the far one 0.1 m beside himself; a third walker 1.1 m off goes untracked
+    robot = {k: np.array([float(k), 0.0]) for k in range(1, 6)}
+    truth, est = [], []
+    for k in range(1, 6):
+        x = float(k)
+        truth.append(
+            TrackFrame(k, np.array([1, 2, 3]), np.array([[x + 1.0, 0.0], [x, 4.0], [x - 1.1, 0.0]]))
+        )
+        est.append(TrackFrame(k, np.array([7, 8]), np.array([[x + 0.8, 0.0], [x + 0.1, 4.0]])))
+    near, mid, far = range_errors(est, truth, robot, ((0.0, 1.2), (1.2, 2.5), (2.5, 8.0)))
+    assert (near["truth_positions"], near["matches"]) == (10, 5)  # the untracked one missed
+    assert near["radial_error_m_p50"] == pytest.approx(-0.2)
+    assert near["error_m_p50"] == pytest.approx(0.2)
+    assert (mid["truth_positions"], mid["matches"]) == (0, 0) and np.isnan(mid["error_m_p50"])
+    assert far["matches"] == 5 and far["error_m_p50"] == pytest.approx(0.1)
+    assert abs(far["radial_error_m_p50"]) < 0.01  # beside, not nearer
+    # a stamp without the robot's position is not scored; without tracks, all missed
+    assert range_errors(est, truth, {}, ((0.0, 8.0),))[0]["truth_positions"] == 0
+    (none,) = range_errors([], truth, robot, ((0.0, 8.0),))
+    assert (none["truth_positions"], none["matches"]) == (15, 0)

@@ -75,6 +75,14 @@ def test_agents_and_objects_are_scored(short_run) -> None:
     # those within 1.5 m of the robot are among them, the same tracks scored against them
     near = short_run["agents_near"]
     assert near["truth_positions"] <= a["truth_positions"] and near["matches"] <= a["matches"]
+    # and by their distance from the robot: the bins hold the walkers in range, all matched
+    # ones among the tracks' matches
+    bins = short_run["agents_by_range"]
+    assert [(b["from_m"], b["to_m"]) for b in bins] == [(0.0, 1.2), (1.2, 2.5), (2.5, 8.0)]
+    assert sum(b["truth_positions"] for b in bins) == a["truth_positions"]
+    assert sum(b["matches"] for b in bins) == a["matches"]
+    for b in bins:
+        assert not b["matches"] or abs(b["radial_error_m_p50"]) <= b["error_m_p50"] + 1e-9
     objs = short_run["objects"]
     assert objs, "no object instance was seen"
     errs = [
