@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -70,13 +71,18 @@ class AgentTrackerConfig(Section):
     # static surface (a tree canopy over a lawn seen empty before) is not an agent.
     max_cluster_base_m: float | None = Field(0.8, gt=0)
     # The LiDAR sees the side of a walker that faces it: the centroid of those returns lies
-    # nearer the sensor than the body's centre, by 2 r / pi for the half of a body of radius r
-    # (0.16 m for 0.25 m). Given the sensor's position, a cluster's centre is moved this far
-    # away from it. Uncorrected, a walker standing at the crowd's 0.85 m from the robot's
-    # centre was tracked 0.6 m off, so that his body (the track less its radius) touched the
-    # footprint, and the safety layer stopped the robot for good in corridor_crowd's jam.
+    # nearer the sensor than the body's centre. Given the sensor's position, a cluster's
+    # centre is moved away from it by that offset for a body of this radius
+    # (``seen_side_offset_m``): its rays, at even steps of azimuth, meet the facing side
+    # densest where it is nearest, and the offset is pi r / 4 far off (0.196 m for 0.25 m),
+    # 0.221 m at 0.75 m. Uncorrected, a walker standing at the crowd's 0.85 m from the
+    # robot's centre was tracked 0.6 m off, so that his body (the track less its radius)
+    # touched the footprint, and the safety layer stopped the robot for good in
+    # corridor_crowd's jam; moved 2 r / pi (0.16 m, the centroid of a half circle's arc), the
+    # walkers within 1.2 m of a robot standing in that jam were still tracked 0.07 m nearer
+    # it than they were (median; 0.21 m for one in ten: ``bench/mapper.py --sim``).
     # None: the centroid.
-    seen_side_offset_m: float | None = Field(0.16, ge=0)
+    seen_body_radius_m: float | None = Field(0.25, gt=0)
     # A cluster as thin as a wall (the standard deviation of its returns across their main
     # axis at most ``wall_thickness_m`` and ``wall_aspect`` of that along it, over at least
     # ``wall_min_points`` returns: a vertical plane, where a walker's returns curve round the
@@ -358,6 +364,20 @@ def near_tracks(points: np.ndarray, tracks: np.ndarray, radius_m: float) -> np.n
     return near
 
 
+def seen_side_offset_m(distance_m: float, radius_m: float, samples: int = 64) -> float:
+    """How far the centroid of a LiDAR's returns off a vertical cylinder of ``radius_m``
+    lies in front of its axis, seen from ``distance_m`` (sensor to axis, in the plane): the
+    mean, over rays at even steps of azimuth across the cylinder, of how much nearer the
+    sensor than the axis each meets it. pi r / 4 far off; more up close, where the rays
+    meet the facing side over less of it. Pure."""
+    r = float(radius_m)
+    d = max(float(distance_m), 1.0001 * r)
+    edge = math.asin(r / d)
+    phi = ((np.arange(samples) + 0.5) / samples * 2.0 - 1.0) * edge
+    hit = d * np.cos(phi) - np.sqrt(np.maximum(r * r - (d * np.sin(phi)) ** 2, 0.0))
+    return float(np.mean(d - hit * np.cos(phi)))
+
+
 def cluster_points(
     points: np.ndarray,
     mask: np.ndarray,
@@ -370,8 +390,8 @@ def cluster_points(
     With ``surface_m`` (N,) (the static surface height under each point, NaN unknown), a
     cluster whose lowest point stands more than ``max_cluster_base_m`` above the surface is
     dropped: it floats (foliage, an awning), it does not walk. With ``sensor_xy`` (2,), the
-    sensor's position, each centre is moved ``seen_side_offset_m`` away from it (the returns
-    are off the body's near side).
+    sensor's position, each centre is moved away from it by ``seen_side_offset_m`` of a body
+    of ``seen_body_radius_m`` (the returns are off the body's near side).
     """
     idx = np.flatnonzero(mask)
     if idx.size < cfg.min_cluster_points:
@@ -392,11 +412,13 @@ def cluster_points(
         cen = np.array([sx[k], sy[k]]) / counts[k]
         members = order[bounds[k - 1] : bounds[k]]
         r = float(np.percentile(np.linalg.norm(xy[members] - cen, axis=1), 90))
-        if sensor_xy is not None and cfg.seen_side_offset_m:
+        if sensor_xy is not None and cfg.seen_body_radius_m:
             away = cen - np.asarray(sensor_xy, dtype=np.float64)[:2]
             norm = float(np.hypot(*away))
             if norm > 1e-6:
-                cen = cen + cfg.seen_side_offset_m * away / norm
+                body = cfg.seen_body_radius_m
+                off = seen_side_offset_m(norm + 0.25 * math.pi * body, body)
+                cen = cen + off * away / norm
         if r > cfg.max_cluster_radius_m:
             continue
         if surface_m is not None and cfg.max_cluster_base_m is not None:

@@ -12,6 +12,7 @@ from planning.agents import (
     cluster_points,
     moving_point_mask,
     person_shaped_mask,
+    seen_side_offset_m,
     track_capture_mask,
     wall_piece,
 )
@@ -26,11 +27,17 @@ from planning.traversability import TraversabilityMapper
 SENSOR = np.array([-6.0, -6.0])
 
 
-def _walker_points(c: np.ndarray, rng: np.random.Generator, n: int = 80) -> np.ndarray:
-    """Points on the half of a 0.25 m radius, 1.7 m tall cylinder that faces the sensor."""
-    toward = np.arctan2(*(SENSOR - c)[::-1])
-    a = toward + rng.uniform(-np.pi / 2, np.pi / 2, n)
-    xy = c + 0.25 * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.02, (n, 2))
+def _walker_points(
+    c: np.ndarray, rng: np.random.Generator, n: int = 80, sensor: np.ndarray = SENSOR
+) -> np.ndarray:
+    """Returns off a 0.25 m radius, 1.7 m tall cylinder as a LiDAR at ``sensor`` gets them:
+    rays at random azimuths across it, each meeting the side that faces the sensor."""
+    d = float(np.hypot(*(c - sensor)))
+    to_c = np.arctan2(*(c - sensor)[::-1])
+    phi = rng.uniform(-1.0, 1.0, n) * np.arcsin(0.25 / d)
+    t = d * np.cos(phi) - np.sqrt(np.maximum(0.25**2 - (d * np.sin(phi)) ** 2, 0.0))
+    a = to_c + phi
+    xy = sensor + t[:, None] * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.02, (n, 2))
     return np.c_[xy, rng.uniform(0.2, 1.7, n)]
 
 
@@ -84,20 +91,45 @@ def test_tracker_keeps_ids_through_a_crossing() -> None:
 
 
 def test_a_cluster_seen_from_one_side_is_centred_behind_its_returns() -> None:
-    # the returns come off the walker's near side: their centroid lies 2 r / pi nearer the
-    # sensor than his centre (a walker at the crowd's 0.85 m from the robot was tracked 0.6 m
-    # off, his body touching the footprint)
+    # the returns come off the walker's near side: their centroid lies some pi r / 4 nearer
+    # the sensor than his centre, more up close (a walker at the crowd's 0.85 m from the
+    # robot was tracked 0.6 m off, his body touching the footprint; with the half circle's
+    # 2 r / pi, 0.07 m nearer than he was)
     rng = np.random.default_rng(3)
     cfg = AgentTrackerConfig()
-    for centre in (np.array([0.0, 0.0]), np.array([-5.0, -2.0]), np.array([-6.0, -5.0])):
+    for centre in (
+        np.array([0.0, 0.0]),
+        np.array([-5.0, -2.0]),
+        np.array([-6.0, -5.0]),
+        SENSOR + np.array([0.75, 0.0]),  # the crowd's keep-out, from the LiDAR
+        SENSOR + np.array([0.5, -0.4]),
+    ):
         pts = _walker_points(centre, rng, n=400)
-        (raw,) = cluster_points(pts, np.ones(len(pts), bool), cfg)
-        (seen,) = cluster_points(pts, np.ones(len(pts), bool), cfg, sensor_xy=SENSOR)
-        assert np.hypot(*(raw.position_m - centre)) > 0.12
-        assert np.hypot(*(seen.position_m - centre)) < 0.04
-    off = AgentTrackerConfig(seen_side_offset_m=None)
+        mask = np.ones(len(pts), bool)
+        (raw,) = cluster_points(pts, mask, cfg)
+        (seen,) = cluster_points(pts, mask, cfg, sensor_xy=SENSOR)
+        assert np.hypot(*(raw.position_m - centre)) > 0.17
+        assert np.hypot(*(seen.position_m - centre)) < 0.015
+        # the half circle's 2 r / pi (0.16 m) leaves him nearer the sensor than he is
+        away = raw.position_m - SENSOR
+        fixed = raw.position_m + 0.16 * away / np.hypot(*away)
+        assert np.hypot(*(fixed - SENSOR)) - np.hypot(*(centre - SENSOR)) < -0.03
+    off = AgentTrackerConfig(seen_body_radius_m=None)
     (plain,) = cluster_points(pts, np.ones(len(pts), bool), off, sensor_xy=SENSOR)
     np.testing.assert_allclose(plain.position_m, raw.position_m)
+
+
+def test_a_lidars_returns_off_a_body_lie_pi_r_over_4_in_front_of_its_axis() -> None:
+    rng = np.random.default_rng(5)
+    assert seen_side_offset_m(1e4, 0.25) == pytest.approx(0.25 * np.pi / 4, abs=5e-4)
+    near = [seen_side_offset_m(d, 0.25) for d in (0.5, 0.75, 1.0, 3.0, 10.0)]
+    assert near == sorted(near, reverse=True) and near[1] == pytest.approx(0.221, abs=1e-3)
+    assert seen_side_offset_m(0.1, 0.25) == pytest.approx(0.25, abs=0.01)  # inside: its edge
+    for d in (0.75, 3.0):
+        c = SENSOR + np.array([d, 0.0])
+        pts = _walker_points(c, rng, n=20000)
+        got = c[0] - pts[:, 0].mean()
+        assert got == pytest.approx(seen_side_offset_m(d, 0.25), abs=0.005)
 
 
 def test_prediction_is_constant_velocity() -> None:

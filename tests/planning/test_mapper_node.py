@@ -958,4 +958,8 @@ def test_a_walker_who_brushed_a_wall_leaves_no_track_on_it(drop_walls: bool) -> 
     left = [a.position_m.round(2).tolist() for a in pipe.last_agents if a.confirmed]
     assert (left == []) == drop_walls, left
     assert (pipe.wall_clusters_dropped > 0) == drop_walls
-    assert tracked >= 0.9 * frames, (tracked, frames)
+    # without the rule the wall's returns beside him (the disc cleared along his way, his
+    # radius and ``clear_track_margin_m``, reaches the face he brushes 0.28 m from his
+    # centre) join his cluster once he is past the robot and drag the track off him for a
+    # while: it is the rule that keeps him tracked throughout
+    assert tracked >= (0.9 if drop_walls else 0.7) * frames, (tracked, frames)
