@@ -142,6 +142,17 @@ def _grid_metrics(
     }
 
 
+def _matched(
+    truth_xy: np.ndarray, est_xy: np.ndarray, match_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Walkers matched to tracks at one stamp (Hungarian on the xy distance, pairs within
+    ``match_m``): (truth indices, estimate indices, their distances)."""
+    d = np.linalg.norm(truth_xy[:, None, :2] - est_xy[None, :, :2], axis=2)
+    r, c = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
+    ok = d[r, c] <= match_m
+    return r[ok], c[ok], d[r[ok], c[ok]]
+
+
 def _tracking_metrics(
     estimates: Sequence[TrackFrame], truth: Sequence[TrackFrame], match_m: float
 ) -> dict[str, float]:
@@ -159,14 +170,11 @@ def _tracking_metrics(
             misses += len(g.ids)
             false_pos += 0 if e is None else len(e.ids)
             continue
-        d = np.linalg.norm(g.positions_m[:, None, :2] - e.positions_m[None, :, :2], axis=2)
-        r, c = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
-        ok = d[r, c] <= match_m
-        r, c = r[ok], c[ok]
+        r, c, dist = _matched(g.positions_m, e.positions_m, match_m)
         misses += len(g.ids) - len(r)
         false_pos += len(e.ids) - len(c)
-        for gi, ei in zip(r, c, strict=True):
-            errors.append(float(d[gi, ei]))
+        for gi, ei, dg in zip(r, c, dist, strict=True):
+            errors.append(float(dg))
             gid, eid = int(g.ids[gi]), int(e.ids[ei])
             if gid in last and last[gid] != eid:
                 switches += 1
@@ -194,13 +202,13 @@ def range_errors(
 ) -> list[dict[str, float]]:
     """The tracks' position error by the true distance of each walker from the robot.
 
-    Walkers and tracks are matched per stamp as in ``_tracking_metrics`` (Hungarian, within
-    ``match_m``); ``robot_xy_m`` maps each stamp to the robot's true position. For each bin
-    ``(lo, hi)`` of true distance (m, lo inclusive): how many walker positions it holds, how
-    many were matched, the median error, and the radial error (the track's distance from the
-    robot less the walker's: negative is nearer the robot than he is), median and 10th
-    percentile. Nearer than he is, a walker's body comes onto the robot's footprint first:
-    that is what stops the safety layer in a crowd. NaN where a bin has no match. Pure.
+    Walkers and tracks are matched per stamp as for ``_tracking_metrics`` (``_matched``);
+    ``robot_xy_m`` maps each stamp to the robot's true position. For each bin ``(lo, hi)`` of
+    true distance (m, lo inclusive): how many walker positions it holds, how many were
+    matched, the median error, and the radial error (the track's distance from the robot
+    less the walker's: negative is nearer the robot than he is), median and 10th percentile.
+    Nearer than he is, a walker's body comes onto the robot's footprint first: that is what
+    stops the safety layer in a crowd. NaN where a bin has no match. Pure.
     """
     est = {f.stamp_ns: f for f in estimates}
     rows: list[list[tuple[float, float]]] = [[] for _ in bins_m]
@@ -215,15 +223,11 @@ def range_errors(
         e = est.get(g.stamp_ns)
         if e is None or len(e.ids) == 0:
             continue
-        d = np.linalg.norm(g.positions_m[:, None, :2] - e.positions_m[None, :, :2], axis=2)
-        r, c = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
-        for gi, ei in zip(r, c, strict=True):
-            if d[gi, ei] > match_m:
-                continue
+        for gi, ei, dg in zip(*_matched(g.positions_m, e.positions_m, match_m), strict=True):
             radial = float(np.linalg.norm(e.positions_m[ei, :2] - robot[:2]) - true_d[gi])
             for k, (lo, hi) in enumerate(bins_m):
                 if lo <= true_d[gi] < hi:
-                    rows[k].append((float(d[gi, ei]), radial))
+                    rows[k].append((float(dg), radial))
     out = []
     for (lo, hi), n, v in zip(bins_m, counts, rows, strict=True):
         a = np.asarray(v, dtype=np.float64).reshape(-1, 2)
