@@ -218,16 +218,19 @@ def range_errors(
         if robot is None or len(g.ids) == 0:
             continue
         true_d = np.linalg.norm(g.positions_m[:, :2] - robot[:2], axis=1)
+        # each walker's bin (-1: in none)
+        bin_of = np.full(len(true_d), -1)
         for k, (lo, hi) in enumerate(bins_m):
-            counts[k] += int(np.count_nonzero((true_d >= lo) & (true_d < hi)))
+            bin_of[(true_d >= lo) & (true_d < hi)] = k
+        for k in bin_of[bin_of >= 0]:
+            counts[k] += 1
         e = est.get(g.stamp_ns)
         if e is None or len(e.ids) == 0:
             continue
         for gi, ei, dg in zip(*_matched(g.positions_m, e.positions_m, match_m), strict=True):
-            radial = float(np.linalg.norm(e.positions_m[ei, :2] - robot[:2]) - true_d[gi])
-            for k, (lo, hi) in enumerate(bins_m):
-                if lo <= true_d[gi] < hi:
-                    rows[k].append((float(dg), radial))
+            if bin_of[gi] >= 0:
+                radial = float(np.linalg.norm(e.positions_m[ei, :2] - robot[:2]) - true_d[gi])
+                rows[bin_of[gi]].append((float(dg), radial))
     out = []
     for (lo, hi), n, v in zip(bins_m, counts, rows, strict=True):
         a = np.asarray(v, dtype=np.float64).reshape(-1, 2)

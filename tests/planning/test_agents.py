@@ -27,17 +27,15 @@ from planning.traversability import TraversabilityMapper
 SENSOR = np.array([-6.0, -6.0])
 
 
-def _walker_points(
-    c: np.ndarray, rng: np.random.Generator, n: int = 80, sensor: np.ndarray = SENSOR
-) -> np.ndarray:
-    """Returns off a 0.25 m radius, 1.7 m tall cylinder as a LiDAR at ``sensor`` gets them:
+def _walker_points(c: np.ndarray, rng: np.random.Generator, n: int = 80) -> np.ndarray:
+    """Returns off a 0.25 m radius, 1.7 m tall cylinder as a LiDAR at ``SENSOR`` gets them:
     rays at random azimuths across it, each meeting the side that faces the sensor."""
-    d = float(np.hypot(*(c - sensor)))
-    to_c = np.arctan2(*(c - sensor)[::-1])
+    d = float(np.hypot(*(c - SENSOR)))
+    to_c = np.arctan2(*(c - SENSOR)[::-1])
     phi = rng.uniform(-1.0, 1.0, n) * np.arcsin(0.25 / d)
     t = d * np.cos(phi) - np.sqrt(np.maximum(0.25**2 - (d * np.sin(phi)) ** 2, 0.0))
     a = to_c + phi
-    xy = sensor + t[:, None] * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.02, (n, 2))
+    xy = SENSOR + t[:, None] * np.c_[np.cos(a), np.sin(a)] + rng.normal(0, 0.02, (n, 2))
     return np.c_[xy, rng.uniform(0.2, 1.7, n)]
 
 
