@@ -902,6 +902,8 @@ def keep_right(
     lethal_cost: float = 1.0,
     step_height_m: np.ndarray | None = None,
     min_height_m: float = 0.0,
+    robot_xy: np.ndarray | None = None,
+    ramp_in_m: float = 0.0,
 ) -> np.ndarray:
     """``path_xy`` moved up to ``offset_m`` to its right where the passage is narrow (and,
     given ``step_height_m``, walled on the right: ``room_to_the_right_m``).
@@ -913,7 +915,12 @@ def keep_right(
     a point allows) and taper to none over the path's last ``taper_m``, so the path still ends
     at its goal. Keeping right in a passage leaves the other side to the people walking the
     other way, who keep to their own right as they pass (a robot on the axis of a 1.8 m
-    corridor left no walker room to pass it). Pure: arrays in, a new path out.
+    corridor left no walker room to pass it). Given ``robot_xy``, the offsets ahead of the
+    robot's nearest path point start from the robot's own offset to the path there and reach
+    theirs over ``ramp_in_m`` of path: the robot is led into the lane, not asked to be in it
+    at once (tracking a lane 0.35 m to its right from the first point on, the MPC turned the
+    robot 55 deg to the side in corridor_crowd's 1.8 m corridor, then on to face its wall).
+    Pure: arrays in, a new path out.
     """
     pts = np.asarray(path_xy, dtype=np.float64)
     if len(pts) < 2 or offset_m <= 0:
@@ -945,6 +952,12 @@ def keep_right(
     )
     if taper_m > 0:
         shift *= np.clip((along[-1] - along) / taper_m, 0.0, 1.0)
+    if robot_xy is not None and ramp_in_m > 0:
+        r = np.asarray(robot_xy, dtype=np.float64)[:2]
+        i0 = int(np.argmin(np.linalg.norm(pts - r, axis=1)))
+        start = float(np.dot(r - pts[i0], right[i0]))  # the robot's own offset to its right
+        w = np.clip((along - along[i0]) / ramp_in_m, 0.0, 1.0)
+        shift = start + (shift - start) * w
     return pts + shift[:, None] * right
 
 

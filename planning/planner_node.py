@@ -83,6 +83,8 @@ from stack.node import WARN, Node, exit_process, node_main
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
 #: the mapper's signed-distance clipping, for a signed distance made again after a blind fill
 BLIND_ZONE_SD_CLIP_M = TraversabilityConfig().max_distance_m
+#: A goal going on among walkers chooses its way again on coming this near its point.
+AMONG_WALKERS_REACHED_M = 0.5
 BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 #: control conditions that change faster than this are logged at debug level (``_tell``)
@@ -396,6 +398,9 @@ class PlannerNodeConfig(Section):
     keep_right_clearance_m: float = Field(0.5, ge=0)
     keep_right_walkers_within_m: float = Field(6.0, gt=0)
     keep_right_taper_m: float = Field(1.5, ge=0)
+    # ... led into from where the robot is over this much of the path ahead of it
+    # (``keep_right``'s ``ramp_in_m``); 0: the lane from the path's first point on.
+    keep_right_ramp_in_m: float = Field(2.0, ge=0)
     # ... only where what is to the right stands at least this high (a wall, not a curb or a
     # lawn's edge: the curb's clearance is not given up to make room). In campus_crowd the
     # robot, kept right beside a curb as it came to the lamp post there, stood 0.17 m from
@@ -410,6 +415,22 @@ class PlannerNodeConfig(Section):
     # never ended, and the goal failed after 30 s with the robot where it was asked. None:
     # walkers are no different from the rest of the map.
     walker_clear_m: float | None = Field(0.3, ge=0)
+    # A goal held by people in the way (as above) goes on among them rather than wait for the
+    # map to open: it plans, and the MPC keeps its curb margin, on the map with the
+    # untraversable cells within each tracked walker's radius (at most
+    # ``among_walkers_max_radius_m``) and ``among_walkers_clear_m`` of him passable at
+    # ``among_walkers_cost`` and the signed distance made again (``among_walkers``), until the
+    # map as it is gives a way to the pose. The MPC keeps its clearance to the walkers
+    # themselves (passive: never nearer one than standing still would leave it), and the
+    # safety layer checks the map as it is. Held, the robot stood where it was asked, on the
+    # axis of corridor_crowd's 1.8 m corridor, where no walker can pass it (the crowd keeps
+    # 0.85 m from its centre), and kept right only along a path it had: the crowd model alone
+    # lets a robot that steps on in a lane 0.45 m right of that axis, wherever the step leaves
+    # 0.8-0.95 m to every walker or takes it nearer none, through in 15-39 s (median,
+    # ``bench/crowd_lane.py``). None: it holds.
+    among_walkers_clear_m: float | None = Field(0.15, ge=0)
+    among_walkers_max_radius_m: float = Field(0.4, gt=0)
+    among_walkers_cost: float = Field(0.5, ge=0, lt=1)
     status_rate_hz: float = Field(2.0, gt=0)
     # The LiDAR cannot see the ground close around the robot (the Mid-360 looks down 7 degrees
     # at most): unobserved cells this close to the robot are taken as the ground it stands on.
@@ -624,6 +645,8 @@ class ActiveGoal:
     # the search ends, ``search_why`` why the phrase is not matched yet
     searching: bool = False
     search_why: str = ""
+    # held by people in the way, going on among them (``among_walkers_clear_m``)
+    among_walkers: bool = False
 
 
 def look_yaw_rate(
@@ -821,6 +844,47 @@ def crossing_nonfree_ground(grid: Any, cost: float, relief: Relief = NO_RELIEF) 
     return with_relief(g, relief._replace(nonfree_ground_m=0.0), cost_changed=True)
 
 
+def among_walkers(
+    grid: Any,
+    walkers_xy: np.ndarray,
+    radii_m: np.ndarray,
+    cost: float,
+    relief: Relief = NO_RELIEF,
+) -> Any:
+    """``grid`` with the untraversable cells within ``radii_m`` of each walker at
+    ``walkers_xy`` (map frame) passable at ``cost``, and its signed distance made again from
+    what is left: the map a robot plans on that goes on among people, who step aside, where
+    the cells their bodies and feet left on the map would hold it. Walls and curbs farther
+    from a walker than his radius keep their margin. Unchanged without such cells.
+    """
+    c = np.asarray(grid.cost)
+    pts = np.asarray(walkers_xy, dtype=np.float64).reshape(-1, 2)
+    radii = np.broadcast_to(np.asarray(radii_m, dtype=np.float64), (len(pts),))
+    lethal = np.isfinite(c) & (c >= 1.0)
+    if not len(pts) or not lethal.any():
+        return grid
+    res = float(grid.resolution_m)
+    origin = np.asarray(grid.origin_xy_m, dtype=np.float64)
+    ny, nx = c.shape
+    clear = np.zeros(c.shape, bool)
+    for p, r in zip(pts, radii, strict=True):
+        if not (np.all(np.isfinite(p)) and math.isfinite(r) and r > 0):
+            continue
+        lo = np.maximum(np.floor((p - r - origin) / res).astype(int), 0)
+        hi = np.minimum(np.floor((p + r - origin) / res).astype(int) + 1, [nx, ny])
+        if np.any(hi <= lo):
+            continue
+        xs = origin[0] + (np.arange(lo[0], hi[0])[None, :] + 0.5) * res
+        ys = origin[1] + (np.arange(lo[1], hi[1])[:, None] + 0.5) * res
+        win = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+        clear[win] |= (xs - p[0]) ** 2 + (ys - p[1]) ** 2 <= r * r
+    clear &= lethal
+    if not clear.any():
+        return grid
+    g = dataclasses.replace(grid, cost=np.where(clear, np.asarray(cost, c.dtype), c))
+    return with_relief(g, relief, cost_changed=True)
+
+
 def safety_cost(grid: Any) -> np.ndarray:
     """The cost the safety layer checks the footprint against: flat non-free ground (a lawn)
     is no obstacle to stop for, every other untraversable cell is."""
@@ -877,6 +941,8 @@ class PlannerNode(Node):
         self.start_pose: np.ndarray | None = None
         self.grid_view: GridView | None = None
         self._crossing: tuple[Any, Any] | None = None  # (grid, it with non-free ground passable)
+        # (grid, walkers, the grid with their cells passable: ``_among_walkers_grid``)
+        self._among: tuple[Any, Any, Any] | None = None
         self.mpc_blocked_since_ns: int | None = None  # since when every MPC solution is rejected
         self.standstill = StandstillClock()  # since when no motion it may take (any cause)
         self.objects: list = []
@@ -1820,6 +1886,8 @@ class PlannerNode(Node):
                 if self.cfg.hold_look_sweep_deg > 0:
                     command = np.array([0.0, self._look_rate(goal, pose, now)])
             else:
+                if goal.among_walkers:  # plan on, and keep the margin of, the map without them
+                    grid = self._among_walkers_grid(grid)
                 plan, decision = self.replanner.update(
                     grid.cost,
                     grid.signed_distance_m,
@@ -1849,7 +1917,12 @@ class PlannerNode(Node):
                 res = self.mpc.solve(
                     pose,
                     self.velocity,
-                    self._reference_path(plan.path_xy, grid, pose),
+                    self._reference_path(
+                        plan.path_xy,
+                        grid,
+                        pose,
+                        to_pose=not goal.searching and bool(np.allclose(target, goal.pose[:2])),
+                    ),
                     grid.signed_distance_m,
                     grid.resolution_m,
                     grid.origin_xy_m,
@@ -1935,7 +2008,9 @@ class PlannerNode(Node):
             self._tell("safety", f"{out.state.value} ({held})" if out.reasons else "")
         if out.replan:
             self.replanner.reset()
-        if out.state == SafetyState.FAILED and self.goal is not None:
+        if out.state == SafetyState.FAILED and self.goal is not None and self.goal.among_walkers:
+            self._wait_for_people(self.goal, ", ".join(out.reasons), now)
+        elif out.state == SafetyState.FAILED and self.goal is not None:
             # the reason says it: "stuck: recoveries exhausted" (not "stuck: stuck: ...")
             self._end_goal(GoalStatus.FAILED, ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
@@ -1964,6 +2039,68 @@ class PlannerNode(Node):
         )
         return ap.direct or ap.target_xy is not None
 
+    def _among_walkers_grid(self, grid: Any) -> Any:
+        """``grid`` with the tracked walkers' cells passable (``among_walkers``), made once
+        per grid and walkers' message; ``grid`` itself with no walker tracked, or with
+        ``among_walkers_clear_m`` None."""
+        a, c = self.agents, self.cfg
+        if c.among_walkers_clear_m is None or a is None or not len(a.ids):
+            return grid
+        if self._among is not None and self._among[0] is grid and self._among[1] is a:
+            return self._among[2]
+        radii = np.where(
+            np.isfinite(a.radii_m) & (a.radii_m > 0), a.radii_m, c.safety.pedestrian_radius_m
+        )
+        radii = np.minimum(radii, c.among_walkers_max_radius_m) + c.among_walkers_clear_m
+        among = among_walkers(grid, a.positions_xy, radii, c.among_walkers_cost, c.relief)
+        self._among = (grid, a, among)
+        return among
+
+    def _approach_among_walkers(
+        self, goal: ActiveGoal, grid: Any, pose: np.ndarray
+    ) -> np.ndarray | None:
+        """Where a goal held by people in the way heads on among them: its pose, or the point
+        nearest it that the map without the walkers' cells lets the robot reach
+        (``_among_walkers_grid``); None (the goal holds) when that map gives none either."""
+        if self.cfg.among_walkers_clear_m is None:
+            return None
+        among = self._among_walkers_grid(grid)
+        if among is grid:
+            return None
+        ap = self.replanner.planner.approach(
+            among.cost,
+            among.signed_distance_m,
+            among.resolution_m,
+            among.origin_xy_m,
+            pose[:2],
+            goal.pose[:2],
+        )
+        if not ap.direct and ap.target_xy is None:
+            return None
+        if not goal.among_walkers:
+            self.log.info(
+                "goal %d: people in the way at %s: going on among them%s",
+                goal.goal_id,
+                np.round(pose[:2], 2).tolist(),
+                "" if ap.direct else f", towards {np.round(ap.target_xy, 2).tolist()}",
+            )
+        goal.among_walkers = True
+        goal.waypoint = None if ap.direct else ap.target_xy
+        goal.holding, goal.hold_since_ns = False, 0
+        return goal.pose[:2] if ap.direct else ap.target_xy
+
+    def _wait_for_people(self, goal: ActiveGoal, why: str, now: int) -> None:
+        """A goal that went on among walkers and is stuck there ("recoveries exhausted") waits
+        for them where it is, as a hold for people in the way does, rather than fail: it goes
+        on again once the map, or the map without them, lets it nearer (the goal's own time
+        limit still ends it). Among corridor_crowd's jam the robot backed up three times in
+        50 s and the goal failed with 20 s of its 120 left."""
+        self.log.info("goal %d: %s among people: waiting for them", goal.goal_id, why)
+        self.safety.reset()
+        goal.among_walkers, goal.waypoint = False, None
+        goal.holding, goal.hold_since_ns = True, now
+        goal.last_refresh_ns = goal.last_approach_ns = now
+
     def _walkers_near(self, pose: np.ndarray) -> bool:
         """Whether a tracked walker is within ``keep_right_walkers_within_m`` (False with
         ``keep_right_m`` None)."""
@@ -1973,9 +2110,15 @@ class PlannerNode(Node):
         d = np.hypot(*(a.positions_xy - pose[:2]).T)
         return bool(np.any(d <= c.keep_right_walkers_within_m))
 
-    def _reference_path(self, path_xy: np.ndarray, grid: Any, pose: np.ndarray) -> np.ndarray:
+    def _reference_path(
+        self, path_xy: np.ndarray, grid: Any, pose: np.ndarray, to_pose: bool = True
+    ) -> np.ndarray:
         """The path the MPC tracks: the plan, kept to its right in a narrow passage with a
-        walker near (``keep_right_m``)."""
+        walker near (``keep_right_m``). Only a path to the goal's pose (``to_pose``) comes
+        back onto the plan at its end: one to a point on the way (the nearest the map lets
+        the robot come, a search's end) keeps the lane to its end, where the next path goes
+        on (in corridor_crowd's jam those paths were a metre or two long, their taper and the
+        lead-in took up all of them, and the robot kept no lane)."""
         c = self.cfg
         if not self._walkers_near(pose):
             return path_xy
@@ -1988,10 +2131,12 @@ class PlannerNode(Node):
             offset_m=c.keep_right_m,
             clearance_m=max(c.keep_right_clearance_m, c.global_planner.curb_margin_m),
             below_width_m=c.keep_right_below_width_m,
-            taper_m=c.keep_right_taper_m,
+            taper_m=c.keep_right_taper_m if to_pose else 0.0,
             lethal_cost=c.global_planner.lethal_cost,
             step_height_m=grid.step_height_m,
             min_height_m=c.keep_right_wall_height_m,
+            robot_xy=pose[:2],
+            ramp_in_m=c.keep_right_ramp_in_m,
         )
 
     def _search_failed(self, goal: ActiveGoal, pose: np.ndarray) -> str:
@@ -2051,6 +2196,12 @@ class PlannerNode(Node):
             return goal.pose[:2]
         wp = goal.waypoint
         near = wp is not None and float(np.hypot(*(wp - pose[:2]))) < 1.5
+        # going on among walkers, the way is chosen again at each refresh, or on reaching
+        # its point: each tick within 1.5 m of it, as a waypoint is, it went back and forth
+        # between that and a hold as the walkers tracked changed (corridor_crowd)
+        reached_wp = wp is not None and float(np.hypot(*(wp - pose[:2]))) < AMONG_WALKERS_REACHED_M
+        if goal.among_walkers and not refresh and not reached_wp:
+            return goal.pose[:2] if wp is None else wp
         if refresh or near or (wp is None and not goal.holding):
             goal.last_approach_ns = now
             ap = gp.approach(
@@ -2064,12 +2215,18 @@ class PlannerNode(Node):
             if ap.direct:
                 goal.waypoint, goal.holding, goal.hold_since_ns = None, False, 0
                 goal.blocked_reason = ""
+                goal.among_walkers = False
                 return goal.pose[:2]
             goal.blocked_reason = ap.reason
             # only a hold asks who blocks (this runs each tick near a waypoint)
-            people = (goal.holding or ap.target_xy is None) and self._people_in_the_way(
-                grid, pose, goal.pose[:2]
-            )
+            people = (
+                goal.holding or goal.among_walkers or ap.target_xy is None
+            ) and self._people_in_the_way(grid, pose, goal.pose[:2])
+            if people:
+                way = self._approach_among_walkers(goal, grid, pose)
+                if way is not None:
+                    return way
+            goal.among_walkers = False
             if goal.holding and not goal.searching and goal.pose_checked and not people:
                 # a hold ends only when the pose itself (or a new one) is reachable: a robot
                 # that wanders to each new "nearest point" of a noisy map drives into the

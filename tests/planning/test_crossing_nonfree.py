@@ -127,7 +127,7 @@ def _text_node(cfg: PlannerNodeConfig, resolver, grid, pose, objects):
     node.cfg, node.resolver = cfg, resolver
     node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
     node.mpc, node.safety = MpcController(cfg.mpc), SafetyMonitor(cfg.safety)
-    node.log, node._crossing = _node(cfg).log, None
+    node.log, node._crossing, node._among = _node(cfg).log, None, None
     node.objects = objects
     node.pose, node.start_pose, node.trail, node.visited = np.asarray(pose), None, [], []
     node.arrived_xy, node.arrived_yaw, node.agents = None, None, None

@@ -386,6 +386,29 @@ def test_keep_right_in_a_narrow_corridor_leaves_the_other_side_free():
     assert np.all(back[(path[::-1, 0] > 3.0) & (path[::-1, 0] < 12.0), 1] > 3.0 + 0.25)
 
 
+def test_keep_right_leads_the_robot_into_the_lane_from_where_it_is():
+    occ = corridor(1.8)
+    path = straight(1.0, 15.0)
+    lane = keep(path, occ)
+    # on the axis at the path's start: the lane begins at the robot and is reached 2 m on
+    out = keep(path, occ, robot_xy=np.array([2.0, 3.0]), ramp_in_m=2.0)
+    at = lambda x: out[np.argmin(np.abs(path[:, 0] - x)), 1]  # noqa: E731
+    shift = 3.0 - float(np.median(lane[(path[:, 0] > 3.0) & (path[:, 0] < 12.0), 1]))
+    assert shift > 0.25
+    assert abs(at(2.0) - 3.0) < 1e-9
+    assert abs(at(3.0) - (3.0 - shift / 2)) < 1e-6  # half way in
+    np.testing.assert_allclose(out[path[:, 0] >= 4.0], lane[path[:, 0] >= 4.0])
+    # no steeper than the ramp: the lane's offset across over 2 m of path
+    ahead = out[(path[:, 0] >= 2.0) & (path[:, 0] <= 4.0)]
+    assert np.max(np.abs(np.diff(ahead[:, 1])) / RES) <= shift / 2.0 + 1e-6
+    # already in the lane: it stays there
+    inside = keep(path, occ, robot_xy=np.array([2.0, 3.0 - shift]), ramp_in_m=2.0)
+    kept = inside[(path[:, 0] >= 2.0) & (path[:, 0] < 12.0), 1]
+    assert np.all(np.abs(kept - (3.0 - shift)) < 1e-6)
+    # without the robot's position, or with no ramp: the lane from the first point on
+    np.testing.assert_allclose(keep(path, occ, robot_xy=np.array([2.0, 3.0])), lane)
+
+
 def test_keep_right_leaves_wide_ground_and_tight_passages_alone():
     path = straight(1.0, 15.0)
     np.testing.assert_allclose(keep(path, corridor(4.0)), path)  # room to pass anyway

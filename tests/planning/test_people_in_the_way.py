@@ -1,5 +1,6 @@
-"""People in the way are waited for, not taken for a blocked goal; in a narrow passage with
-walkers near, the robot keeps to its right so that they can pass it.
+"""People in the way are no blocked goal: the robot goes on among them (or, with that off,
+waits for them); in a narrow passage with walkers near, it keeps to its right so that they can
+pass it.
 
 corridor_crowd: in the 1.8 m corridor any walker between the robot and the second door cut the
 way on the grid. The door's hold (which lasts until the pose itself is reachable) never ended,
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from planning.messages import AgentsArrays
-from planning.planner_node import PlannerNodeConfig
+from planning.planner_node import GoalStatus, PlannerNodeConfig, among_walkers
 from tests.planning.test_crossing_nonfree import _text_node
 from tests.planning.test_goals import make_grid, make_object
 
@@ -69,7 +70,7 @@ def test_a_hold_that_walkers_cause_goes_on_as_soon_as_the_map_lets_it(resolver) 
 
 
 def test_waiting_for_walkers_is_no_blocked_goal(resolver) -> None:
-    cfg = PlannerNodeConfig()
+    cfg = PlannerNodeConfig(among_walkers_clear_m=None)  # waits, not goes on among them
     node, goal = door_goal(resolver, cfg)
     here = np.array([1.2, 3.0, 0.0])
     jam = make_grid(corridor_with((20, 25)))
@@ -86,9 +87,91 @@ def test_waiting_for_walkers_is_no_blocked_goal(resolver) -> None:
     assert goal.hold_since_ns == 80 * S
     # and with the option off, walkers are map like the rest
     node, goal = door_goal(resolver, PlannerNodeConfig(walker_clear_m=None))
+    assert not goal.among_walkers
     node.agents = walkers((2.2, 3.0))
     assert node._nav_target(goal, jam, here, 1 * S) is None
     assert node._nav_target(goal, jam, here, 3 * S) is None and goal.hold_since_ns == 1 * S
+
+
+def walker_in(occ: np.ndarray, xy: tuple[float, float], radius_m: float) -> np.ndarray:
+    """``occ`` with the 0.1 m cells within ``radius_m`` of ``xy`` untraversable: a walker's
+    body as the map holds it."""
+    ys, xs = np.mgrid[: occ.shape[0], : occ.shape[1]]
+    body = ((xs + 0.5) * 0.1 - xy[0]) ** 2 + ((ys + 0.5) * 0.1 - xy[1]) ** 2 <= radius_m**2
+    return occ | body
+
+
+def test_among_walkers_frees_their_cells_and_keeps_the_walls() -> None:
+    occ = walker_in(corridor_with(None), (3.0, 3.0), 0.3)
+    grid = make_grid(occ)
+    among = among_walkers(grid, np.array([[3.0, 3.1]]), np.array([0.45]), 0.5)
+    body = occ & ~corridor_with(None)
+    assert np.all(among.cost[body] == np.float32(0.5))  # his cells: passable, at a cost
+    assert np.all(among.cost[corridor_with(None)] == 1.0)  # the walls stay lethal
+    assert np.all(among.cost[~occ] == grid.cost[~occ])
+    # the signed distance is made again from what is left: the walls' only, where he stood
+    sd, sd_walls = among.signed_distance_m, make_grid(corridor_with(None)).signed_distance_m
+    free = ~corridor_with(None)
+    np.testing.assert_allclose(sd[free], sd_walls[free], atol=1e-6)
+    assert grid.signed_distance_m[30, 30] < 0 < 0.45 < sd[30, 30]
+    # nothing to free: the grid itself
+    assert among_walkers(grid, np.zeros((0, 2)), np.zeros(0), 0.5) is grid
+    assert among_walkers(grid, np.array([[8.0, 3.0]]), np.array([0.45]), 0.5) is grid
+    # a walker brushing the wall frees only the wall's cells within his radius
+    brush = among_walkers(grid, np.array([[6.0, 2.35]]), np.array([0.4]), 0.5)
+    freed = (brush.cost < 1.0) & corridor_with(None)
+    assert freed.any() and np.all(np.abs(np.nonzero(freed)[1] * 0.1 + 0.05 - 6.0) < 0.4)
+
+
+def test_a_hold_people_cause_goes_on_among_them(resolver) -> None:
+    cfg = PlannerNodeConfig()
+    node, goal = door_goal(resolver, cfg)
+    here = np.array([2.3, 2.7, 0.0])
+    # a walker on the corridor's axis 0.8 m ahead, mapped as he stands: the 0.6 m left each
+    # side of him is narrower than the robot's margin allows, and the robot is as near him
+    # as that map lets it come
+    jam = make_grid(walker_in(corridor_with(None), (3.0, 3.0), 0.3))
+    off = PlannerNodeConfig(among_walkers_clear_m=None)
+    node_off, goal_off = door_goal(resolver, off)
+    node_off.agents = node.agents = walkers((3.05, 2.95))  # tracked 0.07 m off
+    assert node_off._nav_target(goal_off, jam, here, 1 * S) is None and goal_off.holding
+    target = node._nav_target(goal, jam, here, 1 * S)
+    assert target is not None and not goal.holding and goal.among_walkers
+    np.testing.assert_allclose(target, goal.pose[:2])  # on the map without him, the pose
+    assert any("going on among them" in line for line in node.log.lines)
+    # between refreshes it keeps that way; the control tick plans on the map without him
+    np.testing.assert_allclose(node._nav_target(goal, jam, here, 1 * S + 10**8), target)
+    assert goal.among_walkers
+    among = node._among_walkers_grid(jam)
+    assert among is node._among_walkers_grid(jam)  # made once per grid and walkers
+    plan = node.replanner.planner.plan(
+        among.cost, among.signed_distance_m, 0.1, among.origin_xy_m, here[:2], target
+    )
+    assert plan.ok
+    # once he has gone and the map as it is gives the way, the robot plans on that map
+    node.agents = walkers((12.0, 3.0))
+    clear = make_grid(corridor_with(None))
+    assert node._nav_target(goal, clear, here, 5 * S) is not None and not goal.among_walkers
+    # with nobody tracked there, the map is what blocks: it holds
+    node, goal = door_goal(resolver, cfg)
+    assert node._nav_target(goal, jam, here, 1 * S) is None and goal.holding
+    assert not goal.among_walkers
+
+
+def test_stuck_among_walkers_the_robot_waits_for_them_not_fails(resolver) -> None:
+    node, goal = door_goal(resolver, PlannerNodeConfig())
+    here = np.array([2.3, 2.7, 0.0])
+    jam = make_grid(walker_in(corridor_with(None), (3.0, 3.0), 0.3))
+    node.agents = walkers((3.05, 2.95))
+    assert node._nav_target(goal, jam, here, 1 * S) is not None and goal.among_walkers
+    node.safety.recoveries = node.safety.cfg.max_recoveries  # backed up, and backed up again
+    node._wait_for_people(goal, "stuck: recoveries exhausted", 2 * S)
+    assert goal.status == GoalStatus.ACTIVE and goal.holding and not goal.among_walkers
+    assert goal.hold_since_ns == 2 * S and node.safety.recoveries == 0
+    assert any("among people: waiting for them" in line for line in node.log.lines)
+    assert node._nav_target(goal, jam, here, 2 * S + 10**8) is None  # waits ...
+    target = node._nav_target(goal, jam, here, 3 * S)  # ... and at the next refresh goes on
+    assert target is not None and goal.among_walkers
 
 
 def test_the_mpc_keeps_right_in_a_narrow_passage_only_with_walkers_near(resolver) -> None:
@@ -107,6 +190,13 @@ def test_the_mpc_keeps_right_in_a_narrow_passage_only_with_walkers_near(resolver
     mid = ref[(path[:, 0] > 3.0) & (path[:, 0] < 9.0)]
     assert np.all(mid[:, 1] < 3.0 - 0.25)  # to the right, leaving the left to the walker
     np.testing.assert_allclose(ref[-1], path[-1])
+    # led into that lane from where the robot stands, on the axis (``keep_right_ramp_in_m``)
+    assert abs(ref[0, 1] - 3.0) < 1e-6 and ref[10, 1] < 3.0 - 0.05
+    # a path to a point on the way (not the goal's pose) keeps the lane to its end
+    short = path[path[:, 0] <= 4.0]
+    on = node._reference_path(short, grid, here, to_pose=False)
+    assert on[-1, 1] < 3.0 - 0.25 and abs(on[0, 1] - 3.0) < 1e-6
+    np.testing.assert_allclose(node._reference_path(short, grid, here)[-1], short[-1])
     # a curb on the right (a 0.15 m step), not a wall: the curb's clearance stays
     kerb = make_grid(occ)
     kerb.step_height_m[occ] = 2.5

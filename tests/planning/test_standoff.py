@@ -157,7 +157,7 @@ def _node(cfg: PlannerNodeConfig) -> PlannerNode:
     node.replanner = Replanner(GlobalPlanner(cfg.global_planner))
     node.log = _Log()  # type: ignore[assignment]
     node.objects, node.agents = [], None
-    node._crossing = None
+    node._crossing = node._among = None
     node.trail, node.visited = [], []
     return node
 
