@@ -918,8 +918,8 @@ def keep_right(
     corridor left no walker room to pass it). Given ``robot_xy``, the offsets ahead of the
     robot's nearest path point start from the robot's own offset to the path there and reach
     theirs over ``ramp_in_m`` of path: the robot is led into the lane, not asked to be in it
-    at once (tracking a lane 0.35 m to its right from the first point on, the MPC turned the
-    robot 55 deg to the side in corridor_crowd's 1.8 m corridor, then on to face its wall).
+    at once (into a lane 0.4 m right of a 1.8 m corridor's axis, with nobody about, the MPC
+    turned the robot up to 17 deg off the corridor from the axis, 10 deg with a 2 m ramp).
     Pure: arrays in, a new path out.
     """
     pts = np.asarray(path_xy, dtype=np.float64)

@@ -433,3 +433,35 @@ def test_a_walker_inside_the_clearance_is_waited_for_not_fled(passive):
     d = [np.linalg.norm(p[:2] - coming(k)[0, 0]) for k, (p, _) in enumerate(log)]
     assert min(d) >= need - 0.05
     assert pose[0] > 4.0
+
+
+def test_led_into_a_lane_the_mpc_turns_less_and_still_reaches_it():
+    """keep_right's lead-in (``ramp_in_m``): from a 1.8 m corridor's axis into the lane 0.4 m
+    to its right, the MPC tracking the lane from the path's first point turned the robot up
+    to 17 deg off the corridor; led in over 2 m, 10 deg, and it is in the lane as soon."""
+    from planning.global_planner import keep_right
+
+    ny, nx = int(6.0 / RES), int(22.0 / RES)
+    y = ORIGIN[1] + (np.arange(ny) + 0.5) * RES
+    walls = np.repeat((np.abs(y) > 0.9)[:, None], nx, axis=1)
+    cost = np.where(walls, 1.0, 0.1).astype(np.float32)
+    sd = signed_distance(walls, RES, 5.0)
+    path = np.c_[np.arange(-0.5, 18.0, RES), np.zeros(185)]
+    turned, lateral = {}, {}
+    for ramp in (0.0, 2.0):
+        mpc, pose, vel = MpcController(MpcConfig()), np.zeros(3), np.zeros(2)
+        yaw, ys = [], []
+        for _ in range(60):  # 6 s
+            ref = keep_right(
+                path, cost, sd, RES, ORIGIN, offset_m=1.0, clearance_m=0.5, below_width_m=2.6,
+                taper_m=1.5, robot_xy=pose[:2], ramp_in_m=ramp,
+            )  # fmt: skip
+            r = mpc.solve(pose, vel, ref, sd, RES, ORIGIN)
+            assert r.ok, r.status
+            vel = r.command
+            pose = step(pose, vel, mpc.cfg.dt_s)
+            yaw.append(abs(pose[2]))
+            ys.append(-pose[1])
+        turned[ramp], lateral[ramp] = np.degrees(max(yaw)), ys
+    assert turned[2.0] < 12.0 < turned[0.0]
+    assert lateral[2.0][-1] > 0.3 and abs(lateral[2.0][-1] - lateral[0.0][-1]) < 0.05
