@@ -1921,7 +1921,7 @@ class PlannerNode(Node):
                         plan.path_xy,
                         grid,
                         pose,
-                        to_pose=not goal.searching and bool(np.allclose(target, goal.pose[:2])),
+                        to_pose=not goal.searching,
                     ),
                     grid.signed_distance_m,
                     grid.resolution_m,
@@ -2114,11 +2114,12 @@ class PlannerNode(Node):
         self, path_xy: np.ndarray, grid: Any, pose: np.ndarray, to_pose: bool = True
     ) -> np.ndarray:
         """The path the MPC tracks: the plan, kept to its right in a narrow passage with a
-        walker near (``keep_right_m``). Only a path to the goal's pose (``to_pose``) comes
-        back onto the plan at its end: one to a point on the way (the nearest the map lets
-        the robot come, a search's end) keeps the lane to its end, where the next path goes
-        on (in corridor_crowd's jam those paths were a metre or two long, their taper and the
-        lead-in took up all of them, and the robot kept no lane)."""
+        walker near (``keep_right_m``). A path towards a pose (``to_pose``) comes back onto
+        the plan over its end; a search's keeps the lane to its end, where the next path goes
+        on: its end is no place to be but the way on (in corridor_crowd's jam those paths, to
+        the point nearest the search's end that the map let the robot reach, were a metre or
+        two long, their taper and the lead-in took up all of them, and the robot kept no
+        lane)."""
         c = self.cfg
         if not self._walkers_near(pose):
             return path_xy

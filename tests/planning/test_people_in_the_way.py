@@ -192,7 +192,7 @@ def test_the_mpc_keeps_right_in_a_narrow_passage_only_with_walkers_near(resolver
     np.testing.assert_allclose(ref[-1], path[-1])
     # led into that lane from where the robot stands, on the axis (``keep_right_ramp_in_m``)
     assert abs(ref[0, 1] - 3.0) < 1e-6 and ref[10, 1] < 3.0 - 0.05
-    # a path to a point on the way (not the goal's pose) keeps the lane to its end
+    # a search's path (not one towards a pose) keeps the lane to its end
     short = path[path[:, 0] <= 4.0]
     on = node._reference_path(short, grid, here, to_pose=False)
     assert on[-1, 1] < 3.0 - 0.25 and abs(on[0, 1] - 3.0) < 1e-6
