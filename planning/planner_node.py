@@ -83,9 +83,9 @@ from stack.node import WARN, Node, exit_process, node_main
 GoalStatus = msgs.msg_class("curbside_msgs/msg/GoalStatus")
 #: the mapper's signed-distance clipping, for a signed distance made again after a blind fill
 BLIND_ZONE_SD_CLIP_M = TraversabilityConfig().max_distance_m
+BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 #: A goal going on among walkers chooses its way again on coming this near its point.
 AMONG_WALKERS_REACHED_M = 0.5
-BLIND_ZONE_SD_INSIDE_CLIP_M = TraversabilityConfig().inside_distance_clip_m
 TextGoalResponse = msgs.msg_class("curbside_msgs/srv/TextGoal_Response")
 #: control conditions that change faster than this are logged at debug level (``_tell``)
 TELL_MIN_INTERVAL_S = 1.0
@@ -2093,8 +2093,8 @@ class PlannerNode(Node):
         """A goal that went on among walkers and is stuck there ("recoveries exhausted") waits
         for them where it is, as a hold for people in the way does, rather than fail: it goes
         on again once the map, or the map without them, lets it nearer (the goal's own time
-        limit still ends it). Among corridor_crowd's jam the robot backed up three times in
-        50 s and the goal failed with 20 s of its 120 left."""
+        limit still ends it). Among corridor_crowd's jam the robot backed up three times and
+        the goal failed 88 and 110 s into its 120, in two runs."""
         self.log.info("goal %d: %s among people: waiting for them", goal.goal_id, why)
         self.safety.reset()
         goal.among_walkers, goal.waypoint = False, None
