@@ -52,6 +52,7 @@ __all__ = [
     "level_support",
     "mark_unknown_steps",
     "room_to_the_right_m",
+    "walker_discs",
     "without_walkers",
 ]
 
@@ -787,6 +788,36 @@ def _resample(pts: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1)
 
 
+def walker_discs(
+    shape: tuple[int, int],
+    resolution_m: float,
+    origin_xy_m: np.ndarray,
+    walkers_xy: np.ndarray,
+    radii_m: np.ndarray | float,
+) -> np.ndarray:
+    """The cells of a grid of ``shape`` (ny, nx) whose centres lie within ``radii_m`` of a
+    walker at ``walkers_xy`` (K, 2): a bool mask. Walkers with a non-finite position or radius,
+    or none, mark nothing. Pure."""
+    pts = np.asarray(walkers_xy, dtype=np.float64).reshape(-1, 2)
+    radii = np.broadcast_to(np.asarray(radii_m, dtype=np.float64), (len(pts),))
+    out = np.zeros(shape, bool)
+    ny, nx = shape
+    res = float(resolution_m)
+    origin = np.asarray(origin_xy_m, dtype=np.float64)
+    for p, r in zip(pts, radii, strict=True):
+        if not (np.all(np.isfinite(p)) and math.isfinite(r) and r > 0):
+            continue
+        lo = np.maximum(cell_of(p - r, res, origin), 0)
+        hi = np.minimum(cell_of(p + r, res, origin) + 1, [nx, ny])
+        if np.any(hi <= lo):
+            continue
+        xs = cell_centre(np.arange(lo[0], hi[0])[None, :], res, origin[:1])
+        ys = cell_centre(np.arange(lo[1], hi[1])[:, None], res, origin[1:])
+        win = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+        out[win] |= (xs - p[0]) ** 2 + (ys - p[1]) ** 2 <= r * r
+    return out
+
+
 def without_walkers(
     cost: np.ndarray,
     signed_distance_m: np.ndarray,
@@ -805,26 +836,9 @@ def without_walkers(
     """
     cost = np.array(cost, dtype=np.float32, copy=True)
     sd = np.array(signed_distance_m, dtype=np.float32, copy=True)
-    pts = np.asarray(walkers_xy, dtype=np.float64).reshape(-1, 2)
-    radii = np.broadcast_to(np.asarray(clear_m, dtype=np.float64), (len(pts),))
-    if not len(pts):
-        return cost, sd
-    ny, nx = cost.shape
-    res = float(resolution_m)
-    origin = np.asarray(origin_xy_m, dtype=np.float64)
-    for p, r in zip(pts, radii, strict=True):
-        if not (np.all(np.isfinite(p)) and math.isfinite(r) and r > 0):
-            continue
-        lo = np.maximum(cell_of(p - r, res, origin), 0)
-        hi = np.minimum(cell_of(p + r, res, origin) + 1, [nx, ny])
-        if np.any(hi <= lo):
-            continue
-        xs = cell_centre(np.arange(lo[0], hi[0])[None, :], res, origin[:1])
-        ys = cell_centre(np.arange(lo[1], hi[1])[:, None], res, origin[1:])
-        inside = (xs - p[0]) ** 2 + (ys - p[1]) ** 2 <= r * r
-        win = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
-        cost[win] = np.where(inside, 0.0, cost[win])
-        sd[win] = np.where(inside, np.fmax(sd[win], clearance_m), sd[win])
+    inside = walker_discs(cost.shape, resolution_m, origin_xy_m, walkers_xy, clear_m)
+    cost[inside] = 0.0
+    sd[inside] = np.fmax(sd[inside], np.float32(clearance_m))
     return cost, sd
 
 

@@ -42,6 +42,7 @@ from planning.global_planner import (
     keep_right,
     layer_at,
     mark_unknown_steps,
+    walker_discs,
     without_walkers,
 )
 from planning.goal_state import SavedGoal, load_goal, save_goal
@@ -858,27 +859,10 @@ def among_walkers(
     from a walker than his radius keep their margin. Unchanged without such cells.
     """
     c = np.asarray(grid.cost)
-    pts = np.asarray(walkers_xy, dtype=np.float64).reshape(-1, 2)
-    radii = np.broadcast_to(np.asarray(radii_m, dtype=np.float64), (len(pts),))
     lethal = np.isfinite(c) & (c >= 1.0)
-    if not len(pts) or not lethal.any():
+    if not lethal.any():
         return grid
-    res = float(grid.resolution_m)
-    origin = np.asarray(grid.origin_xy_m, dtype=np.float64)
-    ny, nx = c.shape
-    clear = np.zeros(c.shape, bool)
-    for p, r in zip(pts, radii, strict=True):
-        if not (np.all(np.isfinite(p)) and math.isfinite(r) and r > 0):
-            continue
-        lo = np.maximum(np.floor((p - r - origin) / res).astype(int), 0)
-        hi = np.minimum(np.floor((p + r - origin) / res).astype(int) + 1, [nx, ny])
-        if np.any(hi <= lo):
-            continue
-        xs = origin[0] + (np.arange(lo[0], hi[0])[None, :] + 0.5) * res
-        ys = origin[1] + (np.arange(lo[1], hi[1])[:, None] + 0.5) * res
-        win = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
-        clear[win] |= (xs - p[0]) ** 2 + (ys - p[1]) ** 2 <= r * r
-    clear &= lethal
+    clear = lethal & walker_discs(c.shape, grid.resolution_m, grid.origin_xy_m, walkers_xy, radii_m)
     if not clear.any():
         return grid
     g = dataclasses.replace(grid, cost=np.where(clear, np.asarray(cost, c.dtype), c))
@@ -2196,12 +2180,12 @@ class PlannerNode(Node):
         if not refresh and not goal.blocked_reason and self._passable_at(grid, goal.pose[:2]):
             return goal.pose[:2]
         wp = goal.waypoint
-        near = wp is not None and float(np.hypot(*(wp - pose[:2]))) < 1.5
+        to_wp = math.inf if wp is None else float(np.hypot(*(wp - pose[:2])))
+        near = to_wp < 1.5
         # going on among walkers, the way is chosen again at each refresh, or on reaching
         # its point: each tick within 1.5 m of it, as a waypoint is, it went back and forth
         # between that and a hold as the walkers tracked changed (corridor_crowd)
-        reached_wp = wp is not None and float(np.hypot(*(wp - pose[:2]))) < AMONG_WALKERS_REACHED_M
-        if goal.among_walkers and not refresh and not reached_wp:
+        if goal.among_walkers and not refresh and to_wp >= AMONG_WALKERS_REACHED_M:
             return goal.pose[:2] if wp is None else wp
         if refresh or near or (wp is None and not goal.holding):
             goal.last_approach_ns = now
