@@ -1992,12 +1992,19 @@ class PlannerNode(Node):
             self._tell("safety", f"{out.state.value} ({held})" if out.reasons else "")
         if out.replan:
             self.replanner.reset()
-        if out.state == SafetyState.FAILED and self.goal is not None and self.goal.among_walkers:
-            self._wait_for_people(self.goal, ", ".join(out.reasons), now)
-        elif out.state == SafetyState.FAILED and self.goal is not None:
+        if out.state == SafetyState.FAILED and self.goal is not None:
             # the reason says it: "stuck: recoveries exhausted" (not "stuck: stuck: ...")
-            self._end_goal(GoalStatus.FAILED, ", ".join(out.reasons))
+            if self.goal.among_walkers:
+                self._wait_for_people(self.goal, ", ".join(out.reasons), now)
+            else:
+                self._end_goal(GoalStatus.FAILED, ", ".join(out.reasons))
         self._publish_command(float(out.command[0]), float(out.command[1]))
+
+    def _walker_radii(self, agents: Any) -> np.ndarray:
+        """The tracked walkers' radii, ``SafetyConfig.pedestrian_radius_m`` where the tracker
+        gives none (or a non-finite one)."""
+        r = agents.radii_m
+        return np.where(np.isfinite(r) & (r > 0), r, self.cfg.safety.pedestrian_radius_m)
 
     def _people_in_the_way(self, grid: Any, pose: np.ndarray, goal_xy: np.ndarray) -> bool:
         """Whether, with the tracked walkers gone from the grid (``without_walkers``), the
@@ -2005,9 +2012,7 @@ class PlannerNode(Node):
         a, c = self.agents, self.cfg
         if c.walker_clear_m is None or a is None or not len(a.ids):
             return False
-        radii = np.where(
-            np.isfinite(a.radii_m) & (a.radii_m > 0), a.radii_m, c.safety.pedestrian_radius_m
-        )
+        radii = self._walker_radii(a)
         margin = c.global_planner.curb_margin_m
         cost, sd = without_walkers(
             grid.cost,
@@ -2032,10 +2037,8 @@ class PlannerNode(Node):
             return grid
         if self._among is not None and self._among[0] is grid and self._among[1] is a:
             return self._among[2]
-        radii = np.where(
-            np.isfinite(a.radii_m) & (a.radii_m > 0), a.radii_m, c.safety.pedestrian_radius_m
-        )
-        radii = np.minimum(radii, c.among_walkers_max_radius_m) + c.among_walkers_clear_m
+        radii = np.minimum(self._walker_radii(a), c.among_walkers_max_radius_m)
+        radii = radii + c.among_walkers_clear_m
         among = among_walkers(grid, a.positions_xy, radii, c.among_walkers_cost, c.relief)
         self._among = (grid, a, among)
         return among
@@ -2046,10 +2049,8 @@ class PlannerNode(Node):
         """Where a goal held by people in the way heads on among them: its pose, or the point
         nearest it that the map without the walkers' cells lets the robot reach
         (``_among_walkers_grid``); None (the goal holds) when that map gives none either."""
-        if self.cfg.among_walkers_clear_m is None:
-            return None
         among = self._among_walkers_grid(grid)
-        if among is grid:
+        if among is grid:  # nobody tracked, nothing of theirs on the map, or the option off
             return None
         ap = self.replanner.planner.approach(
             among.cost,

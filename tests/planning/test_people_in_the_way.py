@@ -123,17 +123,24 @@ def test_among_walkers_frees_their_cells_and_keeps_the_walls() -> None:
     assert freed.any() and np.all(np.abs(np.nonzero(freed)[1] * 0.1 + 0.05 - 6.0) < 0.4)
 
 
+#: Where the robot stands, as near as the map lets it come to a walker on the corridor's
+#: axis 0.8 m ahead, mapped as he stands (the 0.6 m left each side of him is narrower than
+#: the robot's margin allows), and that walker as tracked (0.07 m off).
+JAM_HERE = np.array([2.3, 2.7, 0.0])
+JAM_WALKER = walkers((3.05, 2.95))
+
+
+def jam_grid():
+    return make_grid(walker_in(corridor_with(None), (3.0, 3.0), 0.3))
+
+
 def test_a_hold_people_cause_goes_on_among_them(resolver) -> None:
     cfg = PlannerNodeConfig()
     node, goal = door_goal(resolver, cfg)
-    here = np.array([2.3, 2.7, 0.0])
-    # a walker on the corridor's axis 0.8 m ahead, mapped as he stands: the 0.6 m left each
-    # side of him is narrower than the robot's margin allows, and the robot is as near him
-    # as that map lets it come
-    jam = make_grid(walker_in(corridor_with(None), (3.0, 3.0), 0.3))
+    here, jam = JAM_HERE, jam_grid()
     off = PlannerNodeConfig(among_walkers_clear_m=None)
     node_off, goal_off = door_goal(resolver, off)
-    node_off.agents = node.agents = walkers((3.05, 2.95))  # tracked 0.07 m off
+    node_off.agents = node.agents = JAM_WALKER
     assert node_off._nav_target(goal_off, jam, here, 1 * S) is None and goal_off.holding
     target = node._nav_target(goal, jam, here, 1 * S)
     assert target is not None and not goal.holding and goal.among_walkers
@@ -160,9 +167,8 @@ def test_a_hold_people_cause_goes_on_among_them(resolver) -> None:
 
 def test_stuck_among_walkers_the_robot_waits_for_them_not_fails(resolver) -> None:
     node, goal = door_goal(resolver, PlannerNodeConfig())
-    here = np.array([2.3, 2.7, 0.0])
-    jam = make_grid(walker_in(corridor_with(None), (3.0, 3.0), 0.3))
-    node.agents = walkers((3.05, 2.95))
+    here, jam = JAM_HERE, jam_grid()
+    node.agents = JAM_WALKER
     assert node._nav_target(goal, jam, here, 1 * S) is not None and goal.among_walkers
     node.safety.recoveries = node.safety.cfg.max_recoveries  # backed up, and backed up again
     node._wait_for_people(goal, "stuck: recoveries exhausted", 2 * S)
